@@ -1,0 +1,272 @@
+//! Gemma decoder blocks shared by the prefix VLM and the action expert: RMSNorm with a
+//! (1 + w) scale (or pi0.5's adaRMS), grouped-query attention with RoPE at explicit
+//! positions, and the gelu-tanh gated MLP.
+
+use candle_core::{Device, Tensor};
+
+use super::config::GemmaConfig;
+use super::error::Result;
+use super::kernels;
+use super::vit::transposed;
+use super::weights::Weights;
+
+/// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    pub k: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+}
+
+impl KvCache {
+    pub fn len(&self) -> usize {
+        self.k.first().map_or(0, |k| k.dim(1).unwrap_or(0))
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// This cache followed by `other` along the token axis, layer by layer.
+    pub fn concat(&self, other: &KvCache) -> Result<KvCache> {
+        let cat = |a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
+            a.iter().zip(b).map(|(x, y)| Ok(Tensor::cat(&[x, y], 1)?)).collect()
+        };
+        Ok(KvCache { k: cat(&self.k, &other.k)?, v: cat(&self.v, &other.v)? })
+    }
+}
+
+/// RoPE tables for the given positions: (cos, sin), each [tokens, head_dim / 2].
+pub fn rope_tables(positions: &[u32], head_dim: usize, theta: f64, device: &Device) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    // f32 throughout, as the reference implementations compute the angles.
+    let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32)).collect();
+    let mut cos = Vec::with_capacity(positions.len() * half);
+    let mut sin = Vec::with_capacity(positions.len() * half);
+    for &p in positions {
+        for f in &inv_freq {
+            let a = p as f32 * f;
+            cos.push(a.cos());
+            sin.push(a.sin());
+        }
+    }
+    let n = positions.len();
+    Ok((Tensor::from_vec(cos, (n, half), device)?, Tensor::from_vec(sin, (n, half), device)?))
+}
+
+enum Norm {
+    /// The stored Gemma weight plus one.
+    Scale(Tensor),
+    /// adaRMS: position of this norm's modulation in the stacked dense output.
+    Ada(usize),
+}
+
+struct GemmaLayer {
+    input_norm: Norm,
+    post_norm: Norm,
+    w_qkv: Tensor,
+    w_o: Tensor,
+    w_gate_up: Tensor,
+    w_down: Tensor,
+}
+
+/// Per-call adaRMS modulations: (1 + scale, shift, gate) for every norm of the stack.
+pub struct Modulation {
+    mods: Vec<(Tensor, Tensor, Tensor)>,
+}
+
+pub struct GemmaStack {
+    cfg: GemmaConfig,
+    layers: Vec<GemmaLayer>,
+    final_norm: Norm,
+    /// adaRMS only: every norm's `dense` layer stacked into one [cond, norms * 3W] matmul.
+    ada: Option<(Tensor, Tensor)>,
+}
+
+impl GemmaStack {
+    /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms.
+    pub fn load(w: &Weights, prefix: &str, cfg: &GemmaConfig, ada_cond: Option<usize>) -> Result<GemmaStack> {
+        let (d, hd) = (cfg.width, cfg.head_dim);
+        let mut dense_w = Vec::new();
+        let mut dense_b = Vec::new();
+        let mut norm = |name: &str| -> Result<Norm> {
+            match ada_cond {
+                None => Ok(Norm::Scale((w.get(&format!("{name}.weight"), &[d])? + 1.0)?)),
+                Some(cond) => {
+                    dense_w.push(w.get(&format!("{name}.dense.weight"), &[3 * d, cond])?);
+                    dense_b.push(w.get(&format!("{name}.dense.bias"), &[3 * d])?);
+                    Ok(Norm::Ada(dense_w.len() - 1))
+                }
+            }
+        };
+        let scale = 1.0 / (hd as f64).sqrt();
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let l = format!("{prefix}layers.{i}.");
+            let get = |n: &str, shape: &[usize]| w.get(&format!("{l}{n}.weight"), shape);
+            let q = (get("self_attn.q_proj", &[cfg.num_heads * hd, d])? * scale)?;
+            let k = get("self_attn.k_proj", &[cfg.num_kv_heads * hd, d])?;
+            let v = get("self_attn.v_proj", &[cfg.num_kv_heads * hd, d])?;
+            let o = get("self_attn.o_proj", &[d, cfg.num_heads * hd])?;
+            let gate = get("mlp.gate_proj", &[cfg.mlp_dim, d])?;
+            let up = get("mlp.up_proj", &[cfg.mlp_dim, d])?;
+            let down = get("mlp.down_proj", &[d, cfg.mlp_dim])?;
+            layers.push(GemmaLayer {
+                input_norm: norm(&format!("{l}input_layernorm"))?,
+                post_norm: norm(&format!("{l}post_attention_layernorm"))?,
+                w_qkv: transposed(&Tensor::cat(&[q, k, v], 0)?)?,
+                w_o: transposed(&o)?,
+                w_gate_up: transposed(&Tensor::cat(&[gate, up], 0)?)?,
+                w_down: transposed(&down)?,
+            });
+        }
+        let final_norm = norm(&format!("{prefix}norm"))?;
+        let ada = if dense_w.is_empty() {
+            None
+        } else {
+            Some((transposed(&Tensor::cat(&dense_w, 0)?)?, Tensor::cat(&dense_b, 0)?))
+        };
+        Ok(GemmaStack { cfg: cfg.clone(), layers, final_norm, ada })
+    }
+
+    pub fn config(&self) -> &GemmaConfig {
+        &self.cfg
+    }
+
+    /// adaRMS modulations for a conditioning vector `cond` [cond width]; None without adaRMS.
+    pub fn modulation(&self, cond: &Tensor) -> Result<Option<Modulation>> {
+        let Some((w, b)) = &self.ada else { return Ok(None) };
+        let d = self.cfg.width;
+        let all = cond.unsqueeze(0)?.matmul(w)?.squeeze(0)?.add(b)?;
+        let norms = all.dim(0)? / (3 * d);
+        let mut mods = Vec::with_capacity(norms);
+        for i in 0..norms {
+            let base = i * 3 * d;
+            let scale = (all.narrow(0, base, d)? + 1.0)?;
+            mods.push((scale, all.narrow(0, base + d, d)?, all.narrow(0, base + 2 * d, d)?));
+        }
+        Ok(Some(Modulation { mods }))
+    }
+
+    /// Normalised x and the residual gate (None: plain residual).
+    fn norm(&self, norm: &Norm, x: &Tensor, m: Option<&Modulation>) -> Result<(Tensor, Option<Tensor>)> {
+        let eps = self.cfg.rms_norm_eps as f32;
+        match norm {
+            Norm::Scale(s) => Ok((candle_nn::ops::rms_norm(x, s, eps)?, None)),
+            Norm::Ada(i) => {
+                let (scale, shift, gate) = &m.expect("adaRMS stack needs a modulation").mods[*i];
+                let y = candle_nn::ops::rms_norm(x, scale, eps)?.broadcast_add(shift)?;
+                Ok((y, Some(gate.clone())))
+            }
+        }
+    }
+
+    fn residual(x: &Tensor, y: &Tensor, gate: Option<Tensor>) -> Result<Tensor> {
+        Ok(match gate {
+            Some(g) => (x + y.broadcast_mul(&g)?)?,
+            None => (x + y)?,
+        })
+    }
+
+    /// Runs the stack over `x` [tokens, width] at RoPE `positions`, attending to `context`
+    /// (earlier tokens' K/V, e.g. the frozen prefix) and to themselves, without masks.
+    /// Returns the final-normed output (None when `need_output` is false: the last layer
+    /// then only computes its K/V) and this call's own K/V per layer.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        positions: &[u32],
+        context: Option<&KvCache>,
+        modulation: Option<&Modulation>,
+        need_output: bool,
+    ) -> Result<(Option<Tensor>, KvCache)> {
+        let c = &self.cfg;
+        let (heads, kv, hd) = (c.num_heads, c.num_kv_heads, c.head_dim);
+        let t = x.dim(0)?;
+        let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
+        let mut own = KvCache { k: Vec::with_capacity(c.depth), v: Vec::with_capacity(c.depth) };
+        let mut x = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
+            let qkv = h.matmul(&layer.w_qkv)?.reshape((t, heads + 2 * kv, hd))?.transpose(0, 1)?.contiguous()?;
+            let rope = |z: Tensor| -> Result<Tensor> {
+                Ok(candle_nn::rotary_emb::rope(&z.unsqueeze(0)?.contiguous()?, &cos, &sin)?.squeeze(0)?)
+            };
+            let q = rope(qkv.narrow(0, 0, heads)?)?;
+            let k = rope(qkv.narrow(0, heads, kv)?)?;
+            let v = qkv.narrow(0, heads + kv, kv)?.contiguous()?;
+            own.k.push(k.clone());
+            own.v.push(v.clone());
+            if !need_output && i + 1 == self.layers.len() {
+                return Ok((None, own));
+            }
+            let (k_all, v_all) = match context {
+                Some(ctx) => (Tensor::cat(&[&ctx.k[i], &k], 1)?, Tensor::cat(&[&ctx.v[i], &v], 1)?),
+                None => (k, v),
+            };
+            let attn = attend(&q, &k_all, &v_all)?;
+            x = Self::residual(&x, &attn.matmul(&layer.w_o)?, gate)?;
+            let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
+            let act = kernels::gated_gelu(&h.matmul(&layer.w_gate_up)?)?;
+            x = Self::residual(&x, &act.matmul(&layer.w_down)?, gate)?;
+        }
+        let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
+        Ok((Some(out), own))
+    }
+}
+
+/// Grouped-query attention: q [heads, Tq, hd] (already scaled), k/v [kv_heads, Tk, hd]
+/// -> [Tq, heads * hd]. The query heads sharing a kv head are stacked into one matmul.
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (heads, tq, hd) = q.dims3()?;
+    let kv = k.dim(0)?;
+    let group = heads / kv;
+    let qg = q.reshape((kv, group * tq, hd))?;
+    let probs = kernels::softmax_last_dim(&qg.matmul(&k.t()?)?)?;
+    let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
+    Ok(o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rope_tables_follow_positions() {
+        let dev = Device::Cpu;
+        let (cos, sin) = rope_tables(&[0, 3, 7], 4, 10_000.0, &dev).unwrap();
+        let cos: Vec<Vec<f32>> = cos.to_vec2().unwrap();
+        let sin: Vec<Vec<f32>> = sin.to_vec2().unwrap();
+        // inv_freq = [1, 1/100] for head_dim 4.
+        assert_eq!(cos[0], vec![1.0, 1.0]);
+        assert!((cos[1][0] - 3f32.cos()).abs() < 1e-6 && (sin[1][0] - 3f32.sin()).abs() < 1e-6);
+        assert!((sin[2][1] - (0.07f32).sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn rope_rotates_pairs_half_apart() {
+        // rotate-half convention: pairs (i, i + hd/2) rotate by the angle of frequency i.
+        let dev = Device::Cpu;
+        let (cos, sin) = rope_tables(&[2], 4, 10_000.0, &dev).unwrap();
+        let x = Tensor::new(&[[[[1f32, 0.0, 0.0, 0.0]]]], &dev).unwrap();
+        let y: Vec<f32> = candle_nn::rotary_emb::rope(&x, &cos, &sin).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!((y[0] - 2f32.cos()).abs() < 1e-6 && (y[2] - 2f32.sin()).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn grouped_attention_matches_per_head_attention() {
+        let dev = Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (4, 3, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (2, 5, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, 5, 8), &dev).unwrap();
+        let got: Vec<Vec<f32>> = attend(&q, &k, &v).unwrap().to_vec2().unwrap();
+        for h in 0..4 {
+            let kh = k.get(h / 2).unwrap();
+            let vh = v.get(h / 2).unwrap();
+            let p = candle_nn::ops::softmax_last_dim(&q.get(h).unwrap().matmul(&kh.t().unwrap()).unwrap()).unwrap();
+            let o: Vec<Vec<f32>> = p.matmul(&vh).unwrap().to_vec2().unwrap();
+            for t in 0..3 {
+                for j in 0..8 {
+                    assert!((got[t][h * 8 + j] - o[t][j]).abs() < 1e-5);
+                }
+            }
+        }
+    }
+}

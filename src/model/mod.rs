@@ -1,0 +1,23 @@
+//! The pi0-architecture policy: SigLIP ViT with temporal token reuse, Gemma prefix LLM,
+//! Gemma action expert with flow matching, and the Euler / two-step samplers.
+
+pub mod adapter;
+pub mod config;
+pub mod error;
+pub mod expert;
+pub mod gemma;
+pub mod image;
+pub mod kernels;
+pub mod policy;
+pub mod reuse;
+pub mod sampler;
+pub mod tokenizer;
+pub mod vit;
+pub mod weights;
+
+pub use config::{ModelConfig, Variant};
+pub use error::{ModelError, Result};
+pub use image::ImageView;
+pub use policy::{InferOptions, InferOutput, LoadOptions, Observation, Policy, ReuseFacts, StageTimings};
+pub use reuse::{ChunkKind, ReuseConfig, ReuseMode, ReuseState};
+pub use sampler::Sampler;

@@ -1,0 +1,378 @@
+//! `Policy`: the loaded model, shared by all sessions, and its inference call.
+
+use candle_core::{DType, Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use super::adapter::Adaptor;
+use super::config::{ModelConfig, Variant};
+use super::error::{ModelError, Result};
+use super::expert::{ActionContext, ActionExpert};
+use super::gemma::GemmaStack;
+use super::image::{patchify, resize_with_pad, ImageView};
+use super::reuse::{ChunkKind, ChunkPlan, FullReason, ReuseConfig, ReuseKey, ReuseState};
+use super::sampler::{euler, two_step, Sampler};
+use super::tokenizer::{pi05_prompt, pi0_prompt, PromptTokenizer};
+use super::vit::Vit;
+use super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
+
+/// One request's inputs: RGB8 HWC images by camera name (a model camera without an image
+/// is masked out, as pi0 does), the robot state and the instruction.
+pub struct Observation<'a> {
+    pub images: Vec<(&'a str, ImageView<'a>)>,
+    pub state: &'a [f32],
+    pub prompt: &'a str,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InferOptions {
+    pub sampler: Sampler,
+    /// None: every chunk runs the full ViT and no reference is kept.
+    pub reuse: Option<ReuseConfig>,
+    /// Seeds the initial noise, so a request is reproducible.
+    pub seed: Option<u64>,
+}
+
+impl Default for InferOptions {
+    /// The paper's configuration: two-step sampling and token reuse at rho = 0.4.
+    fn default() -> Self {
+        InferOptions { sampler: Sampler::TwoStep, reuse: Some(ReuseConfig::default()), seed: None }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageTimings {
+    pub vit: Duration,
+    pub llm: Duration,
+    /// All sampler steps (and pi0's state token).
+    pub action: Duration,
+    pub total: Duration,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReuseFacts {
+    pub kind: ChunkKind,
+    /// Set for full chunks.
+    pub full_reason: Option<FullReason>,
+    pub tokens_recomputed: usize,
+    pub tokens_total: usize,
+}
+
+pub struct InferOutput {
+    /// Row-major [horizon, action_dim].
+    pub actions: Vec<f32>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub timings: StageTimings,
+    pub reuse: ReuseFacts,
+    /// 0-based index of this chunk in its session.
+    pub chunk_index: u64,
+    pub prompt_tokens: usize,
+    pub prompt_truncated: bool,
+    /// The ViT's projected tokens, [cameras * tokens, vlm width].
+    pub image_tokens: Tensor,
+}
+
+/// An observation checked and converted for the model.
+pub struct Prepared {
+    /// [cameras * tokens, 3 * patch * patch] in [-1, 1].
+    pub patches: Tensor,
+    pub cameras: Vec<String>,
+    pub sizes: Vec<(usize, usize)>,
+    /// Zero-padded to the model's state dimension.
+    pub state: Vec<f32>,
+    pub token_ids: Vec<u32>,
+    pub prompt_truncated: bool,
+}
+
+/// Where a model comes from: a preset name or a directory.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// Overrides `adapter.safetensors` in the model directory.
+    pub adapter: Option<PathBuf>,
+    /// Overrides `tokenizer.json` in the model directory.
+    pub tokenizer: Option<PathBuf>,
+}
+
+pub struct Policy {
+    cfg: ModelConfig,
+    device: Device,
+    vit: Vit,
+    embed_tokens: Tensor,
+    vlm: GemmaStack,
+    expert: ActionExpert,
+    tokenizer: PromptTokenizer,
+    adaptor: Option<Adaptor>,
+    weights_source: String,
+}
+
+fn sync(device: &Device) -> Result<()> {
+    Ok(device.synchronize()?)
+}
+
+impl Policy {
+    /// Loads `model`: a preset name (seeded weights) or a directory with `config.json`
+    /// and optionally `model.safetensors`, `tokenizer.json`, `adapter.safetensors`.
+    pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
+        let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
+            let w = Weights::seeded(&cfg, device)?;
+            (cfg, w, format!("seeded (init_seed {})", cfg_seed(model)), None)
+        } else {
+            let dir = Path::new(model);
+            if !dir.is_dir() {
+                return Err(ModelError::Config(format!(
+                    "`{model}` is neither a preset ({}) nor a model directory",
+                    super::config::PRESETS.join(", ")
+                )));
+            }
+            let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
+            let weights_path = dir.join("model.safetensors");
+            let (w, source) = if weights_path.exists() {
+                (Weights::from_safetensors(&weights_path, device)?, weights_path.display().to_string())
+            } else {
+                tracing::warn!("{} has no model.safetensors: using seeded weights", dir.display());
+                (Weights::seeded(&cfg, device)?, format!("seeded (init_seed {})", cfg.init_seed))
+            };
+            (cfg, w, source, Some(dir.to_path_buf()))
+        };
+        let tokenizer_path = opts.tokenizer.clone().or_else(|| dir.as_ref().map(|d| d.join("tokenizer.json")));
+        let tokenizer = match tokenizer_path {
+            Some(p) if p.exists() => PromptTokenizer::from_file(&p)?,
+            Some(p) if opts.tokenizer.is_some() => return Err(ModelError::io(&p, "tokenizer file not found")),
+            _ => PromptTokenizer::Bytes,
+        };
+        let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
+        policy.weights_source = source;
+        let adapter_path = opts.adapter.clone().or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors")));
+        match adapter_path {
+            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(&p, policy.cfg.action_horizon, policy.cfg.action_dim, device)?)),
+            Some(p) if opts.adapter.is_some() => return Err(ModelError::io(&p, "adapter file not found")),
+            _ => {}
+        }
+        Ok(policy)
+    }
+
+    /// Builds the model from checked weights.
+    pub fn from_weights(cfg: ModelConfig, w: &Weights, tokenizer: PromptTokenizer, device: &Device) -> Result<Policy> {
+        cfg.validate()?;
+        w.check(&cfg)?;
+        if tokenizer.vocab_size() > cfg.vlm.vocab_size {
+            return Err(ModelError::Config(format!(
+                "the tokenizer ({}) has {} ids but vlm.vocab_size is {}",
+                tokenizer.name(),
+                tokenizer.vocab_size(),
+                cfg.vlm.vocab_size
+            )));
+        }
+        Ok(Policy {
+            vit: Vit::load(w, &cfg.vision, cfg.vlm.width)?,
+            embed_tokens: w.get(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
+            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None)?,
+            expert: ActionExpert::load(w, &cfg)?,
+            tokenizer,
+            adaptor: None,
+            weights_source: "in memory".into(),
+            device: device.clone(),
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+    pub fn vit(&self) -> &Vit {
+        &self.vit
+    }
+    pub fn adaptor(&self) -> Option<&Adaptor> {
+        self.adaptor.as_ref()
+    }
+    pub fn set_adaptor(&mut self, adaptor: Option<Adaptor>) {
+        self.adaptor = adaptor;
+    }
+    pub fn tokenizer(&self) -> &PromptTokenizer {
+        &self.tokenizer
+    }
+    pub fn weights_source(&self) -> &str {
+        &self.weights_source
+    }
+
+    /// Validates an observation and converts it for the model. Errors name the field.
+    pub fn prepare(&self, obs: &Observation) -> Result<Prepared> {
+        let cfg = &self.cfg;
+        let mut by_camera: Vec<Option<&ImageView>> = vec![None; cfg.cameras.len()];
+        for (name, img) in &obs.images {
+            let slot = cfg.cameras.iter().position(|c| c == name).ok_or_else(|| {
+                ModelError::invalid(
+                    format!("images.{name}"),
+                    format!("unknown camera (the model's cameras are {})", cfg.cameras.join(", ")),
+                )
+            })?;
+            if by_camera[slot].replace(img).is_some() {
+                return Err(ModelError::invalid(format!("images.{name}"), "camera given twice"));
+            }
+        }
+        if by_camera.iter().all(Option::is_none) {
+            return Err(ModelError::invalid(
+                "images",
+                format!("no image for any of the model's cameras ({})", cfg.cameras.join(", ")),
+            ));
+        }
+        let v = &cfg.vision;
+        let mut patches = Vec::new();
+        let (mut cameras, mut sizes) = (Vec::new(), Vec::new());
+        for (name, img) in cfg.cameras.iter().zip(&by_camera) {
+            let Some(img) = img else { continue };
+            let square = resize_with_pad(img, v.image_size);
+            patchify(&square, v.image_size, v.patch_size, &mut patches);
+            cameras.push(name.clone());
+            sizes.push((img.height, img.width));
+        }
+        let rows = cameras.len() * v.tokens_per_image();
+        let patches = Tensor::from_vec(patches, (rows, v.patch_features()), &self.device)?;
+
+        if obs.state.len() > cfg.state_dim {
+            return Err(ModelError::invalid(
+                "state",
+                format!("{} values, the model takes at most {}", obs.state.len(), cfg.state_dim),
+            ));
+        }
+        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
+            return Err(ModelError::invalid(format!("state[{i}]"), format!("{} is not finite", obs.state[i])));
+        }
+        let mut state = obs.state.to_vec();
+        state.resize(cfg.state_dim, 0.0);
+
+        let text = match cfg.variant {
+            Variant::Pi0 => pi0_prompt(obs.prompt),
+            Variant::Pi05 => pi05_prompt(obs.prompt, &state),
+        };
+        let tokens = self.tokenizer.encode(&text, cfg.max_prompt_tokens)?;
+        if tokens.ids.is_empty() {
+            return Err(ModelError::invalid("prompt", "tokenizes to no tokens"));
+        }
+        Ok(Prepared { patches, cameras, sizes, state, token_ids: tokens.ids, prompt_truncated: tokens.truncated })
+    }
+
+    /// Runs the prefix LLM over image tokens then language tokens (bidirectional) and
+    /// freezes its K/V for the sampler.
+    pub fn action_context(&self, image_tokens: &Tensor, prepared: &Prepared) -> Result<ActionContext> {
+        let ids = Tensor::new(prepared.token_ids.as_slice(), &self.device)?;
+        let lang = (self.embed_tokens.index_select(&ids, 0)? * (self.cfg.vlm.width as f64).sqrt())?;
+        let x = Tensor::cat(&[image_tokens, &lang], 0)?;
+        let positions: Vec<u32> = (0..x.dim(0)? as u32).collect();
+        let (_, kv) = self.vlm.forward(&x, &positions, None, None, false)?;
+        let state = Tensor::new(prepared.state.as_slice(), &self.device)?;
+        self.expert.context(kv, &state)
+    }
+
+    /// v(x, t) for actions `x` [H, D].
+    pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
+        self.expert.velocity(ctx, x, t)
+    }
+
+    /// Standard normal initial noise [H, D]; seeded when `seed` is given.
+    pub fn noise(&self, seed: Option<u64>) -> Result<Tensor> {
+        let n = self.cfg.action_horizon * self.cfg.action_dim;
+        let mut rng = match seed {
+            Some(s) => ChaCha8Rng::seed_from_u64(s),
+            None => ChaCha8Rng::from_rng(&mut rand::rng()),
+        };
+        let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
+        Ok(Tensor::from_vec(v, (self.cfg.action_horizon, self.cfg.action_dim), &self.device)?)
+    }
+
+    /// Samples actions from `noise` with the given sampler.
+    pub fn sample(&self, ctx: &ActionContext, noise: &Tensor, sampler: Sampler) -> Result<Tensor> {
+        let v = |x: &Tensor, t: f32| self.velocity(ctx, x, t);
+        match sampler {
+            Sampler::Euler { steps } if steps > 0 => euler(noise, steps, v),
+            Sampler::Euler { .. } => Err(ModelError::invalid("sampler", "euler needs at least one step")),
+            Sampler::TwoStep => Ok(two_step(noise, self.adaptor.as_ref(), v)?.x),
+        }
+    }
+
+    /// The ViT stage: a full chunk or a reuse chunk as the session's state decides.
+    fn encode_images(&self, session: &mut ReuseState, prepared: &Prepared, key: ReuseKey, reuse: Option<&ReuseConfig>) -> Result<(Tensor, ReuseFacts)> {
+        let cameras = prepared.cameras.len();
+        let total = cameras * self.cfg.vision.tokens_per_image();
+        match session.plan(&key, reuse) {
+            ChunkPlan::Full(reason) => {
+                let (tokens, cache) = self.vit.forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
+                session.store_full(key, cache);
+                Ok((tokens, ReuseFacts { kind: ChunkKind::Full, full_reason: Some(reason), tokens_recomputed: total, tokens_total: total }))
+            }
+            ChunkPlan::Reuse => {
+                let r = reuse.expect("a reuse plan implies a reuse config");
+                let per_image = r.tokens_to_update(self.cfg.vision.tokens_per_image());
+                let mut cache = session.take_cache().expect("a reuse plan implies a cache");
+                match self.vit.forward_reuse(&prepared.patches, cameras, per_image, r.mode, &mut cache) {
+                    Ok(res) => {
+                        session.finish_reuse(cache);
+                        Ok((res.tokens, ReuseFacts { kind: ChunkKind::Reuse, full_reason: None, tokens_recomputed: res.recomputed, tokens_total: total }))
+                    }
+                    Err(e) => {
+                        // The cache may be half updated: start the session cold next time.
+                        session.clear();
+                        Err(e)
+                    }
+                }
+            }
+        }
+    }
+
+    /// One Act: images through the ViT (reusing the session's reference when it can), the
+    /// prefix LLM, then the sampler over the action expert.
+    pub fn infer(&self, session: &mut ReuseState, obs: &Observation, opts: &InferOptions) -> Result<InferOutput> {
+        let start = Instant::now();
+        if let Some(r) = &opts.reuse {
+            r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
+        }
+        let prepared = self.prepare(obs)?;
+        let key = ReuseKey {
+            prompt: obs.prompt.to_string(),
+            cameras: prepared.cameras.clone(),
+            sizes: prepared.sizes.clone(),
+            mode: opts.reuse.map(|r| r.mode).unwrap_or(super::reuse::ReuseMode::Attention),
+        };
+        let chunk_index = session.chunks();
+
+        let t = Instant::now();
+        let (image_tokens, facts) = self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
+        sync(&self.device)?;
+        let vit = t.elapsed();
+
+        let t = Instant::now();
+        let ctx = self.action_context(&image_tokens, &prepared)?;
+        sync(&self.device)?;
+        let llm = t.elapsed();
+
+        let t = Instant::now();
+        let noise = self.noise(opts.seed)?;
+        let actions = self.sample(&ctx, &noise, opts.sampler)?;
+        let actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let action = t.elapsed();
+
+        Ok(InferOutput {
+            actions,
+            horizon: self.cfg.action_horizon,
+            action_dim: self.cfg.action_dim,
+            timings: StageTimings { vit, llm, action, total: start.elapsed() },
+            reuse: facts,
+            chunk_index,
+            prompt_tokens: prepared.token_ids.len(),
+            prompt_truncated: prepared.prompt_truncated,
+            image_tokens,
+        })
+    }
+}
+
+fn cfg_seed(preset: &str) -> u64 {
+    ModelConfig::preset(preset).map_or(0, |c| c.init_seed)
+}

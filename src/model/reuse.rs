@@ -1,0 +1,339 @@
+//! The per-session reuse state of the ViT (temporal token reuse) and its refresh policy.
+//!
+//! A *full* chunk runs every patch token and stores, per layer, the keys and values plus
+//! what reused tokens inherit: the attention output (`attention` mode) or the layer
+//! output (`full` mode). The first layer's stored keys are the reference that a *reuse*
+//! chunk compares its fresh first-layer keys with. A reuse chunk writes the rows it
+//! recomputed back, so the reference follows the scene between refreshes.
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ReuseMode {
+    /// The paper: attention for the updated queries only, the MLP over all tokens.
+    Attention,
+    /// Updated tokens alone go through attention and MLP; the others inherit the cached
+    /// layer output.
+    Full,
+}
+
+impl ReuseMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReuseMode::Attention => "attention",
+            ReuseMode::Full => "full",
+        }
+    }
+}
+
+impl std::str::FromStr for ReuseMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "attention" => Ok(ReuseMode::Attention),
+            "full" => Ok(ReuseMode::Full),
+            _ => Err(format!("unknown reuse mode `{s}` (expected `attention` or `full`)")),
+        }
+    }
+}
+
+/// Token reuse settings; `None` where an option takes `Option<ReuseConfig>` disables reuse.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReuseConfig {
+    /// Fraction of patch tokens recomputed on a reuse chunk, in (0, 1].
+    pub rho: f32,
+    pub mode: ReuseMode,
+    /// A full chunk every this many chunks (2: the paper's odd/even alternation).
+    pub refresh_every: u32,
+}
+
+impl Default for ReuseConfig {
+    fn default() -> Self {
+        ReuseConfig { rho: 0.4, mode: ReuseMode::Attention, refresh_every: 2 }
+    }
+}
+
+impl ReuseConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.rho > 0.0 && self.rho <= 1.0) {
+            return Err(format!("reuse rho must be in (0, 1], got {}", self.rho));
+        }
+        if self.refresh_every == 0 {
+            return Err("reuse refresh_every must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// Tokens recomputed per image on a reuse chunk: ceil(rho * N).
+    pub fn tokens_to_update(&self, tokens_per_image: usize) -> usize {
+        ((self.rho as f64 * tokens_per_image as f64).ceil() as usize).clamp(1, tokens_per_image)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChunkKind {
+    Full,
+    Reuse,
+}
+
+impl ChunkKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ChunkKind::Full => "full",
+            ChunkKind::Reuse => "reuse",
+        }
+    }
+}
+
+/// Why a chunk ran the whole ViT.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FullReason {
+    Cold,
+    Periodic,
+    PromptChanged,
+    CamerasChanged,
+    ImageSizeChanged,
+    ModeChanged,
+    ReuseDisabled,
+}
+
+/// What the cached reference was computed from; any change forces a full chunk.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReuseKey {
+    pub prompt: String,
+    /// Cameras present, in the model's camera order.
+    pub cameras: Vec<String>,
+    /// The images' sizes as sent (before resizing), (height, width) per camera.
+    pub sizes: Vec<(usize, usize)>,
+    pub mode: ReuseMode,
+}
+
+/// One ViT layer's cached rows, all [cameras * tokens, width].
+#[derive(Debug, Clone)]
+pub struct LayerCache {
+    pub k: Tensor,
+    pub v: Tensor,
+    /// The attention output (`attention` mode) or the layer output (`full` mode).
+    pub inherited: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct VitCache {
+    pub layers: Vec<LayerCache>,
+}
+
+impl VitCache {
+    pub fn size_bytes(&self) -> usize {
+        self.layers
+            .iter()
+            .flat_map(|l| [&l.k, &l.v, &l.inherited])
+            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+            .sum()
+    }
+}
+
+/// What the next chunk will be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkPlan {
+    Full(FullReason),
+    Reuse,
+}
+
+/// A session's reuse state; the caller owns one per session and passes it by `&mut`.
+#[derive(Debug, Default)]
+pub struct ReuseState {
+    chunks: u64,
+    reuse_since_full: u32,
+    key: Option<ReuseKey>,
+    cache: Option<VitCache>,
+}
+
+impl ReuseState {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Chunks this state has served.
+    pub fn chunks(&self) -> u64 {
+        self.chunks
+    }
+
+    /// Exact bytes of the stored tensors.
+    pub fn size_bytes(&self) -> usize {
+        self.cache.as_ref().map_or(0, VitCache::size_bytes)
+    }
+
+    pub fn cache(&self) -> Option<&VitCache> {
+        self.cache.as_ref()
+    }
+
+    /// Decides full or reuse for the next chunk; does not change the state.
+    pub fn plan(&self, key: &ReuseKey, reuse: Option<&ReuseConfig>) -> ChunkPlan {
+        let Some(cfg) = reuse else { return ChunkPlan::Full(FullReason::ReuseDisabled) };
+        let (Some(old), Some(_)) = (&self.key, &self.cache) else { return ChunkPlan::Full(FullReason::Cold) };
+        if old.prompt != key.prompt {
+            ChunkPlan::Full(FullReason::PromptChanged)
+        } else if old.cameras != key.cameras {
+            ChunkPlan::Full(FullReason::CamerasChanged)
+        } else if old.sizes != key.sizes {
+            ChunkPlan::Full(FullReason::ImageSizeChanged)
+        } else if old.mode != key.mode {
+            ChunkPlan::Full(FullReason::ModeChanged)
+        } else if self.reuse_since_full + 1 >= cfg.refresh_every {
+            ChunkPlan::Full(FullReason::Periodic)
+        } else {
+            ChunkPlan::Reuse
+        }
+    }
+
+    /// Records a full chunk; `cache` is None when reuse is disabled (nothing is kept).
+    pub fn store_full(&mut self, key: ReuseKey, cache: Option<VitCache>) {
+        self.chunks += 1;
+        self.reuse_since_full = 0;
+        self.key = cache.as_ref().map(|_| key);
+        self.cache = cache;
+    }
+
+    /// Takes the cache out for a reuse chunk; `finish_reuse` puts the updated one back.
+    pub fn take_cache(&mut self) -> Option<VitCache> {
+        self.cache.take()
+    }
+
+    pub fn finish_reuse(&mut self, cache: VitCache) {
+        self.chunks += 1;
+        self.reuse_since_full += 1;
+        self.cache = Some(cache);
+    }
+
+    /// Drops the cache (e.g. after an error mid-chunk) so the next chunk starts cold.
+    pub fn clear(&mut self) {
+        self.key = None;
+        self.cache = None;
+        self.reuse_since_full = 0;
+    }
+}
+
+/// Cosine similarity of row i of `a` and `b` (both rows × width).
+pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {
+    a.chunks(width)
+        .zip(b.chunks(width))
+        .map(|(x, y)| {
+            let (mut dot, mut nx, mut ny) = (0f32, 0f32, 0f32);
+            for (p, q) in x.iter().zip(y) {
+                dot += p * q;
+                nx += p * p;
+                ny += q * q;
+            }
+            dot / (nx.sqrt() * ny.sqrt()).max(1e-12)
+        })
+        .collect()
+}
+
+/// The `count` least similar tokens, lowest cosine first with ties broken by the lower
+/// index (NaN counts as least similar); returned sorted by index.
+pub fn select_least_similar(sims: &[f32], count: usize) -> Vec<u32> {
+    let key = |s: f32| if s.is_nan() { f32::NEG_INFINITY } else { s };
+    let mut order: Vec<u32> = (0..sims.len() as u32).collect();
+    order.sort_by(|&i, &j| key(sims[i as usize]).total_cmp(&key(sims[j as usize])).then(i.cmp(&j)));
+    order.truncate(count.min(sims.len()));
+    order.sort_unstable();
+    order
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    fn key() -> ReuseKey {
+        ReuseKey {
+            prompt: "pick".into(),
+            cameras: vec!["base_0_rgb".into()],
+            sizes: vec![(32, 32)],
+            mode: ReuseMode::Attention,
+        }
+    }
+
+    fn cache(rows: usize, width: usize) -> VitCache {
+        let t = Tensor::zeros((rows, width), DType::F32, &Device::Cpu).unwrap();
+        VitCache { layers: vec![LayerCache { k: t.clone(), v: t.clone(), inherited: t }; 2] }
+    }
+
+    #[test]
+    fn selection_takes_lowest_cosine_with_deterministic_ties() {
+        let sims = [0.9, 0.1, 0.5, 0.1, 0.99, f32::NAN];
+        assert_eq!(select_least_similar(&sims, 1), vec![5]);
+        assert_eq!(select_least_similar(&sims, 2), vec![1, 5]);
+        // Ties at 0.1: index 1 before index 3.
+        assert_eq!(select_least_similar(&sims, 3), vec![1, 3, 5]);
+        assert_eq!(select_least_similar(&sims, 4), vec![1, 2, 3, 5]);
+        assert_eq!(select_least_similar(&sims, 99).len(), 6);
+    }
+
+    #[test]
+    fn update_count_is_ceil_of_rho_n() {
+        let cfg = |rho| ReuseConfig { rho, ..Default::default() };
+        assert_eq!(cfg(0.4).tokens_to_update(256), 103);
+        assert_eq!(cfg(0.5).tokens_to_update(256), 128);
+        assert_eq!(cfg(1.0).tokens_to_update(256), 256);
+        assert_eq!(cfg(0.001).tokens_to_update(256), 1);
+        assert!(cfg(0.0).validate().is_err() && cfg(1.5).validate().is_err());
+    }
+
+    #[test]
+    fn cosines_of_rows() {
+        let a = [1.0, 0.0, 1.0, 1.0];
+        let b = [2.0, 0.0, -1.0, -1.0];
+        let c = row_cosines(&a, &b, 2);
+        assert!((c[0] - 1.0).abs() < 1e-6 && (c[1] + 1.0).abs() < 1e-6);
+        assert_eq!(row_cosines(&[0.0, 0.0], &[1.0, 0.0], 2), vec![0.0]);
+    }
+
+    #[test]
+    fn refresh_policy_alternates_and_invalidates_on_changes() {
+        let cfg = ReuseConfig::default();
+        let mut s = ReuseState::new();
+        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Cold));
+        s.store_full(key(), Some(cache(4, 2)));
+        assert_eq!(s.size_bytes(), 2 * 3 * 4 * 2 * 4);
+        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Reuse);
+        assert_eq!(s.plan(&key(), None), ChunkPlan::Full(FullReason::ReuseDisabled));
+
+        let mut k = key();
+        k.prompt = "place".into();
+        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::PromptChanged));
+        let mut k = key();
+        k.cameras.push("left_wrist_0_rgb".into());
+        k.sizes.push((32, 32));
+        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::CamerasChanged));
+        let mut k = key();
+        k.sizes[0] = (48, 64);
+        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::ImageSizeChanged));
+        let mut k = key();
+        k.mode = ReuseMode::Full;
+        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::ModeChanged));
+
+        let c = s.take_cache().unwrap();
+        s.finish_reuse(c);
+        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Periodic));
+        let every3 = ReuseConfig { refresh_every: 3, ..cfg };
+        assert_eq!(s.plan(&key(), Some(&every3)), ChunkPlan::Reuse);
+        assert_eq!(s.chunks(), 2);
+
+        s.clear();
+        assert_eq!(s.size_bytes(), 0);
+        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Cold));
+    }
+
+    #[test]
+    fn full_chunk_without_reuse_keeps_nothing() {
+        let mut s = ReuseState::new();
+        s.store_full(key(), None);
+        assert_eq!(s.size_bytes(), 0);
+        assert_eq!(s.plan(&key(), Some(&ReuseConfig::default())), ChunkPlan::Full(FullReason::Cold));
+    }
+}

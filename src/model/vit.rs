@@ -1,0 +1,282 @@
+//! SigLIP vision tower with temporal token reuse, plus the multi-modal projector.
+//!
+//! All activations are kept as rows: [cameras * tokens, width]. Linear weights are stored
+//! transposed ([in, out], contiguous) and q/k/v are fused into one matmul; the query part
+//! is pre-scaled by 1/sqrt(head_dim) so attention needs no separate scaling pass.
+
+use candle_core::{Device, Tensor, D};
+
+use super::config::VisionConfig;
+use super::error::{ModelError, Result};
+use super::kernels;
+use super::reuse::{row_cosines, select_least_similar, LayerCache, ReuseMode, VitCache};
+use super::weights::{Weights, PROJECTOR, VISION};
+
+/// `[out, in]` PyTorch weight to `[in, out]`.
+pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
+    Ok(w.t()?.contiguous()?)
+}
+
+/// x @ w + b for rows x.
+pub(crate) fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let y = x.matmul(w)?;
+    Ok(match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    })
+}
+
+struct VitLayer {
+    ln1: (Tensor, Tensor),
+    ln2: (Tensor, Tensor),
+    w_qkv: Tensor,
+    b_qkv: Tensor,
+    /// Unscaled key projection, for the first layer's similarity test over all tokens.
+    w_k: Tensor,
+    b_k: Tensor,
+    w_o: Tensor,
+    b_o: Tensor,
+    w_fc1: Tensor,
+    b_fc1: Tensor,
+    w_fc2: Tensor,
+    b_fc2: Tensor,
+}
+
+/// Per-layer results of a full pass that a reuse chunk needs later.
+struct LayerOut {
+    out: Tensor,
+    k: Tensor,
+    v: Tensor,
+    attn: Tensor,
+}
+
+pub struct Vit {
+    cfg: VisionConfig,
+    patch_w: Tensor,
+    patch_b: Tensor,
+    pos: Tensor,
+    layers: Vec<VitLayer>,
+    post_ln: (Tensor, Tensor),
+    proj_w: Tensor,
+    proj_b: Tensor,
+}
+
+/// What `Vit::forward_reuse` reports back.
+pub struct ReuseResult {
+    pub tokens: Tensor,
+    pub recomputed: usize,
+}
+
+impl Vit {
+    pub fn load(w: &Weights, cfg: &VisionConfig, out_width: usize) -> Result<Vit> {
+        let d = cfg.width;
+        let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
+        let vec = |name: String| w.get(&name, &[d]);
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let l = format!("{VISION}encoder.layers.{i}.");
+            let proj = |p: &str| -> Result<(Tensor, Tensor)> {
+                Ok((w.get(&format!("{l}self_attn.{p}.weight"), &[d, d])?, vec(format!("{l}self_attn.{p}.bias"))?))
+            };
+            let (qw, qb) = proj("q_proj")?;
+            let (kw, kb) = proj("k_proj")?;
+            let (vw, vb) = proj("v_proj")?;
+            let (ow, ob) = proj("out_proj")?;
+            let w_qkv = Tensor::cat(&[(qw * scale)?, kw.clone(), vw], 0)?;
+            let b_qkv = Tensor::cat(&[(qb * scale)?, kb.clone(), vb], 0)?;
+            layers.push(VitLayer {
+                ln1: (vec(format!("{l}layer_norm1.weight"))?, vec(format!("{l}layer_norm1.bias"))?),
+                ln2: (vec(format!("{l}layer_norm2.weight"))?, vec(format!("{l}layer_norm2.bias"))?),
+                w_qkv: transposed(&w_qkv)?,
+                b_qkv,
+                w_k: transposed(&kw)?,
+                b_k: kb,
+                w_o: transposed(&ow)?,
+                b_o: ob,
+                w_fc1: transposed(&w.get(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
+                b_fc1: w.get(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?,
+                w_fc2: transposed(&w.get(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
+                b_fc2: vec(format!("{l}mlp.fc2.bias"))?,
+            });
+        }
+        let p = cfg.patch_size;
+        let patch_w = w.get(&format!("{VISION}embeddings.patch_embedding.weight"), &[d, 3, p, p])?;
+        Ok(Vit {
+            cfg: cfg.clone(),
+            patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
+            patch_b: vec(format!("{VISION}embeddings.patch_embedding.bias"))?,
+            pos: w.get(&format!("{VISION}embeddings.position_embedding.weight"), &[cfg.tokens_per_image(), d])?,
+            layers,
+            post_ln: (vec(format!("{VISION}post_layernorm.weight"))?, vec(format!("{VISION}post_layernorm.bias"))?),
+            proj_w: transposed(&w.get(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
+            proj_b: w.get(&format!("{PROJECTOR}bias"), &[out_width])?,
+        })
+    }
+
+    pub fn config(&self) -> &VisionConfig {
+        &self.cfg
+    }
+
+    fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
+        Ok(candle_nn::ops::layer_norm(x, w, b, self.cfg.layer_norm_eps as f32)?)
+    }
+
+    /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].
+    fn embed(&self, patches: &Tensor, cameras: usize) -> Result<Tensor> {
+        let x = linear(patches, &self.patch_w, Some(&self.patch_b))?;
+        let n = self.cfg.tokens_per_image();
+        let x = x.reshape((cameras, n, self.cfg.width))?.broadcast_add(&self.pos)?;
+        Ok(x.reshape((cameras * n, self.cfg.width))?)
+    }
+
+    /// Multi-head attention of queries [C*Nq, W] against keys/values [C*Nk, W], per camera.
+    fn attention(&self, q: &Tensor, k: &Tensor, v: &Tensor, cameras: usize) -> Result<Tensor> {
+        let (heads, hd) = (self.cfg.num_heads, self.cfg.head_dim());
+        let nq = q.dim(0)? / cameras;
+        let nk = k.dim(0)? / cameras;
+        let split = |t: &Tensor, n: usize| -> Result<Tensor> {
+            Ok(t.reshape((cameras, n, heads, hd))?.transpose(1, 2)?.contiguous()?.reshape((cameras * heads, n, hd))?)
+        };
+        let (q, k, v) = (split(q, nq)?, split(k, nk)?, split(v, nk)?);
+        let probs = kernels::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+        let o = probs.matmul(&v)?;
+        Ok(o.reshape((cameras, heads, nq, hd))?.transpose(1, 2)?.contiguous()?.reshape((cameras * nq, heads * hd))?)
+    }
+
+    fn mlp(&self, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
+        let n = self.layer_norm(h, &layer.ln2)?;
+        let a = kernels::gelu_bias(&n.matmul(&layer.w_fc1)?, &layer.b_fc1)?;
+        Ok((h + linear(&a, &layer.w_fc2, Some(&layer.b_fc2))?)?)
+    }
+
+    fn split_qkv(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let d = self.cfg.width;
+        Ok((qkv.narrow(D::Minus1, 0, d)?, qkv.narrow(D::Minus1, d, d)?, qkv.narrow(D::Minus1, 2 * d, d)?))
+    }
+
+    fn layer_full(&self, layer: &VitLayer, x: &Tensor, cameras: usize) -> Result<LayerOut> {
+        let h = self.layer_norm(x, &layer.ln1)?;
+        let qkv = linear(&h, &layer.w_qkv, Some(&layer.b_qkv))?;
+        let (q, k, v) = self.split_qkv(&qkv)?;
+        let (k, v) = (k.contiguous()?, v.contiguous()?);
+        let attn = linear(&self.attention(&q, &k, &v, cameras)?, &layer.w_o, Some(&layer.b_o))?;
+        let out = self.mlp(layer, &(x + &attn)?)?;
+        Ok(LayerOut { out, k, v, attn })
+    }
+
+    fn head(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.layer_norm(x, &self.post_ln)?;
+        linear(&x, &self.proj_w, Some(&self.proj_b))
+    }
+
+    /// Every token through every layer. With `mode`, also returns the reference a later
+    /// reuse chunk needs.
+    pub fn forward_full(&self, patches: &Tensor, cameras: usize, mode: Option<ReuseMode>) -> Result<(Tensor, Option<VitCache>)> {
+        let mut x = self.embed(patches, cameras)?;
+        let mut cache = mode.map(|_| VitCache { layers: Vec::with_capacity(self.layers.len()) });
+        for layer in &self.layers {
+            let o = self.layer_full(layer, &x, cameras)?;
+            if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
+                let inherited = match m {
+                    ReuseMode::Attention => o.attn,
+                    ReuseMode::Full => o.out.clone(),
+                };
+                c.layers.push(LayerCache { k: o.k, v: o.v, inherited });
+            }
+            x = o.out;
+        }
+        Ok((self.head(&x)?, cache))
+    }
+
+    /// Indices (into the [C*N] rows) of the ceil(rho*N) tokens per camera whose first-layer
+    /// keys moved most from the reference.
+    fn select(&self, x0: &Tensor, reference: &Tensor, cameras: usize, per_image: usize) -> Result<Tensor> {
+        let layer = &self.layers[0];
+        let k1 = linear(&self.layer_norm(x0, &layer.ln1)?, &layer.w_k, Some(&layer.b_k))?;
+        let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
+        let old: Vec<f32> = reference.flatten_all()?.to_vec1()?;
+        let sims = row_cosines(&fresh, &old, self.cfg.width);
+        let n = self.cfg.tokens_per_image();
+        let mut rows = Vec::with_capacity(cameras * per_image);
+        for c in 0..cameras {
+            let picked = select_least_similar(&sims[c * n..(c + 1) * n], per_image);
+            rows.extend(picked.into_iter().map(|i| (c * n) as u32 + i));
+        }
+        Ok(Tensor::from_vec(rows, cameras * per_image, x0.device())?)
+    }
+
+    /// A reuse chunk: recomputes `per_image` tokens per camera in every layer against the
+    /// cached K/V, updating `cache` in place with the recomputed rows.
+    pub fn forward_reuse(
+        &self,
+        patches: &Tensor,
+        cameras: usize,
+        per_image: usize,
+        mode: ReuseMode,
+        cache: &mut VitCache,
+    ) -> Result<ReuseResult> {
+        let n = self.cfg.tokens_per_image();
+        if cache.layers.len() != self.layers.len() || cache.layers[0].k.dim(0)? != cameras * n {
+            return Err(ModelError::Config("reuse cache does not match the ViT".into()));
+        }
+        let x0 = self.embed(patches, cameras)?;
+        let rows = self.select(&x0, &cache.layers[0].k, cameras, per_image)?;
+        // attention mode carries every token's hidden state; full mode only the updated rows.
+        let mut x = match mode {
+            ReuseMode::Attention => x0,
+            ReuseMode::Full => x0.index_select(&rows, 0)?,
+        };
+        for (layer, lc) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            let xu = match mode {
+                ReuseMode::Attention => x.index_select(&rows, 0)?,
+                ReuseMode::Full => x.clone(),
+            };
+            let qkv = linear(&self.layer_norm(&xu, &layer.ln1)?, &layer.w_qkv, Some(&layer.b_qkv))?;
+            let (q, k, v) = self.split_qkv(&qkv)?;
+            lc.k = kernels::scatter_rows(&lc.k, &rows, &k.contiguous()?)?;
+            lc.v = kernels::scatter_rows(&lc.v, &rows, &v.contiguous()?)?;
+            let attn_u = linear(&self.attention(&q, &lc.k, &lc.v, cameras)?, &layer.w_o, Some(&layer.b_o))?;
+            x = match mode {
+                ReuseMode::Attention => {
+                    lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &attn_u)?;
+                    self.mlp(layer, &(&x + &lc.inherited)?)?
+                }
+                ReuseMode::Full => {
+                    let out_u = self.mlp(layer, &(&xu + &attn_u)?)?;
+                    lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &out_u)?;
+                    out_u
+                }
+            };
+        }
+        let last = match mode {
+            ReuseMode::Attention => x,
+            ReuseMode::Full => cache.layers.last().expect("depth > 0").inherited.clone(),
+        };
+        Ok(ReuseResult { tokens: self.head(&last)?, recomputed: cameras * per_image })
+    }
+}
+
+/// Floating-point operations of the ViT stage (multiply-add = 2), for GFLOP/s reports.
+pub fn vit_flops(cfg: &VisionConfig, out_width: usize, cameras: usize, updated_per_image: Option<(usize, ReuseMode)>) -> f64 {
+    let n = cfg.tokens_per_image() as f64;
+    let c = cameras as f64;
+    let w = cfg.width as f64;
+    let m = cfg.mlp_dim as f64;
+    let embed = 2.0 * c * n * cfg.patch_features() as f64 * w;
+    let head = 2.0 * c * n * w * out_width as f64;
+    let (u, mlp_rows) = match updated_per_image {
+        None => (n, n),
+        Some((u, ReuseMode::Attention)) => (u as f64, n),
+        Some((u, ReuseMode::Full)) => (u as f64, u as f64),
+    };
+    let select = if updated_per_image.is_some() { 2.0 * c * n * w * w } else { 0.0 };
+    // q/k/v and out projections for the updated rows, attention of those queries against
+    // all N keys, and the MLP over `mlp_rows`.
+    let per_layer = c * (2.0 * u * w * 3.0 * w + 2.0 * u * w * w + 4.0 * u * n * w + 4.0 * mlp_rows * w * m);
+    embed + select + cfg.depth as f64 * per_layer + head
+}
+
+/// Convenience for tests and tools: a zero patch batch for `cameras` images.
+pub fn zero_patches(cfg: &VisionConfig, cameras: usize, device: &Device) -> Result<Tensor> {
+    Ok(Tensor::zeros((cameras * cfg.tokens_per_image(), cfg.patch_features()), candle_core::DType::F32, device)?)
+}
