@@ -1,4 +1,11 @@
 //! vla-serve: an inference server for Vision-Language-Action robot policies.
+//!
+//! - [`model`]: the pi0 / pi0.5 policy (ViT with temporal token reuse, prefix LLM,
+//!   action expert, samplers).
+//! - [`bench`], [`calibrate`]: the benchmark and adaptor-fitting subcommands.
+//! - [`synthetic`]: a temporally coherent synthetic camera stream.
 
+pub mod bench;
+pub mod calibrate;
 pub mod model;
 pub mod synthetic;

@@ -376,3 +376,7 @@ impl Policy {
 fn cfg_seed(preset: &str) -> u64 {
     ModelConfig::preset(preset).map_or(0, |c| c.init_seed)
 }
+
+#[cfg(test)]
+#[path = "policy_tests.rs"]
+mod tests;

@@ -1,0 +1,304 @@
+//! End-to-end tests of the policy on the seeded `tiny` preset.
+
+use super::*;
+use crate::model::reuse::ReuseMode;
+use crate::model::weights::VISION;
+use rand::Rng;
+
+fn tiny() -> Policy {
+    Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap()
+}
+
+fn frame(seed: u64, size: usize) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..size * size * 3).map(|_| rng.random()).collect()
+}
+
+/// A frame that differs from `base` in the top-left quarter only.
+fn moved(base: &[u8], size: usize, seed: u64) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = base.to_vec();
+    for y in 0..size / 2 {
+        for x in 0..size / 2 {
+            for c in 0..3 {
+                out[(y * size + x) * 3 + c] = rng.random();
+            }
+        }
+    }
+    out
+}
+
+fn obs<'a>(frames: &'a [Vec<u8>], size: usize, state: &'a [f32], prompt: &'a str) -> Observation<'a> {
+    let names = ["base_0_rgb", "left_wrist_0_rgb"];
+    Observation {
+        images: frames.iter().zip(names).map(|(f, n)| (n, ImageView::new(size, size, f, n).unwrap())).collect(),
+        state,
+        prompt,
+    }
+}
+
+fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
+    InferOptions { sampler: Sampler::Euler { steps: 10 }, reuse, seed: Some(7) }
+}
+
+fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let diff: f32 = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    diff / scale
+}
+
+const STATE: [f32; 5] = [0.1, -0.2, 0.3, 0.0, 0.5];
+
+#[test]
+fn act_gives_finite_actions_reproducible_by_seed() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let o = obs(&frames, 32, &STATE, "pick up the cube");
+    let a = p.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    assert_eq!(a.actions.len(), 10 * 8);
+    assert!(a.actions.iter().all(|x| x.is_finite()));
+    let b = p.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    assert_eq!(a.actions, b.actions);
+    let c = p.infer(&mut ReuseState::new(), &o, &InferOptions { seed: Some(8), ..euler10(None) }).unwrap();
+    assert_ne!(a.actions, c.actions);
+    assert_eq!(a.reuse.kind, ChunkKind::Full);
+    assert_eq!(a.reuse.full_reason, Some(FullReason::ReuseDisabled));
+    assert_eq!(a.prompt_tokens, 1 + "pick up the cube\n".len());
+}
+
+#[test]
+fn rho_one_reproduces_the_full_forward_in_both_modes() {
+    let p = tiny();
+    let first = vec![frame(1, 32), frame(2, 32)];
+    let second = vec![moved(&first[0], 32, 3), moved(&first[1], 32, 4)];
+    for mode in [ReuseMode::Attention, ReuseMode::Full] {
+        let reuse = Some(ReuseConfig { rho: 1.0, mode, refresh_every: 2 });
+        let mut s = ReuseState::new();
+        p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+        let r = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+        assert_eq!(r.reuse.kind, ChunkKind::Reuse);
+        assert_eq!(r.reuse.tokens_recomputed, 128);
+        let full = p.infer(&mut ReuseState::new(), &obs(&second, 32, &STATE, "go"), &euler10(None)).unwrap();
+        let d = max_rel_diff(&r.image_tokens, &full.image_tokens);
+        assert!(d < 1e-5, "{mode:?}: {d}");
+    }
+}
+
+#[test]
+fn reuse_of_an_unchanged_frame_matches_the_full_forward() {
+    // Nothing moved, so the cached rows are exact whatever subset is recomputed.
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    for mode in [ReuseMode::Attention, ReuseMode::Full] {
+        let reuse = Some(ReuseConfig { rho: 0.1, mode, refresh_every: 2 });
+        let mut s = ReuseState::new();
+        let full = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+        let r = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+        assert_eq!(r.reuse.tokens_recomputed, 2 * 7, "ceil(0.1 * 64) per camera");
+        assert!(max_rel_diff(&r.image_tokens, &full.image_tokens) < 1e-5);
+    }
+}
+
+#[test]
+fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
+    let p = tiny();
+    let first = vec![frame(1, 32), frame(2, 32)];
+    let second = vec![moved(&first[0], 32, 3), first[1].clone()];
+    let reuse = Some(ReuseConfig { rho: 0.4, mode: ReuseMode::Full, refresh_every: 2 });
+    let mut s = ReuseState::new();
+    p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    let r = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    assert_eq!(r.reuse.tokens_recomputed, 2 * 26);
+    let full = p.infer(&mut ReuseState::new(), &obs(&second, 32, &STATE, "go"), &euler10(None)).unwrap();
+    // The changed quarter (16 patches) is inside the 26 recomputed, so the first camera's
+    // changed tokens are fresh; reuse differs from full only through attention context.
+    let d = max_rel_diff(&r.image_tokens, &full.image_tokens);
+    assert!(d < 0.5, "{d}");
+    let stale = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    assert_eq!(stale.reuse.kind, ChunkKind::Full);
+}
+
+#[test]
+fn chunks_alternate_and_changes_force_a_full_chunk() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let reuse = Some(ReuseConfig::default());
+    let mut s = ReuseState::new();
+    let kinds: Vec<(ChunkKind, u64)> = (0..4)
+        .map(|_| {
+            let r = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+            (r.reuse.kind, r.chunk_index)
+        })
+        .collect();
+    use ChunkKind::{Full, Reuse};
+    assert_eq!(kinds, vec![(Full, 0), (Reuse, 1), (Full, 2), (Reuse, 3)]);
+    assert!(s.size_bytes() > 0);
+
+    let reason = |s: &mut ReuseState, o: &Observation| {
+        let r = p.infer(s, o, &euler10(reuse)).unwrap();
+        (r.reuse.kind, r.reuse.full_reason)
+    };
+    // Prompt change.
+    assert_eq!(reason(&mut s, &obs(&frames, 32, &STATE, "stop")), (Full, Some(FullReason::PromptChanged)));
+    assert_eq!(reason(&mut s, &obs(&frames, 32, &STATE, "stop")).0, Reuse);
+    // Camera set change: the wrist camera goes missing (masked).
+    let one = vec![frames[0].clone()];
+    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    assert_eq!(r.reuse.full_reason, Some(FullReason::CamerasChanged));
+    assert_eq!(r.reuse.tokens_total, 64);
+    assert_eq!(reason(&mut s, &obs(&one, 32, &STATE, "stop")).0, Reuse);
+    // Image size change (resized with padding to 32 x 32).
+    let big = vec![frame(5, 48)];
+    assert_eq!(reason(&mut s, &obs(&big, 48, &STATE, "stop")), (Full, Some(FullReason::ImageSizeChanged)));
+    // Mode change.
+    let other = Some(ReuseConfig { mode: ReuseMode::Full, ..ReuseConfig::default() });
+    let r = p.infer(&mut s, &obs(&big, 48, &STATE, "stop"), &euler10(other)).unwrap();
+    assert_eq!(r.reuse.full_reason, Some(FullReason::ModeChanged));
+}
+
+#[test]
+fn reuse_state_size_is_the_stored_tensors() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let mut s = ReuseState::new();
+    p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(Some(ReuseConfig::default()))).unwrap();
+    // 2 layers x (K, V, attention output) x 2 cameras x 64 tokens x 32 wide x 4 bytes.
+    assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4);
+}
+
+#[test]
+fn saved_seeded_weights_load_to_identical_outputs() {
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    Weights::seeded(&cfg, &Device::Cpu).unwrap().save(&dir.path().join("model.safetensors")).unwrap();
+    std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
+    let loaded = Policy::load(dir.path().to_str().unwrap(), &LoadOptions::default(), &Device::Cpu).unwrap();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let o = obs(&frames, 32, &STATE, "go");
+    let a = tiny().infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    let b = loaded.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    assert_eq!(a.actions, b.actions);
+}
+
+#[test]
+fn bad_weight_files_fail_naming_the_tensor() {
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
+    let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let name = format!("{VISION}post_layernorm.weight");
+    w.tensors_mut().insert(name.clone(), Tensor::zeros(7, DType::F32, &Device::Cpu).unwrap());
+    w.save(&dir.path().join("model.safetensors")).unwrap();
+    let path = dir.path().to_str().unwrap();
+    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
+    assert!(msg.contains(&name) && msg.contains("[7]") && msg.contains("[32]"), "{msg}");
+    w.tensors_mut().remove(&name);
+    w.save(&dir.path().join("model.safetensors")).unwrap();
+    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
+    assert!(msg.contains("missing tensor") && msg.contains(&name), "{msg}");
+    std::fs::write(dir.path().join("model.safetensors"), b"not a safetensors file").unwrap();
+    assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu).is_err());
+    let msg = Policy::load("/nonexistent/model", &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
+    assert!(msg.contains("neither a preset"), "{msg}");
+}
+
+#[test]
+fn bad_observations_name_the_field() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let err = |o: &Observation| p.infer(&mut ReuseState::new(), o, &euler10(None)).err().unwrap().to_string();
+    let mut o = obs(&frames, 32, &STATE, "go");
+    o.images[1].0 = "top_camera";
+    assert!(err(&o).contains("images.top_camera"));
+    let o = Observation { images: vec![], state: &STATE, prompt: "go" };
+    assert!(err(&o).contains("invalid images"));
+    let long = [0.0f32; 9];
+    assert!(err(&obs(&frames, 32, &long, "go")).contains("invalid state"));
+    let nan = [0.0, f32::NAN];
+    assert!(err(&obs(&frames, 32, &nan, "go")).contains("state[1]"));
+    let mut o = obs(&frames, 32, &STATE, "go");
+    o.images[1].0 = "base_0_rgb";
+    assert!(err(&o).contains("given twice"));
+    let bad_reuse = InferOptions { reuse: Some(ReuseConfig { rho: 0.0, ..Default::default() }), ..euler10(None) };
+    assert!(p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, "go"), &bad_reuse).is_err());
+    // Over-long prompts are truncated to the limit, and reported.
+    let long_prompt = "x".repeat(100);
+    let r = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, &long_prompt), &euler10(None)).unwrap();
+    assert!(r.prompt_truncated && r.prompt_tokens == 32);
+}
+
+#[test]
+fn attention_structure_of_prefix_and_suffix() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let ctx_for = |prompt: &str, state: &[f32]| {
+        let prepared = p.prepare(&obs(&frames, 32, state, prompt)).unwrap();
+        let tokens = p.vit().forward_full(&prepared.patches, 2, None).unwrap().0;
+        (p.action_context(&tokens, &prepared).unwrap(), prepared)
+    };
+    let (ctx, prepared) = ctx_for("go", &STATE);
+    let prefix_len = 128 + prepared.token_ids.len();
+    // pi0: the state token follows the prefix; the action tokens come after it.
+    assert_eq!(ctx.kv.len(), prefix_len + 1);
+    assert_eq!(ctx.first_position as usize, prefix_len + 1);
+
+    // Bidirectional prefix: image tokens see the language tokens, so a new prompt changes
+    // the image rows of layer 2's keys (layer 1's input already mixed the prompt in).
+    let (other, _) = ctx_for("stop", &STATE);
+    let img_k = |c: &ActionContext| c.kv.k[1].narrow(1, 0, 128).unwrap();
+    assert!(max_rel_diff(&img_k(&ctx), &img_k(&other)) > 1e-4);
+    // The prefix never sees the suffix: the state changes only the state token's K/V.
+    let (moved_state, _) = ctx_for("go", &[0.9, 0.9]);
+    let prefix_k = |c: &ActionContext| c.kv.k[1].narrow(1, 0, prefix_len).unwrap();
+    assert_eq!(max_rel_diff(&prefix_k(&ctx), &prefix_k(&moved_state)), 0.0);
+    let state_k = |c: &ActionContext| c.kv.k[1].narrow(1, prefix_len, 1).unwrap();
+    assert!(max_rel_diff(&state_k(&ctx), &state_k(&moved_state)) > 1e-4);
+
+    // Action tokens attend to each other: changing the last action row changes row 0's velocity.
+    let x = p.noise(Some(1)).unwrap();
+    let mut rows: Vec<Vec<f32>> = x.to_vec2().unwrap();
+    rows[9] = vec![3.0; 8];
+    let x2 = Tensor::new(rows, &Device::Cpu).unwrap();
+    let v1 = p.velocity(&ctx, &x, 0.5).unwrap().get(0).unwrap();
+    let v2 = p.velocity(&ctx, &x2, 0.5).unwrap().get(0).unwrap();
+    assert!(max_rel_diff(&v1, &v2) > 1e-4);
+    // And they see the state token.
+    let v3 = p.velocity(&moved_state, &x, 0.5).unwrap().get(0).unwrap();
+    assert!(max_rel_diff(&v1, &v3) > 1e-4);
+}
+
+#[test]
+fn pi05_variant_runs_with_the_state_in_the_prompt() {
+    let mut cfg = ModelConfig::preset("tiny").unwrap();
+    cfg.variant = Variant::Pi05;
+    cfg.max_prompt_tokens = 96;
+    let w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let p = Policy::from_weights(cfg, &w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let a = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, "go"), &euler10(None)).unwrap();
+    assert!(a.actions.iter().all(|x| x.is_finite()));
+    let expected = pi05_prompt("go", &[0.1, -0.2, 0.3, 0.0, 0.5, 0.0, 0.0, 0.0]);
+    assert_eq!(a.prompt_tokens, 1 + expected.len());
+    let other = [0.9f32; 5];
+    let b = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &other, "go"), &euler10(None)).unwrap();
+    assert_ne!(a.actions, b.actions);
+    // The state lives in the prompt text, but the reuse key is the task: reuse still applies.
+    let mut s = ReuseState::new();
+    let reuse = Some(ReuseConfig::default());
+    p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    let r = p.infer(&mut s, &obs(&frames, 32, &other, "go"), &euler10(reuse)).unwrap();
+    assert_eq!(r.reuse.kind, ChunkKind::Reuse);
+}
+
+#[test]
+fn two_step_with_a_fitted_adaptor_differs_from_plain() {
+    use crate::model::adapter::Adaptor;
+    let mut p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let o = obs(&frames, 32, &STATE, "go");
+    let opts = InferOptions { sampler: Sampler::TwoStep, reuse: None, seed: Some(3) };
+    let plain = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
+    p.set_adaptor(Some(Adaptor::new_unfitted(10, 8, 16, 0, &Device::Cpu).unwrap()));
+    let unfitted = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
+    assert_eq!(plain.actions, unfitted.actions, "an unfitted adaptor is plain two-step");
+}
