@@ -5,6 +5,7 @@ pub mod adapter;
 pub mod config;
 pub mod error;
 pub mod expert;
+pub mod flops;
 pub mod gemma;
 pub mod image;
 pub mod kernels;

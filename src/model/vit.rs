@@ -256,26 +256,6 @@ impl Vit {
     }
 }
 
-/// Floating-point operations of the ViT stage (multiply-add = 2), for GFLOP/s reports.
-pub fn vit_flops(cfg: &VisionConfig, out_width: usize, cameras: usize, updated_per_image: Option<(usize, ReuseMode)>) -> f64 {
-    let n = cfg.tokens_per_image() as f64;
-    let c = cameras as f64;
-    let w = cfg.width as f64;
-    let m = cfg.mlp_dim as f64;
-    let embed = 2.0 * c * n * cfg.patch_features() as f64 * w;
-    let head = 2.0 * c * n * w * out_width as f64;
-    let (u, mlp_rows) = match updated_per_image {
-        None => (n, n),
-        Some((u, ReuseMode::Attention)) => (u as f64, n),
-        Some((u, ReuseMode::Full)) => (u as f64, u as f64),
-    };
-    let select = if updated_per_image.is_some() { 2.0 * c * n * w * w } else { 0.0 };
-    // q/k/v and out projections for the updated rows, attention of those queries against
-    // all N keys, and the MLP over `mlp_rows`.
-    let per_layer = c * (2.0 * u * w * 3.0 * w + 2.0 * u * w * w + 4.0 * u * n * w + 4.0 * mlp_rows * w * m);
-    embed + select + cfg.depth as f64 * per_layer + head
-}
-
 /// Convenience for tests and tools: a zero patch batch for `cameras` images.
 pub fn zero_patches(cfg: &VisionConfig, cameras: usize, device: &Device) -> Result<Tensor> {
     Ok(Tensor::zeros((cameras * cfg.tokens_per_image(), cfg.patch_features()), candle_core::DType::F32, device)?)
