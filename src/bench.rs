@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use crate::model::adapter::relative_l2;
 use crate::model::{
-    flops, ChunkKind, ImageView, InferOptions, InferOutput, LoadOptions, Observation, Policy, ReuseConfig,
-    ReuseMode, ReuseState, Sampler,
+    flops, ChunkKind, ImageView, InferOptions, InferOutput, LoadOptions, Observation, Policy,
+    ReuseConfig, ReuseMode, ReuseState, Sampler,
 };
 use crate::synthetic::{changed_patch_fraction, SyntheticConfig, SyntheticStream};
 
@@ -103,12 +103,36 @@ struct Config {
 }
 
 const CONFIGS: [Config; 6] = [
-    Config { name: "baseline", mode: None, sampler: Sampler::Euler { steps: 10 } },
-    Config { name: "reuse-attention", mode: Some(ReuseMode::Attention), sampler: Sampler::Euler { steps: 10 } },
-    Config { name: "reuse-full", mode: Some(ReuseMode::Full), sampler: Sampler::Euler { steps: 10 } },
-    Config { name: "two-step", mode: None, sampler: Sampler::TwoStep },
-    Config { name: "both-attention", mode: Some(ReuseMode::Attention), sampler: Sampler::TwoStep },
-    Config { name: "both-full", mode: Some(ReuseMode::Full), sampler: Sampler::TwoStep },
+    Config {
+        name: "baseline",
+        mode: None,
+        sampler: Sampler::Euler { steps: 10 },
+    },
+    Config {
+        name: "reuse-attention",
+        mode: Some(ReuseMode::Attention),
+        sampler: Sampler::Euler { steps: 10 },
+    },
+    Config {
+        name: "reuse-full",
+        mode: Some(ReuseMode::Full),
+        sampler: Sampler::Euler { steps: 10 },
+    },
+    Config {
+        name: "two-step",
+        mode: None,
+        sampler: Sampler::TwoStep,
+    },
+    Config {
+        name: "both-attention",
+        mode: Some(ReuseMode::Attention),
+        sampler: Sampler::TwoStep,
+    },
+    Config {
+        name: "both-full",
+        mode: Some(ReuseMode::Full),
+        sampler: Sampler::TwoStep,
+    },
 ];
 
 fn ms(d: Duration) -> f64 {
@@ -122,7 +146,11 @@ pub fn median(v: &[f64]) -> Option<f64> {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let n = s.len();
-    Some(if n % 2 == 1 { s[n / 2] } else { (s[n / 2 - 1] + s[n / 2]) / 2.0 })
+    Some(if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        (s[n / 2 - 1] + s[n / 2]) / 2.0
+    })
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -165,28 +193,58 @@ struct Frames {
 fn make_frames(policy: &Policy, args: &BenchArgs, count: usize) -> Frames {
     let cfg = policy.config();
     let v = &cfg.vision;
-    let mut stream =
-        SyntheticStream::new(SyntheticConfig::new(v.image_size, v.patch_size, cfg.cameras.len(), args.change_fraction, args.seed));
+    let mut stream = SyntheticStream::new(SyntheticConfig::new(
+        v.image_size,
+        v.patch_size,
+        cfg.cameras.len(),
+        args.change_fraction,
+        args.seed,
+    ));
     let frames: Vec<Vec<Vec<u8>>> = (0..count).map(|_| stream.next_frame()).collect();
     let changes: Vec<f32> = frames
         .windows(2)
-        .flat_map(|w| w[0].iter().zip(&w[1]).map(|(a, b)| changed_patch_fraction(a, b, v.image_size, v.patch_size)))
+        .flat_map(|w| {
+            w[0].iter()
+                .zip(&w[1])
+                .map(|(a, b)| changed_patch_fraction(a, b, v.image_size, v.patch_size))
+        })
         .collect();
     let change = changes.iter().sum::<f32>() / changes.len().max(1) as f32;
     Frames { frames, change }
 }
 
 fn state_at(i: usize, dim: usize) -> Vec<f32> {
-    (0..dim).map(|d| (0.3 * i as f32 + d as f32).sin() * 0.8).collect()
+    (0..dim)
+        .map(|d| (0.3 * i as f32 + d as f32).sin() * 0.8)
+        .collect()
 }
 
-fn act(policy: &Policy, session: &mut ReuseState, frame: &[Vec<u8>], i: usize, args: &BenchArgs, opts: &InferOptions) -> anyhow::Result<InferOutput> {
+fn act(
+    policy: &Policy,
+    session: &mut ReuseState,
+    frame: &[Vec<u8>],
+    i: usize,
+    args: &BenchArgs,
+    opts: &InferOptions,
+) -> anyhow::Result<InferOutput> {
     let cfg = policy.config();
     let s = cfg.vision.image_size;
     let state = state_at(i, cfg.state_dim);
-    let images = cfg.cameras.iter().zip(frame).map(|(c, f)| Ok((c.as_str(), ImageView::new(s, s, f, c)?))).collect::<anyhow::Result<Vec<_>>>()?;
-    let obs = Observation { images, state: &state, prompt: &args.prompt };
-    let opts = InferOptions { seed: Some(args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)), ..*opts };
+    let images = cfg
+        .cameras
+        .iter()
+        .zip(frame)
+        .map(|(c, f)| Ok((c.as_str(), ImageView::new(s, s, f, c)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let obs = Observation {
+        images,
+        state: &state,
+        prompt: &args.prompt,
+    };
+    let opts = InferOptions {
+        seed: Some(args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
+        ..*opts
+    };
     Ok(policy.infer(session, &obs, &opts)?)
 }
 
@@ -195,24 +253,44 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
     let cfg = policy.config().clone();
     let frames = make_frames(policy, args, args.acts.max(1) + args.warmup);
     let (warm, measured) = frames.frames.split_at(args.warmup);
-    let matmul = matmul_gflops(policy.device(), cfg.cameras.len() * cfg.vision.tokens_per_image(), cfg.vision.width, cfg.vision.mlp_dim)?;
+    let matmul = matmul_gflops(
+        policy.device(),
+        cfg.cameras.len() * cfg.vision.tokens_per_image(),
+        cfg.vision.width,
+        cfg.vision.mlp_dim,
+    )?;
     let cams = cfg.cameras.len();
-    let per_image = ReuseConfig { rho: args.rho, mode: ReuseMode::Attention, refresh_every: args.refresh_every }
-        .tokens_to_update(cfg.vision.tokens_per_image());
+    let per_image = ReuseConfig {
+        rho: args.rho,
+        mode: ReuseMode::Attention,
+        refresh_every: args.refresh_every,
+    }
+    .tokens_to_update(cfg.vision.tokens_per_image());
     let selected: Vec<&Config> = CONFIGS
         .iter()
-        .filter(|c| c.name == "baseline" || args.rows.is_empty() || args.rows.iter().any(|r| c.name.contains(r.as_str())))
+        .filter(|c| {
+            c.name == "baseline"
+                || args.rows.is_empty()
+                || args.rows.iter().any(|r| c.name.contains(r.as_str()))
+        })
         .collect();
 
     let bar = indicatif::ProgressBar::new((selected.len() * (measured.len() + warm.len())) as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{msg:>16} [{bar:40}] {pos}/{len} {elapsed}").unwrap());
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>16} [{bar:40}] {pos}/{len} {elapsed}")
+            .unwrap(),
+    );
     let mut baseline: Vec<(Vec<f32>, Tensor)> = Vec::new();
     let mut rows = Vec::new();
     for c in selected {
         bar.set_message(c.name);
         let opts = InferOptions {
             sampler: c.sampler,
-            reuse: c.mode.map(|mode| ReuseConfig { rho: args.rho, mode, refresh_every: args.refresh_every }),
+            reuse: c.mode.map(|mode| ReuseConfig {
+                rho: args.rho,
+                mode,
+                refresh_every: args.refresh_every,
+            }),
             seed: None,
         };
         let mut session = ReuseState::new();
@@ -227,7 +305,10 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
             bar.inc(1);
         }
         if c.name == "baseline" {
-            baseline = outs.iter().map(|o| (o.actions.clone(), o.image_tokens.clone())).collect();
+            baseline = outs
+                .iter()
+                .map(|o| (o.actions.clone(), o.image_tokens.clone()))
+                .collect();
         }
         rows.push(summarise(&cfg, c, &outs, &baseline, cams, per_image)?);
     }
@@ -259,7 +340,9 @@ fn summarise(
     let vit_reuse: Vec<f64> = kind(ChunkKind::Reuse).map(|o| ms(o.timings.vit)).collect();
     let out_w = cfg.vlm.width;
     let full_flops = flops::vit(&cfg.vision, out_w, cams, None);
-    let reuse_flops = c.mode.map(|m| flops::vit(&cfg.vision, out_w, cams, Some((per_image, m))));
+    let reuse_flops = c
+        .mode
+        .map(|m| flops::vit(&cfg.vision, out_w, cams, Some((per_image, m))));
     let prefix_tokens = cams * cfg.vision.tokens_per_image() + outs[0].prompt_tokens;
     let llm_flops = flops::prefix(cfg, prefix_tokens);
     let context = prefix_tokens + usize::from(cfg.variant == crate::model::Variant::Pi0);
@@ -272,7 +355,10 @@ fn summarise(
         let b = Tensor::new(actions.as_slice(), &Device::Cpu)?;
         rel.push(relative_l2(&a, &b)? as f64);
         if o.reuse.kind == ChunkKind::Reuse {
-            cos.push(mean_row_cosine(&o.image_tokens.to_device(&Device::Cpu)?, &tokens.to_device(&Device::Cpu)?)?);
+            cos.push(mean_row_cosine(
+                &o.image_tokens.to_device(&Device::Cpu)?,
+                &tokens.to_device(&Device::Cpu)?,
+            )?);
         }
     }
     let total = median(&of(&|o| ms(o.timings.total))).unwrap();
@@ -295,7 +381,9 @@ fn summarise(
         vit_reuse_gflops: vit_reuse_ms.zip(reuse_flops).map(|(t, f)| f / t / 1e6),
         llm_gflops: llm_flops / llm / 1e6,
         action_gflops: action_flops / action / 1e6,
-        tokens_recomputed: mean(&of(&|o| o.reuse.tokens_recomputed as f64 / o.reuse.tokens_total as f64)),
+        tokens_recomputed: mean(&of(&|o| {
+            o.reuse.tokens_recomputed as f64 / o.reuse.tokens_total as f64
+        })),
         action_rel_l2: mean(&rel),
         vit_cosine: if cos.is_empty() { 1.0 } else { mean(&cos) },
     })
@@ -342,15 +430,26 @@ pub fn markdown(r: &Report) -> String {
     }
     let find = |n: &str| r.rows.iter().find(|x| x.name == n);
     s += "\n";
-    for n in ["reuse-attention", "reuse-full", "both-attention", "both-full"] {
+    for n in [
+        "reuse-attention",
+        "reuse-full",
+        "both-attention",
+        "both-full",
+    ] {
         if let Some(row) = find(n) {
             if let (Some(f), Some(u)) = (row.vit_full_ms, row.vit_reuse_ms) {
-                s += &format!("- {n}: reuse-chunk ViT {:.2}x faster than its full chunks\n", f / u);
+                s += &format!(
+                    "- {n}: reuse-chunk ViT {:.2}x faster than its full chunks\n",
+                    f / u
+                );
             }
         }
     }
     if let (Some(b), Some(t)) = (find("baseline"), find("two-step")) {
-        s += &format!("- action stage: two-step {:.2}x faster than 10 steps\n", b.action_ms / t.action_ms);
+        s += &format!(
+            "- action stage: two-step {:.2}x faster than 10 steps\n",
+            b.action_ms / t.action_ms
+        );
     }
     if let Some(b) = find("baseline") {
         s += &format!(
@@ -361,7 +460,10 @@ pub fn markdown(r: &Report) -> String {
         );
         for n in ["both-attention", "both-full"] {
             if let Some(x) = find(n) {
-                s += &format!("- {n}: total {:.2}x faster than baseline\n", b.total_ms / x.total_ms);
+                s += &format!(
+                    "- {n}: total {:.2}x faster than baseline\n",
+                    b.total_ms / x.total_ms
+                );
             }
         }
     }
@@ -370,13 +472,24 @@ pub fn markdown(r: &Report) -> String {
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     if args.acts < 20 {
-        tracing::warn!("--acts {} is below the 20 Acts the figures are meant to be medians of", args.acts);
+        tracing::warn!(
+            "--acts {} is below the 20 Acts the figures are meant to be medians of",
+            args.acts
+        );
     }
     let device = Device::Cpu;
-    let load = LoadOptions { adapter: args.adapter.clone(), tokenizer: args.tokenizer.clone() };
+    let load = LoadOptions {
+        adapter: args.adapter.clone(),
+        tokenizer: args.tokenizer.clone(),
+    };
     let t = Instant::now();
     let policy = Policy::load(&args.model, &load, &device)?;
-    tracing::info!("loaded `{}` ({}) in {:.1} s", args.model, policy.weights_source(), t.elapsed().as_secs_f64());
+    tracing::info!(
+        "loaded `{}` ({}) in {:.1} s",
+        args.model,
+        policy.weights_source(),
+        t.elapsed().as_secs_f64()
+    );
     let report = run_bench(&policy, &args)?;
     print!("{}", markdown(&report));
     if let Some(path) = &args.json {
@@ -414,12 +527,36 @@ mod tests {
         let reuse = r.rows.iter().find(|x| x.name == "reuse-full").unwrap();
         // Alternating full / reuse at rho 0.4: (1 + 26/64) / 2 of the tokens.
         assert!((reuse.tokens_recomputed - (1.0 + 26.0 / 64.0) / 2.0).abs() < 1e-9);
-        assert!(reuse.vit_reuse_ms.is_some() && reuse.vit_cosine > 0.5 && reuse.vit_cosine <= 1.0 + 1e-6);
-        assert!(r.rows.iter().find(|x| x.name == "two-step").unwrap().action_rel_l2 > 0.0);
+        assert!(
+            reuse.vit_reuse_ms.is_some()
+                && reuse.vit_cosine > 0.5
+                && reuse.vit_cosine <= 1.0 + 1e-6
+        );
+        assert!(
+            r.rows
+                .iter()
+                .find(|x| x.name == "two-step")
+                .unwrap()
+                .action_rel_l2
+                > 0.0
+        );
         let md = markdown(&r);
         assert!(md.contains("| both-attention | attention | 2 |"));
         let json: serde_json::Value = serde_json::to_value(&r).unwrap();
-        for key in ["name", "reuse_mode", "steps", "vit_ms", "llm_ms", "action_ms", "total_ms", "fps", "vit_gflops", "tokens_recomputed", "action_rel_l2", "vit_cosine"] {
+        for key in [
+            "name",
+            "reuse_mode",
+            "steps",
+            "vit_ms",
+            "llm_ms",
+            "action_ms",
+            "total_ms",
+            "fps",
+            "vit_gflops",
+            "tokens_recomputed",
+            "action_rel_l2",
+            "vit_cosine",
+        ] {
             assert!(json["rows"][0].get(key).is_some(), "{key}");
         }
         assert_eq!(median(&[3.0, 1.0, 2.0, 10.0]), Some(2.5));

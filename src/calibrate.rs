@@ -29,7 +29,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::model::adapter::{fit, relative_l2, Adaptor, CalibrationSample, FitOptions, TwoStepCoefficients};
+use crate::model::adapter::{
+    fit, relative_l2, Adaptor, CalibrationSample, FitOptions, TwoStepCoefficients,
+};
 use crate::model::sampler::{euler, two_step};
 use crate::model::{ImageView, LoadOptions, ModelConfig, Observation, Policy};
 use crate::synthetic::{SyntheticConfig, SyntheticStream};
@@ -56,7 +58,11 @@ pub struct CalibrateArgs {
     #[arg(long, env = "VLA_CALIBRATE_OBSERVATIONS")]
     pub observations: Option<PathBuf>,
     /// Instruction for synthetic frames (and recorded ones without a prompt).
-    #[arg(long, env = "VLA_PROMPT", default_value = "pick up the red block and place it in the bowl")]
+    #[arg(
+        long,
+        env = "VLA_PROMPT",
+        default_value = "pick up the red block and place it in the bowl"
+    )]
     pub prompt: String,
     /// Fraction of patches changing between synthetic frames.
     #[arg(long, env = "VLA_CHANGE_FRACTION", default_value_t = 0.3)]
@@ -91,9 +97,18 @@ impl OwnedObservation {
         let images = self
             .images
             .iter()
-            .map(|(cam, h, w, data)| Ok((cam.as_str(), ImageView::new(*h, *w, data, &format!("images.{cam}"))?)))
+            .map(|(cam, h, w, data)| {
+                Ok((
+                    cam.as_str(),
+                    ImageView::new(*h, *w, data, &format!("images.{cam}"))?,
+                ))
+            })
             .collect::<crate::model::Result<_>>()?;
-        Ok(Observation { images, state: &self.state, prompt: &self.prompt })
+        Ok(Observation {
+            images,
+            state: &self.state,
+            prompt: &self.prompt,
+        })
     }
 }
 
@@ -116,12 +131,30 @@ pub fn synthetic_state(state_dim: usize, index: usize, seed: u64) -> Vec<f32> {
 }
 
 /// `count` consecutive frames of one synthetic stream over all the model's cameras.
-pub fn synthetic_observations(cfg: &ModelConfig, count: usize, prompt: &str, change_fraction: f32, seed: u64) -> Vec<OwnedObservation> {
+pub fn synthetic_observations(
+    cfg: &ModelConfig,
+    count: usize,
+    prompt: &str,
+    change_fraction: f32,
+    seed: u64,
+) -> Vec<OwnedObservation> {
     let v = &cfg.vision;
-    let mut stream = SyntheticStream::new(SyntheticConfig::new(v.image_size, v.patch_size, cfg.cameras.len(), change_fraction, seed));
+    let mut stream = SyntheticStream::new(SyntheticConfig::new(
+        v.image_size,
+        v.patch_size,
+        cfg.cameras.len(),
+        change_fraction,
+        seed,
+    ));
     (0..count)
         .map(|i| OwnedObservation {
-            images: cfg.cameras.iter().cloned().zip(stream.next_frame()).map(|(c, d)| (c, v.image_size, v.image_size, d)).collect(),
+            images: cfg
+                .cameras
+                .iter()
+                .cloned()
+                .zip(stream.next_frame())
+                .map(|(c, d)| (c, v.image_size, v.image_size, d))
+                .collect(),
             state: synthetic_state(cfg.state_dim, i, seed),
             prompt: prompt.to_string(),
         })
@@ -132,44 +165,85 @@ pub fn synthetic_observations(cfg: &ModelConfig, count: usize, prompt: &str, cha
 fn safetensors_metadata(path: &Path) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
     let mut f = std::fs::File::open(path).with_context(|| format!("{}", path.display()))?;
     let mut n = [0u8; 8];
-    f.read_exact(&mut n).with_context(|| format!("{}: not a safetensors file", path.display()))?;
-    let mut header = vec![0u8; usize::try_from(u64::from_le_bytes(n)).unwrap_or(usize::MAX).min(100 << 20)];
-    f.read_exact(&mut header).with_context(|| format!("{}: truncated safetensors header", path.display()))?;
-    let mut json: serde_json::Value = serde_json::from_slice(&header).with_context(|| format!("{}: bad safetensors header", path.display()))?;
-    Ok(match json.get_mut("__metadata__").map(serde_json::Value::take) {
-        Some(serde_json::Value::Object(m)) => m,
-        _ => Default::default(),
-    })
+    f.read_exact(&mut n)
+        .with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let mut header = vec![
+        0u8;
+        usize::try_from(u64::from_le_bytes(n))
+            .unwrap_or(usize::MAX)
+            .min(100 << 20)
+    ];
+    f.read_exact(&mut header)
+        .with_context(|| format!("{}: truncated safetensors header", path.display()))?;
+    let mut json: serde_json::Value = serde_json::from_slice(&header)
+        .with_context(|| format!("{}: bad safetensors header", path.display()))?;
+    Ok(
+        match json.get_mut("__metadata__").map(serde_json::Value::take) {
+            Some(serde_json::Value::Object(m)) => m,
+            _ => Default::default(),
+        },
+    )
 }
 
 /// Reads up to `max` recorded observations (format in the module docs). Errors name the tensor.
-pub fn load_recorded(path: &Path, cfg: &ModelConfig, max: usize, fallback_prompt: &str) -> anyhow::Result<Vec<OwnedObservation>> {
+pub fn load_recorded(
+    path: &Path,
+    cfg: &ModelConfig,
+    max: usize,
+    fallback_prompt: &str,
+) -> anyhow::Result<Vec<OwnedObservation>> {
     let p = path.display();
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("{p}: cannot read observations"))?;
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("{p}: cannot read observations"))?;
     let sd = cfg.state_dim;
-    let state = tensors.get("state").with_context(|| format!("{p}: missing tensor `state` (f32 [S, <= {sd}])"))?;
+    let state = tensors
+        .get("state")
+        .with_context(|| format!("{p}: missing tensor `state` (f32 [S, <= {sd}])"))?;
     let (s, k) = match state.dims() {
         [s, k] if *k <= sd && state.dtype() == DType::F32 => (*s, *k),
-        d => bail!("{p}: tensor `state` is {:?} {d:?}, expected f32 [S, <= {sd}]", state.dtype()),
+        d => bail!(
+            "{p}: tensor `state` is {:?} {d:?}, expected f32 [S, <= {sd}]",
+            state.dtype()
+        ),
     };
     let state: Vec<f32> = state.flatten_all()?.to_vec1()?;
 
     let mut cameras = Vec::new();
     for (name, t) in &tensors {
-        let Some(cam) = name.strip_prefix("images.") else { continue };
-        ensure!(cfg.cameras.iter().any(|c| c == cam), "{p}: tensor `{name}`: unknown camera (the model's cameras are {})", cfg.cameras.join(", "));
+        let Some(cam) = name.strip_prefix("images.") else {
+            continue;
+        };
+        ensure!(
+            cfg.cameras.iter().any(|c| c == cam),
+            "{p}: tensor `{name}`: unknown camera (the model's cameras are {})",
+            cfg.cameras.join(", ")
+        );
         match t.dims() {
-            [n, h, w, 3] if *n == s && t.dtype() == DType::U8 => cameras.push((cam.to_string(), *h, *w, t.flatten_all()?.to_vec1::<u8>()?)),
-            d => bail!("{p}: tensor `{name}` is {:?} {d:?}, expected u8 [{s}, H, W, 3] (S from `state`)", t.dtype()),
+            [n, h, w, 3] if *n == s && t.dtype() == DType::U8 => {
+                cameras.push((cam.to_string(), *h, *w, t.flatten_all()?.to_vec1::<u8>()?))
+            }
+            d => bail!(
+                "{p}: tensor `{name}` is {:?} {d:?}, expected u8 [{s}, H, W, 3] (S from `state`)",
+                t.dtype()
+            ),
         }
     }
-    ensure!(!cameras.is_empty(), "{p}: no `images.<camera>` tensor (cameras: {})", cfg.cameras.join(", "));
+    ensure!(
+        !cameras.is_empty(),
+        "{p}: no `images.<camera>` tensor (cameras: {})",
+        cfg.cameras.join(", ")
+    );
     // Model camera order, so the file's tensor order cannot change what the ViT sees.
     cameras.sort_by_key(|(c, ..)| cfg.cameras.iter().position(|m| m == c));
 
     let prompt = match tensors.get("prompt") {
-        Some(t) if t.dtype() == DType::U8 && t.rank() == 1 => String::from_utf8(t.to_vec1()?).with_context(|| format!("{p}: tensor `prompt` is not UTF-8"))?,
-        Some(t) => bail!("{p}: tensor `prompt` is {:?} {:?}, expected u8 [len] (UTF-8)", t.dtype(), t.dims()),
+        Some(t) if t.dtype() == DType::U8 && t.rank() == 1 => String::from_utf8(t.to_vec1()?)
+            .with_context(|| format!("{p}: tensor `prompt` is not UTF-8"))?,
+        Some(t) => bail!(
+            "{p}: tensor `prompt` is {:?} {:?}, expected u8 [len] (UTF-8)",
+            t.dtype(),
+            t.dims()
+        ),
         None => match safetensors_metadata(path)?.get("prompt") {
             Some(serde_json::Value::String(s)) => s.clone(),
             Some(_) => bail!("{p}: metadata `prompt` is not a string"),
@@ -178,7 +252,17 @@ pub fn load_recorded(path: &Path, cfg: &ModelConfig, max: usize, fallback_prompt
     };
     Ok((0..s.min(max))
         .map(|i| OwnedObservation {
-            images: cameras.iter().map(|(c, h, w, d)| (c.clone(), *h, *w, d[i * h * w * 3..(i + 1) * h * w * 3].to_vec())).collect(),
+            images: cameras
+                .iter()
+                .map(|(c, h, w, d)| {
+                    (
+                        c.clone(),
+                        *h,
+                        *w,
+                        d[i * h * w * 3..(i + 1) * h * w * 3].to_vec(),
+                    )
+                })
+                .collect(),
             state: state[i * k..(i + 1) * k].to_vec(),
             prompt: prompt.clone(),
         })
@@ -193,7 +277,13 @@ pub struct Collected {
 
 /// Runs teacher and student on every observation; samples from `held_out_from` on also get 4-step
 /// Euler. `on_sample` is called after each sample (progress).
-pub fn collect_samples(policy: &Policy, observations: &[OwnedObservation], held_out_from: usize, seed: u64, mut on_sample: impl FnMut()) -> anyhow::Result<Vec<Collected>> {
+pub fn collect_samples(
+    policy: &Policy,
+    observations: &[OwnedObservation],
+    held_out_from: usize,
+    seed: u64,
+    mut on_sample: impl FnMut(),
+) -> anyhow::Result<Vec<Collected>> {
     let to_f32 = |t: Tensor| t.to_dtype(DType::F32);
     observations
         .iter()
@@ -201,14 +291,26 @@ pub fn collect_samples(policy: &Policy, observations: &[OwnedObservation], held_
         .map(|(i, obs)| {
             let one = || -> crate::model::Result<Collected> {
                 let prepared = policy.prepare(&obs.view()?)?;
-                let (tokens, _) = policy.vit().forward_full(&prepared.patches, prepared.cameras.len(), None)?;
+                let (tokens, _) =
+                    policy
+                        .vit()
+                        .forward_full(&prepared.patches, prepared.cameras.len(), None)?;
                 let ctx = policy.action_context(&tokens, &prepared)?;
                 let noise = policy.noise(Some(noise_seed(seed, i)))?;
                 let v = |x: &Tensor, t: f32| policy.velocity(&ctx, x, t);
                 let target = euler(&noise, 10, v)?;
                 let trace = two_step(&noise, None, v)?;
-                let euler4 = if i >= held_out_from { Some(to_f32(euler(&noise, 4, v)?)?) } else { None };
-                let sample = CalibrationSample { x_start: to_f32(noise)?, v0: to_f32(trace.v0)?, v_mid: to_f32(trace.v_mid)?, target: to_f32(target)? };
+                let euler4 = if i >= held_out_from {
+                    Some(to_f32(euler(&noise, 4, v)?)?)
+                } else {
+                    None
+                };
+                let sample = CalibrationSample {
+                    x_start: to_f32(noise)?,
+                    v0: to_f32(trace.v0)?,
+                    v_mid: to_f32(trace.v_mid)?,
+                    target: to_f32(target)?,
+                };
                 Ok(Collected { sample, euler4 })
             };
             let c = one().with_context(|| format!("calibration sample {i}"))?;
@@ -243,22 +345,36 @@ fn median(v: &[f32]) -> f32 {
     let mut s = v.to_vec();
     s.sort_by(f32::total_cmp);
     let n = s.len();
-    if n % 2 == 1 { s[n / 2] } else { 0.5 * (s[n / 2 - 1] + s[n / 2]) }
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        0.5 * (s[n / 2 - 1] + s[n / 2])
+    }
 }
 
 /// Relative L2 error to the teacher of the two-step combination with `coeffs(v0)` per sample.
-pub fn two_step_errors(samples: &[Collected], coeffs: impl Fn(&Tensor) -> crate::model::Result<TwoStepCoefficients>) -> anyhow::Result<Vec<f32>> {
+pub fn two_step_errors(
+    samples: &[Collected],
+    coeffs: impl Fn(&Tensor) -> crate::model::Result<TwoStepCoefficients>,
+) -> anyhow::Result<Vec<f32>> {
     samples
         .iter()
         .map(|c| {
             let s = &c.sample;
-            Ok(relative_l2(&coeffs(&s.v0)?.combine(&s.x_start, &s.v0, &s.v_mid)?, &s.target)?)
+            Ok(relative_l2(
+                &coeffs(&s.v0)?.combine(&s.x_start, &s.v0, &s.v_mid)?,
+                &s.target,
+            )?)
         })
         .collect()
 }
 
 /// The error table: plain two-step, fitted two-step, 4-step Euler, all against the 10-step result.
-pub fn evaluate(adaptor: &Adaptor, train: &[Collected], held_out: &[Collected]) -> anyhow::Result<HeldOutTable> {
+pub fn evaluate(
+    adaptor: &Adaptor,
+    train: &[Collected],
+    held_out: &[Collected],
+) -> anyhow::Result<HeldOutTable> {
     ensure!(!held_out.is_empty(), "no held-out samples to evaluate");
     let (h, d) = (adaptor.horizon(), adaptor.action_dim());
     let device = held_out[0].sample.x_start.device().clone();
@@ -267,7 +383,14 @@ pub fn evaluate(adaptor: &Adaptor, train: &[Collected], held_out: &[Collected]) 
     let euler4 = held_out
         .iter()
         .enumerate()
-        .map(|(i, c)| Ok(relative_l2(c.euler4.as_ref().with_context(|| format!("held-out sample {i} has no 4-step result"))?, &c.sample.target)?))
+        .map(|(i, c)| {
+            Ok(relative_l2(
+                c.euler4
+                    .as_ref()
+                    .with_context(|| format!("held-out sample {i} has no 4-step result"))?,
+                &c.sample.target,
+            )?)
+        })
         .collect::<anyhow::Result<Vec<f32>>>()?;
     let row = |name: &str, evals, errs: Vec<f32>, train: Option<Vec<f32>>| HeldOutRow {
         sampler: name.into(),
@@ -280,8 +403,18 @@ pub fn evaluate(adaptor: &Adaptor, train: &[Collected], held_out: &[Collected]) 
         train_samples: train.len(),
         held_out_samples: held_out.len(),
         rows: vec![
-            row("two-step (plain)", 2, two_step_errors(held_out, plain)?, Some(two_step_errors(train, plain)?)),
-            row("two-step (fitted)", 2, two_step_errors(held_out, fitted)?, Some(two_step_errors(train, fitted)?)),
+            row(
+                "two-step (plain)",
+                2,
+                two_step_errors(held_out, plain)?,
+                Some(two_step_errors(train, plain)?),
+            ),
+            row(
+                "two-step (fitted)",
+                2,
+                two_step_errors(held_out, fitted)?,
+                Some(two_step_errors(train, fitted)?),
+            ),
             row("euler-4", 4, euler4, None),
         ],
     })
@@ -292,7 +425,10 @@ impl HeldOutTable {
         let mut s = String::from("| sampler | velocity evals | held-out mean rel. L2 | held-out median rel. L2 | train mean rel. L2 |\n|---|---:|---:|---:|---:|\n");
         for r in &self.rows {
             let train = r.train_mean.map_or("-".into(), |t| format!("{t:.4}"));
-            s += &format!("| {} | {} | {:.4} | {:.4} | {train} |\n", r.sampler, r.velocity_evaluations, r.mean, r.median);
+            s += &format!(
+                "| {} | {} | {:.4} | {:.4} | {train} |\n",
+                r.sampler, r.velocity_evaluations, r.mean, r.median
+            );
         }
         s += &format!("\nrelative L2 error to 10-step Euler from the same noise; {} train / {} held-out samples\n", self.train_samples, self.held_out_samples);
         s
@@ -300,21 +436,45 @@ impl HeldOutTable {
 }
 
 fn bar(len: usize, msg: &'static str) -> ProgressBar {
-    let style = ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} (eta {eta}) {prefix}").expect("valid template").progress_chars("=> ");
-    ProgressBar::new(len as u64).with_style(style).with_message(msg)
+    let style = ProgressStyle::with_template(
+        "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} (eta {eta}) {prefix}",
+    )
+    .expect("valid template")
+    .progress_chars("=> ");
+    ProgressBar::new(len as u64)
+        .with_style(style)
+        .with_message(msg)
 }
 
 /// Collects, fits and evaluates; `progress` shows indicatif bars on stderr.
-pub fn calibrate(policy: &Policy, observations: &[OwnedObservation], holdout: usize, seed: u64, fit_opts: &FitOptions, progress: bool) -> anyhow::Result<(Adaptor, HeldOutTable)> {
+pub fn calibrate(
+    policy: &Policy,
+    observations: &[OwnedObservation],
+    holdout: usize,
+    seed: u64,
+    fit_opts: &FitOptions,
+    progress: bool,
+) -> anyhow::Result<(Adaptor, HeldOutTable)> {
     let n = observations.len();
-    ensure!(holdout >= 1 && holdout < n, "--holdout must be at least 1 and leave training samples: {holdout} of {n} samples");
+    ensure!(
+        holdout >= 1 && holdout < n,
+        "--holdout must be at least 1 and leave training samples: {holdout} of {n} samples"
+    );
     let split = n - holdout;
-    let pb = if progress { bar(n, "samples") } else { ProgressBar::hidden() };
+    let pb = if progress {
+        bar(n, "samples")
+    } else {
+        ProgressBar::hidden()
+    };
     let collected = collect_samples(policy, observations, split, seed, || pb.inc(1))?;
     pb.finish();
     let (train, held_out) = collected.split_at(split);
     let samples: Vec<CalibrationSample> = train.iter().map(|c| c.sample.clone()).collect();
-    let pb = if progress { bar(fit_opts.epochs + 1, "fitting") } else { ProgressBar::hidden() };
+    let pb = if progress {
+        bar(fit_opts.epochs + 1, "fitting")
+    } else {
+        ProgressBar::hidden()
+    };
     let adaptor = fit(&samples, fit_opts, |epoch, loss| {
         pb.set_position(epoch as u64 + 1);
         pb.set_prefix(format!("loss {loss:.3e}"));
@@ -325,7 +485,11 @@ pub fn calibrate(policy: &Policy, observations: &[OwnedObservation], holdout: us
 }
 
 pub fn default_out(model: &str) -> PathBuf {
-    if Path::new(model).is_dir() { Path::new(model).join("adapter.safetensors") } else { PathBuf::from("adapter.safetensors") }
+    if Path::new(model).is_dir() {
+        Path::new(model).join("adapter.safetensors")
+    } else {
+        PathBuf::from("adapter.safetensors")
+    }
 }
 
 pub fn save_adaptor(adaptor: &Adaptor, path: &Path) -> anyhow::Result<()> {
@@ -338,26 +502,58 @@ pub fn save_adaptor(adaptor: &Adaptor, path: &Path) -> anyhow::Result<()> {
 pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let start = Instant::now();
     let device = Device::cuda_if_available(0)?;
-    let load = LoadOptions { adapter: None, tokenizer: args.tokenizer.clone() };
-    let policy = Policy::load(&args.model, &load, &device).with_context(|| format!("loading model `{}`", args.model))?;
+    let load = LoadOptions {
+        adapter: None,
+        tokenizer: args.tokenizer.clone(),
+    };
+    let policy = Policy::load(&args.model, &load, &device)
+        .with_context(|| format!("loading model `{}`", args.model))?;
     let cfg = policy.config();
     let observations = match &args.observations {
         Some(path) => load_recorded(path, cfg, args.samples, &args.prompt)?,
-        None => synthetic_observations(cfg, args.samples, &args.prompt, args.change_fraction, args.seed),
+        None => synthetic_observations(
+            cfg,
+            args.samples,
+            &args.prompt,
+            args.change_fraction,
+            args.seed,
+        ),
     };
     if observations.len() < args.samples {
-        tracing::warn!("the observations file has {} frames: using all of them, not {}", observations.len(), args.samples);
+        tracing::warn!(
+            "the observations file has {} frames: using all of them, not {}",
+            observations.len(),
+            args.samples
+        );
     }
     tracing::info!(model = %cfg.name, weights = policy.weights_source(), ?device, samples = observations.len(), "calibrating the two-step adaptor");
-    let fit_opts = FitOptions { hidden: args.hidden, epochs: args.epochs, learning_rate: args.learning_rate, seed: args.seed, ..FitOptions::default() };
-    let (adaptor, table) = calibrate(&policy, &observations, args.holdout, args.seed, &fit_opts, true)?;
+    let fit_opts = FitOptions {
+        hidden: args.hidden,
+        epochs: args.epochs,
+        learning_rate: args.learning_rate,
+        seed: args.seed,
+        ..FitOptions::default()
+    };
+    let (adaptor, table) = calibrate(
+        &policy,
+        &observations,
+        args.holdout,
+        args.seed,
+        &fit_opts,
+        true,
+    )?;
 
     let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
     save_adaptor(&adaptor, &out)?;
     println!("{}", table.to_markdown());
-    println!("adapter (hidden {}) written to {}", adaptor.hidden(), out.display());
+    println!(
+        "adapter (hidden {}) written to {}",
+        adaptor.hidden(),
+        out.display()
+    );
     if let Some(json) = &args.json {
-        std::fs::write(json, serde_json::to_string_pretty(&table)?).with_context(|| format!("writing {}", json.display()))?;
+        std::fs::write(json, serde_json::to_string_pretty(&table)?)
+            .with_context(|| format!("writing {}", json.display()))?;
         println!("table written to {}", json.display());
     }
     println!("total {:.1} s", start.elapsed().as_secs_f64());
@@ -385,7 +581,19 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("nested/adapter.safetensors");
         let json = dir.path().join("table.json");
-        let argv = ["x", "--model", "tiny", "--samples", "24", "--holdout", "8", "--epochs", "30", "--hidden", "16"];
+        let argv = [
+            "x",
+            "--model",
+            "tiny",
+            "--samples",
+            "24",
+            "--holdout",
+            "8",
+            "--epochs",
+            "30",
+            "--hidden",
+            "16",
+        ];
         let mut args = Cli::try_parse_from(argv).unwrap().args;
         args.out = Some(out.clone());
         args.json = Some(json.clone());
@@ -393,8 +601,12 @@ mod tests {
         let cfg = ModelConfig::preset("tiny").unwrap();
         let a = Adaptor::load(&out, cfg.action_horizon, cfg.action_dim, &Device::Cpu).unwrap();
         assert_eq!(a.hidden(), 16);
-        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
-        assert_eq!((v["train_samples"].as_u64(), v["held_out_samples"].as_u64()), (Some(16), Some(8)));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        assert_eq!(
+            (v["train_samples"].as_u64(), v["held_out_samples"].as_u64()),
+            (Some(16), Some(8))
+        );
         assert_eq!(v["rows"].as_array().unwrap().len(), 3);
     }
 
@@ -403,14 +615,27 @@ mod tests {
         let policy = tiny();
         let obs = synthetic_observations(policy.config(), 24, "pick it up", 0.3, 3);
         assert!(obs[5].state.iter().all(|x| x.abs() <= 1.0) && obs[5].state != obs[6].state);
-        let opts = FitOptions { hidden: 16, epochs: 40, ..FitOptions::default() };
+        let opts = FitOptions {
+            hidden: 16,
+            epochs: 40,
+            ..FitOptions::default()
+        };
         let (adaptor, table) = calibrate(&policy, &obs, 8, 3, &opts, false).unwrap();
         let names: Vec<&str> = table.rows.iter().map(|r| r.sampler.as_str()).collect();
         assert_eq!(names, ["two-step (plain)", "two-step (fitted)", "euler-4"]);
         assert_eq!((table.train_samples, table.held_out_samples), (16, 8));
-        let (plain, fitted) = (table.rows[0].train_mean.unwrap(), table.rows[1].train_mean.unwrap());
-        assert!(fitted <= plain * 1.0001, "train: fitted {fitted} vs plain {plain}");
-        assert!(table.rows.iter().all(|r| r.mean.is_finite() && r.median.is_finite()));
+        let (plain, fitted) = (
+            table.rows[0].train_mean.unwrap(),
+            table.rows[1].train_mean.unwrap(),
+        );
+        assert!(
+            fitted <= plain * 1.0001,
+            "train: fitted {fitted} vs plain {plain}"
+        );
+        assert!(table
+            .rows
+            .iter()
+            .all(|r| r.mean.is_finite() && r.median.is_finite()));
         assert!(table.to_markdown().contains("| euler-4 | 4 |"));
         assert_eq!(adaptor.horizon(), policy.config().action_horizon);
         // Same seed, same sample: the teacher target is bit-identical.
@@ -445,38 +670,67 @@ mod tests {
         let (s, h, w) = (5, 20, 30);
         let pixels: Vec<u8> = (0..s * h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
         let images = Tensor::from_vec(pixels, (s, h, w, 3), &dev).unwrap();
-        let state = Tensor::from_vec((0..s * 5).map(|i| i as f32 * 0.01).collect::<Vec<_>>(), (s, 5), &dev).unwrap();
+        let state = Tensor::from_vec(
+            (0..s * 5).map(|i| i as f32 * 0.01).collect::<Vec<_>>(),
+            (s, 5),
+            &dev,
+        )
+        .unwrap();
         let prompt = Tensor::new("stack the cups".as_bytes(), &dev).unwrap();
-        let mut t: HashMap<String, Tensor> =
-            HashMap::from([("images.left_wrist_0_rgb".into(), images), ("state".into(), state), ("prompt".into(), prompt)]);
+        let mut t: HashMap<String, Tensor> = HashMap::from([
+            ("images.left_wrist_0_rgb".into(), images),
+            ("state".into(), state),
+            ("prompt".into(), prompt),
+        ]);
         candle_core::safetensors::save(&t, &path).unwrap();
 
         let obs = load_recorded(&path, &cfg, 4, "fallback").unwrap();
         assert_eq!(obs.len(), 4);
-        assert_eq!((obs[1].prompt.as_str(), obs[1].state.len(), obs[1].state[0]), ("stack the cups", 5, 0.05));
+        assert_eq!(
+            (obs[1].prompt.as_str(), obs[1].state.len(), obs[1].state[0]),
+            ("stack the cups", 5, 5.0 * 0.01)
+        );
         assert_eq!(obs[0].images[0].0, "left_wrist_0_rgb");
         let collected = collect_samples(&policy, &obs, 3, 0, || {}).unwrap();
-        assert_eq!(collected[0].sample.target.dims(), [cfg.action_horizon, cfg.action_dim]);
+        assert_eq!(
+            collected[0].sample.target.dims(),
+            [cfg.action_horizon, cfg.action_dim]
+        );
 
         // The prompt from the metadata instead of a tensor.
         t.remove("prompt");
         candle_core::safetensors::save(&t, &path).unwrap();
-        assert_eq!(load_recorded(&path, &cfg, 9, "fallback").unwrap()[0].prompt, "fallback");
+        assert_eq!(
+            load_recorded(&path, &cfg, 9, "fallback").unwrap()[0].prompt,
+            "fallback"
+        );
         add_metadata(&path, "prompt", "open the drawer");
-        assert_eq!(load_recorded(&path, &cfg, 9, "fallback").unwrap()[4].prompt, "open the drawer");
+        assert_eq!(
+            load_recorded(&path, &cfg, 9, "fallback").unwrap()[4].prompt,
+            "open the drawer"
+        );
 
         let err = |t: &HashMap<String, Tensor>| {
             candle_core::safetensors::save(t, &path).unwrap();
-            format!("{:#}", load_recorded(&path, &cfg, 9, "p").err().expect("an error"))
+            format!(
+                "{:#}",
+                load_recorded(&path, &cfg, 9, "p").expect_err("an error")
+            )
         };
         let mut bad = t.clone();
         bad.remove("state");
         assert!(err(&bad).contains("`state`"), "{}", err(&bad));
         let mut bad = t.clone();
-        bad.insert("images.top_rgb".into(), t["images.left_wrist_0_rgb"].clone());
+        bad.insert(
+            "images.top_rgb".into(),
+            t["images.left_wrist_0_rgb"].clone(),
+        );
         assert!(err(&bad).contains("images.top_rgb"));
         let mut bad = t.clone();
-        bad.insert("images.base_0_rgb".into(), Tensor::zeros((s, h, w), DType::U8, &dev).unwrap());
+        bad.insert(
+            "images.base_0_rgb".into(),
+            Tensor::zeros((s, h, w), DType::U8, &dev).unwrap(),
+        );
         assert!(err(&bad).contains("`images.base_0_rgb`"));
     }
 }

@@ -96,7 +96,15 @@ pub struct ModelConfig {
 
 pub const PRESETS: [&str; 4] = ["tiny", "small", "pi0", "pi05"];
 
-fn gemma(width: usize, depth: usize, mlp_dim: usize, heads: usize, kv: usize, hd: usize, vocab: usize) -> GemmaConfig {
+fn gemma(
+    width: usize,
+    depth: usize,
+    mlp_dim: usize,
+    heads: usize,
+    kv: usize,
+    hd: usize,
+    vocab: usize,
+) -> GemmaConfig {
     GemmaConfig {
         width,
         depth,
@@ -110,7 +118,14 @@ fn gemma(width: usize, depth: usize, mlp_dim: usize, heads: usize, kv: usize, hd
     }
 }
 
-fn vision(image_size: usize, patch_size: usize, width: usize, depth: usize, mlp_dim: usize, heads: usize) -> VisionConfig {
+fn vision(
+    image_size: usize,
+    patch_size: usize,
+    width: usize,
+    depth: usize,
+    mlp_dim: usize,
+    heads: usize,
+) -> VisionConfig {
     VisionConfig {
         image_size,
         patch_size,
@@ -181,8 +196,8 @@ impl ModelConfig {
 
     pub fn from_json_file(path: &Path) -> Result<ModelConfig> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-        let cfg: ModelConfig =
-            serde_json::from_str(&text).map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
+        let cfg: ModelConfig = serde_json::from_str(&text)
+            .map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -196,17 +211,29 @@ impl ModelConfig {
         let err = |m: String| Err(ModelError::Config(m));
         let v = &self.vision;
         if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
-            return err(format!("vision.image_size {} is not a multiple of vision.patch_size {}", v.image_size, v.patch_size));
+            return err(format!(
+                "vision.image_size {} is not a multiple of vision.patch_size {}",
+                v.image_size, v.patch_size
+            ));
         }
         if v.num_heads == 0 || v.width % v.num_heads != 0 {
-            return err(format!("vision.width {} is not a multiple of vision.num_heads {}", v.width, v.num_heads));
+            return err(format!(
+                "vision.width {} is not a multiple of vision.num_heads {}",
+                v.width, v.num_heads
+            ));
         }
         for (name, g) in [("vlm", &self.vlm), ("expert", &self.expert)] {
             if g.num_kv_heads == 0 || g.num_heads % g.num_kv_heads != 0 {
-                return err(format!("{name}.num_heads {} is not a multiple of {name}.num_kv_heads {}", g.num_heads, g.num_kv_heads));
+                return err(format!(
+                    "{name}.num_heads {} is not a multiple of {name}.num_kv_heads {}",
+                    g.num_heads, g.num_kv_heads
+                ));
             }
             if g.head_dim % 2 != 0 {
-                return err(format!("{name}.head_dim {} must be even for RoPE", g.head_dim));
+                return err(format!(
+                    "{name}.head_dim {} must be even for RoPE",
+                    g.head_dim
+                ));
             }
             if g.depth == 0 || g.width == 0 {
                 return err(format!("{name}: width and depth must be positive"));
@@ -215,8 +242,12 @@ impl ModelConfig {
         if self.vlm.depth != self.expert.depth {
             return err(format!("vlm.depth {} and expert.depth {} must match: the expert attends to every VLM layer", self.vlm.depth, self.expert.depth));
         }
-        if self.vlm.num_kv_heads != self.expert.num_kv_heads || self.vlm.head_dim != self.expert.head_dim {
-            return err("vlm and expert must share num_kv_heads and head_dim (joint attention)".into());
+        if self.vlm.num_kv_heads != self.expert.num_kv_heads
+            || self.vlm.head_dim != self.expert.head_dim
+        {
+            return err(
+                "vlm and expert must share num_kv_heads and head_dim (joint attention)".into(),
+            );
         }
         if self.vlm.vocab_size == 0 {
             return err("vlm.vocab_size must be positive".into());
@@ -227,8 +258,15 @@ impl ModelConfig {
         if self.cameras.is_empty() {
             return err("cameras must name at least one camera".into());
         }
-        if self.action_horizon == 0 || self.action_dim == 0 || self.state_dim == 0 || self.max_prompt_tokens == 0 {
-            return err("action_horizon, action_dim, state_dim and max_prompt_tokens must be positive".into());
+        if self.action_horizon == 0
+            || self.action_dim == 0
+            || self.state_dim == 0
+            || self.max_prompt_tokens == 0
+        {
+            return err(
+                "action_horizon, action_dim, state_dim and max_prompt_tokens must be positive"
+                    .into(),
+            );
         }
         Ok(())
     }
@@ -265,6 +303,10 @@ mod tests {
         assert!(msg.contains("vision.patch_size"), "{msg}");
         let mut cfg = ModelConfig::preset("tiny").unwrap();
         cfg.expert.depth = 3;
-        assert!(cfg.validate().unwrap_err().to_string().contains("expert.depth"));
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("expert.depth"));
     }
 }

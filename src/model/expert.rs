@@ -17,7 +17,11 @@ pub fn sinusoidal_embedding(t: f32, dim: usize, min_period: f64, max_period: f64
     let mut out = vec![0f32; dim];
     for i in 0..half {
         // f64 like the reference (linspace and powers in float64, then cast).
-        let fraction = if half > 1 { i as f64 / (half - 1) as f64 } else { 0.0 };
+        let fraction = if half > 1 {
+            i as f64 / (half - 1) as f64
+        } else {
+            0.0
+        };
         let period = min_period * (max_period / min_period).powf(fraction);
         let angle = 2.0 * std::f64::consts::PI / period * t as f64;
         out[i] = angle.sin() as f32;
@@ -36,7 +40,10 @@ struct Lin {
 
 impl Lin {
     fn load(w: &Weights, name: &str, out: usize, inp: usize) -> Result<Lin> {
-        Ok(Lin { w: transposed(&w.get(&format!("{name}.weight"), &[out, inp])?)?, b: w.get(&format!("{name}.bias"), &[out])? })
+        Ok(Lin {
+            w: transposed(&w.get(&format!("{name}.weight"), &[out, inp])?)?,
+            b: w.get(&format!("{name}.bias"), &[out])?,
+        })
     }
     fn apply(&self, x: &Tensor) -> Result<Tensor> {
         linear(x, &self.w, Some(&self.b))
@@ -44,8 +51,15 @@ impl Lin {
 }
 
 enum Head {
-    Pi0 { state_proj: Lin, time_in: Lin, time_out: Lin },
-    Pi05 { time_in: Lin, time_out: Lin },
+    Pi0 {
+        state_proj: Lin,
+        time_in: Lin,
+        time_out: Lin,
+    },
+    Pi05 {
+        time_in: Lin,
+        time_out: Lin,
+    },
 }
 
 pub struct ActionExpert {
@@ -79,7 +93,10 @@ impl ActionExpert {
             ),
             Variant::Pi05 => (
                 GemmaStack::load(w, EXPERT, &cfg.expert, Some(e))?,
-                Head::Pi05 { time_in: Lin::load(w, "time_mlp_in", e, e)?, time_out: Lin::load(w, "time_mlp_out", e, e)? },
+                Head::Pi05 {
+                    time_in: Lin::load(w, "time_mlp_in", e, e)?,
+                    time_out: Lin::load(w, "time_mlp_out", e, e)?,
+                },
             ),
         };
         Ok(ActionExpert {
@@ -100,10 +117,18 @@ impl ActionExpert {
         match &self.head {
             Head::Pi0 { state_proj, .. } => {
                 let s = state_proj.apply(&state.unsqueeze(0)?)?;
-                let (_, own) = self.stack.forward(&s, &[prefix_len], Some(&prefix), None, false)?;
-                Ok(ActionContext { kv: prefix.concat(&own)?, first_position: prefix_len + 1 })
+                let (_, own) = self
+                    .stack
+                    .forward(&s, &[prefix_len], Some(&prefix), None, false)?;
+                Ok(ActionContext {
+                    kv: prefix.concat(&own)?,
+                    first_position: prefix_len + 1,
+                })
             }
-            Head::Pi05 { .. } => Ok(ActionContext { kv: prefix, first_position: prefix_len }),
+            Head::Pi05 { .. } => Ok(ActionContext {
+                kv: prefix,
+                first_position: prefix_len,
+            }),
         }
     }
 
@@ -117,7 +142,9 @@ impl ActionExpert {
         let time = self.time_embedding(t, x.device())?;
         let actions = self.action_in.apply(x)?;
         let (tokens, modulation) = match &self.head {
-            Head::Pi0 { time_in, time_out, .. } => {
+            Head::Pi0 {
+                time_in, time_out, ..
+            } => {
                 let time = time.broadcast_as((self.horizon, self.width))?;
                 let h = time_in.apply(&Tensor::cat(&[&actions, &time], 1)?)?;
                 (time_out.apply(&candle_nn::ops::silu(&h)?)?, None)
@@ -128,8 +155,16 @@ impl ActionExpert {
                 (actions, self.stack.modulation(&cond)?)
             }
         };
-        let positions: Vec<u32> = (0..self.horizon as u32).map(|i| ctx.first_position + i).collect();
-        let (out, _) = self.stack.forward(&tokens, &positions, Some(&ctx.kv), modulation.as_ref(), true)?;
+        let positions: Vec<u32> = (0..self.horizon as u32)
+            .map(|i| ctx.first_position + i)
+            .collect();
+        let (out, _) = self.stack.forward(
+            &tokens,
+            &positions,
+            Some(&ctx.kv),
+            modulation.as_ref(),
+            true,
+        )?;
         self.action_out.apply(&out.expect("output requested"))
     }
 }

@@ -5,7 +5,12 @@ use super::config::{ModelConfig, VisionConfig};
 use super::reuse::ReuseMode;
 
 /// Floating-point operations of the ViT stage (multiply-add = 2), for GFLOP/s reports.
-pub fn vit(cfg: &VisionConfig, out_width: usize, cameras: usize, updated_per_image: Option<(usize, ReuseMode)>) -> f64 {
+pub fn vit(
+    cfg: &VisionConfig,
+    out_width: usize,
+    cameras: usize,
+    updated_per_image: Option<(usize, ReuseMode)>,
+) -> f64 {
     let n = cfg.tokens_per_image() as f64;
     let c = cameras as f64;
     let w = cfg.width as f64;
@@ -17,13 +22,17 @@ pub fn vit(cfg: &VisionConfig, out_width: usize, cameras: usize, updated_per_ima
         Some((u, ReuseMode::Attention)) => (u as f64, n),
         Some((u, ReuseMode::Full)) => (u as f64, u as f64),
     };
-    let select = if updated_per_image.is_some() { 2.0 * c * n * w * w } else { 0.0 };
+    let select = if updated_per_image.is_some() {
+        2.0 * c * n * w * w
+    } else {
+        0.0
+    };
     // q/k/v and out projections for the updated rows, attention of those queries against
     // all N keys, and the MLP over `mlp_rows`.
-    let per_layer = c * (2.0 * u * w * 3.0 * w + 2.0 * u * w * w + 4.0 * u * n * w + 4.0 * mlp_rows * w * m);
+    let per_layer =
+        c * (2.0 * u * w * 3.0 * w + 2.0 * u * w * w + 4.0 * u * n * w + 4.0 * mlp_rows * w * m);
     embed + select + cfg.depth as f64 * per_layer + head
 }
-
 
 /// One Gemma layer over `t` query tokens attending to `keys` tokens; `kv_only` for the
 /// prefix's last layer, whose outputs are never used.
@@ -34,14 +43,20 @@ fn gemma_layer(g: &super::config::GemmaConfig, t: f64, keys: f64, kv_only: bool)
     if kv_only {
         return kv_proj;
     }
-    kv_proj + 2.0 * t * w * h * hd + 4.0 * t * keys * h * hd + 2.0 * t * h * hd * w + 6.0 * t * w * m
+    kv_proj
+        + 2.0 * t * w * h * hd
+        + 4.0 * t * keys * h * hd
+        + 2.0 * t * h * hd * w
+        + 6.0 * t * w * m
 }
 
 /// The prefix LLM over `tokens` prefix tokens (image + language).
 pub fn prefix(cfg: &ModelConfig, tokens: usize) -> f64 {
     let t = tokens as f64;
     let depth = cfg.vlm.depth;
-    (0..depth).map(|i| gemma_layer(&cfg.vlm, t, t, i + 1 == depth)).sum()
+    (0..depth)
+        .map(|i| gemma_layer(&cfg.vlm, t, t, i + 1 == depth))
+        .sum()
 }
 
 /// One velocity evaluation of the action expert against `context` frozen tokens.

@@ -4,6 +4,7 @@
 
 use candle_core::{Device, Tensor};
 
+use super::attention;
 use super::config::GemmaConfig;
 use super::error::Result;
 use super::kernels;
@@ -27,17 +28,30 @@ impl KvCache {
     /// This cache followed by `other` along the token axis, layer by layer.
     pub fn concat(&self, other: &KvCache) -> Result<KvCache> {
         let cat = |a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
-            a.iter().zip(b).map(|(x, y)| Ok(Tensor::cat(&[x, y], 1)?)).collect()
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| Ok(Tensor::cat(&[x, y], 1)?))
+                .collect()
         };
-        Ok(KvCache { k: cat(&self.k, &other.k)?, v: cat(&self.v, &other.v)? })
+        Ok(KvCache {
+            k: cat(&self.k, &other.k)?,
+            v: cat(&self.v, &other.v)?,
+        })
     }
 }
 
 /// RoPE tables for the given positions: (cos, sin), each [tokens, head_dim / 2].
-pub fn rope_tables(positions: &[u32], head_dim: usize, theta: f64, device: &Device) -> Result<(Tensor, Tensor)> {
+pub fn rope_tables(
+    positions: &[u32],
+    head_dim: usize,
+    theta: f64,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     // f32 throughout, as the reference implementations compute the angles.
-    let inv_freq: Vec<f32> = (0..half).map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32)).collect();
+    let inv_freq: Vec<f32> = (0..half)
+        .map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32))
+        .collect();
     let mut cos = Vec::with_capacity(positions.len() * half);
     let mut sin = Vec::with_capacity(positions.len() * half);
     for &p in positions {
@@ -48,7 +62,10 @@ pub fn rope_tables(positions: &[u32], head_dim: usize, theta: f64, device: &Devi
         }
     }
     let n = positions.len();
-    Ok((Tensor::from_vec(cos, (n, half), device)?, Tensor::from_vec(sin, (n, half), device)?))
+    Ok((
+        Tensor::from_vec(cos, (n, half), device)?,
+        Tensor::from_vec(sin, (n, half), device)?,
+    ))
 }
 
 enum Norm {
@@ -82,13 +99,20 @@ pub struct GemmaStack {
 
 impl GemmaStack {
     /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms.
-    pub fn load(w: &Weights, prefix: &str, cfg: &GemmaConfig, ada_cond: Option<usize>) -> Result<GemmaStack> {
+    pub fn load(
+        w: &Weights,
+        prefix: &str,
+        cfg: &GemmaConfig,
+        ada_cond: Option<usize>,
+    ) -> Result<GemmaStack> {
         let (d, hd) = (cfg.width, cfg.head_dim);
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
         let mut norm = |name: &str| -> Result<Norm> {
             match ada_cond {
-                None => Ok(Norm::Scale((w.get(&format!("{name}.weight"), &[d])? + 1.0)?)),
+                None => Ok(Norm::Scale(
+                    (w.get(&format!("{name}.weight"), &[d])? + 1.0)?,
+                )),
                 Some(cond) => {
                     dense_w.push(w.get(&format!("{name}.dense.weight"), &[3 * d, cond])?);
                     dense_b.push(w.get(&format!("{name}.dense.bias"), &[3 * d])?);
@@ -121,9 +145,17 @@ impl GemmaStack {
         let ada = if dense_w.is_empty() {
             None
         } else {
-            Some((transposed(&Tensor::cat(&dense_w, 0)?)?, Tensor::cat(&dense_b, 0)?))
+            Some((
+                transposed(&Tensor::cat(&dense_w, 0)?)?,
+                Tensor::cat(&dense_b, 0)?,
+            ))
         };
-        Ok(GemmaStack { cfg: cfg.clone(), layers, final_norm, ada })
+        Ok(GemmaStack {
+            cfg: cfg.clone(),
+            layers,
+            final_norm,
+            ada,
+        })
     }
 
     pub fn config(&self) -> &GemmaConfig {
@@ -132,7 +164,9 @@ impl GemmaStack {
 
     /// adaRMS modulations for a conditioning vector `cond` [cond width]; None without adaRMS.
     pub fn modulation(&self, cond: &Tensor) -> Result<Option<Modulation>> {
-        let Some((w, b)) = &self.ada else { return Ok(None) };
+        let Some((w, b)) = &self.ada else {
+            return Ok(None);
+        };
         let d = self.cfg.width;
         let all = cond.unsqueeze(0)?.matmul(w)?.squeeze(0)?.add(b)?;
         let norms = all.dim(0)? / (3 * d);
@@ -140,13 +174,22 @@ impl GemmaStack {
         for i in 0..norms {
             let base = i * 3 * d;
             let scale = (all.narrow(0, base, d)? + 1.0)?;
-            mods.push((scale, all.narrow(0, base + d, d)?, all.narrow(0, base + 2 * d, d)?));
+            mods.push((
+                scale,
+                all.narrow(0, base + d, d)?,
+                all.narrow(0, base + 2 * d, d)?,
+            ));
         }
         Ok(Some(Modulation { mods }))
     }
 
     /// Normalised x and the residual gate (None: plain residual).
-    fn norm(&self, norm: &Norm, x: &Tensor, m: Option<&Modulation>) -> Result<(Tensor, Option<Tensor>)> {
+    fn norm(
+        &self,
+        norm: &Norm,
+        x: &Tensor,
+        m: Option<&Modulation>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let eps = self.cfg.rms_norm_eps as f32;
         match norm {
             Norm::Scale(s) => Ok((candle_nn::ops::rms_norm(x, s, eps)?, None)),
@@ -181,13 +224,23 @@ impl GemmaStack {
         let (heads, kv, hd) = (c.num_heads, c.num_kv_heads, c.head_dim);
         let t = x.dim(0)?;
         let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
-        let mut own = KvCache { k: Vec::with_capacity(c.depth), v: Vec::with_capacity(c.depth) };
+        let mut own = KvCache {
+            k: Vec::with_capacity(c.depth),
+            v: Vec::with_capacity(c.depth),
+        };
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
-            let qkv = h.matmul(&layer.w_qkv)?.reshape((t, heads + 2 * kv, hd))?.transpose(0, 1)?.contiguous()?;
+            let qkv = h
+                .matmul(&layer.w_qkv)?
+                .reshape((t, heads + 2 * kv, hd))?
+                .transpose(0, 1)?
+                .contiguous()?;
             let rope = |z: Tensor| -> Result<Tensor> {
-                Ok(candle_nn::rotary_emb::rope(&z.unsqueeze(0)?.contiguous()?, &cos, &sin)?.squeeze(0)?)
+                Ok(
+                    candle_nn::rotary_emb::rope(&z.unsqueeze(0)?.contiguous()?, &cos, &sin)?
+                        .squeeze(0)?,
+                )
             };
             let q = rope(qkv.narrow(0, 0, heads)?)?;
             let k = rope(qkv.narrow(0, heads, kv)?)?;
@@ -198,10 +251,13 @@ impl GemmaStack {
                 return Ok((None, own));
             }
             let (k_all, v_all) = match context {
-                Some(ctx) => (Tensor::cat(&[&ctx.k[i], &k], 1)?, Tensor::cat(&[&ctx.v[i], &v], 1)?),
+                Some(ctx) => (
+                    Tensor::cat(&[&ctx.k[i], &k], 1)?,
+                    Tensor::cat(&[&ctx.v[i], &v], 1)?,
+                ),
                 None => (k, v),
             };
-            let attn = attend(&q, &k_all, &v_all)?;
+            let attn = attention::head_major(&q, &k_all, &v_all)?;
             x = Self::residual(&x, &attn.matmul(&layer.w_o)?, gate)?;
             let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
             let act = kernels::gated_gelu(&h.matmul(&layer.w_gate_up)?)?;
@@ -210,18 +266,6 @@ impl GemmaStack {
         let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
         Ok((Some(out), own))
     }
-}
-
-/// Grouped-query attention: q [heads, Tq, hd] (already scaled), k/v [kv_heads, Tk, hd]
-/// -> [Tq, heads * hd]. The query heads sharing a kv head are stacked into one matmul.
-pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-    let (heads, tq, hd) = q.dims3()?;
-    let kv = k.dim(0)?;
-    let group = heads / kv;
-    let qg = q.reshape((kv, group * tq, hd))?;
-    let probs = kernels::softmax_last_dim(&qg.matmul(&k.t()?)?)?;
-    let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
-    Ok(o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))?)
 }
 
 #[cfg(test)]
@@ -246,27 +290,15 @@ mod tests {
         let dev = Device::Cpu;
         let (cos, sin) = rope_tables(&[2], 4, 10_000.0, &dev).unwrap();
         let x = Tensor::new(&[[[[1f32, 0.0, 0.0, 0.0]]]], &dev).unwrap();
-        let y: Vec<f32> = candle_nn::rotary_emb::rope(&x, &cos, &sin).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        assert!((y[0] - 2f32.cos()).abs() < 1e-6 && (y[2] - 2f32.sin()).abs() < 1e-6, "{y:?}");
-    }
-
-    #[test]
-    fn grouped_attention_matches_per_head_attention() {
-        let dev = Device::Cpu;
-        let q = Tensor::randn(0f32, 1.0, (4, 3, 8), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (2, 5, 8), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (2, 5, 8), &dev).unwrap();
-        let got: Vec<Vec<f32>> = attend(&q, &k, &v).unwrap().to_vec2().unwrap();
-        for h in 0..4 {
-            let kh = k.get(h / 2).unwrap();
-            let vh = v.get(h / 2).unwrap();
-            let p = candle_nn::ops::softmax_last_dim(&q.get(h).unwrap().matmul(&kh.t().unwrap()).unwrap()).unwrap();
-            let o: Vec<Vec<f32>> = p.matmul(&vh).unwrap().to_vec2().unwrap();
-            for t in 0..3 {
-                for j in 0..8 {
-                    assert!((got[t][h * 8 + j] - o[t][j]).abs() < 1e-5);
-                }
-            }
-        }
+        let y: Vec<f32> = candle_nn::rotary_emb::rope(&x, &cos, &sin)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            (y[0] - 2f32.cos()).abs() < 1e-6 && (y[2] - 2f32.sin()).abs() < 1e-6,
+            "{y:?}"
+        );
     }
 }

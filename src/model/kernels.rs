@@ -24,7 +24,8 @@ pub fn fast_exp(x: f32) -> f32 {
     let p = 1.0
         + r * (1.0
             + r * (0.5
-                + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+                + r * (0.166_666_67
+                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
     let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
     p * scale
 }
@@ -72,18 +73,41 @@ with_avx2!(gated_gelu_row, gated_gelu_row_generic, (src: &[f32], out: &mut [f32]
 
 #[inline(always)]
 fn softmax_row_generic(row: &mut [f32]) {
-    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0f32;
+    // Eight independent lanes for the max and the sum: a single running accumulator is a
+    // serial dependency that keeps the compiler from vectorising (no reassociation of f32).
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l = l.max(*v);
+        }
+    }
+    let max = chunks.remainder().iter().fold(
+        lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        |m, v| m.max(*v),
+    );
     for v in row.iter_mut() {
         *v = fast_exp(*v - max);
-        sum += *v;
     }
+    let mut sums = [0f32; 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (s, v) in sums.iter_mut().zip(c) {
+            *s += *v;
+        }
+    }
+    let sum: f32 = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
     let inv = 1.0 / sum;
     for v in row.iter_mut() {
         *v *= inv;
     }
 }
-with_avx2!(softmax_row, softmax_row_generic, (row: &mut [f32]));
+with_avx2!(softmax_row_dispatch, softmax_row_generic, (row: &mut [f32]));
+
+/// Softmax of one row in place.
+pub fn softmax_row(row: &mut [f32]) {
+    softmax_row_dispatch(row)
+}
 
 /// Rows per rayon task: enough work per task to amortise the scheduling.
 fn rows_per_task(row_len: usize) -> usize {
@@ -96,7 +120,9 @@ fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else { return None };
+    let Storage::Cpu(cpu) = &*storage else {
+        return None;
+    };
     let (start, end) = layout.contiguous_offsets()?;
     cpu.as_slice::<f32>().ok().map(|s| s[start..end].to_vec())
 }
@@ -126,9 +152,13 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
         let rows = v.len() / two;
         let mut out = vec![0f32; rows * half];
         let per = rows_per_task(two);
-        out.par_chunks_mut(half * per).zip(v.par_chunks(two * per)).for_each(|(o, s)| {
-            o.chunks_mut(half).zip(s.chunks(two)).for_each(|(o, s)| gated_gelu_row(s, o))
-        });
+        out.par_chunks_mut(half * per)
+            .zip(v.par_chunks(two * per))
+            .for_each(|(o, s)| {
+                o.chunks_mut(half)
+                    .zip(s.chunks(two))
+                    .for_each(|(o, s)| gated_gelu_row(s, o))
+            });
         return Tensor::from_vec(out, dims, gate_up.device());
     }
     let gate = gate_up.narrow(D::Minus1, 0, half)?;
@@ -142,12 +172,11 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     let width = x.dim(D::Minus1)?;
     if let Some(mut v) = cpu_values(x) {
         v.par_chunks_mut(width * rows_per_task(width))
-            .for_each(|rows| rows.chunks_mut(width).for_each(softmax_row));
+            .for_each(|rows| rows.chunks_mut(width).for_each(softmax_row_dispatch));
         return Tensor::from_vec(v, x.shape(), x.device());
     }
     candle_nn::ops::softmax_last_dim(x)
 }
-
 
 /// `dst` with the rows `rows` (u32 indices into dim 0 of a 2-D tensor) replaced by `src`.
 pub fn scatter_rows(dst: &Tensor, rows: &Tensor, src: &Tensor) -> Result<Tensor> {
@@ -193,10 +222,18 @@ mod tests {
         let bias: Vec<f32> = (0..6).map(|i| i as f32 * 0.1 - 0.2).collect();
         let x = Tensor::from_vec(xs.clone(), (100, 6), &dev).unwrap();
         let b = Tensor::from_vec(bias.clone(), 6, &dev).unwrap();
-        let y: Vec<f32> = gelu_bias(&x, &b).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = gelu_bias(&x, &b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         for (i, (x, y)) in xs.iter().zip(&y).enumerate() {
             let want = gelu_ref(x + bias[i % 6]);
-            assert!((want - y).abs() < 1e-5 * (1.0 + want.abs()), "{x}: {y} vs {want}");
+            assert!(
+                (want - y).abs() < 1e-5 * (1.0 + want.abs()),
+                "{x}: {y} vs {want}"
+            );
         }
         // Large negative inputs give 0, not NaN.
         let big = Tensor::new(&[[-1e4f32, 1e4]], &dev).unwrap();
@@ -214,7 +251,14 @@ mod tests {
         let gate = x.narrow(2, 0, 5).unwrap();
         let up = x.narrow(2, 5, 5).unwrap();
         let want = gate.gelu().unwrap().mul(&up).unwrap();
-        let diff = (ours - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (ours - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "{diff}");
 
         let s = Tensor::randn(0f32, 5.0, (4, 9, 33), &dev).unwrap();
@@ -236,7 +280,10 @@ mod tests {
         let src = Tensor::new(&[[1f32, 2.], [3., 4.]], &dev).unwrap();
         let rows = Tensor::new(&[3u32, 1], &dev).unwrap();
         let out: Vec<Vec<f32>> = scatter_rows(&dst, &rows, &src).unwrap().to_vec2().unwrap();
-        assert_eq!(out, vec![vec![0., 0.], vec![3., 4.], vec![0., 0.], vec![1., 2.]]);
+        assert_eq!(
+            out,
+            vec![vec![0., 0.], vec![3., 4.], vec![0., 0.], vec![1., 2.]]
+        );
     }
 
     #[test]
@@ -245,7 +292,14 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (6, 4), &dev).unwrap().t().unwrap();
         let want = candle_nn::ops::softmax_last_dim(&x.contiguous().unwrap()).unwrap();
         let got = softmax_last_dim(&x).unwrap();
-        let diff = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (got - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-6);
     }
 }

@@ -2,6 +2,7 @@
 //! Gemma action expert with flow matching, and the Euler / two-step samplers.
 
 pub mod adapter;
+pub mod attention;
 pub mod config;
 pub mod error;
 pub mod expert;
@@ -19,6 +20,8 @@ pub mod weights;
 pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};
 pub use image::ImageView;
-pub use policy::{InferOptions, InferOutput, LoadOptions, Observation, Policy, ReuseFacts, StageTimings};
+pub use policy::{
+    InferOptions, InferOutput, LoadOptions, Observation, Policy, ReuseFacts, StageTimings,
+};
 pub use reuse::{ChunkKind, ReuseConfig, ReuseMode, ReuseState};
 pub use sampler::Sampler;

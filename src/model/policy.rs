@@ -40,7 +40,11 @@ pub struct InferOptions {
 impl Default for InferOptions {
     /// The paper's configuration: two-step sampling and token reuse at rho = 0.4.
     fn default() -> Self {
-        InferOptions { sampler: Sampler::TwoStep, reuse: Some(ReuseConfig::default()), seed: None }
+        InferOptions {
+            sampler: Sampler::TwoStep,
+            reuse: Some(ReuseConfig::default()),
+            seed: None,
+        }
     }
 }
 
@@ -120,7 +124,12 @@ impl Policy {
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
         let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
             let w = Weights::seeded(&cfg, device)?;
-            (cfg, w, format!("seeded (init_seed {})", cfg_seed(model)), None)
+            (
+                cfg,
+                w,
+                format!("seeded (init_seed {})", cfg_seed(model)),
+                None,
+            )
         } else {
             let dir = Path::new(model);
             if !dir.is_dir() {
@@ -132,32 +141,61 @@ impl Policy {
             let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
             let weights_path = dir.join("model.safetensors");
             let (w, source) = if weights_path.exists() {
-                (Weights::from_safetensors(&weights_path, device)?, weights_path.display().to_string())
+                (
+                    Weights::from_safetensors(&weights_path, device)?,
+                    weights_path.display().to_string(),
+                )
             } else {
-                tracing::warn!("{} has no model.safetensors: using seeded weights", dir.display());
-                (Weights::seeded(&cfg, device)?, format!("seeded (init_seed {})", cfg.init_seed))
+                tracing::warn!(
+                    "{} has no model.safetensors: using seeded weights",
+                    dir.display()
+                );
+                (
+                    Weights::seeded(&cfg, device)?,
+                    format!("seeded (init_seed {})", cfg.init_seed),
+                )
             };
             (cfg, w, source, Some(dir.to_path_buf()))
         };
-        let tokenizer_path = opts.tokenizer.clone().or_else(|| dir.as_ref().map(|d| d.join("tokenizer.json")));
+        let tokenizer_path = opts
+            .tokenizer
+            .clone()
+            .or_else(|| dir.as_ref().map(|d| d.join("tokenizer.json")));
         let tokenizer = match tokenizer_path {
             Some(p) if p.exists() => PromptTokenizer::from_file(&p)?,
-            Some(p) if opts.tokenizer.is_some() => return Err(ModelError::io(&p, "tokenizer file not found")),
+            Some(p) if opts.tokenizer.is_some() => {
+                return Err(ModelError::io(&p, "tokenizer file not found"))
+            }
             _ => PromptTokenizer::Bytes,
         };
         let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
         policy.weights_source = source;
-        let adapter_path = opts.adapter.clone().or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors")));
+        let adapter_path = opts
+            .adapter
+            .clone()
+            .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors")));
         match adapter_path {
-            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(&p, policy.cfg.action_horizon, policy.cfg.action_dim, device)?)),
-            Some(p) if opts.adapter.is_some() => return Err(ModelError::io(&p, "adapter file not found")),
+            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
+                &p,
+                policy.cfg.action_horizon,
+                policy.cfg.action_dim,
+                device,
+            )?)),
+            Some(p) if opts.adapter.is_some() => {
+                return Err(ModelError::io(&p, "adapter file not found"))
+            }
             _ => {}
         }
         Ok(policy)
     }
 
     /// Builds the model from checked weights.
-    pub fn from_weights(cfg: ModelConfig, w: &Weights, tokenizer: PromptTokenizer, device: &Device) -> Result<Policy> {
+    pub fn from_weights(
+        cfg: ModelConfig,
+        w: &Weights,
+        tokenizer: PromptTokenizer,
+        device: &Device,
+    ) -> Result<Policy> {
         cfg.validate()?;
         w.check(&cfg)?;
         if tokenizer.vocab_size() > cfg.vlm.vocab_size {
@@ -211,17 +249,26 @@ impl Policy {
             let slot = cfg.cameras.iter().position(|c| c == name).ok_or_else(|| {
                 ModelError::invalid(
                     format!("images.{name}"),
-                    format!("unknown camera (the model's cameras are {})", cfg.cameras.join(", ")),
+                    format!(
+                        "unknown camera (the model's cameras are {})",
+                        cfg.cameras.join(", ")
+                    ),
                 )
             })?;
             if by_camera[slot].replace(img).is_some() {
-                return Err(ModelError::invalid(format!("images.{name}"), "camera given twice"));
+                return Err(ModelError::invalid(
+                    format!("images.{name}"),
+                    "camera given twice",
+                ));
             }
         }
         if by_camera.iter().all(Option::is_none) {
             return Err(ModelError::invalid(
                 "images",
-                format!("no image for any of the model's cameras ({})", cfg.cameras.join(", ")),
+                format!(
+                    "no image for any of the model's cameras ({})",
+                    cfg.cameras.join(", ")
+                ),
             ));
         }
         let v = &cfg.vision;
@@ -240,11 +287,18 @@ impl Policy {
         if obs.state.len() > cfg.state_dim {
             return Err(ModelError::invalid(
                 "state",
-                format!("{} values, the model takes at most {}", obs.state.len(), cfg.state_dim),
+                format!(
+                    "{} values, the model takes at most {}",
+                    obs.state.len(),
+                    cfg.state_dim
+                ),
             ));
         }
         if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
-            return Err(ModelError::invalid(format!("state[{i}]"), format!("{} is not finite", obs.state[i])));
+            return Err(ModelError::invalid(
+                format!("state[{i}]"),
+                format!("{} is not finite", obs.state[i]),
+            ));
         }
         let mut state = obs.state.to_vec();
         state.resize(cfg.state_dim, 0.0);
@@ -257,12 +311,23 @@ impl Policy {
         if tokens.ids.is_empty() {
             return Err(ModelError::invalid("prompt", "tokenizes to no tokens"));
         }
-        Ok(Prepared { patches, cameras, sizes, state, token_ids: tokens.ids, prompt_truncated: tokens.truncated })
+        Ok(Prepared {
+            patches,
+            cameras,
+            sizes,
+            state,
+            token_ids: tokens.ids,
+            prompt_truncated: tokens.truncated,
+        })
     }
 
     /// Runs the prefix LLM over image tokens then language tokens (bidirectional) and
     /// freezes its K/V for the sampler.
-    pub fn action_context(&self, image_tokens: &Tensor, prepared: &Prepared) -> Result<ActionContext> {
+    pub fn action_context(
+        &self,
+        image_tokens: &Tensor,
+        prepared: &Prepared,
+    ) -> Result<ActionContext> {
         let ids = Tensor::new(prepared.token_ids.as_slice(), &self.device)?;
         let lang = (self.embed_tokens.index_select(&ids, 0)? * (self.cfg.vlm.width as f64).sqrt())?;
         let x = Tensor::cat(&[image_tokens, &lang], 0)?;
@@ -285,7 +350,11 @@ impl Policy {
             None => ChaCha8Rng::from_rng(&mut rand::rng()),
         };
         let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut rng)).collect();
-        Ok(Tensor::from_vec(v, (self.cfg.action_horizon, self.cfg.action_dim), &self.device)?)
+        Ok(Tensor::from_vec(
+            v,
+            (self.cfg.action_horizon, self.cfg.action_dim),
+            &self.device,
+        )?)
     }
 
     /// Samples actions from `noise` with the given sampler.
@@ -293,29 +362,62 @@ impl Policy {
         let v = |x: &Tensor, t: f32| self.velocity(ctx, x, t);
         match sampler {
             Sampler::Euler { steps } if steps > 0 => euler(noise, steps, v),
-            Sampler::Euler { .. } => Err(ModelError::invalid("sampler", "euler needs at least one step")),
+            Sampler::Euler { .. } => Err(ModelError::invalid(
+                "sampler",
+                "euler needs at least one step",
+            )),
             Sampler::TwoStep => Ok(two_step(noise, self.adaptor.as_ref(), v)?.x),
         }
     }
 
     /// The ViT stage: a full chunk or a reuse chunk as the session's state decides.
-    fn encode_images(&self, session: &mut ReuseState, prepared: &Prepared, key: ReuseKey, reuse: Option<&ReuseConfig>) -> Result<(Tensor, ReuseFacts)> {
+    fn encode_images(
+        &self,
+        session: &mut ReuseState,
+        prepared: &Prepared,
+        key: ReuseKey,
+        reuse: Option<&ReuseConfig>,
+    ) -> Result<(Tensor, ReuseFacts)> {
         let cameras = prepared.cameras.len();
         let total = cameras * self.cfg.vision.tokens_per_image();
         match session.plan(&key, reuse) {
             ChunkPlan::Full(reason) => {
-                let (tokens, cache) = self.vit.forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
+                let (tokens, cache) =
+                    self.vit
+                        .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
                 session.store_full(key, cache);
-                Ok((tokens, ReuseFacts { kind: ChunkKind::Full, full_reason: Some(reason), tokens_recomputed: total, tokens_total: total }))
+                Ok((
+                    tokens,
+                    ReuseFacts {
+                        kind: ChunkKind::Full,
+                        full_reason: Some(reason),
+                        tokens_recomputed: total,
+                        tokens_total: total,
+                    },
+                ))
             }
             ChunkPlan::Reuse => {
                 let r = reuse.expect("a reuse plan implies a reuse config");
                 let per_image = r.tokens_to_update(self.cfg.vision.tokens_per_image());
                 let mut cache = session.take_cache().expect("a reuse plan implies a cache");
-                match self.vit.forward_reuse(&prepared.patches, cameras, per_image, r.mode, &mut cache) {
+                match self.vit.forward_reuse(
+                    &prepared.patches,
+                    cameras,
+                    per_image,
+                    r.mode,
+                    &mut cache,
+                ) {
                     Ok(res) => {
                         session.finish_reuse(cache);
-                        Ok((res.tokens, ReuseFacts { kind: ChunkKind::Reuse, full_reason: None, tokens_recomputed: res.recomputed, tokens_total: total }))
+                        Ok((
+                            res.tokens,
+                            ReuseFacts {
+                                kind: ChunkKind::Reuse,
+                                full_reason: None,
+                                tokens_recomputed: res.recomputed,
+                                tokens_total: total,
+                            },
+                        ))
                     }
                     Err(e) => {
                         // The cache may be half updated: start the session cold next time.
@@ -329,7 +431,12 @@ impl Policy {
 
     /// One Act: images through the ViT (reusing the session's reference when it can), the
     /// prefix LLM, then the sampler over the action expert.
-    pub fn infer(&self, session: &mut ReuseState, obs: &Observation, opts: &InferOptions) -> Result<InferOutput> {
+    pub fn infer(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        opts: &InferOptions,
+    ) -> Result<InferOutput> {
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
@@ -339,12 +446,16 @@ impl Policy {
             prompt: obs.prompt.to_string(),
             cameras: prepared.cameras.clone(),
             sizes: prepared.sizes.clone(),
-            mode: opts.reuse.map(|r| r.mode).unwrap_or(super::reuse::ReuseMode::Attention),
+            mode: opts
+                .reuse
+                .map(|r| r.mode)
+                .unwrap_or(super::reuse::ReuseMode::Attention),
         };
         let chunk_index = session.chunks();
 
         let t = Instant::now();
-        let (image_tokens, facts) = self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
+        let (image_tokens, facts) =
+            self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
         sync(&self.device)?;
         let vit = t.elapsed();
 
@@ -363,7 +474,12 @@ impl Policy {
             actions,
             horizon: self.cfg.action_horizon,
             action_dim: self.cfg.action_dim,
-            timings: StageTimings { vit, llm, action, total: start.elapsed() },
+            timings: StageTimings {
+                vit,
+                llm,
+                action,
+                total: start.elapsed(),
+            },
             reuse: facts,
             chunk_index,
             prompt_tokens: prepared.token_ids.len(),

@@ -28,21 +28,41 @@ fn moved(base: &[u8], size: usize, seed: u64) -> Vec<u8> {
     out
 }
 
-fn obs<'a>(frames: &'a [Vec<u8>], size: usize, state: &'a [f32], prompt: &'a str) -> Observation<'a> {
+fn obs<'a>(
+    frames: &'a [Vec<u8>],
+    size: usize,
+    state: &'a [f32],
+    prompt: &'a str,
+) -> Observation<'a> {
     let names = ["base_0_rgb", "left_wrist_0_rgb"];
     Observation {
-        images: frames.iter().zip(names).map(|(f, n)| (n, ImageView::new(size, size, f, n).unwrap())).collect(),
+        images: frames
+            .iter()
+            .zip(names)
+            .map(|(f, n)| (n, ImageView::new(size, size, f, n).unwrap()))
+            .collect(),
         state,
         prompt,
     }
 }
 
 fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
-    InferOptions { sampler: Sampler::Euler { steps: 10 }, reuse, seed: Some(7) }
+    InferOptions {
+        sampler: Sampler::Euler { steps: 10 },
+        reuse,
+        seed: Some(7),
+    }
 }
 
 fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
-    let diff: f32 = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    let diff: f32 = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
     let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
     diff / scale
 }
@@ -59,7 +79,16 @@ fn act_gives_finite_actions_reproducible_by_seed() {
     assert!(a.actions.iter().all(|x| x.is_finite()));
     let b = p.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
     assert_eq!(a.actions, b.actions);
-    let c = p.infer(&mut ReuseState::new(), &o, &InferOptions { seed: Some(8), ..euler10(None) }).unwrap();
+    let c = p
+        .infer(
+            &mut ReuseState::new(),
+            &o,
+            &InferOptions {
+                seed: Some(8),
+                ..euler10(None)
+            },
+        )
+        .unwrap();
     assert_ne!(a.actions, c.actions);
     assert_eq!(a.reuse.kind, ChunkKind::Full);
     assert_eq!(a.reuse.full_reason, Some(FullReason::ReuseDisabled));
@@ -72,13 +101,26 @@ fn rho_one_reproduces_the_full_forward_in_both_modes() {
     let first = vec![frame(1, 32), frame(2, 32)];
     let second = vec![moved(&first[0], 32, 3), moved(&first[1], 32, 4)];
     for mode in [ReuseMode::Attention, ReuseMode::Full] {
-        let reuse = Some(ReuseConfig { rho: 1.0, mode, refresh_every: 2 });
+        let reuse = Some(ReuseConfig {
+            rho: 1.0,
+            mode,
+            refresh_every: 2,
+        });
         let mut s = ReuseState::new();
-        p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse)).unwrap();
-        let r = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+        p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
+        let r = p
+            .infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
         assert_eq!(r.reuse.kind, ChunkKind::Reuse);
         assert_eq!(r.reuse.tokens_recomputed, 128);
-        let full = p.infer(&mut ReuseState::new(), &obs(&second, 32, &STATE, "go"), &euler10(None)).unwrap();
+        let full = p
+            .infer(
+                &mut ReuseState::new(),
+                &obs(&second, 32, &STATE, "go"),
+                &euler10(None),
+            )
+            .unwrap();
         let d = max_rel_diff(&r.image_tokens, &full.image_tokens);
         assert!(d < 1e-5, "{mode:?}: {d}");
     }
@@ -90,11 +132,23 @@ fn reuse_of_an_unchanged_frame_matches_the_full_forward() {
     let p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
     for mode in [ReuseMode::Attention, ReuseMode::Full] {
-        let reuse = Some(ReuseConfig { rho: 0.1, mode, refresh_every: 2 });
+        let reuse = Some(ReuseConfig {
+            rho: 0.1,
+            mode,
+            refresh_every: 2,
+        });
         let mut s = ReuseState::new();
-        let full = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
-        let r = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
-        assert_eq!(r.reuse.tokens_recomputed, 2 * 7, "ceil(0.1 * 64) per camera");
+        let full = p
+            .infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
+        let r = p
+            .infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
+        assert_eq!(
+            r.reuse.tokens_recomputed,
+            2 * 7,
+            "ceil(0.1 * 64) per camera"
+        );
         assert!(max_rel_diff(&r.image_tokens, &full.image_tokens) < 1e-5);
     }
 }
@@ -104,17 +158,32 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
     let p = tiny();
     let first = vec![frame(1, 32), frame(2, 32)];
     let second = vec![moved(&first[0], 32, 3), first[1].clone()];
-    let reuse = Some(ReuseConfig { rho: 0.4, mode: ReuseMode::Full, refresh_every: 2 });
+    let reuse = Some(ReuseConfig {
+        rho: 0.4,
+        mode: ReuseMode::Full,
+        refresh_every: 2,
+    });
     let mut s = ReuseState::new();
-    p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse)).unwrap();
-    let r = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
+        .unwrap();
+    let r = p
+        .infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse))
+        .unwrap();
     assert_eq!(r.reuse.tokens_recomputed, 2 * 26);
-    let full = p.infer(&mut ReuseState::new(), &obs(&second, 32, &STATE, "go"), &euler10(None)).unwrap();
+    let full = p
+        .infer(
+            &mut ReuseState::new(),
+            &obs(&second, 32, &STATE, "go"),
+            &euler10(None),
+        )
+        .unwrap();
     // The changed quarter (16 patches) is inside the 26 recomputed, so the first camera's
     // changed tokens are fresh; reuse differs from full only through attention context.
     let d = max_rel_diff(&r.image_tokens, &full.image_tokens);
     assert!(d < 0.5, "{d}");
-    let stale = p.infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+    let stale = p
+        .infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse))
+        .unwrap();
     assert_eq!(stale.reuse.kind, ChunkKind::Full);
 }
 
@@ -126,7 +195,9 @@ fn chunks_alternate_and_changes_force_a_full_chunk() {
     let mut s = ReuseState::new();
     let kinds: Vec<(ChunkKind, u64)> = (0..4)
         .map(|_| {
-            let r = p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
+            let r = p
+                .infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse))
+                .unwrap();
             (r.reuse.kind, r.chunk_index)
         })
         .collect();
@@ -139,20 +210,33 @@ fn chunks_alternate_and_changes_force_a_full_chunk() {
         (r.reuse.kind, r.reuse.full_reason)
     };
     // Prompt change.
-    assert_eq!(reason(&mut s, &obs(&frames, 32, &STATE, "stop")), (Full, Some(FullReason::PromptChanged)));
+    assert_eq!(
+        reason(&mut s, &obs(&frames, 32, &STATE, "stop")),
+        (Full, Some(FullReason::PromptChanged))
+    );
     assert_eq!(reason(&mut s, &obs(&frames, 32, &STATE, "stop")).0, Reuse);
     // Camera set change: the wrist camera goes missing (masked).
     let one = vec![frames[0].clone()];
-    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    let r = p
+        .infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse))
+        .unwrap();
     assert_eq!(r.reuse.full_reason, Some(FullReason::CamerasChanged));
     assert_eq!(r.reuse.tokens_total, 64);
     assert_eq!(reason(&mut s, &obs(&one, 32, &STATE, "stop")).0, Reuse);
     // Image size change (resized with padding to 32 x 32).
     let big = vec![frame(5, 48)];
-    assert_eq!(reason(&mut s, &obs(&big, 48, &STATE, "stop")), (Full, Some(FullReason::ImageSizeChanged)));
+    assert_eq!(
+        reason(&mut s, &obs(&big, 48, &STATE, "stop")),
+        (Full, Some(FullReason::ImageSizeChanged))
+    );
     // Mode change.
-    let other = Some(ReuseConfig { mode: ReuseMode::Full, ..ReuseConfig::default() });
-    let r = p.infer(&mut s, &obs(&big, 48, &STATE, "stop"), &euler10(other)).unwrap();
+    let other = Some(ReuseConfig {
+        mode: ReuseMode::Full,
+        ..ReuseConfig::default()
+    });
+    let r = p
+        .infer(&mut s, &obs(&big, 48, &STATE, "stop"), &euler10(other))
+        .unwrap();
     assert_eq!(r.reuse.full_reason, Some(FullReason::ModeChanged));
 }
 
@@ -161,7 +245,12 @@ fn reuse_state_size_is_the_stored_tensors() {
     let p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let mut s = ReuseState::new();
-    p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(Some(ReuseConfig::default()))).unwrap();
+    p.infer(
+        &mut s,
+        &obs(&frames, 32, &STATE, "go"),
+        &euler10(Some(ReuseConfig::default())),
+    )
+    .unwrap();
     // 2 layers x (K, V, attention output) x 2 cameras x 64 tokens x 32 wide x 4 bytes.
     assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4);
 }
@@ -170,13 +259,25 @@ fn reuse_state_size_is_the_stored_tensors() {
 fn saved_seeded_weights_load_to_identical_outputs() {
     let cfg = ModelConfig::preset("tiny").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    Weights::seeded(&cfg, &Device::Cpu).unwrap().save(&dir.path().join("model.safetensors")).unwrap();
+    Weights::seeded(&cfg, &Device::Cpu)
+        .unwrap()
+        .save(&dir.path().join("model.safetensors"))
+        .unwrap();
     std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
-    let loaded = Policy::load(dir.path().to_str().unwrap(), &LoadOptions::default(), &Device::Cpu).unwrap();
+    let loaded = Policy::load(
+        dir.path().to_str().unwrap(),
+        &LoadOptions::default(),
+        &Device::Cpu,
+    )
+    .unwrap();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let o = obs(&frames, 32, &STATE, "go");
-    let a = tiny().infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
-    let b = loaded.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    let a = tiny()
+        .infer(&mut ReuseState::new(), &o, &euler10(None))
+        .unwrap();
+    let b = loaded
+        .infer(&mut ReuseState::new(), &o, &euler10(None))
+        .unwrap();
     assert_eq!(a.actions, b.actions);
 }
 
@@ -187,18 +288,40 @@ fn bad_weight_files_fail_naming_the_tensor() {
     std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
     let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
     let name = format!("{VISION}post_layernorm.weight");
-    w.tensors_mut().insert(name.clone(), Tensor::zeros(7, DType::F32, &Device::Cpu).unwrap());
+    w.tensors_mut().insert(
+        name.clone(),
+        Tensor::zeros(7, DType::F32, &Device::Cpu).unwrap(),
+    );
     w.save(&dir.path().join("model.safetensors")).unwrap();
     let path = dir.path().to_str().unwrap();
-    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
-    assert!(msg.contains(&name) && msg.contains("[7]") && msg.contains("[32]"), "{msg}");
+    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        msg.contains(&name) && msg.contains("[7]") && msg.contains("[32]"),
+        "{msg}"
+    );
     w.tensors_mut().remove(&name);
     w.save(&dir.path().join("model.safetensors")).unwrap();
-    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
-    assert!(msg.contains("missing tensor") && msg.contains(&name), "{msg}");
-    std::fs::write(dir.path().join("model.safetensors"), b"not a safetensors file").unwrap();
+    let msg = Policy::load(path, &LoadOptions::default(), &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        msg.contains("missing tensor") && msg.contains(&name),
+        "{msg}"
+    );
+    std::fs::write(
+        dir.path().join("model.safetensors"),
+        b"not a safetensors file",
+    )
+    .unwrap();
     assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu).is_err());
-    let msg = Policy::load("/nonexistent/model", &LoadOptions::default(), &Device::Cpu).err().unwrap().to_string();
+    let msg = Policy::load("/nonexistent/model", &LoadOptions::default(), &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(msg.contains("neither a preset"), "{msg}");
 }
 
@@ -206,11 +329,20 @@ fn bad_weight_files_fail_naming_the_tensor() {
 fn bad_observations_name_the_field() {
     let p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
-    let err = |o: &Observation| p.infer(&mut ReuseState::new(), o, &euler10(None)).err().unwrap().to_string();
+    let err = |o: &Observation| {
+        p.infer(&mut ReuseState::new(), o, &euler10(None))
+            .err()
+            .unwrap()
+            .to_string()
+    };
     let mut o = obs(&frames, 32, &STATE, "go");
     o.images[1].0 = "top_camera";
     assert!(err(&o).contains("images.top_camera"));
-    let o = Observation { images: vec![], state: &STATE, prompt: "go" };
+    let o = Observation {
+        images: vec![],
+        state: &STATE,
+        prompt: "go",
+    };
     assert!(err(&o).contains("invalid images"));
     let long = [0.0f32; 9];
     assert!(err(&obs(&frames, 32, &long, "go")).contains("invalid state"));
@@ -219,11 +351,29 @@ fn bad_observations_name_the_field() {
     let mut o = obs(&frames, 32, &STATE, "go");
     o.images[1].0 = "base_0_rgb";
     assert!(err(&o).contains("given twice"));
-    let bad_reuse = InferOptions { reuse: Some(ReuseConfig { rho: 0.0, ..Default::default() }), ..euler10(None) };
-    assert!(p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, "go"), &bad_reuse).is_err());
+    let bad_reuse = InferOptions {
+        reuse: Some(ReuseConfig {
+            rho: 0.0,
+            ..Default::default()
+        }),
+        ..euler10(None)
+    };
+    assert!(p
+        .infer(
+            &mut ReuseState::new(),
+            &obs(&frames, 32, &STATE, "go"),
+            &bad_reuse
+        )
+        .is_err());
     // Over-long prompts are truncated to the limit, and reported.
     let long_prompt = "x".repeat(100);
-    let r = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, &long_prompt), &euler10(None)).unwrap();
+    let r = p
+        .infer(
+            &mut ReuseState::new(),
+            &obs(&frames, 32, &STATE, &long_prompt),
+            &euler10(None),
+        )
+        .unwrap();
     assert!(r.prompt_truncated && r.prompt_tokens == 32);
 }
 
@@ -275,18 +425,33 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
     let w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
     let p = Policy::from_weights(cfg, &w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
     let frames = vec![frame(1, 32), frame(2, 32)];
-    let a = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &STATE, "go"), &euler10(None)).unwrap();
+    let a = p
+        .infer(
+            &mut ReuseState::new(),
+            &obs(&frames, 32, &STATE, "go"),
+            &euler10(None),
+        )
+        .unwrap();
     assert!(a.actions.iter().all(|x| x.is_finite()));
     let expected = pi05_prompt("go", &[0.1, -0.2, 0.3, 0.0, 0.5, 0.0, 0.0, 0.0]);
     assert_eq!(a.prompt_tokens, 1 + expected.len());
     let other = [0.9f32; 5];
-    let b = p.infer(&mut ReuseState::new(), &obs(&frames, 32, &other, "go"), &euler10(None)).unwrap();
+    let b = p
+        .infer(
+            &mut ReuseState::new(),
+            &obs(&frames, 32, &other, "go"),
+            &euler10(None),
+        )
+        .unwrap();
     assert_ne!(a.actions, b.actions);
     // The state lives in the prompt text, but the reuse key is the task: reuse still applies.
     let mut s = ReuseState::new();
     let reuse = Some(ReuseConfig::default());
-    p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse)).unwrap();
-    let r = p.infer(&mut s, &obs(&frames, 32, &other, "go"), &euler10(reuse)).unwrap();
+    p.infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse))
+        .unwrap();
+    let r = p
+        .infer(&mut s, &obs(&frames, 32, &other, "go"), &euler10(reuse))
+        .unwrap();
     assert_eq!(r.reuse.kind, ChunkKind::Reuse);
 }
 
@@ -296,9 +461,18 @@ fn two_step_with_a_fitted_adaptor_differs_from_plain() {
     let mut p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let o = obs(&frames, 32, &STATE, "go");
-    let opts = InferOptions { sampler: Sampler::TwoStep, reuse: None, seed: Some(3) };
+    let opts = InferOptions {
+        sampler: Sampler::TwoStep,
+        reuse: None,
+        seed: Some(3),
+    };
     let plain = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
-    p.set_adaptor(Some(Adaptor::new_unfitted(10, 8, 16, 0, &Device::Cpu).unwrap()));
+    p.set_adaptor(Some(
+        Adaptor::new_unfitted(10, 8, 16, 0, &Device::Cpu).unwrap(),
+    ));
     let unfitted = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
-    assert_eq!(plain.actions, unfitted.actions, "an unfitted adaptor is plain two-step");
+    assert_eq!(
+        plain.actions, unfitted.actions,
+        "an unfitted adaptor is plain two-step"
+    );
 }

@@ -34,7 +34,9 @@ impl std::str::FromStr for ReuseMode {
         match s {
             "attention" => Ok(ReuseMode::Attention),
             "full" => Ok(ReuseMode::Full),
-            _ => Err(format!("unknown reuse mode `{s}` (expected `attention` or `full`)")),
+            _ => Err(format!(
+                "unknown reuse mode `{s}` (expected `attention` or `full`)"
+            )),
         }
     }
 }
@@ -51,7 +53,11 @@ pub struct ReuseConfig {
 
 impl Default for ReuseConfig {
     fn default() -> Self {
-        ReuseConfig { rho: 0.4, mode: ReuseMode::Attention, refresh_every: 2 }
+        ReuseConfig {
+            rho: 0.4,
+            mode: ReuseMode::Attention,
+            refresh_every: 2,
+        }
     }
 }
 
@@ -173,8 +179,12 @@ impl ReuseState {
 
     /// Decides full or reuse for the next chunk; does not change the state.
     pub fn plan(&self, key: &ReuseKey, reuse: Option<&ReuseConfig>) -> ChunkPlan {
-        let Some(cfg) = reuse else { return ChunkPlan::Full(FullReason::ReuseDisabled) };
-        let (Some(old), Some(_)) = (&self.key, &self.cache) else { return ChunkPlan::Full(FullReason::Cold) };
+        let Some(cfg) = reuse else {
+            return ChunkPlan::Full(FullReason::ReuseDisabled);
+        };
+        let (Some(old), Some(_)) = (&self.key, &self.cache) else {
+            return ChunkPlan::Full(FullReason::Cold);
+        };
         if old.prompt != key.prompt {
             ChunkPlan::Full(FullReason::PromptChanged)
         } else if old.cameras != key.cameras {
@@ -238,7 +248,11 @@ pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {
 pub fn select_least_similar(sims: &[f32], count: usize) -> Vec<u32> {
     let key = |s: f32| if s.is_nan() { f32::NEG_INFINITY } else { s };
     let mut order: Vec<u32> = (0..sims.len() as u32).collect();
-    order.sort_by(|&i, &j| key(sims[i as usize]).total_cmp(&key(sims[j as usize])).then(i.cmp(&j)));
+    order.sort_by(|&i, &j| {
+        key(sims[i as usize])
+            .total_cmp(&key(sims[j as usize]))
+            .then(i.cmp(&j))
+    });
     order.truncate(count.min(sims.len()));
     order.sort_unstable();
     order
@@ -260,7 +274,16 @@ mod tests {
 
     fn cache(rows: usize, width: usize) -> VitCache {
         let t = Tensor::zeros((rows, width), DType::F32, &Device::Cpu).unwrap();
-        VitCache { layers: vec![LayerCache { k: t.clone(), v: t.clone(), inherited: t }; 2] }
+        VitCache {
+            layers: vec![
+                LayerCache {
+                    k: t.clone(),
+                    v: t.clone(),
+                    inherited: t
+                };
+                2
+            ],
+        }
     }
 
     #[test]
@@ -276,7 +299,10 @@ mod tests {
 
     #[test]
     fn update_count_is_ceil_of_rho_n() {
-        let cfg = |rho| ReuseConfig { rho, ..Default::default() };
+        let cfg = |rho| ReuseConfig {
+            rho,
+            ..Default::default()
+        };
         assert_eq!(cfg(0.4).tokens_to_update(256), 103);
         assert_eq!(cfg(0.5).tokens_to_update(256), 128);
         assert_eq!(cfg(1.0).tokens_to_update(256), 256);
@@ -297,36 +323,63 @@ mod tests {
     fn refresh_policy_alternates_and_invalidates_on_changes() {
         let cfg = ReuseConfig::default();
         let mut s = ReuseState::new();
-        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Cold));
+        assert_eq!(
+            s.plan(&key(), Some(&cfg)),
+            ChunkPlan::Full(FullReason::Cold)
+        );
         s.store_full(key(), Some(cache(4, 2)));
         assert_eq!(s.size_bytes(), 2 * 3 * 4 * 2 * 4);
         assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Reuse);
-        assert_eq!(s.plan(&key(), None), ChunkPlan::Full(FullReason::ReuseDisabled));
+        assert_eq!(
+            s.plan(&key(), None),
+            ChunkPlan::Full(FullReason::ReuseDisabled)
+        );
 
         let mut k = key();
         k.prompt = "place".into();
-        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::PromptChanged));
+        assert_eq!(
+            s.plan(&k, Some(&cfg)),
+            ChunkPlan::Full(FullReason::PromptChanged)
+        );
         let mut k = key();
         k.cameras.push("left_wrist_0_rgb".into());
         k.sizes.push((32, 32));
-        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::CamerasChanged));
+        assert_eq!(
+            s.plan(&k, Some(&cfg)),
+            ChunkPlan::Full(FullReason::CamerasChanged)
+        );
         let mut k = key();
         k.sizes[0] = (48, 64);
-        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::ImageSizeChanged));
+        assert_eq!(
+            s.plan(&k, Some(&cfg)),
+            ChunkPlan::Full(FullReason::ImageSizeChanged)
+        );
         let mut k = key();
         k.mode = ReuseMode::Full;
-        assert_eq!(s.plan(&k, Some(&cfg)), ChunkPlan::Full(FullReason::ModeChanged));
+        assert_eq!(
+            s.plan(&k, Some(&cfg)),
+            ChunkPlan::Full(FullReason::ModeChanged)
+        );
 
         let c = s.take_cache().unwrap();
         s.finish_reuse(c);
-        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Periodic));
-        let every3 = ReuseConfig { refresh_every: 3, ..cfg };
+        assert_eq!(
+            s.plan(&key(), Some(&cfg)),
+            ChunkPlan::Full(FullReason::Periodic)
+        );
+        let every3 = ReuseConfig {
+            refresh_every: 3,
+            ..cfg
+        };
         assert_eq!(s.plan(&key(), Some(&every3)), ChunkPlan::Reuse);
         assert_eq!(s.chunks(), 2);
 
         s.clear();
         assert_eq!(s.size_bytes(), 0);
-        assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Full(FullReason::Cold));
+        assert_eq!(
+            s.plan(&key(), Some(&cfg)),
+            ChunkPlan::Full(FullReason::Cold)
+        );
     }
 
     #[test]
@@ -334,6 +387,9 @@ mod tests {
         let mut s = ReuseState::new();
         s.store_full(key(), None);
         assert_eq!(s.size_bytes(), 0);
-        assert_eq!(s.plan(&key(), Some(&ReuseConfig::default())), ChunkPlan::Full(FullReason::Cold));
+        assert_eq!(
+            s.plan(&key(), Some(&ReuseConfig::default())),
+            ChunkPlan::Full(FullReason::Cold)
+        );
     }
 }

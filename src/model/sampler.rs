@@ -41,9 +41,15 @@ impl std::str::FromStr for Sampler {
         match s {
             "two-step" | "two_step" | "2step" => Ok(Sampler::TwoStep),
             "euler" => Ok(Sampler::Euler { steps: 10 }),
-            _ => match s.strip_prefix("euler-").or_else(|| s.strip_prefix("euler:")).map(str::parse::<usize>) {
+            _ => match s
+                .strip_prefix("euler-")
+                .or_else(|| s.strip_prefix("euler:"))
+                .map(str::parse::<usize>)
+            {
                 Some(Ok(n)) if n > 0 => Ok(Sampler::Euler { steps: n }),
-                _ => Err(format!("unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N`)")),
+                _ => Err(format!(
+                    "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N`)"
+                )),
             },
         }
     }
@@ -51,7 +57,11 @@ impl std::str::FromStr for Sampler {
 
 /// Euler from t = 1 to 0 in `steps` steps: x <- x + dt * v(x, t), dt = -1/steps. Time is
 /// accumulated in f32 as the reference implementation does.
-pub fn euler(x: &Tensor, steps: usize, mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>) -> Result<Tensor> {
+pub fn euler(
+    x: &Tensor,
+    steps: usize,
+    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+) -> Result<Tensor> {
     let dt = -1.0f32 / steps as f32;
     let mut t = 1.0f32;
     let mut x = x.clone();
@@ -94,7 +104,14 @@ mod tests {
     use candle_core::Device;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
     }
 
     #[test]
@@ -121,7 +138,9 @@ mod tests {
         let dev = Device::Cpu;
         let x0 = Tensor::randn(0f32, 1.0, (4, 2), &dev).unwrap();
         // A field that depends on x and t, so the evaluation points matter.
-        let field = |x: &Tensor, t: f32| -> Result<Tensor> { Ok(((x * (t as f64 * 1.5))? + (t as f64 - 0.2))?.sin()?) };
+        let field = |x: &Tensor, t: f32| -> Result<Tensor> {
+            Ok(((x * (t as f64 * 1.5))? + (t as f64 - 0.2))?.sin()?)
+        };
         let mut calls = Vec::new();
         let two = two_step(&x0, None, |x, t| {
             calls.push(t);
@@ -137,8 +156,14 @@ mod tests {
     #[test]
     fn sampler_names_parse() {
         assert_eq!("two-step".parse::<Sampler>().unwrap(), Sampler::TwoStep);
-        assert_eq!("euler".parse::<Sampler>().unwrap(), Sampler::Euler { steps: 10 });
-        assert_eq!("euler-4".parse::<Sampler>().unwrap(), Sampler::Euler { steps: 4 });
+        assert_eq!(
+            "euler".parse::<Sampler>().unwrap(),
+            Sampler::Euler { steps: 10 }
+        );
+        assert_eq!(
+            "euler-4".parse::<Sampler>().unwrap(),
+            Sampler::Euler { steps: 4 }
+        );
         assert!("euler-0".parse::<Sampler>().is_err());
         assert!("rk4".parse::<Sampler>().is_err());
     }

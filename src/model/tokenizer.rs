@@ -53,12 +53,14 @@ impl PromptTokenizer {
     /// `max_tokens`: longer prompts are truncated at the end, as openpi does.
     pub fn encode(&self, text: &str, max_tokens: usize) -> Result<PromptTokens> {
         let mut ids = match self {
-            PromptTokenizer::Bytes => {
-                std::iter::once(BOS_ID).chain(text.bytes().map(|b| b as u32 + BYTE_OFFSET)).collect::<Vec<_>>()
-            }
-            PromptTokenizer::Hf(t) => {
-                t.encode(text, true).map_err(|e| ModelError::Tokenizer(e.to_string()))?.get_ids().to_vec()
-            }
+            PromptTokenizer::Bytes => std::iter::once(BOS_ID)
+                .chain(text.bytes().map(|b| b as u32 + BYTE_OFFSET))
+                .collect::<Vec<_>>(),
+            PromptTokenizer::Hf(t) => t
+                .encode(text, true)
+                .map_err(|e| ModelError::Tokenizer(e.to_string()))?
+                .get_ids()
+                .to_vec(),
         };
         let truncated = ids.len() > max_tokens;
         ids.truncate(max_tokens);
@@ -79,8 +81,15 @@ pub fn pi0_prompt(prompt: &str) -> String {
 /// pi0.5's prompt text: the state (in [-1, 1] after normalisation) discretised into 256
 /// bins and written after the task.
 pub fn pi05_prompt(prompt: &str, state: &[f32]) -> String {
-    let bins: Vec<String> = state.iter().map(|&s| discretize_state(s).to_string()).collect();
-    format!("Task: {}, State: {};\nAction: ", clean_prompt(prompt), bins.join(" "))
+    let bins: Vec<String> = state
+        .iter()
+        .map(|&s| discretize_state(s).to_string())
+        .collect();
+    format!(
+        "Task: {}, State: {};\nAction: ",
+        clean_prompt(prompt),
+        bins.join(" ")
+    )
 }
 
 /// Bin of `x` among 256 equal bins over [-1, 1] (numpy `digitize(x, linspace(-1, 1, 257)[:-1]) - 1`).
@@ -110,13 +119,21 @@ mod tests {
         let p = t.encode("abcdef", 4).unwrap();
         assert_eq!(p.ids.len(), 4);
         assert!(p.truncated);
-        assert!(t.encode("é", 10).unwrap().ids.iter().all(|&i| (i as usize) < BYTE_VOCAB));
+        assert!(t
+            .encode("é", 10)
+            .unwrap()
+            .ids
+            .iter()
+            .all(|&i| (i as usize) < BYTE_VOCAB));
     }
 
     #[test]
     fn prompts_are_formatted_like_openpi() {
         assert_eq!(pi0_prompt(" pick_up the\ncube "), "pick up the cube\n");
-        assert_eq!(pi05_prompt("go", &[-1.0, 0.0, 0.999, 1.0]), "Task: go, State: 0 128 255 255;\nAction: ");
+        assert_eq!(
+            pi05_prompt("go", &[-1.0, 0.0, 0.999, 1.0]),
+            "Task: go, State: 0 128 255 255;\nAction: "
+        );
         assert_eq!(discretize_state(-5.0), 0);
         assert_eq!(discretize_state(-0.99), 1);
     }
@@ -124,8 +141,16 @@ mod tests {
     #[test]
     fn hf_tokenizer_file_loads() {
         use tokenizers::models::wordlevel::WordLevel;
-        let vocab = [("[UNK]".to_string(), 0u32), ("pick".to_string(), 1), ("cube".to_string(), 2)];
-        let model = WordLevel::builder().vocab(vocab.into_iter().collect()).unk_token("[UNK]".into()).build().unwrap();
+        let vocab = [
+            ("[UNK]".to_string(), 0u32),
+            ("pick".to_string(), 1),
+            ("cube".to_string(), 2),
+        ];
+        let model = WordLevel::builder()
+            .vocab(vocab.into_iter().collect())
+            .unk_token("[UNK]".into())
+            .build()
+            .unwrap();
         let mut tok = tokenizers::Tokenizer::new(model);
         tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
         let dir = tempfile::tempdir().unwrap();

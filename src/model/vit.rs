@@ -6,6 +6,7 @@
 
 use candle_core::{Device, Tensor, D};
 
+use super::attention;
 use super::config::VisionConfig;
 use super::error::{ModelError, Result};
 use super::kernels;
@@ -76,7 +77,10 @@ impl Vit {
         for i in 0..cfg.depth {
             let l = format!("{VISION}encoder.layers.{i}.");
             let proj = |p: &str| -> Result<(Tensor, Tensor)> {
-                Ok((w.get(&format!("{l}self_attn.{p}.weight"), &[d, d])?, vec(format!("{l}self_attn.{p}.bias"))?))
+                Ok((
+                    w.get(&format!("{l}self_attn.{p}.weight"), &[d, d])?,
+                    vec(format!("{l}self_attn.{p}.bias"))?,
+                ))
             };
             let (qw, qb) = proj("q_proj")?;
             let (kw, kb) = proj("k_proj")?;
@@ -85,8 +89,14 @@ impl Vit {
             let w_qkv = Tensor::cat(&[(qw * scale)?, kw.clone(), vw], 0)?;
             let b_qkv = Tensor::cat(&[(qb * scale)?, kb.clone(), vb], 0)?;
             layers.push(VitLayer {
-                ln1: (vec(format!("{l}layer_norm1.weight"))?, vec(format!("{l}layer_norm1.bias"))?),
-                ln2: (vec(format!("{l}layer_norm2.weight"))?, vec(format!("{l}layer_norm2.bias"))?),
+                ln1: (
+                    vec(format!("{l}layer_norm1.weight"))?,
+                    vec(format!("{l}layer_norm1.bias"))?,
+                ),
+                ln2: (
+                    vec(format!("{l}layer_norm2.weight"))?,
+                    vec(format!("{l}layer_norm2.bias"))?,
+                ),
                 w_qkv: transposed(&w_qkv)?,
                 b_qkv,
                 w_k: transposed(&kw)?,
@@ -100,14 +110,23 @@ impl Vit {
             });
         }
         let p = cfg.patch_size;
-        let patch_w = w.get(&format!("{VISION}embeddings.patch_embedding.weight"), &[d, 3, p, p])?;
+        let patch_w = w.get(
+            &format!("{VISION}embeddings.patch_embedding.weight"),
+            &[d, 3, p, p],
+        )?;
         Ok(Vit {
             cfg: cfg.clone(),
             patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
             patch_b: vec(format!("{VISION}embeddings.patch_embedding.bias"))?,
-            pos: w.get(&format!("{VISION}embeddings.position_embedding.weight"), &[cfg.tokens_per_image(), d])?,
+            pos: w.get(
+                &format!("{VISION}embeddings.position_embedding.weight"),
+                &[cfg.tokens_per_image(), d],
+            )?,
             layers,
-            post_ln: (vec(format!("{VISION}post_layernorm.weight"))?, vec(format!("{VISION}post_layernorm.bias"))?),
+            post_ln: (
+                vec(format!("{VISION}post_layernorm.weight"))?,
+                vec(format!("{VISION}post_layernorm.bias"))?,
+            ),
             proj_w: transposed(&w.get(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
             proj_b: w.get(&format!("{PROJECTOR}bias"), &[out_width])?,
         })
@@ -118,29 +137,32 @@ impl Vit {
     }
 
     fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
-        Ok(candle_nn::ops::layer_norm(x, w, b, self.cfg.layer_norm_eps as f32)?)
+        Ok(candle_nn::ops::layer_norm(
+            x,
+            w,
+            b,
+            self.cfg.layer_norm_eps as f32,
+        )?)
     }
 
     /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].
     fn embed(&self, patches: &Tensor, cameras: usize) -> Result<Tensor> {
         let x = linear(patches, &self.patch_w, Some(&self.patch_b))?;
         let n = self.cfg.tokens_per_image();
-        let x = x.reshape((cameras, n, self.cfg.width))?.broadcast_add(&self.pos)?;
+        let x = x
+            .reshape((cameras, n, self.cfg.width))?
+            .broadcast_add(&self.pos)?;
         Ok(x.reshape((cameras * n, self.cfg.width))?)
     }
 
-    /// Multi-head attention of queries [C*Nq, W] against keys/values [C*Nk, W], per camera.
     fn attention(&self, q: &Tensor, k: &Tensor, v: &Tensor, cameras: usize) -> Result<Tensor> {
-        let (heads, hd) = (self.cfg.num_heads, self.cfg.head_dim());
-        let nq = q.dim(0)? / cameras;
-        let nk = k.dim(0)? / cameras;
-        let split = |t: &Tensor, n: usize| -> Result<Tensor> {
-            Ok(t.reshape((cameras, n, heads, hd))?.transpose(1, 2)?.contiguous()?.reshape((cameras * heads, n, hd))?)
-        };
-        let (q, k, v) = (split(q, nq)?, split(k, nk)?, split(v, nk)?);
-        let probs = kernels::softmax_last_dim(&q.matmul(&k.t()?)?)?;
-        let o = probs.matmul(&v)?;
-        Ok(o.reshape((cameras, heads, nq, hd))?.transpose(1, 2)?.contiguous()?.reshape((cameras * nq, heads * hd))?)
+        Ok(attention::token_major(
+            q,
+            k,
+            v,
+            cameras,
+            self.cfg.num_heads,
+        )?)
     }
 
     fn mlp(&self, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
@@ -151,15 +173,24 @@ impl Vit {
 
     fn split_qkv(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let d = self.cfg.width;
-        Ok((qkv.narrow(D::Minus1, 0, d)?, qkv.narrow(D::Minus1, d, d)?, qkv.narrow(D::Minus1, 2 * d, d)?))
+        Ok((
+            qkv.narrow(D::Minus1, 0, d)?,
+            qkv.narrow(D::Minus1, d, d)?,
+            qkv.narrow(D::Minus1, 2 * d, d)?,
+        ))
     }
 
+    /// `k` and `v` come back as column views of the fused qkv matrix; a caller that keeps
+    /// them makes them contiguous.
     fn layer_full(&self, layer: &VitLayer, x: &Tensor, cameras: usize) -> Result<LayerOut> {
         let h = self.layer_norm(x, &layer.ln1)?;
         let qkv = linear(&h, &layer.w_qkv, Some(&layer.b_qkv))?;
         let (q, k, v) = self.split_qkv(&qkv)?;
-        let (k, v) = (k.contiguous()?, v.contiguous()?);
-        let attn = linear(&self.attention(&q, &k, &v, cameras)?, &layer.w_o, Some(&layer.b_o))?;
+        let attn = linear(
+            &self.attention(&q, &k, &v, cameras)?,
+            &layer.w_o,
+            Some(&layer.b_o),
+        )?;
         let out = self.mlp(layer, &(x + &attn)?)?;
         Ok(LayerOut { out, k, v, attn })
     }
@@ -171,9 +202,16 @@ impl Vit {
 
     /// Every token through every layer. With `mode`, also returns the reference a later
     /// reuse chunk needs.
-    pub fn forward_full(&self, patches: &Tensor, cameras: usize, mode: Option<ReuseMode>) -> Result<(Tensor, Option<VitCache>)> {
+    pub fn forward_full(
+        &self,
+        patches: &Tensor,
+        cameras: usize,
+        mode: Option<ReuseMode>,
+    ) -> Result<(Tensor, Option<VitCache>)> {
         let mut x = self.embed(patches, cameras)?;
-        let mut cache = mode.map(|_| VitCache { layers: Vec::with_capacity(self.layers.len()) });
+        let mut cache = mode.map(|_| VitCache {
+            layers: Vec::with_capacity(self.layers.len()),
+        });
         for layer in &self.layers {
             let o = self.layer_full(layer, &x, cameras)?;
             if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
@@ -181,7 +219,11 @@ impl Vit {
                     ReuseMode::Attention => o.attn,
                     ReuseMode::Full => o.out.clone(),
                 };
-                c.layers.push(LayerCache { k: o.k, v: o.v, inherited });
+                c.layers.push(LayerCache {
+                    k: o.k.contiguous()?,
+                    v: o.v.contiguous()?,
+                    inherited,
+                });
             }
             x = o.out;
         }
@@ -190,9 +232,19 @@ impl Vit {
 
     /// Indices (into the [C*N] rows) of the ceil(rho*N) tokens per camera whose first-layer
     /// keys moved most from the reference.
-    fn select(&self, x0: &Tensor, reference: &Tensor, cameras: usize, per_image: usize) -> Result<Tensor> {
+    fn select(
+        &self,
+        x0: &Tensor,
+        reference: &Tensor,
+        cameras: usize,
+        per_image: usize,
+    ) -> Result<Tensor> {
         let layer = &self.layers[0];
-        let k1 = linear(&self.layer_norm(x0, &layer.ln1)?, &layer.w_k, Some(&layer.b_k))?;
+        let k1 = linear(
+            &self.layer_norm(x0, &layer.ln1)?,
+            &layer.w_k,
+            Some(&layer.b_k),
+        )?;
         let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
         let old: Vec<f32> = reference.flatten_all()?.to_vec1()?;
         let sims = row_cosines(&fresh, &old, self.cfg.width);
@@ -217,7 +269,9 @@ impl Vit {
     ) -> Result<ReuseResult> {
         let n = self.cfg.tokens_per_image();
         if cache.layers.len() != self.layers.len() || cache.layers[0].k.dim(0)? != cameras * n {
-            return Err(ModelError::Config("reuse cache does not match the ViT".into()));
+            return Err(ModelError::Config(
+                "reuse cache does not match the ViT".into(),
+            ));
         }
         let x0 = self.embed(patches, cameras)?;
         let rows = self.select(&x0, &cache.layers[0].k, cameras, per_image)?;
@@ -231,11 +285,19 @@ impl Vit {
                 ReuseMode::Attention => x.index_select(&rows, 0)?,
                 ReuseMode::Full => x.clone(),
             };
-            let qkv = linear(&self.layer_norm(&xu, &layer.ln1)?, &layer.w_qkv, Some(&layer.b_qkv))?;
+            let qkv = linear(
+                &self.layer_norm(&xu, &layer.ln1)?,
+                &layer.w_qkv,
+                Some(&layer.b_qkv),
+            )?;
             let (q, k, v) = self.split_qkv(&qkv)?;
             lc.k = kernels::scatter_rows(&lc.k, &rows, &k.contiguous()?)?;
             lc.v = kernels::scatter_rows(&lc.v, &rows, &v.contiguous()?)?;
-            let attn_u = linear(&self.attention(&q, &lc.k, &lc.v, cameras)?, &layer.w_o, Some(&layer.b_o))?;
+            let attn_u = linear(
+                &self.attention(&q, &lc.k, &lc.v, cameras)?,
+                &layer.w_o,
+                Some(&layer.b_o),
+            )?;
             x = match mode {
                 ReuseMode::Attention => {
                     lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &attn_u)?;
@@ -252,11 +314,18 @@ impl Vit {
             ReuseMode::Attention => x,
             ReuseMode::Full => cache.layers.last().expect("depth > 0").inherited.clone(),
         };
-        Ok(ReuseResult { tokens: self.head(&last)?, recomputed: cameras * per_image })
+        Ok(ReuseResult {
+            tokens: self.head(&last)?,
+            recomputed: cameras * per_image,
+        })
     }
 }
 
 /// Convenience for tests and tools: a zero patch batch for `cameras` images.
 pub fn zero_patches(cfg: &VisionConfig, cameras: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::zeros((cameras * cfg.tokens_per_image(), cfg.patch_features()), candle_core::DType::F32, device)?)
+    Ok(Tensor::zeros(
+        (cameras * cfg.tokens_per_image(), cfg.patch_features()),
+        candle_core::DType::F32,
+        device,
+    )?)
 }

@@ -15,7 +15,8 @@ pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vis
 pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear.";
 pub const LANGUAGE: &str = "paligemma_with_expert.paligemma.model.language_model.";
 pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model.";
-pub const EMBED_TOKENS: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+pub const EMBED_TOKENS: &str =
+    "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 /// Released checkpoints often store only the tied LM head.
 pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 
@@ -40,16 +41,28 @@ pub struct TensorSpec {
 }
 
 fn push_linear(specs: &mut Vec<TensorSpec>, name: &str, out: usize, inp: usize, bias: bool) {
-    specs.push(TensorSpec { name: format!("{name}.weight"), shape: vec![out, inp], init: Init::Linear { fan_in: inp } });
+    specs.push(TensorSpec {
+        name: format!("{name}.weight"),
+        shape: vec![out, inp],
+        init: Init::Linear { fan_in: inp },
+    });
     if bias {
-        specs.push(TensorSpec { name: format!("{name}.bias"), shape: vec![out], init: Init::Small });
+        specs.push(TensorSpec {
+            name: format!("{name}.bias"),
+            shape: vec![out],
+            init: Init::Small,
+        });
     }
 }
 
 /// A Gemma RMSNorm: a plain (1 + w) scale, or pi0.5's adaRMS `dense` projection of the time.
 fn push_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize, ada_cond: Option<usize>) {
     match ada_cond {
-        None => specs.push(TensorSpec { name: format!("{name}.weight"), shape: vec![width], init: Init::Small }),
+        None => specs.push(TensorSpec {
+            name: format!("{name}.weight"),
+            shape: vec![width],
+            init: Init::Small,
+        }),
         Some(cond) => push_linear(specs, &format!("{name}.dense"), 3 * width, cond, true),
     }
 }
@@ -57,15 +70,56 @@ fn push_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize, ada_cond: Op
 fn push_gemma(specs: &mut Vec<TensorSpec>, prefix: &str, g: &GemmaConfig, ada_cond: Option<usize>) {
     for i in 0..g.depth {
         let l = format!("{prefix}layers.{i}.");
-        push_linear(specs, &format!("{l}self_attn.q_proj"), g.num_heads * g.head_dim, g.width, false);
-        push_linear(specs, &format!("{l}self_attn.k_proj"), g.num_kv_heads * g.head_dim, g.width, false);
-        push_linear(specs, &format!("{l}self_attn.v_proj"), g.num_kv_heads * g.head_dim, g.width, false);
-        push_linear(specs, &format!("{l}self_attn.o_proj"), g.width, g.num_heads * g.head_dim, false);
-        push_linear(specs, &format!("{l}mlp.gate_proj"), g.mlp_dim, g.width, false);
+        push_linear(
+            specs,
+            &format!("{l}self_attn.q_proj"),
+            g.num_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.k_proj"),
+            g.num_kv_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.v_proj"),
+            g.num_kv_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.o_proj"),
+            g.width,
+            g.num_heads * g.head_dim,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}mlp.gate_proj"),
+            g.mlp_dim,
+            g.width,
+            false,
+        );
         push_linear(specs, &format!("{l}mlp.up_proj"), g.mlp_dim, g.width, false);
-        push_linear(specs, &format!("{l}mlp.down_proj"), g.width, g.mlp_dim, false);
+        push_linear(
+            specs,
+            &format!("{l}mlp.down_proj"),
+            g.width,
+            g.mlp_dim,
+            false,
+        );
         push_norm(specs, &format!("{l}input_layernorm"), g.width, ada_cond);
-        push_norm(specs, &format!("{l}post_attention_layernorm"), g.width, ada_cond);
+        push_norm(
+            specs,
+            &format!("{l}post_attention_layernorm"),
+            g.width,
+            ada_cond,
+        );
     }
     push_norm(specs, &format!("{prefix}norm"), g.width, ada_cond);
 }
@@ -81,7 +135,11 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         shape: vec![v.width, 3, p, p],
         init: Init::Linear { fan_in: 3 * p * p },
     });
-    s.push(TensorSpec { name: format!("{VISION}embeddings.patch_embedding.bias"), shape: vec![v.width], init: Init::Small });
+    s.push(TensorSpec {
+        name: format!("{VISION}embeddings.patch_embedding.bias"),
+        shape: vec![v.width],
+        init: Init::Small,
+    });
     s.push(TensorSpec {
         name: format!("{VISION}embeddings.position_embedding.weight"),
         shape: vec![v.tokens_per_image(), v.width],
@@ -90,18 +148,46 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     for i in 0..v.depth {
         let l = format!("{VISION}encoder.layers.{i}.");
         for norm in ["layer_norm1", "layer_norm2"] {
-            s.push(TensorSpec { name: format!("{l}{norm}.weight"), shape: vec![v.width], init: Init::NearOne });
-            s.push(TensorSpec { name: format!("{l}{norm}.bias"), shape: vec![v.width], init: Init::Small });
+            s.push(TensorSpec {
+                name: format!("{l}{norm}.weight"),
+                shape: vec![v.width],
+                init: Init::NearOne,
+            });
+            s.push(TensorSpec {
+                name: format!("{l}{norm}.bias"),
+                shape: vec![v.width],
+                init: Init::Small,
+            });
         }
         for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            push_linear(&mut s, &format!("{l}self_attn.{proj}"), v.width, v.width, true);
+            push_linear(
+                &mut s,
+                &format!("{l}self_attn.{proj}"),
+                v.width,
+                v.width,
+                true,
+            );
         }
         push_linear(&mut s, &format!("{l}mlp.fc1"), v.mlp_dim, v.width, true);
         push_linear(&mut s, &format!("{l}mlp.fc2"), v.width, v.mlp_dim, true);
     }
-    s.push(TensorSpec { name: format!("{VISION}post_layernorm.weight"), shape: vec![v.width], init: Init::NearOne });
-    s.push(TensorSpec { name: format!("{VISION}post_layernorm.bias"), shape: vec![v.width], init: Init::Small });
-    push_linear(&mut s, PROJECTOR.trim_end_matches('.'), cfg.vlm.width, v.width, true);
+    s.push(TensorSpec {
+        name: format!("{VISION}post_layernorm.weight"),
+        shape: vec![v.width],
+        init: Init::NearOne,
+    });
+    s.push(TensorSpec {
+        name: format!("{VISION}post_layernorm.bias"),
+        shape: vec![v.width],
+        init: Init::Small,
+    });
+    push_linear(
+        &mut s,
+        PROJECTOR.trim_end_matches('.'),
+        cfg.vlm.width,
+        v.width,
+        true,
+    );
 
     // Language embeddings: scaled by sqrt(width) in the forward pass, so unit-scale tokens
     // come from a 1/sqrt(width) half-width.
@@ -154,7 +240,9 @@ fn seeded_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
         Init::NearOne => (1.0, 0.05),
         Init::Uniform(h) => (0.0, h),
     };
-    (0..n).map(|_| offset + rng.random_range(-half..=half)).collect()
+    (0..n)
+        .map(|_| offset + rng.random_range(-half..=half))
+        .collect()
 }
 
 /// A checkpoint's tensors, all f32, keyed by the canonical (unprefixed) names.
@@ -182,11 +270,19 @@ impl Weights {
 
     /// Reads `model.safetensors`; names with LeRobot's `model.` prefix are accepted.
     pub fn from_safetensors(path: &Path, device: &Device) -> Result<Weights> {
-        let raw = candle_core::safetensors::load(path, device).map_err(|e| ModelError::io(path, e))?;
+        let raw =
+            candle_core::safetensors::load(path, device).map_err(|e| ModelError::io(path, e))?;
         let mut tensors = HashMap::with_capacity(raw.len());
         for (name, t) in raw {
-            let name = name.strip_prefix("model.").map(str::to_string).unwrap_or(name);
-            let t = if t.dtype() == DType::F32 { t } else { t.to_dtype(DType::F32)? };
+            let name = name
+                .strip_prefix("model.")
+                .map(str::to_string)
+                .unwrap_or(name);
+            let t = if t.dtype() == DType::F32 {
+                t
+            } else {
+                t.to_dtype(DType::F32)?
+            };
             tensors.insert(name, t);
         }
         Ok(Weights { tensors })
@@ -212,12 +308,19 @@ impl Weights {
     pub fn get(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
         let t = match self.tensors.get(name) {
             Some(t) => t,
-            None if name == EMBED_TOKENS => self.tensors.get(LM_HEAD).ok_or_else(|| ModelError::MissingTensor {
-                name: format!("{name} (or the tied {LM_HEAD})"),
-                expected: expected.to_vec(),
-            })?,
+            None if name == EMBED_TOKENS => {
+                self.tensors
+                    .get(LM_HEAD)
+                    .ok_or_else(|| ModelError::MissingTensor {
+                        name: format!("{name} (or the tied {LM_HEAD})"),
+                        expected: expected.to_vec(),
+                    })?
+            }
             None => {
-                return Err(ModelError::MissingTensor { name: name.to_string(), expected: expected.to_vec() })
+                return Err(ModelError::MissingTensor {
+                    name: name.to_string(),
+                    expected: expected.to_vec(),
+                })
             }
         };
         if t.dims() != expected {
@@ -255,13 +358,31 @@ mod tests {
         let b = Weights::seeded(&tiny(), &dev).unwrap();
         let name = format!("{LANGUAGE}layers.1.mlp.up_proj.weight");
         let shape = [128, 64];
-        let ta: Vec<f32> = a.get(&name, &shape).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let tb: Vec<f32> = b.get(&name, &shape).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let ta: Vec<f32> = a
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let tb: Vec<f32> = b
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(ta, tb);
         let mut cfg = tiny();
         cfg.init_seed += 1;
         let c = Weights::seeded(&cfg, &dev).unwrap();
-        let tc: Vec<f32> = c.get(&name, &shape).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let tc: Vec<f32> = c
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_ne!(ta, tc);
         a.check(&tiny()).unwrap();
     }
@@ -272,12 +393,21 @@ mod tests {
         let cfg = tiny();
         let mut w = Weights::seeded(&cfg, &dev).unwrap();
         let name = format!("{VISION}encoder.layers.1.mlp.fc1.weight");
-        w.tensors_mut().insert(name.clone(), Tensor::zeros((3, 4), DType::F32, &dev).unwrap());
+        w.tensors_mut().insert(
+            name.clone(),
+            Tensor::zeros((3, 4), DType::F32, &dev).unwrap(),
+        );
         let msg = w.check(&cfg).unwrap_err().to_string();
-        assert!(msg.contains(&name) && msg.contains("[3, 4]") && msg.contains("[64, 32]"), "{msg}");
+        assert!(
+            msg.contains(&name) && msg.contains("[3, 4]") && msg.contains("[64, 32]"),
+            "{msg}"
+        );
         w.tensors_mut().remove(&name);
         let msg = w.check(&cfg).unwrap_err().to_string();
-        assert!(msg.contains("missing tensor") && msg.contains(&name), "{msg}");
+        assert!(
+            msg.contains("missing tensor") && msg.contains(&name),
+            "{msg}"
+        );
     }
 
     #[test]
@@ -288,7 +418,11 @@ mod tests {
         let mut prefixed = HashMap::new();
         for name in w.names() {
             let t = w.tensors[name].clone();
-            let key = if name == EMBED_TOKENS { LM_HEAD.to_string() } else { name.to_string() };
+            let key = if name == EMBED_TOKENS {
+                LM_HEAD.to_string()
+            } else {
+                name.to_string()
+            };
             prefixed.insert(format!("model.{key}"), t);
         }
         let dir = tempfile::tempdir().unwrap();
@@ -297,8 +431,20 @@ mod tests {
         let loaded = Weights::from_safetensors(&path, &dev).unwrap();
         loaded.check(&cfg).unwrap();
         let shape = [cfg.vlm.vocab_size, cfg.vlm.width];
-        let a: Vec<f32> = w.get(EMBED_TOKENS, &shape).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = loaded.get(EMBED_TOKENS, &shape).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let a: Vec<f32> = w
+            .get(EMBED_TOKENS, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let b: Vec<f32> = loaded
+            .get(EMBED_TOKENS, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert_eq!(a, b);
     }
 
@@ -306,8 +452,12 @@ mod tests {
     fn pi05_uses_adarms_dense_norms() {
         let cfg = ModelConfig::preset("pi05").unwrap();
         let specs = tensor_specs(&cfg);
-        assert!(specs.iter().any(|s| s.name == format!("{EXPERT}layers.0.input_layernorm.dense.weight") && s.shape == vec![3072, 1024]));
-        assert!(!specs.iter().any(|s| s.name == format!("{EXPERT}layers.0.input_layernorm.weight")));
+        assert!(specs.iter().any(|s| s.name
+            == format!("{EXPERT}layers.0.input_layernorm.dense.weight")
+            && s.shape == vec![3072, 1024]));
+        assert!(!specs
+            .iter()
+            .any(|s| s.name == format!("{EXPERT}layers.0.input_layernorm.weight")));
         assert!(specs.iter().any(|s| s.name == "time_mlp_in.weight"));
     }
 }

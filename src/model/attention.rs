@@ -1,0 +1,324 @@
+//! Multi-head attention without masks, for the ViT and the Gemma stacks.
+//!
+//! On the CPU each (head, block of query rows) is one rayon task that runs
+//! scores = q k^T, a row softmax and p v with single-threaded `gemm` calls reading q, k
+//! and v in place through their strides. candle's batched matmul would instead run one
+//! two-thread gemm per head on small matrices and needs the heads split into copies first;
+//! at the `small` preset that made attention cost more than its FLOPs suggest. Queries
+//! must be pre-scaled by 1 / sqrt(head_dim). Other devices use candle's ops.
+
+use candle_core::{DType, Result, Storage, StorageRef, Tensor};
+use rayon::prelude::*;
+
+use super::kernels::{softmax_last_dim, softmax_row};
+
+/// Query rows per task: small enough to spread work over cores, large enough for gemm.
+const ROWS_PER_TASK: usize = 64;
+
+/// One head's slice of a row-major matrix: element (row, j) at `offset + row * stride + j`.
+#[derive(Clone, Copy)]
+struct HeadRows {
+    offset: usize,
+    stride: usize,
+}
+
+struct Block {
+    q: HeadRows,
+    k: HeadRows,
+    v: HeadRows,
+    out: HeadRows,
+    rows: usize,
+}
+
+/// The f32 storage behind `t` and its start offset and row stride (unit column stride).
+fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
+    if t.dtype() != DType::F32 || t.rank() != 2 {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    if !matches!(&*storage, Storage::Cpu(_)) || layout.stride()[1] != 1 {
+        return None;
+    }
+    let (start, stride) = (layout.start_offset(), layout.stride()[0]);
+    Some((storage, start, stride))
+}
+
+fn slice(storage: &Storage) -> &[f32] {
+    match storage {
+        Storage::Cpu(c) => c.as_slice::<f32>().expect("checked f32"),
+        _ => unreachable!("checked cpu"),
+    }
+}
+
+/// Runs the blocks: tk keys per block, head_dim columns, output rows of `out_width`.
+#[allow(clippy::too_many_arguments)]
+fn run_blocks(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    blocks: &[Block],
+    tk: usize,
+    hd: usize,
+    out_len: usize,
+) -> Vec<f32> {
+    let results: Vec<Vec<f32>> = blocks
+        .par_iter()
+        .map(|b| {
+            let mut scores = vec![0f32; b.rows * tk];
+            let mut out = vec![0f32; b.rows * hd];
+            // SAFETY: every pointer plus its strided extent stays inside its slice: the
+            // blocks are built from the tensors' own shapes below.
+            unsafe {
+                gemm::gemm(
+                    b.rows,
+                    tk,
+                    hd,
+                    scores.as_mut_ptr(),
+                    1,
+                    tk as isize,
+                    false,
+                    q.as_ptr().add(b.q.offset),
+                    1,
+                    b.q.stride as isize,
+                    // rhs = k^T: element (j, key) at k[key * stride + j].
+                    k.as_ptr().add(b.k.offset),
+                    b.k.stride as isize,
+                    1,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            scores.chunks_mut(tk).for_each(softmax_row);
+            unsafe {
+                gemm::gemm(
+                    b.rows,
+                    hd,
+                    tk,
+                    out.as_mut_ptr(),
+                    1,
+                    hd as isize,
+                    false,
+                    scores.as_ptr(),
+                    1,
+                    tk as isize,
+                    v.as_ptr().add(b.v.offset),
+                    1,
+                    b.v.stride as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            out
+        })
+        .collect();
+    let mut dst = vec![0f32; out_len];
+    for (b, r) in blocks.iter().zip(results) {
+        for (i, row) in r.chunks(hd).enumerate() {
+            let at = b.out.offset + i * b.out.stride;
+            dst[at..at + hd].copy_from_slice(row);
+        }
+    }
+    dst
+}
+
+fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..rows)
+        .step_by(ROWS_PER_TASK)
+        .map(move |r| (r, ROWS_PER_TASK.min(rows - r)))
+}
+
+/// Token-major attention (the ViT): q [groups * tq, heads * hd], k and v
+/// [groups * tk, heads * hd], each group (camera) attending within itself. Column-sliced
+/// views (e.g. of a fused qkv matrix) are read in place. Returns [groups * tq, heads * hd].
+pub fn token_major(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    groups: usize,
+    heads: usize,
+) -> Result<Tensor> {
+    let (rows_q, width) = q.dims2()?;
+    let rows_k = k.dim(0)?;
+    let (tq, tk, hd) = (rows_q / groups, rows_k / groups, width / heads);
+    if let (Some((qs, q0, qst)), Some((ks, k0, kst)), Some((vs, v0, vst))) =
+        (cpu_rows(q), cpu_rows(k), cpu_rows(v))
+    {
+        let mut blocks = Vec::new();
+        for g in 0..groups {
+            for h in 0..heads {
+                for (r, n) in row_blocks(tq) {
+                    let at = |start: usize, stride: usize, row: usize| HeadRows {
+                        offset: start + row * stride + h * hd,
+                        stride,
+                    };
+                    blocks.push(Block {
+                        q: at(q0, qst, g * tq + r),
+                        k: at(k0, kst, g * tk),
+                        v: at(v0, vst, g * tk),
+                        out: at(0, width, g * tq + r),
+                        rows: n,
+                    });
+                }
+            }
+        }
+        let out = run_blocks(
+            slice(&qs),
+            slice(&ks),
+            slice(&vs),
+            &blocks,
+            tk,
+            hd,
+            rows_q * width,
+        );
+        return Tensor::from_vec(out, (rows_q, width), q.device());
+    }
+    let split = |t: &Tensor, n: usize| -> Result<Tensor> {
+        t.reshape((groups, n, heads, hd))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((groups * heads, n, hd))
+    };
+    let (qh, kh, vh) = (
+        split(&q.contiguous()?, tq)?,
+        split(&k.contiguous()?, tk)?,
+        split(&v.contiguous()?, tk)?,
+    );
+    let o = softmax_last_dim(&qh.matmul(&kh.t()?)?)?.matmul(&vh)?;
+    o.reshape((groups, heads, tq, hd))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((rows_q, width))
+}
+
+/// Head-major grouped-query attention (Gemma): q [heads, tq, hd], k and v
+/// [kv_heads, tk, hd]; query head h uses kv head h / (heads / kv_heads).
+/// Returns [tq, heads * hd].
+pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (heads, tq, hd) = q.dims3()?;
+    let (kv, tk, _) = k.dims3()?;
+    let group = heads / kv;
+    let flat = |t: &Tensor| -> Result<Tensor> {
+        let d = t.dims3()?;
+        t.contiguous()?.reshape((d.0 * d.1, d.2))
+    };
+    let (q2, k2, v2) = (flat(q)?, flat(k)?, flat(v)?);
+    if let (Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
+        (cpu_rows(&q2), cpu_rows(&k2), cpu_rows(&v2))
+    {
+        let mut blocks = Vec::new();
+        for h in 0..heads {
+            let g = h / group;
+            for (r, n) in row_blocks(tq) {
+                blocks.push(Block {
+                    q: HeadRows {
+                        offset: q0 + (h * tq + r) * hd,
+                        stride: hd,
+                    },
+                    k: HeadRows {
+                        offset: k0 + g * tk * hd,
+                        stride: hd,
+                    },
+                    v: HeadRows {
+                        offset: v0 + g * tk * hd,
+                        stride: hd,
+                    },
+                    out: HeadRows {
+                        offset: r * heads * hd + h * hd,
+                        stride: heads * hd,
+                    },
+                    rows: n,
+                });
+            }
+        }
+        let out = run_blocks(
+            slice(&qs),
+            slice(&ks),
+            slice(&vs),
+            &blocks,
+            tk,
+            hd,
+            tq * heads * hd,
+        );
+        return Tensor::from_vec(out, (tq, heads * hd), q.device());
+    }
+    let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
+    let probs = softmax_last_dim(&qg.matmul(&k.t()?)?)?;
+    let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
+    o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn reference(q: &Tensor, k: &Tensor, v: &Tensor) -> Tensor {
+        let p = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
+        p.matmul(v).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    #[test]
+    fn token_major_matches_per_head_reference_on_sliced_views() {
+        let dev = Device::Cpu;
+        let (groups, heads, hd, tq, tk) = (2, 3, 4, 70, 90);
+        let w = heads * hd;
+        // q from a fused [rows, 3w] matrix, as the ViT slices it.
+        let fused = Tensor::randn(0f32, 1.0, (groups * tq, 3 * w), &dev).unwrap();
+        let q = fused.narrow(1, 0, w).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
+        let got = token_major(&q, &k, &v, groups, heads).unwrap();
+        for g in 0..groups {
+            for h in 0..heads {
+                let pick = |t: &Tensor, n: usize| {
+                    t.narrow(0, g * n, n)
+                        .unwrap()
+                        .narrow(1, h * hd, hd)
+                        .unwrap()
+                        .contiguous()
+                        .unwrap()
+                };
+                let want = reference(&pick(&q, tq), &pick(&k, tk), &pick(&v, tk));
+                assert!(max_diff(&pick(&got, tq), &want) < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn head_major_groups_query_heads_per_kv_head() {
+        let dev = Device::Cpu;
+        let (heads, kv, hd, tq, tk) = (4, 2, 8, 130, 150);
+        let q = Tensor::randn(0f32, 1.0, (heads, tq, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let got = head_major(&q, &k, &v).unwrap();
+        for h in 0..heads {
+            let want = reference(
+                &q.get(h).unwrap(),
+                &k.get(h / 2).unwrap(),
+                &v.get(h / 2).unwrap(),
+            );
+            let col = got.narrow(1, h * hd, hd).unwrap();
+            assert!(max_diff(&col, &want) < 1e-5);
+        }
+    }
+}
