@@ -7,10 +7,11 @@
 //! at the `small` preset that made attention cost more than its FLOPs suggest. Queries
 //! must be pre-scaled by 1 / sqrt(head_dim). Other devices use candle's ops.
 
-use candle_core::{DType, Result, Storage, StorageRef, Tensor};
+use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 use super::kernels::{softmax_last_dim, softmax_row};
+use super::linear::{cpu_rows, f32_slice as slice};
 
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
 const ROWS_PER_TASK: usize = 64;
@@ -28,26 +29,6 @@ struct Block {
     v: HeadRows,
     out: HeadRows,
     rows: usize,
-}
-
-/// The f32 storage behind `t` and its start offset and row stride (unit column stride).
-fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
-    if t.dtype() != DType::F32 || t.rank() != 2 {
-        return None;
-    }
-    let (storage, layout) = t.storage_and_layout();
-    if !matches!(&*storage, Storage::Cpu(_)) || layout.stride()[1] != 1 {
-        return None;
-    }
-    let (start, stride) = (layout.start_offset(), layout.stride()[0]);
-    Some((storage, start, stride))
-}
-
-fn slice(storage: &Storage) -> &[f32] {
-    match storage {
-        Storage::Cpu(c) => c.as_slice::<f32>().expect("checked f32"),
-        _ => unreachable!("checked cpu"),
-    }
 }
 
 /// Runs the blocks: tk keys per block, head_dim columns, output rows of `out_width`.

@@ -8,6 +8,7 @@ use super::attention;
 use super::config::GemmaConfig;
 use super::error::Result;
 use super::kernels;
+use super::linear as dense;
 use super::vit::transposed;
 use super::weights::Weights;
 
@@ -201,10 +202,11 @@ impl GemmaStack {
         }
     }
 
-    fn residual(x: &Tensor, y: &Tensor, gate: Option<Tensor>) -> Result<Tensor> {
+    /// x + (input @ w) * gate, or x + input @ w in one accumulating gemm without a gate.
+    fn residual(x: &Tensor, input: &Tensor, w: &Tensor, gate: Option<Tensor>) -> Result<Tensor> {
         Ok(match gate {
-            Some(g) => (x + y.broadcast_mul(&g)?)?,
-            None => (x + y)?,
+            Some(g) => (x + dense::linear(input, w, None, None)?.broadcast_mul(&g)?)?,
+            None => dense::linear(input, w, None, Some(x))?,
         })
     }
 
@@ -231,8 +233,7 @@ impl GemmaStack {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
-            let qkv = h
-                .matmul(&layer.w_qkv)?
+            let qkv = dense::linear(&h, &layer.w_qkv, None, None)?
                 .reshape((t, heads + 2 * kv, hd))?
                 .transpose(0, 1)?
                 .contiguous()?;
@@ -258,10 +259,10 @@ impl GemmaStack {
                 None => (k, v),
             };
             let attn = attention::head_major(&q, &k_all, &v_all)?;
-            x = Self::residual(&x, &attn.matmul(&layer.w_o)?, gate)?;
+            x = Self::residual(&x, &attn, &layer.w_o, gate)?;
             let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
-            let act = kernels::gated_gelu(&h.matmul(&layer.w_gate_up)?)?;
-            x = Self::residual(&x, &act.matmul(&layer.w_down)?, gate)?;
+            let act = kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
+            x = Self::residual(&x, &act, &layer.w_down, gate)?;
         }
         let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
         Ok((Some(out), own))

@@ -63,6 +63,21 @@ fn gelu_bias_row_generic(row: &mut [f32], bias: &[f32]) {
 with_avx2!(gelu_bias_row, gelu_bias_row_generic, (row: &mut [f32], bias: &[f32]));
 
 #[inline(always)]
+fn gelu_row_generic(row: &mut [f32]) {
+    for v in row.iter_mut() {
+        *v = gelu_one(*v);
+    }
+}
+with_avx2!(gelu_row_dispatch, gelu_row_generic, (row: &mut [f32]));
+
+/// GELU (tanh form) of a slice of rows in place, split over rayon.
+pub fn gelu_in_place(values: &mut [f32], width: usize) {
+    values
+        .par_chunks_mut(width * rows_per_task(width))
+        .for_each(gelu_row_dispatch);
+}
+
+#[inline(always)]
 fn gated_gelu_row_generic(src: &[f32], out: &mut [f32]) {
     let (gate, up) = src.split_at(out.len());
     for ((o, g), u) in out.iter_mut().zip(gate).zip(up) {

@@ -10,6 +10,7 @@ pub mod flops;
 pub mod gemma;
 pub mod image;
 pub mod kernels;
+pub mod linear;
 pub mod policy;
 pub mod reuse;
 pub mod sampler;

@@ -10,6 +10,7 @@ use super::attention;
 use super::config::VisionConfig;
 use super::error::{ModelError, Result};
 use super::kernels;
+use super::linear as dense;
 use super::reuse::{row_cosines, select_least_similar, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
 
@@ -20,11 +21,7 @@ pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
 
 /// x @ w + b for rows x.
 pub(crate) fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let y = x.matmul(w)?;
-    Ok(match b {
-        Some(b) => y.broadcast_add(b)?,
-        None => y,
-    })
+    Ok(dense::linear(x, w, b, None)?)
 }
 
 struct VitLayer {
@@ -167,8 +164,13 @@ impl Vit {
 
     fn mlp(&self, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
         let n = self.layer_norm(h, &layer.ln2)?;
-        let a = kernels::gelu_bias(&n.matmul(&layer.w_fc1)?, &layer.b_fc1)?;
-        Ok((h + linear(&a, &layer.w_fc2, Some(&layer.b_fc2))?)?)
+        let a = dense::linear_gelu(&n, &layer.w_fc1, &layer.b_fc1)?;
+        Ok(dense::linear(
+            &a,
+            &layer.w_fc2,
+            Some(&layer.b_fc2),
+            Some(h),
+        )?)
     }
 
     fn split_qkv(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {

@@ -1,0 +1,184 @@
+//! Dense layers for the CPU hot path.
+//!
+//! candle's `matmul` zero-fills its output and `broadcast_add` / `+` each make one more
+//! pass over it. Here one `gemm` accumulates into an output pre-filled with the bias (and
+//! the residual), and GELU runs in place on the result. Weights are `[in, out]`
+//! contiguous; inputs may be row-strided views. Other devices use candle's ops.
+
+use candle_core::{DType, Result, Storage, StorageRef, Tensor};
+use rayon::prelude::*;
+
+use super::kernels;
+
+/// The f32 CPU storage behind a 2-D tensor with unit column stride: (storage, start, row stride).
+pub(crate) fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
+    if t.dtype() != DType::F32 || t.rank() != 2 {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    if !matches!(&*storage, Storage::Cpu(_)) || layout.stride()[1] != 1 {
+        return None;
+    }
+    let (start, stride) = (layout.start_offset(), layout.stride()[0]);
+    Some((storage, start, stride))
+}
+
+pub(crate) fn f32_slice(storage: &Storage) -> &[f32] {
+    match storage {
+        Storage::Cpu(c) => c.as_slice::<f32>().expect("checked f32 storage"),
+        _ => unreachable!("checked cpu storage"),
+    }
+}
+
+fn contiguous_values(t: &Tensor) -> Option<Vec<f32>> {
+    if t.dtype() != DType::F32 || !t.device().is_cpu() {
+        return None;
+    }
+    t.flatten_all().ok()?.to_vec1().ok()
+}
+
+/// x @ w (+ bias) (+ residual) via one accumulating gemm, or None off the CPU path.
+fn fused(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+) -> Option<(Vec<f32>, usize, usize)> {
+    let (m, k) = x.dims2().ok()?;
+    let (k2, n) = w.dims2().ok()?;
+    if k != k2 || !w.is_contiguous() {
+        return None;
+    }
+    let mut dst = match residual {
+        Some(r) if r.dims() == [m, n] => contiguous_values(r)?,
+        Some(_) => return None,
+        None => vec![0f32; 0],
+    };
+    let bias = match bias {
+        Some(b) if b.dims() == [n] => Some(contiguous_values(b)?),
+        Some(_) => return None,
+        None => None,
+    };
+    let read_dst = residual.is_some() || bias.is_some();
+    match (&bias, residual.is_some()) {
+        (Some(b), true) => dst
+            .par_chunks_mut(n)
+            .for_each(|row| row.iter_mut().zip(b).for_each(|(d, b)| *d += b)),
+        (Some(b), false) => {
+            dst.reserve_exact(m * n);
+            for _ in 0..m {
+                dst.extend_from_slice(b);
+            }
+        }
+        // gemm overwrites the output when read_dst is false, so it need not be zeroed first.
+        (None, false) => {
+            dst.reserve_exact(m * n);
+            // SAFETY: f32 has no invalid bit patterns and every element is written by gemm.
+            unsafe { dst.set_len(m * n) };
+        }
+        (None, true) => {}
+    }
+    let (xs, x0, xst) = cpu_rows(x)?;
+    let (ws, w0, _) = cpu_rows(w)?;
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: x is m rows of k values `xst` apart, w is k x n contiguous, dst is m x n.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            read_dst,
+            f32_slice(&xs).as_ptr().add(x0),
+            1,
+            xst as isize,
+            f32_slice(&ws).as_ptr().add(w0),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+    Some((dst, m, n))
+}
+
+/// `x @ w + bias + residual` for rows x [M, K] and w [K, N].
+pub fn linear(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+) -> Result<Tensor> {
+    if let Some((v, m, n)) = fused(x, w, bias, residual) {
+        return Tensor::from_vec(v, (m, n), x.device());
+    }
+    let mut y = x.matmul(w)?;
+    if let Some(b) = bias {
+        y = y.broadcast_add(b)?;
+    }
+    match residual {
+        Some(r) => y + r,
+        None => Ok(y),
+    }
+}
+
+/// `gelu_tanh(x @ w + bias)`.
+pub fn linear_gelu(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if let Some((mut v, m, n)) = fused(x, w, Some(bias), None) {
+        kernels::gelu_in_place(&mut v, n);
+        return Tensor::from_vec(v, (m, n), x.device());
+    }
+    x.matmul(w)?.broadcast_add(bias)?.gelu()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    #[test]
+    fn fused_linear_matches_candle_ops() {
+        let dev = Device::Cpu;
+        let wide = Tensor::randn(0f32, 1.0, (9, 20), &dev).unwrap();
+        let x = wide.narrow(1, 3, 7).unwrap(); // a row-strided view
+        let w = Tensor::randn(0f32, 1.0, (7, 5), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 5, &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (9, 5), &dev).unwrap();
+        let plain = x.contiguous().unwrap().matmul(&w).unwrap();
+        assert!(max_diff(&linear(&x, &w, None, None).unwrap(), &plain) < 1e-5);
+        let with_b = plain.broadcast_add(&b).unwrap();
+        assert!(max_diff(&linear(&x, &w, Some(&b), None).unwrap(), &with_b) < 1e-5);
+        let with_r = (&with_b + &r).unwrap();
+        assert!(max_diff(&linear(&x, &w, Some(&b), Some(&r)).unwrap(), &with_r) < 1e-5);
+        assert!(
+            max_diff(
+                &linear(&x, &w, None, Some(&r)).unwrap(),
+                &(&plain + &r).unwrap()
+            ) < 1e-5
+        );
+        let g = linear_gelu(&x, &w, &b).unwrap();
+        assert!(max_diff(&g, &with_b.gelu().unwrap()) < 1e-4);
+    }
+}
