@@ -477,10 +477,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             args.acts
         );
     }
-    let device = Device::Cpu;
+    let device = crate::model::policy::default_device()?;
     let load = LoadOptions {
         adapter: args.adapter.clone(),
         tokenizer: args.tokenizer.clone(),
+        no_adapter: false,
     };
     let t = Instant::now();
     let policy = Policy::load(&args.model, &load, &device)?;

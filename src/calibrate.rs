@@ -501,10 +501,11 @@ pub fn save_adaptor(adaptor: &Adaptor, path: &Path) -> anyhow::Result<()> {
 
 pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let start = Instant::now();
-    let device = Device::cuda_if_available(0)?;
+    let device = crate::model::policy::default_device()?;
     let load = LoadOptions {
         adapter: None,
         tokenizer: args.tokenizer.clone(),
+        no_adapter: true,
     };
     let policy = Policy::load(&args.model, &load, &device)
         .with_context(|| format!("loading model `{}`", args.model))?;

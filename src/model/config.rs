@@ -210,13 +210,13 @@ impl ModelConfig {
     pub fn validate(&self) -> Result<()> {
         let err = |m: String| Err(ModelError::Config(m));
         let v = &self.vision;
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return err(format!(
                 "vision.image_size {} is not a multiple of vision.patch_size {}",
                 v.image_size, v.patch_size
             ));
         }
-        if v.num_heads == 0 || v.width % v.num_heads != 0 {
+        if v.num_heads == 0 || !v.width.is_multiple_of(v.num_heads) {
             return err(format!(
                 "vision.width {} is not a multiple of vision.num_heads {}",
                 v.width, v.num_heads
@@ -252,7 +252,7 @@ impl ModelConfig {
         if self.vlm.vocab_size == 0 {
             return err("vlm.vocab_size must be positive".into());
         }
-        if self.expert.width % 2 != 0 {
+        if !self.expert.width.is_multiple_of(2) {
             return err("expert.width must be even (sinusoidal time embedding)".into());
         }
         if self.cameras.is_empty() {

@@ -55,14 +55,6 @@ macro_rules! with_avx2 {
 }
 
 #[inline(always)]
-fn gelu_bias_row_generic(row: &mut [f32], bias: &[f32]) {
-    for (v, b) in row.iter_mut().zip(bias) {
-        *v = gelu_one(*v + *b);
-    }
-}
-with_avx2!(gelu_bias_row, gelu_bias_row_generic, (row: &mut [f32], bias: &[f32]));
-
-#[inline(always)]
 fn gelu_row_generic(row: &mut [f32]) {
     for v in row.iter_mut() {
         *v = gelu_one(*v);
@@ -142,20 +134,6 @@ fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
     cpu.as_slice::<f32>().ok().map(|s| s[start..end].to_vec())
 }
 
-/// `gelu_tanh(x + bias)` with `bias` broadcast over the last dimension.
-pub fn gelu_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let x = &x.contiguous()?;
-    let width = x.dim(D::Minus1)?;
-    if let (Some(mut v), Some(b)) = (cpu_values(x), cpu_values(bias)) {
-        if b.len() == width {
-            v.par_chunks_mut(width * rows_per_task(width))
-                .for_each(|rows| rows.chunks_mut(width).for_each(|r| gelu_bias_row(r, &b)));
-            return Tensor::from_vec(v, x.shape(), x.device());
-        }
-    }
-    x.broadcast_add(bias)?.gelu()
-}
-
 /// Gemma's gated MLP activation: input rows are `[gate | up]`, output `gelu(gate) * up`.
 pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
     let gate_up = &gate_up.contiguous()?;
@@ -231,31 +209,17 @@ mod tests {
     }
 
     #[test]
-    fn gelu_bias_matches_closed_form() {
-        let dev = Device::Cpu;
-        let xs: Vec<f32> = (0..600).map(|i| (i as f32 - 300.0) * 0.037).collect();
-        let bias: Vec<f32> = (0..6).map(|i| i as f32 * 0.1 - 0.2).collect();
-        let x = Tensor::from_vec(xs.clone(), (100, 6), &dev).unwrap();
-        let b = Tensor::from_vec(bias.clone(), 6, &dev).unwrap();
-        let y: Vec<f32> = gelu_bias(&x, &b)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        for (i, (x, y)) in xs.iter().zip(&y).enumerate() {
-            let want = gelu_ref(x + bias[i % 6]);
-            assert!(
-                (want - y).abs() < 1e-5 * (1.0 + want.abs()),
-                "{x}: {y} vs {want}"
-            );
+    fn gelu_matches_closed_form() {
+        let mut xs: Vec<f32> = (0..600).map(|i| (i as f32 - 300.0) * 0.037).collect();
+        let want: Vec<f32> = xs.iter().map(|&x| gelu_ref(x)).collect();
+        gelu_in_place(&mut xs, 6);
+        for (y, w) in xs.iter().zip(&want) {
+            assert!((w - y).abs() < 1e-5 * (1.0 + w.abs()), "{y} vs {w}");
         }
         // Large negative inputs give 0, not NaN.
-        let big = Tensor::new(&[[-1e4f32, 1e4]], &dev).unwrap();
-        let z = Tensor::zeros(2, DType::F32, &dev).unwrap();
-        let y: Vec<Vec<f32>> = gelu_bias(&big, &z).unwrap().to_vec2().unwrap();
-        assert!(y[0][0].abs() < 1e-30);
-        assert_eq!(y[0][1], 1e4);
+        let mut big = vec![-1e4f32, 1e4];
+        gelu_in_place(&mut big, 2);
+        assert!(big[0].abs() < 1e-30 && big[1] == 1e4);
     }
 
     #[test]

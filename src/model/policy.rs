@@ -100,6 +100,13 @@ pub struct LoadOptions {
     pub adapter: Option<PathBuf>,
     /// Overrides `tokenizer.json` in the model directory.
     pub tokenizer: Option<PathBuf>,
+    /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
+    pub no_adapter: bool,
+}
+
+/// CUDA device 0 in a `cuda` build when one is present, else the CPU.
+pub fn default_device() -> Result<Device> {
+    Ok(Device::cuda_if_available(0)?)
 }
 
 pub struct Policy {
@@ -170,10 +177,13 @@ impl Policy {
         };
         let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
         policy.weights_source = source;
-        let adapter_path = opts
-            .adapter
-            .clone()
-            .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors")));
+        let adapter_path = match opts.no_adapter {
+            true => None,
+            false => opts
+                .adapter
+                .clone()
+                .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors"))),
+        };
         match adapter_path {
             Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
                 &p,

@@ -476,3 +476,38 @@ fn two_step_with_a_fitted_adaptor_differs_from_plain() {
         "an unfitted adaptor is plain two-step"
     );
 }
+
+#[test]
+fn model_directory_adapter_is_loaded_unless_skipped() {
+    use crate::model::adapter::Adaptor;
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
+    let path = dir.path().to_str().unwrap();
+    // No weights file: the directory's config gets seeded weights.
+    let p = Policy::load(path, &LoadOptions::default(), &Device::Cpu).unwrap();
+    assert!(p.adaptor().is_none() && p.weights_source().starts_with("seeded"));
+    Adaptor::new_unfitted(10, 8, 4, 0, &Device::Cpu)
+        .unwrap()
+        .save(&dir.path().join("adapter.safetensors"))
+        .unwrap();
+    assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu)
+        .unwrap()
+        .adaptor()
+        .is_some());
+    std::fs::write(dir.path().join("adapter.safetensors"), b"corrupt").unwrap();
+    assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu).is_err());
+    let skip = LoadOptions {
+        no_adapter: true,
+        ..Default::default()
+    };
+    assert!(Policy::load(path, &skip, &Device::Cpu)
+        .unwrap()
+        .adaptor()
+        .is_none());
+    let missing = LoadOptions {
+        adapter: Some(dir.path().join("nope.safetensors")),
+        ..Default::default()
+    };
+    assert!(Policy::load(path, &missing, &Device::Cpu).is_err());
+}

@@ -25,13 +25,6 @@ impl Sampler {
             Sampler::TwoStep => 2,
         }
     }
-
-    pub fn describe(&self) -> String {
-        match self {
-            Sampler::Euler { steps } => format!("euler-{steps}"),
-            Sampler::TwoStep => "two-step".into(),
-        }
-    }
 }
 
 impl std::str::FromStr for Sampler {

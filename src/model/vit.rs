@@ -4,7 +4,7 @@
 //! transposed ([in, out], contiguous) and q/k/v are fused into one matmul; the query part
 //! is pre-scaled by 1/sqrt(head_dim) so attention needs no separate scaling pass.
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{Tensor, D};
 
 use super::attention;
 use super::config::VisionConfig;
@@ -321,13 +321,4 @@ impl Vit {
             recomputed: cameras * per_image,
         })
     }
-}
-
-/// Convenience for tests and tools: a zero patch batch for `cameras` images.
-pub fn zero_patches(cfg: &VisionConfig, cameras: usize, device: &Device) -> Result<Tensor> {
-    Ok(Tensor::zeros(
-        (cameras * cfg.tokens_per_image(), cfg.patch_features()),
-        candle_core::DType::F32,
-        device,
-    )?)
 }

@@ -288,10 +288,6 @@ impl Weights {
         Ok(Weights { tensors })
     }
 
-    pub fn from_tensors(tensors: HashMap<String, Tensor>) -> Weights {
-        Weights { tensors }
-    }
-
     pub fn save(&self, path: &Path) -> Result<()> {
         candle_core::safetensors::save(&self.tensors, path).map_err(|e| ModelError::io(path, e))
     }
