@@ -18,6 +18,9 @@ pub mod tokenizer;
 pub mod vit;
 pub mod weights;
 
+#[cfg(test)]
+mod test_util;
+
 pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};
 pub use image::ImageView;

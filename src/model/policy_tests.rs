@@ -2,6 +2,7 @@
 
 use super::*;
 use crate::model::reuse::ReuseMode;
+use crate::model::test_util::max_rel_diff;
 use crate::model::weights::VISION;
 use rand::Rng;
 
@@ -52,19 +53,6 @@ fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
         reuse,
         seed: Some(7),
     }
-}
-
-fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
-    let diff: f32 = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
-    let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
-    diff / scale
 }
 
 const STATE: [f32; 5] = [0.1, -0.2, 0.3, 0.0, 0.5];
@@ -510,4 +498,12 @@ fn model_directory_adapter_is_loaded_unless_skipped() {
         ..Default::default()
     };
     assert!(Policy::load(path, &missing, &Device::Cpu).is_err());
+}
+
+#[test]
+fn policy_is_shared_across_threads_and_sessions_move_between_them() {
+    fn shared<T: Send + Sync>() {}
+    fn movable<T: Send>() {}
+    shared::<Policy>();
+    movable::<ReuseState>();
 }

@@ -55,6 +55,20 @@ fn push_linear(specs: &mut Vec<TensorSpec>, name: &str, out: usize, inp: usize, 
     }
 }
 
+/// A LayerNorm's scale (near one) and shift.
+fn push_layer_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize) {
+    specs.push(TensorSpec {
+        name: format!("{name}.weight"),
+        shape: vec![width],
+        init: Init::NearOne,
+    });
+    specs.push(TensorSpec {
+        name: format!("{name}.bias"),
+        shape: vec![width],
+        init: Init::Small,
+    });
+}
+
 /// A Gemma RMSNorm: a plain (1 + w) scale, or pi0.5's adaRMS `dense` projection of the time.
 fn push_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize, ada_cond: Option<usize>) {
     match ada_cond {
@@ -148,16 +162,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     for i in 0..v.depth {
         let l = format!("{VISION}encoder.layers.{i}.");
         for norm in ["layer_norm1", "layer_norm2"] {
-            s.push(TensorSpec {
-                name: format!("{l}{norm}.weight"),
-                shape: vec![v.width],
-                init: Init::NearOne,
-            });
-            s.push(TensorSpec {
-                name: format!("{l}{norm}.bias"),
-                shape: vec![v.width],
-                init: Init::Small,
-            });
+            push_layer_norm(&mut s, &format!("{l}{norm}"), v.width);
         }
         for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
             push_linear(
@@ -171,16 +176,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         push_linear(&mut s, &format!("{l}mlp.fc1"), v.mlp_dim, v.width, true);
         push_linear(&mut s, &format!("{l}mlp.fc2"), v.width, v.mlp_dim, true);
     }
-    s.push(TensorSpec {
-        name: format!("{VISION}post_layernorm.weight"),
-        shape: vec![v.width],
-        init: Init::NearOne,
-    });
-    s.push(TensorSpec {
-        name: format!("{VISION}post_layernorm.bias"),
-        shape: vec![v.width],
-        init: Init::Small,
-    });
+    push_layer_norm(&mut s, &format!("{VISION}post_layernorm"), v.width);
     push_linear(
         &mut s,
         PROJECTOR.trim_end_matches('.'),
