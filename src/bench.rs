@@ -169,20 +169,19 @@ fn mean_row_cosine(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
     Ok(c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64)
 }
 
-/// Dense f32 matmul throughput at the ViT MLP's shape, measured now.
+/// Dense f32 matmul throughput at the ViT MLP's shape, measured now: the best of 30
+/// runs, so a moment of load from elsewhere on a shared machine does not lower it.
 fn matmul_gflops(device: &Device, rows: usize, k: usize, n: usize) -> anyhow::Result<f64> {
     let a = Tensor::randn(0f32, 1.0, (rows, k), device)?;
     let b = Tensor::randn(0f32, 1.0, (k, n), device)?;
-    let mut times = Vec::new();
-    for i in 0..25 {
+    let mut best = f64::INFINITY;
+    for _ in 0..30 {
         let t = Instant::now();
         let _ = a.matmul(&b)?;
         device.synchronize()?;
-        if i >= 5 {
-            times.push(t.elapsed().as_secs_f64());
-        }
+        best = best.min(t.elapsed().as_secs_f64());
     }
-    Ok(2.0 * (rows * k * n) as f64 / median(&times).unwrap() / 1e9)
+    Ok(2.0 * (rows * k * n) as f64 / best / 1e9)
 }
 
 struct Frames {
@@ -253,12 +252,17 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
     let cfg = policy.config().clone();
     let frames = make_frames(policy, args, args.acts.max(1) + args.warmup);
     let (warm, measured) = frames.frames.split_at(args.warmup);
-    let matmul = matmul_gflops(
-        policy.device(),
-        cfg.cameras.len() * cfg.vision.tokens_per_image(),
-        cfg.vision.width,
-        cfg.vision.mlp_dim,
-    )?;
+    let rows_all = cfg.cameras.len() * cfg.vision.tokens_per_image();
+    let reference = || {
+        matmul_gflops(
+            policy.device(),
+            rows_all,
+            cfg.vision.width,
+            cfg.vision.mlp_dim,
+        )
+    };
+    // Measured before and after the rows; the better of the two is the machine's figure.
+    let matmul_before = reference()?;
     let cams = cfg.cameras.len();
     let per_image = ReuseConfig {
         rho: args.rho,
@@ -313,6 +317,7 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
         rows.push(summarise(&cfg, c, &outs, &baseline, cams, per_image)?);
     }
     bar.finish_and_clear();
+    let matmul = matmul_before.max(reference()?);
     Ok(Report {
         preset: cfg.name.clone(),
         acts: measured.len(),

@@ -14,7 +14,7 @@ use super::kernels::{softmax_last_dim, softmax_row};
 use super::linear::{cpu_rows, f32_slice as slice};
 
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
-const ROWS_PER_TASK: usize = 64;
+const ROWS_PER_TASK: usize = 128;
 
 /// One head's slice of a row-major matrix: element (row, j) at `offset + row * stride + j`.
 #[derive(Clone, Copy)]
