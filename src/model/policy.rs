@@ -81,6 +81,23 @@ pub struct InferOutput {
     pub image_tokens: Tensor,
 }
 
+/// What a client needs to know about the loaded model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelMetadata {
+    pub name: String,
+    pub variant: &'static str,
+    pub cameras: Vec<String>,
+    pub image_size: usize,
+    pub action_horizon: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub max_prompt_tokens: usize,
+    /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
+    pub adaptor_fitted: bool,
+    pub tokenizer: &'static str,
+    pub weights: String,
+}
+
 /// An observation checked and converted for the model.
 pub struct Prepared {
     /// [cameras * tokens, 3 * patch * patch] in [-1, 1].
@@ -249,6 +266,23 @@ impl Policy {
     }
     pub fn weights_source(&self) -> &str {
         &self.weights_source
+    }
+
+    pub fn metadata(&self) -> ModelMetadata {
+        let c = &self.cfg;
+        ModelMetadata {
+            name: c.name.clone(),
+            variant: c.variant.as_str(),
+            cameras: c.cameras.clone(),
+            image_size: c.vision.image_size,
+            action_horizon: c.action_horizon,
+            action_dim: c.action_dim,
+            state_dim: c.state_dim,
+            max_prompt_tokens: c.max_prompt_tokens,
+            adaptor_fitted: self.adaptor.is_some(),
+            tokenizer: self.tokenizer.name(),
+            weights: self.weights_source.clone(),
+        }
     }
 
     /// Validates an observation and converts it for the model. Errors name the field.

@@ -444,7 +444,7 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
 }
 
 #[test]
-fn two_step_with_a_fitted_adaptor_differs_from_plain() {
+fn an_unfitted_adaptor_is_plain_two_step() {
     use crate::model::adapter::Adaptor;
     let mut p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
