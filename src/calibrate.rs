@@ -33,7 +33,7 @@ use crate::model::adapter::{
     fit, relative_l2, Adaptor, CalibrationSample, FitOptions, TwoStepCoefficients,
 };
 use crate::model::sampler::{euler, two_step};
-use crate::model::{ImageView, LoadOptions, ModelConfig, Observation, Policy};
+use crate::model::{LoadOptions, ModelConfig, OwnedObservation, Policy};
 use crate::synthetic::{SyntheticConfig, SyntheticStream};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -81,35 +81,6 @@ pub struct CalibrateArgs {
     /// Also write the table as JSON here.
     #[arg(long, env = "VLA_CALIBRATE_JSON")]
     pub json: Option<PathBuf>,
-}
-
-/// An observation that owns its buffers, so synthetic and recorded sources look the same.
-#[derive(Debug, Clone)]
-pub struct OwnedObservation {
-    /// (camera, height, width, RGB8 HWC bytes).
-    pub images: Vec<(String, usize, usize, Vec<u8>)>,
-    pub state: Vec<f32>,
-    pub prompt: String,
-}
-
-impl OwnedObservation {
-    pub fn view(&self) -> crate::model::Result<Observation<'_>> {
-        let images = self
-            .images
-            .iter()
-            .map(|(cam, h, w, data)| {
-                Ok((
-                    cam.as_str(),
-                    ImageView::new(*h, *w, data, &format!("images.{cam}"))?,
-                ))
-            })
-            .collect::<crate::model::Result<_>>()?;
-        Ok(Observation {
-            images,
-            state: &self.state,
-            prompt: &self.prompt,
-        })
-    }
 }
 
 /// Noise seed of sample `index`: distinct per sample and per run seed, reproducible.

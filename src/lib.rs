@@ -2,10 +2,12 @@
 //!
 //! - [`model`]: the pi0 / pi0.5 policy (ViT with temporal token reuse, prefix LLM,
 //!   action expert, samplers).
+//! - [`engine`]: sessions, the bounded request queue and the model workers.
 //! - [`bench`], [`calibrate`]: the benchmark and adaptor-fitting subcommands.
 //! - [`synthetic`]: a temporally coherent synthetic camera stream.
 
 pub mod bench;
 pub mod calibrate;
+pub mod engine;
 pub mod model;
 pub mod synthetic;

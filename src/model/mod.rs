@@ -25,8 +25,8 @@ pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};
 pub use image::ImageView;
 pub use policy::{
-    InferOptions, InferOutput, LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts,
-    StageTimings,
+    InferOptions, InferOutput, LoadOptions, ModelMetadata, Observation, OwnedObservation, Policy,
+    ReuseFacts, StageTimings,
 };
 pub use reuse::{ChunkKind, ReuseConfig, ReuseMode, ReuseState};
 pub use sampler::Sampler;

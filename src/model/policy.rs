@@ -28,6 +28,36 @@ pub struct Observation<'a> {
     pub prompt: &'a str,
 }
 
+/// An observation that owns its buffers, for queues, recorded
+/// calibration data and synthetic streams.
+#[derive(Debug, Clone)]
+pub struct OwnedObservation {
+    /// (camera, height, width, RGB8 HWC bytes).
+    pub images: Vec<(String, usize, usize, Vec<u8>)>,
+    pub state: Vec<f32>,
+    pub prompt: String,
+}
+
+impl OwnedObservation {
+    pub fn view(&self) -> Result<Observation<'_>> {
+        let images = self
+            .images
+            .iter()
+            .map(|(cam, h, w, data)| {
+                Ok((
+                    cam.as_str(),
+                    ImageView::new(*h, *w, data, &format!("images.{cam}"))?,
+                ))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Observation {
+            images,
+            state: &self.state,
+            prompt: &self.prompt,
+        })
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InferOptions {
     pub sampler: Sampler,

@@ -1,0 +1,14 @@
+//! The serving core shared by every transport: sessions with bounded reuse caches, the
+//! model on worker threads behind a bounded queue, and one error type.
+
+mod backend;
+mod error;
+mod runner;
+mod sessions;
+
+pub use backend::Backend;
+pub use error::EngineError;
+pub use runner::{ActRequest, ActResponse, Engine, EngineConfig, EngineStats};
+pub use sessions::{
+    EvictionReason, Session, SessionLimits, SessionStore, StoreStats, MAX_SESSION_ID_BYTES,
+};

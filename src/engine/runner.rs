@@ -1,0 +1,270 @@
+//! The engine: the model on dedicated worker threads behind a bounded queue, sessions
+//! served in arrival order, and the bookkeeping transports report (queue depth,
+//! in-flight requests, session stats).
+
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::backend::Backend;
+use super::error::EngineError;
+use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
+use crate::model::{InferOptions, InferOutput, OwnedObservation, Sampler};
+
+#[derive(Debug, Clone, Copy)]
+pub struct EngineConfig {
+    /// Requests waiting for a worker; one more is refused at once.
+    pub queue_depth: usize,
+    /// Model worker threads (each Act already uses every core through rayon).
+    pub workers: usize,
+    pub limits: SessionLimits,
+    /// Sampler and reuse settings of requests that do not override them.
+    pub defaults: InferOptions,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig {
+            queue_depth: 64,
+            workers: 1,
+            limits: SessionLimits::default(),
+            defaults: InferOptions::default(),
+        }
+    }
+}
+
+pub struct ActRequest {
+    pub observation: OwnedObservation,
+    pub sampler: Option<Sampler>,
+    pub seed: Option<u64>,
+}
+
+pub struct ActResponse {
+    pub session_id: String,
+    pub output: InferOutput,
+    /// Time between entering the queue and a worker taking the request.
+    pub queue: Duration,
+}
+
+type Job = Box<dyn FnOnce() + Send>;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EngineStats {
+    pub queue_depth: usize,
+    pub inflight: usize,
+    pub store: StoreStats,
+}
+
+pub struct Engine {
+    backend: Arc<dyn Backend>,
+    sessions: Arc<SessionStore>,
+    jobs: Mutex<Option<SyncSender<Job>>>,
+    queued: Arc<AtomicUsize>,
+    inflight: AtomicUsize,
+    accepting: AtomicBool,
+    config: EngineConfig,
+    workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+/// Decrements a counter when dropped, so every exit path of a request counts.
+struct Counted<'a>(&'a AtomicUsize);
+impl Drop for Counted<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+fn worker_loop(rx: Arc<Mutex<Receiver<Job>>>, queued: Arc<AtomicUsize>) {
+    loop {
+        let job = match rx.lock().unwrap().recv() {
+            Ok(job) => job,
+            Err(_) => return, // the engine is gone
+        };
+        queued.fetch_sub(1, Ordering::SeqCst);
+        job();
+    }
+}
+
+impl Engine {
+    pub fn new(backend: Arc<dyn Backend>, config: EngineConfig) -> Result<Engine, EngineError> {
+        if config.queue_depth == 0 || config.workers == 0 {
+            return Err(EngineError::Internal(
+                "queue_depth and workers must be at least 1".into(),
+            ));
+        }
+        if let Some(r) = &config.defaults.reuse {
+            r.validate().map_err(|m| EngineError::InvalidInput {
+                field: "reuse".into(),
+                message: m,
+            })?;
+        }
+        let (tx, rx) = sync_channel::<Job>(config.queue_depth);
+        let rx = Arc::new(Mutex::new(rx));
+        let queued = Arc::new(AtomicUsize::new(0));
+        let workers = (0..config.workers)
+            .map(|i| {
+                let (rx, queued) = (rx.clone(), queued.clone());
+                std::thread::Builder::new()
+                    .name(format!("vla-model-{i}"))
+                    .spawn(move || worker_loop(rx, queued))
+                    .map_err(|e| EngineError::Internal(format!("spawning a model worker: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Engine {
+            backend,
+            sessions: Arc::new(SessionStore::new(config.limits)),
+            jobs: Mutex::new(Some(tx)),
+            queued,
+            inflight: AtomicUsize::new(0),
+            accepting: AtomicBool::new(true),
+            config,
+            workers: Mutex::new(workers),
+        })
+    }
+
+    pub fn backend(&self) -> &dyn Backend {
+        self.backend.as_ref()
+    }
+    pub fn sessions(&self) -> &SessionStore {
+        &self.sessions
+    }
+    pub fn config(&self) -> &EngineConfig {
+        &self.config
+    }
+    pub fn is_accepting(&self) -> bool {
+        self.accepting.load(Ordering::SeqCst)
+    }
+
+    pub fn stats(&self) -> EngineStats {
+        EngineStats {
+            queue_depth: self.queued.load(Ordering::SeqCst),
+            inflight: self.inflight.load(Ordering::SeqCst),
+            store: self.sessions.stats(),
+        }
+    }
+
+    /// One Act on session `session_id` (opened cold if unknown; a new id when None).
+    /// Waits for the session's earlier requests, then for a worker; a full queue fails
+    /// at once, and a request whose caller went away or whose deadline passed is dropped
+    /// before it reaches the model.
+    pub async fn act(
+        &self,
+        session_id: Option<&str>,
+        req: ActRequest,
+        deadline: Option<Instant>,
+    ) -> Result<ActResponse, EngineError> {
+        if !self.is_accepting() {
+            return Err(EngineError::ShuttingDown);
+        }
+        self.inflight.fetch_add(1, Ordering::SeqCst);
+        let _inflight = Counted(&self.inflight);
+        let entry = match session_id {
+            Some(id) => self.sessions.get_or_open(id)?,
+            None => self.sessions.open()?,
+        };
+        let guard = entry.session.clone().lock_owned().await;
+        let opts = InferOptions {
+            sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
+            seed: req.seed,
+            ..self.config.defaults
+        };
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let (backend, sessions) = (self.backend.clone(), self.sessions.clone());
+        let enqueued = Instant::now();
+        let job: Job = Box::new(move || {
+            if tx.is_closed() {
+                return; // the client went away while queued
+            }
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                let _ = tx.send(Err(EngineError::DeadlineExceeded));
+                return;
+            }
+            let queue = enqueued.elapsed();
+            let mut guard = guard;
+            let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                let obs = req.observation.view()?;
+                backend.infer(&mut guard.state, &obs, &opts)
+            }));
+            let result = match result {
+                Ok(r) => r.map_err(EngineError::from),
+                Err(_) => {
+                    guard.state.clear();
+                    Err(EngineError::Internal(
+                        "the model panicked on this request".into(),
+                    ))
+                }
+            };
+            finish(&sessions, &entry, &mut guard.state);
+            drop(guard);
+            let _ = tx.send(result.map(|output| ActResponse {
+                session_id: entry.id.clone(),
+                output,
+                queue,
+            }));
+        });
+        self.submit(job)?;
+        rx.await
+            .map_err(|_| EngineError::Internal("the request was dropped by the worker".into()))?
+    }
+
+    fn submit(&self, job: Job) -> Result<(), EngineError> {
+        let jobs = self.jobs.lock().unwrap();
+        let Some(tx) = jobs.as_ref() else {
+            return Err(EngineError::ShuttingDown);
+        };
+        self.queued.fetch_add(1, Ordering::SeqCst);
+        match tx.try_send(job) {
+            Ok(()) => Ok(()),
+            Err(e) => {
+                self.queued.fetch_sub(1, Ordering::SeqCst);
+                Err(match e {
+                    TrySendError::Full(_) => EngineError::Overloaded(format!(
+                        "the request queue is full ({} waiting)",
+                        self.config.queue_depth
+                    )),
+                    TrySendError::Disconnected(_) => EngineError::ShuttingDown,
+                })
+            }
+        }
+    }
+
+    pub fn close_session(&self, id: &str) -> Result<(), EngineError> {
+        if self.sessions.close(id) {
+            Ok(())
+        } else {
+            Err(EngineError::SessionNotFound(id.to_string()))
+        }
+    }
+
+    /// Stops taking requests, waits up to `drain` for those in flight, then stops the
+    /// workers. Returns whether everything finished in time.
+    pub async fn shutdown(&self, drain: Duration) -> bool {
+        self.accepting.store(false, Ordering::SeqCst);
+        let until = Instant::now() + drain;
+        while self.inflight.load(Ordering::SeqCst) > 0 && Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        let drained = self.inflight.load(Ordering::SeqCst) == 0;
+        self.jobs.lock().unwrap().take();
+        if drained {
+            for w in self.workers.lock().unwrap().drain(..) {
+                let _ = w.join();
+            }
+        }
+        drained
+    }
+}
+
+/// After a request: account the session's cache bytes, dropping the cache if it alone
+/// exceeds the byte cap.
+fn finish(sessions: &SessionStore, entry: &Entry, state: &mut crate::model::ReuseState) {
+    if sessions.record(entry, state.size_bytes()) {
+        state.clear();
+    }
+}
+
+#[cfg(test)]
+#[path = "runner_tests.rs"]
+mod tests;

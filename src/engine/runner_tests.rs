@@ -1,0 +1,347 @@
+//! Engine tests: ordering, queueing, cancellation and eviction with a scripted backend,
+//! and sessions on the real `tiny` model.
+
+use super::*;
+use crate::model::reuse::{ChunkKind, ReuseKey, ReuseMode};
+use crate::model::{
+    LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, ReuseState, StageTimings,
+};
+use candle_core::{Device, Tensor};
+use std::sync::Condvar;
+
+/// A backend that records the prompts it ran and can be held closed.
+#[derive(Default)]
+struct Scripted {
+    ran: Mutex<Vec<String>>,
+    open: Mutex<bool>,
+    cv: Condvar,
+}
+
+impl Scripted {
+    fn closed() -> Arc<Self> {
+        Arc::new(Scripted::default())
+    }
+    fn opened() -> Arc<Self> {
+        let s = Scripted::closed();
+        s.release();
+        s
+    }
+    fn release(&self) {
+        *self.open.lock().unwrap() = true;
+        self.cv.notify_all();
+    }
+    fn ran(&self) -> Vec<String> {
+        self.ran.lock().unwrap().clone()
+    }
+    async fn wait_for_runs(&self, n: usize) {
+        while self.ran.lock().unwrap().len() < n {
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+    }
+}
+
+impl Backend for Scripted {
+    fn infer(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        _: &InferOptions,
+    ) -> crate::model::Result<InferOutput> {
+        self.ran.lock().unwrap().push(obs.prompt.to_string());
+        drop(
+            self.cv
+                .wait_while(self.open.lock().unwrap(), |open| !*open)
+                .unwrap(),
+        );
+        if obs.prompt == "panic" {
+            panic!("scripted panic");
+        }
+        let chunk_index = session.chunks();
+        let key = ReuseKey {
+            prompt: obs.prompt.into(),
+            cameras: vec![],
+            sizes: vec![],
+            mode: ReuseMode::Attention,
+        };
+        session.store_full(key, None);
+        Ok(InferOutput {
+            actions: vec![chunk_index as f32],
+            horizon: 1,
+            action_dim: 1,
+            timings: StageTimings::default(),
+            reuse: ReuseFacts {
+                kind: ChunkKind::Full,
+                full_reason: None,
+                tokens_recomputed: 0,
+                tokens_total: 0,
+            },
+            chunk_index,
+            prompt_tokens: 0,
+            prompt_truncated: false,
+            image_tokens: Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu).unwrap(),
+        })
+    }
+    fn metadata(&self) -> ModelMetadata {
+        unreachable!("not used by these tests")
+    }
+}
+
+fn request(prompt: &str) -> ActRequest {
+    ActRequest {
+        observation: OwnedObservation {
+            images: vec![("base_0_rgb".into(), 1, 1, vec![0; 3])],
+            state: vec![],
+            prompt: prompt.into(),
+        },
+        sampler: None,
+        seed: None,
+    }
+}
+
+fn engine(backend: Arc<dyn Backend>, queue_depth: usize) -> Arc<Engine> {
+    Arc::new(
+        Engine::new(
+            backend,
+            EngineConfig {
+                queue_depth,
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap(),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_of_one_session_run_in_arrival_order() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 8);
+    let mut handles = Vec::new();
+    for i in 0..5 {
+        let e = e.clone();
+        handles.push(tokio::spawn(async move {
+            e.act(Some("s"), request(&i.to_string()), None).await
+        }));
+        // Each request is waiting on the session before the next arrives.
+        while e.stats().inflight < i + 1 {
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    backend.release();
+    let mut chunks = Vec::new();
+    for h in handles {
+        chunks.push(h.await.unwrap().unwrap().output.chunk_index);
+    }
+    assert_eq!(chunks, vec![0, 1, 2, 3, 4]);
+    assert_eq!(backend.ran(), vec!["0", "1", "2", "3", "4"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_is_refused_at_once() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 1);
+    let running = tokio::spawn({
+        let e = e.clone();
+        async move { e.act(Some("a"), request("a"), None).await }
+    });
+    backend.wait_for_runs(1).await;
+    let queued = tokio::spawn({
+        let e = e.clone();
+        async move { e.act(Some("b"), request("b"), None).await }
+    });
+    while e.stats().queue_depth < 1 {
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let refused = e.act(Some("c"), request("c"), None).await;
+    assert!(
+        matches!(refused, Err(EngineError::Overloaded(_))),
+        "{:?}",
+        refused.err()
+    );
+    backend.release();
+    assert!(running.await.unwrap().is_ok() && queued.await.unwrap().is_ok());
+    assert_eq!(backend.ran(), vec!["a", "b"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn abandoned_and_late_requests_never_reach_the_model() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 4);
+    let running = tokio::spawn({
+        let e = e.clone();
+        async move { e.act(Some("a"), request("a"), None).await }
+    });
+    backend.wait_for_runs(1).await;
+    let abandoned = tokio::spawn({
+        let e = e.clone();
+        async move { e.act(Some("b"), request("b"), None).await }
+    });
+    let late = tokio::spawn({
+        let e = e.clone();
+        async move {
+            e.act(
+                Some("c"),
+                request("c"),
+                Some(Instant::now() + Duration::from_millis(5)),
+            )
+            .await
+        }
+    });
+    while e.stats().queue_depth < 2 {
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    abandoned.abort();
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    backend.release();
+    assert!(running.await.unwrap().is_ok());
+    assert!(matches!(
+        late.await.unwrap(),
+        Err(EngineError::DeadlineExceeded)
+    ));
+    assert_eq!(
+        e.act(Some("d"), request("d"), None)
+            .await
+            .unwrap()
+            .output
+            .chunk_index,
+        0
+    );
+    assert_eq!(backend.ran(), vec!["a", "d"]);
+    assert_eq!(e.stats().inflight, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_request_is_an_error_and_the_engine_keeps_serving() {
+    let e = engine(Scripted::opened(), 4);
+    assert!(matches!(
+        e.act(Some("a"), request("panic"), None).await,
+        Err(EngineError::Internal(_))
+    ));
+    assert!(e.act(Some("a"), request("fine"), None).await.is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_in_flight_requests_then_refuses() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 4);
+    let running = tokio::spawn({
+        let e = e.clone();
+        async move { e.act(Some("a"), request("a"), None).await }
+    });
+    backend.wait_for_runs(1).await;
+    let drain = tokio::spawn({
+        let e = e.clone();
+        async move { e.shutdown(Duration::from_secs(5)).await }
+    });
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert!(!e.is_accepting());
+    assert!(matches!(
+        e.act(Some("b"), request("b"), None).await,
+        Err(EngineError::ShuttingDown)
+    ));
+    backend.release();
+    assert!(running.await.unwrap().is_ok());
+    assert!(drain.await.unwrap());
+}
+
+fn tiny_engine(limits: SessionLimits) -> Engine {
+    let policy = Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap();
+    Engine::new(
+        Arc::new(policy),
+        EngineConfig {
+            limits,
+            ..EngineConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+fn frames_request(seed: u8) -> ActRequest {
+    let img: Vec<u8> = (0..32 * 32 * 3)
+        .map(|i| (i as u8).wrapping_mul(seed))
+        .collect();
+    ActRequest {
+        observation: OwnedObservation {
+            images: vec![
+                ("base_0_rgb".into(), 32, 32, img.clone()),
+                ("left_wrist_0_rgb".into(), 32, 32, img),
+            ],
+            state: vec![0.1, 0.2],
+            prompt: "pick".into(),
+        },
+        sampler: None,
+        seed: Some(1),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
+    let e = tiny_engine(SessionLimits::default());
+    let kind = |r: &ActResponse| r.output.reuse.kind;
+    let a1 = e.act(Some("a"), frames_request(3), None).await.unwrap();
+    let a2 = e.act(Some("a"), frames_request(3), None).await.unwrap();
+    let b1 = e.act(Some("b"), frames_request(3), None).await.unwrap();
+    assert_eq!(
+        (kind(&a1), kind(&a2), kind(&b1)),
+        (ChunkKind::Full, ChunkKind::Reuse, ChunkKind::Full)
+    );
+    assert_eq!(
+        a1.output.actions, b1.output.actions,
+        "same frames, same seed, both full chunks"
+    );
+    let per_session = 2 * 3 * 2 * 64 * 32 * 4;
+    assert_eq!(e.stats().store.cache_bytes, 2 * per_session);
+    e.close_session("a").unwrap();
+    assert!(matches!(
+        e.close_session("a"),
+        Err(EngineError::SessionNotFound(_))
+    ));
+    assert_eq!(e.stats().store.cache_bytes, per_session);
+    let bad = ActRequest {
+        observation: OwnedObservation {
+            images: vec![],
+            state: vec![],
+            prompt: "x".into(),
+        },
+        sampler: None,
+        seed: None,
+    };
+    assert!(matches!(
+        e.act(Some("b"), bad, None).await,
+        Err(EngineError::InvalidInput { .. })
+    ));
+    // The failed request leaves b's cache in place: its next chunk reuses it.
+    assert_eq!(
+        kind(&e.act(Some("b"), frames_request(3), None).await.unwrap()),
+        ChunkKind::Reuse
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cache_byte_cap_evicts_the_least_recently_used_session() {
+    let per_session = 2 * 3 * 2 * 64 * 32 * 4;
+    let e = tiny_engine(SessionLimits {
+        max_cache_bytes: per_session + per_session / 2,
+        ..SessionLimits::default()
+    });
+    e.act(Some("a"), frames_request(3), None).await.unwrap();
+    e.act(Some("b"), frames_request(5), None).await.unwrap();
+    let stats = e.stats().store;
+    assert_eq!((stats.sessions, stats.cache_bytes), (1, per_session));
+    assert_eq!(stats.evicted[EvictionReasonIndex::CAPACITY], 1);
+    // a starts cold again.
+    assert_eq!(
+        e.act(Some("a"), frames_request(3), None)
+            .await
+            .unwrap()
+            .output
+            .reuse
+            .kind,
+        ChunkKind::Full
+    );
+}
+
+struct EvictionReasonIndex;
+impl EvictionReasonIndex {
+    const CAPACITY: usize = crate::engine::EvictionReason::Capacity as usize;
+}

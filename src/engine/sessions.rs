@@ -1,0 +1,368 @@
+//! Sessions and their reuse caches, with bounded memory: an idle TTL, a cap on the total
+//! bytes of all caches (least recently used evicted first) and a cap on the number of
+//! sessions. A session's `tokio::sync::Mutex` is fair, so its requests run in arrival
+//! order, one at a time; a locked session is in use and never evicted.
+
+use dashmap::DashMap;
+use rand::Rng;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::error::EngineError;
+use crate::model::ReuseState;
+
+/// Longest session id a client may choose.
+pub const MAX_SESSION_ID_BYTES: usize = 128;
+
+#[derive(Debug, Clone, Copy)]
+pub struct SessionLimits {
+    pub ttl: Duration,
+    pub max_cache_bytes: usize,
+    pub max_sessions: usize,
+}
+
+impl Default for SessionLimits {
+    fn default() -> Self {
+        SessionLimits {
+            ttl: Duration::from_secs(300),
+            max_cache_bytes: 2 << 30,
+            max_sessions: 1024,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EvictionReason {
+    Ttl,
+    Capacity,
+    Closed,
+}
+
+impl EvictionReason {
+    pub const ALL: [EvictionReason; 3] = [
+        EvictionReason::Ttl,
+        EvictionReason::Capacity,
+        EvictionReason::Closed,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EvictionReason::Ttl => "ttl",
+            EvictionReason::Capacity => "capacity",
+            EvictionReason::Closed => "closed",
+        }
+    }
+}
+
+/// What a request holds while it runs: the session's reuse state.
+#[derive(Debug, Default)]
+pub struct Session {
+    pub state: ReuseState,
+}
+
+#[derive(Debug)]
+struct Meta {
+    bytes: usize,
+    last_used: Instant,
+    removed: bool,
+}
+
+#[derive(Debug)]
+pub struct Entry {
+    pub id: String,
+    pub session: Arc<tokio::sync::Mutex<Session>>,
+    meta: Mutex<Meta>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StoreStats {
+    pub sessions: usize,
+    pub cache_bytes: usize,
+    pub evicted: [u64; 3],
+}
+
+pub struct SessionStore {
+    map: DashMap<String, Arc<Entry>>,
+    total_bytes: AtomicUsize,
+    evicted: [AtomicU64; 3],
+    limits: SessionLimits,
+}
+
+fn new_session_id() -> String {
+    let v: u128 = rand::rng().random();
+    format!("{v:032x}")
+}
+
+impl SessionStore {
+    pub fn new(limits: SessionLimits) -> Self {
+        SessionStore {
+            map: DashMap::new(),
+            total_bytes: AtomicUsize::new(0),
+            evicted: Default::default(),
+            limits,
+        }
+    }
+
+    pub fn limits(&self) -> SessionLimits {
+        self.limits
+    }
+
+    /// A new session with a server-chosen id.
+    pub fn open(&self) -> Result<Arc<Entry>, EngineError> {
+        self.get_or_open(&new_session_id())
+    }
+
+    /// The session `id`, opened cold if unknown. Opening beyond the session cap evicts
+    /// the least recently used idle session, or fails when every session is busy.
+    pub fn get_or_open(&self, id: &str) -> Result<Arc<Entry>, EngineError> {
+        if id.is_empty() || id.len() > MAX_SESSION_ID_BYTES {
+            return Err(EngineError::InvalidInput {
+                field: "session_id".into(),
+                message: format!(
+                    "must be 1 to {MAX_SESSION_ID_BYTES} bytes, got {}",
+                    id.len()
+                ),
+            });
+        }
+        if let Some(e) = self.map.get(id) {
+            e.meta.lock().unwrap().last_used = Instant::now();
+            return Ok(e.clone());
+        }
+        while self.map.len() >= self.limits.max_sessions {
+            if !self.evict_lru(None, EvictionReason::Capacity) {
+                return Err(EngineError::Overloaded(format!(
+                    "all {} sessions are busy",
+                    self.limits.max_sessions
+                )));
+            }
+        }
+        let entry = self.map.entry(id.to_string()).or_insert_with(|| {
+            Arc::new(Entry {
+                id: id.to_string(),
+                session: Arc::new(tokio::sync::Mutex::new(Session::default())),
+                meta: Mutex::new(Meta {
+                    bytes: 0,
+                    last_used: Instant::now(),
+                    removed: false,
+                }),
+            })
+        });
+        Ok(entry.clone())
+    }
+
+    pub fn contains(&self, id: &str) -> bool {
+        self.map.contains_key(id)
+    }
+
+    /// Frees the session now; false if it was unknown.
+    pub fn close(&self, id: &str) -> bool {
+        match self.map.remove(id) {
+            Some((_, e)) => {
+                self.forget(&e, EvictionReason::Closed);
+                true
+            }
+            None => false,
+        }
+    }
+
+    fn forget(&self, entry: &Entry, reason: EvictionReason) {
+        let mut m = entry.meta.lock().unwrap();
+        if !m.removed {
+            m.removed = true;
+            self.total_bytes.fetch_sub(m.bytes, Ordering::SeqCst);
+            m.bytes = 0;
+            self.evicted[reason as usize].fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Removes the least recently used idle session other than `keep`; false if none.
+    fn evict_lru(&self, keep: Option<&str>, reason: EvictionReason) -> bool {
+        let mut candidates: Vec<(Instant, Arc<Entry>)> = self
+            .map
+            .iter()
+            .filter(|e| Some(e.key().as_str()) != keep)
+            .map(|e| (e.meta.lock().unwrap().last_used, e.value().clone()))
+            .collect();
+        candidates.sort_by_key(|(t, _)| *t);
+        for (_, e) in candidates {
+            // A session whose lock is taken is running or queued: leave it.
+            let Ok(_guard) = e.session.try_lock() else {
+                continue;
+            };
+            if self
+                .map
+                .remove_if(&e.id, |_, v| Arc::ptr_eq(v, &e))
+                .is_some()
+            {
+                self.forget(&e, reason);
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Records a finished request's cache size (the caller still holds the session), then
+    /// evicts least recently used sessions while the caches exceed the byte cap. If this
+    /// session alone exceeds it, its cache is dropped (returned true: the caller clears it).
+    pub fn record(&self, entry: &Entry, bytes: usize) -> bool {
+        {
+            let mut m = entry.meta.lock().unwrap();
+            m.last_used = Instant::now();
+            if m.removed {
+                return true;
+            }
+            if bytes >= m.bytes {
+                self.total_bytes
+                    .fetch_add(bytes - m.bytes, Ordering::SeqCst);
+            } else {
+                self.total_bytes
+                    .fetch_sub(m.bytes - bytes, Ordering::SeqCst);
+            }
+            m.bytes = bytes;
+        }
+        while self.total_bytes.load(Ordering::SeqCst) > self.limits.max_cache_bytes {
+            if !self.evict_lru(Some(&entry.id), EvictionReason::Capacity) {
+                let mut m = entry.meta.lock().unwrap();
+                self.total_bytes.fetch_sub(m.bytes, Ordering::SeqCst);
+                m.bytes = 0;
+                self.evicted[EvictionReason::Capacity as usize].fetch_add(1, Ordering::Relaxed);
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Removes sessions idle for longer than the TTL; returns how many.
+    pub fn sweep_expired(&self) -> usize {
+        let now = Instant::now();
+        let expired: Vec<Arc<Entry>> = self
+            .map
+            .iter()
+            .filter(|e| now.duration_since(e.meta.lock().unwrap().last_used) >= self.limits.ttl)
+            .map(|e| e.value().clone())
+            .collect();
+        let mut n = 0;
+        for e in expired {
+            let Ok(_guard) = e.session.try_lock() else {
+                continue;
+            };
+            if self
+                .map
+                .remove_if(&e.id, |_, v| Arc::ptr_eq(v, &e))
+                .is_some()
+            {
+                self.forget(&e, EvictionReason::Ttl);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    pub fn stats(&self) -> StoreStats {
+        StoreStats {
+            sessions: self.map.len(),
+            cache_bytes: self.total_bytes.load(Ordering::SeqCst),
+            evicted: [0, 1, 2].map(|i| self.evicted[i].load(Ordering::Relaxed)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn store(max_cache_bytes: usize, max_sessions: usize) -> SessionStore {
+        SessionStore::new(SessionLimits {
+            ttl: Duration::from_secs(60),
+            max_cache_bytes,
+            max_sessions,
+        })
+    }
+
+    #[test]
+    fn sessions_open_cold_and_close_frees_them() {
+        let s = store(1000, 10);
+        let a = s.get_or_open("a").unwrap();
+        assert!(Arc::ptr_eq(&a, &s.get_or_open("a").unwrap()));
+        s.record(&a, 300);
+        assert_eq!(s.stats().cache_bytes, 300);
+        assert!(s.close("a"));
+        assert!(!s.close("a"));
+        assert_eq!(
+            s.stats(),
+            StoreStats {
+                sessions: 0,
+                cache_bytes: 0,
+                evicted: [0, 0, 1]
+            }
+        );
+        let generated = s.open().unwrap();
+        assert_eq!(generated.id.len(), 32);
+        assert!(s.get_or_open("").is_err());
+        assert!(s
+            .get_or_open(&"x".repeat(MAX_SESSION_ID_BYTES + 1))
+            .is_err());
+    }
+
+    #[test]
+    fn byte_cap_evicts_least_recently_used_idle_sessions() {
+        let s = store(1000, 10);
+        let a = s.get_or_open("a").unwrap();
+        s.record(&a, 400);
+        let b = s.get_or_open("b").unwrap();
+        s.record(&b, 400);
+        let c = s.get_or_open("c").unwrap();
+        let _busy = c.session.try_lock().unwrap();
+        assert!(!s.record(&c, 400), "a is evicted, c keeps its cache");
+        assert!(!s.contains("a") && s.contains("b") && s.contains("c"));
+        assert_eq!(s.stats().cache_bytes, 800);
+        assert_eq!(s.stats().evicted[EvictionReason::Capacity as usize], 1);
+        // One session larger than the cap on its own loses its cache.
+        let d = s.get_or_open("d").unwrap();
+        let _busy_b = b.session.try_lock().unwrap();
+        assert!(s.record(&d, 5000));
+        assert!(s.stats().cache_bytes <= 1000);
+    }
+
+    #[test]
+    fn session_cap_evicts_idle_and_refuses_when_all_are_busy() {
+        let s = store(usize::MAX, 2);
+        let a = s.get_or_open("a").unwrap();
+        let b = s.get_or_open("b").unwrap();
+        let _ga = a.session.try_lock().unwrap();
+        s.get_or_open("c").unwrap();
+        assert!(!s.contains("b") && s.contains("a"));
+        let _gc = s
+            .get_or_open("c")
+            .unwrap()
+            .session
+            .clone()
+            .try_lock_owned()
+            .unwrap();
+        assert!(matches!(
+            s.get_or_open("d"),
+            Err(EngineError::Overloaded(_))
+        ));
+        drop(b);
+    }
+
+    #[test]
+    fn ttl_sweep_removes_idle_sessions_only() {
+        let s = SessionStore::new(SessionLimits {
+            ttl: Duration::ZERO,
+            max_cache_bytes: usize::MAX,
+            max_sessions: 10,
+        });
+        let a = s.get_or_open("a").unwrap();
+        s.record(&a, 10);
+        let b = s.get_or_open("b").unwrap();
+        let _busy = b.session.try_lock().unwrap();
+        assert_eq!(s.sweep_expired(), 1);
+        assert!(!s.contains("a") && s.contains("b"));
+        assert_eq!(s.stats().evicted[EvictionReason::Ttl as usize], 1);
+        assert_eq!(s.stats().cache_bytes, 0);
+        // A request still holding an evicted entry finishes without counting its bytes.
+        assert!(s.record(&a, 99));
+        assert_eq!(s.stats().cache_bytes, 0);
+    }
+}
