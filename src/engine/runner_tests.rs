@@ -117,9 +117,9 @@ async fn requests_of_one_session_run_in_arrival_order() {
     let e = engine(backend.clone(), 8);
     let mut handles = Vec::new();
     for i in 0..5 {
-        let e = e.clone();
+        let engine = e.clone();
         handles.push(tokio::spawn(async move {
-            e.act(Some("s"), request(&i.to_string()), None).await
+            engine.act(Some("s"), request(&i.to_string()), None).await
         }));
         // Each request is waiting on the session before the next arrives.
         while e.stats().inflight < i + 1 {
