@@ -2,6 +2,7 @@
 //!
 //! - [`model`]: the pi0 / pi0.5 policy (ViT with temporal token reuse, prefix LLM,
 //!   action expert, samplers).
+//! - [`serve`], [`transport`]: the server and its HTTP API.
 //! - [`engine`]: sessions, the bounded request queue and the model workers.
 //! - [`bench`], [`calibrate`]: the benchmark and adaptor-fitting subcommands.
 //! - [`synthetic`]: a temporally coherent synthetic camera stream.
@@ -10,4 +11,6 @@ pub mod bench;
 pub mod calibrate;
 pub mod engine;
 pub mod model;
+pub mod serve;
 pub mod synthetic;
+pub mod transport;

@@ -15,6 +15,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serves the policy over HTTP.
+    Serve(vla_serve::serve::ServeArgs),
     /// The paper's ablation table (reuse x sampler) on a synthetic frame stream.
     Bench(vla_serve::bench::BenchArgs),
     /// Fits the two-step adaptor against the 10-step sampler and writes adapter.safetensors.
@@ -29,6 +31,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Serve(args) => vla_serve::serve::run(args),
         Command::Bench(args) => vla_serve::bench::run(args),
         Command::Calibrate(args) => vla_serve::calibrate::run(args),
     }

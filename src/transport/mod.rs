@@ -1,0 +1,3 @@
+//! Network transports over the shared [`crate::engine::Engine`].
+
+pub mod http;

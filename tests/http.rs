@@ -1,0 +1,188 @@
+//! The HTTP API end to end: a server on an ephemeral loopback port, the `tiny` model.
+
+use base64::Engine as _;
+use clap::Parser;
+use serde_json::{json, Value};
+use std::sync::Arc;
+use vla_serve::engine::Engine;
+use vla_serve::serve::ServeArgs;
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+struct Server {
+    base: String,
+    engine: Arc<Engine>,
+    _rt: tokio::runtime::Runtime,
+}
+
+fn start(extra: &[&str]) -> Server {
+    let mut argv = vec![
+        "test",
+        "--model",
+        "tiny",
+        "--http-addr",
+        "127.0.0.1:0",
+        "--max-request-bytes",
+        "200000",
+    ];
+    argv.extend_from_slice(extra);
+    let args = Cli::parse_from(argv).serve;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let engine = args.engine().unwrap();
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let app = vla_serve::transport::http::router(engine.clone(), args.max_request_bytes);
+    rt.spawn(async move { axum::serve(listener, app).await.unwrap() });
+    Server {
+        base,
+        engine,
+        _rt: rt,
+    }
+}
+
+fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into()
+}
+
+fn post(url: &str, body: &str) -> (u16, Value) {
+    let mut r = agent()
+        .post(url)
+        .header("content-type", "application/json")
+        .send(body)
+        .unwrap();
+    let status = r.status().as_u16();
+    let text = r.body_mut().read_to_string().unwrap();
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
+}
+
+fn get(url: &str) -> (u16, String) {
+    let mut r = agent().get(url).call().unwrap();
+    (r.status().as_u16(), r.body_mut().read_to_string().unwrap())
+}
+
+fn observation(seed: u8) -> Value {
+    let img: Vec<u8> = (0..32 * 32 * 3)
+        .map(|i| (i as u8).wrapping_mul(seed))
+        .collect();
+    let data = base64::engine::general_purpose::STANDARD.encode(&img);
+    json!({
+        "images": {
+            "base_0_rgb": {"height": 32, "width": 32, "data": data},
+            "left_wrist_0_rgb": {"height": 32, "width": 32, "encoding": "rgb8", "data": data},
+        },
+        "state": [0.1, 0.2, 0.3],
+        "prompt": "pick up the cube",
+        "seed": 7,
+    })
+}
+
+#[test]
+fn health_metadata_and_session_lifecycle() {
+    let s = start(&[]);
+    assert_eq!(get(&format!("{}/healthz", s.base)), (200, "OK\n".into()));
+    assert_eq!(get(&format!("{}/readyz", s.base)).0, 200);
+    let (status, meta) = get(&format!("{}/v1/metadata", s.base));
+    assert_eq!(status, 200);
+    let meta: Value = serde_json::from_str(&meta).unwrap();
+    assert_eq!(meta["model"]["name"], "tiny");
+    assert_eq!(meta["model"]["action_horizon"], 10);
+    assert_eq!(meta["reuse"]["rho"], 0.4);
+
+    let (status, opened) = post(&format!("{}/v1/sessions", s.base), "");
+    assert_eq!(status, 201);
+    let id = opened["session_id"].as_str().unwrap().to_string();
+    let act = format!("{}/v1/sessions/{id}/act", s.base);
+    let (status, first) = post(&act, &observation(3).to_string());
+    assert_eq!(status, 200, "{first}");
+    assert_eq!(first["reuse"]["kind"], "full");
+    assert_eq!(first["actions"].as_array().unwrap().len(), 10);
+    assert_eq!(first["actions"][0].as_array().unwrap().len(), 8);
+    let (_, second) = post(&act, &observation(3).to_string());
+    assert_eq!(
+        (
+            second["reuse"]["kind"].as_str(),
+            second["chunk_index"].as_u64()
+        ),
+        (Some("reuse"), Some(1))
+    );
+    assert!(second["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+
+    // Another session fed the same frames starts with its own full chunk.
+    let (_, other) = post(
+        &format!("{}/v1/sessions/other/act", s.base),
+        &observation(3).to_string(),
+    );
+    assert_eq!(other["reuse"]["kind"], "full");
+    assert_eq!(other["actions"], first["actions"], "same frames and seed");
+
+    let del = |id: &str| {
+        agent()
+            .delete(&format!("{}/v1/sessions/{id}", s.base))
+            .call()
+            .unwrap()
+            .status()
+            .as_u16()
+    };
+    assert_eq!(del(&id), 204);
+    assert_eq!(del(&id), 404);
+    assert_eq!(s.engine.stats().store.sessions, 1);
+}
+
+#[test]
+fn bad_requests_name_the_field_and_the_server_keeps_serving() {
+    let s = start(&[]);
+    let act = format!("{}/v1/sessions/a/act", s.base);
+    let check = |body: &str, status: u16, needle: &str| {
+        let (got, reply) = post(&act, body);
+        assert_eq!(got, status, "{body}: {reply}");
+        assert!(
+            reply["error"].as_str().unwrap_or_default().contains(needle),
+            "{needle} not in {reply}"
+        );
+    };
+    check("{not json", 400, "invalid body");
+    check(r#"{"images": {}}"#, 400, "invalid images");
+    let mut o = observation(3);
+    o["images"]["base_0_rgb"]["data"] = json!("***");
+    check(&o.to_string(), 400, "images.base_0_rgb.data");
+    let mut o = observation(3);
+    o["images"]["base_0_rgb"]["height"] = json!(31);
+    check(&o.to_string(), 400, "images.base_0_rgb");
+    let mut o = observation(3);
+    o["images"]["top"] = o["images"]["base_0_rgb"].clone();
+    check(&o.to_string(), 400, "images.top");
+    let mut o = observation(3);
+    o["state"] = json!(vec![0.0; 9]);
+    check(&o.to_string(), 400, "invalid state");
+    let mut o = observation(3);
+    o["sampler"] = json!("rk4");
+    check(&o.to_string(), 400, "invalid sampler");
+    let mut o = observation(3);
+    o["images"]["base_0_rgb"]["encoding"] = json!("jpeg");
+    check(&o.to_string(), 400, "encoding");
+    let big = format!(r#"{{"prompt": "{}"}}"#, "x".repeat(300_000));
+    let (status, _) = post(&act, &big);
+    assert_eq!(status, 413);
+    // Still serving.
+    let (status, ok) = post(&act, &observation(3).to_string());
+    assert_eq!(status, 200, "{ok}");
+    let mut o = observation(3);
+    o["sampler"] = json!("euler-4");
+    assert_eq!(post(&act, &o.to_string()).0, 200);
+}
