@@ -184,21 +184,24 @@ impl SessionStore {
             .map(|e| (e.meta.lock().unwrap().last_used, e.value().clone()))
             .collect();
         candidates.sort_by_key(|(t, _)| *t);
-        for (_, e) in candidates {
-            // A session whose lock is taken is running or queued: leave it.
-            let Ok(_guard) = e.session.try_lock() else {
-                continue;
-            };
-            if self
-                .map
-                .remove_if(&e.id, |_, v| Arc::ptr_eq(v, &e))
-                .is_some()
-            {
-                self.forget(&e, reason);
-                return true;
-            }
+        candidates
+            .into_iter()
+            .any(|(_, e)| self.remove_idle(&e, reason))
+    }
+
+    /// Removes `e` if no request holds it (a taken lock means running or queued).
+    fn remove_idle(&self, e: &Arc<Entry>, reason: EvictionReason) -> bool {
+        let Ok(_guard) = e.session.try_lock() else {
+            return false;
+        };
+        let removed = self
+            .map
+            .remove_if(&e.id, |_, v| Arc::ptr_eq(v, e))
+            .is_some();
+        if removed {
+            self.forget(e, reason);
         }
-        false
+        removed
     }
 
     /// Records a finished request's cache size (the caller still holds the session), then
@@ -241,21 +244,10 @@ impl SessionStore {
             .filter(|e| now.duration_since(e.meta.lock().unwrap().last_used) >= self.limits.ttl)
             .map(|e| e.value().clone())
             .collect();
-        let mut n = 0;
-        for e in expired {
-            let Ok(_guard) = e.session.try_lock() else {
-                continue;
-            };
-            if self
-                .map
-                .remove_if(&e.id, |_, v| Arc::ptr_eq(v, &e))
-                .is_some()
-            {
-                self.forget(&e, EvictionReason::Ttl);
-                n += 1;
-            }
-        }
-        n
+        expired
+            .iter()
+            .filter(|e| self.remove_idle(e, EvictionReason::Ttl))
+            .count()
     }
 
     pub fn stats(&self) -> StoreStats {
