@@ -10,6 +10,7 @@
 pub mod bench;
 pub mod calibrate;
 pub mod engine;
+pub mod metrics;
 pub mod model;
 pub mod serve;
 pub mod synthetic;

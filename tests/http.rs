@@ -186,3 +186,49 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     o["sampler"] = json!("euler-4");
     assert_eq!(post(&act, &o.to_string()).0, 200);
 }
+
+/// The value of the first exposition line that starts with `prefix`.
+fn sample(text: &str, prefix: &str) -> Option<f64> {
+    text.lines().find(|l| l.starts_with(prefix))?.rsplit(' ').next()?.parse().ok()
+}
+
+#[test]
+fn metrics_expose_every_series_and_counts_grow() {
+    let s = start(&[]);
+    let act = format!("{}/v1/sessions/metrics-a/act", s.base);
+    for _ in 0..2 {
+        assert_eq!(post(&act, &observation(3).to_string()).0, 200);
+    }
+    assert_eq!(post(&act, "{").0, 400);
+    let (status, text) = get(&format!("{}/metrics", s.base));
+    assert_eq!(status, 200);
+    for name in [
+        "vla_stage_duration_seconds_bucket{stage=\"queue\"",
+        "vla_stage_duration_seconds_bucket{stage=\"decode\"",
+        "vla_stage_duration_seconds_bucket{stage=\"vit\"",
+        "vla_stage_duration_seconds_bucket{stage=\"llm\"",
+        "vla_stage_duration_seconds_bucket{stage=\"action\"",
+        "vla_stage_duration_seconds_bucket{stage=\"total\"",
+        "vla_requests_total{transport=\"http\",outcome=\"ok\"}",
+        "vla_requests_total{transport=\"http\",outcome=\"invalid\"}",
+        "vla_chunks_total{kind=\"full\"}",
+        "vla_chunks_total{kind=\"reuse\"}",
+        "vla_sessions_evicted_total{reason=\"ttl\"}",
+        "vla_sessions_active",
+        "vla_session_cache_bytes",
+        "vla_inflight_requests",
+        "vla_queue_depth",
+        "vla_tokens_recomputed_ratio_bucket",
+        "vla_model_info{model=\"tiny\",variant=\"pi0\",sampler=\"two-step\"}",
+    ] {
+        assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
+    }
+    assert!(!text.contains("metrics-a"), "no session id in any label");
+    let ok = |t: &str| sample(t, "vla_requests_total{transport=\"http\",outcome=\"ok\"}").unwrap();
+    let before = ok(&text);
+    assert!(before >= 2.0);
+    assert_eq!(post(&act, &observation(3).to_string()).0, 200);
+    let (_, after) = get(&format!("{}/metrics", s.base));
+    assert!(ok(&after) > before);
+    assert!(sample(&after, "vla_sessions_active").unwrap() >= 1.0);
+}

@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError};
+use crate::metrics;
 use crate::model::{OwnedObservation, Sampler};
 
 impl IntoResponse for EngineError {
@@ -207,10 +208,25 @@ async fn act(
     Path(id): Path<String>,
     body: Bytes,
 ) -> Result<Json<ActReply>, EngineError> {
-    let body: ActBody =
-        serde_json::from_slice(&body).map_err(|err| invalid("body", err.to_string()))?;
-    let req = body.into_request()?;
-    Ok(Json(e.act(Some(&id), req, None).await?.into()))
+    let started = std::time::Instant::now();
+    let parsed = serde_json::from_slice::<ActBody>(&body)
+        .map_err(|err| invalid("body", err.to_string()))
+        .and_then(ActBody::into_request);
+    let req = parsed.inspect_err(|err| metrics::record_rejected("http", err))?;
+    let decode = started.elapsed();
+    let result = e.act(Some(&id), req, None).await;
+    metrics::record_act("http", decode, &result);
+    Ok(Json(result?.into()))
+}
+
+async fn prometheus(State(e): State<Arc<Engine>>) -> impl IntoResponse {
+    (
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4",
+        )],
+        metrics::render(&e),
+    )
 }
 
 async fn close_session(
@@ -223,9 +239,11 @@ async fn close_session(
 
 /// The HTTP routes over `engine`; bodies over `max_request_bytes` get 413.
 pub fn router(engine: Arc<Engine>, max_request_bytes: usize) -> Router {
+    metrics::handle();
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
+        .route("/metrics", get(prometheus))
         .route("/v1/metadata", get(metadata))
         .route("/v1/sessions", post(open_session))
         .route("/v1/sessions/{id}/act", post(act))

@@ -1,0 +1,147 @@
+//! Prometheus metrics (the `metrics` facade and its Prometheus exporter).
+//!
+//! Names follow Prometheus conventions: `_seconds` histograms, `_total` counters, labels
+//! from small fixed sets, never a session id. One recorder serves the whole process.
+
+use metrics::{counter, gauge, histogram};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
+
+/// Stage latency buckets, 0.5 ms to 10 s.
+pub const STAGE_BUCKETS: [f64; 15] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.35, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+/// The process's recorder, installed on first use.
+pub fn handle() -> PrometheusHandle {
+    HANDLE
+        .get_or_init(|| {
+            let builder = PrometheusBuilder::new()
+                .set_buckets_for_metric(
+                    Matcher::Full("vla_stage_duration_seconds".into()),
+                    &STAGE_BUCKETS,
+                )
+                .and_then(|b| {
+                    b.set_buckets_for_metric(
+                        Matcher::Full("vla_tokens_recomputed_ratio".into()),
+                        &RATIO_BUCKETS,
+                    )
+                })
+                .expect("non-empty buckets");
+            let recorder = builder.build_recorder();
+            let handle = recorder.handle();
+            if metrics::set_global_recorder(recorder).is_err() {
+                tracing::warn!("another metrics recorder is installed; /metrics will be empty");
+            }
+            describe();
+            handle
+        })
+        .clone()
+}
+
+fn describe() {
+    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+    describe_histogram!(
+        "vla_stage_duration_seconds",
+        Unit::Seconds,
+        "Time per Act stage"
+    );
+    describe_counter!(
+        "vla_requests_total",
+        "Act requests by transport and outcome"
+    );
+    describe_counter!(
+        "vla_chunks_total",
+        "Action chunks by ViT kind (full or reuse)"
+    );
+    describe_counter!("vla_sessions_evicted_total", "Sessions removed, by reason");
+    describe_gauge!("vla_sessions_active", "Open sessions");
+    describe_gauge!(
+        "vla_session_cache_bytes",
+        Unit::Bytes,
+        "Bytes of all sessions' reuse caches"
+    );
+    describe_gauge!("vla_inflight_requests", "Act requests being served");
+    describe_gauge!("vla_queue_depth", "Act requests waiting for the model");
+    describe_histogram!(
+        "vla_tokens_recomputed_ratio",
+        "Fraction of ViT tokens recomputed per chunk"
+    );
+    describe_gauge!("vla_model_info", "The loaded model (always 1)");
+}
+
+/// `outcome` label of a failed request.
+pub fn outcome(err: &EngineError) -> &'static str {
+    match err {
+        EngineError::InvalidInput { .. } | EngineError::SessionNotFound(_) => "invalid",
+        EngineError::Overloaded(_) | EngineError::ShuttingDown | EngineError::DeadlineExceeded => {
+            "overloaded"
+        }
+        EngineError::Internal(_) => "error",
+    }
+}
+
+/// Counts one Act on `transport` (`http`, `grpc`, `ws`) and, when it succeeded, its
+/// stage timings and reuse facts. `decode` is the transport's own parsing time.
+pub fn record_act(
+    transport: &'static str,
+    decode: Duration,
+    result: &Result<ActResponse, EngineError>,
+) {
+    let outcome = match result {
+        Ok(_) => "ok",
+        Err(e) => outcome(e),
+    };
+    counter!("vla_requests_total", "transport" => transport, "outcome" => outcome).increment(1);
+    let Ok(r) = result else { return };
+    let t = r.output.timings;
+    let total = decode + r.queue + t.total;
+    for (stage, d) in [
+        ("queue", r.queue),
+        ("decode", decode),
+        ("vit", t.vit),
+        ("llm", t.llm),
+        ("action", t.action),
+        ("total", total),
+    ] {
+        histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
+    }
+    counter!("vla_chunks_total", "kind" => r.output.reuse.kind.as_str()).increment(1);
+    let facts = r.output.reuse;
+    histogram!("vla_tokens_recomputed_ratio")
+        .record(facts.tokens_recomputed as f64 / facts.tokens_total.max(1) as f64);
+}
+
+/// Counts a request refused before it reached the engine (e.g. an unparsable body).
+pub fn record_rejected(transport: &'static str, err: &EngineError) {
+    counter!("vla_requests_total", "transport" => transport, "outcome" => outcome(err))
+        .increment(1);
+}
+
+/// The exposition text, with the engine's gauges brought up to date first.
+pub fn render(engine: &Engine) -> String {
+    let handle = handle();
+    let s = engine.stats();
+    gauge!("vla_sessions_active").set(s.store.sessions as f64);
+    gauge!("vla_session_cache_bytes").set(s.store.cache_bytes as f64);
+    gauge!("vla_inflight_requests").set(s.inflight as f64);
+    gauge!("vla_queue_depth").set(s.queue_depth as f64);
+    for reason in EvictionReason::ALL {
+        counter!("vla_sessions_evicted_total", "reason" => reason.as_str())
+            .absolute(s.store.evicted[reason as usize]);
+    }
+    let meta = engine.backend().metadata();
+    let sampler = match engine.config().defaults.sampler {
+        crate::model::Sampler::TwoStep => "two-step".to_string(),
+        crate::model::Sampler::Euler { steps } => format!("euler-{steps}"),
+    };
+    gauge!("vla_model_info", "model" => meta.name, "variant" => meta.variant, "sampler" => sampler)
+        .set(1.0);
+    handle.render()
+}
