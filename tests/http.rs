@@ -189,7 +189,12 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
 
 /// The value of the first exposition line that starts with `prefix`.
 fn sample(text: &str, prefix: &str) -> Option<f64> {
-    text.lines().find(|l| l.starts_with(prefix))?.rsplit(' ').next()?.parse().ok()
+    text.lines()
+        .find(|l| l.starts_with(prefix))?
+        .rsplit(' ')
+        .next()?
+        .parse()
+        .ok()
 }
 
 #[test]

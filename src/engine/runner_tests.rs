@@ -345,3 +345,24 @@ struct EvictionReasonIndex;
 impl EvictionReasonIndex {
     const CAPACITY: usize = crate::engine::EvictionReason::Capacity as usize;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_sessions_expire_and_come_back_cold() {
+    let e = tiny_engine(SessionLimits {
+        ttl: Duration::ZERO,
+        ..SessionLimits::default()
+    });
+    e.act(Some("a"), frames_request(3), None).await.unwrap();
+    assert_eq!(e.sessions().sweep_expired(), 1);
+    let stats = e.stats().store;
+    assert_eq!((stats.sessions, stats.cache_bytes), (0, 0));
+    assert_eq!(
+        stats.evicted[crate::engine::EvictionReason::Ttl as usize],
+        1
+    );
+    let again = e.act(Some("a"), frames_request(3), None).await.unwrap();
+    assert_eq!(
+        (again.output.reuse.kind, again.output.chunk_index),
+        (ChunkKind::Full, 0)
+    );
+}
