@@ -30,10 +30,10 @@ pub struct BenchArgs {
     #[arg(long, env = "VLA_ADAPTER")]
     pub adapter: Option<PathBuf>,
     /// Measured Acts per row (medians are taken over these).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, env = "VLA_BENCH_ACTS", default_value_t = 20)]
     pub acts: usize,
     /// Unmeasured Acts per row before a fresh session starts.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, env = "VLA_BENCH_WARMUP", default_value_t = 3)]
     pub warmup: usize,
     /// Fraction of tokens recomputed on reuse chunks.
     #[arg(long, env = "VLA_REUSE_RHO", default_value_t = 0.4)]
@@ -41,17 +41,21 @@ pub struct BenchArgs {
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
     pub refresh_every: u32,
     /// Target fraction of patches that change between consecutive synthetic frames.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, env = "VLA_CHANGE_FRACTION", default_value_t = 0.3)]
     pub change_fraction: f32,
-    #[arg(long, default_value = "pick up the red block and place it in the bowl")]
+    #[arg(
+        long,
+        env = "VLA_PROMPT",
+        default_value = "pick up the red block and place it in the bowl"
+    )]
     pub prompt: String,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, env = "VLA_SEED", default_value_t = 0)]
     pub seed: u64,
     /// Only the rows whose names contain one of these (comma separated).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, env = "VLA_BENCH_ROWS", value_delimiter = ',')]
     pub rows: Vec<String>,
     /// Also write the table as JSON.
-    #[arg(long)]
+    #[arg(long, env = "VLA_BENCH_JSON")]
     pub json: Option<PathBuf>,
 }
 
