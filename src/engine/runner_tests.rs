@@ -98,6 +98,17 @@ fn request(prompt: &str) -> ActRequest {
     }
 }
 
+/// One Act on session `id` with prompt `prompt`, running in its own task.
+fn spawn_act(
+    e: &Arc<Engine>,
+    id: &'static str,
+    prompt: &'static str,
+    deadline: Option<Instant>,
+) -> tokio::task::JoinHandle<Result<ActResponse, EngineError>> {
+    let e = e.clone();
+    tokio::spawn(async move { e.act(Some(id), request(prompt), deadline).await })
+}
+
 fn engine(backend: Arc<dyn Backend>, queue_depth: usize) -> Arc<Engine> {
     Arc::new(
         Engine::new(
@@ -140,15 +151,9 @@ async fn requests_of_one_session_run_in_arrival_order() {
 async fn a_full_queue_is_refused_at_once() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 1);
-    let running = tokio::spawn({
-        let e = e.clone();
-        async move { e.act(Some("a"), request("a"), None).await }
-    });
+    let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
-    let queued = tokio::spawn({
-        let e = e.clone();
-        async move { e.act(Some("b"), request("b"), None).await }
-    });
+    let queued = spawn_act(&e, "b", "b", None);
     while e.stats().queue_depth < 1 {
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
@@ -167,26 +172,15 @@ async fn a_full_queue_is_refused_at_once() {
 async fn abandoned_and_late_requests_never_reach_the_model() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 4);
-    let running = tokio::spawn({
-        let e = e.clone();
-        async move { e.act(Some("a"), request("a"), None).await }
-    });
+    let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
-    let abandoned = tokio::spawn({
-        let e = e.clone();
-        async move { e.act(Some("b"), request("b"), None).await }
-    });
-    let late = tokio::spawn({
-        let e = e.clone();
-        async move {
-            e.act(
-                Some("c"),
-                request("c"),
-                Some(Instant::now() + Duration::from_millis(5)),
-            )
-            .await
-        }
-    });
+    let abandoned = spawn_act(&e, "b", "b", None);
+    let late = spawn_act(
+        &e,
+        "c",
+        "c",
+        Some(Instant::now() + Duration::from_millis(5)),
+    );
     while e.stats().queue_depth < 2 {
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
@@ -224,10 +218,7 @@ async fn a_panicking_request_is_an_error_and_the_engine_keeps_serving() {
 async fn shutdown_drains_in_flight_requests_then_refuses() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 4);
-    let running = tokio::spawn({
-        let e = e.clone();
-        async move { e.act(Some("a"), request("a"), None).await }
-    });
+    let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
     let drain = tokio::spawn({
         let e = e.clone();
