@@ -83,6 +83,7 @@ pub fn outcome(err: &EngineError) -> &'static str {
         EngineError::Overloaded(_) | EngineError::ShuttingDown | EngineError::DeadlineExceeded => {
             "overloaded"
         }
+        EngineError::Unauthenticated => "unauthenticated",
         EngineError::Internal(_) => "error",
     }
 }

@@ -49,6 +49,9 @@ pub struct ServeArgs {
     pub queue_depth: usize,
     #[arg(long, env = "VLA_MAX_REQUEST_BYTES", default_value_t = 16 << 20)]
     pub max_request_bytes: usize,
+    /// Requires `authorization: Bearer KEY` on every /v1 route (health and metrics stay open).
+    #[arg(long, env = "VLA_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
     /// On SIGTERM / ctrl-c, in-flight requests get this long to finish.
     #[arg(long, env = "VLA_DRAIN_SECS", default_value_t = 10)]
     pub drain_secs: u64,
@@ -78,6 +81,17 @@ impl ServeArgs {
                 seed: None,
             },
         })
+    }
+
+    pub fn http_options(&self) -> http::HttpOptions {
+        http::HttpOptions {
+            max_request_bytes: self.max_request_bytes,
+            api_key: self
+                .api_key
+                .as_deref()
+                .filter(|k| !k.is_empty())
+                .map(Arc::from),
+        }
     }
 
     /// Loads the model and starts the engine.
@@ -133,7 +147,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("binding {}", args.http_addr))?;
         tracing::info!("HTTP on {}", listener.local_addr()?);
-        let app = http::router(engine.clone(), args.max_request_bytes);
+        let app = http::router(engine.clone(), args.http_options());
         let drain = Duration::from_secs(args.drain_secs);
         let stopping = engine.clone();
         axum::serve(listener, app)

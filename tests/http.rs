@@ -41,7 +41,7 @@ fn start(extra: &[&str]) -> Server {
         .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
         .unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
-    let app = vla_serve::transport::http::router(engine.clone(), args.max_request_bytes);
+    let app = vla_serve::transport::http::router(engine.clone(), args.http_options());
     rt.spawn(async move { axum::serve(listener, app).await.unwrap() });
     Server {
         base,
@@ -236,4 +236,44 @@ fn metrics_expose_every_series_and_counts_grow() {
     let (_, after) = get(&format!("{}/metrics", s.base));
     assert!(ok(&after) > before);
     assert!(sample(&after, "vla_sessions_active").unwrap() >= 1.0);
+}
+
+#[test]
+fn an_api_key_guards_the_api_but_not_health_or_metrics() {
+    let s = start(&["--api-key", "s3cret"]);
+    let with = |key: Option<&str>| {
+        let mut req = agent().get(&format!("{}/v1/metadata", s.base));
+        if let Some(k) = key {
+            req = req.header("authorization", k);
+        }
+        req.call().unwrap().status().as_u16()
+    };
+    assert_eq!(with(None), 401);
+    assert_eq!(with(Some("Bearer wrong")), 401);
+    assert_eq!(with(Some("Bearer s3cre")), 401);
+    assert_eq!(with(Some("s3cret")), 401);
+    assert_eq!(with(Some("Bearer s3cret")), 200);
+    let (status, reply) = post(
+        &format!("{}/v1/sessions/k/act", s.base),
+        &observation(3).to_string(),
+    );
+    assert_eq!(status, 401);
+    assert!(reply["error"].as_str().unwrap().contains("API key"));
+    let mut r = agent()
+        .post(&format!("{}/v1/sessions/k/act", s.base))
+        .header("content-type", "application/json")
+        .header("authorization", "Bearer s3cret")
+        .send(&observation(3).to_string())
+        .unwrap();
+    assert_eq!(
+        r.status().as_u16(),
+        200,
+        "{}",
+        r.body_mut().read_to_string().unwrap()
+    );
+    assert_eq!(get(&format!("{}/healthz", s.base)).0, 200);
+    assert_eq!(get(&format!("{}/readyz", s.base)).0, 200);
+    let (status, text) = get(&format!("{}/metrics", s.base));
+    assert_eq!(status, 200);
+    assert!(text.contains("outcome=\"unauthenticated\""));
 }

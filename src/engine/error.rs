@@ -16,6 +16,8 @@ pub enum EngineError {
     Overloaded(String),
     #[error("deadline exceeded before the model ran")]
     DeadlineExceeded,
+    #[error("missing or wrong API key")]
+    Unauthenticated,
     #[error("the server is shutting down")]
     ShuttingDown,
     #[error("internal error: {0}")]

@@ -2,8 +2,10 @@
 //! (images as base64 RGB8 bytes).
 
 use axum::body::Bytes;
+use axum::extract::Request;
 use axum::extract::{DefaultBodyLimit, Path, State};
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
+use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
@@ -11,6 +13,7 @@ use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
+use subtle::ConstantTimeEq;
 
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError};
 use crate::metrics;
@@ -23,6 +26,7 @@ impl IntoResponse for EngineError {
             EngineError::SessionNotFound(_) => StatusCode::NOT_FOUND,
             EngineError::Overloaded(_) => StatusCode::TOO_MANY_REQUESTS,
             EngineError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+            EngineError::Unauthenticated => StatusCode::UNAUTHORIZED,
             EngineError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             EngineError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
@@ -237,17 +241,53 @@ async fn close_session(
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// The HTTP routes over `engine`; bodies over `max_request_bytes` get 413.
-pub fn router(engine: Arc<Engine>, max_request_bytes: usize) -> Router {
+/// Settings of the HTTP transport.
+#[derive(Debug, Clone, Default)]
+pub struct HttpOptions {
+    /// Bodies over this many bytes get 413.
+    pub max_request_bytes: usize,
+    /// When set, every `/v1` route needs `authorization: Bearer KEY`.
+    pub api_key: Option<Arc<str>>,
+}
+
+/// Rejects `/v1` requests without the API key; the comparison takes the same time
+/// whatever prefix of the key matches.
+async fn require_key(State(key): State<Option<Arc<str>>>, req: Request, next: Next) -> Response {
+    if let Some(key) = key {
+        let given = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        let ok = given
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .is_some_and(|got| bool::from(got.as_bytes().ct_eq(key.as_bytes())));
+        if !ok {
+            if req.uri().path().ends_with("/act") {
+                metrics::record_rejected("http", &EngineError::Unauthenticated);
+            }
+            return EngineError::Unauthenticated.into_response();
+        }
+    }
+    next.run(req).await
+}
+
+/// The HTTP routes over `engine`. Health, readiness and metrics stay open.
+pub fn router(engine: Arc<Engine>, opts: HttpOptions) -> Router {
     metrics::handle();
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(prometheus))
+    let api = Router::new()
         .route("/v1/metadata", get(metadata))
         .route("/v1/sessions", post(open_session))
         .route("/v1/sessions/{id}/act", post(act))
         .route("/v1/sessions/{id}", delete(close_session))
-        .layer(DefaultBodyLimit::max(max_request_bytes))
+        .layer(middleware::from_fn_with_state(
+            opts.api_key.clone(),
+            require_key,
+        ));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(prometheus))
+        .merge(api)
+        .layer(DefaultBodyLimit::max(opts.max_request_bytes))
         .with_state(engine)
 }
