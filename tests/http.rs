@@ -175,7 +175,10 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     check(&o.to_string(), 400, "invalid sampler");
     let mut o = observation(3);
     o["images"]["base_0_rgb"]["encoding"] = json!("jpeg");
-    check(&o.to_string(), 400, "encoding");
+    check(&o.to_string(), 400, "cannot decode jpeg");
+    let mut o = observation(3);
+    o["images"]["base_0_rgb"]["encoding"] = json!("webp");
+    check(&o.to_string(), 400, "images.base_0_rgb.encoding");
     let big = format!(r#"{{"prompt": "{}"}}"#, "x".repeat(300_000));
     let (status, _) = post(&act, &big);
     assert_eq!(status, 413);
@@ -276,4 +279,40 @@ fn an_api_key_guards_the_api_but_not_health_or_metrics() {
     let (status, text) = get(&format!("{}/metrics", s.base));
     assert_eq!(status, 200);
     assert!(text.contains("outcome=\"unauthenticated\""));
+}
+
+fn encoded(format: image::ImageFormat, w: u32, h: u32) -> String {
+    let img =
+        image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 5) as u8, (y * 3) as u8, 128]));
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, format).unwrap();
+    base64::engine::general_purpose::STANDARD.encode(out.into_inner())
+}
+
+#[test]
+fn png_and_jpeg_images_are_decoded() {
+    let s = start(&[]);
+    let act = format!("{}/v1/sessions/codec/act", s.base);
+    let body = json!({
+        "images": {
+            "base_0_rgb": {"encoding": "png", "data": encoded(image::ImageFormat::Png, 40, 30)},
+            "left_wrist_0_rgb": {"encoding": "jpeg", "height": 24, "width": 32, "data": encoded(image::ImageFormat::Jpeg, 32, 24)},
+        },
+        "state": [0.0],
+        "prompt": "go",
+    });
+    let (status, reply) = post(&act, &body.to_string());
+    assert_eq!(status, 200, "{reply}");
+    assert_eq!(reply["reuse"]["tokens_total"], 128);
+    let mut wrong = body.clone();
+    wrong["images"]["left_wrist_0_rgb"]["height"] = json!(25);
+    let (status, reply) = post(&act, &wrong.to_string());
+    assert_eq!(status, 400);
+    assert!(
+        reply["error"]
+            .as_str()
+            .unwrap()
+            .contains("images.left_wrist_0_rgb.height"),
+        "{reply}"
+    );
 }

@@ -48,9 +48,12 @@ fn invalid(field: impl Into<String>, message: impl Into<String>) -> EngineError 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImageBody {
+    /// For jpeg / png, 0 (or absent) takes the image's own size.
+    #[serde(default)]
     pub height: usize,
+    #[serde(default)]
     pub width: usize,
-    /// Only `rgb8` (HWC bytes) for now.
+    /// `rgb8` (raw HWC bytes), `jpeg` or `png`.
     #[serde(default = "rgb8")]
     pub encoding: String,
     /// Base64 of the image bytes.
@@ -76,21 +79,65 @@ pub struct ActBody {
     pub seed: Option<u64>,
 }
 
+/// Largest side of a compressed image the server decodes; bounds memory per request.
+pub const MAX_DECODED_SIDE: u32 = 4096;
+
+/// JPEG / PNG to RGB8 HWC. The declared size must match the image's (0 takes the image's).
+fn decode_compressed(
+    bytes: &[u8],
+    img: &ImageBody,
+    field: &str,
+) -> Result<(usize, usize, Vec<u8>), EngineError> {
+    let format = match img.encoding.to_ascii_lowercase().as_str() {
+        "jpeg" => image::ImageFormat::Jpeg,
+        _ => image::ImageFormat::Png,
+    };
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_DECODED_SIDE);
+    limits.max_image_height = Some(MAX_DECODED_SIDE);
+    limits.max_alloc = Some(256 << 20);
+    reader.limits(limits);
+    let decoded = reader
+        .decode()
+        .map_err(|e| {
+            invalid(
+                format!("{field}.data"),
+                format!("cannot decode {}: {e}", img.encoding),
+            )
+        })?
+        .to_rgb8();
+    let (w, h) = (decoded.width() as usize, decoded.height() as usize);
+    for (name, declared, actual) in [("height", img.height, h), ("width", img.width, w)] {
+        if declared != 0 && declared != actual {
+            return Err(invalid(
+                format!("{field}.{name}"),
+                format!("declared {declared}, the image has {actual}"),
+            ));
+        }
+    }
+    Ok((h, w, decoded.into_raw()))
+}
+
 impl ActBody {
     fn into_request(self) -> Result<ActRequest, EngineError> {
         let mut images = Vec::with_capacity(self.images.len());
         for (camera, img) in self.images {
             let field = format!("images.{camera}");
-            if !img.encoding.eq_ignore_ascii_case("rgb8") {
-                return Err(invalid(
-                    format!("{field}.encoding"),
-                    format!("unsupported encoding `{}` (expected rgb8)", img.encoding),
-                ));
-            }
-            let data = base64::engine::general_purpose::STANDARD
+            let bytes = base64::engine::general_purpose::STANDARD
                 .decode(img.data.as_bytes())
                 .map_err(|e| invalid(format!("{field}.data"), format!("not base64: {e}")))?;
-            images.push((camera, img.height, img.width, data));
+            let (height, width, data) = match img.encoding.to_ascii_lowercase().as_str() {
+                "rgb8" => (img.height, img.width, bytes),
+                "jpeg" | "png" => decode_compressed(&bytes, &img, &field)?,
+                other => {
+                    return Err(invalid(
+                        format!("{field}.encoding"),
+                        format!("unknown encoding `{other}` (rgb8, jpeg or png)"),
+                    ));
+                }
+            };
+            images.push((camera, height, width, data));
         }
         let sampler = match self.sampler {
             Some(s) => Some(s.parse::<Sampler>().map_err(|m| invalid("sampler", m))?),
