@@ -71,6 +71,32 @@ fn post(url: &str, body: &str) -> (u16, Value) {
     )
 }
 
+/// Status of a POST whose body is over the size cap. The server answers 413 and closes
+/// before reading everything, so the body is written from another thread that may see a
+/// broken pipe, while this one reads the status.
+fn status_of_oversized_post(base: &str, path: &str, len: usize) -> u16 {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(base.trim_start_matches("http://")).unwrap();
+    stream
+        .set_read_timeout(Some(std::time::Duration::from_secs(20)))
+        .unwrap();
+    let mut writer = stream.try_clone().unwrap();
+    let head = format!("POST {path} HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: {len}\r\n\r\n");
+    let sending = std::thread::spawn(move || {
+        let _ = writer
+            .write_all(head.as_bytes())
+            .and_then(|_| writer.write_all(&vec![b' '; len]));
+    });
+    let mut reply = [0u8; 64];
+    let n = stream.read(&mut reply).unwrap();
+    let _ = sending.join();
+    let line = String::from_utf8_lossy(&reply[..n]).to_string();
+    line.split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("no status in {line:?}"))
+}
+
 fn get(url: &str) -> (u16, String) {
     let mut r = agent().get(url).call().unwrap();
     (r.status().as_u16(), r.body_mut().read_to_string().unwrap())
@@ -179,9 +205,10 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     let mut o = observation(3);
     o["images"]["base_0_rgb"]["encoding"] = json!("webp");
     check(&o.to_string(), 400, "images.base_0_rgb.encoding");
-    let big = format!(r#"{{"prompt": "{}"}}"#, "x".repeat(300_000));
-    let (status, _) = post(&act, &big);
-    assert_eq!(status, 413);
+    assert_eq!(
+        status_of_oversized_post(&s.base, "/v1/sessions/a/act", 300_000),
+        413
+    );
     // Still serving.
     let (status, ok) = post(&act, &observation(3).to_string());
     assert_eq!(status, 200, "{ok}");
