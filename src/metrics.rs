@@ -138,10 +138,7 @@ pub fn render(engine: &Engine) -> String {
             .absolute(s.store.evicted[reason as usize]);
     }
     let meta = engine.backend().metadata();
-    let sampler = match engine.config().defaults.sampler {
-        crate::model::Sampler::TwoStep => "two-step".to_string(),
-        crate::model::Sampler::Euler { steps } => format!("euler-{steps}"),
-    };
+    let sampler = engine.config().defaults.sampler.to_string();
     gauge!("vla_model_info", "model" => meta.name, "variant" => meta.variant, "sampler" => sampler)
         .set(1.0);
     handle.render()

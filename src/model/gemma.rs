@@ -8,8 +8,7 @@ use super::attention;
 use super::config::GemmaConfig;
 use super::error::Result;
 use super::kernels;
-use super::linear as dense;
-use super::vit::transposed;
+use super::linear::{self as dense, transposed};
 use super::weights::Weights;
 
 /// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].

@@ -121,8 +121,9 @@ fn rows_per_task(row_len: usize) -> usize {
     (16_384 / row_len.max(1)).max(1)
 }
 
-/// A CPU f32 copy of a contiguous tensor, or None where candle's ops must be used.
-fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
+/// Runs `f` on the f32 values of a contiguous CPU tensor, or None where candle's ops
+/// must be used.
+fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
     if t.dtype() != DType::F32 {
         return None;
     }
@@ -131,7 +132,12 @@ fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
         return None;
     };
     let (start, end) = layout.contiguous_offsets()?;
-    cpu.as_slice::<f32>().ok().map(|s| s[start..end].to_vec())
+    cpu.as_slice::<f32>().ok().map(|s| f(&s[start..end]))
+}
+
+/// A CPU f32 copy of a contiguous tensor, to be written in place as the output.
+fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
+    with_cpu_slice(t, <[f32]>::to_vec)
 }
 
 /// Gemma's gated MLP activation: input rows are `[gate | up]`, output `gelu(gate) * up`.
@@ -141,7 +147,7 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
     let half = two / 2;
     let mut dims = gate_up.dims().to_vec();
     *dims.last_mut().unwrap() = half;
-    if let Some(v) = cpu_values(gate_up) {
+    let out = with_cpu_slice(gate_up, |v| {
         let rows = v.len() / two;
         let mut out = vec![0f32; rows * half];
         let per = rows_per_task(two);
@@ -152,6 +158,9 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
                     .zip(s.chunks(two))
                     .for_each(|(o, s)| gated_gelu_row(s, o))
             });
+        out
+    });
+    if let Some(out) = out {
         return Tensor::from_vec(out, dims, gate_up.device());
     }
     let gate = gate_up.narrow(D::Minus1, 0, half)?;
@@ -175,13 +184,17 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 pub fn scatter_rows(dst: &Tensor, rows: &Tensor, src: &Tensor) -> Result<Tensor> {
     let (dst, src) = (&dst.contiguous()?, &src.contiguous()?);
     let width = dst.dim(1)?;
-    if let (Some(mut d), Some(s)) = (cpu_values(dst), cpu_values(src)) {
+    if let Some(mut d) = cpu_values(dst) {
         let idx: Vec<u32> = rows.to_vec1()?;
-        for (r, chunk) in idx.iter().zip(s.chunks(width)) {
-            let r = *r as usize;
-            d[r * width..(r + 1) * width].copy_from_slice(chunk);
+        let written = with_cpu_slice(src, |s| {
+            for (r, chunk) in idx.iter().zip(s.chunks(width)) {
+                let r = *r as usize;
+                d[r * width..(r + 1) * width].copy_from_slice(chunk);
+            }
+        });
+        if written.is_some() {
+            return Tensor::from_vec(d, dst.shape(), dst.device());
         }
-        return Tensor::from_vec(d, dst.shape(), dst.device());
     }
     let index = rows.unsqueeze(1)?.broadcast_as(src.shape())?.contiguous()?;
     dst.scatter(&index, src, 0)

@@ -10,6 +10,11 @@ use rayon::prelude::*;
 
 use super::kernels;
 
+/// `[out, in]` PyTorch weight to `[in, out]` contiguous, the layout every layer here uses.
+pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
+    w.t()?.contiguous()
+}
+
 /// The f32 CPU storage behind a 2-D tensor with unit column stride: (storage, start, row stride).
 pub(crate) fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
     if t.dtype() != DType::F32 || t.rank() != 2 {

@@ -178,12 +178,8 @@ impl Policy {
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
         let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
             let w = Weights::seeded(&cfg, device)?;
-            (
-                cfg,
-                w,
-                format!("seeded (init_seed {})", cfg_seed(model)),
-                None,
-            )
+            let source = format!("seeded (init_seed {})", cfg.init_seed);
+            (cfg, w, source, None)
         } else {
             let dir = Path::new(model);
             if !dir.is_dir() {
@@ -561,10 +557,6 @@ impl Policy {
             image_tokens,
         })
     }
-}
-
-fn cfg_seed(preset: &str) -> u64 {
-    ModelConfig::preset(preset).map_or(0, |c| c.init_seed)
 }
 
 #[cfg(test)]

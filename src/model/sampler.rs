@@ -27,6 +27,16 @@ impl Sampler {
     }
 }
 
+/// The name `FromStr` reads back: `two-step` or `euler-N`.
+impl std::fmt::Display for Sampler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Sampler::Euler { steps } => write!(f, "euler-{steps}"),
+            Sampler::TwoStep => f.write_str("two-step"),
+        }
+    }
+}
+
 impl std::str::FromStr for Sampler {
     type Err = String;
     /// `two-step`, `euler` (10 steps) or `euler-N`.
@@ -149,5 +159,8 @@ mod tests {
         );
         assert!("euler-0".parse::<Sampler>().is_err());
         assert!("rk4".parse::<Sampler>().is_err());
+        for s in [Sampler::TwoStep, Sampler::Euler { steps: 7 }] {
+            assert_eq!(s.to_string().parse::<Sampler>().unwrap(), s);
+        }
     }
 }

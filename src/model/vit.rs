@@ -10,19 +10,9 @@ use super::attention;
 use super::config::VisionConfig;
 use super::error::{ModelError, Result};
 use super::kernels;
-use super::linear as dense;
+use super::linear::{self as dense, transposed};
 use super::reuse::{row_cosines, select_least_similar, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
-
-/// `[out, in]` PyTorch weight to `[in, out]`.
-pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
-    Ok(w.t()?.contiguous()?)
-}
-
-/// x @ w + b for rows x.
-pub(crate) fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    Ok(dense::linear(x, w, b, None)?)
-}
 
 struct VitLayer {
     ln1: (Tensor, Tensor),
@@ -144,7 +134,7 @@ impl Vit {
 
     /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].
     fn embed(&self, patches: &Tensor, cameras: usize) -> Result<Tensor> {
-        let x = linear(patches, &self.patch_w, Some(&self.patch_b))?;
+        let x = dense::linear(patches, &self.patch_w, Some(&self.patch_b), None)?;
         let n = self.cfg.tokens_per_image();
         let x = x
             .reshape((cameras, n, self.cfg.width))?
@@ -186,12 +176,13 @@ impl Vit {
     /// them makes them contiguous.
     fn layer_full(&self, layer: &VitLayer, x: &Tensor, cameras: usize) -> Result<LayerOut> {
         let h = self.layer_norm(x, &layer.ln1)?;
-        let qkv = linear(&h, &layer.w_qkv, Some(&layer.b_qkv))?;
+        let qkv = dense::linear(&h, &layer.w_qkv, Some(&layer.b_qkv), None)?;
         let (q, k, v) = self.split_qkv(&qkv)?;
-        let attn = linear(
+        let attn = dense::linear(
             &self.attention(&q, &k, &v, cameras)?,
             &layer.w_o,
             Some(&layer.b_o),
+            None,
         )?;
         let out = self.mlp(layer, &(x + &attn)?)?;
         Ok(LayerOut { out, k, v, attn })
@@ -199,7 +190,7 @@ impl Vit {
 
     fn head(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.layer_norm(x, &self.post_ln)?;
-        linear(&x, &self.proj_w, Some(&self.proj_b))
+        Ok(dense::linear(&x, &self.proj_w, Some(&self.proj_b), None)?)
     }
 
     /// Every token through every layer. With `mode`, also returns the reference a later
@@ -242,10 +233,11 @@ impl Vit {
         per_image: usize,
     ) -> Result<Tensor> {
         let layer = &self.layers[0];
-        let k1 = linear(
+        let k1 = dense::linear(
             &self.layer_norm(x0, &layer.ln1)?,
             &layer.w_k,
             Some(&layer.b_k),
+            None,
         )?;
         let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
         let old: Vec<f32> = reference.flatten_all()?.to_vec1()?;
@@ -287,18 +279,20 @@ impl Vit {
                 ReuseMode::Attention => x.index_select(&rows, 0)?,
                 ReuseMode::Full => x.clone(),
             };
-            let qkv = linear(
+            let qkv = dense::linear(
                 &self.layer_norm(&xu, &layer.ln1)?,
                 &layer.w_qkv,
                 Some(&layer.b_qkv),
+                None,
             )?;
             let (q, k, v) = self.split_qkv(&qkv)?;
             lc.k = kernels::scatter_rows(&lc.k, &rows, &k.contiguous()?)?;
             lc.v = kernels::scatter_rows(&lc.v, &rows, &v.contiguous()?)?;
-            let attn_u = linear(
+            let attn_u = dense::linear(
                 &self.attention(&q, &lc.k, &lc.v, cameras)?,
                 &layer.w_o,
                 Some(&layer.b_o),
+                None,
             )?;
             x = match mode {
                 ReuseMode::Attention => {
