@@ -11,7 +11,8 @@ use crate::engine::{Engine, EngineConfig, SessionLimits};
 use crate::model::{
     policy::default_device, InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler,
 };
-use crate::transport::http;
+use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
+use crate::transport::{grpc, http, AppState};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -22,8 +23,11 @@ pub struct ServeArgs {
     pub tokenizer: Option<PathBuf>,
     #[arg(long, env = "VLA_ADAPTER")]
     pub adapter: Option<PathBuf>,
+    /// HTTP API, metrics and the openpi websocket (openpi's port).
     #[arg(long, env = "VLA_HTTP_ADDR", default_value = "0.0.0.0:8000")]
     pub http_addr: SocketAddr,
+    #[arg(long, env = "VLA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
     /// Default sampler: `two-step`, `euler` or `euler-N`.
     #[arg(long, env = "VLA_SAMPLER", default_value = "two-step")]
     pub sampler: Sampler,
@@ -55,6 +59,23 @@ pub struct ServeArgs {
     /// On SIGTERM / ctrl-c, in-flight requests get this long to finish.
     #[arg(long, env = "VLA_DRAIN_SECS", default_value_t = 10)]
     pub drain_secs: u64,
+    /// Observation layout of openpi clients (websocket and msgpack bodies).
+    #[arg(long, env = "VLA_OPENPI_LAYOUT", value_enum, default_value = "auto")]
+    pub openpi_layout: Layout,
+    /// `KEY=CAMERA` (repeatable, or comma-separated in the env var): a custom openpi
+    /// mapping from observation keys (nested maps joined by `/`) to model cameras.
+    #[arg(
+        long = "openpi-camera",
+        env = "VLA_OPENPI_CAMERAS",
+        value_delimiter = ','
+    )]
+    pub openpi_cameras: Vec<String>,
+    /// State keys of the custom mapping, concatenated in order.
+    #[arg(long = "openpi-state", env = "VLA_OPENPI_STATE", value_delimiter = ',')]
+    pub openpi_state: Vec<String>,
+    /// Trims openpi actions to this many dims (0: the layout's embodiment, e.g. 7 for LIBERO).
+    #[arg(long, env = "VLA_OPENPI_ACTION_DIM", default_value_t = 0)]
+    pub openpi_action_dim: usize,
 }
 
 impl ServeArgs {
@@ -83,15 +104,26 @@ impl ServeArgs {
         })
     }
 
-    pub fn http_options(&self) -> http::HttpOptions {
-        http::HttpOptions {
-            max_request_bytes: self.max_request_bytes,
+    /// The state every transport shares, for `engine`.
+    pub fn app_state(&self, engine: Arc<Engine>) -> anyhow::Result<AppState> {
+        let mapping = MappingOptions {
+            layout: self.openpi_layout,
+            cameras: self.openpi_cameras.clone(),
+            state: self.openpi_state.clone(),
+            action_dim: self.openpi_action_dim,
+        };
+        let openpi = OpenpiMapping::new(&mapping, &engine.backend().metadata())
+            .map_err(anyhow::Error::msg)?;
+        Ok(AppState {
+            engine,
+            openpi: Arc::new(openpi),
             api_key: self
                 .api_key
                 .as_deref()
                 .filter(|k| !k.is_empty())
                 .map(Arc::from),
-        }
+            max_request_bytes: self.max_request_bytes,
+        })
     }
 
     /// Loads the model and starts the engine.
@@ -135,6 +167,72 @@ async fn shutdown_signal() {
     let _ = ctrl_c.await;
 }
 
+/// Serves HTTP (with the openpi websocket) and gRPC on the given listeners until
+/// `shutdown` resolves; then readiness and gRPC health go false, in-flight requests get
+/// `drain` to finish, open streams and websockets close, and the future returns.
+pub async fn serve(
+    app: AppState,
+    http_listener: tokio::net::TcpListener,
+    grpc_listener: tokio::net::TcpListener,
+    drain: Duration,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let engine = app.engine.clone();
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status("", tonic_health::ServingStatus::Serving)
+        .await;
+    health
+        .set_service_status(grpc::SERVICE_NAME, tonic_health::ServingStatus::Serving)
+        .await;
+    let http_app = http::router(app.clone());
+    let grpc_app = grpc::router(app, health_service);
+    // Both servers stop accepting once the engine has drained.
+    let (done_tx, done_rx) = tokio::sync::watch::channel(false);
+    let stopped = move || {
+        let mut rx = done_rx.clone();
+        async move {
+            let _ = rx.wait_for(|d| *d).await;
+        }
+    };
+    let http_server = axum::serve(http_listener, http_app).with_graceful_shutdown(stopped());
+    let grpc_server = axum::serve(grpc_listener, grpc_app).with_graceful_shutdown(stopped());
+    let http_task = tokio::spawn(async move { http_server.await });
+    let grpc_task = tokio::spawn(async move { grpc_server.await });
+    shutdown.await;
+    tracing::info!("shutting down: draining in-flight requests");
+    for name in ["", grpc::SERVICE_NAME] {
+        health
+            .set_service_status(name, tonic_health::ServingStatus::NotServing)
+            .await;
+    }
+    let drained = engine.shutdown(drain).await;
+    tracing::info!(drained, "engine stopped");
+    let _ = done_tx.send(true);
+    // Connections still open after the drain (idle keep-alives, a client that never
+    // reads) do not hold the process: a short grace, then the servers are dropped.
+    let grace = Duration::from_secs(2);
+    let _ = tokio::time::timeout(grace, async {
+        let _ = http_task.await;
+        let _ = grpc_task.await;
+    })
+    .await;
+    Ok(())
+}
+
+/// Binds both addresses.
+pub async fn bind(
+    args: &ServeArgs,
+) -> anyhow::Result<(tokio::net::TcpListener, tokio::net::TcpListener)> {
+    let http_listener = tokio::net::TcpListener::bind(args.http_addr)
+        .await
+        .with_context(|| format!("binding the HTTP address {}", args.http_addr))?;
+    let grpc_listener = tokio::net::TcpListener::bind(args.grpc_addr)
+        .await
+        .with_context(|| format!("binding the gRPC address {}", args.grpc_addr))?;
+    Ok((http_listener, grpc_listener))
+}
+
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -142,22 +240,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .build()?;
     rt.block_on(async move {
         let engine = args.engine()?;
-        spawn_sweeper(engine.clone());
-        let listener = tokio::net::TcpListener::bind(args.http_addr)
-            .await
-            .with_context(|| format!("binding {}", args.http_addr))?;
-        tracing::info!("HTTP on {}", listener.local_addr()?);
-        let app = http::router(engine.clone(), args.http_options());
+        let app = args.app_state(engine.clone())?;
+        spawn_sweeper(engine);
+        let (http_listener, grpc_listener) = bind(&args).await?;
+        // Tests and scripts read these two lines to find ephemeral ports.
+        tracing::info!("HTTP listening on {}", http_listener.local_addr()?);
+        tracing::info!("gRPC listening on {}", grpc_listener.local_addr()?);
         let drain = Duration::from_secs(args.drain_secs);
-        let stopping = engine.clone();
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                shutdown_signal().await;
-                tracing::info!("shutting down: draining in-flight requests");
-                let drained = stopping.shutdown(drain).await;
-                tracing::info!(drained, "engine stopped");
-            })
-            .await?;
-        Ok(())
+        serve(app, http_listener, grpc_listener, drain, shutdown_signal()).await
     })
 }

@@ -1,53 +1,24 @@
 //! The HTTP API end to end: a server on an ephemeral loopback port, the `tiny` model.
 
-use base64::Engine as _;
-use clap::Parser;
-use serde_json::{json, Value};
-use std::sync::Arc;
-use vla_serve::engine::Engine;
-use vla_serve::serve::ServeArgs;
+mod common;
 
-#[derive(Parser)]
-struct Cli {
-    #[command(flatten)]
-    serve: ServeArgs,
+use base64::Engine as _;
+use common::TestServer;
+use serde_json::{json, Value};
+
+fn start(extra: &[&str]) -> Server {
+    let server = TestServer::start(extra);
+    Server {
+        base: server.base(),
+        engine: server.engine.clone(),
+        _server: server,
+    }
 }
 
 struct Server {
     base: String,
-    engine: Arc<Engine>,
-    _rt: tokio::runtime::Runtime,
-}
-
-fn start(extra: &[&str]) -> Server {
-    let mut argv = vec![
-        "test",
-        "--model",
-        "tiny",
-        "--http-addr",
-        "127.0.0.1:0",
-        "--max-request-bytes",
-        "200000",
-    ];
-    argv.extend_from_slice(extra);
-    let args = Cli::parse_from(argv).serve;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let engine = args.engine().unwrap();
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
-        .unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let app = vla_serve::transport::http::router(engine.clone(), args.http_options());
-    rt.spawn(async move { axum::serve(listener, app).await.unwrap() });
-    Server {
-        base,
-        engine,
-        _rt: rt,
-    }
+    engine: std::sync::Arc<vla_serve::engine::Engine>,
+    _server: TestServer,
 }
 
 fn agent() -> ureq::Agent {
@@ -201,7 +172,7 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     check(&o.to_string(), 400, "invalid sampler");
     let mut o = observation(3);
     o["images"]["base_0_rgb"]["encoding"] = json!("jpeg");
-    check(&o.to_string(), 400, "cannot decode jpeg");
+    check(&o.to_string(), 400, "cannot decode JPEG");
     let mut o = observation(3);
     o["images"]["base_0_rgb"]["encoding"] = json!("webp");
     check(&o.to_string(), 400, "images.base_0_rgb.encoding");

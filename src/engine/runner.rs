@@ -35,6 +35,7 @@ impl Default for EngineConfig {
     }
 }
 
+#[derive(Debug)]
 pub struct ActRequest {
     pub observation: OwnedObservation,
     pub sampler: Option<Sampler>,
@@ -64,6 +65,8 @@ pub struct Engine {
     queued: Arc<AtomicUsize>,
     inflight: AtomicUsize,
     accepting: AtomicBool,
+    /// Flips to true when shutdown starts, so long-lived connections can wind down.
+    stopping: tokio::sync::watch::Sender<bool>,
     config: EngineConfig,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
@@ -119,6 +122,7 @@ impl Engine {
             queued,
             inflight: AtomicUsize::new(0),
             accepting: AtomicBool::new(true),
+            stopping: tokio::sync::watch::Sender::new(false),
             config,
             workers: Mutex::new(workers),
         })
@@ -135,6 +139,15 @@ impl Engine {
     }
     pub fn is_accepting(&self) -> bool {
         self.accepting.load(Ordering::SeqCst)
+    }
+
+    /// Resolves once shutdown has begun (at once if it already has). Streams and
+    /// websockets select on it to close after their current request.
+    pub fn stopping(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let mut rx = self.stopping.subscribe();
+        async move {
+            let _ = rx.wait_for(|stopping| *stopping).await;
+        }
     }
 
     pub fn stats(&self) -> EngineStats {
@@ -242,6 +255,7 @@ impl Engine {
     /// workers. Returns whether everything finished in time.
     pub async fn shutdown(&self, drain: Duration) -> bool {
         self.accepting.store(false, Ordering::SeqCst);
+        self.stopping.send_replace(true);
         let until = Instant::now() + drain;
         while self.inflight.load(Ordering::SeqCst) > 0 && Instant::now() < until {
             tokio::time::sleep(Duration::from_millis(10)).await;

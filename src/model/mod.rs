@@ -28,5 +28,5 @@ pub use policy::{
     InferOptions, InferOutput, LoadOptions, ModelMetadata, Observation, OwnedObservation, Policy,
     ReuseFacts, StageTimings,
 };
-pub use reuse::{ChunkKind, ReuseConfig, ReuseMode, ReuseState};
-pub use sampler::Sampler;
+pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
+pub use sampler::{Sampler, MAX_EULER_STEPS};

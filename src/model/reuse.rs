@@ -107,6 +107,20 @@ pub enum FullReason {
     ReuseDisabled,
 }
 
+impl FullReason {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FullReason::Cold => "cold",
+            FullReason::Periodic => "periodic",
+            FullReason::PromptChanged => "prompt_changed",
+            FullReason::CamerasChanged => "cameras_changed",
+            FullReason::ImageSizeChanged => "image_size_changed",
+            FullReason::ModeChanged => "mode_changed",
+            FullReason::ReuseDisabled => "reuse_disabled",
+        }
+    }
+}
+
 /// What the cached reference was computed from; any change forces a full chunk.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReuseKey {

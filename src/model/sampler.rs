@@ -11,6 +11,10 @@ use super::error::Result;
 /// after 7 steps.
 pub const TWO_STEP_MID_TIME: f32 = 0.3;
 
+/// Most Euler steps a request may ask for: each is a full action-expert pass, so an
+/// unbounded count would let one client hold the model.
+pub const MAX_EULER_STEPS: usize = 100;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum Sampler {
@@ -49,9 +53,9 @@ impl std::str::FromStr for Sampler {
                 .or_else(|| s.strip_prefix("euler:"))
                 .map(str::parse::<usize>)
             {
-                Some(Ok(n)) if n > 0 => Ok(Sampler::Euler { steps: n }),
+                Some(Ok(n)) if (1..=MAX_EULER_STEPS).contains(&n) => Ok(Sampler::Euler { steps: n }),
                 _ => Err(format!(
-                    "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N`)"
+                    "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N` with N in 1..={MAX_EULER_STEPS})"
                 )),
             },
         }

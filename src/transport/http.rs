@@ -1,10 +1,11 @@
 //! The HTTP API (axum): health, readiness, metadata, sessions and Act with JSON bodies
-//! (images as base64 RGB8 bytes).
+//! (images as base64 RGB8, JPEG or PNG) or openpi msgpack bodies, and the openpi
+//! websocket on `/`.
 
 use axum::body::Bytes;
 use axum::extract::Request;
 use axum::extract::{DefaultBodyLimit, Path, State};
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
@@ -13,8 +14,9 @@ use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use subtle::ConstantTimeEq;
 
+use super::convert::{decode_image, invalid, ImageEncoding};
+use super::{auth, msgpack, openpi, websocket, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError};
 use crate::metrics;
 use crate::model::{OwnedObservation, Sampler};
@@ -35,13 +37,6 @@ impl IntoResponse for EngineError {
             Json(serde_json::json!({ "error": self.to_string() })),
         )
             .into_response()
-    }
-}
-
-fn invalid(field: impl Into<String>, message: impl Into<String>) -> EngineError {
-    EngineError::InvalidInput {
-        field: field.into(),
-        message: message.into(),
     }
 }
 
@@ -79,46 +74,6 @@ pub struct ActBody {
     pub seed: Option<u64>,
 }
 
-/// Largest side of a compressed image the server decodes; bounds memory per request.
-pub const MAX_DECODED_SIDE: u32 = 4096;
-
-/// JPEG / PNG to RGB8 HWC. The declared size must match the image's (0 takes the image's).
-fn decode_compressed(
-    bytes: &[u8],
-    img: &ImageBody,
-    field: &str,
-) -> Result<(usize, usize, Vec<u8>), EngineError> {
-    let format = match img.encoding.to_ascii_lowercase().as_str() {
-        "jpeg" => image::ImageFormat::Jpeg,
-        _ => image::ImageFormat::Png,
-    };
-    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_DECODED_SIDE);
-    limits.max_image_height = Some(MAX_DECODED_SIDE);
-    limits.max_alloc = Some(256 << 20);
-    reader.limits(limits);
-    let decoded = reader
-        .decode()
-        .map_err(|e| {
-            invalid(
-                format!("{field}.data"),
-                format!("cannot decode {}: {e}", img.encoding),
-            )
-        })?
-        .to_rgb8();
-    let (w, h) = (decoded.width() as usize, decoded.height() as usize);
-    for (name, declared, actual) in [("height", img.height, h), ("width", img.width, w)] {
-        if declared != 0 && declared != actual {
-            return Err(invalid(
-                format!("{field}.{name}"),
-                format!("declared {declared}, the image has {actual}"),
-            ));
-        }
-    }
-    Ok((h, w, decoded.into_raw()))
-}
-
 impl ActBody {
     fn into_request(self) -> Result<ActRequest, EngineError> {
         let mut images = Vec::with_capacity(self.images.len());
@@ -127,16 +82,9 @@ impl ActBody {
             let bytes = base64::engine::general_purpose::STANDARD
                 .decode(img.data.as_bytes())
                 .map_err(|e| invalid(format!("{field}.data"), format!("not base64: {e}")))?;
-            let (height, width, data) = match img.encoding.to_ascii_lowercase().as_str() {
-                "rgb8" => (img.height, img.width, bytes),
-                "jpeg" | "png" => decode_compressed(&bytes, &img, &field)?,
-                other => {
-                    return Err(invalid(
-                        format!("{field}.encoding"),
-                        format!("unknown encoding `{other}` (rgb8, jpeg or png)"),
-                    ));
-                }
-            };
+            let encoding = ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?;
+            let (height, width, data) =
+                decode_image(encoding, img.height, img.width, bytes, &field)?;
             images.push((camera, height, width, data));
         }
         let sampler = match self.sampler {
@@ -254,20 +202,55 @@ async fn open_session(
     ))
 }
 
+/// Whether the body is openpi's msgpack-numpy observation rather than JSON.
+fn is_msgpack(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .is_some_and(|v| {
+            let v = v.trim();
+            v.eq_ignore_ascii_case("application/msgpack")
+                || v.eq_ignore_ascii_case("application/x-msgpack")
+        })
+}
+
+/// JSON in, JSON out; or an openpi msgpack observation in, the openpi result dict out
+/// (with `session_id` added).
 async fn act(
-    State(e): State<Arc<Engine>>,
+    State(app): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
     body: Bytes,
-) -> Result<Json<ActReply>, EngineError> {
+) -> Result<Response, EngineError> {
     let started = std::time::Instant::now();
-    let parsed = serde_json::from_slice::<ActBody>(&body)
-        .map_err(|err| invalid("body", err.to_string()))
-        .and_then(ActBody::into_request);
-    let req = parsed.inspect_err(|err| metrics::record_rejected("http", err))?;
+    let msgpack_body = is_msgpack(&headers);
+    let parsed = if msgpack_body {
+        msgpack::decode(&body).and_then(|v| app.openpi.request(&v))
+    } else {
+        serde_json::from_slice::<ActBody>(&body)
+            .map_err(|err| invalid("body", err.to_string()))
+            .and_then(ActBody::into_request)
+            .map(|req| (req, 0))
+    };
+    let (req, action_dim) = parsed.inspect_err(|err| metrics::record_rejected("http", err))?;
     let decode = started.elapsed();
-    let result = e.act(Some(&id), req, None).await;
+    let result = app.engine.act(Some(&id), req, None).await;
     metrics::record_act("http", decode, &result);
-    Ok(Json(result?.into()))
+    let resp = result?;
+    if !msgpack_body {
+        return Ok(Json(ActReply::from(resp)).into_response());
+    }
+    let infer_ms = started.elapsed().as_secs_f64() * 1e3;
+    let mut reply = openpi::result(&resp, action_dim, infer_ms, None);
+    if let rmpv::Value::Map(m) = &mut reply {
+        m.push(("session_id".into(), resp.session_id.as_str().into()));
+    }
+    Ok((
+        [(header::CONTENT_TYPE, "application/msgpack")],
+        msgpack::encode(&reply),
+    )
+        .into_response())
 }
 
 async fn prometheus(State(e): State<Arc<Engine>>) -> impl IntoResponse {
@@ -288,53 +271,33 @@ async fn close_session(
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// Settings of the HTTP transport.
-#[derive(Debug, Clone, Default)]
-pub struct HttpOptions {
-    /// Bodies over this many bytes get 413.
-    pub max_request_bytes: usize,
-    /// When set, every `/v1` route needs `authorization: Bearer KEY`.
-    pub api_key: Option<Arc<str>>,
-}
-
-/// Rejects `/v1` requests without the API key; the comparison takes the same time
-/// whatever prefix of the key matches.
-async fn require_key(State(key): State<Option<Arc<str>>>, req: Request, next: Next) -> Response {
-    if let Some(key) = key {
-        let given = req
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok());
-        let ok = given
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .is_some_and(|got| bool::from(got.as_bytes().ct_eq(key.as_bytes())));
-        if !ok {
-            if req.uri().path().ends_with("/act") {
-                metrics::record_rejected("http", &EngineError::Unauthenticated);
-            }
-            return EngineError::Unauthenticated.into_response();
+/// Rejects `/v1` requests without the API key.
+async fn require_key(State(app): State<AppState>, req: Request, next: Next) -> Response {
+    if !auth::authorized(app.api_key.as_deref(), req.headers(), false) {
+        if req.uri().path().ends_with("/act") {
+            metrics::record_rejected("http", &EngineError::Unauthenticated);
         }
+        return EngineError::Unauthenticated.into_response();
     }
     next.run(req).await
 }
 
-/// The HTTP routes over `engine`. Health, readiness and metrics stay open.
-pub fn router(engine: Arc<Engine>, opts: HttpOptions) -> Router {
+/// The HTTP routes over `app.engine`, the openpi websocket on `/` among them. Health,
+/// readiness and metrics stay open.
+pub fn router(app: AppState) -> Router {
     metrics::handle();
     let api = Router::new()
         .route("/v1/metadata", get(metadata))
         .route("/v1/sessions", post(open_session))
         .route("/v1/sessions/{id}/act", post(act))
         .route("/v1/sessions/{id}", delete(close_session))
-        .layer(middleware::from_fn_with_state(
-            opts.api_key.clone(),
-            require_key,
-        ));
+        .layer(middleware::from_fn_with_state(app.clone(), require_key));
     Router::new()
+        .route("/", get(websocket::upgrade))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(prometheus))
         .merge(api)
-        .layer(DefaultBodyLimit::max(opts.max_request_bytes))
-        .with_state(engine)
+        .layer(DefaultBodyLimit::max(app.max_request_bytes))
+        .with_state(app)
 }

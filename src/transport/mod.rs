@@ -1,3 +1,33 @@
-//! Network transports over the shared [`crate::engine::Engine`].
+//! Network transports over the shared [`crate::engine::Engine`]: gRPC on its own port;
+//! HTTP, msgpack bodies and the openpi websocket on the other.
 
+use axum::extract::FromRef;
+use std::sync::Arc;
+
+use crate::engine::Engine;
+
+pub mod auth;
+pub mod convert;
+pub mod grpc;
 pub mod http;
+pub mod msgpack;
+pub mod openpi;
+mod websocket;
+
+/// What every handler of a transport needs.
+#[derive(Clone)]
+pub struct AppState {
+    pub engine: Arc<Engine>,
+    /// How openpi observation dicts (websocket, msgpack bodies) map onto the model.
+    pub openpi: Arc<openpi::OpenpiMapping>,
+    /// When set, Act, session and metadata calls need `authorization: Bearer KEY`.
+    pub api_key: Option<Arc<str>>,
+    /// Bodies, messages and websocket frames over this many bytes are refused.
+    pub max_request_bytes: usize,
+}
+
+impl FromRef<AppState> for Arc<Engine> {
+    fn from_ref(app: &AppState) -> Arc<Engine> {
+        app.engine.clone()
+    }
+}

@@ -1,0 +1,416 @@
+//! The gRPC API (`proto/vla/v1/policy.proto`), with the standard health service and
+//! server reflection. Served through axum, so one middleware stack handles the API key,
+//! deadlines (`grpc-timeout`) and the size cap's status code.
+
+use axum::extract::{Request, State};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use std::pin::Pin;
+use std::time::{Duration, Instant};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Status, Streaming};
+
+use super::convert::{decode_image, invalid, ImageEncoding};
+use super::{auth, AppState};
+use crate::engine::{ActRequest, ActResponse, EngineError};
+use crate::metrics;
+use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
+
+/// Code generated from `proto/` at build time.
+pub mod pb {
+    tonic::include_proto!("vla.v1");
+}
+
+/// The encoded descriptor set of `proto/`, served by reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/vla_v1_descriptor.bin"));
+
+use pb::policy_service_server::{PolicyService, PolicyServiceServer};
+
+impl From<EngineError> for Status {
+    fn from(e: EngineError) -> Status {
+        let code = match &e {
+            EngineError::InvalidInput { .. } => Code::InvalidArgument,
+            EngineError::SessionNotFound(_) => Code::NotFound,
+            EngineError::Overloaded(_) => Code::ResourceExhausted,
+            EngineError::DeadlineExceeded => Code::DeadlineExceeded,
+            EngineError::Unauthenticated => Code::Unauthenticated,
+            EngineError::ShuttingDown => Code::Unavailable,
+            EngineError::Internal(_) => Code::Internal,
+        };
+        Status::new(code, e.to_string())
+    }
+}
+
+/// The absolute deadline of a call, from its `grpc-timeout` header at arrival.
+#[derive(Debug, Clone, Copy)]
+struct Deadline(Instant);
+
+/// `grpc-timeout`: at most 8 digits and a unit (H, M, S, m, u, n).
+fn parse_timeout(v: &str) -> Option<Duration> {
+    if v.len() < 2 || v.len() > 9 {
+        return None;
+    }
+    let (n, unit) = v.split_at(v.len() - 1);
+    let n: u64 = n.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+const SERVICE_PREFIX: &str = "/vla.v1.PolicyService/";
+
+/// API key on the policy service (health and reflection stay open), the deadline, and
+/// RESOURCE_EXHAUSTED for a message over the size cap (tonic says OUT_OF_RANGE; this
+/// service sends OUT_OF_RANGE for nothing else).
+async fn middleware(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
+    let path = req.uri().path();
+    if path.starts_with(SERVICE_PREFIX)
+        && !auth::authorized(app.api_key.as_deref(), req.headers(), false)
+    {
+        if path.ends_with("/Act") || path.ends_with("/StreamAct") {
+            metrics::record_rejected("grpc", &EngineError::Unauthenticated);
+        }
+        return Status::from(EngineError::Unauthenticated)
+            .into_http::<tonic::body::Body>()
+            .map(axum::body::Body::new);
+    }
+    let timeout = req
+        .headers()
+        .get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(parse_timeout);
+    if let Some(t) = timeout {
+        req.extensions_mut().insert(Deadline(Instant::now() + t));
+    }
+    let mut resp = next.run(req).await;
+    if resp.headers().get("grpc-status").is_some_and(|s| s == "11") {
+        resp.headers_mut()
+            .insert("grpc-status", (Code::ResourceExhausted as i32).into());
+    }
+    resp
+}
+
+/// The policy service with health and reflection, as one axum router.
+pub fn router(
+    app: AppState,
+    health: tonic_health::pb::health_server::HealthServer<
+        impl tonic_health::pb::health_server::Health,
+    >,
+) -> axum::Router {
+    let policy = PolicyServiceServer::new(PolicyGrpc { app: app.clone() })
+        .max_decoding_message_size(app.max_request_bytes);
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
+    let v1 = reflection.build_v1().expect("the descriptor set is valid");
+    let v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("the descriptor set is valid");
+    tonic::service::Routes::new(policy)
+        .add_service(health)
+        .add_service(v1)
+        .add_service(v1alpha)
+        .prepare()
+        .into_axum_router()
+        .layer(middleware::from_fn_with_state(app, middleware))
+}
+
+/// The fully qualified name the health service reports the policy service under.
+pub const SERVICE_NAME: &str = "vla.v1.PolicyService";
+
+struct PolicyGrpc {
+    app: AppState,
+}
+
+fn sampler(o: Option<pb::SamplerOverride>) -> Result<Option<Sampler>, EngineError> {
+    use pb::sampler_override::Kind;
+    match o.and_then(|o| o.kind) {
+        None | Some(Kind::TwoStep(false)) => Ok(None),
+        Some(Kind::TwoStep(true)) => Ok(Some(Sampler::TwoStep)),
+        Some(Kind::EulerSteps(n)) if (1..=MAX_EULER_STEPS as u32).contains(&n) => {
+            Ok(Some(Sampler::Euler { steps: n as usize }))
+        }
+        Some(Kind::EulerSteps(n)) => Err(invalid(
+            "sampler.euler_steps",
+            format!("{n} is outside 1..={MAX_EULER_STEPS}"),
+        )),
+    }
+}
+
+fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
+    let obs = msg
+        .observation
+        .ok_or_else(|| invalid("observation", "missing"))?;
+    let mut images = Vec::with_capacity(obs.images.len());
+    for (camera, img) in obs.images {
+        let field = format!("images.{camera}");
+        let encoding = match pb::ImageEncoding::try_from(img.encoding) {
+            Ok(pb::ImageEncoding::Rgb8) => ImageEncoding::Rgb8,
+            Ok(pb::ImageEncoding::Jpeg) => ImageEncoding::Jpeg,
+            Ok(pb::ImageEncoding::Png) => ImageEncoding::Png,
+            Err(_) => {
+                return Err(invalid(
+                    format!("{field}.encoding"),
+                    format!("unknown encoding {}", img.encoding),
+                ))
+            }
+        };
+        let (h, w, data) = decode_image(
+            encoding,
+            img.height as usize,
+            img.width as usize,
+            img.data,
+            &field,
+        )?;
+        images.push((camera, h, w, data));
+    }
+    Ok(ActRequest {
+        observation: OwnedObservation {
+            images,
+            state: obs.state,
+            prompt: obs.prompt,
+        },
+        sampler: sampler(msg.sampler)?,
+        seed: msg.seed,
+    })
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
+    let o = r.output;
+    let t = o.timings;
+    pb::ActResponse {
+        session_id: r.session_id,
+        chunk_index: o.chunk_index,
+        horizon: o.horizon as u32,
+        action_dim: o.action_dim as u32,
+        actions: o.actions.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        timings: Some(pb::StageTimings {
+            queue_ms: ms(r.queue),
+            decode_ms: ms(decode),
+            vit_ms: ms(t.vit),
+            llm_ms: ms(t.llm),
+            action_ms: ms(t.action),
+            total_ms: ms(decode + r.queue + t.total),
+        }),
+        reuse: Some(pb::ReuseFacts {
+            kind: match o.reuse.kind {
+                crate::model::ChunkKind::Full => pb::ChunkKind::Full,
+                crate::model::ChunkKind::Reuse => pb::ChunkKind::Reuse,
+            } as i32,
+            tokens_recomputed: o.reuse.tokens_recomputed as u32,
+            tokens_total: o.reuse.tokens_total as u32,
+            full_reason: o.reuse.full_reason.map_or("", |r| r.as_str()).into(),
+        }),
+        prompt_truncated: o.prompt_truncated,
+    }
+}
+
+/// A session id from the message, else from `x-session-id` metadata (for proxies that
+/// route by it), else none (a new session).
+fn session_of(msg_id: &str, md: &tonic::metadata::MetadataMap) -> Option<String> {
+    if !msg_id.is_empty() {
+        return Some(msg_id.to_string());
+    }
+    md.get("x-session-id")
+        .and_then(|v| v.to_str().ok())
+        .filter(|s| !s.is_empty())
+        .map(str::to_string)
+}
+
+impl PolicyGrpc {
+    /// One Act, counted in the metrics, bounded by the call's deadline.
+    async fn act_one(
+        &self,
+        session: Option<&str>,
+        msg: pb::ActRequest,
+        deadline: Option<Instant>,
+    ) -> Result<pb::ActResponse, Status> {
+        let started = Instant::now();
+        let req = act_request(msg).inspect_err(|e| metrics::record_rejected("grpc", e))?;
+        let decode = started.elapsed();
+        let act = self.app.engine.act(session, req, deadline);
+        let result = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), act)
+                .await
+                .unwrap_or(Err(EngineError::DeadlineExceeded)),
+            None => act.await,
+        };
+        metrics::record_act("grpc", decode, &result);
+        Ok(act_response(result?, decode))
+    }
+}
+
+type ActStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::ActResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for PolicyGrpc {
+    async fn get_metadata(
+        &self,
+        _: tonic::Request<pb::GetMetadataRequest>,
+    ) -> Result<tonic::Response<pb::Metadata>, Status> {
+        let e = &self.app.engine;
+        let m = e.backend().metadata();
+        let d = e.config().defaults;
+        Ok(tonic::Response::new(pb::Metadata {
+            model: m.name,
+            variant: m.variant.into(),
+            cameras: m.cameras,
+            image_size: m.image_size as u32,
+            action_horizon: m.action_horizon as u32,
+            action_dim: m.action_dim as u32,
+            state_dim: m.state_dim as u32,
+            max_prompt_tokens: m.max_prompt_tokens as u32,
+            sampler: d.sampler.to_string(),
+            adaptor_fitted: m.adaptor_fitted,
+            reuse: Some(match d.reuse {
+                Some(r) => pb::ReuseSettings {
+                    enabled: true,
+                    rho: r.rho,
+                    mode: r.mode.as_str().into(),
+                    refresh_every: r.refresh_every,
+                },
+                None => pb::ReuseSettings::default(),
+            }),
+            weights: m.weights,
+            tokenizer: m.tokenizer.into(),
+        }))
+    }
+
+    async fn open_session(
+        &self,
+        _: tonic::Request<pb::OpenSessionRequest>,
+    ) -> Result<tonic::Response<pb::OpenSessionResponse>, Status> {
+        let entry = self.app.engine.sessions().open()?;
+        Ok(tonic::Response::new(pb::OpenSessionResponse {
+            session_id: entry.id.clone(),
+        }))
+    }
+
+    async fn act(
+        &self,
+        req: tonic::Request<pb::ActRequest>,
+    ) -> Result<tonic::Response<pb::ActResponse>, Status> {
+        let deadline = req.extensions().get::<Deadline>().map(|d| d.0);
+        let session = session_of(&req.get_ref().session_id, req.metadata());
+        let msg = req.into_inner();
+        let resp = self.act_one(session.as_deref(), msg, deadline).await?;
+        Ok(tonic::Response::new(resp))
+    }
+
+    type StreamActStream = ActStream;
+
+    async fn stream_act(
+        &self,
+        req: tonic::Request<Streaming<pb::ActRequest>>,
+    ) -> Result<tonic::Response<ActStream>, Status> {
+        let deadline = req.extensions().get::<Deadline>().map(|d| d.0);
+        let header_session = session_of("", req.metadata());
+        let mut inbound = req.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        let this = PolicyGrpc {
+            app: self.app.clone(),
+        };
+        tokio::spawn(async move {
+            let mut stopping = std::pin::pin!(this.app.engine.stopping());
+            let mut session = header_session;
+            loop {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = &mut stopping => {
+                        let _ = tx.send(Err(EngineError::ShuttingDown.into())).await;
+                        return;
+                    }
+                };
+                let msg = match next {
+                    Ok(Some(m)) => m,
+                    Ok(None) => return, // the client finished the stream
+                    Err(s) if s.code() == Code::OutOfRange => {
+                        let _ = tx.send(Err(Status::resource_exhausted(s.message()))).await;
+                        return;
+                    }
+                    Err(s) => {
+                        let _ = tx.send(Err(s)).await;
+                        return;
+                    }
+                };
+                if !msg.session_id.is_empty()
+                    && session.as_deref().is_some_and(|s| s != msg.session_id)
+                {
+                    let e = invalid(
+                        "session_id",
+                        "a stream serves one session; open another stream",
+                    );
+                    metrics::record_rejected("grpc", &e);
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
+                let id = session
+                    .clone()
+                    .or_else(|| session_of(&msg.session_id, &Default::default()));
+                let result = this.act_one(id.as_deref(), msg, deadline).await;
+                let failed = result.is_err();
+                if let Ok(r) = &result {
+                    session.get_or_insert_with(|| r.session_id.clone());
+                }
+                if tx.send(result).await.is_err() || failed {
+                    return; // the client went away, or the stream ends with the error
+                }
+            }
+        });
+        Ok(tonic::Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn close_session(
+        &self,
+        req: tonic::Request<pb::CloseSessionRequest>,
+    ) -> Result<tonic::Response<pb::CloseSessionResponse>, Status> {
+        self.app.engine.close_session(&req.get_ref().session_id)?;
+        Ok(tonic::Response::new(pb::CloseSessionResponse {}))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_header_forms() {
+        assert_eq!(parse_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_timeout("5u"), Some(Duration::from_micros(5)));
+        assert_eq!(parse_timeout("123456789S"), None, "over 8 digits");
+        assert_eq!(parse_timeout("10x"), None);
+        assert_eq!(parse_timeout("S"), None);
+    }
+
+    #[test]
+    fn sampler_override_is_bounded() {
+        use pb::sampler_override::Kind;
+        let o = |k| Some(pb::SamplerOverride { kind: Some(k) });
+        assert_eq!(sampler(None).unwrap(), None);
+        assert_eq!(
+            sampler(o(Kind::TwoStep(true))).unwrap(),
+            Some(Sampler::TwoStep)
+        );
+        assert_eq!(
+            sampler(o(Kind::EulerSteps(4))).unwrap(),
+            Some(Sampler::Euler { steps: 4 })
+        );
+        assert!(sampler(o(Kind::EulerSteps(0))).is_err());
+        assert!(sampler(o(Kind::EulerSteps(100_000))).is_err());
+    }
+}

@@ -1,0 +1,249 @@
+//! openpi's msgpack-numpy form over `rmpv`: a numpy array is a map whose keys are msgpack
+//! *bin* `__ndarray__`, `data`, `dtype`, `shape`; ordinary keys are str.
+
+use rmpv::Value;
+
+use super::convert::{invalid, ArrayView, Dtype};
+use crate::engine::EngineError;
+
+/// Nesting deeper than this is rejected: an observation is a few levels deep at most, and
+/// the bound keeps a hostile body from exhausting the stack.
+const MAX_DEPTH: usize = 32;
+
+/// Decodes one msgpack document; trailing bytes are an error.
+pub fn decode(bytes: &[u8]) -> Result<Value, EngineError> {
+    let mut rd = bytes;
+    let value = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
+        .map_err(|e| invalid("body", format!("malformed msgpack: {e}")))?;
+    if !rd.is_empty() {
+        return Err(invalid(
+            "body",
+            format!("malformed msgpack: {} bytes after the value", rd.len()),
+        ));
+    }
+    Ok(value)
+}
+
+pub fn encode(value: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, value).expect("writing to a Vec cannot fail");
+    out
+}
+
+/// A map key as text, whether the writer used str or bin.
+fn key_str(k: &Value) -> Option<&str> {
+    match k {
+        Value::String(s) => s.as_str(),
+        Value::Binary(b) => std::str::from_utf8(b).ok(),
+        _ => None,
+    }
+}
+
+fn entry<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
+    map.iter()
+        .find(|(k, _)| key_str(k) == Some(key))
+        .map(|(_, v)| v)
+}
+
+/// An owned array decoded from the msgpack-numpy map form.
+#[derive(Debug, Clone)]
+pub struct NdArray<'a> {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: &'a [u8],
+}
+
+impl NdArray<'_> {
+    pub fn view(&self, field: &str) -> Result<ArrayView<'_>, EngineError> {
+        ArrayView::new(self.dtype, &self.shape, self.data, field)
+    }
+}
+
+/// Whether `v` is a msgpack-numpy array map (keys read as str or bin).
+pub fn is_ndarray(v: &Value) -> bool {
+    matches!(v, Value::Map(m) if entry(m, "__ndarray__").is_some())
+}
+
+/// `v` as an array; `field` names it in errors.
+pub fn ndarray<'a>(v: &'a Value, field: &str) -> Result<NdArray<'a>, EngineError> {
+    let Value::Map(m) = v else {
+        return Err(invalid(field, "expected a numpy array"));
+    };
+    if entry(m, "__ndarray__").is_none() {
+        return Err(invalid(
+            field,
+            "expected a numpy array (a map with `__ndarray__`)",
+        ));
+    }
+    let data = match entry(m, "data") {
+        Some(Value::Binary(b)) => b.as_slice(),
+        _ => return Err(invalid(format!("{field}.data"), "expected bytes")),
+    };
+    let dtype = match entry(m, "dtype") {
+        Some(Value::String(s)) => s.as_str().unwrap_or(""),
+        _ => return Err(invalid(format!("{field}.dtype"), "expected a string")),
+    };
+    let dtype = Dtype::parse(dtype, field)?;
+    let shape = match entry(m, "shape") {
+        Some(Value::Array(dims)) => dims
+            .iter()
+            .map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok()))
+            .collect::<Option<Vec<usize>>>()
+            .ok_or_else(|| invalid(format!("{field}.shape"), "expected non-negative integers"))?,
+        _ => {
+            return Err(invalid(
+                format!("{field}.shape"),
+                "expected an array of integers",
+            ))
+        }
+    };
+    let arr = NdArray { dtype, shape, data };
+    arr.view(field)?;
+    Ok(arr)
+}
+
+/// A float vector from a numpy array, a numpy scalar or a msgpack array of numbers.
+pub fn floats(v: &Value, field: &str) -> Result<Vec<f32>, EngineError> {
+    if is_ndarray(v) {
+        let arr = ndarray(v, field)?;
+        return Ok(arr.view(field)?.to_f32());
+    }
+    let number = |x: &Value| -> Option<f32> {
+        x.as_f64()
+            .or_else(|| x.as_i64().map(|i| i as f64))
+            .or_else(|| x.as_u64().map(|u| u as f64))
+            .map(|f| f as f32)
+    };
+    match v {
+        Value::Array(items) => items
+            .iter()
+            .map(number)
+            .collect::<Option<Vec<f32>>>()
+            .ok_or_else(|| invalid(field, "expected numbers")),
+        Value::Map(m) if entry(m, "__npgeneric__").is_some() => entry(m, "data")
+            .and_then(number)
+            .map(|f| vec![f])
+            .ok_or_else(|| invalid(field, "expected a numeric numpy scalar")),
+        other => number(other)
+            .map(|f| vec![f])
+            .ok_or_else(|| invalid(field, "expected a numeric array")),
+    }
+}
+
+/// A float32 array in msgpack-numpy form, keys as bin in numpy's order.
+pub fn f32_array(values: &[f32], shape: &[usize]) -> Value {
+    let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+        (Value::Binary(b"dtype".to_vec()), Value::from("<f4")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+/// A map with str keys.
+pub fn str_map<const N: usize>(entries: [(&str, Value); N]) -> Value {
+    Value::Map(
+        entries
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    )
+}
+
+/// Flattens nested str-keyed maps into `a/b` paths (openpi's nested ALOHA `images` map
+/// and LIBERO's literal `observation/image` keys meet in one namespace). Arrays stay leaves.
+pub fn flatten<'a>(v: &'a Value, prefix: &str, out: &mut Vec<(String, &'a Value)>) {
+    match v {
+        Value::Map(m) if !is_ndarray(v) && entry(m, "__npgeneric__").is_none() => {
+            for (k, child) in m {
+                let Some(k) = key_str(k) else { continue };
+                let path = if prefix.is_empty() {
+                    k.to_string()
+                } else {
+                    format!("{prefix}/{k}")
+                };
+                flatten(child, &path, out);
+            }
+        }
+        _ => out.push((prefix.to_string(), v)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encodes_actions_byte_for_byte_as_msgpack_numpy() {
+        // The example of the openpi wire reference: {"actions": float32 [[1, 2]]}.
+        let v = str_map([("actions", f32_array(&[1.0, 2.0], &[1, 2]))]);
+        let mut expected = vec![0x81, 0xa7];
+        expected.extend(b"actions");
+        expected.extend([0x84, 0xc4, 0x0b]);
+        expected.extend(b"__ndarray__");
+        expected.extend([0xc3, 0xc4, 0x04]);
+        expected.extend(b"data");
+        expected.extend([0xc4, 0x08, 0, 0, 0x80, 0x3f, 0, 0, 0, 0x40, 0xc4, 0x05]);
+        expected.extend(b"dtype");
+        expected.extend([0xa3]);
+        expected.extend(b"<f4");
+        expected.extend([0xc4, 0x05]);
+        expected.extend(b"shape");
+        expected.extend([0x92, 0x01, 0x02]);
+        assert_eq!(encode(&v), expected);
+    }
+
+    #[test]
+    fn arrays_round_trip_and_bad_ones_name_the_field() {
+        let v = f32_array(&[1.5, -2.0, 3.0], &[3]);
+        let back = decode(&encode(&v)).unwrap();
+        assert_eq!(floats(&back, "state").unwrap(), vec![1.5, -2.0, 3.0]);
+        // Shape disagreeing with the data length.
+        let Value::Map(mut m) = v.clone() else {
+            unreachable!()
+        };
+        m[3].1 = Value::Array(vec![Value::from(4)]);
+        let e = ndarray(&Value::Map(m), "state").unwrap_err().to_string();
+        assert!(e.contains("state.shape"), "{e}");
+        // A dtype the server does not take.
+        let Value::Map(mut m) = v else { unreachable!() };
+        m[2].1 = Value::from("<U3");
+        let e = ndarray(&Value::Map(m), "state").unwrap_err().to_string();
+        assert!(e.contains("state.dtype"), "{e}");
+        // Plain msgpack numbers are state too.
+        let list = Value::Array(vec![Value::from(1), Value::F64(0.5)]);
+        assert_eq!(floats(&list, "state").unwrap(), vec![1.0, 0.5]);
+        assert!(floats(&Value::from("x"), "state").is_err());
+    }
+
+    #[test]
+    fn malformed_and_hostile_documents_are_errors() {
+        assert!(decode(&[]).is_err()); // empty body
+        assert!(decode(&[0x92, 0x01]).is_err()); // truncated array
+        assert!(decode(&[0x01, 0x02]).is_err()); // trailing bytes
+                                                 // A bin claiming 4 GiB must fail on the short read, not allocate it.
+        assert!(decode(&[0xc6, 0xff, 0xff, 0xff, 0xff, 0x00]).is_err());
+        // Deep nesting is bounded.
+        let deep = vec![0x91u8; 10_000];
+        assert!(decode(&deep).is_err());
+    }
+
+    #[test]
+    fn flatten_joins_nested_keys() {
+        let obs = str_map([
+            (
+                "images",
+                str_map([("cam_high", f32_array(&[0.0; 3], &[1, 1, 3]))]),
+            ),
+            ("state", f32_array(&[0.0], &[1])),
+        ]);
+        let mut flat = Vec::new();
+        flatten(&obs, "", &mut flat);
+        let keys: Vec<_> = flat.iter().map(|(k, _)| k.as_str()).collect();
+        assert_eq!(keys, ["images/cam_high", "state"]);
+    }
+}

@@ -1,0 +1,420 @@
+//! openpi's observation and result dicts (msgpack-numpy), mapped to the engine's Act.
+//!
+//! Robot scripts written for openpi send their embodiment's keys (LIBERO, DROID, ALOHA);
+//! the mapping turns them into the model's cameras and state, and trims the action chunk
+//! to the embodiment's action dimension, as openpi's output transforms do.
+
+use rmpv::Value;
+
+use super::convert::invalid;
+use super::msgpack::{self, f32_array, str_map};
+use crate::engine::{ActRequest, ActResponse, EngineError};
+use crate::model::{ModelMetadata, OwnedObservation};
+
+/// Which observation layout the websocket and msgpack bodies expect.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Layout {
+    /// Detected per observation from its camera keys.
+    Auto,
+    Libero,
+    Droid,
+    Aloha,
+}
+
+/// One embodiment's keys. Cameras name a model camera slot by position (0 = base,
+/// 1 = left wrist, 2 = right wrist), which is pi0's camera order.
+struct Builtin {
+    name: &'static str,
+    cameras: &'static [(&'static str, usize)],
+    state: &'static [&'static str],
+    action_dim: usize,
+}
+
+const BUILTINS: [(Layout, Builtin); 3] = [
+    (
+        Layout::Libero,
+        Builtin {
+            name: "LIBERO",
+            cameras: &[("observation/image", 0), ("observation/wrist_image", 1)],
+            state: &["observation/state"],
+            action_dim: 7,
+        },
+    ),
+    (
+        Layout::Droid,
+        Builtin {
+            name: "DROID",
+            cameras: &[
+                ("observation/exterior_image_1_left", 0),
+                ("observation/wrist_image_left", 1),
+            ],
+            state: &["observation/joint_position", "observation/gripper_position"],
+            action_dim: 8,
+        },
+    ),
+    (
+        Layout::Aloha,
+        Builtin {
+            name: "ALOHA",
+            cameras: &[
+                ("images/cam_high", 0),
+                ("images/cam_left_wrist", 1),
+                ("images/cam_right_wrist", 2),
+            ],
+            state: &["state"],
+            action_dim: 14,
+        },
+    ),
+];
+
+/// A layout resolved against the loaded model's cameras.
+#[derive(Debug, Clone)]
+struct Resolved {
+    name: String,
+    /// (observation key, model camera); keys for cameras the model lacks are dropped.
+    cameras: Vec<(String, String)>,
+    state: Vec<String>,
+    action_dim: usize,
+}
+
+/// Settings of the openpi mapping, from the command line.
+#[derive(Debug, Clone)]
+pub struct MappingOptions {
+    pub layout: Layout,
+    /// `KEY=CAMERA` pairs; when given they replace the built-in layouts.
+    pub cameras: Vec<String>,
+    /// State keys, concatenated in order (with custom cameras).
+    pub state: Vec<String>,
+    /// Trims actions to this many dims; 0 keeps the layout's (or, custom, the model's).
+    pub action_dim: usize,
+}
+
+impl Default for MappingOptions {
+    fn default() -> Self {
+        Self {
+            layout: Layout::Auto,
+            cameras: Vec::new(),
+            state: Vec::new(),
+            action_dim: 0,
+        }
+    }
+}
+
+/// How openpi observation dicts map onto the model.
+#[derive(Debug, Clone)]
+pub struct OpenpiMapping {
+    layouts: Vec<Resolved>,
+}
+
+impl OpenpiMapping {
+    pub fn new(opts: &MappingOptions, model: &ModelMetadata) -> Result<Self, String> {
+        if opts.action_dim > model.action_dim {
+            return Err(format!(
+                "openpi action dim {} is over the model's {}",
+                opts.action_dim, model.action_dim
+            ));
+        }
+        let trim = |dim: usize| match opts.action_dim {
+            0 => dim.min(model.action_dim),
+            n => n,
+        };
+        let layouts = if !opts.cameras.is_empty() {
+            let mut cameras = Vec::new();
+            for pair in &opts.cameras {
+                let (key, cam) = pair
+                    .split_once('=')
+                    .ok_or_else(|| format!("openpi camera `{pair}` is not KEY=CAMERA"))?;
+                if !model.cameras.iter().any(|c| c == cam) {
+                    return Err(format!(
+                        "openpi camera `{cam}` is not one of the model's ({})",
+                        model.cameras.join(", ")
+                    ));
+                }
+                cameras.push((key.to_string(), cam.to_string()));
+            }
+            vec![Resolved {
+                name: "custom".into(),
+                cameras,
+                state: opts.state.clone(),
+                action_dim: trim(model.action_dim),
+            }]
+        } else {
+            BUILTINS
+                .iter()
+                .filter(|(l, _)| opts.layout == Layout::Auto || opts.layout == *l)
+                .map(|(_, b)| Resolved {
+                    name: b.name.into(),
+                    cameras: b
+                        .cameras
+                        .iter()
+                        .filter_map(|&(k, slot)| {
+                            model.cameras.get(slot).map(|c| (k.to_string(), c.clone()))
+                        })
+                        .collect(),
+                    state: b.state.iter().map(|s| s.to_string()).collect(),
+                    action_dim: trim(b.action_dim),
+                })
+                .collect()
+        };
+        Ok(Self { layouts })
+    }
+
+    /// An openpi observation dict to an Act request, and the action dim to answer with.
+    pub fn request(&self, obs: &Value) -> Result<(ActRequest, usize), EngineError> {
+        if !matches!(obs, Value::Map(_)) || msgpack::is_ndarray(obs) {
+            return Err(invalid("observation", "expected a map of observation keys"));
+        }
+        let mut flat = Vec::new();
+        msgpack::flatten(obs, "", &mut flat);
+        let get = |key: &str| flat.iter().find(|(k, _)| k == key).map(|(_, v)| *v);
+        let layout = self
+            .layouts
+            .iter()
+            .find(|l| l.cameras.iter().any(|(k, _)| get(k).is_some()))
+            .ok_or_else(|| self.no_camera(&flat))?;
+        let mut images = Vec::new();
+        for (key, camera) in &layout.cameras {
+            let Some(v) = get(key) else { continue };
+            let arr = msgpack::ndarray(v, key)?;
+            let (h, w, data) = arr.view(key)?.to_rgb8(key)?;
+            images.push((camera.clone(), h, w, data));
+        }
+        let mut state = Vec::new();
+        for key in &layout.state {
+            if let Some(v) = get(key) {
+                state.extend(msgpack::floats(v, key)?);
+            }
+        }
+        let prompt = match get("prompt") {
+            None | Some(Value::Nil) => String::new(),
+            Some(Value::String(s)) => s
+                .as_str()
+                .ok_or_else(|| invalid("prompt", "not valid UTF-8"))?
+                .to_string(),
+            Some(_) => return Err(invalid("prompt", "expected a string")),
+        };
+        let req = ActRequest {
+            observation: OwnedObservation {
+                images,
+                state,
+                prompt,
+            },
+            sampler: None,
+            seed: None,
+        };
+        Ok((req, layout.action_dim))
+    }
+
+    fn no_camera(&self, flat: &[(String, &Value)]) -> EngineError {
+        let expected: Vec<String> = self
+            .layouts
+            .iter()
+            .map(|l| {
+                let keys: Vec<&str> = l.cameras.iter().map(|(k, _)| k.as_str()).collect();
+                format!("{} ({})", l.name, keys.join(", "))
+            })
+            .collect();
+        let mut got: Vec<&str> = flat.iter().map(|(k, _)| k.as_str()).take(20).collect();
+        if flat.len() > 20 {
+            got.push("...");
+        }
+        invalid(
+            "observation",
+            format!(
+                "no recognised camera image; expected the keys of {}, got [{}]",
+                expected.join(" or "),
+                got.join(", ")
+            ),
+        )
+    }
+}
+
+/// The openpi result dict: `actions` (horizon, action_dim) float32, `policy_timing` and
+/// `server_timing` as openpi sends them, plus the chunk index and the reuse facts.
+/// `server_timing` gets `prev_total_ms` from the second answer of a connection on.
+pub fn result(
+    resp: &ActResponse,
+    action_dim: usize,
+    server_infer_ms: f64,
+    prev_total_ms: Option<f64>,
+) -> Value {
+    let o = &resp.output;
+    let dim = action_dim.min(o.action_dim);
+    let actions: Vec<f32> = o
+        .actions
+        .chunks(o.action_dim)
+        .flat_map(|row| row[..dim].iter().copied())
+        .collect();
+    let ms = |d: std::time::Duration| Value::F64(d.as_secs_f64() * 1e3);
+    let t = o.timings;
+    let mut server = vec![(Value::from("infer_ms"), Value::F64(server_infer_ms))];
+    if let Some(prev) = prev_total_ms {
+        server.push((Value::from("prev_total_ms"), Value::F64(prev)));
+    }
+    str_map([
+        ("actions", f32_array(&actions, &[o.horizon, dim])),
+        (
+            "policy_timing",
+            str_map([
+                ("infer_ms", ms(t.total)),
+                ("queue_ms", ms(resp.queue)),
+                ("vit_ms", ms(t.vit)),
+                ("llm_ms", ms(t.llm)),
+                ("action_ms", ms(t.action)),
+            ]),
+        ),
+        ("server_timing", Value::Map(server)),
+        ("chunk_index", Value::from(o.chunk_index)),
+        (
+            "reuse",
+            str_map([
+                ("kind", Value::from(o.reuse.kind.as_str())),
+                (
+                    "tokens_recomputed",
+                    Value::from(o.reuse.tokens_recomputed as u64),
+                ),
+                ("tokens_total", Value::from(o.reuse.tokens_total as u64)),
+            ]),
+        ),
+    ])
+}
+
+/// The metadata frame a websocket connection opens with.
+pub fn metadata(model: &ModelMetadata) -> Value {
+    str_map([
+        ("model", Value::from(model.name.as_str())),
+        ("variant", Value::from(model.variant)),
+        ("action_horizon", Value::from(model.action_horizon as u64)),
+        ("action_dim", Value::from(model.action_dim as u64)),
+        ("state_dim", Value::from(model.state_dim as u64)),
+        ("image_size", Value::from(model.image_size as u64)),
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> ModelMetadata {
+        ModelMetadata {
+            name: "t".into(),
+            variant: "pi0",
+            cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
+            image_size: 32,
+            action_horizon: 4,
+            action_dim: 8,
+            state_dim: 8,
+            max_prompt_tokens: 16,
+            adaptor_fitted: false,
+            tokenizer: "byte-level",
+            weights: "seeded".into(),
+        }
+    }
+
+    fn img(shape: &[usize]) -> Value {
+        let n: usize = shape.iter().product();
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (Value::Binary(b"data".to_vec()), Value::Binary(vec![9; n])),
+            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+            ),
+        ])
+    }
+
+    fn auto() -> OpenpiMapping {
+        OpenpiMapping::new(&MappingOptions::default(), &model()).unwrap()
+    }
+
+    #[test]
+    fn libero_droid_and_aloha_reach_the_model_cameras() {
+        let libero = str_map([
+            ("observation/image", img(&[4, 4, 3])),
+            ("observation/wrist_image", img(&[4, 4, 3])),
+            ("observation/state", f32_array(&[1.0; 8], &[8])),
+            ("prompt", Value::from("pick up the bowl")),
+        ]);
+        let (req, dim) = auto().request(&libero).unwrap();
+        let cams: Vec<_> = req
+            .observation
+            .images
+            .iter()
+            .map(|i| i.0.as_str())
+            .collect();
+        assert_eq!(cams, ["base_0_rgb", "left_wrist_0_rgb"]);
+        assert_eq!((req.observation.state.len(), dim), (8, 7));
+        assert_eq!(req.observation.prompt, "pick up the bowl");
+
+        let droid = str_map([
+            ("observation/exterior_image_1_left", img(&[4, 4, 3])),
+            ("observation/joint_position", f32_array(&[0.5; 7], &[7])),
+            ("observation/gripper_position", f32_array(&[1.0], &[1])),
+        ]);
+        let (req, dim) = auto().request(&droid).unwrap();
+        assert_eq!(req.observation.images[0].0, "base_0_rgb");
+        assert_eq!(
+            req.observation.state,
+            [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.0]
+        );
+        assert_eq!(dim, 8);
+
+        // ALOHA: nested images, CHW; the right wrist has no slot in a 2-camera model.
+        let aloha = str_map([
+            (
+                "images",
+                str_map([
+                    ("cam_high", img(&[3, 4, 4])),
+                    ("cam_right_wrist", img(&[3, 4, 4])),
+                ]),
+            ),
+            ("state", f32_array(&[0.0; 14], &[14])),
+        ]);
+        let (req, dim) = auto().request(&aloha).unwrap();
+        assert_eq!(req.observation.images.len(), 1);
+        assert_eq!(req.observation.images[0].1, 4);
+        assert_eq!(
+            dim, 8,
+            "trimmed to the model's dim when the layout's is larger"
+        );
+    }
+
+    #[test]
+    fn custom_cameras_and_unrecognised_observations() {
+        let opts = MappingOptions {
+            cameras: vec!["front=left_wrist_0_rgb".into()],
+            state: vec!["joints".into()],
+            action_dim: 6,
+            ..Default::default()
+        };
+        let m = OpenpiMapping::new(&opts, &model()).unwrap();
+        let obs = str_map([
+            ("front", img(&[2, 2, 3])),
+            ("joints", f32_array(&[1.0, 2.0], &[2])),
+        ]);
+        let (req, dim) = m.request(&obs).unwrap();
+        assert_eq!(req.observation.images[0].0, "left_wrist_0_rgb");
+        assert_eq!((req.observation.state.len(), dim), (2, 6));
+
+        let bad = MappingOptions {
+            cameras: vec!["front=nope".into()],
+            ..Default::default()
+        };
+        assert!(OpenpiMapping::new(&bad, &model()).is_err());
+
+        let e = auto()
+            .request(&str_map([("observation/foo", img(&[2, 2, 3]))]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("no recognised camera") && e.contains("observation/foo"),
+            "{e}"
+        );
+        let e = auto()
+            .request(&str_map([("observation/image", img(&[2, 2]))]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("observation/image.shape"), "{e}");
+    }
+}
