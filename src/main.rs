@@ -15,7 +15,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Serves the policy over HTTP.
+    /// Serves the policy over gRPC, HTTP and the openpi websocket.
     Serve(vla_serve::serve::ServeArgs),
     /// The paper's ablation table (reuse x sampler) on a synthetic frame stream.
     Bench(vla_serve::bench::BenchArgs),

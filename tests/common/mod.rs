@@ -23,23 +23,28 @@ pub struct TestServer {
     rt: tokio::runtime::Runtime,
 }
 
+/// `serve` flags: the tiny model, ephemeral ports, a 200 kB request cap unless `extra`
+/// sets one, then `extra`.
+pub fn args(extra: &[&str]) -> ServeArgs {
+    let mut argv = vec![
+        "test",
+        "--model",
+        "tiny",
+        "--http-addr",
+        "127.0.0.1:0",
+        "--grpc-addr",
+        "127.0.0.1:0",
+    ];
+    if !extra.contains(&"--max-request-bytes") {
+        argv.extend(["--max-request-bytes", "200000"]);
+    }
+    argv.extend_from_slice(extra);
+    Cli::parse_from(argv).serve
+}
+
 impl TestServer {
-    /// `extra` are `serve` flags on top of the tiny model, ephemeral ports and a
-    /// 200 kB request cap.
     pub fn start(extra: &[&str]) -> TestServer {
-        let mut argv = vec![
-            "test",
-            "--model",
-            "tiny",
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-            "--max-request-bytes",
-            "200000",
-        ];
-        argv.extend_from_slice(extra);
-        let args = Cli::parse_from(argv).serve;
+        let args = args(extra);
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()

@@ -1,0 +1,429 @@
+//! The gRPC API end to end: a server on ephemeral loopback ports, the `tiny` model, the
+//! tonic client generated from the same proto.
+
+mod common;
+
+use common::TestServer;
+use tonic::{Code, Request};
+use vla_serve::transport::grpc::pb::{
+    self, policy_service_client::PolicyServiceClient, sampler_override::Kind,
+};
+
+type Client = PolicyServiceClient<tonic::transport::Channel>;
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+async fn client(s: &TestServer) -> Client {
+    PolicyServiceClient::connect(format!("http://{}", s.grpc))
+        .await
+        .unwrap()
+}
+
+fn image(seed: u8) -> pb::Image {
+    pb::Image {
+        height: 32,
+        width: 32,
+        encoding: pb::ImageEncoding::Rgb8 as i32,
+        data: (0..32 * 32 * 3)
+            .map(|i| (i as u8).wrapping_mul(seed))
+            .collect(),
+    }
+}
+
+fn act(session: &str, seed: u8) -> pb::ActRequest {
+    pb::ActRequest {
+        session_id: session.into(),
+        observation: Some(pb::Observation {
+            images: [
+                ("base_0_rgb".to_string(), image(seed)),
+                ("left_wrist_0_rgb".to_string(), image(seed)),
+            ]
+            .into_iter()
+            .collect(),
+            state: vec![0.1, 0.2],
+            prompt: "stack the blocks".into(),
+        }),
+        sampler: None,
+        seed: Some(7),
+    }
+}
+
+fn kind(r: &pb::ActResponse) -> pb::ChunkKind {
+    r.reuse.as_ref().unwrap().kind()
+}
+
+#[test]
+fn metadata_sessions_and_alternating_chunks() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        let meta = c
+            .get_metadata(pb::GetMetadataRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            (meta.model.as_str(), meta.variant.as_str()),
+            ("tiny", "pi0")
+        );
+        assert_eq!(meta.cameras, ["base_0_rgb", "left_wrist_0_rgb"]);
+        assert_eq!(
+            (meta.action_horizon, meta.action_dim, meta.state_dim),
+            (10, 8, 8)
+        );
+        assert_eq!(meta.sampler, "two-step");
+        let reuse = meta.reuse.unwrap();
+        assert!(reuse.enabled && (reuse.rho - 0.4).abs() < 1e-6 && reuse.refresh_every == 2);
+
+        let id = c
+            .open_session(pb::OpenSessionRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .session_id;
+        let mut kinds = Vec::new();
+        let mut first = None;
+        for i in 0..4 {
+            let r = c.act(act(&id, 3)).await.unwrap().into_inner();
+            assert_eq!((r.session_id.as_str(), r.chunk_index), (id.as_str(), i));
+            assert_eq!((r.horizon, r.action_dim), (10, 8));
+            assert_eq!(r.actions.len(), 10 * 8 * 4, "packed f32 [H, D]");
+            let t = r.timings.unwrap();
+            assert!(t.total_ms >= t.vit_ms + t.llm_ms + t.action_ms && t.total_ms > 0.0);
+            kinds.push(kind(&r));
+            first.get_or_insert(r);
+        }
+        use pb::ChunkKind::{Full, Reuse};
+        assert_eq!(kinds, [Full, Reuse, Full, Reuse]);
+        let first = first.unwrap();
+        assert_eq!(first.reuse.unwrap().full_reason, "cold");
+
+        // A second session fed identical frames starts with its own full chunk and, with
+        // the same seed, the same actions; the session id can come from metadata.
+        let mut req = Request::new(act("", 3));
+        req.metadata_mut()
+            .insert("x-session-id", "robot-2".parse().unwrap());
+        let other = c.act(req).await.unwrap().into_inner();
+        assert_eq!((other.session_id.as_str(), kind(&other)), ("robot-2", Full));
+        assert_eq!(other.actions, first.actions);
+
+        c.close_session(pb::CloseSessionRequest {
+            session_id: id.clone(),
+        })
+        .await
+        .unwrap();
+        let gone = c
+            .close_session(pb::CloseSessionRequest {
+                session_id: id.clone(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(gone.code(), Code::NotFound);
+        // A closed session's id starts cold again.
+        let again = c.act(act(&id, 3)).await.unwrap().into_inner();
+        assert_eq!((again.chunk_index, kind(&again)), (0, Full));
+    });
+}
+
+#[test]
+fn stream_act_keeps_order_on_one_session() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        // Seeds differ per request, so each answer can be matched to its request.
+        let requests: Vec<pb::ActRequest> = (0..6)
+            .map(|i| pb::ActRequest {
+                seed: Some(100 + i),
+                ..act("", 5)
+            })
+            .collect();
+        let mut expected = Vec::new();
+        for (i, r) in requests.iter().enumerate() {
+            // The same requests on a unary session give the reference answers.
+            let one = c
+                .act(pb::ActRequest {
+                    session_id: "reference".into(),
+                    ..r.clone()
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            assert_eq!(one.chunk_index, i as u64);
+            expected.push(one.actions);
+        }
+        let out = c
+            .stream_act(tokio_stream::iter(requests))
+            .await
+            .unwrap()
+            .into_inner();
+        let got: Vec<pb::ActResponse> = tokio_stream::StreamExt::collect::<Vec<_>>(out)
+            .await
+            .into_iter()
+            .map(Result::unwrap)
+            .collect();
+        assert_eq!(got.len(), 6);
+        let session = &got[0].session_id;
+        for (i, r) in got.iter().enumerate() {
+            assert_eq!((&r.session_id, r.chunk_index), (session, i as u64));
+            assert_eq!(r.actions, expected[i], "answer {i} out of order");
+        }
+        assert_ne!(session, "reference");
+
+        // A stream ends with the status of a bad request.
+        let bad = pb::ActRequest {
+            observation: None,
+            ..act("", 5)
+        };
+        let mut out = c
+            .stream_act(tokio_stream::iter(vec![act("", 5), bad, act("", 5)]))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(out.message().await.unwrap().is_some());
+        let err = out.message().await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument);
+        assert!(err.message().contains("observation"), "{}", err.message());
+    });
+}
+
+async fn expect_invalid(c: &mut Client, req: pb::ActRequest, needle: &str) {
+    let e = c.act(req).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
+    assert!(
+        e.message().contains(needle),
+        "{needle} not in {}",
+        e.message()
+    );
+}
+
+#[test]
+fn bad_input_names_the_field_and_the_server_keeps_serving() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        expect_invalid(
+            &mut c,
+            pb::ActRequest {
+                observation: None,
+                ..act("b", 1)
+            },
+            "observation",
+        )
+        .await;
+        let mut r = act("b", 1);
+        r.observation
+            .as_mut()
+            .unwrap()
+            .images
+            .get_mut("base_0_rgb")
+            .unwrap()
+            .height = 31;
+        expect_invalid(&mut c, r, "images.base_0_rgb").await;
+        let mut r = act("b", 1);
+        let img = r
+            .observation
+            .as_mut()
+            .unwrap()
+            .images
+            .get_mut("base_0_rgb")
+            .unwrap();
+        img.encoding = pb::ImageEncoding::Jpeg as i32;
+        expect_invalid(&mut c, r, "images.base_0_rgb.data").await;
+        let mut r = act("b", 1);
+        r.observation
+            .as_mut()
+            .unwrap()
+            .images
+            .get_mut("base_0_rgb")
+            .unwrap()
+            .encoding = 9;
+        expect_invalid(&mut c, r, "images.base_0_rgb.encoding").await;
+        let mut r = act("b", 1);
+        let o = r.observation.as_mut().unwrap();
+        let img = o.images.remove("base_0_rgb").unwrap();
+        o.images.insert("top".into(), img);
+        expect_invalid(&mut c, r, "images.top").await;
+        let mut r = act("b", 1);
+        r.observation.as_mut().unwrap().images.clear();
+        expect_invalid(&mut c, r, "images").await;
+        let mut r = act("b", 1);
+        r.observation.as_mut().unwrap().state = vec![0.0; 9];
+        expect_invalid(&mut c, r, "state").await;
+        let mut r = act("b", 1);
+        r.observation.as_mut().unwrap().state = vec![0.0, f32::NAN];
+        expect_invalid(&mut c, r, "state").await;
+        let mut r = act("b", 1);
+        r.sampler = Some(pb::SamplerOverride {
+            kind: Some(Kind::EulerSteps(0)),
+        });
+        expect_invalid(&mut c, r, "sampler.euler_steps").await;
+
+        // Over the 200 kB cap: RESOURCE_EXHAUSTED, unary and streamed.
+        let mut big = act("b", 1);
+        big.observation
+            .as_mut()
+            .unwrap()
+            .images
+            .get_mut("base_0_rgb")
+            .unwrap()
+            .data = vec![0; 300_000];
+        assert_eq!(
+            c.act(big.clone()).await.unwrap_err().code(),
+            Code::ResourceExhausted
+        );
+        let mut out = c
+            .stream_act(tokio_stream::iter(vec![big]))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            out.message().await.unwrap_err().code(),
+            Code::ResourceExhausted
+        );
+
+        // Still serving, and a prompt over the token limit is truncated, not refused.
+        let mut r = act("b", 1);
+        r.observation.as_mut().unwrap().prompt = "x".repeat(500);
+        r.sampler = Some(pb::SamplerOverride {
+            kind: Some(Kind::EulerSteps(3)),
+        });
+        let ok = c.act(r).await.unwrap().into_inner();
+        assert!(ok.prompt_truncated);
+    });
+}
+
+/// One unary call straight into the gRPC router, bypassing the network and any client
+/// that would enforce `grpc-timeout` itself: (grpc-status, response message).
+async fn raw_call(
+    router: axum::Router,
+    path: &str,
+    msg: &impl prost::Message,
+    timeout: Option<&str>,
+) -> (String, Vec<u8>) {
+    use http_body_util::BodyExt;
+    use tower::ServiceExt;
+    let payload = msg.encode_to_vec();
+    let mut body = vec![0u8];
+    body.extend((payload.len() as u32).to_be_bytes());
+    body.extend(payload);
+    let mut req = axum::http::Request::post(path)
+        .header("content-type", "application/grpc")
+        .header("te", "trailers");
+    if let Some(t) = timeout {
+        req = req.header("grpc-timeout", t);
+    }
+    let resp = router
+        .oneshot(req.body(axum::body::Body::from(body)).unwrap())
+        .await
+        .unwrap();
+    let header_status = resp
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().to_string());
+    let collected = resp.into_body().collect().await.unwrap();
+    let trailer_status = collected
+        .trailers()
+        .and_then(|t| t.get("grpc-status"))
+        .map(|v| v.to_str().unwrap().to_string());
+    let bytes = collected.to_bytes().to_vec();
+    let data = if bytes.len() > 5 {
+        bytes[5..].to_vec()
+    } else {
+        Vec::new()
+    };
+    (header_status.or(trailer_status).unwrap_or_default(), data)
+}
+
+#[test]
+fn deadlines_are_honoured_before_the_model_runs() {
+    let args = common::args(&[]);
+    let engine = args.engine().unwrap();
+    let app = args.app_state(engine).unwrap();
+    let (_, health) = tonic_health::server::health_reporter();
+    let router = vla_serve::transport::grpc::router(app, health);
+    rt().block_on(async {
+        let path = "/vla.v1.PolicyService/Act";
+        let (status, _) = raw_call(router.clone(), path, &act("late", 2), Some("1n")).await;
+        assert_eq!(status, (Code::DeadlineExceeded as i32).to_string());
+        // The expired request never reached the model: the session is still cold.
+        let (status, data) = raw_call(router.clone(), path, &act("late", 2), Some("30S")).await;
+        assert_eq!(status, "0");
+        let r: pb::ActResponse = prost::Message::decode(data.as_slice()).unwrap();
+        assert_eq!(r.chunk_index, 0);
+        let (_, data) = raw_call(router, path, &act("late", 2), None).await;
+        let r: pb::ActResponse = prost::Message::decode(data.as_slice()).unwrap();
+        assert_eq!(r.chunk_index, 1);
+    });
+}
+
+#[test]
+fn api_key_health_and_reflection() {
+    let s = TestServer::start(&["--api-key", "s3cret"]);
+    rt().block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", s.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut c = PolicyServiceClient::new(channel.clone());
+        let e = c.get_metadata(pb::GetMetadataRequest {}).await.unwrap_err();
+        assert_eq!(e.code(), Code::Unauthenticated);
+        assert_eq!(
+            c.act(act("k", 1)).await.unwrap_err().code(),
+            Code::Unauthenticated
+        );
+        let mut req = Request::new(act("k", 1));
+        req.metadata_mut()
+            .insert("authorization", "Bearer wrong".parse().unwrap());
+        assert_eq!(c.act(req).await.unwrap_err().code(), Code::Unauthenticated);
+        let mut req = Request::new(act("k", 1));
+        req.metadata_mut()
+            .insert("authorization", "Bearer s3cret".parse().unwrap());
+        assert_eq!(c.act(req).await.unwrap().into_inner().chunk_index, 0);
+
+        // Health needs no key.
+        use tonic_health::pb::{
+            health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest,
+        };
+        let mut h = HealthClient::new(channel.clone());
+        for service in ["", "vla.v1.PolicyService"] {
+            let r = h
+                .check(HealthCheckRequest {
+                    service: service.into(),
+                })
+                .await
+                .unwrap();
+            assert_eq!(r.into_inner().status(), ServingStatus::Serving);
+        }
+
+        // Reflection lists the service (what grpcurl relies on).
+        use tonic_reflection::pb::v1::{
+            server_reflection_client::ServerReflectionClient,
+            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+            ServerReflectionRequest,
+        };
+        let mut refl = ServerReflectionClient::new(channel);
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut out = refl
+            .server_reflection_info(tokio_stream::iter(vec![req]))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(MessageResponse::ListServicesResponse(list)) =
+            out.message().await.unwrap().unwrap().message_response
+        else {
+            panic!("no service list");
+        };
+        let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
+        assert!(names.contains(&"vla.v1.PolicyService"), "{names:?}");
+        assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
+    });
+}

@@ -1,0 +1,370 @@
+//! The openpi websocket protocol and msgpack bodies end to end. Frames are built here
+//! with plain `rmpv` in openpi's msgpack-numpy form (bin keys), independently of the
+//! server's own encoder.
+
+mod common;
+
+use common::TestServer;
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
+use tokio_tungstenite::tungstenite::{
+    client::IntoClientRequest, protocol::frame::coding::CloseCode, Message,
+};
+
+/// LIBERO frames are 2 x 150 kB: a 1 MB cap.
+fn start(extra: &[&str]) -> TestServer {
+    let mut args = vec!["--max-request-bytes", "1000000"];
+    args.extend_from_slice(extra);
+    TestServer::start(&args)
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// numpy's msgpack form of a C-order array.
+fn nd(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+        (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+fn map(entries: Vec<(&str, Value)>) -> Value {
+    Value::Map(
+        entries
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    )
+}
+
+fn pack(v: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).unwrap();
+    out
+}
+
+fn unpack(bytes: &[u8]) -> Value {
+    rmpv::decode::read_value(&mut &bytes[..]).unwrap()
+}
+
+fn get<'a>(v: &'a Value, key: &str) -> &'a Value {
+    let Value::Map(m) = v else {
+        panic!("not a map: {v}")
+    };
+    m.iter()
+        .find(|(k, _)| k.as_str() == Some(key) || k.as_slice() == Some(key.as_bytes()))
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("no `{key}` in {v}"))
+}
+
+/// A LIBERO observation as openpi's LIBERO example sends it (224 x 224 HWC uint8).
+fn libero(seed: u8) -> Value {
+    let img: Vec<u8> = (0..224 * 224 * 3)
+        .map(|i| ((i / 7) as u8).wrapping_mul(seed))
+        .collect();
+    let state: Vec<u8> = (0..8)
+        .flat_map(|i| (i as f64 * 0.1).to_le_bytes())
+        .collect();
+    map(vec![
+        ("observation/image", nd("|u1", &[224, 224, 3], img.clone())),
+        ("observation/wrist_image", nd("|u1", &[224, 224, 3], img)),
+        ("observation/state", nd("<f8", &[8], state)),
+        ("prompt", Value::from("put the bowl on the plate")),
+    ])
+}
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn connect(
+    s: &TestServer,
+    auth: Option<&str>,
+) -> Result<Ws, tokio_tungstenite::tungstenite::Error> {
+    let mut req = format!("ws://{}/", s.http).into_client_request().unwrap();
+    if let Some(a) = auth {
+        req.headers_mut()
+            .insert("authorization", a.parse().unwrap());
+    }
+    tokio_tungstenite::connect_async(req)
+        .await
+        .map(|(ws, _)| ws)
+}
+
+async fn binary(ws: &mut Ws) -> Value {
+    match ws.next().await.unwrap().unwrap() {
+        Message::Binary(b) => unpack(&b),
+        other => panic!("expected a binary frame, got {other:?}"),
+    }
+}
+
+async fn infer(ws: &mut Ws, obs: &Value) -> Value {
+    ws.send(Message::Binary(pack(obs).into())).await.unwrap();
+    binary(ws).await
+}
+
+#[test]
+fn openpi_libero_loop_metadata_actions_timings_and_reuse() {
+    let s = start(&[]);
+    rt().block_on(async {
+        let mut ws = connect(&s, None).await.unwrap();
+        let meta = binary(&mut ws).await;
+        assert_eq!(get(&meta, "model").as_str(), Some("tiny"));
+        assert_eq!(
+            s.engine.stats().store.sessions,
+            1,
+            "one session per connection"
+        );
+
+        let first = infer(&mut ws, &libero(3)).await;
+        let actions = get(&first, "actions");
+        assert_eq!(get(actions, "dtype").as_str(), Some("<f4"));
+        let shape: Vec<u64> = get(actions, "shape")
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_u64().unwrap())
+            .collect();
+        assert_eq!(shape, [10, 7], "LIBERO's 7-D actions from the 8-D model");
+        assert_eq!(get(actions, "data").as_slice().unwrap().len(), 10 * 7 * 4);
+        assert!(
+            get(get(&first, "policy_timing"), "infer_ms")
+                .as_f64()
+                .unwrap()
+                > 0.0
+        );
+        let server = get(&first, "server_timing");
+        assert!(get(server, "infer_ms").as_f64().unwrap() > 0.0);
+        assert!(server
+            .as_map()
+            .unwrap()
+            .iter()
+            .all(|(k, _)| k.as_str() != Some("prev_total_ms")));
+        assert_eq!(get(get(&first, "reuse"), "kind").as_str(), Some("full"));
+
+        let second = infer(&mut ws, &libero(3)).await;
+        assert!(
+            get(get(&second, "server_timing"), "prev_total_ms")
+                .as_f64()
+                .unwrap()
+                > 0.0
+        );
+        assert_eq!(get(get(&second, "reuse"), "kind").as_str(), Some("reuse"));
+        assert_eq!(get(&second, "chunk_index").as_u64(), Some(1));
+
+        ws.close(None).await.unwrap();
+        while ws.next().await.is_some() {}
+        // The connection's session is freed with it.
+        for _ in 0..100 {
+            if s.engine.stats().store.sessions == 0 {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+        assert_eq!(s.engine.stats().store.sessions, 0);
+    });
+}
+
+#[test]
+fn aloha_chw_and_droid_float_layouts_are_served() {
+    let s = start(&[]);
+    rt().block_on(async {
+        let mut ws = connect(&s, None).await.unwrap();
+        binary(&mut ws).await;
+        // ALOHA: nested images, CHW uint8, 14-D state; a 2-camera model takes two of them.
+        let chw = nd("|u1", &[3, 48, 64], vec![77; 3 * 48 * 64]);
+        let state: Vec<u8> = (0..8).flat_map(|_| 0.5f32.to_le_bytes()).collect();
+        let aloha = map(vec![
+            (
+                "images",
+                map(vec![
+                    ("cam_high", chw.clone()),
+                    ("cam_low", chw.clone()),
+                    ("cam_left_wrist", chw),
+                ]),
+            ),
+            ("state", nd("<f4", &[8], state)),
+            ("prompt", Value::from("fold the towel")),
+        ]);
+        let r = infer(&mut ws, &aloha).await;
+        let shape = get(get(&r, "actions"), "shape").as_array().unwrap().clone();
+        assert_eq!(shape, [Value::from(10), Value::from(8)]);
+        assert_eq!(get(get(&r, "reuse"), "tokens_total").as_u64(), Some(128));
+        // DROID with float images in [0, 1], HWC.
+        let float_img: Vec<u8> = (0..40 * 40 * 3)
+            .flat_map(|_| 0.25f32.to_le_bytes())
+            .collect();
+        let joints: Vec<u8> = (0..7).flat_map(|_| 0.1f64.to_le_bytes()).collect();
+        let droid = map(vec![
+            (
+                "observation/exterior_image_1_left",
+                nd("<f4", &[40, 40, 3], float_img),
+            ),
+            ("observation/joint_position", nd("<f8", &[7], joints)),
+            (
+                "observation/gripper_position",
+                nd("<f8", &[1], 1.0f64.to_le_bytes().to_vec()),
+            ),
+            ("prompt", Value::from("open the drawer")),
+        ]);
+        let r = infer(&mut ws, &droid).await;
+        assert_eq!(
+            get(get(&r, "reuse"), "tokens_total").as_u64(),
+            Some(64),
+            "one camera given"
+        );
+    });
+}
+
+/// Sends `obs` on a fresh connection and returns the error text and close code.
+async fn expect_error(s: &TestServer, frame: Message) -> (String, Option<CloseCode>) {
+    let mut ws = connect(s, None).await.unwrap();
+    binary(&mut ws).await;
+    ws.send(frame).await.unwrap();
+    let text = match ws.next().await.unwrap().unwrap() {
+        Message::Text(t) => t.to_string(),
+        other => panic!("expected the error text frame, got {other:?}"),
+    };
+    let code = match ws.next().await {
+        Some(Ok(Message::Close(frame))) => frame.map(|f| f.code),
+        other => panic!("expected a close frame, got {other:?}"),
+    };
+    (text, code)
+}
+
+#[test]
+fn bad_observations_get_a_text_frame_and_close_1011() {
+    let s = start(&[]);
+    rt().block_on(async {
+        let mut wrong_dtype = libero(1);
+        if let Value::Map(m) = &mut wrong_dtype {
+            m[2].1 = nd("|b1", &[8], vec![1; 8]);
+        }
+        let mut short_data = libero(1);
+        if let Value::Map(m) = &mut short_data {
+            m[0].1 = nd("|u1", &[224, 224, 3], vec![0; 100]);
+        }
+        let mut four_channels = libero(1);
+        if let Value::Map(m) = &mut four_channels {
+            m[0].1 = nd("|u1", &[2, 2, 4], vec![0; 16]);
+        }
+        let mut nan_state = libero(1);
+        if let Value::Map(m) = &mut nan_state {
+            m[2].1 = nd(
+                "<f4",
+                &[2],
+                [0.0f32, f32::NAN]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            );
+        }
+        let mut long_state = libero(1);
+        if let Value::Map(m) = &mut long_state {
+            m[2].1 = nd("<f4", &[9], vec![0; 36]);
+        }
+        let no_camera = map(vec![(
+            "observation/front",
+            nd("|u1", &[2, 2, 3], vec![0; 12]),
+        )]);
+        let cases = [
+            (
+                Message::Binary(vec![0x92, 0x01].into()),
+                "malformed msgpack",
+            ),
+            (Message::Text("hello".into()), "binary"),
+            (
+                Message::Binary(pack(&wrong_dtype).into()),
+                "observation/state.dtype",
+            ),
+            (
+                Message::Binary(pack(&short_data).into()),
+                "observation/image.shape",
+            ),
+            (
+                Message::Binary(pack(&four_channels).into()),
+                "3 colour channels",
+            ),
+            (Message::Binary(pack(&nan_state).into()), "state"),
+            (Message::Binary(pack(&long_state).into()), "state"),
+            (
+                Message::Binary(pack(&no_camera).into()),
+                "no recognised camera",
+            ),
+        ];
+        for (frame, needle) in cases {
+            let (text, code) = expect_error(&s, frame).await;
+            assert!(text.contains(needle), "`{needle}` not in `{text}`");
+            assert_eq!(code, Some(CloseCode::Error), "close 1011 after `{text}`");
+        }
+        // Still serving.
+        let mut ws = connect(&s, None).await.unwrap();
+        binary(&mut ws).await;
+        infer(&mut ws, &libero(2)).await;
+    });
+}
+
+#[test]
+fn the_websocket_takes_openpis_api_key_header() {
+    let s = start(&["--api-key", "s3cret"]);
+    rt().block_on(async {
+        assert!(connect(&s, None).await.is_err());
+        assert!(connect(&s, Some("Api-Key nope")).await.is_err());
+        for auth in ["Api-Key s3cret", "Bearer s3cret"] {
+            let mut ws = connect(&s, Some(auth)).await.unwrap();
+            binary(&mut ws).await;
+            infer(&mut ws, &libero(4)).await;
+        }
+    });
+}
+
+#[test]
+fn http_act_takes_msgpack_bodies() {
+    let s = start(&[]);
+    let url = format!("{}/v1/sessions/mp/act", s.base());
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let post = |body: Vec<u8>| {
+        let mut r = agent
+            .post(&url)
+            .header("content-type", "application/msgpack")
+            .send(&body[..])
+            .unwrap();
+        let ct = r
+            .headers()
+            .get("content-type")
+            .map(|v| v.to_str().unwrap().to_string());
+        (r.status().as_u16(), ct, r.body_mut().read_to_vec().unwrap())
+    };
+    let (status, ct, body) = post(pack(&libero(5)));
+    assert_eq!((status, ct.as_deref()), (200, Some("application/msgpack")));
+    let reply = unpack(&body);
+    assert_eq!(get(&reply, "session_id").as_str(), Some("mp"));
+    assert_eq!(
+        get(get(&reply, "actions"), "shape")
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    let (status, _, body) = post(vec![0xdc, 0xff]);
+    assert_eq!(status, 400);
+    let err: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert!(
+        err["error"].as_str().unwrap().contains("malformed msgpack"),
+        "{err}"
+    );
+    let (_, _, body) = post(pack(&libero(5)));
+    assert_eq!(get(&unpack(&body), "chunk_index").as_u64(), Some(1));
+}
