@@ -74,7 +74,23 @@ fn describe() {
         "Fraction of ViT tokens recomputed per chunk"
     );
     describe_gauge!("vla_model_info", "The loaded model (always 1)");
+    // Every series exists from the start at 0, so dashboards and rate() see them before
+    // the first request of each kind.
+    for transport in TRANSPORTS {
+        for outcome in OUTCOMES {
+            counter!("vla_requests_total", "transport" => transport, "outcome" => outcome)
+                .increment(0);
+        }
+    }
+    for kind in ["full", "reuse"] {
+        counter!("vla_chunks_total", "kind" => kind).increment(0);
+    }
 }
+
+/// The `transport` label's values.
+pub const TRANSPORTS: [&str; 3] = ["grpc", "http", "ws"];
+/// The `outcome` label's values.
+pub const OUTCOMES: [&str; 5] = ["ok", "invalid", "unauthenticated", "overloaded", "error"];
 
 /// `outcome` label of a failed request.
 pub fn outcome(err: &EngineError) -> &'static str {

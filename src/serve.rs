@@ -155,16 +155,22 @@ pub fn spawn_sweeper(engine: Arc<Engine>) -> tokio::task::JoinHandle<()> {
     })
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
+/// Resolves on SIGTERM or ctrl-c. The handlers are installed here, before the server
+/// announces its addresses, so a signal sent right after that is never lost.
+fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()> + Send + 'static> {
     #[cfg(unix)]
     {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .expect("SIGTERM handler");
-        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+        let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+        Ok(async move {
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+        })
     }
     #[cfg(not(unix))]
-    let _ = ctrl_c.await;
+    Ok(async {
+        let _ = tokio::signal::ctrl_c().await;
+    })
 }
 
 /// Serves HTTP (with the openpi websocket) and gRPC on the given listeners until
@@ -178,6 +184,7 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let engine = app.engine.clone();
+    let sweeper = spawn_sweeper(engine.clone());
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_service_status("", tonic_health::ServingStatus::Serving)
@@ -207,6 +214,7 @@ pub async fn serve(
             .await;
     }
     let drained = engine.shutdown(drain).await;
+    sweeper.abort();
     tracing::info!(drained, "engine stopped");
     let _ = done_tx.send(true);
     // Connections still open after the drain (idle keep-alives, a client that never
@@ -240,13 +248,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .build()?;
     rt.block_on(async move {
         let engine = args.engine()?;
-        let app = args.app_state(engine.clone())?;
-        spawn_sweeper(engine);
+        let app = args.app_state(engine)?;
+        let shutdown = shutdown_signal()?;
         let (http_listener, grpc_listener) = bind(&args).await?;
         // Tests and scripts read these two lines to find ephemeral ports.
         tracing::info!("HTTP listening on {}", http_listener.local_addr()?);
         tracing::info!("gRPC listening on {}", grpc_listener.local_addr()?);
         let drain = Duration::from_secs(args.drain_secs);
-        serve(app, http_listener, grpc_listener, drain, shutdown_signal()).await
+        serve(app, http_listener, grpc_listener, drain, shutdown).await
     })
 }

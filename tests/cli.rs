@@ -118,3 +118,63 @@ fn bad_model_and_options_fail_with_a_message() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("rho"));
 }
+
+/// Reads the server's log until it names the address `what` ("HTTP" or "gRPC") listens on.
+fn listening_on(lines: &mut impl Iterator<Item = String>, what: &str) -> String {
+    let needle = format!("{what} listening on ");
+    for line in lines {
+        if let Some(rest) = line.split(&needle).nth(1) {
+            return rest.split_whitespace().next().unwrap().to_string();
+        }
+    }
+    panic!("the server never said where {what} listens");
+}
+
+#[test]
+fn serve_answers_then_exits_0_on_sigterm() {
+    use std::io::BufRead;
+    let mut child = vla_serve()
+        .args([
+            "serve",
+            "--model",
+            "tiny",
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ])
+        .env("NO_COLOR", "1")
+        .env("RUST_LOG", "info")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut lines = stderr.lines().map_while(Result::ok);
+    let http = listening_on(&mut lines, "HTTP");
+    let grpc = listening_on(&mut lines, "gRPC");
+    // Keep draining the log so the server never blocks on a full pipe.
+    let log = std::thread::spawn(move || lines.collect::<Vec<_>>());
+    let mut r = ureq::get(&format!("http://{http}/healthz")).call().unwrap();
+    assert_eq!(r.body_mut().read_to_string().unwrap(), "OK\n");
+    assert!(std::net::TcpStream::connect(&grpc).is_ok());
+
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "still running 30 s after SIGTERM"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let log = log.join().unwrap().join("\n");
+    assert_eq!(status.code(), Some(0), "{log}");
+    assert!(log.contains("draining"), "{log}");
+}

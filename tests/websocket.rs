@@ -368,3 +368,69 @@ fn http_act_takes_msgpack_bodies() {
     let (_, _, body) = post(pack(&libero(5)));
     assert_eq!(get(&unpack(&body), "chunk_index").as_u64(), Some(1));
 }
+
+fn requests_total(s: &TestServer, transport: &str, outcome: &str) -> f64 {
+    let mut r = ureq::get(&format!("{}/metrics", s.base())).call().unwrap();
+    let text = r.body_mut().read_to_string().unwrap();
+    let prefix = format!("vla_requests_total{{transport=\"{transport}\",outcome=\"{outcome}\"}} ");
+    text.lines()
+        .find_map(|l| l.strip_prefix(&prefix))
+        .unwrap_or_else(|| panic!("no {prefix} in /metrics"))
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn metrics_count_requests_of_every_transport() {
+    use vla_serve::transport::grpc::pb;
+    let s = start(&[]);
+    let before: Vec<f64> = ["ws", "grpc", "http"]
+        .iter()
+        .map(|t| requests_total(&s, t, "ok"))
+        .collect();
+    let bad_ws = requests_total(&s, "ws", "invalid");
+    rt().block_on(async {
+        let mut ws = connect(&s, None).await.unwrap();
+        binary(&mut ws).await;
+        infer(&mut ws, &libero(6)).await;
+        expect_error(&s, Message::Text("x".into())).await;
+        let mut c =
+            pb::policy_service_client::PolicyServiceClient::connect(format!("http://{}", s.grpc))
+                .await
+                .unwrap();
+        let img = pb::Image {
+            height: 8,
+            width: 8,
+            encoding: 0,
+            data: vec![1; 192],
+        };
+        let obs = pb::Observation {
+            images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
+            ..Default::default()
+        };
+        c.act(pb::ActRequest {
+            observation: Some(obs),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    });
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let url = format!("{}/v1/sessions/m/act", s.base());
+    let r = agent
+        .post(&url)
+        .header("content-type", "application/msgpack")
+        .send(&pack(&libero(6))[..])
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    for (i, t) in ["ws", "grpc", "http"].iter().enumerate() {
+        assert!(
+            requests_total(&s, t, "ok") > before[i],
+            "{t} ok did not grow"
+        );
+    }
+    assert!(requests_total(&s, "ws", "invalid") > bad_ws);
+}
