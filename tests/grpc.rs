@@ -297,6 +297,27 @@ fn bad_input_names_the_field_and_the_server_keeps_serving() {
     });
 }
 
+/// Bytes that do not parse as protobuf (a length-delimited field running past the end).
+struct Garbage;
+impl prost::Message for Garbage {
+    fn encode_raw(&self, buf: &mut impl bytes::BufMut) {
+        buf.put_slice(&[0x0a, 0xff, 0x01, 0x00]);
+    }
+    fn merge_field(
+        &mut self,
+        _: u32,
+        _: prost::encoding::WireType,
+        _: &mut impl bytes::Buf,
+        _: prost::encoding::DecodeContext,
+    ) -> Result<(), prost::DecodeError> {
+        unreachable!()
+    }
+    fn encoded_len(&self) -> usize {
+        4
+    }
+    fn clear(&mut self) {}
+}
+
 /// One unary call straight into the gRPC router, bypassing the network and any client
 /// that would enforce `grpc-timeout` itself: (grpc-status, response message).
 async fn raw_call(
@@ -355,9 +376,12 @@ fn deadlines_are_honoured_before_the_model_runs() {
         assert_eq!(status, "0");
         let r: pb::ActResponse = prost::Message::decode(data.as_slice()).unwrap();
         assert_eq!(r.chunk_index, 0);
-        let (_, data) = raw_call(router, path, &act("late", 2), None).await;
+        let (_, data) = raw_call(router.clone(), path, &act("late", 2), None).await;
         let r: pb::ActResponse = prost::Message::decode(data.as_slice()).unwrap();
         assert_eq!(r.chunk_index, 1);
+        // A message that is not protobuf at all is bad input, not an internal error.
+        let (status, _) = raw_call(router, path, &Garbage, None).await;
+        assert_eq!(status, (Code::InvalidArgument as i32).to_string());
     });
 }
 
@@ -426,4 +450,49 @@ fn api_key_health_and_reflection() {
         assert!(names.contains(&"vla.v1.PolicyService"), "{names:?}");
         assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
     });
+}
+
+/// The README's grpcurl examples, as grpcurl would turn their JSON into protobuf (the
+/// proto3 JSON mapping, from the same descriptors reflection serves), answered by the
+/// server.
+#[test]
+fn the_readme_grpcurl_examples_are_valid_requests() {
+    use prost::Message;
+    use prost_reflect::{DescriptorPool, DynamicMessage};
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let mut pool = DescriptorPool::decode(vla_serve::transport::grpc::FILE_DESCRIPTOR_SET).unwrap();
+    pool.decode_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .unwrap();
+    let examples: Vec<(String, String)> = readme
+        .lines()
+        .filter_map(|l| l.strip_prefix("grpcurl -plaintext -d '"))
+        .map(|rest| {
+            let (json, tail) = rest.split_once("' ").unwrap();
+            let method = tail.split_whitespace().nth(1).unwrap();
+            (json.to_string(), method.to_string())
+        })
+        .collect();
+    assert!(examples.len() >= 2, "the README lost its grpcurl examples");
+    let s = TestServer::start(&[]);
+    for (json, method) in examples {
+        let (service, name) = method.rsplit_once('/').unwrap();
+        let service = pool
+            .get_service_by_name(service)
+            .unwrap_or_else(|| panic!("no service {service}"));
+        let m = service
+            .methods()
+            .find(|m| m.name() == name)
+            .unwrap_or_else(|| panic!("no method {method}"));
+        let mut de = serde_json::Deserializer::from_str(&json);
+        let msg = DynamicMessage::deserialize(m.input(), &mut de)
+            .unwrap_or_else(|e| panic!("{method}: {e}"));
+        if method == "vla.v1.PolicyService/Act" {
+            let req = pb::ActRequest::decode(msg.encode_to_vec().as_slice()).unwrap();
+            rt().block_on(async {
+                let r = client(&s).await.act(req).await.unwrap().into_inner();
+                assert_eq!((r.session_id.as_str(), r.horizon), ("robot-1", 10));
+            });
+        }
+    }
 }

@@ -9,6 +9,7 @@ use crate::engine::Engine;
 pub mod auth;
 pub mod convert;
 pub mod grpc;
+mod grpc_codec;
 pub mod http;
 pub mod msgpack;
 pub mod openpi;
