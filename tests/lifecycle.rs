@@ -188,3 +188,53 @@ fn shutdown_drains_in_flight_requests_and_closes_streams() {
     });
     assert_eq!(readyz(&base), None, "the server has stopped listening");
 }
+
+#[test]
+fn a_full_queue_answers_resource_exhausted_at_once() {
+    let s = TestServer::start(&["--queue-depth", "1"]);
+    let grpc = format!("http://{}", s.grpc);
+    let slow = pb::SamplerOverride {
+        kind: Some(pb::sampler_override::Kind::EulerSteps(100)),
+    };
+    let spawn = |session: &'static str| {
+        let grpc = grpc.clone();
+        std::thread::spawn(move || {
+            rt().block_on(async {
+                let mut c = PolicyServiceClient::connect(grpc).await.unwrap();
+                c.act(request(session, Some(slow))).await.map(|_| ())
+            })
+        })
+    };
+    let wait_for = |what: &dyn Fn() -> bool| {
+        let until = Instant::now() + Duration::from_secs(20);
+        while !what() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        what()
+    };
+    // One request on the model, one waiting: the queue (depth 1) is full.
+    let running = spawn("q-1");
+    assert!(wait_for(
+        &|| s.engine.stats().inflight == 1 && s.engine.stats().queue_depth == 0
+    ));
+    let queued = spawn("q-2");
+    assert!(wait_for(&|| s.engine.stats().queue_depth == 1));
+    let refused = rt().block_on(async {
+        let mut c = PolicyServiceClient::connect(grpc.clone()).await.unwrap();
+        c.act(request("q-3", None)).await.unwrap_err()
+    });
+    assert_eq!(
+        refused.code(),
+        tonic::Code::ResourceExhausted,
+        "{}",
+        refused.message()
+    );
+    assert!(refused.message().contains("queue is full"));
+    let still_busy = s.engine.stats().inflight >= 2;
+    assert!(
+        still_busy,
+        "refused while the others were still being served"
+    );
+    running.join().unwrap().unwrap();
+    queued.join().unwrap().unwrap();
+}

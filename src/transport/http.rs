@@ -106,6 +106,7 @@ impl ActBody {
 #[derive(Debug, Serialize, Deserialize)]
 pub struct TimingsMs {
     pub queue: f64,
+    pub decode: f64,
     pub vit: f64,
     pub llm: f64,
     pub action: f64,
@@ -136,8 +137,8 @@ fn ms(d: std::time::Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-impl From<ActResponse> for ActReply {
-    fn from(r: ActResponse) -> Self {
+impl ActReply {
+    fn new(r: ActResponse, decode: std::time::Duration) -> Self {
         let o = r.output;
         let t = o.timings;
         ActReply {
@@ -152,10 +153,11 @@ impl From<ActResponse> for ActReply {
                 .collect(),
             timings_ms: TimingsMs {
                 queue: ms(r.queue),
+                decode: ms(decode),
                 vit: ms(t.vit),
                 llm: ms(t.llm),
                 action: ms(t.action),
-                total: ms(t.total + r.queue),
+                total: ms(decode + t.total + r.queue),
             },
             reuse: ReuseBody {
                 kind: o.reuse.kind.as_str().into(),
@@ -239,7 +241,7 @@ async fn act(
     metrics::record_act("http", decode, &result);
     let resp = result?;
     if !msgpack_body {
-        return Ok(Json(ActReply::from(resp)).into_response());
+        return Ok(Json(ActReply::new(resp, decode)).into_response());
     }
     let infer_ms = started.elapsed().as_secs_f64() * 1e3;
     let mut reply = openpi::result(&resp, action_dim, infer_ms, None);
