@@ -13,5 +13,6 @@ pub mod engine;
 pub mod metrics;
 pub mod model;
 pub mod serve;
-pub mod synthetic;
+/// Re-exported from the client crate, which load-tests with the same frames.
+pub use vla_client::synthetic;
 pub mod transport;

@@ -1,0 +1,168 @@
+//! The Rust client (`clients/rust`) and the `vla-load` load tester against an
+//! in-process server.
+
+mod common;
+
+use common::TestServer;
+use std::time::Duration;
+use vla_client::load::{FrameSource, LoadConfig};
+use vla_client::{Client, ClientConfig, ClientError, Image, Observation, Sampler};
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn observation(seed: u8) -> Observation {
+    let frame: Vec<u8> = (0..32 * 32 * 3)
+        .map(|i| (i as u8).wrapping_mul(seed))
+        .collect();
+    Observation::new("pick up the cube")
+        .image("base_0_rgb", Image::rgb8(32, 32, &frame))
+        .image(
+            "left_wrist_0_rgb",
+            Image::jpeg_from_rgb8(32, 32, &frame, 90).unwrap(),
+        )
+        .state(&[0.1, 0.2])
+        .seed(9)
+}
+
+#[test]
+fn sessions_act_and_the_control_loop() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let client = Client::connect(ClientConfig::new(format!("http://{}", s.grpc)))
+            .await
+            .unwrap();
+        let meta = client.metadata().await.unwrap();
+        assert_eq!((meta.model.as_str(), meta.action_horizon), ("tiny", 10));
+
+        let mut session = client.session(None).await.unwrap();
+        let a = session.act(&observation(3)).await.unwrap();
+        let b = session.act(&observation(3)).await.unwrap();
+        assert_eq!(
+            (a.chunk_index, a.is_reuse(), b.chunk_index, b.is_reuse()),
+            (0, false, 1, true)
+        );
+        assert_eq!((a.horizon, a.action_dim, a.action(9).len()), (10, 8, 8));
+
+        // An evicted (here: closed) session simply starts cold on the next Act.
+        let id = session.id().to_string();
+        client.close_session(&id).await.unwrap();
+        let c = session.act(&observation(3)).await.unwrap();
+        assert_eq!((c.chunk_index, c.is_reuse()), (0, false));
+        assert!(matches!(session.clone().close().await, Ok(())));
+        assert!(matches!(
+            client.close_session(&id).await,
+            Err(ClientError::NotFound(_))
+        ));
+
+        // Typed errors carry the server's message.
+        let bad = Observation::new("x").image("nope", Image::rgb8(2, 2, &[0; 12]));
+        match client.act("e", &bad).await {
+            Err(ClientError::InvalidArgument(m)) => assert!(m.contains("images.nope"), "{m}"),
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+
+        // The control loop: one stream, one session, chunks in order.
+        let mut lp = client.control_loop(None).await.unwrap();
+        for i in 0..4 {
+            let r = lp
+                .step(&observation(5).sampler(Sampler::Euler(3)))
+                .await
+                .unwrap();
+            assert_eq!(r.chunk_index, i);
+        }
+        let sid = lp.session_id().unwrap().to_string();
+        // The stream's session is an ordinary one: unary Acts continue it.
+        let next = client.act(&sid, &observation(5)).await.unwrap();
+        assert_eq!(next.chunk_index, 4);
+    });
+}
+
+#[test]
+fn an_unreachable_server_is_a_connect_error_after_retries_and_the_api_key_is_sent() {
+    rt().block_on(async {
+        // Nothing listens on port 9 of loopback (discard), so every attempt is refused.
+        let cfg = ClientConfig::new("http://127.0.0.1:9").retries(2);
+        let client = Client::connect(cfg).await.unwrap();
+        let e = client.metadata().await.unwrap_err();
+        assert!(e.is_transient(), "{e:?}");
+        assert!(matches!(
+            Client::connect(ClientConfig::new("not a url")).await,
+            Err(ClientError::Connect(_))
+        ));
+    });
+    let s = TestServer::start(&["--api-key", "k3y"]);
+    rt().block_on(async {
+        let url = format!("http://{}", s.grpc);
+        let without = Client::connect(ClientConfig::new(url.clone()))
+            .await
+            .unwrap();
+        assert!(matches!(
+            without.metadata().await,
+            Err(ClientError::Unauthenticated(_))
+        ));
+        let with = Client::connect(
+            ClientConfig::new(url)
+                .api_key("k3y")
+                .timeout(Duration::from_secs(30)),
+        )
+        .await
+        .unwrap();
+        assert_eq!(with.metadata().await.unwrap().model, "tiny");
+    });
+}
+
+#[test]
+fn vla_load_runs_four_sessions_with_reuse_chunks() {
+    let s = TestServer::start(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    for (transport, stream) in [("unary", false), ("stream", true)] {
+        let mut cfg = LoadConfig::new(format!("http://{}", s.grpc));
+        cfg.sessions = 4;
+        cfg.duration = Some(Duration::from_secs(2));
+        cfg.requests = Some(6);
+        cfg.stream = stream;
+        cfg.shared_channel = stream;
+        cfg.frames = FrameSource::Synthetic {
+            change_fraction: 0.3,
+            seed: 4,
+        };
+        let report = rt().block_on(vla_client::load::run(&cfg)).unwrap();
+        assert_eq!(report.requests, 24, "{transport}: 4 sessions x 6 requests");
+        assert_eq!(report.ok, 24, "{transport}: {:?}", report.errors);
+        assert_eq!(report.full_chunks + report.reuse_chunks, 24);
+        assert_eq!(
+            report.reuse_chunks, 12,
+            "{transport}: every second chunk reuses"
+        );
+        assert!(report.reuse_token_ratio > 0.0 && report.reuse_token_ratio < 1.0);
+        assert!(report.per_session.iter().all(|p| p.ok == 6));
+        assert!(report.latency_ms.p50 > 0.0 && report.latency_ms.max >= report.latency_ms.p99);
+        assert!(report.server_mean_ms["total"] > 0.0);
+        let md = report.markdown();
+        assert!(
+            md.contains("| total FPS |") && md.contains("| vit |"),
+            "{md}"
+        );
+        let svg = dir.path().join(format!("{transport}.svg"));
+        vla_client::load::write_svg(&report, &svg).unwrap();
+        let text = std::fs::read_to_string(&svg).unwrap();
+        assert!(text.starts_with("<svg") && text.contains("client latency over time"));
+    }
+    // Sessions were closed at the end of each run.
+    assert_eq!(s.engine.stats().store.sessions, 0);
+
+    // Open loop at a rate: every request still answered, deadlines counted.
+    let mut cfg = LoadConfig::new(format!("http://{}", s.grpc));
+    cfg.sessions = 2;
+    cfg.rate_hz = Some(20.0);
+    cfg.duration = Some(Duration::from_millis(600));
+    cfg.requests = None;
+    let report = rt().block_on(vla_client::load::run(&cfg)).unwrap();
+    assert!(report.ok >= 2, "{:?}", report.errors);
+    assert!(report.mode.contains("20 Hz"));
+}
