@@ -50,6 +50,7 @@ fn act(session: &str, seed: u8) -> pb::ActRequest {
         }),
         sampler: None,
         seed: Some(7),
+        reuse: None,
     }
 }
 
@@ -102,6 +103,44 @@ fn metadata_sessions_and_alternating_chunks() {
         assert_eq!(kinds, [Full, Reuse, Full, Reuse]);
         let first = first.unwrap();
         assert_eq!(first.reuse.unwrap().full_reason, "cold");
+        // Per-request reuse: off forces a full chunk; a rho of 1 recomputes every token.
+        let off = pb::ActRequest {
+            reuse: Some(pb::ReuseOverride {
+                enabled: false,
+                rho: 0.0,
+            }),
+            ..act(&id, 3)
+        };
+        let r = c.act(off).await.unwrap().into_inner().reuse.unwrap();
+        assert_eq!((r.kind(), r.full_reason.as_str()), (Full, "reuse_disabled"));
+        // A chunk without reuse keeps no cache, so the next one starts cold.
+        let cold = c
+            .act(act(&id, 3))
+            .await
+            .unwrap()
+            .into_inner()
+            .reuse
+            .unwrap();
+        assert_eq!(cold.full_reason, "cold");
+        let all = pb::ActRequest {
+            reuse: Some(pb::ReuseOverride {
+                enabled: true,
+                rho: 1.0,
+            }),
+            ..act(&id, 3)
+        };
+        let all = c.act(all).await.unwrap().into_inner();
+        let r = all.reuse.unwrap();
+        assert_eq!((r.kind(), r.tokens_recomputed), (Reuse, r.tokens_total));
+        let bad = pb::ActRequest {
+            reuse: Some(pb::ReuseOverride {
+                enabled: true,
+                rho: 1.5,
+            }),
+            ..act(&id, 3)
+        };
+        let e = c.act(bad).await.unwrap_err();
+        assert!(e.message().contains("reuse.rho"), "{}", e.message());
 
         // A second session fed identical frames starts with its own full chunk and, with
         // the same seed, the same actions; the session id can come from metadata.

@@ -119,6 +119,10 @@ fn health_metadata_and_session_lifecycle() {
         (Some("reuse"), Some(1))
     );
     assert!(second["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    let mut no_reuse = observation(3);
+    no_reuse["reuse"] = json!(false);
+    let (_, third) = post(&act, &no_reuse.to_string());
+    assert_eq!(third["reuse"]["kind"], "full", "reuse off for this request");
 
     // Another session fed the same frames starts with its own full chunk.
     let (_, other) = post(
@@ -167,6 +171,12 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     let mut o = observation(3);
     o["state"] = json!(vec![0.0; 9]);
     check(&o.to_string(), 400, "invalid state");
+    let mut o = observation(3);
+    o["reuse"] = json!("sometimes");
+    check(&o.to_string(), 400, "invalid reuse");
+    let mut o = observation(3);
+    o["reuse"] = json!(0.0);
+    check(&o.to_string(), 400, "invalid reuse.rho");
     let mut o = observation(3);
     o["sampler"] = json!("rk4");
     check(&o.to_string(), 400, "invalid sampler");

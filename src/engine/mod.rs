@@ -8,7 +8,7 @@ mod sessions;
 
 pub use backend::Backend;
 pub use error::EngineError;
-pub use runner::{ActRequest, ActResponse, Engine, EngineConfig, EngineStats};
+pub use runner::{ActRequest, ActResponse, Engine, EngineConfig, EngineStats, ReuseOverride};
 pub use sessions::{
     EvictionReason, Session, SessionLimits, SessionStore, StoreStats, MAX_SESSION_ID_BYTES,
 };

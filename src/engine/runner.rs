@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use super::backend::Backend;
 use super::error::EngineError;
 use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
-use crate::model::{InferOptions, InferOutput, OwnedObservation, Sampler};
+use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, Sampler};
 
 #[derive(Debug, Clone, Copy)]
 pub struct EngineConfig {
@@ -40,6 +40,40 @@ pub struct ActRequest {
     pub observation: OwnedObservation,
     pub sampler: Option<Sampler>,
     pub seed: Option<u64>,
+    pub reuse: ReuseOverride,
+}
+
+/// A request's choice of temporal token reuse.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum ReuseOverride {
+    /// The server's setting.
+    #[default]
+    Default,
+    /// Recompute every vision token for this chunk.
+    Off,
+    /// Reuse with this fraction of tokens recomputed (the server's other settings).
+    Rho(f32),
+}
+
+impl ReuseOverride {
+    /// The reuse settings of one request over the server's `default`.
+    pub fn apply(self, default: Option<ReuseConfig>) -> Result<Option<ReuseConfig>, EngineError> {
+        match self {
+            ReuseOverride::Default => Ok(default),
+            ReuseOverride::Off => Ok(None),
+            ReuseOverride::Rho(rho) => {
+                let cfg = ReuseConfig {
+                    rho,
+                    ..default.unwrap_or_default()
+                };
+                cfg.validate().map_err(|m| EngineError::InvalidInput {
+                    field: "reuse.rho".into(),
+                    message: m,
+                })?;
+                Ok(Some(cfg))
+            }
+        }
+    }
 }
 
 pub struct ActResponse {
@@ -171,6 +205,7 @@ impl Engine {
         if !self.is_accepting() {
             return Err(EngineError::ShuttingDown);
         }
+        let reuse = req.reuse.apply(self.config.defaults.reuse)?;
         self.inflight.fetch_add(1, Ordering::SeqCst);
         let _inflight = Counted(&self.inflight);
         let entry = match session_id {
@@ -181,7 +216,7 @@ impl Engine {
         let opts = InferOptions {
             sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
             seed: req.seed,
-            ..self.config.defaults
+            reuse,
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (backend, sessions) = (self.backend.clone(), self.sessions.clone());

@@ -95,6 +95,7 @@ fn request(prompt: &str) -> ActRequest {
         },
         sampler: None,
         seed: None,
+        reuse: Default::default(),
     }
 }
 
@@ -262,6 +263,7 @@ fn frames_request(seed: u8) -> ActRequest {
         },
         sampler: None,
         seed: Some(1),
+        reuse: Default::default(),
     }
 }
 
@@ -296,6 +298,7 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         },
         sampler: None,
         seed: None,
+        reuse: Default::default(),
     };
     assert!(matches!(
         e.act(Some("b"), bad, None).await,

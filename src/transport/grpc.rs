@@ -12,7 +12,7 @@ use tonic::{Code, Status, Streaming};
 
 use super::convert::{decode_image, invalid, ImageEncoding};
 use super::{auth, AppState};
-use crate::engine::{ActRequest, ActResponse, EngineError};
+use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
 use crate::metrics;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 
@@ -181,6 +181,12 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
         },
         sampler: sampler(msg.sampler)?,
         seed: msg.seed,
+        reuse: match msg.reuse {
+            None => ReuseOverride::Default,
+            Some(r) if !r.enabled => ReuseOverride::Off,
+            Some(r) if r.rho == 0.0 => ReuseOverride::Default,
+            Some(r) => ReuseOverride::Rho(r.rho),
+        },
     })
 }
 

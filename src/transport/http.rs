@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 use super::convert::{decode_image, invalid, ImageEncoding};
 use super::{auth, msgpack, openpi, websocket, AppState};
-use crate::engine::{ActRequest, ActResponse, Engine, EngineError};
+use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics;
 use crate::model::{OwnedObservation, Sampler};
 
@@ -72,6 +72,9 @@ pub struct ActBody {
     pub sampler: Option<String>,
     #[serde(default)]
     pub seed: Option<u64>,
+    /// `false` recomputes every vision token; a number in (0, 1] is this request's rho.
+    #[serde(default)]
+    pub reuse: Option<serde_json::Value>,
 }
 
 impl ActBody {
@@ -99,6 +102,19 @@ impl ActBody {
             },
             sampler,
             seed: self.seed,
+            reuse: match self.reuse {
+                None | Some(serde_json::Value::Bool(true)) => ReuseOverride::Default,
+                Some(serde_json::Value::Bool(false)) => ReuseOverride::Off,
+                Some(serde_json::Value::Number(n)) => {
+                    ReuseOverride::Rho(n.as_f64().unwrap_or(0.0) as f32)
+                }
+                Some(other) => {
+                    return Err(invalid(
+                        "reuse",
+                        format!("expected true, false or a rho, got {other}"),
+                    ))
+                }
+            },
         })
     }
 }

@@ -201,6 +201,7 @@ impl OpenpiMapping {
             },
             sampler: None,
             seed: None,
+            reuse: Default::default(),
         };
         Ok((req, layout.action_dim))
     }

@@ -101,6 +101,7 @@ pub struct Observation {
     pub(crate) inner: pb::Observation,
     pub(crate) sampler: Option<Sampler>,
     pub(crate) seed: Option<u64>,
+    pub(crate) reuse: Option<pb::ReuseOverride>,
 }
 
 impl Observation {
@@ -136,6 +137,21 @@ impl Observation {
         self
     }
 
+    /// Turns temporal token reuse off for this request (every vision token recomputed).
+    pub fn no_reuse(mut self) -> Observation {
+        self.reuse = Some(pb::ReuseOverride {
+            enabled: false,
+            rho: 0.0,
+        });
+        self
+    }
+
+    /// Reuse with this fraction of tokens recomputed, in (0, 1].
+    pub fn reuse_rho(mut self, rho: f32) -> Observation {
+        self.reuse = Some(pb::ReuseOverride { enabled: true, rho });
+        self
+    }
+
     /// Bytes of image data this observation carries.
     pub fn wire_bytes(&self) -> usize {
         self.inner.images.values().map(|i| i.data.len()).sum()
@@ -153,6 +169,7 @@ impl Observation {
                 }),
             }),
             seed: self.seed,
+            reuse: self.reuse,
         }
     }
 }

@@ -1,0 +1,25 @@
+"""Python client for vla-serve, the inference server for pi0-family robot policies."""
+
+from .client import ActResult, Metadata, PolicyClient
+from .errors import (
+    DeadlineExceeded,
+    InvalidArgument,
+    NotFound,
+    Overloaded,
+    Unauthenticated,
+    Unavailable,
+    VlaServeError,
+)
+
+__all__ = [
+    "ActResult",
+    "DeadlineExceeded",
+    "InvalidArgument",
+    "Metadata",
+    "NotFound",
+    "Overloaded",
+    "PolicyClient",
+    "Unauthenticated",
+    "Unavailable",
+    "VlaServeError",
+]

@@ -1,0 +1,197 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class ImageEncoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    IMAGE_ENCODING_RGB8: _ClassVar[ImageEncoding]
+    IMAGE_ENCODING_JPEG: _ClassVar[ImageEncoding]
+    IMAGE_ENCODING_PNG: _ClassVar[ImageEncoding]
+
+class ChunkKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CHUNK_KIND_FULL: _ClassVar[ChunkKind]
+    CHUNK_KIND_REUSE: _ClassVar[ChunkKind]
+IMAGE_ENCODING_RGB8: ImageEncoding
+IMAGE_ENCODING_JPEG: ImageEncoding
+IMAGE_ENCODING_PNG: ImageEncoding
+CHUNK_KIND_FULL: ChunkKind
+CHUNK_KIND_REUSE: ChunkKind
+
+class GetMetadataRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class OpenSessionRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class OpenSessionResponse(_message.Message):
+    __slots__ = ("session_id",)
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    def __init__(self, session_id: _Optional[str] = ...) -> None: ...
+
+class CloseSessionRequest(_message.Message):
+    __slots__ = ("session_id",)
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    def __init__(self, session_id: _Optional[str] = ...) -> None: ...
+
+class CloseSessionResponse(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class Image(_message.Message):
+    __slots__ = ("height", "width", "encoding", "data")
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    ENCODING_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    height: int
+    width: int
+    encoding: ImageEncoding
+    data: bytes
+    def __init__(self, height: _Optional[int] = ..., width: _Optional[int] = ..., encoding: _Optional[_Union[ImageEncoding, str]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Observation(_message.Message):
+    __slots__ = ("images", "state", "prompt")
+    class ImagesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Image
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Image, _Mapping]] = ...) -> None: ...
+    IMAGES_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    PROMPT_FIELD_NUMBER: _ClassVar[int]
+    images: _containers.MessageMap[str, Image]
+    state: _containers.RepeatedScalarFieldContainer[float]
+    prompt: str
+    def __init__(self, images: _Optional[_Mapping[str, Image]] = ..., state: _Optional[_Iterable[float]] = ..., prompt: _Optional[str] = ...) -> None: ...
+
+class SamplerOverride(_message.Message):
+    __slots__ = ("euler_steps", "two_step")
+    EULER_STEPS_FIELD_NUMBER: _ClassVar[int]
+    TWO_STEP_FIELD_NUMBER: _ClassVar[int]
+    euler_steps: int
+    two_step: bool
+    def __init__(self, euler_steps: _Optional[int] = ..., two_step: _Optional[bool] = ...) -> None: ...
+
+class ReuseOverride(_message.Message):
+    __slots__ = ("enabled", "rho")
+    ENABLED_FIELD_NUMBER: _ClassVar[int]
+    RHO_FIELD_NUMBER: _ClassVar[int]
+    enabled: bool
+    rho: float
+    def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ...) -> None: ...
+
+class ActRequest(_message.Message):
+    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    OBSERVATION_FIELD_NUMBER: _ClassVar[int]
+    SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    REUSE_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    observation: Observation
+    sampler: SamplerOverride
+    seed: int
+    reuse: ReuseOverride
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ...) -> None: ...
+
+class StageTimings(_message.Message):
+    __slots__ = ("queue_ms", "decode_ms", "vit_ms", "llm_ms", "action_ms", "total_ms")
+    QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
+    DECODE_MS_FIELD_NUMBER: _ClassVar[int]
+    VIT_MS_FIELD_NUMBER: _ClassVar[int]
+    LLM_MS_FIELD_NUMBER: _ClassVar[int]
+    ACTION_MS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    queue_ms: float
+    decode_ms: float
+    vit_ms: float
+    llm_ms: float
+    action_ms: float
+    total_ms: float
+    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., vit_ms: _Optional[float] = ..., llm_ms: _Optional[float] = ..., action_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+
+class ReuseFacts(_message.Message):
+    __slots__ = ("kind", "tokens_recomputed", "tokens_total", "full_reason")
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    TOKENS_RECOMPUTED_FIELD_NUMBER: _ClassVar[int]
+    TOKENS_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    FULL_REASON_FIELD_NUMBER: _ClassVar[int]
+    kind: ChunkKind
+    tokens_recomputed: int
+    tokens_total: int
+    full_reason: str
+    def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ...) -> None: ...
+
+class ActResponse(_message.Message):
+    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    REUSE_FIELD_NUMBER: _ClassVar[int]
+    PROMPT_TRUNCATED_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    chunk_index: int
+    horizon: int
+    action_dim: int
+    actions: bytes
+    timings: StageTimings
+    reuse: ReuseFacts
+    prompt_truncated: bool
+    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ...) -> None: ...
+
+class ReuseSettings(_message.Message):
+    __slots__ = ("enabled", "rho", "mode", "refresh_every")
+    ENABLED_FIELD_NUMBER: _ClassVar[int]
+    RHO_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    REFRESH_EVERY_FIELD_NUMBER: _ClassVar[int]
+    enabled: bool
+    rho: float
+    mode: str
+    refresh_every: int
+    def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ..., mode: _Optional[str] = ..., refresh_every: _Optional[int] = ...) -> None: ...
+
+class Metadata(_message.Message):
+    __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    VARIANT_FIELD_NUMBER: _ClassVar[int]
+    CAMERAS_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    ACTION_HORIZON_FIELD_NUMBER: _ClassVar[int]
+    ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
+    STATE_DIM_FIELD_NUMBER: _ClassVar[int]
+    MAX_PROMPT_TOKENS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLER_FIELD_NUMBER: _ClassVar[int]
+    ADAPTOR_FITTED_FIELD_NUMBER: _ClassVar[int]
+    REUSE_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    TOKENIZER_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    variant: str
+    cameras: _containers.RepeatedScalarFieldContainer[str]
+    image_size: int
+    action_horizon: int
+    action_dim: int
+    state_dim: int
+    max_prompt_tokens: int
+    sampler: str
+    adaptor_fitted: bool
+    reuse: ReuseSettings
+    weights: str
+    tokenizer: str
+    def __init__(self, model: _Optional[str] = ..., variant: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_size: _Optional[int] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., sampler: _Optional[str] = ..., adaptor_fitted: _Optional[bool] = ..., reuse: _Optional[_Union[ReuseSettings, _Mapping]] = ..., weights: _Optional[str] = ..., tokenizer: _Optional[str] = ...) -> None: ...

@@ -1,0 +1,234 @@
+"""A thin gRPC client for vla-serve."""
+
+from __future__ import annotations
+
+import dataclasses
+import uuid
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import grpc
+import numpy as np
+
+from ._proto import policy_pb2 as pb
+from ._proto import policy_pb2_grpc as pb_grpc
+from .errors import from_rpc_error
+from .openpi import observation_to_request
+
+
+@dataclasses.dataclass(frozen=True)
+class Metadata:
+    model: str
+    variant: str
+    cameras: list[str]
+    image_size: int
+    action_horizon: int
+    action_dim: int
+    state_dim: int
+    max_prompt_tokens: int
+    sampler: str
+    adaptor_fitted: bool
+    reuse_enabled: bool
+    reuse_rho: float
+    reuse_mode: str
+    refresh_every: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ActResult:
+    session_id: str
+    chunk_index: int
+    #: float32, shape (horizon, action_dim)
+    actions: np.ndarray
+    #: milliseconds per stage: queue, decode, vit, llm, action, total
+    timings: dict[str, float]
+    #: "full" or "reuse"
+    reuse_kind: str
+    tokens_recomputed: int
+    tokens_total: int
+    #: why a full chunk was computed ("cold", "periodic", ...); "" on a reuse chunk
+    full_reason: str
+    prompt_truncated: bool
+
+
+def to_hwc_uint8(image: np.ndarray, name: str) -> np.ndarray:
+    """HWC or CHW, uint8 or float in [0, 1] (scaled by 255 and truncated, as openpi)."""
+    a = np.asarray(image)
+    if a.ndim != 3:
+        raise ValueError(f"image {name!r}: expected (H, W, 3) or (3, H, W), got shape {a.shape}")
+    if a.shape[-1] != 3 and a.shape[0] == 3:
+        a = np.transpose(a, (1, 2, 0))
+    if a.shape[-1] != 3:
+        raise ValueError(f"image {name!r}: expected 3 colour channels, got shape {a.shape}")
+    if np.issubdtype(a.dtype, np.floating):
+        a = (np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
+    elif a.dtype != np.uint8:
+        raise ValueError(f"image {name!r}: expected uint8 or float, got {a.dtype}")
+    return np.ascontiguousarray(a)
+
+
+def _sampler(sampler: Optional[str]) -> Optional[pb.SamplerOverride]:
+    if sampler is None:
+        return None
+    if sampler == "two-step":
+        return pb.SamplerOverride(two_step=True)
+    if sampler == "euler":
+        return pb.SamplerOverride(euler_steps=10)
+    if sampler.startswith("euler-") and sampler[6:].isdigit():
+        return pb.SamplerOverride(euler_steps=int(sampler[6:]))
+    raise ValueError(f"unknown sampler {sampler!r} (two-step, euler or euler-N)")
+
+
+class PolicyClient:
+    """vla-serve over gRPC.
+
+    >>> with PolicyClient("localhost", 50051) as client:
+    ...     result = client.act({"base_0_rgb": frame}, state, "pick up the cube")
+    ...     result.actions.shape  # (horizon, action_dim)
+
+    ``infer(obs)`` takes openpi's observation dict (LIBERO, DROID or ALOHA keys) and
+    answers openpi's result dict, so code written for ``openpi_client`` switches by
+    changing the line that builds the policy.
+    """
+
+    def __init__(
+        self,
+        host: str = "localhost",
+        port: int = 50051,
+        api_key: Optional[str] = None,
+        timeout: Optional[float] = None,
+        session: Optional[str] = None,
+    ) -> None:
+        self._channel = grpc.insecure_channel(
+            f"{host}:{port}",
+            options=[
+                ("grpc.max_send_message_length", 64 << 20),
+                ("grpc.max_receive_message_length", 64 << 20),
+            ],
+        )
+        self._stub = pb_grpc.PolicyServiceStub(self._channel)
+        self._metadata = [("authorization", f"Bearer {api_key}")] if api_key else []
+        self._timeout = timeout
+        #: The session ``infer`` uses (one per client, as one openpi connection).
+        self.session = session or f"py-{uuid.uuid4().hex[:16]}"
+        self._meta: Optional[Metadata] = None
+
+    def _call(self, method, request, session: Optional[str] = None):
+        md = list(self._metadata)
+        if session:
+            md.append(("x-session-id", session))
+        try:
+            return method(request, metadata=md, timeout=self._timeout)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+
+    def metadata(self) -> Metadata:
+        m = self._call(self._stub.GetMetadata, pb.GetMetadataRequest())
+        self._meta = Metadata(
+            model=m.model,
+            variant=m.variant,
+            cameras=list(m.cameras),
+            image_size=m.image_size,
+            action_horizon=m.action_horizon,
+            action_dim=m.action_dim,
+            state_dim=m.state_dim,
+            max_prompt_tokens=m.max_prompt_tokens,
+            sampler=m.sampler,
+            adaptor_fitted=m.adaptor_fitted,
+            reuse_enabled=m.reuse.enabled,
+            reuse_rho=m.reuse.rho,
+            reuse_mode=m.reuse.mode,
+            refresh_every=m.reuse.refresh_every,
+        )
+        return self._meta
+
+    def open_session(self) -> str:
+        return self._call(self._stub.OpenSession, pb.OpenSessionRequest()).session_id
+
+    def close_session(self, session: Optional[str] = None) -> None:
+        """Frees a session's cache on the server now (default: this client's)."""
+        sid = session or self.session
+        self._call(self._stub.CloseSession, pb.CloseSessionRequest(session_id=sid), sid)
+
+    def act(
+        self,
+        images: Mapping[str, np.ndarray],
+        state: Optional[Sequence[float]] = None,
+        prompt: str = "",
+        session: Optional[str] = None,
+        sampler: Optional[str] = None,
+        seed: Optional[int] = None,
+        reuse: Optional[Union[bool, float]] = None,
+    ) -> ActResult:
+        """One action chunk. ``images`` by the model's camera names (see ``metadata()``);
+        an unknown session id starts cold on the server. ``sampler``: ``two-step``,
+        ``euler`` or ``euler-N``; ``reuse``: ``False`` recomputes every vision token, a
+        float in (0, 1] is this request's rho; None keeps the server's settings."""
+        sid = session or self.session
+        obs = pb.Observation(
+            state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
+            prompt=prompt,
+        )
+        for name, image in images.items():
+            a = to_hwc_uint8(image, name)
+            obs.images[name].CopyFrom(
+                pb.Image(height=a.shape[0], width=a.shape[1], encoding=pb.IMAGE_ENCODING_RGB8, data=a.tobytes())
+            )
+        req = pb.ActRequest(session_id=sid, observation=obs, seed=seed)
+        s = _sampler(sampler)
+        if s is not None:
+            req.sampler.CopyFrom(s)
+        if reuse is False:
+            req.reuse.CopyFrom(pb.ReuseOverride(enabled=False))
+        elif reuse is not None and reuse is not True:
+            req.reuse.CopyFrom(pb.ReuseOverride(enabled=True, rho=float(reuse)))
+        r = self._call(self._stub.Act, req, sid)
+        return _result(r)
+
+    def infer(self, obs: Mapping[str, Any], sampler: Optional[str] = None, reuse: Optional[Union[bool, float]] = None) -> dict:
+        """openpi's ``infer``: an observation dict in, ``{"actions", "policy_timing",
+        "server_timing", ...}`` out, actions trimmed to the embodiment's dims."""
+        meta = self._meta or self.metadata()
+        images, state, prompt, action_dim = observation_to_request(obs, meta.cameras, meta.action_dim)
+        r = self.act(images, state, prompt, sampler=sampler, reuse=reuse)
+        t = r.timings
+        return {
+            "actions": r.actions[:, :action_dim],
+            "policy_timing": {"infer_ms": t["vit"] + t["llm"] + t["action"]},
+            "server_timing": {"infer_ms": t["total"]},
+            "chunk_index": r.chunk_index,
+            "reuse": {"kind": r.reuse_kind, "tokens_recomputed": r.tokens_recomputed, "tokens_total": r.tokens_total},
+        }
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _result(r: pb.ActResponse) -> ActResult:
+    actions = np.frombuffer(r.actions, dtype="<f4").astype(np.float32)
+    if actions.size != r.horizon * r.action_dim:
+        raise ValueError(f"{actions.size} actions for a ({r.horizon}, {r.action_dim}) chunk")
+    t = r.timings
+    return ActResult(
+        session_id=r.session_id,
+        chunk_index=r.chunk_index,
+        actions=actions.reshape(r.horizon, r.action_dim),
+        timings={
+            "queue": t.queue_ms,
+            "decode": t.decode_ms,
+            "vit": t.vit_ms,
+            "llm": t.llm_ms,
+            "action": t.action_ms,
+            "total": t.total_ms,
+        },
+        reuse_kind="reuse" if r.reuse.kind == pb.CHUNK_KIND_REUSE else "full",
+        tokens_recomputed=r.reuse.tokens_recomputed,
+        tokens_total=r.reuse.tokens_total,
+        full_reason=r.reuse.full_reason,
+        prompt_truncated=r.prompt_truncated,
+    )

@@ -1,0 +1,93 @@
+"""PolicyClient against a running server."""
+
+import numpy as np
+import pytest
+
+import vla_serve
+from vla_serve import PolicyClient
+
+
+def frame(seed: int, size: int = 32) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+
+
+def test_metadata_and_alternating_chunks(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        m = c.metadata()
+        assert (m.model, m.action_horizon, m.action_dim) == ("tiny", 10, 8)
+        assert m.cameras == ["base_0_rgb", "left_wrist_0_rgb"]
+        assert m.sampler == "two-step" and m.reuse_enabled and m.refresh_every == 2
+        img = frame(1)
+        results = [c.act({"base_0_rgb": img, "left_wrist_0_rgb": img}, [0.1, 0.2], "stack", seed=3) for _ in range(4)]
+        assert [r.reuse_kind for r in results] == ["full", "reuse", "full", "reuse"]
+        assert [r.chunk_index for r in results] == [0, 1, 2, 3]
+        r = results[0]
+        assert r.actions.shape == (10, 8) and r.actions.dtype == np.float32
+        assert r.full_reason == "cold" and r.timings["total"] > 0
+        assert 0 < results[1].tokens_recomputed < results[1].tokens_total
+
+        # Another session fed the same frames starts full, with the same actions.
+        other = c.act({"base_0_rgb": img, "left_wrist_0_rgb": img}, [0.1, 0.2], "stack", session="other", seed=3)
+        assert other.reuse_kind == "full"
+        np.testing.assert_array_equal(other.actions, r.actions)
+
+        # CHW and float images are the same picture.
+        chw = c.act({"base_0_rgb": np.transpose(img, (2, 0, 1))}, session="chw", seed=1)
+        flt = c.act({"base_0_rgb": (img.astype(np.float32) + 0.5) / 255.0}, session="flt", seed=1)
+        np.testing.assert_array_equal(chw.actions, flt.actions)
+
+        # Per-request overrides.
+        off = c.act({"base_0_rgb": img, "left_wrist_0_rgb": img}, [0.1], "stack", reuse=False, sampler="euler-3")
+        assert (off.reuse_kind, off.full_reason) == ("full", "reuse_disabled")
+        with pytest.raises(vla_serve.InvalidArgument, match="reuse.rho"):
+            c.act({"base_0_rgb": img}, reuse=1.5)
+
+        c.close_session()
+        with pytest.raises(vla_serve.NotFound):
+            c.close_session()
+
+
+def test_errors_carry_the_servers_message(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        with pytest.raises(vla_serve.InvalidArgument, match="images.top"):
+            c.act({"top": frame(1)})
+        with pytest.raises(vla_serve.InvalidArgument, match="state"):
+            c.act({"base_0_rgb": frame(1)}, state=[0.0] * 9)
+        with pytest.raises(vla_serve.InvalidArgument, match="state"):
+            c.act({"base_0_rgb": frame(1)}, state=[float("nan")])
+        with pytest.raises(ValueError, match="3 colour channels"):
+            c.act({"base_0_rgb": np.zeros((4, 4, 4), np.uint8)})
+        assert c.act({"base_0_rgb": frame(2)}).chunk_index == 0
+    assert server.alive()
+
+
+def test_infer_takes_openpi_observations(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        obs = {
+            "observation/image": frame(4, 224),
+            "observation/wrist_image": frame(5, 224),
+            "observation/state": np.zeros(8),
+            "prompt": "put the bowl on the plate",
+        }
+        first = c.infer(obs)
+        assert first["actions"].shape == (10, 7) and first["actions"].dtype == np.float32
+        assert set(first) >= {"actions", "policy_timing", "server_timing"}
+        assert first["policy_timing"]["infer_ms"] > 0
+        assert c.infer(obs)["reuse"]["kind"] == "reuse"
+        aloha = {"images": {"cam_high": np.zeros((3, 48, 48), np.uint8)}, "state": np.zeros(8), "prompt": "fold"}
+        assert c.infer(aloha)["actions"].shape == (10, 8)
+        with pytest.raises(ValueError, match="no recognised camera"):
+            c.infer({"observation/front": frame(1)})
+
+
+def test_api_key(keyed_server):
+    s = keyed_server
+    with PolicyClient(s.grpc_host, s.grpc_port) as c:
+        with pytest.raises(vla_serve.Unauthenticated):
+            c.metadata()
+    with PolicyClient(s.grpc_host, s.grpc_port, api_key="wrong") as c:
+        with pytest.raises(vla_serve.Unauthenticated):
+            c.act({"base_0_rgb": frame(1)})
+    with PolicyClient(s.grpc_host, s.grpc_port, api_key="s3cret") as c:
+        assert c.metadata().model == "tiny"
