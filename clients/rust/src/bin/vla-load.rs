@@ -62,6 +62,9 @@ struct Args {
     /// Writes an SVG chart of latency over time and the per-stage breakdown.
     #[arg(long)]
     svg: Option<PathBuf>,
+    /// Session ids are PREFIX-0, PREFIX-1, ... (default: load-PID).
+    #[arg(long, env = "VLA_LOAD_SESSION_PREFIX")]
+    session_prefix: Option<String>,
     /// No live progress bars.
     #[arg(long)]
     quiet: bool,
@@ -94,6 +97,7 @@ async fn main() -> anyhow::Result<()> {
     cfg.prompt = a.prompt;
     cfg.sampler = a.sampler;
     cfg.progress = !a.quiet;
+    cfg.session_prefix = a.session_prefix;
     let report = load::run(&cfg).await?;
     print!("{}", report.markdown());
     if let Some(path) = a.json {

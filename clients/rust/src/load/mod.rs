@@ -38,6 +38,8 @@ pub struct LoadConfig {
     pub prompt: String,
     pub sampler: Option<Sampler>,
     pub progress: bool,
+    /// Session ids are `{prefix}-{index}`; default `load-{pid}`.
+    pub session_prefix: Option<String>,
 }
 
 impl LoadConfig {
@@ -60,6 +62,7 @@ impl LoadConfig {
             prompt: "pick up the cube".into(),
             sampler: None,
             progress: false,
+            session_prefix: None,
         }
     }
 }
@@ -202,7 +205,11 @@ async fn session_loop(mut job: SessionJob, cfg: LoadConfig) -> (usize, Vec<Sampl
     let mut samples = Vec::new();
     let mut missed = 0u64;
     let mut control = None;
-    let mut session_id = format!("load-{}-{}", std::process::id(), job.index);
+    let prefix = cfg
+        .session_prefix
+        .clone()
+        .unwrap_or_else(|| format!("load-{}", std::process::id()));
+    let mut session_id = format!("{prefix}-{}", job.index);
     let mut next_tick = Instant::now();
     let mut step = 0u64;
     loop {

@@ -11,6 +11,8 @@ use crate::{ActResult, ClientError, Metadata};
 /// What the server reported for a successful request.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct ServerSide {
+    /// The session's chunk index on the server (0: a cold start).
+    pub chunk_index: u64,
     pub queue_ms: f64,
     pub decode_ms: f64,
     pub vit_ms: f64,
@@ -45,6 +47,7 @@ impl Sample {
             Ok(r) => {
                 let t = &r.timings;
                 let side = ServerSide {
+                    chunk_index: r.chunk_index,
                     queue_ms: t.queue_ms,
                     decode_ms: t.decode_ms,
                     vit_ms: t.vit_ms,
