@@ -306,6 +306,15 @@ fn bad_observations_get_a_text_frame_and_close_1011() {
             assert!(text.contains(needle), "`{needle}` not in `{text}`");
             assert_eq!(code, Some(CloseCode::Error), "close 1011 after `{text}`");
         }
+        // A frame over the 1 MB cap: the error text comes first (the server stops reading
+        // mid-frame, so what follows it may be a close frame or a connection reset).
+        let mut ws = connect(&s, None).await.unwrap();
+        binary(&mut ws).await;
+        let _ = ws.send(Message::Binary(vec![0u8; 1_200_000].into())).await;
+        match ws.next().await {
+            Some(Ok(Message::Text(t))) => assert!(t.contains("invalid frame"), "{t}"),
+            other => panic!("expected the error text frame, got {other:?}"),
+        }
         // Still serving.
         let mut ws = connect(&s, None).await.unwrap();
         binary(&mut ws).await;

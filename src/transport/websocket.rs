@@ -78,7 +78,18 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
             }
         };
         let bytes = match msg {
-            None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+            None | Some(Ok(Message::Close(_))) => return,
+            // A frame over the size cap, or a protocol violation. Tell the client why
+            // (a broken connection just fails this send too).
+            Some(Err(e)) => {
+                let err = invalid("frame", e.to_string());
+                metrics::record_rejected("ws", &err);
+                fail(socket, &err).await;
+                // Unread bytes of the refused frame make closing the socket reset the
+                // connection; a short pause lets the client read the error first.
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+                return;
+            }
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
             Some(Ok(Message::Binary(b))) => b,
             Some(Ok(Message::Text(_))) => {
