@@ -11,16 +11,10 @@ import time
 
 import pytest
 
-from server import Server, binary
+from server import Server, binary, free_port
 
 DEPLOY = pathlib.Path(__file__).resolve().parents[1]
 SESSIONS = 12
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def nginx_config(replicas: list[Server], grpc_port: int, http_port: int, tmp: pathlib.Path) -> str:

@@ -4,7 +4,6 @@ import json
 import pathlib
 import re
 import shutil
-import socket
 import subprocess
 import time
 import urllib.parse
@@ -13,17 +12,11 @@ import urllib.request
 import numpy as np
 import pytest
 
-from server import Server
+from server import Server, free_port
 from vla_serve import PolicyClient
 
 DEPLOY = pathlib.Path(__file__).resolve().parents[1]
 DASHBOARD = DEPLOY / "grafana" / "vla-serve.json"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def dashboard_exprs() -> list[tuple[str, str]]:

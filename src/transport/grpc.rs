@@ -106,15 +106,18 @@ pub fn router(
 ) -> axum::Router {
     let policy = PolicyServiceServer::new(PolicyGrpc { app: app.clone() })
         .max_decoding_message_size(app.max_request_bytes);
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
-    let v1 = reflection.build_v1().expect("the descriptor set is valid");
-    let v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    // grpcurl and most tools speak reflection v1; older ones only v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let v1 = reflection()
+        .build_v1()
+        .expect("the descriptor sets are valid");
+    let v1alpha = reflection()
         .build_v1alpha()
-        .expect("the descriptor set is valid");
+        .expect("the descriptor sets are valid");
     tonic::service::Routes::new(policy)
         .add_service(health)
         .add_service(v1)

@@ -7,6 +7,7 @@ import os
 import pathlib
 import re
 import signal
+import socket
 import subprocess
 import threading
 import urllib.request
@@ -23,6 +24,13 @@ def binary(name: str) -> str:
     if not os.path.exists(path):
         pytest.fail(f"no {name} binary at {path}: run `cargo build --workspace` or set {env}")
     return path
+
+
+def free_port() -> int:
+    """A loopback port nothing listens on now (for helpers that cannot take port 0)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def server_binary() -> str:
