@@ -166,3 +166,48 @@ fn vla_load_runs_four_sessions_with_reuse_chunks() {
     assert!(report.ok >= 2, "{:?}", report.errors);
     assert!(report.mode.contains("20 Hz"));
 }
+
+#[test]
+fn the_client_reconnects_with_backoff_when_the_server_comes_back() {
+    let mut first = TestServer::start(&[]);
+    let grpc = first.grpc;
+    let rt = rt();
+    let cfg = ClientConfig {
+        retries: 30,
+        backoff: Duration::from_millis(20),
+        max_backoff: Duration::from_millis(200),
+        ..ClientConfig::new(format!("http://{grpc}"))
+    };
+    let client = rt.block_on(async {
+        let client = Client::connect(cfg).await.unwrap();
+        assert_eq!(
+            client
+                .act("robot", &observation(2))
+                .await
+                .unwrap()
+                .chunk_index,
+            0
+        );
+        assert_eq!(
+            client
+                .act("robot", &observation(2))
+                .await
+                .unwrap()
+                .chunk_index,
+            1
+        );
+        client
+    });
+    // The server goes away; a new one comes up on the same port a little later.
+    first.wait().unwrap();
+    drop(first);
+    let addr = grpc.to_string();
+    let restarted = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(300));
+        TestServer::start(&["--grpc-addr", &addr])
+    });
+    // The call retries through the outage and lands on the new server: cold again.
+    let r = rt.block_on(client.act("robot", &observation(2))).unwrap();
+    assert_eq!((r.chunk_index, r.is_reuse()), (0, false));
+    drop(restarted.join().unwrap());
+}

@@ -23,18 +23,13 @@ pub struct TestServer {
     rt: tokio::runtime::Runtime,
 }
 
-/// `serve` flags: the tiny model, ephemeral ports, a 200 kB request cap unless `extra`
-/// sets one, then `extra`.
+/// `serve` flags: the tiny model, ephemeral ports, a 200 kB request cap (the gRPC
+/// address and the cap unless `extra` sets them), then `extra`.
 pub fn args(extra: &[&str]) -> ServeArgs {
-    let mut argv = vec![
-        "test",
-        "--model",
-        "tiny",
-        "--http-addr",
-        "127.0.0.1:0",
-        "--grpc-addr",
-        "127.0.0.1:0",
-    ];
+    let mut argv = vec!["test", "--model", "tiny", "--http-addr", "127.0.0.1:0"];
+    if !extra.contains(&"--grpc-addr") {
+        argv.extend(["--grpc-addr", "127.0.0.1:0"]);
+    }
     if !extra.contains(&"--max-request-bytes") {
         argv.extend(["--max-request-bytes", "200000"]);
     }

@@ -37,6 +37,13 @@ pub enum ClientError {
 impl From<tonic::Status> for ClientError {
     fn from(s: tonic::Status) -> Self {
         let m = s.message().to_string();
+        // A connection that broke under a call (the server went away) comes back from
+        // tonic as UNKNOWN with the transport error as its source.
+        let broken_connection = std::error::Error::source(&s)
+            .is_some_and(|e| e.downcast_ref::<tonic::transport::Error>().is_some());
+        if s.code() == Code::Unknown && broken_connection {
+            return ClientError::Unavailable(m);
+        }
         match s.code() {
             Code::InvalidArgument => ClientError::InvalidArgument(m),
             Code::Unauthenticated => ClientError::Unauthenticated(m),
