@@ -126,7 +126,7 @@ def test_sessions_stick_to_replicas_and_move_once_when_one_dies(tmp_path):
     print(
         f"\nreplicas 3, sessions {SESSIONS}, spread {spread}, requests {report['requests']}, "
         f"ok {report['ok']}, moved sessions {len(moved)} {moved}, failed requests {failed}, "
-        f"full / reuse chunks {report['full_chunks']} / {report['reuse_chunks']}"
+        f"full / reuse chunks {report['full_chunks']} / {report['reuse_chunks']}, errors {report['errors']}"
     )
     assert len(moved) == spread[0], "exactly the killed replica's sessions moved, once each"
     assert unaffected_failed == 0, "no request of an unaffected session failed"
