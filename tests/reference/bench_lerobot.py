@@ -1,0 +1,180 @@
+#!/usr/bin/env python3
+"""Side-by-side speed: LeRobot's PyTorch pi0 against `vla-serve bench`, in one run, on
+the `small` preset's dimensions (CPU, f32, 2 threads each).
+
+Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
+
+    python3.12 -m venv .venv-lerobot
+    .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1"
+    cargo build --release
+    .venv-lerobot/bin/python tests/reference/bench_lerobot.py --vla-serve target/release/vla-serve
+
+LeRobot builds pi0 at the real pi0 sizes only, so this script shrinks it to `small`
+(src/model/config.rs) by replacing `get_gemma_config` and the SigLIP and vocabulary sizes
+its model constructor hard-codes. The weights are random: speed does not depend on their
+values. Timing is per stage inside LeRobot's own `sample_actions` (the ViT, the prefix
+forward, the 10- or 2-step expert loop), medians over `--runs` calls after warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import tempfile
+import time
+
+import torch
+
+from lerobot.policies.pi0 import modeling_pi0
+from lerobot.policies.pi0.configuration_pi0 import PI0Config
+
+# The `small` preset (src/model/config.rs).
+VISION = dict(hidden_size=384, num_hidden_layers=9, intermediate_size=1536, num_attention_heads=6, patch_size=14)
+VLM = modeling_pi0.GemmaConfig(width=512, depth=6, mlp_dim=4096, num_heads=4, num_kv_heads=1, head_dim=128)
+EXPERT = modeling_pi0.GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=128)
+VOCAB = 1024
+CAMERAS = 2
+# The bench's default prompt fills pi0's 48-token limit (byte-level tokens, BOS and "\n").
+MAX_TOKENS = 48
+
+
+def shrink_lerobot() -> None:
+    modeling_pi0.get_gemma_config = lambda variant: {"gemma_2b": VLM, "gemma_300m": EXPERT}[variant]
+    inner = modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma.__init__
+
+    def init(self, config):
+        for k, v in VISION.items():
+            setattr(config.vision_config, k, v)
+        config.vision_config.projection_dim = VLM.width
+        config.text_config.vocab_size = VOCAB
+        config._vocab_size = VOCAB  # noqa: SLF001
+        config.image_token_index = VOCAB
+        inner(self, config)
+
+    modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma.__init__ = init
+
+
+class StageClock:
+    """Accumulates the wall time of wrapped methods during one call."""
+
+    def __init__(self) -> None:
+        self.t: dict[str, float] = {}
+
+    def wrap(self, obj, name: str, label: str, first_only: bool = False) -> None:
+        inner = getattr(obj, name)
+
+        def timed(*a, **kw):
+            if first_only and label in self.t:
+                return inner(*a, **kw)
+            start = time.perf_counter()
+            out = inner(*a, **kw)
+            self.t[label] = self.t.get(label, 0.0) + time.perf_counter() - start
+            return out
+
+        setattr(obj, name, timed)
+
+
+def peak_rss_mib(pid: int) -> float:
+    """VmHWM of a running process (0 once it is gone). The child's own figure: getrusage's
+    children maximum would include the memory it inherited from this process at fork."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs) -> dict:
+    clock = StageClock()
+    clock.wrap(model.paligemma_with_expert, "embed_image", "vit")
+    clock.wrap(model, "embed_prefix", "embed_prefix")
+    # The first forward of a call is the prefix; the later ones are expert steps.
+    clock.wrap(model.paligemma_with_expert, "forward", "prefix_llm", first_only=True)
+    rows = []
+    for i in range(warmup + runs):
+        clock.t = {}
+        start = time.perf_counter()
+        with torch.inference_mode():
+            model.sample_actions(*inputs, num_steps=steps)
+        total = time.perf_counter() - start
+        if i >= warmup:
+            vit = clock.t["vit"]
+            llm = clock.t["prefix_llm"]
+            prefix = clock.t["embed_prefix"] + llm
+            rows.append({"vit": vit, "llm": llm, "prefix": prefix, "action": total - prefix, "total": total})
+    return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--vla-serve", default="target/release/vla-serve")
+    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+    shrink_lerobot()
+    cfg = PI0Config(dtype="float32", chunk_size=50, n_action_steps=50, tokenizer_max_length=MAX_TOKENS)
+    model = modeling_pi0.PI0Pytorch(cfg).eval()
+    params = sum(p.numel() for p in model.parameters())
+    embed = model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight
+    assert embed.shape == (VOCAB, VLM.width), f"the model was not shrunk: embeddings {tuple(embed.shape)}"
+
+    images = [torch.rand(1, 3, 224, 224) * 2 - 1 for _ in range(CAMERAS)]
+    masks = [torch.ones(1, dtype=torch.bool) for _ in range(CAMERAS)]
+    tokens = torch.randint(0, VOCAB, (1, MAX_TOKENS))
+    token_mask = torch.ones(1, MAX_TOKENS, dtype=torch.bool)
+    state = torch.randn(1, cfg.max_state_dim)
+    inputs = (images, masks, tokens, token_mask, state)
+
+    torch_10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs)
+    torch_2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs)
+    torch_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        proc = subprocess.Popen(
+            [args.vla_serve, "bench", "--model", "small", "--acts", str(args.runs), "--warmup", str(args.warmup),
+             "--json", f.name, "--rows", "baseline,both-attention,both-full"],
+            stdout=subprocess.DEVNULL,
+        )
+        rust_rss = 0.0
+        while proc.poll() is None:
+            rust_rss = max(rust_rss, peak_rss_mib(proc.pid))
+            time.sleep(0.05)
+        assert proc.returncode == 0, "vla-serve bench failed"
+        report = json.load(open(f.name))
+    rows = {r["name"]: r for r in report["rows"]}
+
+    def ours(name: str) -> dict:
+        r = rows[name]
+        return {"vit": r["vit_ms"], "llm": r["llm_ms"], "action": r["action_ms"], "total": r["total_ms"]}
+
+    table = [
+        ("LeRobot PyTorch, 10 steps", torch_10),
+        ("LeRobot PyTorch, 2 steps", torch_2),
+        ("vla-serve, 10 steps, no reuse", ours("baseline")),
+        ("vla-serve, 2-step + reuse (attention)", ours("both-attention")),
+        ("vla-serve, 2-step + reuse (full)", ours("both-full")),
+    ]
+    base = torch_10["total"]
+    print(f"small dims, {params / 1e6:.1f} M parameters in LeRobot's model; torch {torch.__version__}, 2 threads\n")
+    print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps |")
+    print("|---|---|---|---|---|---|")
+    for name, r in table:
+        print(f"| {name} | {r['vit']:.0f} | {r['llm']:.0f} | {r['action']:.0f} | {r['total']:.0f} | {base / r['total']:.2f}x |")
+    print(f"\npeak RSS: PyTorch process {torch_rss:.0f} MiB, vla-serve bench {rust_rss:.0f} MiB")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": dict(table), "torch_rss_mib": torch_rss, "vla_serve_rss_mib": rust_rss}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
