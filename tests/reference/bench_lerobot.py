@@ -111,6 +111,19 @@ def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs) -> dict:
     return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}
 
 
+def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
+    """torch's dense matmul throughput at one shape (median of `reps`)."""
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(3):
+        a @ b
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - start)
+    return 2 * m * k * n / statistics.median(times) / 1e9
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vla-serve", default="target/release/vla-serve")
@@ -135,6 +148,11 @@ def main() -> None:
     state = torch.randn(1, cfg.max_state_dim)
     inputs = (images, masks, tokens, token_mask, state)
 
+    # The ViT MLP (2 images x 256 tokens) and the LLM MLP (prefix of 560 tokens) shapes.
+    gflops = {
+        "vit_mlp": matmul_gflops(512, VISION["hidden_size"], VISION["intermediate_size"]),
+        "llm_mlp": matmul_gflops(560, VLM.width, VLM.mlp_dim),
+    }
     torch_10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs)
     torch_2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs)
     torch_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -171,9 +189,14 @@ def main() -> None:
     for name, r in table:
         print(f"| {name} | {r['vit']:.0f} | {r['llm']:.0f} | {r['action']:.0f} | {r['total']:.0f} | {base / r['total']:.2f}x |")
     print(f"\npeak RSS: PyTorch process {torch_rss:.0f} MiB, vla-serve bench {rust_rss:.0f} MiB")
+    print(
+        f"matmul: torch {gflops['vit_mlp']:.0f} GFLOP/s (ViT MLP shape), {gflops['llm_mlp']:.0f} GFLOP/s (LLM MLP shape); "
+        f"vla-serve's reference {report['matmul_gflops']:.0f} GFLOP/s"
+    )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": dict(table), "torch_rss_mib": torch_rss, "vla_serve_rss_mib": rust_rss}, f, indent=2)
+            json.dump({"rows": dict(table), "torch_rss_mib": torch_rss, "vla_serve_rss_mib": rust_rss,
+                       "torch_matmul_gflops": gflops, "vla_serve_matmul_gflops": report["matmul_gflops"]}, f, indent=2)
 
 
 if __name__ == "__main__":
