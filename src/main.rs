@@ -21,6 +21,31 @@ enum Command {
     Bench(vla_serve::bench::BenchArgs),
     /// Fits the two-step adaptor against the 10-step sampler and writes adapter.safetensors.
     Calibrate(vla_serve::calibrate::CalibrateArgs),
+    /// Writes a preset's model directory (config.json and its seeded model.safetensors,
+    /// under pi0's tensor names), e.g. to load the same weights into another runtime.
+    Export(ExportArgs),
+}
+
+#[derive(clap::Args)]
+struct ExportArgs {
+    /// A preset name (tiny, small, pi0, pi05).
+    #[arg(long, default_value = "small")]
+    model: String,
+    /// The directory to write (created if missing).
+    #[arg(long)]
+    out: std::path::PathBuf,
+}
+
+fn export(args: ExportArgs) -> anyhow::Result<()> {
+    use vla_serve::model::{weights::Weights, ModelConfig};
+    let cfg = ModelConfig::preset(&args.model)
+        .ok_or_else(|| anyhow::anyhow!("`{}` is not a preset", args.model))?;
+    std::fs::create_dir_all(&args.out)?;
+    let weights = Weights::seeded(&cfg, &candle_core::Device::Cpu)?;
+    weights.save(&args.out.join("model.safetensors"))?;
+    std::fs::write(args.out.join("config.json"), cfg.to_json())?;
+    println!("wrote {}", args.out.display());
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -34,5 +59,6 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => vla_serve::serve::run(args),
         Command::Bench(args) => vla_serve::bench::run(args),
         Command::Calibrate(args) => vla_serve::calibrate::run(args),
+        Command::Export(args) => export(args),
     }
 }

@@ -178,3 +178,30 @@ fn serve_answers_then_exits_0_on_sigterm() {
     assert_eq!(status.code(), Some(0), "{log}");
     assert!(log.contains("draining"), "{log}");
 }
+
+#[test]
+fn export_writes_a_model_directory_that_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = vla_serve()
+        .args(["export", "--model", "tiny", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let exported = vla_serve::model::Policy::load(
+        dir.path().to_str().unwrap(),
+        &Default::default(),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert!(
+        exported.weights_source().contains("model.safetensors"),
+        "{}",
+        exported.weights_source()
+    );
+    assert_eq!(exported.config().name, "tiny");
+}

@@ -11,8 +11,8 @@ Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
 
 LeRobot builds pi0 at the real pi0 sizes only, so this script shrinks it to `small`
 (src/model/config.rs) by replacing `get_gemma_config` and the SigLIP and vocabulary sizes
-its model constructor hard-codes. The weights are random: speed does not depend on their
-values. Timing is per stage inside LeRobot's own `sample_actions` (the ViT, the prefix
+its model constructor hard-codes. Both run the same weights: `vla-serve export` writes the
+preset's seeded ones under pi0's tensor names, and LeRobot's model loads them. Timing is per stage inside LeRobot's own `sample_actions` (the ViT, the prefix
 forward, the 10- or 2-step expert loop), medians over `--runs` calls after warm-up.
 """
 
@@ -27,6 +27,7 @@ import tempfile
 import time
 
 import torch
+from safetensors.torch import load_file
 
 from lerobot.policies.pi0 import modeling_pi0
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
@@ -137,6 +138,11 @@ def main() -> None:
     shrink_lerobot()
     cfg = PI0Config(dtype="float32", chunk_size=50, n_action_steps=50, tokenizer_max_length=MAX_TOKENS)
     model = modeling_pi0.PI0Pytorch(cfg).eval()
+    with tempfile.TemporaryDirectory() as d:
+        subprocess.run([args.vla_serve, "export", "--model", "small", "--out", d], check=True, stdout=subprocess.DEVNULL)
+        missing, unexpected = model.load_state_dict(load_file(f"{d}/model.safetensors"), strict=False)
+    assert not unexpected, f"tensors LeRobot does not know: {unexpected}"
+    assert all("lm_head" in k for k in missing), f"weights missing: {missing}"
     params = sum(p.numel() for p in model.parameters())
     embed = model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight
     assert embed.shape == (VOCAB, VLM.width), f"the model was not shrunk: embeddings {tuple(embed.shape)}"
@@ -183,7 +189,7 @@ def main() -> None:
         ("vla-serve, 2-step + reuse (full)", ours("both-full")),
     ]
     base = torch_10["total"]
-    print(f"small dims, {params / 1e6:.1f} M parameters in LeRobot's model; torch {torch.__version__}, 2 threads\n")
+    print(f"small dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); torch {torch.__version__}, 2 threads\n")
     print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps |")
     print("|---|---|---|---|---|---|")
     for name, r in table:
