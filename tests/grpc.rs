@@ -230,6 +230,20 @@ fn stream_act_keeps_order_on_one_session() {
     });
 }
 
+/// A valid request whose `base_0_rgb` image `edit` changed.
+fn with_base_image(edit: impl FnOnce(&mut pb::Image)) -> pb::ActRequest {
+    let mut r = act("b", 1);
+    edit(
+        r.observation
+            .as_mut()
+            .unwrap()
+            .images
+            .get_mut("base_0_rgb")
+            .unwrap(),
+    );
+    r
+}
+
 async fn expect_invalid(c: &mut Client, req: pb::ActRequest, needle: &str) {
     let e = c.act(req).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
@@ -254,33 +268,11 @@ fn bad_input_names_the_field_and_the_server_keeps_serving() {
             "observation",
         )
         .await;
-        let mut r = act("b", 1);
-        r.observation
-            .as_mut()
-            .unwrap()
-            .images
-            .get_mut("base_0_rgb")
-            .unwrap()
-            .height = 31;
+        let r = with_base_image(|img| img.height = 31);
         expect_invalid(&mut c, r, "images.base_0_rgb").await;
-        let mut r = act("b", 1);
-        let img = r
-            .observation
-            .as_mut()
-            .unwrap()
-            .images
-            .get_mut("base_0_rgb")
-            .unwrap();
-        img.encoding = pb::ImageEncoding::Jpeg as i32;
+        let r = with_base_image(|img| img.encoding = pb::ImageEncoding::Jpeg as i32);
         expect_invalid(&mut c, r, "images.base_0_rgb.data").await;
-        let mut r = act("b", 1);
-        r.observation
-            .as_mut()
-            .unwrap()
-            .images
-            .get_mut("base_0_rgb")
-            .unwrap()
-            .encoding = 9;
+        let r = with_base_image(|img| img.encoding = 9);
         expect_invalid(&mut c, r, "images.base_0_rgb.encoding").await;
         let mut r = act("b", 1);
         let o = r.observation.as_mut().unwrap();
@@ -303,14 +295,7 @@ fn bad_input_names_the_field_and_the_server_keeps_serving() {
         expect_invalid(&mut c, r, "sampler.euler_steps").await;
 
         // Over the 200 kB cap: RESOURCE_EXHAUSTED, unary and streamed.
-        let mut big = act("b", 1);
-        big.observation
-            .as_mut()
-            .unwrap()
-            .images
-            .get_mut("base_0_rgb")
-            .unwrap()
-            .data = vec![0; 300_000];
+        let big = with_base_image(|img| img.data = vec![0; 300_000]);
         assert_eq!(
             c.act(big.clone()).await.unwrap_err().code(),
             Code::ResourceExhausted
