@@ -6,6 +6,7 @@
 //! measured Act. Figures are medians over the measured Acts; `action_rel_l2` and
 //! `vit_cosine` compare with the baseline row (10 steps, full ViT) on the same frame.
 
+use crate::model_args::ModelArgs;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -13,22 +14,15 @@ use std::time::{Duration, Instant};
 
 use crate::model::adapter::relative_l2;
 use crate::model::{
-    flops, ChunkKind, ImageView, InferOptions, InferOutput, LoadOptions, Observation, Policy,
-    ReuseConfig, ReuseMode, ReuseState, Sampler,
+    flops, ChunkKind, ImageView, InferOptions, InferOutput, Observation, Policy, ReuseConfig,
+    ReuseMode, ReuseState, Sampler,
 };
 use crate::synthetic::{changed_patch_fraction, SyntheticConfig, SyntheticStream};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Preset name or model directory.
-    #[arg(long, env = "VLA_MODEL", default_value = "small")]
-    pub model: String,
-    /// tokenizer.json to use instead of the model directory's.
-    #[arg(long, env = "VLA_TOKENIZER")]
-    pub tokenizer: Option<PathBuf>,
-    /// Fitted two-step adaptor (adapter.safetensors); plain two-step Euler without one.
-    #[arg(long, env = "VLA_ADAPTER")]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Measured Acts per row (medians are taken over these).
     #[arg(long, env = "VLA_BENCH_ACTS", default_value_t = 20)]
     pub acts: usize,
@@ -486,17 +480,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             args.acts
         );
     }
-    let device = crate::model::policy::default_device()?;
-    let load = LoadOptions {
-        adapter: args.adapter.clone(),
-        tokenizer: args.tokenizer.clone(),
-        no_adapter: false,
-    };
     let t = Instant::now();
-    let policy = Policy::load(&args.model, &load, &device)?;
+    let policy = args.model.load()?;
     tracing::info!(
         "loaded `{}` ({}) in {:.1} s",
-        args.model,
+        args.model.name,
         policy.weights_source(),
         t.elapsed().as_secs_f64()
     );
@@ -514,11 +502,13 @@ mod tests {
 
     #[test]
     fn bench_on_tiny_reports_every_row() {
-        let policy = Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap();
+        let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
         let args = BenchArgs {
-            model: "tiny".into(),
-            tokenizer: None,
-            adapter: None,
+            model: ModelArgs {
+                name: "tiny".into(),
+                tokenizer: None,
+                adapter: None,
+            },
             acts: 4,
             warmup: 1,
             rho: 0.4,

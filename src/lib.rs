@@ -12,6 +12,7 @@ pub mod calibrate;
 pub mod engine;
 pub mod metrics;
 pub mod model;
+pub mod model_args;
 pub mod serve;
 /// Re-exported from the client crate, which load-tests with the same frames.
 pub use vla_client::synthetic;

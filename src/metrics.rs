@@ -118,7 +118,7 @@ pub fn record_act(
     counter!("vla_requests_total", "transport" => transport, "outcome" => outcome).increment(1);
     let Ok(r) = result else { return };
     let t = r.output.timings;
-    let total = decode + r.queue + t.total;
+    let total = r.total(decode);
     for (stage, d) in [
         ("queue", r.queue),
         ("decode", decode),

@@ -1,28 +1,21 @@
 //! `vla-serve serve`: the long-running server.
 
+use crate::model_args::ModelArgs;
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
-use crate::model::{
-    policy::default_device, InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler,
-};
+use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
 use crate::transport::{grpc, http, AppState};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
-    /// Preset name (tiny, small, pi0, pi05) or model directory.
-    #[arg(long, env = "VLA_MODEL", default_value = "small")]
-    pub model: String,
-    #[arg(long, env = "VLA_TOKENIZER")]
-    pub tokenizer: Option<PathBuf>,
-    #[arg(long, env = "VLA_ADAPTER")]
-    pub adapter: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// HTTP API, metrics and the openpi websocket (openpi's port).
     #[arg(long, env = "VLA_HTTP_ADDR", default_value = "0.0.0.0:8000")]
     pub http_addr: SocketAddr,
@@ -128,14 +121,8 @@ impl ServeArgs {
 
     /// Loads the model and starts the engine.
     pub fn engine(&self) -> anyhow::Result<Arc<Engine>> {
-        let load = LoadOptions {
-            adapter: self.adapter.clone(),
-            tokenizer: self.tokenizer.clone(),
-            no_adapter: false,
-        };
-        let policy = Policy::load(&self.model, &load, &default_device()?)
-            .with_context(|| format!("loading `{}`", self.model))?;
-        tracing::info!(model = %self.model, weights = policy.weights_source(), adaptor = policy.adaptor().is_some(), "model loaded");
+        let policy = self.model.load()?;
+        tracing::info!(model = %self.model.name, weights = policy.weights_source(), adaptor = policy.adaptor().is_some(), "model loaded");
         Ok(Arc::new(Engine::new(
             Arc::new(policy),
             self.engine_config()?,

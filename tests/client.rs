@@ -3,17 +3,10 @@
 
 mod common;
 
-use common::TestServer;
+use common::{rt, TestServer};
 use std::time::Duration;
 use vla_client::load::{FrameSource, LoadConfig};
 use vla_client::{Client, ClientConfig, ClientError, Image, Observation, Sampler};
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
 
 fn observation(seed: u8) -> Observation {
     let frame: Vec<u8> = (0..32 * 32 * 3)
@@ -180,22 +173,10 @@ fn the_client_reconnects_with_backoff_when_the_server_comes_back() {
     };
     let client = rt.block_on(async {
         let client = Client::connect(cfg).await.unwrap();
-        assert_eq!(
-            client
-                .act("robot", &observation(2))
-                .await
-                .unwrap()
-                .chunk_index,
-            0
-        );
-        assert_eq!(
-            client
-                .act("robot", &observation(2))
-                .await
-                .unwrap()
-                .chunk_index,
-            1
-        );
+        for i in 0..2 {
+            let r = client.act("robot", &observation(2)).await.unwrap();
+            assert_eq!(r.chunk_index, i);
+        }
         client
     });
     // The server goes away; a new one comes up on the same port a little later.

@@ -3,20 +3,13 @@
 
 mod common;
 
-use common::TestServer;
+use common::{rt, TestServer};
 use tonic::{Code, Request};
 use vla_serve::transport::grpc::pb::{
     self, policy_service_client::PolicyServiceClient, sampler_override::Kind,
 };
 
 type Client = PolicyServiceClient<tonic::transport::Channel>;
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
 
 async fn client(s: &TestServer) -> Client {
     PolicyServiceClient::connect(format!("http://{}", s.grpc))

@@ -6,19 +6,8 @@ use base64::Engine as _;
 use common::TestServer;
 use serde_json::{json, Value};
 
-fn start(extra: &[&str]) -> Server {
-    let server = TestServer::start(extra);
-    Server {
-        base: server.base(),
-        engine: server.engine.clone(),
-        _server: server,
-    }
-}
-
-struct Server {
-    base: String,
-    engine: std::sync::Arc<vla_serve::engine::Engine>,
-    _server: TestServer,
+fn start(extra: &[&str]) -> TestServer {
+    TestServer::start(extra)
 }
 
 fn agent() -> ureq::Agent {
@@ -92,19 +81,19 @@ fn observation(seed: u8) -> Value {
 #[test]
 fn health_metadata_and_session_lifecycle() {
     let s = start(&[]);
-    assert_eq!(get(&format!("{}/healthz", s.base)), (200, "OK\n".into()));
-    assert_eq!(get(&format!("{}/readyz", s.base)).0, 200);
-    let (status, meta) = get(&format!("{}/v1/metadata", s.base));
+    assert_eq!(get(&format!("{}/healthz", s.base())), (200, "OK\n".into()));
+    assert_eq!(get(&format!("{}/readyz", s.base())).0, 200);
+    let (status, meta) = get(&format!("{}/v1/metadata", s.base()));
     assert_eq!(status, 200);
     let meta: Value = serde_json::from_str(&meta).unwrap();
     assert_eq!(meta["model"]["name"], "tiny");
     assert_eq!(meta["model"]["action_horizon"], 10);
     assert_eq!(meta["reuse"]["rho"], 0.4);
 
-    let (status, opened) = post(&format!("{}/v1/sessions", s.base), "");
+    let (status, opened) = post(&format!("{}/v1/sessions", s.base()), "");
     assert_eq!(status, 201);
     let id = opened["session_id"].as_str().unwrap().to_string();
-    let act = format!("{}/v1/sessions/{id}/act", s.base);
+    let act = format!("{}/v1/sessions/{id}/act", s.base());
     let (status, first) = post(&act, &observation(3).to_string());
     assert_eq!(status, 200, "{first}");
     assert_eq!(first["reuse"]["kind"], "full");
@@ -126,7 +115,7 @@ fn health_metadata_and_session_lifecycle() {
 
     // Another session fed the same frames starts with its own full chunk.
     let (_, other) = post(
-        &format!("{}/v1/sessions/other/act", s.base),
+        &format!("{}/v1/sessions/other/act", s.base()),
         &observation(3).to_string(),
     );
     assert_eq!(other["reuse"]["kind"], "full");
@@ -134,7 +123,7 @@ fn health_metadata_and_session_lifecycle() {
 
     let del = |id: &str| {
         agent()
-            .delete(&format!("{}/v1/sessions/{id}", s.base))
+            .delete(&format!("{}/v1/sessions/{id}", s.base()))
             .call()
             .unwrap()
             .status()
@@ -148,7 +137,7 @@ fn health_metadata_and_session_lifecycle() {
 #[test]
 fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     let s = start(&[]);
-    let act = format!("{}/v1/sessions/a/act", s.base);
+    let act = format!("{}/v1/sessions/a/act", s.base());
     let check = |body: &str, status: u16, needle: &str| {
         let (got, reply) = post(&act, body);
         assert_eq!(got, status, "{body}: {reply}");
@@ -187,7 +176,7 @@ fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     o["images"]["base_0_rgb"]["encoding"] = json!("webp");
     check(&o.to_string(), 400, "images.base_0_rgb.encoding");
     assert_eq!(
-        status_of_oversized_post(&s.base, "/v1/sessions/a/act", 300_000),
+        status_of_oversized_post(&s.base(), "/v1/sessions/a/act", 300_000),
         413
     );
     // Still serving.
@@ -211,12 +200,12 @@ fn sample(text: &str, prefix: &str) -> Option<f64> {
 #[test]
 fn metrics_expose_every_series_and_counts_grow() {
     let s = start(&[]);
-    let act = format!("{}/v1/sessions/metrics-a/act", s.base);
+    let act = format!("{}/v1/sessions/metrics-a/act", s.base());
     for _ in 0..2 {
         assert_eq!(post(&act, &observation(3).to_string()).0, 200);
     }
     assert_eq!(post(&act, "{").0, 400);
-    let (status, text) = get(&format!("{}/metrics", s.base));
+    let (status, text) = get(&format!("{}/metrics", s.base()));
     assert_eq!(status, 200);
     for name in [
         "vla_stage_duration_seconds_bucket{stage=\"queue\"",
@@ -244,7 +233,7 @@ fn metrics_expose_every_series_and_counts_grow() {
     let before = ok(&text);
     assert!(before >= 2.0);
     assert_eq!(post(&act, &observation(3).to_string()).0, 200);
-    let (_, after) = get(&format!("{}/metrics", s.base));
+    let (_, after) = get(&format!("{}/metrics", s.base()));
     assert!(ok(&after) > before);
     assert!(sample(&after, "vla_sessions_active").unwrap() >= 1.0);
 }
@@ -253,7 +242,7 @@ fn metrics_expose_every_series_and_counts_grow() {
 fn an_api_key_guards_the_api_but_not_health_or_metrics() {
     let s = start(&["--api-key", "s3cret"]);
     let with = |key: Option<&str>| {
-        let mut req = agent().get(&format!("{}/v1/metadata", s.base));
+        let mut req = agent().get(&format!("{}/v1/metadata", s.base()));
         if let Some(k) = key {
             req = req.header("authorization", k);
         }
@@ -265,13 +254,13 @@ fn an_api_key_guards_the_api_but_not_health_or_metrics() {
     assert_eq!(with(Some("s3cret")), 401);
     assert_eq!(with(Some("Bearer s3cret")), 200);
     let (status, reply) = post(
-        &format!("{}/v1/sessions/k/act", s.base),
+        &format!("{}/v1/sessions/k/act", s.base()),
         &observation(3).to_string(),
     );
     assert_eq!(status, 401);
     assert!(reply["error"].as_str().unwrap().contains("API key"));
     let mut r = agent()
-        .post(&format!("{}/v1/sessions/k/act", s.base))
+        .post(&format!("{}/v1/sessions/k/act", s.base()))
         .header("content-type", "application/json")
         .header("authorization", "Bearer s3cret")
         .send(&observation(3).to_string())
@@ -282,9 +271,9 @@ fn an_api_key_guards_the_api_but_not_health_or_metrics() {
         "{}",
         r.body_mut().read_to_string().unwrap()
     );
-    assert_eq!(get(&format!("{}/healthz", s.base)).0, 200);
-    assert_eq!(get(&format!("{}/readyz", s.base)).0, 200);
-    let (status, text) = get(&format!("{}/metrics", s.base));
+    assert_eq!(get(&format!("{}/healthz", s.base())).0, 200);
+    assert_eq!(get(&format!("{}/readyz", s.base())).0, 200);
+    let (status, text) = get(&format!("{}/metrics", s.base()));
     assert_eq!(status, 200);
     assert!(text.contains("outcome=\"unauthenticated\""));
 }
@@ -300,7 +289,7 @@ fn encoded(format: image::ImageFormat, w: u32, h: u32) -> String {
 #[test]
 fn png_and_jpeg_images_are_decoded() {
     let s = start(&[]);
-    let act = format!("{}/v1/sessions/codec/act", s.base);
+    let act = format!("{}/v1/sessions/codec/act", s.base());
     let body = json!({
         "images": {
             "base_0_rgb": {"encoding": "png", "data": encoded(image::ImageFormat::Png, 40, 30)},

@@ -2,17 +2,10 @@
 
 mod common;
 
-use common::TestServer;
+use common::{rt, TestServer};
 use futures_util::StreamExt;
 use std::time::{Duration, Instant};
 use vla_serve::transport::grpc::pb::{self, policy_service_client::PolicyServiceClient};
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
 
 fn request(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActRequest {
     let img = pb::Image {

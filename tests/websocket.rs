@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::TestServer;
+use common::{rt, TestServer};
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
 use tokio_tungstenite::tungstenite::{
@@ -16,13 +16,6 @@ fn start(extra: &[&str]) -> TestServer {
     let mut args = vec!["--max-request-bytes", "1000000"];
     args.extend_from_slice(extra);
     TestServer::start(&args)
-}
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
 }
 
 /// numpy's msgpack form of a C-order array.

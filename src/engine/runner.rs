@@ -83,6 +83,14 @@ pub struct ActResponse {
     pub queue: Duration,
 }
 
+impl ActResponse {
+    /// The request's whole time in the server: the transport's `decode`, the queue, the
+    /// model.
+    pub fn total(&self, decode: Duration) -> Duration {
+        decode + self.queue + self.output.timings.total
+    }
+}
+
 type Job = Box<dyn FnOnce() + Send>;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

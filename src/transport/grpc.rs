@@ -11,7 +11,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
 use super::convert::{decode_image, invalid, ImageEncoding};
-use super::{auth, AppState};
+use super::{auth, ms, AppState};
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
 use crate::metrics;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
@@ -193,11 +193,8 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
     })
 }
 
-fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
-
 fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
+    let total = r.total(decode);
     let o = r.output;
     let t = o.timings;
     pb::ActResponse {
@@ -212,7 +209,7 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             vit_ms: ms(t.vit),
             llm_ms: ms(t.llm),
             action_ms: ms(t.action),
-            total_ms: ms(decode + r.queue + t.total),
+            total_ms: ms(total),
         }),
         reuse: Some(pb::ReuseFacts {
             kind: match o.reuse.kind {
@@ -368,7 +365,7 @@ impl PolicyService for PolicyGrpc {
                 }
                 let id = session
                     .clone()
-                    .or_else(|| session_of(&msg.session_id, &Default::default()));
+                    .or_else(|| (!msg.session_id.is_empty()).then(|| msg.session_id.clone()));
                 let result = this.act_one(id.as_deref(), msg, deadline).await;
                 let failed = result.is_err();
                 if let Ok(r) = &result {

@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use super::convert::{decode_image, invalid, ImageEncoding};
-use super::{auth, msgpack, openpi, websocket, AppState};
+use super::{auth, ms, msgpack, openpi, websocket, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics;
 use crate::model::{OwnedObservation, Sampler};
@@ -149,12 +149,9 @@ pub struct ActReply {
     pub prompt_truncated: bool,
 }
 
-fn ms(d: std::time::Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
-
 impl ActReply {
     fn new(r: ActResponse, decode: std::time::Duration) -> Self {
+        let total = r.total(decode);
         let o = r.output;
         let t = o.timings;
         ActReply {
@@ -173,7 +170,7 @@ impl ActReply {
                 vit: ms(t.vit),
                 llm: ms(t.llm),
                 action: ms(t.action),
-                total: ms(decode + t.total + r.queue),
+                total: ms(total),
             },
             reuse: ReuseBody {
                 kind: o.reuse.kind.as_str().into(),

@@ -27,6 +27,11 @@ pub struct AppState {
     pub max_request_bytes: usize,
 }
 
+/// A duration in milliseconds, as every transport reports timings.
+pub(crate) fn ms(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
 impl FromRef<AppState> for Arc<Engine> {
     fn from_ref(app: &AppState) -> Arc<Engine> {
         app.engine.clone()

@@ -246,7 +246,7 @@ pub fn result(
         .chunks(o.action_dim)
         .flat_map(|row| row[..dim].iter().copied())
         .collect();
-    let ms = |d: std::time::Duration| Value::F64(d.as_secs_f64() * 1e3);
+    let ms = |d| Value::F64(super::ms(d));
     let t = o.timings;
     let mut server = vec![(Value::from("infer_ms"), Value::F64(server_infer_ms))];
     if let Some(prev) = prev_total_ms {

@@ -37,6 +37,14 @@ pub fn args(extra: &[&str]) -> ServeArgs {
     Cli::parse_from(argv).serve
 }
 
+/// A runtime for a test's clients, apart from the server's.
+pub fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
 impl TestServer {
     pub fn start(extra: &[&str]) -> TestServer {
         let args = args(extra);

@@ -55,6 +55,35 @@ impl ClientConfig {
     }
 }
 
+/// Exponential backoff between retries of a call whose connection failed.
+struct Backoff {
+    delay: Duration,
+    max: Duration,
+    attempts_left: u32,
+}
+
+impl Backoff {
+    fn new(cfg: &ClientConfig) -> Backoff {
+        Backoff {
+            delay: cfg.backoff,
+            max: cfg.max_backoff,
+            attempts_left: cfg.retries,
+        }
+    }
+
+    /// Sleeps and returns true when `err` is worth another try and retries remain.
+    async fn wait_before_retry(&mut self, err: &ClientError) -> bool {
+        if !err.is_transient() || self.attempts_left == 0 {
+            return false;
+        }
+        tracing::debug!(error = %err, attempts_left = self.attempts_left, "retrying");
+        tokio::time::sleep(self.delay).await;
+        self.delay = (self.delay * 2).min(self.max);
+        self.attempts_left -= 1;
+        true
+    }
+}
+
 /// One Act's answer.
 #[derive(Debug, Clone)]
 pub struct ActResult {
@@ -162,20 +191,15 @@ impl Client {
         F: FnMut(PolicyServiceClient<Channel>) -> Fut,
         Fut: std::future::Future<Output = Result<tonic::Response<T>, tonic::Status>>,
     {
-        let mut backoff = self.cfg.backoff;
-        let mut attempt = 0;
+        let mut backoff = Backoff::new(&self.cfg);
         loop {
             match call(self.grpc.clone()).await {
                 Ok(r) => return Ok(r.into_inner()),
                 Err(status) => {
                     let err = ClientError::from(status);
-                    if !err.is_transient() || attempt >= self.cfg.retries {
+                    if !backoff.wait_before_retry(&err).await {
                         return Err(err);
                     }
-                    tracing::debug!(attempt, error = %err, "retrying");
-                    tokio::time::sleep(backoff).await;
-                    backoff = (backoff * 2).min(self.cfg.max_backoff);
-                    attempt += 1;
                 }
             }
         }
@@ -326,15 +350,10 @@ impl ControlLoop {
     }
 
     pub async fn step(&mut self, obs: &Observation) -> Result<ActResult, ClientError> {
-        let mut backoff = self.client.cfg.backoff;
-        let mut attempt = 0;
+        let mut backoff = Backoff::new(&self.client.cfg);
         loop {
             match self.try_step(obs).await {
-                Err(e) if e.is_transient() && attempt < self.client.cfg.retries => {
-                    tokio::time::sleep(backoff).await;
-                    backoff = (backoff * 2).min(self.client.cfg.max_backoff);
-                    attempt += 1;
-                }
+                Err(e) if backoff.wait_before_retry(&e).await => {}
                 other => return other,
             }
         }

@@ -1,0 +1,37 @@
+//! The command-line options that pick a model, shared by `serve` and `bench`.
+
+use anyhow::Context;
+use std::path::PathBuf;
+
+use crate::model::{policy::default_device, LoadOptions, Policy};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Preset name (tiny, small, pi0, pi05) or model directory.
+    #[arg(
+        long = "model",
+        value_name = "MODEL",
+        env = "VLA_MODEL",
+        default_value = "small"
+    )]
+    pub name: String,
+    /// tokenizer.json to use instead of the model directory's.
+    #[arg(long, env = "VLA_TOKENIZER")]
+    pub tokenizer: Option<PathBuf>,
+    /// Fitted two-step adaptor (adapter.safetensors); plain two-step Euler without one.
+    #[arg(long, env = "VLA_ADAPTER")]
+    pub adapter: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    /// Loads the model on the default device (CUDA 0 when present, else the CPU).
+    pub fn load(&self) -> anyhow::Result<Policy> {
+        let opts = LoadOptions {
+            adapter: self.adapter.clone(),
+            tokenizer: self.tokenizer.clone(),
+            no_adapter: false,
+        };
+        Policy::load(&self.name, &opts, &default_device()?)
+            .with_context(|| format!("loading `{}`", self.name))
+    }
+}
