@@ -1,7 +1,9 @@
-//! Numerical parity with LeRobot's PyTorch pi0 and pi0.5, from the fixtures that
-//! tests/reference/make_fixtures.py writes with LeRobot 0.6.1: its weights under its own
-//! names, loaded by the normal loader, must give its image embeddings, prefix K/V, velocity
-//! and 10-step actions.
+//! Numerical parity with LeRobot's PyTorch pi0 and pi0.5, from the policy directories
+//! that tests/reference/make_fixtures.py writes with LeRobot 0.6.1's own
+//! `save_pretrained`. Each directory is loaded as it is, by the normal loader, and must
+//! reproduce LeRobot's whole inference path on a raw observation: the normalised state,
+//! the token ids, image embeddings, prefix K/V, velocity, 10-step actions and the final
+//! actions in robot units.
 //!
 //! Tolerance: max |ours - reference| <= 1e-4 x max |reference| per output. Both sides
 //! are f32; the observed gaps are about 1e-6 relative for single passes and 3e-5 for the
@@ -10,100 +12,115 @@
 
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
-use std::path::PathBuf;
-use vla_serve::model::tokenizer::PromptTokenizer;
-use vla_serve::model::weights::Weights;
-use vla_serve::model::{ImageView, ModelConfig, Observation, Policy, Sampler};
+use std::path::{Path, PathBuf};
+use vla_serve::model::{
+    ImageView, InferOptions, LoadOptions, Observation, Policy, ReuseState, Sampler,
+};
 
 const TOLERANCE: f32 = 1e-4;
+const PROMPT: &str = "pick up the cube";
 
-fn fixture(variant: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/lerobot")
-        .join(variant)
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot")
+}
+
+fn load(dir: &Path) -> Policy {
+    let opts = LoadOptions {
+        tokenizer: Some(fixtures().join("tokenizer.json")),
+        ..Default::default()
+    };
+    Policy::load(dir.to_str().unwrap(), &opts, &Device::Cpu).unwrap()
+}
+
+fn reference(variant: &str) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(
+        fixtures().join(variant).join("reference.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+fn vec1(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 /// (output, max abs difference, reference scale) for every reference output.
 fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f32)> {
     let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
     let (img0, img1) = (rgb("image_0"), rgb("image_1"));
-    let state: Vec<f32> = r["state"].to_vec1().unwrap();
+    let state = vec1(&r["state_raw"]);
+    // The cameras by their short names: `top` answers for `observation.images.top`.
     let obs = Observation {
         images: vec![
-            (
-                "base_0_rgb",
-                ImageView::new(32, 32, &img0, "image_0").unwrap(),
-            ),
-            (
-                "left_wrist_0_rgb",
-                ImageView::new(32, 32, &img1, "image_1").unwrap(),
-            ),
+            ("top", ImageView::new(32, 32, &img0, "image_0").unwrap()),
+            ("wrist", ImageView::new(32, 32, &img1, "image_1").unwrap()),
         ],
         state: &state,
-        prompt: "pick up the cube",
+        prompt: PROMPT,
     };
-    let mut prepared = policy.prepare(&obs).unwrap();
-    // The model is compared on the reference's token ids (its tokenizer is not ours).
+    let prepared = policy.prepare(&obs).unwrap();
     let ids: Vec<i64> = r["token_ids"].to_vec1().unwrap();
-    prepared.token_ids = ids.iter().map(|&i| i as u32).collect();
+    let ids: Vec<u32> = ids.iter().map(|&i| i as u32).collect();
+    assert_eq!(prepared.token_ids, ids, "the tokenizer gives LeRobot's ids");
+
+    let dev = Device::Cpu;
     let (tokens, _) = policy
         .vit()
         .forward_full(&prepared.patches, 2, None)
         .unwrap();
     let ctx = policy.action_context(&tokens, &prepared).unwrap();
-    let prefix = r["prefix_k_first"].dim(1).unwrap();
-    // Our cache holds the pi0 state token after the prefix; compare the prefix rows.
-    let kv = |t: &Tensor| t.narrow(1, 0, prefix).unwrap();
+    let rows = r["prefix_k_first"].dim(1).unwrap();
+    // Our cache holds pi0's state token after the prefix; compare the prefix rows.
+    let kv = |t: &Tensor| t.narrow(1, 0, rows).unwrap();
     let noise = &r["noise"];
+    let actions = policy
+        .sample(&ctx, noise, Sampler::Euler { steps: 10 })
+        .unwrap();
+    let io = policy
+        .robot_io()
+        .expect("a LeRobot directory has robot I/O");
+    let robot = io.robot_actions(&vec1(&actions), actions.dim(1).unwrap());
+    let state_dim = io.state_dim;
     let ours = [
+        (
+            "state_normalized",
+            Tensor::new(&prepared.state[..state_dim], &dev).unwrap(),
+        ),
         ("image_embeddings", tokens.clone()),
         ("prefix_k_first", kv(&ctx.kv.k[0])),
         ("prefix_v_first", kv(&ctx.kv.v[0])),
         ("prefix_k_last", kv(ctx.kv.k.last().unwrap())),
         ("prefix_v_last", kv(ctx.kv.v.last().unwrap())),
         ("velocity_t1", policy.velocity(&ctx, noise, 1.0).unwrap()),
+        ("actions_10", actions),
         (
-            "actions_10",
-            policy
-                .sample(&ctx, noise, Sampler::Euler { steps: 10 })
-                .unwrap(),
+            "actions_robot",
+            Tensor::from_vec(robot, (10, io.action_dim), &dev).unwrap(),
         ),
     ];
-    let max = |t: Tensor| {
-        t.abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
     ours.into_iter()
         .map(|(name, o)| {
             let reference = &r[name];
             assert_eq!(o.dims(), reference.dims(), "{name}");
-            (
-                name.to_string(),
-                max((&o - reference).unwrap()),
-                max(reference.clone()),
-            )
+            let diff = max_abs(&(&o - reference).unwrap());
+            (name.to_string(), diff, max_abs(reference))
         })
         .collect()
 }
 
-fn reference(variant: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture(variant).join("reference.safetensors"), &Device::Cpu)
-        .unwrap()
-}
-
 fn check(variant: &str) {
-    let policy = Policy::load(
-        fixture(variant).to_str().unwrap(),
-        &Default::default(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let policy = load(&fixtures().join(variant));
     for (name, diff, scale) in compare(&policy, &reference(variant)) {
         println!("{variant} {name}: max abs diff {diff:.2e} of scale {scale:.3}");
         assert!(
@@ -124,26 +141,120 @@ fn pi05_matches_lerobot() {
 }
 
 #[test]
+fn the_directory_is_read_as_lerobot_wrote_it() {
+    let policy = load(&fixtures().join("pi0"));
+    let m = policy.metadata();
+    assert_eq!(
+        m.cameras,
+        ["observation.images.top", "observation.images.wrist"]
+    );
+    // Robot units: observation.state has 6 values, action 7 (the model pads to 8).
+    assert_eq!((m.state_dim, m.action_dim), (6, 7));
+    assert_eq!((m.action_horizon, m.action_steps), (10, 5));
+    assert_eq!(m.max_prompt_tokens, 48);
+    // The fixture's reference outputs are not part of a LeRobot policy: reported.
+    assert!(
+        policy
+            .load_notes()
+            .iter()
+            .any(|n| n.contains("reference.safetensors")),
+        "{:?}",
+        policy.load_notes()
+    );
+}
+
+#[test]
+fn act_returns_actions_in_robot_units() {
+    let policy = load(&fixtures().join("pi05"));
+    let r = reference("pi05");
+    let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
+    let (img0, img1) = (rgb("image_0"), rgb("image_1"));
+    let state = vec1(&r["state_raw"]);
+    let obs = Observation {
+        images: vec![
+            (
+                "observation.images.top",
+                ImageView::new(32, 32, &img0, "a").unwrap(),
+            ),
+            ("wrist", ImageView::new(32, 32, &img1, "b").unwrap()),
+        ],
+        state: &state,
+        prompt: PROMPT,
+    };
+    let opts = InferOptions {
+        sampler: Sampler::Euler { steps: 10 },
+        reuse: None,
+        seed: Some(9),
+    };
+    let out = policy.infer(&mut ReuseState::new(), &obs, &opts).unwrap();
+    assert_eq!((out.horizon, out.action_dim), (10, 7));
+    // The same chunk by hand: model actions from the same noise, trimmed, un-normalised.
+    let prepared = policy.prepare(&obs).unwrap();
+    let (tokens, _) = policy
+        .vit()
+        .forward_full(&prepared.patches, 2, None)
+        .unwrap();
+    let ctx = policy.action_context(&tokens, &prepared).unwrap();
+    let model = policy
+        .sample(
+            &ctx,
+            &policy.noise(Some(9)).unwrap(),
+            Sampler::Euler { steps: 10 },
+        )
+        .unwrap();
+    let io = policy.robot_io().unwrap();
+    let expected = io.robot_actions(&vec1(&model), 8);
+    let gap = out
+        .actions
+        .iter()
+        .zip(&expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(gap < 1e-5, "{gap}");
+    // Un-normalisation moved them off the model's scale.
+    assert_ne!(out.actions[..7], vec1(&model)[..7]);
+
+    let short = [0.0f32; 5];
+    let bad = Observation {
+        state: &short,
+        ..obs
+    };
+    let err = policy
+        .infer(&mut ReuseState::new(), &bad, &opts)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("state") && err.contains("observation.state has 6"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_corrupted_weight_breaks_parity() {
-    let dir = fixture("pi0");
-    let cfg = ModelConfig::from_json_file(&dir.join("config.json")).unwrap();
-    let mut w = Weights::from_safetensors(&dir.join("model.safetensors"), &Device::Cpu).unwrap();
-    let name = "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.down_proj.weight";
-    let t = w
-        .tensors_mut()
-        .get_mut(name)
-        .expect("the tensor exists under its stripped name");
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(fixtures().join("pi0")).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
+    }
+    let weights = dir.path().join("model.safetensors");
+    let mut w = candle_core::safetensors::load(&weights, &Device::Cpu).unwrap();
+    let name =
+        "model.paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.down_proj.weight";
+    let t = w.get_mut(name).expect("LeRobot's name for the tensor");
     // One element off by 0.05 (the weights are of order 0.2).
-    let mut v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+    let mut v = vec1(t);
     v[7] += 0.05;
     *t = Tensor::from_vec(v, t.dims(), &Device::Cpu).unwrap();
-    let policy = Policy::from_weights(cfg, &w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
+    candle_core::safetensors::save(&w, &weights).unwrap();
+
+    let policy = load(dir.path());
     let broken: Vec<_> = compare(&policy, &reference("pi0"))
         .into_iter()
         .filter(|(_, diff, scale)| *diff > TOLERANCE * scale)
         .map(|(name, ..)| name)
         .collect();
-    assert!(broken.contains(&"actions_10".to_string()), "{broken:?}");
+    assert!(broken.contains(&"actions_robot".to_string()), "{broken:?}");
     assert!(broken.contains(&"prefix_k_last".to_string()), "{broken:?}");
     assert!(
         !broken.contains(&"image_embeddings".to_string()),

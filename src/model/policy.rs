@@ -15,8 +15,9 @@ use super::expert::{ActionContext, ActionExpert};
 use super::gemma::GemmaStack;
 use super::image::{patchify, resize_with_pad, ImageView};
 use super::reuse::{ChunkKind, ChunkPlan, FullReason, ReuseConfig, ReuseKey, ReuseState};
+use super::robot_io::{PromptStyle, RobotIo};
 use super::sampler::{euler, two_step, Sampler};
-use super::tokenizer::{pi05_prompt, pi0_prompt, PromptTokenizer};
+use super::tokenizer::{lerobot_pi0_prompt, pi05_prompt, pi0_prompt, PromptTokenizer};
 use super::vit::Vit;
 use super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
 
@@ -124,6 +125,9 @@ pub struct ModelMetadata {
     pub max_prompt_tokens: usize,
     /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
     pub adaptor_fitted: bool,
+    /// Actions of each chunk to execute before the next call (LeRobot's
+    /// `n_action_steps`); the horizon when the model does not say.
+    pub action_steps: usize,
     pub tokenizer: &'static str,
     pub weights: String,
 }
@@ -166,6 +170,10 @@ pub struct Policy {
     tokenizer: PromptTokenizer,
     adaptor: Option<Adaptor>,
     weights_source: String,
+    /// A LeRobot policy's robot units and normalisation; None: the model's own units.
+    io: Option<RobotIo>,
+    /// What loading ignored or adjusted (logged at start-up).
+    notes: Vec<String>,
 }
 
 fn sync(device: &Device) -> Result<()> {
@@ -173,9 +181,14 @@ fn sync(device: &Device) -> Result<()> {
 }
 
 impl Policy {
-    /// Loads `model`: a preset name (seeded weights) or a directory with `config.json`
-    /// and optionally `model.safetensors`, `tokenizer.json`, `adapter.safetensors`.
+    /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
+    /// directory (see [`super::lerobot`]), or a directory with vla-serve's `config.json`
+    /// and optionally `model.safetensors`; either directory may hold `tokenizer.json` and
+    /// `adapter.safetensors`.
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
+        let mut io = None;
+        let mut notes = Vec::new();
+        let mut tokenizer_name = None;
         let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
             let w = Weights::seeded(&cfg, device)?;
             let source = format!("seeded (init_seed {})", cfg.init_seed);
@@ -188,24 +201,18 @@ impl Policy {
                     super::config::PRESETS.join(", ")
                 )));
             }
-            let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
-            let weights_path = dir.join("model.safetensors");
-            let (w, source) = if weights_path.exists() {
-                (
-                    Weights::from_safetensors(&weights_path, device)?,
-                    weights_path.display().to_string(),
-                )
+            if super::lerobot::is_lerobot_dir(dir) {
+                let lr =
+                    super::lerobot::load(dir, &["tokenizer.json", "adapter.safetensors"], device)?;
+                io = Some(lr.io);
+                notes = lr.notes;
+                tokenizer_name = lr.tokenizer_name;
+                let source = format!("{} (LeRobot)", dir.join("model.safetensors").display());
+                (lr.cfg, lr.weights, source, Some(dir.to_path_buf()))
             } else {
-                tracing::warn!(
-                    "{} has no model.safetensors: using seeded weights",
-                    dir.display()
-                );
-                (
-                    Weights::seeded(&cfg, device)?,
-                    format!("seeded (init_seed {})", cfg.init_seed),
-                )
-            };
-            (cfg, w, source, Some(dir.to_path_buf()))
+                let (cfg, w, source) = Self::load_native(dir, device)?;
+                (cfg, w, source, Some(dir.to_path_buf()))
+            }
         };
         let tokenizer_path = opts
             .tokenizer
@@ -216,10 +223,24 @@ impl Policy {
             Some(p) if opts.tokenizer.is_some() => {
                 return Err(ModelError::io(&p, "tokenizer file not found"))
             }
-            _ => PromptTokenizer::Bytes,
+            _ => match tokenizer_name {
+                // LeRobot's preprocessor would download it from the hub; this server
+                // never downloads, so the user must hand the file over.
+                Some(name) => {
+                    return Err(ModelError::Config(format!(
+                        "this policy's preprocessor tokenizes with `{name}`: pass that tokenizer's tokenizer.json with --tokenizer (or put it in the model directory)"
+                    )))
+                }
+                None => PromptTokenizer::Bytes,
+            },
         };
         let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
         policy.weights_source = source;
+        policy.io = io;
+        for note in &notes {
+            tracing::warn!("{model}: {note}");
+        }
+        policy.notes = notes;
         let adapter_path = match opts.no_adapter {
             true => None,
             false => opts
@@ -240,6 +261,24 @@ impl Policy {
             _ => {}
         }
         Ok(policy)
+    }
+
+    /// A directory in vla-serve's own format: `config.json`, `model.safetensors` or
+    /// seeded weights.
+    fn load_native(dir: &Path, device: &Device) -> Result<(ModelConfig, Weights, String)> {
+        let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
+        let weights_path = dir.join("model.safetensors");
+        if weights_path.exists() {
+            let w = Weights::from_safetensors(&weights_path, device)?;
+            return Ok((cfg, w, weights_path.display().to_string()));
+        }
+        tracing::warn!(
+            "{} has no model.safetensors: using seeded weights",
+            dir.display()
+        );
+        let w = Weights::seeded(&cfg, device)?;
+        let source = format!("seeded (init_seed {})", cfg.init_seed);
+        Ok((cfg, w, source))
     }
 
     /// Builds the model from checked weights.
@@ -267,6 +306,8 @@ impl Policy {
             tokenizer,
             adaptor: None,
             weights_source: "in memory".into(),
+            io: None,
+            notes: Vec::new(),
             device: device.clone(),
             cfg,
         })
@@ -293,6 +334,13 @@ impl Policy {
     pub fn weights_source(&self) -> &str {
         &self.weights_source
     }
+    pub fn robot_io(&self) -> Option<&RobotIo> {
+        self.io.as_ref()
+    }
+    /// Loading's remarks: ignored files, keys and tensors.
+    pub fn load_notes(&self) -> &[String] {
+        &self.notes
+    }
 
     pub fn metadata(&self) -> ModelMetadata {
         let c = &self.cfg;
@@ -302,13 +350,27 @@ impl Policy {
             cameras: c.cameras.clone(),
             image_size: c.vision.image_size,
             action_horizon: c.action_horizon,
-            action_dim: c.action_dim,
-            state_dim: c.state_dim,
+            action_dim: self.io.as_ref().map_or(c.action_dim, |io| io.action_dim),
+            state_dim: self.io.as_ref().map_or(c.state_dim, |io| io.state_dim),
             max_prompt_tokens: c.max_prompt_tokens,
             adaptor_fitted: self.adaptor.is_some(),
+            action_steps: self
+                .io
+                .as_ref()
+                .map_or(c.action_horizon, |io| io.action_steps),
             tokenizer: self.tokenizer.name(),
             weights: self.weights_source.clone(),
         }
+    }
+
+    /// The slot of a camera by its name; a LeRobot camera `observation.images.X` also
+    /// answers to `X`.
+    fn camera_slot(&self, name: &str) -> Option<usize> {
+        let cams = &self.cfg.cameras;
+        cams.iter().position(|c| c == name).or_else(|| {
+            cams.iter()
+                .position(|c| c.strip_prefix("observation.images.") == Some(name))
+        })
     }
 
     /// Validates an observation and converts it for the model. Errors name the field.
@@ -316,7 +378,7 @@ impl Policy {
         let cfg = &self.cfg;
         let mut by_camera: Vec<Option<&ImageView>> = vec![None; cfg.cameras.len()];
         for (name, img) in &obs.images {
-            let slot = cfg.cameras.iter().position(|c| c == name).ok_or_else(|| {
+            let slot = self.camera_slot(name).ok_or_else(|| {
                 ModelError::invalid(
                     format!("images.{name}"),
                     format!(
@@ -354,29 +416,35 @@ impl Policy {
         let rows = cameras.len() * v.tokens_per_image();
         let patches = Tensor::from_vec(patches, (rows, v.patch_features()), &self.device)?;
 
-        if obs.state.len() > cfg.state_dim {
-            return Err(ModelError::invalid(
-                "state",
-                format!(
-                    "{} values, the model takes at most {}",
-                    obs.state.len(),
-                    cfg.state_dim
-                ),
-            ));
-        }
         if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
             return Err(ModelError::invalid(
                 format!("state[{i}]"),
                 format!("{} is not finite", obs.state[i]),
             ));
         }
-        let mut state = obs.state.to_vec();
-        state.resize(cfg.state_dim, 0.0);
-
-        let text = match cfg.variant {
-            Variant::Pi0 => pi0_prompt(obs.prompt),
-            Variant::Pi05 => pi05_prompt(obs.prompt, &state),
+        // In model units, before padding: pi0.5 writes exactly these values into its
+        // prompt, as openpi and LeRobot do (both tokenize before padding the state).
+        let state = match &self.io {
+            Some(io) => io.normalize_state(obs.state)?,
+            None if obs.state.len() > cfg.state_dim => {
+                return Err(ModelError::invalid(
+                    "state",
+                    format!(
+                        "{} values, the model takes at most {}",
+                        obs.state.len(),
+                        cfg.state_dim
+                    ),
+                ))
+            }
+            None => obs.state.to_vec(),
         };
+        let text = match (cfg.variant, self.io.as_ref().map(|io| io.prompt_style)) {
+            (Variant::Pi0, Some(PromptStyle::LeRobot)) => lerobot_pi0_prompt(obs.prompt),
+            (Variant::Pi0, _) => pi0_prompt(obs.prompt),
+            (Variant::Pi05, _) => pi05_prompt(obs.prompt, &state),
+        };
+        let mut state = state;
+        state.resize(cfg.state_dim, 0.0);
         let tokens = self.tokenizer.encode(&text, cfg.max_prompt_tokens)?;
         if tokens.ids.is_empty() {
             return Err(ModelError::invalid("prompt", "tokenizes to no tokens"));
@@ -538,12 +606,19 @@ impl Policy {
         let noise = self.noise(opts.seed)?;
         let actions = self.sample(&ctx, &noise, opts.sampler)?;
         let actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let (actions, action_dim) = match &self.io {
+            Some(io) => (
+                io.robot_actions(&actions, self.cfg.action_dim),
+                io.action_dim,
+            ),
+            None => (actions, self.cfg.action_dim),
+        };
         let action = t.elapsed();
 
         Ok(InferOutput {
             actions,
             horizon: self.cfg.action_horizon,
-            action_dim: self.cfg.action_dim,
+            action_dim,
             timings: StageTimings {
                 vit,
                 llm,

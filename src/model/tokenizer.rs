@@ -78,6 +78,16 @@ pub fn pi0_prompt(prompt: &str) -> String {
     format!("{}\n", clean_prompt(prompt))
 }
 
+/// LeRobot's pi0 prompt text: the task as given, with a newline appended when it has
+/// none (its preprocessor does not clean the task as openpi does).
+pub fn lerobot_pi0_prompt(prompt: &str) -> String {
+    if prompt.ends_with('\n') {
+        prompt.to_string()
+    } else {
+        format!("{prompt}\n")
+    }
+}
+
 /// pi0.5's prompt text: the state (in [-1, 1] after normalisation) discretised into 256
 /// bins and written after the task.
 pub fn pi05_prompt(prompt: &str, state: &[f32]) -> String {
@@ -92,18 +102,15 @@ pub fn pi05_prompt(prompt: &str, state: &[f32]) -> String {
     )
 }
 
-/// Bin of `x` among 256 equal bins over [-1, 1] (numpy `digitize(x, linspace(-1, 1, 257)[:-1]) - 1`).
-pub fn discretize_state(x: f32) -> u32 {
-    let edges = |i: u32| -1.0f64 + 2.0 * i as f64 / 256.0;
+/// Bin of `x` among 256 equal bins over [-1, 1]: numpy's
+/// `digitize(x, linspace(-1, 1, 257)[:-1]) - 1`, as openpi and LeRobot write it, so a
+/// value below -1 is bin -1 and one at or above the last edge is bin 255.
+pub fn discretize_state(x: f32) -> i32 {
+    let edges = |i: i32| -1.0f64 + 2.0 * i as f64 / 256.0;
     let x = x as f64;
-    // digitize: the number of left edges <= x, minus one, clamped to the first bin.
-    let mut count = 0u32;
-    for i in 0..256 {
-        if x >= edges(i) {
-            count = i + 1;
-        }
-    }
-    count.saturating_sub(1)
+    // digitize: the number of left edges <= x (they ascend), minus one.
+    let count = (0..256).take_while(|&i| x >= edges(i)).count() as i32;
+    count - 1
 }
 
 #[cfg(test)]
@@ -134,8 +141,13 @@ mod tests {
             pi05_prompt("go", &[-1.0, 0.0, 0.999, 1.0]),
             "Task: go, State: 0 128 255 255;\nAction: "
         );
-        assert_eq!(discretize_state(-5.0), 0);
+        // numpy's digitize puts values below the first edge in bin -1 and values past
+        // the last edge in the last bin; openpi and LeRobot write those as they are.
+        assert_eq!(discretize_state(-5.0), -1);
         assert_eq!(discretize_state(-0.99), 1);
+        assert_eq!(discretize_state(7.0), 255);
+        assert_eq!(lerobot_pi0_prompt(" pick_up"), " pick_up\n");
+        assert_eq!(lerobot_pi0_prompt("go\n"), "go\n");
     }
 
     #[test]

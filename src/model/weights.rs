@@ -284,6 +284,24 @@ impl Weights {
         Ok(Weights { tensors })
     }
 
+    /// No tensors yet; see [`Weights::insert`].
+    pub fn empty() -> Weights {
+        Weights {
+            tensors: HashMap::new(),
+        }
+    }
+
+    /// Adds a tensor under its canonical name, converted to f32.
+    pub fn insert(&mut self, name: String, t: Tensor) -> Result<()> {
+        let t = if t.dtype() == DType::F32 {
+            t
+        } else {
+            t.to_dtype(DType::F32)?
+        };
+        self.tensors.insert(name, t);
+        Ok(())
+    }
+
     pub fn save(&self, path: &Path) -> Result<()> {
         candle_core::safetensors::save(&self.tensors, path).map_err(|e| ModelError::io(path, e))
     }

@@ -281,6 +281,7 @@ impl PolicyService for PolicyGrpc {
             max_prompt_tokens: m.max_prompt_tokens as u32,
             sampler: d.sampler.to_string(),
             adaptor_fitted: m.adaptor_fitted,
+            action_steps: m.action_steps as u32,
             reuse: Some(match d.reuse {
                 Some(r) => pb::ReuseSettings {
                     enabled: true,

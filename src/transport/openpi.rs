@@ -307,6 +307,7 @@ mod tests {
             state_dim: 8,
             max_prompt_tokens: 16,
             adaptor_fitted: false,
+            action_steps: 4,
             tokenizer: "byte-level",
             weights: "seeded".into(),
         }

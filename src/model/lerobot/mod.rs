@@ -1,0 +1,199 @@
+//! A policy directory as LeRobot 0.6.1's `save_pretrained` writes it for `pi0` and
+//! `pi05`: `config.json`, `model.safetensors`, and the pre/post-processor pipelines with
+//! their normaliser statistics.
+//!
+//! Whatever else the directory holds, any config key or tensor the model does not read,
+//! and any difference from LeRobot's behaviour that does not change the actions is
+//! returned as a note, which the loader logs at start-up. What would change the actions
+//! (an unknown processor step, relative actions, a mismatched statistic) is an error.
+
+pub mod config;
+pub mod processors;
+
+use candle_core::Device;
+use std::path::Path;
+
+use super::config::ModelConfig;
+use super::error::{ModelError, Result};
+use super::robot_io::{Normalizer, PromptStyle, RobotIo};
+use super::weights::{tensor_specs, Weights, LM_HEAD};
+use config::{LeRobotConfig, Shapes};
+
+/// The LeRobot expert's LM head: built and saved by LeRobot, never used.
+const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+
+/// Files a LeRobot policy directory may hold that inference needs no part of.
+const KNOWN_UNUSED_FILES: &[(&str, &str)] = &[
+    ("README.md", "the model card"),
+    ("train_config.json", "the training run's settings"),
+    (".gitattributes", "git settings"),
+];
+
+pub struct LeRobotPolicy {
+    pub cfg: ModelConfig,
+    pub weights: Weights,
+    pub io: RobotIo,
+    /// The hub name of the tokenizer the preprocessor loads, if it names one.
+    pub tokenizer_name: Option<String>,
+    /// Ignored files, keys and tensors, and other start-up remarks.
+    pub notes: Vec<String>,
+}
+
+/// Whether `dir/config.json` is LeRobot's; a missing or unreadable file is not.
+pub fn is_lerobot_dir(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("config.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|j| config::is_lerobot(&j))
+}
+
+/// Loads a LeRobot pi0 / pi0.5 directory. `extra_files` are the other files the caller
+/// itself reads from it (tokenizer, adaptor), so they are not reported.
+pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobotPolicy> {
+    let mut notes = Vec::new();
+    let config_path = dir.join("config.json");
+    let text =
+        std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| ModelError::Config(format!("config.json: {e}")))?;
+    let (lr, unknown_keys) = LeRobotConfig::from_json(&json)?;
+    if !unknown_keys.is_empty() {
+        notes.push(format!(
+            "config.json: ignored unknown keys {}",
+            unknown_keys.join(", ")
+        ));
+    }
+    lr.check(&mut notes)?;
+
+    let weights_path = dir.join("model.safetensors");
+    if !weights_path.exists() {
+        return Err(ModelError::io(
+            &weights_path,
+            "not found (a LeRobot policy directory needs its weights)",
+        ));
+    }
+    // Memory-mapped, so the unused tensors (the expert's LM head alone is a gigabyte at
+    // the real dimensions) are never read.
+    let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(&weights_path) }
+        .map_err(|e| ModelError::io(&weights_path, e))?;
+    let stored: Vec<(String, String)> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, _)| {
+            (
+                name.strip_prefix("model.").unwrap_or(&name).to_string(),
+                name,
+            )
+        })
+        .collect();
+    let shapes: Shapes = st
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            (
+                name.strip_prefix("model.").unwrap_or(&name).to_string(),
+                view.shape().to_vec(),
+            )
+        })
+        .collect();
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| lr.policy_type.clone());
+    let cfg = config::model_config(&lr, &name, &shapes, &mut notes)?;
+
+    let needed: std::collections::HashSet<String> =
+        tensor_specs(&cfg).into_iter().map(|s| s.name).collect();
+    let mut weights = Weights::empty();
+    let mut unused = Vec::new();
+    for (canonical, stored_name) in &stored {
+        // The VLM's LM head is the tied embedding when the embedding itself is absent.
+        let tied = canonical == LM_HEAD && !shapes.contains_key(super::weights::EMBED_TOKENS);
+        if needed.contains(canonical) || tied {
+            let t = st
+                .load(stored_name, device)
+                .map_err(|e| ModelError::io(&weights_path, e))?;
+            weights.insert(canonical.clone(), t)?;
+        } else if canonical != LM_HEAD && canonical != EXPERT_LM_HEAD {
+            unused.push(stored_name.clone());
+        }
+    }
+    if !unused.is_empty() {
+        notes.push(format!(
+            "model.safetensors: ignored tensors the model does not use: {}",
+            unused.join(", ")
+        ));
+    }
+
+    let procs = processors::read(dir, &mut notes)?;
+    let (state_dim, action_dim) = (lr.state_dim()?, lr.action_dim()?);
+    let state = checked(procs.state, "observation.state", state_dim)?;
+    let action = checked(procs.action, "action", action_dim)?;
+    if let Some(n) = procs
+        .tokenizer_max_length
+        .filter(|&n| n != lr.tokenizer_max_length)
+    {
+        notes.push(format!(
+            "the preprocessor pads prompts to {n} tokens, config.json says tokenizer_max_length {}: using {}",
+            lr.tokenizer_max_length, lr.tokenizer_max_length
+        ));
+    }
+
+    report_unknown_files(dir, extra_files, &procs.files, &mut notes)?;
+    let io = RobotIo {
+        state_dim,
+        action_dim,
+        state,
+        action,
+        action_steps: lr.n_action_steps,
+        prompt_style: PromptStyle::LeRobot,
+    };
+    Ok(LeRobotPolicy {
+        cfg,
+        weights,
+        io,
+        tokenizer_name: procs.tokenizer_name,
+        notes,
+    })
+}
+
+fn checked(n: Option<Normalizer>, key: &str, dim: usize) -> Result<Normalizer> {
+    let n = n.unwrap_or_else(Normalizer::identity);
+    if n.mode != super::robot_io::NormMode::Identity && n.a.len() != dim {
+        return Err(ModelError::Config(format!(
+            "the normaliser statistics of `{key}` have {} values, the feature has {dim}",
+            n.a.len()
+        )));
+    }
+    Ok(n)
+}
+
+fn report_unknown_files(
+    dir: &Path,
+    extra: &[&str],
+    pipeline_files: &[std::path::PathBuf],
+    notes: &mut Vec<String>,
+) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    for name in names {
+        let path = dir.join(&name);
+        if ["config.json", "model.safetensors"].contains(&name.as_str())
+            || extra.contains(&name.as_str())
+            || pipeline_files.contains(&path)
+        {
+            continue;
+        }
+        match KNOWN_UNUSED_FILES.iter().find(|(n, _)| *n == name) {
+            Some((_, what)) => notes.push(format!("{name}: not needed for inference ({what})")),
+            None => notes.push(format!(
+                "{name}: not part of a LeRobot pi0/pi05 policy, ignored"
+            )),
+        }
+    }
+    Ok(())
+}
