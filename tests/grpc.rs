@@ -70,6 +70,10 @@ fn metadata_sessions_and_alternating_chunks() {
             (meta.action_horizon, meta.action_dim, meta.state_dim),
             (10, 8, 8)
         );
+        assert_eq!(
+            meta.action_steps, 10,
+            "the whole chunk when the model does not say"
+        );
         assert_eq!(meta.sampler, "two-step");
         let reuse = meta.reuse.unwrap();
         assert!(reuse.enabled && (reuse.rho - 0.4).abs() < 1e-6 && reuse.refresh_every == 2);

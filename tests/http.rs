@@ -78,6 +78,45 @@ fn observation(seed: u8) -> Value {
     })
 }
 
+/// A LeRobot policy directory served as it is: its cameras, robot-unit state and actions.
+#[test]
+fn a_lerobot_directory_serves_in_robot_units() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let model = format!("{root}/tests/fixtures/lerobot/pi0");
+    let tokenizer = format!("{root}/tests/fixtures/lerobot/tokenizer.json");
+    let s = start(&["--model", &model, "--tokenizer", &tokenizer]);
+    let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
+    let meta: Value = serde_json::from_str(&meta).unwrap();
+    let m = &meta["model"];
+    assert_eq!(
+        m["cameras"],
+        json!(["observation.images.top", "observation.images.wrist"])
+    );
+    assert_eq!(
+        (m["state_dim"].as_u64(), m["action_dim"].as_u64()),
+        (Some(6), Some(7))
+    );
+    assert_eq!(m["action_steps"], 5);
+
+    let mut obs = observation(3);
+    let images = obs["images"].as_object_mut().unwrap();
+    let img = images.remove("base_0_rgb").unwrap();
+    images.clear();
+    images.insert("top".into(), img.clone());
+    images.insert("observation.images.wrist".into(), img);
+    obs["state"] = json!([0.5, -0.2, 1.0, 0.0, 2.0, -1.0]);
+    let act = format!("{}/v1/sessions/robot/act", s.base());
+    let (status, out) = post(&act, &obs.to_string());
+    assert_eq!(status, 200, "{out}");
+    assert_eq!(out["actions"].as_array().unwrap().len(), 10);
+    assert_eq!(out["actions"][0].as_array().unwrap().len(), 7);
+
+    obs["state"] = json!([0.5, -0.2, 1.0]);
+    let (status, err) = post(&act, &obs.to_string());
+    assert_eq!(status, 400);
+    assert!(err.to_string().contains("observation.state has 6"), "{err}");
+}
+
 #[test]
 fn health_metadata_and_session_lifecycle() {
     let s = start(&[]);

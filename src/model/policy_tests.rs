@@ -421,7 +421,8 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
         )
         .unwrap();
     assert!(a.actions.iter().all(|x| x.is_finite()));
-    let expected = pi05_prompt("go", &[0.1, -0.2, 0.3, 0.0, 0.5, 0.0, 0.0, 0.0]);
+    // The state as sent, before padding (openpi and LeRobot tokenize before they pad).
+    let expected = pi05_prompt("go", &STATE);
     assert_eq!(a.prompt_tokens, 1 + expected.len());
     let other = [0.9f32; 5];
     let b = p

@@ -23,10 +23,13 @@ pub struct TestServer {
     rt: tokio::runtime::Runtime,
 }
 
-/// `serve` flags: the tiny model, ephemeral ports, a 200 kB request cap (the gRPC
-/// address and the cap unless `extra` sets them), then `extra`.
+/// `serve` flags: the tiny model, ephemeral ports, a 200 kB request cap (the model, the
+/// gRPC address and the cap unless `extra` sets them), then `extra`.
 pub fn args(extra: &[&str]) -> ServeArgs {
-    let mut argv = vec!["test", "--model", "tiny", "--http-addr", "127.0.0.1:0"];
+    let mut argv = vec!["test", "--http-addr", "127.0.0.1:0"];
+    if !extra.contains(&"--model") {
+        argv.extend(["--model", "tiny"]);
+    }
     if !extra.contains(&"--grpc-addr") {
         argv.extend(["--grpc-addr", "127.0.0.1:0"]);
     }

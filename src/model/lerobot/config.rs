@@ -138,9 +138,10 @@ pub fn is_lerobot(json: &serde_json::Value) -> bool {
 }
 
 impl LeRobotConfig {
-    /// Parses the file's JSON; returns the config and the keys it did not recognise.
-    pub fn from_json(json: &serde_json::Value) -> Result<(LeRobotConfig, Vec<String>)> {
-        let cfg: LeRobotConfig = serde_json::from_value(json.clone())
+    /// Parses the file's text (not a `serde_json::Value`, whose maps forget the order of
+    /// the features); returns the config and the keys it did not recognise.
+    pub fn from_json(text: &str, json: &serde_json::Value) -> Result<(LeRobotConfig, Vec<String>)> {
+        let cfg: LeRobotConfig = serde_json::from_str(text)
             .map_err(|e| ModelError::Config(format!("LeRobot config.json: {e}")))?;
         let unknown = json
             .as_object()

@@ -56,7 +56,7 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
         std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
     let json: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| ModelError::Config(format!("config.json: {e}")))?;
-    let (lr, unknown_keys) = LeRobotConfig::from_json(&json)?;
+    let (lr, unknown_keys) = LeRobotConfig::from_json(&text, &json)?;
     if !unknown_keys.is_empty() {
         notes.push(format!(
             "config.json: ignored unknown keys {}",
@@ -196,4 +196,174 @@ fn report_unknown_files(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{LoadOptions, Policy};
+    use std::path::PathBuf;
+
+    fn fixture(variant: &str) -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/lerobot")
+            .join(variant)
+    }
+
+    /// A copy of a fixture directory with one JSON file edited.
+    fn edited(
+        variant: &str,
+        file: &str,
+        edit: impl FnOnce(&mut serde_json::Value),
+    ) -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        for entry in std::fs::read_dir(fixture(variant)).unwrap() {
+            let path = entry.unwrap().path();
+            std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
+        }
+        let path = dir.path().join(file);
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        edit(&mut json);
+        std::fs::write(&path, json.to_string()).unwrap();
+        dir
+    }
+
+    fn load_err(dir: &Path) -> String {
+        load(dir, &[], &Device::Cpu)
+            .err()
+            .expect("loading fails")
+            .to_string()
+    }
+
+    #[test]
+    fn fixtures_are_recognised_and_read() {
+        assert!(is_lerobot_dir(&fixture("pi05")));
+        let p = load(&fixture("pi05"), &[], &Device::Cpu).unwrap();
+        assert_eq!(p.cfg.variant, crate::model::Variant::Pi05);
+        // pi0.5 normalises with quantiles by default.
+        assert_eq!(p.io.state.mode, crate::model::robot_io::NormMode::Quantiles);
+        assert_eq!(
+            p.tokenizer_name.as_deref(),
+            Some("google/paligemma-3b-pt-224")
+        );
+        // The shrunken test model is not gemma_2b: said, not refused.
+        assert!(
+            p.notes
+                .iter()
+                .any(|n| n.contains("paligemma_variant is gemma_2b")),
+            "{:?}",
+            p.notes
+        );
+    }
+
+    #[test]
+    fn the_hub_tokenizer_must_be_given() {
+        let err = Policy::load(
+            fixture("pi0").to_str().unwrap(),
+            &LoadOptions::default(),
+            &Device::Cpu,
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            err.contains("google/paligemma-3b-pt-224") && err.contains("--tokenizer"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn unknown_keys_and_files_are_reported() {
+        let dir = edited("pi0", "config.json", |j| j["use_lora_magic"] = true.into());
+        std::fs::write(dir.path().join("notes.txt"), "x").unwrap();
+        std::fs::write(dir.path().join("train_config.json"), "{}").unwrap();
+        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        let all = p.notes.join("\n");
+        assert!(all.contains("use_lora_magic"), "{all}");
+        assert!(all.contains("notes.txt: not part of"), "{all}");
+        assert!(all.contains("train_config.json: not needed"), "{all}");
+        assert!(
+            !all.contains("policy_preprocessor"),
+            "the pipelines are understood: {all}"
+        );
+    }
+
+    #[test]
+    fn steps_that_would_change_the_actions_are_refused() {
+        let dir = edited("pi0", "policy_preprocessor.json", |j| {
+            j["steps"]
+                .as_array_mut()
+                .unwrap()
+                .push(serde_json::json!({"registry_name": "my_filter", "config": {}}));
+        });
+        let err = load_err(dir.path());
+        assert!(
+            err.contains("policy_preprocessor.json")
+                && err.contains("my_filter")
+                && err.contains("unknown processor step"),
+            "{err}"
+        );
+
+        let dir = edited("pi0", "config.json", |j| {
+            j["use_relative_actions"] = true.into()
+        });
+        assert!(load_err(dir.path()).contains("relative actions"));
+
+        let dir = edited("pi0", "policy_preprocessor.json", |j| {
+            for s in j["steps"].as_array_mut().unwrap() {
+                if s["registry_name"] == "rename_observations_processor" {
+                    s["config"]["rename_map"] =
+                        serde_json::json!({"observation.images.cam": "observation.images.top"});
+                }
+            }
+        });
+        assert!(load_err(dir.path()).contains("rename_map"));
+    }
+
+    #[test]
+    fn features_and_statistics_must_agree() {
+        // observation.state grows to 7 values; the saved statistics have 6.
+        let dir = edited("pi0", "config.json", |j| {
+            j["input_features"]["observation.state"]["shape"] = serde_json::json!([7])
+        });
+        let err = load_err(dir.path());
+        assert!(
+            err.contains("observation.state") && err.contains("6 values") && err.contains("has 7"),
+            "{err}"
+        );
+
+        let dir = edited("pi0", "config.json", |j| {
+            j["image_resolution"] = serde_json::json!([64, 64])
+        });
+        assert!(load_err(dir.path()).contains("image_resolution"));
+
+        let dir = edited("pi0", "config.json", |j| {
+            j["paligemma_variant"] = "gemma_7b".into()
+        });
+        assert!(load_err(dir.path()).contains("gemma_7b"));
+    }
+
+    #[test]
+    fn camera_order_follows_the_file() {
+        let dir = edited("pi0", "config.json", |_| {});
+        // Swap the two cameras' places in the file's text.
+        let path = dir.path().join("config.json");
+        let text = std::fs::read_to_string(fixture("pi0").join("config.json")).unwrap();
+        let swapped = text
+            .replace("observation.images.top", "observation.images.TMP")
+            .replace("observation.images.wrist", "observation.images.top")
+            .replace("observation.images.TMP", "observation.images.wrist");
+        std::fs::write(&path, swapped).unwrap();
+        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        assert_eq!(
+            p.cfg.cameras,
+            ["observation.images.wrist", "observation.images.top"]
+        );
+        let p = load(&fixture("pi0"), &[], &Device::Cpu).unwrap();
+        assert_eq!(
+            p.cfg.cameras,
+            ["observation.images.top", "observation.images.wrist"]
+        );
+    }
 }

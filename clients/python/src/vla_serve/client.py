@@ -31,6 +31,8 @@ class Metadata:
     reuse_rho: float
     reuse_mode: str
     refresh_every: int
+    # Actions of each chunk the policy was trained to execute (LeRobot's n_action_steps).
+    action_steps: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +140,7 @@ class PolicyClient:
             reuse_rho=m.reuse.rho,
             reuse_mode=m.reuse.mode,
             refresh_every=m.reuse.refresh_every,
+            action_steps=m.action_steps or m.action_horizon,
         )
         return self._meta
 
