@@ -226,7 +226,7 @@ fn act(
 ) -> anyhow::Result<InferOutput> {
     let cfg = policy.config();
     let s = cfg.vision.image_size;
-    let state = state_at(i, cfg.state_dim);
+    let state = state_at(i, policy.state_dim());
     let images = cfg
         .cameras
         .iter()

@@ -104,6 +104,7 @@ pub fn synthetic_state(state_dim: usize, index: usize, seed: u64) -> Vec<f32> {
 /// `count` consecutive frames of one synthetic stream over all the model's cameras.
 pub fn synthetic_observations(
     cfg: &ModelConfig,
+    state_dim: usize,
     count: usize,
     prompt: &str,
     change_fraction: f32,
@@ -126,7 +127,7 @@ pub fn synthetic_observations(
                 .zip(stream.next_frame())
                 .map(|(c, d)| (c, v.image_size, v.image_size, d))
                 .collect(),
-            state: synthetic_state(cfg.state_dim, i, seed),
+            state: synthetic_state(state_dim, i, seed),
             prompt: prompt.to_string(),
         })
         .collect()
@@ -485,6 +486,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         Some(path) => load_recorded(path, cfg, args.samples, &args.prompt)?,
         None => synthetic_observations(
             cfg,
+            policy.state_dim(),
             args.samples,
             &args.prompt,
             args.change_fraction,
@@ -585,7 +587,14 @@ mod tests {
     #[test]
     fn fitted_is_no_worse_than_plain_on_train_and_collection_is_reproducible() {
         let policy = tiny();
-        let obs = synthetic_observations(policy.config(), 24, "pick it up", 0.3, 3);
+        let obs = synthetic_observations(
+            policy.config(),
+            policy.state_dim(),
+            24,
+            "pick it up",
+            0.3,
+            3,
+        );
         assert!(obs[5].state.iter().all(|x| x.abs() <= 1.0) && obs[5].state != obs[6].state);
         let opts = FitOptions {
             hidden: 16,

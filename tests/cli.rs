@@ -119,6 +119,33 @@ fn bad_model_and_options_fail_with_a_message() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("rho"));
 }
 
+#[test]
+fn bench_runs_a_lerobot_directory_given_its_tokenizer() {
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot");
+    let model = format!("{fixtures}/pi05");
+    let out = vla_serve()
+        .args(["bench", "--model", &model, "--acts", "1", "--warmup", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("google/paligemma-3b-pt-224") && err.contains("--tokenizer"),
+        "{err}"
+    );
+    let out = vla_serve()
+        .args(["bench", "--model", &model, "--acts", "2", "--warmup", "0"])
+        .args(["--rows", "baseline", "--tokenizer"])
+        .arg(format!("{fixtures}/tokenizer.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    // The start-up report names what the directory holds beyond the policy.
+    assert!(err.contains("reference.safetensors"), "{err}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("baseline"));
+}
+
 /// Reads the server's log until it names the address `what` ("HTTP" or "gRPC") listens on.
 fn listening_on(lines: &mut impl Iterator<Item = String>, what: &str) -> String {
     let needle = format!("{what} listening on ");

@@ -334,6 +334,13 @@ impl Policy {
     pub fn weights_source(&self) -> &str {
         &self.weights_source
     }
+    /// The state length a client sends: the robot's for a LeRobot policy, else the
+    /// model's (shorter states are zero-padded).
+    pub fn state_dim(&self) -> usize {
+        self.io
+            .as_ref()
+            .map_or(self.cfg.state_dim, |io| io.state_dim)
+    }
     pub fn robot_io(&self) -> Option<&RobotIo> {
         self.io.as_ref()
     }
