@@ -124,13 +124,18 @@ impl OpenpiMapping {
                 let (key, cam) = pair
                     .split_once('=')
                     .ok_or_else(|| format!("openpi camera `{pair}` is not KEY=CAMERA"))?;
-                if !model.cameras.iter().any(|c| c == cam) {
+                // A LeRobot camera `observation.images.X` may be named `X`.
+                let Some(cam) = model
+                    .cameras
+                    .iter()
+                    .find(|c| *c == cam || c.strip_prefix("observation.images.") == Some(cam))
+                else {
                     return Err(format!(
                         "openpi camera `{cam}` is not one of the model's ({})",
                         model.cameras.join(", ")
                     ));
-                }
-                cameras.push((key.to_string(), cam.to_string()));
+                };
+                cameras.push((key.to_string(), cam.clone()));
             }
             vec![Resolved {
                 name: "custom".into(),
@@ -404,6 +409,19 @@ mod tests {
             ..Default::default()
         };
         assert!(OpenpiMapping::new(&bad, &model()).is_err());
+
+        // A LeRobot policy's camera by its short name.
+        let mut lerobot = model();
+        lerobot.cameras = vec!["observation.images.top".into()];
+        let short = MappingOptions {
+            cameras: vec!["observation/image=top".into()],
+            ..Default::default()
+        };
+        let m = OpenpiMapping::new(&short, &lerobot).unwrap();
+        let (req, _) = m
+            .request(&str_map([("observation/image", img(&[2, 2, 3]))]))
+            .unwrap();
+        assert_eq!(req.observation.images[0].0, "observation.images.top");
 
         let e = auto()
             .request(&str_map([("observation/foo", img(&[2, 2, 3]))]))
