@@ -6,6 +6,10 @@ the parity tests (tests/lerobot_parity.rs).
     .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1"
     .venv-lerobot/bin/python tests/reference/make_fixtures.py
 
+(LeRobot 0.6.1 needs Python >= 3.12. PyPI's torch wheel is the CUDA build; it runs on the
+CPU here, which is where the fixtures are computed. PyTorch's CPU-only index would do
+as well where it is reachable.)
+
 For each variant it builds LeRobot's policy (`PI0Policy` / `PI05Policy`) shrunk to tiny
 dimensions, fills every weight from a seeded normal, builds LeRobot's own pre- and
 post-processors with seeded dataset statistics, and saves all three with LeRobot's own
