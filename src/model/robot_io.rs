@@ -65,18 +65,11 @@ impl Normalizer {
     /// Robot units to model units.
     pub fn normalize(&self, x: &mut [f32]) {
         let eps = self.eps;
-        for (i, v) in x.iter_mut().enumerate() {
-            let (a, b) = match self.mode {
-                NormMode::Identity => return,
-                _ => (self.a[i], self.b[i]),
-            };
+        for ((v, &a), &b) in x.iter_mut().zip(&self.a).zip(&self.b) {
             *v = match self.mode {
-                NormMode::Identity => unreachable!(),
+                NormMode::Identity => *v,
                 NormMode::MeanStd => (*v - a) / (b + eps),
-                _ => {
-                    let denom = range(a, b, eps);
-                    2.0 * (*v - a) / denom - 1.0
-                }
+                _ => 2.0 * (*v - a) / range(a, b, eps) - 1.0,
             };
         }
     }
@@ -84,13 +77,9 @@ impl Normalizer {
     /// Model units to robot units.
     pub fn unnormalize(&self, x: &mut [f32]) {
         let eps = self.eps;
-        for (i, v) in x.iter_mut().enumerate() {
-            let (a, b) = match self.mode {
-                NormMode::Identity => return,
-                _ => (self.a[i], self.b[i]),
-            };
+        for ((v, &a), &b) in x.iter_mut().zip(&self.a).zip(&self.b) {
             *v = match self.mode {
-                NormMode::Identity => unreachable!(),
+                NormMode::Identity => *v,
                 // LeRobot adds eps only when dividing.
                 NormMode::MeanStd => *v * b + a,
                 NormMode::MinMax => (*v + 1.0) / 2.0 * range(a, b, eps) + a,
