@@ -234,7 +234,9 @@ impl Policy {
                 None => PromptTokenizer::Bytes,
             },
         };
+        let weights = weights.handing_over();
         let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
+        drop(weights);
         policy.weights_source = source;
         policy.io = io;
         for note in &notes {

@@ -7,6 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Mutex;
 
 use super::config::{GemmaConfig, ModelConfig, Variant};
 use super::error::{ModelError, Result};
@@ -243,10 +244,26 @@ fn seeded_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
 
 /// A checkpoint's tensors, all f32, keyed by the canonical (unprefixed) names.
 pub struct Weights {
-    tensors: HashMap<String, Tensor>,
+    tensors: Mutex<HashMap<String, Tensor>>,
+    /// Set by [`Weights::handing_over`]: `get` gives each tensor away instead of
+    /// sharing it, so the layers' fused and transposed copies replace the checkpoint's
+    /// tensors one by one and the model is never held twice in memory.
+    hand_over: bool,
 }
 
 impl Weights {
+    fn new(tensors: HashMap<String, Tensor>) -> Weights {
+        Weights {
+            tensors: Mutex::new(tensors),
+            hand_over: false,
+        }
+    }
+
+    fn map(&self) -> std::sync::MutexGuard<'_, HashMap<String, Tensor>> {
+        // A panic while holding the lock leaves a usable map (lookups only).
+        self.tensors.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Deterministic initialisation: the same config and seed give the same weights.
     pub fn seeded(cfg: &ModelConfig, device: &Device) -> Result<Weights> {
         let specs = tensor_specs(cfg);
@@ -261,34 +278,34 @@ impl Weights {
         for (spec, v) in values {
             tensors.insert(spec.name, Tensor::from_vec(v, spec.shape, device)?);
         }
-        Ok(Weights { tensors })
+        Ok(Weights::new(tensors))
     }
 
     /// Reads `model.safetensors`; names with LeRobot's `model.` prefix are accepted.
     pub fn from_safetensors(path: &Path, device: &Device) -> Result<Weights> {
         let raw =
             candle_core::safetensors::load(path, device).map_err(|e| ModelError::io(path, e))?;
-        let mut tensors = HashMap::with_capacity(raw.len());
+        let mut w = Weights::new(HashMap::with_capacity(raw.len()));
         for (name, t) in raw {
             let name = name
                 .strip_prefix("model.")
                 .map(str::to_string)
                 .unwrap_or(name);
-            let t = if t.dtype() == DType::F32 {
-                t
-            } else {
-                t.to_dtype(DType::F32)?
-            };
-            tensors.insert(name, t);
+            w.insert(name, t)?;
         }
-        Ok(Weights { tensors })
+        Ok(w)
     }
 
     /// No tensors yet; see [`Weights::insert`].
     pub fn empty() -> Weights {
-        Weights {
-            tensors: HashMap::new(),
-        }
+        Weights::new(HashMap::new())
+    }
+
+    /// These weights, giving each tensor away as a layer takes it (see `hand_over`).
+    /// For a model built once from weights nobody needs afterwards.
+    pub fn handing_over(mut self) -> Weights {
+        self.hand_over = true;
+        self
     }
 
     /// Adds a tensor under its canonical name, converted to f32.
@@ -298,41 +315,46 @@ impl Weights {
         } else {
             t.to_dtype(DType::F32)?
         };
-        self.tensors.insert(name, t);
+        self.tensors_mut().insert(name, t);
         Ok(())
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
-        candle_core::safetensors::save(&self.tensors, path).map_err(|e| ModelError::io(path, e))
+        candle_core::safetensors::save(&*self.map(), path).map_err(|e| ModelError::io(path, e))
     }
 
-    pub fn names(&self) -> impl Iterator<Item = &str> {
-        self.tensors.keys().map(String::as_str)
+    pub fn names(&self) -> Vec<String> {
+        self.map().keys().cloned().collect()
     }
 
     pub fn tensors_mut(&mut self) -> &mut HashMap<String, Tensor> {
-        &mut self.tensors
+        self.tensors.get_mut().unwrap_or_else(|e| e.into_inner())
     }
 
     /// The tensor `name` with the expected shape, or an error naming both shapes.
     pub fn get(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
-        let t = match self.tensors.get(name) {
-            Some(t) => t,
-            None if name == EMBED_TOKENS => {
-                self.tensors
-                    .get(LM_HEAD)
-                    .ok_or_else(|| ModelError::MissingTensor {
-                        name: format!("{name} (or the tied {LM_HEAD})"),
-                        expected: expected.to_vec(),
-                    })?
+        self.lookup(name, expected, self.hand_over)
+    }
+
+    fn lookup(&self, name: &str, expected: &[usize], take: bool) -> Result<Tensor> {
+        let mut map = self.map();
+        let key = match map.contains_key(name) {
+            true => name,
+            false if name == EMBED_TOKENS && map.contains_key(LM_HEAD) => LM_HEAD,
+            false if name == EMBED_TOKENS => {
+                return Err(ModelError::MissingTensor {
+                    name: format!("{name} (or the tied {LM_HEAD})"),
+                    expected: expected.to_vec(),
+                })
             }
-            None => {
+            false => {
                 return Err(ModelError::MissingTensor {
                     name: name.to_string(),
                     expected: expected.to_vec(),
                 })
             }
         };
+        let t = &map[key];
         if t.dims() != expected {
             return Err(ModelError::TensorShape {
                 name: name.to_string(),
@@ -340,14 +362,17 @@ impl Weights {
                 actual: t.dims().to_vec(),
             });
         }
-        Ok(t.clone())
+        Ok(match take {
+            true => map.remove(key).expect("looked up above"),
+            false => t.clone(),
+        })
     }
 
     /// Checks every tensor the config needs before any layer is built, so a bad file
     /// fails with the first offending name.
     pub fn check(&self, cfg: &ModelConfig) -> Result<()> {
         for spec in tensor_specs(cfg) {
-            self.get(&spec.name, &spec.shape)?;
+            self.lookup(&spec.name, &spec.shape, false)?;
         }
         Ok(())
     }
@@ -421,13 +446,32 @@ mod tests {
     }
 
     #[test]
+    fn handed_over_weights_give_each_tensor_away_once() {
+        let dev = Device::Cpu;
+        let cfg = tiny();
+        let w = Weights::seeded(&cfg, &dev).unwrap().handing_over();
+        // The check only looks.
+        w.check(&cfg).unwrap();
+        w.check(&cfg).unwrap();
+        let name = format!("{LANGUAGE}layers.0.mlp.up_proj.weight");
+        w.get(&name, &[128, 64]).unwrap();
+        let msg = w.get(&name, &[128, 64]).unwrap_err().to_string();
+        assert!(msg.contains("missing tensor"), "{msg}");
+        // A whole model takes every tensor it was checked for.
+        let w = Weights::seeded(&cfg, &dev).unwrap().handing_over();
+        let tok = crate::model::tokenizer::PromptTokenizer::Bytes;
+        crate::model::Policy::from_weights(cfg, &w, tok, &dev).unwrap();
+        assert!(w.names().is_empty(), "{:?}", w.names());
+    }
+
+    #[test]
     fn tied_embedding_and_model_prefix_are_accepted() {
         let dev = Device::Cpu;
         let cfg = tiny();
         let w = Weights::seeded(&cfg, &dev).unwrap();
         let mut prefixed = HashMap::new();
         for name in w.names() {
-            let t = w.tensors[name].clone();
+            let t = w.map()[&name].clone();
             let key = if name == EMBED_TOKENS {
                 LM_HEAD.to_string()
             } else {
