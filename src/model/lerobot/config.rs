@@ -436,3 +436,69 @@ pub fn model_config(
     cfg.validate()?;
     Ok(cfg)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::weights::tensor_specs;
+
+    fn lerobot_config(variant: &str, cameras: usize) -> LeRobotConfig {
+        let images: serde_json::Map<String, serde_json::Value> = (0..cameras)
+            .map(|i| {
+                let f = serde_json::json!({"type": "VISUAL", "shape": [3, 224, 224]});
+                (format!("observation.images.cam{i}"), f)
+            })
+            .collect();
+        let json = serde_json::json!({
+            "type": variant,
+            "input_features": images,
+            "output_features": {"action": {"type": "ACTION", "shape": [7]}},
+            "paligemma_variant": "gemma_2b",
+            "action_expert_variant": "gemma_300m",
+            "chunk_size": 50, "n_action_steps": 50,
+            "max_state_dim": 32, "max_action_dim": 32,
+            "image_resolution": [224, 224],
+            "tokenizer_max_length": 48,
+        });
+        LeRobotConfig::from_json(&json.to_string(), &json)
+            .unwrap()
+            .0
+    }
+
+    /// The real pi0 / pi0.5 shapes give back exactly the real dimensions, with no note.
+    #[test]
+    fn real_checkpoint_shapes_give_the_named_variants() {
+        for name in ["pi0", "pi05"] {
+            let preset = ModelConfig::preset(name).unwrap();
+            let shapes: Shapes = tensor_specs(&preset)
+                .into_iter()
+                .map(|s| (s.name, s.shape))
+                .collect();
+            let mut notes = Vec::new();
+            let lr = lerobot_config(name, 3);
+            let cfg = model_config(&lr, name, &shapes, &mut notes).unwrap();
+            assert!(notes.is_empty(), "{notes:?}");
+            assert_eq!(cfg.vision, preset.vision, "{name}");
+            assert_eq!(cfg.vlm, preset.vlm, "{name}");
+            assert_eq!(cfg.expert, preset.expert, "{name}");
+            assert_eq!(cfg.variant, preset.variant);
+            assert_eq!(
+                (cfg.action_horizon, cfg.action_dim, cfg.state_dim),
+                (50, 32, 32)
+            );
+        }
+    }
+
+    #[test]
+    fn a_vision_tower_without_siglip_heads_is_refused() {
+        let preset = ModelConfig::preset("small").unwrap();
+        let shapes: Shapes = tensor_specs(&preset)
+            .into_iter()
+            .map(|s| (s.name, s.shape))
+            .collect();
+        let err = model_config(&lerobot_config("pi0", 2), "small", &shapes, &mut Vec::new())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("72-wide heads"), "{err}");
+    }
+}
