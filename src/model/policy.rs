@@ -372,13 +372,17 @@ impl Policy {
         }
     }
 
-    /// The slot of a camera by its name; a LeRobot camera `observation.images.X` also
-    /// answers to `X`.
+    /// The slot of a camera by its name. A LeRobot camera `observation.images.X` also
+    /// answers to `X`, and to the robot's keys its preprocessor renames to it (and their
+    /// short names).
     fn camera_slot(&self, name: &str) -> Option<usize> {
+        let named =
+            |full: &str| full == name || full.strip_prefix("observation.images.") == Some(name);
         let cams = &self.cfg.cameras;
-        cams.iter().position(|c| c == name).or_else(|| {
-            cams.iter()
-                .position(|c| c.strip_prefix("observation.images.") == Some(name))
+        cams.iter().position(|c| named(c)).or_else(|| {
+            let io = self.io.as_ref()?;
+            let (_, cam) = io.camera_aliases.iter().find(|(alias, _)| named(alias))?;
+            cams.iter().position(|c| c == cam)
         })
     }
 

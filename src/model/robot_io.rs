@@ -123,6 +123,9 @@ pub struct RobotIo {
     /// Actions of each chunk the policy's config executes (LeRobot's `n_action_steps`).
     pub action_steps: usize,
     pub prompt_style: PromptStyle,
+    /// (another name, camera): the robot's keys that the preprocessor renames to the
+    /// policy's cameras.
+    pub camera_aliases: Vec<(String, String)>,
 }
 
 impl RobotIo {
@@ -216,6 +219,7 @@ mod tests {
             action: norm(NormMode::MeanStd),
             action_steps: 1,
             prompt_style: PromptStyle::LeRobot,
+            camera_aliases: Vec::new(),
         };
         let err = io
             .normalize_state(&[1.0, 2.0, 3.0])

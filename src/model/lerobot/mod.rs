@@ -140,6 +140,18 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
     }
 
     report_unknown_files(dir, extra_files, &procs.files, &mut notes)?;
+    // A rename onto a camera makes the robot's key another name of that camera; the
+    // state is one vector whatever its key was called.
+    let mut camera_aliases = Vec::new();
+    for (from, to) in procs.renames {
+        if cfg.cameras.contains(&to) {
+            camera_aliases.push((from, to));
+        } else if to != "observation.state" {
+            notes.push(format!(
+                "policy_preprocessor.json: rename of `{from}` to `{to}` ignored (not a camera of the policy)"
+            ));
+        }
+    }
     let io = RobotIo {
         state_dim,
         action_dim,
@@ -147,6 +159,7 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
         action,
         action_steps: lr.n_action_steps,
         prompt_style: PromptStyle::LeRobot,
+        camera_aliases,
     };
     Ok(LeRobotPolicy {
         cfg,
@@ -309,16 +322,58 @@ mod tests {
             j["use_relative_actions"] = true.into()
         });
         assert!(load_err(dir.path()).contains("relative actions"));
+    }
 
+    #[test]
+    fn renamed_robot_keys_become_camera_names() {
         let dir = edited("pi0", "policy_preprocessor.json", |j| {
             for s in j["steps"].as_array_mut().unwrap() {
                 if s["registry_name"] == "rename_observations_processor" {
-                    s["config"]["rename_map"] =
-                        serde_json::json!({"observation.images.cam": "observation.images.top"});
+                    s["config"]["rename_map"] = serde_json::json!({
+                        "observation.images.cam_high": "observation.images.top",
+                        "observation.joints": "observation.state",
+                        "observation.images.extra": "observation.images.nowhere",
+                    });
                 }
             }
         });
-        assert!(load_err(dir.path()).contains("rename_map"));
+        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        assert_eq!(
+            p.io.camera_aliases,
+            [(
+                "observation.images.cam_high".to_string(),
+                "observation.images.top".to_string()
+            )]
+        );
+        assert!(
+            p.notes
+                .iter()
+                .any(|n| n.contains("observation.images.nowhere")),
+            "{:?}",
+            p.notes
+        );
+        // The alias reaches the camera through the policy, by its full or short name.
+        let tokenizer = fixture("").join("tokenizer.json");
+        let opts = LoadOptions {
+            tokenizer: Some(tokenizer),
+            ..Default::default()
+        };
+        let policy = Policy::load(dir.path().to_str().unwrap(), &opts, &Device::Cpu).unwrap();
+        let img = vec![0u8; 32 * 32 * 3];
+        for name in ["observation.images.cam_high", "cam_high"] {
+            let obs = crate::model::Observation {
+                images: vec![(
+                    name,
+                    crate::model::ImageView::new(32, 32, &img, "i").unwrap(),
+                )],
+                state: &[0.0; 6],
+                prompt: "go",
+            };
+            assert_eq!(
+                policy.prepare(&obs).unwrap().cameras,
+                ["observation.images.top"]
+            );
+        }
     }
 
     #[test]

@@ -2,10 +2,10 @@
 //! `policy_postprocessor.json`) and the normaliser statistics they point to.
 //!
 //! Every step LeRobot 0.6.1 writes for pi0 and pi0.5 is understood: the ones that only
-//! batch, move devices or rename nothing need no work here; the normalisers become a
-//! [`Normalizer`] each; the tokenizer step names the tokenizer; an unknown step, or a
-//! known one configured to do something this server does not, is an error, since
-//! skipping it would silently change the actions.
+//! batch or move devices need no work here; the rename map gives cameras other names;
+//! the normalisers become a [`Normalizer`] each; the tokenizer step names the tokenizer.
+//! An unknown step, or a known one configured to do something this server does not, is
+//! an error, since skipping it would silently change the actions.
 
 use candle_core::{Device, Tensor};
 use serde::Deserialize;
@@ -52,6 +52,8 @@ pub struct Processors {
     /// The tokenizer the preprocessor loads (a hub name, e.g. google/paligemma-3b-pt-224).
     pub tokenizer_name: Option<String>,
     pub tokenizer_max_length: Option<usize>,
+    /// The preprocessor's `rename_map`: (the robot's key, the policy's key).
+    pub renames: Vec<(String, String)>,
     /// The files the pipelines name (so the directory check knows them).
     pub files: Vec<PathBuf>,
 }
@@ -115,12 +117,13 @@ fn read_step(
         | (Side::Pre, "pi0_new_line_processor" | "pi05_prepare_state_tokenizer_processor_step") => {
         }
         (Side::Pre, "rename_observations_processor") => {
-            if cfg
-                .get("rename_map")
-                .and_then(|m| m.as_object())
-                .is_some_and(|m| !m.is_empty())
-            {
-                return unsupported("a non-empty rename_map");
+            if let Some(map) = cfg.get("rename_map").and_then(|m| m.as_object()) {
+                for (from, to) in map {
+                    let Some(to) = to.as_str() else {
+                        return unsupported(&format!("renaming `{from}` to a non-string"));
+                    };
+                    p.renames.push((from.clone(), to.to_string()));
+                }
             }
         }
         (Side::Pre, "relative_actions_processor") | (Side::Post, "absolute_actions_processor") => {
