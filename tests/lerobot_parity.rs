@@ -140,6 +140,42 @@ fn pi05_matches_lerobot() {
     check("pi05");
 }
 
+/// Frames not at the model's resolution go through LeRobot's resize-with-pad (bilinear
+/// without antialiasing, sizes rounded down), not openpi's.
+fn resized_frames_match(variant: &str) {
+    let policy = load(&fixtures().join(variant));
+    let r = reference(variant);
+    let rgb = |k: &str| -> (usize, usize, Vec<u8>) {
+        let (h, w, _) = r[k].dims3().unwrap();
+        (h, w, r[k].flatten_all().unwrap().to_vec1().unwrap())
+    };
+    let ((h0, w0, img0), (h1, w1, img1)) = (rgb("image_odd_0"), rgb("image_odd_1"));
+    let state = vec1(&r["state_raw"]);
+    let obs = Observation {
+        images: vec![
+            ("top", ImageView::new(h0, w0, &img0, "a").unwrap()),
+            ("wrist", ImageView::new(h1, w1, &img1, "b").unwrap()),
+        ],
+        state: &state,
+        prompt: PROMPT,
+    };
+    let prepared = policy.prepare(&obs).unwrap();
+    let (tokens, _) = policy
+        .vit()
+        .forward_full(&prepared.patches, 2, None)
+        .unwrap();
+    let reference = &r["image_embeddings_resized"];
+    let (diff, scale) = (max_abs(&(&tokens - reference).unwrap()), max_abs(reference));
+    println!("{variant} resized frames: max abs diff {diff:.2e} of scale {scale:.3}");
+    assert!(diff <= TOLERANCE * scale, "{diff} > {TOLERANCE} x {scale}");
+}
+
+#[test]
+fn frames_of_other_sizes_are_resized_as_lerobot_does() {
+    resized_frames_match("pi0");
+    resized_frames_match("pi05");
+}
+
 #[test]
 fn the_directory_is_read_as_lerobot_wrote_it() {
     let policy = load(&fixtures().join("pi0"));

@@ -164,10 +164,6 @@ fn resize_rgb(src: &[u8], h: usize, w: usize, oh: usize, ow: usize) -> Vec<u8> {
 /// Conv2d weight `[width, 3, p, p]` — so `patches @ W.reshape(width, 3*p*p)^T + b` is the
 /// stride-p conv patch embedding. Pixels map from u8 to [-1, 1] as `v / 255 * 2 - 1`.
 pub fn patchify(square: &[u8], image_size: usize, patch: usize, out: &mut Vec<f32>) {
-    assert!(
-        patch > 0 && image_size.is_multiple_of(patch),
-        "patchify: image size {image_size} is not a multiple of patch {patch}"
-    );
     debug_assert_eq!(square.len(), image_size * image_size * 3);
     // A 256-entry table keeps the normalisation bit-identical to the formula while
     // avoiding a divide per element.
@@ -175,6 +171,26 @@ pub fn patchify(square: &[u8], image_size: usize, patch: usize, out: &mut Vec<f3
     for (v, l) in lut.iter_mut().enumerate() {
         *l = v as f32 / 255.0 * 2.0 - 1.0;
     }
+    patchify_with(image_size, patch, out, |i| lut[square[i] as usize]);
+}
+
+/// [`patchify`] for an image already in [-1, 1] (f32, HWC).
+pub fn patchify_f32(square: &[f32], image_size: usize, patch: usize, out: &mut Vec<f32>) {
+    debug_assert_eq!(square.len(), image_size * image_size * 3);
+    patchify_with(image_size, patch, out, |i| square[i]);
+}
+
+/// The patch layout of [`patchify`]; `value(i)` is element `i` of the HWC image.
+fn patchify_with(
+    image_size: usize,
+    patch: usize,
+    out: &mut Vec<f32>,
+    value: impl Fn(usize) -> f32,
+) {
+    assert!(
+        patch > 0 && image_size.is_multiple_of(patch),
+        "patchify: image size {image_size} is not a multiple of patch {patch}"
+    );
     let grid = image_size / patch;
     out.reserve(grid * grid * 3 * patch * patch);
     for py in 0..grid {
@@ -182,7 +198,7 @@ pub fn patchify(square: &[u8], image_size: usize, patch: usize, out: &mut Vec<f3
             for c in 0..3 {
                 for ky in 0..patch {
                     let base = ((py * patch + ky) * image_size + px * patch) * 3 + c;
-                    out.extend((0..patch).map(|kx| lut[square[base + kx * 3] as usize]));
+                    out.extend((0..patch).map(|kx| value(base + kx * 3)));
                 }
             }
         }

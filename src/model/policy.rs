@@ -13,9 +13,9 @@ use super::config::{ModelConfig, Variant};
 use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
 use super::gemma::GemmaStack;
-use super::image::{patchify, resize_with_pad, ImageView};
+use super::image::{patchify, patchify_f32, resize_with_pad, ImageView};
 use super::reuse::{ChunkKind, ChunkPlan, FullReason, ReuseConfig, ReuseKey, ReuseState};
-use super::robot_io::{PromptStyle, RobotIo};
+use super::robot_io::{Preprocessing, RobotIo};
 use super::sampler::{euler, two_step, Sampler};
 use super::tokenizer::{lerobot_pi0_prompt, pi05_prompt, pi0_prompt, PromptTokenizer};
 use super::vit::Vit;
@@ -421,8 +421,16 @@ impl Policy {
         let (mut cameras, mut sizes) = (Vec::new(), Vec::new());
         for (name, img) in cfg.cameras.iter().zip(&by_camera) {
             let Some(img) = img else { continue };
-            let square = resize_with_pad(img, v.image_size);
-            patchify(&square, v.image_size, v.patch_size, &mut patches);
+            match self.io.as_ref().map(|io| io.preprocessing) {
+                Some(Preprocessing::LeRobot) => {
+                    let square = super::lerobot::image::resize_with_pad(img, v.image_size);
+                    patchify_f32(&square, v.image_size, v.patch_size, &mut patches);
+                }
+                _ => {
+                    let square = resize_with_pad(img, v.image_size);
+                    patchify(&square, v.image_size, v.patch_size, &mut patches);
+                }
+            }
             cameras.push(name.clone());
             sizes.push((img.height, img.width));
         }
@@ -451,8 +459,8 @@ impl Policy {
             }
             None => obs.state.to_vec(),
         };
-        let text = match (cfg.variant, self.io.as_ref().map(|io| io.prompt_style)) {
-            (Variant::Pi0, Some(PromptStyle::LeRobot)) => lerobot_pi0_prompt(obs.prompt),
+        let text = match (cfg.variant, self.io.as_ref().map(|io| io.preprocessing)) {
+            (Variant::Pi0, Some(Preprocessing::LeRobot)) => lerobot_pi0_prompt(obs.prompt),
             (Variant::Pi0, _) => pi0_prompt(obs.prompt),
             (Variant::Pi05, _) => pi05_prompt(obs.prompt, &state),
         };

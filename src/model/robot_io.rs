@@ -101,13 +101,15 @@ fn range(low: f32, high: f32, eps: f32) -> f32 {
     }
 }
 
-/// How the prompt reaches the tokenizer.
+/// Whose conventions turn a prompt into text and a camera frame into the model's square.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PromptStyle {
-    /// openpi: trimmed, `_` and newlines as spaces, then a newline (pi0).
+pub enum Preprocessing {
+    /// openpi: the prompt trimmed, `_` and newlines as spaces, then a newline (pi0);
+    /// frames resized with its PIL-style filter (`image::resize_with_pad`).
     Openpi,
-    /// LeRobot's pi0 preprocessor: the task as given, with a newline appended when it
-    /// has none. (Its pi0.5 preprocessor cleans the task as openpi does.)
+    /// LeRobot: its pi0 preprocessor passes the task as given, with a newline appended
+    /// when it has none (its pi0.5 one cleans the task as openpi does); frames resized
+    /// as `resize_with_pad_torch` does (`lerobot::image::resize_with_pad`).
     LeRobot,
 }
 
@@ -122,7 +124,7 @@ pub struct RobotIo {
     pub action: Normalizer,
     /// Actions of each chunk the policy's config executes (LeRobot's `n_action_steps`).
     pub action_steps: usize,
-    pub prompt_style: PromptStyle,
+    pub preprocessing: Preprocessing,
     /// (another name, camera): the robot's keys that the preprocessor renames to the
     /// policy's cameras.
     pub camera_aliases: Vec<(String, String)>,
@@ -218,7 +220,7 @@ mod tests {
             state: norm(NormMode::MeanStd),
             action: norm(NormMode::MeanStd),
             action_steps: 1,
-            prompt_style: PromptStyle::LeRobot,
+            preprocessing: Preprocessing::LeRobot,
             camera_aliases: Vec::new(),
         };
         let err = io

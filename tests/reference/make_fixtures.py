@@ -22,7 +22,8 @@ a state in robot units, a task) with fixed noise: preprocessor, `predict_action_
 postprocessor. reference.safetensors holds those inputs and the outputs: the normalised
 state, the token ids, image embeddings, prefix K/V of the first and last layer (the
 valid rows), the velocity at t = 1, the 10-step actions in model space, and the final
-actions in robot units.
+actions in robot units; and the image embeddings of two frames at other sizes (16 x 20,
+50 x 36) after LeRobot's own resize-with-pad.
 
 The PaliGemma tokenizer lives on the Hugging Face hub; the fixtures use a small BPE
 tokenizer of their own (tests/fixtures/lerobot/tokenizer.json, built here) in its place,
@@ -200,6 +201,15 @@ def make(variant: str) -> None:
             velocity = model.denoise_step(pad, kv, noise, torch.tensor([1.0]))
             actions = model.sample_actions(images, masks, tokens, tmask, noise=noise.clone(), num_steps=10)
 
+    # Frames at other sizes (one upscaled, one downscaled), through LeRobot's own
+    # resize-with-pad, to the image embeddings.
+    odd = [rng.integers(0, 256, shape, dtype=np.uint8) for shape in ((16, 20, 3), (50, 36, 3))]
+    raw_odd = dict(raw)
+    raw_odd.update({k: torch.from_numpy(i).permute(2, 0, 1).float() / 255 for k, i in zip(CAMERAS, odd)})
+    with torch.no_grad():
+        images_odd, _ = policy._preprocess_images(pre(raw_odd))  # noqa: SLF001
+        embeddings_odd = torch.cat([model.paligemma_with_expert.embed_image(i) for i in images_odd], 1)
+
     n_tokens = int(tmask.sum())
     valid = embeddings.shape[1] + n_tokens  # image tokens, then the unpadded prompt
     reference = {
@@ -217,6 +227,9 @@ def make(variant: str) -> None:
         "velocity_t1": velocity[0],
         "actions_10": actions[0],
         "actions_robot": actions_robot[0],
+        "image_odd_0": torch.from_numpy(odd[0]),
+        "image_odd_1": torch.from_numpy(odd[1]),
+        "image_embeddings_resized": embeddings_odd[0],
     }
     save_file({k: v.contiguous() for k, v in reference.items()}, out_dir / "reference.safetensors")
     names = sorted(p.name for p in out_dir.iterdir())

@@ -8,6 +8,7 @@
 //! (an unknown processor step, relative actions, a mismatched statistic) is an error.
 
 pub mod config;
+pub mod image;
 pub mod processors;
 
 use candle_core::Device;
@@ -15,7 +16,7 @@ use std::path::Path;
 
 use super::config::ModelConfig;
 use super::error::{ModelError, Result};
-use super::robot_io::{Normalizer, PromptStyle, RobotIo};
+use super::robot_io::{Normalizer, Preprocessing, RobotIo};
 use super::weights::{tensor_specs, Weights, LM_HEAD};
 use config::{LeRobotConfig, Shapes};
 
@@ -158,7 +159,7 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
         state,
         action,
         action_steps: lr.n_action_steps,
-        prompt_style: PromptStyle::LeRobot,
+        preprocessing: Preprocessing::LeRobot,
         camera_aliases,
     };
     Ok(LeRobotPolicy {
