@@ -141,6 +141,12 @@ fn cameras(names: &[&str]) -> Vec<String> {
     names.iter().map(|s| s.to_string()).collect()
 }
 
+/// Whether the model camera `camera` answers to `name`: its own name, or `X` for a
+/// LeRobot camera `observation.images.X`.
+pub fn camera_answers_to(camera: &str, name: &str) -> bool {
+    camera == name || camera.strip_prefix("observation.images.") == Some(name)
+}
+
 impl ModelConfig {
     /// A built-in preset by name.
     pub fn preset(name: &str) -> Option<ModelConfig> {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use super::adapter::Adaptor;
-use super::config::{ModelConfig, Variant};
+use super::config::{camera_answers_to, ModelConfig, Variant};
 use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
 use super::gemma::GemmaStack;
@@ -376,8 +376,7 @@ impl Policy {
     /// answers to `X`, and to the robot's keys its preprocessor renames to it (and their
     /// short names).
     fn camera_slot(&self, name: &str) -> Option<usize> {
-        let named =
-            |full: &str| full == name || full.strip_prefix("observation.images.") == Some(name);
+        let named = |full: &str| camera_answers_to(full, name);
         let cams = &self.cfg.cameras;
         cams.iter().position(|c| named(c)).or_else(|| {
             let io = self.io.as_ref()?;

@@ -9,6 +9,7 @@ use rmpv::Value;
 use super::convert::invalid;
 use super::msgpack::{self, f32_array, str_map};
 use crate::engine::{ActRequest, ActResponse, EngineError};
+use crate::model::config::camera_answers_to;
 use crate::model::{ModelMetadata, OwnedObservation};
 
 /// Which observation layout the websocket and msgpack bodies expect.
@@ -125,11 +126,7 @@ impl OpenpiMapping {
                     .split_once('=')
                     .ok_or_else(|| format!("openpi camera `{pair}` is not KEY=CAMERA"))?;
                 // A LeRobot camera `observation.images.X` may be named `X`.
-                let Some(cam) = model
-                    .cameras
-                    .iter()
-                    .find(|c| *c == cam || c.strip_prefix("observation.images.") == Some(cam))
-                else {
+                let Some(cam) = model.cameras.iter().find(|c| camera_answers_to(c, cam)) else {
                     return Err(format!(
                         "openpi camera `{cam}` is not one of the model's ({})",
                         model.cameras.join(", ")

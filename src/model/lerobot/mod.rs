@@ -77,26 +77,14 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
     // the real dimensions) are never read.
     let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(&weights_path) }
         .map_err(|e| ModelError::io(&weights_path, e))?;
-    let stored: Vec<(String, String)> = st
-        .tensors()
-        .into_iter()
-        .map(|(name, _)| {
-            (
-                name.strip_prefix("model.").unwrap_or(&name).to_string(),
-                name,
-            )
-        })
-        .collect();
-    let shapes: Shapes = st
-        .tensors()
-        .into_iter()
-        .map(|(name, view)| {
-            (
-                name.strip_prefix("model.").unwrap_or(&name).to_string(),
-                view.shape().to_vec(),
-            )
-        })
-        .collect();
+    // (canonical name, stored name) and the shapes by canonical name, from one header read.
+    let mut stored = Vec::new();
+    let mut shapes = Shapes::new();
+    for (name, view) in st.tensors() {
+        let canonical = name.strip_prefix("model.").unwrap_or(&name).to_string();
+        shapes.insert(canonical.clone(), view.shape().to_vec());
+        stored.push((canonical, name));
+    }
     let name = dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
