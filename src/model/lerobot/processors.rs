@@ -175,7 +175,7 @@ fn read_step(
             };
             for (key, feature) in &n.features {
                 let mode = mode_of(&feature.kind)?;
-                let has_stats = stats.keys().any(|k| k.starts_with(&format!("{key}.")));
+                let has_stats = has_stats(&stats, key);
                 match (feature.kind.as_str(), side) {
                     ("STATE", Side::Pre) if key == "observation.state" => {
                         p.state = Some(normalizer(mode, key, &stats, n.eps, at)?)
@@ -219,14 +219,18 @@ fn normalizer(
             b: vb.clone(),
             eps,
         }),
-        (None, None) if !stats.keys().any(|k| k.starts_with(&format!("{key}."))) => {
-            Ok(Normalizer::identity())
-        }
+        (None, None) if !has_stats(stats, key) => Ok(Normalizer::identity()),
         _ => Err(ModelError::Config(format!(
             "{}: `{key}` needs the statistics {ka} and {kb} of one length",
             at()
         ))),
     }
+}
+
+/// Whether the stats file has any statistic of feature `key` (`{key}.mean`, ...).
+fn has_stats(stats: &HashMap<String, Vec<f32>>, key: &str) -> bool {
+    let prefix = format!("{key}.");
+    stats.keys().any(|k| k.starts_with(&prefix))
 }
 
 fn load_stats(path: &Path) -> Result<HashMap<String, Vec<f32>>> {
