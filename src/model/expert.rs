@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use super::config::{ModelConfig, Variant};
 use super::error::Result;
 use super::gemma::{GemmaStack, KvCache};
-use super::linear::transposed;
+use super::cpu::linear::transposed;
 use super::weights::{Weights, EXPERT};
 
 /// pi0's sinusoidal time embedding: `dim / 2` sines then `dim / 2` cosines of
@@ -46,7 +46,7 @@ impl Lin {
         })
     }
     fn apply(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(super::linear::linear(x, &self.w, Some(&self.b), None)?)
+        Ok(super::cpu::linear::linear(x, &self.w, Some(&self.b), None)?)
     }
 }
 

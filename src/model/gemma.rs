@@ -4,11 +4,11 @@
 
 use candle_core::{Device, Tensor};
 
-use super::attention;
+use super::cpu::attention;
 use super::config::GemmaConfig;
 use super::error::Result;
-use super::kernels;
-use super::linear::{self as dense, transposed};
+use super::cpu::kernels;
+use super::cpu::linear::{self as dense, transposed};
 use super::weights::Weights;
 
 /// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
@@ -192,10 +192,10 @@ impl GemmaStack {
     ) -> Result<(Tensor, Option<Tensor>)> {
         let eps = self.cfg.rms_norm_eps as f32;
         match norm {
-            Norm::Scale(s) => Ok((candle_nn::ops::rms_norm(x, s, eps)?, None)),
+            Norm::Scale(s) => Ok((kernels::rms_norm(x, s, None, eps)?, None)),
             Norm::Ada(i) => {
                 let (scale, shift, gate) = &m.expect("adaRMS stack needs a modulation").mods[*i];
-                let y = candle_nn::ops::rms_norm(x, scale, eps)?.broadcast_add(shift)?;
+                let y = kernels::rms_norm(x, scale, Some(shift), eps)?;
                 Ok((y, Some(gate.clone())))
             }
         }

@@ -2,16 +2,14 @@
 //! Gemma action expert with flow matching, and the Euler / two-step samplers.
 
 pub mod adapter;
-pub mod attention;
 pub mod config;
+pub mod cpu;
 pub mod error;
 pub mod expert;
 pub mod flops;
 pub mod gemma;
 pub mod image;
-pub mod kernels;
 pub mod lerobot;
-pub mod linear;
 pub mod policy;
 pub mod reuse;
 pub mod robot_io;

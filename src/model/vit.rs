@@ -6,11 +6,11 @@
 
 use candle_core::{Tensor, D};
 
-use super::attention;
+use super::cpu::attention;
 use super::config::VisionConfig;
 use super::error::{ModelError, Result};
-use super::kernels;
-use super::linear::{self as dense, transposed};
+use super::cpu::kernels;
+use super::cpu::linear::{self as dense, transposed};
 use super::reuse::{row_cosines, select_least_similar, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
 
@@ -124,12 +124,7 @@ impl Vit {
     }
 
     fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
-        Ok(candle_nn::ops::layer_norm(
-            x,
-            w,
-            b,
-            self.cfg.layer_norm_eps as f32,
-        )?)
+        Ok(kernels::layer_norm(x, w, b, self.cfg.layer_norm_eps as f32)?)
     }
 
     /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].

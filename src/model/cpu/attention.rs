@@ -10,7 +10,7 @@
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use super::kernels::{softmax_last_dim, softmax_row};
+use super::kernels::{softmax_last_dim, softmax_rows};
 use super::linear::{cpu_rows, f32_slice as slice};
 
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
@@ -73,7 +73,7 @@ fn run_blocks(
                     gemm::Parallelism::None,
                 );
             }
-            scores.chunks_mut(tk).for_each(softmax_row);
+            softmax_rows(&mut scores, tk);
             unsafe {
                 gemm::gemm(
                     b.rows,

@@ -1,0 +1,174 @@
+//! Which vector instruction set the CPU kernels use, chosen at run time so one binary
+//! serves AVX-512 and AVX2-only machines alike.
+//!
+//! The element-wise kernels (`kernels.rs`) are compiled three times, for AVX-512, for
+//! AVX2 + FMA and as plain scalar code, and each call takes the best variant the CPU has.
+//! `--cpu-isa` (or `VLA_CPU_ISA`) can lower that choice, e.g. to compare AVX2 against
+//! AVX-512 on one machine. The matmuls run in `gemm`, which makes the same choice by
+//! itself (built with its `x86-v4` feature, so its AVX-512 kernels are in the binary).
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// An instruction set the element-wise kernels are compiled for, best last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Isa {
+    Scalar,
+    /// AVX2 with FMA: 8 f32 lanes.
+    Avx2,
+    /// AVX-512F (with AVX2 and FMA): 16 f32 lanes.
+    Avx512,
+}
+
+impl Isa {
+    pub const ALL: [Isa; 3] = [Isa::Scalar, Isa::Avx2, Isa::Avx512];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// f32 values per vector register.
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Scalar => 1,
+            Isa::Avx2 => 8,
+            Isa::Avx512 => 16,
+        }
+    }
+
+    /// Whether this CPU can run the variant.
+    pub fn available(self) -> bool {
+        match self {
+            Isa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => Isa::Avx2.available() && std::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The best variant this CPU runs.
+    pub fn detected() -> Isa {
+        *Isa::ALL
+            .iter()
+            .rev()
+            .find(|i| i.available())
+            .expect("scalar is always available")
+    }
+
+    /// The variant the kernels use now: the detected one, unless lowered by
+    /// [`set_limit`].
+    pub fn active() -> Isa {
+        let detected = Isa::detected();
+        match LIMIT.load(Ordering::Relaxed) {
+            0 => detected,
+            n => detected.min(Isa::ALL[n as usize - 1]),
+        }
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// `--cpu-isa`: `auto` or a ceiling on the instruction set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum IsaChoice {
+    #[default]
+    Auto,
+    AtMost(Isa),
+}
+
+impl std::str::FromStr for IsaChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(IsaChoice::Auto),
+            "avx512" => Ok(IsaChoice::AtMost(Isa::Avx512)),
+            "avx2" => Ok(IsaChoice::AtMost(Isa::Avx2)),
+            "scalar" => Ok(IsaChoice::AtMost(Isa::Scalar)),
+            _ => Err(format!(
+                "unknown instruction set `{s}` (expected auto, avx512, avx2 or scalar)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for IsaChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            IsaChoice::Auto => f.write_str("auto"),
+            IsaChoice::AtMost(i) => f.write_str(i.as_str()),
+        }
+    }
+}
+
+/// 0: no limit; n: at most `Isa::ALL[n - 1]`.
+static LIMIT: AtomicU8 = AtomicU8::new(0);
+
+/// Sets the process-wide ceiling of the element-wise kernels (the matmuls in `gemm` are
+/// not affected). A ceiling above what the CPU has changes nothing.
+pub fn set_limit(choice: IsaChoice) {
+    let v = match choice {
+        IsaChoice::Auto => 0,
+        IsaChoice::AtMost(i) => Isa::ALL.iter().position(|x| *x == i).unwrap() as u8 + 1,
+    };
+    LIMIT.store(v, Ordering::Relaxed);
+}
+
+/// The microkernel `gemm` picks on this CPU (its own run-time detection: AVX-512 when the
+/// CPU has avx512f, since this crate enables gemm's `x86-v4` feature; else FMA).
+pub fn gemm_kernel() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::is_x86_feature_detected!("fma") {
+            return "fma (avx2)";
+        }
+    }
+    "scalar"
+}
+
+/// The CPU's model name (from /proc/cpuinfo on Linux), for benchmark reports.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detection_is_ordered_and_the_limit_only_lowers() {
+        let best = Isa::detected();
+        assert!(best.available());
+        for i in Isa::ALL {
+            // Anything at or below an available variant is available.
+            if i <= best {
+                assert!(i.available(), "{i}");
+            }
+        }
+        assert_eq!("avx2".parse::<IsaChoice>(), Ok(IsaChoice::AtMost(Isa::Avx2)));
+        assert!("sse".parse::<IsaChoice>().is_err());
+        assert_eq!(IsaChoice::AtMost(Isa::Scalar).to_string(), "scalar");
+    }
+}

@@ -1,0 +1,12 @@
+//! The CPU hot path: dense layers as one accumulating `gemm`, blocked attention, and
+//! element-wise kernels compiled for AVX-512, AVX2 and scalar code and chosen at run
+//! time. Every function falls back to candle's ops for tensors that are not f32 on the
+//! CPU, so the model files call these without caring about the device.
+
+pub mod attention;
+pub mod isa;
+pub mod kernels;
+pub mod linear;
+pub(crate) mod simd;
+
+pub use isa::{Isa, IsaChoice};
