@@ -264,8 +264,7 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
     let cams = cfg.cameras.len();
     let per_image = ReuseConfig {
         rho: args.rho,
-        mode: ReuseMode::Attention,
-        refresh_every: args.refresh_every,
+        ..Default::default()
     }
     .tokens_to_update(cfg.vision.tokens_per_image());
     let selected: Vec<&Config> = CONFIGS
@@ -292,6 +291,7 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
                 rho: args.rho,
                 mode,
                 refresh_every: args.refresh_every,
+                ..Default::default()
             }),
             seed: None,
         };

@@ -8,6 +8,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
+use crate::model::reuse::{DriftMetric, DriftRule};
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
 use crate::transport::{grpc, http, AppState};
@@ -33,6 +34,18 @@ pub struct ServeArgs {
     pub reuse_mode: ReuseMode,
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
     pub refresh_every: u32,
+    /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
+    /// tokens the ViT recomputed plus the language tokens (a request may override it).
+    #[arg(long, env = "VLA_LLM_REUSE")]
+    pub llm_reuse: bool,
+    /// Drift rule: a reuse chunk whose drift from the cache exceeds this runs as a full
+    /// chunk (`full_reason: drift`). Off when absent.
+    #[arg(long, env = "VLA_DRIFT_THRESHOLD")]
+    pub drift_threshold: Option<f32>,
+    /// What the drift rule measures: `changed-fraction` (share of tokens whose
+    /// first-layer key cosine is below 0.98) or `key-cosine` (1 - mean key cosine).
+    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction")]
+    pub drift_metric: DriftMetric,
     /// Idle sessions are dropped after this many seconds.
     #[arg(long, env = "VLA_SESSION_TTL_SECS", default_value_t = 300)]
     pub session_ttl_secs: u64,
@@ -77,6 +90,11 @@ impl ServeArgs {
             rho: self.reuse_rho,
             mode: self.reuse_mode,
             refresh_every: self.refresh_every,
+            llm: self.llm_reuse,
+            drift: self.drift_threshold.map(|threshold| DriftRule {
+                metric: self.drift_metric,
+                threshold,
+            }),
         });
         if let Some(r) = &reuse {
             r.validate().map_err(anyhow::Error::msg)?;

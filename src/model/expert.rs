@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 
 use super::config::{ModelConfig, Variant};
 use super::error::Result;
-use super::gemma::{GemmaStack, KvCache};
+use super::gemma::{Context, GemmaStack, KvCache};
 use super::cpu::linear::transposed;
 use super::weights::{Weights, EXPERT};
 
@@ -119,7 +119,7 @@ impl ActionExpert {
                 let s = state_proj.apply(&state.unsqueeze(0)?)?;
                 let (_, own) = self
                     .stack
-                    .forward(&s, &[prefix_len], Some(&prefix), None, false)?;
+                    .forward(&s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
                 Ok(ActionContext {
                     kv: prefix.concat(&own)?,
                     first_position: prefix_len + 1,
@@ -161,7 +161,7 @@ impl ActionExpert {
         let (out, _) = self.stack.forward(
             &tokens,
             &positions,
-            Some(&ctx.kv),
+            Context::Frozen(&ctx.kv),
             modulation.as_ref(),
             true,
         )?;

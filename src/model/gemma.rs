@@ -25,6 +25,26 @@ impl KvCache {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// Exact bytes of the stored tensors.
+    pub fn size_bytes(&self) -> usize {
+        self.k
+            .iter()
+            .chain(&self.v)
+            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+            .sum()
+    }
+    /// The first `tokens` tokens of every layer, as their own tensors.
+    pub fn head(&self, tokens: usize) -> Result<KvCache> {
+        let cut = |a: &[Tensor]| -> Result<Vec<Tensor>> {
+            a.iter()
+                .map(|x| Ok(x.narrow(1, 0, tokens)?.contiguous()?))
+                .collect()
+        };
+        Ok(KvCache {
+            k: cut(&self.k)?,
+            v: cut(&self.v)?,
+        })
+    }
     /// This cache followed by `other` along the token axis, layer by layer.
     pub fn concat(&self, other: &KvCache) -> Result<KvCache> {
         let cat = |a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
@@ -82,6 +102,23 @@ struct GemmaLayer {
     w_o: Tensor,
     w_gate_up: Tensor,
     w_down: Tensor,
+}
+
+/// What a stack's tokens attend to besides themselves.
+pub enum Context<'a> {
+    /// Only this call's tokens (the prefix).
+    None,
+    /// Earlier tokens' K/V first (the frozen prefix, for the action expert).
+    Frozen(&'a KvCache),
+    /// Prefix reuse: `cache` holds every image token's K/V from the last chunk; this
+    /// call's first `rows.len()` tokens are the image tokens at `rows` (recomputed), the
+    /// rest are the language tokens that follow the image tokens. Each layer writes the
+    /// fresh rows into `cache` and attends to the cache followed by the language tokens,
+    /// so the other image tokens keep their cached K/V (and so their layer outputs).
+    Reuse {
+        cache: &'a mut KvCache,
+        rows: &'a [u32],
+    },
 }
 
 /// Per-call adaRMS modulations: (1 + scale, shift, gate) for every norm of the stack.
@@ -209,21 +246,34 @@ impl GemmaStack {
         })
     }
 
-    /// Runs the stack over `x` [tokens, width] at RoPE `positions`, attending to `context`
-    /// (earlier tokens' K/V, e.g. the frozen prefix) and to themselves, without masks.
-    /// Returns the final-normed output (None when `need_output` is false: the last layer
-    /// then only computes its K/V) and this call's own K/V per layer.
+    /// Runs the stack over `x` [tokens, width] at RoPE `positions`, attending to
+    /// `context` and to themselves, without masks. Returns the final-normed output (None
+    /// when `need_output` is false: the last layer then only computes its K/V) and the K/V
+    /// per layer of the sequence this call defines: its own tokens, or with
+    /// `Context::Reuse` the whole prefix (the updated cache followed by the language
+    /// tokens).
     pub fn forward(
         &self,
         x: &Tensor,
         positions: &[u32],
-        context: Option<&KvCache>,
+        mut context: Context<'_>,
         modulation: Option<&Modulation>,
         need_output: bool,
     ) -> Result<(Option<Tensor>, KvCache)> {
         let c = &self.cfg;
         let (heads, kv, hd) = (c.num_heads, c.num_kv_heads, c.head_dim);
         let t = x.dim(0)?;
+        if let Context::Reuse { cache, rows } = &context {
+            let cached = cache.len();
+            if cache.k.len() != self.layers.len()
+                || rows.len() > t
+                || rows.iter().any(|&r| r as usize >= cached)
+            {
+                return Err(super::error::ModelError::Config(
+                    "prefix reuse cache does not match the prefix".into(),
+                ));
+            }
+        }
         let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
         let mut own = KvCache {
             k: Vec::with_capacity(c.depth),
@@ -245,18 +295,35 @@ impl GemmaStack {
             let q = rope(qkv.narrow(0, 0, heads)?)?;
             let k = rope(qkv.narrow(0, heads, kv)?)?;
             let v = qkv.narrow(0, heads + kv, kv)?.contiguous()?;
-            own.k.push(k.clone());
-            own.v.push(v.clone());
-            if !need_output && i + 1 == self.layers.len() {
-                return Ok((None, own));
-            }
-            let (k_all, v_all) = match context {
-                Some(ctx) => (
+            // The keys and values this layer's queries attend to.
+            let (k_all, v_all) = match &mut context {
+                Context::None => (k.clone(), v.clone()),
+                Context::Frozen(ctx) => (
                     Tensor::cat(&[&ctx.k[i], &k], 1)?,
                     Tensor::cat(&[&ctx.v[i], &v], 1)?,
                 ),
-                None => (k, v),
+                Context::Reuse { cache, rows } => {
+                    let n = rows.len();
+                    let merge = |cached: &mut Tensor, fresh: &Tensor| -> Result<Tensor> {
+                        *cached = kernels::scatter_tokens(cached, rows, &fresh.narrow(1, 0, n)?)?;
+                        Ok(Tensor::cat(&[&*cached, &fresh.narrow(1, n, t - n)?], 1)?)
+                    };
+                    (merge(&mut cache.k[i], &k)?, merge(&mut cache.v[i], &v)?)
+                }
             };
+            match &context {
+                Context::Frozen(_) => {
+                    own.k.push(k);
+                    own.v.push(v);
+                }
+                _ => {
+                    own.k.push(k_all.clone());
+                    own.v.push(v_all.clone());
+                }
+            }
+            if !need_output && i + 1 == self.layers.len() {
+                return Ok((None, own));
+            }
             let attn = attention::head_major(&q, &k_all, &v_all)?;
             x = Self::residual(&x, &attn, &layer.w_o, gate)?;
             let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;

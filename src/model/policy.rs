@@ -12,9 +12,11 @@ use super::adapter::Adaptor;
 use super::config::{camera_answers_to, ModelConfig, Variant};
 use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
-use super::gemma::GemmaStack;
+use super::gemma::{Context, GemmaStack, KvCache};
 use super::image::{patchify, patchify_f32, resize_with_pad, ImageView};
-use super::reuse::{ChunkKind, ChunkPlan, FullReason, ReuseConfig, ReuseKey, ReuseState};
+use super::reuse::{
+    select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
+};
 use super::robot_io::{Preprocessing, RobotIo};
 use super::sampler::{euler, two_step, Sampler};
 use super::tokenizer::{lerobot_pi0_prompt, pi05_prompt, pi0_prompt, PromptTokenizer};
@@ -93,8 +95,16 @@ pub struct ReuseFacts {
     pub kind: ChunkKind,
     /// Set for full chunks.
     pub full_reason: Option<FullReason>,
+    /// ViT patch tokens recomputed, of all image tokens.
     pub tokens_recomputed: usize,
     pub tokens_total: usize,
+    /// Prefix-LLM tokens recomputed (image and language), of the whole prefix; fewer only
+    /// on a reuse chunk with prefix reuse.
+    pub prefix_tokens_recomputed: usize,
+    pub prefix_tokens_total: usize,
+    /// The scene's drift from the cache, measured on every planned reuse chunk (also
+    /// when the drift rule then made it a full chunk).
+    pub drift: Option<Drift>,
 }
 
 pub struct InferOutput {
@@ -142,6 +152,16 @@ pub struct Prepared {
     pub state: Vec<f32>,
     pub token_ids: Vec<u32>,
     pub prompt_truncated: bool,
+}
+
+/// How the prefix LLM runs for one chunk.
+enum PrefixRun<'a> {
+    Full,
+    /// Prefix reuse: the image tokens at `rows` and the language tokens, against `cache`.
+    Reuse {
+        rows: &'a [u32],
+        cache: &'a mut KvCache,
+    },
 }
 
 /// Where a model comes from: a preset name or a directory.
@@ -486,13 +506,38 @@ impl Policy {
         image_tokens: &Tensor,
         prepared: &Prepared,
     ) -> Result<ActionContext> {
+        Ok(self.prefix(image_tokens, prepared, PrefixRun::Full)?.0)
+    }
+
+    /// The prefix LLM: every token (`PrefixRun::Full`), or with prefix reuse only the
+    /// image tokens at `rows` plus the language tokens against `cache`, which is updated
+    /// in place. Returns the sampler's context and the prefix's whole K/V.
+    fn prefix(
+        &self,
+        image_tokens: &Tensor,
+        prepared: &Prepared,
+        run: PrefixRun<'_>,
+    ) -> Result<(ActionContext, KvCache)> {
         let ids = Tensor::new(prepared.token_ids.as_slice(), &self.device)?;
         let lang = (self.embed_tokens.index_select(&ids, 0)? * (self.cfg.vlm.width as f64).sqrt())?;
-        let x = Tensor::cat(&[image_tokens, &lang], 0)?;
-        let positions: Vec<u32> = (0..x.dim(0)? as u32).collect();
-        let (_, kv) = self.vlm.forward(&x, &positions, None, None, false)?;
+        let images = image_tokens.dim(0)? as u32;
+        let lang_positions = images..images + lang.dim(0)? as u32;
+        let (_, kv) = match run {
+            PrefixRun::Full => {
+                let x = Tensor::cat(&[image_tokens, &lang], 0)?;
+                let positions: Vec<u32> = (0..x.dim(0)? as u32).collect();
+                self.vlm.forward(&x, &positions, Context::None, None, false)?
+            }
+            PrefixRun::Reuse { rows, cache } => {
+                let picked = image_tokens.index_select(&Tensor::new(rows, &self.device)?, 0)?;
+                let x = Tensor::cat(&[&picked, &lang], 0)?;
+                let positions: Vec<u32> = rows.iter().copied().chain(lang_positions).collect();
+                let context = Context::Reuse { cache, rows };
+                self.vlm.forward(&x, &positions, context, None, false)?
+            }
+        };
         let state = Tensor::new(prepared.state.as_slice(), &self.device)?;
-        self.expert.context(kv, &state)
+        Ok((self.expert.context(kv.clone(), &state)?, kv))
     }
 
     /// v(x, t) for actions `x` [H, D].
@@ -528,63 +573,105 @@ impl Policy {
         }
     }
 
-    /// The ViT stage: a full chunk or a reuse chunk as the session's state decides.
+    /// The ViT stage: a full chunk or a reuse chunk as the session's state (and the
+    /// drift rule) decide. Returns the image tokens, the facts, and on a reuse chunk the
+    /// rows it recomputed.
     fn encode_images(
         &self,
         session: &mut ReuseState,
         prepared: &Prepared,
         key: ReuseKey,
         reuse: Option<&ReuseConfig>,
-    ) -> Result<(Tensor, ReuseFacts)> {
+    ) -> Result<(Tensor, ReuseFacts, Option<Vec<u32>>)> {
         let cameras = prepared.cameras.len();
-        let total = cameras * self.cfg.vision.tokens_per_image();
-        match session.plan(&key, reuse) {
-            ChunkPlan::Full(reason) => {
-                let (tokens, cache) =
-                    self.vit
-                        .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
-                session.store_full(key, cache);
-                Ok((
-                    tokens,
-                    ReuseFacts {
-                        kind: ChunkKind::Full,
-                        full_reason: Some(reason),
-                        tokens_recomputed: total,
-                        tokens_total: total,
-                    },
-                ))
-            }
-            ChunkPlan::Reuse => {
-                let r = reuse.expect("a reuse plan implies a reuse config");
-                let per_image = r.tokens_to_update(self.cfg.vision.tokens_per_image());
-                let mut cache = session.take_cache().expect("a reuse plan implies a cache");
-                match self.vit.forward_reuse(
-                    &prepared.patches,
-                    cameras,
-                    per_image,
-                    r.mode,
-                    &mut cache,
-                ) {
-                    Ok(res) => {
-                        session.finish_reuse(cache);
-                        Ok((
-                            res.tokens,
-                            ReuseFacts {
-                                kind: ChunkKind::Reuse,
-                                full_reason: None,
-                                tokens_recomputed: res.recomputed,
-                                tokens_total: total,
-                            },
-                        ))
+        let per_camera = self.cfg.vision.tokens_per_image();
+        let total = cameras * per_camera;
+        let facts = |kind, full_reason, recomputed, drift| ReuseFacts {
+            kind,
+            full_reason,
+            tokens_recomputed: recomputed,
+            tokens_total: total,
+            prefix_tokens_recomputed: 0,
+            prefix_tokens_total: 0,
+            drift,
+        };
+        let mut drift = None;
+        let mut plan = session.plan(&key, reuse);
+        if plan == ChunkPlan::Reuse {
+            let r = reuse.expect("a reuse plan implies a reuse config");
+            let mut cache = session.take_cache().expect("a reuse plan implies a cache");
+            let step = self
+                .vit
+                .key_similarities(&prepared.patches, cameras, &cache)
+                .and_then(|(x0, sims)| {
+                    let d = Drift::measure(&sims, per_camera);
+                    drift = Some(d);
+                    if r.drift.is_some_and(|rule| rule.fires(&d)) {
+                        return Ok(None);
                     }
-                    Err(e) => {
-                        // The cache may be half updated: start the session cold next time.
-                        session.clear();
-                        Err(e)
-                    }
+                    let rows = select_rows(&sims, per_camera, r.tokens_to_update(per_camera));
+                    let tokens = self.vit.forward_reuse(x0, &rows, cameras, r.mode, &mut cache)?;
+                    Ok(Some((tokens, rows)))
+                });
+            match step {
+                Ok(Some((tokens, rows))) => {
+                    session.finish_reuse(cache);
+                    let f = facts(ChunkKind::Reuse, None, rows.len(), drift);
+                    return Ok((tokens, f, Some(rows)));
+                }
+                // The drift rule fired: the stale cache is replaced below.
+                Ok(None) => plan = ChunkPlan::Full(FullReason::Drift),
+                Err(e) => {
+                    // The cache may be half updated: start the session cold next time.
+                    session.clear();
+                    return Err(e);
                 }
             }
         }
+        let ChunkPlan::Full(reason) = plan else {
+            unreachable!("reuse plans returned above")
+        };
+        let (tokens, cache) =
+            self.vit
+                .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
+        session.store_full(key, cache);
+        Ok((tokens, facts(ChunkKind::Full, Some(reason), total, drift), None))
+    }
+
+    /// The prefix stage, with prefix reuse where the options allow and the session holds
+    /// the last chunk's prefix K/V; keeps this chunk's for the next.
+    fn run_prefix(
+        &self,
+        session: &mut ReuseState,
+        image_tokens: &Tensor,
+        prepared: &Prepared,
+        opts: &InferOptions,
+        rows: Option<&[u32]>,
+        facts: &mut ReuseFacts,
+    ) -> Result<ActionContext> {
+        let llm = opts.reuse.is_some_and(|r| r.llm);
+        let images = image_tokens.dim(0)?;
+        let total = images + prepared.token_ids.len();
+        let cached = session.take_prefix().filter(|c| c.len() == images);
+        let (ctx, kept, recomputed) = match (llm, rows, cached) {
+            (true, Some(rows), Some(mut cache)) => {
+                let run = PrefixRun::Reuse {
+                    rows,
+                    cache: &mut cache,
+                };
+                let (ctx, _) = self.prefix(image_tokens, prepared, run)?;
+                (ctx, Some(cache), rows.len() + prepared.token_ids.len())
+            }
+            _ => {
+                let (ctx, kv) = self.prefix(image_tokens, prepared, PrefixRun::Full)?;
+                let kept = if llm { Some(kv.head(images)?) } else { None };
+                (ctx, kept, total)
+            }
+        };
+        session.store_prefix(kept);
+        facts.prefix_tokens_recomputed = recomputed;
+        facts.prefix_tokens_total = total;
+        Ok(ctx)
     }
 
     /// One Act: images through the ViT (reusing the session's reference when it can), the
@@ -612,13 +699,15 @@ impl Policy {
         let chunk_index = session.chunks();
 
         let t = Instant::now();
-        let (image_tokens, facts) =
+        let (image_tokens, mut facts, rows) =
             self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
         sync(&self.device)?;
         let vit = t.elapsed();
 
         let t = Instant::now();
-        let ctx = self.action_context(&image_tokens, &prepared)?;
+        let ctx = self
+            .run_prefix(session, &image_tokens, &prepared, opts, rows.as_deref(), &mut facts)
+            .inspect_err(|_| session.clear())?;
         sync(&self.device)?;
         let llm = t.elapsed();
 
@@ -657,3 +746,7 @@ impl Policy {
 #[cfg(test)]
 #[path = "policy_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+#[path = "policy_reuse_tests.rs"]
+mod reuse_tests;

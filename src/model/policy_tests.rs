@@ -6,17 +6,17 @@ use crate::model::test_util::max_rel_diff;
 use crate::model::weights::VISION;
 use rand::Rng;
 
-fn tiny() -> Policy {
+pub(super) fn tiny() -> Policy {
     Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap()
 }
 
-fn frame(seed: u64, size: usize) -> Vec<u8> {
+pub(super) fn frame(seed: u64, size: usize) -> Vec<u8> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..size * size * 3).map(|_| rng.random()).collect()
 }
 
 /// A frame that differs from `base` in the top-left quarter only.
-fn moved(base: &[u8], size: usize, seed: u64) -> Vec<u8> {
+pub(super) fn moved(base: &[u8], size: usize, seed: u64) -> Vec<u8> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = base.to_vec();
     for y in 0..size / 2 {
@@ -29,7 +29,7 @@ fn moved(base: &[u8], size: usize, seed: u64) -> Vec<u8> {
     out
 }
 
-fn obs<'a>(
+pub(super) fn obs<'a>(
     frames: &'a [Vec<u8>],
     size: usize,
     state: &'a [f32],
@@ -47,7 +47,7 @@ fn obs<'a>(
     }
 }
 
-fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
+pub(super) fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
     InferOptions {
         sampler: Sampler::Euler { steps: 10 },
         reuse,
@@ -55,7 +55,7 @@ fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
     }
 }
 
-const STATE: [f32; 5] = [0.1, -0.2, 0.3, 0.0, 0.5];
+pub(super) const STATE: [f32; 5] = [0.1, -0.2, 0.3, 0.0, 0.5];
 
 #[test]
 fn act_gives_finite_actions_reproducible_by_seed() {
@@ -93,6 +93,7 @@ fn rho_one_reproduces_the_full_forward_in_both_modes() {
             rho: 1.0,
             mode,
             refresh_every: 2,
+            ..Default::default()
         });
         let mut s = ReuseState::new();
         p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
@@ -124,6 +125,7 @@ fn reuse_of_an_unchanged_frame_matches_the_full_forward() {
             rho: 0.1,
             mode,
             refresh_every: 2,
+            ..Default::default()
         });
         let mut s = ReuseState::new();
         let full = p
@@ -150,6 +152,7 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
         rho: 0.4,
         mode: ReuseMode::Full,
         refresh_every: 2,
+        ..Default::default()
     });
     let mut s = ReuseState::new();
     p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))

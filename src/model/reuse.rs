@@ -5,9 +5,18 @@
 //! output (`full` mode). The first layer's stored keys are the reference that a *reuse*
 //! chunk compares its fresh first-layer keys with. A reuse chunk writes the rows it
 //! recomputed back, so the reference follows the scene between refreshes.
+//!
+//! With prefix reuse (`llm`), the state also keeps the prefix LLM's K/V of the image
+//! tokens, per layer: a reuse chunk then runs the Gemma prefix only over the image tokens
+//! the ViT recomputed plus the language tokens (see `GemmaStack::forward`).
+//!
+//! The drift rule turns a planned reuse chunk into a full one when the first-layer keys
+//! show that the scene moved too far from what the cache holds (see [`Drift`]).
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
+
+use super::gemma::KvCache;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -41,6 +50,67 @@ impl std::str::FromStr for ReuseMode {
     }
 }
 
+/// What the drift rule measures on a planned reuse chunk, from the cosine of every image
+/// token's fresh first-layer key to the cached one (per camera; the worst camera counts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriftMetric {
+    /// 1 - the mean key cosine.
+    KeyCosine,
+    /// The fraction of tokens whose key cosine is below [`CHANGED_COSINE`].
+    ChangedFraction,
+}
+
+impl DriftMetric {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DriftMetric::KeyCosine => "key-cosine",
+            DriftMetric::ChangedFraction => "changed-fraction",
+        }
+    }
+}
+
+impl std::str::FromStr for DriftMetric {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "key-cosine" => Ok(DriftMetric::KeyCosine),
+            "changed-fraction" => Ok(DriftMetric::ChangedFraction),
+            _ => Err(format!(
+                "unknown drift metric `{s}` (expected `changed-fraction` or `key-cosine`)"
+            )),
+        }
+    }
+}
+
+/// A token counts as changed when its first-layer key cosine to the cache is below this
+/// (the seed paper: most tokens of consecutive frames are above 0.98).
+pub const CHANGED_COSINE: f32 = 0.98;
+
+/// The drift rule: a planned reuse chunk whose drift (by `metric`) exceeds `threshold`
+/// runs as a full chunk (`FullReason::Drift`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DriftRule {
+    pub metric: DriftMetric,
+    pub threshold: f32,
+}
+
+impl DriftRule {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.threshold > 0.0 && self.threshold <= 2.0) {
+            return Err(format!(
+                "drift threshold must be in (0, 2], got {}",
+                self.threshold
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn fires(&self, drift: &Drift) -> bool {
+        drift.value(self.metric) > self.threshold
+    }
+}
+
 /// Token reuse settings; `None` where an option takes `Option<ReuseConfig>` disables reuse.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ReuseConfig {
@@ -49,6 +119,11 @@ pub struct ReuseConfig {
     pub mode: ReuseMode,
     /// A full chunk every this many chunks (2: the paper's odd/even alternation).
     pub refresh_every: u32,
+    /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
+    /// tokens the ViT recomputed plus every language token.
+    pub llm: bool,
+    /// Refresh early when the scene drifted (None: only `refresh_every` and key changes).
+    pub drift: Option<DriftRule>,
 }
 
 impl Default for ReuseConfig {
@@ -57,6 +132,8 @@ impl Default for ReuseConfig {
             rho: 0.4,
             mode: ReuseMode::Attention,
             refresh_every: 2,
+            llm: false,
+            drift: None,
         }
     }
 }
@@ -69,7 +146,10 @@ impl ReuseConfig {
         if self.refresh_every == 0 {
             return Err("reuse refresh_every must be at least 1".into());
         }
-        Ok(())
+        match &self.drift {
+            Some(d) => d.validate(),
+            None => Ok(()),
+        }
     }
 
     /// Tokens recomputed per image on a reuse chunk: ceil(rho * N).
@@ -105,6 +185,8 @@ pub enum FullReason {
     ImageSizeChanged,
     ModeChanged,
     ReuseDisabled,
+    /// The drift rule fired: the scene moved too far from the cache.
+    Drift,
 }
 
 impl FullReason {
@@ -117,6 +199,7 @@ impl FullReason {
             FullReason::ImageSizeChanged => "image_size_changed",
             FullReason::ModeChanged => "mode_changed",
             FullReason::ReuseDisabled => "reuse_disabled",
+            FullReason::Drift => "drift",
         }
     }
 }
@@ -156,6 +239,43 @@ impl VitCache {
     }
 }
 
+/// How far the scene moved from a session's cache, measured on a planned reuse chunk
+/// from the first-layer key cosines (each the worst camera's).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Drift {
+    /// 1 - mean cosine.
+    pub key_cosine: f32,
+    /// Fraction of tokens with cosine below [`CHANGED_COSINE`].
+    pub changed_fraction: f32,
+}
+
+impl Drift {
+    /// From the cosines of `cameras` consecutive runs of `per_camera` tokens.
+    pub fn measure(sims: &[f32], per_camera: usize) -> Drift {
+        let mut d = Drift {
+            key_cosine: 0.0,
+            changed_fraction: 0.0,
+        };
+        for cam in sims.chunks(per_camera.max(1)) {
+            let n = cam.len() as f32;
+            // NaN (a zero key) counts as fully changed.
+            let cos = |s: f32| if s.is_nan() { -1.0 } else { s };
+            let mean = cam.iter().map(|&s| cos(s)).sum::<f32>() / n;
+            let changed = cam.iter().filter(|&&s| !(s >= CHANGED_COSINE)).count() as f32 / n;
+            d.key_cosine = d.key_cosine.max(1.0 - mean);
+            d.changed_fraction = d.changed_fraction.max(changed);
+        }
+        d
+    }
+
+    pub fn value(&self, metric: DriftMetric) -> f32 {
+        match metric {
+            DriftMetric::KeyCosine => self.key_cosine,
+            DriftMetric::ChangedFraction => self.changed_fraction,
+        }
+    }
+}
+
 /// What the next chunk will be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ChunkPlan {
@@ -170,6 +290,8 @@ pub struct ReuseState {
     reuse_since_full: u32,
     key: Option<ReuseKey>,
     cache: Option<VitCache>,
+    /// Prefix reuse: the prefix LLM's image-token K/V per layer, as of the last chunk.
+    prefix: Option<KvCache>,
 }
 
 impl ReuseState {
@@ -185,6 +307,7 @@ impl ReuseState {
     /// Exact bytes of the stored tensors.
     pub fn size_bytes(&self) -> usize {
         self.cache.as_ref().map_or(0, VitCache::size_bytes)
+            + self.prefix.as_ref().map_or(0, KvCache::size_bytes)
     }
 
     pub fn cache(&self) -> Option<&VitCache> {
@@ -215,11 +338,24 @@ impl ReuseState {
     }
 
     /// Records a full chunk; `cache` is None when reuse is disabled (nothing is kept).
+    /// The prefix cache is dropped: a full chunk stores a new one after the prefix ran.
     pub fn store_full(&mut self, key: ReuseKey, cache: Option<VitCache>) {
         self.chunks += 1;
         self.reuse_since_full = 0;
         self.key = cache.as_ref().map(|_| key);
         self.cache = cache;
+        self.prefix = None;
+    }
+
+    /// Takes the prefix cache out for this chunk's prefix; `store_prefix` puts the new one
+    /// (or none, without prefix reuse) back.
+    pub fn take_prefix(&mut self) -> Option<KvCache> {
+        self.prefix.take()
+    }
+
+    /// Keeps the prefix K/V for the next chunk, only while a ViT cache is kept too.
+    pub fn store_prefix(&mut self, prefix: Option<KvCache>) {
+        self.prefix = prefix.filter(|_| self.cache.is_some());
     }
 
     /// Takes the cache out for a reuse chunk; `finish_reuse` puts the updated one back.
@@ -237,6 +373,7 @@ impl ReuseState {
     pub fn clear(&mut self) {
         self.key = None;
         self.cache = None;
+        self.prefix = None;
         self.reuse_since_full = 0;
     }
 }
@@ -253,6 +390,19 @@ pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {
                 ny += q * q;
             }
             dot / (nx.sqrt() * ny.sqrt()).max(1e-12)
+        })
+        .collect()
+}
+
+/// The rows a reuse chunk recomputes: per camera (`per_camera` consecutive cosines each),
+/// the `count` least similar tokens, as indices into all cameras' rows, camera by camera.
+pub fn select_rows(sims: &[f32], per_camera: usize, count: usize) -> Vec<u32> {
+    sims.chunks(per_camera.max(1))
+        .enumerate()
+        .flat_map(|(c, cam)| {
+            select_least_similar(cam, count)
+                .into_iter()
+                .map(move |i| (c * per_camera) as u32 + i)
         })
         .collect()
 }

@@ -11,7 +11,7 @@ use super::config::VisionConfig;
 use super::error::{ModelError, Result};
 use super::cpu::kernels;
 use super::cpu::linear::{self as dense, transposed};
-use super::reuse::{row_cosines, select_least_similar, LayerCache, ReuseMode, VitCache};
+use super::reuse::{row_cosines, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
 
 struct VitLayer {
@@ -47,12 +47,6 @@ pub struct Vit {
     post_ln: (Tensor, Tensor),
     proj_w: Tensor,
     proj_b: Tensor,
-}
-
-/// What `Vit::forward_reuse` reports back.
-pub struct ReuseResult {
-    pub tokens: Tensor,
-    pub recomputed: usize,
 }
 
 impl Vit {
@@ -218,44 +212,14 @@ impl Vit {
         Ok((self.head(&x)?, cache))
     }
 
-    /// Indices (into the [C*N] rows) of the ceil(rho*N) tokens per camera whose first-layer
-    /// keys moved most from the reference.
-    fn select(
-        &self,
-        x0: &Tensor,
-        reference: &Tensor,
-        cameras: usize,
-        per_image: usize,
-    ) -> Result<Tensor> {
-        let layer = &self.layers[0];
-        let k1 = dense::linear(
-            &self.layer_norm(x0, &layer.ln1)?,
-            &layer.w_k,
-            Some(&layer.b_k),
-            None,
-        )?;
-        let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
-        let old: Vec<f32> = reference.flatten_all()?.to_vec1()?;
-        let sims = row_cosines(&fresh, &old, self.cfg.width);
-        let n = self.cfg.tokens_per_image();
-        let mut rows = Vec::with_capacity(cameras * per_image);
-        for c in 0..cameras {
-            let picked = select_least_similar(&sims[c * n..(c + 1) * n], per_image);
-            rows.extend(picked.into_iter().map(|i| (c * n) as u32 + i));
-        }
-        Ok(Tensor::from_vec(rows, cameras * per_image, x0.device())?)
-    }
-
-    /// A reuse chunk: recomputes `per_image` tokens per camera in every layer against the
-    /// cached K/V, updating `cache` in place with the recomputed rows.
-    pub fn forward_reuse(
+    /// The first step of a planned reuse chunk: the embedded patches and the cosine of
+    /// every token's fresh first-layer key to the cache's reference, [C*N].
+    pub fn key_similarities(
         &self,
         patches: &Tensor,
         cameras: usize,
-        per_image: usize,
-        mode: ReuseMode,
-        cache: &mut VitCache,
-    ) -> Result<ReuseResult> {
+        cache: &VitCache,
+    ) -> Result<(Tensor, Vec<f32>)> {
         let n = self.cfg.tokens_per_image();
         if cache.layers.len() != self.layers.len() || cache.layers[0].k.dim(0)? != cameras * n {
             return Err(ModelError::Config(
@@ -263,7 +227,43 @@ impl Vit {
             ));
         }
         let x0 = self.embed(patches, cameras)?;
-        let rows = self.select(&x0, &cache.layers[0].k, cameras, per_image)?;
+        let layer = &self.layers[0];
+        let k1 = dense::linear(
+            &self.layer_norm(&x0, &layer.ln1)?,
+            &layer.w_k,
+            Some(&layer.b_k),
+            None,
+        )?;
+        let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
+        let old: Vec<f32> = cache.layers[0].k.flatten_all()?.to_vec1()?;
+        Ok((x0, row_cosines(&fresh, &old, self.cfg.width)))
+    }
+
+    /// A reuse chunk: recomputes the tokens `rows` (into the [C*N] rows; the same number
+    /// per camera, camera by camera, as `reuse::select_rows` gives) in every layer against
+    /// the cached K/V, updating `cache` in place with the recomputed rows. `x0` is the
+    /// embedding `key_similarities` returned.
+    pub fn forward_reuse(
+        &self,
+        x0: Tensor,
+        rows: &[u32],
+        cameras: usize,
+        mode: ReuseMode,
+        cache: &mut VitCache,
+    ) -> Result<Tensor> {
+        let n = self.cfg.tokens_per_image();
+        let per_camera = rows.len() / cameras.max(1);
+        let grouped = rows.len() == per_camera * cameras
+            && rows
+                .iter()
+                .enumerate()
+                .all(|(j, &r)| r as usize / n == j / per_camera.max(1));
+        if cache.layers.len() != self.layers.len() || x0.dim(0)? != cameras * n || !grouped {
+            return Err(ModelError::Config(
+                "reuse cache does not match the ViT".into(),
+            ));
+        }
+        let rows = Tensor::new(rows, x0.device())?;
         // attention mode carries every token's hidden state; full mode only the updated rows.
         let mut x = match mode {
             ReuseMode::Attention => x0,
@@ -305,9 +305,6 @@ impl Vit {
             ReuseMode::Attention => x,
             ReuseMode::Full => cache.layers.last().expect("depth > 0").inherited.clone(),
         };
-        Ok(ReuseResult {
-            tokens: self.head(&last)?,
-            recomputed: cameras * per_image,
-        })
+        self.head(&last)
     }
 }

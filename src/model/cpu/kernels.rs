@@ -445,6 +445,43 @@ pub fn scatter_rows(dst: &Tensor, rows: &Tensor, src: &Tensor) -> Result<Tensor>
     dst.scatter(&index, src, 0)
 }
 
+/// `dst` [heads, tokens, d] with the tokens `rows` of every head replaced by `src`
+/// [heads, rows.len(), d] (the head-major K/V layout of the Gemma stacks).
+pub fn scatter_tokens(dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
+    let (heads, tokens, d) = dst.dims3()?;
+    if src.dims3()? != (heads, rows.len(), d) {
+        candle_core::bail!(
+            "scatter_tokens: source {:?} for {} rows of {:?}",
+            src.dims(),
+            rows.len(),
+            dst.dims()
+        );
+    }
+    if let Some(&r) = rows.iter().find(|&&r| r as usize >= tokens) {
+        candle_core::bail!("scatter_tokens: row {r} of {tokens}");
+    }
+    let (dst, src) = (&dst.contiguous()?, &src.contiguous()?);
+    if let Some(mut out) = cpu_values(dst) {
+        let written = with_cpu_slice(src, |s| {
+            for h in 0..heads {
+                for (j, &r) in rows.iter().enumerate() {
+                    let at = (h * tokens + r as usize) * d;
+                    let from = (h * rows.len() + j) * d;
+                    out[at..at + d].copy_from_slice(&s[from..from + d]);
+                }
+            }
+        });
+        if written.is_some() {
+            return Tensor::from_vec(out, (heads, tokens, d), dst.device());
+        }
+    }
+    let index = Tensor::new(rows, dst.device())?
+        .reshape((1, rows.len(), 1))?
+        .broadcast_as((heads, rows.len(), d))?
+        .contiguous()?;
+    dst.scatter(&index, src, 1)
+}
+
 #[cfg(test)]
 #[path = "kernels_tests.rs"]
 mod tests;

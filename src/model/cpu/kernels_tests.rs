@@ -186,3 +186,31 @@ fn strided_inputs_are_made_contiguous() {
     let got = softmax_last_dim(&x).unwrap();
     assert!(crate::model::test_util::max_abs_diff(&got, &want) < 1e-6);
 }
+
+#[test]
+fn scatter_tokens_replaces_rows_of_every_head() {
+    let dev = Device::Cpu;
+    let dst = Tensor::zeros((2, 4, 3), DType::F32, &dev).unwrap();
+    let src = Tensor::arange(1f32, 13.0, &dev).unwrap().reshape((2, 2, 3)).unwrap();
+    let got = scatter_tokens(&dst, &[3, 0], &src).unwrap();
+    let want = dst
+        .scatter(
+            &Tensor::new(&[3u32, 0], &dev)
+                .unwrap()
+                .reshape((1, 2, 1))
+                .unwrap()
+                .broadcast_as((2, 2, 3))
+                .unwrap()
+                .contiguous()
+                .unwrap(),
+            &src,
+            1,
+        )
+        .unwrap();
+    assert_eq!(
+        got.to_vec3::<f32>().unwrap(),
+        want.to_vec3::<f32>().unwrap()
+    );
+    assert_eq!(got.get(1).unwrap().get(3).unwrap().to_vec1::<f32>().unwrap(), vec![7., 8., 9.]);
+    assert!(scatter_tokens(&dst, &[4], &src.narrow(1, 0, 1).unwrap()).is_err());
+}
