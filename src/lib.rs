@@ -14,6 +14,7 @@ pub mod metrics;
 pub mod model;
 pub mod model_args;
 pub mod serve;
+pub mod stats;
 /// Re-exported from the client crate, which load-tests with the same frames.
 pub use vla_client::synthetic;
 pub mod transport;

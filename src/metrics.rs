@@ -9,6 +9,7 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
+use crate::model::FullReason;
 
 /// Stage latency buckets, 0.5 ms to 10 s.
 pub const STAGE_BUCKETS: [f64; 15] = [
@@ -58,7 +59,7 @@ fn describe() {
     );
     describe_counter!(
         "vla_chunks_total",
-        "Action chunks by ViT kind (full or reuse)"
+        "Action chunks by ViT kind (full or reuse) and why a full chunk ran"
     );
     describe_counter!("vla_sessions_evicted_total", "Sessions removed, by reason");
     describe_gauge!("vla_sessions_active", "Open sessions");
@@ -82,9 +83,10 @@ fn describe() {
                 .increment(0);
         }
     }
-    for kind in ["full", "reuse"] {
-        counter!("vla_chunks_total", "kind" => kind).increment(0);
+    for reason in FullReason::ALL {
+        counter!("vla_chunks_total", "kind" => "full", "reason" => reason.as_str()).increment(0);
     }
+    counter!("vla_chunks_total", "kind" => "reuse", "reason" => "none").increment(0);
 }
 
 /// The `transport` label's values.
@@ -129,7 +131,9 @@ pub fn record_act(
     ] {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
-    counter!("vla_chunks_total", "kind" => r.output.reuse.kind.as_str()).increment(1);
+    let reason = r.output.reuse.full_reason.map_or("none", FullReason::as_str);
+    counter!("vla_chunks_total", "kind" => r.output.reuse.kind.as_str(), "reason" => reason)
+        .increment(1);
     let facts = r.output.reuse;
     histogram!("vla_tokens_recomputed_ratio")
         .record(facts.tokens_recomputed as f64 / facts.tokens_total.max(1) as f64);

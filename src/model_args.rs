@@ -3,6 +3,7 @@
 use anyhow::Context;
 use std::path::PathBuf;
 
+use crate::model::cpu::IsaChoice;
 use crate::model::{policy::default_device, LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -21,11 +22,17 @@ pub struct ModelArgs {
     /// Fitted two-step adaptor (adapter.safetensors); plain two-step Euler without one.
     #[arg(long, env = "VLA_ADAPTER")]
     pub adapter: Option<PathBuf>,
+    /// Instruction set of the CPU's element-wise kernels: `auto` (the best the CPU has),
+    /// or a ceiling: `avx512`, `avx2`, `scalar` (to compare them on one machine; gemm's
+    /// matmuls always take the CPU's best).
+    #[arg(long, env = "VLA_CPU_ISA", default_value = "auto")]
+    pub cpu_isa: IsaChoice,
 }
 
 impl ModelArgs {
     /// Loads the model on the default device (CUDA 0 when present, else the CPU).
     pub fn load(&self) -> anyhow::Result<Policy> {
+        crate::model::cpu::isa::set_limit(self.cpu_isa);
         let opts = LoadOptions {
             adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),

@@ -44,6 +44,7 @@ fn act(session: &str, seed: u8) -> pb::ActRequest {
         sampler: None,
         seed: Some(7),
         reuse: None,
+        llm_reuse: None,
     }
 }
 
@@ -516,4 +517,40 @@ fn the_readme_grpcurl_examples_are_valid_requests() {
             });
         }
     }
+}
+
+#[test]
+fn prefix_reuse_and_the_drift_rule_from_flags_and_per_request() {
+    let s = TestServer::start(&["--llm-reuse", "--drift-threshold", "0.5", "--refresh-every", "4"]);
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        let meta = c
+            .get_metadata(pb::GetMetadataRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        let r = meta.reuse.unwrap();
+        assert!(r.llm_reuse);
+        assert_eq!((r.drift_metric.as_str(), r.drift_threshold), ("changed-fraction", 0.5));
+
+        let facts = |r: pb::ActResponse| r.reuse.unwrap();
+        let first = facts(c.act(act("p", 3)).await.unwrap().into_inner());
+        assert_eq!(first.prefix_tokens_recomputed, first.prefix_tokens_total);
+        let second = facts(c.act(act("p", 3)).await.unwrap().into_inner());
+        assert_eq!(second.kind(), pb::ChunkKind::Reuse);
+        // The server's prefix reuse: 2 x ceil(0.4 x 64) image tokens plus the prompt's.
+        let prompt = second.prefix_tokens_total - 128;
+        assert_eq!(second.prefix_tokens_recomputed, 52 + prompt);
+        // Switched off by the request: the whole prefix runs.
+        let off = pb::ActRequest {
+            llm_reuse: Some(false),
+            ..act("p", 3)
+        };
+        let third = facts(c.act(off).await.unwrap().into_inner());
+        assert_eq!(third.kind(), pb::ChunkKind::Reuse);
+        assert_eq!(third.prefix_tokens_recomputed, third.prefix_tokens_total);
+        // A scene cut: the drift rule refreshes the chunk.
+        let cut = facts(c.act(act("p", 90)).await.unwrap().into_inner());
+        assert_eq!((cut.kind(), cut.full_reason.as_str()), (pb::ChunkKind::Full, "drift"));
+    });
 }

@@ -174,6 +174,38 @@ fn health_metadata_and_session_lifecycle() {
 }
 
 #[test]
+fn prefix_reuse_is_switched_per_request_and_reported() {
+    let s = start(&[]);
+    let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
+    let meta: Value = serde_json::from_str(&meta).unwrap();
+    assert_eq!(meta["reuse"]["llm_reuse"], false);
+    assert_eq!(meta["reuse"]["drift"], Value::Null);
+    let act = format!("{}/v1/sessions/llm/act", s.base());
+    let mut o = observation(3);
+    o["llm_reuse"] = json!(true);
+    let (status, first) = post(&act, &o.to_string());
+    assert_eq!(status, 200, "{first}");
+    assert_eq!(first["reuse"]["full_reason"], "cold");
+    let total = first["reuse"]["prefix_tokens_total"].as_u64().unwrap();
+    assert_eq!(first["reuse"]["prefix_tokens_recomputed"], total);
+    let (_, second) = post(&act, &o.to_string());
+    assert_eq!(second["reuse"]["kind"], "reuse");
+    assert!(second["reuse"].get("full_reason").is_none());
+    let lang = total - 128;
+    assert_eq!(second["reuse"]["prefix_tokens_recomputed"], 52 + lang);
+    let (_, third) = post(&act, &o.to_string());
+    assert_eq!(third["reuse"]["full_reason"], "periodic");
+    // Without the override the server's default (off) applies: a reuse chunk whose
+    // prefix runs whole.
+    let (_, fourth) = post(&act, &observation(3).to_string());
+    assert_eq!(fourth["reuse"]["kind"], "reuse");
+    assert_eq!(fourth["reuse"]["prefix_tokens_recomputed"], total);
+    o["llm_reuse"] = json!("yes");
+    let (status, err) = post(&act, &o.to_string());
+    assert_eq!(status, 400, "{err}");
+}
+
+#[test]
 fn bad_requests_name_the_field_and_the_server_keeps_serving() {
     let s = start(&[]);
     let act = format!("{}/v1/sessions/a/act", s.base());
@@ -255,8 +287,9 @@ fn metrics_expose_every_series_and_counts_grow() {
         "vla_stage_duration_seconds_bucket{stage=\"total\"",
         "vla_requests_total{transport=\"http\",outcome=\"ok\"}",
         "vla_requests_total{transport=\"http\",outcome=\"invalid\"}",
-        "vla_chunks_total{kind=\"full\"}",
-        "vla_chunks_total{kind=\"reuse\"}",
+        "vla_chunks_total{kind=\"full\",reason=\"cold\"}",
+        "vla_chunks_total{kind=\"full\",reason=\"drift\"}",
+        "vla_chunks_total{kind=\"reuse\",reason=\"none\"}",
         "vla_sessions_evicted_total{reason=\"ttl\"}",
         "vla_sessions_active",
         "vla_session_cache_bytes",

@@ -41,6 +41,8 @@ pub struct ActRequest {
     pub sampler: Option<Sampler>,
     pub seed: Option<u64>,
     pub reuse: ReuseOverride,
+    /// Prefix-LLM reuse for this request; None: the server's setting.
+    pub llm_reuse: Option<bool>,
 }
 
 /// A request's choice of temporal token reuse.
@@ -213,7 +215,10 @@ impl Engine {
         if !self.is_accepting() {
             return Err(EngineError::ShuttingDown);
         }
-        let reuse = req.reuse.apply(self.config.defaults.reuse)?;
+        let mut reuse = req.reuse.apply(self.config.defaults.reuse)?;
+        if let (Some(r), Some(llm)) = (reuse.as_mut(), req.llm_reuse) {
+            r.llm = llm;
+        }
         self.inflight.fetch_add(1, Ordering::SeqCst);
         let _inflight = Counted(&self.inflight);
         let entry = match session_id {

@@ -99,6 +99,7 @@ fn request(prompt: &str) -> ActRequest {
         sampler: None,
         seed: None,
         reuse: Default::default(),
+        llm_reuse: None,
     }
 }
 
@@ -267,6 +268,7 @@ fn frames_request(seed: u8) -> ActRequest {
         sampler: None,
         seed: Some(1),
         reuse: Default::default(),
+        llm_reuse: None,
     }
 }
 
@@ -302,6 +304,7 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         sampler: None,
         seed: None,
         reuse: Default::default(),
+        llm_reuse: None,
     };
     assert!(matches!(
         e.act(Some("b"), bad, None).await,

@@ -52,10 +52,15 @@ fn gemma_layer(g: &super::config::GemmaConfig, t: f64, keys: f64, kv_only: bool)
 
 /// The prefix LLM over `tokens` prefix tokens (image + language).
 pub fn prefix(cfg: &ModelConfig, tokens: usize) -> f64 {
-    let t = tokens as f64;
+    prefix_rows(cfg, tokens, tokens)
+}
+
+/// The prefix LLM recomputing `rows` of its `tokens` tokens (prefix reuse: the image
+/// tokens the ViT recomputed plus the language tokens), attending to all `tokens`.
+pub fn prefix_rows(cfg: &ModelConfig, rows: usize, tokens: usize) -> f64 {
     let depth = cfg.vlm.depth;
     (0..depth)
-        .map(|i| gemma_layer(&cfg.vlm, t, t, i + 1 == depth))
+        .map(|i| gemma_layer(&cfg.vlm, rows as f64, tokens as f64, i + 1 == depth))
         .sum()
 }
 
@@ -83,5 +88,9 @@ mod tests {
         // small: about 18 GFLOP for two cameras.
         assert!((full / 1e9 - 18.4).abs() < 1.0, "{}", full / 1e9);
         assert!(prefix(&cfg, 560) > expert_step(&cfg, 561) * 10.0);
+        // Prefix reuse at rho 0.4: 2 x 103 image tokens + 48 language tokens of 560.
+        let reuse = prefix_rows(&cfg, 254, 560);
+        assert!(reuse < 0.5 * prefix(&cfg, 560) && reuse > 0.4 * prefix(&cfg, 560));
+        assert_eq!(prefix_rows(&cfg, 560, 560), prefix(&cfg, 560));
     }
 }

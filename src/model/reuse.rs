@@ -190,6 +190,17 @@ pub enum FullReason {
 }
 
 impl FullReason {
+    pub const ALL: [FullReason; 8] = [
+        FullReason::Cold,
+        FullReason::Periodic,
+        FullReason::PromptChanged,
+        FullReason::CamerasChanged,
+        FullReason::ImageSizeChanged,
+        FullReason::ModeChanged,
+        FullReason::ReuseDisabled,
+        FullReason::Drift,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             FullReason::Cold => "cold",

@@ -190,6 +190,7 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
             Some(r) if r.rho == 0.0 => ReuseOverride::Default,
             Some(r) => ReuseOverride::Rho(r.rho),
         },
+        llm_reuse: msg.llm_reuse,
     })
 }
 
@@ -219,6 +220,8 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             tokens_recomputed: o.reuse.tokens_recomputed as u32,
             tokens_total: o.reuse.tokens_total as u32,
             full_reason: o.reuse.full_reason.map_or("", |r| r.as_str()).into(),
+            prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed as u32,
+            prefix_tokens_total: o.reuse.prefix_tokens_total as u32,
         }),
         prompt_truncated: o.prompt_truncated,
     }
@@ -288,6 +291,9 @@ impl PolicyService for PolicyGrpc {
                     rho: r.rho,
                     mode: r.mode.as_str().into(),
                     refresh_every: r.refresh_every,
+                    llm_reuse: r.llm,
+                    drift_metric: r.drift.map_or("", |d| d.metric.as_str()).into(),
+                    drift_threshold: r.drift.map_or(0.0, |d| d.threshold),
                 },
                 None => pb::ReuseSettings::default(),
             }),

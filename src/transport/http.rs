@@ -75,6 +75,9 @@ pub struct ActBody {
     /// `false` recomputes every vision token; a number in (0, 1] is this request's rho.
     #[serde(default)]
     pub reuse: Option<serde_json::Value>,
+    /// Prefix-LLM token reuse for this request; the server's setting when absent.
+    #[serde(default)]
+    pub llm_reuse: Option<bool>,
 }
 
 impl ActBody {
@@ -115,6 +118,7 @@ impl ActBody {
                     ))
                 }
             },
+            llm_reuse: self.llm_reuse,
         })
     }
 }
@@ -134,6 +138,11 @@ pub struct ReuseBody {
     pub kind: String,
     pub tokens_recomputed: usize,
     pub tokens_total: usize,
+    pub prefix_tokens_recomputed: usize,
+    pub prefix_tokens_total: usize,
+    /// Why the chunk ran in full (absent on a reuse chunk).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_reason: Option<String>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -176,6 +185,9 @@ impl ActReply {
                 kind: o.reuse.kind.as_str().into(),
                 tokens_recomputed: o.reuse.tokens_recomputed,
                 tokens_total: o.reuse.tokens_total,
+                prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed,
+                prefix_tokens_total: o.reuse.prefix_tokens_total,
+                full_reason: o.reuse.full_reason.map(|r| r.as_str().into()),
             },
             prompt_truncated: o.prompt_truncated,
         }
@@ -198,7 +210,10 @@ async fn metadata(State(e): State<Arc<Engine>>) -> Json<serde_json::Value> {
     let d = e.config().defaults;
     // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
     let reuse = d.reuse.map(|r| {
-        serde_json::json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode, "refresh_every": r.refresh_every})
+        let drift = r.drift.map(|d| {
+            serde_json::json!({"metric": d.metric, "threshold": (d.threshold as f64 * 1e6).round() / 1e6})
+        });
+        serde_json::json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode, "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
     });
     Json(serde_json::json!({
         "model": e.backend().metadata(),

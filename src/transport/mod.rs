@@ -28,9 +28,7 @@ pub struct AppState {
 }
 
 /// A duration in milliseconds, as every transport reports timings.
-pub(crate) fn ms(d: std::time::Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
+pub(crate) use crate::stats::ms;
 
 impl FromRef<AppState> for Arc<Engine> {
     fn from_ref(app: &AppState) -> Arc<Engine> {

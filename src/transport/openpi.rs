@@ -204,6 +204,7 @@ impl OpenpiMapping {
             sampler: None,
             seed: None,
             reuse: Default::default(),
+            llm_reuse: None,
         };
         Ok((req, layout.action_dim))
     }
@@ -277,6 +278,20 @@ pub fn result(
                     Value::from(o.reuse.tokens_recomputed as u64),
                 ),
                 ("tokens_total", Value::from(o.reuse.tokens_total as u64)),
+                (
+                    "prefix_tokens_recomputed",
+                    Value::from(o.reuse.prefix_tokens_recomputed as u64),
+                ),
+                (
+                    "prefix_tokens_total",
+                    Value::from(o.reuse.prefix_tokens_total as u64),
+                ),
+                (
+                    "full_reason",
+                    o.reuse
+                        .full_reason
+                        .map_or(Value::Nil, |r| Value::from(r.as_str())),
+                ),
             ]),
         ),
     ])

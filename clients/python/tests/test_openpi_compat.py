@@ -9,7 +9,7 @@ from openpi_client import websocket_client_policy
 
 
 def reuse_chunks(server) -> float:
-    m = re.search(r'^vla_chunks_total\{kind="reuse"\} (\S+)$', server.metrics(), re.M)
+    m = re.search(r'^vla_chunks_total\{kind="reuse",reason="none"\} (\S+)$', server.metrics(), re.M)
     assert m, "vla_chunks_total{kind=reuse} missing from /metrics"
     return float(m.group(1))
 

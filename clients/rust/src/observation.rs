@@ -102,6 +102,7 @@ pub struct Observation {
     pub(crate) sampler: Option<Sampler>,
     pub(crate) seed: Option<u64>,
     pub(crate) reuse: Option<pb::ReuseOverride>,
+    pub(crate) llm_reuse: Option<bool>,
 }
 
 impl Observation {
@@ -152,6 +153,12 @@ impl Observation {
         self
     }
 
+    /// Prefix-LLM token reuse on or off for this request (the server's setting otherwise).
+    pub fn llm_reuse(mut self, on: bool) -> Observation {
+        self.llm_reuse = Some(on);
+        self
+    }
+
     /// Bytes of image data this observation carries.
     pub fn wire_bytes(&self) -> usize {
         self.inner.images.values().map(|i| i.data.len()).sum()
@@ -170,6 +177,7 @@ impl Observation {
             }),
             seed: self.seed,
             reuse: self.reuse,
+            llm_reuse: self.llm_reuse,
         }
     }
 }

@@ -85,7 +85,9 @@ fn fused(
     }
     let (xs, x0, xst) = cpu_rows(x)?;
     let (ws, w0, _) = cpu_rows(w)?;
-    let threads = candle_core::utils::get_num_threads();
+    // rayon's own count (cached); candle's `get_num_threads` re-reads /proc/cpuinfo on
+    // every call on machines without CPU capacity files.
+    let threads = rayon::current_num_threads();
     let parallelism = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {

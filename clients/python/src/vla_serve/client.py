@@ -31,6 +31,8 @@ class Metadata:
     reuse_rho: float
     reuse_mode: str
     refresh_every: int
+    #: prefix-LLM token reuse on reuse chunks
+    llm_reuse: bool
     # Actions of each chunk the policy was trained to execute (LeRobot's n_action_steps).
     action_steps: int
 
@@ -47,6 +49,9 @@ class ActResult:
     reuse_kind: str
     tokens_recomputed: int
     tokens_total: int
+    #: prefix-LLM tokens (image and language) recomputed, of the whole prefix
+    prefix_tokens_recomputed: int
+    prefix_tokens_total: int
     #: why a full chunk was computed ("cold", "periodic", ...); "" on a reuse chunk
     full_reason: str
     prompt_truncated: bool
@@ -140,6 +145,7 @@ class PolicyClient:
             reuse_rho=m.reuse.rho,
             reuse_mode=m.reuse.mode,
             refresh_every=m.reuse.refresh_every,
+            llm_reuse=m.reuse.llm_reuse,
             action_steps=m.action_steps or m.action_horizon,
         )
         return self._meta
@@ -161,11 +167,13 @@ class PolicyClient:
         sampler: Optional[str] = None,
         seed: Optional[int] = None,
         reuse: Optional[Union[bool, float]] = None,
+        llm_reuse: Optional[bool] = None,
     ) -> ActResult:
         """One action chunk. ``images`` by the model's camera names (see ``metadata()``);
         an unknown session id starts cold on the server. ``sampler``: ``two-step``,
         ``euler`` or ``euler-N``; ``reuse``: ``False`` recomputes every vision token, a
-        float in (0, 1] is this request's rho; None keeps the server's settings."""
+        float in (0, 1] is this request's rho; ``llm_reuse`` turns prefix-LLM token reuse
+        on or off for this request; None keeps the server's settings."""
         sid = session or self.session
         obs = pb.Observation(
             state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
@@ -177,6 +185,8 @@ class PolicyClient:
                 pb.Image(height=a.shape[0], width=a.shape[1], encoding=pb.IMAGE_ENCODING_RGB8, data=a.tobytes())
             )
         req = pb.ActRequest(session_id=sid, observation=obs, seed=seed)
+        if llm_reuse is not None:
+            req.llm_reuse = bool(llm_reuse)
         s = _sampler(sampler)
         if s is not None:
             req.sampler.CopyFrom(s)
@@ -232,6 +242,8 @@ def _result(r: pb.ActResponse) -> ActResult:
         reuse_kind="reuse" if r.reuse.kind == pb.CHUNK_KIND_REUSE else "full",
         tokens_recomputed=r.reuse.tokens_recomputed,
         tokens_total=r.reuse.tokens_total,
+        prefix_tokens_recomputed=r.reuse.prefix_tokens_recomputed,
+        prefix_tokens_total=r.reuse.prefix_tokens_total,
         full_reason=r.reuse.full_reason,
         prompt_truncated=r.prompt_truncated,
     )

@@ -93,18 +93,20 @@ class ReuseOverride(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse")
+    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     REUSE_FIELD_NUMBER: _ClassVar[int]
+    LLM_REUSE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
     sampler: SamplerOverride
     seed: int
     reuse: ReuseOverride
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ...) -> None: ...
+    llm_reuse: bool
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ...) -> None: ...
 
 class StageTimings(_message.Message):
     __slots__ = ("queue_ms", "decode_ms", "vit_ms", "llm_ms", "action_ms", "total_ms")
@@ -123,16 +125,20 @@ class StageTimings(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., vit_ms: _Optional[float] = ..., llm_ms: _Optional[float] = ..., action_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ReuseFacts(_message.Message):
-    __slots__ = ("kind", "tokens_recomputed", "tokens_total", "full_reason")
+    __slots__ = ("kind", "tokens_recomputed", "tokens_total", "full_reason", "prefix_tokens_recomputed", "prefix_tokens_total")
     KIND_FIELD_NUMBER: _ClassVar[int]
     TOKENS_RECOMPUTED_FIELD_NUMBER: _ClassVar[int]
     TOKENS_TOTAL_FIELD_NUMBER: _ClassVar[int]
     FULL_REASON_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_TOKENS_RECOMPUTED_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_TOKENS_TOTAL_FIELD_NUMBER: _ClassVar[int]
     kind: ChunkKind
     tokens_recomputed: int
     tokens_total: int
     full_reason: str
-    def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ...) -> None: ...
+    prefix_tokens_recomputed: int
+    prefix_tokens_total: int
+    def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ..., prefix_tokens_recomputed: _Optional[int] = ..., prefix_tokens_total: _Optional[int] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated")
@@ -155,16 +161,22 @@ class ActResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ...) -> None: ...
 
 class ReuseSettings(_message.Message):
-    __slots__ = ("enabled", "rho", "mode", "refresh_every")
+    __slots__ = ("enabled", "rho", "mode", "refresh_every", "llm_reuse", "drift_metric", "drift_threshold")
     ENABLED_FIELD_NUMBER: _ClassVar[int]
     RHO_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     REFRESH_EVERY_FIELD_NUMBER: _ClassVar[int]
+    LLM_REUSE_FIELD_NUMBER: _ClassVar[int]
+    DRIFT_METRIC_FIELD_NUMBER: _ClassVar[int]
+    DRIFT_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     enabled: bool
     rho: float
     mode: str
     refresh_every: int
-    def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ..., mode: _Optional[str] = ..., refresh_every: _Optional[int] = ...) -> None: ...
+    llm_reuse: bool
+    drift_metric: str
+    drift_threshold: float
+    def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ..., mode: _Optional[str] = ..., refresh_every: _Optional[int] = ..., llm_reuse: _Optional[bool] = ..., drift_metric: _Optional[str] = ..., drift_threshold: _Optional[float] = ...) -> None: ...
 
 class Metadata(_message.Message):
     __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer", "action_steps")

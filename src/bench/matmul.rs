@@ -1,0 +1,76 @@
+//! The matmul reference: dense f32 matmul throughput at the model's own layer shapes,
+//! measured in the same run as the stages, so a stage's GFLOP/s reads as a fraction of
+//! what the machine's matmul reaches right now.
+
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use std::time::Instant;
+
+use crate::model::ModelConfig;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MatmulRef {
+    /// Which layer's shape: `vit_mlp`, `llm_mlp` or `expert_mlp`.
+    pub shape: &'static str,
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub gflops: f64,
+}
+
+/// Best of `reps` runs of a [m, k] x [k, n] matmul, so a moment of load from elsewhere on
+/// a shared machine does not lower the figure.
+pub fn gflops(device: &Device, m: usize, k: usize, n: usize, reps: usize) -> anyhow::Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), device)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), device)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t = Instant::now();
+        let _ = a.matmul(&b)?;
+        device.synchronize()?;
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (m * k * n) as f64 / best / 1e9)
+}
+
+/// The shapes of each stage's largest matmul: the ViT MLP's first layer over every image
+/// token, the prefix LLM's fused gate/up projection over `prefix_tokens`, and the action
+/// expert's over the horizon.
+pub fn shapes(cfg: &ModelConfig, cameras: usize, prefix_tokens: usize) -> [(&'static str, usize, usize, usize); 3] {
+    let v = &cfg.vision;
+    [
+        ("vit_mlp", cameras * v.tokens_per_image(), v.width, v.mlp_dim),
+        ("llm_mlp", prefix_tokens, cfg.vlm.width, 2 * cfg.vlm.mlp_dim),
+        ("expert_mlp", cfg.action_horizon, cfg.expert.width, 2 * cfg.expert.mlp_dim),
+    ]
+}
+
+/// Measures every shape; with `better_of`, keeps the higher of the two runs per shape.
+pub fn measure(
+    device: &Device,
+    cfg: &ModelConfig,
+    cameras: usize,
+    prefix_tokens: usize,
+    better_of: Option<&[MatmulRef]>,
+) -> anyhow::Result<Vec<MatmulRef>> {
+    shapes(cfg, cameras, prefix_tokens)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (shape, m, k, n))| {
+            let g = gflops(device, m, k, n, 30)?;
+            let earlier = better_of.and_then(|b| b.get(i)).map_or(0.0, |r| r.gflops);
+            Ok(MatmulRef {
+                shape,
+                m,
+                k,
+                n,
+                gflops: g.max(earlier),
+            })
+        })
+        .collect()
+}
+
+/// The reference of one shape (0 when it was not measured).
+pub fn of(refs: &[MatmulRef], shape: &str) -> f64 {
+    refs.iter().find(|r| r.shape == shape).map_or(0.0, |r| r.gflops)
+}

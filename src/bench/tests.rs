@@ -1,0 +1,123 @@
+use super::*;
+use candle_core::Device;
+
+fn args(rows: &[&str]) -> BenchArgs {
+    BenchArgs {
+        model: ModelArgs {
+            name: "tiny".into(),
+            tokenizer: None,
+            adapter: None,
+            cpu_isa: Default::default(),
+        },
+        acts: 4,
+        warmup: 1,
+        rho: 0.4,
+        refresh_every: 2,
+        change_fraction: 0.3,
+        prompt: "go".into(),
+        seed: 1,
+        rows: rows.iter().map(|s| s.to_string()).collect(),
+        json: None,
+        drift_study: false,
+        study_changes: vec![0.1, 0.6],
+        study_refresh: vec![2, 4],
+        drift_metric: DriftMetric::ChangedFraction,
+        drift_threshold: 0.3,
+    }
+}
+
+#[test]
+fn bench_on_tiny_reports_every_row() {
+    let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
+    let r = run_bench(&policy, &args(&[])).unwrap();
+    assert_eq!(r.rows.len(), ROWS.len());
+    let base = &r.rows[0];
+    assert_eq!(base.action_rel_l2, 0.0);
+    assert_eq!(base.tokens_recomputed, 1.0);
+    assert_eq!(base.prefix_tokens_recomputed, 1.0);
+    let row = |n: &str| r.rows.iter().find(|x| x.name == n).unwrap();
+    let reuse = row("reuse-full");
+    // Alternating full / reuse at rho 0.4: (1 + 26/64) / 2 of the tokens.
+    assert!((reuse.tokens_recomputed - (1.0 + 26.0 / 64.0) / 2.0).abs() < 1e-9);
+    assert!(
+        reuse.vit_reuse_ms.is_some()
+            && reuse.vit_cosine > 0.5
+            && reuse.vit_cosine <= 1.0 + 1e-6
+    );
+    assert_eq!(reuse.prefix_tokens_recomputed, 1.0);
+    assert!(reuse.llm_reuse_ms.is_none());
+    // Prefix reuse: every other chunk recomputes 2 x 26 image tokens plus the prompt's.
+    let llm = row("both-full-llm");
+    let prompt = 1 + "go\n".len();
+    let partial = (52 + prompt) as f64 / (128 + prompt) as f64;
+    assert!((llm.prefix_tokens_recomputed - (1.0 + partial) / 2.0).abs() < 1e-9);
+    assert!(llm.llm_reuse_ms.is_some() && llm.llm_reuse_gflops.is_some());
+    assert!(row("two-step").action_rel_l2 > 0.0);
+    assert_eq!(r.matmul.len(), 3);
+    assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
+    assert_eq!(r.machine.kernels_isa, Isa::active().to_string());
+    let md = markdown(&r);
+    assert!(md.contains("| both-attention | attention | - | 2 |"), "{md}");
+    assert!(md.contains("| both-full-llm | full | on | 2 |"), "{md}");
+    assert!(md.contains("gemm kernel"));
+    let json: serde_json::Value = serde_json::to_value(&r).unwrap();
+    for key in [
+        "name",
+        "reuse_mode",
+        "llm_reuse",
+        "steps",
+        "vit_ms",
+        "llm_ms",
+        "llm_reuse_ms",
+        "action_ms",
+        "total_ms",
+        "fps",
+        "vit_gflops",
+        "tokens_recomputed",
+        "prefix_tokens_recomputed",
+        "action_rel_l2",
+        "vit_cosine",
+    ] {
+        assert!(json["rows"][0].get(key).is_some(), "{key}");
+    }
+    assert!(json["machine"]["cpu"].is_string());
+    assert!(json["matmul_gflops"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn unknown_rows_are_refused_and_a_selection_keeps_the_baseline() {
+    let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
+    let err = run_bench(&policy, &args(&["both"])).unwrap_err().to_string();
+    assert!(err.contains("unknown bench row `both`"), "{err}");
+    let r = run_bench(&policy, &args(&["both-full"])).unwrap();
+    let names: Vec<&str> = r.rows.iter().map(|x| x.name.as_str()).collect();
+    assert_eq!(names, vec!["baseline", "both-full"]);
+}
+
+#[test]
+fn drift_study_sweeps_and_the_rule_refreshes_fast_scenes() {
+    let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
+    let mut a = args(&[]);
+    a.acts = 8;
+    let r = drift::run(&policy, &a).unwrap();
+    // 2 change fractions x 2 refresh periods x with / without the rule.
+    assert_eq!(r.rows.len(), 8);
+    for row in &r.rows {
+        assert!(row.total_ms > 0.0 && row.rel_l2_to_baseline > 0.0);
+        if !row.drift_rule {
+            assert_eq!(row.drift_full, 0);
+        }
+        assert!(row.full_share >= 1.0 / row.refresh_every as f64 - 1e-9);
+    }
+    // At 60 % change the changed fraction exceeds the 0.3 threshold: the rule refreshes.
+    let fast = r
+        .rows
+        .iter()
+        .find(|x| x.change_target == 0.6 && x.refresh_every == 4 && x.drift_rule)
+        .unwrap();
+    assert!(fast.drift_full > 0, "{fast:?}");
+    assert_eq!(r.predictors.len(), 2);
+    assert!(r.predictors.iter().all(|p| p.samples > 0));
+    let md = drift::markdown(&r);
+    assert!(md.contains("| metric | Pearson | Spearman |"));
+}
