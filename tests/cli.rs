@@ -30,6 +30,8 @@ fn bench_writes_the_ablation_table_and_json() {
         "two-step",
         "both-attention",
         "both-full",
+        "both-attention-llm",
+        "both-full-llm",
     ] {
         assert!(
             stdout.contains(&format!("| {row} |")),
@@ -39,7 +41,9 @@ fn bench_writes_the_ablation_table_and_json() {
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(report["preset"], "tiny");
     let rows = report["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 6);
+    assert_eq!(rows.len(), 8);
+    assert!(rows[7]["llm_reuse_ms"].as_f64().is_some());
+    assert!(stdout.contains("gemm kernel") && stdout.contains("expert_mlp"));
     assert!(rows.iter().all(|r| r["total_ms"].as_f64().unwrap() > 0.0));
     assert!(rows[0]["vit_full_ms"].as_f64().is_some() && rows[0]["vit_reuse_ms"].is_null());
     assert!(rows[1]["vit_reuse_ms"].as_f64().is_some());

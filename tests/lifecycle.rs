@@ -24,6 +24,7 @@ fn request(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActReques
         sampler,
         seed: Some(1),
         reuse: None,
+        llm_reuse: None,
     }
 }
 
