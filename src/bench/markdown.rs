@@ -40,11 +40,11 @@ pub fn markdown(r: &Report) -> String {
         s += &format!(" {} [{}x{}x{}] {:.1} GFLOP/s;", m.shape, m.m, m.k, m.n, m.gflops);
     }
     s += "\n\n";
-    s += "| row | reuse | prefix reuse | steps | ViT ms | ViT full / reuse ms | LLM ms | LLM full / reuse ms | action ms | total ms | FPS | ViT GFLOP/s full / reuse | LLM GFLOP/s full / reuse | tokens recomputed ViT / LLM | action rel L2 | ViT cosine |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+    s += "| row | reuse | prefix reuse | steps | ViT ms | ViT full / reuse ms | LLM ms | LLM full / reuse ms | action ms | total ms | cycle ms | FPS | ViT GFLOP/s full / reuse | LLM GFLOP/s full / reuse | tokens recomputed ViT / LLM | action rel L2 | ViT cosine |\n";
+    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     for row in &r.rows {
         s += &format!(
-            "| {} | {} | {} | {} | {:.1} | {} / {} | {:.1} | {} / {} | {:.1} | {:.1} | {:.2} | {:.1} / {} | {:.1} / {} | {:.1} / {:.1} % | {:.4} | {:.4} |\n",
+            "| {} | {} | {} | {} | {:.1} | {} / {} | {:.1} | {} / {} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} / {} | {:.1} / {} | {:.1} / {:.1} % | {:.4} | {:.4} |\n",
             row.name,
             row.reuse_mode.as_deref().unwrap_or("-"),
             if row.llm_reuse { "on" } else { "-" },
@@ -57,6 +57,7 @@ pub fn markdown(r: &Report) -> String {
             opt(row.llm_reuse_ms),
             row.action_ms,
             row.total_ms,
+            row.cycle_ms,
             row.fps,
             row.vit_gflops,
             opt(row.vit_reuse_gflops),
@@ -102,9 +103,9 @@ pub fn markdown(r: &Report) -> String {
         );
         for x in r.rows.iter().filter(|x| x.name.starts_with("both")) {
             s += &format!(
-                "- {}: total {:.2}x faster than baseline (action rel L2 {:.4})\n",
+                "- {}: {:.2}x faster than baseline over its refresh cycle (action rel L2 {:.4})\n",
                 x.name,
-                b.total_ms / x.total_ms,
+                b.cycle_ms / x.cycle_ms,
                 x.action_rel_l2
             );
         }

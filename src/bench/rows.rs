@@ -58,7 +58,13 @@ pub struct Row {
     pub llm_full_ms: Option<f64>,
     pub llm_reuse_ms: Option<f64>,
     pub action_ms: f64,
+    /// Median over all measured Acts.
     pub total_ms: f64,
+    /// The mean Act time over the refresh cycle: the median full-chunk Act and the median
+    /// reuse-chunk Act weighted by how often each ran (the plain median is just the
+    /// reuse chunk's time once reuse chunks are the majority, e.g. refresh every 4).
+    pub cycle_ms: f64,
+    /// Acts per second at `cycle_ms`.
     pub fps: f64,
     /// Full-chunk ViT GFLOP/s (analytic FLOPs over measured time).
     pub vit_gflops: f64,
@@ -193,6 +199,17 @@ fn summarise(
         }
     }
     let total = median(&of(&|o| ms(o.timings.total))).unwrap();
+    let total_of = |k: ChunkKind| -> Vec<f64> {
+        outs.iter()
+            .filter(|o| o.reuse.kind == k)
+            .map(|o| ms(o.timings.total))
+            .collect()
+    };
+    let full_share = total_of(ChunkKind::Full).len() as f64 / outs.len() as f64;
+    let cycle = match (median(&total_of(ChunkKind::Full)), median(&total_of(ChunkKind::Reuse))) {
+        (Some(f), Some(r)) => full_share * f + (1.0 - full_share) * r,
+        _ => total,
+    };
     let action = median(&of(&|o| ms(o.timings.action))).unwrap();
     let vit_full_ms = median(&vit_of(ChunkKind::Full));
     let vit_reuse_ms = median(&vit_of(ChunkKind::Reuse));
@@ -214,7 +231,8 @@ fn summarise(
         llm_reuse_ms,
         action_ms: action,
         total_ms: total,
-        fps: 1e3 / total,
+        cycle_ms: cycle,
+        fps: 1e3 / cycle,
         vit_gflops: vit_full_ms.map_or(0.0, |t| full_flops / t / 1e6),
         vit_reuse_gflops: vit_reuse_ms.zip(reuse_flops).map(|(t, f)| f / t / 1e6),
         llm_gflops: llm_full_ms.map_or(0.0, |t| llm_flops / t / 1e6),

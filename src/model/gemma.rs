@@ -8,6 +8,7 @@ use super::cpu::attention;
 use super::config::GemmaConfig;
 use super::error::Result;
 use super::cpu::kernels;
+use super::cpu::rope;
 use super::cpu::linear::{self as dense, transposed};
 use super::weights::Weights;
 
@@ -282,19 +283,8 @@ impl GemmaStack {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
-            let qkv = dense::linear(&h, &layer.w_qkv, None, None)?
-                .reshape((t, heads + 2 * kv, hd))?
-                .transpose(0, 1)?
-                .contiguous()?;
-            let rope = |z: Tensor| -> Result<Tensor> {
-                Ok(
-                    candle_nn::rotary_emb::rope(&z.unsqueeze(0)?.contiguous()?, &cos, &sin)?
-                        .squeeze(0)?,
-                )
-            };
-            let q = rope(qkv.narrow(0, 0, heads)?)?;
-            let k = rope(qkv.narrow(0, heads, kv)?)?;
-            let v = qkv.narrow(0, heads + kv, kv)?.contiguous()?;
+            let qkv = dense::linear(&h, &layer.w_qkv, None, None)?;
+            let (q, k, v) = rope::split_heads_rope(&qkv, heads, kv, hd, &cos, &sin)?;
             // The keys and values this layer's queries attend to.
             let (k_all, v_all) = match &mut context {
                 Context::None => (k.clone(), v.clone()),

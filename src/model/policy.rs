@@ -682,6 +682,18 @@ impl Policy {
         obs: &Observation,
         opts: &InferOptions,
     ) -> Result<InferOutput> {
+        // On a rayon worker, every parallel kernel of the Act forks from the thread that
+        // runs it; called from elsewhere, each would be injected into the pool while this
+        // thread sleeps on a latch, two context switches per kernel (hundreds per Act).
+        rayon::scope(|_| self.infer_here(session, obs, opts))
+    }
+
+    fn infer_here(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        opts: &InferOptions,
+    ) -> Result<InferOutput> {
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;

@@ -35,7 +35,8 @@ struct LayerOut {
     out: Tensor,
     k: Tensor,
     v: Tensor,
-    attn: Tensor,
+    /// The attention block's projected output, kept for `attention`-mode reuse.
+    attn: Option<Tensor>,
 }
 
 pub struct Vit {
@@ -161,19 +162,39 @@ impl Vit {
         ))
     }
 
+    /// The attention block's output projection plus the residual `x`, and the projection
+    /// alone when `keep` (what `attention`-mode reuse inherits); without it the residual
+    /// is accumulated in the same gemm.
+    fn attention_out(
+        &self,
+        layer: &VitLayer,
+        attended: &Tensor,
+        x: &Tensor,
+        keep: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        if keep {
+            let attn = dense::linear(attended, &layer.w_o, Some(&layer.b_o), None)?;
+            return Ok(((x + &attn)?, Some(attn)));
+        }
+        let h = dense::linear(attended, &layer.w_o, Some(&layer.b_o), Some(x))?;
+        Ok((h, None))
+    }
+
     /// `k` and `v` come back as column views of the fused qkv matrix; a caller that keeps
-    /// them makes them contiguous.
-    fn layer_full(&self, layer: &VitLayer, x: &Tensor, cameras: usize) -> Result<LayerOut> {
+    /// them makes them contiguous. `attn` is kept with `keep_attn`.
+    fn layer_full(
+        &self,
+        layer: &VitLayer,
+        x: &Tensor,
+        cameras: usize,
+        keep_attn: bool,
+    ) -> Result<LayerOut> {
         let h = self.layer_norm(x, &layer.ln1)?;
         let qkv = dense::linear(&h, &layer.w_qkv, Some(&layer.b_qkv), None)?;
         let (q, k, v) = self.split_qkv(&qkv)?;
-        let attn = dense::linear(
-            &self.attention(&q, &k, &v, cameras)?,
-            &layer.w_o,
-            Some(&layer.b_o),
-            None,
-        )?;
-        let out = self.mlp(layer, &(x + &attn)?)?;
+        let attended = self.attention(&q, &k, &v, cameras)?;
+        let (h, attn) = self.attention_out(layer, &attended, x, keep_attn)?;
+        let out = self.mlp(layer, &h)?;
         Ok(LayerOut { out, k, v, attn })
     }
 
@@ -195,10 +216,11 @@ impl Vit {
             layers: Vec::with_capacity(self.layers.len()),
         });
         for layer in &self.layers {
-            let o = self.layer_full(layer, &x, cameras)?;
+            let keep_attn = mode == Some(ReuseMode::Attention);
+            let o = self.layer_full(layer, &x, cameras, keep_attn)?;
             if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
                 let inherited = match m {
-                    ReuseMode::Attention => o.attn,
+                    ReuseMode::Attention => o.attn.expect("kept in attention mode"),
                     ReuseMode::Full => o.out.clone(),
                 };
                 c.layers.push(LayerCache {
@@ -283,19 +305,16 @@ impl Vit {
             let (q, k, v) = self.split_qkv(&qkv)?;
             lc.k = kernels::scatter_rows(&lc.k, &rows, &k.contiguous()?)?;
             lc.v = kernels::scatter_rows(&lc.v, &rows, &v.contiguous()?)?;
-            let attn_u = dense::linear(
-                &self.attention(&q, &lc.k, &lc.v, cameras)?,
-                &layer.w_o,
-                Some(&layer.b_o),
-                None,
-            )?;
+            let attended = self.attention(&q, &lc.k, &lc.v, cameras)?;
             x = match mode {
                 ReuseMode::Attention => {
+                    let attn_u = dense::linear(&attended, &layer.w_o, Some(&layer.b_o), None)?;
                     lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &attn_u)?;
                     self.mlp(layer, &(&x + &lc.inherited)?)?
                 }
                 ReuseMode::Full => {
-                    let out_u = self.mlp(layer, &(&xu + &attn_u)?)?;
+                    let (h, _) = self.attention_out(layer, &attended, &xu, false)?;
+                    let out_u = self.mlp(layer, &h)?;
                     lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &out_u)?;
                     out_u
                 }

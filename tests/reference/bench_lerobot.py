@@ -7,13 +7,19 @@ Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
     python3.12 -m venv .venv-lerobot
     .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1"
     cargo build --release
-    .venv-lerobot/bin/python tests/reference/bench_lerobot.py --vla-serve target/release/vla-serve
+    target/release/vla-serve calibrate --model small --out adapter.safetensors   # optional
+    .venv-lerobot/bin/python tests/reference/bench_lerobot.py --vla-serve target/release/vla-serve \
+        [--adapter adapter.safetensors] [--rounds 3]
 
 LeRobot builds pi0 at the real pi0 sizes only, so this script shrinks it to `small`
 (src/model/config.rs) by replacing `get_gemma_config` and the SigLIP and vocabulary sizes
 its model constructor hard-codes. Both run the same weights: `vla-serve export` writes the
 preset's seeded ones under pi0's tensor names, and LeRobot's model loads them. Timing is per stage inside LeRobot's own `sample_actions` (the ViT, the prefix
 forward, the 10- or 2-step expert loop), medians over `--runs` calls after warm-up.
+The machine may be shared: the script runs `--rounds` interleaved rounds (LeRobot, then
+the vla-serve runs) and takes each speed-up within its round, reporting the median and
+every round's figure. Both sides start from the same noise, so the action error of the
+2-step runs is against their own side's 10 steps.
 """
 
 from __future__ import annotations
@@ -91,25 +97,29 @@ def peak_rss_mib(pid: int) -> float:
     return 0.0
 
 
-def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs) -> dict:
+def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise) -> tuple[dict, torch.Tensor]:
     clock = StageClock()
     clock.wrap(model.paligemma_with_expert, "embed_image", "vit")
     clock.wrap(model, "embed_prefix", "embed_prefix")
     # The first forward of a call is the prefix; the later ones are expert steps.
     clock.wrap(model.paligemma_with_expert, "forward", "prefix_llm", first_only=True)
     rows = []
+    actions = None
     for i in range(warmup + runs):
         clock.t = {}
         start = time.perf_counter()
         with torch.inference_mode():
-            model.sample_actions(*inputs, num_steps=steps)
+            actions = model.sample_actions(*inputs, noise=noise, num_steps=steps)
         total = time.perf_counter() - start
         if i >= warmup:
             vit = clock.t["vit"]
             llm = clock.t["prefix_llm"]
             prefix = clock.t["embed_prefix"] + llm
             rows.append({"vit": vit, "llm": llm, "prefix": prefix, "action": total - prefix, "total": total})
-    return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}
+    # Restore the wrapped methods for the next call.
+    for obj, name in [(model.paligemma_with_expert, "embed_image"), (model, "embed_prefix"), (model.paligemma_with_expert, "forward")]:
+        delattr(obj, name)
+    return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}, actions
 
 
 def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
@@ -125,11 +135,42 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
     return 2 * m * k * n / statistics.median(times) / 1e9
 
 
+def run_vla_serve(args, rows: str, refresh: int) -> tuple[dict, float]:
+    """One `vla-serve bench` process: its JSON report and its peak RSS (MiB)."""
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        cmd = [args.vla_serve, "bench", "--model", "small", "--acts", str(args.runs), "--warmup", str(args.warmup),
+               "--refresh-every", str(refresh), "--json", f.name, "--rows", rows]
+        if args.adapter:
+            cmd += ["--adapter", args.adapter]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+        rss = 0.0
+        while proc.poll() is None:
+            rss = max(rss, peak_rss_mib(proc.pid))
+            time.sleep(0.05)
+        assert proc.returncode == 0, "vla-serve bench failed"
+        return json.load(open(f.name)), rss
+
+
+# (label, bench row, refresh period) of the vla-serve runs compared.
+VLA_ROWS = [
+    ("vla-serve, 10 steps, no reuse", "baseline", 2),
+    ("vla-serve, 2-step + ViT reuse (attention; the paper's)", "both-attention", 2),
+    ("vla-serve, 2-step + ViT reuse (full)", "both-full", 2),
+    ("vla-serve, 2-step + ViT + prefix reuse (attention)", "both-attention-llm", 2),
+    ("vla-serve, 2-step + ViT + prefix reuse (full)", "both-full-llm", 2),
+    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4", "both-attention-llm", 4),
+    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4", "both-full-llm", 4),
+]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vla-serve", default="target/release/vla-serve")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=3,
+                   help="interleaved rounds of LeRobot then vla-serve; ratios are taken within a round")
+    p.add_argument("--adapter", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
 
@@ -153,56 +194,71 @@ def main() -> None:
     token_mask = torch.ones(1, MAX_TOKENS, dtype=torch.bool)
     state = torch.randn(1, cfg.max_state_dim)
     inputs = (images, masks, tokens, token_mask, state)
+    noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim)
 
-    # The ViT MLP (2 images x 256 tokens) and the LLM MLP (prefix of 560 tokens) shapes.
+    # The ViT MLP (2 images x 256 tokens), LLM gate/up (prefix of 560 tokens) and expert
+    # gate/up (50 action tokens) shapes: the ones vla-serve's reference measures.
     gflops = {
         "vit_mlp": matmul_gflops(512, VISION["hidden_size"], VISION["intermediate_size"]),
-        "llm_mlp": matmul_gflops(560, VLM.width, VLM.mlp_dim),
+        "llm_mlp": matmul_gflops(560, VLM.width, 2 * VLM.mlp_dim),
+        "expert_mlp": matmul_gflops(50, EXPERT.width, 2 * EXPERT.mlp_dim),
     }
-    torch_10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs)
-    torch_2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs)
+
+    rounds = []
+    rust_rss = 0.0
+    vla_rows = ",".join(dict.fromkeys(r for _, r, refresh in VLA_ROWS if refresh == 2))
+    vla_rows_4 = ",".join(dict.fromkeys(r for _, r, refresh in VLA_ROWS if refresh == 4))
+    for _ in range(args.rounds):
+        torch_10, a10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs, noise)
+        torch_2, a2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs, noise)
+        torch_2["rel_l2"] = float((a2 - a10).norm() / a10.norm())
+        torch_10["rel_l2"] = 0.0
+        reports = {}
+        for refresh, rows in [(2, vla_rows), (4, vla_rows_4)]:
+            reports[refresh], rss = run_vla_serve(args, rows, refresh)
+            rust_rss = max(rust_rss, rss)
+        rounds.append({"torch_10": torch_10, "torch_2": torch_2, "vla": reports})
     torch_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    with tempfile.NamedTemporaryFile(suffix=".json") as f:
-        proc = subprocess.Popen(
-            [args.vla_serve, "bench", "--model", "small", "--acts", str(args.runs), "--warmup", str(args.warmup),
-             "--json", f.name, "--rows", "baseline,both-attention,both-full"],
-            stdout=subprocess.DEVNULL,
-        )
-        rust_rss = 0.0
-        while proc.poll() is None:
-            rust_rss = max(rust_rss, peak_rss_mib(proc.pid))
-            time.sleep(0.05)
-        assert proc.returncode == 0, "vla-serve bench failed"
-        report = json.load(open(f.name))
-    rows = {r["name"]: r for r in report["rows"]}
+    def ours(rnd: dict, name: str, refresh: int) -> dict:
+        r = next(x for x in rnd["vla"][refresh]["rows"] if x["name"] == name)
+        return {"vit": r["vit_ms"], "llm": r["llm_ms"], "action": r["action_ms"], "total": r["cycle_ms"],
+                "rel_l2": r["action_rel_l2"]}
 
-    def ours(name: str) -> dict:
-        r = rows[name]
-        return {"vit": r["vit_ms"], "llm": r["llm_ms"], "action": r["action_ms"], "total": r["total_ms"]}
-
-    table = [
-        ("LeRobot PyTorch, 10 steps", torch_10),
-        ("LeRobot PyTorch, 2 steps", torch_2),
-        ("vla-serve, 10 steps, no reuse", ours("baseline")),
-        ("vla-serve, 2-step + reuse (attention)", ours("both-attention")),
-        ("vla-serve, 2-step + reuse (full)", ours("both-full")),
-    ]
-    base = torch_10["total"]
-    print(f"small dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); torch {torch.__version__}, 2 threads\n")
-    print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps |")
-    print("|---|---|---|---|---|---|")
-    for name, r in table:
-        print(f"| {name} | {r['vit']:.0f} | {r['llm']:.0f} | {r['action']:.0f} | {r['total']:.0f} | {base / r['total']:.2f}x |")
-    print(f"\npeak RSS: PyTorch process {torch_rss:.0f} MiB, vla-serve bench {rust_rss:.0f} MiB")
-    print(
-        f"matmul: torch {gflops['vit_mlp']:.0f} GFLOP/s (ViT MLP shape), {gflops['llm_mlp']:.0f} GFLOP/s (LLM MLP shape); "
-        f"vla-serve's reference {report['matmul_gflops']:.0f} GFLOP/s"
-    )
+    table = [("LeRobot PyTorch, 10 steps", lambda rnd: rnd["torch_10"]),
+             ("LeRobot PyTorch, 2 steps", lambda rnd: rnd["torch_2"])]
+    table += [(label, lambda rnd, n=name, f=refresh: ours(rnd, n, f)) for label, name, refresh in VLA_ROWS]
+    report0 = rounds[0]["vla"][2]
+    machine = report0["machine"]
+    print(f"small dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); "
+          f"torch {torch.__version__}, 2 threads; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
+    print(f"CPU: {machine['cpu']}; vla-serve kernels {machine['kernels_isa']}, gemm {machine['gemm_kernel']}; "
+          f"two-step adaptor {'fitted' if report0['adaptor_fitted'] else 'none (plain two-step)'}\n")
+    print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps (median of rounds; each round) | action rel L2 to 10 steps |")
+    print("|---|---|---|---|---|---|---|")
+    summary = []
+    for name, get in table:
+        per_round = [get(rnd) for rnd in rounds]
+        ratios = [rnd["torch_10"]["total"] / r["total"] for rnd, r in zip(rounds, per_round)]
+        med = {k: statistics.median(r[k] for r in per_round) for k in ["vit", "llm", "action", "total", "rel_l2"]}
+        ratio = statistics.median(ratios)
+        each = " / ".join(f"{x:.2f}" for x in ratios)
+        print(f"| {name} | {med['vit']:.0f} | {med['llm']:.0f} | {med['action']:.0f} | {med['total']:.0f} | "
+              f"{ratio:.2f}x ({each}) | {med['rel_l2']:.4f} |")
+        summary.append({"run": name, **med, "speedup": ratio, "speedups": ratios})
+    print("\nvla-serve rows with prefix reuse or refresh 4 report the mean Act over the refresh cycle (per-kind medians weighted by their share).")
+    print(f"peak RSS: PyTorch process {torch_rss:.0f} MiB, vla-serve bench {rust_rss:.0f} MiB")
+    refs = {m["shape"]: m["gflops"] for m in report0["matmul"]}
+    print("matmul GFLOP/s at the model's shapes, torch / vla-serve: " + "; ".join(
+        f"{k} {gflops[k]:.0f} / {refs.get(k, 0):.0f}" for k in gflops))
+    base = next(x for x in report0["rows"] if x["name"] == "baseline")
+    print(f"vla-serve baseline stages (round 1): ViT {base['vit_gflops']:.0f} GFLOP/s ({100 * base['vit_gflops'] / refs['vit_mlp']:.0f} % of its reference), "
+          f"LLM {base['llm_gflops']:.0f} ({100 * base['llm_gflops'] / refs['llm_mlp']:.0f} %), "
+          f"action {base['action_gflops']:.0f} ({100 * base['action_gflops'] / refs['expert_mlp']:.0f} %)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": dict(table), "torch_rss_mib": torch_rss, "vla_serve_rss_mib": rust_rss,
-                       "torch_matmul_gflops": gflops, "vla_serve_matmul_gflops": report["matmul_gflops"]}, f, indent=2)
+            json.dump({"rows": summary, "rounds": rounds, "torch_rss_mib": torch_rss, "vla_serve_rss_mib": rust_rss,
+                       "torch_matmul_gflops": gflops, "vla_serve_matmul": report0["matmul"], "machine": machine}, f, indent=2)
 
 
 if __name__ == "__main__":

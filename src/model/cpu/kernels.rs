@@ -297,12 +297,31 @@ multiversion!(
 pub fn gelu_in_place(values: &mut [f32], width: usize) {
     let isa = Isa::active();
     values
-        .par_chunks_mut(width * rows_per_task(width))
+        .par_chunks_mut(width * rows_per_task(values.len(), width, Work::Exp))
         .for_each(|c| gelu_slice(isa, c));
 }
 
-/// Rows per rayon task: enough work per task to amortise the scheduling.
-fn rows_per_task(row_len: usize) -> usize {
+/// What an element costs, which decides when splitting a pass over threads pays.
+#[derive(Clone, Copy)]
+enum Work {
+    /// A few arithmetic operations per element (norms, scaling): memory bound.
+    Memory,
+    /// An exp per element (GELU, softmax).
+    Exp,
+}
+
+/// Rows per rayon task for a pass over `len` values in rows of `row_len`: enough work per
+/// task to amortise the scheduling, and a single task (no other thread woken) for passes
+/// so small that a wake-up costs more than the pass (e.g. the action expert's 50 rows).
+fn rows_per_task(len: usize, row_len: usize, work: Work) -> usize {
+    let rows = len / row_len.max(1);
+    let serial_below = match work {
+        Work::Memory => 1 << 18,
+        Work::Exp => 1 << 15,
+    };
+    if len < serial_below {
+        return rows.max(1);
+    }
     (16_384 / row_len.max(1)).max(1)
 }
 
@@ -336,7 +355,7 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
     let out = with_cpu_slice(gate_up, |v| {
         let rows = v.len() / two;
         let mut out = vec![0f32; rows * half];
-        let per = rows_per_task(two);
+        let per = rows_per_task(rows * half, two, Work::Exp);
         out.par_chunks_mut(half * per)
             .zip(v.par_chunks(two * per))
             .for_each(|(o, s)| {
@@ -361,7 +380,8 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     let width = x.dim(D::Minus1)?;
     if let Some(mut v) = cpu_values(x) {
         let isa = Isa::active();
-        v.par_chunks_mut(width * rows_per_task(width))
+        let per = rows_per_task(v.len(), width, Work::Exp);
+        v.par_chunks_mut(width * per)
             .for_each(|rows| softmax_rows_with(isa, rows, width));
         return Tensor::from_vec(v, x.shape(), x.device());
     }
@@ -380,7 +400,7 @@ fn map_rows(
     }
     with_cpu_slice(x, |v| {
         let mut out = vec![0f32; v.len()];
-        let per = width * rows_per_task(width);
+        let per = width * rows_per_task(v.len(), width, Work::Memory);
         out.par_chunks_mut(per)
             .zip(v.par_chunks(per))
             .for_each(|(o, i)| f(i, o));

@@ -6,7 +6,6 @@
 //! contiguous; inputs may be row-strided views. Other devices use candle's ops.
 
 use candle_core::{DType, Result, Storage, StorageRef, Tensor};
-use rayon::prelude::*;
 
 use super::kernels;
 
@@ -54,37 +53,32 @@ fn fused(
     if k != k2 || !w.is_contiguous() {
         return None;
     }
-    let mut dst = match residual {
-        Some(r) if r.dims() == [m, n] => contiguous_values(r)?,
-        Some(_) => return None,
-        None => vec![0f32; 0],
-    };
+    let (xs, x0, xst) = cpu_rows(x)?;
+    let (ws, w0, _) = cpu_rows(w)?;
     let bias = match bias {
         Some(b) if b.dims() == [n] => Some(contiguous_values(b)?),
         Some(_) => return None,
         None => None,
     };
+    // The output starts as the residual and / or the bias (gemm accumulates onto it), or
+    // uninitialised, which gemm overwrites.
+    let mut dst = match residual {
+        Some(r) if r.dims() == [m, n] => contiguous_values(r)?,
+        Some(_) => return None,
+        None => Vec::with_capacity(m * n),
+    };
     let read_dst = residual.is_some() || bias.is_some();
     match (&bias, residual.is_some()) {
         (Some(b), true) => dst
-            .par_chunks_mut(n)
+            .chunks_mut(n)
             .for_each(|row| row.iter_mut().zip(b).for_each(|(d, b)| *d += b)),
         (Some(b), false) => {
-            dst.reserve_exact(m * n);
             for _ in 0..m {
                 dst.extend_from_slice(b);
             }
         }
-        // gemm overwrites the output when read_dst is false, so it need not be zeroed first.
-        (None, false) => {
-            dst.reserve_exact(m * n);
-            // SAFETY: f32 has no invalid bit patterns and every element is written by gemm.
-            unsafe { dst.set_len(m * n) };
-        }
-        (None, true) => {}
+        _ => {}
     }
-    let (xs, x0, xst) = cpu_rows(x)?;
-    let (ws, w0, _) = cpu_rows(w)?;
     // rayon's own count (cached); candle's `get_num_threads` re-reads /proc/cpuinfo on
     // every call on machines without CPU capacity files.
     let threads = rayon::current_num_threads();
@@ -93,13 +87,18 @@ fn fused(
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: x is m rows of k values `xst` apart, w is k x n contiguous, dst is m x n.
+    // With read_dst, dst holds m * n initialised values; without, its capacity is m * n.
+    let out = dst.spare_capacity_mut().as_mut_ptr().cast::<f32>();
+    let out = if read_dst { dst.as_mut_ptr() } else { out };
+    // SAFETY: x is m rows of k values `xst` apart inside its storage (cpu_rows checked
+    // the unit column stride and the shape is [m, k]); w is k x n contiguous; `out` is
+    // valid for m * n writes (and reads when read_dst, where all are initialised).
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            out,
             1,
             n as isize,
             read_dst,
@@ -116,6 +115,11 @@ fn fused(
             false,
             parallelism,
         );
+    }
+    if !read_dst {
+        // SAFETY: gemm has written all m * n values (read_dst false overwrites every
+        // element of the m x n output).
+        unsafe { dst.set_len(m * n) };
     }
     Some((dst, m, n))
 }

@@ -7,6 +7,7 @@ pub mod attention;
 pub mod isa;
 pub mod kernels;
 pub mod linear;
+pub mod rope;
 pub(crate) mod simd;
 
 pub use isa::{Isa, IsaChoice};
