@@ -22,6 +22,7 @@ pub struct DriftRow {
     pub change_measured: f32,
     pub refresh_every: u32,
     pub drift_rule: bool,
+    /// The mean Act over the refresh cycle: per-kind medians weighted by their share.
     pub total_ms: f64,
     /// Fraction of the measured chunks that ran in full, and of those the drift rule's.
     pub full_share: f64,
@@ -35,9 +36,14 @@ pub struct DriftRow {
 #[derive(Debug, Clone, Serialize)]
 pub struct Predictor {
     pub metric: &'static str,
+    /// The change fraction whose reuse chunks these are; None: all of them.
+    pub change: Option<f32>,
     pub pearson: Option<f64>,
     pub spearman: Option<f64>,
     pub samples: usize,
+    /// The metric's mean and largest value over those chunks (to place a threshold).
+    pub mean: f64,
+    pub max: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -62,8 +68,9 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
     let runs = args.study_changes.len() * (2 + 2 * args.study_refresh.len());
     let bar = progress(runs * (acts + args.warmup));
     let mut rows = Vec::new();
-    // (key cosine drift, changed fraction, error reuse added) per reuse chunk.
-    let mut samples: Vec<(f64, f64, f64)> = Vec::new();
+    // (change fraction, key cosine drift, changed fraction, error reuse added) per reuse
+    // chunk of the runs without the rule.
+    let mut samples: Vec<(f32, f64, f64, f64)> = Vec::new();
     for &change in &args.study_changes {
         let frames = make_frames(policy, change, args.seed, acts + args.warmup);
         let (warm, measured) = frames.frames.split_at(args.warmup);
@@ -112,18 +119,23 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                 }
                 let mut session = ReuseState::new();
                 let (mut times, mut to_base, mut from_reuse) = (vec![], vec![], vec![]);
+                let (mut full_ms, mut reuse_ms) = (vec![], vec![]);
                 let (mut full, mut drift_full) = (0, 0);
                 for (i, f) in measured.iter().enumerate() {
                     let o = act(policy, &mut session, f, warm.len() + i, args, &opts)?;
                     bar.inc(1);
                     times.push(ms(o.timings.total));
+                    match o.reuse.kind {
+                        ChunkKind::Full => full_ms.push(ms(o.timings.total)),
+                        ChunkKind::Reuse => reuse_ms.push(ms(o.timings.total)),
+                    }
                     to_base.push(action_error(&o.actions, &baseline[i])?);
                     let added = action_error(&o.actions, &two_step[i])?;
                     from_reuse.push(added);
                     full += usize::from(o.reuse.kind == ChunkKind::Full);
                     drift_full += usize::from(o.reuse.full_reason == Some(FullReason::Drift));
                     if let (false, ChunkKind::Reuse, Some(d)) = (with_rule, o.reuse.kind, o.reuse.drift) {
-                        samples.push((d.key_cosine as f64, d.changed_fraction as f64, added));
+                        samples.push((change, d.key_cosine as f64, d.changed_fraction as f64, added));
                     }
                 }
                 rows.push(DriftRow {
@@ -131,7 +143,13 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     change_measured: frames.change,
                     refresh_every: refresh,
                     drift_rule: with_rule,
-                    total_ms: median(&times).unwrap_or(0.0),
+                    total_ms: {
+                        let share = full as f64 / measured.len() as f64;
+                        match (median(&full_ms), median(&reuse_ms)) {
+                            (Some(f), Some(r)) => share * f + (1.0 - share) * r,
+                            _ => median(&times).unwrap_or(0.0),
+                        }
+                    },
                     full_share: full as f64 / measured.len() as f64,
                     drift_full,
                     rel_l2_to_baseline: mean(&to_base),
@@ -142,17 +160,27 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
         }
     }
     bar.finish_and_clear();
-    let column = |f: fn(&(f64, f64, f64)) -> f64| samples.iter().map(f).collect::<Vec<f64>>();
-    let error = column(|s| s.2);
-    let predictors = [("key-cosine", column(|s| s.0)), ("changed-fraction", column(|s| s.1))]
-        .into_iter()
-        .map(|(metric, x)| Predictor {
-            metric,
-            pearson: pearson(&x, &error),
-            spearman: spearman(&x, &error),
-            samples: x.len(),
-        })
-        .collect();
+    let scopes = std::iter::once(None).chain(args.study_changes.iter().map(|&c| Some(c)));
+    let mut predictors = Vec::new();
+    for scope in scopes {
+        let picked: Vec<&(f32, f64, f64, f64)> =
+            samples.iter().filter(|s| scope.is_none_or(|c| s.0 == c)).collect();
+        let error: Vec<f64> = picked.iter().map(|s| s.3).collect();
+        for (metric, x) in [
+            ("key-cosine", picked.iter().map(|s| s.1).collect::<Vec<f64>>()),
+            ("changed-fraction", picked.iter().map(|s| s.2).collect()),
+        ] {
+            predictors.push(Predictor {
+                metric,
+                change: scope,
+                pearson: pearson(&x, &error),
+                spearman: spearman(&x, &error),
+                samples: x.len(),
+                mean: mean(&x),
+                max: x.iter().copied().fold(0.0, f64::max),
+            });
+        }
+    }
     Ok(DriftReport {
         preset: policy.config().name.clone(),
         acts,
@@ -195,15 +223,18 @@ pub fn markdown(r: &DriftReport) -> String {
             row.rel_l2_from_reuse,
         );
     }
-    s += "\nHow well each drift metric, measured on a reuse chunk, predicts the error that chunk's reuse adds (runs without the rule):\n\n";
-    s += "| metric | Pearson | Spearman | reuse chunks |\n|---|---|---|---|\n";
+    s += "\nHow well each drift metric, measured on a reuse chunk, predicts the error that chunk's reuse adds (runs without the rule), over all reuse chunks and within each change fraction:\n\n";
+    s += "| metric | chunks of | Pearson | Spearman | reuse chunks | metric mean / max |\n|---|---|---|---|---|---|\n";
     for p in &r.predictors {
         s += &format!(
-            "| {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {:.3} / {:.3} |\n",
             p.metric,
+            p.change.map_or("all".into(), |c| format!("{:.0} %", c * 100.0)),
             corr(p.pearson),
             corr(p.spearman),
-            p.samples
+            p.samples,
+            p.mean,
+            p.max
         );
     }
     s

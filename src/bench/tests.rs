@@ -116,8 +116,9 @@ fn drift_study_sweeps_and_the_rule_refreshes_fast_scenes() {
         .find(|x| x.change_target == 0.6 && x.refresh_every == 4 && x.drift_rule)
         .unwrap();
     assert!(fast.drift_full > 0, "{fast:?}");
-    assert_eq!(r.predictors.len(), 2);
+    // Both metrics over all chunks and within each of the two change fractions.
+    assert_eq!(r.predictors.len(), 6);
     assert!(r.predictors.iter().all(|p| p.samples > 0));
     let md = drift::markdown(&r);
-    assert!(md.contains("| metric | Pearson | Spearman |"));
+    assert!(md.contains("| metric | chunks of | Pearson | Spearman |"));
 }
