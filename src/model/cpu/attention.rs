@@ -31,9 +31,14 @@ struct Block {
     rows: usize,
 }
 
-/// Runs the blocks: tk keys per block, head_dim columns, output rows of `out_width`.
-#[allow(clippy::too_many_arguments)]
-fn run_blocks(
+/// Runs the blocks: tk keys per block, head_dim columns, into an output of `out_len`.
+///
+/// # Safety
+/// For every block, the `rows` query rows (`q.offset + i * q.stride + j`, i < rows,
+/// j < hd) lie inside `q`, the `tk` key and value rows likewise inside `k` and `v`, and
+/// the output rows inside `out_len`; the public functions build the blocks from shapes
+/// they have checked.
+unsafe fn run_blocks(
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -47,8 +52,8 @@ fn run_blocks(
         .map(|b| {
             let mut scores = vec![0f32; b.rows * tk];
             let mut out = vec![0f32; b.rows * hd];
-            // SAFETY: every pointer plus its strided extent stays inside its slice: the
-            // blocks are built from the tensors' own shapes below.
+            // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
+            // lie inside their slices; `scores` is rows x tk.
             unsafe {
                 gemm::gemm(
                     b.rows,
@@ -74,6 +79,8 @@ fn run_blocks(
                 );
             }
             softmax_rows(&mut scores, tk);
+            // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
+            // rows x tk and `out` rows x hd.
             unsafe {
                 gemm::gemm(
                     b.rows,
@@ -127,7 +134,22 @@ pub fn token_major(
     heads: usize,
 ) -> Result<Tensor> {
     let (rows_q, width) = q.dims2()?;
-    let rows_k = k.dim(0)?;
+    let (rows_k, k_width) = k.dims2()?;
+    if k_width != width
+        || v.dims2()? != (rows_k, width)
+        || groups == 0
+        || heads == 0
+        || rows_q % groups != 0
+        || rows_k % groups != 0
+        || width % heads != 0
+    {
+        candle_core::bail!(
+            "token_major: q {:?}, k {:?}, v {:?} do not split into {groups} groups of {heads} heads",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
     let (tq, tk, hd) = (rows_q / groups, rows_k / groups, width / heads);
     if let (Some((qs, q0, qst)), Some((ks, k0, kst)), Some((vs, v0, vst))) =
         (cpu_rows(q), cpu_rows(k), cpu_rows(v))
@@ -150,15 +172,20 @@ pub fn token_major(
                 }
             }
         }
-        let out = run_blocks(
-            slice(&qs),
-            slice(&ks),
-            slice(&vs),
-            &blocks,
-            tk,
-            hd,
-            rows_q * width,
-        );
+        // SAFETY: the shapes are checked above, so each block's tq (or 128) query rows,
+        // tk key / value rows and output rows of hd columns at head h < heads lie inside
+        // their storage (cpu_rows gave each view's start and row stride).
+        let out = unsafe {
+            run_blocks(
+                slice(&qs),
+                slice(&ks),
+                slice(&vs),
+                &blocks,
+                tk,
+                hd,
+                rows_q * width,
+            )
+        };
         return Tensor::from_vec(out, (rows_q, width), q.device());
     }
     let split = |t: &Tensor, n: usize| -> Result<Tensor> {
@@ -184,7 +211,15 @@ pub fn token_major(
 /// Returns [tq, heads * hd].
 pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let (heads, tq, hd) = q.dims3()?;
-    let (kv, tk, _) = k.dims3()?;
+    let (kv, tk, k_hd) = k.dims3()?;
+    if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 {
+        candle_core::bail!(
+            "head_major: q {:?}, k {:?}, v {:?}: k and v must be [kv_heads, tokens, head_dim] with kv_heads dividing the query heads",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
     let group = heads / kv;
     let flat = |t: &Tensor| -> Result<Tensor> {
         let d = t.dims3()?;
@@ -219,15 +254,20 @@ pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
                 });
             }
         }
-        let out = run_blocks(
-            slice(&qs),
-            slice(&ks),
-            slice(&vs),
-            &blocks,
-            tk,
-            hd,
-            tq * heads * hd,
-        );
+        // SAFETY: the shapes are checked above (kv heads divide the query heads, k and v
+        // are [kv, tk, hd]), so each block's rows of the contiguous q, k, v and output lie
+        // inside them.
+        let out = unsafe {
+            run_blocks(
+                slice(&qs),
+                slice(&ks),
+                slice(&vs),
+                &blocks,
+                tk,
+                hd,
+                tq * heads * hd,
+            )
+        };
         return Tensor::from_vec(out, (tq, heads * hd), q.device());
     }
     let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
@@ -272,6 +312,22 @@ mod tests {
                 assert!(max_diff(&pick(&got, tq), &want) < 1e-5);
             }
         }
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_errors_not_reads_past_the_end() {
+        let dev = Device::Cpu;
+        let t = |d: &[usize]| Tensor::zeros(d, candle_core::DType::F32, &dev).unwrap();
+        // 3 query heads over 2 kv heads, k shorter than v, v narrower than k.
+        assert!(head_major(&t(&[3, 4, 8]), &t(&[2, 5, 8]), &t(&[2, 5, 8])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 6, 8])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 4])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 8])).is_ok());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[7, 12]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 10]), &t(&[8, 10]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[9, 12]), &t(&[9, 12]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 5).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 3).is_ok());
     }
 
     #[test]
