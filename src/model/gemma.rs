@@ -9,6 +9,7 @@ use super::config::GemmaConfig;
 use super::error::Result;
 use super::cpu::kernels;
 use super::cpu::rope;
+use super::gemma_split as split;
 use super::cpu::linear::{self as dense, transposed};
 use super::weights::Weights;
 
@@ -96,13 +97,16 @@ enum Norm {
     Ada(usize),
 }
 
-struct GemmaLayer {
+pub(super) struct GemmaLayer {
     input_norm: Norm,
     post_norm: Norm,
     w_qkv: Tensor,
-    w_o: Tensor,
-    w_gate_up: Tensor,
-    w_down: Tensor,
+    /// [heads * head_dim, width]
+    pub(super) w_o: Tensor,
+    /// [width, 2 * mlp]: gate columns, then up columns.
+    pub(super) w_gate_up: Tensor,
+    /// [mlp, width]
+    pub(super) w_down: Tensor,
 }
 
 /// What a stack's tokens attend to besides themselves.
@@ -276,6 +280,11 @@ impl GemmaStack {
             }
         }
         let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
+        // A few tokens (the action expert): each layer split over the threads instead.
+        let split = match t <= split::MAX_TOKENS {
+            true => split::parts(heads, c.mlp_dim, rayon::current_num_threads()),
+            false => 1,
+        };
         let mut own = KvCache {
             k: Vec::with_capacity(c.depth),
             v: Vec::with_capacity(c.depth),
@@ -313,6 +322,19 @@ impl GemmaStack {
             }
             if !need_output && i + 1 == self.layers.len() {
                 return Ok((None, own));
+            }
+            if split > 1 {
+                if let Some(a) = self.attention_split(layer, &q, &k_all, &v_all, split)? {
+                    x = split::add_residual(&x, &a, gate.as_ref())?;
+                    let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
+                    if let Some(m) = self.mlp_split(layer, &h, split)? {
+                        x = split::add_residual(&x, &m, gate.as_ref())?;
+                        continue;
+                    }
+                    let act = kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
+                    x = Self::residual(&x, &act, &layer.w_down, gate)?;
+                    continue;
+                }
             }
             let attn = attention::head_major(&q, &k_all, &v_all)?;
             x = Self::residual(&x, &attn, &layer.w_o, gate)?;

@@ -8,6 +8,7 @@ pub mod error;
 pub mod expert;
 pub mod flops;
 pub mod gemma;
+mod gemma_split;
 pub mod image;
 pub mod lerobot;
 pub mod policy;

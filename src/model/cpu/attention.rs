@@ -31,6 +31,69 @@ struct Block {
     rows: usize,
 }
 
+/// One block: scores = q k^T, a row softmax, then p v, with single-threaded gemms.
+///
+/// # Safety
+/// The block's `rows` query rows and the `tk` key and value rows (hd values each, at their
+/// offsets and strides) lie inside `q`, `k` and `v`.
+unsafe fn attend_block(q: &[f32], k: &[f32], v: &[f32], b: &Block, tk: usize, hd: usize) -> Vec<f32> {
+    let mut scores = vec![0f32; b.rows * tk];
+    let mut out = vec![0f32; b.rows * hd];
+    // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
+    // lie inside their slices; `scores` is rows x tk.
+    unsafe {
+        gemm::gemm(
+            b.rows,
+            tk,
+            hd,
+            scores.as_mut_ptr(),
+            1,
+            tk as isize,
+            false,
+            q.as_ptr().add(b.q.offset),
+            1,
+            b.q.stride as isize,
+            // rhs = k^T: element (j, key) at k[key * stride + j].
+            k.as_ptr().add(b.k.offset),
+            b.k.stride as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    softmax_rows(&mut scores, tk);
+    // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
+    // rows x tk and `out` rows x hd.
+    unsafe {
+        gemm::gemm(
+            b.rows,
+            hd,
+            tk,
+            out.as_mut_ptr(),
+            1,
+            hd as isize,
+            false,
+            scores.as_ptr(),
+            1,
+            tk as isize,
+            v.as_ptr().add(b.v.offset),
+            1,
+            b.v.stride as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    out
+}
+
 /// Runs the blocks: tk keys per block, head_dim columns, into an output of `out_len`.
 ///
 /// # Safety
@@ -49,63 +112,8 @@ unsafe fn run_blocks(
 ) -> Vec<f32> {
     let results: Vec<Vec<f32>> = blocks
         .par_iter()
-        .map(|b| {
-            let mut scores = vec![0f32; b.rows * tk];
-            let mut out = vec![0f32; b.rows * hd];
-            // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
-            // lie inside their slices; `scores` is rows x tk.
-            unsafe {
-                gemm::gemm(
-                    b.rows,
-                    tk,
-                    hd,
-                    scores.as_mut_ptr(),
-                    1,
-                    tk as isize,
-                    false,
-                    q.as_ptr().add(b.q.offset),
-                    1,
-                    b.q.stride as isize,
-                    // rhs = k^T: element (j, key) at k[key * stride + j].
-                    k.as_ptr().add(b.k.offset),
-                    b.k.stride as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
-            softmax_rows(&mut scores, tk);
-            // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
-            // rows x tk and `out` rows x hd.
-            unsafe {
-                gemm::gemm(
-                    b.rows,
-                    hd,
-                    tk,
-                    out.as_mut_ptr(),
-                    1,
-                    hd as isize,
-                    false,
-                    scores.as_ptr(),
-                    1,
-                    tk as isize,
-                    v.as_ptr().add(b.v.offset),
-                    1,
-                    b.v.stride as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                );
-            }
-            out
-        })
+        // SAFETY: the blocks satisfy attend_block's contract by this function's.
+        .map(|b| unsafe { attend_block(q, k, v, b, tk, hd) })
         .collect();
     let mut dst = vec![0f32; out_len];
     for (b, r) in blocks.iter().zip(results) {
@@ -115,6 +123,29 @@ unsafe fn run_blocks(
         }
     }
     dst
+}
+
+/// One head's attention on the calling thread: `q` [rows, hd], `k` and `v` [tk, hd],
+/// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
+/// heads over threads themselves (the action expert's few tokens).
+pub(crate) fn attend_head(q: &[f32], k: &[f32], v: &[f32], hd: usize, out: &mut [f32], out_stride: usize) {
+    assert!(hd > 0 && q.len() % hd == 0 && k.len() % hd == 0 && k.len() == v.len());
+    let (rows, tk) = (q.len() / hd, k.len() / hd);
+    assert!(rows == 0 || out.len() >= (rows - 1) * out_stride + hd);
+    let head = HeadRows { offset: 0, stride: hd };
+    let block = Block {
+        q: head,
+        k: head,
+        v: head,
+        out: HeadRows { offset: 0, stride: hd },
+        rows,
+    };
+    // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,
+    // all contiguous from offset 0; the block's output is rows x hd of its own buffer.
+    let r = unsafe { attend_block(q, k, v, &block, tk, hd) };
+    for (i, row) in r.chunks(hd).enumerate() {
+        out[i * out_stride..i * out_stride + hd].copy_from_slice(row);
+    }
 }
 
 fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {

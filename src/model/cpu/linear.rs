@@ -124,6 +124,57 @@ fn fused(
     Some((dst, m, n))
 }
 
+/// `dst = a @ b` (or `dst += a @ b` with `accumulate`) on the calling thread, for row-major
+/// matrices given as slices with row strides: a is m x k, b is k x n, dst is m x n. For
+/// callers that split a layer over threads themselves.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_into(
+    a: &[f32],
+    a_stride: usize,
+    b: &[f32],
+    b_stride: usize,
+    (m, k, n): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_stride: usize,
+    accumulate: bool,
+) {
+    let fits = |len: usize, rows: usize, cols: usize, stride: usize| {
+        rows == 0 || cols == 0 || (cols <= stride && len >= (rows - 1) * stride + cols)
+    };
+    assert!(
+        fits(a.len(), m, k, a_stride) && fits(b.len(), k, n, b_stride) && fits(dst.len(), m, n, dst_stride),
+        "matmul_into: slices too short for {m}x{k} @ {k}x{n}"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the assert gives every row of a, b and dst inside its slice; dst does not
+    // alias a or b (a &mut borrow).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_stride as isize,
+            accumulate,
+            a.as_ptr(),
+            1,
+            a_stride as isize,
+            b.as_ptr(),
+            1,
+            b_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
 /// `x @ w + bias + residual` for rows x [M, K] and w [K, N].
 pub fn linear(
     x: &Tensor,
