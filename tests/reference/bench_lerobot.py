@@ -135,11 +135,11 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
     return 2 * m * k * n / statistics.median(times) / 1e9
 
 
-def run_vla_serve(args, rows: str, refresh: int) -> tuple[dict, float]:
+def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, float]:
     """One `vla-serve bench` process: its JSON report and its peak RSS (MiB)."""
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         cmd = [args.vla_serve, "bench", "--model", "small", "--acts", str(args.runs), "--warmup", str(args.warmup),
-               "--refresh-every", str(refresh), "--json", f.name, "--rows", rows]
+               "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows]
         if args.adapter:
             cmd += ["--adapter", args.adapter]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
@@ -151,15 +151,17 @@ def run_vla_serve(args, rows: str, refresh: int) -> tuple[dict, float]:
         return json.load(open(f.name)), rss
 
 
-# (label, bench row, refresh period) of the vla-serve runs compared.
+# (label, bench row, refresh period, rho) of the vla-serve runs compared.
 VLA_ROWS = [
-    ("vla-serve, 10 steps, no reuse", "baseline", 2),
-    ("vla-serve, 2-step + ViT reuse (attention; the paper's)", "both-attention", 2),
-    ("vla-serve, 2-step + ViT reuse (full)", "both-full", 2),
-    ("vla-serve, 2-step + ViT + prefix reuse (attention)", "both-attention-llm", 2),
-    ("vla-serve, 2-step + ViT + prefix reuse (full)", "both-full-llm", 2),
-    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4", "both-attention-llm", 4),
-    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4", "both-full-llm", 4),
+    ("vla-serve, 10 steps, no reuse", "baseline", 2, 0.4),
+    ("vla-serve, 2-step + ViT reuse (attention; the paper's)", "both-attention", 2, 0.4),
+    ("vla-serve, 2-step + ViT reuse (full)", "both-full", 2, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (attention)", "both-attention-llm", 2, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (full)", "both-full-llm", 2, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4", "both-attention-llm", 4, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4", "both-full-llm", 4, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4, rho 0.3", "both-attention-llm", 4, 0.3),
+    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4, rho 0.3", "both-full-llm", 4, 0.3),
 ]
 
 
@@ -206,29 +208,31 @@ def main() -> None:
 
     rounds = []
     rust_rss = 0.0
-    vla_rows = ",".join(dict.fromkeys(r for _, r, refresh in VLA_ROWS if refresh == 2))
-    vla_rows_4 = ",".join(dict.fromkeys(r for _, r, refresh in VLA_ROWS if refresh == 4))
+    # One vla-serve process per (refresh, rho), each with its own baseline row.
+    runs = {}
+    for _, row, refresh, rho in VLA_ROWS:
+        runs.setdefault((refresh, rho), []).append(row)
     for _ in range(args.rounds):
         torch_10, a10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs, noise)
         torch_2, a2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs, noise)
         torch_2["rel_l2"] = float((a2 - a10).norm() / a10.norm())
         torch_10["rel_l2"] = 0.0
         reports = {}
-        for refresh, rows in [(2, vla_rows), (4, vla_rows_4)]:
-            reports[refresh], rss = run_vla_serve(args, rows, refresh)
+        for (refresh, rho), rows in runs.items():
+            reports[f"{refresh}/{rho}"], rss = run_vla_serve(args, ",".join(dict.fromkeys(rows)), refresh, rho)
             rust_rss = max(rust_rss, rss)
         rounds.append({"torch_10": torch_10, "torch_2": torch_2, "vla": reports})
     torch_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    def ours(rnd: dict, name: str, refresh: int) -> dict:
-        r = next(x for x in rnd["vla"][refresh]["rows"] if x["name"] == name)
+    def ours(rnd: dict, name: str, refresh: int, rho: float) -> dict:
+        r = next(x for x in rnd["vla"][f"{refresh}/{rho}"]["rows"] if x["name"] == name)
         return {"vit": r["vit_ms"], "llm": r["llm_ms"], "action": r["action_ms"], "total": r["cycle_ms"],
                 "rel_l2": r["action_rel_l2"]}
 
     table = [("LeRobot PyTorch, 10 steps", lambda rnd: rnd["torch_10"]),
              ("LeRobot PyTorch, 2 steps", lambda rnd: rnd["torch_2"])]
-    table += [(label, lambda rnd, n=name, f=refresh: ours(rnd, n, f)) for label, name, refresh in VLA_ROWS]
-    report0 = rounds[0]["vla"][2]
+    table += [(label, lambda rnd, n=name, f=refresh, r=rho: ours(rnd, n, f, r)) for label, name, refresh, rho in VLA_ROWS]
+    report0 = rounds[0]["vla"]["2/0.4"]
     machine = report0["machine"]
     print(f"small dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); "
           f"torch {torch.__version__}, 2 threads; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
