@@ -11,7 +11,7 @@
 use serde::Serialize;
 
 use super::rows::action_error;
-use super::{act, make_frames, markdown::machine_line, progress, BenchArgs, Machine};
+use super::{act, make_frames, markdown::machine_line, progress, run_stream, BenchArgs, Machine};
 use crate::model::reuse::{DriftRule, ReuseMode};
 use crate::model::{ChunkKind, FullReason, InferOptions, Policy, ReuseConfig, ReuseState, Sampler};
 use crate::stats::{mean, median, ms, pearson, spearman};
@@ -112,18 +112,11 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     }),
                     seed: None,
                 };
-                let mut session = ReuseState::new();
-                for (i, f) in warm.iter().enumerate() {
-                    act(policy, &mut session, f, i, args, &opts)?;
-                    bar.inc(1);
-                }
-                let mut session = ReuseState::new();
+                let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
                 let (mut times, mut to_base, mut from_reuse) = (vec![], vec![], vec![]);
                 let (mut full_ms, mut reuse_ms) = (vec![], vec![]);
                 let (mut full, mut drift_full) = (0, 0);
-                for (i, f) in measured.iter().enumerate() {
-                    let o = act(policy, &mut session, f, warm.len() + i, args, &opts)?;
-                    bar.inc(1);
+                for (i, o) in outs.iter().enumerate() {
                     times.push(ms(o.timings.total));
                     match o.reuse.kind {
                         ChunkKind::Full => full_ms.push(ms(o.timings.total)),

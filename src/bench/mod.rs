@@ -187,6 +187,29 @@ pub(crate) fn act(
     Ok(policy.infer(session, &obs, &opts)?)
 }
 
+/// Warms up on `warm` with a throwaway session, then runs `measured` on a fresh one (so
+/// chunks alternate from the first measured Act), ticking `bar` once per Act.
+pub(crate) fn run_stream(
+    policy: &Policy,
+    args: &BenchArgs,
+    (warm, measured): (&[Vec<Vec<u8>>], &[Vec<Vec<u8>>]),
+    opts: &InferOptions,
+    bar: &indicatif::ProgressBar,
+) -> anyhow::Result<Vec<InferOutput>> {
+    let mut session = ReuseState::new();
+    for (i, f) in warm.iter().enumerate() {
+        act(policy, &mut session, f, i, args, opts)?;
+        bar.inc(1);
+    }
+    let mut session = ReuseState::new();
+    let mut outs = Vec::with_capacity(measured.len());
+    for (i, f) in measured.iter().enumerate() {
+        outs.push(act(policy, &mut session, f, warm.len() + i, args, opts)?);
+        bar.inc(1);
+    }
+    Ok(outs)
+}
+
 /// Tokens of the prefix for this run's prompt (image tokens of every camera + prompt).
 fn prefix_tokens(policy: &Policy, args: &BenchArgs, frame: &[Vec<u8>]) -> anyhow::Result<usize> {
     let out = act(

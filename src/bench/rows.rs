@@ -3,11 +3,11 @@
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
-use super::{act, progress, BenchArgs};
+use super::{progress, run_stream, BenchArgs};
 use crate::model::adapter::relative_l2;
 use crate::model::{
     flops, ChunkKind, InferOptions, InferOutput, ModelConfig, Policy, ReuseConfig, ReuseMode,
-    ReuseState, Sampler, Variant,
+    Sampler, Variant,
 };
 use crate::stats::{mean, median, ms};
 
@@ -116,17 +116,7 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
             }),
             seed: None,
         };
-        let mut session = ReuseState::new();
-        for (i, f) in warm.iter().enumerate() {
-            act(policy, &mut session, f, i, args, &opts)?;
-            bar.inc(1);
-        }
-        let mut session = ReuseState::new();
-        let mut outs = Vec::with_capacity(measured.len());
-        for (i, f) in measured.iter().enumerate() {
-            outs.push(act(policy, &mut session, f, warm.len() + i, args, &opts)?);
-            bar.inc(1);
-        }
+        let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
         if c.name == "baseline" {
             baseline = outs
                 .iter()

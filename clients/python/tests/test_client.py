@@ -48,6 +48,20 @@ def test_metadata_and_alternating_chunks(server):
             c.close_session()
 
 
+def test_prefix_reuse_per_request(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        assert c.metadata().llm_reuse is False
+        img = frame(7)
+        images = {"base_0_rgb": img, "left_wrist_0_rgb": img}
+        full = c.act(images, [0.1], "stack", session="llm", seed=1, llm_reuse=True)
+        assert full.prefix_tokens_recomputed == full.prefix_tokens_total > full.tokens_total
+        reuse = c.act(images, [0.1], "stack", session="llm", seed=1, llm_reuse=True)
+        assert reuse.reuse_kind == "reuse"
+        # The ViT's recomputed image tokens plus every language token.
+        lang = reuse.prefix_tokens_total - reuse.tokens_total
+        assert reuse.prefix_tokens_recomputed == reuse.tokens_recomputed + lang
+
+
 def test_errors_carry_the_servers_message(server):
     with PolicyClient(server.grpc_host, server.grpc_port) as c:
         with pytest.raises(vla_serve.InvalidArgument, match="images.top"):

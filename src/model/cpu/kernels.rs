@@ -41,15 +41,26 @@ pub fn fast_exp(x: f32) -> f32 {
     exp_v(Scalar, x)
 }
 
+/// Applies `vector` to the whole vectors of `xs` and `one` to the values left over.
 #[inline(always)]
-fn exp_generic<S: Simd>(s: S, xs: &mut [f32]) {
+fn map_generic<S: Simd>(
+    s: S,
+    xs: &mut [f32],
+    vector: impl Fn(S::V) -> S::V,
+    one: impl Fn(f32) -> f32,
+) {
     let (head, tail) = xs.split_at_mut(vector_part::<S>(xs.len()));
     for c in head.chunks_exact_mut(S::LANES) {
-        s.store(c, exp_v(s, s.load(c)));
+        s.store(c, vector(s.load(c)));
     }
     for v in tail {
-        *v = fast_exp(*v);
+        *v = one(*v);
     }
+}
+
+#[inline(always)]
+fn exp_generic<S: Simd>(s: S, xs: &mut [f32]) {
+    map_generic(s, xs, |x| exp_v(s, x), fast_exp)
 }
 multiversion!(
     /// e^x of every value in place.
@@ -73,13 +84,7 @@ fn vector_part<S: Simd>(len: usize) -> usize {
 
 #[inline(always)]
 fn gelu_generic<S: Simd>(s: S, xs: &mut [f32]) {
-    let (head, tail) = xs.split_at_mut(vector_part::<S>(xs.len()));
-    for c in head.chunks_exact_mut(S::LANES) {
-        s.store(c, gelu_v(s, s.load(c)));
-    }
-    for v in tail {
-        *v = gelu_v(Scalar, *v);
-    }
+    map_generic(s, xs, |x| gelu_v(s, x), |x| gelu_v(Scalar, x))
 }
 multiversion!(
     /// GELU (tanh form) of every value in place.
