@@ -126,8 +126,19 @@ fn prefix_cache_follows_every_refresh_and_is_counted() {
     assert_eq!(step(&mut s, "go", reuse), (Reuse, None, true));
     assert_eq!(step(&mut s, "stop", reuse), (Full, Some(FullReason::PromptChanged), false));
     assert_eq!(step(&mut s, "stop", reuse), (Reuse, None, true));
+    // A camera dropped: a full chunk whose prefix (64 image tokens now) runs whole.
+    let one = vec![frames[0].clone()];
+    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    assert_eq!(r.reuse.full_reason, Some(FullReason::CamerasChanged));
+    assert_eq!(r.reuse.prefix_tokens_recomputed, r.reuse.prefix_tokens_total);
+    assert_eq!(r.reuse.prefix_tokens_total, 64 + r.prompt_tokens);
+    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    assert_eq!(r.reuse.prefix_tokens_recomputed, 26 + r.prompt_tokens);
+    // Back to two cameras: full again.
+    assert_eq!(step(&mut s, "stop", reuse), (Full, Some(FullReason::CamerasChanged), false));
     // Prefix reuse switched off for a chunk: nothing of the prefix is kept.
     let off = Some(ReuseConfig::default());
+    assert_eq!(step(&mut s, "stop", off), (Reuse, None, false));
     assert_eq!(step(&mut s, "stop", off), (Full, Some(FullReason::Periodic), false));
     assert_eq!(s.size_bytes(), vit);
     assert_eq!(step(&mut s, "stop", reuse).0, Reuse);
