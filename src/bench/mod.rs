@@ -122,8 +122,11 @@ pub struct Report {
     pub rows: Vec<Row>,
 }
 
+/// One synthetic frame: RGB8 bytes per camera.
+pub(crate) type Frame = Vec<Vec<u8>>;
+
 pub(crate) struct Frames {
-    pub frames: Vec<Vec<Vec<u8>>>,
+    pub frames: Vec<Frame>,
     /// The measured mean fraction of patches changing between consecutive frames.
     pub change: f32,
 }
@@ -192,7 +195,7 @@ pub(crate) fn act(
 pub(crate) fn run_stream(
     policy: &Policy,
     args: &BenchArgs,
-    (warm, measured): (&[Vec<Vec<u8>>], &[Vec<Vec<u8>>]),
+    (warm, measured): (&[Frame], &[Frame]),
     opts: &InferOptions,
     bar: &indicatif::ProgressBar,
 ) -> anyhow::Result<Vec<InferOutput>> {

@@ -28,7 +28,7 @@ pub(super) const MAX_TOKENS: usize = 64;
 pub(super) fn parts(heads: usize, mlp: usize, threads: usize) -> usize {
     (1..=threads.min(heads))
         .rev()
-        .find(|p| heads % p == 0 && mlp % p == 0)
+        .find(|&p| heads.is_multiple_of(p) && mlp.is_multiple_of(p))
         .unwrap_or(1)
 }
 

@@ -129,7 +129,9 @@ unsafe fn run_blocks(
 /// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
 /// heads over threads themselves (the action expert's few tokens).
 pub(crate) fn attend_head(q: &[f32], k: &[f32], v: &[f32], hd: usize, out: &mut [f32], out_stride: usize) {
-    assert!(hd > 0 && q.len() % hd == 0 && k.len() % hd == 0 && k.len() == v.len());
+    assert!(
+        hd > 0 && q.len().is_multiple_of(hd) && k.len().is_multiple_of(hd) && k.len() == v.len()
+    );
     let (rows, tk) = (q.len() / hd, k.len() / hd);
     assert!(rows == 0 || out.len() >= (rows - 1) * out_stride + hd);
     let head = HeadRows { offset: 0, stride: hd };
