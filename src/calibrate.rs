@@ -309,19 +309,16 @@ pub struct HeldOutTable {
     pub rows: Vec<HeldOutRow>,
 }
 
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
 fn mean(v: &[f32]) -> f32 {
-    v.iter().map(|&x| x as f64).sum::<f64>() as f32 / v.len() as f32
+    crate::stats::mean(&f64s(v)) as f32
 }
 
 fn median(v: &[f32]) -> f32 {
-    let mut s = v.to_vec();
-    s.sort_by(f32::total_cmp);
-    let n = s.len();
-    if n % 2 == 1 {
-        s[n / 2]
-    } else {
-        0.5 * (s[n / 2 - 1] + s[n / 2])
-    }
+    crate::stats::median(&f64s(v)).unwrap_or(f64::NAN) as f32
 }
 
 /// Relative L2 error to the teacher of the two-step combination with `coeffs(v0)` per sample.
