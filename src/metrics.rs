@@ -131,7 +131,11 @@ pub fn record_act(
     ] {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
-    let reason = r.output.reuse.full_reason.map_or("none", FullReason::as_str);
+    let reason = r
+        .output
+        .reuse
+        .full_reason
+        .map_or("none", FullReason::as_str);
     counter!("vla_chunks_total", "kind" => r.output.reuse.kind.as_str(), "reason" => reason)
         .increment(1);
     let facts = r.output.reuse;

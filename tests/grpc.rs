@@ -521,7 +521,13 @@ fn the_readme_grpcurl_examples_are_valid_requests() {
 
 #[test]
 fn prefix_reuse_and_the_drift_rule_from_flags_and_per_request() {
-    let s = TestServer::start(&["--llm-reuse", "--drift-threshold", "0.5", "--refresh-every", "4"]);
+    let s = TestServer::start(&[
+        "--llm-reuse",
+        "--drift-threshold",
+        "0.5",
+        "--refresh-every",
+        "4",
+    ]);
     rt().block_on(async {
         let mut c = client(&s).await;
         let meta = c
@@ -531,7 +537,10 @@ fn prefix_reuse_and_the_drift_rule_from_flags_and_per_request() {
             .into_inner();
         let r = meta.reuse.unwrap();
         assert!(r.llm_reuse);
-        assert_eq!((r.drift_metric.as_str(), r.drift_threshold), ("changed-fraction", 0.5));
+        assert_eq!(
+            (r.drift_metric.as_str(), r.drift_threshold),
+            ("changed-fraction", 0.5)
+        );
 
         let facts = |r: pb::ActResponse| r.reuse.unwrap();
         let first = facts(c.act(act("p", 3)).await.unwrap().into_inner());
@@ -551,6 +560,9 @@ fn prefix_reuse_and_the_drift_rule_from_flags_and_per_request() {
         assert_eq!(third.prefix_tokens_recomputed, third.prefix_tokens_total);
         // A scene cut: the drift rule refreshes the chunk.
         let cut = facts(c.act(act("p", 90)).await.unwrap().into_inner());
-        assert_eq!((cut.kind(), cut.full_reason.as_str()), (pb::ChunkKind::Full, "drift"));
+        assert_eq!(
+            (cut.kind(), cut.full_reason.as_str()),
+            (pb::ChunkKind::Full, "drift")
+        );
     });
 }

@@ -86,7 +86,14 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                 .enumerate()
                 .map(|(i, f)| {
                     bar.inc(1);
-                    let o = act(policy, &mut ReuseState::new(), f, warm.len() + i, args, &opts)?;
+                    let o = act(
+                        policy,
+                        &mut ReuseState::new(),
+                        f,
+                        warm.len() + i,
+                        args,
+                        &opts,
+                    )?;
                     Ok(o.actions)
                 })
                 .collect()
@@ -127,8 +134,15 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     from_reuse.push(added);
                     full += usize::from(o.reuse.kind == ChunkKind::Full);
                     drift_full += usize::from(o.reuse.full_reason == Some(FullReason::Drift));
-                    if let (false, ChunkKind::Reuse, Some(d)) = (with_rule, o.reuse.kind, o.reuse.drift) {
-                        samples.push((change, d.key_cosine as f64, d.changed_fraction as f64, added));
+                    if let (false, ChunkKind::Reuse, Some(d)) =
+                        (with_rule, o.reuse.kind, o.reuse.drift)
+                    {
+                        samples.push((
+                            change,
+                            d.key_cosine as f64,
+                            d.changed_fraction as f64,
+                            added,
+                        ));
                     }
                 }
                 rows.push(DriftRow {
@@ -156,11 +170,16 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
     let scopes = std::iter::once(None).chain(args.study_changes.iter().map(|&c| Some(c)));
     let mut predictors = Vec::new();
     for scope in scopes {
-        let picked: Vec<&(f32, f64, f64, f64)> =
-            samples.iter().filter(|s| scope.is_none_or(|c| s.0 == c)).collect();
+        let picked: Vec<&(f32, f64, f64, f64)> = samples
+            .iter()
+            .filter(|s| scope.is_none_or(|c| s.0 == c))
+            .collect();
         let error: Vec<f64> = picked.iter().map(|s| s.3).collect();
         for (metric, x) in [
-            ("key-cosine", picked.iter().map(|s| s.1).collect::<Vec<f64>>()),
+            (
+                "key-cosine",
+                picked.iter().map(|s| s.1).collect::<Vec<f64>>(),
+            ),
             ("changed-fraction", picked.iter().map(|s| s.2).collect()),
         ] {
             predictors.push(Predictor {
@@ -222,7 +241,8 @@ pub fn markdown(r: &DriftReport) -> String {
         s += &format!(
             "| {} | {} | {} | {} | {} | {:.3} / {:.3} |\n",
             p.metric,
-            p.change.map_or("all".into(), |c| format!("{:.0} %", c * 100.0)),
+            p.change
+                .map_or("all".into(), |c| format!("{:.0} %", c * 100.0)),
             corr(p.pearson),
             corr(p.spearman),
             p.samples,

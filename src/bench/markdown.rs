@@ -37,7 +37,10 @@ pub fn markdown(r: &Report) -> String {
     );
     s += "Matmul reference (best of 30, this run):";
     for m in &r.matmul {
-        s += &format!(" {} [{}x{}x{}] {:.1} GFLOP/s;", m.shape, m.m, m.k, m.n, m.gflops);
+        s += &format!(
+            " {} [{}x{}x{}] {:.1} GFLOP/s;",
+            m.shape, m.m, m.k, m.n, m.gflops
+        );
     }
     s += "\n\n";
     s += "| row | reuse | prefix reuse | steps | ViT ms | ViT full / reuse ms | LLM ms | LLM full / reuse ms | action ms | total ms | cycle ms | FPS | ViT GFLOP/s full / reuse | LLM GFLOP/s full / reuse | tokens recomputed ViT / LLM | action rel L2 | ViT cosine |\n";

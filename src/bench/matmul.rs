@@ -36,12 +36,26 @@ pub fn gflops(device: &Device, m: usize, k: usize, n: usize, reps: usize) -> any
 /// The shapes of each stage's largest matmul: the ViT MLP's first layer over every image
 /// token, the prefix LLM's fused gate/up projection over `prefix_tokens`, and the action
 /// expert's over the horizon.
-pub fn shapes(cfg: &ModelConfig, cameras: usize, prefix_tokens: usize) -> [(&'static str, usize, usize, usize); 3] {
+pub fn shapes(
+    cfg: &ModelConfig,
+    cameras: usize,
+    prefix_tokens: usize,
+) -> [(&'static str, usize, usize, usize); 3] {
     let v = &cfg.vision;
     [
-        ("vit_mlp", cameras * v.tokens_per_image(), v.width, v.mlp_dim),
+        (
+            "vit_mlp",
+            cameras * v.tokens_per_image(),
+            v.width,
+            v.mlp_dim,
+        ),
         ("llm_mlp", prefix_tokens, cfg.vlm.width, 2 * cfg.vlm.mlp_dim),
-        ("expert_mlp", cfg.action_horizon, cfg.expert.width, 2 * cfg.expert.mlp_dim),
+        (
+            "expert_mlp",
+            cfg.action_horizon,
+            cfg.expert.width,
+            2 * cfg.expert.mlp_dim,
+        ),
     ]
 }
 
@@ -72,5 +86,7 @@ pub fn measure(
 
 /// The reference of one shape (0 when it was not measured).
 pub fn of(refs: &[MatmulRef], shape: &str) -> f64 {
-    refs.iter().find(|r| r.shape == shape).map_or(0.0, |r| r.gflops)
+    refs.iter()
+        .find(|r| r.shape == shape)
+        .map_or(0.0, |r| r.gflops)
 }

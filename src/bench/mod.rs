@@ -24,11 +24,11 @@ use crate::model::reuse::DriftMetric;
 use crate::model::{ImageView, InferOptions, InferOutput, Observation, Policy, ReuseState};
 use crate::synthetic::{changed_patch_fraction, SyntheticConfig, SyntheticStream};
 
+pub use crate::stats::median;
 pub use drift::{DriftReport, DriftRow};
 pub use markdown::markdown;
 pub use matmul::MatmulRef;
 pub use rows::{Row, ROWS};
-pub use crate::stats::median;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
@@ -131,7 +131,12 @@ pub(crate) struct Frames {
     pub change: f32,
 }
 
-pub(crate) fn make_frames(policy: &Policy, change_fraction: f32, seed: u64, count: usize) -> Frames {
+pub(crate) fn make_frames(
+    policy: &Policy,
+    change_fraction: f32,
+    seed: u64,
+    count: usize,
+) -> Frames {
     let cfg = policy.config();
     let v = &cfg.vision;
     let mut stream = SyntheticStream::new(SyntheticConfig::new(
@@ -241,7 +246,12 @@ pub(crate) fn progress(len: usize) -> indicatif::ProgressBar {
 /// Runs the ablation rows and returns the report.
 pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
     let cfg = policy.config().clone();
-    let frames = make_frames(policy, args.change_fraction, args.seed, args.acts.max(1) + args.warmup);
+    let frames = make_frames(
+        policy,
+        args.change_fraction,
+        args.seed,
+        args.acts.max(1) + args.warmup,
+    );
     let cams = cfg.cameras.len();
     let tokens = prefix_tokens(policy, args, &frames.frames[0])?;
     // Measured before and after the rows; per shape the better of the two counts.

@@ -98,7 +98,9 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
     }
     let selected: Vec<&Config> = ROWS
         .iter()
-        .filter(|c| c.name == "baseline" || args.rows.is_empty() || args.rows.iter().any(|r| r == c.name))
+        .filter(|c| {
+            c.name == "baseline" || args.rows.is_empty() || args.rows.iter().any(|r| r == c.name)
+        })
         .collect();
     let bar = progress(selected.len() * frames.len());
     let mut baseline: Vec<(Vec<f32>, Tensor)> = Vec::new();
@@ -159,7 +161,11 @@ fn summarise(
             .collect()
     };
     let partial = |o: &&InferOutput| o.reuse.prefix_tokens_recomputed < o.reuse.prefix_tokens_total;
-    let llm_full: Vec<f64> = outs.iter().filter(|o| !partial(o)).map(|o| ms(o.timings.llm)).collect();
+    let llm_full: Vec<f64> = outs
+        .iter()
+        .filter(|o| !partial(o))
+        .map(|o| ms(o.timings.llm))
+        .collect();
     let llm_partial: Vec<&InferOutput> = outs.iter().filter(partial).collect();
     let cams = outs[0].reuse.tokens_total / cfg.vision.tokens_per_image();
     let per_image = ReuseConfig {
@@ -196,7 +202,10 @@ fn summarise(
             .collect()
     };
     let full_share = total_of(ChunkKind::Full).len() as f64 / outs.len() as f64;
-    let cycle = match (median(&total_of(ChunkKind::Full)), median(&total_of(ChunkKind::Reuse))) {
+    let cycle = match (
+        median(&total_of(ChunkKind::Full)),
+        median(&total_of(ChunkKind::Reuse)),
+    ) {
         (Some(f), Some(r)) => full_share * f + (1.0 - full_share) * r,
         _ => total,
     };
@@ -204,9 +213,18 @@ fn summarise(
     let vit_full_ms = median(&vit_of(ChunkKind::Full));
     let vit_reuse_ms = median(&vit_of(ChunkKind::Reuse));
     let llm_full_ms = median(&llm_full);
-    let llm_reuse_ms = median(&llm_partial.iter().map(|o| ms(o.timings.llm)).collect::<Vec<_>>());
+    let llm_reuse_ms = median(
+        &llm_partial
+            .iter()
+            .map(|o| ms(o.timings.llm))
+            .collect::<Vec<_>>(),
+    );
     let llm_reuse_flops = llm_partial.first().map(|o| {
-        flops::prefix_rows(cfg, o.reuse.prefix_tokens_recomputed, o.reuse.prefix_tokens_total)
+        flops::prefix_rows(
+            cfg,
+            o.reuse.prefix_tokens_recomputed,
+            o.reuse.prefix_tokens_total,
+        )
     });
     Ok(Row {
         name: c.name.into(),

@@ -40,9 +40,7 @@ fn bench_on_tiny_reports_every_row() {
     // Alternating full / reuse at rho 0.4: (1 + 26/64) / 2 of the tokens.
     assert!((reuse.tokens_recomputed - (1.0 + 26.0 / 64.0) / 2.0).abs() < 1e-9);
     assert!(
-        reuse.vit_reuse_ms.is_some()
-            && reuse.vit_cosine > 0.5
-            && reuse.vit_cosine <= 1.0 + 1e-6
+        reuse.vit_reuse_ms.is_some() && reuse.vit_cosine > 0.5 && reuse.vit_cosine <= 1.0 + 1e-6
     );
     assert_eq!(reuse.prefix_tokens_recomputed, 1.0);
     assert!(reuse.llm_reuse_ms.is_none());
@@ -57,7 +55,10 @@ fn bench_on_tiny_reports_every_row() {
     assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
     assert_eq!(r.machine.kernels_isa, Isa::active().to_string());
     let md = markdown(&r);
-    assert!(md.contains("| both-attention | attention | - | 2 |"), "{md}");
+    assert!(
+        md.contains("| both-attention | attention | - | 2 |"),
+        "{md}"
+    );
     assert!(md.contains("| both-full-llm | full | on | 2 |"), "{md}");
     assert!(md.contains("gemm kernel"));
     let json: serde_json::Value = serde_json::to_value(&r).unwrap();
@@ -87,7 +88,9 @@ fn bench_on_tiny_reports_every_row() {
 #[test]
 fn unknown_rows_are_refused_and_a_selection_keeps_the_baseline() {
     let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
-    let err = run_bench(&policy, &args(&["both"])).unwrap_err().to_string();
+    let err = run_bench(&policy, &args(&["both"]))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("unknown bench row `both`"), "{err}");
     let r = run_bench(&policy, &args(&["both-full"])).unwrap();
     let names: Vec<&str> = r.rows.iter().map(|x| x.name.as_str()).collect();

@@ -5,9 +5,9 @@
 use candle_core::{Device, Tensor};
 
 use super::config::{ModelConfig, Variant};
+use super::cpu::linear::transposed;
 use super::error::Result;
 use super::gemma::{Context, GemmaStack, KvCache};
-use super::cpu::linear::transposed;
 use super::weights::{Weights, EXPERT};
 
 /// pi0's sinusoidal time embedding: `dim / 2` sines then `dim / 2` cosines of
@@ -117,9 +117,9 @@ impl ActionExpert {
         match &self.head {
             Head::Pi0 { state_proj, .. } => {
                 let s = state_proj.apply(&state.unsqueeze(0)?)?;
-                let (_, own) = self
-                    .stack
-                    .forward(&s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
+                let (_, own) =
+                    self.stack
+                        .forward(&s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
                 Ok(ActionContext {
                     kv: prefix.concat(&own)?,
                     first_position: prefix_len + 1,

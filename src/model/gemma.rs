@@ -4,13 +4,13 @@
 
 use candle_core::{Device, Tensor};
 
-use super::cpu::attention;
 use super::config::GemmaConfig;
-use super::error::Result;
+use super::cpu::attention;
 use super::cpu::kernels;
-use super::cpu::rope;
-use super::gemma_split as split;
 use super::cpu::linear::{self as dense, transposed};
+use super::cpu::rope;
+use super::error::Result;
+use super::gemma_split as split;
 use super::weights::Weights;
 
 /// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
@@ -331,7 +331,8 @@ impl GemmaStack {
                         x = split::add_residual(&x, &m, gate.as_ref())?;
                         continue;
                     }
-                    let act = kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
+                    let act =
+                        kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
                     x = Self::residual(&x, &act, &layer.w_down, gate)?;
                     continue;
                 }

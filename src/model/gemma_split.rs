@@ -40,7 +40,11 @@ fn values(t: &Tensor) -> Option<Vec<f32>> {
     Some(f32_slice(&s)[start..start + n].to_vec())
 }
 
-fn sum_parts(parts: Vec<Vec<f32>>, shape: (usize, usize), device: &candle_core::Device) -> Result<Tensor> {
+fn sum_parts(
+    parts: Vec<Vec<f32>>,
+    shape: (usize, usize),
+    device: &candle_core::Device,
+) -> Result<Tensor> {
     let mut it = parts.into_iter();
     let mut acc = it.next().expect("at least one part");
     for p in it {
@@ -89,7 +93,16 @@ impl GemmaStack {
                 // These heads' rows of the output projection [heads * hd, width].
                 let rows = &wo[p * per * hd * width..(p + 1) * per * hd * width];
                 let mut out = vec![0f32; t * width];
-                matmul_into(&attn, per * hd, rows, width, (t, per * hd, width), &mut out, width, false);
+                matmul_into(
+                    &attn,
+                    per * hd,
+                    rows,
+                    width,
+                    (t, per * hd, width),
+                    &mut out,
+                    width,
+                    false,
+                );
                 out
             })
             .collect();
@@ -107,9 +120,11 @@ impl GemmaStack {
         let (t, width) = h.dims2()?;
         let mlp = layer.w_down.dim(0)?;
         let h = h.contiguous()?;
-        let (Some((hs, h0, _)), Some((gu, gu0, _)), Some((dn, dn0, _))) =
-            (cpu_rows(&h), cpu_rows(&layer.w_gate_up), cpu_rows(&layer.w_down))
-        else {
+        let (Some((hs, h0, _)), Some((gu, gu0, _)), Some((dn, dn0, _))) = (
+            cpu_rows(&h),
+            cpu_rows(&layer.w_gate_up),
+            cpu_rows(&layer.w_down),
+        ) else {
             return Ok(None);
         };
         let (hv, gu, dn) = (
@@ -126,7 +141,16 @@ impl GemmaStack {
                 let mut gate_up = vec![0f32; t * 2 * per];
                 for (half, col) in [(0, p * per), (per, mlp + p * per)] {
                     let dims = (t, width, per);
-                    matmul_into(hv, width, &gu[col..], 2 * mlp, dims, &mut gate_up[half..], 2 * per, false);
+                    matmul_into(
+                        hv,
+                        width,
+                        &gu[col..],
+                        2 * mlp,
+                        dims,
+                        &mut gate_up[half..],
+                        2 * per,
+                        false,
+                    );
                 }
                 let mut act = vec![0f32; t * per];
                 for (o, s) in act.chunks_mut(per).zip(gate_up.chunks(2 * per)) {
@@ -135,7 +159,16 @@ impl GemmaStack {
                 // This part's rows of the down projection [mlp, width].
                 let rows = &dn[p * per * width..(p + 1) * per * width];
                 let mut out = vec![0f32; t * width];
-                matmul_into(&act, per, rows, width, (t, per, width), &mut out, width, false);
+                matmul_into(
+                    &act,
+                    per,
+                    rows,
+                    width,
+                    (t, per, width),
+                    &mut out,
+                    width,
+                    false,
+                );
                 out
             })
             .collect();
@@ -160,13 +193,24 @@ mod tests {
         use crate::model::{ModelConfig, Policy, Variant};
         use candle_core::Device;
         let dev = Device::Cpu;
-        let pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+        let pool = |n| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap()
+        };
         let (one, two) = (pool(1), pool(2));
         for variant in [Variant::Pi0, Variant::Pi05] {
             let mut cfg = ModelConfig::preset("tiny").unwrap();
             cfg.variant = variant;
             let w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
-            let p = Policy::from_weights(cfg.clone(), &w, crate::model::tokenizer::PromptTokenizer::Bytes, &dev).unwrap();
+            let p = Policy::from_weights(
+                cfg.clone(),
+                &w,
+                crate::model::tokenizer::PromptTokenizer::Bytes,
+                &dev,
+            )
+            .unwrap();
             let images = Tensor::randn(0f32, 1.0, (128, cfg.vlm.width), &dev).unwrap();
             let prepared = crate::model::policy::Prepared {
                 patches: Tensor::zeros((1, 1), candle_core::DType::F32, &dev).unwrap(),
@@ -188,7 +232,16 @@ mod tests {
             let (whole, split) = (run(&one), run(&two));
             let d = crate::model::test_util::max_rel_diff(&split, &whole);
             assert!(d < 1e-5, "{variant:?}: {d}");
-            assert!(whole.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            assert!(
+                whole
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0
+            );
         }
     }
 

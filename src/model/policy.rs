@@ -526,7 +526,8 @@ impl Policy {
             PrefixRun::Full => {
                 let x = Tensor::cat(&[image_tokens, &lang], 0)?;
                 let positions: Vec<u32> = (0..x.dim(0)? as u32).collect();
-                self.vlm.forward(&x, &positions, Context::None, None, false)?
+                self.vlm
+                    .forward(&x, &positions, Context::None, None, false)?
             }
             PrefixRun::Reuse { rows, cache } => {
                 let picked = image_tokens.index_select(&Tensor::new(rows, &self.device)?, 0)?;
@@ -610,7 +611,9 @@ impl Policy {
                         return Ok(None);
                     }
                     let rows = select_rows(&sims, per_camera, r.tokens_to_update(per_camera));
-                    let tokens = self.vit.forward_reuse(x0, &rows, cameras, r.mode, &mut cache)?;
+                    let tokens = self
+                        .vit
+                        .forward_reuse(x0, &rows, cameras, r.mode, &mut cache)?;
                     Ok(Some((tokens, rows)))
                 });
             match step {
@@ -635,7 +638,11 @@ impl Policy {
             self.vit
                 .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
         session.store_full(key, cache);
-        Ok((tokens, facts(ChunkKind::Full, Some(reason), total, drift), None))
+        Ok((
+            tokens,
+            facts(ChunkKind::Full, Some(reason), total, drift),
+            None,
+        ))
     }
 
     /// The prefix stage, with prefix reuse where the options allow and the session holds
@@ -718,7 +725,14 @@ impl Policy {
 
         let t = Instant::now();
         let ctx = self
-            .run_prefix(session, &image_tokens, &prepared, opts, rows.as_deref(), &mut facts)
+            .run_prefix(
+                session,
+                &image_tokens,
+                &prepared,
+                opts,
+                rows.as_deref(),
+                &mut facts,
+            )
             .inspect_err(|_| session.clear())?;
         sync(&self.device)?;
         let llm = t.elapsed();

@@ -19,8 +19,13 @@ fn pi05() -> Policy {
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
     let w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
-    Policy::from_weights(cfg, &w, super::super::tokenizer::PromptTokenizer::Bytes, &Device::Cpu)
-        .unwrap()
+    Policy::from_weights(
+        cfg,
+        &w,
+        super::super::tokenizer::PromptTokenizer::Bytes,
+        &Device::Cpu,
+    )
+    .unwrap()
 }
 
 /// The session's kept prefix K/V, per layer, flattened (K then V).
@@ -44,14 +49,21 @@ fn prefix_reuse_at_rho_one_reproduces_the_full_prefix() {
         let second = vec![moved(&first[0], 32, 3), moved(&first[1], 32, 4)];
         for mode in [ReuseMode::Attention, ReuseMode::Full] {
             let mut s = ReuseState::new();
-            p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(llm(1.0, mode)))
-                .unwrap();
+            p.infer(
+                &mut s,
+                &obs(&first, 32, &STATE, "go"),
+                &euler10(llm(1.0, mode)),
+            )
+            .unwrap();
             // pi0.5 writes the state into the prompt: a new state, new language tokens.
             let state = [0.4f32, 0.1, -0.3, 0.2, 0.0];
             let o = obs(&second, 32, &state, "go");
             let r = p.infer(&mut s, &o, &euler10(llm(1.0, mode))).unwrap();
             assert_eq!(r.reuse.kind, ChunkKind::Reuse);
-            assert_eq!(r.reuse.prefix_tokens_recomputed, r.reuse.prefix_tokens_total);
+            assert_eq!(
+                r.reuse.prefix_tokens_recomputed,
+                r.reuse.prefix_tokens_total
+            );
 
             let mut fresh = ReuseState::new();
             let full = p.infer(&mut fresh, &o, &euler10(llm(1.0, mode))).unwrap();
@@ -111,40 +123,71 @@ fn prefix_cache_follows_every_refresh_and_is_counted() {
     let a = p
         .infer(&mut s, &obs(&frames, 32, &STATE, "go"), &euler10(reuse))
         .unwrap();
-    assert_eq!(a.reuse.prefix_tokens_recomputed, a.reuse.prefix_tokens_total);
+    assert_eq!(
+        a.reuse.prefix_tokens_recomputed,
+        a.reuse.prefix_tokens_total
+    );
     // The ViT cache plus 2 prefix layers x (K, V) x 1 kv head x 128 image tokens x 32.
     let vit = 2 * 3 * 2 * 64 * 32 * 4;
     assert_eq!(s.size_bytes(), vit + 2 * 2 * 128 * 32 * 4);
     let step = |s: &mut ReuseState, prompt: &str, reuse: Option<ReuseConfig>| {
-        let r = p.infer(s, &obs(&frames, 32, &STATE, prompt), &euler10(reuse)).unwrap();
-        (r.reuse.kind, r.reuse.full_reason, r.reuse.prefix_tokens_recomputed < r.reuse.prefix_tokens_total)
+        let r = p
+            .infer(s, &obs(&frames, 32, &STATE, prompt), &euler10(reuse))
+            .unwrap();
+        (
+            r.reuse.kind,
+            r.reuse.full_reason,
+            r.reuse.prefix_tokens_recomputed < r.reuse.prefix_tokens_total,
+        )
     };
     use ChunkKind::{Full, Reuse};
     assert_eq!(step(&mut s, "go", reuse), (Reuse, None, true));
     // Every ViT refresh reason refreshes the prefix too.
-    assert_eq!(step(&mut s, "go", reuse), (Full, Some(FullReason::Periodic), false));
+    assert_eq!(
+        step(&mut s, "go", reuse),
+        (Full, Some(FullReason::Periodic), false)
+    );
     assert_eq!(step(&mut s, "go", reuse), (Reuse, None, true));
-    assert_eq!(step(&mut s, "stop", reuse), (Full, Some(FullReason::PromptChanged), false));
+    assert_eq!(
+        step(&mut s, "stop", reuse),
+        (Full, Some(FullReason::PromptChanged), false)
+    );
     assert_eq!(step(&mut s, "stop", reuse), (Reuse, None, true));
     // A camera dropped: a full chunk whose prefix (64 image tokens now) runs whole.
     let one = vec![frames[0].clone()];
-    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    let r = p
+        .infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse))
+        .unwrap();
     assert_eq!(r.reuse.full_reason, Some(FullReason::CamerasChanged));
-    assert_eq!(r.reuse.prefix_tokens_recomputed, r.reuse.prefix_tokens_total);
+    assert_eq!(
+        r.reuse.prefix_tokens_recomputed,
+        r.reuse.prefix_tokens_total
+    );
     assert_eq!(r.reuse.prefix_tokens_total, 64 + r.prompt_tokens);
-    let r = p.infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse)).unwrap();
+    let r = p
+        .infer(&mut s, &obs(&one, 32, &STATE, "stop"), &euler10(reuse))
+        .unwrap();
     assert_eq!(r.reuse.prefix_tokens_recomputed, 26 + r.prompt_tokens);
     // Back to two cameras: full again.
-    assert_eq!(step(&mut s, "stop", reuse), (Full, Some(FullReason::CamerasChanged), false));
+    assert_eq!(
+        step(&mut s, "stop", reuse),
+        (Full, Some(FullReason::CamerasChanged), false)
+    );
     // Prefix reuse switched off for a chunk: nothing of the prefix is kept.
     let off = Some(ReuseConfig::default());
     assert_eq!(step(&mut s, "stop", off), (Reuse, None, false));
-    assert_eq!(step(&mut s, "stop", off), (Full, Some(FullReason::Periodic), false));
+    assert_eq!(
+        step(&mut s, "stop", off),
+        (Full, Some(FullReason::Periodic), false)
+    );
     assert_eq!(s.size_bytes(), vit);
     assert_eq!(step(&mut s, "stop", reuse).0, Reuse);
     // With no prefix kept, this reuse chunk ran the whole prefix and kept it.
     assert_eq!(s.size_bytes(), vit + 2 * 2 * 128 * 32 * 4);
-    assert_eq!(step(&mut s, "stop", None), (Full, Some(FullReason::ReuseDisabled), false));
+    assert_eq!(
+        step(&mut s, "stop", None),
+        (Full, Some(FullReason::ReuseDisabled), false)
+    );
     assert_eq!(s.size_bytes(), 0);
 }
 
@@ -181,7 +224,10 @@ fn drift_rule_turns_a_scene_cut_into_a_full_chunk() {
         assert_eq!(r.reuse.full_reason, Some(FullReason::Drift), "{metric:?}");
         assert!(r.reuse.drift.unwrap().value(metric) > 0.5);
         assert_eq!(r.reuse.tokens_recomputed, r.reuse.tokens_total);
-        assert_eq!(r.reuse.prefix_tokens_recomputed, r.reuse.prefix_tokens_total);
+        assert_eq!(
+            r.reuse.prefix_tokens_recomputed,
+            r.reuse.prefix_tokens_total
+        );
         // The refreshed cache holds the new scene: the next chunk reuses again.
         let next = p
             .infer(&mut s, &obs(&cut, 32, &STATE, "go"), &euler10(reuse))

@@ -273,7 +273,11 @@ impl Drift {
             let cos = |s: f32| if s.is_nan() { -1.0 } else { s };
             let mean = cam.iter().map(|&s| cos(s)).sum::<f32>() / n;
             // NaN counts as changed too.
-            let changed = cam.iter().filter(|&&s| s.is_nan() || s < CHANGED_COSINE).count() as f32 / n;
+            let changed = cam
+                .iter()
+                .filter(|&&s| s.is_nan() || s < CHANGED_COSINE)
+                .count() as f32
+                / n;
             d.key_cosine = d.key_cosine.max(1.0 - mean);
             d.changed_fraction = d.changed_fraction.max(changed);
         }

@@ -6,11 +6,11 @@
 
 use candle_core::{Tensor, D};
 
-use super::cpu::attention;
 use super::config::VisionConfig;
-use super::error::{ModelError, Result};
+use super::cpu::attention;
 use super::cpu::kernels;
 use super::cpu::linear::{self as dense, transposed};
+use super::error::{ModelError, Result};
 use super::reuse::{row_cosines, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
 
@@ -119,7 +119,12 @@ impl Vit {
     }
 
     fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
-        Ok(kernels::layer_norm(x, w, b, self.cfg.layer_norm_eps as f32)?)
+        Ok(kernels::layer_norm(
+            x,
+            w,
+            b,
+            self.cfg.layer_norm_eps as f32,
+        )?)
     }
 
     /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].

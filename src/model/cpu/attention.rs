@@ -36,7 +36,14 @@ struct Block {
 /// # Safety
 /// The block's `rows` query rows and the `tk` key and value rows (hd values each, at their
 /// offsets and strides) lie inside `q`, `k` and `v`.
-unsafe fn attend_block(q: &[f32], k: &[f32], v: &[f32], b: &Block, tk: usize, hd: usize) -> Vec<f32> {
+unsafe fn attend_block(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    b: &Block,
+    tk: usize,
+    hd: usize,
+) -> Vec<f32> {
     let mut scores = vec![0f32; b.rows * tk];
     let mut out = vec![0f32; b.rows * hd];
     // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
@@ -128,18 +135,31 @@ unsafe fn run_blocks(
 /// One head's attention on the calling thread: `q` [rows, hd], `k` and `v` [tk, hd],
 /// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
 /// heads over threads themselves (the action expert's few tokens).
-pub(crate) fn attend_head(q: &[f32], k: &[f32], v: &[f32], hd: usize, out: &mut [f32], out_stride: usize) {
+pub(crate) fn attend_head(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    hd: usize,
+    out: &mut [f32],
+    out_stride: usize,
+) {
     assert!(
         hd > 0 && q.len().is_multiple_of(hd) && k.len().is_multiple_of(hd) && k.len() == v.len()
     );
     let (rows, tk) = (q.len() / hd, k.len() / hd);
     assert!(rows == 0 || out.len() >= (rows - 1) * out_stride + hd);
-    let head = HeadRows { offset: 0, stride: hd };
+    let head = HeadRows {
+        offset: 0,
+        stride: hd,
+    };
     let block = Block {
         q: head,
         k: head,
         v: head,
-        out: HeadRows { offset: 0, stride: hd },
+        out: HeadRows {
+            offset: 0,
+            stride: hd,
+        },
         rows,
     };
     // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,

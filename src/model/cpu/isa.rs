@@ -167,7 +167,10 @@ mod tests {
                 assert!(i.available(), "{i}");
             }
         }
-        assert_eq!("avx2".parse::<IsaChoice>(), Ok(IsaChoice::AtMost(Isa::Avx2)));
+        assert_eq!(
+            "avx2".parse::<IsaChoice>(),
+            Ok(IsaChoice::AtMost(Isa::Avx2))
+        );
         assert!("sse".parse::<IsaChoice>().is_err());
         assert_eq!(IsaChoice::AtMost(Isa::Scalar).to_string(), "scalar");
     }

@@ -166,14 +166,7 @@ pub fn softmax_rows(rows: &mut [f32], width: usize) {
 }
 
 #[inline(always)]
-fn layer_norm_generic<S: Simd>(
-    s: S,
-    x: &[f32],
-    w: &[f32],
-    b: &[f32],
-    eps: f32,
-    out: &mut [f32],
-) {
+fn layer_norm_generic<S: Simd>(s: S, x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     let n = x.len();
     let (w, b, out) = (&w[..n], &b[..n], &mut out[..n]);
     let main = vector_part::<S>(n);
@@ -193,7 +186,10 @@ fn layer_norm_generic<S: Simd>(
     let vinv = s.splat(inv);
     for i in (0..main).step_by(S::LANES) {
         let d = s.mul(s.sub(s.load(&x[i..]), vm), vinv);
-        s.store(&mut out[i..], s.mul_add(d, s.load(&w[i..]), s.load(&b[i..])));
+        s.store(
+            &mut out[i..],
+            s.mul_add(d, s.load(&w[i..]), s.load(&b[i..])),
+        );
     }
     for i in main..n {
         out[i] = (x[i] - mean) * inv * w[i] + b[i];
@@ -419,7 +415,9 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor
     let width = w.elem_count();
     if let (Some(wv), Some(bv)) = (cpu_values(w), cpu_values(b)) {
         let isa = Isa::active();
-        if let Some(r) = map_rows(x, width, |i, o| layer_norm_rows_with(isa, i, &wv, &bv, eps, o)) {
+        if let Some(r) = map_rows(x, width, |i, o| {
+            layer_norm_rows_with(isa, i, &wv, &bv, eps, o)
+        }) {
             return r;
         }
     }

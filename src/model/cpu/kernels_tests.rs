@@ -41,7 +41,10 @@ fn exp_agrees_with_the_reference_on_every_variant() {
             exp_slice(isa, &mut y);
             for (i, (a, b)) in y.iter().zip(&x).enumerate() {
                 let want = (*b as f64).exp();
-                assert!(((*a as f64 - want) / want).abs() < 2e-6, "{isa} exp[{i}]({b}) = {a}");
+                assert!(
+                    ((*a as f64 - want) / want).abs() < 2e-6,
+                    "{isa} exp[{i}]({b}) = {a}"
+                );
             }
         }
         // Clamped, never inf or NaN.
@@ -69,9 +72,15 @@ fn gelu_variants_agree_with_the_closed_form() {
             assert_close(&out, &want, 1e-5, &format!("{isa} gated gelu"));
         }
         // Large inputs give 0 and x, not NaN.
-        let mut big = vec![-1e4f32, 1e4, -1e4, 1e4, 0.0, 0.0, 0.0, 0.0, -1e4, 1e4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0];
+        let mut big = vec![
+            -1e4f32, 1e4, -1e4, 1e4, 0.0, 0.0, 0.0, 0.0, -1e4, 1e4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            5.0,
+        ];
         gelu_slice(isa, &mut big);
-        assert!(big[0].abs() < 1e-30 && big[1] == 1e4 && big[8].abs() < 1e-30, "{isa} {big:?}");
+        assert!(
+            big[0].abs() < 1e-30 && big[1] == 1e4 && big[8].abs() < 1e-30,
+            "{isa} {big:?}"
+        );
     }
 }
 
@@ -113,11 +122,15 @@ fn norm_variants_agree_with_the_reference() {
             let mut want = Vec::new();
             for row in x.chunks(width) {
                 let mean = row.iter().map(|&v| v as f64).sum::<f64>() / width as f64;
-                let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / width as f64;
+                let var =
+                    row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / width as f64;
                 let inv = 1.0 / (var + eps as f64).sqrt();
-                want.extend(row.iter().zip(&w).zip(&b).map(|((&v, &w), &b)| {
-                    (v as f64 - mean) * inv * w as f64 + b as f64
-                }));
+                want.extend(
+                    row.iter()
+                        .zip(&w)
+                        .zip(&b)
+                        .map(|((&v, &w), &b)| (v as f64 - mean) * inv * w as f64 + b as f64),
+                );
             }
             // One f32 rounding of a value ~10 amplified by 1/std (up to ~1.7 at width 3+).
             assert_close(&out, &want, 2e-5, &format!("{isa} layer norm"));
@@ -156,12 +169,17 @@ fn tensor_kernels_match_candle() {
     let w = Tensor::randn(0f32, 1.0, 37, &dev).unwrap();
     let b = Tensor::randn(0f32, 1.0, 37, &dev).unwrap();
     let want = candle_nn::ops::layer_norm(&x, &w, &b, 1e-6).unwrap();
-    assert!(crate::model::test_util::max_abs_diff(&layer_norm(&x, &w, &b, 1e-6).unwrap(), &want) < 1e-5);
+    assert!(
+        crate::model::test_util::max_abs_diff(&layer_norm(&x, &w, &b, 1e-6).unwrap(), &want) < 1e-5
+    );
     let want = candle_nn::ops::rms_norm(&x, &w, 1e-6).unwrap();
-    assert!(crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, None, 1e-6).unwrap(), &want) < 1e-5);
+    assert!(
+        crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, None, 1e-6).unwrap(), &want) < 1e-5
+    );
     let want = want.broadcast_add(&b).unwrap();
     assert!(
-        crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, Some(&b), 1e-6).unwrap(), &want) < 1e-5
+        crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, Some(&b), 1e-6).unwrap(), &want)
+            < 1e-5
     );
 }
 
@@ -191,7 +209,10 @@ fn strided_inputs_are_made_contiguous() {
 fn scatter_tokens_replaces_rows_of_every_head() {
     let dev = Device::Cpu;
     let dst = Tensor::zeros((2, 4, 3), DType::F32, &dev).unwrap();
-    let src = Tensor::arange(1f32, 13.0, &dev).unwrap().reshape((2, 2, 3)).unwrap();
+    let src = Tensor::arange(1f32, 13.0, &dev)
+        .unwrap()
+        .reshape((2, 2, 3))
+        .unwrap();
     let got = scatter_tokens(&dst, &[3, 0], &src).unwrap();
     let want = dst
         .scatter(
@@ -211,6 +232,14 @@ fn scatter_tokens_replaces_rows_of_every_head() {
         got.to_vec3::<f32>().unwrap(),
         want.to_vec3::<f32>().unwrap()
     );
-    assert_eq!(got.get(1).unwrap().get(3).unwrap().to_vec1::<f32>().unwrap(), vec![7., 8., 9.]);
+    assert_eq!(
+        got.get(1)
+            .unwrap()
+            .get(3)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        vec![7., 8., 9.]
+    );
     assert!(scatter_tokens(&dst, &[4], &src.narrow(1, 0, 1).unwrap()).is_err());
 }

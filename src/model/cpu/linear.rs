@@ -142,7 +142,9 @@ pub(crate) fn matmul_into(
         rows == 0 || cols == 0 || (cols <= stride && len >= (rows - 1) * stride + cols)
     };
     assert!(
-        fits(a.len(), m, k, a_stride) && fits(b.len(), k, n, b_stride) && fits(dst.len(), m, n, dst_stride),
+        fits(a.len(), m, k, a_stride)
+            && fits(b.len(), k, n, b_stride)
+            && fits(dst.len(), m, n, dst_stride),
         "matmul_into: slices too short for {m}x{k} @ {k}x{n}"
     );
     if m == 0 || n == 0 {

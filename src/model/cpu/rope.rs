@@ -48,7 +48,11 @@ pub fn split_heads_rope(
     if let (Some((qs, q0, qst)), Some((cs, c0, _)), Some((ss, s0, _))) =
         (cpu_rows(qkv), cpu_rows(&cos), cpu_rows(&sin))
     {
-        let (src, cos, sin) = (&f32_slice(&qs)[q0..], &f32_slice(&cs)[c0..], &f32_slice(&ss)[s0..]);
+        let (src, cos, sin) = (
+            &f32_slice(&qs)[q0..],
+            &f32_slice(&cs)[c0..],
+            &f32_slice(&ss)[s0..],
+        );
         let half = hd / 2;
         let per_head = t * hd;
         // Three buffers, so keeping k and v (the prefix cache) never keeps q alive.
@@ -139,7 +143,8 @@ mod tests {
         let wide = Tensor::randn(0f32, 1.0, (t, (heads + 2 * kv) * hd + 5), &dev).unwrap();
         let view = wide.narrow(1, 0, (heads + 2 * kv) * hd).unwrap();
         let (q2, _, _) = split_heads_rope(&view, heads, kv, hd, &cos, &sin).unwrap();
-        let (q3, _, _) = split_heads_rope(&view.contiguous().unwrap(), heads, kv, hd, &cos, &sin).unwrap();
+        let (q3, _, _) =
+            split_heads_rope(&view.contiguous().unwrap(), heads, kv, hd, &cos, &sin).unwrap();
         assert_eq!(max_abs_diff(&q2, &q3), 0.0);
         assert!(split_heads_rope(&qkv, heads, kv, hd + 2, &cos, &sin).is_err());
     }
