@@ -32,12 +32,10 @@ pub(super) fn parts(heads: usize, mlp: usize, threads: usize) -> usize {
         .unwrap_or(1)
 }
 
-/// The f32 values of a contiguous CPU tensor, flattened; None off that path.
-fn values(t: &Tensor) -> Option<Vec<f32>> {
-    let flat = t.flatten_all().ok()?.unsqueeze(0).ok()?;
-    let (s, start, _) = cpu_rows(&flat)?;
-    let n = t.elem_count();
-    Some(f32_slice(&s)[start..start + n].to_vec())
+/// `t` as one contiguous row [1, elements], so its values can be borrowed through
+/// `cpu_rows` (no copy when `t` is already contiguous).
+fn as_row(t: &Tensor) -> Result<Tensor> {
+    Ok(t.contiguous()?.flatten_all()?.unsqueeze(0)?)
 }
 
 fn sum_parts(
@@ -67,9 +65,15 @@ impl GemmaStack {
         let (heads, t, hd) = q.dims3()?;
         let (kv, tk, _) = k.dims3()?;
         let width = layer.w_o.dim(1)?;
-        let (Some(qv), Some(kv_k), Some(kv_v)) = (values(q), values(k), values(v)) else {
+        let (q_row, k_row, v_row) = (as_row(q)?, as_row(k)?, as_row(v)?);
+        let (Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
+            (cpu_rows(&q_row), cpu_rows(&k_row), cpu_rows(&v_row))
+        else {
             return Ok(None);
         };
+        let qv = &f32_slice(&qs)[q0..q0 + q.elem_count()];
+        let kv_k = &f32_slice(&ks)[k0..k0 + k.elem_count()];
+        let kv_v = &f32_slice(&vs)[v0..v0 + v.elem_count()];
         let Some((wo, wo0, _)) = cpu_rows(&layer.w_o) else {
             return Ok(None);
         };
