@@ -11,10 +11,12 @@
 use serde::Serialize;
 
 use super::rows::action_error;
-use super::{act, make_frames, markdown::machine_line, progress, run_stream, BenchArgs, Machine};
+use super::{
+    act, cycle_ms, make_frames, markdown::machine_line, progress, run_stream, BenchArgs, Machine,
+};
 use crate::model::reuse::{DriftRule, ReuseMode};
 use crate::model::{ChunkKind, FullReason, InferOptions, Policy, ReuseConfig, ReuseState, Sampler};
-use crate::stats::{mean, median, ms, pearson, spearman};
+use crate::stats::{mean, pearson, spearman};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct DriftRow {
@@ -120,15 +122,9 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     seed: None,
                 };
                 let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
-                let (mut times, mut to_base, mut from_reuse) = (vec![], vec![], vec![]);
-                let (mut full_ms, mut reuse_ms) = (vec![], vec![]);
+                let (mut to_base, mut from_reuse) = (vec![], vec![]);
                 let (mut full, mut drift_full) = (0, 0);
                 for (i, o) in outs.iter().enumerate() {
-                    times.push(ms(o.timings.total));
-                    match o.reuse.kind {
-                        ChunkKind::Full => full_ms.push(ms(o.timings.total)),
-                        ChunkKind::Reuse => reuse_ms.push(ms(o.timings.total)),
-                    }
                     to_base.push(action_error(&o.actions, &baseline[i])?);
                     let added = action_error(&o.actions, &two_step[i])?;
                     from_reuse.push(added);
@@ -150,13 +146,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     change_measured: frames.change,
                     refresh_every: refresh,
                     drift_rule: with_rule,
-                    total_ms: {
-                        let share = full as f64 / measured.len() as f64;
-                        match (median(&full_ms), median(&reuse_ms)) {
-                            (Some(f), Some(r)) => share * f + (1.0 - share) * r,
-                            _ => median(&times).unwrap_or(0.0),
-                        }
-                    },
+                    total_ms: cycle_ms(&outs),
                     full_share: full as f64 / measured.len() as f64,
                     drift_full,
                     rel_l2_to_baseline: mean(&to_base),

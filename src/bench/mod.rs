@@ -21,7 +21,10 @@ use std::time::Instant;
 
 use crate::model::cpu::isa::{cpu_model, gemm_kernel, Isa};
 use crate::model::reuse::DriftMetric;
-use crate::model::{ImageView, InferOptions, InferOutput, Observation, Policy, ReuseState};
+use crate::model::{
+    ChunkKind, ImageView, InferOptions, InferOutput, Observation, Policy, ReuseState,
+};
+use crate::stats::ms;
 use crate::synthetic::{changed_patch_fraction, SyntheticConfig, SyntheticStream};
 
 pub use crate::stats::median;
@@ -165,15 +168,14 @@ fn state_at(i: usize, dim: usize) -> Vec<f32> {
         .collect()
 }
 
-/// One Act on frame `i` of the stream (its state and noise seed follow from `i`).
-pub(crate) fn act(
+/// Runs `f` on the observation of frame `i` of the stream (its state follows from `i`).
+fn with_observation<R>(
     policy: &Policy,
-    session: &mut ReuseState,
     frame: &[Vec<u8>],
     i: usize,
     args: &BenchArgs,
-    opts: &InferOptions,
-) -> anyhow::Result<InferOutput> {
+    f: impl FnOnce(&Observation) -> anyhow::Result<R>,
+) -> anyhow::Result<R> {
     let cfg = policy.config();
     let s = cfg.vision.image_size;
     let state = state_at(i, policy.state_dim());
@@ -183,16 +185,46 @@ pub(crate) fn act(
         .zip(frame)
         .map(|(c, f)| Ok((c.as_str(), ImageView::new(s, s, f, c)?)))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let obs = Observation {
+    f(&Observation {
         images,
         state: &state,
         prompt: &args.prompt,
-    };
+    })
+}
+
+/// One Act on frame `i` of the stream (its state and noise seed follow from `i`).
+pub(crate) fn act(
+    policy: &Policy,
+    session: &mut ReuseState,
+    frame: &[Vec<u8>],
+    i: usize,
+    args: &BenchArgs,
+    opts: &InferOptions,
+) -> anyhow::Result<InferOutput> {
     let opts = InferOptions {
         seed: Some(args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
         ..*opts
     };
-    Ok(policy.infer(session, &obs, &opts)?)
+    with_observation(policy, frame, i, args, |obs| {
+        Ok(policy.infer(session, obs, &opts)?)
+    })
+}
+
+/// The mean Act time over the refresh cycle: the median full-chunk and reuse-chunk Acts
+/// weighted by how often each ran (the plain median once only one kind has chunks).
+pub(crate) fn cycle_ms(outs: &[InferOutput]) -> f64 {
+    let total_of = |k: ChunkKind| -> Vec<f64> {
+        outs.iter()
+            .filter(|o| o.reuse.kind == k)
+            .map(|o| ms(o.timings.total))
+            .collect()
+    };
+    let (full, reuse) = (total_of(ChunkKind::Full), total_of(ChunkKind::Reuse));
+    let share = full.len() as f64 / outs.len().max(1) as f64;
+    match (median(&full), median(&reuse)) {
+        (Some(f), Some(r)) => share * f + (1.0 - share) * r,
+        (f, r) => f.or(r).unwrap_or(0.0),
+    }
 }
 
 /// Warms up on `warm` with a throwaway session, then runs `measured` on a fresh one (so
@@ -220,18 +252,11 @@ pub(crate) fn run_stream(
 
 /// Tokens of the prefix for this run's prompt (image tokens of every camera + prompt).
 fn prefix_tokens(policy: &Policy, args: &BenchArgs, frame: &[Vec<u8>]) -> anyhow::Result<usize> {
-    let out = act(
-        policy,
-        &mut ReuseState::new(),
-        frame,
-        0,
-        args,
-        &InferOptions {
-            reuse: None,
-            ..Default::default()
-        },
-    )?;
-    Ok(out.reuse.tokens_total + out.prompt_tokens)
+    let per_image = policy.config().vision.tokens_per_image();
+    with_observation(policy, frame, 0, args, |obs| {
+        let p = policy.prepare(obs)?;
+        Ok(p.cameras.len() * per_image + p.token_ids.len())
+    })
 }
 
 pub(crate) fn progress(len: usize) -> indicatif::ProgressBar {

@@ -3,7 +3,7 @@
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
-use super::{progress, run_stream, BenchArgs};
+use super::{cycle_ms, progress, run_stream, BenchArgs};
 use crate::model::adapter::relative_l2;
 use crate::model::{
     flops, ChunkKind, InferOptions, InferOutput, ModelConfig, Policy, ReuseConfig, ReuseMode,
@@ -195,20 +195,7 @@ fn summarise(
         }
     }
     let total = median(&of(&|o| ms(o.timings.total))).unwrap();
-    let total_of = |k: ChunkKind| -> Vec<f64> {
-        outs.iter()
-            .filter(|o| o.reuse.kind == k)
-            .map(|o| ms(o.timings.total))
-            .collect()
-    };
-    let full_share = total_of(ChunkKind::Full).len() as f64 / outs.len() as f64;
-    let cycle = match (
-        median(&total_of(ChunkKind::Full)),
-        median(&total_of(ChunkKind::Reuse)),
-    ) {
-        (Some(f), Some(r)) => full_share * f + (1.0 - full_share) * r,
-        _ => total,
-    };
+    let cycle = cycle_ms(outs);
     let action = median(&of(&|o| ms(o.timings.action))).unwrap();
     let vit_full_ms = median(&vit_of(ChunkKind::Full));
     let vit_reuse_ms = median(&vit_of(ChunkKind::Reuse));

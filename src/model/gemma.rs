@@ -323,25 +323,31 @@ impl GemmaStack {
             if !need_output && i + 1 == self.layers.len() {
                 return Ok((None, own));
             }
-            if split > 1 {
-                if let Some(a) = self.attention_split(layer, &q, &k_all, &v_all, split)? {
-                    x = split::add_residual(&x, &a, gate.as_ref())?;
-                    let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
-                    if let Some(m) = self.mlp_split(layer, &h, split)? {
-                        x = split::add_residual(&x, &m, gate.as_ref())?;
-                        continue;
-                    }
+            // Each block split over the threads where it applies (None: the whole layer).
+            let attn = match split > 1 {
+                true => self.attention_split(layer, &q, &k_all, &v_all, split)?,
+                false => None,
+            };
+            x = match attn {
+                Some(a) => split::add_residual(&x, &a, gate.as_ref())?,
+                None => {
+                    let attn = attention::head_major(&q, &k_all, &v_all)?;
+                    Self::residual(&x, &attn, &layer.w_o, gate)?
+                }
+            };
+            let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
+            let mlp = match split > 1 {
+                true => self.mlp_split(layer, &h, split)?,
+                false => None,
+            };
+            x = match mlp {
+                Some(m) => split::add_residual(&x, &m, gate.as_ref())?,
+                None => {
                     let act =
                         kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
-                    x = Self::residual(&x, &act, &layer.w_down, gate)?;
-                    continue;
+                    Self::residual(&x, &act, &layer.w_down, gate)?
                 }
-            }
-            let attn = attention::head_major(&q, &k_all, &v_all)?;
-            x = Self::residual(&x, &attn, &layer.w_o, gate)?;
-            let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
-            let act = kernels::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
-            x = Self::residual(&x, &act, &layer.w_down, gate)?;
+            };
         }
         let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
         Ok((Some(out), own))

@@ -290,15 +290,15 @@ impl Vit {
                 "reuse cache does not match the ViT".into(),
             ));
         }
-        let rows = Tensor::new(rows, x0.device())?;
+        let index = Tensor::new(rows, x0.device())?;
         // attention mode carries every token's hidden state; full mode only the updated rows.
         let mut x = match mode {
             ReuseMode::Attention => x0,
-            ReuseMode::Full => x0.index_select(&rows, 0)?,
+            ReuseMode::Full => x0.index_select(&index, 0)?,
         };
         for (layer, lc) in self.layers.iter().zip(cache.layers.iter_mut()) {
             let xu = match mode {
-                ReuseMode::Attention => x.index_select(&rows, 0)?,
+                ReuseMode::Attention => x.index_select(&index, 0)?,
                 ReuseMode::Full => x.clone(),
             };
             let qkv = dense::linear(
@@ -308,19 +308,19 @@ impl Vit {
                 None,
             )?;
             let (q, k, v) = self.split_qkv(&qkv)?;
-            lc.k = kernels::scatter_rows(&lc.k, &rows, &k.contiguous()?)?;
-            lc.v = kernels::scatter_rows(&lc.v, &rows, &v.contiguous()?)?;
+            lc.k = kernels::scatter_rows(&lc.k, rows, &k.contiguous()?)?;
+            lc.v = kernels::scatter_rows(&lc.v, rows, &v.contiguous()?)?;
             let attended = self.attention(&q, &lc.k, &lc.v, cameras)?;
             x = match mode {
                 ReuseMode::Attention => {
                     let attn_u = dense::linear(&attended, &layer.w_o, Some(&layer.b_o), None)?;
-                    lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &attn_u)?;
+                    lc.inherited = kernels::scatter_rows(&lc.inherited, rows, &attn_u)?;
                     self.mlp(layer, &(&x + &lc.inherited)?)?
                 }
                 ReuseMode::Full => {
                     let (h, _) = self.attention_out(layer, &attended, &xu, false)?;
                     let out_u = self.mlp(layer, &h)?;
-                    lc.inherited = kernels::scatter_rows(&lc.inherited, &rows, &out_u)?;
+                    lc.inherited = kernels::scatter_rows(&lc.inherited, rows, &out_u)?;
                     out_u
                 }
             };

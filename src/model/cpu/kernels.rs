@@ -448,24 +448,9 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) ->
     }
 }
 
-/// `dst` with the rows `rows` (u32 indices into dim 0 of a 2-D tensor) replaced by `src`.
-pub fn scatter_rows(dst: &Tensor, rows: &Tensor, src: &Tensor) -> Result<Tensor> {
-    let (dst, src) = (&dst.contiguous()?, &src.contiguous()?);
-    let width = dst.dim(1)?;
-    if let Some(mut d) = cpu_values(dst) {
-        let idx: Vec<u32> = rows.to_vec1()?;
-        let written = with_cpu_slice(src, |s| {
-            for (r, chunk) in idx.iter().zip(s.chunks(width)) {
-                let r = *r as usize;
-                d[r * width..(r + 1) * width].copy_from_slice(chunk);
-            }
-        });
-        if written.is_some() {
-            return Tensor::from_vec(d, dst.shape(), dst.device());
-        }
-    }
-    let index = rows.unsqueeze(1)?.broadcast_as(src.shape())?.contiguous()?;
-    dst.scatter(&index, src, 0)
+/// `dst` with the rows `rows` (indices into dim 0 of a 2-D tensor) replaced by `src`.
+pub fn scatter_rows(dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
+    scatter_tokens(&dst.unsqueeze(0)?, rows, &src.unsqueeze(0)?)?.squeeze(0)
 }
 
 /// `dst` [heads, tokens, d] with the tokens `rows` of every head replaced by `src`

@@ -188,8 +188,10 @@ fn scatter_rows_replaces_only_the_given_rows() {
     let dev = Device::Cpu;
     let dst = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
     let src = Tensor::new(&[[1f32, 2.], [3., 4.]], &dev).unwrap();
-    let rows = Tensor::new(&[3u32, 1], &dev).unwrap();
-    let out: Vec<Vec<f32>> = scatter_rows(&dst, &rows, &src).unwrap().to_vec2().unwrap();
+    let out: Vec<Vec<f32>> = scatter_rows(&dst, &[3, 1], &src)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
     assert_eq!(
         out,
         vec![vec![0., 0.], vec![3., 4.], vec![0., 0.], vec![1., 2.]]
