@@ -30,15 +30,6 @@ impl Isa {
         }
     }
 
-    /// f32 values per vector register.
-    pub fn lanes(self) -> usize {
-        match self {
-            Isa::Scalar => 1,
-            Isa::Avx2 => 8,
-            Isa::Avx512 => 16,
-        }
-    }
-
     /// Whether this CPU can run the variant.
     pub fn available(self) -> bool {
         match self {
