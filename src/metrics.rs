@@ -1,11 +1,11 @@
 //! Prometheus metrics (the `metrics` facade and its Prometheus exporter).
 //!
 //! Names follow Prometheus conventions: `_seconds` histograms, `_total` counters, labels
-//! from small fixed sets, never a session id. One recorder serves the whole process.
+//! from small fixed sets, never a session id.
 
 use metrics::{counter, gauge, histogram};
-use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
-use std::sync::OnceLock;
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusRecorder};
+use std::sync::Arc;
 use std::time::Duration;
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
@@ -17,33 +17,70 @@ pub const STAGE_BUCKETS: [f64; 15] = [
 ];
 pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
 
-static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+/// The Prometheus registry of one server. Each server owns its own (built by `serve`,
+/// never installed process-wide), so two servers in one process, as the integration
+/// tests run them, never count each other's requests.
+#[derive(Clone)]
+pub struct Metrics {
+    recorder: Arc<PrometheusRecorder>,
+}
 
-/// The process's recorder, installed on first use.
-pub fn handle() -> PrometheusHandle {
-    HANDLE
-        .get_or_init(|| {
-            let builder = PrometheusBuilder::new()
-                .set_buckets_for_metric(
-                    Matcher::Full("vla_stage_duration_seconds".into()),
-                    &STAGE_BUCKETS,
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Metrics {
+    /// A registry with every series described and at 0.
+    pub fn new() -> Metrics {
+        let recorder = PrometheusBuilder::new()
+            .set_buckets_for_metric(
+                Matcher::Full("vla_stage_duration_seconds".into()),
+                &STAGE_BUCKETS,
+            )
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full("vla_tokens_recomputed_ratio".into()),
+                    &RATIO_BUCKETS,
                 )
-                .and_then(|b| {
-                    b.set_buckets_for_metric(
-                        Matcher::Full("vla_tokens_recomputed_ratio".into()),
-                        &RATIO_BUCKETS,
-                    )
-                })
-                .expect("non-empty buckets");
-            let recorder = builder.build_recorder();
-            let handle = recorder.handle();
-            if metrics::set_global_recorder(recorder).is_err() {
-                tracing::warn!("another metrics recorder is installed; /metrics will be empty");
-            }
-            describe();
-            handle
-        })
-        .clone()
+            })
+            .expect("non-empty buckets")
+            .build_recorder();
+        let metrics = Metrics {
+            recorder: Arc::new(recorder),
+        };
+        metrics.scope(describe);
+        metrics
+    }
+
+    /// Runs `f` with this registry as the `metrics` macros' recorder. The macros are
+    /// synchronous, so a thread-local scope is enough on a multi-threaded runtime.
+    fn scope<T>(&self, f: impl FnOnce() -> T) -> T {
+        metrics::with_local_recorder(self.recorder.as_ref(), f)
+    }
+
+    /// Counts one Act on `transport` and, when it succeeded, its stage timings and reuse
+    /// facts. `decode` is the transport's own parsing time.
+    pub fn record_act(
+        &self,
+        transport: Transport,
+        decode: Duration,
+        result: &Result<ActResponse, EngineError>,
+    ) {
+        self.scope(|| record_act(transport, decode, result));
+    }
+
+    /// Counts a request refused before it reached the engine (e.g. an unparsable body).
+    pub fn record_rejected(&self, transport: Transport, err: &EngineError) {
+        self.scope(|| count_request(transport, outcome(err)));
+    }
+
+    /// The exposition text, with the engine's gauges brought up to date first.
+    pub fn render(&self, engine: &Engine) -> String {
+        self.scope(|| set_gauges(engine));
+        self.recorder.handle().render()
+    }
 }
 
 fn describe() {
@@ -77,9 +114,9 @@ fn describe() {
     describe_gauge!("vla_model_info", "The loaded model (always 1)");
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
-    for transport in TRANSPORTS {
+    for transport in Transport::ALL {
         for outcome in OUTCOMES {
-            counter!("vla_requests_total", "transport" => transport, "outcome" => outcome)
+            counter!("vla_requests_total", "transport" => transport.as_str(), "outcome" => outcome)
                 .increment(0);
         }
     }
@@ -89,8 +126,26 @@ fn describe() {
     counter!("vla_chunks_total", "kind" => "reuse", "reason" => "none").increment(0);
 }
 
-/// The `transport` label's values.
-pub const TRANSPORTS: [&str; 3] = ["grpc", "http", "ws"];
+/// The transport an Act came in on: the `transport` label.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    Grpc,
+    Http,
+    /// The openpi websocket.
+    Ws,
+}
+
+impl Transport {
+    pub const ALL: [Transport; 3] = [Transport::Grpc, Transport::Http, Transport::Ws];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Grpc => "grpc",
+            Transport::Http => "http",
+            Transport::Ws => "ws",
+        }
+    }
+}
 /// The `outcome` label's values.
 pub const OUTCOMES: [&str; 5] = ["ok", "invalid", "unauthenticated", "overloaded", "error"];
 
@@ -106,19 +161,17 @@ pub fn outcome(err: &EngineError) -> &'static str {
     }
 }
 
-/// Counts one Act on `transport` (`http`, `grpc`, `ws`) and, when it succeeded, its
-/// stage timings and reuse facts. `decode` is the transport's own parsing time.
-pub fn record_act(
-    transport: &'static str,
-    decode: Duration,
-    result: &Result<ActResponse, EngineError>,
-) {
-    let outcome = match result {
-        Ok(_) => "ok",
-        Err(e) => outcome(e),
+fn count_request(transport: Transport, outcome: &'static str) {
+    counter!("vla_requests_total", "transport" => transport.as_str(), "outcome" => outcome)
+        .increment(1);
+}
+
+fn record_act(transport: Transport, decode: Duration, result: &Result<ActResponse, EngineError>) {
+    let r = match result {
+        Ok(r) => r,
+        Err(e) => return count_request(transport, outcome(e)),
     };
-    counter!("vla_requests_total", "transport" => transport, "outcome" => outcome).increment(1);
-    let Ok(r) = result else { return };
+    count_request(transport, "ok");
     let t = r.output.timings;
     let total = r.total(decode);
     for (stage, d) in [
@@ -131,27 +184,14 @@ pub fn record_act(
     ] {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
-    let reason = r
-        .output
-        .reuse
-        .full_reason
-        .map_or("none", FullReason::as_str);
-    counter!("vla_chunks_total", "kind" => r.output.reuse.kind.as_str(), "reason" => reason)
-        .increment(1);
     let facts = r.output.reuse;
+    let reason = facts.full_reason.map_or("none", FullReason::as_str);
+    counter!("vla_chunks_total", "kind" => facts.kind.as_str(), "reason" => reason).increment(1);
     histogram!("vla_tokens_recomputed_ratio")
         .record(facts.tokens_recomputed as f64 / facts.tokens_total.max(1) as f64);
 }
 
-/// Counts a request refused before it reached the engine (e.g. an unparsable body).
-pub fn record_rejected(transport: &'static str, err: &EngineError) {
-    counter!("vla_requests_total", "transport" => transport, "outcome" => outcome(err))
-        .increment(1);
-}
-
-/// The exposition text, with the engine's gauges brought up to date first.
-pub fn render(engine: &Engine) -> String {
-    let handle = handle();
+fn set_gauges(engine: &Engine) {
     let s = engine.stats();
     gauge!("vla_sessions_active").set(s.store.sessions as f64);
     gauge!("vla_session_cache_bytes").set(s.store.cache_bytes as f64);
@@ -165,5 +205,4 @@ pub fn render(engine: &Engine) -> String {
     let sampler = engine.config().defaults.sampler.to_string();
     gauge!("vla_model_info", "model" => meta.name, "variant" => meta.variant, "sampler" => sampler)
         .set(1.0);
-    handle.render()
 }

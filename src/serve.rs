@@ -8,6 +8,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
+use crate::metrics::Metrics;
 use crate::model::reuse::{DriftMetric, DriftRule};
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
@@ -134,6 +135,7 @@ impl ServeArgs {
                 .filter(|k| !k.is_empty())
                 .map(Arc::from),
             max_request_bytes: self.max_request_bytes,
+            metrics: Metrics::new(),
         })
     }
 

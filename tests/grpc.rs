@@ -105,7 +105,7 @@ fn metadata_sessions_and_alternating_chunks() {
         let off = pb::ActRequest {
             reuse: Some(pb::ReuseOverride {
                 enabled: false,
-                rho: 0.0,
+                rho: None,
             }),
             ..act(&id, 3)
         };
@@ -123,7 +123,7 @@ fn metadata_sessions_and_alternating_chunks() {
         let all = pb::ActRequest {
             reuse: Some(pb::ReuseOverride {
                 enabled: true,
-                rho: 1.0,
+                rho: Some(1.0),
             }),
             ..act(&id, 3)
         };
@@ -133,11 +133,22 @@ fn metadata_sessions_and_alternating_chunks() {
         let bad = pb::ActRequest {
             reuse: Some(pb::ReuseOverride {
                 enabled: true,
-                rho: 1.5,
+                rho: Some(1.5),
             }),
             ..act(&id, 3)
         };
         let e = c.act(bad).await.unwrap_err();
+        assert!(e.message().contains("reuse.rho"), "{}", e.message());
+        // rho 0 set explicitly is the same error as HTTP's `"reuse": 0`, not the default.
+        let zero = pb::ActRequest {
+            reuse: Some(pb::ReuseOverride {
+                enabled: true,
+                rho: Some(0.0),
+            }),
+            ..act(&id, 3)
+        };
+        let e = c.act(zero).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert!(e.message().contains("reuse.rho"), "{}", e.message());
 
         // A second session fed identical frames starts with its own full chunk and, with

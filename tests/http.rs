@@ -301,13 +301,50 @@ fn metrics_expose_every_series_and_counts_grow() {
         assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
     }
     assert!(!text.contains("metrics-a"), "no session id in any label");
-    let ok = |t: &str| sample(t, "vla_requests_total{transport=\"http\",outcome=\"ok\"}").unwrap();
-    let before = ok(&text);
-    assert!(before >= 2.0);
+    // The registry is this server's own, so the counts are exactly this test's traffic:
+    // two served Acts (a full chunk, then a reuse chunk at refresh 2) and one refusal.
+    let value = |t: &str, series: &str| {
+        sample(t, series).unwrap_or_else(|| panic!("no {series} in /metrics:\n{t}"))
+    };
+    let ok = "vla_requests_total{transport=\"http\",outcome=\"ok\"}";
+    assert_eq!(value(&text, ok), 2.0);
+    assert_eq!(
+        value(
+            &text,
+            "vla_requests_total{transport=\"http\",outcome=\"invalid\"}"
+        ),
+        1.0
+    );
+    assert_eq!(
+        value(
+            &text,
+            "vla_requests_total{transport=\"grpc\",outcome=\"ok\"}"
+        ),
+        0.0
+    );
+    assert_eq!(
+        value(&text, "vla_chunks_total{kind=\"full\",reason=\"cold\"}"),
+        1.0
+    );
+    assert_eq!(
+        value(&text, "vla_chunks_total{kind=\"reuse\",reason=\"none\"}"),
+        1.0
+    );
+    assert_eq!(
+        value(&text, "vla_stage_duration_seconds_count{stage=\"total\"}"),
+        2.0
+    );
     assert_eq!(post(&act, &observation(3).to_string()).0, 200);
     let (_, after) = get(&format!("{}/metrics", s.base()));
-    assert!(ok(&after) > before);
-    assert!(sample(&after, "vla_sessions_active").unwrap() >= 1.0);
+    assert_eq!(value(&after, ok), 3.0);
+    assert_eq!(
+        value(
+            &after,
+            "vla_chunks_total{kind=\"full\",reason=\"periodic\"}"
+        ),
+        1.0
+    );
+    assert_eq!(value(&after, "vla_sessions_active"), 1.0);
 }
 
 #[test]

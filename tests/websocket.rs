@@ -386,11 +386,10 @@ fn requests_total(s: &TestServer, transport: &str, outcome: &str) -> f64 {
 fn metrics_count_requests_of_every_transport() {
     use vla_serve::transport::grpc::pb;
     let s = start(&[]);
-    let before: Vec<f64> = ["ws", "grpc", "http"]
-        .iter()
-        .map(|t| requests_total(&s, t, "ok"))
-        .collect();
-    let bad_ws = requests_total(&s, "ws", "invalid");
+    // The server's registry is its own: every count starts at 0 and is this test's.
+    for t in ["ws", "grpc", "http"] {
+        assert_eq!(requests_total(&s, t, "ok"), 0.0, "{t}");
+    }
     rt().block_on(async {
         let mut ws = connect(&s, None).await.unwrap();
         binary(&mut ws).await;
@@ -428,11 +427,9 @@ fn metrics_count_requests_of_every_transport() {
         .send(&pack(&libero(6))[..])
         .unwrap();
     assert_eq!(r.status().as_u16(), 200);
-    for (i, t) in ["ws", "grpc", "http"].iter().enumerate() {
-        assert!(
-            requests_total(&s, t, "ok") > before[i],
-            "{t} ok did not grow"
-        );
+    for t in ["ws", "grpc", "http"] {
+        assert_eq!(requests_total(&s, t, "ok"), 1.0, "{t}");
     }
-    assert!(requests_total(&s, "ws", "invalid") > bad_ws);
+    assert_eq!(requests_total(&s, "ws", "invalid"), 1.0);
+    assert_eq!(requests_total(&s, "grpc", "invalid"), 0.0);
 }

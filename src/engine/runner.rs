@@ -58,6 +58,21 @@ pub enum ReuseOverride {
 }
 
 impl ReuseOverride {
+    /// A request's reuse choice as every transport reads it: `enabled: false` recomputes
+    /// every token; otherwise a `rho` that is given must be in (0, 1] (0 included: it is
+    /// an error, not "the server's"), and an absent one keeps the server's settings.
+    pub fn parse(enabled: bool, rho: Option<f32>) -> Result<ReuseOverride, EngineError> {
+        match (enabled, rho) {
+            (false, _) => Ok(ReuseOverride::Off),
+            (true, None) => Ok(ReuseOverride::Default),
+            (true, Some(rho)) if rho > 0.0 && rho <= 1.0 => Ok(ReuseOverride::Rho(rho)),
+            (true, Some(rho)) => Err(EngineError::InvalidInput {
+                field: "reuse.rho".into(),
+                message: format!("must be in (0, 1], got {rho}"),
+            }),
+        }
+    }
+
     /// The reuse settings of one request over the server's `default`.
     pub fn apply(self, default: Option<ReuseConfig>) -> Result<Option<ReuseConfig>, EngineError> {
         match self {

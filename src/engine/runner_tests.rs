@@ -366,3 +366,29 @@ async fn idle_sessions_expire_and_come_back_cold() {
         (ChunkKind::Full, 0)
     );
 }
+
+#[test]
+fn a_reuse_override_reads_the_same_from_every_transport() {
+    assert_eq!(
+        ReuseOverride::parse(true, None).unwrap(),
+        ReuseOverride::Default
+    );
+    assert_eq!(
+        ReuseOverride::parse(false, None).unwrap(),
+        ReuseOverride::Off
+    );
+    assert_eq!(
+        ReuseOverride::parse(false, Some(0.3)).unwrap(),
+        ReuseOverride::Off
+    );
+    assert_eq!(
+        ReuseOverride::parse(true, Some(1.0)).unwrap(),
+        ReuseOverride::Rho(1.0)
+    );
+    for bad in [0.0, -0.1, 1.5, f32::NAN, f32::INFINITY] {
+        match ReuseOverride::parse(true, Some(bad)) {
+            Err(EngineError::InvalidInput { field, .. }) => assert_eq!(field, "reuse.rho"),
+            other => panic!("rho {bad}: {other:?}"),
+        }
+    }
+}

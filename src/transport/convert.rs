@@ -79,6 +79,37 @@ pub fn decode_image(
     Ok((h, w, decoded.into_raw()))
 }
 
+/// One camera image as a transport received it.
+pub struct EncodedImage {
+    pub encoding: ImageEncoding,
+    /// Declared size; 0 takes a JPEG / PNG's own.
+    pub height: usize,
+    pub width: usize,
+    pub bytes: Vec<u8>,
+}
+
+/// A camera image as the model takes it: (camera, height, width, RGB8 HWC bytes).
+pub type DecodedImage = (String, usize, usize, Vec<u8>);
+
+/// Every camera of a request, decoded. `unwrap` turns a transport's image (base64
+/// JSON, a protobuf message) into an [`EncodedImage`]; it gets the field name
+/// (`images.CAMERA`) to put in its errors, as decoding does.
+pub fn decode_images<W>(
+    images: impl IntoIterator<Item = (String, W)>,
+    mut unwrap: impl FnMut(W, &str) -> Result<EncodedImage, EngineError>,
+) -> Result<Vec<DecodedImage>, EngineError> {
+    images
+        .into_iter()
+        .map(|(camera, wire)| {
+            let field = format!("images.{camera}");
+            let img = unwrap(wire, &field)?;
+            let (h, w, data) =
+                decode_image(img.encoding, img.height, img.width, img.bytes, &field)?;
+            Ok((camera, h, w, data))
+        })
+        .collect()
+}
+
 /// Element types of a numpy-style array, by numpy's `dtype.str`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {

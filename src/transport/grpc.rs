@@ -10,10 +10,11 @@ use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
-use super::convert::{decode_image, invalid, ImageEncoding};
+use super::act::serve_act;
+use super::convert::{decode_images, invalid, EncodedImage, ImageEncoding};
 use super::{auth, ms, AppState};
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
-use crate::metrics;
+use crate::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 
 /// Code generated from `proto/` at build time.
@@ -75,7 +76,8 @@ async fn middleware(State(app): State<AppState>, mut req: Request, next: Next) -
         && !auth::authorized(app.api_key.as_deref(), req.headers(), false)
     {
         if path.ends_with("/Act") || path.ends_with("/StreamAct") {
-            metrics::record_rejected("grpc", &EngineError::Unauthenticated);
+            app.metrics
+                .record_rejected(Transport::Grpc, &EngineError::Unauthenticated);
         }
         return Status::from(EngineError::Unauthenticated)
             .into_http::<tonic::body::Body>()
@@ -153,9 +155,7 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
     let obs = msg
         .observation
         .ok_or_else(|| invalid("observation", "missing"))?;
-    let mut images = Vec::with_capacity(obs.images.len());
-    for (camera, img) in obs.images {
-        let field = format!("images.{camera}");
+    let images = decode_images(obs.images, |img, field| {
         let encoding = match pb::ImageEncoding::try_from(img.encoding) {
             Ok(pb::ImageEncoding::Rgb8) => ImageEncoding::Rgb8,
             Ok(pb::ImageEncoding::Jpeg) => ImageEncoding::Jpeg,
@@ -167,15 +167,13 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
                 ))
             }
         };
-        let (h, w, data) = decode_image(
+        Ok(EncodedImage {
             encoding,
-            img.height as usize,
-            img.width as usize,
-            img.data,
-            &field,
-        )?;
-        images.push((camera, h, w, data));
-    }
+            height: img.height as usize,
+            width: img.width as usize,
+            bytes: img.data,
+        })
+    })?;
     Ok(ActRequest {
         observation: OwnedObservation {
             images,
@@ -186,9 +184,7 @@ fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
         seed: msg.seed,
         reuse: match msg.reuse {
             None => ReuseOverride::Default,
-            Some(r) if !r.enabled => ReuseOverride::Off,
-            Some(r) if r.rho == 0.0 => ReuseOverride::Default,
-            Some(r) => ReuseOverride::Rho(r.rho),
+            Some(r) => ReuseOverride::parse(r.enabled, r.rho)?,
         },
         llm_reuse: msg.llm_reuse,
     })
@@ -240,25 +236,18 @@ fn session_of(msg_id: &str, md: &tonic::metadata::MetadataMap) -> Option<String>
 }
 
 impl PolicyGrpc {
-    /// One Act, counted in the metrics, bounded by the call's deadline.
+    /// One Act through the shared path, bounded by the call's deadline.
     async fn act_one(
         &self,
         session: Option<&str>,
         msg: pb::ActRequest,
         deadline: Option<Instant>,
     ) -> Result<pb::ActResponse, Status> {
-        let started = Instant::now();
-        let req = act_request(msg).inspect_err(|e| metrics::record_rejected("grpc", e))?;
-        let decode = started.elapsed();
-        let act = self.app.engine.act(session, req, deadline);
-        let result = match deadline {
-            Some(d) => tokio::time::timeout_at(d.into(), act)
-                .await
-                .unwrap_or(Err(EngineError::DeadlineExceeded)),
-            None => act.await,
-        };
-        metrics::record_act("grpc", decode, &result);
-        Ok(act_response(result?, decode))
+        let served = serve_act(&self.app, Transport::Grpc, session, deadline, || {
+            Ok((act_request(msg)?, ()))
+        })
+        .await?;
+        Ok(act_response(served.response, served.decode))
     }
 }
 
@@ -366,7 +355,7 @@ impl PolicyService for PolicyGrpc {
                         "session_id",
                         "a stream serves one session; open another stream",
                     );
-                    metrics::record_rejected("grpc", &e);
+                    this.app.metrics.record_rejected(Transport::Grpc, &e);
                     let _ = tx.send(Err(e.into())).await;
                     return;
                 }

@@ -15,10 +15,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use super::convert::{decode_image, invalid, ImageEncoding};
+use super::act::serve_act;
+use super::convert::{decode_images, invalid, EncodedImage, ImageEncoding};
 use super::{auth, ms, msgpack, openpi, websocket, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
-use crate::metrics;
+use crate::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler};
 
 impl IntoResponse for EngineError {
@@ -82,17 +83,16 @@ pub struct ActBody {
 
 impl ActBody {
     fn into_request(self) -> Result<ActRequest, EngineError> {
-        let mut images = Vec::with_capacity(self.images.len());
-        for (camera, img) in self.images {
-            let field = format!("images.{camera}");
-            let bytes = base64::engine::general_purpose::STANDARD
-                .decode(img.data.as_bytes())
-                .map_err(|e| invalid(format!("{field}.data"), format!("not base64: {e}")))?;
-            let encoding = ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?;
-            let (height, width, data) =
-                decode_image(encoding, img.height, img.width, bytes, &field)?;
-            images.push((camera, height, width, data));
-        }
+        let images = decode_images(self.images, |img, field| {
+            Ok(EncodedImage {
+                encoding: ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?,
+                height: img.height,
+                width: img.width,
+                bytes: base64::engine::general_purpose::STANDARD
+                    .decode(img.data.as_bytes())
+                    .map_err(|e| invalid(format!("{field}.data"), format!("not base64: {e}")))?,
+            })
+        })?;
         let sampler = match self.sampler {
             Some(s) => Some(s.parse::<Sampler>().map_err(|m| invalid("sampler", m))?),
             None => None,
@@ -105,21 +105,27 @@ impl ActBody {
             },
             sampler,
             seed: self.seed,
-            reuse: match self.reuse {
-                None | Some(serde_json::Value::Bool(true)) => ReuseOverride::Default,
-                Some(serde_json::Value::Bool(false)) => ReuseOverride::Off,
-                Some(serde_json::Value::Number(n)) => {
-                    ReuseOverride::Rho(n.as_f64().unwrap_or(0.0) as f32)
-                }
-                Some(other) => {
-                    return Err(invalid(
-                        "reuse",
-                        format!("expected true, false or a rho, got {other}"),
-                    ))
-                }
-            },
+            reuse: reuse_override(self.reuse)?,
             llm_reuse: self.llm_reuse,
         })
+    }
+}
+
+/// `reuse` of a JSON body: absent or `true` keeps the server's settings, `false` turns
+/// reuse off, a number is this request's rho (in (0, 1]), as gRPC's `ReuseOverride`.
+fn reuse_override(v: Option<serde_json::Value>) -> Result<ReuseOverride, EngineError> {
+    match v {
+        None | Some(serde_json::Value::Bool(true)) => ReuseOverride::parse(true, None),
+        Some(serde_json::Value::Bool(false)) => ReuseOverride::parse(false, None),
+        // A JSON number always reads as f64; one too large for f32 becomes inf and fails
+        // the range check.
+        Some(serde_json::Value::Number(n)) => {
+            ReuseOverride::parse(true, Some(n.as_f64().unwrap_or(f64::NAN) as f32))
+        }
+        Some(other) => Err(invalid(
+            "reuse",
+            format!("expected true, false or a rho, got {other}"),
+        )),
     }
 }
 
@@ -253,28 +259,25 @@ async fn act(
     headers: HeaderMap,
     body: Bytes,
 ) -> Result<Response, EngineError> {
-    let started = std::time::Instant::now();
-    let msgpack_body = is_msgpack(&headers);
-    let parsed = if msgpack_body {
-        msgpack::decode(&body).and_then(|v| app.openpi.request(&v))
-    } else {
-        serde_json::from_slice::<ActBody>(&body)
-            .map_err(|err| invalid("body", err.to_string()))
-            .and_then(ActBody::into_request)
-            .map(|req| (req, 0))
-    };
-    let (req, action_dim) = parsed.inspect_err(|err| metrics::record_rejected("http", err))?;
-    let decode = started.elapsed();
-    let result = app.engine.act(Some(&id), req, None).await;
-    metrics::record_act("http", decode, &result);
-    let resp = result?;
-    if !msgpack_body {
-        return Ok(Json(ActReply::new(resp, decode)).into_response());
+    if !is_msgpack(&headers) {
+        let served = serve_act(&app, Transport::Http, Some(&id), None, || {
+            let body = serde_json::from_slice::<ActBody>(&body)
+                .map_err(|err| invalid("body", err.to_string()))?;
+            Ok((body.into_request()?, ()))
+        })
+        .await?;
+        return Ok(Json(ActReply::new(served.response, served.decode)).into_response());
     }
-    let infer_ms = started.elapsed().as_secs_f64() * 1e3;
-    let mut reply = openpi::result(&resp, action_dim, infer_ms, None);
+    let served = serve_act(&app, Transport::Http, Some(&id), None, || {
+        app.openpi.request(&msgpack::decode(&body)?)
+    })
+    .await?;
+    let mut reply = openpi::result(&served.response, served.extra, served.elapsed_ms(), None);
     if let rmpv::Value::Map(m) = &mut reply {
-        m.push(("session_id".into(), resp.session_id.as_str().into()));
+        m.push((
+            "session_id".into(),
+            served.response.session_id.as_str().into(),
+        ));
     }
     Ok((
         [(header::CONTENT_TYPE, "application/msgpack")],
@@ -283,13 +286,13 @@ async fn act(
         .into_response())
 }
 
-async fn prometheus(State(e): State<Arc<Engine>>) -> impl IntoResponse {
+async fn prometheus(State(app): State<AppState>) -> impl IntoResponse {
     (
         [(
             axum::http::header::CONTENT_TYPE,
             "text/plain; version=0.0.4",
         )],
-        metrics::render(&e),
+        app.metrics.render(&app.engine),
     )
 }
 
@@ -305,7 +308,8 @@ async fn close_session(
 async fn require_key(State(app): State<AppState>, req: Request, next: Next) -> Response {
     if !auth::authorized(app.api_key.as_deref(), req.headers(), false) {
         if req.uri().path().ends_with("/act") {
-            metrics::record_rejected("http", &EngineError::Unauthenticated);
+            app.metrics
+                .record_rejected(Transport::Http, &EngineError::Unauthenticated);
         }
         return EngineError::Unauthenticated.into_response();
     }
@@ -315,7 +319,6 @@ async fn require_key(State(app): State<AppState>, req: Request, next: Next) -> R
 /// The HTTP routes over `app.engine`, the openpi websocket on `/` among them. Health,
 /// readiness and metrics stay open.
 pub fn router(app: AppState) -> Router {
-    metrics::handle();
     let api = Router::new()
         .route("/v1/metadata", get(metadata))
         .route("/v1/sessions", post(open_session))

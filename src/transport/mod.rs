@@ -5,7 +5,9 @@ use axum::extract::FromRef;
 use std::sync::Arc;
 
 use crate::engine::Engine;
+use crate::metrics::Metrics;
 
+mod act;
 pub mod auth;
 pub mod convert;
 pub mod grpc;
@@ -25,6 +27,8 @@ pub struct AppState {
     pub api_key: Option<Arc<str>>,
     /// Bodies, messages and websocket frames over this many bytes are refused.
     pub max_request_bytes: usize,
+    /// This server's Prometheus registry (`/metrics`).
+    pub metrics: Metrics,
 }
 
 /// A duration in milliseconds, as every transport reports timings.

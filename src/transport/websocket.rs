@@ -7,16 +7,18 @@ use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use std::time::Instant;
 
+use super::act::serve_act;
 use super::{auth, convert::invalid, msgpack, openpi, AppState};
 use crate::engine::EngineError;
-use crate::metrics;
+use crate::metrics::Transport;
 
 /// Close code for "the server is going away" (shutdown).
 const GOING_AWAY: u16 = 1001;
 /// Close code openpi's server sends after an error frame.
 const INTERNAL_ERROR: u16 = 1011;
+/// How long a refused connection is read for the client's close before it is dropped.
+const DRAIN_LIMIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 pub async fn upgrade(
     State(app): State<AppState>,
@@ -24,7 +26,8 @@ pub async fn upgrade(
     ws: WebSocketUpgrade,
 ) -> Response {
     if !auth::authorized(app.api_key.as_deref(), &headers, true) {
-        metrics::record_rejected("ws", &EngineError::Unauthenticated);
+        app.metrics
+            .record_rejected(Transport::Ws, &EngineError::Unauthenticated);
         return EngineError::Unauthenticated.into_response();
     }
     if !app.engine.is_accepting() {
@@ -49,12 +52,42 @@ async fn fail(socket: &mut WebSocket, err: &EngineError) {
     close(socket, INTERNAL_ERROR, "error in inference server").await;
 }
 
+/// Whether a read error means the connection is gone (reset, closed, the client hung up
+/// without a close frame) rather than a frame the server refuses.
+fn client_gone(err: &axum::Error) -> bool {
+    use tungstenite::error::{Error, ProtocolError};
+    let Some(err) = std::error::Error::source(err).and_then(|e| e.downcast_ref::<Error>()) else {
+        return false;
+    };
+    matches!(
+        err,
+        Error::ConnectionClosed
+            | Error::AlreadyClosed
+            | Error::Io(_)
+            | Error::Protocol(ProtocolError::ResetWithoutClosingHandshake)
+    )
+}
+
+/// After refusing a frame mid-read: reads on until the client answers the close (or
+/// hangs up), at most [`DRAIN_LIMIT`]. Dropping the socket with the refused frame's bytes
+/// still unread would reset the connection, and a client could lose the error frame.
+async fn drain_until_closed(socket: &mut WebSocket) {
+    let _ = tokio::time::timeout(DRAIN_LIMIT, async {
+        while let Some(msg) = socket.recv().await {
+            if let Ok(Message::Close(_)) = msg {
+                return;
+            }
+        }
+    })
+    .await;
+}
+
 async fn connection(app: AppState, mut socket: WebSocket) {
     let engine = app.engine.clone();
     let session = match engine.sessions().open() {
         Ok(entry) => entry.id.clone(),
         Err(e) => {
-            metrics::record_rejected("ws", &e);
+            app.metrics.record_rejected(Transport::Ws, &e);
             return fail(&mut socket, &e).await;
         }
     };
@@ -79,43 +112,33 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
         };
         let bytes = match msg {
             None | Some(Ok(Message::Close(_))) => return,
-            // A frame over the size cap, or a protocol violation. Tell the client why
-            // (a broken connection just fails this send too).
+            // The client went away without the closing handshake: nothing to answer.
+            Some(Err(e)) if client_gone(&e) => return,
+            // A frame over the size cap, or a protocol violation: tell the client why.
             Some(Err(e)) => {
                 let err = invalid("frame", e.to_string());
-                metrics::record_rejected("ws", &err);
+                app.metrics.record_rejected(Transport::Ws, &err);
                 fail(socket, &err).await;
-                // Unread bytes of the refused frame make closing the socket reset the
-                // connection; a short pause lets the client read the error first.
-                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-                return;
+                return drain_until_closed(socket).await;
             }
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
             Some(Ok(Message::Binary(b))) => b,
             Some(Ok(Message::Text(_))) => {
                 let err = invalid("frame", "expected a binary msgpack observation, got text");
-                metrics::record_rejected("ws", &err);
+                app.metrics.record_rejected(Transport::Ws, &err);
                 return fail(socket, &err).await;
             }
         };
-        let received = Instant::now();
-        let parsed = msgpack::decode(&bytes).and_then(|v| app.openpi.request(&v));
-        let (req, action_dim) = match parsed {
-            Ok(p) => p,
-            Err(err) => {
-                metrics::record_rejected("ws", &err);
-                return fail(socket, &err).await;
-            }
-        };
-        let decode = received.elapsed();
-        let result = engine.act(Some(session), req, None).await;
-        metrics::record_act("ws", decode, &result);
-        let resp = match result {
-            Ok(r) => r,
+        let served = serve_act(app, Transport::Ws, Some(session), None, || {
+            app.openpi.request(&msgpack::decode(&bytes)?)
+        })
+        .await;
+        let served = match served {
+            Ok(s) => s,
             Err(err) => return fail(socket, &err).await,
         };
-        let infer_ms = received.elapsed().as_secs_f64() * 1e3;
-        let reply = openpi::result(&resp, action_dim, infer_ms, prev_total_ms);
+        let infer_ms = served.elapsed_ms();
+        let reply = openpi::result(&served.response, served.extra, infer_ms, prev_total_ms);
         if socket
             .send(Message::Binary(msgpack::encode(&reply).into()))
             .await
@@ -123,6 +146,7 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
         {
             return;
         }
-        prev_total_ms = Some(received.elapsed().as_secs_f64() * 1e3);
+        // openpi reports the previous round trip's whole server time, reply sent.
+        prev_total_ms = Some(served.elapsed_ms());
     }
 }

@@ -142,14 +142,17 @@ impl Observation {
     pub fn no_reuse(mut self) -> Observation {
         self.reuse = Some(pb::ReuseOverride {
             enabled: false,
-            rho: 0.0,
+            rho: None,
         });
         self
     }
 
     /// Reuse with this fraction of tokens recomputed, in (0, 1].
     pub fn reuse_rho(mut self, rho: f32) -> Observation {
-        self.reuse = Some(pb::ReuseOverride { enabled: true, rho });
+        self.reuse = Some(pb::ReuseOverride {
+            enabled: true,
+            rho: Some(rho),
+        });
         self
     }
 

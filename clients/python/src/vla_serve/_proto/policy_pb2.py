@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13vla/v1/policy.proto\x12\x06vla.v1\"\x14\n\x12GetMetadataRequest\"\x14\n\x12OpenSessionRequest\")\n\x13OpenSessionResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\")\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"\x16\n\x14\x43loseSessionResponse\"]\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\'\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x15.vla.v1.ImageEncoding\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"\x9b\x01\n\x0bObservation\x12/\n\x06images\x18\x01 \x03(\x0b\x32\x1f.vla.v1.Observation.ImagesEntry\x12\r\n\x05state\x18\x02 \x03(\x02\x12\x0e\n\x06prompt\x18\x03 \x01(\t\x1a<\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1c\n\x05value\x18\x02 \x01(\x0b\x32\r.vla.v1.Image:\x02\x38\x01\"D\n\x0fSamplerOverride\x12\x15\n\x0b\x65uler_steps\x18\x01 \x01(\rH\x00\x12\x12\n\x08two_step\x18\x02 \x01(\x08H\x00\x42\x06\n\x04kind\"-\n\rReuseOverride\x12\x0f\n\x07\x65nabled\x18\x01 \x01(\x08\x12\x0b\n\x03rho\x18\x02 \x01(\x02\"\xdc\x01\n\nActRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.vla.v1.Observation\x12(\n\x07sampler\x18\x03 \x01(\x0b\x32\x17.vla.v1.SamplerOverride\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12$\n\x05reuse\x18\x05 \x01(\x0b\x32\x15.vla.v1.ReuseOverride\x12\x16\n\tllm_reuse\x18\x06 \x01(\x08H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x0c\n\n_llm_reuse\"x\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x11\n\tdecode_ms\x18\x02 \x01(\x01\x12\x0e\n\x06vit_ms\x18\x03 \x01(\x01\x12\x0e\n\x06llm_ms\x18\x04 \x01(\x01\x12\x11\n\taction_ms\x18\x05 \x01(\x01\x12\x10\n\x08total_ms\x18\x06 \x01(\x01\"\xb2\x01\n\nReuseFacts\x12\x1f\n\x04kind\x18\x01 \x01(\x0e\x32\x11.vla.v1.ChunkKind\x12\x19\n\x11tokens_recomputed\x18\x02 \x01(\r\x12\x14\n\x0ctokens_total\x18\x03 \x01(\r\x12\x13\n\x0b\x66ull_reason\x18\x04 \x01(\t\x12 \n\x18prefix_tokens_recomputed\x18\x05 \x01(\r\x12\x1b\n\x13prefix_tokens_total\x18\x06 \x01(\r\"\xd0\x01\n\x0b\x41\x63tResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x13\n\x0b\x63hunk_index\x18\x02 \x01(\x04\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x12\n\naction_dim\x18\x04 \x01(\r\x12\x0f\n\x07\x61\x63tions\x18\x05 \x01(\x0c\x12%\n\x07timings\x18\x06 \x01(\x0b\x32\x14.vla.v1.StageTimings\x12!\n\x05reuse\x18\x07 \x01(\x0b\x32\x12.vla.v1.ReuseFacts\x12\x18\n\x10prompt_truncated\x18\x08 \x01(\x08\"\x94\x01\n\rReuseSettings\x12\x0f\n\x07\x65nabled\x18\x01 \x01(\x08\x12\x0b\n\x03rho\x18\x02 \x01(\x02\x12\x0c\n\x04mode\x18\x03 \x01(\t\x12\x15\n\rrefresh_every\x18\x04 \x01(\r\x12\x11\n\tllm_reuse\x18\x05 \x01(\x08\x12\x14\n\x0c\x64rift_metric\x18\x06 \x01(\t\x12\x17\n\x0f\x64rift_threshold\x18\x07 \x01(\x02\"\xb2\x02\n\x08Metadata\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07variant\x18\x02 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x03 \x03(\t\x12\x12\n\nimage_size\x18\x04 \x01(\r\x12\x16\n\x0e\x61\x63tion_horizon\x18\x05 \x01(\r\x12\x12\n\naction_dim\x18\x06 \x01(\r\x12\x11\n\tstate_dim\x18\x07 \x01(\r\x12\x19\n\x11max_prompt_tokens\x18\x08 \x01(\r\x12\x0f\n\x07sampler\x18\t \x01(\t\x12\x16\n\x0e\x61\x64\x61ptor_fitted\x18\n \x01(\x08\x12$\n\x05reuse\x18\x0b \x01(\x0b\x32\x15.vla.v1.ReuseSettings\x12\x0f\n\x07weights\x18\x0c \x01(\t\x12\x11\n\ttokenizer\x18\r \x01(\t\x12\x14\n\x0c\x61\x63tion_steps\x18\x0e \x01(\r*Y\n\rImageEncoding\x12\x17\n\x13IMAGE_ENCODING_RGB8\x10\x00\x12\x17\n\x13IMAGE_ENCODING_JPEG\x10\x01\x12\x16\n\x12IMAGE_ENCODING_PNG\x10\x02*6\n\tChunkKind\x12\x13\n\x0f\x43HUNK_KIND_FULL\x10\x00\x12\x14\n\x10\x43HUNK_KIND_REUSE\x10\x01\x32\xc9\x02\n\rPolicyService\x12;\n\x0bGetMetadata\x12\x1a.vla.v1.GetMetadataRequest\x1a\x10.vla.v1.Metadata\x12\x46\n\x0bOpenSession\x12\x1a.vla.v1.OpenSessionRequest\x1a\x1b.vla.v1.OpenSessionResponse\x12.\n\x03\x41\x63t\x12\x12.vla.v1.ActRequest\x1a\x13.vla.v1.ActResponse\x12\x38\n\tStreamAct\x12\x12.vla.v1.ActRequest\x1a\x13.vla.v1.ActResponse(\x01\x30\x01\x12I\n\x0c\x43loseSession\x12\x1b.vla.v1.CloseSessionRequest\x1a\x1c.vla.v1.CloseSessionResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13vla/v1/policy.proto\x12\x06vla.v1\"\x14\n\x12GetMetadataRequest\"\x14\n\x12OpenSessionRequest\")\n\x13OpenSessionResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\")\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"\x16\n\x14\x43loseSessionResponse\"]\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\'\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x15.vla.v1.ImageEncoding\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"\x9b\x01\n\x0bObservation\x12/\n\x06images\x18\x01 \x03(\x0b\x32\x1f.vla.v1.Observation.ImagesEntry\x12\r\n\x05state\x18\x02 \x03(\x02\x12\x0e\n\x06prompt\x18\x03 \x01(\t\x1a<\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1c\n\x05value\x18\x02 \x01(\x0b\x32\r.vla.v1.Image:\x02\x38\x01\"D\n\x0fSamplerOverride\x12\x15\n\x0b\x65uler_steps\x18\x01 \x01(\rH\x00\x12\x12\n\x08two_step\x18\x02 \x01(\x08H\x00\x42\x06\n\x04kind\":\n\rReuseOverride\x12\x0f\n\x07\x65nabled\x18\x01 \x01(\x08\x12\x10\n\x03rho\x18\x02 \x01(\x02H\x00\x88\x01\x01\x42\x06\n\x04_rho\"\xdc\x01\n\nActRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.vla.v1.Observation\x12(\n\x07sampler\x18\x03 \x01(\x0b\x32\x17.vla.v1.SamplerOverride\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12$\n\x05reuse\x18\x05 \x01(\x0b\x32\x15.vla.v1.ReuseOverride\x12\x16\n\tllm_reuse\x18\x06 \x01(\x08H\x01\x88\x01\x01\x42\x07\n\x05_seedB\x0c\n\n_llm_reuse\"x\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x11\n\tdecode_ms\x18\x02 \x01(\x01\x12\x0e\n\x06vit_ms\x18\x03 \x01(\x01\x12\x0e\n\x06llm_ms\x18\x04 \x01(\x01\x12\x11\n\taction_ms\x18\x05 \x01(\x01\x12\x10\n\x08total_ms\x18\x06 \x01(\x01\"\xb2\x01\n\nReuseFacts\x12\x1f\n\x04kind\x18\x01 \x01(\x0e\x32\x11.vla.v1.ChunkKind\x12\x19\n\x11tokens_recomputed\x18\x02 \x01(\r\x12\x14\n\x0ctokens_total\x18\x03 \x01(\r\x12\x13\n\x0b\x66ull_reason\x18\x04 \x01(\t\x12 \n\x18prefix_tokens_recomputed\x18\x05 \x01(\r\x12\x1b\n\x13prefix_tokens_total\x18\x06 \x01(\r\"\xd0\x01\n\x0b\x41\x63tResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x13\n\x0b\x63hunk_index\x18\x02 \x01(\x04\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x12\n\naction_dim\x18\x04 \x01(\r\x12\x0f\n\x07\x61\x63tions\x18\x05 \x01(\x0c\x12%\n\x07timings\x18\x06 \x01(\x0b\x32\x14.vla.v1.StageTimings\x12!\n\x05reuse\x18\x07 \x01(\x0b\x32\x12.vla.v1.ReuseFacts\x12\x18\n\x10prompt_truncated\x18\x08 \x01(\x08\"\x94\x01\n\rReuseSettings\x12\x0f\n\x07\x65nabled\x18\x01 \x01(\x08\x12\x0b\n\x03rho\x18\x02 \x01(\x02\x12\x0c\n\x04mode\x18\x03 \x01(\t\x12\x15\n\rrefresh_every\x18\x04 \x01(\r\x12\x11\n\tllm_reuse\x18\x05 \x01(\x08\x12\x14\n\x0c\x64rift_metric\x18\x06 \x01(\t\x12\x17\n\x0f\x64rift_threshold\x18\x07 \x01(\x02\"\xb2\x02\n\x08Metadata\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07variant\x18\x02 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x03 \x03(\t\x12\x12\n\nimage_size\x18\x04 \x01(\r\x12\x16\n\x0e\x61\x63tion_horizon\x18\x05 \x01(\r\x12\x12\n\naction_dim\x18\x06 \x01(\r\x12\x11\n\tstate_dim\x18\x07 \x01(\r\x12\x19\n\x11max_prompt_tokens\x18\x08 \x01(\r\x12\x0f\n\x07sampler\x18\t \x01(\t\x12\x16\n\x0e\x61\x64\x61ptor_fitted\x18\n \x01(\x08\x12$\n\x05reuse\x18\x0b \x01(\x0b\x32\x15.vla.v1.ReuseSettings\x12\x0f\n\x07weights\x18\x0c \x01(\t\x12\x11\n\ttokenizer\x18\r \x01(\t\x12\x14\n\x0c\x61\x63tion_steps\x18\x0e \x01(\r*Y\n\rImageEncoding\x12\x17\n\x13IMAGE_ENCODING_RGB8\x10\x00\x12\x17\n\x13IMAGE_ENCODING_JPEG\x10\x01\x12\x16\n\x12IMAGE_ENCODING_PNG\x10\x02*6\n\tChunkKind\x12\x13\n\x0f\x43HUNK_KIND_FULL\x10\x00\x12\x14\n\x10\x43HUNK_KIND_REUSE\x10\x01\x32\xc9\x02\n\rPolicyService\x12;\n\x0bGetMetadata\x12\x1a.vla.v1.GetMetadataRequest\x1a\x10.vla.v1.Metadata\x12\x46\n\x0bOpenSession\x12\x1a.vla.v1.OpenSessionRequest\x1a\x1b.vla.v1.OpenSessionResponse\x12.\n\x03\x41\x63t\x12\x12.vla.v1.ActRequest\x1a\x13.vla.v1.ActResponse\x12\x38\n\tStreamAct\x12\x12.vla.v1.ActRequest\x1a\x13.vla.v1.ActResponse(\x01\x30\x01\x12I\n\x0c\x43loseSession\x12\x1b.vla.v1.CloseSessionRequest\x1a\x1c.vla.v1.CloseSessionResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,10 +33,10 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_OBSERVATION_IMAGESENTRY']._loaded_options = None
   _globals['_OBSERVATION_IMAGESENTRY']._serialized_options = b'8\001'
-  _globals['_IMAGEENCODING']._serialized_start=1752
-  _globals['_IMAGEENCODING']._serialized_end=1841
-  _globals['_CHUNKKIND']._serialized_start=1843
-  _globals['_CHUNKKIND']._serialized_end=1897
+  _globals['_IMAGEENCODING']._serialized_start=1765
+  _globals['_IMAGEENCODING']._serialized_end=1854
+  _globals['_CHUNKKIND']._serialized_start=1856
+  _globals['_CHUNKKIND']._serialized_end=1910
   _globals['_GETMETADATAREQUEST']._serialized_start=31
   _globals['_GETMETADATAREQUEST']._serialized_end=51
   _globals['_OPENSESSIONREQUEST']._serialized_start=53
@@ -56,19 +56,19 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_SAMPLEROVERRIDE']._serialized_start=438
   _globals['_SAMPLEROVERRIDE']._serialized_end=506
   _globals['_REUSEOVERRIDE']._serialized_start=508
-  _globals['_REUSEOVERRIDE']._serialized_end=553
-  _globals['_ACTREQUEST']._serialized_start=556
-  _globals['_ACTREQUEST']._serialized_end=776
-  _globals['_STAGETIMINGS']._serialized_start=778
-  _globals['_STAGETIMINGS']._serialized_end=898
-  _globals['_REUSEFACTS']._serialized_start=901
-  _globals['_REUSEFACTS']._serialized_end=1079
-  _globals['_ACTRESPONSE']._serialized_start=1082
-  _globals['_ACTRESPONSE']._serialized_end=1290
-  _globals['_REUSESETTINGS']._serialized_start=1293
-  _globals['_REUSESETTINGS']._serialized_end=1441
-  _globals['_METADATA']._serialized_start=1444
-  _globals['_METADATA']._serialized_end=1750
-  _globals['_POLICYSERVICE']._serialized_start=1900
-  _globals['_POLICYSERVICE']._serialized_end=2229
+  _globals['_REUSEOVERRIDE']._serialized_end=566
+  _globals['_ACTREQUEST']._serialized_start=569
+  _globals['_ACTREQUEST']._serialized_end=789
+  _globals['_STAGETIMINGS']._serialized_start=791
+  _globals['_STAGETIMINGS']._serialized_end=911
+  _globals['_REUSEFACTS']._serialized_start=914
+  _globals['_REUSEFACTS']._serialized_end=1092
+  _globals['_ACTRESPONSE']._serialized_start=1095
+  _globals['_ACTRESPONSE']._serialized_end=1303
+  _globals['_REUSESETTINGS']._serialized_start=1306
+  _globals['_REUSESETTINGS']._serialized_end=1454
+  _globals['_METADATA']._serialized_start=1457
+  _globals['_METADATA']._serialized_end=1763
+  _globals['_POLICYSERVICE']._serialized_start=1913
+  _globals['_POLICYSERVICE']._serialized_end=2242
 # @@protoc_insertion_point(module_scope)
