@@ -16,5 +16,5 @@ pub mod model_args;
 pub mod serve;
 pub mod stats;
 /// Re-exported from the client crate, which load-tests with the same frames.
-pub use vla_client::synthetic;
+pub use vla_synthetic as synthetic;
 pub mod transport;

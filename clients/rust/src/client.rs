@@ -55,7 +55,9 @@ impl ClientConfig {
     }
 }
 
-/// Exponential backoff between retries of a call whose connection failed.
+/// Exponential backoff between retries of a call whose connection failed, with jitter:
+/// each wait is drawn uniformly from the upper half of the current delay, so clients that
+/// lost the same replica at the same moment do not all come back at the same moment.
 struct Backoff {
     delay: Duration,
     max: Duration,
@@ -71,14 +73,21 @@ impl Backoff {
         }
     }
 
+    /// The next wait, in [delay / 2, delay]; the delay then doubles up to the maximum.
+    fn next_wait(&mut self, rng: &mut impl rand::Rng) -> Duration {
+        let wait = self.delay.mul_f64(rng.random_range(0.5..=1.0));
+        self.delay = (self.delay * 2).min(self.max);
+        wait
+    }
+
     /// Sleeps and returns true when `err` is worth another try and retries remain.
     async fn wait_before_retry(&mut self, err: &ClientError) -> bool {
         if !err.is_transient() || self.attempts_left == 0 {
             return false;
         }
         tracing::debug!(error = %err, attempts_left = self.attempts_left, "retrying");
-        tokio::time::sleep(self.delay).await;
-        self.delay = (self.delay * 2).min(self.max);
+        let wait = self.next_wait(&mut rand::rng());
+        tokio::time::sleep(wait).await;
         self.attempts_left -= 1;
         true
     }
@@ -357,5 +366,36 @@ impl ControlLoop {
                 other => return other,
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod backoff_tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn waits_double_to_the_cap_and_are_jittered() {
+        let mut b = Backoff::new(&ClientConfig {
+            backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_millis(800),
+            ..ClientConfig::new("http://x")
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let waits: Vec<Duration> = (0..6).map(|_| b.next_wait(&mut rng)).collect();
+        for (w, delay) in waits.iter().zip([100u64, 200, 400, 800, 800, 800]) {
+            let delay = Duration::from_millis(delay);
+            assert!(
+                *w >= delay / 2 && *w <= delay,
+                "{w:?} outside [{:?}, {delay:?}]",
+                delay / 2
+            );
+        }
+        // Two clients that failed together wait different times.
+        let mut a = Backoff::new(&ClientConfig::new("http://x"));
+        let mut c = Backoff::new(&ClientConfig::new("http://x"));
+        let mut rng_a = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut rng_c = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        assert_ne!(a.next_wait(&mut rng_a), c.next_wait(&mut rng_c));
     }
 }

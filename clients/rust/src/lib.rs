@@ -21,11 +21,12 @@ mod client;
 mod error;
 pub mod load;
 mod observation;
-pub mod synthetic;
 
 pub use client::{ActResult, Client, ClientConfig, ControlLoop, Metadata, Session, Timings};
 pub use error::ClientError;
 pub use observation::{Image, Observation, Sampler};
+/// The synthetic camera stream the load tester sends.
+pub use vla_synthetic as synthetic;
 
 /// Code generated from `proto/` at build time.
 pub mod pb {
