@@ -21,6 +21,7 @@ pub struct ServeArgs {
     /// HTTP API, metrics and the openpi websocket (openpi's port).
     #[arg(long, env = "VLA_HTTP_ADDR", default_value = "0.0.0.0:8000")]
     pub http_addr: SocketAddr,
+    /// gRPC API, with the standard health service and server reflection.
     #[arg(long, env = "VLA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
     /// Default sampler: `two-step`, `euler` or `euler-N`.
@@ -29,10 +30,15 @@ pub struct ServeArgs {
     /// Turns temporal token reuse off.
     #[arg(long, env = "VLA_NO_REUSE")]
     pub no_reuse: bool,
+    /// Fraction of the ViT's patch tokens recomputed on a reuse chunk, in (0, 1].
     #[arg(long, env = "VLA_REUSE_RHO", default_value_t = 0.4)]
     pub reuse_rho: f32,
+    /// What a reuse chunk recomputes: `attention` (the paper: attention for the updated
+    /// queries only, the MLP over every token) or `full` (updated tokens alone go through
+    /// attention and MLP; the others keep their cached layer outputs).
     #[arg(long, env = "VLA_REUSE_MODE", default_value = "attention")]
     pub reuse_mode: ReuseMode,
+    /// A full chunk every this many chunks of a session (2: full and reuse alternate).
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
     pub refresh_every: u32,
     /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
@@ -53,11 +59,15 @@ pub struct ServeArgs {
     /// Cap on the bytes of all sessions' reuse caches (least recently used evicted).
     #[arg(long, env = "VLA_MAX_CACHE_BYTES", default_value_t = 2 << 30)]
     pub max_cache_bytes: usize,
+    /// Open sessions at most; a new one past this evicts the least recently used idle
+    /// session (and is refused as overloaded when every session is busy).
     #[arg(long, env = "VLA_MAX_SESSIONS", default_value_t = 1024)]
     pub max_sessions: usize,
     /// Requests waiting for the model; more are answered 429 at once.
     #[arg(long, env = "VLA_QUEUE_DEPTH", default_value_t = 64)]
     pub queue_depth: usize,
+    /// Largest HTTP body, gRPC message or websocket frame accepted (bytes); larger ones
+    /// are refused with 413 / RESOURCE_EXHAUSTED / an error frame.
     #[arg(long, env = "VLA_MAX_REQUEST_BYTES", default_value_t = 16 << 20)]
     pub max_request_bytes: usize,
     /// Requires `authorization: Bearer KEY` on every /v1 route (health and metrics stay open).
@@ -264,4 +274,27 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let drain = Duration::from_secs(args.drain_secs);
         serve(app, http_listener, grpc_listener, drain, shutdown).await
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Args;
+
+    #[test]
+    fn every_serve_flag_has_help_and_an_env_var() {
+        let cmd = ServeArgs::augment_args(clap::Command::new("serve"));
+        let mut flags = 0;
+        for arg in cmd.get_arguments() {
+            let name = arg.get_id().as_str();
+            assert!(
+                arg.get_help()
+                    .is_some_and(|h| !h.to_string().trim().is_empty()),
+                "--{name} shows nothing in --help"
+            );
+            assert!(arg.get_env().is_some(), "--{name} has no env var");
+            flags += 1;
+        }
+        assert!(flags >= 25, "only {flags} flags seen");
+    }
 }

@@ -45,7 +45,8 @@ fn entry<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
         .map(|(_, v)| v)
 }
 
-/// An owned array decoded from the msgpack-numpy map form.
+/// An array of the msgpack-numpy map form: its dtype and shape decoded, its bytes
+/// borrowed from the message.
 #[derive(Debug, Clone)]
 pub struct NdArray<'a> {
     pub dtype: Dtype,

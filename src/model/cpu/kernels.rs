@@ -1,8 +1,9 @@
 //! Fused element-wise kernels for the CPU hot path: exp, softmax, GELU, LayerNorm and
 //! RMSNorm.
 //!
-//! candle's own `gelu` and `softmax` run one scalar `tanh`/`exp` per element on one
-//! thread; at the `small` preset that costs more than the ViT's matmuls. Each kernel here
+//! candle's own `gelu` runs one scalar `tanh` per element on one thread, and its softmax
+//! one scalar `exp` per element (rows split over rayon); at the `small` preset that cost
+//! more than the ViT's matmuls. Each kernel here
 //! is written once over [`Simd`] and compiled for AVX-512, AVX2 + FMA and scalar code
 //! (`multiversion!`); the public functions take the best variant the CPU has
 //! ([`Isa::active`]) and split rows over rayon. Every kernel handles any length: the

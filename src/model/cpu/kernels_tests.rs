@@ -47,6 +47,17 @@ fn exp_agrees_with_the_reference_on_every_variant() {
                 );
             }
         }
+        // The stated bound holds up to the ends of the range (where 2^n is extreme).
+        let ends: Vec<f32> = (0..=64)
+            .flat_map(|i| [-87.0 + i as f32 * 0.01, 88.0 - i as f32 * 0.01])
+            .collect();
+        let mut y = ends.clone();
+        exp_slice(isa, &mut y);
+        for (a, b) in y.iter().zip(&ends) {
+            let want = (*b as f64).exp();
+            let rel = ((*a as f64 - want) / want).abs();
+            assert!(rel < 2e-6, "{isa} exp({b}) = {a}, relative error {rel:e}");
+        }
         // Clamped, never inf or NaN.
         let mut ext = vec![-1000.0f32; 17];
         ext[3] = 1000.0;
