@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from server import Server, binary, free_port
+from server import Server, binary, free_port, wait_for
 
 DEPLOY = pathlib.Path(__file__).resolve().parents[1]
 SESSIONS = 12
@@ -36,6 +36,19 @@ def nginx_config(replicas: list[Server], grpc_port: int, http_port: int, tmp: pa
 def closed_sessions(r: Server) -> float:
     m = re.search(r'^vla_sessions_evicted_total\{reason="closed"\} (\S+)$', r.metrics(), re.M)
     return float(m.group(1)) if m else 0.0
+
+
+def grpc_ok(r: Server) -> float:
+    m = re.search(r'^vla_requests_total\{transport="grpc",outcome="ok"\} (\S+)$', r.metrics(), re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def connects(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        return True
+    except OSError:
+        return False
 
 
 def run_load(addr: str, prefix: str, out: pathlib.Path, *extra: str) -> subprocess.Popen:
@@ -69,12 +82,7 @@ def test_sessions_stick_to_replicas_and_move_once_when_one_dies(tmp_path):
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     try:
-        for _ in range(100):
-            try:
-                socket.create_connection(("127.0.0.1", grpc_port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.05)
+        wait_for(lambda: connects(grpc_port), 10, "nginx to listen")
         addr = f"http://127.0.0.1:{grpc_port}"
 
         # Find session ids that hash onto all three replicas (the ring depends on the
@@ -92,10 +100,17 @@ def test_sessions_stick_to_replicas_and_move_once_when_one_dies(tmp_path):
         assert prefix, f"no prefix spread {SESSIONS} sessions over 3 replicas: {spread}"
 
         out = tmp_path / "load.json"
+        served = [grpc_ok(r) for r in replicas]
         load = run_load(addr, prefix, out, "--duration-secs", "8")
-        time.sleep(3)
+        started = time.time()
+        # Kill once every session has run a full and a reuse chunk on its replica, so the
+        # sessions that move have a cache to lose.
+        wait_for(
+            lambda: all(grpc_ok(r) - b >= 2 * n for r, b, n in zip(replicas, served, spread)),
+            60, "every session to run two chunks",
+        )
         replicas[0].kill()
-        killed_at = time.time()
+        killed_s = time.time() - started
         assert load.wait(timeout=120) == 0, load.stdout.read()
         report = json.loads(out.read_text())
     finally:
@@ -121,6 +136,11 @@ def test_sessions_stick_to_replicas_and_move_once_when_one_dies(tmp_path):
         assert len(segs) <= 2, f"session {session} restarted cold {len(segs) - 1} times"
         if len(segs) == 2:
             moved.append(session)
+            # It moved because of the kill: its cold restart was sent after it (the load
+            # tester's clock starts a little after `started`, so its times only read lower).
+            cold = sorted(s["sent_s"] for s in samples if s["server"] and s["server"]["chunk_index"] == 0)
+            restart = {"sent_s": cold[1]}
+            assert restart["sent_s"] > killed_s - 1.0, (session, restart["sent_s"], killed_s)
         elif errors:
             unaffected_failed += len(errors)
     print(
@@ -131,4 +151,3 @@ def test_sessions_stick_to_replicas_and_move_once_when_one_dies(tmp_path):
     assert len(moved) == spread[0], "exactly the killed replica's sessions moved, once each"
     assert unaffected_failed == 0, "no request of an unaffected session failed"
     assert failed <= len(moved), "at most the requests in flight at the kill failed"
-    assert killed_at > 0

@@ -12,7 +12,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from server import Server, free_port
+from server import Server, free_port, wait_for
 from vla_serve import PolicyClient
 
 DEPLOY = pathlib.Path(__file__).resolve().parents[1]
@@ -73,13 +73,24 @@ def test_every_dashboard_query_returns_data(tmp_path):
         names = set(re.findall(r"\b(vla_[a-z_]+)", " ".join(e for _, e in dashboard_exprs())))
         for name in names:
             assert re.search(rf"^{name}(\{{| )", metrics, re.M), f"{name} missing from /metrics"
-        # Prometheus has scraped the load: every panel query returns data.
-        time.sleep(3)
-        for title, expr in dashboard_exprs():
-            e = expr.replace("$__rate_interval", "15s")
-            r = query(port, e)
-            assert r["status"] == "success", (title, e, r)
-            assert r["data"]["result"], f"panel {title!r}: no data for {e}"
+        # Once Prometheus has scraped the load, every panel query returns data.
+        def empty_panels() -> list[str]:
+            empty = []
+            for title, expr in dashboard_exprs():
+                e = expr.replace("$__rate_interval", "15s")
+                r = query(port, e)
+                assert r["status"] == "success", (title, e, r)
+                if not r["data"]["result"]:
+                    empty.append(f"{title!r}: {e}")
+            return empty
+
+        last: list[str] = []
+
+        def all_panels_have_data() -> bool:
+            last[:] = empty_panels()
+            return not last
+
+        wait_for(all_panels_have_data, 30, lambda: f"data in every panel; still empty: {last}", every=0.5)
         print(f"{len(dashboard_exprs())} dashboard queries returned data")
     finally:
         if prom is not None:

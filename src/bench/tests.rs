@@ -39,8 +39,13 @@ fn bench_on_tiny_reports_every_row() {
     let reuse = row("reuse-full");
     // Alternating full / reuse at rho 0.4: (1 + 26/64) / 2 of the tokens.
     assert!((reuse.tokens_recomputed - (1.0 + 26.0 / 64.0) / 2.0).abs() < 1e-9);
+    // Reuse changes the ViT output (the cosine is below 1) but keeps it close (0.997 on
+    // this stream).
+    assert!(reuse.vit_reuse_ms.is_some());
     assert!(
-        reuse.vit_reuse_ms.is_some() && reuse.vit_cosine > 0.5 && reuse.vit_cosine <= 1.0 + 1e-6
+        reuse.vit_cosine > 0.99 && reuse.vit_cosine < 0.9999,
+        "{}",
+        reuse.vit_cosine
     );
     assert_eq!(reuse.prefix_tokens_recomputed, 1.0);
     assert!(reuse.llm_reuse_ms.is_none());
@@ -124,4 +129,26 @@ fn drift_study_sweeps_and_the_rule_refreshes_fast_scenes() {
     assert!(r.predictors.iter().all(|p| p.samples > 0));
     let md = drift::markdown(&r);
     assert!(md.contains("| metric | chunks of | Pearson | Spearman |"));
+}
+
+#[test]
+fn the_vit_cosine_is_one_when_reuse_recomputes_every_token() {
+    // At rho 1 in `full` mode a reuse chunk recomputes every token with every other as
+    // context: the same computation as a full chunk, so the cosine must be 1.
+    let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
+    let r = run_bench(
+        &policy,
+        &BenchArgs {
+            rho: 1.0,
+            ..args(&["baseline", "reuse-full"])
+        },
+    )
+    .unwrap();
+    let reuse = r.rows.iter().find(|x| x.name == "reuse-full").unwrap();
+    assert_eq!(reuse.tokens_recomputed, 1.0);
+    assert!(
+        (reuse.vit_cosine - 1.0).abs() < 1e-5,
+        "{}",
+        reuse.vit_cosine
+    );
 }

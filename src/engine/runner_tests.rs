@@ -114,6 +114,14 @@ fn spawn_act(
     tokio::spawn(async move { e.act(Some(id), request(prompt), deadline).await })
 }
 
+/// Polls `fut` once from the calling task: it runs as far as it can without waiting, so a
+/// request has taken its place in its session's line (the lock is fair, and a waiter's
+/// place is fixed at its first poll) or in the queue. The tests order events with this,
+/// not with sleeps.
+async fn poll_once<F: std::future::Future + Unpin>(fut: &mut F) -> std::task::Poll<F::Output> {
+    std::future::poll_fn(|cx| std::task::Poll::Ready(std::pin::Pin::new(&mut *fut).poll(cx))).await
+}
+
 fn engine(backend: Arc<dyn Backend>, queue_depth: usize) -> Arc<Engine> {
     Arc::new(
         Engine::new(
@@ -131,22 +139,18 @@ fn engine(backend: Arc<dyn Backend>, queue_depth: usize) -> Arc<Engine> {
 async fn requests_of_one_session_run_in_arrival_order() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 8);
-    let mut handles = Vec::new();
+    let mut waiting = Vec::new();
     for i in 0..5 {
-        let engine = e.clone();
-        handles.push(tokio::spawn(async move {
-            engine.act(Some("s"), request(&i.to_string()), None).await
-        }));
-        // Each request is waiting on the session before the next arrives.
-        while e.stats().inflight < i + 1 {
-            tokio::time::sleep(Duration::from_millis(1)).await;
-        }
-        tokio::time::sleep(Duration::from_millis(2)).await;
+        let mut act = Box::pin(e.act(Some("s"), request(&i.to_string()), None));
+        // The first runs (and blocks in the model); each later one waits on the session.
+        assert!(poll_once(&mut act).await.is_pending());
+        waiting.push(act);
     }
+    assert_eq!(e.stats().inflight, 5);
     backend.release();
     let mut chunks = Vec::new();
-    for h in handles {
-        chunks.push(h.await.unwrap().unwrap().output.chunk_index);
+    for act in waiting {
+        chunks.push(act.await.unwrap().output.chunk_index);
     }
     assert_eq!(chunks, vec![0, 1, 2, 3, 4]);
     assert_eq!(backend.ran(), vec!["0", "1", "2", "3", "4"]);
@@ -158,10 +162,9 @@ async fn a_full_queue_is_refused_at_once() {
     let e = engine(backend.clone(), 1);
     let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
-    let queued = spawn_act(&e, "b", "b", None);
-    while e.stats().queue_depth < 1 {
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    let mut queued = Box::pin(e.act(Some("b"), request("b"), None));
+    assert!(poll_once(&mut queued).await.is_pending());
+    assert_eq!(e.stats().queue_depth, 1);
     let refused = e.act(Some("c"), request("c"), None).await;
     assert!(
         matches!(refused, Err(EngineError::Overloaded(_))),
@@ -169,7 +172,7 @@ async fn a_full_queue_is_refused_at_once() {
         refused.err()
     );
     backend.release();
-    assert!(running.await.unwrap().is_ok() && queued.await.unwrap().is_ok());
+    assert!(running.await.unwrap().is_ok() && queued.await.is_ok());
     assert_eq!(backend.ran(), vec!["a", "b"]);
 }
 
@@ -179,24 +182,16 @@ async fn abandoned_and_late_requests_never_reach_the_model() {
     let e = engine(backend.clone(), 4);
     let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
-    let abandoned = spawn_act(&e, "b", "b", None);
-    let late = spawn_act(
-        &e,
-        "c",
-        "c",
-        Some(Instant::now() + Duration::from_millis(5)),
-    );
-    while e.stats().queue_depth < 2 {
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
-    abandoned.abort();
-    tokio::time::sleep(Duration::from_millis(20)).await;
+    let mut abandoned = Box::pin(e.act(Some("b"), request("b"), None));
+    // Due already: its deadline has passed by the time a worker takes it.
+    let mut late = Box::pin(e.act(Some("c"), request("c"), Some(Instant::now())));
+    assert!(poll_once(&mut abandoned).await.is_pending());
+    assert!(poll_once(&mut late).await.is_pending());
+    assert_eq!(e.stats().queue_depth, 2);
+    drop(abandoned); // the client goes away while its request is queued
     backend.release();
     assert!(running.await.unwrap().is_ok());
-    assert!(matches!(
-        late.await.unwrap(),
-        Err(EngineError::DeadlineExceeded)
-    ));
+    assert!(matches!(late.await, Err(EngineError::DeadlineExceeded)));
     assert_eq!(
         e.act(Some("d"), request("d"), None)
             .await
@@ -225,11 +220,9 @@ async fn shutdown_drains_in_flight_requests_then_refuses() {
     let e = engine(backend.clone(), 4);
     let running = spawn_act(&e, "a", "a", None);
     backend.wait_for_runs(1).await;
-    let drain = tokio::spawn({
-        let e = e.clone();
-        async move { e.shutdown(Duration::from_secs(5)).await }
-    });
-    tokio::time::sleep(Duration::from_millis(20)).await;
+    let mut drain = Box::pin(e.shutdown(Duration::from_secs(5)));
+    // Shutting down stops intake at once, then waits for the running request.
+    assert!(poll_once(&mut drain).await.is_pending());
     assert!(!e.is_accepting());
     assert!(matches!(
         e.act(Some("b"), request("b"), None).await,
@@ -237,7 +230,7 @@ async fn shutdown_drains_in_flight_requests_then_refuses() {
     ));
     backend.release();
     assert!(running.await.unwrap().is_ok());
-    assert!(drain.await.unwrap());
+    assert!(drain.await);
 }
 
 fn tiny_engine(limits: SessionLimits) -> Engine {

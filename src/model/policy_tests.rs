@@ -155,7 +155,8 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
         ..Default::default()
     });
     let mut s = ReuseState::new();
-    p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
+    let cached = p
+        .infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
         .unwrap();
     let r = p
         .infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse))
@@ -168,10 +169,49 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
             &euler10(None),
         )
         .unwrap();
-    // The changed quarter (16 patches) is inside the 26 recomputed, so the first camera's
-    // changed tokens are fresh; reuse differs from full only through attention context.
-    let d = max_rel_diff(&r.image_tokens, &full.image_tokens);
-    assert!(d < 0.5, "{d}");
+    // In `full` mode a token that is not recomputed keeps its cached output bit for bit,
+    // so the tokens that differ from the first chunk's are exactly the recomputed ones:
+    // 26 per camera, and on the first camera they include the 16 patches of the changed
+    // quarter (an 8 x 8 grid of 4-pixel patches; the quarter is rows and columns 0..4).
+    let rows = |t: &Tensor| t.flatten_to(0).unwrap().to_vec2::<f32>().unwrap();
+    let (before, after) = (rows(&cached.image_tokens), rows(&r.image_tokens));
+    let per_camera = before.len() / 2;
+    let changed: Vec<Vec<usize>> = (0..2)
+        .map(|cam| {
+            (0..per_camera)
+                .filter(|&i| before[cam * per_camera + i] != after[cam * per_camera + i])
+                .collect()
+        })
+        .collect();
+    assert_eq!(changed[0].len(), 26, "camera 0 recomputed {:?}", changed[0]);
+    assert!(
+        changed[1].len() <= 26,
+        "camera 1 recomputed {:?}",
+        changed[1]
+    );
+    for y in 0..4 {
+        for x in 0..4 {
+            assert!(
+                changed[0].contains(&(y * 8 + x)),
+                "changed patch ({y}, {x}) was reused"
+            );
+        }
+    }
+    // Against the full computation on the new frames, reuse is much closer than the
+    // stale tokens of the first chunk (what skipping the ViT would give): it differs
+    // only through the recomputed tokens' attention context.
+    let l2 = |a: &Tensor, b: &Tensor| {
+        let d = (a - b).unwrap().sqr().unwrap().sum_all().unwrap();
+        d.to_scalar::<f32>().unwrap().sqrt()
+    };
+    let (reuse_err, stale_err) = (
+        l2(&r.image_tokens, &full.image_tokens),
+        l2(&cached.image_tokens, &full.image_tokens),
+    );
+    assert!(
+        reuse_err < 0.5 * stale_err,
+        "{reuse_err} vs stale {stale_err}"
+    );
     let stale = p
         .infer(&mut s, &obs(&second, 32, &STATE, "go"), &euler10(reuse))
         .unwrap();
