@@ -2,6 +2,8 @@
 
 use std::time::Duration;
 
+use candle_core::{DType, Tensor};
+
 /// A duration in milliseconds.
 pub fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
@@ -71,9 +73,35 @@ pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
     pearson(&ranks(x), &ranks(y))
 }
 
+/// `||a - b|| / ||b||` over all elements, as f32: how far an action chunk is from a reference
+/// one. 0 when both are zero, infinity when only `b` is. Sums are taken in f64 so large actions
+/// cannot overflow the squares.
+pub fn relative_l2(a: &Tensor, b: &Tensor) -> candle_core::Result<f32> {
+    if a.dims() != b.dims() {
+        // Refused rather than broadcast: a chunk compared with the wrong reference is a bug.
+        return Err(candle_core::Error::ShapeMismatchBinaryOp {
+            lhs: a.shape().clone(),
+            rhs: b.shape().clone(),
+            op: "relative_l2",
+        });
+    }
+    let a = a.to_dtype(DType::F64)?;
+    let b = b.to_dtype(DType::F64)?;
+    let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f64>()?.sqrt();
+    let den = b.sqr()?.sum_all()?.to_scalar::<f64>()?.sqrt();
+    Ok(if den > 0.0 {
+        (num / den) as f32
+    } else if num == 0.0 {
+        0.0
+    } else {
+        f32::INFINITY
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
 
     #[test]
     fn medians_means_and_correlations() {
@@ -90,5 +118,19 @@ mod tests {
         assert!(pearson(&x, &y).unwrap() < 0.99);
         assert_eq!(ranks(&[5.0, 1.0, 5.0]), vec![2.5, 1.0, 2.5]);
         assert_eq!(pearson(&x, &[1.0; 4]), None);
+    }
+
+    #[test]
+    fn relative_l2_basic_values() {
+        let dev = Device::Cpu;
+        let b = Tensor::new(&[3f32, 4.0], &dev).unwrap();
+        let a = Tensor::new(&[3f32, 4.0 + 0.5], &dev).unwrap();
+        assert!((relative_l2(&a, &b).unwrap() - 0.1).abs() < 1e-6);
+        assert_eq!(relative_l2(&b, &b).unwrap(), 0.0);
+        let z = Tensor::zeros(2, DType::F32, &dev).unwrap();
+        assert_eq!(relative_l2(&z, &z).unwrap(), 0.0);
+        assert!((relative_l2(&z, &b).unwrap() - 1.0).abs() < 1e-6);
+        assert!(relative_l2(&b, &z).unwrap().is_infinite());
+        assert!(relative_l2(&b, &Tensor::zeros(3, DType::F32, &dev).unwrap()).is_err());
     }
 }

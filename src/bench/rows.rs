@@ -4,12 +4,11 @@ use candle_core::{Device, Tensor};
 use serde::Serialize;
 
 use super::{cycle_ms, progress, run_stream, BenchArgs};
-use crate::model::adapter::relative_l2;
 use crate::model::{
     flops, ChunkKind, InferOptions, InferOutput, ModelConfig, Policy, ReuseConfig, ReuseMode,
     Sampler, Variant,
 };
-use crate::stats::{mean, median, ms};
+use crate::stats::{mean, median, ms, relative_l2};
 
 pub struct Config {
     pub name: &'static str,

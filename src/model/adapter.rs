@@ -4,14 +4,15 @@
 //! `(x_start - 0.7 v0, 0.3)` (giving `v_mid`), and then combines
 //! `x = x_start + alpha * v0 + beta * v_mid + bias`. With `alpha = -0.7`, `beta = -0.3`, `bias = 0`
 //! this is exactly two Euler steps. A small MLP `g_phi(v0)` predicts corrections to those
-//! coefficients so that the two-step result tracks the 10-step Euler teacher; it is fitted offline on
-//! calibration samples with candle autograd and stored as a small safetensors file.
+//! coefficients so that the two-step result tracks the 10-step Euler teacher; it is fitted offline
+//! (`vla-serve calibrate`, see [`crate::calibrate::fit`]) and stored as a small safetensors file.
+//! Serving and fitting share [`Adaptor::batch_coefficients`] and [`TwoStepCoefficients::combine`],
+//! so what the fit minimises is exactly what a request gets.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::optim::{AdamW, Optimizer, ParamsAdamW};
+use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -29,19 +30,18 @@ const FC2_WEIGHT: &str = "fc2.weight";
 const FC2_BIAS: &str = "fc2.bias";
 const INPUT_SCALE: &str = "input_scale";
 
-/// Coefficients for one request.
+/// Coefficients for one request (`alpha`, `beta` `[D]`, `bias` `[H, D]`) or for a batch of `N`
+/// (`alpha`, `beta` `[N, 1, D]`, `bias` `[N, H, D]`); `alpha` and `beta` broadcast over the
+/// horizon.
 #[derive(Debug, Clone)]
 pub struct TwoStepCoefficients {
-    /// `[D]`, broadcast over the horizon.
     pub alpha: Tensor,
-    /// `[D]`, broadcast over the horizon.
     pub beta: Tensor,
-    /// `[H, D]`.
     pub bias: Tensor,
 }
 
 impl TwoStepCoefficients {
-    /// Exactly two Euler steps: alpha = -0.7, beta = -0.3, bias = 0.
+    /// Exactly two Euler steps for one request: alpha = -0.7, beta = -0.3, bias = 0.
     pub fn plain(horizon: usize, action_dim: usize, device: &Device) -> Result<Self> {
         Ok(Self {
             alpha: Tensor::full(PLAIN_ALPHA, action_dim, device)?,
@@ -50,7 +50,9 @@ impl TwoStepCoefficients {
         })
     }
 
-    /// `x_start + alpha * v0 + beta * v_mid + bias`, all `[H, D]`.
+    /// `x_start + alpha * v0 + beta * v_mid + bias`; the inputs have the shape of `bias`. This is
+    /// the only place the formula is written: the sampler, the fit's loss and the evaluation all
+    /// call it.
     pub fn combine(&self, x_start: &Tensor, v0: &Tensor, v_mid: &Tensor) -> Result<Tensor> {
         let expected = self.bias.dims().to_vec();
         for (name, t) in [("x_start", x_start), ("v0", v0), ("v_mid", v_mid)] {
@@ -61,10 +63,41 @@ impl TwoStepCoefficients {
                 )));
             }
         }
-        // Same association order as the batched training path, so fitted losses carry over.
         let x = (x_start + v0.broadcast_mul(&self.alpha)?)?;
         let x = (x + v_mid.broadcast_mul(&self.beta)?)?;
         Ok((x + &self.bias)?)
+    }
+}
+
+/// The MLP's tensors, all f32: `fc1_weight` `[hidden, H*D]`, `fc1_bias` `[hidden]`,
+/// `fc2_weight` `[2D + H*D, hidden]`, `fc2_bias` `[2D + H*D]`.
+#[derive(Debug, Clone)]
+pub struct AdaptorWeights {
+    pub fc1_weight: Tensor,
+    pub fc1_bias: Tensor,
+    pub fc2_weight: Tensor,
+    pub fc2_bias: Tensor,
+}
+
+impl AdaptorWeights {
+    /// In file order: fc1.weight, fc1.bias, fc2.weight, fc2.bias.
+    pub fn tensors(&self) -> [&Tensor; 4] {
+        [
+            &self.fc1_weight,
+            &self.fc1_bias,
+            &self.fc2_weight,
+            &self.fc2_bias,
+        ]
+    }
+
+    /// Applies `f` to each tensor (e.g. to copy them, or to wrap them as optimiser variables).
+    pub fn try_map(&self, mut f: impl FnMut(&Tensor) -> Result<Tensor>) -> Result<Self> {
+        Ok(Self {
+            fc1_weight: f(&self.fc1_weight)?,
+            fc1_bias: f(&self.fc1_bias)?,
+            fc2_weight: f(&self.fc2_weight)?,
+            fc2_bias: f(&self.fc2_bias)?,
+        })
     }
 }
 
@@ -77,14 +110,7 @@ pub struct Adaptor {
     horizon: usize,
     action_dim: usize,
     hidden: usize,
-    /// `[hidden, H*D]`
-    fc1_w: Tensor,
-    /// `[hidden]`
-    fc1_b: Tensor,
-    /// `[2D + H*D, hidden]`
-    fc2_w: Tensor,
-    /// `[2D + H*D]`
-    fc2_b: Tensor,
+    weights: AdaptorWeights,
     /// Multiplies the input so that tanh works in its linear range (about 1 / RMS of v0).
     input_scale: f32,
 }
@@ -94,26 +120,32 @@ fn out_dim(horizon: usize, action_dim: usize) -> usize {
     2 * action_dim + horizon * action_dim
 }
 
-/// Batched MLP: `x` is `[N, H*D]`, already scaled; returns `[N, 2D + H*D]`.
-fn mlp(x: &Tensor, w1: &Tensor, b1: &Tensor, w2: &Tensor, b2: &Tensor) -> Result<Tensor> {
-    let h = x.matmul(&w1.t()?)?.broadcast_add(b1)?.tanh()?;
-    Ok(h.matmul(&w2.t()?)?.broadcast_add(b2)?)
+/// Checks `fc1.weight` against the model's `H*D` inputs; returns the hidden width it fixes.
+fn hidden_width(fc1_weight: &Tensor, n_in: usize) -> Result<usize> {
+    let hidden = fc1_weight.dims().first().copied().unwrap_or(0);
+    if fc1_weight.rank() != 2 || fc1_weight.dim(1)? != n_in || hidden == 0 {
+        return Err(ModelError::TensorShape {
+            name: FC1_WEIGHT.into(),
+            expected: vec![hidden.max(1), n_in],
+            actual: fc1_weight.dims().to_vec(),
+        });
+    }
+    Ok(hidden)
 }
 
-/// Splits the MLP output `[N, 2D + H*D]` into alpha `[N, D]`, beta `[N, D]`, bias `[N, H, D]`.
-/// Adding the plain constants to exact zeros keeps them exact for an unfitted adaptor.
-fn split_out(out: &Tensor, horizon: usize, action_dim: usize) -> Result<(Tensor, Tensor, Tensor)> {
-    let n = out.dim(0)?;
-    let alpha = out
-        .narrow(1, 0, action_dim)?
-        .affine(1.0, PLAIN_ALPHA as f64)?;
-    let beta = out
-        .narrow(1, action_dim, action_dim)?
-        .affine(1.0, PLAIN_BETA as f64)?;
-    let bias = out
-        .narrow(1, 2 * action_dim, horizon * action_dim)?
-        .reshape((n, horizon, action_dim))?;
-    Ok((alpha, beta, bias))
+fn check_shape(name: &str, t: &Tensor, expected: &[usize]) -> Result<()> {
+    if t.dims() != expected {
+        return Err(ModelError::TensorShape {
+            name: name.into(),
+            expected: expected.to_vec(),
+            actual: t.dims().to_vec(),
+        });
+    }
+    Ok(())
+}
+
+fn input_scale_ok(scale: f32) -> bool {
+    scale.is_finite() && scale > 0.0
 }
 
 impl Adaptor {
@@ -143,11 +175,60 @@ impl Adaptor {
             horizon,
             action_dim,
             hidden,
-            fc1_w: Tensor::from_vec(w1, (hidden, n_in), device)?,
-            fc1_b: Tensor::zeros(hidden, DType::F32, device)?,
-            fc2_w: Tensor::zeros((m, hidden), DType::F32, device)?,
-            fc2_b: Tensor::zeros(m, DType::F32, device)?,
+            weights: AdaptorWeights {
+                fc1_weight: Tensor::from_vec(w1, (hidden, n_in), device)?,
+                fc1_bias: Tensor::zeros(hidden, DType::F32, device)?,
+                fc2_weight: Tensor::zeros((m, hidden), DType::F32, device)?,
+                fc2_bias: Tensor::zeros(m, DType::F32, device)?,
+            },
             input_scale: 1.0,
+        })
+    }
+
+    /// An adaptor over `weights` as they are: the tensors are shared, not copied, so one built
+    /// over an optimiser's variables follows every step (see [`Adaptor::snapshot`]). Shapes are
+    /// checked against the horizon and action dim; the hidden width is `fc1_weight`'s.
+    pub fn from_weights(
+        horizon: usize,
+        action_dim: usize,
+        weights: AdaptorWeights,
+        input_scale: f32,
+    ) -> Result<Self> {
+        let m = out_dim(horizon, action_dim);
+        let hidden = hidden_width(&weights.fc1_weight, horizon * action_dim)?;
+        check_shape(FC1_BIAS, &weights.fc1_bias, &[hidden])?;
+        check_shape(FC2_WEIGHT, &weights.fc2_weight, &[m, hidden])?;
+        check_shape(FC2_BIAS, &weights.fc2_bias, &[m])?;
+        if let Some(t) = weights
+            .tensors()
+            .into_iter()
+            .find(|t| t.dtype() != DType::F32)
+        {
+            return Err(ModelError::Config(format!(
+                "adaptor weights must be f32, got {:?}",
+                t.dtype()
+            )));
+        }
+        if !input_scale_ok(input_scale) {
+            return Err(ModelError::Config(format!(
+                "adaptor: `{INPUT_SCALE}` must be positive and finite, got {input_scale}"
+            )));
+        }
+        Ok(Self {
+            horizon,
+            action_dim,
+            hidden,
+            weights,
+            input_scale,
+        })
+    }
+
+    /// The same adaptor over copies of its tensors, which later in-place updates of the
+    /// originals (optimiser steps) leave alone.
+    pub fn snapshot(&self) -> Result<Self> {
+        Ok(Self {
+            weights: self.weights.try_map(|t| Ok(t.copy()?))?,
+            ..self.clone()
         })
     }
 
@@ -167,6 +248,10 @@ impl Adaptor {
         self.input_scale
     }
 
+    pub fn weights(&self) -> &AdaptorWeights {
+        &self.weights
+    }
+
     /// Coefficients for one request from its first velocity `v0` (`[H, D]`).
     pub fn coefficients(&self, v0: &Tensor) -> Result<TwoStepCoefficients> {
         let (h, d) = (self.horizon, self.action_dim);
@@ -176,28 +261,59 @@ impl Adaptor {
                 v0.dims()
             )));
         }
+        let batch = self.batch_coefficients(&v0.unsqueeze(0)?)?;
+        Ok(TwoStepCoefficients {
+            alpha: batch.alpha.reshape(d)?,
+            beta: batch.beta.reshape(d)?,
+            bias: batch.bias.squeeze(0)?,
+        })
+    }
+
+    /// Coefficients for `N` requests at once from their `v0` (`[N, H, D]`): alpha and beta
+    /// `[N, 1, D]`, bias `[N, H, D]`. Differentiable in the weights, which is how the fit uses it.
+    pub fn batch_coefficients(&self, v0: &Tensor) -> Result<TwoStepCoefficients> {
+        let (h, d) = (self.horizon, self.action_dim);
+        let n = match v0.dims() {
+            &[n, vh, vd] if (vh, vd) == (h, d) => n,
+            dims => {
+                return Err(ModelError::Config(format!(
+                    "adaptor: batched v0 has shape {dims:?}, expected [N, {h}, {d}]"
+                )))
+            }
+        };
         let x = v0
             .to_dtype(DType::F32)?
-            .reshape((1, h * d))?
+            .reshape((n, h * d))?
             .affine(self.input_scale as f64, 0.0)?;
-        let out = mlp(&x, &self.fc1_w, &self.fc1_b, &self.fc2_w, &self.fc2_b)?;
-        let (alpha, beta, bias) = split_out(&out, h, d)?;
+        let w = &self.weights;
+        let hidden = x
+            .matmul(&w.fc1_weight.t()?)?
+            .broadcast_add(&w.fc1_bias)?
+            .tanh()?;
+        let out = hidden
+            .matmul(&w.fc2_weight.t()?)?
+            .broadcast_add(&w.fc2_bias)?;
+        // Adding the plain constants to exact zeros keeps them exact for an unfitted adaptor.
+        let alpha = out.narrow(1, 0, d)?.affine(1.0, PLAIN_ALPHA as f64)?;
+        let beta = out.narrow(1, d, d)?.affine(1.0, PLAIN_BETA as f64)?;
+        let bias = out.narrow(1, 2 * d, h * d)?.reshape((n, h, d))?;
         Ok(TwoStepCoefficients {
-            alpha: alpha.squeeze(0)?,
-            beta: beta.squeeze(0)?,
-            bias: bias.squeeze(0)?,
+            alpha: alpha.reshape((n, 1, d))?,
+            beta: beta.reshape((n, 1, d))?,
+            bias,
         })
     }
 
     /// Writes the adaptor as safetensors (names `fc1.weight`, `fc1.bias`, `fc2.weight`,
     /// `fc2.bias`, `input_scale`).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let device = self.fc1_w.device();
+        let w = &self.weights;
+        let device = w.fc1_weight.device();
         let tensors: HashMap<&str, Tensor> = HashMap::from([
-            (FC1_WEIGHT, self.fc1_w.clone()),
-            (FC1_BIAS, self.fc1_b.clone()),
-            (FC2_WEIGHT, self.fc2_w.clone()),
-            (FC2_BIAS, self.fc2_b.clone()),
+            (FC1_WEIGHT, w.fc1_weight.clone()),
+            (FC1_BIAS, w.fc1_bias.clone()),
+            (FC2_WEIGHT, w.fc2_weight.clone()),
+            (FC2_BIAS, w.fc2_bias.clone()),
             (INPUT_SCALE, Tensor::new(&[self.input_scale], device)?),
         ]);
         candle_core::safetensors::save(&tensors, path).map_err(|e| ModelError::io(path, e))
@@ -218,14 +334,7 @@ impl Adaptor {
                 name: FC1_WEIGHT.into(),
                 expected: vec![0, n_in],
             })?;
-        let hidden = fc1_w.dims().first().copied().unwrap_or(0);
-        if fc1_w.rank() != 2 || fc1_w.dim(1)? != n_in || hidden == 0 {
-            return Err(ModelError::TensorShape {
-                name: FC1_WEIGHT.into(),
-                expected: vec![hidden.max(1), n_in],
-                actual: fc1_w.dims().to_vec(),
-            });
-        }
+        let hidden = hidden_width(&fc1_w, n_in)?;
         let mut take = |name: &str, expected: Vec<usize>| -> Result<Tensor> {
             let t = tensors
                 .remove(name)
@@ -233,13 +342,7 @@ impl Adaptor {
                     name: name.into(),
                     expected: expected.clone(),
                 })?;
-            if t.dims() != expected.as_slice() {
-                return Err(ModelError::TensorShape {
-                    name: name.into(),
-                    expected,
-                    actual: t.dims().to_vec(),
-                });
-            }
+            check_shape(name, &t, &expected)?;
             Ok(t)
         };
         let fc1_b = take(FC1_BIAS, vec![hidden])?;
@@ -247,27 +350,20 @@ impl Adaptor {
         let fc2_b = take(FC2_BIAS, vec![m])?;
         let scale = take(INPUT_SCALE, vec![1])?;
 
-        let fc1_w = finite_f32(path, FC1_WEIGHT, fc1_w)?;
-        let fc1_b = finite_f32(path, FC1_BIAS, fc1_b)?;
-        let fc2_w = finite_f32(path, FC2_WEIGHT, fc2_w)?;
-        let fc2_b = finite_f32(path, FC2_BIAS, fc2_b)?;
+        let weights = AdaptorWeights {
+            fc1_weight: finite_f32(path, FC1_WEIGHT, fc1_w)?,
+            fc1_bias: finite_f32(path, FC1_BIAS, fc1_b)?,
+            fc2_weight: finite_f32(path, FC2_WEIGHT, fc2_w)?,
+            fc2_bias: finite_f32(path, FC2_BIAS, fc2_b)?,
+        };
         let input_scale = scale.to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
-        if !(input_scale.is_finite() && input_scale > 0.0) {
+        if !input_scale_ok(input_scale) {
             return Err(ModelError::Config(format!(
                 "adaptor {}: `{INPUT_SCALE}` must be positive and finite, got {input_scale}",
                 path.display()
             )));
         }
-        Ok(Self {
-            horizon,
-            action_dim,
-            hidden,
-            fc1_w,
-            fc1_b,
-            fc2_w,
-            fc2_b,
-            input_scale,
-        })
+        Self::from_weights(horizon, action_dim, weights, input_scale)
     }
 }
 
@@ -285,442 +381,6 @@ fn finite_f32(path: &Path, name: &str, t: Tensor) -> Result<Tensor> {
     Ok(t)
 }
 
-/// One calibration sample; all `[H, D]` f32. `target` is the 10-step teacher's result from the
-/// same `x_start` noise.
-#[derive(Debug, Clone)]
-pub struct CalibrationSample {
-    pub x_start: Tensor,
-    pub v0: Tensor,
-    pub v_mid: Tensor,
-    pub target: Tensor,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct FitOptions {
-    pub hidden: usize,
-    pub epochs: usize,
-    pub learning_rate: f64,
-    pub weight_decay: f64,
-    pub seed: u64,
-}
-
-impl Default for FitOptions {
-    fn default() -> Self {
-        // Full-batch AdamW on a tiny MLP: a few hundred steps at 1e-2 converge on calibration sets
-        // of a few hundred samples; light weight decay pulls unused outputs back to "plain".
-        Self {
-            hidden: 64,
-            epochs: 300,
-            learning_rate: 1e-2,
-            weight_decay: 1e-4,
-            seed: 0,
-        }
-    }
-}
-
-/// Stacks one field of every sample into `[N, H, D]` f32, checking shapes.
-fn stack_field(
-    samples: &[CalibrationSample],
-    name: &str,
-    field: impl Fn(&CalibrationSample) -> &Tensor,
-    dims: &[usize],
-) -> Result<Tensor> {
-    let mut parts = Vec::with_capacity(samples.len());
-    for (i, s) in samples.iter().enumerate() {
-        let t = field(s);
-        if t.dims() != dims {
-            return Err(ModelError::Config(format!(
-                "calibration sample {i}: {name} has shape {:?}, expected {dims:?}",
-                t.dims()
-            )));
-        }
-        parts.push(t.to_dtype(DType::F32)?);
-    }
-    Ok(Tensor::stack(&parts, 0)?)
-}
-
-/// Fits an adaptor by full-batch AdamW, minimising the mean squared error between the two-step
-/// combination and the teacher's target over all samples and elements.
-///
-/// `progress(epoch, loss)` is called `opts.epochs + 1` times: epoch 0 reports the unfitted loss,
-/// epoch k the loss after k optimiser steps. The parameters with the lowest loss seen are returned,
-/// so the result is never worse than unfitted on the training set; a non-finite loss stops the fit.
-pub fn fit(
-    samples: &[CalibrationSample],
-    opts: &FitOptions,
-    mut progress: impl FnMut(usize, f32),
-) -> Result<Adaptor> {
-    let first = samples
-        .first()
-        .ok_or_else(|| ModelError::Config("adaptor fit: no calibration samples".into()))?;
-    let dims = first.x_start.dims().to_vec();
-    let [horizon, action_dim] = dims[..] else {
-        return Err(ModelError::Config(format!(
-            "adaptor fit: x_start must be [H, D], got {dims:?}"
-        )));
-    };
-    let lr_ok = opts.learning_rate.is_finite() && opts.learning_rate > 0.0;
-    let wd_ok = opts.weight_decay.is_finite() && opts.weight_decay >= 0.0;
-    if !(lr_ok && wd_ok) {
-        return Err(ModelError::Config(format!(
-            "adaptor fit: bad learning rate {} or weight decay {}",
-            opts.learning_rate, opts.weight_decay
-        )));
-    }
-    let device = first.x_start.device().clone();
-    let mut adaptor = Adaptor::new_unfitted(horizon, action_dim, opts.hidden, opts.seed, &device)?;
-    let n = samples.len();
-
-    let x_start = stack_field(samples, "x_start", |s| &s.x_start, &dims)?;
-    let v0 = stack_field(samples, "v0", |s| &s.v0, &dims)?;
-    let v_mid = stack_field(samples, "v_mid", |s| &s.v_mid, &dims)?;
-    let target = stack_field(samples, "target", |s| &s.target, &dims)?;
-
-    // Normalise the input to unit RMS so tanh starts in its linear range whatever the velocity
-    // scale of the policy; fall back to 1 for degenerate (all-zero or non-finite) data.
-    let rms = v0.sqr()?.mean_all()?.to_scalar::<f32>()?.sqrt();
-    adaptor.input_scale = if rms.is_finite() && rms > 0.0 {
-        1.0 / rms
-    } else {
-        1.0
-    };
-    let input = v0
-        .reshape((n, horizon * action_dim))?
-        .affine(adaptor.input_scale as f64, 0.0)?;
-
-    // Fresh copies so the optimiser's in-place updates never alias the adaptor's tensors.
-    let vars = [
-        &adaptor.fc1_w,
-        &adaptor.fc1_b,
-        &adaptor.fc2_w,
-        &adaptor.fc2_b,
-    ]
-    .into_iter()
-    .map(|t| Ok(Var::from_tensor(&t.copy()?)?))
-    .collect::<Result<Vec<Var>>>()?;
-    let params = ParamsAdamW {
-        lr: opts.learning_rate,
-        weight_decay: opts.weight_decay,
-        ..ParamsAdamW::default()
-    };
-    let mut opt = AdamW::new(vars.clone(), params)?;
-
-    let mut best_loss = f32::INFINITY;
-    for epoch in 0..=opts.epochs {
-        let out = mlp(
-            &input,
-            vars[0].as_tensor(),
-            vars[1].as_tensor(),
-            vars[2].as_tensor(),
-            vars[3].as_tensor(),
-        )?;
-        let (alpha, beta, bias) = split_out(&out, horizon, action_dim)?;
-        let pred = (&x_start + v0.broadcast_mul(&alpha.unsqueeze(1)?)?)?;
-        let pred = (pred + v_mid.broadcast_mul(&beta.unsqueeze(1)?)?)?;
-        let pred = (pred + bias)?;
-        let loss = (pred - &target)?.sqr()?.mean_all()?;
-        let loss_value = loss.to_scalar::<f32>()?;
-        progress(epoch, loss_value);
-        if !loss_value.is_finite() {
-            break;
-        }
-        if loss_value < best_loss {
-            best_loss = loss_value;
-            // `copy` takes the values out of the vars, which the next step overwrites in place.
-            adaptor.fc1_w = vars[0].as_tensor().copy()?;
-            adaptor.fc1_b = vars[1].as_tensor().copy()?;
-            adaptor.fc2_w = vars[2].as_tensor().copy()?;
-            adaptor.fc2_b = vars[3].as_tensor().copy()?;
-        }
-        if epoch < opts.epochs {
-            opt.backward_step(&loss)?;
-        }
-    }
-    Ok(adaptor)
-}
-
-/// `||a - b|| / ||b||` over all elements, as f32; 0 when both are zero, infinity when only `b` is.
-/// Sums are taken in f64 so large actions cannot overflow the squares.
-pub fn relative_l2(a: &Tensor, b: &Tensor) -> Result<f32> {
-    if a.dims() != b.dims() {
-        return Err(ModelError::Config(format!(
-            "relative_l2: shapes {:?} and {:?} differ",
-            a.dims(),
-            b.dims()
-        )));
-    }
-    let a = a.to_dtype(DType::F64)?;
-    let b = b.to_dtype(DType::F64)?;
-    let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f64>()?.sqrt();
-    let den = b.sqr()?.sum_all()?.to_scalar::<f64>()?.sqrt();
-    Ok(if den > 0.0 {
-        (num / den) as f32
-    } else if num == 0.0 {
-        0.0
-    } else {
-        f32::INFINITY
-    })
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    const H: usize = 8;
-    const D: usize = 4;
-
-    fn randn(rng: &mut ChaCha8Rng, shape: (usize, usize), mean: f32, std: f32) -> Tensor {
-        let normal = Normal::new(mean, std).unwrap();
-        let v: Vec<f32> = (0..shape.0 * shape.1).map(|_| normal.sample(rng)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-    }
-
-    fn flat(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
-    }
-
-    #[test]
-    fn unfitted_adaptor_gives_plain_coefficients_exactly() {
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let adaptor = Adaptor::new_unfitted(H, D, 16, 7, &Device::Cpu).unwrap();
-        let v0 = randn(&mut rng, (H, D), 0.3, 2.0);
-        let c = adaptor.coefficients(&v0).unwrap();
-        assert_eq!(c.alpha.dims(), [D]);
-        assert_eq!(c.bias.dims(), [H, D]);
-        assert!(flat(&c.alpha).iter().all(|&a| a == PLAIN_ALPHA));
-        assert!(flat(&c.beta).iter().all(|&b| b == PLAIN_BETA));
-        assert!(flat(&c.bias).iter().all(|&b| b == 0.0));
-    }
-
-    #[test]
-    fn plain_combine_is_two_euler_steps() {
-        let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let (x, v0, vm) = (
-            randn(&mut rng, (H, D), 0.0, 1.0),
-            randn(&mut rng, (H, D), 0.0, 1.0),
-            randn(&mut rng, (H, D), 0.0, 1.0),
-        );
-        let c = TwoStepCoefficients::plain(H, D, &Device::Cpu).unwrap();
-        let got = flat(&c.combine(&x, &v0, &vm).unwrap());
-        let (xs, v0s, vms) = (flat(&x), flat(&v0), flat(&vm));
-        for i in 0..H * D {
-            assert_eq!(got[i], xs[i] - 0.7 * v0s[i] - 0.3 * vms[i], "element {i}");
-        }
-        // A wrong shape is refused rather than broadcast.
-        let bad = Tensor::zeros((H, D + 1), DType::F32, &Device::Cpu).unwrap();
-        assert!(c.combine(&bad, &v0, &vm).is_err());
-    }
-
-    #[test]
-    fn save_load_round_trips_bit_exactly() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut a = Adaptor::new_unfitted(H, D, 12, 5, &Device::Cpu).unwrap();
-        // Non-trivial second layer so the round trip covers every tensor.
-        a.fc2_w = randn(&mut rng, (out_dim(H, D), 12), 0.0, 0.1);
-        a.fc2_b = randn(&mut rng, (1, out_dim(H, D)), 0.0, 0.1)
-            .squeeze(0)
-            .unwrap();
-        a.fc1_b = randn(&mut rng, (1, 12), 0.0, 0.1).squeeze(0).unwrap();
-        a.input_scale = 0.37;
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("adaptor.safetensors");
-        a.save(&path).unwrap();
-        let b = Adaptor::load(&path, H, D, &Device::Cpu).unwrap();
-        assert_eq!((b.horizon(), b.action_dim(), b.hidden()), (H, D, 12));
-        assert_eq!(a.input_scale.to_bits(), b.input_scale.to_bits());
-        for (x, y) in [
-            (&a.fc1_w, &b.fc1_w),
-            (&a.fc1_b, &b.fc1_b),
-            (&a.fc2_w, &b.fc2_w),
-            (&a.fc2_b, &b.fc2_b),
-        ] {
-            let bits = |t: &Tensor| flat(t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(x), bits(y));
-        }
-        let v0 = randn(&mut rng, (H, D), 0.0, 1.0);
-        let (ca, cb) = (a.coefficients(&v0).unwrap(), b.coefficients(&v0).unwrap());
-        assert_eq!(flat(&ca.bias), flat(&cb.bias));
-        assert_eq!(flat(&ca.alpha), flat(&cb.alpha));
-    }
-
-    fn write_tensors(path: &Path, drop: &str, fc1_in: usize) {
-        let dev = Device::Cpu;
-        let hidden = 6;
-        let m = out_dim(H, D);
-        let mut t: HashMap<&str, Tensor> = HashMap::from([
-            (
-                FC1_WEIGHT,
-                Tensor::zeros((hidden, fc1_in), DType::F32, &dev).unwrap(),
-            ),
-            (FC1_BIAS, Tensor::zeros(hidden, DType::F32, &dev).unwrap()),
-            (
-                FC2_WEIGHT,
-                Tensor::zeros((m, hidden), DType::F32, &dev).unwrap(),
-            ),
-            (FC2_BIAS, Tensor::zeros(m, DType::F32, &dev).unwrap()),
-            (INPUT_SCALE, Tensor::new(&[1f32], &dev).unwrap()),
-        ]);
-        t.remove(drop);
-        candle_core::safetensors::save(&t, path).unwrap();
-    }
-
-    #[test]
-    fn load_rejects_bad_files_naming_the_tensor() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("bad.safetensors");
-
-        // fc1 built for another horizon: H*D of the model is 32, the file says 40.
-        write_tensors(&path, "", H * D + D * 2);
-        match Adaptor::load(&path, H, D, &Device::Cpu) {
-            Err(ModelError::TensorShape {
-                name,
-                expected,
-                actual,
-            }) => {
-                assert_eq!(name, FC1_WEIGHT);
-                assert_eq!(expected, vec![6, H * D]);
-                assert_eq!(actual, vec![6, H * D + 2 * D]);
-            }
-            other => panic!("expected a shape error, got {other:?}"),
-        }
-
-        write_tensors(&path, FC2_BIAS, H * D);
-        match Adaptor::load(&path, H, D, &Device::Cpu) {
-            Err(e @ ModelError::MissingTensor { .. }) => assert!(e.to_string().contains(FC2_BIAS)),
-            other => panic!("expected a missing tensor error, got {other:?}"),
-        }
-
-        // A well-formed file loads; a missing file is an I/O error naming the path.
-        write_tensors(&path, "", H * D);
-        assert_eq!(
-            Adaptor::load(&path, H, D, &Device::Cpu).unwrap().hidden(),
-            6
-        );
-        let missing = dir.path().join("nope.safetensors");
-        assert!(matches!(
-            Adaptor::load(&missing, H, D, &Device::Cpu),
-            Err(ModelError::Io { .. })
-        ));
-    }
-
-    /// Target = x_start + a*v0 + c*v_mid + b_true with a depending on mean(v0) and per-dim offsets.
-    fn synthetic_samples(rng: &mut ChaCha8Rng, n: usize) -> Vec<CalibrationSample> {
-        let dev = Device::Cpu;
-        let off_a = Tensor::new(&[0.10f32, -0.05, 0.15, 0.0], &dev).unwrap();
-        let off_c = Tensor::new(&[-0.10f32, 0.05, 0.0, 0.12], &dev).unwrap();
-        let b_true = {
-            let v: Vec<f32> = (0..H * D).map(|i| 0.2 * ((i as f32) * 0.7).sin()).collect();
-            Tensor::from_vec(v, (H, D), &dev).unwrap()
-        };
-        let shift = Normal::new(0.0f32, 1.0).unwrap();
-        (0..n)
-            .map(|_| {
-                let x_start = randn(rng, (H, D), 0.0, 1.0);
-                let mean = shift.sample(rng);
-                let v0 = randn(rng, (H, D), mean, 1.0);
-                let v_mid = (&v0 * 0.8).unwrap() + randn(rng, (H, D), 0.0, 0.5);
-                let v_mid = v_mid.unwrap();
-                let m = v0.mean_all().unwrap().to_scalar::<f32>().unwrap();
-                let a = off_a.affine(1.0, (-0.7 + 0.2 * m) as f64).unwrap();
-                let c = off_c.affine(1.0, -0.3).unwrap();
-                let target = TwoStepCoefficients {
-                    alpha: a,
-                    beta: c,
-                    bias: b_true.clone(),
-                }
-                .combine(&x_start, &v0, &v_mid)
-                .unwrap();
-                CalibrationSample {
-                    x_start,
-                    v0,
-                    v_mid,
-                    target,
-                }
-            })
-            .collect()
-    }
-
-    fn mean_error(
-        samples: &[CalibrationSample],
-        coeffs: impl Fn(&Tensor) -> TwoStepCoefficients,
-    ) -> f32 {
-        let total: f32 = samples
-            .iter()
-            .map(|s| {
-                let x2 = coeffs(&s.v0).combine(&s.x_start, &s.v0, &s.v_mid).unwrap();
-                relative_l2(&x2, &s.target).unwrap()
-            })
-            .sum();
-        total / samples.len() as f32
-    }
-
-    #[test]
-    fn fit_beats_plain_on_held_out_samples() {
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let train = synthetic_samples(&mut rng, 64);
-        let test = synthetic_samples(&mut rng, 32);
-        // The defaults themselves, so a change to them that breaks fitting shows up here.
-        let opts = FitOptions::default();
-        let mut losses = Vec::new();
-        let adaptor = fit(&train, &opts, |e, l| losses.push((e, l))).unwrap();
-        assert_eq!(losses.len(), opts.epochs + 1);
-        assert_eq!(losses[0].0, 0);
-        assert!(adaptor.input_scale() > 0.0 && adaptor.input_scale() < 1.0);
-
-        let plain = mean_error(&test, |_| {
-            TwoStepCoefficients::plain(H, D, &Device::Cpu).unwrap()
-        });
-        let fitted = mean_error(&test, |v0| adaptor.coefficients(v0).unwrap());
-        eprintln!("held-out relative L2: plain {plain:.4}, fitted {fitted:.4}");
-        assert!(fitted < 0.5 * plain, "fitted {fitted} vs plain {plain}");
-    }
-
-    #[test]
-    fn fit_with_zero_epochs_is_unfitted_and_never_worse() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let train = synthetic_samples(&mut rng, 8);
-        let opts = FitOptions {
-            hidden: 8,
-            epochs: 0,
-            ..FitOptions::default()
-        };
-        let a = fit(&train, &opts, |_, _| {}).unwrap();
-        let c = a.coefficients(&train[0].v0).unwrap();
-        assert!(flat(&c.bias).iter().all(|&b| b == 0.0));
-        // Absurd learning rate: the best-seen rule must still return something no worse than plain.
-        let wild = FitOptions {
-            hidden: 8,
-            epochs: 20,
-            learning_rate: 1e3,
-            ..FitOptions::default()
-        };
-        let mut first = None;
-        let a = fit(&train, &wild, |e, l| {
-            if e == 0 {
-                first = Some(l)
-            }
-        })
-        .unwrap();
-        let plain = mean_error(&train, |_| {
-            TwoStepCoefficients::plain(H, D, &Device::Cpu).unwrap()
-        });
-        let fitted = mean_error(&train, |v0| a.coefficients(v0).unwrap());
-        assert!(first.unwrap().is_finite());
-        assert!(fitted <= plain * 1.0001, "fitted {fitted} vs plain {plain}");
-        assert!(fit(&[], &opts, |_, _| {}).is_err());
-    }
-
-    #[test]
-    fn relative_l2_basic_values() {
-        let dev = Device::Cpu;
-        let b = Tensor::new(&[3f32, 4.0], &dev).unwrap();
-        let a = Tensor::new(&[3f32, 4.0 + 0.5], &dev).unwrap();
-        assert!((relative_l2(&a, &b).unwrap() - 0.1).abs() < 1e-6);
-        assert_eq!(relative_l2(&b, &b).unwrap(), 0.0);
-        let z = Tensor::zeros(2, DType::F32, &dev).unwrap();
-        assert_eq!(relative_l2(&z, &z).unwrap(), 0.0);
-        assert!((relative_l2(&z, &b).unwrap() - 1.0).abs() < 1e-6);
-        assert!(relative_l2(&b, &z).unwrap().is_infinite());
-        assert!(relative_l2(&b, &Tensor::zeros(3, DType::F32, &dev).unwrap()).is_err());
-    }
-}
+#[path = "adapter_tests.rs"]
+mod tests;

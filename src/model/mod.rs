@@ -20,7 +20,7 @@ pub mod vit;
 pub mod weights;
 
 #[cfg(test)]
-mod test_util;
+pub(crate) mod test_util;
 
 pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};

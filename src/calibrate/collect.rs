@@ -1,0 +1,92 @@
+//! The collection pass: the 10-step Euler teacher and the plain two-step student run on every
+//! observation from the same noise, seeded per sample ([`noise_seed`]).
+
+use anyhow::Context;
+use candle_core::{DType, Tensor};
+
+use super::fit::CalibrationSample;
+use crate::model::sampler::{euler, two_step};
+use crate::model::{OwnedObservation, Policy};
+
+/// Noise seed of sample `index`: distinct per sample and per run seed, reproducible.
+pub fn noise_seed(seed: u64, index: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(index as u64)
+}
+
+/// One calibration sample plus, for held-out samples, the 4-step Euler result from the same noise.
+pub struct Collected {
+    pub sample: CalibrationSample,
+    pub euler4: Option<Tensor>,
+}
+
+/// Runs teacher and student on every observation; samples from `held_out_from` on also get 4-step
+/// Euler. `on_sample` is called after each sample (progress).
+pub fn collect_samples(
+    policy: &Policy,
+    observations: &[OwnedObservation],
+    held_out_from: usize,
+    seed: u64,
+    mut on_sample: impl FnMut(),
+) -> anyhow::Result<Vec<Collected>> {
+    let to_f32 = |t: Tensor| t.to_dtype(DType::F32);
+    observations
+        .iter()
+        .enumerate()
+        .map(|(i, obs)| {
+            let one = || -> crate::model::Result<Collected> {
+                let prepared = policy.prepare(&obs.view()?)?;
+                let (tokens, _) =
+                    policy
+                        .vit()
+                        .forward_full(&prepared.patches, prepared.cameras.len(), None)?;
+                let ctx = policy.action_context(&tokens, &prepared)?;
+                let noise = policy.noise(Some(noise_seed(seed, i)))?;
+                let v = |x: &Tensor, t: f32| policy.velocity(&ctx, x, t);
+                let target = euler(&noise, 10, v)?;
+                let trace = two_step(&noise, None, v)?;
+                let euler4 = if i >= held_out_from {
+                    Some(to_f32(euler(&noise, 4, v)?)?)
+                } else {
+                    None
+                };
+                let sample = CalibrationSample {
+                    x_start: to_f32(noise)?,
+                    v0: to_f32(trace.v0)?,
+                    v_mid: to_f32(trace.v_mid)?,
+                    target: to_f32(target)?,
+                };
+                Ok(Collected { sample, euler4 })
+            };
+            let c = one().with_context(|| format!("calibration sample {i}"))?;
+            on_sample();
+            Ok(c)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibrate::synthetic::synthetic_observations;
+    use crate::model::LoadOptions;
+    use candle_core::Device;
+
+    #[test]
+    fn collection_is_reproducible_and_only_held_out_samples_get_euler4() {
+        let policy = Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap();
+        let obs = synthetic_observations(policy.config(), policy.state_dim(), 2, "go", 0.3, 3);
+        let a = collect_samples(&policy, &obs, 2, 3, || {}).unwrap();
+        let mut calls = 0;
+        let b = collect_samples(&policy, &obs, 1, 3, || calls += 1).unwrap();
+        assert_eq!(calls, 2);
+        // Same seed, same sample: the teacher target is bit-identical.
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(flat(&a[1].sample.target), flat(&b[1].sample.target));
+        assert!(a[1].euler4.is_none() && b[1].euler4.is_some() && b[0].euler4.is_none());
+        // Distinct noise per sample and per run seed.
+        assert_ne!(flat(&a[0].sample.x_start), flat(&a[1].sample.x_start));
+        let c = collect_samples(&policy, &obs[..1], 1, 4, || {}).unwrap();
+        assert_ne!(flat(&a[0].sample.x_start), flat(&c[0].sample.x_start));
+        assert_ne!(noise_seed(0, 1), noise_seed(1, 0));
+    }
+}

@@ -1,0 +1,301 @@
+//! `vla-serve calibrate`: fits the two-step adaptor `g_phi` against the 10-step Euler teacher.
+//!
+//! For every calibration observation ([`synthetic`] frames, or [`recorded`] ones from
+//! `--observations`) the teacher (10 Euler steps) and the plain two-step sampler run from the
+//! same seeded noise ([`collect`]). The two-step trace gives `v0` and `v_mid`; `v_mid` is
+//! evaluated at `x_start - 0.7 v0` whatever the adaptor, so fitting `||x2 - x10||^2`
+//! ([`fit`](mod@fit)) needs no model calls beyond this collection pass. The last `--holdout`
+//! samples are held out (and also get a 4-step Euler result) for the error table
+//! ([`evaluate`](mod@evaluate)).
+
+pub mod collect;
+pub mod evaluate;
+pub mod fit;
+mod markdown;
+pub mod recorded;
+pub mod synthetic;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::model::adapter::Adaptor;
+use crate::model::{LoadOptions, OwnedObservation, Policy};
+use collect::collect_samples;
+use evaluate::{evaluate, HeldOutTable};
+use fit::{fit, CalibrationSample, FitOptions};
+use recorded::load_recorded;
+use synthetic::synthetic_observations;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct CalibrateArgs {
+    /// Preset name (tiny, small, pi0, pi05) or model directory.
+    #[arg(long, env = "VLA_MODEL", default_value = "small")]
+    pub model: String,
+    /// tokenizer.json overriding the model directory's.
+    #[arg(long, env = "VLA_TOKENIZER")]
+    pub tokenizer: Option<PathBuf>,
+    /// Adapter file to write [default: <model dir>/adapter.safetensors for a model directory,
+    /// else ./adapter.safetensors].
+    #[arg(long, env = "VLA_CALIBRATE_OUT")]
+    pub out: Option<PathBuf>,
+    /// Calibration samples in all (train + held out).
+    #[arg(long, env = "VLA_CALIBRATE_SAMPLES", default_value_t = 96)]
+    pub samples: usize,
+    /// Samples held out for the error table, taken from the end.
+    #[arg(long, env = "VLA_CALIBRATE_HOLDOUT", default_value_t = 32)]
+    pub holdout: usize,
+    /// Recorded observations (safetensors, see the module docs); synthetic frames otherwise.
+    #[arg(long, env = "VLA_CALIBRATE_OBSERVATIONS")]
+    pub observations: Option<PathBuf>,
+    /// Instruction for synthetic frames (and recorded ones without a prompt).
+    #[arg(
+        long,
+        env = "VLA_PROMPT",
+        default_value = "pick up the red block and place it in the bowl"
+    )]
+    pub prompt: String,
+    /// Fraction of patches changing between synthetic frames.
+    #[arg(long, env = "VLA_CHANGE_FRACTION", default_value_t = 0.3)]
+    pub change_fraction: f32,
+    /// Seeds the synthetic stream and state, the noise and the adaptor's initialisation.
+    #[arg(long, env = "VLA_SEED", default_value_t = 0)]
+    pub seed: u64,
+    /// Hidden width of g_phi.
+    #[arg(long, env = "VLA_CALIBRATE_HIDDEN", default_value_t = FitOptions::default().hidden)]
+    pub hidden: usize,
+    /// Full-batch AdamW steps.
+    #[arg(long, env = "VLA_CALIBRATE_EPOCHS", default_value_t = FitOptions::default().epochs)]
+    pub epochs: usize,
+    #[arg(long, env = "VLA_CALIBRATE_LEARNING_RATE", default_value_t = FitOptions::default().learning_rate)]
+    pub learning_rate: f64,
+    /// Also write the table as JSON here.
+    #[arg(long, env = "VLA_CALIBRATE_JSON")]
+    pub json: Option<PathBuf>,
+}
+
+fn bar(len: usize, msg: &'static str) -> ProgressBar {
+    let style = ProgressStyle::with_template(
+        "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} (eta {eta}) {prefix}",
+    )
+    .expect("valid template")
+    .progress_chars("=> ");
+    ProgressBar::new(len as u64)
+        .with_style(style)
+        .with_message(msg)
+}
+
+/// Collects, fits and evaluates; `progress` shows indicatif bars on stderr.
+pub fn calibrate(
+    policy: &Policy,
+    observations: &[OwnedObservation],
+    holdout: usize,
+    seed: u64,
+    fit_opts: &FitOptions,
+    progress: bool,
+) -> anyhow::Result<(Adaptor, HeldOutTable)> {
+    let n = observations.len();
+    ensure!(
+        holdout >= 1 && holdout < n,
+        "--holdout must be at least 1 and leave training samples: {holdout} of {n} samples"
+    );
+    let split = n - holdout;
+    let pb = if progress {
+        bar(n, "samples")
+    } else {
+        ProgressBar::hidden()
+    };
+    let collected = collect_samples(policy, observations, split, seed, || pb.inc(1))?;
+    pb.finish();
+    let (train, held_out) = collected.split_at(split);
+    let samples: Vec<CalibrationSample> = train.iter().map(|c| c.sample.clone()).collect();
+    let pb = if progress {
+        bar(fit_opts.epochs + 1, "fitting")
+    } else {
+        ProgressBar::hidden()
+    };
+    let adaptor = fit(&samples, fit_opts, |epoch, loss| {
+        pb.set_position(epoch as u64 + 1);
+        pb.set_prefix(format!("loss {loss:.3e}"));
+    })?;
+    pb.finish();
+    let table = evaluate(&adaptor, train, held_out)?;
+    Ok((adaptor, table))
+}
+
+pub fn default_out(model: &str) -> PathBuf {
+    if Path::new(model).is_dir() {
+        Path::new(model).join("adapter.safetensors")
+    } else {
+        PathBuf::from("adapter.safetensors")
+    }
+}
+
+pub fn save_adaptor(adaptor: &Adaptor, path: &Path) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(adaptor.save(path)?)
+}
+
+pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let device = crate::model::policy::default_device()?;
+    let load = LoadOptions {
+        adapter: None,
+        tokenizer: args.tokenizer.clone(),
+        no_adapter: true,
+    };
+    let policy = Policy::load(&args.model, &load, &device)
+        .with_context(|| format!("loading model `{}`", args.model))?;
+    let cfg = policy.config();
+    let observations = match &args.observations {
+        Some(path) => load_recorded(path, cfg, args.samples, &args.prompt)?,
+        None => synthetic_observations(
+            cfg,
+            policy.state_dim(),
+            args.samples,
+            &args.prompt,
+            args.change_fraction,
+            args.seed,
+        ),
+    };
+    if observations.len() < args.samples {
+        tracing::warn!(
+            "the observations file has {} frames: using all of them, not {}",
+            observations.len(),
+            args.samples
+        );
+    }
+    tracing::info!(model = %cfg.name, weights = policy.weights_source(), ?device, samples = observations.len(), "calibrating the two-step adaptor");
+    let fit_opts = FitOptions {
+        hidden: args.hidden,
+        epochs: args.epochs,
+        learning_rate: args.learning_rate,
+        seed: args.seed,
+        ..FitOptions::default()
+    };
+    let (adaptor, table) = calibrate(
+        &policy,
+        &observations,
+        args.holdout,
+        args.seed,
+        &fit_opts,
+        true,
+    )?;
+
+    let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
+    save_adaptor(&adaptor, &out)?;
+    println!("{}", table.to_markdown());
+    println!(
+        "adapter (hidden {}) written to {}",
+        adaptor.hidden(),
+        out.display()
+    );
+    if let Some(json) = &args.json {
+        std::fs::write(json, serde_json::to_string_pretty(&table)?)
+            .with_context(|| format!("writing {}", json.display()))?;
+        println!("table written to {}", json.display());
+    }
+    println!("total {:.1} s", start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ModelConfig;
+    use candle_core::Device;
+    use clap::Parser;
+
+    fn tiny() -> Policy {
+        Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap()
+    }
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: CalibrateArgs,
+    }
+
+    #[test]
+    fn cli_run_writes_a_loadable_adapter_and_json_table() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("nested/adapter.safetensors");
+        let json = dir.path().join("table.json");
+        let argv = [
+            "x",
+            "--model",
+            "tiny",
+            "--samples",
+            "24",
+            "--holdout",
+            "8",
+            "--epochs",
+            "30",
+            "--hidden",
+            "16",
+        ];
+        let mut args = Cli::try_parse_from(argv).unwrap().args;
+        args.out = Some(out.clone());
+        args.json = Some(json.clone());
+        run(args).unwrap();
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        let a = Adaptor::load(&out, cfg.action_horizon, cfg.action_dim, &Device::Cpu).unwrap();
+        assert_eq!(a.hidden(), 16);
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        assert_eq!(
+            (v["train_samples"].as_u64(), v["held_out_samples"].as_u64()),
+            (Some(16), Some(8))
+        );
+        assert_eq!(v["rows"].as_array().unwrap().len(), 3);
+    }
+
+    #[test]
+    fn fitted_beats_plain_two_step_on_held_out_samples_of_the_tiny_model() {
+        let policy = tiny();
+        let obs = synthetic_observations(
+            policy.config(),
+            policy.state_dim(),
+            48,
+            "pick it up",
+            0.3,
+            3,
+        );
+        let opts = FitOptions {
+            hidden: 16,
+            epochs: 40,
+            ..FitOptions::default()
+        };
+        let (adaptor, table) = calibrate(&policy, &obs, 16, 3, &opts, false).unwrap();
+        let names: Vec<&str> = table.rows.iter().map(|r| r.sampler.as_str()).collect();
+        assert_eq!(names, ["two-step (plain)", "two-step (fitted)", "euler-4"]);
+        assert_eq!((table.train_samples, table.held_out_samples), (32, 16));
+        assert_eq!(adaptor.horizon(), policy.config().action_horizon);
+        let (plain, fitted) = (&table.rows[0], &table.rows[1]);
+        eprintln!(
+            "plain {:.4} (train {:.4}), fitted {:.4} (train {:.4})",
+            plain.mean,
+            plain.train_mean.unwrap(),
+            fitted.mean,
+            fitted.train_mean.unwrap()
+        );
+        // Measured: held out plain 0.2320, fitted 0.1324; train plain 0.2325, fitted 0.0842.
+        // The held-out samples took no part in the fit, so only a fit that generalises passes.
+        assert!(
+            fitted.mean < 0.75 * plain.mean,
+            "held out: fitted {} vs plain {}",
+            fitted.mean,
+            plain.mean
+        );
+        assert!(
+            fitted.train_mean.unwrap() < 0.5 * plain.train_mean.unwrap(),
+            "train: fitted {:?} vs plain {:?}",
+            fitted.train_mean,
+            plain.train_mean
+        );
+    }
+}
