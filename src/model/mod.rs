@@ -12,6 +12,7 @@ mod gemma_split;
 pub mod image;
 pub mod lerobot;
 pub mod policy;
+pub mod resize;
 pub mod reuse;
 pub mod robot_io;
 pub mod sampler;

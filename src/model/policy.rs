@@ -13,7 +13,8 @@ use super::config::{camera_answers_to, ModelConfig, Variant};
 use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
 use super::gemma::{Context, GemmaStack, KvCache};
-use super::image::{patchify, patchify_f32, resize_with_pad, ImageView};
+use super::image::{patchify, patchify_f32, ImageView};
+use super::resize::resize_with_pad;
 use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };

@@ -105,7 +105,7 @@ fn range(low: f32, high: f32, eps: f32) -> f32 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preprocessing {
     /// openpi: the prompt trimmed, `_` and newlines as spaces, then a newline (pi0);
-    /// frames resized with its PIL-style filter (`image::resize_with_pad`).
+    /// frames resized as openpi-client does, with PIL's filter (`resize::resize_with_pad`).
     Openpi,
     /// LeRobot: its pi0 preprocessor passes the task as given, with a newline appended
     /// when it has none (its pi0.5 one cleans the task as openpi does); frames resized

@@ -2,8 +2,9 @@
 //! interpolation of the [0, 1] float image with half-pixel centres, edge clamping and no
 //! antialiasing (PyTorch's `F.interpolate(mode="bilinear", align_corners=False)`), to
 //! sizes rounded down, then centred zero padding. It differs from openpi's resize
-//! (`crate::model::image::resize_with_pad`, PIL-style widening filter, rounded sizes, u8
-//! output) whenever a camera's frames are not already at the model's resolution.
+//! (`crate::model::resize::resize_with_pad`: the same sizes and padding, but PIL's
+//! widening filter in fixed point with u8 output) whenever a camera's frames are not
+//! already at the model's resolution.
 
 use crate::model::image::ImageView;
 
