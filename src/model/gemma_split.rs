@@ -216,7 +216,7 @@ mod tests {
             )
             .unwrap();
             let images = Tensor::randn(0f32, 1.0, (128, cfg.vlm.width), &dev).unwrap();
-            let prepared = crate::model::policy::Prepared {
+            let prepared = crate::model::preprocess::Prepared {
                 patches: Tensor::zeros((1, 1), candle_core::DType::F32, &dev).unwrap(),
                 cameras: vec![],
                 sizes: vec![],

@@ -12,6 +12,7 @@ mod gemma_split;
 pub mod image;
 pub mod lerobot;
 pub mod policy;
+pub mod preprocess;
 pub mod resize;
 pub mod reuse;
 pub mod robot_io;
@@ -27,8 +28,8 @@ pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};
 pub use image::ImageView;
 pub use policy::{
-    InferOptions, InferOutput, LoadOptions, ModelMetadata, Observation, OwnedObservation, Policy,
-    ReuseFacts, StageTimings,
+    InferOptions, InferOutput, LoadOptions, ModelMetadata, Policy, ReuseFacts, StageTimings,
 };
+pub use preprocess::{Observation, OwnedObservation};
 pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
 pub use sampler::{Sampler, MAX_EULER_STEPS};

@@ -9,58 +9,19 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use super::adapter::Adaptor;
-use super::config::{camera_answers_to, ModelConfig, Variant};
+use super::config::ModelConfig;
 use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
 use super::gemma::{Context, GemmaStack, KvCache};
-use super::image::{patchify, patchify_f32, ImageView};
-use super::resize::resize_with_pad;
+use super::preprocess::{Observation, Prepared, Preprocessor};
 use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
-use super::robot_io::{Preprocessing, RobotIo};
+use super::robot_io::RobotIo;
 use super::sampler::{euler, two_step, Sampler};
-use super::tokenizer::{lerobot_pi0_prompt, pi05_prompt, pi0_prompt, PromptTokenizer};
+use super::tokenizer::PromptTokenizer;
 use super::vit::Vit;
 use super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
-
-/// One request's inputs: RGB8 HWC images by camera name (a model camera without an image
-/// is masked out, as pi0 does), the robot state and the instruction.
-pub struct Observation<'a> {
-    pub images: Vec<(&'a str, ImageView<'a>)>,
-    pub state: &'a [f32],
-    pub prompt: &'a str,
-}
-
-/// An observation that owns its buffers, for queues, recorded
-/// calibration data and synthetic streams.
-#[derive(Debug, Clone)]
-pub struct OwnedObservation {
-    /// (camera, height, width, RGB8 HWC bytes).
-    pub images: Vec<(String, usize, usize, Vec<u8>)>,
-    pub state: Vec<f32>,
-    pub prompt: String,
-}
-
-impl OwnedObservation {
-    pub fn view(&self) -> Result<Observation<'_>> {
-        let images = self
-            .images
-            .iter()
-            .map(|(cam, h, w, data)| {
-                Ok((
-                    cam.as_str(),
-                    ImageView::new(*h, *w, data, &format!("images.{cam}"))?,
-                ))
-            })
-            .collect::<Result<_>>()?;
-        Ok(Observation {
-            images,
-            state: &self.state,
-            prompt: &self.prompt,
-        })
-    }
-}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InferOptions {
@@ -143,18 +104,6 @@ pub struct ModelMetadata {
     pub weights: String,
 }
 
-/// An observation checked and converted for the model.
-pub struct Prepared {
-    /// [cameras * tokens, 3 * patch * patch] in [-1, 1].
-    pub patches: Tensor,
-    pub cameras: Vec<String>,
-    pub sizes: Vec<(usize, usize)>,
-    /// Zero-padded to the model's state dimension.
-    pub state: Vec<f32>,
-    pub token_ids: Vec<u32>,
-    pub prompt_truncated: bool,
-}
-
 /// How the prefix LLM runs for one chunk.
 enum PrefixRun<'a> {
     Full,
@@ -193,6 +142,8 @@ pub struct Policy {
     weights_source: String,
     /// A LeRobot policy's robot units and normalisation; None: the model's own units.
     io: Option<RobotIo>,
+    /// How requests become model inputs; follows `io`.
+    pre: Preprocessor,
     /// What loading ignored or adjusted (logged at start-up).
     notes: Vec<String>,
 }
@@ -259,6 +210,7 @@ impl Policy {
         let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
         drop(weights);
         policy.weights_source = source;
+        policy.pre = Preprocessor::new(&policy.cfg, io.as_ref());
         policy.io = io;
         for note in &notes {
             tracing::warn!("{model}: {note}");
@@ -330,6 +282,7 @@ impl Policy {
             adaptor: None,
             weights_source: "in memory".into(),
             io: None,
+            pre: Preprocessor::new(&cfg, None),
             notes: Vec::new(),
             device: device.clone(),
             cfg,
@@ -393,111 +346,10 @@ impl Policy {
         }
     }
 
-    /// The slot of a camera by its name. A LeRobot camera `observation.images.X` also
-    /// answers to `X`, and to the robot's keys its preprocessor renames to it (and their
-    /// short names).
-    fn camera_slot(&self, name: &str) -> Option<usize> {
-        let named = |full: &str| camera_answers_to(full, name);
-        let cams = &self.cfg.cameras;
-        cams.iter().position(|c| named(c)).or_else(|| {
-            let io = self.io.as_ref()?;
-            let (_, cam) = io.camera_aliases.iter().find(|(alias, _)| named(alias))?;
-            cams.iter().position(|c| c == cam)
-        })
-    }
-
-    /// Validates an observation and converts it for the model. Errors name the field.
+    /// Validates an observation and converts it for the model, by the conventions of
+    /// the model's family. Errors name the field.
     pub fn prepare(&self, obs: &Observation) -> Result<Prepared> {
-        let cfg = &self.cfg;
-        let mut by_camera: Vec<Option<&ImageView>> = vec![None; cfg.cameras.len()];
-        for (name, img) in &obs.images {
-            let slot = self.camera_slot(name).ok_or_else(|| {
-                ModelError::invalid(
-                    format!("images.{name}"),
-                    format!(
-                        "unknown camera (the model's cameras are {})",
-                        cfg.cameras.join(", ")
-                    ),
-                )
-            })?;
-            if by_camera[slot].replace(img).is_some() {
-                return Err(ModelError::invalid(
-                    format!("images.{name}"),
-                    "camera given twice",
-                ));
-            }
-        }
-        if by_camera.iter().all(Option::is_none) {
-            return Err(ModelError::invalid(
-                "images",
-                format!(
-                    "no image for any of the model's cameras ({})",
-                    cfg.cameras.join(", ")
-                ),
-            ));
-        }
-        let v = &cfg.vision;
-        let mut patches = Vec::new();
-        let (mut cameras, mut sizes) = (Vec::new(), Vec::new());
-        for (name, img) in cfg.cameras.iter().zip(&by_camera) {
-            let Some(img) = img else { continue };
-            match self.io.as_ref().map(|io| io.preprocessing) {
-                Some(Preprocessing::LeRobot) => {
-                    let square = super::lerobot::image::resize_with_pad(img, v.image_size);
-                    patchify_f32(&square, v.image_size, v.patch_size, &mut patches);
-                }
-                _ => {
-                    let square = resize_with_pad(img, v.image_size);
-                    patchify(&square, v.image_size, v.patch_size, &mut patches);
-                }
-            }
-            cameras.push(name.clone());
-            sizes.push((img.height, img.width));
-        }
-        let rows = cameras.len() * v.tokens_per_image();
-        let patches = Tensor::from_vec(patches, (rows, v.patch_features()), &self.device)?;
-
-        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
-            return Err(ModelError::invalid(
-                format!("state[{i}]"),
-                format!("{} is not finite", obs.state[i]),
-            ));
-        }
-        // In model units, before padding: pi0.5 writes exactly these values into its
-        // prompt, as openpi and LeRobot do (both tokenize before padding the state).
-        let state = match &self.io {
-            Some(io) => io.normalize_state(obs.state)?,
-            None if obs.state.len() > cfg.state_dim => {
-                return Err(ModelError::invalid(
-                    "state",
-                    format!(
-                        "{} values, the model takes at most {}",
-                        obs.state.len(),
-                        cfg.state_dim
-                    ),
-                ))
-            }
-            None => obs.state.to_vec(),
-        };
-        let text = match (cfg.variant, self.io.as_ref().map(|io| io.preprocessing)) {
-            (Variant::Pi0, Some(Preprocessing::LeRobot)) => lerobot_pi0_prompt(obs.prompt),
-            (Variant::Pi0, _) => pi0_prompt(obs.prompt),
-            (Variant::Pi05, _) => pi05_prompt(obs.prompt, &state),
-        };
-        let mut state = state;
-        state.resize(cfg.state_dim, 0.0);
-        let tokens = self.tokenizer.encode(&text, cfg.max_prompt_tokens)?;
-        if tokens.ids.is_empty() {
-            return Err(ModelError::invalid("prompt", "tokenizes to no tokens"));
-        }
-        Ok(Prepared {
-            patches,
-            cameras,
-            sizes,
-            state,
-            token_ids: tokens.ids,
-            prompt_truncated: tokens.truncated,
-        })
+        self.pre.prepare(obs, &self.tokenizer, &self.device)
     }
 
     /// Runs the prefix LLM over image tokens then language tokens (bidirectional) and

@@ -2,6 +2,7 @@
 
 use super::tests::{euler10, frame, moved, obs, tiny, STATE};
 use super::*;
+use crate::model::config::Variant;
 use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
 use crate::model::test_util::max_rel_diff;
 

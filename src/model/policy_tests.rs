@@ -1,8 +1,11 @@
 //! End-to-end tests of the policy on the seeded `tiny` preset.
 
 use super::*;
+use crate::model::config::Variant;
+use crate::model::image::ImageView;
 use crate::model::reuse::ReuseMode;
 use crate::model::test_util::max_rel_diff;
+use crate::model::tokenizer::pi05_prompt;
 use crate::model::weights::VISION;
 use rand::Rng;
 

@@ -5,6 +5,7 @@
 //! operation for operation in f32, so normalised values match its float32 torch ones.
 
 use super::error::{ModelError, Result};
+use super::preprocess::Preprocessing;
 
 /// LeRobot's `NormalizationMode`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,18 +100,6 @@ fn range(low: f32, high: f32, eps: f32) -> f32 {
     } else {
         d
     }
-}
-
-/// Whose conventions turn a prompt into text and a camera frame into the model's square.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Preprocessing {
-    /// openpi: the prompt trimmed, `_` and newlines as spaces, then a newline (pi0);
-    /// frames resized as openpi-client does, with PIL's filter (`resize::resize_with_pad`).
-    Openpi,
-    /// LeRobot: its pi0 preprocessor passes the task as given, with a newline appended
-    /// when it has none (its pi0.5 one cleans the task as openpi does); frames resized
-    /// as `resize_with_pad_torch` does (`lerobot::image::resize_with_pad`).
-    LeRobot,
 }
 
 /// The robot-facing shapes and transforms of a LeRobot policy.

@@ -16,7 +16,8 @@ use std::path::Path;
 
 use super::config::ModelConfig;
 use super::error::{ModelError, Result};
-use super::robot_io::{Normalizer, Preprocessing, RobotIo};
+use super::preprocess::Preprocessing;
+use super::robot_io::{Normalizer, RobotIo};
 use super::weights::{tensor_specs, Weights, LM_HEAD};
 use config::{LeRobotConfig, Shapes};
 
