@@ -39,10 +39,10 @@ struct Lin {
 }
 
 impl Lin {
-    fn load(w: &Weights, name: &str, out: usize, inp: usize) -> Result<Lin> {
+    fn load(w: &mut Weights, name: &str, out: usize, inp: usize) -> Result<Lin> {
         Ok(Lin {
-            w: transposed(&w.get(&format!("{name}.weight"), &[out, inp])?)?,
-            b: w.get(&format!("{name}.bias"), &[out])?,
+            w: transposed(&w.take(&format!("{name}.weight"), &[out, inp])?)?,
+            b: w.take(&format!("{name}.bias"), &[out])?,
         })
     }
     fn apply(&self, x: &Tensor) -> Result<Tensor> {
@@ -80,7 +80,7 @@ pub struct ActionContext {
 }
 
 impl ActionExpert {
-    pub fn load(w: &Weights, cfg: &ModelConfig) -> Result<ActionExpert> {
+    pub fn load(w: &mut Weights, cfg: &ModelConfig) -> Result<ActionExpert> {
         let e = cfg.expert.width;
         let (stack, head) = match cfg.variant {
             Variant::Pi0 => (

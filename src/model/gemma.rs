@@ -140,9 +140,10 @@ pub struct GemmaStack {
 }
 
 impl GemmaStack {
-    /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms.
+    /// Builds the stack, taking its tensors from `w`. `ada_cond`: Some(cond width) for
+    /// pi0.5's adaRMS norms.
     pub fn load(
-        w: &Weights,
+        w: &mut Weights,
         prefix: &str,
         cfg: &GemmaConfig,
         ada_cond: Option<usize>,
@@ -150,14 +151,14 @@ impl GemmaStack {
         let (d, hd) = (cfg.width, cfg.head_dim);
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
-        let mut norm = |name: &str| -> Result<Norm> {
+        let mut norm = |w: &mut Weights, name: &str| -> Result<Norm> {
             match ada_cond {
                 None => Ok(Norm::Scale(
-                    (w.get(&format!("{name}.weight"), &[d])? + 1.0)?,
+                    (w.take(&format!("{name}.weight"), &[d])? + 1.0)?,
                 )),
                 Some(cond) => {
-                    dense_w.push(w.get(&format!("{name}.dense.weight"), &[3 * d, cond])?);
-                    dense_b.push(w.get(&format!("{name}.dense.bias"), &[3 * d])?);
+                    dense_w.push(w.take(&format!("{name}.dense.weight"), &[3 * d, cond])?);
+                    dense_b.push(w.take(&format!("{name}.dense.bias"), &[3 * d])?);
                     Ok(Norm::Ada(dense_w.len() - 1))
                 }
             }
@@ -166,24 +167,24 @@ impl GemmaStack {
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}layers.{i}.");
-            let get = |n: &str, shape: &[usize]| w.get(&format!("{l}{n}.weight"), shape);
-            let q = (get("self_attn.q_proj", &[cfg.num_heads * hd, d])? * scale)?;
-            let k = get("self_attn.k_proj", &[cfg.num_kv_heads * hd, d])?;
-            let v = get("self_attn.v_proj", &[cfg.num_kv_heads * hd, d])?;
-            let o = get("self_attn.o_proj", &[d, cfg.num_heads * hd])?;
-            let gate = get("mlp.gate_proj", &[cfg.mlp_dim, d])?;
-            let up = get("mlp.up_proj", &[cfg.mlp_dim, d])?;
-            let down = get("mlp.down_proj", &[d, cfg.mlp_dim])?;
+            let mut take = |n: &str, shape: &[usize]| w.take(&format!("{l}{n}.weight"), shape);
+            let q = (take("self_attn.q_proj", &[cfg.num_heads * hd, d])? * scale)?;
+            let k = take("self_attn.k_proj", &[cfg.num_kv_heads * hd, d])?;
+            let v = take("self_attn.v_proj", &[cfg.num_kv_heads * hd, d])?;
+            let o = take("self_attn.o_proj", &[d, cfg.num_heads * hd])?;
+            let gate = take("mlp.gate_proj", &[cfg.mlp_dim, d])?;
+            let up = take("mlp.up_proj", &[cfg.mlp_dim, d])?;
+            let down = take("mlp.down_proj", &[d, cfg.mlp_dim])?;
             layers.push(GemmaLayer {
-                input_norm: norm(&format!("{l}input_layernorm"))?,
-                post_norm: norm(&format!("{l}post_attention_layernorm"))?,
+                input_norm: norm(w, &format!("{l}input_layernorm"))?,
+                post_norm: norm(w, &format!("{l}post_attention_layernorm"))?,
                 w_qkv: transposed(&Tensor::cat(&[q, k, v], 0)?)?,
                 w_o: transposed(&o)?,
                 w_gate_up: transposed(&Tensor::cat(&[gate, up], 0)?)?,
                 w_down: transposed(&down)?,
             });
         }
-        let final_norm = norm(&format!("{prefix}norm"))?;
+        let final_norm = norm(w, &format!("{prefix}norm"))?;
         let ada = if dense_w.is_empty() {
             None
         } else {

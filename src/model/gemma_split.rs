@@ -207,10 +207,10 @@ mod tests {
         for variant in [Variant::Pi0, Variant::Pi05] {
             let mut cfg = ModelConfig::preset("tiny").unwrap();
             cfg.variant = variant;
-            let w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
+            let mut w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
             let p = Policy::from_weights(
                 cfg.clone(),
-                &w,
+                &mut w,
                 crate::model::tokenizer::PromptTokenizer::Bytes,
                 &dev,
             )

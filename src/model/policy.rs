@@ -206,8 +206,9 @@ impl Policy {
                 None => PromptTokenizer::Bytes,
             },
         };
-        let weights = weights.handing_over();
-        let mut policy = Policy::from_weights(cfg, &weights, tokenizer, device)?;
+        let mut weights = weights;
+        let mut policy = Policy::from_weights(cfg, &mut weights, tokenizer, device)?;
+        // What is left the model does not use.
         drop(weights);
         policy.weights_source = source;
         policy.pre = Preprocessor::new(&policy.cfg, io.as_ref());
@@ -256,10 +257,11 @@ impl Policy {
         Ok((cfg, w, source))
     }
 
-    /// Builds the model from checked weights.
+    /// Builds the model, checking the weights first, then taking every tensor it uses
+    /// from them.
     pub fn from_weights(
         cfg: ModelConfig,
-        w: &Weights,
+        w: &mut Weights,
         tokenizer: PromptTokenizer,
         device: &Device,
     ) -> Result<Policy> {
@@ -275,7 +277,7 @@ impl Policy {
         }
         Ok(Policy {
             vit: Vit::load(w, &cfg.vision, cfg.vlm.width)?,
-            embed_tokens: w.get(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
+            embed_tokens: w.take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
             vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None)?,
             expert: ActionExpert::load(w, &cfg)?,
             tokenizer,

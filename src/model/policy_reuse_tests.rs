@@ -19,10 +19,10 @@ fn pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
     Policy::from_weights(
         cfg,
-        &w,
+        &mut w,
         super::super::tokenizer::PromptTokenizer::Bytes,
         &Device::Cpu,
     )

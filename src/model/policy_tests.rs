@@ -416,8 +416,8 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
-    let p = Policy::from_weights(cfg, &w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
+    let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let p = Policy::from_weights(cfg, &mut w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let a = p
         .infer(

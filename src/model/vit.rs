@@ -51,33 +51,34 @@ pub struct Vit {
 }
 
 impl Vit {
-    pub fn load(w: &Weights, cfg: &VisionConfig, out_width: usize) -> Result<Vit> {
+    /// Builds the tower, taking its tensors from `w`.
+    pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize) -> Result<Vit> {
         let d = cfg.width;
         let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
-        let vec = |name: String| w.get(&name, &[d]);
+        let vec = |w: &mut Weights, name: String| w.take(&name, &[d]);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{VISION}encoder.layers.{i}.");
-            let proj = |p: &str| -> Result<(Tensor, Tensor)> {
+            let proj = |w: &mut Weights, p: &str| -> Result<(Tensor, Tensor)> {
                 Ok((
-                    w.get(&format!("{l}self_attn.{p}.weight"), &[d, d])?,
-                    vec(format!("{l}self_attn.{p}.bias"))?,
+                    w.take(&format!("{l}self_attn.{p}.weight"), &[d, d])?,
+                    vec(w, format!("{l}self_attn.{p}.bias"))?,
                 ))
             };
-            let (qw, qb) = proj("q_proj")?;
-            let (kw, kb) = proj("k_proj")?;
-            let (vw, vb) = proj("v_proj")?;
-            let (ow, ob) = proj("out_proj")?;
+            let (qw, qb) = proj(w, "q_proj")?;
+            let (kw, kb) = proj(w, "k_proj")?;
+            let (vw, vb) = proj(w, "v_proj")?;
+            let (ow, ob) = proj(w, "out_proj")?;
             let w_qkv = Tensor::cat(&[(qw * scale)?, kw.clone(), vw], 0)?;
             let b_qkv = Tensor::cat(&[(qb * scale)?, kb.clone(), vb], 0)?;
             layers.push(VitLayer {
                 ln1: (
-                    vec(format!("{l}layer_norm1.weight"))?,
-                    vec(format!("{l}layer_norm1.bias"))?,
+                    vec(w, format!("{l}layer_norm1.weight"))?,
+                    vec(w, format!("{l}layer_norm1.bias"))?,
                 ),
                 ln2: (
-                    vec(format!("{l}layer_norm2.weight"))?,
-                    vec(format!("{l}layer_norm2.bias"))?,
+                    vec(w, format!("{l}layer_norm2.weight"))?,
+                    vec(w, format!("{l}layer_norm2.bias"))?,
                 ),
                 w_qkv: transposed(&w_qkv)?,
                 b_qkv,
@@ -85,32 +86,32 @@ impl Vit {
                 b_k: kb,
                 w_o: transposed(&ow)?,
                 b_o: ob,
-                w_fc1: transposed(&w.get(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
-                b_fc1: w.get(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?,
-                w_fc2: transposed(&w.get(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
-                b_fc2: vec(format!("{l}mlp.fc2.bias"))?,
+                w_fc1: transposed(&w.take(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
+                b_fc1: w.take(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?,
+                w_fc2: transposed(&w.take(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
+                b_fc2: vec(w, format!("{l}mlp.fc2.bias"))?,
             });
         }
         let p = cfg.patch_size;
-        let patch_w = w.get(
+        let patch_w = w.take(
             &format!("{VISION}embeddings.patch_embedding.weight"),
             &[d, 3, p, p],
         )?;
         Ok(Vit {
             cfg: cfg.clone(),
             patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
-            patch_b: vec(format!("{VISION}embeddings.patch_embedding.bias"))?,
-            pos: w.get(
+            patch_b: vec(w, format!("{VISION}embeddings.patch_embedding.bias"))?,
+            pos: w.take(
                 &format!("{VISION}embeddings.position_embedding.weight"),
                 &[cfg.tokens_per_image(), d],
             )?,
             layers,
             post_ln: (
-                vec(format!("{VISION}post_layernorm.weight"))?,
-                vec(format!("{VISION}post_layernorm.bias"))?,
+                vec(w, format!("{VISION}post_layernorm.weight"))?,
+                vec(w, format!("{VISION}post_layernorm.bias"))?,
             ),
-            proj_w: transposed(&w.get(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
-            proj_b: w.get(&format!("{PROJECTOR}bias"), &[out_width])?,
+            proj_w: transposed(&w.take(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
+            proj_b: w.take(&format!("{PROJECTOR}bias"), &[out_width])?,
         })
     }
 

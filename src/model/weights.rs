@@ -7,7 +7,6 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Mutex;
 
 use super::config::{GemmaConfig, ModelConfig, Variant};
 use super::error::{ModelError, Result};
@@ -243,25 +242,18 @@ fn seeded_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
 }
 
 /// A checkpoint's tensors, all f32, keyed by the canonical (unprefixed) names.
+///
+/// A layer builds fused and transposed copies of the tensors it reads, so the loaders
+/// [`take`](Weights::take) each one: the checkpoint's tensor goes as the layer's copy is
+/// made, and the model is never held twice in memory. [`get`](Weights::get) leaves the
+/// tensor in place (sharing its storage), for reading without building.
 pub struct Weights {
-    tensors: Mutex<HashMap<String, Tensor>>,
-    /// Set by [`Weights::handing_over`]: `get` gives each tensor away instead of
-    /// sharing it, so the layers' fused and transposed copies replace the checkpoint's
-    /// tensors one by one and the model is never held twice in memory.
-    hand_over: bool,
+    tensors: HashMap<String, Tensor>,
 }
 
 impl Weights {
     fn new(tensors: HashMap<String, Tensor>) -> Weights {
-        Weights {
-            tensors: Mutex::new(tensors),
-            hand_over: false,
-        }
-    }
-
-    fn map(&self) -> std::sync::MutexGuard<'_, HashMap<String, Tensor>> {
-        // A panic while holding the lock leaves a usable map (lookups only).
-        self.tensors.lock().unwrap_or_else(|e| e.into_inner())
+        Weights { tensors }
     }
 
     /// Deterministic initialisation: the same config and seed give the same weights.
@@ -301,13 +293,6 @@ impl Weights {
         Weights::new(HashMap::new())
     }
 
-    /// These weights, giving each tensor away as a layer takes it (see `hand_over`).
-    /// For a model built once from weights nobody needs afterwards.
-    pub fn handing_over(mut self) -> Weights {
-        self.hand_over = true;
-        self
-    }
-
     /// Adds a tensor under its canonical name, converted to f32.
     pub fn insert(&mut self, name: String, t: Tensor) -> Result<()> {
         let t = if t.dtype() == DType::F32 {
@@ -315,32 +300,42 @@ impl Weights {
         } else {
             t.to_dtype(DType::F32)?
         };
-        self.tensors_mut().insert(name, t);
+        self.tensors.insert(name, t);
         Ok(())
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
-        candle_core::safetensors::save(&*self.map(), path).map_err(|e| ModelError::io(path, e))
+        candle_core::safetensors::save(&self.tensors, path).map_err(|e| ModelError::io(path, e))
     }
 
     pub fn names(&self) -> Vec<String> {
-        self.map().keys().cloned().collect()
+        self.tensors.keys().cloned().collect()
     }
 
     pub fn tensors_mut(&mut self) -> &mut HashMap<String, Tensor> {
-        self.tensors.get_mut().unwrap_or_else(|e| e.into_inner())
+        &mut self.tensors
     }
 
-    /// The tensor `name` with the expected shape, or an error naming both shapes.
+    /// The tensor `name` with the expected shape, or an error naming both shapes. It
+    /// stays here; the returned tensor shares its storage.
     pub fn get(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
-        self.lookup(name, expected, self.hand_over)
+        let key = self.key(name, expected)?;
+        Ok(self.tensors[key].clone())
     }
 
-    fn lookup(&self, name: &str, expected: &[usize], take: bool) -> Result<Tensor> {
-        let mut map = self.map();
-        let key = match map.contains_key(name) {
+    /// The tensor `name` with the expected shape, removed from these weights, or an error
+    /// naming both shapes (a tensor already taken is missing).
+    pub fn take(&mut self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        let key = self.key(name, expected)?;
+        Ok(self.tensors.remove(key).expect("looked up above"))
+    }
+
+    /// Where `name` is stored, once its shape is checked: its own name, or for the
+    /// language embedding the tied LM head.
+    fn key<'n>(&self, name: &'n str, expected: &[usize]) -> Result<&'n str> {
+        let key = match self.tensors.contains_key(name) {
             true => name,
-            false if name == EMBED_TOKENS && map.contains_key(LM_HEAD) => LM_HEAD,
+            false if name == EMBED_TOKENS && self.tensors.contains_key(LM_HEAD) => LM_HEAD,
             false if name == EMBED_TOKENS => {
                 return Err(ModelError::MissingTensor {
                     name: format!("{name} (or the tied {LM_HEAD})"),
@@ -354,25 +349,22 @@ impl Weights {
                 })
             }
         };
-        let t = &map[key];
-        if t.dims() != expected {
+        let actual = self.tensors[key].dims();
+        if actual != expected {
             return Err(ModelError::TensorShape {
                 name: name.to_string(),
                 expected: expected.to_vec(),
-                actual: t.dims().to_vec(),
+                actual: actual.to_vec(),
             });
         }
-        Ok(match take {
-            true => map.remove(key).expect("looked up above"),
-            false => t.clone(),
-        })
+        Ok(key)
     }
 
     /// Checks every tensor the config needs before any layer is built, so a bad file
     /// fails with the first offending name.
     pub fn check(&self, cfg: &ModelConfig) -> Result<()> {
         for spec in tensor_specs(cfg) {
-            self.lookup(&spec.name, &spec.shape, false)?;
+            self.key(&spec.name, &spec.shape)?;
         }
         Ok(())
     }
@@ -446,22 +438,45 @@ mod tests {
     }
 
     #[test]
-    fn handed_over_weights_give_each_tensor_away_once() {
+    fn taking_removes_a_tensor_and_getting_does_not() {
         let dev = Device::Cpu;
         let cfg = tiny();
-        let w = Weights::seeded(&cfg, &dev).unwrap().handing_over();
-        // The check only looks.
-        w.check(&cfg).unwrap();
-        w.check(&cfg).unwrap();
+        let mut w = Weights::seeded(&cfg, &dev).unwrap();
         let name = format!("{LANGUAGE}layers.0.mlp.up_proj.weight");
-        w.get(&name, &[128, 64]).unwrap();
-        let msg = w.get(&name, &[128, 64]).unwrap_err().to_string();
-        assert!(msg.contains("missing tensor"), "{msg}");
-        // A whole model takes every tensor it was checked for.
-        let w = Weights::seeded(&cfg, &dev).unwrap().handing_over();
-        let tok = crate::model::tokenizer::PromptTokenizer::Bytes;
-        crate::model::Policy::from_weights(cfg, &w, tok, &dev).unwrap();
-        assert!(w.names().is_empty(), "{:?}", w.names());
+        let shared = w.get(&name, &[128, 64]).unwrap();
+        w.check(&cfg).unwrap();
+        // A wrong shape is refused without taking the tensor.
+        let msg = w.take(&name, &[64, 128]).unwrap_err().to_string();
+        assert!(
+            msg.contains("[64, 128]") && msg.contains("[128, 64]"),
+            "{msg}"
+        );
+        let taken = w.take(&name, &[128, 64]).unwrap();
+        let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        assert_eq!(values(&taken), values(&shared));
+        for msg in [
+            w.take(&name, &[128, 64]).unwrap_err().to_string(),
+            w.get(&name, &[128, 64]).unwrap_err().to_string(),
+            w.check(&cfg).unwrap_err().to_string(),
+        ] {
+            assert!(
+                msg.contains("missing tensor") && msg.contains(&name),
+                "{msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_built_model_takes_every_tensor_it_was_checked_for() {
+        let dev = Device::Cpu;
+        for variant in [Variant::Pi0, Variant::Pi05] {
+            let mut cfg = tiny();
+            cfg.variant = variant;
+            let mut w = Weights::seeded(&cfg, &dev).unwrap();
+            let tok = crate::model::tokenizer::PromptTokenizer::Bytes;
+            crate::model::Policy::from_weights(cfg, &mut w, tok, &dev).unwrap();
+            assert!(w.names().is_empty(), "{variant:?}: {:?}", w.names());
+        }
     }
 
     #[test]
@@ -471,7 +486,7 @@ mod tests {
         let w = Weights::seeded(&cfg, &dev).unwrap();
         let mut prefixed = HashMap::new();
         for name in w.names() {
-            let t = w.map()[&name].clone();
+            let t = w.tensors[&name].clone();
             let key = if name == EMBED_TOKENS {
                 LM_HEAD.to_string()
             } else {
