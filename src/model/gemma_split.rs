@@ -207,16 +207,16 @@ mod tests {
         for variant in [Variant::Pi0, Variant::Pi05] {
             let mut cfg = ModelConfig::preset("tiny").unwrap();
             cfg.variant = variant;
-            let w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
+            let mut w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
             let p = Policy::from_weights(
                 cfg.clone(),
-                &w,
+                &mut w,
                 crate::model::tokenizer::PromptTokenizer::Bytes,
                 &dev,
             )
             .unwrap();
             let images = Tensor::randn(0f32, 1.0, (128, cfg.vlm.width), &dev).unwrap();
-            let prepared = crate::model::policy::Prepared {
+            let prepared = crate::model::preprocess::Prepared {
                 patches: Tensor::zeros((1, 1), candle_core::DType::F32, &dev).unwrap(),
                 cameras: vec![],
                 sizes: vec![],

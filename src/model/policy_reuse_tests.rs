@@ -2,6 +2,7 @@
 
 use super::tests::{euler10, frame, moved, obs, tiny, STATE};
 use super::*;
+use crate::model::config::Variant;
 use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
 use crate::model::test_util::max_rel_diff;
 
@@ -18,10 +19,10 @@ fn pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
     Policy::from_weights(
         cfg,
-        &w,
+        &mut w,
         super::super::tokenizer::PromptTokenizer::Bytes,
         &Device::Cpu,
     )
