@@ -12,7 +12,7 @@ use crate::metrics::Metrics;
 use crate::model::reuse::{DriftMetric, DriftRule};
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
-use crate::transport::{grpc, http, AppState};
+use crate::transport::{grpc, http, AppState, DecodePool};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -70,6 +70,19 @@ pub struct ServeArgs {
     /// are refused with 413 / RESOURCE_EXHAUSTED / an error frame.
     #[arg(long, env = "VLA_MAX_REQUEST_BYTES", default_value_t = 16 << 20)]
     pub max_request_bytes: usize,
+    /// Decoded bytes of one request's images together, at most (RGB8: 3 per pixel);
+    /// checked from the declared sizes and JPEG / PNG headers before anything is decoded.
+    #[arg(long, env = "VLA_MAX_DECODED_BYTES", default_value_t = 32 << 20)]
+    pub max_decoded_bytes: usize,
+    /// Requests decoded at once (JSON, base64, JPEG / PNG, msgpack), on blocking threads
+    /// apart from the network's; 0: one per CPU core.
+    #[arg(long, env = "VLA_DECODE_THREADS", default_value_t = 0)]
+    pub decode_threads: usize,
+    /// An openpi websocket observation that finds the queue full waits this long for
+    /// room (a control loop would rather wait its turn than lose its connection), then
+    /// gets the error and the close.
+    #[arg(long, env = "VLA_WS_QUEUE_WAIT_MS", default_value_t = 10_000)]
+    pub ws_queue_wait_ms: u64,
     /// Requires `authorization: Bearer KEY` on every /v1 route (health and metrics stay open).
     #[arg(long, env = "VLA_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
@@ -146,6 +159,12 @@ impl ServeArgs {
                 .map(Arc::from),
             max_request_bytes: self.max_request_bytes,
             metrics: Metrics::new(),
+            decode: DecodePool::new(match self.decode_threads {
+                0 => std::thread::available_parallelism().map_or(2, |n| n.get()),
+                n => n,
+            }),
+            max_decoded_bytes: self.max_decoded_bytes,
+            ws_queue_wait: Duration::from_millis(self.ws_queue_wait_ms),
         })
     }
 
@@ -230,13 +249,16 @@ pub async fn serve(
             .set_service_status(name, tonic_health::ServingStatus::NotServing)
             .await;
     }
-    let drained = engine.shutdown(drain).await;
+    // The whole shutdown fits in `drain`: the engine gets most of it, and the last part
+    // (a quarter, at most a second) is for writing the answers of requests it could not
+    // finish (503 / UNAVAILABLE) and closing connections.
+    let grace = (drain / 4).min(Duration::from_secs(1));
+    let drained = engine.shutdown(drain - grace).await;
     sweeper.abort();
     tracing::info!(drained, "engine stopped");
     let _ = done_tx.send(true);
-    // Connections still open after the drain (idle keep-alives, a client that never
-    // reads) do not hold the process: a short grace, then the servers are dropped.
-    let grace = Duration::from_secs(2);
+    // Connections still open after that (idle keep-alives, a client that never reads)
+    // do not hold the process: the servers are dropped when the grace runs out.
     let _ = tokio::time::timeout(grace, async {
         let _ = http_task.await;
         let _ = grpc_task.await;
@@ -263,7 +285,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    rt.block_on(async move {
+    let served = rt.block_on(async move {
         let engine = args.engine()?;
         let app = args.app_state(engine)?;
         let shutdown = shutdown_signal()?;
@@ -273,7 +295,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         tracing::info!("gRPC listening on {}", grpc_listener.local_addr()?);
         let drain = Duration::from_secs(args.drain_secs);
         serve(app, http_listener, grpc_listener, drain, shutdown).await
-    })
+    });
+    // Whatever is still running (a connection's task, a decode) does not hold the exit.
+    rt.shutdown_timeout(Duration::from_millis(100));
+    served
 }
 
 #[cfg(test)]

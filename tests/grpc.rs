@@ -458,22 +458,27 @@ fn api_key_health_and_reflection() {
             assert_eq!(r.into_inner().status(), ServingStatus::Serving);
         }
 
-        // Reflection lists the service (what grpcurl relies on).
+        // Reflection describes the API, so it needs the key; with it, it lists the
+        // service (what grpcurl relies on).
         use tonic_reflection::pb::v1::{
             server_reflection_client::ServerReflectionClient,
             server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
             ServerReflectionRequest,
         };
         let mut refl = ServerReflectionClient::new(channel);
-        let req = ServerReflectionRequest {
+        let list = || ServerReflectionRequest {
             host: String::new(),
             message_request: Some(MessageRequest::ListServices(String::new())),
         };
-        let mut out = refl
-            .server_reflection_info(tokio_stream::iter(vec![req]))
+        let e = refl
+            .server_reflection_info(tokio_stream::iter(vec![list()]))
             .await
-            .unwrap()
-            .into_inner();
+            .unwrap_err();
+        assert_eq!(e.code(), Code::Unauthenticated);
+        let mut req = Request::new(tokio_stream::iter(vec![list()]));
+        req.metadata_mut()
+            .insert("authorization", "Bearer s3cret".parse().unwrap());
+        let mut out = refl.server_reflection_info(req).await.unwrap().into_inner();
         let Some(MessageResponse::ListServicesResponse(list)) =
             out.message().await.unwrap().unwrap().message_response
         else {

@@ -126,6 +126,13 @@ pub struct Engine {
     accepting: AtomicBool,
     /// Flips to true when shutdown starts, so long-lived connections can wind down.
     stopping: tokio::sync::watch::Sender<bool>,
+    /// Flips to true when the drain deadline passes: requests still waiting are answered
+    /// ShuttingDown at once instead of being cut off with no answer.
+    abandoned: tokio::sync::watch::Sender<bool>,
+    /// One permit per request admitted (waiting on its session, queued or running):
+    /// `queue_depth + workers` in all, so one bound covers every waiting request, however
+    /// they are spread over sessions.
+    admission: Arc<tokio::sync::Semaphore>,
     config: EngineConfig,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
@@ -182,6 +189,10 @@ impl Engine {
             inflight: AtomicUsize::new(0),
             accepting: AtomicBool::new(true),
             stopping: tokio::sync::watch::Sender::new(false),
+            abandoned: tokio::sync::watch::Sender::new(false),
+            admission: Arc::new(tokio::sync::Semaphore::new(
+                config.queue_depth + config.workers,
+            )),
             config,
             workers: Mutex::new(workers),
         })
@@ -218,14 +229,39 @@ impl Engine {
     }
 
     /// One Act on session `session_id` (opened cold if unknown; a new id when None).
-    /// Waits for the session's earlier requests, then for a worker; a full queue fails
-    /// at once, and a request whose caller went away or whose deadline passed is dropped
-    /// before it reaches the model.
+    /// Waits for the session's earlier requests, then for a worker. When
+    /// `queue_depth + workers` requests are already admitted (waiting on a session,
+    /// queued or running) it fails at once; a request whose caller went away or whose
+    /// deadline passed is dropped before it reaches the model.
     pub async fn act(
         &self,
         session_id: Option<&str>,
         req: ActRequest,
         deadline: Option<Instant>,
+    ) -> Result<ActResponse, EngineError> {
+        self.act_admitted(session_id, req, deadline, None).await
+    }
+
+    /// As [`Engine::act`], but when every admission slot is taken the request waits for
+    /// one until `room_until` (for a control loop that would rather wait its turn than
+    /// lose its connection), then fails as overloaded.
+    pub async fn act_waiting_for_room(
+        &self,
+        session_id: Option<&str>,
+        req: ActRequest,
+        deadline: Option<Instant>,
+        room_until: Instant,
+    ) -> Result<ActResponse, EngineError> {
+        self.act_admitted(session_id, req, deadline, Some(room_until))
+            .await
+    }
+
+    async fn act_admitted(
+        &self,
+        session_id: Option<&str>,
+        req: ActRequest,
+        deadline: Option<Instant>,
+        room_until: Option<Instant>,
     ) -> Result<ActResponse, EngineError> {
         if !self.is_accepting() {
             return Err(EngineError::ShuttingDown);
@@ -234,8 +270,45 @@ impl Engine {
         if let (Some(r), Some(llm)) = (reuse.as_mut(), req.llm_reuse) {
             r.llm = llm;
         }
+        let full = || {
+            EngineError::Overloaded(format!(
+                "{} requests are already waiting or running",
+                self.config.queue_depth + self.config.workers
+            ))
+        };
+        let _admitted = match room_until {
+            None => self
+                .admission
+                .clone()
+                .try_acquire_owned()
+                .map_err(|_| full())?,
+            Some(until) => {
+                tokio::time::timeout_at(until.into(), self.admission.clone().acquire_owned())
+                    .await
+                    .map_err(|_| full())?
+                    .map_err(|_| EngineError::ShuttingDown)?
+            }
+        };
         self.inflight.fetch_add(1, Ordering::SeqCst);
         let _inflight = Counted(&self.inflight);
+        let mut abandoned = self.abandoned.subscribe();
+        let answer = async {
+            let _ = abandoned.wait_for(|a| *a).await;
+            Err(EngineError::ShuttingDown)
+        };
+        tokio::select! {
+            r = self.run_admitted(session_id, req, deadline, reuse) => r,
+            r = answer => r,
+        }
+    }
+
+    async fn run_admitted(
+        &self,
+        session_id: Option<&str>,
+        req: ActRequest,
+        deadline: Option<Instant>,
+        reuse: Option<ReuseConfig>,
+    ) -> Result<ActResponse, EngineError> {
         let entry = match session_id {
             Some(id) => self.sessions.get_or_open(id)?,
             None => self.sessions.open()?,
@@ -315,7 +388,9 @@ impl Engine {
     }
 
     /// Stops taking requests, waits up to `drain` for those in flight, then stops the
-    /// workers. Returns whether everything finished in time.
+    /// workers. Requests still unfinished at the deadline are answered ShuttingDown (a
+    /// model run already under way finishes on its worker, unheard). Returns whether
+    /// everything finished in time.
     pub async fn shutdown(&self, drain: Duration) -> bool {
         self.accepting.store(false, Ordering::SeqCst);
         self.stopping.send_replace(true);
@@ -324,6 +399,11 @@ impl Engine {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
         let drained = self.inflight.load(Ordering::SeqCst) == 0;
+        if !drained {
+            self.abandoned.send_replace(true);
+        }
+        // No request waits for a slot any more.
+        self.admission.close();
         self.jobs.lock().unwrap().take();
         if drained {
             for w in self.workers.lock().unwrap().drain(..) {

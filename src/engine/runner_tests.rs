@@ -385,3 +385,88 @@ fn a_reuse_override_reads_the_same_from_every_transport() {
         }
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_waiting_on_one_session_count_against_the_queue() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 2);
+    // One worker and a queue of 2: three requests admitted, all on one session (one
+    // running, two waiting on its lock, none in the queue proper).
+    let mut admitted = Vec::new();
+    for i in 0..3 {
+        let mut act = Box::pin(e.act(Some("s"), request(&i.to_string()), None));
+        assert!(poll_once(&mut act).await.is_pending());
+        admitted.push(act);
+    }
+    backend.wait_for_runs(1).await;
+    assert_eq!(
+        e.stats().queue_depth,
+        0,
+        "the others wait on the session, not the queue"
+    );
+    let refused = e.act(Some("s"), request("3"), None).await;
+    assert!(
+        matches!(refused, Err(EngineError::Overloaded(_))),
+        "{:?}",
+        refused.err()
+    );
+    let other = e.act(Some("t"), request("t"), None).await;
+    assert!(
+        matches!(other, Err(EngineError::Overloaded(_))),
+        "{:?}",
+        other.err()
+    );
+    backend.release();
+    for act in admitted {
+        assert!(act.await.is_ok());
+    }
+    assert!(e.act(Some("s"), request("4"), None).await.is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_may_wait_for_room_up_to_its_limit() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 1);
+    let running = spawn_act(&e, "a", "a", None);
+    backend.wait_for_runs(1).await;
+    let mut queued = Box::pin(e.act(Some("b"), request("b"), None));
+    assert!(poll_once(&mut queued).await.is_pending());
+    // Full: waiting a moment ends overloaded; waiting long enough gets in once a slot frees.
+    let short = Instant::now() + Duration::from_millis(20);
+    let late = e
+        .act_waiting_for_room(Some("c"), request("c"), None, short)
+        .await;
+    assert!(
+        matches!(late, Err(EngineError::Overloaded(_))),
+        "{:?}",
+        late.err()
+    );
+    let long = Instant::now() + Duration::from_secs(30);
+    let mut waiting = Box::pin(e.act_waiting_for_room(Some("c"), request("c"), None, long));
+    assert!(poll_once(&mut waiting).await.is_pending());
+    backend.release();
+    assert!(running.await.unwrap().is_ok() && queued.await.is_ok());
+    assert_eq!(waiting.await.unwrap().output.chunk_index, 0);
+    assert_eq!(backend.ran(), vec!["a", "b", "c"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_unfinished_at_the_drain_deadline_are_answered() {
+    let backend = Scripted::closed();
+    let e = engine(backend.clone(), 4);
+    let running = spawn_act(&e, "a", "a", None);
+    backend.wait_for_runs(1).await;
+    let mut queued = Box::pin(e.act(Some("b"), request("b"), None));
+    assert!(poll_once(&mut queued).await.is_pending());
+    assert!(
+        !e.shutdown(Duration::from_millis(50)).await,
+        "nothing could finish"
+    );
+    assert!(matches!(
+        running.await.unwrap(),
+        Err(EngineError::ShuttingDown)
+    ));
+    assert!(matches!(queued.await, Err(EngineError::ShuttingDown)));
+    backend.release(); // the worker's run finishes unheard; b never reaches the model
+    assert_eq!(backend.ran(), vec!["a"]);
+}

@@ -72,6 +72,21 @@ pub struct Entry {
     pub id: String,
     pub session: Arc<tokio::sync::Mutex<Session>>,
     meta: Mutex<Meta>,
+    /// Open connections (websockets, gRPC streams) that serve this session: the TTL
+    /// never evicts it while one is open, however long the robot pauses.
+    connections: AtomicUsize,
+}
+
+/// A connection's hold on its session (see [`SessionStore::hold`]); released on drop.
+#[derive(Debug)]
+pub struct SessionHold(Arc<Entry>);
+
+impl Drop for SessionHold {
+    fn drop(&mut self) {
+        self.0.connections.fetch_sub(1, Ordering::SeqCst);
+        // The idle clock starts when the last connection goes, not at its last request.
+        self.0.meta.lock().unwrap().last_used = Instant::now();
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -140,6 +155,7 @@ impl SessionStore {
             Arc::new(Entry {
                 id: id.to_string(),
                 session: Arc::new(tokio::sync::Mutex::new(Session::default())),
+                connections: AtomicUsize::new(0),
                 meta: Mutex::new(Meta {
                     bytes: 0,
                     last_used: Instant::now(),
@@ -235,12 +251,22 @@ impl SessionStore {
         false
     }
 
-    /// Removes sessions idle for longer than the TTL; returns how many.
+    /// Keeps session `id` from the TTL while the returned hold lives (a websocket or a
+    /// gRPC stream holds its session for as long as it is open). None if unknown.
+    pub fn hold(&self, id: &str) -> Option<SessionHold> {
+        let entry = self.map.get(id)?.value().clone();
+        entry.connections.fetch_add(1, Ordering::SeqCst);
+        Some(SessionHold(entry))
+    }
+
+    /// Removes sessions idle for longer than the TTL that no connection holds; returns
+    /// how many.
     pub fn sweep_expired(&self) -> usize {
         let now = Instant::now();
         let expired: Vec<Arc<Entry>> = self
             .map
             .iter()
+            .filter(|e| e.connections.load(Ordering::SeqCst) == 0)
             .filter(|e| now.duration_since(e.meta.lock().unwrap().last_used) >= self.limits.ttl)
             .map(|e| e.value().clone())
             .collect();
@@ -356,5 +382,24 @@ mod tests {
         // A request still holding an evicted entry finishes without counting its bytes.
         assert!(s.record(&a, 99));
         assert_eq!(s.stats().cache_bytes, 0);
+    }
+
+    #[test]
+    fn a_held_session_outlives_the_ttl_until_its_connection_closes() {
+        let s = SessionStore::new(SessionLimits {
+            ttl: Duration::ZERO,
+            max_cache_bytes: usize::MAX,
+            max_sessions: 10,
+        });
+        s.get_or_open("ws").unwrap();
+        let hold = s.hold("ws").unwrap();
+        let second = s.hold("ws").unwrap();
+        assert!(s.hold("unknown").is_none());
+        assert_eq!(s.sweep_expired(), 0);
+        drop(hold);
+        assert_eq!(s.sweep_expired(), 0, "one connection still holds it");
+        drop(second);
+        assert_eq!(s.sweep_expired(), 1);
+        assert!(!s.contains("ws"));
     }
 }

@@ -327,6 +327,11 @@ impl Policy {
         &self.notes
     }
 
+    /// The model camera a client's camera name answers to (its slot), None if unknown.
+    pub fn camera_slot(&self, name: &str) -> Option<usize> {
+        self.pre.camera_slot(name)
+    }
+
     pub fn metadata(&self) -> ModelMetadata {
         let c = &self.cfg;
         ModelMetadata {

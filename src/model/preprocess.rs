@@ -147,7 +147,7 @@ impl Preprocessor {
     /// The slot of a camera by its name. A LeRobot camera `observation.images.X` also
     /// answers to `X`, and to the robot's keys its preprocessor renames to it (and their
     /// short names).
-    fn camera_slot(&self, name: &str) -> Option<usize> {
+    pub fn camera_slot(&self, name: &str) -> Option<usize> {
         let named = |full: &str| camera_answers_to(full, name);
         let cams = &self.cameras;
         cams.iter().position(|c| named(c)).or_else(|| {

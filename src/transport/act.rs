@@ -1,12 +1,59 @@
-//! The one Act path every transport takes: decode the wire request (timed, a refusal
-//! counted), run it on the engine within the call's deadline, record the outcome. The
-//! transports differ only in how they parse their request and write their reply.
+//! The one Act path every transport takes: decode the wire request (on the decode pool,
+//! timed, a refusal counted), run it on the engine within the call's deadline, record the
+//! outcome. The transports differ only in how they parse their request and write their
+//! reply.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use super::convert::ImageBudget;
 use super::AppState;
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::metrics::Transport;
+
+/// Request decoding (JSON, base64, JPEG / PNG, msgpack-numpy) runs on tokio's blocking
+/// threads, at most `permits` requests at once: decoding never stalls the async runtime
+/// that serves every other client, and the memory it takes is bounded by the permits
+/// times the per-request budget.
+#[derive(Clone)]
+pub struct DecodePool {
+    permits: Arc<tokio::sync::Semaphore>,
+}
+
+impl DecodePool {
+    pub fn new(permits: usize) -> DecodePool {
+        DecodePool {
+            permits: Arc::new(tokio::sync::Semaphore::new(permits.max(1))),
+        }
+    }
+
+    /// Runs `f` on the pool once a permit is free.
+    pub async fn run<R: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> R + Send + 'static,
+    ) -> Result<R, EngineError> {
+        let _permit = self
+            .permits
+            .acquire()
+            .await
+            .map_err(|_| EngineError::ShuttingDown)?;
+        tokio::task::spawn_blocking(f)
+            .await
+            .map_err(|e| EngineError::Internal(format!("decoding failed: {e}")))
+    }
+}
+
+/// Where an Act goes and how long it may wait.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Call<'a> {
+    /// The session (a new one when None).
+    pub session: Option<&'a str>,
+    /// The caller's deadline (gRPC's `grpc-timeout`).
+    pub deadline: Option<Instant>,
+    /// When every admission slot is taken: wait for one until then instead of failing
+    /// at once (the openpi websocket, whose control loop would otherwise end).
+    pub room_until: Option<Instant>,
+}
 
 /// A served Act with what a transport needs to write its reply.
 pub(crate) struct Served<T> {
@@ -19,21 +66,44 @@ pub(crate) struct Served<T> {
     pub extra: T,
 }
 
-/// Runs one Act: `parse` turns the transport's message into a request (its time is the
-/// `decode` stage; an error is counted as a refusal), the engine serves it for `session`
-/// (a new one when None), bounded by `deadline`, and the metrics record the result.
-pub(crate) async fn serve_act<T>(
+/// Runs one Act: `parse` turns the transport's message into a request on the decode
+/// pool, given the images' budget (its time is the `decode` stage; an error is counted as
+/// a refusal), the engine serves it as `call` says, bounded by the call's deadline, and
+/// the metrics record the result.
+pub(crate) async fn serve_act<T: Send + 'static>(
     app: &AppState,
     transport: Transport,
-    session: Option<&str>,
-    deadline: Option<Instant>,
-    parse: impl FnOnce() -> Result<(ActRequest, T), EngineError>,
+    call: Call<'_>,
+    parse: impl FnOnce(&ImageBudget<'_>) -> Result<(ActRequest, T), EngineError> + Send + 'static,
 ) -> Result<Served<T>, EngineError> {
     let received = Instant::now();
-    let (request, extra) = parse().inspect_err(|e| app.metrics.record_rejected(transport, e))?;
+    let engine = app.engine.clone();
+    let max_decoded_bytes = app.max_decoded_bytes;
+    let parsed = app
+        .decode
+        .run(move || {
+            let camera_slot = |name: &str| engine.backend().camera_slot(name);
+            parse(&ImageBudget {
+                camera_slot: &camera_slot,
+                max_decoded_bytes,
+            })
+        })
+        .await
+        .and_then(|r| r);
+    let (request, extra) = parsed.inspect_err(|e| app.metrics.record_rejected(transport, e))?;
     let decode = received.elapsed();
-    let act = app.engine.act(session, request, deadline);
-    let result = match deadline {
+    let engine = &app.engine;
+    let act = async {
+        match call.room_until {
+            None => engine.act(call.session, request, call.deadline).await,
+            Some(until) => {
+                engine
+                    .act_waiting_for_room(call.session, request, call.deadline, until)
+                    .await
+            }
+        }
+    };
+    let result = match call.deadline {
         // The engine drops a request whose deadline passes in the queue; this bounds the
         // model time too, so the caller hears back by its deadline.
         Some(d) => tokio::time::timeout_at(d.into(), act)

@@ -91,23 +91,124 @@ pub struct EncodedImage {
 /// A camera image as the model takes it: (camera, height, width, RGB8 HWC bytes).
 pub type DecodedImage = (String, usize, usize, Vec<u8>);
 
+/// What is checked before any image of a request is decoded.
+pub struct ImageBudget<'a> {
+    /// The model camera slot a client's camera name answers to.
+    pub camera_slot: &'a dyn Fn(&str) -> Option<usize>,
+    /// Decoded RGB8 bytes of all the request's images together, at most.
+    pub max_decoded_bytes: usize,
+}
+
 /// Every camera of a request, decoded. `unwrap` turns a transport's image (base64
 /// JSON, a protobuf message) into an [`EncodedImage`]; it gets the field name
-/// (`images.CAMERA`) to put in its errors, as decoding does.
+/// (`images.CAMERA`) to put in its errors, as decoding does. Before anything is decoded:
+/// every camera must answer to one of the model's (once), every size must be known from
+/// the declaration or the JPEG / PNG header and within [`MAX_DECODED_SIDE`], and all of
+/// them together must fit `budget.max_decoded_bytes`, so a small body cannot make the
+/// server allocate gigabytes.
 pub fn decode_images<W>(
     images: impl IntoIterator<Item = (String, W)>,
+    budget: &ImageBudget<'_>,
     mut unwrap: impl FnMut(W, &str) -> Result<EncodedImage, EngineError>,
 ) -> Result<Vec<DecodedImage>, EngineError> {
-    images
+    let mut slots = Vec::new();
+    let mut sized = Vec::new();
+    let mut total = 0usize;
+    for (camera, wire) in images {
+        let field = format!("images.{camera}");
+        let slot = (budget.camera_slot)(&camera)
+            .ok_or_else(|| invalid(field.clone(), "not one of the model's cameras"))?;
+        if slots.contains(&slot) {
+            return Err(invalid(field, "the model's camera is given twice"));
+        }
+        slots.push(slot);
+        let img = unwrap(wire, &field)?;
+        let (h, w) = image_size(&img, &field)?;
+        total = total.saturating_add(h.saturating_mul(w).saturating_mul(3));
+        if total > budget.max_decoded_bytes {
+            return Err(invalid(
+                "images",
+                format!(
+                    "the images decode to more than the server's {} bytes per request",
+                    budget.max_decoded_bytes
+                ),
+            ));
+        }
+        sized.push((camera, field, img));
+    }
+    sized
         .into_iter()
-        .map(|(camera, wire)| {
-            let field = format!("images.{camera}");
-            let img = unwrap(wire, &field)?;
+        .map(|(camera, field, img)| {
             let (h, w, data) =
                 decode_image(img.encoding, img.height, img.width, img.bytes, &field)?;
             Ok((camera, h, w, data))
         })
         .collect()
+}
+
+/// An image's (height, width) without decoding it: the declared size of raw RGB8 (whose
+/// byte count must match), the header's for JPEG / PNG (a declared size must match it).
+fn image_size(img: &EncodedImage, field: &str) -> Result<(usize, usize), EngineError> {
+    let too_large = |what: &str, n: usize| {
+        invalid(
+            format!("{field}.{what}"),
+            format!("{n} is over the largest side the server decodes, {MAX_DECODED_SIDE}"),
+        )
+    };
+    let (h, w) = match img.encoding {
+        ImageEncoding::Rgb8 => {
+            for (what, n) in [("height", img.height), ("width", img.width)] {
+                if n == 0 {
+                    return Err(invalid(format!("{field}.{what}"), "must be given for rgb8"));
+                }
+                if n > MAX_DECODED_SIDE as usize {
+                    return Err(too_large(what, n));
+                }
+            }
+            let want = img.height * img.width * 3;
+            if img.bytes.len() != want {
+                return Err(invalid(
+                    format!("{field}.data"),
+                    format!(
+                        "{} bytes, but {} x {} rgb8 is {want}",
+                        img.bytes.len(),
+                        img.height,
+                        img.width
+                    ),
+                ));
+            }
+            (img.height, img.width)
+        }
+        ImageEncoding::Jpeg | ImageEncoding::Png => {
+            let format = match img.encoding {
+                ImageEncoding::Jpeg => image::ImageFormat::Jpeg,
+                _ => image::ImageFormat::Png,
+            };
+            let name = format!("{:?}", img.encoding).to_ascii_uppercase();
+            let (w, h) = image::ImageReader::with_format(std::io::Cursor::new(&img.bytes), format)
+                .into_dimensions()
+                .map_err(|e| {
+                    invalid(
+                        format!("{field}.data"),
+                        format!("cannot decode {name}: {e}"),
+                    )
+                })?;
+            let (h, w) = (h as usize, w as usize);
+            for (what, declared, actual) in [("height", img.height, h), ("width", img.width, w)] {
+                if declared != 0 && declared != actual {
+                    return Err(invalid(
+                        format!("{field}.{what}"),
+                        format!("declared {declared}, the image has {actual}"),
+                    ));
+                }
+                if actual > MAX_DECODED_SIDE as usize {
+                    return Err(too_large(what, actual));
+                }
+            }
+            (h, w)
+        }
+    };
+    Ok((h, w))
 }
 
 /// Element types of a numpy-style array, by numpy's `dtype.str`.
@@ -230,6 +331,15 @@ impl<'a> ArrayView<'a> {
             }
         };
         let (h, w) = if chw { (b, c) } else { (a, b) };
+        if h == 0 || w == 0 {
+            return Err(invalid(
+                format!("{field}.shape"),
+                format!(
+                    "an image needs at least one row and column, got shape {:?}",
+                    self.shape
+                ),
+            ));
+        }
         let to_u8 = |v: f64| -> Result<u8, EngineError> {
             match self.dtype {
                 Dtype::U8 => Ok(v as u8),
@@ -331,6 +441,12 @@ mod tests {
         assert_eq!(
             field_of(Dtype::parse("<U5", "state").unwrap_err()),
             "state.dtype"
+        );
+        // A zero-size image is the client's key's error, not the model's slot's.
+        let empty = ArrayView::new(Dtype::U8, &[0, 4, 3], &[], "observation/image").unwrap();
+        assert_eq!(
+            field_of(empty.to_rgb8("observation/image").unwrap_err()),
+            "observation/image.shape"
         );
         // A shape whose product overflows is a length mismatch, not a panic.
         let huge = [usize::MAX, 2, 3];

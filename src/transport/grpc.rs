@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
-use super::act::serve_act;
-use super::convert::{decode_images, invalid, EncodedImage, ImageEncoding};
+use super::act::{serve_act, Call};
+use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use super::{auth, ms, AppState};
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
 use crate::metrics::Transport;
@@ -66,15 +66,17 @@ fn parse_timeout(v: &str) -> Option<Duration> {
 }
 
 const SERVICE_PREFIX: &str = "/vla.v1.PolicyService/";
+/// Server reflection, v1 and v1alpha.
+const REFLECTION_PREFIX: &str = "/grpc.reflection.";
 
-/// API key on the policy service (health and reflection stay open), the deadline, and
+/// API key on the policy service and reflection (health stays open), the deadline, and
 /// RESOURCE_EXHAUSTED for a message over the size cap (tonic says OUT_OF_RANGE; this
 /// service sends OUT_OF_RANGE for nothing else).
 async fn middleware(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
     let path = req.uri().path();
-    if path.starts_with(SERVICE_PREFIX)
-        && !auth::authorized(app.api_key.as_deref(), req.headers(), false)
-    {
+    // Reflection describes the API, so it needs the key too; health stays open for probes.
+    let guarded = path.starts_with(SERVICE_PREFIX) || path.starts_with(REFLECTION_PREFIX);
+    if guarded && !auth::authorized(app.api_key.as_deref(), req.headers(), false) {
         if path.ends_with("/Act") || path.ends_with("/StreamAct") {
             app.metrics
                 .record_rejected(Transport::Grpc, &EngineError::Unauthenticated);
@@ -151,11 +153,14 @@ fn sampler(o: Option<pb::SamplerOverride>) -> Result<Option<Sampler>, EngineErro
     }
 }
 
-fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
+pub(crate) fn act_request(
+    msg: pb::ActRequest,
+    budget: &ImageBudget<'_>,
+) -> Result<ActRequest, EngineError> {
     let obs = msg
         .observation
         .ok_or_else(|| invalid("observation", "missing"))?;
-    let images = decode_images(obs.images, |img, field| {
+    let images = decode_images(obs.images, budget, |img, field| {
         let encoding = match pb::ImageEncoding::try_from(img.encoding) {
             Ok(pb::ImageEncoding::Rgb8) => ImageEncoding::Rgb8,
             Ok(pb::ImageEncoding::Jpeg) => ImageEncoding::Jpeg,
@@ -243,8 +248,13 @@ impl PolicyGrpc {
         msg: pb::ActRequest,
         deadline: Option<Instant>,
     ) -> Result<pb::ActResponse, Status> {
-        let served = serve_act(&self.app, Transport::Grpc, session, deadline, || {
-            Ok((act_request(msg)?, ()))
+        let call = Call {
+            session,
+            deadline,
+            room_until: None,
+        };
+        let served = serve_act(&self.app, Transport::Grpc, call, move |budget| {
+            Ok((act_request(msg, budget)?, ()))
         })
         .await?;
         Ok(act_response(served.response, served.decode))
@@ -328,6 +338,7 @@ impl PolicyService for PolicyGrpc {
         tokio::spawn(async move {
             let mut stopping = std::pin::pin!(this.app.engine.stopping());
             let mut session = header_session;
+            let mut hold = None;
             loop {
                 let next = tokio::select! {
                     m = inbound.message() => m,
@@ -366,6 +377,10 @@ impl PolicyService for PolicyGrpc {
                 let failed = result.is_err();
                 if let Ok(r) = &result {
                     session.get_or_insert_with(|| r.session_id.clone());
+                    // An open stream keeps its session from the TTL.
+                    if hold.is_none() {
+                        hold = this.app.engine.sessions().hold(&r.session_id);
+                    }
                 }
                 if tx.send(result).await.is_err() || failed {
                     return; // the client went away, or the stream ends with the error

@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use super::act::serve_act;
-use super::convert::{decode_images, invalid, EncodedImage, ImageEncoding};
+use super::act::{serve_act, Call};
+use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use super::{auth, ms, msgpack, openpi, websocket, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics::Transport;
@@ -82,8 +82,21 @@ pub struct ActBody {
 }
 
 impl ActBody {
-    fn into_request(self) -> Result<ActRequest, EngineError> {
-        let images = decode_images(self.images, |img, field| {
+    /// The body of `bytes`; a failure names the field path it stopped at.
+    pub(crate) fn parse(bytes: &[u8]) -> Result<ActBody, EngineError> {
+        let de = &mut serde_json::Deserializer::from_slice(bytes);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let field = match path.as_str() {
+                "." | "?" => "body".to_string(),
+                _ => path,
+            };
+            invalid(field, e.into_inner().to_string())
+        })
+    }
+
+    pub(crate) fn into_request(self, budget: &ImageBudget<'_>) -> Result<ActRequest, EngineError> {
+        let images = decode_images(self.images, budget, |img, field| {
             Ok(EncodedImage {
                 encoding: ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?,
                 height: img.height,
@@ -259,17 +272,20 @@ async fn act(
     headers: HeaderMap,
     body: Bytes,
 ) -> Result<Response, EngineError> {
+    let call = Call {
+        session: Some(&id),
+        ..Call::default()
+    };
     if !is_msgpack(&headers) {
-        let served = serve_act(&app, Transport::Http, Some(&id), None, || {
-            let body = serde_json::from_slice::<ActBody>(&body)
-                .map_err(|err| invalid("body", err.to_string()))?;
-            Ok((body.into_request()?, ()))
+        let served = serve_act(&app, Transport::Http, call, move |budget| {
+            Ok((ActBody::parse(&body)?.into_request(budget)?, ()))
         })
         .await?;
         return Ok(Json(ActReply::new(served.response, served.decode)).into_response());
     }
-    let served = serve_act(&app, Transport::Http, Some(&id), None, || {
-        app.openpi.request(&msgpack::decode(&body)?)
+    let openpi = app.openpi.clone();
+    let served = serve_act(&app, Transport::Http, call, move |_| {
+        openpi.request(&msgpack::decode(&body)?)
     })
     .await?;
     let mut reply = openpi::result(&served.response, served.extra, served.elapsed_ms(), None);
@@ -316,6 +332,34 @@ async fn require_key(State(app): State<AppState>, req: Request, next: Next) -> R
     next.run(req).await
 }
 
+/// Every error answer is JSON (`{"error": "..."}`), also those axum writes itself: an
+/// unknown route, a wrong method, a body over the cap, a path segment it cannot read.
+async fn json_errors(req: Request, next: Next) -> Response {
+    let resp = next.run(req).await;
+    let status = resp.status();
+    let is_json = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
+    }
+    // axum's own rejection texts are short; anything longer is cut, not buffered.
+    let text = match axum::body::to_bytes(resp.into_body(), 4096).await {
+        Ok(b) => String::from_utf8_lossy(&b).trim().to_string(),
+        Err(_) => String::new(),
+    };
+    let message = match text.is_empty() {
+        true => status
+            .canonical_reason()
+            .unwrap_or("error")
+            .to_ascii_lowercase(),
+        false => text,
+    };
+    (status, Json(serde_json::json!({ "error": message }))).into_response()
+}
+
 /// The HTTP routes over `app.engine`, the openpi websocket on `/` among them. Health,
 /// readiness and metrics stay open.
 pub fn router(app: AppState) -> Router {
@@ -331,6 +375,8 @@ pub fn router(app: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(prometheus))
         .merge(api)
+        .fallback(|| async { (StatusCode::NOT_FOUND, "no such route") })
         .layer(DefaultBodyLimit::max(app.max_request_bytes))
+        .layer(middleware::from_fn(json_errors))
         .with_state(app)
 }

@@ -8,6 +8,7 @@ use crate::engine::Engine;
 use crate::metrics::Metrics;
 
 mod act;
+pub use act::DecodePool;
 pub mod auth;
 pub mod convert;
 pub mod grpc;
@@ -29,6 +30,12 @@ pub struct AppState {
     pub max_request_bytes: usize,
     /// This server's Prometheus registry (`/metrics`).
     pub metrics: Metrics,
+    /// Where requests are decoded.
+    pub decode: DecodePool,
+    /// Decoded bytes of one request's images, at most (checked before decoding).
+    pub max_decoded_bytes: usize,
+    /// How long an openpi websocket request waits for room in a full queue.
+    pub ws_queue_wait: std::time::Duration,
 }
 
 /// A duration in milliseconds, as every transport reports timings.

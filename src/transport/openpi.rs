@@ -269,6 +269,7 @@ pub fn result(
         ),
         ("server_timing", Value::Map(server)),
         ("chunk_index", Value::from(o.chunk_index)),
+        ("prompt_truncated", Value::from(o.prompt_truncated)),
         (
             "reuse",
             str_map([

@@ -7,8 +7,9 @@ use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use std::time::Instant;
 
-use super::act::serve_act;
+use super::act::{serve_act, Call};
 use super::{auth, convert::invalid, msgpack, openpi, AppState};
 use crate::engine::EngineError;
 use crate::metrics::Transport;
@@ -91,24 +92,36 @@ async fn connection(app: AppState, mut socket: WebSocket) {
             return fail(&mut socket, &e).await;
         }
     };
+    // While the connection is open the TTL leaves its session alone, however long the
+    // robot pauses between observations.
+    let hold = engine.sessions().hold(&session);
     let meta = msgpack::encode(&openpi::metadata(&engine.backend().metadata()));
     if socket.send(Message::Binary(meta.into())).await.is_ok() {
         serve_loop(&app, &mut socket, &session).await;
     }
+    drop(hold);
     // The session lives as long as its connection; its cache is freed at once.
     let _ = engine.close_session(&session);
 }
+
+/// A frame read from the client, or the error reading it.
+type Frame = Result<Message, axum::Error>;
 
 async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
     let engine = &app.engine;
     let mut stopping = std::pin::pin!(engine.stopping());
     let mut prev_total_ms = None;
+    // A frame the client sent while its previous observation was being served.
+    let mut ahead: Option<Frame> = None;
     loop {
-        let msg = tokio::select! {
-            msg = socket.recv() => msg,
-            _ = &mut stopping => {
-                return close(socket, GOING_AWAY, "server shutting down").await;
-            }
+        let msg = match ahead.take() {
+            Some(frame) => Some(frame),
+            None => tokio::select! {
+                msg = socket.recv() => msg,
+                _ = &mut stopping => {
+                    return close(socket, GOING_AWAY, "server shutting down").await;
+                }
+            },
         };
         let bytes = match msg {
             None | Some(Ok(Message::Close(_))) => return,
@@ -129,10 +142,29 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
                 return fail(socket, &err).await;
             }
         };
-        let served = serve_act(app, Transport::Ws, Some(session), None, || {
-            app.openpi.request(&msgpack::decode(&bytes)?)
-        })
-        .await;
+        let openpi = app.openpi.clone();
+        let call = Call {
+            session: Some(session),
+            deadline: None,
+            room_until: Some(Instant::now() + app.ws_queue_wait),
+        };
+        let act = serve_act(app, Transport::Ws, call, move |_| {
+            openpi.request(&msgpack::decode(&bytes)?)
+        });
+        let mut act = std::pin::pin!(act);
+        // The socket is read while the request waits, so a client that hangs up takes
+        // its request with it: dropping `act` drops it before it reaches the model.
+        let served = loop {
+            tokio::select! {
+                served = &mut act => break served,
+                frame = socket.recv(), if ahead.is_none() => match frame {
+                    None | Some(Ok(Message::Close(_))) => return,
+                    Some(Err(e)) if client_gone(&e) => return,
+                    Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
+                    Some(frame) => ahead = Some(frame),
+                },
+            }
+        };
         let served = match served {
             Ok(s) => s,
             Err(err) => return fail(socket, &err).await,
