@@ -169,7 +169,10 @@ impl Engine {
                 message: m,
             })?;
         }
-        let (tx, rx) = sync_channel::<Job>(config.queue_depth);
+        // Admission bounds the requests; the channel holds every admitted one, so it is
+        // never what refuses a request (a worker may not have taken its last job yet when
+        // the permit of the request before is released).
+        let (tx, rx) = sync_channel::<Job>(config.queue_depth + config.workers);
         let rx = Arc::new(Mutex::new(rx));
         let queued = Arc::new(AtomicUsize::new(0));
         let workers = (0..config.workers)

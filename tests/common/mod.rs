@@ -2,6 +2,8 @@
 //! by the transport tests.
 #![allow(dead_code)]
 
+pub mod openpi;
+
 use clap::Parser;
 use std::net::SocketAddr;
 use std::sync::Arc;

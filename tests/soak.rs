@@ -1,0 +1,186 @@
+//! A bounded soak: 16 sessions over the openpi websocket, HTTP and gRPC for 20 s on the
+//! `tiny` model. No request may fail, every session's chunk indices run 0, 1, 2, … with
+//! no gap or restart, and the process's resident memory may grow by at most
+//! `RSS_GROWTH_BOUND` over the soak and `RSS_STEADY_BOUND` over its last three quarters,
+//! once every session has its cache (its own test binary, so the memory is this test's).
+
+mod common;
+
+use base64::Engine as _;
+use common::openpi::*;
+use common::TestServer;
+use std::time::{Duration, Instant};
+use vla_serve::transport::grpc::pb;
+
+const SOAK: Duration = Duration::from_secs(20);
+/// Caches are bounded per session and the sessions are fixed, so after warm-up memory
+/// should stay flat; the bound leaves room for allocator noise, not for a leak of a few
+/// kilobytes per request (thousands of requests run).
+const RSS_GROWTH_BOUND: u64 = 48 << 20;
+/// With every session and connection set up, a quarter into the soak.
+const RSS_STEADY_BOUND: u64 = 16 << 20;
+
+fn rss() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb * 1024
+}
+
+/// Asserts that `chunks` is 0, 1, 2, …
+fn contiguous(who: &str, chunks: &[u64]) {
+    assert!(chunks.len() > 10, "{who}: only {} chunks", chunks.len());
+    for (i, &c) in chunks.iter().enumerate() {
+        assert_eq!(c, i as u64, "{who}: chunk {i} has index {c}: {chunks:?}");
+    }
+}
+
+fn http_session(base: String, id: String, until: Instant) -> Vec<u64> {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let url = format!("{base}/v1/sessions/{id}/act");
+    let mut chunks = Vec::new();
+    let mut frame = 0u8;
+    while Instant::now() < until {
+        frame = frame.wrapping_add(1);
+        let data = base64::engine::general_purpose::STANDARD.encode(vec![frame; 32 * 32 * 3]);
+        let body = serde_json::json!({
+            "images": {"base_0_rgb": {"height": 32, "width": 32, "data": data}},
+            "state": [0.1], "prompt": "soak",
+        });
+        let mut r = agent
+            .post(&url)
+            .header("content-type", "application/json")
+            .send(body.to_string())
+            .unwrap();
+        let text = r.body_mut().read_to_string().unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{id}: {text}");
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        chunks.push(v["chunk_index"].as_u64().unwrap());
+    }
+    chunks
+}
+
+async fn grpc_session(addr: String, id: String, until: Instant) -> Vec<u64> {
+    let mut c = pb::policy_service_client::PolicyServiceClient::connect(addr)
+        .await
+        .unwrap();
+    let mut chunks = Vec::new();
+    let mut frame = 0u8;
+    while Instant::now() < until {
+        frame = frame.wrapping_add(1);
+        let img = pb::Image {
+            height: 32,
+            width: 32,
+            encoding: 0,
+            data: vec![frame; 32 * 32 * 3],
+        };
+        let obs = pb::Observation {
+            images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
+            state: vec![0.1],
+            prompt: "soak".into(),
+        };
+        let r = c
+            .act(pb::ActRequest {
+                session_id: id.clone(),
+                observation: Some(obs),
+                ..Default::default()
+            })
+            .await
+            .unwrap_or_else(|e| panic!("{id}: {e}"));
+        chunks.push(r.into_inner().chunk_index);
+    }
+    chunks
+}
+
+async fn ws_session(s: &TestServer, until: Instant) -> Vec<u64> {
+    let mut ws = connect(s, None).await.unwrap();
+    binary(&mut ws).await;
+    let mut chunks = Vec::new();
+    let mut frame = 0u8;
+    while Instant::now() < until {
+        frame = frame.wrapping_add(1);
+        let reply = infer(&mut ws, &libero(frame)).await;
+        chunks.push(get(&reply, "chunk_index").as_u64().unwrap());
+    }
+    chunks
+}
+
+#[test]
+fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
+    let s = TestServer::start(&["--max-request-bytes", "1000000"]);
+    let warm = Instant::now() + Duration::from_secs(2);
+    let _ = http_session(s.base(), "warm-up".into(), warm);
+    let before = rss();
+    let until = Instant::now() + SOAK;
+    let steady = std::thread::spawn(move || {
+        std::thread::sleep(SOAK / 4);
+        rss()
+    });
+    let http: Vec<_> = (0..5)
+        .map(|i| {
+            let (base, id) = (s.base(), format!("http-{i}"));
+            std::thread::spawn(move || http_session(base, id, until))
+        })
+        .collect();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (grpc, ws) = rt.block_on(async {
+        let grpc: Vec<_> = (0..5)
+            .map(|i| {
+                let addr = format!("http://{}", s.grpc);
+                tokio::spawn(grpc_session(addr, format!("grpc-{i}"), until))
+            })
+            .collect();
+        let ws = futures_util::future::join_all((0..6).map(|_| ws_session(&s, until))).await;
+        let mut done = Vec::new();
+        for g in grpc {
+            done.push(g.await.unwrap());
+        }
+        (done, ws)
+    });
+    let mut requests = 0;
+    for (i, h) in http.into_iter().enumerate() {
+        let chunks = h.join().unwrap();
+        requests += chunks.len();
+        contiguous(&format!("http-{i}"), &chunks);
+    }
+    for (i, chunks) in grpc.iter().enumerate() {
+        requests += chunks.len();
+        contiguous(&format!("grpc-{i}"), chunks);
+    }
+    for (i, chunks) in ws.iter().enumerate() {
+        requests += chunks.len();
+        contiguous(&format!("ws-{i}"), chunks);
+    }
+    let after = rss();
+    let steady = steady.join().unwrap();
+    eprintln!(
+        "soak: {requests} requests in {SOAK:?} over 16 sessions; RSS {} MB before, {} MB a \
+         quarter in, {} MB after",
+        before >> 20,
+        steady >> 20,
+        after >> 20
+    );
+    let grew = after.saturating_sub(before);
+    assert!(grew < RSS_GROWTH_BOUND, "RSS grew by {} MB", grew >> 20);
+    let drift = after.saturating_sub(steady);
+    assert!(
+        drift < RSS_STEADY_BOUND,
+        "RSS grew by {} MB once steady",
+        drift >> 20
+    );
+    assert_eq!(
+        s.engine.stats().store.sessions,
+        1 + 10,
+        "warm-up, HTTP and gRPC remain"
+    );
+}
