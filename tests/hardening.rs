@@ -242,7 +242,7 @@ fn every_error_is_json_naming_the_field() {
 }
 
 #[test]
-fn a_zero_size_openpi_image_names_the_clients_key() {
+fn openpi_errors_name_the_clients_key() {
     let s = TestServer::start(&["--max-request-bytes", "1000000"]);
     rt().block_on(async {
         let mut ws = connect(&s, None).await.unwrap();
@@ -254,6 +254,18 @@ fn a_zero_size_openpi_image_names_the_clients_key() {
         ws.send(Message::Binary(pack(&obs).into())).await.unwrap();
         match ws.next().await.unwrap().unwrap() {
             Message::Text(t) => assert!(t.contains("observation/image.shape"), "{t}"),
+            other => panic!("expected the error text, got {other:?}"),
+        }
+        // An error the model finds is named by the client's key too.
+        let mut ws = connect(&s, None).await.unwrap();
+        binary(&mut ws).await;
+        let obs = map(vec![
+            ("observation/image", nd("|u1", &[4, 4, 3], vec![0; 48])),
+            ("observation/state", nd("<f8", &[40], vec![0; 320])),
+        ]);
+        ws.send(Message::Binary(pack(&obs).into())).await.unwrap();
+        match ws.next().await.unwrap().unwrap() {
+            Message::Text(t) => assert!(t.starts_with("invalid observation/state:"), "{t}"),
             other => panic!("expected the error text, got {other:?}"),
         }
     });

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::convert::ImageBudget;
+use super::openpi::OpenpiRequest;
 use super::AppState;
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::metrics::Transport;
@@ -55,6 +56,22 @@ pub(crate) struct Call<'a> {
     pub room_until: Option<Instant>,
 }
 
+/// What a parser returns beside the request. The engine's errors name the model's
+/// fields; a transport whose clients use other names renames them here.
+pub(crate) trait Extra: Send + 'static {
+    fn client_error(&self, err: EngineError) -> EngineError {
+        err
+    }
+}
+
+impl Extra for () {}
+
+impl Extra for OpenpiRequest {
+    fn client_error(&self, err: EngineError) -> EngineError {
+        self.in_client_keys(err)
+    }
+}
+
 /// A served Act with what a transport needs to write its reply.
 pub(crate) struct Served<T> {
     pub response: ActResponse,
@@ -70,7 +87,7 @@ pub(crate) struct Served<T> {
 /// pool, given the images' budget (its time is the `decode` stage; an error is counted as
 /// a refusal), the engine serves it as `call` says, bounded by the call's deadline, and
 /// the metrics record the result.
-pub(crate) async fn serve_act<T: Send + 'static>(
+pub(crate) async fn serve_act<T: Extra>(
     app: &AppState,
     transport: Transport,
     call: Call<'_>,
@@ -113,7 +130,7 @@ pub(crate) async fn serve_act<T: Send + 'static>(
     };
     app.metrics.record_act(transport, decode, &result);
     Ok(Served {
-        response: result?,
+        response: result.map_err(|e| extra.client_error(e))?,
         decode,
         received,
         extra,

@@ -288,7 +288,12 @@ async fn act(
         openpi.request(&msgpack::decode(&body)?)
     })
     .await?;
-    let mut reply = openpi::result(&served.response, served.extra, served.elapsed_ms(), None);
+    let mut reply = openpi::result(
+        &served.response,
+        served.extra.action_dim,
+        served.elapsed_ms(),
+        None,
+    );
     if let rmpv::Value::Map(m) = &mut reply {
         m.push((
             "session_id".into(),

@@ -101,6 +101,34 @@ impl Default for MappingOptions {
     }
 }
 
+/// What an answer to one openpi observation needs beside the request.
+#[derive(Debug, Clone)]
+pub struct OpenpiRequest {
+    /// Actions are trimmed to this many dims (the embodiment's).
+    pub action_dim: usize,
+    /// (the model's field, the client's key it came from): `images.base_0_rgb` from
+    /// `observation/image`, `state` from `observation/state`.
+    keys: Vec<(String, String)>,
+}
+
+impl OpenpiRequest {
+    /// `err` with its field named by the client's key, as the robot script wrote it
+    /// (`observation/image.shape` rather than the model's `images.base_0_rgb.shape`).
+    pub fn in_client_keys(&self, err: EngineError) -> EngineError {
+        let EngineError::InvalidInput { field, message } = err else {
+            return err;
+        };
+        let renamed = self.keys.iter().find_map(|(model, client)| {
+            let rest = field.strip_prefix(model.as_str())?;
+            (rest.is_empty() || rest.starts_with(['.', '['])).then(|| format!("{client}{rest}"))
+        });
+        EngineError::InvalidInput {
+            field: renamed.unwrap_or(field),
+            message,
+        }
+    }
+}
+
 /// How openpi observation dicts map onto the model.
 #[derive(Debug, Clone)]
 pub struct OpenpiMapping {
@@ -161,8 +189,8 @@ impl OpenpiMapping {
         Ok(Self { layouts })
     }
 
-    /// An openpi observation dict to an Act request, and the action dim to answer with.
-    pub fn request(&self, obs: &Value) -> Result<(ActRequest, usize), EngineError> {
+    /// An openpi observation dict to an Act request, and how to answer it.
+    pub fn request(&self, obs: &Value) -> Result<(ActRequest, OpenpiRequest), EngineError> {
         if !matches!(obs, Value::Map(_)) || msgpack::is_ndarray(obs) {
             return Err(invalid("observation", "expected a map of observation keys"));
         }
@@ -175,11 +203,22 @@ impl OpenpiMapping {
             .find(|l| l.cameras.iter().any(|(k, _)| get(k).is_some()))
             .ok_or_else(|| self.no_camera(&flat))?;
         let mut images = Vec::new();
+        let mut keys = Vec::new();
         for (key, camera) in &layout.cameras {
             let Some(v) = get(key) else { continue };
             let arr = msgpack::ndarray(v, key)?;
             let (h, w, data) = arr.view(key)?.to_rgb8(key)?;
             images.push((camera.clone(), h, w, data));
+            keys.push((format!("images.{camera}"), key.clone()));
+        }
+        let state_keys: Vec<&str> = layout
+            .state
+            .iter()
+            .filter(|k| get(k).is_some())
+            .map(String::as_str)
+            .collect();
+        if !state_keys.is_empty() {
+            keys.push(("state".into(), state_keys.join(" + ")));
         }
         let mut state = Vec::new();
         for key in &layout.state {
@@ -206,7 +245,11 @@ impl OpenpiMapping {
             reuse: Default::default(),
             llm_reuse: None,
         };
-        Ok((req, layout.action_dim))
+        let answer = OpenpiRequest {
+            action_dim: layout.action_dim,
+            keys,
+        };
+        Ok((req, answer))
     }
 
     fn no_camera(&self, flat: &[(String, &Value)]) -> EngineError {
@@ -356,7 +399,8 @@ mod tests {
             ("observation/state", f32_array(&[1.0; 8], &[8])),
             ("prompt", Value::from("pick up the bowl")),
         ]);
-        let (req, dim) = auto().request(&libero).unwrap();
+        let (req, answer) = auto().request(&libero).unwrap();
+        let dim = answer.action_dim;
         let cams: Vec<_> = req
             .observation
             .images
@@ -372,7 +416,8 @@ mod tests {
             ("observation/joint_position", f32_array(&[0.5; 7], &[7])),
             ("observation/gripper_position", f32_array(&[1.0], &[1])),
         ]);
-        let (req, dim) = auto().request(&droid).unwrap();
+        let (req, answer) = auto().request(&droid).unwrap();
+        let dim = answer.action_dim;
         assert_eq!(req.observation.images[0].0, "base_0_rgb");
         assert_eq!(
             req.observation.state,
@@ -391,13 +436,39 @@ mod tests {
             ),
             ("state", f32_array(&[0.0; 14], &[14])),
         ]);
-        let (req, dim) = auto().request(&aloha).unwrap();
+        let (req, answer) = auto().request(&aloha).unwrap();
+        let dim = answer.action_dim;
         assert_eq!(req.observation.images.len(), 1);
         assert_eq!(req.observation.images[0].1, 4);
         assert_eq!(
             dim, 8,
             "trimmed to the model's dim when the layout's is larger"
         );
+    }
+
+    #[test]
+    fn model_errors_are_named_by_the_clients_keys() {
+        let droid = str_map([
+            ("observation/exterior_image_1_left", img(&[4, 4, 3])),
+            ("observation/joint_position", f32_array(&[0.5; 7], &[7])),
+            ("observation/gripper_position", f32_array(&[1.0], &[1])),
+        ]);
+        let (_, answer) = auto().request(&droid).unwrap();
+        let field = |model: &str| match answer.in_client_keys(invalid(model, "bad")) {
+            EngineError::InvalidInput { field, .. } => field,
+            other => panic!("{other}"),
+        };
+        assert_eq!(
+            field("images.base_0_rgb.height"),
+            "observation/exterior_image_1_left.height"
+        );
+        assert_eq!(
+            field("state[3]"),
+            "observation/joint_position + observation/gripper_position[3]"
+        );
+        // Not a prefix match on a longer name, and other fields stay as they are.
+        assert_eq!(field("images.base_0_rgbx"), "images.base_0_rgbx");
+        assert_eq!(field("prompt"), "prompt");
     }
 
     #[test]
@@ -413,7 +484,8 @@ mod tests {
             ("front", img(&[2, 2, 3])),
             ("joints", f32_array(&[1.0, 2.0], &[2])),
         ]);
-        let (req, dim) = m.request(&obs).unwrap();
+        let (req, answer) = m.request(&obs).unwrap();
+        let dim = answer.action_dim;
         assert_eq!(req.observation.images[0].0, "left_wrist_0_rgb");
         assert_eq!((req.observation.state.len(), dim), (2, 6));
 

@@ -170,7 +170,12 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
             Err(err) => return fail(socket, &err).await,
         };
         let infer_ms = served.elapsed_ms();
-        let reply = openpi::result(&served.response, served.extra, infer_ms, prev_total_ms);
+        let reply = openpi::result(
+            &served.response,
+            served.extra.action_dim,
+            infer_ms,
+            prev_total_ms,
+        );
         if socket
             .send(Message::Binary(msgpack::encode(&reply).into()))
             .await
