@@ -379,3 +379,46 @@ fn small_bodies_that_decode_to_gigabytes_are_refused_before_decoding() {
     // Still serving.
     assert_eq!(post(&act, &observation().to_string()).0, 200);
 }
+
+#[test]
+fn an_open_grpc_stream_keeps_its_session_through_the_ttl() {
+    use vla_serve::transport::grpc::pb;
+    let s = TestServer::start(&["--session-ttl-secs", "0"]);
+    rt().block_on(async {
+        let mut c =
+            pb::policy_service_client::PolicyServiceClient::connect(format!("http://{}", s.grpc))
+                .await
+                .unwrap();
+        let act = || {
+            let img = pb::Image {
+                height: 8,
+                width: 8,
+                encoding: 0,
+                data: vec![3; 192],
+            };
+            pb::ActRequest {
+                session_id: "streamed".into(),
+                observation: Some(pb::Observation {
+                    images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let mut replies = c
+            .stream_act(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        tx.send(act()).await.unwrap();
+        assert_eq!(replies.message().await.unwrap().unwrap().chunk_index, 0);
+        // An HTTP session left idle is swept: the sweeper has run since the first chunk.
+        let url = format!("{}/v1/sessions/idle/act", s.base());
+        assert_eq!(post(&url, &observation().to_string()).0, 200);
+        let ttl = "vla_sessions_evicted_total{reason=\"ttl\"}";
+        wait_for("a TTL sweep", || metric(&s, ttl) >= 1.0);
+        tx.send(act()).await.unwrap();
+        assert_eq!(replies.message().await.unwrap().unwrap().chunk_index, 1);
+    });
+}
