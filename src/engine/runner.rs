@@ -264,7 +264,7 @@ impl Engine {
                 backend.infer(&mut guard.state, &obs, &opts)
             }));
             let result = match result {
-                Ok(r) => r.map_err(EngineError::from),
+                Ok(r) => r.map_err(EngineError::from).and_then(finite_actions),
                 Err(_) => {
                     guard.state.clear();
                     Err(EngineError::Internal(
@@ -331,6 +331,23 @@ impl Engine {
             }
         }
         drained
+    }
+}
+
+/// A state large enough to overflow the model's arithmetic gives NaN or infinite actions
+/// (a JSON reply would write them as null); no robot should be sent those. The state is
+/// the one unbounded input, so the error names it.
+fn finite_actions(output: InferOutput) -> Result<InferOutput, EngineError> {
+    match output.actions.iter().position(|a| !a.is_finite()) {
+        None => Ok(output),
+        Some(i) => Err(EngineError::InvalidInput {
+            field: "state".into(),
+            message: format!(
+                "the model's actions are not finite (action {i} is {}); the state is \
+                 outside the range the model computes in",
+                output.actions[i]
+            ),
+        }),
     }
 }
 

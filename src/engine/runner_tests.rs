@@ -385,3 +385,24 @@ fn a_reuse_override_reads_the_same_from_every_transport() {
         }
     }
 }
+
+/// Found by the transport property tests: a finite state this large overflows the tiny
+/// model's arithmetic, and the engine answered with NaN actions (written as `null` in a
+/// JSON reply). It is now an input error naming the state.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_state_that_overflows_the_model_is_refused_not_answered_with_nan() {
+    let e = tiny_engine(SessionLimits::default());
+    let mut req = frames_request(3);
+    req.observation.state = vec![3e38; 8];
+    match e.act(Some("a"), req, None).await {
+        Err(EngineError::InvalidInput { field, message }) => {
+            assert_eq!(field, "state");
+            assert!(message.contains("not finite"), "{message}");
+        }
+        Err(other) => panic!("not an input error: {other}"),
+        Ok(r) => panic!("answered with actions {:?}", &r.output.actions[..4]),
+    }
+    // The session serves its next request.
+    let next = e.act(Some("a"), frames_request(3), None).await.unwrap();
+    assert!(next.output.actions.iter().all(|a| a.is_finite()));
+}
