@@ -151,7 +151,7 @@ fn sampler(o: Option<pb::SamplerOverride>) -> Result<Option<Sampler>, EngineErro
     }
 }
 
-fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
+pub(crate) fn act_request(msg: pb::ActRequest) -> Result<ActRequest, EngineError> {
     let obs = msg
         .observation
         .ok_or_else(|| invalid("observation", "missing"))?;

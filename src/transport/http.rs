@@ -82,7 +82,7 @@ pub struct ActBody {
 }
 
 impl ActBody {
-    fn into_request(self) -> Result<ActRequest, EngineError> {
+    pub(crate) fn into_request(self) -> Result<ActRequest, EngineError> {
         let images = decode_images(self.images, |img, field| {
             Ok(EncodedImage {
                 encoding: ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?,

@@ -17,6 +17,9 @@ pub mod msgpack;
 pub mod openpi;
 mod websocket;
 
+#[cfg(test)]
+mod fuzz_tests;
+
 /// What every handler of a transport needs.
 #[derive(Clone)]
 pub struct AppState {
