@@ -3,7 +3,7 @@
 use anyhow::Context;
 use std::path::PathBuf;
 
-use crate::model::cpu::IsaChoice;
+use crate::model::cpu::{IsaChoice, Kernels};
 use crate::model::{policy::default_device, LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -27,12 +27,17 @@ pub struct ModelArgs {
     /// matmuls always take the CPU's best).
     #[arg(long, env = "VLA_CPU_ISA", default_value = "auto")]
     pub cpu_isa: IsaChoice,
+    /// `fast`: the CPU kernels; `generic`: candle's ops for every stage, the code a GPU
+    /// runs (slower on the CPU; to check that path without a GPU).
+    #[arg(long, env = "VLA_KERNELS", value_enum, default_value = "fast")]
+    pub kernels: Kernels,
 }
 
 impl ModelArgs {
     /// Loads the model on the default device (CUDA 0 when present, else the CPU).
     pub fn load(&self) -> anyhow::Result<Policy> {
         crate::model::cpu::isa::set_limit(self.cpu_isa);
+        crate::model::cpu::set_kernels(self.kernels);
         let opts = LoadOptions {
             adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),

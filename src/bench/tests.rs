@@ -8,6 +8,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             tokenizer: None,
             adapter: None,
             cpu_isa: Default::default(),
+            kernels: crate::model::cpu::kernels(),
         },
         acts: 4,
         warmup: 1,

@@ -75,7 +75,7 @@ pub struct ActBody {
     pub seed: Option<u64>,
     /// `false` recomputes every vision token; a number in (0, 1] is this request's rho.
     #[serde(default)]
-    pub reuse: Option<serde_json::Value>,
+    pub reuse: Option<ReuseField>,
     /// Prefix-LLM token reuse for this request; the server's setting when absent.
     #[serde(default)]
     pub llm_reuse: Option<bool>,
@@ -124,21 +124,48 @@ impl ActBody {
     }
 }
 
+/// `reuse` of a JSON body as sent: `true`, `false` or a number. Read by its own visitor
+/// so that anything else (an array of a million zeros) is refused at its first byte
+/// instead of being built into a JSON value first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ReuseField {
+    Flag(bool),
+    Rho(f64),
+}
+
+impl<'de> Deserialize<'de> for ReuseField {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = ReuseField;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("true, false or a rho")
+            }
+            fn visit_bool<E>(self, v: bool) -> Result<ReuseField, E> {
+                Ok(ReuseField::Flag(v))
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<ReuseField, E> {
+                Ok(ReuseField::Rho(v))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<ReuseField, E> {
+                Ok(ReuseField::Rho(v as f64))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<ReuseField, E> {
+                Ok(ReuseField::Rho(v as f64))
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
+}
+
 /// `reuse` of a JSON body: absent or `true` keeps the server's settings, `false` turns
 /// reuse off, a number is this request's rho (in (0, 1]), as gRPC's `ReuseOverride`.
-fn reuse_override(v: Option<serde_json::Value>) -> Result<ReuseOverride, EngineError> {
+fn reuse_override(v: Option<ReuseField>) -> Result<ReuseOverride, EngineError> {
     match v {
-        None | Some(serde_json::Value::Bool(true)) => ReuseOverride::parse(true, None),
-        Some(serde_json::Value::Bool(false)) => ReuseOverride::parse(false, None),
-        // A JSON number always reads as f64; one too large for f32 becomes inf and fails
-        // the range check.
-        Some(serde_json::Value::Number(n)) => {
-            ReuseOverride::parse(true, Some(n.as_f64().unwrap_or(f64::NAN) as f32))
-        }
-        Some(other) => Err(invalid(
-            "reuse",
-            format!("expected true, false or a rho, got {other}"),
-        )),
+        None | Some(ReuseField::Flag(true)) => ReuseOverride::parse(true, None),
+        Some(ReuseField::Flag(false)) => ReuseOverride::parse(false, None),
+        // A rho too large for f32 becomes inf and fails the range check.
+        Some(ReuseField::Rho(rho)) => ReuseOverride::parse(true, Some(rho as f32)),
     }
 }
 

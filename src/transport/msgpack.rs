@@ -10,8 +10,91 @@ use crate::engine::EngineError;
 /// the bound keeps a hostile body from exhausting the stack.
 const MAX_DEPTH: usize = 32;
 
+/// Elements (values, keys, array items) a document may hold. An observation has a few
+/// dozen; the bound matters because one byte of msgpack (a nil) becomes a 32-byte
+/// `Value`, so a 16 MB body of nils would take half a gigabyte to build.
+const MAX_ELEMENTS: usize = 100_000;
+
+/// Counts the elements of `bytes` from their markers alone, without building any, and
+/// refuses a document with more than `max`.
+fn count_elements(bytes: &[u8], max: usize) -> Result<(), String> {
+    use rmp::Marker;
+    let mut at = 0usize;
+    // Elements still to read: the document, then each container's items as opened.
+    let mut pending: u64 = 1;
+    let mut seen = 0usize;
+    let take = |at: &mut usize, n: usize| -> Result<u64, String> {
+        let b = bytes
+            .get(*at..*at + n)
+            .ok_or_else(|| "ends inside a value".to_string())?;
+        *at += n;
+        Ok(b.iter().fold(0u64, |v, &x| v << 8 | x as u64))
+    };
+    while pending > 0 {
+        pending -= 1;
+        seen += 1;
+        if seen > max {
+            return Err(format!("more than {max} elements"));
+        }
+        let marker = Marker::from_u8(take(&mut at, 1)? as u8);
+        let skip = match marker {
+            Marker::FixPos(_) | Marker::FixNeg(_) | Marker::Null | Marker::True | Marker::False => {
+                0
+            }
+            Marker::U8 | Marker::I8 => 1,
+            Marker::U16 | Marker::I16 => 2,
+            Marker::U32 | Marker::I32 | Marker::F32 => 4,
+            Marker::U64 | Marker::I64 | Marker::F64 => 8,
+            Marker::FixStr(n) => n as u64,
+            Marker::Str8 | Marker::Bin8 => take(&mut at, 1)?,
+            Marker::Str16 | Marker::Bin16 => take(&mut at, 2)?,
+            Marker::Str32 | Marker::Bin32 => take(&mut at, 4)?,
+            Marker::FixExt1 => 2,
+            Marker::FixExt2 => 3,
+            Marker::FixExt4 => 5,
+            Marker::FixExt8 => 9,
+            Marker::FixExt16 => 17,
+            Marker::Ext8 => take(&mut at, 1)? + 1,
+            Marker::Ext16 => take(&mut at, 2)? + 1,
+            Marker::Ext32 => take(&mut at, 4)? + 1,
+            Marker::FixArray(n) => {
+                pending += n as u64;
+                0
+            }
+            Marker::Array16 => {
+                pending += take(&mut at, 2)?;
+                0
+            }
+            Marker::Array32 => {
+                pending += take(&mut at, 4)?;
+                0
+            }
+            Marker::FixMap(n) => {
+                pending += 2 * n as u64;
+                0
+            }
+            Marker::Map16 => {
+                pending += 2 * take(&mut at, 2)?;
+                0
+            }
+            Marker::Map32 => {
+                pending += 2 * take(&mut at, 4)?;
+                0
+            }
+            Marker::Reserved => return Err("a reserved marker (0xc1)".into()),
+        };
+        at = at
+            .checked_add(skip as usize)
+            .filter(|&end| end <= bytes.len())
+            .ok_or_else(|| "ends inside a value".to_string())?;
+    }
+    Ok(())
+}
+
 /// Decodes one msgpack document; trailing bytes are an error.
 pub fn decode(bytes: &[u8]) -> Result<Value, EngineError> {
+    count_elements(bytes, MAX_ELEMENTS)
+        .map_err(|e| invalid("body", format!("malformed msgpack: {e}")))?;
     let mut rd = bytes;
     let value = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
         .map_err(|e| invalid("body", format!("malformed msgpack: {e}")))?;
@@ -177,6 +260,36 @@ pub fn flatten<'a>(v: &'a Value, prefix: &str, out: &mut Vec<(String, &'a Value)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn element_counts_bound_what_a_body_may_build() {
+        // Every kind of value counts once; the count agrees with what rmpv decodes.
+        let doc = Value::Map(vec![
+            (Value::from("a"), Value::Array(vec![Value::Nil; 5])),
+            (Value::from("b"), Value::Binary(vec![0; 300])),
+            (Value::from("c"), Value::F64(1.5)),
+            (Value::from("d"), Value::Ext(3, vec![1, 2, 3, 4])),
+            (Value::from("e"), Value::from(-70000i64)),
+        ]);
+        let bytes = encode(&doc);
+        // The map, 5 keys, the array and its 5 items, and 4 other values.
+        assert!(count_elements(&bytes, 16).is_ok());
+        assert!(count_elements(&bytes, 15)
+            .unwrap_err()
+            .contains("more than 15"));
+        assert!(decode(&bytes).is_ok());
+        // A body of a million nils is refused before anything is built.
+        let mut nils = vec![0xdd];
+        nils.extend(1_000_000u32.to_be_bytes());
+        nils.extend(vec![0xc0; 1_000_000]);
+        let e = decode(&nils).unwrap_err().to_string();
+        assert!(e.contains("more than 100000 elements"), "{e}");
+        // Lengths that run past the end are malformed, not a panic or a huge skip.
+        assert!(count_elements(&[0xc6, 0xff, 0xff, 0xff, 0xff], 16).is_err());
+        assert!(count_elements(&[0xdf, 0xff, 0xff, 0xff, 0xff], 16).is_err());
+        assert!(count_elements(&[0xc1], 16).is_err());
+        assert!(count_elements(&[], 16).is_err());
+    }
 
     #[test]
     fn encodes_actions_byte_for_byte_as_msgpack_numpy() {

@@ -330,7 +330,7 @@ fn rows_per_task(len: usize, row_len: usize, work: Work) -> usize {
 /// Runs `f` on the f32 values of a contiguous CPU tensor, or None where candle's ops
 /// must be used.
 fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    if t.dtype() != DType::F32 {
+    if t.dtype() != DType::F32 || !super::path::fast() {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();

@@ -16,7 +16,7 @@ pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
 
 /// The f32 CPU storage behind a 2-D tensor with unit column stride: (storage, start, row stride).
 pub(crate) fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
-    if t.dtype() != DType::F32 || t.rank() != 2 {
+    if t.dtype() != DType::F32 || t.rank() != 2 || !super::path::fast() {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
@@ -35,7 +35,7 @@ pub(crate) fn f32_slice(storage: &Storage) -> &[f32] {
 }
 
 fn contiguous_values(t: &Tensor) -> Option<Vec<f32>> {
-    if t.dtype() != DType::F32 || !t.device().is_cpu() {
+    if t.dtype() != DType::F32 || !t.device().is_cpu() || !super::path::fast() {
         return None;
     }
     t.flatten_all().ok()?.to_vec1().ok()

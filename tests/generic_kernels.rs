@@ -1,0 +1,153 @@
+//! The device path on the CPU: every stage through candle's generic ops (`--kernels
+//! generic`, the code a GPU runs) against the fast CPU kernels, on `tiny`, `small` and
+//! the LeRobot pi0 / pi0.5 directories, for a full chunk then a reuse chunk on a changed
+//! frame, in both reuse modes (with and without prefix-LLM reuse) and both samplers.
+//!
+//! Tolerance: max |generic - fast| <= 1e-4 x max |fast| for the actions and the image
+//! tokens. Both paths are f32; they differ in summation order and the fast kernels'
+//! exp / tanh approximations (relative error 2e-6), which the 10 Euler steps compound to
+//! about 1e-5 at most here, while a wrong index or mask in either path is off by far more.
+//!
+//! One test, since the kernel choice is process-wide.
+
+use candle_core::{Device, Tensor};
+use std::path::PathBuf;
+use vla_serve::model::cpu::{set_kernels, Kernels};
+use vla_serve::model::{
+    InferOptions, LoadOptions, OwnedObservation, Policy, ReuseConfig, ReuseMode, ReuseState,
+    Sampler,
+};
+
+const TOLERANCE: f32 = 1e-4;
+
+fn load(name: &str) -> Policy {
+    let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot");
+    let (model, opts) = match name {
+        "tiny" | "small" => (name.to_string(), LoadOptions::default()),
+        dir => (
+            fixtures.join(dir).to_str().unwrap().to_string(),
+            LoadOptions {
+                tokenizer: Some(fixtures.join("tokenizer.json")),
+                ..Default::default()
+            },
+        ),
+    };
+    Policy::load(&model, &opts, &Device::Cpu).unwrap()
+}
+
+/// Frame `n` for every camera: a fixed pattern, the top-left quarter (whole patches at
+/// every preset's image and patch size) changed per frame.
+fn observation(policy: &Policy, n: u8) -> OwnedObservation {
+    let meta = policy.metadata();
+    let size = meta.image_size;
+    let images = meta
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(c, cam)| {
+            let mut px = vec![0u8; size * size * 3];
+            for y in 0..size {
+                for x in 0..size {
+                    for ch in 0..3 {
+                        let moving = y < size / 2 && x < size / 2;
+                        let v = (x * 7 + y * 13 + ch * 29 + c * 31) as u8;
+                        px[(y * size + x) * 3 + ch] =
+                            if moving { v.wrapping_add(n * 40) } else { v };
+                    }
+                }
+            }
+            (cam.clone(), size, size, px)
+        })
+        .collect();
+    OwnedObservation {
+        images,
+        state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
+        prompt: "pick up the cube".into(),
+    }
+}
+
+/// (actions, image tokens) of a full chunk then a reuse chunk, on the current kernels.
+fn run(policy: &Policy, opts: &InferOptions) -> Vec<(Tensor, Tensor)> {
+    let mut state = ReuseState::new();
+    (0..2)
+        .map(|n| {
+            let obs = observation(policy, n);
+            let out = policy
+                .infer(&mut state, &obs.view().unwrap(), opts)
+                .unwrap();
+            let actions = Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap();
+            (actions, out.image_tokens)
+        })
+        .collect()
+}
+
+fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
+    let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    let diff: f32 = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    diff / scale.max(1e-12)
+}
+
+#[test]
+fn the_generic_path_matches_the_fast_cpu_kernels() {
+    // The changed quarter is exactly the quarter of the tokens recomputed, so both
+    // paths pick the same tokens (with more, the extra picks would be near-ties among
+    // unchanged tokens, which rounding may order differently: a different but equally
+    // right chunk, not a gap in the device path).
+    let reuse = |mode, llm| {
+        Some(ReuseConfig {
+            rho: 0.25,
+            mode,
+            llm,
+            ..Default::default()
+        })
+    };
+    let configs = [
+        (
+            Sampler::Euler { steps: 10 },
+            reuse(ReuseMode::Attention, false),
+        ),
+        (Sampler::Euler { steps: 10 }, reuse(ReuseMode::Full, true)),
+        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
+        (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
+    ];
+    let mut worst = 0f32;
+    for model in ["tiny", "pi0", "pi05", "small"] {
+        let policy = load(model);
+        // `small` is slow in a debug build: one configuration per sampler.
+        let picked: Vec<_> = match model {
+            "small" => vec![configs[1], configs[3]],
+            _ => configs.to_vec(),
+        };
+        for (sampler, reuse) in picked {
+            let opts = InferOptions {
+                sampler,
+                reuse,
+                seed: Some(11),
+            };
+            set_kernels(Kernels::Fast);
+            let fast = run(&policy, &opts);
+            set_kernels(Kernels::Generic);
+            let generic = run(&policy, &opts);
+            for (chunk, ((fa, fi), (ga, gi))) in fast.iter().zip(&generic).enumerate() {
+                let what = format!("{model} {sampler:?} {reuse:?} chunk {chunk}");
+                let (actions, tokens) = (relative_gap(ga, fa), relative_gap(gi, fi));
+                eprintln!("{what}: {actions:e} {tokens:e}");
+                assert!(actions <= TOLERANCE, "{what}: actions off by {actions:e}");
+                assert!(
+                    tokens <= TOLERANCE,
+                    "{what}: image tokens off by {tokens:e}"
+                );
+                worst = worst.max(actions).max(tokens);
+            }
+        }
+    }
+    set_kernels(Kernels::Fast);
+    eprintln!("largest relative gap, generic vs fast: {worst:e}");
+}
