@@ -138,7 +138,6 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
             for (chunk, ((fa, fi), (ga, gi))) in fast.iter().zip(&generic).enumerate() {
                 let what = format!("{model} {sampler:?} {reuse:?} chunk {chunk}");
                 let (actions, tokens) = (relative_gap(ga, fa), relative_gap(gi, fi));
-                eprintln!("{what}: {actions:e} {tokens:e}");
                 assert!(actions <= TOLERANCE, "{what}: actions off by {actions:e}");
                 assert!(
                     tokens <= TOLERANCE,
