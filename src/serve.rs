@@ -11,6 +11,7 @@ use crate::engine::{Engine, EngineConfig, SessionLimits};
 use crate::metrics::Metrics;
 use crate::model::reuse::{DriftMetric, DriftRule};
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
+use crate::transport::listener::{self, ConnLimits};
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
 use crate::transport::{grpc, http, AppState};
 
@@ -76,6 +77,22 @@ pub struct ServeArgs {
     /// On SIGTERM / ctrl-c, in-flight requests get this long to finish.
     #[arg(long, env = "VLA_DRAIN_SECS", default_value_t = 10)]
     pub drain_secs: u64,
+    /// Seconds a client has to send a whole request head once its first byte arrived
+    /// (HTTP/1: every request; HTTP/2: the connection's setup and first request); a
+    /// connection still short of it then is closed. Fractions allowed.
+    #[arg(long, env = "VLA_HEADER_READ_TIMEOUT_SECS", default_value = "10", value_parser = positive_secs)]
+    pub header_read_timeout_secs: Duration,
+    /// Seconds a connection with no request in flight may go without a byte either way
+    /// before it is closed (keep-alives, idle gRPC channels, silent websockets). A request,
+    /// gRPC stream or websocket exchange in progress is never cut. Fractions allowed.
+    #[arg(long, env = "VLA_IDLE_TIMEOUT_SECS", default_value = "60", value_parser = positive_secs)]
+    pub idle_timeout_secs: Duration,
+    /// Open connections at most on each listener (HTTP, gRPC). At the cap a new connection
+    /// closes the one idle the longest; when none is idle it is itself closed at once.
+    /// Lowered at start to fit the open-file limit.
+    #[arg(long, env = "VLA_MAX_CONNECTIONS", default_value_t = 1024,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_connections: u32,
     /// Observation layout of openpi clients (websocket and msgpack bodies).
     #[arg(long, env = "VLA_OPENPI_LAYOUT", value_enum, default_value = "auto")]
     pub openpi_layout: Layout,
@@ -149,6 +166,15 @@ impl ServeArgs {
         })
     }
 
+    /// The connection limits of each listener, as given.
+    pub fn connection_limits(&self) -> ConnLimits {
+        ConnLimits {
+            header_read_timeout: self.header_read_timeout_secs,
+            idle_timeout: self.idle_timeout_secs,
+            max_connections: self.max_connections as usize,
+        }
+    }
+
     /// Loads the model and starts the engine.
     pub fn engine(&self) -> anyhow::Result<Arc<Engine>> {
         let policy = self.model.load()?;
@@ -158,6 +184,59 @@ impl ServeArgs {
             self.engine_config()?,
         )?))
     }
+}
+
+/// A positive, finite number of seconds.
+fn positive_secs(s: &str) -> Result<Duration, String> {
+    let secs: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if !(secs.is_finite() && secs > 0.0) {
+        return Err(format!("`{s}`: needs a positive number of seconds"));
+    }
+    Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
+}
+
+/// File descriptors kept apart from the connection caps: listeners, the runtime's
+/// epoll and wakers, model and tokenizer files, logs, and the socket accepted at the cap
+/// only to be closed.
+const RESERVED_FDS: u64 = 64;
+
+/// Raises this process's open-file soft limit to its hard limit (`rlimit`: setrlimit,
+/// capped by the OS's own per-process maximum on macOS) and returns the limit in force.
+pub fn raise_open_file_limit() -> u64 {
+    let before = rlimit::getrlimit(rlimit::Resource::NOFILE).map(|(soft, _)| soft);
+    match rlimit::increase_nofile_limit(u64::MAX) {
+        Ok(limit) => {
+            tracing::info!(
+                open_files = limit,
+                was = before.unwrap_or(limit),
+                "open-file limit"
+            );
+            limit
+        }
+        Err(e) => {
+            let limit = before.unwrap_or(1024);
+            tracing::warn!(error = %e, open_files = limit, "could not raise the open-file limit");
+            limit
+        }
+    }
+}
+
+/// `limits` with the per-listener cap lowered, if need be, so that both listeners at
+/// their caps stay within `open_files` (less [`RESERVED_FDS`]): at the process's file
+/// limit, accept fails and every client, good or not, waits in the listen backlog.
+pub fn fit_open_files(mut limits: ConnLimits, open_files: u64) -> ConnLimits {
+    let room = (open_files.saturating_sub(RESERVED_FDS) / 2).max(1);
+    let room = usize::try_from(room).unwrap_or(usize::MAX);
+    if limits.max_connections > room {
+        tracing::warn!(
+            requested = limits.max_connections,
+            max_connections = room,
+            open_files,
+            "connection cap lowered to fit the open-file limit"
+        );
+        limits.max_connections = room;
+    }
+    limits
 }
 
 /// Drops idle sessions every few seconds.
@@ -190,14 +269,16 @@ fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()> + S
     })
 }
 
-/// Serves HTTP (with the openpi websocket) and gRPC on the given listeners until
-/// `shutdown` resolves; then readiness and gRPC health go false, in-flight requests get
-/// `drain` to finish, open streams and websockets close, and the future returns.
+/// Serves HTTP (with the openpi websocket) and gRPC on the given listeners, each under
+/// `limits`, until `shutdown` resolves; then readiness and gRPC health go false,
+/// in-flight requests get `drain` to finish, open streams and websockets close, and the
+/// future returns.
 pub async fn serve(
     app: AppState,
     http_listener: tokio::net::TcpListener,
     grpc_listener: tokio::net::TcpListener,
     drain: Duration,
+    limits: ConnLimits,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let engine = app.engine.clone();
@@ -219,10 +300,8 @@ pub async fn serve(
             let _ = rx.wait_for(|d| *d).await;
         }
     };
-    let http_server = axum::serve(http_listener, http_app).with_graceful_shutdown(stopped());
-    let grpc_server = axum::serve(grpc_listener, grpc_app).with_graceful_shutdown(stopped());
-    let http_task = tokio::spawn(async move { http_server.await });
-    let grpc_task = tokio::spawn(async move { grpc_server.await });
+    let http_task = tokio::spawn(listener::serve(http_listener, http_app, limits, stopped()));
+    let grpc_task = tokio::spawn(listener::serve(grpc_listener, grpc_app, limits, stopped()));
     shutdown.await;
     tracing::info!("shutting down: draining in-flight requests");
     for name in ["", grpc::SERVICE_NAME] {
@@ -264,6 +343,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
+        let open_files = raise_open_file_limit();
+        let limits = fit_open_files(args.connection_limits(), open_files);
         let engine = args.engine()?;
         let app = args.app_state(engine)?;
         let shutdown = shutdown_signal()?;
@@ -272,7 +353,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         tracing::info!("HTTP listening on {}", http_listener.local_addr()?);
         tracing::info!("gRPC listening on {}", grpc_listener.local_addr()?);
         let drain = Duration::from_secs(args.drain_secs);
-        serve(app, http_listener, grpc_listener, drain, shutdown).await
+        serve(app, http_listener, grpc_listener, drain, limits, shutdown).await
     })
 }
 
@@ -295,6 +376,41 @@ mod tests {
             assert!(arg.get_env().is_some(), "--{name} has no env var");
             flags += 1;
         }
-        assert!(flags >= 25, "only {flags} flags seen");
+        assert!(flags >= 28, "only {flags} flags seen");
+    }
+
+    #[test]
+    fn timeouts_take_positive_fractional_seconds() {
+        assert_eq!(positive_secs("0.25"), Ok(Duration::from_millis(250)));
+        assert_eq!(positive_secs("60"), Ok(Duration::from_secs(60)));
+        for bad in ["0", "-1", "nan", "inf", "", "10s", "1e300"] {
+            assert!(positive_secs(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn the_connection_cap_fits_the_open_file_limit() {
+        let limits = |max_connections| ConnLimits {
+            header_read_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            max_connections,
+        };
+        let fit = |cap, files| fit_open_files(limits(cap), files).max_connections;
+        assert_eq!(fit(1024, 1 << 20), 1024, "room to spare: unchanged");
+        assert_eq!(fit(1024, 1024), 480, "(1024 - 64) / 2 listeners");
+        assert_eq!(fit(480, 1024), 480);
+        assert_eq!(fit(1024, 10), 1, "never below one");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn the_open_file_soft_limit_is_raised_to_the_hard_limit() {
+        let limit = raise_open_file_limit();
+        let (soft, hard) = rlimit::getrlimit(rlimit::Resource::NOFILE).unwrap();
+        assert_eq!(soft, limit);
+        // macOS caps the soft limit below an unlimited hard one; elsewhere it is the hard.
+        if cfg!(target_os = "linux") {
+            assert_eq!(soft, hard);
+        }
     }
 }

@@ -210,6 +210,50 @@ fn serve_answers_then_exits_0_on_sigterm() {
     assert!(log.contains("draining"), "{log}");
 }
 
+/// Started with a soft open-file limit of 256 under a hard one of 512, the server raises
+/// the soft limit to 512, says so, and lowers its per-listener connection cap to fit.
+#[cfg(target_os = "linux")]
+#[test]
+fn serve_raises_its_open_file_limit_and_fits_the_connection_cap() {
+    use std::io::BufRead;
+    let mut child = Command::new("sh")
+        .args([
+            "-c",
+            "ulimit -S -n 256 && ulimit -H -n 512 && exec \"$0\" \"$@\"",
+        ])
+        .arg(env!("CARGO_BIN_EXE_vla-serve"))
+        .args(["serve", "--model", "tiny", "--http-addr", "127.0.0.1:0"])
+        .args(["--grpc-addr", "127.0.0.1:0", "--max-connections", "1000"])
+        .env("NO_COLOR", "1")
+        .env("RUST_LOG", "info")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut head = Vec::new();
+    for line in stderr.lines().map_while(Result::ok) {
+        let done = line.contains("HTTP listening on ");
+        head.push(line);
+        if done {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let log = head.join("\n");
+    let limit = log.lines().find(|l| l.contains("open-file limit"));
+    let limit = limit.unwrap_or_else(|| panic!("no open-file limit line:\n{log}"));
+    assert!(
+        limit.contains("open_files=512") && limit.contains("was=256"),
+        "{limit}"
+    );
+    // (512 - 64 kept for the rest) / 2 listeners.
+    assert!(
+        log.contains("connection cap lowered") && log.contains("max_connections=224"),
+        "{log}"
+    );
+}
+
 #[test]
 fn export_writes_a_model_directory_that_loads() {
     let dir = tempfile::tempdir().unwrap();

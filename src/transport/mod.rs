@@ -13,6 +13,7 @@ pub mod convert;
 pub mod grpc;
 mod grpc_codec;
 pub mod http;
+pub mod listener;
 pub mod msgpack;
 pub mod openpi;
 mod websocket;

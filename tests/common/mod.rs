@@ -62,8 +62,9 @@ impl TestServer {
         let (http, grpc) = (http_l.local_addr().unwrap(), grpc_l.local_addr().unwrap());
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let drain = std::time::Duration::from_secs(args.drain_secs);
+        let limits = args.connection_limits();
         let done = rt.spawn(async move {
-            serve::serve(app, http_l, grpc_l, drain, async {
+            serve::serve(app, http_l, grpc_l, drain, limits, async {
                 let _ = stopped.await;
             })
             .await
