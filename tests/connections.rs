@@ -373,17 +373,17 @@ fn act(session: &str, euler_steps: Option<u32>) -> pb::ActRequest {
 
 #[test]
 fn requests_streams_and_websockets_in_use_outlive_the_idle_timeout() {
-    let idle = Duration::from_millis(150);
+    let idle = Duration::from_millis(300);
     let s = TestServer::start(&[
         "--idle-timeout-secs",
-        "0.15",
+        "0.3",
         "--max-request-bytes",
         "1000000",
     ]);
     let grpc = format!("http://{}", s.grpc);
     // Slow gRPC calls (100 Euler steps), each on its own connection, queue on the one
     // model worker: the later ones wait several idle periods without a byte.
-    let blockers = 16;
+    let blockers = 32;
     let calls: Vec<_> = (0..blockers)
         .map(|i| {
             let grpc = grpc.clone();
@@ -402,30 +402,71 @@ fn requests_streams_and_websockets_in_use_outlive_the_idle_timeout() {
         assert!(Instant::now() < until, "the slow calls never queued");
         std::thread::sleep(POLL);
     }
-    // An HTTP/1.1 Act behind them, on a kept-alive connection.
-    let agent: ureq::Agent = ureq::Agent::config_builder().build().into();
+    // An HTTP/1.1 Act behind them, on a kept-alive connection...
     let base = s.base();
-    let mut r = agent
-        .post(&format!("{base}/v1/sessions"))
-        .send_empty()
-        .unwrap();
-    let body: serde_json::Value =
-        serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap();
-    let id = body["session_id"].as_str().unwrap();
-    let obs = serde_json::json!({
-        "images": {"base_0_rgb": {"height": 32, "width": 32, "data": base64_rgb()}},
-        "state": [0.1],
-        "prompt": "stack",
-        "sampler": "euler-100",
+    let http = std::thread::spawn(move || {
+        let agent: ureq::Agent = ureq::Agent::config_builder().build().into();
+        let mut r = agent
+            .post(&format!("{base}/v1/sessions"))
+            .send_empty()
+            .unwrap();
+        let body: serde_json::Value =
+            serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap();
+        let id = body["session_id"].as_str().unwrap();
+        let obs = serde_json::json!({
+            "images": {"base_0_rgb": {"height": 32, "width": 32, "data": base64_rgb()}},
+            "state": [0.1],
+            "prompt": "stack",
+            "sampler": "euler-100",
+        });
+        let started = Instant::now();
+        let status = agent
+            .post(&format!("{base}/v1/sessions/{id}/act"))
+            .header("content-type", "application/json")
+            .send(obs.to_string())
+            .unwrap()
+            .status();
+        (status, started.elapsed())
     });
-    let started = Instant::now();
-    let status = agent
-        .post(&format!("{base}/v1/sessions/{id}/act"))
-        .header("content-type", "application/json")
-        .send(obs.to_string())
-        .unwrap()
-        .status();
-    let http_wait = started.elapsed();
+    // ...and a websocket exchange: one frame, then a long wait for its actions; then a
+    // control loop with pauses shorter than the idle timeout lives on past it; left
+    // silent, it is closed.
+    rt().block_on(async {
+        let url = format!("ws://{}/", s.http);
+        let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+        ws.next().await.unwrap().unwrap(); // metadata
+        let frame = libero_frame();
+        let pause = idle / 3;
+        for pause in [Duration::ZERO, pause, pause, pause, pause, pause] {
+            tokio::time::sleep(pause).await;
+            let sent = Instant::now();
+            ws.send(Message::Binary(frame.clone().into()))
+                .await
+                .unwrap();
+            match ws.next().await {
+                Some(Ok(Message::Binary(_))) => {}
+                other => panic!("expected actions, got {other:?}"),
+            }
+            if pause.is_zero() {
+                let took = sent.elapsed();
+                assert!(took > idle * 2, "needs a longer wait: {took:?}");
+            }
+        }
+        let silent = Instant::now();
+        let end = tokio::time::timeout(PATIENCE, async {
+            loop {
+                match ws.next().await {
+                    Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
+                    other => return other,
+                }
+            }
+        })
+        .await
+        .expect("a silent websocket is closed");
+        assert!(!matches!(end, Some(Ok(Message::Binary(_)))), "{end:?}");
+        assert!(silent.elapsed() >= idle / 2, "{:?}", silent.elapsed());
+    });
+    let (status, http_wait) = http.join().unwrap();
     assert_eq!(status, 200);
     assert!(http_wait > idle * 2, "needs a longer wait: {http_wait:?}");
     let mut longest = Duration::ZERO;
@@ -450,40 +491,6 @@ fn requests_streams_and_websockets_in_use_outlive_the_idle_timeout() {
         tokio::time::sleep(idle * 2).await;
         tx.send(act("stream", None)).await.unwrap();
         assert_eq!(stream.message().await.unwrap().unwrap().chunk_index, 1);
-    });
-
-    // A websocket control loop with pauses shorter than the idle timeout lives on past
-    // it; left silent, it is closed.
-    rt().block_on(async {
-        let url = format!("ws://{}/", s.http);
-        let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
-        ws.next().await.unwrap().unwrap(); // metadata
-        let frame = libero_frame();
-        let started = Instant::now();
-        for _ in 0..4 {
-            tokio::time::sleep(idle / 2).await;
-            ws.send(Message::Binary(frame.clone().into()))
-                .await
-                .unwrap();
-            match ws.next().await {
-                Some(Ok(Message::Binary(_))) => {}
-                other => panic!("expected actions, got {other:?}"),
-            }
-        }
-        assert!(started.elapsed() > idle * 2);
-        let silent = Instant::now();
-        let end = tokio::time::timeout(PATIENCE, async {
-            loop {
-                match ws.next().await {
-                    Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
-                    other => return other,
-                }
-            }
-        })
-        .await
-        .expect("a silent websocket is closed");
-        assert!(!matches!(end, Some(Ok(Message::Binary(_)))), "{end:?}");
-        assert!(silent.elapsed() >= idle / 2, "{:?}", silent.elapsed());
     });
 }
 
