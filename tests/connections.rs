@@ -537,3 +537,26 @@ fn libero_frame() -> Vec<u8> {
     rmpv::encode::write_value(&mut out, &obs).unwrap();
     out
 }
+
+#[test]
+fn a_grpc_channel_closed_for_idleness_reconnects_on_its_next_call() {
+    let idle = Duration::from_millis(200);
+    let s = TestServer::start(&["--idle-timeout-secs", "0.2"]);
+    rt().block_on(async {
+        let mut c = PolicyServiceClient::connect(format!("http://{}", s.grpc))
+            .await
+            .unwrap();
+        assert_eq!(
+            c.act(act("idle", None))
+                .await
+                .unwrap()
+                .into_inner()
+                .chunk_index,
+            0
+        );
+        // Idle well past the timeout: the server has closed the connection under it.
+        tokio::time::sleep(idle * 4).await;
+        let again = c.act(act("idle", None)).await;
+        assert_eq!(again.unwrap().into_inner().chunk_index, 1);
+    });
+}

@@ -12,11 +12,15 @@
 //! - Idle: a connection with no request in flight and no byte either way for the idle
 //!   timeout is closed. A request is in flight from its head until its response body is
 //!   done, so a long inference, a streaming gRPC call or a websocket's upgrade is never
-//!   cut; an upgraded websocket counts its frames (and pings) as bytes.
+//!   cut. An upgraded websocket is idle by its bytes alone (frames, pings); the timer
+//!   runs only while the socket is polled and the server does not read it while it
+//!   computes a reply, which then counts as activity, so a slow exchange is not cut.
 //! - Header read: once the first byte of a request head arrives, the head must be
 //!   complete within the header-read timeout. HTTP/1 starts this timer for every request;
 //!   HTTP/2 only for the connection's first (its preface and first HEADERS), because an
-//!   HTTP/2 client sends control frames (window updates, pings) between requests.
+//!   HTTP/2 client sends control frames (window updates, pings) between requests. So an
+//!   HTTP/2 client that connects eagerly and makes its first call later than that is
+//!   disconnected and reconnects on the call.
 //! - Cap: at most `max_connections` sockets are open per listener. At the cap, the
 //!   connection that has gone longest without a request in flight is closed to make room
 //!   for the new one, so idle or stalled sockets can't lock real clients out; when every
