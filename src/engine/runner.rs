@@ -275,7 +275,7 @@ impl Engine {
         }
         let full = || {
             EngineError::Overloaded(format!(
-                "{} requests are already waiting or running",
+                "the request queue is full: {} requests are already waiting or running",
                 self.config.queue_depth + self.config.workers
             ))
         };

@@ -7,9 +7,11 @@ use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use std::time::Instant;
 
 use super::act::{serve_act, Call};
+use super::listener::ConnActivity;
 use super::{auth, convert::invalid, msgpack, openpi, AppState};
 use crate::engine::EngineError;
 use crate::metrics::Transport;
@@ -23,6 +25,7 @@ const DRAIN_LIMIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 pub async fn upgrade(
     State(app): State<AppState>,
+    activity: Option<Extension<ConnActivity>>,
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
@@ -36,7 +39,7 @@ pub async fn upgrade(
     }
     ws.max_message_size(app.max_request_bytes)
         .max_frame_size(app.max_request_bytes)
-        .on_upgrade(move |socket| connection(app, socket))
+        .on_upgrade(move |socket| connection(app, socket, activity.map(|a| a.0)))
 }
 
 async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
@@ -83,7 +86,7 @@ async fn drain_until_closed(socket: &mut WebSocket) {
     .await;
 }
 
-async fn connection(app: AppState, mut socket: WebSocket) {
+async fn connection(app: AppState, mut socket: WebSocket, activity: Option<ConnActivity>) {
     let engine = app.engine.clone();
     let session = match engine.sessions().open() {
         Ok(entry) => entry.id.clone(),
@@ -97,7 +100,7 @@ async fn connection(app: AppState, mut socket: WebSocket) {
     let hold = engine.sessions().hold(&session);
     let meta = msgpack::encode(&openpi::metadata(&engine.backend().metadata()));
     if socket.send(Message::Binary(meta.into())).await.is_ok() {
-        serve_loop(&app, &mut socket, &session).await;
+        serve_loop(&app, &mut socket, &session, activity.as_ref()).await;
     }
     drop(hold);
     // The session lives as long as its connection; its cache is freed at once.
@@ -107,7 +110,12 @@ async fn connection(app: AppState, mut socket: WebSocket) {
 /// A frame read from the client, or the error reading it.
 type Frame = Result<Message, axum::Error>;
 
-async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
+async fn serve_loop(
+    app: &AppState,
+    socket: &mut WebSocket,
+    session: &str,
+    activity: Option<&ConnActivity>,
+) {
     let engine = &app.engine;
     let mut stopping = std::pin::pin!(engine.stopping());
     let mut prev_total_ms = None;
@@ -142,6 +150,8 @@ async fn serve_loop(app: &AppState, socket: &mut WebSocket, session: &str) {
                 return fail(socket, &err).await;
             }
         };
+        // From the observation to its answer the connection is busy, however quiet.
+        let _busy = activity.map(ConnActivity::busy);
         let openpi = app.openpi.clone();
         let call = Call {
             session: Some(session),
