@@ -410,6 +410,16 @@ pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {
         .collect()
 }
 
+/// [`row_cosines`] of two [rows, width] tensors computed where they live: on a GPU only
+/// the `rows` cosines cross to the host, not both key matrices.
+pub fn row_cosines_on_device(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<f32>> {
+    let dot = (a * b)?.sum(1)?;
+    let norms = (a.sqr()?.sum(1)?.sqrt()? * b.sqr()?.sum(1)?.sqrt()?)?;
+    dot.div(&norms.clamp(1e-12f32, f32::INFINITY)?)?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1()
+}
+
 /// The rows a reuse chunk recomputes: per camera (`per_camera` consecutive cosines each),
 /// the `count` least similar tokens, as indices into all cameras' rows, camera by camera.
 pub fn select_rows(sims: &[f32], per_camera: usize, count: usize) -> Vec<u32> {
@@ -464,6 +474,28 @@ mod tests {
                 2
             ],
         }
+    }
+
+    #[test]
+    fn device_cosines_match_the_host_ones() {
+        let a: Vec<f32> = (0..40).map(|i| ((i * 7) % 11) as f32 - 5.0).collect();
+        let b: Vec<f32> = (0..40).map(|i| ((i * 3) % 13) as f32 - 6.0).collect();
+        let mut b_zero_row = b.clone();
+        b_zero_row[..8].fill(0.0);
+        let t = |v: &[f32]| Tensor::from_vec(v.to_vec(), (5, 8), &Device::Cpu).unwrap();
+        for other in [&b, &b_zero_row] {
+            let host = row_cosines(&a, other, 8);
+            let device = row_cosines_on_device(&t(&a), &t(other)).unwrap();
+            assert_eq!(host.len(), device.len());
+            for (h, d) in host.iter().zip(&device) {
+                assert!((h - d).abs() < 1e-6, "{host:?} vs {device:?}");
+            }
+        }
+        // A zero row has cosine 0 on both, not NaN.
+        assert_eq!(
+            row_cosines_on_device(&t(&a), &t(&b_zero_row)).unwrap()[0],
+            0.0
+        );
     }
 
     #[test]

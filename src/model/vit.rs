@@ -11,7 +11,7 @@ use super::cpu::attention;
 use super::cpu::kernels;
 use super::cpu::linear::{self as dense, transposed};
 use super::error::{ModelError, Result};
-use super::reuse::{row_cosines, LayerCache, ReuseMode, VitCache};
+use super::reuse::{row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache};
 use super::weights::{Weights, PROJECTOR, VISION};
 
 struct VitLayer {
@@ -262,9 +262,14 @@ impl Vit {
             Some(&layer.b_k),
             None,
         )?;
-        let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
-        let old: Vec<f32> = cache.layers[0].k.flatten_all()?.to_vec1()?;
-        Ok((x0, row_cosines(&fresh, &old, self.cfg.width)))
+        let old = &cache.layers[0].k;
+        let sims = if k1.device().is_cpu() && crate::model::cpu::path::fast() {
+            let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
+            row_cosines(&fresh, &old.flatten_all()?.to_vec1()?, self.cfg.width)
+        } else {
+            row_cosines_on_device(&k1, old)?
+        };
+        Ok((x0, sims))
     }
 
     /// A reuse chunk: recomputes the tokens `rows` (into the [C*N] rows; the same number
