@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
 """Side-by-side speed: LeRobot's PyTorch pi0 against `vla-serve bench`, in one run, on
-the `small` preset's dimensions (CPU, f32, 2 threads each).
+the `small` preset's dimensions (CPU, f32, 2 threads each), or with `--preset pi0` at
+the real pi0's, and with `--device cuda` on a GPU (a CUDA build of vla-serve runs there
+too: `cargo build --release --features cuda`).
 
 Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
 
@@ -11,7 +13,7 @@ Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
     .venv-lerobot/bin/python tests/reference/bench_lerobot.py --vla-serve target/release/vla-serve \
         [--adapter adapter.safetensors] [--rounds 3]
 
-LeRobot builds pi0 at the real pi0 sizes only, so this script shrinks it to `small`
+LeRobot builds pi0 at the real pi0 sizes only, so for `small` this script shrinks it
 (src/model/config.rs) by replacing `get_gemma_config` and the SigLIP and vocabulary sizes
 its model constructor hard-codes. Both run the same weights: `vla-serve export` writes the
 preset's seeded ones under pi0's tensor names, and LeRobot's model loads them. Timing is per stage inside LeRobot's own `sample_actions` (the ViT, the prefix
@@ -64,11 +66,18 @@ def shrink_lerobot() -> None:
     modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma.__init__ = init
 
 
+def sync(device: str) -> None:
+    """Waits for the GPU's queued work, so a clock read after it measures that work."""
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
 class StageClock:
     """Accumulates the wall time of wrapped methods during one call."""
 
-    def __init__(self) -> None:
+    def __init__(self, device: str = "cpu") -> None:
         self.t: dict[str, float] = {}
+        self.device = device
 
     def wrap(self, obj, name: str, label: str, first_only: bool = False) -> None:
         inner = getattr(obj, name)
@@ -76,8 +85,10 @@ class StageClock:
         def timed(*a, **kw):
             if first_only and label in self.t:
                 return inner(*a, **kw)
+            sync(self.device)
             start = time.perf_counter()
             out = inner(*a, **kw)
+            sync(self.device)
             self.t[label] = self.t.get(label, 0.0) + time.perf_counter() - start
             return out
 
@@ -97,8 +108,8 @@ def peak_rss_mib(pid: int) -> float:
     return 0.0
 
 
-def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise) -> tuple[dict, torch.Tensor]:
-    clock = StageClock()
+def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise, device: str = "cpu") -> tuple[dict, torch.Tensor]:
+    clock = StageClock(device)
     clock.wrap(model.paligemma_with_expert, "embed_image", "vit")
     clock.wrap(model, "embed_prefix", "embed_prefix")
     # The first forward of a call is the prefix; the later ones are expert steps.
@@ -107,9 +118,11 @@ def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise) -> t
     actions = None
     for i in range(warmup + runs):
         clock.t = {}
+        sync(device)
         start = time.perf_counter()
         with torch.inference_mode():
             actions = model.sample_actions(*inputs, noise=noise, num_steps=steps)
+        sync(device)
         total = time.perf_counter() - start
         if i >= warmup:
             vit = clock.t["vit"]
@@ -122,15 +135,17 @@ def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise) -> t
     return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}, actions
 
 
-def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
+def matmul_gflops(m: int, k: int, n: int, reps: int = 20, device: str = "cpu") -> float:
     """torch's dense matmul throughput at one shape (median of `reps`)."""
-    a, b = torch.randn(m, k), torch.randn(k, n)
+    a, b = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
     for _ in range(3):
         a @ b
     times = []
     for _ in range(reps):
+        sync(device)
         start = time.perf_counter()
         a @ b
+        sync(device)
         times.append(time.perf_counter() - start)
     return 2 * m * k * n / statistics.median(times) / 1e9
 
@@ -138,7 +153,7 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 20) -> float:
 def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, float]:
     """One `vla-serve bench` process: its JSON report and its peak RSS (MiB)."""
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
-        cmd = [args.vla_serve, "bench", "--model", "small", "--acts", str(args.runs), "--warmup", str(args.warmup),
+        cmd = [args.vla_serve, "bench", "--model", args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
                "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows]
         if args.adapter:
             cmd += ["--adapter", args.adapter]
@@ -174,36 +189,50 @@ def main() -> None:
                    help="interleaved rounds of LeRobot then vla-serve; ratios are taken within a round")
     p.add_argument("--adapter", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
     p.add_argument("--json", default=None)
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                   help="where LeRobot runs (vla-serve takes the GPU when its binary is a CUDA build)")
+    p.add_argument("--preset", default="small", choices=["small", "pi0"],
+                   help="small: LeRobot shrunk to vla-serve's small preset; pi0: the real pi0's dimensions (seeded weights)")
     args = p.parse_args()
 
-    torch.set_num_threads(2)
+    if args.device == "cpu":
+        torch.set_num_threads(2)
     torch.manual_seed(0)
-    shrink_lerobot()
+    vision, vlm, expert, vocab = dict(VISION), VLM, EXPERT, VOCAB
+    if args.preset == "small":
+        shrink_lerobot()
+    else:
+        # LeRobot's own pi0 sizes, which vla-serve's `pi0` preset shares.
+        vision = dict(hidden_size=1152, num_hidden_layers=27, intermediate_size=4304, num_attention_heads=16, patch_size=14)
+        vlm, expert = modeling_pi0.get_gemma_config("gemma_2b"), modeling_pi0.get_gemma_config("gemma_300m")
+        vocab = 257152
     cfg = PI0Config(dtype="float32", chunk_size=50, n_action_steps=50, tokenizer_max_length=MAX_TOKENS)
     model = modeling_pi0.PI0Pytorch(cfg).eval()
     with tempfile.TemporaryDirectory() as d:
-        subprocess.run([args.vla_serve, "export", "--model", "small", "--out", d], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([args.vla_serve, "export", "--model", args.preset, "--out", d], check=True, stdout=subprocess.DEVNULL)
         missing, unexpected = model.load_state_dict(load_file(f"{d}/model.safetensors"), strict=False)
     assert not unexpected, f"tensors LeRobot does not know: {unexpected}"
     assert all("lm_head" in k for k in missing), f"weights missing: {missing}"
+    model = model.to(args.device)
     params = sum(p.numel() for p in model.parameters())
     embed = model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight
-    assert embed.shape == (VOCAB, VLM.width), f"the model was not shrunk: embeddings {tuple(embed.shape)}"
+    assert embed.shape == (vocab, vlm.width), f"LeRobot's model is not at {args.preset}'s sizes: embeddings {tuple(embed.shape)}"
 
-    images = [torch.rand(1, 3, 224, 224) * 2 - 1 for _ in range(CAMERAS)]
-    masks = [torch.ones(1, dtype=torch.bool) for _ in range(CAMERAS)]
-    tokens = torch.randint(0, VOCAB, (1, MAX_TOKENS))
-    token_mask = torch.ones(1, MAX_TOKENS, dtype=torch.bool)
-    state = torch.randn(1, cfg.max_state_dim)
+    dev = args.device
+    images = [torch.rand(1, 3, 224, 224, device=dev) * 2 - 1 for _ in range(CAMERAS)]
+    masks = [torch.ones(1, dtype=torch.bool, device=dev) for _ in range(CAMERAS)]
+    tokens = torch.randint(0, vocab, (1, MAX_TOKENS), device=dev)
+    token_mask = torch.ones(1, MAX_TOKENS, dtype=torch.bool, device=dev)
+    state = torch.randn(1, cfg.max_state_dim, device=dev)
     inputs = (images, masks, tokens, token_mask, state)
-    noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim)
+    noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, device=dev)
 
     # The ViT MLP (2 images x 256 tokens), LLM gate/up (prefix of 560 tokens) and expert
     # gate/up (50 action tokens) shapes: the ones vla-serve's reference measures.
     gflops = {
-        "vit_mlp": matmul_gflops(512, VISION["hidden_size"], VISION["intermediate_size"]),
-        "llm_mlp": matmul_gflops(560, VLM.width, 2 * VLM.mlp_dim),
-        "expert_mlp": matmul_gflops(50, EXPERT.width, 2 * EXPERT.mlp_dim),
+        "vit_mlp": matmul_gflops(512, vision["hidden_size"], vision["intermediate_size"], device=dev),
+        "llm_mlp": matmul_gflops(560, vlm.width, 2 * vlm.mlp_dim, device=dev),
+        "expert_mlp": matmul_gflops(50, expert.width, 2 * expert.mlp_dim, device=dev),
     }
 
     rounds = []
@@ -213,8 +242,8 @@ def main() -> None:
     for _, row, refresh, rho in VLA_ROWS:
         runs.setdefault((refresh, rho), []).append(row)
     for _ in range(args.rounds):
-        torch_10, a10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs, noise)
-        torch_2, a2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs, noise)
+        torch_10, a10 = bench_lerobot(args.runs, args.warmup, 10, model, inputs, noise, dev)
+        torch_2, a2 = bench_lerobot(args.runs, args.warmup, 2, model, inputs, noise, dev)
         torch_2["rel_l2"] = float((a2 - a10).norm() / a10.norm())
         torch_10["rel_l2"] = 0.0
         reports = {}
@@ -223,6 +252,8 @@ def main() -> None:
             rust_rss = max(rust_rss, rss)
         rounds.append({"torch_10": torch_10, "torch_2": torch_2, "vla": reports})
     torch_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if dev == "cuda":
+        print(f"torch peak GPU memory {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB")
 
     def ours(rnd: dict, name: str, refresh: int, rho: float) -> dict:
         r = next(x for x in rnd["vla"][f"{refresh}/{rho}"]["rows"] if x["name"] == name)
@@ -234,8 +265,9 @@ def main() -> None:
     table += [(label, lambda rnd, n=name, f=refresh, r=rho: ours(rnd, n, f, r)) for label, name, refresh, rho in VLA_ROWS]
     report0 = rounds[0]["vla"]["2/0.4"]
     machine = report0["machine"]
-    print(f"small dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); "
-          f"torch {torch.__version__}, 2 threads; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
+    where = torch.cuda.get_device_name(0) if dev == "cuda" else "CPU, 2 threads"
+    print(f"{args.preset} dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); "
+          f"torch {torch.__version__} on {where}; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
     print(f"CPU: {machine['cpu']}; vla-serve kernels {machine['kernels_isa']}, gemm {machine['gemm_kernel']}; "
           f"two-step adaptor {'fitted' if report0['adaptor_fitted'] else 'none (plain two-step)'}\n")
     print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps (median of rounds; each round) | action rel L2 to 10 steps |")

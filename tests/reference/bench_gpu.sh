@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The GPU benchmark in one command, on a machine with an NVIDIA GPU and the CUDA toolkit:
+#   tests/reference/bench_gpu.sh            (or VLA_SERVE_BIN=path/to/cuda/vla-serve ...)
+# Builds the CUDA binary (unless VLA_SERVE_BIN names one), runs `vla-serve bench` on the
+# GPU at the `small`, `pi0` and `pi05` dimensions (seeded weights), then, when Python
+# with a CUDA torch and lerobot[pi]==0.6.1 is importable ($PYTHON, default python3),
+# LeRobot's PyTorch pi0 against vla-serve on the same GPU and the same weights
+# (tests/reference/bench_lerobot.py --device cuda --preset pi0), which prints one table
+# with per-stage ms and the ratios. Everything lands in $OUT (default bench-gpu/).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+
+if ! gpu=$(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null); then
+    echo "no NVIDIA GPU here (nvidia-smi failed): this benchmark needs one" >&2
+    exit 1
+fi
+echo "GPU: $gpu"
+bin=${VLA_SERVE_BIN:-}
+if [ -z "$bin" ]; then
+    cargo build --release --features cuda
+    bin=target/release/vla-serve
+fi
+out=${OUT:-bench-gpu}
+acts=${ACTS:-20}
+mkdir -p "$out"
+
+for model in small pi0 pi05; do
+    echo "== vla-serve bench --model $model"
+    "$bin" bench --model "$model" --acts "$acts" --json "$out/$model.json" | tee "$out/$model.md"
+done
+
+py=${PYTHON:-python3}
+if "$py" -c 'import torch, lerobot; assert torch.cuda.is_available()' 2>/dev/null; then
+    echo "== LeRobot PyTorch pi0 against vla-serve, same GPU and weights"
+    "$py" tests/reference/bench_lerobot.py --vla-serve "$bin" --device cuda --preset pi0 \
+        --rounds "${ROUNDS:-3}" --json "$out/lerobot-pi0.json" | tee "$out/lerobot-pi0.md"
+else
+    echo "no CUDA torch with lerobot in $py: skipped the PyTorch comparison" \
+        "(pip install \"lerobot[pi]==0.6.1\" with a CUDA torch)" >&2
+fi
+echo "results in $out/"
