@@ -224,7 +224,14 @@ fn a_full_queue_answers_resource_exhausted_at_once() {
         "{}",
         refused.message()
     );
-    assert!(refused.message().contains("queue is full"));
+    // The admission bound (queue depth plus the worker) refuses it before the queue could.
+    assert!(
+        refused
+            .message()
+            .contains("2 requests are already waiting or running"),
+        "{}",
+        refused.message()
+    );
     let still_busy = s.engine.stats().inflight >= 2;
     assert!(
         still_busy,
