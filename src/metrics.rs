@@ -1,15 +1,20 @@
 //! Prometheus metrics (the `metrics` facade and its Prometheus exporter).
 //!
 //! Names follow Prometheus conventions: `_seconds` histograms, `_total` counters, labels
-//! from small fixed sets, never a session id.
+//! from small fixed sets, never a session id. The same calls feed the status page's
+//! rolling window ([`window`]), so `/metrics` and `/v1/stats` count alike.
+
+mod latency;
+pub mod window;
 
 use metrics::{counter, gauge, histogram};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusRecorder};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
-use crate::model::FullReason;
+use crate::model::{ChunkKind, FullReason};
+use window::{ActSample, Window};
 
 /// Stage latency buckets, 0.5 ms to 10 s.
 pub const STAGE_BUCKETS: [f64; 15] = [
@@ -19,10 +24,12 @@ pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.
 
 /// The Prometheus registry of one server. Each server owns its own (built by `serve`,
 /// never installed process-wide), so two servers in one process, as the integration
-/// tests run them, never count each other's requests.
+/// tests run them, never count each other's requests. Its rolling window for the status
+/// page starts with it.
 #[derive(Clone)]
 pub struct Metrics {
     recorder: Arc<PrometheusRecorder>,
+    window: Arc<Window>,
 }
 
 impl Default for Metrics {
@@ -49,6 +56,7 @@ impl Metrics {
             .build_recorder();
         let metrics = Metrics {
             recorder: Arc::new(recorder),
+            window: Arc::new(Window::new(Instant::now())),
         };
         metrics.scope(describe);
         metrics
@@ -68,12 +76,31 @@ impl Metrics {
         decode: Duration,
         result: &Result<ActResponse, EngineError>,
     ) {
-        self.scope(|| record_act(transport, decode, result));
+        let now = Instant::now();
+        let r = match result {
+            Ok(r) => r,
+            Err(e) => return self.count_request(now, transport, outcome(e)),
+        };
+        self.count_request(now, transport, "ok");
+        let sample = sample(decode, r);
+        let reason = r.output.reuse.full_reason;
+        self.scope(|| record_sample(&sample, reason));
+        self.window.record_act(now, transport, &sample);
     }
 
     /// Counts a request refused before it reached the engine (e.g. an unparsable body).
     pub fn record_rejected(&self, transport: Transport, err: &EngineError) {
-        self.scope(|| count_request(transport, outcome(err)));
+        self.count_request(Instant::now(), transport, outcome(err));
+    }
+
+    fn count_request(&self, now: Instant, transport: Transport, outcome: &'static str) {
+        self.scope(|| count_request(transport, outcome));
+        self.window.record_request(now, transport, outcome);
+    }
+
+    /// The status window's last minute and the totals since the start.
+    pub fn window(&self) -> &Window {
+        &self.window
     }
 
     /// The exposition text, with the engine's gauges brought up to date first.
@@ -166,29 +193,28 @@ fn count_request(transport: Transport, outcome: &'static str) {
         .increment(1);
 }
 
-fn record_act(transport: Transport, decode: Duration, result: &Result<ActResponse, EngineError>) {
-    let r = match result {
-        Ok(r) => r,
-        Err(e) => return count_request(transport, outcome(e)),
-    };
-    count_request(transport, "ok");
+/// A served Act's stage timings and reuse facts, as both the registry and the window take
+/// them.
+fn sample(decode: Duration, r: &ActResponse) -> ActSample {
     let t = r.output.timings;
-    let total = r.total(decode);
-    for (stage, d) in [
-        ("queue", r.queue),
-        ("decode", decode),
-        ("vit", t.vit),
-        ("llm", t.llm),
-        ("action", t.action),
-        ("total", total),
-    ] {
+    let facts = r.output.reuse;
+    ActSample {
+        stages: [r.queue, decode, t.vit, t.llm, t.action, r.total(decode)],
+        reuse_chunk: facts.kind == ChunkKind::Reuse,
+        tokens: (facts.tokens_recomputed, facts.tokens_total),
+        prefix_tokens: (facts.prefix_tokens_recomputed, facts.prefix_tokens_total),
+    }
+}
+
+fn record_sample(s: &ActSample, full_reason: Option<FullReason>) {
+    for (stage, d) in window::STAGES.into_iter().zip(s.stages) {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
-    let facts = r.output.reuse;
-    let reason = facts.full_reason.map_or("none", FullReason::as_str);
-    counter!("vla_chunks_total", "kind" => facts.kind.as_str(), "reason" => reason).increment(1);
-    histogram!("vla_tokens_recomputed_ratio")
-        .record(facts.tokens_recomputed as f64 / facts.tokens_total.max(1) as f64);
+    let kind = if s.reuse_chunk { "reuse" } else { "full" };
+    let reason = full_reason.map_or("none", FullReason::as_str);
+    counter!("vla_chunks_total", "kind" => kind, "reason" => reason).increment(1);
+    let (recomputed, total) = s.tokens;
+    histogram!("vla_tokens_recomputed_ratio").record(recomputed as f64 / total.max(1) as f64);
 }
 
 fn set_gauges(engine: &Engine) {

@@ -10,5 +10,6 @@ pub use backend::Backend;
 pub use error::EngineError;
 pub use runner::{ActRequest, ActResponse, Engine, EngineConfig, EngineStats, ReuseOverride};
 pub use sessions::{
-    EvictionReason, Session, SessionLimits, SessionStore, StoreStats, MAX_SESSION_ID_BYTES,
+    EvictionReason, Session, SessionInfo, SessionLimits, SessionStore, StoreStats,
+    MAX_SESSION_ID_BYTES,
 };

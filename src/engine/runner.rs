@@ -348,6 +348,9 @@ impl Engine {
                     ))
                 }
             };
+            if result.is_ok() {
+                entry.count_chunk();
+            }
             finish(&sessions, &entry, &mut guard.state);
             drop(guard);
             let _ = tx.send(result.map(|output| ActResponse {

@@ -65,6 +65,8 @@ struct Meta {
     bytes: usize,
     last_used: Instant,
     removed: bool,
+    /// The transport of its last request (`grpc`, `http`, `ws`), for the status page.
+    transport: Option<&'static str>,
 }
 
 #[derive(Debug)]
@@ -75,6 +77,35 @@ pub struct Entry {
     /// Open connections (websockets, gRPC streams) that serve this session: the TTL
     /// never evicts it while one is open, however long the robot pauses.
     connections: AtomicUsize,
+    opened: Instant,
+    /// Its place in opening order: names a session on the status page without its id,
+    /// which may be private.
+    serial: u64,
+    /// Action chunks the model produced for it.
+    chunks: AtomicU64,
+}
+
+impl Entry {
+    /// Counts a chunk the model produced for this session.
+    pub(crate) fn count_chunk(&self) {
+        self.chunks.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// One session as the status page lists it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SessionInfo {
+    pub id: String,
+    pub serial: u64,
+    /// Since it was opened.
+    pub age: Duration,
+    /// Since its last request (or its last connection closed).
+    pub idle: Duration,
+    pub chunks: u64,
+    pub cache_bytes: usize,
+    pub transport: Option<&'static str>,
+    /// A websocket or gRPC stream serves it now.
+    pub connected: bool,
 }
 
 /// A connection's hold on its session (see [`SessionStore::hold`]); released on drop.
@@ -101,6 +132,7 @@ pub struct SessionStore {
     total_bytes: AtomicUsize,
     evicted: [AtomicU64; 3],
     limits: SessionLimits,
+    opened: AtomicU64,
 }
 
 fn new_session_id() -> String {
@@ -115,6 +147,7 @@ impl SessionStore {
             total_bytes: AtomicUsize::new(0),
             evicted: Default::default(),
             limits,
+            opened: AtomicU64::new(0),
         }
     }
 
@@ -152,15 +185,20 @@ impl SessionStore {
             }
         }
         let entry = self.map.entry(id.to_string()).or_insert_with(|| {
+            let now = Instant::now();
             Arc::new(Entry {
                 id: id.to_string(),
                 session: Arc::new(tokio::sync::Mutex::new(Session::default())),
                 connections: AtomicUsize::new(0),
                 meta: Mutex::new(Meta {
                     bytes: 0,
-                    last_used: Instant::now(),
+                    last_used: now,
                     removed: false,
+                    transport: None,
                 }),
+                opened: now,
+                serial: self.opened.fetch_add(1, Ordering::Relaxed) + 1,
+                chunks: AtomicU64::new(0),
             })
         });
         Ok(entry.clone())
@@ -276,6 +314,38 @@ impl SessionStore {
             .count()
     }
 
+    /// Notes the transport session `id` was last used through (nothing if unknown).
+    pub fn note_transport(&self, id: &str, transport: &'static str) {
+        if let Some(e) = self.map.get(id) {
+            e.meta.lock().unwrap().transport = Some(transport);
+        }
+    }
+
+    /// The `limit` most recently used sessions, most recent first.
+    pub fn list(&self, limit: usize) -> Vec<SessionInfo> {
+        let now = Instant::now();
+        let mut all: Vec<SessionInfo> = self
+            .map
+            .iter()
+            .map(|e| {
+                let m = e.meta.lock().unwrap();
+                SessionInfo {
+                    id: e.id.clone(),
+                    serial: e.serial,
+                    age: now.saturating_duration_since(e.opened),
+                    idle: now.saturating_duration_since(m.last_used),
+                    chunks: e.chunks.load(Ordering::Relaxed),
+                    cache_bytes: m.bytes,
+                    transport: m.transport,
+                    connected: e.connections.load(Ordering::SeqCst) > 0,
+                }
+            })
+            .collect();
+        all.sort_by_key(|s| (s.idle, s.serial));
+        all.truncate(limit);
+        all
+    }
+
     pub fn stats(&self) -> StoreStats {
         StoreStats {
             sessions: self.map.len(),
@@ -382,6 +452,44 @@ mod tests {
         // A request still holding an evicted entry finishes without counting its bytes.
         assert!(s.record(&a, 99));
         assert_eq!(s.stats().cache_bytes, 0);
+    }
+
+    #[test]
+    fn the_listing_shows_chunks_bytes_transport_and_connections_most_recent_first() {
+        let s = store(usize::MAX, 10);
+        let a = s.get_or_open("a").unwrap();
+        a.count_chunk();
+        a.count_chunk();
+        s.record(&a, 300);
+        s.note_transport("a", "grpc");
+        s.note_transport("unknown", "http");
+        std::thread::sleep(Duration::from_millis(5));
+        let b = s.get_or_open("b").unwrap();
+        let _hold = s.hold("b").unwrap();
+        let list = s.list(10);
+        assert_eq!(list.len(), 2);
+        let (first, second) = (&list[0], &list[1]);
+        assert_eq!((first.id.as_str(), first.serial), ("b", 2));
+        assert_eq!(
+            (first.chunks, first.transport, first.connected),
+            (0, None, true)
+        );
+        assert_eq!((second.id.as_str(), second.serial), ("a", 1));
+        assert_eq!(
+            (
+                second.chunks,
+                second.cache_bytes,
+                second.transport,
+                second.connected
+            ),
+            (2, 300, Some("grpc"), false)
+        );
+        assert!(second.age >= Duration::from_millis(5) && second.idle <= second.age);
+        assert_eq!(s.list(1).len(), 1);
+        // A reopened id is a new session with a new number.
+        drop(b);
+        s.close("a");
+        assert_eq!(s.get_or_open("a").unwrap().serial, 3);
     }
 
     #[test]

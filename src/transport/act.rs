@@ -129,6 +129,12 @@ pub(crate) async fn serve_act<T: Extra>(
         None => act.await,
     };
     app.metrics.record_act(transport, decode, &result);
+    if let Ok(r) = &result {
+        // For the status page's session table.
+        engine
+            .sessions()
+            .note_transport(&r.session_id, transport.as_str());
+    }
     Ok(Served {
         response: result.map_err(|e| extra.client_error(e))?,
         decode,

@@ -305,7 +305,9 @@ impl PolicyService for PolicyGrpc {
         &self,
         _: tonic::Request<pb::OpenSessionRequest>,
     ) -> Result<tonic::Response<pb::OpenSessionResponse>, Status> {
-        let entry = self.app.engine.sessions().open()?;
+        let sessions = self.app.engine.sessions();
+        let entry = sessions.open()?;
+        sessions.note_transport(&entry.id, Transport::Grpc.as_str());
         Ok(tonic::Response::new(pb::OpenSessionResponse {
             session_id: entry.id.clone(),
         }))

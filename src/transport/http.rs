@@ -1,6 +1,6 @@
 //! The HTTP API (axum): health, readiness, metadata, sessions and Act with JSON bodies
-//! (images as base64 RGB8, JPEG or PNG) or openpi msgpack bodies, and the openpi
-//! websocket on `/`.
+//! (images as base64 RGB8, JPEG or PNG) or openpi msgpack bodies, the openpi websocket
+//! on `/` and the status page.
 
 use axum::body::Bytes;
 use axum::extract::Request;
@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 use super::act::{serve_act, Call};
 use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
-use super::{auth, ms, msgpack, openpi, websocket, AppState};
+use super::{auth, ms, msgpack, openpi, status, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler};
@@ -226,6 +226,12 @@ async fn readyz(State(e): State<Arc<Engine>>) -> (StatusCode, &'static str) {
 }
 
 async fn metadata(State(e): State<Arc<Engine>>) -> Json<serde_json::Value> {
+    Json(metadata_json(&e))
+}
+
+/// The model and the default sampler and reuse settings: `/v1/metadata`, and the status
+/// page's model card.
+pub(super) fn metadata_json(e: &Engine) -> serde_json::Value {
     let d = e.config().defaults;
     // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
     let reuse = d.reuse.map(|r| {
@@ -234,17 +240,19 @@ async fn metadata(State(e): State<Arc<Engine>>) -> Json<serde_json::Value> {
         });
         serde_json::json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode, "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
     });
-    Json(serde_json::json!({
+    serde_json::json!({
         "model": e.backend().metadata(),
         "sampler": d.sampler,
         "reuse": reuse,
-    }))
+    })
 }
 
 async fn open_session(
     State(e): State<Arc<Engine>>,
 ) -> Result<(StatusCode, Json<serde_json::Value>), EngineError> {
     let entry = e.sessions().open()?;
+    e.sessions()
+        .note_transport(&entry.id, Transport::Http.as_str());
     Ok((
         StatusCode::CREATED,
         Json(serde_json::json!({ "session_id": entry.id })),
@@ -365,17 +373,20 @@ async fn json_errors(req: Request, next: Next) -> Response {
     (status, Json(serde_json::json!({ "error": message }))).into_response()
 }
 
-/// The HTTP routes over `app.engine`, the openpi websocket on `/` among them. Health,
-/// readiness and metrics stay open.
+/// The HTTP routes over `app.engine`: the openpi websocket on `/`, which answers a
+/// browser with the status page (also on `/status`). Health, readiness, metrics and the
+/// page stay open; the page's data, `/v1/stats`, needs the key as every `/v1` route.
 pub fn router(app: AppState) -> Router {
     let api = Router::new()
         .route("/v1/metadata", get(metadata))
+        .route("/v1/stats", get(status::stats))
         .route("/v1/sessions", post(open_session))
         .route("/v1/sessions/{id}/act", post(act))
         .route("/v1/sessions/{id}", delete(close_session))
         .layer(middleware::from_fn_with_state(app.clone(), require_key));
     Router::new()
-        .route("/", get(websocket::upgrade))
+        .route("/", get(status::root))
+        .route("/status", get(status::page))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(prometheus))

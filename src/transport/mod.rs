@@ -16,6 +16,7 @@ mod grpc_codec;
 pub mod http;
 pub mod msgpack;
 pub mod openpi;
+mod status;
 mod websocket;
 
 /// What every handler of a transport needs.

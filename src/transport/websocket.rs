@@ -95,6 +95,9 @@ async fn connection(app: AppState, mut socket: WebSocket) {
     // While the connection is open the TTL leaves its session alone, however long the
     // robot pauses between observations.
     let hold = engine.sessions().hold(&session);
+    engine
+        .sessions()
+        .note_transport(&session, Transport::Ws.as_str());
     let meta = msgpack::encode(&openpi::metadata(&engine.backend().metadata()));
     if socket.send(Message::Binary(meta.into())).await.is_ok() {
         serve_loop(&app, &mut socket, &session).await;
