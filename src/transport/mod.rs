@@ -17,6 +17,7 @@ pub mod http;
 pub mod listener;
 pub mod msgpack;
 pub mod openpi;
+mod status;
 mod websocket;
 
 #[cfg(test)]
