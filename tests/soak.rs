@@ -178,6 +178,11 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
         "RSS grew by {} MB once steady",
         drift >> 20
     );
+    // The websockets' sessions close as the server sees each connection go.
+    let until = Instant::now() + Duration::from_secs(20);
+    while s.engine.stats().store.sessions != 1 + 10 && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(5));
+    }
     assert_eq!(
         s.engine.stats().store.sessions,
         1 + 10,

@@ -12,8 +12,10 @@ use axum::Json;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
+use super::listener::ConnActivity;
 use super::{http::metadata_json, websocket, AppState};
 use crate::engine::{EvictionReason, SessionInfo};
+use axum::Extension;
 
 /// The page: HTML, CSS and script in one file, nothing fetched but `/v1/stats`.
 const PAGE: &str = include_str!("page.html");
@@ -27,10 +29,11 @@ pub const MAX_LISTED: usize = 100;
 pub(super) async fn root(
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
     state: State<AppState>,
+    activity: Option<Extension<ConnActivity>>,
     headers: HeaderMap,
 ) -> Response {
     match ws {
-        Ok(ws) => websocket::upgrade(state, headers, ws).await,
+        Ok(ws) => websocket::upgrade(state, activity, headers, ws).await,
         Err(rejection) if asks_for_websocket(&headers) => rejection.into_response(),
         Err(_) => page().await,
     }
