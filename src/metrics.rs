@@ -16,6 +16,12 @@ pub const STAGE_BUCKETS: [f64; 15] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.35, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
 pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+/// Boundary jump buckets in the robot's action units (L2), 0.001 to 10.
+pub const JUMP_BUCKETS: [f64; 13] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+/// The `status` label of RTC chunks.
+pub const RTC_STATUSES: [&str; 3] = ["guided", "measured", "cold"];
 
 /// The Prometheus registry of one server. Each server owns its own (built by `serve`,
 /// never installed process-wide), so two servers in one process, as the integration
@@ -43,6 +49,12 @@ impl Metrics {
                 b.set_buckets_for_metric(
                     Matcher::Full("vla_tokens_recomputed_ratio".into()),
                     &RATIO_BUCKETS,
+                )
+            })
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full("vla_rtc_boundary_jump".into()),
+                    &JUMP_BUCKETS,
                 )
             })
             .expect("non-empty buckets")
@@ -112,6 +124,19 @@ fn describe() {
         "Fraction of ViT tokens recomputed per chunk"
     );
     describe_gauge!("vla_model_info", "The loaded model (always 1)");
+    describe_histogram!(
+        "vla_rtc_boundary_jump",
+        "Real-time chunking: L2 (robot units) between the committed action the robot is on \
+         when a new chunk arrives and the new chunk's action for that step, by status \
+         (guided, or measured with guidance off)"
+    );
+    describe_counter!(
+        "vla_rtc_chunks_total",
+        "Chunks that asked for real-time chunking, by status (guided, measured, cold)"
+    );
+    for status in RTC_STATUSES {
+        counter!("vla_rtc_chunks_total", "status" => status).increment(0);
+    }
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
     for transport in Transport::ALL {
@@ -189,6 +214,12 @@ fn record_act(transport: Transport, decode: Duration, result: &Result<ActRespons
     counter!("vla_chunks_total", "kind" => facts.kind.as_str(), "reason" => reason).increment(1);
     histogram!("vla_tokens_recomputed_ratio")
         .record(facts.tokens_recomputed as f64 / facts.tokens_total.max(1) as f64);
+    if let Some(rtc) = &r.output.rtc {
+        counter!("vla_rtc_chunks_total", "status" => rtc.status).increment(1);
+        if let Some(jump) = rtc.boundary_jump {
+            histogram!("vla_rtc_boundary_jump", "status" => rtc.status).record(jump as f64);
+        }
+    }
 }
 
 fn set_gauges(engine: &Engine) {

@@ -54,6 +54,10 @@ pub struct ServeArgs {
     /// first-layer key cosine is below 0.98) or `key-cosine` (1 - mean key cosine).
     #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction")]
     pub drift_metric: DriftMetric,
+    /// Real-time chunking's guidance weight cap β: how hard a request's `rtc` pulls the
+    /// new chunk toward the last one (the paper's 5; 0 turns guidance off).
+    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = crate::model::rtc::DEFAULT_MAX_GUIDANCE, value_parser = non_negative_f32)]
+    pub rtc_max_guidance: f32,
     /// Idle sessions are dropped after this many seconds.
     #[arg(long, env = "VLA_SESSION_TTL_SECS", default_value_t = 300)]
     pub session_ttl_secs: u64,
@@ -152,7 +156,9 @@ impl ServeArgs {
                 sampler: self.sampler,
                 reuse,
                 seed: None,
+                rtc: None,
             },
+            rtc_max_guidance: self.rtc_max_guidance,
         })
     }
 
@@ -212,6 +218,14 @@ fn positive_secs(s: &str) -> Result<Duration, String> {
         return Err(format!("`{s}`: needs a positive number of seconds"));
     }
     Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
+}
+
+fn non_negative_f32(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if !(v.is_finite() && v >= 0.0) {
+        return Err(format!("`{s}`: needs a finite number >= 0"));
+    }
+    Ok(v)
 }
 
 /// File descriptors kept apart from the connection caps: listeners, the runtime's

@@ -368,6 +368,7 @@ fn act(session: &str, euler_steps: Option<u32>) -> pb::ActRequest {
         seed: Some(1),
         reuse: None,
         llm_reuse: None,
+        rtc: None,
     }
 }
 

@@ -130,6 +130,7 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
                 sampler,
                 reuse,
                 seed: Some(11),
+                rtc: None,
             };
             set_kernels(Kernels::Fast);
             let fast = run(&policy, &opts);

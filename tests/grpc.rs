@@ -45,6 +45,7 @@ fn act(session: &str, seed: u8) -> pb::ActRequest {
         seed: Some(7),
         reuse: None,
         llm_reuse: None,
+        rtc: None,
     }
 }
 

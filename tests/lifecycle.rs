@@ -25,6 +25,7 @@ fn request(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActReques
         seed: Some(1),
         reuse: None,
         llm_reuse: None,
+        rtc: None,
     }
 }
 

@@ -81,6 +81,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                 sampler,
                 reuse: None,
                 seed: None,
+                rtc: None,
             };
             bar.inc(warm.len() as u64);
             measured
@@ -120,6 +121,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                         drift: with_rule.then_some(rule),
                     }),
                     seed: None,
+                    rtc: None,
                 };
                 let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
                 let (mut to_base, mut from_reuse) = (vec![], vec![]);

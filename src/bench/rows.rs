@@ -116,6 +116,7 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
                 drift: None,
             }),
             seed: None,
+            rtc: None,
         };
         let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
         if c.name == "baseline" {

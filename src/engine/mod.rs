@@ -3,6 +3,7 @@
 
 mod backend;
 mod error;
+pub mod latency;
 mod runner;
 mod sessions;
 

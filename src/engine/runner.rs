@@ -10,8 +10,10 @@ use std::time::{Duration, Instant};
 
 use super::backend::Backend;
 use super::error::EngineError;
+use super::latency::LatencyWindow;
 use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
-use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, Sampler};
+use crate::model::rtc::DEFAULT_MAX_GUIDANCE;
+use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
 
 #[derive(Debug, Clone, Copy)]
 pub struct EngineConfig {
@@ -22,6 +24,8 @@ pub struct EngineConfig {
     pub limits: SessionLimits,
     /// Sampler and reuse settings of requests that do not override them.
     pub defaults: InferOptions,
+    /// Real-time chunking's guidance weight cap β.
+    pub rtc_max_guidance: f32,
 }
 
 impl Default for EngineConfig {
@@ -31,6 +35,7 @@ impl Default for EngineConfig {
             workers: 1,
             limits: SessionLimits::default(),
             defaults: InferOptions::default(),
+            rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
         }
     }
 }
@@ -43,6 +48,9 @@ pub struct ActRequest {
     pub reuse: ReuseOverride,
     /// Prefix-LLM reuse for this request; None: the server's setting.
     pub llm_reuse: Option<bool>,
+    /// Real-time chunking against the session's committed chunk; None: off. The engine
+    /// fills in the guidance cap and its latency estimate.
+    pub rtc: Option<RtcOptions>,
 }
 
 /// A request's choice of temporal token reuse.
@@ -135,6 +143,8 @@ pub struct Engine {
     admission: Arc<tokio::sync::Semaphore>,
     config: EngineConfig,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
+    /// Recent Acts' time in the engine (queue and model), for RTC's delay estimate.
+    latency: Arc<LatencyWindow>,
 }
 
 /// Decrements a counter when dropped, so every exit path of a request counts.
@@ -198,6 +208,7 @@ impl Engine {
             )),
             config,
             workers: Mutex::new(workers),
+            latency: Arc::new(LatencyWindow::default()),
         })
     }
 
@@ -209,6 +220,10 @@ impl Engine {
     }
     pub fn config(&self) -> &EngineConfig {
         &self.config
+    }
+    /// Recent Act latencies, as RTC's delay estimate reads them.
+    pub fn latency(&self) -> &LatencyWindow {
+        &self.latency
     }
     pub fn is_accepting(&self) -> bool {
         self.accepting.load(Ordering::SeqCst)
@@ -317,13 +332,16 @@ impl Engine {
             None => self.sessions.open()?,
         };
         let guard = entry.session.clone().lock_owned().await;
-        let opts = InferOptions {
+        let max_guidance = self.config.rtc_max_guidance;
+        let mut opts = InferOptions {
             sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
             seed: req.seed,
             reuse,
+            rtc: req.rtc.map(|r| RtcOptions { max_guidance, ..r }),
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (backend, sessions) = (self.backend.clone(), self.sessions.clone());
+        let latency = self.latency.clone();
         let enqueued = Instant::now();
         let job: Job = Box::new(move || {
             if tx.is_closed() {
@@ -334,6 +352,10 @@ impl Engine {
                 return;
             }
             let queue = enqueued.elapsed();
+            if let Some(r) = opts.rtc.as_mut() {
+                // Read when the model takes the request, so it covers every Act before.
+                r.latency = latency.estimate();
+            }
             let mut guard = guard;
             let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
                 let obs = req.observation.view()?;
@@ -348,6 +370,9 @@ impl Engine {
                     ))
                 }
             };
+            if let Ok(out) = &result {
+                latency.record(queue + out.timings.total);
+            }
             finish(&sessions, &entry, &mut guard.state);
             drop(guard);
             let _ = tx.send(result.map(|output| ActResponse {

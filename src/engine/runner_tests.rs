@@ -82,6 +82,7 @@ impl Backend for Scripted {
             prompt_tokens: 0,
             prompt_truncated: false,
             image_tokens: Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu).unwrap(),
+            rtc: None,
         })
     }
     fn metadata(&self) -> ModelMetadata {
@@ -100,6 +101,7 @@ fn request(prompt: &str) -> ActRequest {
         seed: None,
         reuse: Default::default(),
         llm_reuse: None,
+        rtc: None,
     }
 }
 
@@ -262,6 +264,7 @@ fn frames_request(seed: u8) -> ActRequest {
         seed: Some(1),
         reuse: Default::default(),
         llm_reuse: None,
+        rtc: None,
     }
 }
 
@@ -280,7 +283,9 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         a1.output.actions, b1.output.actions,
         "same frames, same seed, both full chunks"
     );
-    let per_session = 2 * 3 * 2 * 64 * 32 * 4;
+    // The ViT cache and the committed chunk.
+    let per_session =
+        2 * 3 * 2 * 64 * 32 * 4 + crate::model::test_util::tiny_committed_bytes("pick");
     assert_eq!(e.stats().store.cache_bytes, 2 * per_session);
     e.close_session("a").unwrap();
     assert!(matches!(
@@ -298,6 +303,7 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         seed: None,
         reuse: Default::default(),
         llm_reuse: None,
+        rtc: None,
     };
     assert!(matches!(
         e.act(Some("b"), bad, None).await,
@@ -312,7 +318,9 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_cache_byte_cap_evicts_the_least_recently_used_session() {
-    let per_session = 2 * 3 * 2 * 64 * 32 * 4;
+    // The ViT cache and the committed chunk.
+    let per_session =
+        2 * 3 * 2 * 64 * 32 * 4 + crate::model::test_util::tiny_committed_bytes("pick");
     let e = tiny_engine(SessionLimits {
         max_cache_bytes: per_session + per_session / 2,
         ..SessionLimits::default()

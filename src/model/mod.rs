@@ -16,6 +16,7 @@ pub mod preprocess;
 pub mod resize;
 pub mod reuse;
 pub mod robot_io;
+pub mod rtc;
 pub mod sampler;
 pub mod tokenizer;
 pub mod vit;
@@ -32,4 +33,5 @@ pub use policy::{
 };
 pub use preprocess::{Observation, OwnedObservation};
 pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
+pub use rtc::{RtcFacts, RtcOptions};
 pub use sampler::{Sampler, MAX_EULER_STEPS};

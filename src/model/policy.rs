@@ -18,7 +18,8 @@ use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
 use super::robot_io::RobotIo;
-use super::sampler::{euler, two_step, Sampler};
+use super::rtc::{self, Committed, Guide, Resolution, RtcFacts, RtcOptions, Source};
+use super::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
 use super::tokenizer::PromptTokenizer;
 use super::vit::Vit;
 use super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
@@ -30,6 +31,8 @@ pub struct InferOptions {
     pub reuse: Option<ReuseConfig>,
     /// Seeds the initial noise, so a request is reproducible.
     pub seed: Option<u64>,
+    /// Real-time chunking against the session's committed chunk; None: off.
+    pub rtc: Option<RtcOptions>,
 }
 
 impl Default for InferOptions {
@@ -39,6 +42,7 @@ impl Default for InferOptions {
             sampler: Sampler::TwoStep,
             reuse: Some(ReuseConfig::default()),
             seed: None,
+            rtc: None,
         }
     }
 }
@@ -82,6 +86,8 @@ pub struct InferOutput {
     pub prompt_truncated: bool,
     /// The ViT's projected tokens, [cameras * tokens, vlm width].
     pub image_tokens: Tensor,
+    /// What real-time chunking did; None when the request did not ask for it.
+    pub rtc: Option<RtcFacts>,
 }
 
 /// What a client needs to know about the loaded model.
@@ -423,7 +429,31 @@ impl Policy {
 
     /// Samples actions from `noise` with the given sampler.
     pub fn sample(&self, ctx: &ActionContext, noise: &Tensor, sampler: Sampler) -> Result<Tensor> {
-        let v = |x: &Tensor, t: f32| self.velocity(ctx, x, t);
+        self.sample_guided(ctx, noise, sampler, None)
+    }
+
+    /// Samples actions, every velocity pulled toward the committed chunk by `guide`
+    /// (real-time chunking) when one is given.
+    pub fn sample_guided(
+        &self,
+        ctx: &ActionContext,
+        noise: &Tensor,
+        sampler: Sampler,
+        guide: Option<&Guide>,
+    ) -> Result<Tensor> {
+        // The time each evaluation's step spans: the guidance weight is capped by it.
+        let step = |t: f32| match sampler {
+            Sampler::Euler { steps } => 1.0 / steps.max(1) as f32,
+            Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
+            Sampler::TwoStep => TWO_STEP_MID_TIME,
+        };
+        let v = |x: &Tensor, t: f32| {
+            let v = self.velocity(ctx, x, t)?;
+            match guide {
+                Some(g) => g.velocity(x, t, v, step(t)),
+                None => Ok(v),
+            }
+        };
         match sampler {
             Sampler::Euler { steps } if steps > 0 => euler(noise, steps, v),
             Sampler::Euler { .. } => Err(ModelError::invalid(
@@ -566,6 +596,18 @@ impl Policy {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
         }
         let prepared = self.prepare(obs)?;
+        let horizon = self.cfg.action_horizon;
+        // Resolved before any stage runs, so a bad RTC request costs no model time.
+        let rtc = match &opts.rtc {
+            Some(r) => Some(rtc::resolve(
+                r,
+                session.committed(),
+                obs.prompt,
+                horizon,
+                Instant::now(),
+            )?),
+            None => None,
+        };
         let key = ReuseKey {
             prompt: obs.prompt.to_string(),
             cameras: prepared.cameras.clone(),
@@ -599,16 +641,56 @@ impl Policy {
 
         let t = Instant::now();
         let noise = self.noise(opts.seed)?;
-        let actions = self.sample(&ctx, &noise, opts.sampler)?;
-        let actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let plan = match &rtc {
+            Some(Resolution::Plan(p)) => Some(p),
+            _ => None,
+        };
+        let guide = match (plan, session.committed(), &opts.rtc) {
+            (Some(p), Some(c), Some(r)) if r.guidance => {
+                Some(Guide::new(p, c, r.max_guidance, &self.device)?)
+            }
+            _ => None,
+        };
+        let actions = self.sample_guided(&ctx, &noise, opts.sampler, guide.as_ref())?;
+        let model_actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let (actions, action_dim) = match &self.io {
             Some(io) => (
-                io.robot_actions(&actions, self.cfg.action_dim),
+                io.robot_actions(&model_actions, self.cfg.action_dim),
                 io.action_dim,
             ),
-            None => (actions, self.cfg.action_dim),
+            None => (model_actions.clone(), self.cfg.action_dim),
         };
         let action = t.elapsed();
+        let rtc_facts = rtc.map(|res| {
+            let (status, cold_reason, plan) = match &res {
+                Resolution::Cold(why) => ("cold", Some(*why), None),
+                Resolution::Plan(p) if guide.is_some() => ("guided", None, Some(p)),
+                Resolution::Plan(p) => ("measured", None, Some(p)),
+            };
+            RtcFacts {
+                status,
+                cold_reason,
+                executed: plan.map_or(0, |p| p.executed),
+                executed_source: plan.map_or(Source::Request, |p| p.executed_source),
+                delay: plan.map_or(0, |p| p.delay),
+                delay_source: plan.map_or(Source::Request, |p| p.delay_source),
+                horizon: plan.map_or(0, |p| p.horizon),
+                boundary_jump: plan.and_then(|p| {
+                    let c = session.committed()?;
+                    Some(rtc::boundary_jump(&actions, c, p))
+                }),
+            }
+        });
+        // Every chunk is committed, so a session can turn RTC on at any request.
+        session.commit(Committed {
+            robot: actions.clone(),
+            robot_dim: action_dim,
+            model: model_actions,
+            model_dim: self.cfg.action_dim,
+            horizon,
+            prompt: obs.prompt.to_string(),
+            sent_at: Instant::now(),
+        });
 
         Ok(InferOutput {
             actions,
@@ -625,6 +707,7 @@ impl Policy {
             prompt_tokens: prepared.token_ids.len(),
             prompt_truncated: prepared.prompt_truncated,
             image_tokens,
+            rtc: rtc_facts,
         })
     }
 }
@@ -636,3 +719,7 @@ mod tests;
 #[cfg(test)]
 #[path = "policy_reuse_tests.rs"]
 mod reuse_tests;
+
+#[cfg(test)]
+#[path = "policy_rtc_tests.rs"]
+mod rtc_tests;

@@ -55,6 +55,7 @@ pub(super) fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
         sampler: Sampler::Euler { steps: 10 },
         reuse,
         seed: Some(7),
+        rtc: None,
     }
 }
 
@@ -285,8 +286,10 @@ fn reuse_state_size_is_the_stored_tensors() {
         &euler10(Some(ReuseConfig::default())),
     )
     .unwrap();
-    // 2 layers x (K, V, attention output) x 2 cameras x 64 tokens x 32 wide x 4 bytes.
-    assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4);
+    // 2 layers x (K, V, attention output) x 2 cameras x 64 tokens x 32 wide x 4 bytes,
+    // and the committed chunk.
+    let committed = crate::model::test_util::tiny_committed_bytes("go");
+    assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4 + committed);
 }
 
 #[test]
@@ -500,6 +503,7 @@ fn an_unfitted_adaptor_is_plain_two_step() {
         sampler: Sampler::TwoStep,
         reuse: None,
         seed: Some(3),
+        rtc: None,
     };
     let plain = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
     p.set_adaptor(Some(

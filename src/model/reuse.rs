@@ -17,6 +17,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::gemma::KvCache;
+use super::rtc::Committed;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -308,6 +309,8 @@ pub struct ReuseState {
     cache: Option<VitCache>,
     /// Prefix reuse: the prefix LLM's image-token K/V per layer, as of the last chunk.
     prefix: Option<KvCache>,
+    /// The chunk last returned, for real-time chunking's guidance of the next.
+    committed: Option<Committed>,
 }
 
 impl ReuseState {
@@ -324,6 +327,16 @@ impl ReuseState {
     pub fn size_bytes(&self) -> usize {
         self.cache.as_ref().map_or(0, VitCache::size_bytes)
             + self.prefix.as_ref().map_or(0, KvCache::size_bytes)
+            + self.committed.as_ref().map_or(0, Committed::size_bytes)
+    }
+
+    /// The chunk this session last returned.
+    pub fn committed(&self) -> Option<&Committed> {
+        self.committed.as_ref()
+    }
+
+    pub fn commit(&mut self, chunk: Committed) {
+        self.committed = Some(chunk);
     }
 
     pub fn cache(&self) -> Option<&VitCache> {
@@ -385,11 +398,14 @@ impl ReuseState {
         self.cache = Some(cache);
     }
 
-    /// Drops the cache (e.g. after an error mid-chunk) so the next chunk starts cold.
+    /// Drops the cache (e.g. after an error mid-chunk) so the next chunk starts cold,
+    /// the committed chunk with it: the byte cap must be able to free everything, and
+    /// after an error the next RTC chunk is reported cold rather than guessed at.
     pub fn clear(&mut self) {
         self.key = None;
         self.cache = None;
         self.prefix = None;
+        self.committed = None;
         self.reuse_since_full = 0;
     }
 }

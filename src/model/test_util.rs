@@ -19,3 +19,9 @@ pub fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
     let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
     max_abs_diff(a, b) / scale
 }
+
+/// Bytes of the committed chunk a `tiny` session keeps (RTC): 10 actions x 8 in robot
+/// and model units, f32, and the prompt.
+pub fn tiny_committed_bytes(prompt: &str) -> usize {
+    10 * 8 * 2 * 4 + prompt.len()
+}

@@ -192,6 +192,14 @@ pub(crate) fn act_request(
             Some(r) => ReuseOverride::parse(r.enabled, r.rho)?,
         },
         llm_reuse: msg.llm_reuse,
+        rtc: msg.rtc.map(|r| crate::model::RtcOptions {
+            executed: r.executed.map(|v| v as usize),
+            delay: r.delay.map(|v| v as usize),
+            horizon: r.horizon.map(|v| v as usize),
+            hz: r.hz,
+            guidance: r.guidance.unwrap_or(true),
+            ..Default::default()
+        }),
     })
 }
 
@@ -225,6 +233,16 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             prefix_tokens_total: o.reuse.prefix_tokens_total as u32,
         }),
         prompt_truncated: o.prompt_truncated,
+        rtc: o.rtc.map(|f| pb::RtcFacts {
+            status: f.status.into(),
+            cold_reason: f.cold_reason.map_or("", |r| r.as_str()).into(),
+            executed: f.executed as u32,
+            executed_source: f.executed_source.as_str().into(),
+            delay: f.delay as u32,
+            delay_source: f.delay_source.as_str().into(),
+            horizon: f.horizon as u32,
+            boundary_jump: f.boundary_jump,
+        }),
     }
 }
 

@@ -20,7 +20,7 @@ use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEnc
 use super::{auth, ms, msgpack, openpi, websocket, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics::Transport;
-use crate::model::{OwnedObservation, Sampler};
+use crate::model::{OwnedObservation, RtcFacts, RtcOptions, Sampler};
 
 impl IntoResponse for EngineError {
     fn into_response(self) -> Response {
@@ -79,6 +79,43 @@ pub struct ActBody {
     /// Prefix-LLM token reuse for this request; the server's setting when absent.
     #[serde(default)]
     pub llm_reuse: Option<bool>,
+    /// Real-time chunking against the session's last chunk; off when absent.
+    #[serde(default)]
+    pub rtc: Option<RtcBody>,
+}
+
+/// `rtc` of a JSON body (`{}` turns it on with every number estimated).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RtcBody {
+    /// Actions of the last chunk the robot had executed when it took this observation.
+    #[serde(default)]
+    pub executed: Option<u32>,
+    /// Actions it will execute from the last chunk while this one is computed.
+    #[serde(default)]
+    pub delay: Option<u32>,
+    /// The execution horizon, where guidance ends.
+    #[serde(default)]
+    pub horizon: Option<u32>,
+    /// The control rate in actions per second, for the estimates.
+    #[serde(default)]
+    pub hz: Option<f32>,
+    /// false: report the boundary jump without guiding.
+    #[serde(default)]
+    pub guidance: Option<bool>,
+}
+
+impl RtcBody {
+    pub(crate) fn options(&self) -> RtcOptions {
+        RtcOptions {
+            executed: self.executed.map(|v| v as usize),
+            delay: self.delay.map(|v| v as usize),
+            horizon: self.horizon.map(|v| v as usize),
+            hz: self.hz,
+            guidance: self.guidance.unwrap_or(true),
+            ..RtcOptions::default()
+        }
+    }
 }
 
 impl ActBody {
@@ -120,6 +157,7 @@ impl ActBody {
             seed: self.seed,
             reuse: reuse_override(self.reuse)?,
             llm_reuse: self.llm_reuse,
+            rtc: self.rtc.as_ref().map(RtcBody::options),
         })
     }
 }
@@ -202,6 +240,44 @@ pub struct ActReply {
     pub timings_ms: TimingsMs,
     pub reuse: ReuseBody,
     pub prompt_truncated: bool,
+    /// What real-time chunking did; absent when the request did not ask for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rtc: Option<RtcReply>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+pub struct RtcReply {
+    /// `guided`, `measured` (guidance off) or `cold`.
+    pub status: String,
+    /// Why the chunk is cold: `no_committed_chunk`, `prompt_changed` or
+    /// `committed_chunk_exhausted`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cold_reason: Option<String>,
+    pub executed: usize,
+    /// `request` or `estimated`.
+    pub executed_source: String,
+    pub delay: usize,
+    pub delay_source: String,
+    pub horizon: usize,
+    /// L2 (robot units) between the last chunk's action the robot is on when it switches
+    /// and this chunk's action at that time; absent on a cold chunk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub boundary_jump: Option<f32>,
+}
+
+impl From<&RtcFacts> for RtcReply {
+    fn from(f: &RtcFacts) -> Self {
+        RtcReply {
+            status: f.status.into(),
+            cold_reason: f.cold_reason.map(|r| r.as_str().into()),
+            executed: f.executed,
+            executed_source: f.executed_source.as_str().into(),
+            delay: f.delay,
+            delay_source: f.delay_source.as_str().into(),
+            horizon: f.horizon,
+            boundary_jump: f.boundary_jump,
+        }
+    }
 }
 
 impl ActReply {
@@ -236,6 +312,7 @@ impl ActReply {
                 full_reason: o.reuse.full_reason.map(|r| r.as_str().into()),
             },
             prompt_truncated: o.prompt_truncated,
+            rtc: o.rtc.as_ref().map(RtcReply::from),
         }
     }
 }

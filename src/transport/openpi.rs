@@ -10,7 +10,7 @@ use super::convert::invalid;
 use super::msgpack::{self, f32_array, str_map};
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::model::config::camera_answers_to;
-use crate::model::{ModelMetadata, OwnedObservation};
+use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, RtcOptions};
 
 /// Which observation layout the websocket and msgpack bodies expect.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -244,6 +244,7 @@ impl OpenpiMapping {
             seed: None,
             reuse: Default::default(),
             llm_reuse: None,
+            rtc: rtc_options(obs)?,
         };
         let answer = OpenpiRequest {
             action_dim: layout.action_dim,
@@ -274,6 +275,63 @@ impl OpenpiMapping {
             ),
         )
     }
+}
+
+/// The observation's `rtc` map (the same keys as the JSON body's `rtc`); None without
+/// one. Counts must be non-negative integers, `hz` a number, `guidance` a bool.
+fn rtc_options(obs: &Value) -> Result<Option<RtcOptions>, EngineError> {
+    let Value::Map(top) = obs else {
+        return Ok(None);
+    };
+    let Some((_, rtc)) = top.iter().find(|(k, _)| k.as_str() == Some("rtc")) else {
+        return Ok(None);
+    };
+    let entries = match rtc {
+        Value::Nil => return Ok(None),
+        Value::Map(m) => m,
+        _ => return Err(invalid("rtc", "expected a map")),
+    };
+    let mut opts = RtcOptions::default();
+    for (k, v) in entries {
+        let key = k.as_str().unwrap_or("");
+        let field = format!("rtc.{key}");
+        let count = || -> Result<Option<usize>, EngineError> {
+            match v {
+                Value::Nil => Ok(None),
+                _ => v
+                    .as_u64()
+                    .map(|n| Some(n.min(u32::MAX as u64) as usize))
+                    .ok_or_else(|| invalid(&field, "expected a non-negative integer")),
+            }
+        };
+        match key {
+            "executed" => opts.executed = count()?,
+            "delay" => opts.delay = count()?,
+            "horizon" => opts.horizon = count()?,
+            "hz" => {
+                opts.hz = match v {
+                    Value::Nil => None,
+                    _ => Some(
+                        v.as_f64()
+                            .ok_or_else(|| invalid(&field, "expected a number"))?
+                            as f32,
+                    ),
+                }
+            }
+            "guidance" => {
+                opts.guidance = v
+                    .as_bool()
+                    .ok_or_else(|| invalid(&field, "expected true or false"))?
+            }
+            _ => {
+                return Err(invalid(
+                    &field,
+                    "unknown key (expected executed, delay, horizon, hz or guidance)",
+                ))
+            }
+        }
+    }
+    Ok(Some(opts))
 }
 
 /// The openpi result dict: `actions` (horizon, action_dim) float32, `policy_timing` and
@@ -313,6 +371,7 @@ pub fn result(
         ("server_timing", Value::Map(server)),
         ("chunk_index", Value::from(o.chunk_index)),
         ("prompt_truncated", Value::from(o.prompt_truncated)),
+        ("rtc", o.rtc.as_ref().map_or(Value::Nil, rtc_facts)),
         (
             "reuse",
             str_map([
@@ -337,6 +396,27 @@ pub fn result(
                         .map_or(Value::Nil, |r| Value::from(r.as_str())),
                 ),
             ]),
+        ),
+    ])
+}
+
+/// What real-time chunking did, with the JSON reply's keys (nil when off).
+fn rtc_facts(f: &RtcFacts) -> Value {
+    str_map([
+        ("status", Value::from(f.status)),
+        (
+            "cold_reason",
+            f.cold_reason
+                .map_or(Value::Nil, |r| Value::from(r.as_str())),
+        ),
+        ("executed", Value::from(f.executed as u64)),
+        ("executed_source", Value::from(f.executed_source.as_str())),
+        ("delay", Value::from(f.delay as u64)),
+        ("delay_source", Value::from(f.delay_source.as_str())),
+        ("horizon", Value::from(f.horizon as u64)),
+        (
+            "boundary_jump",
+            f.boundary_jump.map_or(Value::Nil, |j| Value::F64(j as f64)),
         ),
     ])
 }
@@ -444,6 +524,39 @@ mod tests {
             dim, 8,
             "trimmed to the model's dim when the layout's is larger"
         );
+    }
+
+    #[test]
+    fn the_rtc_map_is_read_and_checked() {
+        let with = |rtc: Value| {
+            str_map([
+                ("observation/image", img(&[4, 4, 3])),
+                ("prompt", Value::from("go")),
+                ("rtc", rtc),
+            ])
+        };
+        let rtc = str_map([
+            ("executed", Value::from(3u64)),
+            ("delay", Value::from(2u64)),
+            ("hz", Value::F64(50.0)),
+            ("guidance", Value::from(false)),
+        ]);
+        let (req, _) = auto().request(&with(rtc)).unwrap();
+        let r = req.rtc.unwrap();
+        assert_eq!((r.executed, r.delay, r.horizon), (Some(3), Some(2), None));
+        assert_eq!((r.hz, r.guidance), (Some(50.0), false));
+        // An empty map turns RTC on with everything estimated; nil leaves it off.
+        let (req, _) = auto().request(&with(Value::Map(vec![]))).unwrap();
+        assert_eq!(req.rtc.map(|r| r.guidance), Some(true));
+        assert!(auto().request(&with(Value::Nil)).unwrap().0.rtc.is_none());
+        for (bad, field) in [
+            (str_map([("delay", Value::from(-1))]), "rtc.delay"),
+            (str_map([("lag", Value::from(1u64))]), "rtc.lag"),
+            (Value::from(3u64), "rtc"),
+        ] {
+            let err = auto().request(&with(bad)).unwrap_err().to_string();
+            assert!(err.contains(field), "{err}");
+        }
     }
 
     #[test]

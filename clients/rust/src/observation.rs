@@ -103,6 +103,7 @@ pub struct Observation {
     pub(crate) seed: Option<u64>,
     pub(crate) reuse: Option<pb::ReuseOverride>,
     pub(crate) llm_reuse: Option<bool>,
+    pub(crate) rtc: Option<pb::RtcRequest>,
 }
 
 impl Observation {
@@ -162,6 +163,13 @@ impl Observation {
         self
     }
 
+    /// Real-time chunking for this request: the server pulls the new chunk toward the
+    /// session's last one (see `RtcRequest` in the proto for the fields).
+    pub fn rtc(mut self, rtc: pb::RtcRequest) -> Observation {
+        self.rtc = Some(rtc);
+        self
+    }
+
     /// Bytes of image data this observation carries.
     pub fn wire_bytes(&self) -> usize {
         self.inner.images.values().map(|i| i.data.len()).sum()
@@ -181,6 +189,7 @@ impl Observation {
             seed: self.seed,
             reuse: self.reuse,
             llm_reuse: self.llm_reuse,
+            rtc: self.rtc,
         }
     }
 }

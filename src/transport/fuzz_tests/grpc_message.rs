@@ -73,9 +73,16 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
         prop::option::of(any::<u64>()),
         prop::option::of((any::<bool>(), prop::option::of(0.01f32..=1.0))),
         prop::option::of(any::<bool>()),
+        // Within the tiny model's horizon of 10, so every combination is valid.
+        prop::option::of((
+            prop::option::of(0u32..=10),
+            prop::option::of(0u32..=2),
+            10f32..100.0,
+            prop::option::of(any::<bool>()),
+        )),
     )
         .prop_map(
-            |((base, wrist), state, prompt, sampler, seed, reuse, llm_reuse)| {
+            |((base, wrist), state, prompt, sampler, seed, reuse, llm_reuse, rtc)| {
                 let mut images = HashMap::from([("left_wrist_0_rgb".to_string(), wrist)]);
                 images.extend(base.map(|b| ("base_0_rgb".to_string(), b)));
                 pb::ActRequest {
@@ -89,6 +96,13 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
                     seed,
                     reuse: reuse.map(|(enabled, rho)| pb::ReuseOverride { enabled, rho }),
                     llm_reuse,
+                    rtc: rtc.map(|(executed, delay, hz, guidance)| pb::RtcRequest {
+                        executed,
+                        delay,
+                        horizon: None,
+                        hz: Some(hz),
+                        guidance,
+                    }),
                 }
             },
         )

@@ -212,6 +212,7 @@ fn engine() -> &'static Engine {
             sampler: Sampler::Euler { steps: 1 },
             reuse: Some(ReuseConfig::default()),
             seed: Some(0),
+            rtc: None,
         };
         let config = EngineConfig {
             defaults,

@@ -93,20 +93,56 @@ class ReuseOverride(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse")
+    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse", "rtc")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     REUSE_FIELD_NUMBER: _ClassVar[int]
     LLM_REUSE_FIELD_NUMBER: _ClassVar[int]
+    RTC_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
     sampler: SamplerOverride
     seed: int
     reuse: ReuseOverride
     llm_reuse: bool
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ...) -> None: ...
+    rtc: RtcRequest
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ..., rtc: _Optional[_Union[RtcRequest, _Mapping]] = ...) -> None: ...
+
+class RtcRequest(_message.Message):
+    __slots__ = ("executed", "delay", "horizon", "hz", "guidance")
+    EXECUTED_FIELD_NUMBER: _ClassVar[int]
+    DELAY_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    HZ_FIELD_NUMBER: _ClassVar[int]
+    GUIDANCE_FIELD_NUMBER: _ClassVar[int]
+    executed: int
+    delay: int
+    horizon: int
+    hz: float
+    guidance: bool
+    def __init__(self, executed: _Optional[int] = ..., delay: _Optional[int] = ..., horizon: _Optional[int] = ..., hz: _Optional[float] = ..., guidance: _Optional[bool] = ...) -> None: ...
+
+class RtcFacts(_message.Message):
+    __slots__ = ("status", "cold_reason", "executed", "executed_source", "delay", "delay_source", "horizon", "boundary_jump")
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    COLD_REASON_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    DELAY_FIELD_NUMBER: _ClassVar[int]
+    DELAY_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    HORIZON_FIELD_NUMBER: _ClassVar[int]
+    BOUNDARY_JUMP_FIELD_NUMBER: _ClassVar[int]
+    status: str
+    cold_reason: str
+    executed: int
+    executed_source: str
+    delay: int
+    delay_source: str
+    horizon: int
+    boundary_jump: float
+    def __init__(self, status: _Optional[str] = ..., cold_reason: _Optional[str] = ..., executed: _Optional[int] = ..., executed_source: _Optional[str] = ..., delay: _Optional[int] = ..., delay_source: _Optional[str] = ..., horizon: _Optional[int] = ..., boundary_jump: _Optional[float] = ...) -> None: ...
 
 class StageTimings(_message.Message):
     __slots__ = ("queue_ms", "decode_ms", "vit_ms", "llm_ms", "action_ms", "total_ms")
@@ -141,7 +177,7 @@ class ReuseFacts(_message.Message):
     def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ..., prefix_tokens_recomputed: _Optional[int] = ..., prefix_tokens_total: _Optional[int] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated")
+    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -150,6 +186,7 @@ class ActResponse(_message.Message):
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     REUSE_FIELD_NUMBER: _ClassVar[int]
     PROMPT_TRUNCATED_FIELD_NUMBER: _ClassVar[int]
+    RTC_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     chunk_index: int
     horizon: int
@@ -158,7 +195,8 @@ class ActResponse(_message.Message):
     timings: StageTimings
     reuse: ReuseFacts
     prompt_truncated: bool
-    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ...) -> None: ...
+    rtc: RtcFacts
+    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ..., rtc: _Optional[_Union[RtcFacts, _Mapping]] = ...) -> None: ...
 
 class ReuseSettings(_message.Message):
     __slots__ = ("enabled", "rho", "mode", "refresh_every", "llm_reuse", "drift_metric", "drift_threshold")

@@ -1,0 +1,92 @@
+//! The engine's recent Act latency, for real-time chunking's delay estimate: a
+//! percentile over a window of the last Acts. A running maximum would keep the first,
+//! cold Act (allocation, caches, a GPU's kernel compilation) forever and over-estimate
+//! every later delay; a window forgets it, and a high percentile rather than the mean
+//! still covers the slower Acts a control loop sees.
+
+use std::collections::VecDeque;
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// Acts the estimate looks back over.
+pub const LATENCY_WINDOW: usize = 64;
+/// The percentile of that window taken as the latency.
+pub const LATENCY_QUANTILE: f64 = 0.9;
+
+#[derive(Debug)]
+pub struct LatencyWindow {
+    recent: Mutex<VecDeque<Duration>>,
+    capacity: usize,
+    quantile: f64,
+}
+
+impl Default for LatencyWindow {
+    fn default() -> Self {
+        LatencyWindow::new(LATENCY_WINDOW, LATENCY_QUANTILE)
+    }
+}
+
+impl LatencyWindow {
+    pub fn new(capacity: usize, quantile: f64) -> LatencyWindow {
+        LatencyWindow {
+            recent: Mutex::new(VecDeque::with_capacity(capacity)),
+            capacity: capacity.max(1),
+            quantile: quantile.clamp(0.0, 1.0),
+        }
+    }
+
+    pub fn record(&self, latency: Duration) {
+        let mut recent = self.recent.lock().unwrap();
+        if recent.len() == self.capacity {
+            recent.pop_front();
+        }
+        recent.push_back(latency);
+    }
+
+    /// The window's percentile (nearest rank); None before the first Act.
+    pub fn estimate(&self) -> Option<Duration> {
+        let mut sorted: Vec<Duration> = self.recent.lock().unwrap().iter().copied().collect();
+        if sorted.is_empty() {
+            return None;
+        }
+        sorted.sort_unstable();
+        let rank = (self.quantile * sorted.len() as f64).ceil() as usize;
+        Some(sorted[rank.clamp(1, sorted.len()) - 1])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(n: u64) -> Duration {
+        Duration::from_millis(n)
+    }
+
+    #[test]
+    fn the_cold_start_is_outvoted_then_forgotten() {
+        let w = LatencyWindow::new(20, 0.9);
+        assert_eq!(w.estimate(), None);
+        w.record(ms(900)); // the cold first Act
+        assert_eq!(w.estimate(), Some(ms(900)));
+        for _ in 0..9 {
+            w.record(ms(50));
+        }
+        // 10 samples: the 90th percentile is the 9th smallest, a warm one.
+        assert_eq!(w.estimate(), Some(ms(50)));
+        for _ in 0..20 {
+            w.record(ms(40));
+        }
+        // The window holds 20 Acts of 40 ms: the 50s and the 900 are gone.
+        assert_eq!(w.estimate(), Some(ms(40)));
+    }
+
+    #[test]
+    fn a_high_percentile_covers_the_slower_acts() {
+        let w = LatencyWindow::new(10, 0.9);
+        for i in 1..=10 {
+            w.record(ms(10 * i));
+        }
+        assert_eq!(w.estimate(), Some(ms(90)));
+    }
+}

@@ -1,0 +1,156 @@
+//! Real-time chunking end to end on the seeded `tiny` preset (horizon 10, 8 actions).
+
+use super::tests::{frame, moved, obs, tiny, STATE};
+use super::*;
+use crate::model::rtc::ColdReason;
+
+const H: usize = 10;
+const DIM: usize = 8;
+
+fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> InferOptions {
+    InferOptions {
+        sampler,
+        reuse: None,
+        seed: Some(seed),
+        rtc,
+    }
+}
+
+fn counts(executed: usize, delay: usize, guidance: bool) -> RtcOptions {
+    RtcOptions {
+        executed: Some(executed),
+        delay: Some(delay),
+        horizon: Some(5),
+        guidance,
+        ..RtcOptions::default()
+    }
+}
+
+/// Largest L2 over actions i < d between the new chunk and the committed chunk at the
+/// same time (committed[e + i]).
+fn prefix_distance(new: &[f32], committed: &[f32], e: usize, d: usize) -> f32 {
+    (0..d)
+        .map(|i| {
+            let a = &new[i * DIM..(i + 1) * DIM];
+            let b = &committed[(e + i) * DIM..(e + i + 1) * DIM];
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y) * (x - y))
+                .sum::<f32>()
+                .sqrt()
+        })
+        .fold(0.0, f32::max)
+}
+
+/// Commits a chunk of seed 1 on one frame, then asks for the next on a moved frame with
+/// another seed: (committed actions, guided output, unguided output).
+fn two_chunks(sampler: Sampler, e: usize, d: usize) -> (Vec<f32>, InferOutput, InferOutput) {
+    let p = tiny();
+    let first = vec![frame(1, 32), frame(2, 32)];
+    let next = vec![moved(&first[0], 32, 9), first[1].clone()];
+    let chunk = |guidance| {
+        let mut s = ReuseState::new();
+        let c = p
+            .infer(
+                &mut s,
+                &obs(&first, 32, &STATE, "go"),
+                &opts(sampler, 1, None),
+            )
+            .unwrap();
+        let o = obs(&next, 32, &STATE, "go");
+        let out = p
+            .infer(&mut s, &o, &opts(sampler, 2, Some(counts(e, d, guidance))))
+            .unwrap();
+        (c.actions, out)
+    };
+    let (committed, guided) = chunk(true);
+    let (_, off) = chunk(false);
+    (committed, guided, off)
+}
+
+#[test]
+fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
+    for sampler in [Sampler::Euler { steps: 10 }, Sampler::TwoStep] {
+        let (e, d) = (2, 3);
+        let (committed, guided, off) = two_chunks(sampler, e, d);
+        let g = guided.rtc.unwrap();
+        let o = off.rtc.unwrap();
+        assert_eq!((g.status, o.status), ("guided", "measured"));
+        assert_eq!((g.executed, g.delay, g.horizon), (e, d, 5));
+        let near = prefix_distance(&guided.actions, &committed, e, d);
+        let far = prefix_distance(&off.actions, &committed, e, d);
+        let (jg, jo) = (g.boundary_jump.unwrap(), o.boundary_jump.unwrap());
+        eprintln!("{sampler}: prefix L2 guided {near:.4} off {far:.4}; jump {jg:.4} vs {jo:.4}");
+        // Each action of the seeded model is about unit scale; RTC off starts elsewhere.
+        assert!(
+            far > 0.5,
+            "{sampler}: the unguided chunk should differ: {far}"
+        );
+        assert!(near < 0.25, "{sampler}: prefix L2 {near}");
+        assert!(near < 0.1 * far, "{sampler}: {near} vs {far}");
+        assert!(jg < 0.1 * jo, "{sampler}: jump {jg} vs {jo}");
+        // The jump reported is at the arrival: new[d - 1] against committed[e + d - 1].
+        let at = (d - 1) * DIM;
+        let want = prefix_distance(&off.actions[at..], &committed[at..], e, 1);
+        assert!((jo - want).abs() < 1e-5, "{jo} vs {want}");
+    }
+}
+
+#[test]
+fn cold_chunks_and_bad_overlaps_get_clear_answers() {
+    let p = tiny();
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let go = obs(&frames, 32, &STATE, "go");
+    let euler = Sampler::Euler { steps: 4 };
+    let mut s = ReuseState::new();
+    let rtc = Some(counts(1, 2, true));
+    // No committed chunk yet: a cold chunk, reported as such, and then committed.
+    let out = p.infer(&mut s, &go, &opts(euler, 1, rtc)).unwrap();
+    let f = out.rtc.unwrap();
+    assert_eq!(
+        (f.status, f.cold_reason),
+        ("cold", Some(ColdReason::NoCommittedChunk))
+    );
+    assert_eq!(f.boundary_jump, None);
+    let bytes = (H * DIM * 2) * 4 + "go".len();
+    assert_eq!(
+        s.size_bytes(),
+        bytes,
+        "the committed chunk counts for the byte cap"
+    );
+    // d = 6 > H - d = 4: an error naming the field; the committed chunk survives it.
+    let bad = RtcOptions {
+        delay: Some(6),
+        ..counts(1, 2, true)
+    };
+    let msg = match p.infer(&mut s, &go, &opts(euler, 2, Some(bad))) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("d > H - d was accepted"),
+    };
+    assert!(
+        msg.contains("rtc.delay") && msg.contains("H - d = 4"),
+        "{msg}"
+    );
+    assert_eq!(s.committed().unwrap().prompt, "go");
+    // Another prompt is another task: cold, not pulled toward the old plan.
+    let stop = obs(&frames, 32, &STATE, "stop");
+    let f = p
+        .infer(&mut s, &stop, &opts(euler, 3, rtc))
+        .unwrap()
+        .rtc
+        .unwrap();
+    assert_eq!(f.cold_reason, Some(ColdReason::PromptChanged));
+    // Same prompt again: guided.
+    let f = p
+        .infer(&mut s, &stop, &opts(euler, 4, rtc))
+        .unwrap()
+        .rtc
+        .unwrap();
+    assert_eq!(f.status, "guided");
+    // Without RTC the reply carries no facts.
+    assert!(p
+        .infer(&mut s, &stop, &opts(euler, 5, None))
+        .unwrap()
+        .rtc
+        .is_none());
+}

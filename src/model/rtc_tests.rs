@@ -1,0 +1,213 @@
+//! Unit tests of RTC's resolution, weights and guided velocity.
+
+use super::*;
+use candle_core::Device;
+
+fn committed(h: usize, prompt: &str) -> Committed {
+    Committed {
+        robot: (0..h * 2).map(|i| i as f32).collect(),
+        robot_dim: 2,
+        model: (0..h * 3).map(|i| i as f32 * 0.1).collect(),
+        model_dim: 3,
+        horizon: h,
+        prompt: prompt.into(),
+        sent_at: Instant::now(),
+    }
+}
+
+fn given(executed: usize, delay: usize, horizon: Option<usize>) -> RtcOptions {
+    RtcOptions {
+        executed: Some(executed),
+        delay: Some(delay),
+        horizon,
+        ..RtcOptions::default()
+    }
+}
+
+fn plan(r: Resolution) -> Plan {
+    match r {
+        Resolution::Plan(p) => p,
+        Resolution::Cold(why) => panic!("cold: {why:?}"),
+    }
+}
+
+#[test]
+fn weights_are_one_then_decay_then_zero() {
+    let w = prefix_weights(3, 8, 10);
+    assert_eq!(&w[..3], &[1.0; 3]);
+    assert!(
+        w[3] < 1.0 && w[3] > w[4] && w[6] > w[7] && w[7] > 0.0,
+        "{w:?}"
+    );
+    assert_eq!(&w[8..], &[0.0; 2]);
+    // c_i = (8 - i) / 6 at i = 3: 5/6 (e^(5/6) - 1) / (e - 1).
+    let c: f64 = 5.0 / 6.0;
+    let want = c * c.exp_m1() / std::f64::consts::E.exp_m1();
+    assert!((w[3] as f64 - want).abs() < 1e-6);
+}
+
+#[test]
+fn explicit_counts_resolve_and_the_overlap_is_enforced() {
+    let c = committed(10, "go");
+    let p = plan(resolve(&given(2, 3, Some(6)), Some(&c), "go", 10, Instant::now()).unwrap());
+    assert_eq!((p.executed, p.delay, p.horizon), (2, 3, 6));
+    assert_eq!(p.executed_source, Source::Request);
+    // The default horizon is H / 2 within [d, H - d].
+    let p = plan(resolve(&given(0, 4, None), Some(&c), "go", 10, Instant::now()).unwrap());
+    assert_eq!(p.horizon, 5);
+    // Guidance ends where the committed chunk does: 10 - 8 actions remain.
+    let p = plan(resolve(&given(8, 1, Some(6)), Some(&c), "go", 10, Instant::now()).unwrap());
+    assert_eq!(p.weights[2..], [0.0; 8]);
+
+    let err = |o: RtcOptions| {
+        resolve(&o, Some(&c), "go", 10, Instant::now())
+            .unwrap_err()
+            .to_string()
+    };
+    let e = err(given(0, 6, None));
+    assert!(
+        e.contains("rtc.delay") && e.contains("exceeds H - d = 4"),
+        "{e}"
+    );
+    let e = err(given(0, 3, Some(8)));
+    assert!(e.contains("rtc.horizon") && e.contains("[3, 7]"), "{e}");
+    let e = err(given(0, 3, Some(2)));
+    assert!(e.contains("rtc.horizon"), "{e}");
+    let e = err(given(11, 1, None));
+    assert!(e.contains("rtc.executed"), "{e}");
+    // The bad delay is refused even before the session has a chunk.
+    assert!(resolve(&given(0, 6, None), None, "go", 10, Instant::now()).is_err());
+}
+
+#[test]
+fn cold_chunks_say_why() {
+    let c = committed(10, "go");
+    let cold = |r| match r {
+        Resolution::Cold(why) => why,
+        Resolution::Plan(_) => panic!("guided"),
+    };
+    let o = given(1, 2, None);
+    let now = Instant::now();
+    let why = |c, p| cold(resolve(&o, c, p, 10, now).unwrap());
+    assert_eq!(why(None, "go"), ColdReason::NoCommittedChunk);
+    assert_eq!(why(Some(&c), "stop"), ColdReason::PromptChanged);
+    let done = given(10, 2, None);
+    let r = resolve(&done, Some(&c), "go", 10, now).unwrap();
+    assert_eq!(cold(r), ColdReason::CommittedChunkExhausted);
+}
+
+#[test]
+fn estimates_use_the_time_since_sent_and_the_latency_at_the_rate() {
+    let mut c = committed(50, "go");
+    let now = Instant::now();
+    c.sent_at = now - Duration::from_millis(105);
+    let o = RtcOptions {
+        hz: Some(50.0),
+        latency: Some(Duration::from_millis(70)),
+        ..RtcOptions::default()
+    };
+    let p = plan(resolve(&o, Some(&c), "go", 50, now).unwrap());
+    // 105 ms at 50 Hz: 5.25 actions, the sixth started; 70 ms: 3.5 -> 4.
+    assert_eq!((p.executed, p.executed_source), (6, Source::Estimated));
+    assert_eq!((p.delay, p.delay_source), (4, Source::Estimated));
+    // The robot's own count wins over the clock.
+    let counted = RtcOptions {
+        executed: Some(2),
+        ..o
+    };
+    assert_eq!(
+        plan(resolve(&counted, Some(&c), "go", 50, now).unwrap()).executed,
+        2
+    );
+    // Without a rate nothing can be estimated, and the error says what to send.
+    let e = resolve(&RtcOptions::default(), Some(&c), "go", 50, now)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rtc.hz") && e.contains("rtc.executed"), "{e}");
+    let bad = RtcOptions { hz: Some(0.0), ..o };
+    assert!(resolve(&bad, Some(&c), "go", 50, now).is_err());
+}
+
+#[test]
+fn the_weight_follows_the_paper_and_is_capped() {
+    // t = 0.5 (τ = 0.5): (0.25 + 0.25) / 0.25 = 2.
+    assert!((guidance_weight(0.5, 10.0, 0.1) - 2.0).abs() < 1e-6);
+    // Noise end: infinite, so the cap β decides; a long step caps it lower still.
+    assert_eq!(guidance_weight(1.0, 5.0, 0.1), 5.0);
+    assert!((guidance_weight(1.0, 5.0, 0.7) - 1.0 / 0.7).abs() < 1e-6);
+    assert_eq!(guidance_weight(0.5, 0.0, 0.1), 0.0);
+}
+
+#[test]
+fn a_guided_step_moves_the_clean_estimate_toward_the_target() {
+    // pi0: dt < 0 and x̂ = x - t v. One guided Euler step must bring x̂ closer to Y
+    // where the weight is 1 and leave it where the weight is 0; the wrong sign would
+    // push it away.
+    let dev = Device::Cpu;
+    let c = committed(4, "go");
+    let p = plan(resolve(&given(0, 1, Some(2)), Some(&c), "go", 4, Instant::now()).unwrap());
+    assert_eq!(
+        p.weights,
+        vec![
+            1.0,
+            (0.5 * 0.5f64.exp_m1() / std::f64::consts::E.exp_m1()) as f32,
+            0.0,
+            0.0
+        ]
+    );
+    let g = Guide::new(&p, &c, 5.0, &dev).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (4, 3), &dev).unwrap();
+    let v = Tensor::randn(0f32, 1.0, (4, 3), &dev).unwrap();
+    let (t, dt) = (0.6f32, 0.2f32);
+    let target = Tensor::from_vec(c.model.clone(), (4, 3), &dev).unwrap();
+    let clean = |x: &Tensor, v: &Tensor, t: f32| (x - (v * t as f64).unwrap()).unwrap();
+    let dist = |a: &Tensor, row: usize| -> f32 {
+        let d = (a.get(row).unwrap() - target.get(row).unwrap()).unwrap();
+        d.sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .sqrt()
+    };
+    let guided = g.velocity(&x, t, v.clone(), dt).unwrap();
+    let x_plain = (&x - (&v * dt as f64).unwrap()).unwrap();
+    let x_guided = (&x - (&guided * dt as f64).unwrap()).unwrap();
+    // Under constant velocity, x̂ after the step is x' - (t - dt) v.
+    let before = clean(&x_plain, &v, t - dt);
+    let after = clean(&x_guided, &v, t - dt);
+    assert!(dist(&after, 0) < 0.99 * dist(&before, 0));
+    assert!(dist(&after, 1) < dist(&before, 1));
+    let row3 = (after.get(3).unwrap() - before.get(3).unwrap()).unwrap();
+    assert_eq!(
+        row3.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap(),
+        0.0
+    );
+    // The fraction of the way is |dt| w: w(0.6) = (0.36 + 0.16) / 0.24.
+    let w = (0.36 + 0.16) / 0.24;
+    let moved = 1.0 - dist(&after, 0) / dist(&before, 0);
+    assert!((moved - dt * w).abs() < 1e-4, "{moved} vs {}", dt * w);
+}
+
+#[test]
+fn the_boundary_jump_compares_the_switch_action() {
+    let c = committed(5, "go");
+    let p = plan(resolve(&given(1, 2, None), Some(&c), "go", 5, Instant::now()).unwrap());
+    // The new chunk arrives while the robot is on committed[1 + 2 - 1] = (4, 5); the new
+    // chunk's action for that step is new[1].
+    let mut new = vec![0f32; 10];
+    new[2] = 7.0;
+    new[3] = 9.0;
+    assert!((boundary_jump(&new, &c, &p) - 5.0).abs() < 1e-6);
+    // d = 0: the robot switches at once, from committed[e].
+    let p = plan(resolve(&given(3, 0, None), Some(&c), "go", 5, Instant::now()).unwrap());
+    new[0] = 6.0;
+    new[1] = 7.0;
+    assert_eq!(boundary_jump(&new, &c, &p), 0.0);
+}
