@@ -203,7 +203,6 @@ pub(crate) fn act(
 ) -> anyhow::Result<InferOutput> {
     let opts = InferOptions {
         seed: Some(args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
-        rtc: None,
         ..*opts
     };
     with_observation(policy, frame, i, args, |obs| {

@@ -18,7 +18,7 @@ use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
 use super::robot_io::RobotIo;
-use super::rtc::{self, Committed, Guide, Resolution, RtcFacts, RtcOptions, Source};
+use super::rtc::{self, Committed, Guide, Resolution, RtcFacts, RtcOptions};
 use super::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
 use super::tokenizer::PromptTokenizer;
 use super::vit::Vit;
@@ -661,28 +661,10 @@ impl Policy {
             None => (model_actions.clone(), self.cfg.action_dim),
         };
         let action = t.elapsed();
-        let rtc_facts = rtc.map(|res| {
-            let (status, cold_reason, plan) = match &res {
-                Resolution::Cold(why) => ("cold", Some(*why), None),
-                Resolution::Plan(p) if guide.is_some() => ("guided", None, Some(p)),
-                Resolution::Plan(p) => ("measured", None, Some(p)),
-            };
-            RtcFacts {
-                status,
-                cold_reason,
-                executed: plan.map_or(0, |p| p.executed),
-                executed_source: plan.map_or(Source::Request, |p| p.executed_source),
-                delay: plan.map_or(0, |p| p.delay),
-                delay_source: plan.map_or(Source::Request, |p| p.delay_source),
-                horizon: plan.map_or(0, |p| p.horizon),
-                boundary_jump: plan.and_then(|p| {
-                    let c = session.committed()?;
-                    Some(rtc::boundary_jump(&actions, c, p))
-                }),
-            }
-        });
-        // Every chunk is committed, so a session can turn RTC on at any request.
-        session.commit(Committed {
+        let rtc_facts = rtc.map(|res| res.facts(guide.is_some(), &actions, session.committed()));
+        // Every chunk is committed, so a session can turn RTC on at any request; one the
+        // engine will refuse as not finite never reaches the robot, so it is not kept.
+        let committed = actions.iter().all(|a| a.is_finite()).then(|| Committed {
             robot: actions.clone(),
             robot_dim: action_dim,
             model: model_actions,
@@ -691,6 +673,7 @@ impl Policy {
             prompt: obs.prompt.to_string(),
             sent_at: Instant::now(),
         });
+        session.commit(committed);
 
         Ok(InferOutput {
             actions,

@@ -2,7 +2,8 @@
 
 use super::tests::{frame, moved, obs, tiny, STATE};
 use super::*;
-use crate::model::rtc::ColdReason;
+use crate::model::image::ImageView;
+use crate::model::rtc::{ColdReason, Guide, Resolution};
 
 const H: usize = 10;
 const DIM: usize = 8;
@@ -153,4 +154,102 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
         .unwrap()
         .rtc
         .is_none());
+}
+
+/// The extra cost of guidance per Act on `small` (a measurement, not a check): run with
+/// `cargo test --release --lib guidance_cost -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn guidance_cost_on_small() {
+    let p = Policy::load("small", &LoadOptions::default(), &Device::Cpu).unwrap();
+    let cfg = p.config().clone();
+    let size = cfg.vision.image_size;
+    let frames: Vec<Vec<u8>> = (0..cfg.cameras.len() as u64)
+        .map(|i| frame(i, size))
+        .collect();
+    let state = vec![0.1; cfg.state_dim];
+    let names: Vec<&str> = cfg.cameras.iter().map(String::as_str).collect();
+    let o = Observation {
+        images: frames
+            .iter()
+            .zip(&names)
+            .map(|(f, n)| (*n, ImageView::new(size, size, f, n).unwrap()))
+            .collect(),
+        state: &state,
+        prompt: "pick up the cube",
+    };
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    // The guidance arithmetic alone, per velocity evaluation: the Act-level difference
+    // below is within this shared machine's noise.
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let c = Committed {
+        robot: vec![0.5; h * d],
+        robot_dim: d,
+        model: vec![0.5; h * d],
+        model_dim: d,
+        horizon: h,
+        prompt: "go".into(),
+        sent_at: std::time::Instant::now(),
+    };
+    let Resolution::Plan(plan) = rtc::resolve(
+        &counts(1, 2, true),
+        Some(&c),
+        "go",
+        h,
+        std::time::Instant::now(),
+    )
+    .unwrap() else {
+        panic!("cold")
+    };
+    let x = Tensor::randn(0f32, 1.0, (h, d), &Device::Cpu).unwrap();
+    let v = Tensor::randn(0f32, 1.0, (h, d), &Device::Cpu).unwrap();
+    let per_call = (0..5)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            for _ in 0..200 {
+                let g = Guide::new(&plan, &c, 5.0, &Device::Cpu).unwrap();
+                g.velocity(&x, 0.5, v.clone(), 0.1).unwrap();
+            }
+            t.elapsed().as_secs_f64() * 1e3 / 200.0
+        })
+        .collect();
+    let per_call = median(per_call);
+    eprintln!(
+        "guide + one guided velocity on [{h}, {d}]: {:.1} us",
+        per_call * 1e3
+    );
+    for sampler in [Sampler::TwoStep, Sampler::Euler { steps: 10 }] {
+        let mut s = ReuseState::new();
+        let rtc = Some(counts(1, 2, true));
+        let (mut on, mut off, mut on_a, mut off_a) = (vec![], vec![], vec![], vec![]);
+        for i in 0..24u64 {
+            let guided = p.infer(&mut s, &o, &opts(sampler, i, rtc)).unwrap();
+            assert_eq!(
+                guided.rtc.unwrap().status,
+                if i == 0 { "cold" } else { "guided" }
+            );
+            let plain = p.infer(&mut s, &o, &opts(sampler, i, None)).unwrap();
+            if i >= 4 {
+                on.push(guided.timings.total.as_secs_f64() * 1e3);
+                on_a.push(guided.timings.action.as_secs_f64() * 1e3);
+                off.push(plain.timings.total.as_secs_f64() * 1e3);
+                off_a.push(plain.timings.action.as_secs_f64() * 1e3);
+            }
+        }
+        let (on, off, on_a, off_a) = (median(on), median(off), median(on_a), median(off_a));
+        let extra = per_call * sampler.velocity_evaluations() as f64;
+        eprintln!(
+            "small {sampler}: guidance arithmetic {extra:.3} ms per Act = {:.3}% of {off:.1} ms",
+            100.0 * extra / off
+        );
+        eprintln!(
+            "small {sampler}: Act {off:.2} ms -> {on:.2} ms guided (+{:.3} ms, {:+.2}%); \
+             action stage {off_a:.3} -> {on_a:.3} ms",
+            on - off,
+            100.0 * (on - off) / off
+        );
+    }
 }

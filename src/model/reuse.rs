@@ -335,8 +335,9 @@ impl ReuseState {
         self.committed.as_ref()
     }
 
-    pub fn commit(&mut self, chunk: Committed) {
-        self.committed = Some(chunk);
+    /// Keeps the chunk just returned (None: the last one is dropped, not kept stale).
+    pub fn commit(&mut self, chunk: Option<Committed>) {
+        self.committed = chunk;
     }
 
     pub fn cache(&self) -> Option<&VitCache> {

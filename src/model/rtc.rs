@@ -166,6 +166,30 @@ pub enum Resolution {
     Plan(Plan),
 }
 
+impl Resolution {
+    /// The facts of a chunk sampled under this resolution (`guided`: with a guide),
+    /// `actions` in robot units, `committed` the chunk it followed.
+    pub fn facts(&self, guided: bool, actions: &[f32], committed: Option<&Committed>) -> RtcFacts {
+        let (status, cold_reason, plan) = match self {
+            Resolution::Cold(why) => ("cold", Some(*why), None),
+            Resolution::Plan(p) if guided => ("guided", None, Some(p)),
+            Resolution::Plan(p) => ("measured", None, Some(p)),
+        };
+        RtcFacts {
+            status,
+            cold_reason,
+            executed: plan.map_or(0, |p| p.executed),
+            executed_source: plan.map_or(Source::Request, |p| p.executed_source),
+            delay: plan.map_or(0, |p| p.delay),
+            delay_source: plan.map_or(Source::Request, |p| p.delay_source),
+            horizon: plan.map_or(0, |p| p.horizon),
+            boundary_jump: plan
+                .zip(committed)
+                .map(|(p, c)| boundary_jump(actions, c, p)),
+        }
+    }
+}
+
 fn invalid(field: &str, message: impl Into<String>) -> ModelError {
     ModelError::invalid(format!("rtc.{field}"), message)
 }
