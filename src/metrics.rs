@@ -21,6 +21,12 @@ pub const STAGE_BUCKETS: [f64; 15] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.35, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
 pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+/// Boundary jump buckets in the robot's action units (L2), 0.001 to 10.
+pub const JUMP_BUCKETS: [f64; 13] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+/// The `status` label of RTC chunks.
+pub const RTC_STATUSES: [&str; 3] = ["guided", "measured", "cold"];
 
 /// The Prometheus registry of one server. Each server owns its own (built by `serve`,
 /// never installed process-wide), so two servers in one process, as the integration
@@ -50,6 +56,12 @@ impl Metrics {
                 b.set_buckets_for_metric(
                     Matcher::Full("vla_tokens_recomputed_ratio".into()),
                     &RATIO_BUCKETS,
+                )
+            })
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full("vla_rtc_boundary_jump".into()),
+                    &JUMP_BUCKETS,
                 )
             })
             .expect("non-empty buckets")
@@ -84,7 +96,12 @@ impl Metrics {
         self.count_request(now, transport, "ok");
         let sample = sample(decode, r);
         let reason = r.output.reuse.full_reason;
-        self.scope(|| record_sample(&sample, reason));
+        self.scope(|| {
+            record_sample(&sample, reason);
+            if let Some(rtc) = &r.output.rtc {
+                record_rtc(rtc.status, rtc.boundary_jump);
+            }
+        });
         self.window.record_act(now, transport, &sample);
     }
 
@@ -139,6 +156,19 @@ fn describe() {
         "Fraction of ViT tokens recomputed per chunk"
     );
     describe_gauge!("vla_model_info", "The loaded model (always 1)");
+    describe_histogram!(
+        "vla_rtc_boundary_jump",
+        "Real-time chunking: L2 (robot units) between the committed action the robot is on \
+         when a new chunk arrives and the new chunk's action for that step, by status \
+         (guided, or measured with guidance off)"
+    );
+    describe_counter!(
+        "vla_rtc_chunks_total",
+        "Chunks that asked for real-time chunking, by status (guided, measured, cold)"
+    );
+    for status in RTC_STATUSES {
+        counter!("vla_rtc_chunks_total", "status" => status).increment(0);
+    }
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
     for transport in Transport::ALL {
@@ -203,6 +233,14 @@ fn sample(decode: Duration, r: &ActResponse) -> ActSample {
         reuse_chunk: facts.kind == ChunkKind::Reuse,
         tokens: (facts.tokens_recomputed, facts.tokens_total),
         prefix_tokens: (facts.prefix_tokens_recomputed, facts.prefix_tokens_total),
+    }
+}
+
+/// A chunk's real-time chunking facts: its status and, when measured, the boundary jump.
+fn record_rtc(status: &'static str, boundary_jump: Option<f32>) {
+    counter!("vla_rtc_chunks_total", "status" => status).increment(1);
+    if let Some(jump) = boundary_jump {
+        histogram!("vla_rtc_boundary_jump", "status" => status).record(jump as f64);
     }
 }
 
