@@ -4,9 +4,7 @@ use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use serde::Serialize;
-use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use super::adapter::Adaptor;
 use super::config::ModelConfig;
@@ -18,123 +16,16 @@ use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
 use super::robot_io::RobotIo;
-use super::rtc::{self, Committed, Guide, Resolution, RtcFacts, RtcOptions};
+use super::rtc::{self, Committed, Guide, Resolution};
 use super::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
 use super::tokenizer::PromptTokenizer;
 use super::vit::Vit;
-use super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct InferOptions {
-    pub sampler: Sampler,
-    /// None: every chunk runs the full ViT and no reference is kept.
-    pub reuse: Option<ReuseConfig>,
-    /// Seeds the initial noise, so a request is reproducible.
-    pub seed: Option<u64>,
-    /// Real-time chunking against the session's committed chunk; None: off.
-    pub rtc: Option<RtcOptions>,
-}
+mod load;
+mod types;
 
-impl Default for InferOptions {
-    /// The paper's configuration: two-step sampling and token reuse at rho = 0.4.
-    fn default() -> Self {
-        InferOptions {
-            sampler: Sampler::TwoStep,
-            reuse: Some(ReuseConfig::default()),
-            seed: None,
-            rtc: None,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct StageTimings {
-    pub vit: Duration,
-    pub llm: Duration,
-    /// All sampler steps (and pi0's state token).
-    pub action: Duration,
-    pub total: Duration,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct ReuseFacts {
-    pub kind: ChunkKind,
-    /// Set for full chunks.
-    pub full_reason: Option<FullReason>,
-    /// ViT patch tokens recomputed, of all image tokens.
-    pub tokens_recomputed: usize,
-    pub tokens_total: usize,
-    /// Prefix-LLM tokens recomputed (image and language), of the whole prefix; fewer only
-    /// on a reuse chunk with prefix reuse.
-    pub prefix_tokens_recomputed: usize,
-    pub prefix_tokens_total: usize,
-    /// The scene's drift from the cache, measured on every planned reuse chunk (also
-    /// when the drift rule then made it a full chunk).
-    pub drift: Option<Drift>,
-}
-
-pub struct InferOutput {
-    /// Row-major [horizon, action_dim].
-    pub actions: Vec<f32>,
-    pub horizon: usize,
-    pub action_dim: usize,
-    pub timings: StageTimings,
-    pub reuse: ReuseFacts,
-    /// 0-based index of this chunk in its session.
-    pub chunk_index: u64,
-    pub prompt_tokens: usize,
-    pub prompt_truncated: bool,
-    /// The ViT's projected tokens, [cameras * tokens, vlm width].
-    pub image_tokens: Tensor,
-    /// What real-time chunking did; None when the request did not ask for it.
-    pub rtc: Option<RtcFacts>,
-}
-
-/// What a client needs to know about the loaded model.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ModelMetadata {
-    pub name: String,
-    pub variant: &'static str,
-    pub cameras: Vec<String>,
-    pub image_size: usize,
-    pub action_horizon: usize,
-    pub action_dim: usize,
-    pub state_dim: usize,
-    pub max_prompt_tokens: usize,
-    /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
-    pub adaptor_fitted: bool,
-    /// Actions of each chunk to execute before the next call (LeRobot's
-    /// `n_action_steps`); the horizon when the model does not say.
-    pub action_steps: usize,
-    pub tokenizer: &'static str,
-    pub weights: String,
-}
-
-/// How the prefix LLM runs for one chunk.
-enum PrefixRun<'a> {
-    Full,
-    /// Prefix reuse: the image tokens at `rows` and the language tokens, against `cache`.
-    Reuse {
-        rows: &'a [u32],
-        cache: &'a mut KvCache,
-    },
-}
-
-/// Where a model comes from: a preset name or a directory.
-#[derive(Debug, Clone, Default)]
-pub struct LoadOptions {
-    /// Overrides `adapter.safetensors` in the model directory.
-    pub adapter: Option<PathBuf>,
-    /// Overrides `tokenizer.json` in the model directory.
-    pub tokenizer: Option<PathBuf>,
-    /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
-    pub no_adapter: bool,
-}
-
-/// CUDA device 0 in a `cuda` build when one is present, else the CPU.
-pub fn default_device() -> Result<Device> {
-    Ok(Device::cuda_if_available(0)?)
-}
+pub use load::{default_device, LoadOptions};
+pub use types::*;
 
 pub struct Policy {
     cfg: ModelConfig,
@@ -154,149 +45,21 @@ pub struct Policy {
     notes: Vec<String>,
 }
 
+/// How the prefix LLM runs for one chunk.
+enum PrefixRun<'a> {
+    Full,
+    /// Prefix reuse: the image tokens at `rows` and the language tokens, against `cache`.
+    Reuse {
+        rows: &'a [u32],
+        cache: &'a mut KvCache,
+    },
+}
+
 fn sync(device: &Device) -> Result<()> {
     Ok(device.synchronize()?)
 }
 
 impl Policy {
-    /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
-    /// directory (see [`super::lerobot`]), or a directory with vla-serve's `config.json`
-    /// and optionally `model.safetensors`; either directory may hold `tokenizer.json` and
-    /// `adapter.safetensors`.
-    pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
-        let mut io = None;
-        let mut notes = Vec::new();
-        let mut tokenizer_name = None;
-        let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
-            let w = Weights::seeded(&cfg, device)?;
-            let source = format!("seeded (init_seed {})", cfg.init_seed);
-            (cfg, w, source, None)
-        } else {
-            let dir = Path::new(model);
-            if !dir.is_dir() {
-                return Err(ModelError::Config(format!(
-                    "`{model}` is neither a preset ({}) nor a model directory",
-                    super::config::PRESETS.join(", ")
-                )));
-            }
-            if super::lerobot::is_lerobot_dir(dir) {
-                let lr =
-                    super::lerobot::load(dir, &["tokenizer.json", "adapter.safetensors"], device)?;
-                io = Some(lr.io);
-                notes = lr.notes;
-                tokenizer_name = lr.tokenizer_name;
-                let source = format!("{} (LeRobot)", dir.join("model.safetensors").display());
-                (lr.cfg, lr.weights, source, Some(dir.to_path_buf()))
-            } else {
-                let (cfg, w, source) = Self::load_native(dir, device)?;
-                (cfg, w, source, Some(dir.to_path_buf()))
-            }
-        };
-        let tokenizer_path = opts
-            .tokenizer
-            .clone()
-            .or_else(|| dir.as_ref().map(|d| d.join("tokenizer.json")));
-        let tokenizer = match tokenizer_path {
-            Some(p) if p.exists() => PromptTokenizer::from_file(&p)?,
-            Some(p) if opts.tokenizer.is_some() => {
-                return Err(ModelError::io(&p, "tokenizer file not found"))
-            }
-            _ => match tokenizer_name {
-                // LeRobot's preprocessor would download it from the hub; this server
-                // never downloads, so the user must hand the file over.
-                Some(name) => {
-                    return Err(ModelError::Config(format!(
-                        "this policy's preprocessor tokenizes with `{name}`: pass that tokenizer's tokenizer.json with --tokenizer (or put it in the model directory)"
-                    )))
-                }
-                None => PromptTokenizer::Bytes,
-            },
-        };
-        let mut weights = weights;
-        let mut policy = Policy::from_weights(cfg, &mut weights, tokenizer, device)?;
-        // What is left the model does not use.
-        drop(weights);
-        policy.weights_source = source;
-        policy.pre = Preprocessor::new(&policy.cfg, io.as_ref());
-        policy.io = io;
-        for note in &notes {
-            tracing::warn!("{model}: {note}");
-        }
-        policy.notes = notes;
-        let adapter_path = match opts.no_adapter {
-            true => None,
-            false => opts
-                .adapter
-                .clone()
-                .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors"))),
-        };
-        match adapter_path {
-            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
-                &p,
-                policy.cfg.action_horizon,
-                policy.cfg.action_dim,
-                device,
-            )?)),
-            Some(p) if opts.adapter.is_some() => {
-                return Err(ModelError::io(&p, "adapter file not found"))
-            }
-            _ => {}
-        }
-        Ok(policy)
-    }
-
-    /// A directory in vla-serve's own format: `config.json`, `model.safetensors` or
-    /// seeded weights.
-    fn load_native(dir: &Path, device: &Device) -> Result<(ModelConfig, Weights, String)> {
-        let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
-        let weights_path = dir.join("model.safetensors");
-        if weights_path.exists() {
-            let w = Weights::from_safetensors(&weights_path, device)?;
-            return Ok((cfg, w, weights_path.display().to_string()));
-        }
-        tracing::warn!(
-            "{} has no model.safetensors: using seeded weights",
-            dir.display()
-        );
-        let w = Weights::seeded(&cfg, device)?;
-        let source = format!("seeded (init_seed {})", cfg.init_seed);
-        Ok((cfg, w, source))
-    }
-
-    /// Builds the model, checking the weights first, then taking every tensor it uses
-    /// from them.
-    pub fn from_weights(
-        cfg: ModelConfig,
-        w: &mut Weights,
-        tokenizer: PromptTokenizer,
-        device: &Device,
-    ) -> Result<Policy> {
-        cfg.validate()?;
-        w.check(&cfg)?;
-        if tokenizer.vocab_size() > cfg.vlm.vocab_size {
-            return Err(ModelError::Config(format!(
-                "the tokenizer ({}) has {} ids but vlm.vocab_size is {}",
-                tokenizer.name(),
-                tokenizer.vocab_size(),
-                cfg.vlm.vocab_size
-            )));
-        }
-        Ok(Policy {
-            vit: Vit::load(w, &cfg.vision, cfg.vlm.width)?,
-            embed_tokens: w.take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
-            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None)?,
-            expert: ActionExpert::load(w, &cfg)?,
-            tokenizer,
-            adaptor: None,
-            weights_source: "in memory".into(),
-            io: None,
-            pre: Preprocessor::new(&cfg, None),
-            notes: Vec::new(),
-            device: device.clone(),
-            cfg,
-        })
-    }
-
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
     }
@@ -696,13 +459,10 @@ impl Policy {
 }
 
 #[cfg(test)]
-#[path = "policy_tests.rs"]
 mod tests;
 
 #[cfg(test)]
-#[path = "policy_reuse_tests.rs"]
 mod reuse_tests;
 
 #[cfg(test)]
-#[path = "policy_rtc_tests.rs"]
 mod rtc_tests;

@@ -3,6 +3,7 @@
 use super::tests::{frame, moved, obs, tiny, STATE};
 use super::*;
 use crate::model::image::ImageView;
+use crate::model::rtc::RtcOptions;
 use crate::model::rtc::{ColdReason, Guide, Resolution};
 
 const H: usize = 10;

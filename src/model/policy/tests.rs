@@ -6,6 +6,7 @@ use crate::model::image::ImageView;
 use crate::model::reuse::ReuseMode;
 use crate::model::test_util::max_rel_diff;
 use crate::model::tokenizer::pi05_prompt;
+use crate::model::weights::Weights;
 use crate::model::weights::VISION;
 use rand::Rng;
 

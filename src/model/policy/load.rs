@@ -1,0 +1,175 @@
+//! Loading a `Policy`: presets, LeRobot policy directories and vla-serve's own format,
+//! the tokenizer and the two-step adaptor beside them.
+
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+
+use super::super::adapter::Adaptor;
+use super::super::config::ModelConfig;
+use super::super::error::{ModelError, Result};
+use super::super::expert::ActionExpert;
+use super::super::gemma::GemmaStack;
+use super::super::preprocess::Preprocessor;
+use super::super::tokenizer::PromptTokenizer;
+use super::super::vit::Vit;
+use super::super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
+use super::Policy;
+
+/// Where a model comes from: a preset name or a directory.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// Overrides `adapter.safetensors` in the model directory.
+    pub adapter: Option<PathBuf>,
+    /// Overrides `tokenizer.json` in the model directory.
+    pub tokenizer: Option<PathBuf>,
+    /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
+    pub no_adapter: bool,
+}
+
+/// CUDA device 0 in a `cuda` build when one is present, else the CPU.
+pub fn default_device() -> Result<Device> {
+    Ok(Device::cuda_if_available(0)?)
+}
+
+impl Policy {
+    /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
+    /// directory (see [`super::lerobot`]), or a directory with vla-serve's `config.json`
+    /// and optionally `model.safetensors`; either directory may hold `tokenizer.json` and
+    /// `adapter.safetensors`.
+    pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
+        let mut io = None;
+        let mut notes = Vec::new();
+        let mut tokenizer_name = None;
+        let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
+            let w = Weights::seeded(&cfg, device)?;
+            let source = format!("seeded (init_seed {})", cfg.init_seed);
+            (cfg, w, source, None)
+        } else {
+            let dir = Path::new(model);
+            if !dir.is_dir() {
+                return Err(ModelError::Config(format!(
+                    "`{model}` is neither a preset ({}) nor a model directory",
+                    super::super::config::PRESETS.join(", ")
+                )));
+            }
+            if super::super::lerobot::is_lerobot_dir(dir) {
+                let lr = super::super::lerobot::load(
+                    dir,
+                    &["tokenizer.json", "adapter.safetensors"],
+                    device,
+                )?;
+                io = Some(lr.io);
+                notes = lr.notes;
+                tokenizer_name = lr.tokenizer_name;
+                let source = format!("{} (LeRobot)", dir.join("model.safetensors").display());
+                (lr.cfg, lr.weights, source, Some(dir.to_path_buf()))
+            } else {
+                let (cfg, w, source) = Self::load_native(dir, device)?;
+                (cfg, w, source, Some(dir.to_path_buf()))
+            }
+        };
+        let tokenizer_path = opts
+            .tokenizer
+            .clone()
+            .or_else(|| dir.as_ref().map(|d| d.join("tokenizer.json")));
+        let tokenizer = match tokenizer_path {
+            Some(p) if p.exists() => PromptTokenizer::from_file(&p)?,
+            Some(p) if opts.tokenizer.is_some() => {
+                return Err(ModelError::io(&p, "tokenizer file not found"))
+            }
+            _ => match tokenizer_name {
+                // LeRobot's preprocessor would download it from the hub; this server
+                // never downloads, so the user must hand the file over.
+                Some(name) => {
+                    return Err(ModelError::Config(format!(
+                        "this policy's preprocessor tokenizes with `{name}`: pass that tokenizer's tokenizer.json with --tokenizer (or put it in the model directory)"
+                    )))
+                }
+                None => PromptTokenizer::Bytes,
+            },
+        };
+        let mut weights = weights;
+        let mut policy = Policy::from_weights(cfg, &mut weights, tokenizer, device)?;
+        // What is left the model does not use.
+        drop(weights);
+        policy.weights_source = source;
+        policy.pre = Preprocessor::new(&policy.cfg, io.as_ref());
+        policy.io = io;
+        for note in &notes {
+            tracing::warn!("{model}: {note}");
+        }
+        policy.notes = notes;
+        let adapter_path = match opts.no_adapter {
+            true => None,
+            false => opts
+                .adapter
+                .clone()
+                .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors"))),
+        };
+        match adapter_path {
+            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
+                &p,
+                policy.cfg.action_horizon,
+                policy.cfg.action_dim,
+                device,
+            )?)),
+            Some(p) if opts.adapter.is_some() => {
+                return Err(ModelError::io(&p, "adapter file not found"))
+            }
+            _ => {}
+        }
+        Ok(policy)
+    }
+
+    /// A directory in vla-serve's own format: `config.json`, `model.safetensors` or
+    /// seeded weights.
+    fn load_native(dir: &Path, device: &Device) -> Result<(ModelConfig, Weights, String)> {
+        let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
+        let weights_path = dir.join("model.safetensors");
+        if weights_path.exists() {
+            let w = Weights::from_safetensors(&weights_path, device)?;
+            return Ok((cfg, w, weights_path.display().to_string()));
+        }
+        tracing::warn!(
+            "{} has no model.safetensors: using seeded weights",
+            dir.display()
+        );
+        let w = Weights::seeded(&cfg, device)?;
+        let source = format!("seeded (init_seed {})", cfg.init_seed);
+        Ok((cfg, w, source))
+    }
+
+    /// Builds the model, checking the weights first, then taking every tensor it uses
+    /// from them.
+    pub fn from_weights(
+        cfg: ModelConfig,
+        w: &mut Weights,
+        tokenizer: PromptTokenizer,
+        device: &Device,
+    ) -> Result<Policy> {
+        cfg.validate()?;
+        w.check(&cfg)?;
+        if tokenizer.vocab_size() > cfg.vlm.vocab_size {
+            return Err(ModelError::Config(format!(
+                "the tokenizer ({}) has {} ids but vlm.vocab_size is {}",
+                tokenizer.name(),
+                tokenizer.vocab_size(),
+                cfg.vlm.vocab_size
+            )));
+        }
+        Ok(Policy {
+            vit: Vit::load(w, &cfg.vision, cfg.vlm.width)?,
+            embed_tokens: w.take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
+            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None)?,
+            expert: ActionExpert::load(w, &cfg)?,
+            tokenizer,
+            adaptor: None,
+            weights_source: "in memory".into(),
+            io: None,
+            pre: Preprocessor::new(&cfg, None),
+            notes: Vec::new(),
+            device: device.clone(),
+            cfg,
+        })
+    }
+}

@@ -1,0 +1,95 @@
+//! What an inference call takes and gives, and what the model says of itself.
+
+use serde::Serialize;
+use std::time::Duration;
+
+use super::super::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
+use super::super::rtc::{RtcFacts, RtcOptions};
+use super::super::sampler::Sampler;
+use candle_core::Tensor;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InferOptions {
+    pub sampler: Sampler,
+    /// None: every chunk runs the full ViT and no reference is kept.
+    pub reuse: Option<ReuseConfig>,
+    /// Seeds the initial noise, so a request is reproducible.
+    pub seed: Option<u64>,
+    /// Real-time chunking against the session's committed chunk; None: off.
+    pub rtc: Option<RtcOptions>,
+}
+
+impl Default for InferOptions {
+    /// The paper's configuration: two-step sampling and token reuse at rho = 0.4.
+    fn default() -> Self {
+        InferOptions {
+            sampler: Sampler::TwoStep,
+            reuse: Some(ReuseConfig::default()),
+            seed: None,
+            rtc: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageTimings {
+    pub vit: Duration,
+    pub llm: Duration,
+    /// All sampler steps (and pi0's state token).
+    pub action: Duration,
+    pub total: Duration,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReuseFacts {
+    pub kind: ChunkKind,
+    /// Set for full chunks.
+    pub full_reason: Option<FullReason>,
+    /// ViT patch tokens recomputed, of all image tokens.
+    pub tokens_recomputed: usize,
+    pub tokens_total: usize,
+    /// Prefix-LLM tokens recomputed (image and language), of the whole prefix; fewer only
+    /// on a reuse chunk with prefix reuse.
+    pub prefix_tokens_recomputed: usize,
+    pub prefix_tokens_total: usize,
+    /// The scene's drift from the cache, measured on every planned reuse chunk (also
+    /// when the drift rule then made it a full chunk).
+    pub drift: Option<Drift>,
+}
+
+pub struct InferOutput {
+    /// Row-major [horizon, action_dim].
+    pub actions: Vec<f32>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub timings: StageTimings,
+    pub reuse: ReuseFacts,
+    /// 0-based index of this chunk in its session.
+    pub chunk_index: u64,
+    pub prompt_tokens: usize,
+    pub prompt_truncated: bool,
+    /// The ViT's projected tokens, [cameras * tokens, vlm width].
+    pub image_tokens: Tensor,
+    /// What real-time chunking did; None when the request did not ask for it.
+    pub rtc: Option<RtcFacts>,
+}
+
+/// What a client needs to know about the loaded model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelMetadata {
+    pub name: String,
+    pub variant: &'static str,
+    pub cameras: Vec<String>,
+    pub image_size: usize,
+    pub action_horizon: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub max_prompt_tokens: usize,
+    /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
+    pub adaptor_fitted: bool,
+    /// Actions of each chunk to execute before the next call (LeRobot's
+    /// `n_action_steps`); the horizon when the model does not say.
+    pub action_steps: usize,
+    pub tokenizer: &'static str,
+    pub weights: String,
+}
