@@ -161,6 +161,40 @@ fn vla_load_runs_four_sessions_with_reuse_chunks() {
 }
 
 #[test]
+fn robots_executing_their_chunks_see_smaller_jumps_with_real_time_chunking() {
+    let s = TestServer::start(&[]);
+    let run = |guidance: bool| {
+        let mut cfg = LoadConfig::new(format!("http://{}", s.grpc));
+        cfg.sessions = 2;
+        cfg.duration = None;
+        cfg.requests = Some(12);
+        cfg.execute_hz = Some(50.0);
+        cfg.rtc_guidance = guidance;
+        rt().block_on(vla_client::load::run(&cfg)).unwrap()
+    };
+    let (on, off) = (run(true), run(false));
+    for (r, status) in [(&on, "guided"), (&off, "measured")] {
+        assert_eq!(r.ok, 24, "{:?}", r.errors);
+        // Every chunk after a session's first switches from a committed one.
+        let switched = r
+            .samples
+            .iter()
+            .filter(|s| s.rtc.as_ref().is_some_and(|x| x.status == status));
+        assert_eq!(switched.count(), 22, "{status}");
+        let cold = r
+            .samples
+            .iter()
+            .filter(|s| s.rtc.as_ref().is_some_and(|x| x.status == "cold"));
+        assert_eq!(cold.count(), 2);
+        assert!(r.mode.contains("50 Hz"), "{}", r.mode);
+    }
+    let (g, m) = (on.boundary_jump["guided"], off.boundary_jump["measured"]);
+    assert!(g.p50 < 0.25 * m.p50, "guided p50 {} vs {}", g.p50, m.p50);
+    assert!(g.p99 < 0.25 * m.p99, "guided p99 {} vs {}", g.p99, m.p99);
+    assert!(on.markdown().contains("boundary jump (guided)"));
+}
+
+#[test]
 fn the_client_reconnects_with_backoff_when_the_server_comes_back() {
     let mut first = TestServer::start(&[]);
     let grpc = first.grpc;

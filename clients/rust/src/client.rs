@@ -106,6 +106,8 @@ pub struct ActResult {
     pub timings: Timings,
     pub reuse: pb::ReuseFacts,
     pub prompt_truncated: bool,
+    /// What real-time chunking did, when the request asked for it.
+    pub rtc: Option<pb::RtcFacts>,
 }
 
 impl ActResult {
@@ -144,6 +146,7 @@ impl TryFrom<pb::ActResponse> for ActResult {
             timings: r.timings.unwrap_or_default(),
             reuse: r.reuse.unwrap_or_default(),
             prompt_truncated: r.prompt_truncated,
+            rtc: r.rtc,
         })
     }
 }

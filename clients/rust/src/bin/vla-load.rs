@@ -65,6 +65,19 @@ struct Args {
     /// Session ids are PREFIX-0, PREFIX-1, ... (default: load-PID).
     #[arg(long, env = "VLA_LOAD_SESSION_PREFIX")]
     session_prefix: Option<String>,
+    /// Robot mode: each session executes its chunk at this many actions per second
+    /// while its next request is in flight, and asks for real-time chunking; the report
+    /// gives the boundary jump at the switches.
+    #[arg(long, env = "VLA_LOAD_EXECUTE_HZ")]
+    execute_hz: Option<f64>,
+    /// Robot mode: ask for the next chunk after this many actions (default: half the
+    /// horizon).
+    #[arg(long, env = "VLA_LOAD_REPLAN_EVERY")]
+    replan_every: Option<usize>,
+    /// Robot mode: the server only measures the boundary jump, without pulling the new
+    /// chunk toward the executing one (to compare with guidance on).
+    #[arg(long, env = "VLA_LOAD_NO_RTC_GUIDANCE")]
+    no_rtc_guidance: bool,
     /// No live progress bars.
     #[arg(long)]
     quiet: bool,
@@ -98,6 +111,9 @@ async fn main() -> anyhow::Result<()> {
     cfg.sampler = a.sampler;
     cfg.progress = !a.quiet;
     cfg.session_prefix = a.session_prefix;
+    cfg.execute_hz = a.execute_hz;
+    cfg.replan_every = a.replan_every;
+    cfg.rtc_guidance = !a.no_rtc_guidance;
     let report = load::run(&cfg).await?;
     print!("{}", report.markdown());
     if let Some(path) = a.json {

@@ -4,6 +4,7 @@
 mod chart;
 mod frames;
 mod report;
+mod robot;
 
 pub use chart::write_svg;
 pub use frames::{load_dir, FrameSource, Frames};
@@ -40,6 +41,15 @@ pub struct LoadConfig {
     pub progress: bool,
     /// Session ids are `{prefix}-{index}`; default `load-{pid}`.
     pub session_prefix: Option<String>,
+    /// Robot mode: each session executes its chunk at this many actions per second
+    /// while the next request is in flight, and asks for real-time chunking.
+    pub execute_hz: Option<f64>,
+    /// Robot mode: the next request goes out after this many actions of the current
+    /// chunk (default half the horizon).
+    pub replan_every: Option<usize>,
+    /// Robot mode: the server pulls each new chunk toward the one executing (off: it
+    /// only reports the boundary jump).
+    pub rtc_guidance: bool,
 }
 
 impl LoadConfig {
@@ -63,12 +73,15 @@ impl LoadConfig {
             sampler: None,
             progress: false,
             session_prefix: None,
+            execute_hz: None,
+            replan_every: None,
+            rtc_guidance: true,
         }
     }
 }
 
 /// What one session's task needs.
-struct SessionJob {
+pub(crate) struct SessionJob {
     index: usize,
     client: Client,
     frames: Frames,
@@ -89,6 +102,13 @@ pub async fn run(cfg: &LoadConfig) -> anyhow::Result<Report> {
     );
     if let Some(r) = cfg.rate_hz {
         anyhow::ensure!(r > 0.0 && r.is_finite(), "--rate-hz must be positive");
+    }
+    if let Some(r) = cfg.execute_hz {
+        anyhow::ensure!(r > 0.0 && r.is_finite(), "--execute-hz must be positive");
+        anyhow::ensure!(
+            cfg.rate_hz.is_none() && !cfg.stream,
+            "--execute-hz paces the requests itself: drop --rate-hz and --stream"
+        );
     }
     let client_cfg = |cfg: &LoadConfig| {
         let c = ClientConfig::new(cfg.endpoint.clone());
@@ -161,7 +181,10 @@ pub async fn run(cfg: &LoadConfig) -> anyhow::Result<Report> {
             until,
             bar,
         };
-        tasks.push(tokio::spawn(session_loop(job, cfg.clone())));
+        tasks.push(match cfg.execute_hz {
+            Some(hz) => tokio::spawn(robot::robot_loop(job, cfg.clone(), hz)),
+            None => tokio::spawn(session_loop(job, cfg.clone())),
+        });
     }
     let mut samples = Vec::new();
     let mut missed = vec![0u64; cfg.sessions];
@@ -173,7 +196,7 @@ pub async fn run(cfg: &LoadConfig) -> anyhow::Result<Report> {
     Ok(Report::new(cfg, &meta, start.elapsed(), samples, missed))
 }
 
-fn observation(
+pub(crate) fn observation(
     job: &mut SessionJob,
     cfg: &LoadConfig,
     step: u64,
@@ -199,17 +222,22 @@ fn observation(
     Ok(obs)
 }
 
+/// Session `index`'s id: `{prefix}-{index}`, the prefix `load-{pid}` by default.
+fn session_id(cfg: &LoadConfig, index: usize) -> String {
+    let prefix = cfg
+        .session_prefix
+        .clone()
+        .unwrap_or_else(|| format!("load-{}", std::process::id()));
+    format!("{prefix}-{index}")
+}
+
 /// One session's requests: (session index, samples, missed deadlines).
 async fn session_loop(mut job: SessionJob, cfg: LoadConfig) -> (usize, Vec<Sample>, u64) {
     let period = cfg.rate_hz.map(|r| Duration::from_secs_f64(1.0 / r));
     let mut samples = Vec::new();
     let mut missed = 0u64;
     let mut control = None;
-    let prefix = cfg
-        .session_prefix
-        .clone()
-        .unwrap_or_else(|| format!("load-{}", std::process::id()));
-    let mut session_id = format!("{prefix}-{}", job.index);
+    let mut session_id = session_id(&cfg, job.index);
     let mut next_tick = Instant::now();
     let mut step = 0u64;
     loop {

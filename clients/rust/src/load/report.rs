@@ -24,6 +24,17 @@ pub struct ServerSide {
     pub tokens_total: u32,
 }
 
+/// What real-time chunking did for one chunk, as the server reported it.
+#[derive(Debug, Clone, Serialize)]
+pub struct RtcSide {
+    /// `guided`, `measured` (guidance off) or `cold`.
+    pub status: String,
+    pub executed: u32,
+    pub delay: u32,
+    /// L2 (robot units) between the action the robot was on and the new chunk's.
+    pub boundary_jump: Option<f32>,
+}
+
 /// One request as the client saw it.
 #[derive(Debug, Clone, Serialize)]
 pub struct Sample {
@@ -34,6 +45,8 @@ pub struct Sample {
     pub latency_ms: f64,
     pub server: Option<ServerSide>,
     pub error: Option<&'static str>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rtc: Option<RtcSide>,
 }
 
 impl Sample {
@@ -62,12 +75,23 @@ impl Sample {
             }
             Err(e) => (None, Some(e.kind())),
         };
+        let rtc = result
+            .as_ref()
+            .ok()
+            .and_then(|r| r.rtc.as_ref())
+            .map(|f| RtcSide {
+                status: f.status.clone(),
+                executed: f.executed,
+                delay: f.delay,
+                boundary_jump: f.boundary_jump,
+            });
         Sample {
             session,
             sent_s: sent.as_secs_f64(),
             latency_ms: latency.as_secs_f64() * 1e3,
             server,
             error,
+            rtc,
         }
     }
 }
@@ -125,7 +149,12 @@ pub struct Report {
     /// Tokens recomputed over tokens total, over reuse chunks.
     pub reuse_token_ratio: f64,
     pub errors: BTreeMap<&'static str, usize>,
+    /// Open loop: chunks that arrived after their tick. Robot mode: times a robot ran
+    /// out of actions before its next chunk arrived.
     pub missed_deadlines: u64,
+    /// Robot mode with real-time chunking: the boundary jump's percentiles by status
+    /// (`guided`, `measured`).
+    pub boundary_jump: BTreeMap<String, Percentiles>,
     pub per_session: Vec<SessionSummary>,
     pub samples: Vec<Sample>,
 }
@@ -169,6 +198,16 @@ impl Report {
             .filter(|s| s.server.is_some())
             .map(|s| s.latency_ms)
             .collect();
+        let mut jumps: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+        for r in samples.iter().filter_map(|s| s.rtc.as_ref()) {
+            if let Some(j) = r.boundary_jump {
+                jumps.entry(r.status.clone()).or_default().push(j as f64);
+            }
+        }
+        let boundary_jump = jumps
+            .into_iter()
+            .map(|(status, mut v)| (status, percentiles(&mut v)))
+            .collect();
         let per_session = (0..cfg.sessions)
             .map(|i| {
                 let mine = samples.iter().filter(|s| s.session == i);
@@ -186,9 +225,14 @@ impl Report {
         Report {
             model: meta.model.clone(),
             sessions: cfg.sessions,
-            mode: cfg
-                .rate_hz
-                .map_or("closed loop".into(), |r| format!("open loop at {r} Hz")),
+            mode: match (cfg.execute_hz, cfg.rate_hz) {
+                (Some(hz), _) => format!(
+                    "robots executing at {hz} Hz, real-time chunking guidance {}",
+                    if cfg.rtc_guidance { "on" } else { "off" }
+                ),
+                (None, Some(r)) => format!("open loop at {r} Hz"),
+                (None, None) => "closed loop".into(),
+            },
             transport: if cfg.stream { "StreamAct" } else { "Act" },
             wall_s,
             requests: samples.len(),
@@ -205,6 +249,7 @@ impl Report {
             },
             errors,
             missed_deadlines: missed.iter().sum(),
+            boundary_jump,
             per_session,
             samples,
         }
@@ -235,6 +280,13 @@ impl Report {
             self.reuse_token_ratio * 100.0
         );
         let _ = writeln!(s, "| missed deadlines | {} |", self.missed_deadlines);
+        for (status, j) in &self.boundary_jump {
+            let _ = writeln!(
+                s,
+                "| boundary jump ({status}) p50 / p99 / max | {:.4} / {:.4} / {:.4} |",
+                j.p50, j.p99, j.max
+            );
+        }
         let errors: Vec<String> = self
             .errors
             .iter()
