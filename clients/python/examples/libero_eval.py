@@ -83,7 +83,10 @@ def run_episode(env, client: PolicyClient, init_state, prompt: str, args, bar, f
     for _ in range(args.max_steps):
         if not plan:
             sent = time.perf_counter()
-            out = client.infer(policy_input(obs, prompt), sampler=args.sampler, reuse=args.reuse)
+            # The simulator pauses while the server computes, so the robot executed
+            # `replan_steps` actions of the last chunk and none meanwhile (delay 0).
+            rtc = {"executed": args.replan_steps, "delay": 0} if args.rtc else None
+            out = client.infer(policy_input(obs, prompt), sampler=args.sampler, reuse=args.reuse, rtc=rtc)
             latencies.append((time.perf_counter() - sent) * 1e3)
             timings.append(out["reuse"])
             plan.extend(np.clip(out["actions"][: args.replan_steps], -1.0, 1.0))
@@ -121,6 +124,8 @@ def main() -> None:
     p.add_argument("--sampler", default=None, help="two-step, euler or euler-N (default: the server's)")
     p.add_argument("--no-reuse", action="store_true", help="recompute every vision token")
     p.add_argument("--reuse-rho", type=float, default=None, help="this run's reuse ratio")
+    p.add_argument("--rtc", action="store_true",
+                   help="real-time chunking: each new chunk is pulled toward the rest of the last one")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--video", type=pathlib.Path, default=None, help="write an mp4 (or .gif with --video-format gif) per episode here")
     p.add_argument("--video-format", default="mp4", choices=("mp4", "gif"))

@@ -1,5 +1,6 @@
 """Python client for vla-serve, the inference server for pi0-family robot policies."""
 
+from .broker import ActionBroker, Switch
 from .client import ActResult, Metadata, PolicyClient
 from .errors import (
     DeadlineExceeded,
@@ -12,6 +13,7 @@ from .errors import (
 )
 
 __all__ = [
+    "ActionBroker",
     "ActResult",
     "DeadlineExceeded",
     "InvalidArgument",
@@ -19,6 +21,7 @@ __all__ = [
     "NotFound",
     "Overloaded",
     "PolicyClient",
+    "Switch",
     "Unauthenticated",
     "Unavailable",
     "VlaServeError",

@@ -55,6 +55,10 @@ class ActResult:
     #: why a full chunk was computed ("cold", "periodic", ...); "" on a reuse chunk
     full_reason: str
     prompt_truncated: bool
+    #: real-time chunking's facts when the request asked for it: ``status`` ("guided",
+    #: "measured" or "cold"), ``cold_reason``, ``executed``, ``executed_source``,
+    #: ``delay``, ``delay_source``, ``horizon`` and ``boundary_jump`` (None when cold)
+    rtc: Optional[dict] = None
 
 
 def to_hwc_uint8(image: np.ndarray, name: str) -> np.ndarray:
@@ -168,12 +172,15 @@ class PolicyClient:
         seed: Optional[int] = None,
         reuse: Optional[Union[bool, float]] = None,
         llm_reuse: Optional[bool] = None,
+        rtc: Optional[Mapping[str, Any]] = None,
     ) -> ActResult:
         """One action chunk. ``images`` by the model's camera names (see ``metadata()``);
         an unknown session id starts cold on the server. ``sampler``: ``two-step``,
         ``euler`` or ``euler-N``; ``reuse``: ``False`` recomputes every vision token, a
         float in (0, 1] is this request's rho; ``llm_reuse`` turns prefix-LLM token reuse
-        on or off for this request; None keeps the server's settings."""
+        on or off for this request; None keeps the server's settings. ``rtc`` asks for
+        real-time chunking: any of ``executed``, ``delay``, ``horizon``, ``hz`` and
+        ``guidance`` (see the README); ``{}`` lets the server estimate them."""
         sid = session or self.session
         obs = pb.Observation(
             state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
@@ -194,15 +201,30 @@ class PolicyClient:
             req.reuse.CopyFrom(pb.ReuseOverride(enabled=False))
         elif reuse is not None and reuse is not True:
             req.reuse.CopyFrom(pb.ReuseOverride(enabled=True, rho=float(reuse)))
+        if rtc is not None:
+            unknown = set(rtc) - {"executed", "delay", "horizon", "hz", "guidance"}
+            if unknown:
+                raise ValueError(f"unknown rtc fields {sorted(unknown)}")
+            req.rtc.SetInParent()
+            for key, value in rtc.items():
+                if value is not None:
+                    setattr(req.rtc, key, value)
         r = self._call(self._stub.Act, req, sid)
         return _result(r)
 
-    def infer(self, obs: Mapping[str, Any], sampler: Optional[str] = None, reuse: Optional[Union[bool, float]] = None) -> dict:
+    def infer(
+        self,
+        obs: Mapping[str, Any],
+        sampler: Optional[str] = None,
+        reuse: Optional[Union[bool, float]] = None,
+        rtc: Optional[Mapping[str, Any]] = None,
+    ) -> dict:
         """openpi's ``infer``: an observation dict in, ``{"actions", "policy_timing",
-        "server_timing", ...}`` out, actions trimmed to the embodiment's dims."""
+        "server_timing", ...}`` out, actions trimmed to the embodiment's dims (plus
+        ``rtc`` when asked for, see ``act``)."""
         meta = self._meta or self.metadata()
         images, state, prompt, action_dim = observation_to_request(obs, meta.cameras, meta.action_dim)
-        r = self.act(images, state, prompt, sampler=sampler, reuse=reuse)
+        r = self.act(images, state, prompt, sampler=sampler, reuse=reuse, rtc=rtc)
         t = r.timings
         return {
             "actions": r.actions[:, :action_dim],
@@ -210,6 +232,7 @@ class PolicyClient:
             "server_timing": {"infer_ms": t["total"]},
             "chunk_index": r.chunk_index,
             "reuse": {"kind": r.reuse_kind, "tokens_recomputed": r.tokens_recomputed, "tokens_total": r.tokens_total},
+            **({"rtc": r.rtc} if r.rtc is not None else {}),
         }
 
     def close(self) -> None:
@@ -246,4 +269,19 @@ def _result(r: pb.ActResponse) -> ActResult:
         prefix_tokens_total=r.reuse.prefix_tokens_total,
         full_reason=r.reuse.full_reason,
         prompt_truncated=r.prompt_truncated,
+        rtc=_rtc_facts(r) if r.HasField("rtc") else None,
     )
+
+
+def _rtc_facts(r: pb.ActResponse) -> dict:
+    f = r.rtc
+    return {
+        "status": f.status,
+        "cold_reason": f.cold_reason,
+        "executed": f.executed,
+        "executed_source": f.executed_source,
+        "delay": f.delay,
+        "delay_source": f.delay_source,
+        "horizon": f.horizon,
+        "boundary_jump": f.boundary_jump if f.HasField("boundary_jump") else None,
+    }
