@@ -62,10 +62,13 @@ def test_every_dashboard_query_returns_data(tmp_path):
         rng = np.random.default_rng(0)
         with PolicyClient(server.grpc_host, server.grpc_port) as c:
             deadline = time.time() + 8
+            # Both robots ask for real-time chunking (estimated at 20 Hz); one measures the
+            # boundary jump without guidance, so both statuses have series.
+            rtc = {"dash-a": {"hz": 20.0}, "dash-b": {"hz": 20.0, "guidance": False}}
             while time.time() < deadline:
                 for session in ("dash-a", "dash-b"):
                     img = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
-                    c.act({"base_0_rgb": img}, [0.0], "go", session=session)
+                    c.act({"base_0_rgb": img}, [0.0], "go", session=session, rtc=rtc[session])
                 time.sleep(0.05)
             c.close_session("dash-a")
         metrics = server.metrics()
