@@ -195,6 +195,60 @@ fn robots_executing_their_chunks_see_smaller_jumps_with_real_time_chunking() {
 }
 
 #[test]
+fn the_action_broker_switches_where_the_robot_is_and_guidance_shrinks_the_jump() {
+    let s = TestServer::start(&[]);
+    let img = vec![5u8; 32 * 32 * 3];
+    let observe = || {
+        Observation::new("stack the blocks")
+            .image("base_0_rgb", Image::rgb8(32, 32, &img))
+            .state(&[0.1])
+    };
+    let run = |guidance: bool| {
+        rt().block_on(async {
+            let client = Client::connect(ClientConfig::new(format!("http://{}", s.grpc)))
+                .await
+                .unwrap();
+            let mut broker = vla_client::ActionBroker::new(client, format!("b-{guidance}"), 50.0)
+                .unwrap()
+                .replan_every(5)
+                .guidance(guidance);
+            for _ in 0..45 {
+                assert_eq!(broker.action(observe).await.unwrap().len(), 8);
+            }
+            broker.switches
+        })
+    };
+    let median = |switches: &[vla_client::Switch]| {
+        let mut j: Vec<f32> = switches
+            .iter()
+            .filter_map(|s| s.rtc.as_ref().and_then(|r| r.boundary_jump))
+            .collect();
+        j.sort_by(f32::total_cmp);
+        j[j.len() / 2]
+    };
+    let (on, off) = (run(true), run(false));
+    assert!(on.len() >= 5, "{} switches", on.len());
+    for s in &on {
+        assert_eq!(s.executed, 5, "{s:?}");
+        let rtc = s.rtc.as_ref().unwrap();
+        assert_eq!((rtc.status.as_str(), rtc.executed), ("guided", 5));
+        assert!(s.meanwhile < 10);
+    }
+    assert!(off
+        .iter()
+        .all(|s| s.rtc.as_ref().unwrap().status == "measured"));
+    let (g, u) = (median(&on), median(&off));
+    assert!(g < 0.25 * u, "guided median jump {g} against {u}");
+    assert!(vla_client::ActionBroker::new(
+        rt().block_on(Client::connect(ClientConfig::new("http://127.0.0.1:1")))
+            .unwrap(),
+        "x",
+        0.0
+    )
+    .is_err());
+}
+
+#[test]
 fn the_client_reconnects_with_backoff_when_the_server_comes_back() {
     let mut first = TestServer::start(&[]);
     let grpc = first.grpc;

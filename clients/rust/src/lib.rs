@@ -17,11 +17,13 @@
 //! Sessions live on the server; if one was evicted (idle, memory cap) or the request
 //! reached another replica, the next Act simply starts cold there: a full chunk, no error.
 
+mod broker;
 mod client;
 mod error;
 pub mod load;
 mod observation;
 
+pub use broker::{ActionBroker, Switch};
 pub use client::{ActResult, Client, ClientConfig, ControlLoop, Metadata, Session, Timings};
 pub use error::ClientError;
 pub use observation::{Image, Observation, Sampler};
