@@ -349,27 +349,10 @@ fn at_the_cap_with_every_connection_busy_a_new_one_is_closed_at_once() {
 }
 
 fn act(session: &str, euler_steps: Option<u32>) -> pb::ActRequest {
-    let img = pb::Image {
-        height: 32,
-        width: 32,
-        encoding: pb::ImageEncoding::Rgb8 as i32,
-        data: (0..32 * 32 * 3).map(|i| (i % 251) as u8).collect(),
-    };
-    pb::ActRequest {
-        session_id: session.into(),
-        observation: Some(pb::Observation {
-            images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
-            state: vec![0.5],
-            prompt: "wipe the table".into(),
-        }),
-        sampler: euler_steps.map(|n| pb::SamplerOverride {
-            kind: Some(pb::sampler_override::Kind::EulerSteps(n)),
-        }),
-        seed: Some(1),
-        reuse: None,
-        llm_reuse: None,
-        rtc: None,
-    }
+    let sampler = euler_steps.map(|n| pb::SamplerOverride {
+        kind: Some(pb::sampler_override::Kind::EulerSteps(n)),
+    });
+    common::grpc_act(session, sampler)
 }
 
 #[test]

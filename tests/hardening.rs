@@ -9,28 +9,15 @@ mod common;
 
 use base64::Engine as _;
 use common::openpi::*;
-use common::{rt, TestServer};
+use common::{agent, post_text, proc_memory, rt, TestServer};
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use tokio_tungstenite::tungstenite::Message;
 
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .build()
-        .into()
-}
-
 fn post(url: &str, body: &str) -> (u16, Value) {
-    let mut r = agent()
-        .post(url)
-        .header("content-type", "application/json")
-        .send(body)
-        .unwrap();
-    let status = r.status().as_u16();
-    let text = r.body_mut().read_to_string().unwrap();
+    let (status, text) = post_text(url, body);
     let json = serde_json::from_str(&text).unwrap_or_else(|_| panic!("not JSON: {text}"));
     (status, json)
 }
@@ -303,13 +290,7 @@ impl Child {
 
     /// Peak resident memory so far (Linux's VmHWM), in bytes.
     fn peak_rss(&self) -> u64 {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap();
-        let kb: u64 = status
-            .lines()
-            .find_map(|l| l.strip_prefix("VmHWM:"))
-            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-            .unwrap();
-        kb * 1024
+        proc_memory(&self.child.id().to_string(), "VmHWM")
     }
 }
 

@@ -3,28 +3,15 @@
 mod common;
 
 use base64::Engine as _;
-use common::TestServer;
+use common::{agent, post_text, TestServer};
 use serde_json::{json, Value};
 
 fn start(extra: &[&str]) -> TestServer {
     TestServer::start(extra)
 }
 
-fn agent() -> ureq::Agent {
-    ureq::Agent::config_builder()
-        .http_status_as_error(false)
-        .build()
-        .into()
-}
-
 fn post(url: &str, body: &str) -> (u16, Value) {
-    let mut r = agent()
-        .post(url)
-        .header("content-type", "application/json")
-        .send(body)
-        .unwrap();
-    let status = r.status().as_u16();
-    let text = r.body_mut().read_to_string().unwrap();
+    let (status, text) = post_text(url, body);
     (
         status,
         serde_json::from_str(&text).unwrap_or(Value::String(text)),

@@ -8,25 +8,7 @@ use std::time::{Duration, Instant};
 use vla_serve::transport::grpc::pb::{self, policy_service_client::PolicyServiceClient};
 
 fn request(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActRequest {
-    let img = pb::Image {
-        height: 32,
-        width: 32,
-        encoding: pb::ImageEncoding::Rgb8 as i32,
-        data: (0..32 * 32 * 3).map(|i| (i % 251) as u8).collect(),
-    };
-    pb::ActRequest {
-        session_id: session.into(),
-        observation: Some(pb::Observation {
-            images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
-            state: vec![0.5],
-            prompt: "wipe the table".into(),
-        }),
-        sampler,
-        seed: Some(1),
-        reuse: None,
-        llm_reuse: None,
-        rtc: None,
-    }
+    common::grpc_act(session, sampler)
 }
 
 async fn chunk_index(c: &mut PolicyServiceClient<tonic::transport::Channel>, session: &str) -> u64 {

@@ -8,7 +8,7 @@ mod common;
 
 use base64::Engine as _;
 use common::openpi::*;
-use common::TestServer;
+use common::{proc_memory, TestServer};
 use std::time::{Duration, Instant};
 use vla_serve::transport::grpc::pb;
 
@@ -21,13 +21,7 @@ const RSS_GROWTH_BOUND: u64 = 48 << 20;
 const RSS_STEADY_BOUND: u64 = 16 << 20;
 
 fn rss() -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap();
-    let kb: u64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap();
-    kb * 1024
+    proc_memory("self", "VmRSS")
 }
 
 /// Asserts that `chunks` is 0, 1, 2, …

@@ -70,6 +70,27 @@ impl Default for RtcOptions {
     }
 }
 
+impl RtcOptions {
+    /// A request's fields as the HTTP and gRPC messages carry them: counts as u32,
+    /// guidance on unless switched off; the server's settings stay at their defaults.
+    pub fn requested(
+        executed: Option<u32>,
+        delay: Option<u32>,
+        horizon: Option<u32>,
+        hz: Option<f32>,
+        guidance: Option<bool>,
+    ) -> RtcOptions {
+        RtcOptions {
+            executed: executed.map(|v| v as usize),
+            delay: delay.map(|v| v as usize),
+            horizon: horizon.map(|v| v as usize),
+            hz,
+            guidance: guidance.unwrap_or(true),
+            ..RtcOptions::default()
+        }
+    }
+}
+
 /// The chunk a session last returned, kept for the next request's guidance.
 #[derive(Debug, Clone)]
 pub struct Committed {

@@ -192,13 +192,8 @@ pub(crate) fn act_request(
             Some(r) => ReuseOverride::parse(r.enabled, r.rho)?,
         },
         llm_reuse: msg.llm_reuse,
-        rtc: msg.rtc.map(|r| crate::model::RtcOptions {
-            executed: r.executed.map(|v| v as usize),
-            delay: r.delay.map(|v| v as usize),
-            horizon: r.horizon.map(|v| v as usize),
-            hz: r.hz,
-            guidance: r.guidance.unwrap_or(true),
-            ..Default::default()
+        rtc: msg.rtc.map(|r| {
+            crate::model::RtcOptions::requested(r.executed, r.delay, r.horizon, r.hz, r.guidance)
         }),
     })
 }

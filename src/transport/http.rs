@@ -107,14 +107,13 @@ pub struct RtcBody {
 
 impl RtcBody {
     pub(crate) fn options(&self) -> RtcOptions {
-        RtcOptions {
-            executed: self.executed.map(|v| v as usize),
-            delay: self.delay.map(|v| v as usize),
-            horizon: self.horizon.map(|v| v as usize),
-            hz: self.hz,
-            guidance: self.guidance.unwrap_or(true),
-            ..RtcOptions::default()
-        }
+        RtcOptions::requested(
+            self.executed,
+            self.delay,
+            self.horizon,
+            self.hz,
+            self.guidance,
+        )
     }
 }
 

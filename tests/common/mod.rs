@@ -4,6 +4,62 @@
 
 pub mod openpi;
 
+use vla_serve::transport::grpc::pb;
+
+/// An HTTP client that returns 4xx / 5xx answers instead of failing on them.
+pub fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into()
+}
+
+/// POSTs a JSON `body`: the status and the answer's text.
+pub fn post_text(url: &str, body: &str) -> (u16, String) {
+    let mut r = agent()
+        .post(url)
+        .header("content-type", "application/json")
+        .send(body)
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.body_mut().read_to_string().unwrap())
+}
+
+/// A gRPC Act for `session`: one 32 x 32 camera, a fixed picture, seed 1.
+pub fn grpc_act(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActRequest {
+    let img = pb::Image {
+        height: 32,
+        width: 32,
+        encoding: pb::ImageEncoding::Rgb8 as i32,
+        data: (0..32 * 32 * 3).map(|i| (i % 251) as u8).collect(),
+    };
+    pb::ActRequest {
+        session_id: session.into(),
+        observation: Some(pb::Observation {
+            images: [("base_0_rgb".to_string(), img)].into_iter().collect(),
+            state: vec![0.5],
+            prompt: "wipe the table".into(),
+        }),
+        sampler,
+        seed: Some(1),
+        reuse: None,
+        llm_reuse: None,
+        rtc: None,
+    }
+}
+
+/// A memory figure of process `pid` (`self` for this one) from Linux's
+/// /proc/PID/status, e.g. `VmRSS` or `VmHWM` (the peak), in bytes.
+pub fn proc_memory(pid: &str, field: &str) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"));
+    kb * 1024
+}
+
 use clap::Parser;
 use std::net::SocketAddr;
 use std::sync::Arc;
