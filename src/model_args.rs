@@ -4,6 +4,7 @@ use anyhow::Context;
 use std::path::PathBuf;
 
 use crate::model::cpu::{IsaChoice, Kernels};
+use crate::model::precision::DtypeChoice;
 use crate::model::{policy::default_device, LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -31,6 +32,10 @@ pub struct ModelArgs {
     /// runs (slower on the CPU; to check that path without a GPU).
     #[arg(long, env = "VLA_KERNELS", value_enum, default_value = "fast")]
     pub kernels: Kernels,
+    /// What the weights are stored and multiplied in: `auto` (bf16 on a GPU, f32 on the
+    /// CPU), `f32`, `bf16` or `f16`. Norms, softmax and the sampler stay f32 in any case.
+    #[arg(long, env = "VLA_DTYPE", value_enum, default_value = "auto")]
+    pub dtype: DtypeChoice,
 }
 
 impl ModelArgs {
@@ -38,12 +43,13 @@ impl ModelArgs {
     pub fn load(&self) -> anyhow::Result<Policy> {
         crate::model::cpu::isa::set_limit(self.cpu_isa);
         crate::model::cpu::set_kernels(self.kernels);
+        let device = default_device()?;
         let opts = LoadOptions {
             adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),
             no_adapter: false,
+            dtype: Some(self.dtype.resolve(&device)),
         };
-        Policy::load(&self.name, &opts, &default_device()?)
-            .with_context(|| format!("loading `{}`", self.name))
+        Policy::load(&self.name, &opts, &device).with_context(|| format!("loading `{}`", self.name))
     }
 }

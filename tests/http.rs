@@ -65,6 +65,44 @@ fn observation(seed: u8) -> Value {
     })
 }
 
+/// `--dtype bf16` serves (on the CPU through candle's ops), says so in the metadata, and
+/// its chunks follow the f32 server's within bf16's rounding.
+#[test]
+fn a_bf16_server_says_so_and_follows_f32() {
+    let chunk = |extra: &[&str]| -> (Value, Vec<f64>) {
+        let s = start(extra);
+        let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
+        let meta: Value = serde_json::from_str(&meta).unwrap();
+        let (status, opened) = post(&format!("{}/v1/sessions", s.base()), "");
+        assert_eq!(status, 201);
+        let id = opened["session_id"].as_str().unwrap();
+        let act = format!("{}/v1/sessions/{id}/act", s.base());
+        let (status, out) = post(&act, &observation(3).to_string());
+        assert_eq!(status, 200, "{out}");
+        let actions = out["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+            .collect();
+        (meta, actions)
+    };
+    let (meta32, a32) = chunk(&[]);
+    let (meta16, a16) = chunk(&["--dtype", "bf16"]);
+    assert_eq!(meta32["model"]["dtype"], "f32");
+    assert_eq!(meta16["model"]["dtype"], "bf16");
+    let scale = a32.iter().fold(0f64, |m, v| m.max(v.abs()));
+    let gap = a32
+        .iter()
+        .zip(&a16)
+        .fold(0f64, |m, (x, y)| m.max((x - y).abs()));
+    // The bound tests/half_precision.rs explains.
+    assert!(
+        gap > 0.0 && gap <= 3e-2 * scale,
+        "gap {gap} of scale {scale}"
+    );
+}
+
 /// A LeRobot policy directory served as it is: its cameras, robot-unit state and actions.
 #[test]
 fn a_lerobot_directory_serves_in_robot_units() {

@@ -190,7 +190,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
         acts,
         rho: args.rho,
         rule,
-        machine: Machine::now(),
+        machine: Machine::of(policy),
         rows,
         predictors,
     })

@@ -11,8 +11,8 @@ fn opt(v: Option<f64>) -> String {
 /// The machine line every bench report starts with.
 pub(crate) fn machine_line(m: &super::Machine) -> String {
     format!(
-        "CPU: {} ({} threads); element-wise kernels {} (CPU best: {}), gemm kernel {}.\n",
-        m.cpu, m.threads, m.kernels_isa, m.detected_isa, m.gemm_kernel
+        "CPU: {} ({} threads); element-wise kernels {} (CPU best: {}), gemm kernel {}. Device {}, {} kernels, {}.\n",
+        m.cpu, m.threads, m.kernels_isa, m.detected_isa, m.gemm_kernel, m.device, m.kernels, m.dtype
     )
 }
 

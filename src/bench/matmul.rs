@@ -1,12 +1,13 @@
-//! The matmul reference: dense f32 matmul throughput at the model's own layer shapes,
+//! The matmul reference: dense matmul throughput in the model's compute dtype at its own
+//! layer shapes,
 //! measured in the same run as the stages, so a stage's GFLOP/s reads as a fraction of
 //! what the machine's matmul reaches right now.
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 use std::time::Instant;
 
-use crate::model::ModelConfig;
+use crate::model::{ModelConfig, Policy};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct MatmulRef {
@@ -20,9 +21,14 @@ pub struct MatmulRef {
 
 /// Best of `reps` runs of a [m, k] x [k, n] matmul, so a moment of load from elsewhere on
 /// a shared machine does not lower the figure.
-pub fn gflops(device: &Device, m: usize, k: usize, n: usize, reps: usize) -> anyhow::Result<f64> {
-    let a = Tensor::randn(0f32, 1.0, (m, k), device)?;
-    let b = Tensor::randn(0f32, 1.0, (k, n), device)?;
+pub fn gflops(
+    device: &Device,
+    dtype: DType,
+    (m, k, n): (usize, usize, usize),
+    reps: usize,
+) -> anyhow::Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), device)?.to_dtype(dtype)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), device)?.to_dtype(dtype)?;
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
@@ -59,19 +65,26 @@ pub fn shapes(
     ]
 }
 
-/// Measures every shape; with `better_of`, keeps the higher of the two runs per shape.
+/// Measures every shape on `policy`'s device and dtype; with `better_of`, keeps the
+/// higher of the two runs per shape.
 pub fn measure(
-    device: &Device,
-    cfg: &ModelConfig,
+    policy: &Policy,
     cameras: usize,
     prefix_tokens: usize,
     better_of: Option<&[MatmulRef]>,
 ) -> anyhow::Result<Vec<MatmulRef>> {
-    shapes(cfg, cameras, prefix_tokens)
+    let (device, dtype) = (policy.device(), policy.dtype());
+    // Half precision on the CPU has no fast matmul: fewer repetitions keep it short.
+    let reps = if device.is_cpu() && dtype != DType::F32 {
+        3
+    } else {
+        30
+    };
+    shapes(policy.config(), cameras, prefix_tokens)
         .into_iter()
         .enumerate()
         .map(|(i, (shape, m, k, n))| {
-            let g = gflops(device, m, k, n, 30)?;
+            let g = gflops(device, dtype, (m, k, n), reps)?;
             let earlier = better_of.and_then(|b| b.get(i)).map_or(0.0, |r| r.gflops);
             Ok(MatmulRef {
                 shape,

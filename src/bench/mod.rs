@@ -94,16 +94,31 @@ pub struct Machine {
     pub detected_isa: String,
     pub gemm_kernel: String,
     pub threads: usize,
+    /// `cpu` or `cuda`: where the model ran.
+    pub device: &'static str,
+    /// `fast` (the CPU kernels) or `generic` (candle's ops, as on a GPU).
+    pub kernels: &'static str,
+    /// The compute dtype of the weights and the matmul references.
+    pub dtype: &'static str,
 }
 
 impl Machine {
-    pub fn now() -> Machine {
+    /// This machine, and how `policy` runs on it.
+    pub fn of(policy: &Policy) -> Machine {
+        let generic = !policy.device().is_cpu() || !crate::model::cpu::path::fast();
         Machine {
             cpu: cpu_model(),
             kernels_isa: Isa::active().to_string(),
             detected_isa: Isa::detected().to_string(),
             gemm_kernel: gemm_kernel().to_string(),
             threads: rayon::current_num_threads(),
+            device: if policy.device().is_cpu() {
+                "cpu"
+            } else {
+                "cuda"
+            },
+            kernels: if generic { "generic" } else { "fast" },
+            dtype: crate::model::precision::name(policy.dtype()),
         }
     }
 }
@@ -280,9 +295,9 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
     let cams = cfg.cameras.len();
     let tokens = prefix_tokens(policy, args, &frames.frames[0])?;
     // Measured before and after the rows; per shape the better of the two counts.
-    let before = matmul::measure(policy.device(), &cfg, cams, tokens, None)?;
+    let before = matmul::measure(policy, cams, tokens, None)?;
     let rows = rows::run(policy, args, &frames.frames)?;
-    let refs = matmul::measure(policy.device(), &cfg, cams, tokens, Some(&before))?;
+    let refs = matmul::measure(policy, cams, tokens, Some(&before))?;
     Ok(Report {
         preset: cfg.name.clone(),
         acts: args.acts.max(1),
@@ -291,7 +306,7 @@ pub fn run_bench(policy: &Policy, args: &BenchArgs) -> anyhow::Result<Report> {
         change_fraction_target: args.change_fraction,
         change_fraction_measured: frames.change,
         adaptor_fitted: policy.adaptor().is_some(),
-        machine: Machine::now(),
+        machine: Machine::of(policy),
         matmul_gflops: matmul::of(&refs, "vit_mlp"),
         matmul: refs,
         rows,

@@ -134,7 +134,12 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
 /// Mean over rows of the cosine between corresponding rows of a and b ([tokens, width]).
 fn mean_row_cosine(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
     let w = a.dim(1)?;
-    let (x, y): (Vec<f32>, Vec<f32>) = (a.flatten_all()?.to_vec1()?, b.flatten_all()?.to_vec1()?);
+    let f32_values = |t: &Tensor| {
+        t.to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1()
+    };
+    let (x, y): (Vec<f32>, Vec<f32>) = (f32_values(a)?, f32_values(b)?);
     let c = crate::model::reuse::row_cosines(&x, &y, w);
     Ok(c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64)
 }

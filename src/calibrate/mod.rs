@@ -147,6 +147,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         adapter: None,
         tokenizer: args.tokenizer.clone(),
         no_adapter: true,
+        ..Default::default()
     };
     let policy = Policy::load(&args.model, &load, &device)
         .with_context(|| format!("loading model `{}`", args.model))?;

@@ -2,7 +2,7 @@
 //! with adaRMS time conditioning) attending to the frozen prefix K/V, giving the flow
 //! velocity v(x_t, t).
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use super::config::{ModelConfig, Variant};
 use super::cpu::linear::transposed;
@@ -39,10 +39,10 @@ struct Lin {
 }
 
 impl Lin {
-    fn load(w: &mut Weights, name: &str, out: usize, inp: usize) -> Result<Lin> {
+    fn load(w: &mut Weights, name: &str, out: usize, inp: usize, dt: DType) -> Result<Lin> {
         Ok(Lin {
-            w: transposed(&w.take(&format!("{name}.weight"), &[out, inp])?)?,
-            b: w.take(&format!("{name}.bias"), &[out])?,
+            w: transposed(&w.take(&format!("{name}.weight"), &[out, inp])?)?.to_dtype(dt)?,
+            b: w.take(&format!("{name}.bias"), &[out])?.to_dtype(dt)?,
         })
     }
     fn apply(&self, x: &Tensor) -> Result<Tensor> {
@@ -80,30 +80,31 @@ pub struct ActionContext {
 }
 
 impl ActionExpert {
-    pub fn load(w: &mut Weights, cfg: &ModelConfig) -> Result<ActionExpert> {
+    /// Builds the expert with its matmul weights in `dt` (see `precision`).
+    pub fn load(w: &mut Weights, cfg: &ModelConfig, dt: DType) -> Result<ActionExpert> {
         let e = cfg.expert.width;
         let (stack, head) = match cfg.variant {
             Variant::Pi0 => (
-                GemmaStack::load(w, EXPERT, &cfg.expert, None)?,
+                GemmaStack::load(w, EXPERT, &cfg.expert, None, dt)?,
                 Head::Pi0 {
-                    state_proj: Lin::load(w, "state_proj", e, cfg.state_dim)?,
-                    time_in: Lin::load(w, "action_time_mlp_in", e, 2 * e)?,
-                    time_out: Lin::load(w, "action_time_mlp_out", e, e)?,
+                    state_proj: Lin::load(w, "state_proj", e, cfg.state_dim, dt)?,
+                    time_in: Lin::load(w, "action_time_mlp_in", e, 2 * e, dt)?,
+                    time_out: Lin::load(w, "action_time_mlp_out", e, e, dt)?,
                 },
             ),
             Variant::Pi05 => (
-                GemmaStack::load(w, EXPERT, &cfg.expert, Some(e))?,
+                GemmaStack::load(w, EXPERT, &cfg.expert, Some(e), dt)?,
                 Head::Pi05 {
-                    time_in: Lin::load(w, "time_mlp_in", e, e)?,
-                    time_out: Lin::load(w, "time_mlp_out", e, e)?,
+                    time_in: Lin::load(w, "time_mlp_in", e, e, dt)?,
+                    time_out: Lin::load(w, "time_mlp_out", e, e, dt)?,
                 },
             ),
         };
         Ok(ActionExpert {
             stack,
             head,
-            action_in: Lin::load(w, "action_in_proj", e, cfg.action_dim)?,
-            action_out: Lin::load(w, "action_out_proj", cfg.action_dim, e)?,
+            action_in: Lin::load(w, "action_in_proj", e, cfg.action_dim, dt)?,
+            action_out: Lin::load(w, "action_out_proj", cfg.action_dim, e, dt)?,
             horizon: cfg.action_horizon,
             width: e,
         })
@@ -137,7 +138,8 @@ impl ActionExpert {
         Ok(Tensor::from_vec(emb, (1, self.width), device)?)
     }
 
-    /// The velocity v(x_t, t) for actions `x` [H, D].
+    /// The velocity v(x_t, t) for actions `x` [H, D], in f32 whatever the compute dtype:
+    /// the sampler integrates it into x_t in f32.
     pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
         let time = self.time_embedding(t, x.device())?;
         let actions = self.action_in.apply(x)?;
@@ -145,7 +147,9 @@ impl ActionExpert {
             Head::Pi0 {
                 time_in, time_out, ..
             } => {
-                let time = time.broadcast_as((self.horizon, self.width))?;
+                let time = time
+                    .to_dtype(actions.dtype())?
+                    .broadcast_as((self.horizon, self.width))?;
                 let h = time_in.apply(&Tensor::cat(&[&actions, &time], 1)?)?;
                 (time_out.apply(&candle_nn::ops::silu(&h)?)?, None)
             }
@@ -165,7 +169,10 @@ impl ActionExpert {
             modulation.as_ref(),
             true,
         )?;
-        self.action_out.apply(&out.expect("output requested"))
+        Ok(self
+            .action_out
+            .apply(&out.expect("output requested"))?
+            .to_dtype(DType::F32)?)
     }
 }
 

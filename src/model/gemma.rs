@@ -2,7 +2,7 @@
 //! (1 + w) scale (or pi0.5's adaRMS), grouped-query attention with RoPE at explicit
 //! positions, and the gelu-tanh gated MLP.
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use super::config::GemmaConfig;
 use super::cpu::attention;
@@ -141,13 +141,16 @@ pub struct GemmaStack {
 
 impl GemmaStack {
     /// Builds the stack, taking its tensors from `w`. `ada_cond`: Some(cond width) for
-    /// pi0.5's adaRMS norms.
+    /// pi0.5's adaRMS norms. Matmul weights are stored in `dt` (fused and scaled in f32
+    /// first, so each is rounded once); the norms' scales stay f32.
     pub fn load(
         w: &mut Weights,
         prefix: &str,
         cfg: &GemmaConfig,
         ada_cond: Option<usize>,
+        dt: DType,
     ) -> Result<GemmaStack> {
+        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
         let (d, hd) = (cfg.width, cfg.head_dim);
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
@@ -178,10 +181,10 @@ impl GemmaStack {
             layers.push(GemmaLayer {
                 input_norm: norm(w, &format!("{l}input_layernorm"))?,
                 post_norm: norm(w, &format!("{l}post_attention_layernorm"))?,
-                w_qkv: transposed(&Tensor::cat(&[q, k, v], 0)?)?,
-                w_o: transposed(&o)?,
-                w_gate_up: transposed(&Tensor::cat(&[gate, up], 0)?)?,
-                w_down: transposed(&down)?,
+                w_qkv: mat(&Tensor::cat(&[q, k, v], 0)?)?,
+                w_o: mat(&o)?,
+                w_gate_up: mat(&Tensor::cat(&[gate, up], 0)?)?,
+                w_down: mat(&down)?,
             });
         }
         let final_norm = norm(w, &format!("{prefix}norm"))?;
@@ -189,8 +192,8 @@ impl GemmaStack {
             None
         } else {
             Some((
-                transposed(&Tensor::cat(&dense_w, 0)?)?,
-                Tensor::cat(&dense_b, 0)?,
+                mat(&Tensor::cat(&dense_w, 0)?)?,
+                Tensor::cat(&dense_b, 0)?.to_dtype(dt)?,
             ))
         };
         Ok(GemmaStack {

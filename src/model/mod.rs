@@ -12,6 +12,7 @@ mod gemma_split;
 pub mod image;
 pub mod lerobot;
 pub mod policy;
+pub mod precision;
 pub mod preprocess;
 pub mod resize;
 pub mod reuse;

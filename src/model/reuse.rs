@@ -13,7 +13,7 @@
 //! The drift rule turns a planned reuse chunk into a full one when the first-layer keys
 //! show that the scene moved too far from what the cache holds (see [`Drift`]).
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::gemma::KvCache;
@@ -430,11 +430,12 @@ pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {
 /// [`row_cosines`] of two [rows, width] tensors computed where they live: on a GPU only
 /// the `rows` cosines cross to the host, not both key matrices.
 pub fn row_cosines_on_device(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<f32>> {
+    // Sums over a row in f32: half-precision caches would round the cosines near 1,
+    // exactly where the selection and the drift rule look.
+    let (a, b) = (&a.to_dtype(DType::F32)?, &b.to_dtype(DType::F32)?);
     let dot = (a * b)?.sum(1)?;
     let norms = (a.sqr()?.sum(1)?.sqrt()? * b.sqr()?.sum(1)?.sqrt()?)?;
-    dot.div(&norms.clamp(1e-12f32, f32::INFINITY)?)?
-        .to_dtype(candle_core::DType::F32)?
-        .to_vec1()
+    dot.div(&norms.clamp(1e-12f32, f32::INFINITY)?)?.to_vec1()
 }
 
 /// The rows a reuse chunk recomputes: per camera (`per_camera` consecutive cosines each),

@@ -4,7 +4,7 @@
 //! transposed ([in, out], contiguous) and q/k/v are fused into one matmul; the query part
 //! is pre-scaled by 1/sqrt(head_dim) so attention needs no separate scaling pass.
 
-use candle_core::{Tensor, D};
+use candle_core::{DType, Tensor, D};
 
 use super::config::VisionConfig;
 use super::cpu::attention;
@@ -51,9 +51,12 @@ pub struct Vit {
 }
 
 impl Vit {
-    /// Builds the tower, taking its tensors from `w`.
-    pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize) -> Result<Vit> {
+    /// Builds the tower, taking its tensors from `w`: matmul weights, biases and the
+    /// position embedding in `dt`, the layer norms' weights in f32.
+    pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize, dt: DType) -> Result<Vit> {
         let d = cfg.width;
+        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
+        let cast = |t: Tensor| -> Result<Tensor> { Ok(t.to_dtype(dt)?) };
         let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
         let vec = |w: &mut Weights, name: String| w.take(&name, &[d]);
         let mut layers = Vec::with_capacity(cfg.depth);
@@ -80,16 +83,16 @@ impl Vit {
                     vec(w, format!("{l}layer_norm2.weight"))?,
                     vec(w, format!("{l}layer_norm2.bias"))?,
                 ),
-                w_qkv: transposed(&w_qkv)?,
-                b_qkv,
-                w_k: transposed(&kw)?,
-                b_k: kb,
-                w_o: transposed(&ow)?,
-                b_o: ob,
-                w_fc1: transposed(&w.take(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
-                b_fc1: w.take(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?,
-                w_fc2: transposed(&w.take(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
-                b_fc2: vec(w, format!("{l}mlp.fc2.bias"))?,
+                w_qkv: mat(&w_qkv)?,
+                b_qkv: cast(b_qkv)?,
+                w_k: mat(&kw)?,
+                b_k: cast(kb)?,
+                w_o: mat(&ow)?,
+                b_o: cast(ob)?,
+                w_fc1: mat(&w.take(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
+                b_fc1: cast(w.take(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?)?,
+                w_fc2: mat(&w.take(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
+                b_fc2: cast(vec(w, format!("{l}mlp.fc2.bias"))?)?,
             });
         }
         let p = cfg.patch_size;
@@ -99,19 +102,19 @@ impl Vit {
         )?;
         Ok(Vit {
             cfg: cfg.clone(),
-            patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
-            patch_b: vec(w, format!("{VISION}embeddings.patch_embedding.bias"))?,
-            pos: w.take(
+            patch_w: mat(&patch_w.reshape((d, 3 * p * p))?)?,
+            patch_b: cast(vec(w, format!("{VISION}embeddings.patch_embedding.bias"))?)?,
+            pos: cast(w.take(
                 &format!("{VISION}embeddings.position_embedding.weight"),
                 &[cfg.tokens_per_image(), d],
-            )?,
+            )?)?,
             layers,
             post_ln: (
                 vec(w, format!("{VISION}post_layernorm.weight"))?,
                 vec(w, format!("{VISION}post_layernorm.bias"))?,
             ),
-            proj_w: transposed(&w.take(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
-            proj_b: w.take(&format!("{PROJECTOR}bias"), &[out_width])?,
+            proj_w: mat(&w.take(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
+            proj_b: cast(w.take(&format!("{PROJECTOR}bias"), &[out_width])?)?,
         })
     }
 
@@ -263,7 +266,10 @@ impl Vit {
             None,
         )?;
         let old = &cache.layers[0].k;
-        let sims = if k1.device().is_cpu() && crate::model::cpu::path::fast() {
+        let sims = if k1.device().is_cpu()
+            && k1.dtype() == DType::F32
+            && crate::model::cpu::path::fast()
+        {
             let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
             row_cosines(&fresh, &old.flatten_all()?.to_vec1()?, self.cfg.width)
         } else {

@@ -451,6 +451,7 @@ mod tests {
             action_steps: 4,
             tokenizer: "byte-level",
             weights: "seeded".into(),
+            dtype: "f32",
         }
     }
 

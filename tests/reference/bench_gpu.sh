@@ -2,7 +2,8 @@
 # The GPU benchmark in one command, on a machine with an NVIDIA GPU and the CUDA toolkit:
 #   tests/reference/bench_gpu.sh            (or VLA_SERVE_BIN=path/to/cuda/vla-serve ...)
 # Builds the CUDA binary (unless VLA_SERVE_BIN names one), runs `vla-serve bench` on the
-# GPU at the `small`, `pi0` and `pi05` dimensions (seeded weights), then, when Python
+# GPU at the `small`, `pi0` and `pi05` dimensions (seeded weights) in bf16 (DTYPE=f32 or
+# f16 to compare), then, when Python
 # with a CUDA torch and lerobot[pi]==0.6.1 is importable ($PYTHON, default python3),
 # LeRobot's PyTorch pi0 against vla-serve on the same GPU and the same weights
 # (tests/reference/bench_lerobot.py --device cuda --preset pi0), which prints one table
@@ -22,18 +23,23 @@ if [ -z "$bin" ]; then
 fi
 out=${OUT:-bench-gpu}
 acts=${ACTS:-20}
+dtype=${DTYPE:-bf16}
 mkdir -p "$out"
 
 for model in small pi0 pi05; do
-    echo "== vla-serve bench --model $model"
-    "$bin" bench --model "$model" --acts "$acts" --json "$out/$model.json" | tee "$out/$model.md"
+    echo "== vla-serve bench --model $model --dtype $dtype"
+    "$bin" bench --model "$model" --dtype "$dtype" --acts "$acts" --json "$out/$model.json" |
+        tee "$out/$model.md"
 done
 
 py=${PYTHON:-python3}
 if "$py" -c 'import torch, lerobot; assert torch.cuda.is_available()' 2>/dev/null; then
     echo "== LeRobot PyTorch pi0 against vla-serve, same GPU and weights"
+    # LeRobot has float32 and bfloat16 only.
+    torch_dtype=bfloat16
+    [ "$dtype" = f32 ] && torch_dtype=float32
     "$py" tests/reference/bench_lerobot.py --vla-serve "$bin" --device cuda --preset pi0 \
-        --rounds "${ROUNDS:-3}" --json "$out/lerobot-pi0.json" | tee "$out/lerobot-pi0.md"
+        --dtype "$torch_dtype" --rounds "${ROUNDS:-3}" --json "$out/lerobot-pi0.json" | tee "$out/lerobot-pi0.md"
 else
     echo "no CUDA torch with lerobot in $py: skipped the PyTorch comparison" \
         "(pip install \"lerobot[pi]==0.6.1\" with a CUDA torch)" >&2

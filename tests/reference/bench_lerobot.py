@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Side-by-side speed: LeRobot's PyTorch pi0 against `vla-serve bench`, in one run, on
 the `small` preset's dimensions (CPU, f32, 2 threads each), or with `--preset pi0` at
-the real pi0's, and with `--device cuda` on a GPU (a CUDA build of vla-serve runs there
-too: `cargo build --release --features cuda`).
+the real pi0's, and with `--device cuda` on a GPU, where a CUDA build of vla-serve runs
+too (`cargo build --release --features cuda`) and both sides default to bf16 (`--dtype`).
 
 Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
 
@@ -135,9 +135,9 @@ def bench_lerobot(runs: int, warmup: int, steps: int, model, inputs, noise, devi
     return {k: statistics.median(r[k] for r in rows) * 1e3 for k in rows[0]}, actions
 
 
-def matmul_gflops(m: int, k: int, n: int, reps: int = 20, device: str = "cpu") -> float:
+def matmul_gflops(m: int, k: int, n: int, reps: int = 20, device: str = "cpu", dtype: torch.dtype = torch.float32) -> float:
     """torch's dense matmul throughput at one shape (median of `reps`)."""
-    a, b = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
+    a, b = torch.randn(m, k, device=device, dtype=dtype), torch.randn(k, n, device=device, dtype=dtype)
     for _ in range(3):
         a @ b
     times = []
@@ -154,7 +154,8 @@ def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, floa
     """One `vla-serve bench` process: its JSON report and its peak RSS (MiB)."""
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         cmd = [args.vla_serve, "bench", "--model", args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
-               "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows]
+               "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows,
+               "--dtype", VLA_DTYPE[args.dtype]]
         if args.adapter:
             cmd += ["--adapter", args.adapter]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
@@ -165,6 +166,9 @@ def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, floa
         assert proc.returncode == 0, "vla-serve bench failed"
         return json.load(open(f.name)), rss
 
+
+# LeRobot's dtype names and vla-serve's.
+VLA_DTYPE = {"float32": "f32", "bfloat16": "bf16"}
 
 # (label, bench row, refresh period, rho) of the vla-serve runs compared.
 VLA_ROWS = [
@@ -191,9 +195,14 @@ def main() -> None:
     p.add_argument("--json", default=None)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                    help="where LeRobot runs (vla-serve takes the GPU when its binary is a CUDA build)")
+    p.add_argument("--dtype", default=None, choices=list(VLA_DTYPE),
+                   help="both sides' weights and matmuls (LeRobot's PI0Config.dtype); default float32 on the CPU, bfloat16 on a GPU")
     p.add_argument("--preset", default="small", choices=["small", "pi0"],
                    help="small: LeRobot shrunk to vla-serve's small preset; pi0: the real pi0's dimensions (seeded weights)")
     args = p.parse_args()
+    if args.dtype is None:
+        args.dtype = "bfloat16" if args.device == "cuda" else "float32"
+    torch_dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[args.dtype]
 
     if args.device == "cpu":
         torch.set_num_threads(2)
@@ -206,7 +215,7 @@ def main() -> None:
         vision = dict(hidden_size=1152, num_hidden_layers=27, intermediate_size=4304, num_attention_heads=16, patch_size=14)
         vlm, expert = modeling_pi0.get_gemma_config("gemma_2b"), modeling_pi0.get_gemma_config("gemma_300m")
         vocab = 257152
-    cfg = PI0Config(dtype="float32", chunk_size=50, n_action_steps=50, tokenizer_max_length=MAX_TOKENS)
+    cfg = PI0Config(dtype=args.dtype, chunk_size=50, n_action_steps=50, tokenizer_max_length=MAX_TOKENS)
     model = modeling_pi0.PI0Pytorch(cfg).eval()
     with tempfile.TemporaryDirectory() as d:
         subprocess.run([args.vla_serve, "export", "--model", args.preset, "--out", d], check=True, stdout=subprocess.DEVNULL)
@@ -230,9 +239,9 @@ def main() -> None:
     # The ViT MLP (2 images x 256 tokens), LLM gate/up (prefix of 560 tokens) and expert
     # gate/up (50 action tokens) shapes: the ones vla-serve's reference measures.
     gflops = {
-        "vit_mlp": matmul_gflops(512, vision["hidden_size"], vision["intermediate_size"], device=dev),
-        "llm_mlp": matmul_gflops(560, vlm.width, 2 * vlm.mlp_dim, device=dev),
-        "expert_mlp": matmul_gflops(50, expert.width, 2 * expert.mlp_dim, device=dev),
+        "vit_mlp": matmul_gflops(512, vision["hidden_size"], vision["intermediate_size"], device=dev, dtype=torch_dtype),
+        "llm_mlp": matmul_gflops(560, vlm.width, 2 * vlm.mlp_dim, device=dev, dtype=torch_dtype),
+        "expert_mlp": matmul_gflops(50, expert.width, 2 * expert.mlp_dim, device=dev, dtype=torch_dtype),
     }
 
     rounds = []
@@ -267,7 +276,7 @@ def main() -> None:
     machine = report0["machine"]
     where = torch.cuda.get_device_name(0) if dev == "cuda" else "CPU, 2 threads"
     print(f"{args.preset} dims, the same seeded weights, {params / 1e6:.1f} M parameters in LeRobot's model (its unused lm_heads included); "
-          f"torch {torch.__version__} on {where}; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
+          f"{args.dtype} on both sides; torch {torch.__version__} on {where}; {args.rounds} interleaved rounds of {args.runs} calls per row after {args.warmup} of warm-up")
     print(f"CPU: {machine['cpu']}; vla-serve kernels {machine['kernels_isa']}, gemm {machine['gemm_kernel']}; "
           f"two-step adaptor {'fitted' if report0['adaptor_fitted'] else 'none (plain two-step)'}\n")
     print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps (median of rounds; each round) | action rel L2 to 10 steps |")

@@ -387,7 +387,9 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
             .for_each(|rows| softmax_rows_with(isa, rows, width));
         return Tensor::from_vec(v, x.shape(), x.device());
     }
-    candle_nn::ops::softmax_last_dim(x)
+    // In f32 whatever the compute dtype: half-precision exponentials and sums over long
+    // rows lose the small probabilities.
+    candle_nn::ops::softmax_last_dim(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
 }
 
 /// Applies a row kernel `f(input rows, output rows)` over rayon, for a contiguous CPU
@@ -422,7 +424,9 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor
             return r;
         }
     }
-    candle_nn::ops::layer_norm(x, w, b, eps)
+    // Statistics and affine in f32 (the weights are kept f32), the result in x's dtype.
+    let f = |t: &Tensor| t.to_dtype(DType::F32);
+    candle_nn::ops::layer_norm(&f(x)?, &f(w)?, &f(b)?, eps)?.to_dtype(x.dtype())
 }
 
 /// RMSNorm over the last dimension, `x / rms(x) * scale`, plus `shift` when given (the
@@ -442,11 +446,15 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) ->
             return r;
         }
     }
-    let y = candle_nn::ops::rms_norm(x, scale, eps)?;
-    match shift {
-        Some(s) => y.broadcast_add(s),
-        None => Ok(y),
-    }
+    // In f32 as layer_norm, with adaRMS's modulation (computed in the compute dtype)
+    // converted to f32 too.
+    let f = |t: &Tensor| t.to_dtype(DType::F32);
+    let y = candle_nn::ops::rms_norm(&f(x)?, &f(scale)?, eps)?;
+    let y = match shift {
+        Some(s) => y.broadcast_add(&f(s)?)?,
+        None => y,
+    };
+    y.to_dtype(x.dtype())
 }
 
 /// `dst` with the rows `rows` (indices into dim 0 of a 2-D tensor) replaced by `src`.

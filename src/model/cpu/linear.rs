@@ -187,12 +187,14 @@ pub fn linear(
     if let Some((v, m, n)) = fused(x, w, bias, residual) {
         return Tensor::from_vec(v, (m, n), x.device());
     }
-    let mut y = x.matmul(w)?;
+    // Inputs from outside the model (pixels, state, x_t, time embeddings) are f32; in
+    // half precision they take the weights' dtype here, and so does the output.
+    let mut y = x.to_dtype(w.dtype())?.matmul(w)?;
     if let Some(b) = bias {
         y = y.broadcast_add(b)?;
     }
     match residual {
-        Some(r) => y + r,
+        Some(r) => y + r.to_dtype(w.dtype())?,
         None => Ok(y),
     }
 }
@@ -203,7 +205,10 @@ pub fn linear_gelu(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
         kernels::gelu_in_place(&mut v, n);
         return Tensor::from_vec(v, (m, n), x.device());
     }
-    x.matmul(w)?.broadcast_add(bias)?.gelu()
+    x.to_dtype(w.dtype())?
+        .matmul(w)?
+        .broadcast_add(bias)?
+        .gelu()
 }
 
 #[cfg(test)]

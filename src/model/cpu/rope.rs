@@ -95,12 +95,18 @@ pub fn split_heads_rope(
         ));
     }
     let heads_first = qkv.reshape((t, all, hd))?.transpose(0, 1)?.contiguous()?;
-    let rope = |z: Tensor| -> Result<Tensor> {
-        candle_nn::rotary_emb::rope(&z.unsqueeze(0)?.contiguous()?, &cos, &sin)?.squeeze(0)
-    };
+    // The tables are f32 (the angles are computed in f32); candle's rope wants them in
+    // the activations' dtype. Queries and keys rotate in one call, one kernel on a GPU.
+    let (cos, sin) = (cos.to_dtype(qkv.dtype())?, sin.to_dtype(qkv.dtype())?);
+    let rotated = candle_nn::rotary_emb::rope(
+        &heads_first.narrow(0, 0, heads + kv)?.unsqueeze(0)?,
+        &cos,
+        &sin,
+    )?
+    .squeeze(0)?;
     Ok((
-        rope(heads_first.narrow(0, 0, heads)?)?,
-        rope(heads_first.narrow(0, heads, kv)?)?,
+        rotated.narrow(0, 0, heads)?.contiguous()?,
+        rotated.narrow(0, heads, kv)?.contiguous()?,
         heads_first.narrow(0, heads + kv, kv)?.contiguous()?,
     ))
 }

@@ -1,7 +1,7 @@
 //! Loading a `Policy`: presets, LeRobot policy directories and vla-serve's own format,
 //! the tokenizer and the two-step adaptor beside them.
 
-use candle_core::Device;
+use candle_core::{DType, Device};
 use std::path::{Path, PathBuf};
 
 use super::super::adapter::Adaptor;
@@ -9,6 +9,7 @@ use super::super::config::ModelConfig;
 use super::super::error::{ModelError, Result};
 use super::super::expert::ActionExpert;
 use super::super::gemma::GemmaStack;
+use super::super::precision::{default_dtype, supported};
 use super::super::preprocess::Preprocessor;
 use super::super::tokenizer::PromptTokenizer;
 use super::super::vit::Vit;
@@ -24,6 +25,8 @@ pub struct LoadOptions {
     pub tokenizer: Option<PathBuf>,
     /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
     pub no_adapter: bool,
+    /// The compute dtype; None: the device's default (`precision::default_dtype`).
+    pub dtype: Option<DType>,
 }
 
 /// CUDA device 0 in a `cuda` build when one is present, else the CPU.
@@ -89,7 +92,8 @@ impl Policy {
             },
         };
         let mut weights = weights;
-        let mut policy = Policy::from_weights(cfg, &mut weights, tokenizer, device)?;
+        let dtype = opts.dtype.unwrap_or_else(|| default_dtype(device));
+        let mut policy = Policy::from_weights_in(cfg, &mut weights, tokenizer, device, dtype)?;
         // What is left the model does not use.
         drop(weights);
         policy.weights_source = source;
@@ -139,14 +143,30 @@ impl Policy {
         Ok((cfg, w, source))
     }
 
-    /// Builds the model, checking the weights first, then taking every tensor it uses
-    /// from them.
+    /// Builds the model in the device's default dtype, checking the weights first, then
+    /// taking every tensor it uses from them.
     pub fn from_weights(
         cfg: ModelConfig,
         w: &mut Weights,
         tokenizer: PromptTokenizer,
         device: &Device,
     ) -> Result<Policy> {
+        Self::from_weights_in(cfg, w, tokenizer, device, default_dtype(device))
+    }
+
+    /// [`Policy::from_weights`] with the weights stored and multiplied in `dtype`.
+    pub fn from_weights_in(
+        cfg: ModelConfig,
+        w: &mut Weights,
+        tokenizer: PromptTokenizer,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Policy> {
+        if !supported(dtype) {
+            return Err(ModelError::Config(format!(
+                "compute dtype {dtype:?}: expected f32, bf16 or f16"
+            )));
+        }
         cfg.validate()?;
         w.check(&cfg)?;
         if tokenizer.vocab_size() > cfg.vlm.vocab_size {
@@ -158,10 +178,12 @@ impl Policy {
             )));
         }
         Ok(Policy {
-            vit: Vit::load(w, &cfg.vision, cfg.vlm.width)?,
-            embed_tokens: w.take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?,
-            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None)?,
-            expert: ActionExpert::load(w, &cfg)?,
+            vit: Vit::load(w, &cfg.vision, cfg.vlm.width, dtype)?,
+            embed_tokens: w
+                .take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?
+                .to_dtype(dtype)?,
+            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None, dtype)?,
+            expert: ActionExpert::load(w, &cfg, dtype)?,
             tokenizer,
             adaptor: None,
             weights_source: "in memory".into(),
@@ -169,6 +191,7 @@ impl Policy {
             pre: Preprocessor::new(&cfg, None),
             notes: Vec::new(),
             device: device.clone(),
+            dtype,
             cfg,
         })
     }

@@ -30,6 +30,8 @@ pub use types::*;
 pub struct Policy {
     cfg: ModelConfig,
     device: Device,
+    /// What the weights are stored and multiplied in (see `precision`).
+    dtype: DType,
     vit: Vit,
     embed_tokens: Tensor,
     vlm: GemmaStack,
@@ -65,6 +67,9 @@ impl Policy {
     }
     pub fn device(&self) -> &Device {
         &self.device
+    }
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
     pub fn vit(&self) -> &Vit {
         &self.vit
@@ -119,6 +124,7 @@ impl Policy {
                 .map_or(c.action_horizon, |io| io.action_steps),
             tokenizer: self.tokenizer.name(),
             weights: self.weights_source.clone(),
+            dtype: super::precision::name(self.dtype),
         }
     }
 

@@ -92,4 +92,6 @@ pub struct ModelMetadata {
     pub action_steps: usize,
     pub tokenizer: &'static str,
     pub weights: String,
+    /// The compute dtype (`f32`, `bf16`, `f16`).
+    pub dtype: &'static str,
 }

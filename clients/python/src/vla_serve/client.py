@@ -35,6 +35,8 @@ class Metadata:
     llm_reuse: bool
     # Actions of each chunk the policy was trained to execute (LeRobot's n_action_steps).
     action_steps: int
+    #: the server's compute dtype: "f32", "bf16" or "f16" (empty from an older server)
+    dtype: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +153,7 @@ class PolicyClient:
             refresh_every=m.reuse.refresh_every,
             llm_reuse=m.reuse.llm_reuse,
             action_steps=m.action_steps or m.action_horizon,
+            dtype=m.dtype,
         )
         return self._meta
 

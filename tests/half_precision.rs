@@ -1,0 +1,229 @@
+//! `--dtype bf16 | f16` on the CPU: the same seeded weights stored and multiplied in half
+//! precision against f32, on `tiny` and the LeRobot pi0 / pi0.5 directories, for a full
+//! chunk then a reuse chunk in both reuse modes and both samplers; the LeRobot fixtures
+//! in bf16 against LeRobot's own f32 outputs; and the caches' bytes.
+//!
+//! Tolerances, as max |half - f32| / max |f32| per output:
+//! - bf16 keeps 8 significant bits, a relative rounding of up to 2^-9 = 2e-3 per stored
+//!   value. Every weight and every activation between layers is rounded once, and the
+//!   ViT (2 layers), the prefix (2 layers) and the expert (2 layers, 10 steps) each add
+//!   their own, so a few times 2^-9 per stage: 3e-2 is the bound (observed: 1.2e-2).
+//!   A wrong or missing weight is off by far more, and a missing conversion is an error.
+//! - f16 keeps 11 bits (2^-12 = 2.4e-4 per value): 8x tighter, 4e-3 (observed 1.8e-3).
+//! - Against LeRobot's f32 reference, bf16 is held to the same 3e-2 (observed 1.8e-2,
+//!   pi0.5's velocity).
+//!
+//! A norm computed in bf16 would pass too (candle's norm kernels accumulate their
+//! statistics in f32 either way), so the f32 boundaries are asserted where they show:
+//! the caches' bytes and the sampler's f32 output.
+//!
+//! The reuse chunk recomputes exactly the changed quarter of the tokens, so both dtypes
+//! pick the same tokens (near-ties among unchanged ones could order differently).
+
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use vla_serve::model::{
+    InferOptions, LoadOptions, OwnedObservation, Policy, ReuseConfig, ReuseMode, ReuseState,
+    Sampler,
+};
+
+const BF16_TOLERANCE: f32 = 3e-2;
+const F16_TOLERANCE: f32 = 4e-3;
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot")
+}
+
+fn load(name: &str, dtype: DType) -> Policy {
+    let (model, tokenizer) = match name {
+        "tiny" => (name.to_string(), None),
+        dir => (
+            fixtures().join(dir).to_str().unwrap().to_string(),
+            Some(fixtures().join("tokenizer.json")),
+        ),
+    };
+    let opts = LoadOptions {
+        tokenizer,
+        dtype: Some(dtype),
+        ..Default::default()
+    };
+    Policy::load(&model, &opts, &Device::Cpu).unwrap()
+}
+
+/// Frame `n` for every camera: a fixed pattern with its top-left quarter changed.
+fn observation(policy: &Policy, n: u8) -> OwnedObservation {
+    let meta = policy.metadata();
+    let size = meta.image_size;
+    let images = meta
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(c, cam)| {
+            let mut px = vec![0u8; size * size * 3];
+            for y in 0..size {
+                for x in 0..size {
+                    for ch in 0..3 {
+                        let v = (x * 7 + y * 13 + ch * 29 + c * 31) as u8;
+                        let moving = y < size / 2 && x < size / 2;
+                        px[(y * size + x) * 3 + ch] =
+                            if moving { v.wrapping_add(n * 40) } else { v };
+                    }
+                }
+            }
+            (cam.clone(), size, size, px)
+        })
+        .collect();
+    OwnedObservation {
+        images,
+        state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
+        prompt: "pick up the cube".into(),
+    }
+}
+
+/// Per chunk (full, then reuse): actions, image tokens in f32, and the bytes of the
+/// session's caches (all it keeps but the committed chunk).
+fn run(policy: &Policy, opts: &InferOptions) -> Vec<(Tensor, Tensor, usize)> {
+    let mut state = ReuseState::new();
+    (0..2)
+        .map(|n| {
+            let obs = observation(policy, n);
+            let out = policy
+                .infer(&mut state, &obs.view().unwrap(), opts)
+                .unwrap();
+            let actions = Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap();
+            let tokens = out.image_tokens.to_dtype(DType::F32).unwrap();
+            let committed = state.committed().map_or(0, |c| c.size_bytes());
+            (actions, tokens, state.size_bytes() - committed)
+        })
+        .collect()
+}
+
+fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
+    let max = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
+    max(&(a - b).unwrap()) / max(b).max(1e-12)
+}
+
+#[test]
+fn half_precision_follows_f32_within_its_rounding() {
+    let reuse = |mode, llm| {
+        Some(ReuseConfig {
+            rho: 0.25,
+            mode,
+            llm,
+            ..Default::default()
+        })
+    };
+    let configs = [
+        (
+            Sampler::Euler { steps: 10 },
+            reuse(ReuseMode::Attention, false),
+        ),
+        (Sampler::Euler { steps: 10 }, reuse(ReuseMode::Full, true)),
+        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
+        (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
+    ];
+    let mut worst: HashMap<&str, f32> = HashMap::new();
+    for model in ["tiny", "pi0", "pi05"] {
+        let full = load(model, DType::F32);
+        for (dtype, name, tolerance) in [
+            (DType::BF16, "bf16", BF16_TOLERANCE),
+            (DType::F16, "f16", F16_TOLERANCE),
+        ] {
+            let half = load(model, dtype);
+            assert_eq!(half.metadata().dtype, name);
+            for (sampler, reuse) in configs {
+                let opts = InferOptions {
+                    sampler,
+                    reuse,
+                    seed: Some(5),
+                    rtc: None,
+                };
+                let (a, b) = (run(&full, &opts), run(&half, &opts));
+                for (chunk, ((fa, ft, fbytes), (ha, ht, hbytes))) in a.iter().zip(&b).enumerate() {
+                    let what = format!("{model} {name} {sampler:?} {reuse:?} chunk {chunk}");
+                    let (actions, tokens) = (relative_gap(ha, fa), relative_gap(ht, ft));
+                    assert!(actions <= tolerance, "{what}: actions off by {actions:e}");
+                    assert!(
+                        tokens <= tolerance,
+                        "{what}: image tokens off by {tokens:e}"
+                    );
+                    // The caches are in the compute dtype.
+                    assert!(*fbytes > 0, "{what}: a reuse session keeps its caches");
+                    assert_eq!(
+                        *hbytes,
+                        fbytes / 2,
+                        "{what}: half-precision caches take half the bytes"
+                    );
+                    let w = worst.entry(name).or_default();
+                    *w = w.max(actions).max(tokens);
+                }
+            }
+        }
+    }
+    eprintln!("largest relative gap to f32: {worst:?}");
+}
+
+fn vec1(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// The LeRobot fixtures in bf16 against LeRobot's f32 outputs: image embeddings, the
+/// velocity at t = 1 and the 10-step actions from the reference's noise.
+#[test]
+fn lerobot_fixtures_in_bf16_stay_near_lerobot() {
+    use vla_serve::model::{ImageView, Observation};
+    for variant in ["pi0", "pi05"] {
+        let policy = load(variant, DType::BF16);
+        let r = candle_core::safetensors::load(
+            fixtures().join(variant).join("reference.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
+        let (img0, img1) = (rgb("image_0"), rgb("image_1"));
+        let state = vec1(&r["state_raw"]);
+        let obs = Observation {
+            images: vec![
+                ("top", ImageView::new(32, 32, &img0, "image_0").unwrap()),
+                ("wrist", ImageView::new(32, 32, &img1, "image_1").unwrap()),
+            ],
+            state: &state,
+            prompt: "pick up the cube",
+        };
+        let prepared = policy.prepare(&obs).unwrap();
+        let (tokens, _) = policy
+            .vit()
+            .forward_full(&prepared.patches, 2, None)
+            .unwrap();
+        let ctx = policy.action_context(&tokens, &prepared).unwrap();
+        let noise = &r["noise"];
+        let ours = [
+            ("image_embeddings", tokens.to_dtype(DType::F32).unwrap()),
+            ("velocity_t1", policy.velocity(&ctx, noise, 1.0).unwrap()),
+            (
+                "actions_10",
+                policy
+                    .sample(&ctx, noise, Sampler::Euler { steps: 10 })
+                    .unwrap(),
+            ),
+        ];
+        for (name, o) in ours {
+            // The sampler's output stays f32 in every dtype.
+            if name != "image_embeddings" {
+                assert_eq!(o.dtype(), DType::F32, "{variant} {name}");
+            }
+            let gap = relative_gap(&o, &r[name]);
+            println!("{variant} {name} in bf16: relative gap {gap:.2e}");
+            assert!(
+                gap <= BF16_TOLERANCE,
+                "{variant} {name}: {gap} > {BF16_TOLERANCE}"
+            );
+        }
+    }
+}
