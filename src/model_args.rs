@@ -4,8 +4,9 @@ use anyhow::Context;
 use std::path::PathBuf;
 
 use crate::model::cpu::{IsaChoice, Kernels};
+use crate::model::device::DeviceChoice;
 use crate::model::precision::DtypeChoice;
-use crate::model::{policy::default_device, LoadOptions, Policy};
+use crate::model::{LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ModelArgs {
@@ -32,6 +33,10 @@ pub struct ModelArgs {
     /// runs (slower on the CPU; to check that path without a GPU).
     #[arg(long, env = "VLA_KERNELS", value_enum, default_value = "fast")]
     pub kernels: Kernels,
+    /// Where the model runs: `auto` (CUDA device 0 in a CUDA build when it opens, else the
+    /// CPU), `cpu`, `cuda` or `cuda:N`.
+    #[arg(long, env = "VLA_DEVICE", default_value = "auto")]
+    pub device: DeviceChoice,
     /// What the weights are stored and multiplied in: `auto` (bf16 on a GPU, f32 on the
     /// CPU), `f32`, `bf16` or `f16`. Norms, softmax and the sampler stay f32 in any case.
     #[arg(long, env = "VLA_DTYPE", value_enum, default_value = "auto")]
@@ -39,11 +44,11 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// Loads the model on the default device (CUDA 0 when present, else the CPU).
+    /// Loads the model on the `--device` in the `--dtype`.
     pub fn load(&self) -> anyhow::Result<Policy> {
         crate::model::cpu::isa::set_limit(self.cpu_isa);
         crate::model::cpu::set_kernels(self.kernels);
-        let device = default_device()?;
+        let device = self.device.open()?;
         let opts = LoadOptions {
             adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),

@@ -121,6 +121,23 @@ fn bad_model_and_options_fail_with_a_message() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("rho"));
+    for (device, says) in [
+        ("gpu", "expected auto, cpu, cuda or cuda:N"),
+        ("cuda:0", "CUDA"),
+    ] {
+        let out = vla_serve()
+            .args([
+                "bench", "--model", "tiny", "--acts", "1", "--device", device,
+            ])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        // A CUDA build on a machine with a GPU opens cuda:0; anywhere else it must say why not.
+        if device == "gpu" || !cfg!(feature = "cuda") {
+            assert!(!out.status.success(), "--device {device}");
+            assert!(stderr.contains(says), "--device {device}: {stderr}");
+        }
+    }
 }
 
 #[test]

@@ -9,6 +9,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             adapter: None,
             cpu_isa: Default::default(),
             kernels: crate::model::cpu::kernels(),
+            device: Default::default(),
             dtype: crate::model::precision::DtypeChoice::F32,
         },
         acts: 4,

@@ -29,9 +29,9 @@ pub struct LoadOptions {
     pub dtype: Option<DType>,
 }
 
-/// CUDA device 0 in a `cuda` build when one is present, else the CPU.
+/// CUDA device 0 in a `cuda` build when it opens, else the CPU (`--device auto`).
 pub fn default_device() -> Result<Device> {
-    Ok(Device::cuda_if_available(0)?)
+    super::super::device::DeviceChoice::Auto.open()
 }
 
 impl Policy {
