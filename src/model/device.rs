@@ -71,8 +71,13 @@ fn open_cuda(ordinal: usize) -> Result<Device> {
             "device cuda:{ordinal}: this binary was built without CUDA (cargo build --release --features cuda)"
         )));
     }
-    Device::new_cuda(ordinal)
-        .map_err(|e| ModelError::Config(format!("CUDA device {ordinal} does not open: {e}")))
+    Device::new_cuda(ordinal).map_err(|e| {
+        // candle's CUDA errors carry a backtrace when RUST_BACKTRACE is set: the first line
+        // is the driver's answer.
+        let e = e.to_string();
+        let first = e.lines().next().unwrap_or_default();
+        ModelError::Config(format!("CUDA device {ordinal} does not open: {first}"))
+    })
 }
 
 #[cfg(test)]
