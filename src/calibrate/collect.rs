@@ -5,8 +5,10 @@ use anyhow::Context;
 use candle_core::{DType, Tensor};
 
 use super::fit::CalibrationSample;
-use crate::model::sampler::{euler, two_step};
-use crate::model::{OwnedObservation, Policy};
+use crate::model::expert::ActionContext;
+use crate::model::rtc::Guide;
+use crate::model::sampler::{euler, two_step, Sampler};
+use crate::model::{OwnedObservation, Policy, Result};
 
 /// Noise seed of sample `index`: distinct per sample and per run seed, reproducible.
 pub fn noise_seed(seed: u64, index: usize) -> u64 {
@@ -19,6 +21,50 @@ pub struct Collected {
     pub euler4: Option<Tensor>,
 }
 
+/// The action expert's context for one observation: the ViT and the prefix run once and
+/// serve every sampler run on it.
+pub fn action_context(policy: &Policy, obs: &OwnedObservation) -> Result<ActionContext> {
+    let prepared = policy.prepare(&obs.view()?)?;
+    let (tokens, _) = policy
+        .vit()
+        .forward_full(&prepared.patches, prepared.cameras.len(), None)?;
+    policy.action_context(&tokens, &prepared)
+}
+
+/// Teacher, two-step trace and (`held_out`) 4-step Euler from `noise`, each over the velocity
+/// field a request with `guide` gets ([`Policy::velocity_field`]).
+pub fn collect_one(
+    policy: &Policy,
+    ctx: &ActionContext,
+    noise: &Tensor,
+    guide: Option<&Guide>,
+    held_out: bool,
+) -> Result<Collected> {
+    let to_f32 = |t: Tensor| t.to_dtype(DType::F32);
+    let field = |steps| policy.velocity_field(ctx, Sampler::Euler { steps }, guide);
+    let target = euler(noise, 10, field(10))?;
+    // The adaptor only combines x_start, v0 and v_mid at the end (`two_step` steps to x_mid with
+    // the plain -0.7 v0), so the trace, guided or not, is the same whatever adaptor serves it
+    // and one collection pass scores any adaptor.
+    let trace = two_step(
+        noise,
+        None,
+        policy.velocity_field(ctx, Sampler::TwoStep, guide),
+    )?;
+    let euler4 = if held_out {
+        Some(to_f32(euler(noise, 4, field(4))?)?)
+    } else {
+        None
+    };
+    let sample = CalibrationSample {
+        x_start: to_f32(noise.clone())?,
+        v0: to_f32(trace.v0)?,
+        v_mid: to_f32(trace.v_mid)?,
+        target: to_f32(target)?,
+    };
+    Ok(Collected { sample, euler4 })
+}
+
 /// Runs teacher and student on every observation; samples from `held_out_from` on also get 4-step
 /// Euler. `on_sample` is called after each sample (progress).
 pub fn collect_samples(
@@ -28,34 +74,14 @@ pub fn collect_samples(
     seed: u64,
     mut on_sample: impl FnMut(),
 ) -> anyhow::Result<Vec<Collected>> {
-    let to_f32 = |t: Tensor| t.to_dtype(DType::F32);
     observations
         .iter()
         .enumerate()
         .map(|(i, obs)| {
-            let one = || -> crate::model::Result<Collected> {
-                let prepared = policy.prepare(&obs.view()?)?;
-                let (tokens, _) =
-                    policy
-                        .vit()
-                        .forward_full(&prepared.patches, prepared.cameras.len(), None)?;
-                let ctx = policy.action_context(&tokens, &prepared)?;
+            let one = || -> Result<Collected> {
+                let ctx = action_context(policy, obs)?;
                 let noise = policy.noise(Some(noise_seed(seed, i)))?;
-                let v = |x: &Tensor, t: f32| policy.velocity(&ctx, x, t);
-                let target = euler(&noise, 10, v)?;
-                let trace = two_step(&noise, None, v)?;
-                let euler4 = if i >= held_out_from {
-                    Some(to_f32(euler(&noise, 4, v)?)?)
-                } else {
-                    None
-                };
-                let sample = CalibrationSample {
-                    x_start: to_f32(noise)?,
-                    v0: to_f32(trace.v0)?,
-                    v_mid: to_f32(trace.v_mid)?,
-                    target: to_f32(target)?,
-                };
-                Ok(Collected { sample, euler4 })
+                collect_one(policy, &ctx, &noise, None, i >= held_out_from)
             };
             let c = one().with_context(|| format!("calibration sample {i}"))?;
             on_sample();

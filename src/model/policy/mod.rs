@@ -195,6 +195,30 @@ impl Policy {
         self.sample_guided(ctx, noise, sampler, None)
     }
 
+    /// The velocity field `sampler` integrates: v(x, t), pulled toward the committed
+    /// chunk by `guide` when one is given. Calibration runs the samplers over this same
+    /// field, so a guided teacher or two-step trace is exactly what a request computes.
+    pub fn velocity_field<'a>(
+        &'a self,
+        ctx: &'a ActionContext,
+        sampler: Sampler,
+        guide: Option<&'a Guide>,
+    ) -> impl Fn(&Tensor, f32) -> Result<Tensor> + 'a {
+        // The time each evaluation's step spans: the guidance weight is capped by it.
+        let step = move |t: f32| match sampler {
+            Sampler::Euler { steps } => 1.0 / steps.max(1) as f32,
+            Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
+            Sampler::TwoStep => TWO_STEP_MID_TIME,
+        };
+        move |x: &Tensor, t: f32| {
+            let v = self.velocity(ctx, x, t)?;
+            match guide {
+                Some(g) => g.velocity(x, t, v, step(t)),
+                None => Ok(v),
+            }
+        }
+    }
+
     /// Samples actions, every velocity pulled toward the committed chunk by `guide`
     /// (real-time chunking) when one is given.
     pub fn sample_guided(
@@ -204,19 +228,7 @@ impl Policy {
         sampler: Sampler,
         guide: Option<&Guide>,
     ) -> Result<Tensor> {
-        // The time each evaluation's step spans: the guidance weight is capped by it.
-        let step = |t: f32| match sampler {
-            Sampler::Euler { steps } => 1.0 / steps.max(1) as f32,
-            Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
-            Sampler::TwoStep => TWO_STEP_MID_TIME,
-        };
-        let v = |x: &Tensor, t: f32| {
-            let v = self.velocity(ctx, x, t)?;
-            match guide {
-                Some(g) => g.velocity(x, t, v, step(t)),
-                None => Ok(v),
-            }
-        };
+        let v = self.velocity_field(ctx, sampler, guide);
         match sampler {
             Sampler::Euler { steps } if steps > 0 => euler(noise, steps, v),
             Sampler::Euler { .. } => Err(ModelError::invalid(
