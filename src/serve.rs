@@ -220,7 +220,7 @@ fn positive_secs(s: &str) -> Result<Duration, String> {
     Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
 }
 
-fn non_negative_f32(s: &str) -> Result<f32, String> {
+pub(crate) fn non_negative_f32(s: &str) -> Result<f32, String> {
     let v: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
     if !(v.is_finite() && v >= 0.0) {
         return Err(format!("`{s}`: needs a finite number >= 0"));

@@ -108,6 +108,63 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
 }
 
 #[test]
+fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
+    let dir = tempfile::tempdir().unwrap();
+    let adapter = dir.path().join("adapter.safetensors");
+    let json = dir.path().join("rtc.json");
+    let calibrate = |extra: &[&str]| {
+        let out = vla_serve()
+            .args([
+                "calibrate",
+                "--model",
+                "tiny",
+                "--samples",
+                "10",
+                "--holdout",
+                "4",
+                "--epochs",
+                "20",
+                "--rtc",
+                "--json",
+            ])
+            .arg(&json)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let table: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        (String::from_utf8(out.stdout).unwrap(), table)
+    };
+    let (stdout, fitted) = calibrate(&["--out", adapter.to_str().unwrap()]);
+    for text in [
+        "| unguided mean rel. L2 |",
+        "| guided mean rel. L2 |",
+        "| two-step (fit unguided) |",
+        "| two-step (fit guided) |",
+        "| euler-10 (teacher) |",
+        "adapter (hidden",
+    ] {
+        assert!(stdout.contains(text), "{text} missing:\n{stdout}");
+    }
+    assert!(adapter.exists());
+    let (stdout, validated) = calibrate(&["--validate", adapter.to_str().unwrap()]);
+    assert!(
+        stdout.contains("| two-step (given adaptor) |") && !stdout.contains("adapter (hidden"),
+        "{stdout}"
+    );
+    assert_eq!(
+        validated["rows"][1]["guided_mean"],
+        fitted["rows"][2]["guided_mean"]
+    );
+    assert_eq!(validated["held_out_samples"], 4);
+}
+
+#[test]
 fn bad_model_and_options_fail_with_a_message() {
     let out = vla_serve()
         .args(["bench", "--model", "/no/such/model", "--acts", "1"])

@@ -29,11 +29,11 @@ fn f64s(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }
 
-fn mean(v: &[f32]) -> f32 {
+pub(super) fn mean(v: &[f32]) -> f32 {
     crate::stats::mean(&f64s(v)) as f32
 }
 
-fn median(v: &[f32]) -> f32 {
+pub(super) fn median(v: &[f32]) -> f32 {
     crate::stats::median(&f64s(v)).unwrap_or(f64::NAN) as f32
 }
 

@@ -7,12 +7,19 @@
 //! ([`fit`](mod@fit)) needs no model calls beyond this collection pass. The last `--holdout`
 //! samples are held out (and also get a 4-step Euler result) for the error table
 //! ([`evaluate`](mod@evaluate)).
+//!
+//! `--rtc` also runs every sample under real-time chunking guidance toward a committed chunk
+//! ([`rtc`](mod@rtc)), fits one adaptor on the unguided and one on the guided samples, writes the
+//! guided one, and scores both on held-out samples both ways ([`rtc_table`]). `--validate FILE`
+//! scores an existing adaptor instead of fitting one.
 
 pub mod collect;
 pub mod evaluate;
 pub mod fit;
 mod markdown;
 pub mod recorded;
+pub mod rtc;
+pub mod rtc_table;
 pub mod synthetic;
 
 use std::path::{Path, PathBuf};
@@ -22,6 +29,7 @@ use anyhow::{ensure, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::model::adapter::Adaptor;
+use crate::model::rtc::DEFAULT_MAX_GUIDANCE;
 use crate::model::{LoadOptions, OwnedObservation, Policy};
 use collect::collect_samples;
 use evaluate::{evaluate, HeldOutTable};
@@ -74,6 +82,26 @@ pub struct CalibrateArgs {
     /// Also write the table as JSON here.
     #[arg(long, env = "VLA_CALIBRATE_JSON")]
     pub json: Option<PathBuf>,
+    /// Calibrate under real-time chunking too: every sample also runs guided toward a committed
+    /// chunk, the adaptor written is fitted on the guided samples, and the table scores it and
+    /// one fitted on unguided samples, on held-out samples unguided and guided.
+    #[arg(long, env = "VLA_CALIBRATE_RTC")]
+    pub rtc: bool,
+    /// The guidance weight cap β of `--rtc` (serve's `--rtc-max-guidance`).
+    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = DEFAULT_MAX_GUIDANCE, value_parser = crate::serve::non_negative_f32)]
+    pub rtc_max_guidance: f32,
+    /// Score this adapter file instead of fitting one (nothing is written): the same held-out
+    /// samples as a fit with the same --samples, --holdout and --seed.
+    #[arg(long, env = "VLA_CALIBRATE_VALIDATE")]
+    pub validate: Option<PathBuf>,
+}
+
+fn split_at(n: usize, holdout: usize) -> anyhow::Result<usize> {
+    ensure!(
+        holdout >= 1 && holdout < n,
+        "--holdout must be at least 1 and leave training samples: {holdout} of {n} samples"
+    );
+    Ok(n - holdout)
 }
 
 fn bar(len: usize, msg: &'static str) -> ProgressBar {
@@ -97,11 +125,7 @@ pub fn calibrate(
     progress: bool,
 ) -> anyhow::Result<(Adaptor, HeldOutTable)> {
     let n = observations.len();
-    ensure!(
-        holdout >= 1 && holdout < n,
-        "--holdout must be at least 1 and leave training samples: {holdout} of {n} samples"
-    );
-    let split = n - holdout;
+    let split = split_at(n, holdout)?;
     let pb = if progress {
         bar(n, "samples")
     } else {
@@ -123,6 +147,27 @@ pub fn calibrate(
     pb.finish();
     let table = evaluate(&adaptor, train, held_out)?;
     Ok((adaptor, table))
+}
+
+/// The table of `calibrate` for an adaptor fitted elsewhere, over the same samples.
+pub fn validate(
+    policy: &Policy,
+    observations: &[OwnedObservation],
+    holdout: usize,
+    seed: u64,
+    adaptor: &Adaptor,
+    progress: bool,
+) -> anyhow::Result<HeldOutTable> {
+    let split = split_at(observations.len(), holdout)?;
+    let pb = if progress {
+        bar(observations.len(), "samples")
+    } else {
+        ProgressBar::hidden()
+    };
+    let collected = collect_samples(policy, observations, split, seed, || pb.inc(1))?;
+    pb.finish();
+    let (train, held_out) = collected.split_at(split);
+    evaluate(adaptor, train, held_out)
 }
 
 pub fn default_out(model: &str) -> PathBuf {
@@ -177,27 +222,66 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         seed: args.seed,
         ..FitOptions::default()
     };
-    let (adaptor, table) = calibrate(
-        &policy,
-        &observations,
-        args.holdout,
-        args.seed,
-        &fit_opts,
-        true,
-    )?;
-
-    let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
-    save_adaptor(&adaptor, &out)?;
-    println!("{}", table.to_markdown());
-    println!(
-        "adapter (hidden {}) written to {}",
-        adaptor.hidden(),
-        out.display()
-    );
-    if let Some(json) = &args.json {
-        std::fs::write(json, serde_json::to_string_pretty(&table)?)
-            .with_context(|| format!("writing {}", json.display()))?;
-        println!("table written to {}", json.display());
+    let given = match &args.validate {
+        Some(path) => Some(
+            Adaptor::load(path, cfg.action_horizon, cfg.action_dim, &device)
+                .with_context(|| format!("loading the adapter to validate, {}", path.display()))?,
+        ),
+        None => None,
+    };
+    let (adaptor, markdown, json) = if args.rtc {
+        let (adaptor, table) = rtc::calibrate_rtc(
+            &policy,
+            &observations,
+            args.holdout,
+            args.seed,
+            &fit_opts,
+            args.rtc_max_guidance,
+            given.as_ref(),
+            true,
+        )?;
+        (
+            adaptor,
+            table.to_markdown(),
+            serde_json::to_string_pretty(&table)?,
+        )
+    } else {
+        let (adaptor, table) = match &given {
+            Some(a) => (
+                None,
+                validate(&policy, &observations, args.holdout, args.seed, a, true)?,
+            ),
+            None => {
+                let (a, t) = calibrate(
+                    &policy,
+                    &observations,
+                    args.holdout,
+                    args.seed,
+                    &fit_opts,
+                    true,
+                )?;
+                (Some(a), t)
+            }
+        };
+        (
+            adaptor,
+            table.to_markdown(),
+            serde_json::to_string_pretty(&table)?,
+        )
+    };
+    println!("{markdown}");
+    if let Some(adaptor) = &adaptor {
+        let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
+        save_adaptor(adaptor, &out)?;
+        println!(
+            "adapter (hidden {}) written to {}",
+            adaptor.hidden(),
+            out.display()
+        );
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+        println!("table written to {}", path.display());
     }
     println!("total {:.1} s", start.elapsed().as_secs_f64());
     Ok(())
@@ -252,6 +336,60 @@ mod tests {
             (Some(16), Some(8))
         );
         assert_eq!(v["rows"].as_array().unwrap().len(), 3);
+    }
+
+    #[test]
+    fn cli_rtc_run_writes_the_guided_fit_and_validate_scores_it_without_writing() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("adapter.safetensors");
+        let json = dir.path().join("table.json");
+        let argv = [
+            "x",
+            "--model",
+            "tiny",
+            "--samples",
+            "12",
+            "--holdout",
+            "4",
+            "--epochs",
+            "20",
+            "--hidden",
+            "8",
+            "--rtc",
+        ];
+        let mut args = Cli::try_parse_from(argv).unwrap().args;
+        assert_eq!(args.rtc_max_guidance, DEFAULT_MAX_GUIDANCE);
+        args.out = Some(out.clone());
+        args.json = Some(json.clone());
+        run(args.clone()).unwrap();
+        let read = |p: &Path| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+        };
+        let fitted = read(&json);
+        let rows = fitted["rows"].as_array().unwrap();
+        assert_eq!(rows.len(), 5);
+        assert_eq!(rows[2]["sampler"], "two-step (fit guided)");
+        assert!(rows
+            .iter()
+            .all(|r| r["guided_mean"].is_number() && r["unguided_mean"].is_number()));
+
+        // --validate with --rtc scores the written adaptor on the same held-out samples.
+        let written = std::fs::read(&out).unwrap();
+        let other = dir.path().join("unused.safetensors");
+        args.out = Some(other.clone());
+        args.validate = Some(out.clone());
+        run(args.clone()).unwrap();
+        assert!(!other.exists());
+        assert_eq!(std::fs::read(&out).unwrap(), written);
+        let validated = read(&json);
+        assert_eq!(validated["rows"][1]["sampler"], "two-step (given adaptor)");
+        assert_eq!(validated["rows"][1]["guided_mean"], rows[2]["guided_mean"]);
+
+        // Without --rtc it gives the plain table for that adaptor; a bad cap is refused.
+        args.rtc = false;
+        run(args).unwrap();
+        assert_eq!(read(&json)["rows"].as_array().unwrap().len(), 3);
+        assert!(Cli::try_parse_from(["x", "--rtc-max-guidance", "-1"]).is_err());
     }
 
     #[test]

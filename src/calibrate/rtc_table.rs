@@ -1,0 +1,176 @@
+//! The `--rtc` error table: each sampler against the 10-step teacher on held-out samples
+//! unguided and guided, and how far its guided result's first d actions are from the
+//! committed ones they continue.
+
+use anyhow::{ensure, Context};
+use candle_core::Tensor;
+use serde::Serialize;
+
+use super::collect::Collected;
+use super::evaluate::{mean, median};
+use super::rtc::RtcCollected;
+use crate::model::adapter::{Adaptor, TwoStepCoefficients};
+use crate::stats::relative_l2;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RtcRow {
+    pub sampler: String,
+    pub velocity_evaluations: usize,
+    /// Relative L2 to the unguided teacher, on the unguided held-out samples.
+    pub unguided_mean: f32,
+    pub unguided_median: f32,
+    /// Relative L2 to the guided teacher, on the guided held-out samples.
+    pub guided_mean: f32,
+    pub guided_median: f32,
+    /// Mean relative L2 of the guided result's first d actions to the committed C[e..e + d].
+    pub guided_prefix_mean: f32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RtcTable {
+    pub train_samples: usize,
+    pub held_out_samples: usize,
+    pub max_guidance: f32,
+    /// Smallest and largest delay d and execution horizon s over the held-out samples.
+    pub delay_range: [usize; 2],
+    pub horizon_range: [usize; 2],
+    /// The unguided teacher's first d actions to the committed ones: where guidance starts from.
+    pub unguided_teacher_prefix_mean: f32,
+    pub rows: Vec<RtcRow>,
+}
+
+struct Scores {
+    unguided: Vec<f32>,
+    guided: Vec<f32>,
+    prefix: Vec<f32>,
+}
+
+fn prefix_error(result: &Tensor, r: &RtcCollected) -> anyhow::Result<f32> {
+    Ok(relative_l2(
+        &result.narrow(0, 0, r.plan.delay)?,
+        &r.prefix_target,
+    )?)
+}
+
+/// Scores `result` (a sampler's output for one collected run) both ways on every sample.
+fn score(
+    held_out: &[RtcCollected],
+    result: impl Fn(&Collected) -> anyhow::Result<Tensor>,
+) -> anyhow::Result<Scores> {
+    let mut s = Scores {
+        unguided: vec![],
+        guided: vec![],
+        prefix: vec![],
+    };
+    for r in held_out {
+        s.unguided.push(relative_l2(
+            &result(&r.unguided)?,
+            &r.unguided.sample.target,
+        )?);
+        let guided = result(&r.guided)?;
+        s.guided
+            .push(relative_l2(&guided, &r.guided.sample.target)?);
+        s.prefix.push(prefix_error(&guided, r)?);
+    }
+    Ok(s)
+}
+
+fn two_step_result(
+    c: &Collected,
+    coeffs: &dyn Fn(&Tensor) -> crate::model::Result<TwoStepCoefficients>,
+) -> anyhow::Result<Tensor> {
+    let s = &c.sample;
+    Ok(coeffs(&s.v0)?.combine(&s.x_start, &s.v0, &s.v_mid)?)
+}
+
+/// Rows: plain two-step, each named adaptor, 4-step Euler and the teacher itself (0 error by
+/// definition; its prefix column is what guidance reaches with 10 steps).
+pub fn evaluate_rtc(
+    adaptors: &[(&str, &Adaptor)],
+    train_samples: usize,
+    held_out: &[RtcCollected],
+    max_guidance: f32,
+) -> anyhow::Result<RtcTable> {
+    ensure!(!held_out.is_empty(), "no held-out samples to evaluate");
+    let x = &held_out[0].unguided.sample.x_start;
+    let (h, d) = x.dims2()?;
+    let device = x.device().clone();
+    let row = |name: &str, evals, s: Scores| RtcRow {
+        sampler: name.into(),
+        velocity_evaluations: evals,
+        unguided_mean: mean(&s.unguided),
+        unguided_median: median(&s.unguided),
+        guided_mean: mean(&s.guided),
+        guided_median: median(&s.guided),
+        guided_prefix_mean: mean(&s.prefix),
+    };
+    let plain = |_: &Tensor| TwoStepCoefficients::plain(h, d, &device);
+    let mut rows = vec![row(
+        "two-step (plain)",
+        2,
+        score(held_out, |c| two_step_result(c, &plain))?,
+    )];
+    for (name, a) in adaptors {
+        let fitted = |v0: &Tensor| a.coefficients(v0);
+        rows.push(row(
+            name,
+            2,
+            score(held_out, |c| two_step_result(c, &fitted))?,
+        ));
+    }
+    let euler4 = |c: &Collected| {
+        c.euler4
+            .clone()
+            .context("a held-out sample has no 4-step result")
+    };
+    rows.push(row("euler-4", 4, score(held_out, euler4)?));
+    let teacher = |c: &Collected| Ok(c.sample.target.clone());
+    rows.push(row("euler-10 (teacher)", 10, score(held_out, teacher)?));
+    let unguided_prefix = held_out
+        .iter()
+        .map(|r| prefix_error(&r.unguided.sample.target, r))
+        .collect::<anyhow::Result<Vec<f32>>>()?;
+    let range = |f: fn(&RtcCollected) -> usize| {
+        let v = held_out.iter().map(f);
+        [v.clone().min().unwrap_or(0), v.max().unwrap_or(0)]
+    };
+    Ok(RtcTable {
+        train_samples,
+        held_out_samples: held_out.len(),
+        max_guidance,
+        delay_range: range(|r| r.plan.delay),
+        horizon_range: range(|r| r.plan.horizon),
+        unguided_teacher_prefix_mean: mean(&unguided_prefix),
+        rows,
+    })
+}
+
+impl RtcTable {
+    pub fn to_markdown(&self) -> String {
+        let mut s = String::from(
+            "| sampler | velocity evals | unguided mean rel. L2 | unguided median | guided mean rel. L2 | guided median | guided first d to committed |\n|---|---:|---:|---:|---:|---:|---:|\n",
+        );
+        for r in &self.rows {
+            s += &format!(
+                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+                r.sampler,
+                r.velocity_evaluations,
+                r.unguided_mean,
+                r.unguided_median,
+                r.guided_mean,
+                r.guided_median,
+                r.guided_prefix_mean
+            );
+        }
+        let [d0, d1] = self.delay_range;
+        let [s0, s1] = self.horizon_range;
+        s += &format!(
+            "\nrelative L2 error to 10-step Euler from the same noise, unguided and with RTC guidance \
+             (max guidance {}, d in [{d0}, {d1}], s in [{s0}, {s1}], e = s - d) toward the guided \
+             teacher's chunk for the previous frame; last column: the guided result's first d \
+             actions to the committed ones (the unguided teacher's: {:.4}); {} train / {} held-out samples\n",
+            self.max_guidance, self.unguided_teacher_prefix_mean, self.train_samples, self.held_out_samples
+        );
+        s
+    }
+}
