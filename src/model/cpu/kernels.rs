@@ -378,6 +378,9 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
 
 /// Softmax over the last dimension.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if super::autodiff::tracking() {
+        return super::autodiff::softmax_last_dim(x);
+    }
     let x = &x.contiguous()?;
     let width = x.dim(D::Minus1)?;
     if let Some(mut v) = cpu_values(x) {
@@ -412,6 +415,9 @@ fn map_rows(
 
 /// LayerNorm over the last dimension with weight `w` and bias `b`.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
+    if super::autodiff::tracking() {
+        return super::autodiff::layer_norm(x, w, b, eps);
+    }
     let x = &x.contiguous()?;
     let width = w.elem_count();
     if let (Some(wv), Some(bv)) = (cpu_values(w), cpu_values(b)) {
@@ -428,6 +434,9 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor
 /// RMSNorm over the last dimension, `x / rms(x) * scale`, plus `shift` when given (the
 /// adaRMS form; `scale` is the full multiplier, e.g. Gemma's `1 + w`).
 pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) -> Result<Tensor> {
+    if super::autodiff::tracking() {
+        return super::autodiff::rms_norm(x, scale, shift, eps);
+    }
     let x = &x.contiguous()?;
     let width = scale.elem_count();
     // Some(None): no shift; None: a shift that is not on the CPU fast path.

@@ -5,6 +5,7 @@
 //! generic` sends everything through that fallback on the CPU too (`path.rs`).
 
 pub mod attention;
+pub mod autodiff;
 pub mod isa;
 pub mod kernels;
 pub mod linear;

@@ -45,8 +45,9 @@ pub fn kernels() -> Kernels {
     }
 }
 
-/// Whether the fast CPU kernels may run (callers fall back to candle's ops otherwise).
+/// Whether the fast CPU kernels may run (callers fall back to candle's ops otherwise):
+/// never on a thread tracking gradients (`autodiff`).
 #[inline]
 pub fn fast() -> bool {
-    kernels() == Kernels::Fast
+    kernels() == Kernels::Fast && !super::autodiff::tracking()
 }

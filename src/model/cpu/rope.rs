@@ -44,6 +44,9 @@ pub fn split_heads_rope(
             sin.dims()
         );
     }
+    if super::autodiff::tracking() {
+        return super::autodiff::split_heads_rope(qkv, heads, kv, hd, cos, sin);
+    }
     let (cos, sin) = (cos.contiguous()?, sin.contiguous()?);
     if let (Some((qs, q0, qst)), Some((cs, c0, _)), Some((ss, s0, _))) =
         (cpu_rows(qkv), cpu_rows(&cos), cpu_rows(&sin))
