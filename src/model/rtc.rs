@@ -22,15 +22,49 @@
 //! (1-τ)/(τ r²_τ) with r²_τ = (1-τ)²/((1-τ)² + τ²) rewritten in t, capped by the
 //! guidance cap β, and by 1/|dt| so no step moves x̂ past the target (two-step's first
 //! step spans 0.7 of the time; the paper's β = 5 with 5 steps is exactly this bound).
+//!
+//! The paper's own guidance ([`GuidanceMode::Vjp`]) carries the error back through the
+//! model: g = (Y - x̂)ᵀ diag(W) ∂x̂/∂x, a vector-Jacobian product of the action expert's
+//! velocity with respect to its input x (the prefix K/V held constant), and
+//!
+//!   v' = v - w(t) · g,   g = e - t · (∂v/∂x)ᵀ e,   e = W ⊙ (Y - x̂)
+//!
+//! since ∂x̂/∂x = I - t ∂v/∂x; taking ∂v/∂x = 0 gives the constant form. The same signs
+//! and weight w(t) apply: the paper's v + w g in its time τ = 1 - t, where v points the
+//! other way. One extra backward pass per evaluation, through the differentiable route
+//! of `cpu::autodiff`.
 
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::time::{Duration, Instant};
 
+use super::cpu::autodiff::Traced;
 use super::error::{ModelError, Result};
 
 /// The paper's guidance weight cap β.
 pub const DEFAULT_MAX_GUIDANCE: f32 = 5.0;
+
+/// How guidance turns the error to the committed chunk into a velocity correction (see
+/// the module's doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum GuidanceMode {
+    /// The velocity taken as constant in x: no backward pass (LeRobot's form).
+    #[default]
+    Constant,
+    /// The paper's vector-Jacobian product through the action expert: one backward pass
+    /// per velocity evaluation.
+    Vjp,
+}
+
+impl GuidanceMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GuidanceMode::Constant => "constant",
+            GuidanceMode::Vjp => "vjp",
+        }
+    }
+}
 
 /// A request's RTC fields, and what the server adds to them.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -52,6 +86,8 @@ pub struct RtcOptions {
     pub guidance: bool,
     /// The guidance weight cap β (the server's `--rtc-max-guidance`).
     pub max_guidance: f32,
+    /// The guidance's form (the server's `--rtc-guidance`).
+    pub mode: GuidanceMode,
     /// The server's recent Act latency (a windowed percentile), filled by the engine.
     pub latency: Option<Duration>,
 }
@@ -65,6 +101,7 @@ impl Default for RtcOptions {
             hz: None,
             guidance: true,
             max_guidance: DEFAULT_MAX_GUIDANCE,
+            mode: GuidanceMode::Constant,
             latency: None,
         }
     }
@@ -363,6 +400,7 @@ pub struct Guide {
     /// [H, 1], broadcast over the action dimension.
     weights: Tensor,
     max_guidance: f32,
+    mode: GuidanceMode,
 }
 
 impl Guide {
@@ -376,7 +414,42 @@ impl Guide {
             target: Tensor::from_vec(target, (h, dim), device)?,
             weights: Tensor::from_vec(plan.weights.clone(), (h, 1), device)?,
             max_guidance,
+            mode: GuidanceMode::Constant,
         })
+    }
+
+    /// This guide with its correction taken in `mode`.
+    pub fn with_mode(self, mode: GuidanceMode) -> Guide {
+        Guide { mode, ..self }
+    }
+
+    pub fn mode(&self) -> GuidanceMode {
+        self.mode
+    }
+
+    /// The guided velocity at `x`, `t` for a step spanning `step`, where `field` is the
+    /// model's velocity at t (called once, on x or on a tracked copy of it).
+    pub fn guided(
+        &self,
+        x: &Tensor,
+        t: f32,
+        step: f32,
+        field: impl FnOnce(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        match self.mode {
+            GuidanceMode::Constant => self.velocity(x, t, field(x)?, step),
+            GuidanceMode::Vjp => self.velocity_vjp(x, t, step, field),
+        }
+    }
+
+    /// W ⊙ (Y - (x - t v)): the weighted error of the clean estimate.
+    fn weighted_error(&self, x: &Tensor, t: f32, v: &Tensor) -> Result<Tensor> {
+        let dtype = x.dtype();
+        let clean = (x - (v * t as f64)?)?;
+        Ok(
+            (self.target.to_dtype(dtype)? - clean)?
+                .broadcast_mul(&self.weights.to_dtype(dtype)?)?,
+        )
     }
 
     /// v' = v - w(t) W ⊙ (Y - (x - t v)) for a step spanning `step` of the time.
@@ -385,11 +458,30 @@ impl Guide {
         if w == 0.0 {
             return Ok(v);
         }
-        let dtype = x.dtype();
-        let clean = (x - (&v * t as f64)?)?;
-        let err = (self.target.to_dtype(dtype)? - clean)?
-            .broadcast_mul(&self.weights.to_dtype(dtype)?)?;
+        let err = self.weighted_error(x, t, &v)?;
         Ok((v - (err * w as f64)?)?)
+    }
+
+    /// v' = v - w(t) g with g = (Y - x̂)ᵀ diag(W) ∂x̂/∂x = e - t (∂v/∂x)ᵀ e, the
+    /// Jacobian by a backward pass: `field` runs on a tracked copy of `x` with this
+    /// thread's model stages differentiable (`cpu::autodiff`), and (∂v/∂x)ᵀ e is the
+    /// gradient of <e, v> (e held constant) with respect to x.
+    pub fn velocity_vjp(
+        &self,
+        x: &Tensor,
+        t: f32,
+        step: f32,
+        field: impl FnOnce(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        let w = guidance_weight(t, self.max_guidance, step);
+        if w == 0.0 {
+            return field(x);
+        }
+        let traced = Traced::run(x, field)?;
+        let v = traced.value();
+        let err = self.weighted_error(x, t, &v)?;
+        let g = (&err - (traced.vjp(&err)? * t as f64)?)?;
+        Ok((v - (g * w as f64)?)?)
     }
 }
 

@@ -211,3 +211,113 @@ fn the_boundary_jump_compares_the_switch_action() {
     new[1] = 7.0;
     assert_eq!(boundary_jump(&new, &c, &p), 0.0);
 }
+
+/// A [rows, cols] tensor of fixed values (no random state): sin of a scaled index.
+fn fixed(rows: usize, cols: usize, scale: f32, phase: f32) -> Tensor {
+    let v: Vec<f32> = (0..rows * cols)
+        .map(|i| scale * (i as f32 * 0.7 + phase).sin())
+        .collect();
+    Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap()
+}
+
+/// Σ W (Y - x̂)² for x̂ = x - t v(x): what the paper's guidance is the descent direction of.
+fn weighted_sq_error(
+    x: &Tensor,
+    t: f32,
+    field: &dyn Fn(&Tensor) -> Result<Tensor>,
+    target: &Tensor,
+    weights: &[f32],
+) -> f32 {
+    let clean = (x - (field(x).unwrap() * t as f64).unwrap()).unwrap();
+    let w = Tensor::from_vec(weights.to_vec(), (weights.len(), 1), &Device::Cpu).unwrap();
+    (target - clean)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .broadcast_mul(&w)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+#[test]
+fn the_vjp_of_a_linear_field_is_the_closed_form() {
+    // v(x) = x M + b: ∂x̂/∂x applied to a row is (I - t M) on the right, so
+    // g = e (I - t M)ᵀ = e - t e Mᵀ with e = W ⊙ (Y - x̂), and v' = v - w g.
+    let dev = Device::Cpu;
+    let c = committed(4, "go");
+    let p = plan(resolve(&given(0, 1, Some(2)), Some(&c), "go", 4, Instant::now()).unwrap());
+    let g = Guide::new(&p, &c, 5.0, &dev)
+        .unwrap()
+        .with_mode(GuidanceMode::Vjp);
+    assert_eq!(g.mode(), GuidanceMode::Vjp);
+    let m = fixed(3, 3, 0.8, 0.3);
+    let b = fixed(1, 3, 0.5, 1.1);
+    let field = |x: &Tensor| -> Result<Tensor> { Ok(x.matmul(&m)?.broadcast_add(&b)?) };
+    let x = fixed(4, 3, 1.0, 0.0);
+    let (t, dt) = (0.6f32, 0.2f32);
+    let got = g.guided(&x, t, dt, field).unwrap();
+    let v = field(&x).unwrap();
+    let target = Tensor::from_vec(c.model.clone(), (4, 3), &dev).unwrap();
+    let w_rows = Tensor::from_vec(p.weights.clone(), (4, 1), &dev).unwrap();
+    let e = (&target - (&x - (&v * t as f64).unwrap()).unwrap())
+        .unwrap()
+        .broadcast_mul(&w_rows)
+        .unwrap();
+    let grad = (&e - (e.matmul(&m.t().unwrap()).unwrap() * t as f64).unwrap()).unwrap();
+    let w = guidance_weight(t, 5.0, dt) as f64;
+    let want = (&v - (grad * w).unwrap()).unwrap();
+    let gap = crate::model::test_util::max_abs_diff(&got, &want);
+    assert!(gap < 1e-5, "{gap}");
+    // Rows of weight 0 are not guided, as in the constant form.
+    let rows = |a: &Tensor| a.narrow(0, 2, 2).unwrap();
+    assert_eq!(
+        crate::model::test_util::max_abs_diff(&rows(&got), &rows(&v)),
+        0.0
+    );
+    // A field constant in x: the Jacobian is 0 and both forms agree.
+    let constant = |_: &Tensor| -> Result<Tensor> { Ok(b.broadcast_as((4, 3))?.contiguous()?) };
+    let vjp = g.guided(&x, t, dt, constant).unwrap();
+    let plain = g.velocity(&x, t, constant(&x).unwrap(), dt).unwrap();
+    assert!(crate::model::test_util::max_abs_diff(&vjp, &plain) < 1e-6);
+}
+
+#[test]
+fn the_vjp_step_descends_the_weighted_error_where_the_constant_form_climbs() {
+    // v = 4 x at t = 0.5: x̂ = x - t v = -x, so the constant form (∂x̂/∂x taken as I)
+    // moves x̂ away from Y and the Jacobian's sign is what brings it back. A guided
+    // Euler step adds |dt| w g to the unguided step; at fixed t, g is minus the gradient
+    // of Σ W (Y - x̂)², so a small enough step lowers it.
+    let dev = Device::Cpu;
+    let c = committed(4, "go");
+    let p = plan(resolve(&given(0, 2, Some(2)), Some(&c), "go", 4, Instant::now()).unwrap());
+    let field = |x: &Tensor| -> Result<Tensor> { Ok((x * 4.0)?) };
+    let x = fixed(4, 3, 0.3, 0.5);
+    let target = Tensor::from_vec(c.model.clone(), (4, 3), &dev).unwrap();
+    let t = 0.5f32;
+    let correction = |mode| {
+        let g = Guide::new(&p, &c, 5.0, &dev).unwrap().with_mode(mode);
+        // v - v' = w g; with a tiny step the cap 1/|dt| is not reached.
+        let guided = g.guided(&x, t, 1e-3, field).unwrap();
+        (field(&x).unwrap() - guided).unwrap()
+    };
+    let error = |x: &Tensor| weighted_sq_error(x, t, &field, &target, &p.weights);
+    let before = error(&x);
+    let eps = 1e-3;
+    let after = |mode| error(&(&x + (correction(mode) * eps).unwrap()).unwrap());
+    let (vjp, constant) = (after(GuidanceMode::Vjp), after(GuidanceMode::Constant));
+    assert!(vjp < before, "vjp: {vjp} >= {before}");
+    assert!(constant > before, "constant: {constant} <= {before}");
+    // First order: the error falls by 2 eps |w g|² / w (g is minus half its gradient).
+    let g = correction(GuidanceMode::Vjp);
+    let w = guidance_weight(t, 5.0, 1e-3);
+    let g2: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+    let predicted = 2.0 * eps as f32 * g2 / w;
+    assert!(
+        ((before - vjp) / predicted - 1.0).abs() < 0.05,
+        "{} vs {predicted}",
+        before - vjp
+    );
+}

@@ -210,12 +210,9 @@ impl Policy {
             Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
             Sampler::TwoStep => TWO_STEP_MID_TIME,
         };
-        let v = |x: &Tensor, t: f32| {
-            let v = self.velocity(ctx, x, t)?;
-            match guide {
-                Some(g) => g.velocity(x, t, v, step(t)),
-                None => Ok(v),
-            }
+        let v = |x: &Tensor, t: f32| match guide {
+            Some(g) => g.guided(x, t, step(t), |x| self.velocity(ctx, x, t)),
+            None => self.velocity(ctx, x, t),
         };
         match sampler {
             Sampler::Euler { steps } if steps > 0 => euler(noise, steps, v),
@@ -410,7 +407,7 @@ impl Policy {
         };
         let guide = match (plan, session.committed(), &opts.rtc) {
             (Some(p), Some(c), Some(r)) if r.guidance => {
-                Some(Guide::new(p, c, r.max_guidance, &self.device)?)
+                Some(Guide::new(p, c, r.max_guidance, &self.device)?.with_mode(r.mode))
             }
             _ => None,
         };
@@ -466,3 +463,6 @@ mod reuse_tests;
 
 #[cfg(test)]
 mod rtc_tests;
+
+#[cfg(test)]
+mod vjp_tests;

@@ -9,7 +9,7 @@ use crate::model::rtc::{ColdReason, Guide, Resolution};
 const H: usize = 10;
 const DIM: usize = 8;
 
-fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> InferOptions {
+pub(super) fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> InferOptions {
     InferOptions {
         sampler,
         reuse: None,
@@ -18,7 +18,7 @@ fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> InferOptions {
     }
 }
 
-fn counts(executed: usize, delay: usize, guidance: bool) -> RtcOptions {
+pub(super) fn counts(executed: usize, delay: usize, guidance: bool) -> RtcOptions {
     RtcOptions {
         executed: Some(executed),
         delay: Some(delay),
