@@ -12,7 +12,7 @@ use super::backend::Backend;
 use super::error::EngineError;
 use super::latency::LatencyWindow;
 use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
-use crate::model::rtc::DEFAULT_MAX_GUIDANCE;
+use crate::model::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
 use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
 
 #[derive(Debug, Clone, Copy)]
@@ -26,6 +26,8 @@ pub struct EngineConfig {
     pub defaults: InferOptions,
     /// Real-time chunking's guidance weight cap β.
     pub rtc_max_guidance: f32,
+    /// Real-time chunking's form of guidance.
+    pub rtc_guidance: GuidanceMode,
 }
 
 impl Default for EngineConfig {
@@ -36,6 +38,7 @@ impl Default for EngineConfig {
             limits: SessionLimits::default(),
             defaults: InferOptions::default(),
             rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
+            rtc_guidance: GuidanceMode::Constant,
         }
     }
 }
@@ -332,12 +335,16 @@ impl Engine {
             None => self.sessions.open()?,
         };
         let guard = entry.session.clone().lock_owned().await;
-        let max_guidance = self.config.rtc_max_guidance;
+        let (max_guidance, mode) = (self.config.rtc_max_guidance, self.config.rtc_guidance);
         let mut opts = InferOptions {
             sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
             seed: req.seed,
             reuse,
-            rtc: req.rtc.map(|r| RtcOptions { max_guidance, ..r }),
+            rtc: req.rtc.map(|r| RtcOptions {
+                max_guidance,
+                mode,
+                ..r
+            }),
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (backend, sessions) = (self.backend.clone(), self.sessions.clone());
