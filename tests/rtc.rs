@@ -154,6 +154,34 @@ fn the_committed_chunk_guides_the_next_over_http() {
 }
 
 #[test]
+fn the_server_option_selects_the_form_of_guidance() {
+    // The same two requests against a server per `--rtc-guidance`: both guided and
+    // close to the committed chunk, with different chunks (the option reaches the model).
+    let run = |extra: &[&str]| {
+        let s = TestServer::start(extra);
+        let act = |body: Value| post(&format!("{}/v1/sessions/a/act", s.base()), &body);
+        let committed = actions(&act(observation(3, "go", None)).1);
+        let rtc = json!({"executed": 2, "delay": 3, "horizon": 5});
+        let (status, next) = act(observation(5, "go", Some(rtc)));
+        assert_eq!(status, 200, "{next}");
+        assert_eq!(next["rtc"]["status"], "guided");
+        let jump = next["rtc"]["boundary_jump"].as_f64().unwrap();
+        (
+            prefix_distance(&actions(&next), &committed, 2, 3),
+            jump,
+            actions(&next),
+        )
+    };
+    let (near_c, jump_c, constant) = run(&[]);
+    let (near_v, jump_v, vjp) = run(&["--rtc-guidance", "vjp"]);
+    eprintln!("prefix L2 constant {near_c:.4} vjp {near_v:.4}; jump {jump_c:.4} vs {jump_v:.4}");
+    assert!(near_c < 0.25 && near_v < 0.5, "{near_c} {near_v}");
+    assert_ne!(constant, vjp);
+    let (_, _, same) = run(&["--rtc-guidance", "constant"]);
+    assert_eq!(same, constant);
+}
+
+#[test]
 fn grpc_carries_the_rtc_fields() {
     let s = TestServer::start(&[]);
     rt().block_on(async {
