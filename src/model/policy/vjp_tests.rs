@@ -388,12 +388,37 @@ fn rtc_guidance_forms_compared() {
          vs unguided | vs constant | sampling ms |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
+    let mut notes = vec![];
     for preset in presets.split(',') {
         let p = Policy::load(preset, &LoadOptions::default(), &Device::Cpu).unwrap();
         let h = p.config().action_horizon;
         let dim = p.config().action_dim;
         // tiny as the policy tests run it; small: a fifth of the chunk executed, d = 5.
         let (e, d) = if h >= 50 { (h / 5, 5) } else { (2, 3) };
+        // One velocity evaluation: the fast forward, the differentiable one, its backward.
+        let ctx = context(&p);
+        let x = p.noise(Some(9)).unwrap();
+        let time = |f: &mut dyn FnMut()| {
+            f();
+            median(
+                (0..15)
+                    .map(|_| {
+                        let t = Instant::now();
+                        f();
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect(),
+            )
+        };
+        let fast = time(&mut || drop(p.velocity(&ctx, &x, 0.5).unwrap()));
+        let tracked = time(&mut || drop(Traced::run(&x, |x| p.velocity(&ctx, x, 0.5)).unwrap()));
+        let traced = Traced::run(&x, |x| p.velocity(&ctx, x, 0.5)).unwrap();
+        let u = fixed(&p, 0.3);
+        let backward = time(&mut || drop(traced.vjp(&u).unwrap()));
+        notes.push(format!(
+            "{preset}: one velocity evaluation {fast:.2} ms; differentiable forward \
+             {tracked:.2} ms + backward {backward:.2} ms"
+        ));
         for sampler in [Sampler::TwoStep, Sampler::Euler { steps: 10 }] {
             next_chunk(&p, sampler, 0, (e, d), Some(GuidanceMode::Vjp)); // warm-up
                                                                          // Per mode: prefix L2, jumps, Act ms, sampling-stage ms.
@@ -437,4 +462,7 @@ fn rtc_guidance_forms_compared() {
          prefix L2: mean over the first d actions of the L2 to the committed chunk; Act and \
          sampling ms: medians)"
     );
+    for n in notes {
+        println!("{n}");
+    }
 }
