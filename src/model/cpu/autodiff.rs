@@ -8,7 +8,8 @@
 //! alive on a thread, the kernels' entry points on that thread take the composed candle
 //! ops here instead (and `path::fast` answers false there), so the forward records a
 //! graph `backward()` can walk. Only that thread changes: other requests keep the
-//! process-wide choice of kernels.
+//! process-wide choice of kernels. (The model's stages call the entry points on the
+//! thread that runs the forward; rayon splits work only below them.)
 //!
 //! Each function computes what the corresponding kernel does, in f32, up to summation
 //! order.
