@@ -43,6 +43,16 @@ pub fn track() -> Tracking {
     }
 }
 
+/// Stops tracking on this thread while alive: for work that is not part of the tracked
+/// forward but may run on its thread (a rayon worker waiting inside that forward can
+/// pick up another request's whole Act).
+pub fn untracked() -> Tracking {
+    Tracking {
+        before: TRACKING.with(|t| t.replace(false)),
+        _not_send: std::marker::PhantomData,
+    }
+}
+
 impl Drop for Tracking {
     fn drop(&mut self) {
         TRACKING.with(|t| t.set(self.before));
@@ -165,6 +175,11 @@ mod tests {
             std::thread::spawn(|| assert!(!tracking())).join().unwrap();
             {
                 let _b = track();
+                assert!(tracking());
+                {
+                    let _c = untracked();
+                    assert!(!tracking() && crate::model::cpu::path::fast());
+                }
                 assert!(tracking());
             }
             assert!(tracking());

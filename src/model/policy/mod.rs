@@ -351,6 +351,9 @@ impl Policy {
         obs: &Observation,
         opts: &InferOptions,
     ) -> Result<InferOutput> {
+        // A rayon worker waiting inside another request's tracked forward (RTC's VJP
+        // guidance) may run this Act: it takes the normal kernels all the same.
+        let _untracked = super::cpu::autodiff::untracked();
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;

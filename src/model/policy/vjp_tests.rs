@@ -124,25 +124,60 @@ fn the_differentiable_route_computes_the_normal_forward() {
 }
 
 #[test]
-fn a_whole_chunk_on_the_differentiable_route_matches_the_normal_path() {
-    // The ViT's LayerNorms and the prefix too: every hooked stage at once.
+fn every_stage_on_the_differentiable_route_matches_the_normal_path() {
+    // The ViT's LayerNorms and the prefix too: every hooked stage, then a whole sample.
     let p = tiny();
     let f = frames(&p, 2);
     let state = vec![0.2; p.state_dim()];
     let o = observation(&p, &f, &state);
     let run = || {
-        let out = p
-            .infer(&mut ReuseState::new(), &o, &opts(Sampler::TwoStep, 4, None))
-            .unwrap();
-        Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap()
+        let prepared = p.prepare(&o).unwrap();
+        let tokens = p
+            .vit()
+            .forward_full(&prepared.patches, prepared.cameras.len(), None)
+            .unwrap()
+            .0;
+        let ctx = p.action_context(&tokens, &prepared).unwrap();
+        let noise = p.noise(Some(4)).unwrap();
+        (tokens, p.sample(&ctx, &noise, Sampler::TwoStep).unwrap())
     };
-    let normal = run();
-    let tracked = {
+    let (tokens, actions) = run();
+    let (tracked_tokens, tracked_actions) = {
         let _t = autodiff::track();
         run()
     };
-    let gap = max_rel_diff(&tracked, &normal);
-    assert!(gap < 1e-5, "relative gap {gap}");
+    for (what, a, b) in [
+        ("image tokens", &tracked_tokens, &tokens),
+        ("actions", &tracked_actions, &actions),
+    ] {
+        let gap = max_rel_diff(a, b);
+        assert!(gap < 1e-5, "{what}: relative gap {gap}");
+        assert!(
+            gap > 0.0,
+            "{what}: the tracked run should take other kernels"
+        );
+    }
+}
+
+#[test]
+fn an_act_run_inside_a_tracked_forward_takes_the_normal_kernels() {
+    // A rayon worker waiting inside a tracked forward may pick up another request's Act.
+    let p = tiny();
+    let f = frames(&p, 2);
+    let state = vec![0.2; p.state_dim()];
+    let o = observation(&p, &f, &state);
+    let act = || {
+        p.infer(&mut ReuseState::new(), &o, &opts(Sampler::TwoStep, 4, None))
+            .unwrap()
+            .actions
+    };
+    let normal = act();
+    let _t = autodiff::track();
+    assert_eq!(act(), normal);
+    assert!(
+        autodiff::tracking(),
+        "the tracked forward's flag is restored after"
+    );
 }
 
 #[test]
