@@ -57,15 +57,6 @@ pub enum GuidanceMode {
     Vjp,
 }
 
-impl GuidanceMode {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            GuidanceMode::Constant => "constant",
-            GuidanceMode::Vjp => "vjp",
-        }
-    }
-}
-
 /// A request's RTC fields, and what the server adds to them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RtcOptions {
