@@ -216,12 +216,9 @@ impl Policy {
             Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
             Sampler::TwoStep => TWO_STEP_MID_TIME,
         };
-        move |x: &Tensor, t: f32| {
-            let v = self.velocity(ctx, x, t)?;
-            match guide {
-                Some(g) => g.velocity(x, t, v, step(t)),
-                None => Ok(v),
-            }
+        move |x: &Tensor, t: f32| match guide {
+            Some(g) => g.guided(x, t, step(t), |x| self.velocity(ctx, x, t)),
+            None => self.velocity(ctx, x, t),
         }
     }
 
@@ -372,6 +369,9 @@ impl Policy {
         obs: &Observation,
         opts: &InferOptions,
     ) -> Result<InferOutput> {
+        // A rayon worker waiting inside another request's tracked forward (RTC's VJP
+        // guidance) may run this Act: it takes the normal kernels all the same.
+        let _untracked = super::cpu::autodiff::untracked();
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
@@ -428,7 +428,7 @@ impl Policy {
         };
         let guide = match (plan, session.committed(), &opts.rtc) {
             (Some(p), Some(c), Some(r)) if r.guidance => {
-                Some(Guide::new(p, c, r.max_guidance, &self.device)?)
+                Some(Guide::new(p, c, r.max_guidance, &self.device)?.with_mode(r.mode))
             }
             _ => None,
         };
@@ -484,3 +484,6 @@ mod reuse_tests;
 
 #[cfg(test)]
 mod rtc_tests;
+
+#[cfg(test)]
+mod vjp_tests;
