@@ -28,6 +28,11 @@ fn check(bytes: &[u8]) -> Result<Outcome, TestCaseError> {
     ];
     let images = msg.observation.iter().flat_map(|o| &o.images);
     paths.extend(images.clone().map(|(c, _)| format!("images.{c}")));
+    // The model checks an rtc request's counts against its horizon and the session.
+    if msg.rtc.is_some() {
+        let rtc = ["rtc", "rtc.executed", "rtc.delay", "rtc.horizon", "rtc.hz"];
+        paths.extend(rtc.map(String::from));
+    }
     // Raw RGB8 passes through as sent (the model checks its length); JPEG and PNG come
     // out of the decoder, which must give height * width * 3 bytes.
     let rgb8 = pb::ImageEncoding::Rgb8 as i32;
