@@ -14,7 +14,7 @@
 //! Each function computes what the corresponding kernel does, in f32, up to summation
 //! order.
 
-use candle_core::{Result, Tensor, Var, D};
+use candle_core::{DType, Result, Tensor, Var, D};
 use std::cell::Cell;
 
 thread_local! {
@@ -96,38 +96,49 @@ impl Traced {
 }
 
 /// `x / sqrt(mean(x^2) + eps) * scale (+ shift)` over the last dimension.
+/// In f32 whatever x's dtype, as the normal path computes norms.
 pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) -> Result<Tensor> {
+    let (dt, x) = (x.dtype(), x.to_dtype(DType::F32)?);
     let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
     let inv = (ms + eps as f64)?.sqrt()?.recip()?;
-    let y = x.broadcast_mul(&inv)?.broadcast_mul(scale)?;
+    let y = x
+        .broadcast_mul(&inv)?
+        .broadcast_mul(&scale.to_dtype(DType::F32)?)?;
     match shift {
-        Some(s) => y.broadcast_add(s),
-        None => Ok(y),
+        Some(s) => y.broadcast_add(&s.to_dtype(DType::F32)?)?,
+        None => y,
     }
+    .to_dtype(dt)
 }
 
 /// `(x - mean) / sqrt(var + eps) * w + b` over the last dimension.
+/// In f32 whatever x's dtype, as the normal path computes norms.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
+    let (dt, x) = (x.dtype(), x.to_dtype(DType::F32)?);
     let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
     let inv = (var + eps as f64)?.sqrt()?.recip()?;
     centred
         .broadcast_mul(&inv)?
-        .broadcast_mul(w)?
-        .broadcast_add(b)
+        .broadcast_mul(&w.to_dtype(DType::F32)?)?
+        .broadcast_add(&b.to_dtype(DType::F32)?)?
+        .to_dtype(dt)
 }
 
 /// Softmax over the last dimension. The row maximum is subtracted as a constant
 /// (softmax does not depend on it, so its gradient is zero anyway).
+/// In f32 whatever x's dtype.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let (dt, x) = (x.dtype(), x.to_dtype(DType::F32)?);
     let max = x.max_keepdim(D::Minus1)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
-    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?.to_dtype(dt)
 }
 
 /// Rotate-half RoPE of `x` [.., t, hd] at `cos`, `sin` [t, hd / 2]: dimension i pairs
 /// with i + hd / 2.
 pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let (cos, sin) = (&cos.to_dtype(x.dtype())?, &sin.to_dtype(x.dtype())?);
     let half = x.dim(D::Minus1)? / 2;
     let x1 = x.narrow(D::Minus1, 0, half)?;
     let x2 = x.narrow(D::Minus1, half, half)?;

@@ -352,6 +352,26 @@ fn next_chunk(
     (committed, out)
 }
 
+/// In bf16 the differentiable route keeps the dtype rule (norms and softmax in f32, the
+/// sampler's state f32), and its guidance still pulls the prefix in.
+#[test]
+fn vjp_guidance_runs_in_half_precision() {
+    let opts = LoadOptions {
+        dtype: Some(DType::BF16),
+        ..Default::default()
+    };
+    let p = Policy::load("tiny", &opts, &Device::Cpu).unwrap();
+    let dim = p.config().action_dim;
+    let (e, d) = (2, 3);
+    let sampler = Sampler::Euler { steps: 10 };
+    let (committed, off) = next_chunk(&p, sampler, 3, (e, d), None);
+    let (_, vjp) = next_chunk(&p, sampler, 3, (e, d), Some(GuidanceMode::Vjp));
+    assert_eq!(vjp.rtc.unwrap().status, "guided");
+    let near = prefix_l2(&vjp.actions, &committed, e, d, dim);
+    let far = prefix_l2(&off.actions, &committed, e, d, dim);
+    assert!(near < 0.1 * far, "bf16: {near} vs {far}");
+}
+
 #[test]
 fn vjp_guided_chunks_follow_the_committed_chunk() {
     let p = tiny();
