@@ -105,7 +105,10 @@ pub struct Machine {
 impl Machine {
     /// This machine, and how `policy` runs on it.
     pub fn of(policy: &Policy) -> Machine {
-        let generic = !policy.device().is_cpu() || !crate::model::cpu::path::fast();
+        // The fast kernels are f32 on the CPU only; everything else takes candle's ops.
+        let generic = !policy.device().is_cpu()
+            || policy.dtype() != candle_core::DType::F32
+            || !crate::model::cpu::path::fast();
         Machine {
             cpu: cpu_model(),
             kernels_isa: Isa::active().to_string(),

@@ -62,6 +62,7 @@ fn bench_on_tiny_reports_every_row() {
     assert_eq!(r.matmul.len(), 3);
     assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
     assert_eq!(r.machine.kernels_isa, Isa::active().to_string());
+    assert_eq!((r.machine.device, r.machine.dtype), ("cpu", "f32"));
     let md = markdown(&r);
     assert!(
         md.contains("| both-attention | attention | - | 2 |"),
@@ -91,6 +92,22 @@ fn bench_on_tiny_reports_every_row() {
     }
     assert!(json["machine"]["cpu"].is_string());
     assert!(json["matmul_gflops"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn a_bf16_bench_names_its_dtype_and_the_generic_kernels() {
+    let opts = crate::model::LoadOptions {
+        dtype: Some(candle_core::DType::BF16),
+        ..Default::default()
+    };
+    let policy = Policy::load("tiny", &opts, &Device::Cpu).unwrap();
+    let r = run_bench(&policy, &args(&["baseline"])).unwrap();
+    assert_eq!(
+        (r.machine.dtype, r.machine.kernels, r.machine.device),
+        ("bf16", "generic", "cpu")
+    );
+    assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
+    assert!(markdown(&r).contains("Device cpu, generic kernels, bf16."));
 }
 
 #[test]
