@@ -70,6 +70,10 @@ struct Args {
     /// gives the boundary jump at the switches.
     #[arg(long, env = "VLA_LOAD_EXECUTE_HZ")]
     execute_hz: Option<f64>,
+    /// Robot mode at 50 actions per second (a common arm control rate) unless
+    /// --execute-hz gives another: the chunk executes while the next request is in flight.
+    #[arg(long = "async", env = "VLA_LOAD_ASYNC")]
+    async_robots: bool,
     /// Robot mode: ask for the next chunk after this many actions (default: half the
     /// horizon).
     #[arg(long, env = "VLA_LOAD_REPLAN_EVERY")]
@@ -111,7 +115,7 @@ async fn main() -> anyhow::Result<()> {
     cfg.sampler = a.sampler;
     cfg.progress = !a.quiet;
     cfg.session_prefix = a.session_prefix;
-    cfg.execute_hz = a.execute_hz;
+    cfg.execute_hz = robot_rate(a.execute_hz, a.async_robots);
     cfg.replan_every = a.replan_every;
     cfg.rtc_guidance = !a.no_rtc_guidance;
     let report = load::run(&cfg).await?;
@@ -123,4 +127,29 @@ async fn main() -> anyhow::Result<()> {
         load::write_svg(&report, &path)?;
     }
     Ok(())
+}
+
+/// The robot mode's control rate: --execute-hz, else 50 Hz with --async, else off.
+fn robot_rate(execute_hz: Option<f64>, async_robots: bool) -> Option<f64> {
+    match (execute_hz, async_robots) {
+        (None, true) => Some(50.0),
+        (hz, _) => hz,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn async_is_robot_mode_at_50_hz_unless_a_rate_is_given() {
+        let parse = |argv: &[&str]| {
+            let a = Args::parse_from([&["vla-load"], argv].concat());
+            robot_rate(a.execute_hz, a.async_robots)
+        };
+        assert_eq!(parse(&[]), None);
+        assert_eq!(parse(&["--async"]), Some(50.0));
+        assert_eq!(parse(&["--async", "--execute-hz", "20"]), Some(20.0));
+        assert_eq!(parse(&["--execute-hz", "15"]), Some(15.0));
+    }
 }
