@@ -208,6 +208,17 @@ pub struct Plan {
     pub weights: Vec<f32>,
 }
 
+impl Plan {
+    /// The prefix weights W as a tensor [H, 1], broadcast over the action dimension.
+    pub fn weights_tensor(&self, device: &Device) -> Result<Tensor> {
+        Ok(Tensor::from_vec(
+            self.weights.clone(),
+            (self.weights.len(), 1),
+            device,
+        )?)
+    }
+}
+
 /// What an RTC request resolves to.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Resolution {
@@ -403,7 +414,7 @@ impl Guide {
         target[..rest.len()].copy_from_slice(rest);
         Ok(Guide {
             target: Tensor::from_vec(target, (h, dim), device)?,
-            weights: Tensor::from_vec(plan.weights.clone(), (h, 1), device)?,
+            weights: plan.weights_tensor(device)?,
             max_guidance,
             mode: GuidanceMode::Constant,
         })
@@ -416,6 +427,13 @@ impl Guide {
 
     pub fn mode(&self) -> GuidanceMode {
         self.mode
+    }
+
+    /// The plan's prefix weights W, [H, 1] f32: 1 for the first d actions, decaying to 0 at
+    /// the execution horizon. Two-step fades a fitted adaptor's correction out by them
+    /// ([`sampler::combine`](super::sampler::combine)).
+    pub fn prefix_weights(&self) -> &Tensor {
+        &self.weights
     }
 
     /// The guided velocity at `x`, `t` for a step spanning `step`, where `field` is the

@@ -238,7 +238,14 @@ impl Policy {
                 "sampler",
                 "euler needs at least one step",
             )),
-            Sampler::TwoStep => Ok(two_step(noise, self.adaptor.as_ref(), v)?.x),
+            // A guided chunk fades the adaptor's correction out over its prefix: the
+            // adaptor is fitted over whole chunks and cannot see the plan, and inside the
+            // prefix the guidance's target (the committed actions) must win. Unguided, the
+            // adaptor's result is unchanged.
+            Sampler::TwoStep => {
+                let prefix = guide.map(Guide::prefix_weights);
+                Ok(two_step(noise, self.adaptor.as_ref(), prefix, v)?.x)
+            }
         }
     }
 
