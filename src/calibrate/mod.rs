@@ -368,8 +368,9 @@ mod tests {
         };
         let fitted = read(&json);
         let rows = fitted["rows"].as_array().unwrap();
-        assert_eq!(rows.len(), 5);
-        assert_eq!(rows[2]["sampler"], "two-step (fit guided)");
+        assert_eq!(rows.len(), 7);
+        assert_eq!(rows[3]["sampler"], "two-step (fit guided)");
+        assert_eq!(rows[4]["sampler"], "two-step (fit guided, no fade)");
         assert!(rows
             .iter()
             .all(|r| r["guided_mean"].is_number() && r["unguided_mean"].is_number()));
@@ -384,7 +385,8 @@ mod tests {
         assert_eq!(std::fs::read(&out).unwrap(), written);
         let validated = read(&json);
         assert_eq!(validated["rows"][1]["sampler"], "two-step (given adaptor)");
-        assert_eq!(validated["rows"][1]["guided_mean"], rows[2]["guided_mean"]);
+        assert_eq!(validated["rows"][1]["guided_mean"], rows[3]["guided_mean"]);
+        assert_eq!(validated["rows"][2]["guided_mean"], rows[4]["guided_mean"]);
 
         // Without --rtc it gives the plain table for that adaptor; a bad cap is refused.
         args.rtc = false;

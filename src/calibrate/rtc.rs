@@ -150,7 +150,8 @@ fn fit_on(
 
 /// Collects guided and unguided samples and, without `given`, fits one adaptor on the
 /// unguided training samples and one on the guided ones, returning the guided fit; with
-/// `given`, only scores it. The table scores every adaptor on held-out samples both ways.
+/// `given`, only scores it. The table scores every adaptor on held-out samples both ways, its
+/// guided results with the fade over the prefix that serving applies and without it.
 #[allow(clippy::too_many_arguments)]
 pub fn calibrate_rtc(
     policy: &Policy,
@@ -176,7 +177,7 @@ pub fn calibrate_rtc(
     let table =
         |adaptors: &[(&str, &Adaptor)]| evaluate_rtc(adaptors, train.len(), held_out, max_guidance);
     if let Some(a) = given {
-        return Ok((None, table(&[("two-step (given adaptor)", a)])?));
+        return Ok((None, table(&[("given adaptor", a)])?));
     }
     let samples = |guided: bool| -> Vec<CalibrationSample> {
         train
@@ -186,10 +187,7 @@ pub fn calibrate_rtc(
     };
     let unguided_fit = fit_on(&samples(false), fit_opts, progress, "fit unguided")?;
     let guided_fit = fit_on(&samples(true), fit_opts, progress, "fit guided")?;
-    let table = table(&[
-        ("two-step (fit unguided)", &unguided_fit),
-        ("two-step (fit guided)", &guided_fit),
-    ])?;
+    let table = table(&[("fit unguided", &unguided_fit), ("fit guided", &guided_fit)])?;
     Ok((Some(guided_fit), table))
 }
 

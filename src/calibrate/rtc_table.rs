@@ -1,6 +1,11 @@
 //! The `--rtc` error table: each sampler against the 10-step teacher on held-out samples
 //! unguided and guided, and how far its guided result's first d actions are from the
 //! committed ones they continue.
+//!
+//! A guided two-step row with an adaptor is scored as serving computes it: the adaptor's
+//! correction faded out over the plan's prefix weights ([`sampler::combine`]). Each adaptor
+//! also gets a `no fade` row, its guided results with the correction kept whole, to show what
+//! the fade does (its unguided columns are the same as the faded row's).
 
 use anyhow::{ensure, Context};
 use candle_core::Tensor;
@@ -9,7 +14,8 @@ use serde::Serialize;
 use super::collect::Collected;
 use super::evaluate::{mean, median};
 use super::rtc::RtcCollected;
-use crate::model::adapter::{Adaptor, TwoStepCoefficients};
+use crate::model::adapter::Adaptor;
+use crate::model::sampler;
 use crate::stats::relative_l2;
 
 #[derive(Debug, Clone, Serialize)]
@@ -52,10 +58,11 @@ fn prefix_error(result: &Tensor, r: &RtcCollected) -> anyhow::Result<f32> {
     )?)
 }
 
-/// Scores `result` (a sampler's output for one collected run) both ways on every sample.
+/// Scores `result` (a sampler's output for one collected run, given the plan's prefix weights
+/// W on a guided run) both ways on every sample.
 fn score(
     held_out: &[RtcCollected],
-    result: impl Fn(&Collected) -> anyhow::Result<Tensor>,
+    result: impl Fn(&Collected, Option<&Tensor>) -> anyhow::Result<Tensor>,
 ) -> anyhow::Result<Scores> {
     let mut s = Scores {
         unguided: vec![],
@@ -64,10 +71,11 @@ fn score(
     };
     for r in held_out {
         s.unguided.push(relative_l2(
-            &result(&r.unguided)?,
+            &result(&r.unguided, None)?,
             &r.unguided.sample.target,
         )?);
-        let guided = result(&r.guided)?;
+        let w = r.plan.weights_tensor(r.guided.sample.x_start.device())?;
+        let guided = result(&r.guided, Some(&w))?;
         s.guided
             .push(relative_l2(&guided, &r.guided.sample.target)?);
         s.prefix.push(prefix_error(&guided, r)?);
@@ -75,15 +83,20 @@ fn score(
     Ok(s)
 }
 
+/// The two-step result of a collected trace, by [`sampler::combine`] as a request gets it.
 fn two_step_result(
     c: &Collected,
-    coeffs: &dyn Fn(&Tensor) -> crate::model::Result<TwoStepCoefficients>,
+    adaptor: Option<&Adaptor>,
+    prefix: Option<&Tensor>,
 ) -> anyhow::Result<Tensor> {
     let s = &c.sample;
-    Ok(coeffs(&s.v0)?.combine(&s.x_start, &s.v0, &s.v_mid)?)
+    Ok(sampler::combine(
+        &s.x_start, &s.v0, &s.v_mid, adaptor, prefix,
+    )?)
 }
 
-/// Rows: plain two-step, each named adaptor, 4-step Euler and the teacher itself (0 error by
+/// Rows: plain two-step, each labelled adaptor as `two-step (LABEL)` (guided with the fade, as
+/// served) and `two-step (LABEL, no fade)`, 4-step Euler and the teacher itself (0 error by
 /// definition; its prefix column is what guidance reaches with 10 steps).
 pub fn evaluate_rtc(
     adaptors: &[(&str, &Adaptor)],
@@ -92,11 +105,8 @@ pub fn evaluate_rtc(
     max_guidance: f32,
 ) -> anyhow::Result<RtcTable> {
     ensure!(!held_out.is_empty(), "no held-out samples to evaluate");
-    let x = &held_out[0].unguided.sample.x_start;
-    let (h, d) = x.dims2()?;
-    let device = x.device().clone();
-    let row = |name: &str, evals, s: Scores| RtcRow {
-        sampler: name.into(),
+    let row = |name: String, evals, s: Scores| RtcRow {
+        sampler: name,
         velocity_evaluations: evals,
         unguided_mean: mean(&s.unguided),
         unguided_median: median(&s.unguided),
@@ -104,28 +114,37 @@ pub fn evaluate_rtc(
         guided_median: median(&s.guided),
         guided_prefix_mean: mean(&s.prefix),
     };
-    let plain = |_: &Tensor| TwoStepCoefficients::plain(h, d, &device);
     let mut rows = vec![row(
-        "two-step (plain)",
+        "two-step (plain)".into(),
         2,
-        score(held_out, |c| two_step_result(c, &plain))?,
+        score(held_out, |c, _| two_step_result(c, None, None))?,
     )];
-    for (name, a) in adaptors {
-        let fitted = |v0: &Tensor| a.coefficients(v0);
+    for (label, a) in adaptors {
+        let faded = |c: &Collected, w: Option<&Tensor>| two_step_result(c, Some(a), w);
         rows.push(row(
-            name,
+            format!("two-step ({label})"),
             2,
-            score(held_out, |c| two_step_result(c, &fitted))?,
+            score(held_out, faded)?,
+        ));
+        let whole = |c: &Collected, _: Option<&Tensor>| two_step_result(c, Some(a), None);
+        rows.push(row(
+            format!("two-step ({label}, no fade)"),
+            2,
+            score(held_out, whole)?,
         ));
     }
-    let euler4 = |c: &Collected| {
+    let euler4 = |c: &Collected, _: Option<&Tensor>| {
         c.euler4
             .clone()
             .context("a held-out sample has no 4-step result")
     };
-    rows.push(row("euler-4", 4, score(held_out, euler4)?));
-    let teacher = |c: &Collected| Ok(c.sample.target.clone());
-    rows.push(row("euler-10 (teacher)", 10, score(held_out, teacher)?));
+    rows.push(row("euler-4".into(), 4, score(held_out, euler4)?));
+    let teacher = |c: &Collected, _: Option<&Tensor>| Ok(c.sample.target.clone());
+    rows.push(row(
+        "euler-10 (teacher)".into(),
+        10,
+        score(held_out, teacher)?,
+    ));
     let unguided_prefix = held_out
         .iter()
         .map(|r| prefix_error(&r.unguided.sample.target, r))
@@ -168,7 +187,9 @@ impl RtcTable {
             "\nrelative L2 error to 10-step Euler from the same noise, unguided and with RTC guidance \
              (max guidance {}, d in [{d0}, {d1}], s in [{s0}, {s1}], e = s - d) toward the guided \
              teacher's chunk for the previous frame; last column: the guided result's first d \
-             actions to the committed ones (the unguided teacher's: {:.4}); {} train / {} held-out samples\n",
+             actions to the committed ones (the unguided teacher's: {:.4}); guided two-step with an \
+             adaptor fades its correction out over the prefix weights, as served (`no fade`: the \
+             adaptor's output unchanged); {} train / {} held-out samples\n",
             self.max_guidance, self.unguided_teacher_prefix_mean, self.train_samples, self.held_out_samples
         );
         s
