@@ -2,6 +2,7 @@
 
 use super::tests::{frame, moved, obs, tiny, STATE};
 use super::*;
+use crate::model::adapter::Adaptor;
 use crate::model::image::ImageView;
 use crate::model::rtc::RtcOptions;
 use crate::model::rtc::{ColdReason, Guide, Resolution};
@@ -96,6 +97,137 @@ fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
         let want = prefix_distance(&off.actions[at..], &committed[at..], e, 1);
         assert!((jo - want).abs() < 1e-5, "{jo} vs {want}");
     }
+}
+
+/// An adaptor with a large, known correction: plain alpha and beta and a bias of `shift` on
+/// every action value (a fitted adaptor's corrections on `tiny` are about 0.1).
+fn shifting_adaptor(shift: f32) -> Adaptor {
+    use crate::model::adapter::AdaptorWeights;
+    let (hidden, m) = (4, 2 * DIM + H * DIM);
+    let bias: Vec<f32> = (0..m)
+        .map(|k| if k < 2 * DIM { 0.0 } else { shift })
+        .collect();
+    let dev = Device::Cpu;
+    let weights = AdaptorWeights {
+        fc1_weight: Tensor::ones((hidden, H * DIM), DType::F32, &dev).unwrap(),
+        fc1_bias: Tensor::zeros(hidden, DType::F32, &dev).unwrap(),
+        fc2_weight: Tensor::zeros((m, hidden), DType::F32, &dev).unwrap(),
+        fc2_bias: Tensor::from_vec(bias, m, &dev).unwrap(),
+    };
+    Adaptor::from_weights(H, DIM, weights, 1.0).unwrap()
+}
+
+fn rows(t: &Tensor) -> Vec<Vec<f32>> {
+    t.to_vec2::<f32>().unwrap()
+}
+
+/// With an adaptor loaded, a guided two-step chunk keeps plain two-step's first d actions
+/// (W = 1 there: their distance to the committed actions is at most plain two-step's, in fact
+/// equal) and from the execution horizon on (W = 0) is the adaptor's unfaded output exactly;
+/// in between the correction is scaled by 1 - W. Unguided chunks (no RTC, or RTC with
+/// guidance off) are the adaptor's combination bit for bit, as before the fade.
+#[test]
+fn guided_two_step_fades_the_adaptors_correction_over_the_prefix() {
+    let (e, d, shift) = (2, 3, 1.0);
+    let mut p = tiny();
+    p.set_adaptor(Some(shifting_adaptor(shift)));
+    let first = vec![frame(1, 32), frame(2, 32)];
+    let next = vec![moved(&first[0], 32, 9), first[1].clone()];
+    let o = obs(&next, 32, &STATE, "go");
+    // The committed chunk is 10-step Euler's, which the adaptor does not touch.
+    let mut s = ReuseState::new();
+    let euler = opts(Sampler::Euler { steps: 10 }, 1, None);
+    let committed = p
+        .infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler)
+        .unwrap()
+        .actions;
+    let c = s.committed().unwrap().clone();
+    let served = |rtc| {
+        let mut s = ReuseState::new();
+        let again = p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler);
+        assert_eq!(again.unwrap().actions, committed);
+        p.infer(&mut s, &o, &opts(Sampler::TwoStep, 2, rtc))
+            .unwrap()
+            .actions
+    };
+
+    // The same chunk through the sampler's parts: the context, the guide and the noise.
+    let prepared = p.prepare(&o).unwrap();
+    let (tokens, _) = p
+        .vit()
+        .forward_full(&prepared.patches, prepared.cameras.len(), None)
+        .unwrap();
+    let ctx = p.action_context(&tokens, &prepared).unwrap();
+    let noise = p.noise(Some(2)).unwrap();
+    let Resolution::Plan(plan) = rtc::resolve(
+        &counts(e, d, true),
+        Some(&c),
+        "go",
+        H,
+        std::time::Instant::now(),
+    )
+    .unwrap() else {
+        panic!("cold")
+    };
+    let end = plan.weights.iter().position(|&w| w == 0.0).unwrap();
+    assert_eq!((plan.horizon, end), (5, 5));
+    let guide = Guide::new(&plan, &c, rtc::DEFAULT_MAX_GUIDANCE, &Device::Cpu).unwrap();
+    let field = || p.velocity_field(&ctx, Sampler::TwoStep, Some(&guide));
+    let plain = two_step(&noise, None, None, field()).unwrap();
+    let unfaded = rows(&two_step(&noise, p.adaptor(), None, field()).unwrap().x);
+    let faded = p
+        .sample_guided(&ctx, &noise, Sampler::TwoStep, Some(&guide))
+        .unwrap();
+    let guided = served(Some(counts(e, d, true)));
+    assert_eq!(
+        guided,
+        faded.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        "Act serves the faded chunk"
+    );
+    let (faded, plain_rows) = (rows(&faded), rows(&plain.x));
+    for i in 0..H {
+        let w = plan.weights[i];
+        if i < d {
+            assert_eq!(faded[i], plain_rows[i], "action {i}: plain two-step's");
+        } else if i >= end {
+            assert_eq!(faded[i], unfaded[i], "action {i}: the adaptor's own");
+        } else {
+            for j in 0..DIM {
+                let want = plain_rows[i][j] + (1.0 - w) * shift;
+                assert!((faded[i][j] - want).abs() < 1e-5, "action {i}: W = {w}");
+            }
+        }
+    }
+    let flat = |r: &[Vec<f32>]| r.concat();
+    let near = prefix_distance(&guided, &committed, e, d);
+    let reference = prefix_distance(&flat(&plain_rows), &committed, e, d);
+    let undone = prefix_distance(&flat(&unfaded), &committed, e, d);
+    eprintln!("prefix L2: faded {near:.4}, plain two-step {reference:.4}, unfaded {undone:.4}");
+    assert!(near <= reference, "{near} vs plain two-step's {reference}");
+    assert!(near < 0.25, "{near}");
+    assert!(
+        undone > 2.0,
+        "the unfaded correction moves the prefix: {undone}"
+    );
+
+    // Unguided: the adaptor's combination of the unguided trace, as before the fade.
+    let trace = two_step(
+        &noise,
+        None,
+        None,
+        p.velocity_field(&ctx, Sampler::TwoStep, None),
+    )
+    .unwrap();
+    let before = p
+        .adaptor()
+        .unwrap()
+        .coefficients(&trace.v0)
+        .unwrap()
+        .combine(&noise, &trace.v0, &trace.v_mid)
+        .unwrap();
+    let before = before.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(served(None), before);
+    assert_eq!(served(Some(counts(e, d, false))), before);
 }
 
 #[test]
