@@ -10,8 +10,9 @@
 //!
 //! `--rtc` also runs every sample under real-time chunking guidance toward a committed chunk
 //! ([`rtc`](mod@rtc)), fits one adaptor on the unguided and one on the guided samples, writes the
-//! guided one, and scores both on held-out samples both ways ([`rtc_table`]). `--validate FILE`
-//! scores an existing adaptor instead of fitting one.
+//! guided one, and scores both on held-out samples both ways ([`rtc_table`]), the guided results
+//! as served (the adaptor's correction faded out over the plan's prefix) and unfaded.
+//! `--validate FILE` scores an existing adaptor instead of fitting one.
 
 pub mod collect;
 pub mod evaluate;
