@@ -146,6 +146,7 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
         "| guided mean rel. L2 |",
         "| two-step (fit unguided) |",
         "| two-step (fit guided) |",
+        "| two-step (fit guided, no fade) |",
         "| euler-10 (teacher) |",
         "adapter (hidden",
     ] {
@@ -159,7 +160,11 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
     );
     assert_eq!(
         validated["rows"][1]["guided_mean"],
-        fitted["rows"][2]["guided_mean"]
+        fitted["rows"][3]["guided_mean"]
+    );
+    assert_eq!(
+        validated["rows"][2]["guided_mean"],
+        fitted["rows"][4]["guided_mean"]
     );
     assert_eq!(validated["held_out_samples"], 4);
 }
