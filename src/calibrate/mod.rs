@@ -10,8 +10,9 @@
 //!
 //! `--rtc` also runs every sample under real-time chunking guidance toward a committed chunk
 //! ([`rtc`](mod@rtc)), fits one adaptor on the unguided and one on the guided samples, writes the
-//! guided one, and scores both on held-out samples both ways ([`rtc_table`]). `--validate FILE`
-//! scores an existing adaptor instead of fitting one.
+//! guided one, and scores both on held-out samples both ways ([`rtc_table`]), the guided results
+//! as served (the adaptor's correction faded out over the plan's prefix) and unfaded.
+//! `--validate FILE` scores an existing adaptor instead of fitting one.
 
 pub mod collect;
 pub mod evaluate;
@@ -368,8 +369,9 @@ mod tests {
         };
         let fitted = read(&json);
         let rows = fitted["rows"].as_array().unwrap();
-        assert_eq!(rows.len(), 5);
-        assert_eq!(rows[2]["sampler"], "two-step (fit guided)");
+        assert_eq!(rows.len(), 7);
+        assert_eq!(rows[3]["sampler"], "two-step (fit guided)");
+        assert_eq!(rows[4]["sampler"], "two-step (fit guided, no fade)");
         assert!(rows
             .iter()
             .all(|r| r["guided_mean"].is_number() && r["unguided_mean"].is_number()));
@@ -384,7 +386,8 @@ mod tests {
         assert_eq!(std::fs::read(&out).unwrap(), written);
         let validated = read(&json);
         assert_eq!(validated["rows"][1]["sampler"], "two-step (given adaptor)");
-        assert_eq!(validated["rows"][1]["guided_mean"], rows[2]["guided_mean"]);
+        assert_eq!(validated["rows"][1]["guided_mean"], rows[3]["guided_mean"]);
+        assert_eq!(validated["rows"][2]["guided_mean"], rows[4]["guided_mean"]);
 
         // Without --rtc it gives the plain table for that adaptor; a bad cap is refused.
         args.rtc = false;
