@@ -84,8 +84,9 @@ pub struct CalibrateArgs {
     #[arg(long, env = "VLA_CALIBRATE_JSON")]
     pub json: Option<PathBuf>,
     /// Calibrate under real-time chunking too: every sample also runs guided toward a committed
-    /// chunk, the adaptor written is fitted on the guided samples, and the table scores it and
-    /// one fitted on unguided samples, on held-out samples unguided and guided.
+    /// chunk, one adaptor is fitted on the unguided and one on the guided samples, the table
+    /// scores both on held-out samples unguided and guided, and the one with the lower sum of
+    /// both means is written.
     #[arg(long, env = "VLA_CALIBRATE_RTC")]
     pub rtc: bool,
     /// The guidance weight cap β of `--rtc` (serve's `--rtc-max-guidance`).

@@ -149,7 +149,8 @@ fn fit_on(
 }
 
 /// Collects guided and unguided samples and, without `given`, fits one adaptor on the
-/// unguided training samples and one on the guided ones, returning the guided fit; with
+/// unguided training samples and one on the guided ones, returning the one that scores
+/// better over both kinds of held-out sample (`RtcTable::written`); with
 /// `given`, only scores it. The table scores every adaptor on held-out samples both ways, its
 /// guided results with the fade over the prefix that serving applies and without it.
 #[allow(clippy::too_many_arguments)]
@@ -187,8 +188,22 @@ pub fn calibrate_rtc(
     };
     let unguided_fit = fit_on(&samples(false), fit_opts, progress, "fit unguided")?;
     let guided_fit = fit_on(&samples(true), fit_opts, progress, "fit guided")?;
-    let table = table(&[("fit unguided", &unguided_fit), ("fit guided", &guided_fit)])?;
-    Ok((Some(guided_fit), table))
+    let mut table = table(&[("fit unguided", &unguided_fit), ("fit guided", &guided_fit)])?;
+    // With the fade, neither fit wins everywhere (on `small` the unguided one is better
+    // both ways, on `tiny` it depends on the seed): write the one that serves both kinds
+    // of request better on the held-out samples.
+    let both = |name: &str| {
+        table
+            .row(&format!("two-step ({name})"))
+            .map_or(f32::INFINITY, |r| r.unguided_mean + r.guided_mean)
+    };
+    let (name, fit) = if both("fit unguided") < both("fit guided") {
+        ("fit unguided", unguided_fit)
+    } else {
+        ("fit guided", guided_fit)
+    };
+    table.written = Some(name.into());
+    Ok((Some(fit), table))
 }
 
 #[cfg(test)]

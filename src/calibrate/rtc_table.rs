@@ -43,6 +43,9 @@ pub struct RtcTable {
     /// The unguided teacher's first d actions to the committed ones: where guidance starts from.
     pub unguided_teacher_prefix_mean: f32,
     pub rows: Vec<RtcRow>,
+    /// The fit written out (None when validating): the one with the lower sum of its
+    /// held-out means both ways, as served.
+    pub written: Option<String>,
 }
 
 struct Scores {
@@ -161,6 +164,7 @@ pub fn evaluate_rtc(
         horizon_range: range(|r| r.plan.horizon),
         unguided_teacher_prefix_mean: mean(&unguided_prefix),
         rows,
+        written: None,
     })
 }
 
@@ -192,6 +196,14 @@ impl RtcTable {
              adaptor's output unchanged); {} train / {} held-out samples\n",
             self.max_guidance, self.unguided_teacher_prefix_mean, self.train_samples, self.held_out_samples
         );
+        if let Some(w) = &self.written {
+            s += &format!("\nwritten: {w} (the lower sum of the unguided and guided means)\n");
+        }
         s
+    }
+
+    /// The row of `sampler`'s name, if the table has it.
+    pub fn row(&self, sampler: &str) -> Option<&RtcRow> {
+        self.rows.iter().find(|r| r.sampler == sampler)
     }
 }

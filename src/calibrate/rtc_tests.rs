@@ -188,8 +188,14 @@ fn each_fit_is_best_on_its_own_kind_of_held_out_samples() {
             "euler-10 (teacher)"
         ]
     );
-    assert_eq!(scores(&again.rows[1]), scores(guided_faded));
-    assert_eq!(scores(&again.rows[2]), scores(guided_fit));
+    // The fit written is the one with the lower sum of both means (as served, faded):
+    // here the unguided one.
+    let sum = |r: &RtcRow| r.unguided_mean + r.guided_mean;
+    assert!(sum(unguided_faded) < sum(guided_faded));
+    assert_eq!(table.written.as_deref(), Some("fit unguided"));
+    assert!(again.written.is_none());
+    assert_eq!(scores(&again.rows[1]), scores(unguided_faded));
+    assert_eq!(scores(&again.rows[2]), scores(unguided_fit));
 }
 
 /// With the fade (what serving does), a fitted adaptor's guided first d actions are plain
@@ -261,6 +267,7 @@ fn the_table_renders_both_ways() {
         horizon_range: [2, 7],
         unguided_teacher_prefix_mean: 1.25,
         rows: vec![row("two-step (plain)", 2, 0.2), row("euler-4", 4, 0.1)],
+        written: Some("fit guided".into()),
     };
     let expected = "\
 | sampler | velocity evals | unguided mean rel. L2 | unguided median | guided mean rel. L2 | guided median | guided first d to committed |
@@ -269,9 +276,12 @@ fn the_table_renders_both_ways() {
 | euler-4 | 4 | 0.1000 | 0.0500 | 0.2000 | 0.1000 | 0.0250 |
 
 relative L2 error to 10-step Euler from the same noise, unguided and with RTC guidance (max guidance 5, d in [1, 2], s in [2, 7], e = s - d) toward the guided teacher's chunk for the previous frame; last column: the guided result's first d actions to the committed ones (the unguided teacher's: 1.2500); guided two-step with an adaptor fades its correction out over the prefix weights, as served (`no fade`: the adaptor's output unchanged); 16 train / 8 held-out samples
+
+written: fit guided (the lower sum of the unguided and guided means)
 ";
     assert_eq!(table.to_markdown(), expected);
     let json = serde_json::to_value(&table).unwrap();
     assert_eq!(json["rows"][1]["guided_mean"].as_f64(), Some(0.2f32 as f64));
     assert_eq!(json["delay_range"], serde_json::json!([1, 2]));
+    assert_eq!(json["written"], "fit guided");
 }
