@@ -72,7 +72,7 @@ fn metadata_sessions_and_alternating_chunks() {
             (meta.action_horizon, meta.action_dim, meta.state_dim),
             (10, 8, 8)
         );
-        assert_eq!(meta.dtype, "f32");
+        assert_eq!((meta.dtype.as_str(), meta.device.as_str()), ("f32", "cpu"));
         assert_eq!(
             meta.action_steps, 10,
             "the whole chunk when the model does not say"

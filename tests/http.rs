@@ -91,6 +91,7 @@ fn a_bf16_server_says_so_and_follows_f32() {
     let (meta16, a16) = chunk(&["--dtype", "bf16"]);
     assert_eq!(meta32["model"]["dtype"], "f32");
     assert_eq!(meta16["model"]["dtype"], "bf16");
+    assert_eq!(meta16["model"]["device"], "cpu");
     let scale = a32.iter().fold(0f64, |m, v| m.max(v.abs()));
     let gap = a32
         .iter()

@@ -169,6 +169,10 @@ fn stats_have_the_documented_fields_and_count_what_metrics_count() {
         .as_str()
         .unwrap()
         .starts_with("seeded"));
+    assert_eq!(
+        (&v["model"]["device"], &v["model"]["dtype"]),
+        (&json!("cpu"), &json!("f32"))
+    );
     assert_eq!(v["sampler"], json!({"kind": "two_step"}));
     assert_eq!(v["reuse"]["rho"], 0.4);
     assert_eq!(v["reuse"]["refresh_every"], 2);

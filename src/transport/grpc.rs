@@ -312,6 +312,7 @@ impl PolicyService for PolicyGrpc {
             weights: m.weights,
             tokenizer: m.tokenizer.into(),
             dtype: m.dtype.into(),
+            device: m.device,
         }))
     }
 

@@ -452,6 +452,7 @@ mod tests {
             tokenizer: "byte-level",
             weights: "seeded".into(),
             dtype: "f32",
+            device: "cpu".into(),
         }
     }
 

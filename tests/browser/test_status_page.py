@@ -137,6 +137,7 @@ def test_the_status_page_draws_live_charts_and_sessions_under_load(chromium, tmp
             s = live(laptop)
             assert s["keyFormHidden"] and not s["dashHidden"]
             assert s["title"].startswith("tiny") and "base_0_rgb" in s["model"]
+            assert "cpu, f32" in s["model"]
             assert s["fps"] > 0
             rows = session_rows(s)
             # With the key given, the table names the sessions: vla-load's robot-0, …

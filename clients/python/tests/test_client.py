@@ -16,7 +16,7 @@ def test_metadata_and_alternating_chunks(server):
     with PolicyClient(server.grpc_host, server.grpc_port) as c:
         m = c.metadata()
         assert (m.model, m.action_horizon, m.action_dim, m.action_steps) == ("tiny", 10, 8, 10)
-        assert m.dtype == "f32"
+        assert (m.dtype, m.device) == ("f32", "cpu")
         assert m.cameras == ["base_0_rgb", "left_wrist_0_rgb"]
         assert m.sampler == "two-step" and m.reuse_enabled and m.refresh_every == 2
         img = frame(1)

@@ -125,6 +125,11 @@ impl Policy {
             tokenizer: self.tokenizer.name(),
             weights: self.weights_source.clone(),
             dtype: super::precision::name(self.dtype),
+            device: match self.device.location() {
+                candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+                candle_core::DeviceLocation::Cpu => "cpu".into(),
+                candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+            },
         }
     }
 

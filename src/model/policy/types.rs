@@ -94,4 +94,6 @@ pub struct ModelMetadata {
     pub weights: String,
     /// The compute dtype (`f32`, `bf16`, `f16`).
     pub dtype: &'static str,
+    /// Where the model runs: `cpu` or `cuda:N`.
+    pub device: String,
 }

@@ -37,6 +37,8 @@ class Metadata:
     action_steps: int
     #: the server's compute dtype: "f32", "bf16" or "f16" (empty from an older server)
     dtype: str = ""
+    #: where the server's model runs: "cpu" or "cuda:N" (empty from an older server)
+    device: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +156,7 @@ class PolicyClient:
             llm_reuse=m.reuse.llm_reuse,
             action_steps=m.action_steps or m.action_horizon,
             dtype=m.dtype,
+            device=m.device,
         )
         return self._meta
 
