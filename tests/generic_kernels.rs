@@ -10,13 +10,13 @@
 //!
 //! One test, since the kernel choice is process-wide.
 
-use candle_core::{Device, Tensor};
+mod common;
+
+use candle_core::Device;
+use common::model::{relative_gap, two_chunks};
 use std::path::PathBuf;
 use vla_serve::model::cpu::{set_kernels, Kernels};
-use vla_serve::model::{
-    InferOptions, LoadOptions, OwnedObservation, Policy, ReuseConfig, ReuseMode, ReuseState,
-    Sampler,
-};
+use vla_serve::model::{InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -33,65 +33,6 @@ fn load(name: &str) -> Policy {
         ),
     };
     Policy::load(&model, &opts, &Device::Cpu).unwrap()
-}
-
-/// Frame `n` for every camera: a fixed pattern, the top-left quarter (whole patches at
-/// every preset's image and patch size) changed per frame.
-fn observation(policy: &Policy, n: u8) -> OwnedObservation {
-    let meta = policy.metadata();
-    let size = meta.image_size;
-    let images = meta
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(c, cam)| {
-            let mut px = vec![0u8; size * size * 3];
-            for y in 0..size {
-                for x in 0..size {
-                    for ch in 0..3 {
-                        let moving = y < size / 2 && x < size / 2;
-                        let v = (x * 7 + y * 13 + ch * 29 + c * 31) as u8;
-                        px[(y * size + x) * 3 + ch] =
-                            if moving { v.wrapping_add(n * 40) } else { v };
-                    }
-                }
-            }
-            (cam.clone(), size, size, px)
-        })
-        .collect();
-    OwnedObservation {
-        images,
-        state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
-        prompt: "pick up the cube".into(),
-    }
-}
-
-/// (actions, image tokens) of a full chunk then a reuse chunk, on the current kernels.
-fn run(policy: &Policy, opts: &InferOptions) -> Vec<(Tensor, Tensor)> {
-    let mut state = ReuseState::new();
-    (0..2)
-        .map(|n| {
-            let obs = observation(policy, n);
-            let out = policy
-                .infer(&mut state, &obs.view().unwrap(), opts)
-                .unwrap();
-            let actions = Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap();
-            (actions, out.image_tokens)
-        })
-        .collect()
-}
-
-fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
-    let scale: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
-    let diff: f32 = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
-    diff / scale.max(1e-12)
 }
 
 #[test]
@@ -133,12 +74,13 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
                 rtc: None,
             };
             set_kernels(Kernels::Fast);
-            let fast = run(&policy, &opts);
+            let fast = two_chunks(&policy, &opts);
             set_kernels(Kernels::Generic);
-            let generic = run(&policy, &opts);
-            for (chunk, ((fa, fi), (ga, gi))) in fast.iter().zip(&generic).enumerate() {
+            let generic = two_chunks(&policy, &opts);
+            for (chunk, (f, g)) in fast.iter().zip(&generic).enumerate() {
                 let what = format!("{model} {sampler:?} {reuse:?} chunk {chunk}");
-                let (actions, tokens) = (relative_gap(ga, fa), relative_gap(gi, fi));
+                let actions = relative_gap(&g.actions, &f.actions);
+                let tokens = relative_gap(&g.tokens, &f.tokens);
                 assert!(actions <= TOLERANCE, "{what}: actions off by {actions:e}");
                 assert!(
                     tokens <= TOLERANCE,

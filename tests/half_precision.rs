@@ -20,13 +20,13 @@
 //! The reuse chunk recomputes exactly the changed quarter of the tokens, so both dtypes
 //! pick the same tokens (near-ties among unchanged ones could order differently).
 
+mod common;
+
 use candle_core::{DType, Device, Tensor};
+use common::model::{relative_gap, two_chunks};
 use std::collections::HashMap;
 use std::path::PathBuf;
-use vla_serve::model::{
-    InferOptions, LoadOptions, OwnedObservation, Policy, ReuseConfig, ReuseMode, ReuseState,
-    Sampler,
-};
+use vla_serve::model::{InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler};
 
 const BF16_TOLERANCE: f32 = 3e-2;
 const F16_TOLERANCE: f32 = 4e-3;
@@ -49,59 +49,6 @@ fn load(name: &str, dtype: DType) -> Policy {
         ..Default::default()
     };
     Policy::load(&model, &opts, &Device::Cpu).unwrap()
-}
-
-/// Frame `n` for every camera: a fixed pattern with its top-left quarter changed.
-fn observation(policy: &Policy, n: u8) -> OwnedObservation {
-    let meta = policy.metadata();
-    let size = meta.image_size;
-    let images = meta
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(c, cam)| {
-            let mut px = vec![0u8; size * size * 3];
-            for y in 0..size {
-                for x in 0..size {
-                    for ch in 0..3 {
-                        let v = (x * 7 + y * 13 + ch * 29 + c * 31) as u8;
-                        let moving = y < size / 2 && x < size / 2;
-                        px[(y * size + x) * 3 + ch] =
-                            if moving { v.wrapping_add(n * 40) } else { v };
-                    }
-                }
-            }
-            (cam.clone(), size, size, px)
-        })
-        .collect();
-    OwnedObservation {
-        images,
-        state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
-        prompt: "pick up the cube".into(),
-    }
-}
-
-/// Per chunk (full, then reuse): actions, image tokens in f32, and the bytes of the
-/// session's caches (all it keeps but the committed chunk).
-fn run(policy: &Policy, opts: &InferOptions) -> Vec<(Tensor, Tensor, usize)> {
-    let mut state = ReuseState::new();
-    (0..2)
-        .map(|n| {
-            let obs = observation(policy, n);
-            let out = policy
-                .infer(&mut state, &obs.view().unwrap(), opts)
-                .unwrap();
-            let actions = Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap();
-            let tokens = out.image_tokens.to_dtype(DType::F32).unwrap();
-            let committed = state.committed().map_or(0, |c| c.size_bytes());
-            (actions, tokens, state.size_bytes() - committed)
-        })
-        .collect()
-}
-
-fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
-    let max = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
-    max(&(a - b).unwrap()) / max(b).max(1e-12)
 }
 
 #[test]
@@ -139,20 +86,24 @@ fn half_precision_follows_f32_within_its_rounding() {
                     seed: Some(5),
                     rtc: None,
                 };
-                let (a, b) = (run(&full, &opts), run(&half, &opts));
-                for (chunk, ((fa, ft, fbytes), (ha, ht, hbytes))) in a.iter().zip(&b).enumerate() {
+                let (a, b) = (two_chunks(&full, &opts), two_chunks(&half, &opts));
+                for (chunk, (f, h)) in a.iter().zip(&b).enumerate() {
                     let what = format!("{model} {name} {sampler:?} {reuse:?} chunk {chunk}");
-                    let (actions, tokens) = (relative_gap(ha, fa), relative_gap(ht, ft));
+                    let actions = relative_gap(&h.actions, &f.actions);
+                    let tokens = relative_gap(&h.tokens, &f.tokens);
                     assert!(actions <= tolerance, "{what}: actions off by {actions:e}");
                     assert!(
                         tokens <= tolerance,
                         "{what}: image tokens off by {tokens:e}"
                     );
                     // The caches are in the compute dtype.
-                    assert!(*fbytes > 0, "{what}: a reuse session keeps its caches");
+                    assert!(
+                        f.cache_bytes > 0,
+                        "{what}: a reuse session keeps its caches"
+                    );
                     assert_eq!(
-                        *hbytes,
-                        fbytes / 2,
+                        h.cache_bytes,
+                        f.cache_bytes / 2,
                         "{what}: half-precision caches take half the bytes"
                     );
                     let w = worst.entry(name).or_default();

@@ -2,6 +2,7 @@
 //! by the transport tests.
 #![allow(dead_code)]
 
+pub mod model;
 pub mod openpi;
 
 use vla_serve::transport::grpc::pb;

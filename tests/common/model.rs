@@ -1,0 +1,69 @@
+//! Model-level helpers shared by the tests that compare two ways of running a policy
+//! (kernels, dtypes): a frame stream with a moving quarter, and the relative gap.
+
+use candle_core::{DType, Device, Tensor};
+use vla_serve::model::{InferOptions, OwnedObservation, Policy, ReuseState};
+
+/// Frame `n` for every camera: a fixed pattern, the top-left quarter (whole patches at
+/// every preset's image and patch size) changed per frame.
+pub fn observation(policy: &Policy, n: u8) -> OwnedObservation {
+    let meta = policy.metadata();
+    let size = meta.image_size;
+    let images = meta
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(c, cam)| {
+            let mut px = vec![0u8; size * size * 3];
+            for y in 0..size {
+                for x in 0..size {
+                    for ch in 0..3 {
+                        let moving = y < size / 2 && x < size / 2;
+                        let v = (x * 7 + y * 13 + ch * 29 + c * 31) as u8;
+                        px[(y * size + x) * 3 + ch] =
+                            if moving { v.wrapping_add(n * 40) } else { v };
+                    }
+                }
+            }
+            (cam.clone(), size, size, px)
+        })
+        .collect();
+    OwnedObservation {
+        images,
+        state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
+        prompt: "pick up the cube".into(),
+    }
+}
+
+/// One chunk's actions, its image tokens in f32, and the bytes of the session's caches
+/// (all it keeps but the committed chunk).
+pub struct Chunk {
+    pub actions: Tensor,
+    pub tokens: Tensor,
+    pub cache_bytes: usize,
+}
+
+/// A full chunk on frame 0, then a reuse chunk on frame 1, in one session.
+pub fn two_chunks(policy: &Policy, opts: &InferOptions) -> Vec<Chunk> {
+    let mut state = ReuseState::new();
+    (0..2)
+        .map(|n| {
+            let obs = observation(policy, n);
+            let out = policy
+                .infer(&mut state, &obs.view().unwrap(), opts)
+                .unwrap();
+            let committed = state.committed().map_or(0, |c| c.size_bytes());
+            Chunk {
+                actions: Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap(),
+                tokens: out.image_tokens.to_dtype(DType::F32).unwrap(),
+                cache_bytes: state.size_bytes() - committed,
+            }
+        })
+        .collect()
+}
+
+/// max |a - b| / max |b|.
+pub fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
+    let max = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
+    max(&(a - b).unwrap()) / max(b).max(1e-12)
+}
