@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The GPU benchmark in one command, on a machine with an NVIDIA GPU and the CUDA toolkit:
+# The GPU benchmark in one command, on a machine with an NVIDIA GPU and its driver:
 #   tests/reference/bench_gpu.sh            (or VLA_SERVE_BIN=path/to/cuda/vla-serve ...)
-# Builds the CUDA binary (unless VLA_SERVE_BIN names one), runs `vla-serve bench` on the
+# Builds the CUDA binary (unless VLA_SERVE_BIN names one; with nvcc on PATH as usual,
+# without it from PyPI's wheels as .ci/check-cuda does), runs `vla-serve bench` on the
 # GPU at the `small`, `pi0` and `pi05` dimensions (seeded weights) in bf16 (DTYPE=f32 or
 # f16 to compare), then, when Python
 # with a CUDA torch and lerobot[pi]==0.6.1 is importable ($PYTHON, default python3),
@@ -18,8 +19,17 @@ fi
 echo "GPU: $gpu"
 bin=${VLA_SERVE_BIN:-}
 if [ -z "$bin" ]; then
-    cargo build --release --features cuda
-    bin=target/release/vla-serve
+    if command -v nvcc >/dev/null; then
+        cargo build --release --features cuda
+        bin=target/release/vla-serve
+    else
+        # No CUDA toolkit here: the build from PyPI's NVIDIA wheels that CI makes, run
+        # with the wheels' libraries and this machine's driver.
+        ./.ci/check-cuda
+        bin=target/cuda/release/vla-serve
+        cu="$(.venv-cuda/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/nvidia/cu13"
+        export LD_LIBRARY_PATH="$cu/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+    fi
 fi
 out=${OUT:-bench-gpu}
 acts=${ACTS:-20}
@@ -28,7 +38,8 @@ mkdir -p "$out"
 
 for model in small pi0 pi05; do
     echo "== vla-serve bench --model $model --dtype $dtype"
-    "$bin" bench --model "$model" --dtype "$dtype" --acts "$acts" --json "$out/$model.json" |
+    "$bin" bench --model "$model" --device cuda --dtype "$dtype" --acts "$acts" \
+        --json "$out/$model.json" |
         tee "$out/$model.md"
 done
 

@@ -155,7 +155,7 @@ def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, floa
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         cmd = [args.vla_serve, "bench", "--model", args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
                "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows,
-               "--dtype", VLA_DTYPE[args.dtype]]
+               "--dtype", VLA_DTYPE[args.dtype], "--device", "cuda" if args.device == "cuda" else "cpu"]
         if args.adapter:
             cmd += ["--adapter", args.adapter]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)

@@ -239,6 +239,12 @@ fn act(mut req: ActRequest) -> Result<Outcome, TestCaseError> {
             .iter()
             .map(|i| format!("images.{}", i.0)),
     );
+    // The model checks an rtc request's counts against its horizon and the session, and
+    // its rate.
+    if req.rtc.is_some() {
+        let rtc = ["rtc", "rtc.executed", "rtc.delay", "rtc.horizon", "rtc.hz"];
+        paths.extend(rtc.map(String::from));
+    }
     let state = req.observation.state.clone();
     let id = format!("fuzz-{}", SESSION.fetch_add(1, Ordering::Relaxed));
     let runtime = tokio::runtime::Builder::new_current_thread()
