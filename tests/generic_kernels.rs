@@ -13,10 +13,10 @@
 mod common;
 
 use candle_core::Device;
-use common::model::{relative_gap, two_chunks};
+use common::model::{configurations, relative_gap, two_chunks};
 use std::path::PathBuf;
 use vla_serve::model::cpu::{set_kernels, Kernels};
-use vla_serve::model::{InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler};
+use vla_serve::model::{InferOptions, LoadOptions, Policy};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -37,27 +37,7 @@ fn load(name: &str) -> Policy {
 
 #[test]
 fn the_generic_path_matches_the_fast_cpu_kernels() {
-    // The changed quarter is exactly the quarter of the tokens recomputed, so both
-    // paths pick the same tokens (with more, the extra picks would be near-ties among
-    // unchanged tokens, which rounding may order differently: a different but equally
-    // right chunk, not a gap in the device path).
-    let reuse = |mode, llm| {
-        Some(ReuseConfig {
-            rho: 0.25,
-            mode,
-            llm,
-            ..Default::default()
-        })
-    };
-    let configs = [
-        (
-            Sampler::Euler { steps: 10 },
-            reuse(ReuseMode::Attention, false),
-        ),
-        (Sampler::Euler { steps: 10 }, reuse(ReuseMode::Full, true)),
-        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
-        (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
-    ];
+    let configs = configurations();
     let mut worst = 0f32;
     for model in ["tiny", "pi0", "pi05", "small"] {
         let policy = load(model);

@@ -23,10 +23,10 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use common::model::{relative_gap, two_chunks};
+use common::model::{configurations, relative_gap, two_chunks};
 use std::collections::HashMap;
 use std::path::PathBuf;
-use vla_serve::model::{InferOptions, LoadOptions, Policy, ReuseConfig, ReuseMode, Sampler};
+use vla_serve::model::{InferOptions, LoadOptions, Policy, Sampler};
 
 const BF16_TOLERANCE: f32 = 3e-2;
 const F16_TOLERANCE: f32 = 4e-3;
@@ -53,23 +53,7 @@ fn load(name: &str, dtype: DType) -> Policy {
 
 #[test]
 fn half_precision_follows_f32_within_its_rounding() {
-    let reuse = |mode, llm| {
-        Some(ReuseConfig {
-            rho: 0.25,
-            mode,
-            llm,
-            ..Default::default()
-        })
-    };
-    let configs = [
-        (
-            Sampler::Euler { steps: 10 },
-            reuse(ReuseMode::Attention, false),
-        ),
-        (Sampler::Euler { steps: 10 }, reuse(ReuseMode::Full, true)),
-        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
-        (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
-    ];
+    let configs = configurations();
     let mut worst: HashMap<&str, f32> = HashMap::new();
     for model in ["tiny", "pi0", "pi05"] {
         let full = load(model, DType::F32);

@@ -2,7 +2,9 @@
 //! (kernels, dtypes): a frame stream with a moving quarter, and the relative gap.
 
 use candle_core::{DType, Device, Tensor};
-use vla_serve::model::{InferOptions, OwnedObservation, Policy, ReuseState};
+use vla_serve::model::{
+    InferOptions, OwnedObservation, Policy, ReuseConfig, ReuseMode, ReuseState, Sampler,
+};
 
 /// Frame `n` for every camera: a fixed pattern, the top-left quarter (whole patches at
 /// every preset's image and patch size) changed per frame.
@@ -33,6 +35,29 @@ pub fn observation(policy: &Policy, n: u8) -> OwnedObservation {
         state: (0..meta.state_dim.min(6)).map(|i| i as f32 * 0.1).collect(),
         prompt: "pick up the cube".into(),
     }
+}
+
+/// Both samplers, each with both reuse modes, with and without prefix reuse, recomputing a
+/// quarter of the tokens: exactly the quarter `observation` changes, so two ways of running
+/// the model pick the same tokens (with more, the extra picks would be near-ties among
+/// unchanged tokens, which rounding may order differently: a different but equally right
+/// chunk, not a gap between them).
+pub fn configurations() -> [(Sampler, Option<ReuseConfig>); 4] {
+    let reuse = |mode, llm| {
+        Some(ReuseConfig {
+            rho: 0.25,
+            mode,
+            llm,
+            ..Default::default()
+        })
+    };
+    let euler = Sampler::Euler { steps: 10 };
+    [
+        (euler, reuse(ReuseMode::Attention, false)),
+        (euler, reuse(ReuseMode::Full, true)),
+        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
+        (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
+    ]
 }
 
 /// One chunk's actions, its image tokens in f32, and the bytes of the session's caches

@@ -11,8 +11,8 @@
 //! process-wide choice of kernels. (The model's stages call the entry points on the
 //! thread that runs the forward; rayon splits work only below them.)
 //!
-//! Each function computes what the corresponding kernel does, in f32, up to summation
-//! order.
+//! Each function computes what the corresponding kernel does, up to summation order, in
+//! the same dtypes (norms and softmax in f32).
 
 use candle_core::{DType, Result, Tensor, Var, D};
 use std::cell::Cell;
@@ -145,28 +145,6 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     let o1 = (x1.broadcast_mul(cos)? - x2.broadcast_mul(sin)?)?;
     let o2 = (x2.broadcast_mul(cos)? + x1.broadcast_mul(sin)?)?;
     Tensor::cat(&[o1, o2], D::Minus1)
-}
-
-/// `split_heads_rope`: q [heads, t, hd] and k [kv, t, hd] rotated, v [kv, t, hd], from
-/// `qkv` [t, (heads + 2 kv) * hd].
-pub fn split_heads_rope(
-    qkv: &Tensor,
-    heads: usize,
-    kv: usize,
-    hd: usize,
-    cos: &Tensor,
-    sin: &Tensor,
-) -> Result<(Tensor, Tensor, Tensor)> {
-    let t = qkv.dim(0)?;
-    let heads_first = qkv
-        .reshape((t, heads + 2 * kv, hd))?
-        .transpose(0, 1)?
-        .contiguous()?;
-    Ok((
-        rope(&heads_first.narrow(0, 0, heads)?, cos, sin)?,
-        rope(&heads_first.narrow(0, heads, kv)?, cos, sin)?,
-        heads_first.narrow(0, heads + kv, kv)?.contiguous()?,
-    ))
 }
 
 #[cfg(test)]

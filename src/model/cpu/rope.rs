@@ -44,9 +44,6 @@ pub fn split_heads_rope(
             sin.dims()
         );
     }
-    if super::autodiff::tracking() {
-        return super::autodiff::split_heads_rope(qkv, heads, kv, hd, cos, sin);
-    }
     let (cos, sin) = (cos.contiguous()?, sin.contiguous()?);
     if let (Some((qs, q0, qst)), Some((cs, c0, _)), Some((ss, s0, _))) =
         (cpu_rows(qkv), cpu_rows(&cos), cpu_rows(&sin))
@@ -101,11 +98,13 @@ pub fn split_heads_rope(
     // The tables are f32 (the angles are computed in f32); candle's rope wants them in
     // the activations' dtype. Queries and keys rotate in one call, one kernel on a GPU.
     let (cos, sin) = (cos.to_dtype(qkv.dtype())?, sin.to_dtype(qkv.dtype())?);
-    let rotated = candle_nn::rotary_emb::rope(
-        &heads_first.narrow(0, 0, heads + kv)?.unsqueeze(0)?,
-        &cos,
-        &sin,
-    )?
+    // While gradients are tracked (the fast path above stands aside then), the composed
+    // rotation, which carries them.
+    let qk = heads_first.narrow(0, 0, heads + kv)?.unsqueeze(0)?;
+    let rotated = match super::autodiff::tracking() {
+        true => super::autodiff::rope(&qk, &cos, &sin)?,
+        false => candle_nn::rotary_emb::rope(&qk, &cos, &sin)?,
+    }
     .squeeze(0)?;
     Ok((
         rotated.narrow(0, 0, heads)?.contiguous()?,

@@ -30,12 +30,12 @@ pub(super) fn counts(executed: usize, delay: usize, guidance: bool) -> RtcOption
 }
 
 /// Largest L2 over actions i < d between the new chunk and the committed chunk at the
-/// same time (committed[e + i]).
-fn prefix_distance(new: &[f32], committed: &[f32], e: usize, d: usize) -> f32 {
+/// same time (committed[e + i]), both [H, dim].
+pub(super) fn prefix_l2(new: &[f32], committed: &[f32], e: usize, d: usize, dim: usize) -> f32 {
     (0..d)
         .map(|i| {
-            let a = &new[i * DIM..(i + 1) * DIM];
-            let b = &committed[(e + i) * DIM..(e + i + 1) * DIM];
+            let a = &new[i * dim..(i + 1) * dim];
+            let b = &committed[(e + i) * dim..(e + i + 1) * dim];
             a.iter()
                 .zip(b)
                 .map(|(x, y)| (x - y) * (x - y))
@@ -80,8 +80,8 @@ fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
         let o = off.rtc.unwrap();
         assert_eq!((g.status, o.status), ("guided", "measured"));
         assert_eq!((g.executed, g.delay, g.horizon), (e, d, 5));
-        let near = prefix_distance(&guided.actions, &committed, e, d);
-        let far = prefix_distance(&off.actions, &committed, e, d);
+        let near = prefix_l2(&guided.actions, &committed, e, d, DIM);
+        let far = prefix_l2(&off.actions, &committed, e, d, DIM);
         let (jg, jo) = (g.boundary_jump.unwrap(), o.boundary_jump.unwrap());
         eprintln!("{sampler}: prefix L2 guided {near:.4} off {far:.4}; jump {jg:.4} vs {jo:.4}");
         // Each action of the seeded model is about unit scale; RTC off starts elsewhere.
@@ -94,7 +94,7 @@ fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
         assert!(jg < 0.1 * jo, "{sampler}: jump {jg} vs {jo}");
         // The jump reported is at the arrival: new[d - 1] against committed[e + d - 1].
         let at = (d - 1) * DIM;
-        let want = prefix_distance(&off.actions[at..], &committed[at..], e, 1);
+        let want = prefix_l2(&off.actions[at..], &committed[at..], e, 1, DIM);
         assert!((jo - want).abs() < 1e-5, "{jo} vs {want}");
     }
 }
@@ -199,9 +199,9 @@ fn guided_two_step_fades_the_adaptors_correction_over_the_prefix() {
         }
     }
     let flat = |r: &[Vec<f32>]| r.concat();
-    let near = prefix_distance(&guided, &committed, e, d);
-    let reference = prefix_distance(&flat(&plain_rows), &committed, e, d);
-    let undone = prefix_distance(&flat(&unfaded), &committed, e, d);
+    let near = prefix_l2(&guided, &committed, e, d, DIM);
+    let reference = prefix_l2(&flat(&plain_rows), &committed, e, d, DIM);
+    let undone = prefix_l2(&flat(&unfaded), &committed, e, d, DIM);
     eprintln!("prefix L2: faded {near:.4}, plain two-step {reference:.4}, unfaded {undone:.4}");
     assert!(near <= reference, "{near} vs plain two-step's {reference}");
     assert!(near < 0.25, "{near}");

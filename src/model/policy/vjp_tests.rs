@@ -3,7 +3,7 @@
 //! against finite differences, one guided step, whole chunks, and (ignored, a
 //! measurement) the two forms compared.
 
-use super::rtc_tests::{counts, opts};
+use super::rtc_tests::{counts, opts, prefix_l2};
 use super::tests::{frame, moved, tiny};
 use super::*;
 use crate::model::config::Variant;
@@ -295,21 +295,6 @@ fn one_guided_step_brings_the_clean_estimate_closer_to_the_committed_chunk() {
             );
         }
     }
-}
-
-/// Largest L2 over actions i < d between `new` and `committed[e + i]` ([H, dim] each).
-fn prefix_l2(new: &[f32], committed: &[f32], e: usize, d: usize, dim: usize) -> f32 {
-    (0..d)
-        .map(|i| {
-            let a = &new[i * dim..(i + 1) * dim];
-            let b = &committed[(e + i) * dim..(e + i + 1) * dim];
-            a.iter()
-                .zip(b)
-                .map(|(x, y)| (x - y) * (x - y))
-                .sum::<f32>()
-                .sqrt()
-        })
-        .fold(0.0, f32::max)
 }
 
 /// One chunk committed on a frame stream of `seed`, then the next one on a moved frame,
