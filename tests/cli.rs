@@ -148,6 +148,7 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
         "| two-step (fit guided) |",
         "| two-step (fit guided, no fade) |",
         "| euler-10 (teacher) |",
+        "written: fit ",
         "adapter (hidden",
     ] {
         assert!(stdout.contains(text), "{text} missing:\n{stdout}");
@@ -158,14 +159,18 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
         stdout.contains("| two-step (given adaptor) |") && !stdout.contains("adapter (hidden"),
         "{stdout}"
     );
-    assert_eq!(
-        validated["rows"][1]["guided_mean"],
-        fitted["rows"][3]["guided_mean"]
-    );
-    assert_eq!(
-        validated["rows"][2]["guided_mean"],
-        fitted["rows"][4]["guided_mean"]
-    );
+    // The written fit's rows: fit unguided at 1 and 2, fit guided at 3 and 4.
+    let at = match fitted["written"].as_str() {
+        Some("fit unguided") => 1,
+        Some("fit guided") => 3,
+        other => panic!("written: {other:?}"),
+    };
+    for (row, of) in [(1, at), (2, at + 1)] {
+        assert_eq!(
+            validated["rows"][row]["guided_mean"],
+            fitted["rows"][of]["guided_mean"]
+        );
+    }
     assert_eq!(validated["held_out_samples"], 4);
 }
 

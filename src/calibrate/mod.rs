@@ -342,7 +342,7 @@ mod tests {
     }
 
     #[test]
-    fn cli_rtc_run_writes_the_guided_fit_and_validate_scores_it_without_writing() {
+    fn cli_rtc_run_writes_the_better_fit_and_validate_scores_it_without_writing() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("adapter.safetensors");
         let json = dir.path().join("table.json");
@@ -387,8 +387,17 @@ mod tests {
         assert_eq!(std::fs::read(&out).unwrap(), written);
         let validated = read(&json);
         assert_eq!(validated["rows"][1]["sampler"], "two-step (given adaptor)");
-        assert_eq!(validated["rows"][1]["guided_mean"], rows[3]["guided_mean"]);
-        assert_eq!(validated["rows"][2]["guided_mean"], rows[4]["guided_mean"]);
+        // The written fit's rows: fit unguided at 1 and 2, fit guided at 3 and 4.
+        let at = match fitted["written"].as_str() {
+            Some("fit unguided") => 1,
+            Some("fit guided") => 3,
+            other => panic!("written: {other:?}"),
+        };
+        assert_eq!(validated["rows"][1]["guided_mean"], rows[at]["guided_mean"]);
+        assert_eq!(
+            validated["rows"][2]["guided_mean"],
+            rows[at + 1]["guided_mean"]
+        );
 
         // Without --rtc it gives the plain table for that adaptor; a bad cap is refused.
         args.rtc = false;
