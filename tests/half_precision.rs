@@ -22,25 +22,23 @@
 
 mod common;
 
-use candle_core::{DType, Device, Tensor};
-use common::model::{configurations, relative_gap, two_chunks};
+use candle_core::{DType, Device};
+use common::model::{
+    configurations, lerobot_fixtures, lerobot_observation, lerobot_reference, relative_gap,
+    two_chunks,
+};
 use std::collections::HashMap;
-use std::path::PathBuf;
 use vla_serve::model::{InferOptions, LoadOptions, Policy, Sampler};
 
 const BF16_TOLERANCE: f32 = 3e-2;
 const F16_TOLERANCE: f32 = 4e-3;
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot")
-}
-
 fn load(name: &str, dtype: DType) -> Policy {
     let (model, tokenizer) = match name {
         "tiny" => (name.to_string(), None),
         dir => (
-            fixtures().join(dir).to_str().unwrap().to_string(),
-            Some(fixtures().join("tokenizer.json")),
+            lerobot_fixtures().join(dir).to_str().unwrap().to_string(),
+            Some(lerobot_fixtures().join("tokenizer.json")),
         ),
     };
     let opts = LoadOptions {
@@ -99,39 +97,15 @@ fn half_precision_follows_f32_within_its_rounding() {
     eprintln!("largest relative gap to f32: {worst:?}");
 }
 
-fn vec1(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 /// The LeRobot fixtures in bf16 against LeRobot's f32 outputs: image embeddings, the
 /// velocity at t = 1 and the 10-step actions from the reference's noise.
 #[test]
 fn lerobot_fixtures_in_bf16_stay_near_lerobot() {
-    use vla_serve::model::{ImageView, Observation};
     for variant in ["pi0", "pi05"] {
         let policy = load(variant, DType::BF16);
-        let r = candle_core::safetensors::load(
-            fixtures().join(variant).join("reference.safetensors"),
-            &Device::Cpu,
-        )
-        .unwrap();
-        let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
-        let (img0, img1) = (rgb("image_0"), rgb("image_1"));
-        let state = vec1(&r["state_raw"]);
-        let obs = Observation {
-            images: vec![
-                ("top", ImageView::new(32, 32, &img0, "image_0").unwrap()),
-                ("wrist", ImageView::new(32, 32, &img1, "image_1").unwrap()),
-            ],
-            state: &state,
-            prompt: "pick up the cube",
-        };
-        let prepared = policy.prepare(&obs).unwrap();
+        let r = lerobot_reference(variant);
+        let obs = lerobot_observation(&r, "pick up the cube");
+        let prepared = policy.prepare(&obs.view().unwrap()).unwrap();
         let (tokens, _) = policy
             .vit()
             .forward_full(&prepared.patches, 2, None)

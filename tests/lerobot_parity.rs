@@ -10,9 +10,12 @@
 //! 10-step actions (summation order and the tanh-GELU / exp approximations), so 1e-4
 //! leaves margin while a corrupted weight lands orders of magnitude above it.
 
+mod common;
+
 use candle_core::{Device, Tensor};
+use common::model::{lerobot_fixtures, lerobot_observation, lerobot_reference};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use vla_serve::model::{
     ImageView, InferOptions, LoadOptions, Observation, Policy, ReuseState, Sampler,
 };
@@ -20,24 +23,12 @@ use vla_serve::model::{
 const TOLERANCE: f32 = 1e-4;
 const PROMPT: &str = "pick up the cube";
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot")
-}
-
 fn load(dir: &Path) -> Policy {
     let opts = LoadOptions {
-        tokenizer: Some(fixtures().join("tokenizer.json")),
+        tokenizer: Some(lerobot_fixtures().join("tokenizer.json")),
         ..Default::default()
     };
     Policy::load(dir.to_str().unwrap(), &opts, &Device::Cpu).unwrap()
-}
-
-fn reference(variant: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(
-        fixtures().join(variant).join("reference.safetensors"),
-        &Device::Cpu,
-    )
-    .unwrap()
 }
 
 fn vec1(t: &Tensor) -> Vec<f32> {
@@ -57,19 +48,9 @@ fn max_abs(t: &Tensor) -> f32 {
 
 /// (output, max abs difference, reference scale) for every reference output.
 fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f32)> {
-    let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
-    let (img0, img1) = (rgb("image_0"), rgb("image_1"));
-    let state = vec1(&r["state_raw"]);
-    // The cameras by their short names: `top` answers for `observation.images.top`.
-    let obs = Observation {
-        images: vec![
-            ("top", ImageView::new(32, 32, &img0, "image_0").unwrap()),
-            ("wrist", ImageView::new(32, 32, &img1, "image_1").unwrap()),
-        ],
-        state: &state,
-        prompt: PROMPT,
-    };
-    let prepared = policy.prepare(&obs).unwrap();
+    let prepared = policy
+        .prepare(&lerobot_observation(r, PROMPT).view().unwrap())
+        .unwrap();
     let ids: Vec<i64> = r["token_ids"].to_vec1().unwrap();
     let ids: Vec<u32> = ids.iter().map(|&i| i as u32).collect();
     assert_eq!(prepared.token_ids, ids, "the tokenizer gives LeRobot's ids");
@@ -120,8 +101,8 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
 }
 
 fn check(variant: &str) {
-    let policy = load(&fixtures().join(variant));
-    for (name, diff, scale) in compare(&policy, &reference(variant)) {
+    let policy = load(&lerobot_fixtures().join(variant));
+    for (name, diff, scale) in compare(&policy, &lerobot_reference(variant)) {
         println!("{variant} {name}: max abs diff {diff:.2e} of scale {scale:.3}");
         assert!(
             diff <= TOLERANCE * scale,
@@ -143,8 +124,8 @@ fn pi05_matches_lerobot() {
 /// Frames not at the model's resolution go through LeRobot's resize-with-pad (bilinear
 /// without antialiasing, sizes rounded down), not openpi's.
 fn resized_frames_match(variant: &str) {
-    let policy = load(&fixtures().join(variant));
-    let r = reference(variant);
+    let policy = load(&lerobot_fixtures().join(variant));
+    let r = lerobot_reference(variant);
     let rgb = |k: &str| -> (usize, usize, Vec<u8>) {
         let (h, w, _) = r[k].dims3().unwrap();
         (h, w, r[k].flatten_all().unwrap().to_vec1().unwrap())
@@ -178,7 +159,7 @@ fn frames_of_other_sizes_are_resized_as_lerobot_does() {
 
 #[test]
 fn the_directory_is_read_as_lerobot_wrote_it() {
-    let policy = load(&fixtures().join("pi0"));
+    let policy = load(&lerobot_fixtures().join("pi0"));
     let m = policy.metadata();
     assert_eq!(
         m.cameras,
@@ -201,8 +182,8 @@ fn the_directory_is_read_as_lerobot_wrote_it() {
 
 #[test]
 fn act_returns_actions_in_robot_units() {
-    let policy = load(&fixtures().join("pi05"));
-    let r = reference("pi05");
+    let policy = load(&lerobot_fixtures().join("pi05"));
+    let r = lerobot_reference("pi05");
     let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
     let (img0, img1) = (rgb("image_0"), rgb("image_1"));
     let state = vec1(&r["state_raw"]);
@@ -270,7 +251,7 @@ fn act_returns_actions_in_robot_units() {
 #[test]
 fn a_corrupted_weight_breaks_parity() {
     let dir = tempfile::tempdir().unwrap();
-    for entry in std::fs::read_dir(fixtures().join("pi0")).unwrap() {
+    for entry in std::fs::read_dir(lerobot_fixtures().join("pi0")).unwrap() {
         let path = entry.unwrap().path();
         std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
     }
@@ -286,7 +267,7 @@ fn a_corrupted_weight_breaks_parity() {
     candle_core::safetensors::save(&w, &weights).unwrap();
 
     let policy = load(dir.path());
-    let broken: Vec<_> = compare(&policy, &reference("pi0"))
+    let broken: Vec<_> = compare(&policy, &lerobot_reference("pi0"))
         .into_iter()
         .filter(|(_, diff, scale)| *diff > TOLERANCE * scale)
         .map(|(name, ..)| name)

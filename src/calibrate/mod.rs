@@ -307,25 +307,28 @@ mod tests {
         args: CalibrateArgs,
     }
 
+    /// The command line's arguments for a small calibration of `tiny`, then `extra`.
+    fn tiny_args(
+        samples: usize,
+        holdout: usize,
+        epochs: usize,
+        hidden: usize,
+        extra: &[&str],
+    ) -> CalibrateArgs {
+        let (samples, holdout) = (samples.to_string(), holdout.to_string());
+        let (epochs, hidden) = (epochs.to_string(), hidden.to_string());
+        let mut argv = vec!["x", "--model", "tiny", "--samples", &samples, "--holdout"];
+        argv.extend([holdout.as_str(), "--epochs", &epochs, "--hidden", &hidden]);
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).unwrap().args
+    }
+
     #[test]
     fn cli_run_writes_a_loadable_adapter_and_json_table() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("nested/adapter.safetensors");
         let json = dir.path().join("table.json");
-        let argv = [
-            "x",
-            "--model",
-            "tiny",
-            "--samples",
-            "24",
-            "--holdout",
-            "8",
-            "--epochs",
-            "30",
-            "--hidden",
-            "16",
-        ];
-        let mut args = Cli::try_parse_from(argv).unwrap().args;
+        let mut args = tiny_args(24, 8, 30, 16, &[]);
         args.out = Some(out.clone());
         args.json = Some(json.clone());
         run(args).unwrap();
@@ -346,21 +349,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("adapter.safetensors");
         let json = dir.path().join("table.json");
-        let argv = [
-            "x",
-            "--model",
-            "tiny",
-            "--samples",
-            "12",
-            "--holdout",
-            "4",
-            "--epochs",
-            "20",
-            "--hidden",
-            "8",
-            "--rtc",
-        ];
-        let mut args = Cli::try_parse_from(argv).unwrap().args;
+        let mut args = tiny_args(12, 4, 20, 8, &["--rtc"]);
         assert_eq!(args.rtc_max_guidance, DEFAULT_MAX_GUIDANCE);
         args.out = Some(out.clone());
         args.json = Some(json.clone());

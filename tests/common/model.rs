@@ -92,3 +92,37 @@ pub fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
     let max = |t: &Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
     max(&(a - b).unwrap()) / max(b).max(1e-12)
 }
+
+/// The LeRobot test directories (tests/fixtures/lerobot).
+pub fn lerobot_fixtures() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot")
+}
+
+/// A LeRobot directory's reference outputs (`reference.safetensors`).
+pub fn lerobot_reference(variant: &str) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(
+        lerobot_fixtures()
+            .join(variant)
+            .join("reference.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+/// The raw observation LeRobot's reference outputs were computed from: its two 32 x 32
+/// frames under the cameras' short names (`top` answers for `observation.images.top`),
+/// the raw state and `prompt`.
+pub fn lerobot_observation(
+    r: &std::collections::HashMap<String, Tensor>,
+    prompt: &str,
+) -> OwnedObservation {
+    let rgb = |k: &str| -> Vec<u8> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
+    OwnedObservation {
+        images: vec![
+            ("top".into(), 32, 32, rgb("image_0")),
+            ("wrist".into(), 32, 32, rgb("image_1")),
+        ],
+        state: r["state_raw"].flatten_all().unwrap().to_vec1().unwrap(),
+        prompt: prompt.into(),
+    }
+}
