@@ -238,22 +238,99 @@ pub fn str_map<const N: usize>(entries: [(&str, Value); N]) -> Value {
     )
 }
 
-/// Flattens nested str-keyed maps into `a/b` paths (openpi's nested ALOHA `images` map
-/// and LIBERO's literal `observation/image` keys meet in one namespace). Arrays stay leaves.
-pub fn flatten<'a>(v: &'a Value, prefix: &str, out: &mut Vec<(String, &'a Value)>) {
-    match v {
-        Value::Map(m) if !is_ndarray(v) && entry(m, "__npgeneric__").is_none() => {
-            for (k, child) in m {
-                let Some(k) = key_str(k) else { continue };
-                let path = if prefix.is_empty() {
-                    k.to_string()
-                } else {
-                    format!("{prefix}/{k}")
-                };
-                flatten(child, &path, out);
-            }
+/// Longest key text an error message quotes; a longer key is cut with `...`.
+const SHOWN_KEY_BYTES: usize = 64;
+/// Keys an error message lists at most.
+const LISTED_KEYS: usize = 20;
+
+/// Whether `v` is a map of observation keys (not an array, nor a numpy scalar).
+fn is_branch(v: &Value) -> bool {
+    matches!(v, Value::Map(m) if !is_ndarray(v) && entry(m, "__npgeneric__").is_none())
+}
+
+/// The value named `path` (`a/b`): openpi's nested ALOHA `images` map and LIBERO's
+/// literal `observation/image` keys meet in one namespace, so `a/b` is found as the key
+/// `a/b`, or as `b` inside `a`, the first in document order. Arrays and numpy scalars
+/// are leaves.
+///
+/// Only keys that are a prefix of `path` are followed, and no path is ever built, so the
+/// work is the document's size times `path`'s length, whatever the keys are: spelling
+/// out every leaf's full path instead costs one long key times every leaf below it.
+pub fn lookup<'a>(v: &'a Value, path: &str) -> Option<&'a Value> {
+    lookup_in(v, path, true)
+}
+
+fn lookup_in<'a>(v: &'a Value, path: &str, top: bool) -> Option<&'a Value> {
+    let Value::Map(m) = v else { return None };
+    if !is_branch(v) {
+        return None;
+    }
+    for (k, child) in m {
+        let Some(k) = key_str(k) else { continue };
+        let found = if k == path && !is_branch(child) {
+            Some(child)
+        } else if top && k.is_empty() {
+            // An empty key at the top adds nothing to its children's paths.
+            lookup_in(child, path, true)
+        } else {
+            path.strip_prefix(k)
+                .and_then(|rest| rest.strip_prefix('/'))
+                .and_then(|rest| lookup_in(child, rest, false))
+        };
+        if found.is_some() {
+            return found;
         }
-        _ => out.push((prefix.to_string(), v)),
+    }
+    None
+}
+
+/// `key` as an error message quotes it: whole when short, else its first
+/// [`SHOWN_KEY_BYTES`] bytes (at a character boundary) and `...`.
+pub fn shown(key: &str) -> String {
+    if key.len() <= SHOWN_KEY_BYTES {
+        return key.to_string();
+    }
+    let mut end = SHOWN_KEY_BYTES;
+    while !key.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &key[..end])
+}
+
+/// The first [`LISTED_KEYS`] leaf paths of `v` in document order, each cut as [`shown`]
+/// cuts a key, and `...` when there are more: what an error lists of a document it
+/// could not use, in bounded time and bytes whatever the document's keys.
+pub fn listed_keys(v: &Value) -> Vec<String> {
+    let mut out = Vec::new();
+    list_into(v, String::new(), &mut out);
+    if out.len() > LISTED_KEYS {
+        out.truncate(LISTED_KEYS);
+        out.push("...".into());
+    }
+    out
+}
+
+fn list_into(v: &Value, prefix: String, out: &mut Vec<String>) {
+    let Value::Map(m) = v else { return };
+    for (k, child) in m {
+        // One past the limit tells the caller there are more.
+        if out.len() > LISTED_KEYS {
+            return;
+        }
+        let Some(k) = key_str(k) else { continue };
+        let path = if prefix.is_empty() {
+            shown(k)
+        } else if prefix.len() >= SHOWN_KEY_BYTES {
+            // Already cut: the rest of the path would not be shown anyway.
+            prefix.clone()
+        } else {
+            shown(&format!("{prefix}/{}", shown(k)))
+        };
+        if is_branch(child) {
+            list_into(child, path, out);
+        } else {
+            out.push(path);
+        }
     }
 }
 
@@ -347,17 +424,48 @@ mod tests {
     }
 
     #[test]
-    fn flatten_joins_nested_keys() {
+    fn lookup_finds_literal_and_nested_keys_in_document_order() {
+        let cam = f32_array(&[0.0; 3], &[1, 1, 3]);
         let obs = str_map([
-            (
-                "images",
-                str_map([("cam_high", f32_array(&[0.0; 3], &[1, 1, 3]))]),
-            ),
+            ("images", str_map([("cam_high", cam.clone())])),
+            ("observation/image", Value::from(1u64)),
+            ("observation", str_map([("image", Value::from(2u64))])),
             ("state", f32_array(&[0.0], &[1])),
         ]);
-        let mut flat = Vec::new();
-        flatten(&obs, "", &mut flat);
-        let keys: Vec<_> = flat.iter().map(|(k, _)| k.as_str()).collect();
-        assert_eq!(keys, ["images/cam_high", "state"]);
+        assert_eq!(lookup(&obs, "images/cam_high"), Some(&cam));
+        // The literal key comes first in the document, so it wins.
+        assert_eq!(lookup(&obs, "observation/image"), Some(&Value::from(1u64)));
+        // A branch is not a value, an array is not a branch, and a prefix is not a key.
+        assert_eq!(lookup(&obs, "images"), None);
+        assert_eq!(lookup(&obs, "images/cam_high/data"), None);
+        assert_eq!(lookup(&obs, "observation/imag"), None);
+        assert_eq!(lookup(&obs, "state").is_some(), true);
+        assert_eq!(
+            listed_keys(&obs),
+            [
+                "images/cam_high",
+                "observation/image",
+                "observation/image",
+                "state"
+            ]
+        );
+    }
+
+    #[test]
+    fn listed_keys_are_bounded_in_count_and_length() {
+        let long = "é".repeat(100);
+        let obs = Value::Map(
+            (0..50u32)
+                .map(|i| (Value::from(format!("{long}{i}")), Value::Nil))
+                .collect(),
+        );
+        let keys = listed_keys(&obs);
+        assert_eq!(keys.len(), LISTED_KEYS + 1);
+        assert_eq!(keys.last().map(String::as_str), Some("..."));
+        assert!(
+            keys.iter().all(|k| k.len() <= SHOWN_KEY_BYTES + 3),
+            "{keys:?}"
+        );
+        assert_eq!(shown("short"), "short");
     }
 }

@@ -194,14 +194,12 @@ impl OpenpiMapping {
         if !matches!(obs, Value::Map(_)) || msgpack::is_ndarray(obs) {
             return Err(invalid("observation", "expected a map of observation keys"));
         }
-        let mut flat = Vec::new();
-        msgpack::flatten(obs, "", &mut flat);
-        let get = |key: &str| flat.iter().find(|(k, _)| k == key).map(|(_, v)| *v);
+        let get = |key: &str| msgpack::lookup(obs, key);
         let layout = self
             .layouts
             .iter()
             .find(|l| l.cameras.iter().any(|(k, _)| get(k).is_some()))
-            .ok_or_else(|| self.no_camera(&flat))?;
+            .ok_or_else(|| self.no_camera(obs))?;
         let mut images = Vec::new();
         let mut keys = Vec::new();
         for (key, camera) in &layout.cameras {
@@ -253,7 +251,7 @@ impl OpenpiMapping {
         Ok((req, answer))
     }
 
-    fn no_camera(&self, flat: &[(String, &Value)]) -> EngineError {
+    fn no_camera(&self, obs: &Value) -> EngineError {
         let expected: Vec<String> = self
             .layouts
             .iter()
@@ -262,10 +260,7 @@ impl OpenpiMapping {
                 format!("{} ({})", l.name, keys.join(", "))
             })
             .collect();
-        let mut got: Vec<&str> = flat.iter().map(|(k, _)| k.as_str()).take(20).collect();
-        if flat.len() > 20 {
-            got.push("...");
-        }
+        let got = msgpack::listed_keys(obs);
         invalid(
             "observation",
             format!(
@@ -294,7 +289,7 @@ fn rtc_options(obs: &Value) -> Result<Option<RtcOptions>, EngineError> {
     let mut opts = RtcOptions::default();
     for (k, v) in entries {
         let key = k.as_str().unwrap_or("");
-        let field = format!("rtc.{key}");
+        let field = format!("rtc.{}", msgpack::shown(key));
         let count = || -> Result<Option<usize>, EngineError> {
             match v {
                 Value::Nil => Ok(None),
@@ -394,6 +389,15 @@ pub fn result(
                     o.reuse
                         .full_reason
                         .map_or(Value::Nil, |r| Value::from(r.as_str())),
+                ),
+                (
+                    "drift",
+                    o.reuse.drift.map_or(Value::Nil, |d| {
+                        str_map([
+                            ("key_cosine", Value::F64(d.key_cosine as f64)),
+                            ("changed_fraction", Value::F64(d.changed_fraction as f64)),
+                        ])
+                    }),
                 ),
             ]),
         ),
@@ -559,6 +563,50 @@ mod tests {
             let err = auto().request(&with(bad)).unwrap_err().to_string();
             assert!(err.contains(field), "{err}");
         }
+    }
+
+    /// One long key over a map of many short ones: spelling out every leaf's path would
+    /// build the long key once per leaf (8 GB here), and a listing of the first 20 paths
+    /// would quote it 20 times.
+    #[test]
+    fn a_long_key_over_many_leaves_costs_its_bytes_once() {
+        let long = "k".repeat(1_000_000);
+        let leaves: Vec<(Value, Value)> = (0..8_000u32)
+            .map(|i| (Value::from(format!("{i:x}")), Value::Nil))
+            .collect();
+        let obs = Value::Map(vec![(Value::from(long.as_str()), Value::Map(leaves))]);
+        let e = auto().request(&obs).unwrap_err().to_string();
+        assert!(
+            e.contains("no recognised camera"),
+            "{}",
+            &e[..200.min(e.len())]
+        );
+        assert!(e.len() < 4096, "a {} byte error", e.len());
+        // The listing names the first paths, cut, and says there are more.
+        assert!(e.contains(&format!("{}...", "k".repeat(64))), "{e}");
+        assert!(e.ends_with(", ...]"), "{e}");
+
+        // The same shape under a real camera key's prefix is still found by its path.
+        let mut deep = vec![(Value::from(long.as_str()), Value::Nil); 2];
+        deep.push((Value::from("image"), img(&[4, 4, 3])));
+        let obs = str_map([("observation", Value::Map(deep))]);
+        let (req, _) = auto().request(&obs).unwrap();
+        assert_eq!(req.observation.images[0].0, "base_0_rgb");
+
+        // An unknown rtc key is quoted cut, not whole.
+        let obs = str_map([
+            ("observation/image", img(&[4, 4, 3])),
+            (
+                "rtc",
+                Value::Map(vec![(Value::from(long.as_str()), Value::Nil)]),
+            ),
+        ]);
+        let e = auto().request(&obs).unwrap_err().to_string();
+        assert!(
+            e.len() < 512 && e.contains("rtc.kkk"),
+            "{}",
+            &e[..200.min(e.len())]
+        );
     }
 
     #[test]

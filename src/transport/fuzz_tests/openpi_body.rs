@@ -22,11 +22,62 @@ fn mapping() -> &'static OpenpiMapping {
     })
 }
 
+/// Every leaf of `v` under its full `a/b` path, in document order: the naive reading
+/// of openpi's key namespace, which [`msgpack::lookup`] must agree with (and which costs
+/// a long key once per leaf below it, so only tests build it).
+fn flatten<'a>(v: &'a Value, prefix: &str, out: &mut Vec<(String, &'a Value)>) {
+    match v {
+        Value::Map(m) if !is_leaf(v) => {
+            for (k, child) in m {
+                let k = match k {
+                    Value::String(s) => s.as_str(),
+                    Value::Binary(b) => std::str::from_utf8(b).ok(),
+                    _ => None,
+                };
+                let Some(k) = k else { continue };
+                let path = match prefix {
+                    "" => k.to_string(),
+                    _ => format!("{prefix}/{k}"),
+                };
+                flatten(child, &path, out);
+            }
+        }
+        _ => out.push((prefix.to_string(), v)),
+    }
+}
+
+/// An array or numpy scalar map, or anything not a map: what ends a path.
+fn is_leaf(v: &Value) -> bool {
+    let scalar = |m: &[(Value, Value)]| {
+        m.iter()
+            .any(|(k, _)| k.as_slice() == Some(b"__npgeneric__"))
+    };
+    match v {
+        Value::Map(m) => msgpack::is_ndarray(v) || scalar(m),
+        _ => true,
+    }
+}
+
 /// The mapping's verdict on one document. Its errors name a (flattened) key of the
 /// document, the document itself (`observation`) or the body.
 fn check(obs: &Value) -> Result<Outcome, TestCaseError> {
     let mut flat = Vec::new();
-    msgpack::flatten(obs, "", &mut flat);
+    flatten(obs, "", &mut flat);
+    // The lookup the mapping uses finds what the naive flattening finds first, for
+    // every path the document has and for the paths the layouts ask for (in a map of
+    // keys: a document that is one value has no paths, and the mapping refuses it).
+    if !is_leaf(obs) {
+        let asked = WORDS.iter().map(|w| w.to_string());
+        for path in flat.iter().map(|(k, _)| k.clone()).chain(asked) {
+            // The same value, not an equal one (NaN is not equal to itself).
+            let first = flat
+                .iter()
+                .find(|(k, _)| *k == path)
+                .map(|(_, v)| *v as *const Value);
+            let found = msgpack::lookup(obs, &path).map(|v| v as *const Value);
+            prop_assert_eq!(found, first, "path {:?}", path);
+        }
+    }
     let mut paths: Vec<String> = flat.into_iter().map(|(k, _)| k).collect();
     paths.extend(["observation".into(), "body".into()]);
     let result = mapping().request(obs);
@@ -439,4 +490,54 @@ fn damaged_libero_bytes() {
         |(doc, d): (Value, Damage)| check_bytes(&d.apply(msgpack::encode(&doc))),
     );
     assert!(t.accepted > 0 && t.decoder > 0, "{t:?}");
+}
+
+/// One long key over a map of many short ones, somewhere in a LIBERO observation or in
+/// place of it: spelling out every leaf's path would cost the long key once per leaf, and
+/// an error that quotes paths would quote it whole.
+fn long_key_over_many_leaves() -> impl Strategy<Value = Value> {
+    (
+        libero(),
+        1_000usize..20_000,
+        vec(vec(any::<u8>(), 0..4), 50..400),
+        any::<bool>(),
+        prop::option::of(select(&["observation", "images", "rtc", ""][..])),
+    )
+        .prop_map(|(doc, len, leaves, replace, under)| {
+            let long = "k".repeat(len);
+            let leaves: Vec<(Value, Value)> = leaves
+                .into_iter()
+                .map(|k| (raw_str(&k), Value::Nil))
+                .collect();
+            let mut attack = Value::Map(vec![(Value::from(long), Value::Map(leaves))]);
+            if let Some(key) = under {
+                attack = Value::Map(vec![(Value::from(key), attack)]);
+            }
+            match (replace, doc) {
+                (true, _) => attack,
+                (false, Value::Map(mut m)) => {
+                    m.push((Value::from("extra"), attack));
+                    Value::Map(m)
+                }
+                (false, other) => other,
+            }
+        })
+}
+
+#[test]
+fn long_keys_over_many_leaves_cost_their_bytes_once() {
+    run(
+        "long keys over many leaves",
+        64,
+        long_key_over_many_leaves(),
+        |doc| {
+            let result = mapping().request(&doc);
+            if let Err(e) = &result {
+                // Whatever the keys, an error stays a few lines long.
+                let len = e.to_string().len();
+                prop_assert!(len < 4096, "a {} byte error", len);
+            }
+            check(&doc)
+        },
+    );
 }
