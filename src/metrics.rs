@@ -13,7 +13,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
-use crate::model::{ChunkKind, FullReason};
+use crate::model::rtc::Source as RtcSource;
+use crate::model::{ChunkKind, FullReason, RtcFacts};
 use window::{ActSample, Window};
 
 /// Stage latency buckets, 0.5 ms to 10 s.
@@ -99,7 +100,7 @@ impl Metrics {
         self.scope(|| {
             record_sample(&sample, reason);
             if let Some(rtc) = &r.output.rtc {
-                record_rtc(rtc.status, rtc.boundary_jump);
+                record_rtc(rtc);
             }
         });
         self.window.record_act(now, transport, &sample);
@@ -169,6 +170,15 @@ fn describe() {
     for status in RTC_STATUSES {
         counter!("vla_rtc_chunks_total", "status" => status).increment(0);
     }
+    describe_counter!(
+        "vla_rtc_delay_total",
+        "Real-time chunking: chunks that followed the last one, by where their delay came \
+         from (request, estimated, or clamped: an estimate cut to what the chunk can \
+         overlap, so the robot likely runs past the guided prefix; ask more often)"
+    );
+    for source in RtcSource::ALL {
+        counter!("vla_rtc_delay_total", "source" => source.as_str()).increment(0);
+    }
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
     for transport in Transport::ALL {
@@ -236,11 +246,15 @@ fn sample(decode: Duration, r: &ActResponse) -> ActSample {
     }
 }
 
-/// A chunk's real-time chunking facts: its status and, when measured, the boundary jump.
-fn record_rtc(status: &'static str, boundary_jump: Option<f32>) {
-    counter!("vla_rtc_chunks_total", "status" => status).increment(1);
-    if let Some(jump) = boundary_jump {
-        histogram!("vla_rtc_boundary_jump", "status" => status).record(jump as f64);
+/// A chunk's real-time chunking facts: its status, where a followed chunk's delay came
+/// from and, when measured, the boundary jump.
+fn record_rtc(rtc: &RtcFacts) {
+    counter!("vla_rtc_chunks_total", "status" => rtc.status).increment(1);
+    if rtc.cold_reason.is_none() {
+        counter!("vla_rtc_delay_total", "source" => rtc.delay_source.as_str()).increment(1);
+    }
+    if let Some(jump) = rtc.boundary_jump {
+        histogram!("vla_rtc_boundary_jump", "status" => rtc.status).record(jump as f64);
     }
 }
 

@@ -1,5 +1,6 @@
-//! The engine's recent Act latency, for real-time chunking's delay estimate: a
-//! percentile over a window of the last Acts. A running maximum would keep the first,
+//! A session's recent Act latency, for real-time chunking's delay estimate: a
+//! percentile over a window of its last Acts (each session keeps its own, so other
+//! clients' slow requests do not stretch one robot's estimate). A running maximum would keep the first,
 //! cold Act (allocation, caches, a GPU's kernel compilation) forever and over-estimate
 //! every later delay; a window forgets it, and a high percentile rather than the mean
 //! still covers the slower Acts a control loop sees.
@@ -8,8 +9,9 @@ use std::collections::VecDeque;
 use std::sync::Mutex;
 use std::time::Duration;
 
-/// Acts the estimate looks back over.
-pub const LATENCY_WINDOW: usize = 64;
+/// Acts of one session the estimate looks back over: at a robot's few requests a second,
+/// the last few seconds.
+pub const SESSION_LATENCY_WINDOW: usize = 16;
 /// The percentile of that window taken as the latency.
 pub const LATENCY_QUANTILE: f64 = 0.9;
 
@@ -18,12 +20,6 @@ pub struct LatencyWindow {
     recent: Mutex<VecDeque<Duration>>,
     capacity: usize,
     quantile: f64,
-}
-
-impl Default for LatencyWindow {
-    fn default() -> Self {
-        LatencyWindow::new(LATENCY_WINDOW, LATENCY_QUANTILE)
-    }
 }
 
 impl LatencyWindow {

@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 
 use super::backend::Backend;
 use super::error::EngineError;
-use super::latency::LatencyWindow;
 use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
 use crate::model::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
 use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
@@ -28,6 +27,11 @@ pub struct EngineConfig {
     pub rtc_max_guidance: f32,
     /// Real-time chunking's form of guidance.
     pub rtc_guidance: GuidanceMode,
+    /// Decoded image bytes of every admitted request together (waiting on its session,
+    /// queued or running), at most: a request past it is refused as overloaded. The
+    /// queue bounds how many requests wait; this bounds what they hold, since each may
+    /// carry up to the per-request decoded budget.
+    pub max_queued_image_bytes: usize,
 }
 
 impl Default for EngineConfig {
@@ -39,9 +43,18 @@ impl Default for EngineConfig {
             defaults: InferOptions::default(),
             rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
             rtc_guidance: GuidanceMode::Constant,
+            max_queued_image_bytes: DEFAULT_MAX_QUEUED_IMAGE_BYTES,
         }
     }
 }
+
+/// The default of [`EngineConfig::max_queued_image_bytes`]: 8 requests at the default
+/// per-request decoded budget, or hundreds of ordinary ones (two 224 px cameras take
+/// 300 KB).
+pub const DEFAULT_MAX_QUEUED_IMAGE_BYTES: usize = 256 << 20;
+
+/// The image budget counts in KiB: a semaphore takes at most `u32::MAX` permits at once.
+const IMAGE_BUDGET_UNIT: usize = 1024;
 
 #[derive(Debug)]
 pub struct ActRequest {
@@ -144,10 +157,10 @@ pub struct Engine {
     /// `queue_depth + workers` in all, so one bound covers every waiting request, however
     /// they are spread over sessions.
     admission: Arc<tokio::sync::Semaphore>,
+    /// The decoded image bytes admitted requests hold, in [`IMAGE_BUDGET_UNIT`]s.
+    image_budget: Arc<tokio::sync::Semaphore>,
     config: EngineConfig,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
-    /// Recent Acts' time in the engine (queue and model), for RTC's delay estimate.
-    latency: Arc<LatencyWindow>,
 }
 
 /// Decrements a counter when dropped, so every exit path of a request counts.
@@ -174,6 +187,11 @@ impl Engine {
         if config.queue_depth == 0 || config.workers == 0 {
             return Err(EngineError::Internal(
                 "queue_depth and workers must be at least 1".into(),
+            ));
+        }
+        if config.max_queued_image_bytes == 0 {
+            return Err(EngineError::Internal(
+                "max_queued_image_bytes must be at least 1".into(),
             ));
         }
         if let Some(r) = &config.defaults.reuse {
@@ -209,9 +227,12 @@ impl Engine {
             admission: Arc::new(tokio::sync::Semaphore::new(
                 config.queue_depth + config.workers,
             )),
+            image_budget: Arc::new(tokio::sync::Semaphore::new(
+                image_units(config.max_queued_image_bytes)
+                    .min(tokio::sync::Semaphore::MAX_PERMITS as u64) as usize,
+            )),
             config,
             workers: Mutex::new(workers),
-            latency: Arc::new(LatencyWindow::default()),
         })
     }
 
@@ -223,10 +244,6 @@ impl Engine {
     }
     pub fn config(&self) -> &EngineConfig {
         &self.config
-    }
-    /// Recent Act latencies, as RTC's delay estimate reads them.
-    pub fn latency(&self) -> &LatencyWindow {
-        &self.latency
     }
     pub fn is_accepting(&self) -> bool {
         self.accepting.load(Ordering::SeqCst)
@@ -310,6 +327,7 @@ impl Engine {
                     .map_err(|_| EngineError::ShuttingDown)?
             }
         };
+        let _images = self.hold_images(&req, room_until).await?;
         self.inflight.fetch_add(1, Ordering::SeqCst);
         let _inflight = Counted(&self.inflight);
         let mut abandoned = self.abandoned.subscribe();
@@ -320,6 +338,39 @@ impl Engine {
         tokio::select! {
             r = self.run_admitted(session_id, req, deadline, reuse) => r,
             r = answer => r,
+        }
+    }
+
+    /// Takes the request's decoded image bytes from the budget, for as long as the
+    /// request is admitted. Waits until `room_until` when given, else fails at once.
+    async fn hold_images(
+        &self,
+        req: &ActRequest,
+        room_until: Option<Instant>,
+    ) -> Result<tokio::sync::OwnedSemaphorePermit, EngineError> {
+        let bytes: usize = req.observation.images.iter().map(|i| i.3.len()).sum();
+        let max = self.config.max_queued_image_bytes;
+        if bytes > max {
+            return Err(EngineError::Overloaded(format!(
+                "the request's images decode to {bytes} bytes, more than the {max} all \
+                 waiting requests may hold together"
+            )));
+        }
+        // A request of more units than a semaphore takes at once is past `max` already.
+        let units = image_units(bytes).min(u32::MAX as u64) as u32;
+        let busy = || {
+            EngineError::Overloaded(format!(
+                "the images of the requests already waiting or running take the {max} \
+                 decoded bytes they may hold together"
+            ))
+        };
+        let budget = self.image_budget.clone();
+        match room_until {
+            None => budget.try_acquire_many_owned(units).map_err(|_| busy()),
+            Some(until) => tokio::time::timeout_at(until.into(), budget.acquire_many_owned(units))
+                .await
+                .map_err(|_| busy())?
+                .map_err(|_| EngineError::ShuttingDown),
         }
     }
 
@@ -348,7 +399,6 @@ impl Engine {
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (backend, sessions) = (self.backend.clone(), self.sessions.clone());
-        let latency = self.latency.clone();
         let enqueued = Instant::now();
         let job: Job = Box::new(move || {
             if tx.is_closed() {
@@ -359,11 +409,13 @@ impl Engine {
                 return;
             }
             let queue = enqueued.elapsed();
-            if let Some(r) = opts.rtc.as_mut() {
-                // Read when the model takes the request, so it covers every Act before.
-                r.latency = latency.estimate();
-            }
             let mut guard = guard;
+            if let Some(r) = opts.rtc.as_mut() {
+                // The session's own Acts: what this robot waits for, queue included. The
+                // server-wide figure would let other clients' slow requests stretch this
+                // robot's delay estimate.
+                r.latency = guard.latency.estimate();
+            }
             let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
                 let obs = req.observation.view()?;
                 backend.infer(&mut guard.state, &obs, &opts)
@@ -379,7 +431,7 @@ impl Engine {
             };
             if let Ok(out) = &result {
                 entry.count_chunk();
-                latency.record(queue + out.timings.total);
+                guard.latency.record(queue + out.timings.total);
             }
             finish(&sessions, &entry, &mut guard.state);
             drop(guard);
@@ -465,6 +517,11 @@ fn finite_actions(output: InferOutput) -> Result<InferOutput, EngineError> {
             ),
         }),
     }
+}
+
+/// `bytes` in whole budget units, rounded up.
+fn image_units(bytes: usize) -> u64 {
+    (bytes as u64).div_ceil(IMAGE_BUDGET_UNIT as u64)
 }
 
 /// After a request: account the session's cache bytes, dropping the cache if it alone

@@ -13,6 +13,8 @@ use std::sync::Condvar;
 #[derive(Default)]
 struct Scripted {
     ran: Mutex<Vec<String>>,
+    /// The RTC latency estimate each request that asked for RTC came with.
+    rtc_latency: Mutex<Vec<(String, Option<Duration>)>>,
     open: Mutex<bool>,
     cv: Condvar,
 }
@@ -45,9 +47,16 @@ impl Backend for Scripted {
         &self,
         session: &mut ReuseState,
         obs: &Observation,
-        _: &InferOptions,
+        opts: &InferOptions,
     ) -> crate::model::Result<InferOutput> {
         self.ran.lock().unwrap().push(obs.prompt.to_string());
+        if let Some(r) = &opts.rtc {
+            let seen = (obs.prompt.to_string(), r.latency);
+            self.rtc_latency.lock().unwrap().push(seen);
+        }
+        if obs.prompt == "slow" {
+            std::thread::sleep(Duration::from_millis(300));
+        }
         drop(
             self.cv
                 .wait_while(self.open.lock().unwrap(), |open| !*open)
@@ -179,6 +188,86 @@ async fn a_full_queue_is_refused_at_once() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rtc_estimates_a_sessions_delay_from_its_own_acts() {
+    let backend = Scripted::opened();
+    let e = engine(backend.clone(), 8);
+    // Another client's slow Acts...
+    for _ in 0..3 {
+        e.act(Some("other"), request("slow"), None).await.unwrap();
+    }
+    // ...do not stretch this robot's estimate, which its own Acts make.
+    let rtc = || {
+        let mut r = request("robot");
+        r.rtc = Some(crate::model::RtcOptions::default());
+        r
+    };
+    for _ in 0..3 {
+        e.act(Some("robot"), rtc(), None).await.unwrap();
+    }
+    let seen = backend.rtc_latency.lock().unwrap().clone();
+    assert_eq!(seen.len(), 3);
+    assert_eq!(seen[0].1, None, "no Act of its own yet");
+    for (_, latency) in &seen[1..] {
+        let latency = latency.expect("an estimate from the session's own Acts");
+        assert!(latency < Duration::from_millis(300), "{latency:?}");
+    }
+}
+
+/// A request whose one camera frame is `rows` rows of 1024 pixels: 3 KiB a row.
+fn request_of(prompt: &str, rows: usize) -> ActRequest {
+    let mut req = request(prompt);
+    req.observation.images = vec![("base_0_rgb".into(), rows, 1024, vec![0; rows * 3072])];
+    req
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_images_of_waiting_requests_are_bounded_in_bytes() {
+    // Room for 64 requests, but only 100 KiB of decoded images among them.
+    let backend = Scripted::closed();
+    let e = Arc::new(
+        Engine::new(
+            backend.clone(),
+            EngineConfig {
+                queue_depth: 64,
+                max_queued_image_bytes: 100 << 10,
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap(),
+    );
+    let big = |p: &'static str| {
+        let e = e.clone();
+        tokio::spawn(async move { e.act(Some(p), request_of(p, 13), None).await })
+    };
+    let (a, b) = (big("a"), big("b"));
+    backend.wait_for_runs(1).await;
+    while e.stats().inflight < 2 {
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    // 78 KiB are held: a third 39 KiB request is refused at once, though the queue has
+    // room, and says why; a 15 KiB one still fits.
+    let refused = e.act(Some("c"), request_of("c", 13), None).await;
+    match refused {
+        Err(EngineError::Overloaded(m)) => assert!(m.contains("decoded bytes"), "{m}"),
+        other => panic!("{:?}", other.map(|r| r.output.chunk_index)),
+    }
+    let mut small = Box::pin(e.act(Some("d"), request_of("d", 5), None));
+    assert!(poll_once(&mut small).await.is_pending());
+    // A request larger than the whole budget can never fit.
+    let e2 = e.clone();
+    let whole = tokio::spawn(async move { e2.act(Some("e"), request_of("e", 34), None).await });
+    assert!(matches!(
+        whole.await.unwrap(),
+        Err(EngineError::Overloaded(_))
+    ));
+    backend.release();
+    assert!(a.await.unwrap().is_ok() && b.await.unwrap().is_ok() && small.await.is_ok());
+    // The bytes are given back when the requests are done.
+    assert!(e.act(Some("c"), request_of("c", 30), None).await.is_ok());
+    assert_eq!(e.stats().inflight, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn abandoned_and_late_requests_never_reach_the_model() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 4);
@@ -283,9 +372,10 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         a1.output.actions, b1.output.actions,
         "same frames, same seed, both full chunks"
     );
-    // The ViT cache and the committed chunk.
-    let per_session =
-        2 * 3 * 2 * 64 * 32 * 4 + crate::model::test_util::tiny_committed_bytes("pick");
+    // The ViT cache, its key and the committed chunk.
+    let per_session = 2 * 3 * 2 * 64 * 32 * 4
+        + crate::model::test_util::tiny_key_bytes()
+        + crate::model::test_util::tiny_committed_bytes();
     assert_eq!(e.stats().store.cache_bytes, 2 * per_session);
     e.close_session("a").unwrap();
     assert!(matches!(
@@ -318,9 +408,10 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_cache_byte_cap_evicts_the_least_recently_used_session() {
-    // The ViT cache and the committed chunk.
-    let per_session =
-        2 * 3 * 2 * 64 * 32 * 4 + crate::model::test_util::tiny_committed_bytes("pick");
+    // The ViT cache, its key and the committed chunk.
+    let per_session = 2 * 3 * 2 * 64 * 32 * 4
+        + crate::model::test_util::tiny_key_bytes()
+        + crate::model::test_util::tiny_committed_bytes();
     let e = tiny_engine(SessionLimits {
         max_cache_bytes: per_session + per_session / 2,
         ..SessionLimits::default()

@@ -40,6 +40,7 @@ use std::time::{Duration, Instant};
 
 use super::cpu::autodiff::Traced;
 use super::error::{ModelError, Result};
+use super::prompt_digest::PromptDigest;
 
 /// The paper's guidance weight cap β.
 pub const DEFAULT_MAX_GUIDANCE: f32 = 5.0;
@@ -65,7 +66,8 @@ pub struct RtcOptions {
     /// sent and `hz`.
     pub executed: Option<usize>,
     /// Actions it will execute from the committed chunk while this call is served. None:
-    /// estimated from the server's recent Act latency and `hz`.
+    /// estimated from the session's recent Act latency and `hz`, clamped to what the
+    /// chunk can overlap.
     pub delay: Option<usize>,
     /// The execution horizon s: where the prefix weights reach 0 (d <= s <= H - d). None:
     /// H / 2 brought into that range.
@@ -79,7 +81,8 @@ pub struct RtcOptions {
     pub max_guidance: f32,
     /// The guidance's form (the server's `--rtc-guidance`).
     pub mode: GuidanceMode,
-    /// The server's recent Act latency (a windowed percentile), filled by the engine.
+    /// The session's recent Act latency (a windowed percentile over its own Acts, queue
+    /// included), filled by the engine.
     pub latency: Option<Duration>,
 }
 
@@ -130,13 +133,14 @@ pub struct Committed {
     pub model_dim: usize,
     pub horizon: usize,
     /// A chunk for another prompt is another task's plan: never guided toward.
-    pub prompt: String,
+    pub prompt: PromptDigest,
     pub sent_at: Instant,
 }
 
 impl Committed {
     pub fn size_bytes(&self) -> usize {
-        (self.robot.len() + self.model.len()) * std::mem::size_of::<f32>() + self.prompt.len()
+        (self.robot.len() + self.model.len()) * std::mem::size_of::<f32>()
+            + PromptDigest::size_bytes()
     }
 }
 
@@ -146,13 +150,20 @@ impl Committed {
 pub enum Source {
     Request,
     Estimated,
+    /// The server's estimate was more than the chunk can overlap (d > H - d, or past the
+    /// requested execution horizon), so the largest delay that fits was used instead: the
+    /// robot will likely reach the end of the guided prefix before the chunk arrives.
+    Clamped,
 }
 
 impl Source {
+    pub const ALL: [Source; 3] = [Source::Request, Source::Estimated, Source::Clamped];
+
     pub fn as_str(self) -> &'static str {
         match self {
             Source::Request => "request",
             Source::Estimated => "estimated",
+            Source::Clamped => "clamped",
         }
     }
 }
@@ -165,7 +176,8 @@ pub enum ColdReason {
     NoCommittedChunk,
     /// The committed chunk was for another prompt.
     PromptChanged,
-    /// The robot has executed the whole committed chunk.
+    /// The robot has executed the whole committed chunk, or will have before this one
+    /// arrives (e + d > H).
     CommittedChunkExhausted,
 }
 
@@ -260,12 +272,15 @@ fn actions_in(time: Duration, hz: f32) -> usize {
 }
 
 /// Resolves e, d and s for a chunk of `horizon` actions, or says why the chunk is cold.
-/// Errors name the field: an invalid rate, a count past the chunk, d > H - d, or a
-/// horizon outside [d, H - d].
+/// Errors name the field the client sent: an invalid rate, a count past the chunk, a
+/// requested d > H - d, or a requested horizon outside [max(d, 1), H - d]. A number the
+/// server estimates never makes an error: an estimated delay past what the chunk can
+/// overlap is clamped (and says so, [`Source::Clamped`]), and a committed chunk the
+/// robot will have run out of before this one arrives (e + d > H) makes a cold chunk.
 pub fn resolve(
     opts: &RtcOptions,
     committed: Option<&Committed>,
-    prompt: &str,
+    prompt: impl Into<PromptDigest>,
     horizon: usize,
     now: Instant,
 ) -> Result<Resolution> {
@@ -290,7 +305,7 @@ pub fn resolve(
         if d > h - d.min(h) {
             let how = match source {
                 Source::Request => "rtc.delay",
-                Source::Estimated => "the estimated delay",
+                Source::Estimated | Source::Clamped => "the estimated delay",
             };
             return Err(invalid(
                 "delay",
@@ -303,14 +318,27 @@ pub fn resolve(
             ));
         }
         let s = opts.horizon.unwrap_or((h / 2).clamp(d, h - d));
-        if s < d || s > h - d {
+        // s = 0 would weigh nothing: an unguided chunk reported as guided.
+        let low = d.max(1);
+        if s < low || s > h - d {
             return Err(invalid(
                 "horizon",
-                format!("must be in [d, H - d] = [{d}, {}], got {s}", h - d),
+                format!(
+                    "must be in [max(d, 1), H - d] = [{low}, {}], got {s}",
+                    h - d
+                ),
             ));
         }
         Ok(s)
     };
+    if let Some(s) = opts.horizon {
+        if s == 0 || s > h {
+            return Err(invalid(
+                "horizon",
+                format!("must be in [1, H] = [1, {h}], got {s}"),
+            ));
+        }
+    }
     // Explicit numbers are checked even for a cold chunk, so a client learns of a bad
     // request on its first call, not its second.
     if let Some(d) = opts.delay {
@@ -319,7 +347,7 @@ pub fn resolve(
     let Some(c) = committed else {
         return Ok(Resolution::Cold(ColdReason::NoCommittedChunk));
     };
-    if c.prompt != prompt {
+    if c.prompt != prompt.into() {
         return Ok(Resolution::Cold(ColdReason::PromptChanged));
     }
     let need_hz = |what: &str| {
@@ -351,9 +379,23 @@ pub fn resolve(
                     "the server has no Act latency to estimate it from yet",
                 )
             })?;
-            (actions_in(latency, hz), Source::Estimated)
+            let d = actions_in(latency, hz);
+            // The largest d with d <= s <= H - d.
+            let fits = match opts.horizon {
+                Some(s) => s.min(h - s),
+                None => h / 2,
+            };
+            match d > fits {
+                true => (fits, Source::Clamped),
+                false => (d, Source::Estimated),
+            }
         }
     };
+    if executed + delay > h {
+        // The robot runs out of the committed chunk before this one arrives: nothing of
+        // it is left to overlap.
+        return Ok(Resolution::Cold(ColdReason::CommittedChunkExhausted));
+    }
     let s = check_overlap(delay, delay_source)?;
     // No target past the committed chunk's end.
     let end = s.min(h - executed);

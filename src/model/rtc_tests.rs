@@ -129,6 +129,90 @@ fn estimates_use_the_time_since_sent_and_the_latency_at_the_rate() {
 }
 
 #[test]
+fn an_estimate_never_turns_a_request_into_an_error() {
+    // A robot that sends its count and rate, while the session's latency is long
+    // (others' load on the queue): 150 ms at 50 Hz is 8 actions, more than a 10-action
+    // chunk can overlap (d <= H - d), so d is clamped to H / 2 and the reply says so.
+    let c = committed(10, "go");
+    let now = Instant::now();
+    let o = RtcOptions {
+        executed: Some(2),
+        hz: Some(50.0),
+        latency: Some(Duration::from_millis(150)),
+        ..RtcOptions::default()
+    };
+    let p = plan(resolve(&o, Some(&c), "go", 10, now).unwrap());
+    assert_eq!((p.delay, p.delay_source), (5, Source::Clamped));
+    assert_eq!(p.horizon, 5);
+    // With a requested horizon s, d fits under min(s, H - s).
+    let with_s = RtcOptions {
+        horizon: Some(3),
+        ..o
+    };
+    let p = plan(resolve(&with_s, Some(&c), "go", 10, now).unwrap());
+    assert_eq!(
+        (p.delay, p.delay_source, p.horizon),
+        (3, Source::Clamped, 3)
+    );
+    let with_s = RtcOptions {
+        horizon: Some(8),
+        ..o
+    };
+    let p = plan(resolve(&with_s, Some(&c), "go", 10, now).unwrap());
+    assert_eq!((p.delay, p.horizon), (2, 8));
+    // An estimate that fits is used as it is.
+    let short = RtcOptions {
+        latency: Some(Duration::from_millis(30)),
+        ..o
+    };
+    let p = plan(resolve(&short, Some(&c), "go", 10, now).unwrap());
+    assert_eq!((p.delay, p.delay_source), (2, Source::Estimated));
+    // The same delay sent by the client is the client's error.
+    let sent = RtcOptions {
+        delay: Some(8),
+        ..o
+    };
+    let e = resolve(&sent, Some(&c), "go", 10, now)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rtc.delay"), "{e}");
+}
+
+#[test]
+fn no_guided_chunk_without_an_overlap_or_a_horizon() {
+    let c = committed(10, "go");
+    let now = Instant::now();
+    // e + d > H: the committed chunk is used up before the new one arrives.
+    for (e, d) in [(6, 5), (9, 2), (8, 4)] {
+        match resolve(&given(e, d, None), Some(&c), "go", 10, now).unwrap() {
+            Resolution::Cold(why) => assert_eq!(why, ColdReason::CommittedChunkExhausted),
+            Resolution::Plan(p) => panic!("guided with e = {e}, d = {d}: {p:?}"),
+        }
+    }
+    // e + d = H still overlaps on the last committed action.
+    let p = plan(resolve(&given(6, 4, None), Some(&c), "go", 10, now).unwrap());
+    assert!(p.weights[..4].iter().all(|&w| w == 1.0), "{:?}", p.weights);
+    // An estimated e past the chunk's end with the delay is cold too, not an error.
+    let mut old = committed(10, "go");
+    old.sent_at = now - Duration::from_millis(170);
+    let o = RtcOptions {
+        hz: Some(50.0),
+        latency: Some(Duration::from_millis(60)),
+        ..RtcOptions::default()
+    };
+    let r = resolve(&o, Some(&old), "go", 10, now).unwrap();
+    assert_eq!(r, Resolution::Cold(ColdReason::CommittedChunkExhausted));
+    // A zero horizon would weigh nothing and be reported guided: refused, as is one past
+    // the chunk, even on a session's first (cold) chunk.
+    for (s, d) in [(0, 0), (0, 2), (11, 0)] {
+        let e = resolve(&given(0, d, Some(s)), None, "go", 10, now)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rtc.horizon"), "{e}");
+    }
+}
+
+#[test]
 fn the_weight_follows_the_paper_and_is_capped() {
     // t = 0.5 (τ = 0.5): (0.25 + 0.25) / 0.25 = 2.
     assert!((guidance_weight(0.5, 10.0, 0.1) - 2.0).abs() < 1e-6);
