@@ -84,6 +84,11 @@ pub struct ServeArgs {
     /// checked from the declared sizes and JPEG / PNG headers before anything is decoded.
     #[arg(long, env = "VLA_MAX_DECODED_BYTES", default_value_t = 32 << 20)]
     pub max_decoded_bytes: usize,
+    /// Decoded image bytes of all requests waiting or running together, at most; a
+    /// request past it is answered 429 (an openpi websocket waits for room as for a full
+    /// queue). At least `--max-decoded-bytes`.
+    #[arg(long, env = "VLA_MAX_QUEUED_IMAGE_BYTES", default_value_t = crate::engine::DEFAULT_MAX_QUEUED_IMAGE_BYTES)]
+    pub max_queued_image_bytes: usize,
     /// Requests decoded at once (JSON, base64, JPEG / PNG, msgpack), on blocking threads
     /// apart from the network's; 0: one per CPU core.
     #[arg(long, env = "VLA_DECODE_THREADS", default_value_t = 0)]
@@ -149,6 +154,14 @@ impl ServeArgs {
         if let Some(r) = &reuse {
             r.validate().map_err(anyhow::Error::msg)?;
         }
+        if self.max_queued_image_bytes < self.max_decoded_bytes {
+            anyhow::bail!(
+                "--max-queued-image-bytes ({}) is below --max-decoded-bytes ({}): a request \
+                 the decoder accepts could never be admitted",
+                self.max_queued_image_bytes,
+                self.max_decoded_bytes
+            );
+        }
         Ok(EngineConfig {
             queue_depth: self.queue_depth,
             workers: 1,
@@ -165,6 +178,7 @@ impl ServeArgs {
             },
             rtc_max_guidance: self.rtc_max_guidance,
             rtc_guidance: self.rtc_guidance,
+            max_queued_image_bytes: self.max_queued_image_bytes,
         })
     }
 

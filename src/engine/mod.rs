@@ -9,7 +9,10 @@ mod sessions;
 
 pub use backend::Backend;
 pub use error::EngineError;
-pub use runner::{ActRequest, ActResponse, Engine, EngineConfig, EngineStats, ReuseOverride};
+pub use runner::{
+    ActRequest, ActResponse, Engine, EngineConfig, EngineStats, ReuseOverride,
+    DEFAULT_MAX_QUEUED_IMAGE_BYTES,
+};
 pub use sessions::{
     EvictionReason, Session, SessionInfo, SessionLimits, SessionStore, StoreStats,
     MAX_SESSION_ID_BYTES,

@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::error::EngineError;
+use super::latency::{LatencyWindow, LATENCY_QUANTILE, SESSION_LATENCY_WINDOW};
 use crate::model::ReuseState;
 
 /// Longest session id a client may choose.
@@ -54,10 +55,21 @@ impl EvictionReason {
     }
 }
 
-/// What a request holds while it runs: the session's reuse state.
-#[derive(Debug, Default)]
+/// What a request holds while it runs: the session's reuse state, and its recent Act
+/// latencies for real-time chunking's delay estimate.
+#[derive(Debug)]
 pub struct Session {
     pub state: ReuseState,
+    pub latency: LatencyWindow,
+}
+
+impl Default for Session {
+    fn default() -> Self {
+        Session {
+            state: ReuseState::default(),
+            latency: LatencyWindow::new(SESSION_LATENCY_WINDOW, LATENCY_QUANTILE),
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -74,9 +86,6 @@ pub struct Entry {
     pub id: String,
     pub session: Arc<tokio::sync::Mutex<Session>>,
     meta: Mutex<Meta>,
-    /// Open connections (websockets, gRPC streams) that serve this session: the TTL
-    /// never evicts it while one is open, however long the robot pauses.
-    connections: AtomicUsize,
     opened: Instant,
     /// Its place in opening order: names a session on the status page without its id,
     /// which may be private.
@@ -109,14 +118,30 @@ pub struct SessionInfo {
 }
 
 /// A connection's hold on its session (see [`SessionStore::hold`]); released on drop.
+///
+/// It holds the session's id, not one entry of it: a session closed or evicted for
+/// capacity under an open connection is opened again by the connection's next request,
+/// and that new entry is held too.
 #[derive(Debug)]
-pub struct SessionHold(Arc<Entry>);
+pub struct SessionHold {
+    id: String,
+    map: Arc<DashMap<String, Arc<Entry>>>,
+    held: Arc<DashMap<String, usize>>,
+}
 
 impl Drop for SessionHold {
     fn drop(&mut self) {
-        self.0.connections.fetch_sub(1, Ordering::SeqCst);
+        if let dashmap::mapref::entry::Entry::Occupied(mut count) = self.held.entry(self.id.clone())
+        {
+            *count.get_mut() -= 1;
+            if *count.get() == 0 {
+                count.remove();
+            }
+        }
         // The idle clock starts when the last connection goes, not at its last request.
-        self.0.meta.lock().unwrap().last_used = Instant::now();
+        if let Some(e) = self.map.get(&self.id) {
+            e.meta.lock().unwrap().last_used = Instant::now();
+        }
     }
 }
 
@@ -128,7 +153,11 @@ pub struct StoreStats {
 }
 
 pub struct SessionStore {
-    map: DashMap<String, Arc<Entry>>,
+    map: Arc<DashMap<String, Arc<Entry>>>,
+    /// Open connections (websockets, gRPC streams) by the session id they serve: the TTL
+    /// never evicts a held session, however long the robot pauses. At most one key per
+    /// open connection.
+    held: Arc<DashMap<String, usize>>,
     total_bytes: AtomicUsize,
     evicted: [AtomicU64; 3],
     limits: SessionLimits,
@@ -143,7 +172,8 @@ fn new_session_id() -> String {
 impl SessionStore {
     pub fn new(limits: SessionLimits) -> Self {
         SessionStore {
-            map: DashMap::new(),
+            map: Arc::new(DashMap::new()),
+            held: Arc::new(DashMap::new()),
             total_bytes: AtomicUsize::new(0),
             evicted: Default::default(),
             limits,
@@ -189,7 +219,6 @@ impl SessionStore {
             Arc::new(Entry {
                 id: id.to_string(),
                 session: Arc::new(tokio::sync::Mutex::new(Session::default())),
-                connections: AtomicUsize::new(0),
                 meta: Mutex::new(Meta {
                     bytes: 0,
                     last_used: now,
@@ -292,9 +321,15 @@ impl SessionStore {
     /// Keeps session `id` from the TTL while the returned hold lives (a websocket or a
     /// gRPC stream holds its session for as long as it is open). None if unknown.
     pub fn hold(&self, id: &str) -> Option<SessionHold> {
-        let entry = self.map.get(id)?.value().clone();
-        entry.connections.fetch_add(1, Ordering::SeqCst);
-        Some(SessionHold(entry))
+        if !self.map.contains_key(id) {
+            return None;
+        }
+        *self.held.entry(id.to_string()).or_insert(0) += 1;
+        Some(SessionHold {
+            id: id.to_string(),
+            map: self.map.clone(),
+            held: self.held.clone(),
+        })
     }
 
     /// Removes sessions idle for longer than the TTL that no connection holds; returns
@@ -304,7 +339,7 @@ impl SessionStore {
         let expired: Vec<Arc<Entry>> = self
             .map
             .iter()
-            .filter(|e| e.connections.load(Ordering::SeqCst) == 0)
+            .filter(|e| !self.held.contains_key(e.key()))
             .filter(|e| now.duration_since(e.meta.lock().unwrap().last_used) >= self.limits.ttl)
             .map(|e| e.value().clone())
             .collect();
@@ -337,7 +372,7 @@ impl SessionStore {
                     chunks: e.chunks.load(Ordering::Relaxed),
                     cache_bytes: m.bytes,
                     transport: m.transport,
-                    connected: e.connections.load(Ordering::SeqCst) > 0,
+                    connected: self.held.contains_key(e.key()),
                 }
             })
             .collect();
@@ -509,5 +544,37 @@ mod tests {
         drop(second);
         assert_eq!(s.sweep_expired(), 1);
         assert!(!s.contains("ws"));
+    }
+
+    #[test]
+    fn a_hold_outlives_a_close_or_an_eviction_of_its_session() {
+        let s = SessionStore::new(SessionLimits {
+            ttl: Duration::ZERO,
+            max_cache_bytes: 100,
+            max_sessions: 10,
+        });
+        s.get_or_open("ws").unwrap();
+        let hold = s.hold("ws").unwrap();
+        // Closed (a DELETE) while the connection stays open: its next request opens the
+        // session again, and the TTL leaves that one alone too.
+        assert!(s.close("ws"));
+        s.get_or_open("ws").unwrap();
+        assert_eq!(s.sweep_expired(), 0);
+        assert!(s.list(10)[0].connected);
+        // Evicted for capacity, then opened again: still held.
+        let ws = s.get_or_open("ws").unwrap();
+        s.record(&ws, 80);
+        let other = s.get_or_open("other").unwrap();
+        let busy = other.session.try_lock().unwrap();
+        s.record(&other, 80);
+        assert!(!s.contains("ws"));
+        s.get_or_open("ws").unwrap();
+        drop(busy);
+        assert_eq!(s.sweep_expired(), 1, "only the unheld session expires");
+        assert!(s.contains("ws"));
+        drop(hold);
+        assert_eq!(s.sweep_expired(), 1);
+        assert!(!s.contains("ws"));
+        assert!(s.held.is_empty());
     }
 }
