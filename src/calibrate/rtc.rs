@@ -60,7 +60,7 @@ fn committed(chunk: &Tensor, prompt: &str) -> crate::model::Result<Committed> {
         model,
         model_dim: dim,
         horizon,
-        prompt: prompt.to_string(),
+        prompt: prompt.into(),
         sent_at: Instant::now(),
     })
 }
@@ -103,7 +103,8 @@ pub fn collect_rtc(
                 max_guidance,
                 ..RtcOptions::default()
             };
-            let plan = match rtc::resolve(&opts, Some(&c), &obs.prompt, h, Instant::now())? {
+            let plan = match rtc::resolve(&opts, Some(&c), obs.prompt.as_str(), h, Instant::now())?
+            {
                 Resolution::Plan(p) => p,
                 Resolution::Cold(why) => anyhow::bail!("plan e {e} d {d} s {s}: {}", why.as_str()),
             };

@@ -15,6 +15,7 @@ pub mod lerobot;
 pub mod policy;
 pub mod precision;
 pub mod preprocess;
+pub mod prompt_digest;
 pub mod resize;
 pub mod reuse;
 pub mod robot_io;

@@ -17,6 +17,7 @@ use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::gemma::KvCache;
+use super::prompt_digest::PromptDigest;
 use super::rtc::Committed;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -219,12 +220,22 @@ impl FullReason {
 /// What the cached reference was computed from; any change forces a full chunk.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReuseKey {
-    pub prompt: String,
+    pub prompt: PromptDigest,
     /// Cameras present, in the model's camera order.
     pub cameras: Vec<String>,
     /// The images' sizes as sent (before resizing), (height, width) per camera.
     pub sizes: Vec<(usize, usize)>,
     pub mode: ReuseMode,
+}
+
+impl ReuseKey {
+    /// Bytes the key keeps (its prompt is a fixed-size digest; camera names are the
+    /// model's own).
+    pub fn size_bytes(&self) -> usize {
+        PromptDigest::size_bytes()
+            + self.cameras.iter().map(String::len).sum::<usize>()
+            + self.sizes.len() * std::mem::size_of::<(usize, usize)>()
+    }
 }
 
 /// One ViT layer's cached rows, all [cameras * tokens, width].
@@ -323,9 +334,10 @@ impl ReuseState {
         self.chunks
     }
 
-    /// Exact bytes of the stored tensors.
+    /// Exact bytes of the stored tensors, and of what the key keeps beside them.
     pub fn size_bytes(&self) -> usize {
-        self.cache.as_ref().map_or(0, VitCache::size_bytes)
+        self.key.as_ref().map_or(0, ReuseKey::size_bytes)
+            + self.cache.as_ref().map_or(0, VitCache::size_bytes)
             + self.prefix.as_ref().map_or(0, KvCache::size_bytes)
             + self.committed.as_ref().map_or(0, Committed::size_bytes)
     }
@@ -558,7 +570,12 @@ mod tests {
             ChunkPlan::Full(FullReason::Cold)
         );
         s.store_full(key(), Some(cache(4, 2)));
-        assert_eq!(s.size_bytes(), 2 * 3 * 4 * 2 * 4);
+        assert_eq!(s.size_bytes(), 2 * 3 * 4 * 2 * 4 + key().size_bytes());
+        // The key's prompt counts as its digest, however long the prompt: the cache
+        // holds no copy of it outside the count.
+        let mut long = key();
+        long.prompt = PromptDigest::of(&"x".repeat(8 << 20));
+        assert_eq!(long.size_bytes(), key().size_bytes());
         assert_eq!(s.plan(&key(), Some(&cfg)), ChunkPlan::Reuse);
         assert_eq!(
             s.plan(&key(), None),

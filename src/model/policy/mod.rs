@@ -12,6 +12,7 @@ use super::error::{ModelError, Result};
 use super::expert::{ActionContext, ActionExpert};
 use super::gemma::{Context, GemmaStack, KvCache};
 use super::preprocess::{Observation, Prepared, Preprocessor};
+use super::prompt_digest::PromptDigest;
 use super::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
@@ -389,20 +390,21 @@ impl Policy {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
         }
         let prepared = self.prepare(obs)?;
+        let prompt = PromptDigest::of(obs.prompt);
         let horizon = self.cfg.action_horizon;
         // Resolved before any stage runs, so a bad RTC request costs no model time.
         let rtc = match &opts.rtc {
             Some(r) => Some(rtc::resolve(
                 r,
                 session.committed(),
-                obs.prompt,
+                prompt,
                 horizon,
                 Instant::now(),
             )?),
             None => None,
         };
         let key = ReuseKey {
-            prompt: obs.prompt.to_string(),
+            prompt,
             cameras: prepared.cameras.clone(),
             sizes: prepared.sizes.clone(),
             mode: opts
@@ -463,7 +465,7 @@ impl Policy {
             model: model_actions,
             model_dim: self.cfg.action_dim,
             horizon,
-            prompt: obs.prompt.to_string(),
+            prompt,
             sent_at: Instant::now(),
         });
         session.commit(committed);

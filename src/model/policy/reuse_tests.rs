@@ -4,7 +4,7 @@ use super::tests::{euler10, frame, moved, obs, tiny, STATE};
 use super::*;
 use crate::model::config::Variant;
 use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
-use crate::model::test_util::{max_rel_diff, tiny_committed_bytes as committed};
+use crate::model::test_util::{max_rel_diff, tiny_committed_bytes as committed, tiny_key_bytes};
 
 fn llm(rho: f32, mode: ReuseMode) -> Option<ReuseConfig> {
     Some(ReuseConfig {
@@ -131,7 +131,10 @@ fn prefix_cache_follows_every_refresh_and_is_counted() {
     // The ViT cache plus 2 prefix layers x (K, V) x 1 kv head x 128 image tokens x 32,
     // and the committed chunk.
     let vit = 2 * 3 * 2 * 64 * 32 * 4;
-    assert_eq!(s.size_bytes(), vit + 2 * 2 * 128 * 32 * 4 + committed("go"));
+    assert_eq!(
+        s.size_bytes(),
+        vit + tiny_key_bytes() + 2 * 2 * 128 * 32 * 4 + committed()
+    );
     let step = |s: &mut ReuseState, prompt: &str, reuse: Option<ReuseConfig>| {
         let r = p
             .infer(s, &obs(&frames, 32, &STATE, prompt), &euler10(reuse))
@@ -182,19 +185,19 @@ fn prefix_cache_follows_every_refresh_and_is_counted() {
         step(&mut s, "stop", off),
         (Full, Some(FullReason::Periodic), false)
     );
-    assert_eq!(s.size_bytes(), vit + committed("stop"));
+    assert_eq!(s.size_bytes(), vit + tiny_key_bytes() + committed());
     assert_eq!(step(&mut s, "stop", reuse).0, Reuse);
     // With no prefix kept, this reuse chunk ran the whole prefix and kept it.
     assert_eq!(
         s.size_bytes(),
-        vit + 2 * 2 * 128 * 32 * 4 + committed("stop")
+        vit + tiny_key_bytes() + 2 * 2 * 128 * 32 * 4 + committed()
     );
     assert_eq!(
         step(&mut s, "stop", None),
         (Full, Some(FullReason::ReuseDisabled), false)
     );
     // No cache without reuse; the committed chunk stays for real-time chunking.
-    assert_eq!(s.size_bytes(), committed("stop"));
+    assert_eq!(s.size_bytes(), committed());
 }
 
 #[test]

@@ -246,7 +246,7 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
         ("cold", Some(ColdReason::NoCommittedChunk))
     );
     assert_eq!(f.boundary_jump, None);
-    let bytes = (H * DIM * 2) * 4 + "go".len();
+    let bytes = (H * DIM * 2) * 4 + crate::model::prompt_digest::PromptDigest::size_bytes();
     assert_eq!(
         s.size_bytes(),
         bytes,
@@ -265,7 +265,7 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
         msg.contains("rtc.delay") && msg.contains("H - d = 4"),
         "{msg}"
     );
-    assert_eq!(s.committed().unwrap().prompt, "go");
+    assert_eq!(s.committed().unwrap().prompt, "go".into());
     // Another prompt is another task: cold, not pulled toward the old plan.
     let stop = obs(&frames, 32, &STATE, "stop");
     let f = p

@@ -289,8 +289,10 @@ fn reuse_state_size_is_the_stored_tensors() {
     .unwrap();
     // 2 layers x (K, V, attention output) x 2 cameras x 64 tokens x 32 wide x 4 bytes,
     // and the committed chunk.
-    let committed = crate::model::test_util::tiny_committed_bytes("go");
-    assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4 + committed);
+    // The reuse key keeps the prompt's digest, the cameras and the image sizes.
+    let committed = crate::model::test_util::tiny_committed_bytes();
+    let key = crate::model::test_util::tiny_key_bytes();
+    assert_eq!(s.size_bytes(), 2 * 3 * 2 * 64 * 32 * 4 + key + committed);
 }
 
 #[test]
