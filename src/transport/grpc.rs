@@ -226,6 +226,10 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             full_reason: o.reuse.full_reason.map_or("", |r| r.as_str()).into(),
             prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed as u32,
             prefix_tokens_total: o.reuse.prefix_tokens_total as u32,
+            drift: o.reuse.drift.map(|d| pb::Drift {
+                key_cosine: d.key_cosine,
+                changed_fraction: d.changed_fraction,
+            }),
         }),
         prompt_truncated: o.prompt_truncated,
         rtc: o.rtc.map(|f| pb::RtcFacts {

@@ -79,8 +79,8 @@ pub struct ActBody {
     /// Prefix-LLM token reuse for this request; the server's setting when absent.
     #[serde(default)]
     pub llm_reuse: Option<bool>,
-    /// Real-time chunking against the session's last chunk; off when absent.
-    #[serde(default)]
+    /// Real-time chunking against the session's last chunk; off when absent or null.
+    #[serde(default, deserialize_with = "super::map_only::optional_object")]
     pub rtc: Option<RtcBody>,
 }
 
@@ -226,6 +226,18 @@ pub struct ReuseBody {
     /// Why the chunk ran in full (absent on a reuse chunk).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub full_reason: Option<String>,
+    /// How far the scene moved from the session's cache, measured on every planned
+    /// reuse chunk (absent when none was planned).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift: Option<DriftBody>,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct DriftBody {
+    /// 1 - the mean first-layer key cosine (the worst camera's).
+    pub key_cosine: f32,
+    /// Share of tokens whose key cosine is below the changed threshold.
+    pub changed_fraction: f32,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -309,6 +321,10 @@ impl ActReply {
                 prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed,
                 prefix_tokens_total: o.reuse.prefix_tokens_total,
                 full_reason: o.reuse.full_reason.map(|r| r.as_str().into()),
+                drift: o.reuse.drift.map(|d| DriftBody {
+                    key_cosine: d.key_cosine,
+                    changed_fraction: d.changed_fraction,
+                }),
             },
             prompt_truncated: o.prompt_truncated,
             rtc: o.rtc.as_ref().map(RtcReply::from),

@@ -15,6 +15,7 @@ pub mod grpc;
 mod grpc_codec;
 pub mod http;
 pub mod listener;
+mod map_only;
 pub mod msgpack;
 pub mod openpi;
 mod status;

@@ -61,8 +61,12 @@ class ActResult:
     prompt_truncated: bool
     #: real-time chunking's facts when the request asked for it: ``status`` ("guided",
     #: "measured" or "cold"), ``cold_reason``, ``executed``, ``executed_source``,
-    #: ``delay``, ``delay_source``, ``horizon`` and ``boundary_jump`` (None when cold)
+    #: ``delay``, ``delay_source`` ("request", "estimated" or "clamped"), ``horizon`` and
+    #: ``boundary_jump`` (None when cold)
     rtc: Optional[dict] = None
+    #: the scene's drift from the session's cache on a planned reuse chunk:
+    #: ``key_cosine`` and ``changed_fraction``; None when no reuse chunk was planned
+    drift: Optional[dict] = None
 
 
 def to_hwc_uint8(image: np.ndarray, name: str) -> np.ndarray:
@@ -276,6 +280,14 @@ def _result(r: pb.ActResponse) -> ActResult:
         full_reason=r.reuse.full_reason,
         prompt_truncated=r.prompt_truncated,
         rtc=_rtc_facts(r) if r.HasField("rtc") else None,
+        drift=(
+            {
+                "key_cosine": r.reuse.drift.key_cosine,
+                "changed_fraction": r.reuse.drift.changed_fraction,
+            }
+            if r.reuse.HasField("drift")
+            else None
+        ),
     )
 
 

@@ -161,20 +161,30 @@ class StageTimings(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., vit_ms: _Optional[float] = ..., llm_ms: _Optional[float] = ..., action_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ReuseFacts(_message.Message):
-    __slots__ = ("kind", "tokens_recomputed", "tokens_total", "full_reason", "prefix_tokens_recomputed", "prefix_tokens_total")
+    __slots__ = ("kind", "tokens_recomputed", "tokens_total", "full_reason", "prefix_tokens_recomputed", "prefix_tokens_total", "drift")
     KIND_FIELD_NUMBER: _ClassVar[int]
     TOKENS_RECOMPUTED_FIELD_NUMBER: _ClassVar[int]
     TOKENS_TOTAL_FIELD_NUMBER: _ClassVar[int]
     FULL_REASON_FIELD_NUMBER: _ClassVar[int]
     PREFIX_TOKENS_RECOMPUTED_FIELD_NUMBER: _ClassVar[int]
     PREFIX_TOKENS_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    DRIFT_FIELD_NUMBER: _ClassVar[int]
     kind: ChunkKind
     tokens_recomputed: int
     tokens_total: int
     full_reason: str
     prefix_tokens_recomputed: int
     prefix_tokens_total: int
-    def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ..., prefix_tokens_recomputed: _Optional[int] = ..., prefix_tokens_total: _Optional[int] = ...) -> None: ...
+    drift: Drift
+    def __init__(self, kind: _Optional[_Union[ChunkKind, str]] = ..., tokens_recomputed: _Optional[int] = ..., tokens_total: _Optional[int] = ..., full_reason: _Optional[str] = ..., prefix_tokens_recomputed: _Optional[int] = ..., prefix_tokens_total: _Optional[int] = ..., drift: _Optional[_Union[Drift, _Mapping]] = ...) -> None: ...
+
+class Drift(_message.Message):
+    __slots__ = ("key_cosine", "changed_fraction")
+    KEY_COSINE_FIELD_NUMBER: _ClassVar[int]
+    CHANGED_FRACTION_FIELD_NUMBER: _ClassVar[int]
+    key_cosine: float
+    changed_fraction: float
+    def __init__(self, key_cosine: _Optional[float] = ..., changed_fraction: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc")
