@@ -51,9 +51,58 @@ impl LatencyWindow {
     }
 }
 
+/// One session's Act latencies, as its delay estimate reads them: the window's percentile
+/// over its Acts after the first. The first builds the session's caches from nothing (and
+/// may be the process's first, warming everything up), so at a small window's p90, the
+/// largest sample, it would set every estimate for the next ten Acts; it stands in only
+/// until there is another.
+#[derive(Debug)]
+pub struct SessionLatency {
+    first: Option<Duration>,
+    window: LatencyWindow,
+}
+
+impl Default for SessionLatency {
+    fn default() -> Self {
+        SessionLatency {
+            first: None,
+            window: LatencyWindow::new(SESSION_LATENCY_WINDOW, LATENCY_QUANTILE),
+        }
+    }
+}
+
+impl SessionLatency {
+    pub fn record(&mut self, latency: Duration) {
+        match self.first {
+            None => self.first = Some(latency),
+            Some(_) => self.window.record(latency),
+        }
+    }
+
+    /// None before the session's first Act.
+    pub fn estimate(&self) -> Option<Duration> {
+        self.window.estimate().or(self.first)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_sessions_first_act_stands_in_only_until_there_is_another() {
+        let mut s = SessionLatency::default();
+        assert_eq!(s.estimate(), None);
+        s.record(ms(900));
+        assert_eq!(s.estimate(), Some(ms(900)));
+        s.record(ms(20));
+        assert_eq!(s.estimate(), Some(ms(20)));
+        for i in 1..=20 {
+            s.record(ms(i));
+        }
+        // The last 16 (5 to 20 ms): nearest rank 15.
+        assert_eq!(s.estimate(), Some(ms(19)));
+    }
 
     fn ms(n: u64) -> Duration {
         Duration::from_millis(n)

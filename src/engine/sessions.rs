@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::error::EngineError;
-use super::latency::{LatencyWindow, LATENCY_QUANTILE, SESSION_LATENCY_WINDOW};
+use super::latency::SessionLatency;
 use crate::model::ReuseState;
 
 /// Longest session id a client may choose.
@@ -57,19 +57,10 @@ impl EvictionReason {
 
 /// What a request holds while it runs: the session's reuse state, and its recent Act
 /// latencies for real-time chunking's delay estimate.
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub struct Session {
     pub state: ReuseState,
-    pub latency: LatencyWindow,
-}
-
-impl Default for Session {
-    fn default() -> Self {
-        Session {
-            state: ReuseState::default(),
-            latency: LatencyWindow::new(SESSION_LATENCY_WINDOW, LATENCY_QUANTILE),
-        }
-    }
+    pub latency: SessionLatency,
 }
 
 #[derive(Debug)]

@@ -150,9 +150,10 @@ impl Committed {
 pub enum Source {
     Request,
     Estimated,
-    /// The server's estimate was more than the chunk can overlap (d > H - d, or past the
-    /// requested execution horizon), so the largest delay that fits was used instead: the
-    /// robot will likely reach the end of the guided prefix before the chunk arrives.
+    /// The server's estimate was more than the chunk can overlap (d > H - d, past the
+    /// requested execution horizon, or past the committed chunk's end), so the largest
+    /// delay that fits was used instead: the robot will likely reach the end of the
+    /// guided prefix before the chunk arrives.
     Clamped,
 }
 
@@ -275,8 +276,9 @@ fn actions_in(time: Duration, hz: f32) -> usize {
 /// Errors name the field the client sent: an invalid rate, a count past the chunk, a
 /// requested d > H - d, or a requested horizon outside [max(d, 1), H - d]. A number the
 /// server estimates never makes an error: an estimated delay past what the chunk can
-/// overlap is clamped (and says so, [`Source::Clamped`]), and a committed chunk the
-/// robot will have run out of before this one arrives (e + d > H) makes a cold chunk.
+/// overlap (d > H - d, past the requested s, or past the committed chunk's end) is
+/// clamped to the largest that fits, and says so ([`Source::Clamped`]). A requested d
+/// the robot runs out of the committed chunk within (e + d > H) makes a cold chunk.
 pub fn resolve(
     opts: &RtcOptions,
     committed: Option<&Committed>,
@@ -380,11 +382,13 @@ pub fn resolve(
                 )
             })?;
             let d = actions_in(latency, hz);
-            // The largest d with d <= s <= H - d.
+            // The largest d with d <= s <= H - d, within what is left of the committed
+            // chunk (e + d <= H).
             let fits = match opts.horizon {
                 Some(s) => s.min(h - s),
                 None => h / 2,
-            };
+            }
+            .min(h - executed);
             match d > fits {
                 true => (fits, Source::Clamped),
                 false => (d, Source::Estimated),
@@ -392,8 +396,8 @@ pub fn resolve(
         }
     };
     if executed + delay > h {
-        // The robot runs out of the committed chunk before this one arrives: nothing of
-        // it is left to overlap.
+        // The client's own numbers say the robot runs out of the committed chunk before
+        // this one arrives: nothing of it is left to overlap.
         return Ok(Resolution::Cold(ColdReason::CommittedChunkExhausted));
     }
     let s = check_overlap(delay, delay_source)?;

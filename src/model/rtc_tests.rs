@@ -192,7 +192,8 @@ fn no_guided_chunk_without_an_overlap_or_a_horizon() {
     // e + d = H still overlaps on the last committed action.
     let p = plan(resolve(&given(6, 4, None), Some(&c), "go", 10, now).unwrap());
     assert!(p.weights[..4].iter().all(|&w| w == 1.0), "{:?}", p.weights);
-    // An estimated e past the chunk's end with the delay is cold too, not an error.
+    // An estimated d past the committed chunk's end is clamped to it (e = 9 of 10 here,
+    // and 60 ms at 50 Hz would be 3 actions), not an error and not cold.
     let mut old = committed(10, "go");
     old.sent_at = now - Duration::from_millis(170);
     let o = RtcOptions {
@@ -200,8 +201,11 @@ fn no_guided_chunk_without_an_overlap_or_a_horizon() {
         latency: Some(Duration::from_millis(60)),
         ..RtcOptions::default()
     };
-    let r = resolve(&o, Some(&old), "go", 10, now).unwrap();
-    assert_eq!(r, Resolution::Cold(ColdReason::CommittedChunkExhausted));
+    let p = plan(resolve(&o, Some(&old), "go", 10, now).unwrap());
+    assert_eq!(
+        (p.executed, p.delay, p.delay_source),
+        (9, 1, Source::Clamped)
+    );
     // A zero horizon would weigh nothing and be reported guided: refused, as is one past
     // the chunk, even on a session's first (cold) chunk.
     for (s, d) in [(0, 0), (0, 2), (11, 0)] {
