@@ -1,5 +1,5 @@
 //! A bounded soak: 16 sessions over the openpi websocket, HTTP and gRPC for 20 s on the
-//! `tiny` model. No request may fail, every session's chunk indices run 0, 1, 2, … with
+//! `tiny` model, beside a client sending hostile msgpack bodies. No request may fail, every session's chunk indices run 0, 1, 2, … with
 //! no gap or restart, and the process's resident memory may grow by at most
 //! `RSS_GROWTH_BOUND` over the soak and `RSS_STEADY_BOUND` over its last three quarters,
 //! once every session has its cache (its own test binary, so the memory is this test's).
@@ -58,6 +58,45 @@ fn http_session(base: String, id: String, until: Instant) -> Vec<u64> {
         chunks.push(v["chunk_index"].as_u64().unwrap());
     }
     chunks
+}
+
+/// A hostile msgpack body beside the robots: one 600 KB key over a map of 4,000 short
+/// keys. Each must be refused with a short error, at the cost of its own bytes (spelling
+/// out every leaf's path would take 2.4 GB a body). Returns how many were sent.
+fn long_key_attacker(base: String, until: Instant) -> usize {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let mut leaves = Vec::new();
+    for i in 0..4000u32 {
+        let k = format!("{i:x}");
+        leaves.push(0xa0 | k.len() as u8);
+        leaves.extend(k.as_bytes());
+        leaves.push(0xc0);
+    }
+    let long = vec![b'k'; 600_000];
+    let mut body = vec![0x81, 0xdb];
+    body.extend((long.len() as u32).to_be_bytes());
+    body.extend(&long);
+    body.push(0xde);
+    body.extend(4000u16.to_be_bytes());
+    body.extend(&leaves);
+    let url = format!("{base}/v1/sessions/attacker/act");
+    let mut sent = 0;
+    while Instant::now() < until {
+        let mut r = agent
+            .post(&url)
+            .header("content-type", "application/msgpack")
+            .send(&body[..])
+            .unwrap();
+        let text = r.body_mut().read_to_string().unwrap();
+        assert_eq!(r.status().as_u16(), 400, "{}", &text[..text.len().min(200)]);
+        assert!(text.len() < 4096, "a {} byte error", text.len());
+        sent += 1;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    sent
 }
 
 async fn grpc_session(addr: String, id: String, until: Instant) -> Vec<u64> {
@@ -122,6 +161,8 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
             std::thread::spawn(move || http_session(base, id, until))
         })
         .collect();
+    let base = s.base();
+    let attacker = std::thread::spawn(move || long_key_attacker(base, until));
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -155,11 +196,13 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
         requests += chunks.len();
         contiguous(&format!("ws-{i}"), chunks);
     }
+    let attacks = attacker.join().unwrap();
+    assert!(attacks > 10, "only {attacks} hostile bodies sent");
     let after = rss();
     let steady = steady.join().unwrap();
     eprintln!(
-        "soak: {requests} requests in {SOAK:?} over 16 sessions; RSS {} MB before, {} MB a \
-         quarter in, {} MB after",
+        "soak: {requests} requests in {SOAK:?} over 16 sessions beside {attacks} hostile \
+         bodies; RSS {} MB before, {} MB a quarter in, {} MB after",
         before >> 20,
         steady >> 20,
         after >> 20

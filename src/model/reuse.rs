@@ -342,6 +342,11 @@ impl ReuseState {
             + self.committed.as_ref().map_or(0, Committed::size_bytes)
     }
 
+    /// What the cached reference was computed from (None without a cache).
+    pub fn key(&self) -> Option<&ReuseKey> {
+        self.key.as_ref()
+    }
+
     /// The chunk this session last returned.
     pub fn committed(&self) -> Option<&Committed> {
         self.committed.as_ref()

@@ -77,11 +77,13 @@ pub fn two_chunks(policy: &Policy, opts: &InferOptions) -> Vec<Chunk> {
             let out = policy
                 .infer(&mut state, &obs.view().unwrap(), opts)
                 .unwrap();
+            // The tensors alone: the committed chunk stays f32 and the key is no tensor.
             let committed = state.committed().map_or(0, |c| c.size_bytes());
+            let key = state.key().map_or(0, |k| k.size_bytes());
             Chunk {
                 actions: Tensor::new(out.actions.as_slice(), &Device::Cpu).unwrap(),
                 tokens: out.image_tokens.to_dtype(DType::F32).unwrap(),
-                cache_bytes: state.size_bytes() - committed,
+                cache_bytes: state.size_bytes() - committed - key,
             }
         })
         .collect()
