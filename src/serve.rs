@@ -77,7 +77,9 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_QUEUE_DEPTH", default_value_t = 64)]
     pub queue_depth: usize,
     /// Largest HTTP body, gRPC message or websocket frame accepted (bytes); larger ones
-    /// are refused with 413 / RESOURCE_EXHAUSTED / an error frame.
+    /// are refused with 413 / RESOURCE_EXHAUSTED / an error frame (an HTTP body at once
+    /// from its content-length). Also what the bodies being received on one connection
+    /// (HTTP/2 streams) may buffer together.
     #[arg(long, env = "VLA_MAX_REQUEST_BYTES", default_value_t = 16 << 20)]
     pub max_request_bytes: usize,
     /// Decoded bytes of one request's images together, at most (RGB8: 3 per pixel);
@@ -109,8 +111,16 @@ pub struct ServeArgs {
     /// gRPC stream or websocket exchange in progress is never cut. Fractions allowed.
     #[arg(long, env = "VLA_IDLE_TIMEOUT_SECS", default_value = "60", value_parser = positive_secs)]
     pub idle_timeout_secs: Duration,
+    /// Seconds a request body has to arrive whole once its head is in (a gRPC stream's
+    /// message, once its first byte is in; between messages a stream may pause). A body
+    /// still short of it then is answered 408 (the HTTP/1 connection closed) or
+    /// DEADLINE_EXCEEDED, and what it buffered is freed. Fractions allowed.
+    #[arg(long, env = "VLA_BODY_READ_TIMEOUT_SECS", default_value = "30", value_parser = positive_secs)]
+    pub body_read_timeout_secs: Duration,
     /// Open connections at most on each listener (HTTP, gRPC). At the cap a new connection
-    /// closes the one idle the longest; when none is idle it is itself closed at once.
+    /// closes the one idle the longest (a connection whose requests all wait on the
+    /// client, a body still coming or a stream between messages, counts as idle after
+    /// those with none); when none is idle it is itself closed at once.
     /// Lowered at start to fit the open-file limit.
     #[arg(long, env = "VLA_MAX_CONNECTIONS", default_value_t = 1024,
           value_parser = clap::value_parser!(u32).range(1..))]
@@ -202,6 +212,8 @@ impl ServeArgs {
         ConnLimits {
             header_read_timeout: self.header_read_timeout_secs,
             idle_timeout: self.idle_timeout_secs,
+            body_read_timeout: self.body_read_timeout_secs,
+            max_body_bytes: self.max_request_bytes,
             max_connections: self.max_connections as usize,
         }
     }
@@ -438,6 +450,8 @@ mod tests {
         let limits = |max_connections| ConnLimits {
             header_read_timeout: Duration::from_secs(10),
             idle_timeout: Duration::from_secs(60),
+            body_read_timeout: Duration::from_secs(30),
+            max_body_bytes: 16 << 20,
             max_connections,
         };
         let fit = |cap, files| fit_open_files(limits(cap), files).max_connections;

@@ -273,7 +273,7 @@ fn at_the_cap_the_longest_idle_connection_makes_room_for_a_good_request() {
 #[test]
 fn at_the_cap_with_every_connection_busy_a_new_one_is_closed_at_once() {
     let s = TestServer::start(&["--max-connections", "2", "--max-request-bytes", "1000000"]);
-    let (http, grpc) = (s.http, s.grpc);
+    let http = s.http;
     rt().block_on(async {
         // Two open websockets: busy, never evicted.
         let url = format!("ws://{http}/");
@@ -316,33 +316,6 @@ fn at_the_cap_with_every_connection_busy_a_new_one_is_closed_at_once() {
                 break;
             }
             assert!(Instant::now() < until, "the slot never came back");
-            tokio::time::sleep(POLL).await;
-        }
-
-        // gRPC: two connections, each with a stream open.
-        let mut streams = Vec::new();
-        for _ in 0..2 {
-            let mut c = PolicyServiceClient::connect(format!("http://{grpc}"))
-                .await
-                .unwrap();
-            let (tx, rx) = tokio::sync::mpsc::channel(1);
-            let stream = c
-                .stream_act(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await
-                .unwrap();
-            streams.push((c, tx, stream));
-        }
-        let sent = Instant::now();
-        assert!(!grpc_serving(grpc).await, "a third connection is refused");
-        assert!(
-            sent.elapsed() < Duration::from_secs(2),
-            "{:?}",
-            sent.elapsed()
-        );
-        drop(streams);
-        let until = Instant::now() + PATIENCE;
-        while !grpc_serving(grpc).await {
-            assert!(Instant::now() < until, "the gRPC slots never came back");
             tokio::time::sleep(POLL).await;
         }
     });
@@ -542,5 +515,267 @@ fn a_grpc_channel_closed_for_idleness_reconnects_on_its_next_call() {
         tokio::time::sleep(idle * 4).await;
         let again = c.act(act("idle", None)).await;
         assert_eq!(again.unwrap().into_inner().chunk_index, 1);
+    });
+}
+
+/// Reads until the server closes `stream`: what it sent (nothing for a reset or a
+/// close without an answer). Panics if it is still open after `PATIENCE`.
+async fn read_until_closed(stream: &mut TcpStream) -> String {
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    let until = tokio::time::Instant::now() + PATIENCE;
+    loop {
+        match tokio::time::timeout_at(until, stream.read(&mut buf)).await {
+            Err(_) => panic!("still open: {:?}", String::from_utf8_lossy(&got)),
+            Ok(Ok(0)) | Ok(Err(_)) => return String::from_utf8_lossy(&got).into_owned(),
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+        }
+    }
+}
+
+/// A JSON Act head announcing `len` body bytes.
+fn act_head(len: usize) -> String {
+    format!(
+        "POST /v1/sessions/s/act HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\n\
+         Content-Length: {len}\r\n\r\n"
+    )
+}
+
+#[test]
+fn stalled_request_bodies_make_room_at_the_cap_and_are_cut_at_the_body_read_timeout() {
+    let timeout = Duration::from_millis(1500);
+    let s = TestServer::start(&[
+        "--max-connections",
+        "4",
+        "--body-read-timeout-secs",
+        "1.5",
+        "--idle-timeout-secs",
+        "60",
+        "--header-read-timeout-secs",
+        "60",
+    ]);
+    let http = s.http;
+    rt().block_on(async {
+        // Four bodies begun and never finished fill the cap.
+        let began = Instant::now();
+        let mut stalled = Vec::new();
+        for _ in 0..4 {
+            let mut c = TcpStream::connect(http).await.unwrap();
+            c.write_all(format!("{}{{\"images\"", act_head(1000)).as_bytes())
+                .await
+                .unwrap();
+            stalled.push(c);
+        }
+        // They wait on their clients, not the server: a new client closes one for room.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let mut fresh = TcpStream::connect(http).await.unwrap();
+        assert_eq!(request(&mut fresh, "/healthz").await, "HTTP/1.1 200 OK");
+        // The others are answered 408 at the timeout, and their connections closed.
+        let mut answers = Vec::new();
+        for c in &mut stalled {
+            answers.push(read_until_closed(c).await);
+        }
+        let late = began.elapsed();
+        assert_eq!(
+            answers.iter().filter(|a| a.is_empty()).count(),
+            1,
+            "{answers:?}"
+        );
+        for a in answers.iter().filter(|a| !a.is_empty()) {
+            assert!(a.starts_with("HTTP/1.1 408"), "{a}");
+            assert!(a.contains("not received in full within 1.5s"), "{a}");
+        }
+        assert!(late >= timeout - Duration::from_millis(100), "{late:?}");
+        // A body that arrives whole, slowly, inside the timeout is served (400: the
+        // JSON is not an Act, but it was read).
+        let mut slow = TcpStream::connect(http).await.unwrap();
+        slow.write_all(act_head(8).as_bytes()).await.unwrap();
+        for part in ["{\"im", "ages", "\":1}"] {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            slow.write_all(part.as_bytes()).await.unwrap();
+        }
+        assert_eq!(read_response(&mut slow).await, "HTTP/1.1 400 Bad Request");
+        assert_eq!(request(&mut fresh, "/healthz").await, "HTTP/1.1 200 OK");
+    });
+}
+
+#[test]
+fn a_content_length_over_the_cap_is_refused_before_the_body_is_sent() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let mut c = TcpStream::connect(s.http).await.unwrap();
+        // 300 MiB announced; not a byte of it sent.
+        c.write_all(act_head(300 << 20).as_bytes()).await.unwrap();
+        let answer = read_until_closed(&mut c).await;
+        assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+        assert!(
+            answer.contains("314572800 bytes is over the 200000-byte limit"),
+            "{answer}"
+        );
+    });
+}
+
+type Chunks =
+    tokio::sync::mpsc::Sender<Result<hyper::body::Frame<Bytes>, std::convert::Infallible>>;
+type StreamedBody = http_body_util::StreamBody<
+    tokio_stream::wrappers::ReceiverStream<
+        Result<hyper::body::Frame<Bytes>, std::convert::Infallible>,
+    >,
+>;
+
+/// An HTTP/2 (prior knowledge) connection whose request bodies are sent chunk by chunk.
+async fn h2_streaming(addr: SocketAddr) -> hyper::client::conn::http2::SendRequest<StreamedBody> {
+    let tcp = TcpStream::connect(addr).await.unwrap();
+    let (send, conn) =
+        hyper::client::conn::http2::handshake(TokioExecutor::new(), TokioIo::new(tcp))
+            .await
+            .unwrap();
+    tokio::spawn(conn);
+    send
+}
+
+fn streamed() -> (Chunks, StreamedBody) {
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let body = http_body_util::StreamBody::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+    (tx, body)
+}
+
+async fn send_chunk(tx: &Chunks, bytes: Vec<u8>) {
+    let _ = tx
+        .send(Ok(hyper::body::Frame::data(Bytes::from(bytes))))
+        .await;
+}
+
+#[test]
+fn one_http2_connection_buffers_no_more_than_the_request_cap_across_its_streams() {
+    let s = TestServer::start(&["--max-request-bytes", "100000"]);
+    let http = s.http;
+    rt().block_on(async {
+        let mut send = h2_streaming(http).await;
+        // Two bodies of 90 kB each (under the cap alone), 60 kB of each sent and held.
+        let mut held = Vec::new();
+        let mut answers = Vec::new();
+        for _ in 0..2 {
+            let (tx, body) = streamed();
+            let req = hyper::Request::post(format!("http://{http}/v1/sessions/h2/act"))
+                .header("content-type", "application/json")
+                .header("content-length", "90000")
+                .body(body)
+                .unwrap();
+            send.ready().await.unwrap();
+            answers.push(tokio::spawn(send.send_request(req)));
+            send_chunk(&tx, vec![b' '; 60_000]).await;
+            held.push(tx);
+        }
+        // Together they are over the cap: one is refused at once, not at the timeout.
+        let (first, second) = (answers.remove(0), answers.remove(0));
+        let refused = tokio::select! {
+            r = first => r,
+            r = second => r,
+            _ = tokio::time::sleep(PATIENCE) => panic!("both bodies still buffered"),
+        };
+        let res = refused.unwrap().unwrap();
+        assert_eq!(res.status(), 413);
+        let body = res.into_body().collect().await.unwrap().to_bytes();
+        let text = String::from_utf8_lossy(&body);
+        assert!(text.contains("together exceed 100000 bytes"), "{text}");
+        // The connection still serves.
+        let (tx, body) = streamed();
+        drop(tx);
+        let req = hyper::Request::get(format!("http://{http}/healthz"))
+            .body(body)
+            .unwrap();
+        send.ready().await.unwrap();
+        assert_eq!(send.send_request(req).await.unwrap().status(), 200);
+        drop(held);
+    });
+}
+
+/// Opens a StreamAct on a raw HTTP/2 connection to `addr` whose request body is sent
+/// chunk by chunk: the response's headers arrive at once, its trailers at the end.
+async fn raw_stream_act(
+    send: &mut hyper::client::conn::http2::SendRequest<StreamedBody>,
+    addr: SocketAddr,
+) -> (Chunks, hyper::Response<hyper::body::Incoming>) {
+    let (tx, body) = streamed();
+    let req = hyper::Request::post(format!("http://{addr}/vla.v1.PolicyService/StreamAct"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(body)
+        .unwrap();
+    send.ready().await.unwrap();
+    let res = send.send_request(req).await.unwrap();
+    assert_eq!(res.status(), 200);
+    (tx, res)
+}
+
+/// The grpc-status a stream ended with (in its trailers), within `PATIENCE`.
+async fn stream_status(res: hyper::Response<hyper::body::Incoming>) -> Option<String> {
+    let body = tokio::time::timeout(PATIENCE, res.into_body().collect()).await;
+    let body = body.expect("the stream ended").ok()?;
+    let trailers = body.trailers()?;
+    Some(trailers["grpc-status"].to_str().unwrap().to_string())
+}
+
+#[test]
+fn grpc_streams_cut_a_stalled_message_and_yield_to_new_clients_between_messages() {
+    let s = TestServer::start(&[
+        "--max-connections",
+        "2",
+        "--body-read-timeout-secs",
+        "0.5",
+        "--idle-timeout-secs",
+        "60",
+    ]);
+    let grpc = s.grpc;
+    rt().block_on(async {
+        // A message begun (its prefix says 100 bytes, 10 came) and never finished: the
+        // stream ends DEADLINE_EXCEEDED.
+        let mut send = h2_streaming(grpc).await;
+        let (tx, res) = raw_stream_act(&mut send, grpc).await;
+        let began = Instant::now();
+        let mut partial = vec![0, 0, 0, 0, 100];
+        partial.extend([0u8; 10]);
+        send_chunk(&tx, partial).await;
+        let code = (tonic::Code::DeadlineExceeded as i32).to_string();
+        assert_eq!(stream_status(res).await.as_deref(), Some(code.as_str()));
+        assert!(
+            began.elapsed() >= Duration::from_millis(400),
+            "{:?}",
+            began.elapsed()
+        );
+        drop((tx, send));
+
+        // Two connections, each with a stream open and no message in progress, fill the
+        // cap. A robot may pause that long between messages, so neither is timed out;
+        // but they wait on their clients, so a new client closes one to get in.
+        let mut streams = Vec::new();
+        for _ in 0..2 {
+            let mut c = PolicyServiceClient::connect(format!("http://{grpc}"))
+                .await
+                .unwrap();
+            let (tx, rx) = tokio::sync::mpsc::channel(1);
+            let stream = c
+                .stream_act(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .unwrap()
+                .into_inner();
+            streams.push((c, tx, stream));
+        }
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        assert!(grpc_serving(grpc).await, "a new gRPC client is served");
+        let mut ended = 0;
+        for (_, tx, stream) in &mut streams {
+            // The one still open serves a message; the closed one fails.
+            if tx.send(act("paused", None)).await.is_err() {
+                ended += 1;
+                continue;
+            }
+            match tokio::time::timeout(PATIENCE, stream.message()).await {
+                Ok(Ok(Some(r))) => assert_eq!(r.chunk_index, 0),
+                _ => ended += 1,
+            }
+        }
+        assert_eq!(ended, 1, "one stream made room");
     });
 }

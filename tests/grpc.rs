@@ -361,12 +361,24 @@ async fn raw_call(
     msg: &impl prost::Message,
     timeout: Option<&str>,
 ) -> (String, Vec<u8>) {
-    use http_body_util::BodyExt;
-    use tower::ServiceExt;
     let payload = msg.encode_to_vec();
     let mut body = vec![0u8];
     body.extend((payload.len() as u32).to_be_bytes());
     body.extend(payload);
+    let (status, _, data) = raw_body_call(router, path, body, timeout).await;
+    (status, data)
+}
+
+/// A call of `body` as sent, framing and all: (grpc-status, grpc-message, the response's
+/// first message).
+async fn raw_body_call(
+    router: axum::Router,
+    path: &str,
+    body: Vec<u8>,
+    timeout: Option<&str>,
+) -> (String, String, Vec<u8>) {
+    use http_body_util::BodyExt;
+    use tower::ServiceExt;
     let mut req = axum::http::Request::post(path)
         .header("content-type", "application/grpc")
         .header("te", "trailers");
@@ -377,22 +389,99 @@ async fn raw_call(
         .oneshot(req.body(axum::body::Body::from(body)).unwrap())
         .await
         .unwrap();
-    let header_status = resp
-        .headers()
-        .get("grpc-status")
-        .map(|v| v.to_str().unwrap().to_string());
+    let header = |h: &axum::http::HeaderMap, name: &str| {
+        h.get(name).map(|v| v.to_str().unwrap().to_string())
+    };
+    let (header_status, header_message) = (
+        header(resp.headers(), "grpc-status"),
+        header(resp.headers(), "grpc-message"),
+    );
     let collected = resp.into_body().collect().await.unwrap();
-    let trailer_status = collected
-        .trailers()
-        .and_then(|t| t.get("grpc-status"))
-        .map(|v| v.to_str().unwrap().to_string());
+    let trailers = collected.trailers().cloned().unwrap_or_default();
     let bytes = collected.to_bytes().to_vec();
     let data = if bytes.len() > 5 {
         bytes[5..].to_vec()
     } else {
         Vec::new()
     };
-    (header_status.or(trailer_status).unwrap_or_default(), data)
+    let status = header_status.or(header(&trailers, "grpc-status"));
+    let message = header_message.or(header(&trailers, "grpc-message"));
+    (
+        status.unwrap_or_default(),
+        percent_decoded(&message.unwrap_or_default()),
+        data,
+    )
+}
+
+/// A `grpc-message` as written (percent-encoded, as the gRPC spec has it).
+fn percent_decoded(s: &str) -> String {
+    let mut out = Vec::new();
+    let mut bytes = s.bytes();
+    while let Some(b) = bytes.next() {
+        if b != b'%' {
+            out.push(b);
+            continue;
+        }
+        let hex: String = bytes.by_ref().take(2).map(char::from).collect();
+        out.push(u8::from_str_radix(&hex, 16).expect("a %XX escape"));
+    }
+    String::from_utf8(out).unwrap()
+}
+
+#[test]
+fn malformed_framing_is_refused_as_bad_input_and_counted() {
+    let args = common::args(&[]);
+    let engine = args.engine().unwrap();
+    let app = args.app_state(engine).unwrap();
+    let (_, health) = tonic_health::server::health_reporter();
+    let router = vla_serve::transport::grpc::router(app.clone(), health);
+    let invalid = (Code::InvalidArgument as i32).to_string();
+    let cases: [(&[u8], &str, &str); 4] = [
+        (&[2, 0, 0, 0, 1, 0], invalid.as_str(), "compressed flag 2"),
+        (
+            &[0, 0, 0, 0, 100, 1, 2, 3],
+            &invalid,
+            "97 bytes short of a 100-byte message",
+        ),
+        (&[0, 0], &invalid, "2 bytes into a 5-byte message prefix"),
+        // The gRPC compression spec's code for a compressed flag on a call that
+        // declares no grpc-encoding.
+        (&[1, 0, 0, 0, 1, 0], "13", "no grpc-encoding"),
+    ];
+    let counted = || {
+        let text = app.metrics.render(&app.engine);
+        let series = "vla_requests_total{transport=\"grpc\",outcome=\"invalid\"}";
+        text.lines()
+            .find(|l| l.starts_with(series))
+            .map_or(0.0, |l| l.rsplit(' ').next().unwrap().parse().unwrap())
+    };
+    rt().block_on(async {
+        for path in [
+            "/vla.v1.PolicyService/Act",
+            "/vla.v1.PolicyService/StreamAct",
+        ] {
+            for (body, code, needle) in cases {
+                let before = counted();
+                let (status, message, _) =
+                    raw_body_call(router.clone(), path, body.to_vec(), None).await;
+                assert_eq!(status, code, "{path} {body:?}: {message}");
+                assert!(
+                    message.contains(needle),
+                    "{path}: {needle:?} not in {message:?}"
+                );
+                assert_eq!(counted(), before + 1.0, "{path} {body:?} counted once");
+            }
+        }
+        // A message that is not protobuf is counted too; a good one still works.
+        let before = counted();
+        let path = "/vla.v1.PolicyService/Act";
+        let (status, _) = raw_call(router.clone(), path, &Garbage, None).await;
+        assert_eq!(status, invalid);
+        assert_eq!(counted(), before + 1.0);
+        let (status, _) = raw_call(router, path, &act("framing", 2), None).await;
+        assert_eq!(status, "0");
+        assert_eq!(counted(), before + 1.0);
+    });
 }
 
 #[test]

@@ -448,3 +448,42 @@ fn png_and_jpeg_images_are_decoded() {
         "{reply}"
     );
 }
+
+#[test]
+fn bodies_must_be_json_or_msgpack_so_web_pages_cannot_post_them() {
+    let s = start(&[]);
+    let act = format!("{}/v1/sessions/ct/act", s.base());
+    let body = observation(3).to_string();
+    let send = |ct: Option<&str>| {
+        let mut req = agent().post(&act);
+        if let Some(ct) = ct {
+            req = req.header("content-type", ct);
+        }
+        let mut r = req.send(&body).unwrap();
+        let text = r.body_mut().read_to_string().unwrap();
+        (r.status().as_u16(), text)
+    };
+    // What a page may send cross-origin without the browser asking the server first.
+    for ct in [
+        "text/plain",
+        "text/plain;charset=UTF-8",
+        "application/x-www-form-urlencoded",
+        "multipart/form-data; boundary=x",
+    ] {
+        let (status, text) = send(Some(ct));
+        assert_eq!(status, 415, "{ct}: {text}");
+        let error: Value = serde_json::from_str(&text).unwrap();
+        assert!(error["error"].as_str().unwrap().contains(ct), "{text}");
+    }
+    let (status, text) = send(None);
+    assert_eq!(status, 415, "{text}");
+    assert!(text.contains("needs a content-type"), "{text}");
+    // The documented types are served, parameters and case aside.
+    assert_eq!(send(Some("application/json")).0, 200);
+    assert_eq!(send(Some("Application/JSON; charset=utf-8")).0, 200);
+    // Bodiless calls need no type.
+    let r = agent()
+        .post(&format!("{}/v1/sessions", s.base()))
+        .send_empty();
+    assert_eq!(r.unwrap().status().as_u16(), 201);
+}

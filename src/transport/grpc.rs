@@ -1,17 +1,20 @@
 //! The gRPC API (`proto/vla/v1/policy.proto`), with the standard health service and
 //! server reflection. Served through axum, so one middleware stack handles the API key,
-//! deadlines (`grpc-timeout`) and the size cap's status code.
+//! deadlines (`grpc-timeout`), the request framing check and the size cap's status code.
 
 use axum::extract::{Request, State};
 use axum::middleware::{self, Next};
 use axum::response::Response;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
 use super::act::{serve_act, Call};
 use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
+use super::grpc_codec::FramedBody;
 use super::{auth, ms, AppState};
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
 use crate::metrics::Transport;
@@ -47,6 +50,22 @@ impl From<EngineError> for Status {
 #[derive(Debug, Clone, Copy)]
 struct Deadline(Instant);
 
+/// Whether an Act or StreamAct call's refusal before the engine (bad framing, a message
+/// that does not parse or is over the cap, a body not received in time) is counted in
+/// `vla_requests_total` yet: each is counted once, as `invalid`. A unary Act that
+/// reaches its handler is counted there, with the engine's outcome.
+#[derive(Clone, Default)]
+struct Counted(Arc<AtomicBool>);
+
+impl Counted {
+    fn reject(&self, app: &AppState, status: &Status) {
+        if !self.0.swap(true, Ordering::AcqRel) {
+            let e = invalid("body", status.message());
+            app.metrics.record_rejected(Transport::Grpc, &e);
+        }
+    }
+}
+
 /// `grpc-timeout`: at most 8 digits and a unit (H, M, S, m, u, n).
 fn parse_timeout(v: &str) -> Option<Duration> {
     if v.len() < 2 || v.len() > 9 {
@@ -69,10 +88,11 @@ const SERVICE_PREFIX: &str = "/vla.v1.PolicyService/";
 /// Server reflection, v1 and v1alpha.
 const REFLECTION_PREFIX: &str = "/grpc.reflection.";
 
-/// API key on the policy service and reflection (health stays open), the deadline, and
+/// API key on the policy service and reflection (health stays open), the deadline, the
+/// request body's framing (INVALID_ARGUMENT rather than tonic's INTERNAL), and
 /// RESOURCE_EXHAUSTED for a message over the size cap (tonic says OUT_OF_RANGE; this
 /// service sends OUT_OF_RANGE for nothing else).
-async fn middleware(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
+async fn middleware(State(app): State<AppState>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
     // Reflection describes the API, so it needs the key too; health stays open for probes.
     let guarded = path.starts_with(SERVICE_PREFIX) || path.starts_with(REFLECTION_PREFIX);
@@ -90,13 +110,41 @@ async fn middleware(State(app): State<AppState>, mut req: Request, next: Next) -
         .get("grpc-timeout")
         .and_then(|v| v.to_str().ok())
         .and_then(parse_timeout);
+    let unary_act = path == "/vla.v1.PolicyService/Act";
+    let act = unary_act || path == "/vla.v1.PolicyService/StreamAct";
+    let counted = Counted::default();
+    let mut req = {
+        let (app, counted) = (app.clone(), counted.clone());
+        req.map(move |body| {
+            axum::body::Body::new(FramedBody::new(body, move |status: &Status| {
+                if act {
+                    counted.reject(&app, status);
+                }
+            }))
+        })
+    };
     if let Some(t) = timeout {
         req.extensions_mut().insert(Deadline(Instant::now() + t));
     }
+    if act {
+        req.extensions_mut().insert(counted.clone());
+    }
     let mut resp = next.run(req).await;
-    if resp.headers().get("grpc-status").is_some_and(|s| s == "11") {
+    let status = resp.headers().get("grpc-status").cloned();
+    if status.as_ref().is_some_and(|s| s == "11") {
         resp.headers_mut()
             .insert("grpc-status", (Code::ResourceExhausted as i32).into());
+    }
+    // A unary Act answered with an error status in its headers without its handler
+    // having run: its message was refused while being read.
+    if let Some(code) = status.filter(|s| unary_act && s != "0") {
+        let code = code.to_str().ok().and_then(|c| c.parse().ok()).unwrap_or(2);
+        let message = resp
+            .headers()
+            .get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            .unwrap_or_default();
+        counted.reject(&app, &Status::new(Code::from_i32(code), message));
     }
     resp
 }
@@ -333,6 +381,10 @@ impl PolicyService for PolicyGrpc {
         req: tonic::Request<pb::ActRequest>,
     ) -> Result<tonic::Response<pb::ActResponse>, Status> {
         let deadline = req.extensions().get::<Deadline>().map(|d| d.0);
+        // From here the engine's outcome is what is counted.
+        if let Some(c) = req.extensions().get::<Counted>() {
+            c.0.store(true, Ordering::Release);
+        }
         let session = session_of(&req.get_ref().session_id, req.metadata());
         let msg = req.into_inner();
         let resp = self.act_one(session.as_deref(), msg, deadline).await?;
@@ -347,6 +399,11 @@ impl PolicyService for PolicyGrpc {
     ) -> Result<tonic::Response<ActStream>, Status> {
         let deadline = req.extensions().get::<Deadline>().map(|d| d.0);
         let header_session = session_of("", req.metadata());
+        let counted = req
+            .extensions()
+            .get::<Counted>()
+            .cloned()
+            .unwrap_or_default();
         let mut inbound = req.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(1);
         let this = PolicyGrpc {
@@ -367,11 +424,21 @@ impl PolicyService for PolicyGrpc {
                 let msg = match next {
                     Ok(Some(m)) => m,
                     Ok(None) => return, // the client finished the stream
-                    Err(s) if s.code() == Code::OutOfRange => {
-                        let _ = tx.send(Err(Status::resource_exhausted(s.message()))).await;
-                        return;
-                    }
                     Err(s) => {
+                        let s = match s.code() {
+                            Code::OutOfRange => Status::resource_exhausted(s.message()),
+                            _ => s,
+                        };
+                        // Refused while being read (a client that went away is not).
+                        if matches!(
+                            s.code(),
+                            Code::InvalidArgument
+                                | Code::Internal
+                                | Code::ResourceExhausted
+                                | Code::DeadlineExceeded
+                        ) {
+                            counted.reject(&this.app, &s);
+                        }
                         let _ = tx.send(Err(s)).await;
                         return;
                     }

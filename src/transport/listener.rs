@@ -12,7 +12,7 @@
 //! - Idle: a connection with no request in flight and no byte either way for the idle
 //!   timeout is closed. A request is in flight from its head until its response body is
 //!   done, so a long inference, a streaming gRPC call or a websocket's upgrade is never
-//!   cut. An upgraded websocket is idle by its bytes alone (frames, pings); the timer
+//!   cut by it. An upgraded websocket is idle by its bytes alone (frames, pings); the timer
 //!   runs only while the socket is polled and the server does not read it while it
 //!   computes a reply, which then counts as activity, so a slow exchange is not cut.
 //! - Header read: once the first byte of a request head arrives, the head must be
@@ -21,11 +21,23 @@
 //!   HTTP/2 client sends control frames (window updates, pings) between requests. So an
 //!   HTTP/2 client that connects eagerly and makes its first call later than that is
 //!   disconnected and reconnects on the call.
+//! - Body read: a request body must arrive whole within the body-read timeout of its
+//!   head; a gRPC stream's messages each within it of their first byte (between messages
+//!   a stream may wait as long as the client likes: a robot pauses). A body late is
+//!   answered 408 (HTTP/1: and the connection closed) or DEADLINE_EXCEEDED, which frees
+//!   what it had buffered. [`ReceivedBody`] enforces it, and a per-connection budget:
+//!   bodies being received on one connection together hold at most `max_body_bytes`
+//!   (one HTTP/2 connection buffers no more than an HTTP/1 one), the body that would go
+//!   over is refused (413 / RESOURCE_EXHAUSTED) at once rather than waiting, which could
+//!   deadlock streams each holding part of the budget.
 //! - Cap: at most `max_connections` sockets are open per listener. At the cap, the
-//!   connection that has gone longest without a request in flight is closed to make room
-//!   for the new one, so idle or stalled sockets can't lock real clients out; when every
-//!   connection is busy (or an upgraded websocket) the new one is accepted and closed at
-//!   once, which a client sees as a prompt reset rather than a hang in the listen backlog.
+//!   connection that has gone longest without the server working on a request is closed
+//!   to make room for the new one, so idle or stalled sockets can't lock real clients
+//!   out. A request whose body is still being received, or a gRPC stream waiting for its
+//!   next message, waits on the client, not the server, so its connection may be closed
+//!   too (after those with no request at all). When every connection is busy (or an
+//!   upgraded websocket) the new one is accepted and closed at once, which a client sees
+//!   as a prompt reset rather than a hang in the listen backlog.
 
 use std::collections::HashMap;
 use std::convert::Infallible;
@@ -33,14 +45,15 @@ use std::future::Future;
 use std::io;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
 use axum::body::Body;
+use axum::body::Bytes;
 use axum::Router;
-use hyper::body::{Frame, Incoming, SizeHint};
-use hyper::{Method, Request, Response, StatusCode, Version};
+use hyper::body::{Body as _, Frame, Incoming, SizeHint};
+use hyper::{header, Method, Request, Response, StatusCode, Version};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
@@ -56,8 +69,17 @@ use tower::ServiceExt;
 pub struct ConnLimits {
     pub header_read_timeout: Duration,
     pub idle_timeout: Duration,
+    /// A request body (a gRPC message) must be received whole within this.
+    pub body_read_timeout: Duration,
+    /// Bytes of the request bodies being received on one connection, together, at most.
+    pub max_body_bytes: usize,
     pub max_connections: usize,
 }
+
+/// Concurrent streams per HTTP/2 connection (hyper's default is 200). A client needs a
+/// stream per call in progress; a robot, a handful. With the body budget this bounds
+/// what one connection makes the server track.
+const MAX_HTTP2_STREAMS: u32 = 128;
 
 /// How long the accept loop waits for a connection it closed to make room to let go.
 /// Normally well under a millisecond (the victim's next poll fails); the bound keeps a
@@ -90,6 +112,7 @@ pub async fn serve(
     builder
         .http2()
         .timer(TokioTimer::new())
+        .max_concurrent_streams(MAX_HTTP2_STREAMS)
         .enable_connect_protocol();
     let graceful = GracefulShutdown::new();
     let mut stop = std::pin::pin!(stop);
@@ -125,6 +148,7 @@ pub async fn serve(
         let service = Tracked {
             router: router.clone(),
             conn,
+            limits,
         };
         let connection = builder
             .serve_connection_with_upgrades(TokioIo::new(io), service)
@@ -180,14 +204,19 @@ impl Registry {
         slot.await.ok()?.ok()
     }
 
-    /// Closes the connection that has gone longest without a request in flight (ties:
-    /// the earliest accepted). Busy and upgraded connections are never chosen.
+    /// Closes the connection that has gone longest without the server working on a
+    /// request: one with no request in flight first, then one whose requests all wait on
+    /// the client (ties: the earliest accepted). Busy and upgraded connections are never
+    /// chosen.
     fn evict_one(&self) -> bool {
         let mut idle: Vec<Arc<Conn>> = {
             let conns = self.conns.lock().unwrap();
             conns.values().filter(|c| c.evictable()).cloned().collect()
         };
-        idle.sort_by_key(|c| (c.idle_since.load(Ordering::Relaxed), c.id));
+        idle.sort_by_key(|c| {
+            let since = c.idle_since.load(Ordering::Relaxed);
+            (c.in_flight() > 0, since, c.id)
+        });
         // A request may begin between the scan and the claim: `evict` then fails and the
         // next candidate is tried.
         idle.iter().any(|c| c.evict())
@@ -198,7 +227,8 @@ impl Registry {
         let conn = Arc::new(Conn {
             id: self.next_id.fetch_add(1, Ordering::Relaxed),
             epoch: self.epoch,
-            state: AtomicUsize::new(0),
+            state: AtomicU64::new(0),
+            body_bytes: AtomicUsize::new(0),
             requests: AtomicU64::new(0),
             http2: AtomicBool::new(false),
             last_activity: AtomicU64::new(now),
@@ -210,23 +240,36 @@ impl Registry {
     }
 }
 
-/// `Conn::state` bits above the in-flight request count.
-const EVICTED: usize = 1 << (usize::BITS - 1);
-const UPGRADED: usize = 1 << (usize::BITS - 2);
+/// `Conn::state`: the requests in flight (low bits), how many of them wait on the client
+/// (a body or a gRPC message still to come), and the EVICTED and UPGRADED bits.
+const COUNT_MASK: u64 = (1 << 24) - 1;
+const WAITING_SHIFT: u32 = 24;
+const WAITING_ONE: u64 = 1 << WAITING_SHIFT;
+const EVICTED: u64 = 1 << 63;
+const UPGRADED: u64 = 1 << 62;
+
+/// A connection in state `s` may be closed to make room: not upgraded, and every
+/// request in flight waits on the client.
+fn evictable(s: u64) -> bool {
+    s & (EVICTED | UPGRADED) == 0 && (s >> WAITING_SHIFT) & COUNT_MASK >= s & COUNT_MASK
+}
 
 /// What a connection's socket and its service share.
 struct Conn {
     id: u64,
     epoch: Instant,
-    /// Requests in flight, plus the EVICTED and UPGRADED bits.
-    state: AtomicUsize,
+    /// See [`COUNT_MASK`].
+    state: AtomicU64,
+    /// Bytes buffered by the request bodies being received (see [`ReceivedBody`]).
+    body_bytes: AtomicUsize,
     /// Requests begun on this connection.
     requests: AtomicU64,
     /// Set by the first request: an HTTP/2 connection.
     http2: AtomicBool,
     /// Milliseconds since `epoch` of the last byte either way or the end of a request.
     last_activity: AtomicU64,
-    /// Milliseconds since `epoch` since when no request is in flight (eviction order).
+    /// Milliseconds since `epoch` since when the server works on no request (eviction
+    /// order): no request in flight, or all of them waiting on the client.
     idle_since: AtomicU64,
     /// Notified once, when the registry closes this connection to make room.
     evicted: Arc<Notify>,
@@ -245,8 +288,8 @@ impl Conn {
         self.last_activity.store(self.now_ms(), Ordering::Relaxed);
     }
 
-    fn in_flight(&self) -> usize {
-        self.state.load(Ordering::Acquire) & !(EVICTED | UPGRADED)
+    fn in_flight(&self) -> u64 {
+        self.state.load(Ordering::Acquire) & COUNT_MASK
     }
 
     fn upgraded(&self) -> bool {
@@ -254,19 +297,33 @@ impl Conn {
     }
 
     fn evictable(&self) -> bool {
-        self.state.load(Ordering::Acquire) == 0
+        evictable(self.state.load(Ordering::Acquire))
     }
 
-    /// Claims the connection for eviction if it is still idle; its socket then fails.
+    /// Claims the connection for eviction if it is still evictable; its socket then fails.
     fn evict(&self) -> bool {
         let claimed = self
             .state
-            .compare_exchange(0, EVICTED, Ordering::AcqRel, Ordering::Acquire)
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |s| {
+                evictable(s).then_some(s | EVICTED)
+            })
             .is_ok();
         if claimed {
             self.evicted.notify_one();
         }
         claimed
+    }
+
+    /// One request in flight starts (`true`) or stops waiting on the client.
+    fn waiting(&self, waiting: bool) {
+        if waiting {
+            let before = self.state.fetch_add(WAITING_ONE, Ordering::AcqRel);
+            if evictable(before + WAITING_ONE) {
+                self.idle_since.store(self.now_ms(), Ordering::Relaxed);
+            }
+        } else {
+            self.state.fetch_sub(WAITING_ONE, Ordering::AcqRel);
+        }
     }
 
     fn begin(self: &Arc<Self>, version: Version) -> InFlight {
@@ -312,11 +369,13 @@ impl Drop for InFlight {
     }
 }
 
-/// The router, counting the connection's requests in flight.
+/// The router, counting the connection's requests in flight and bounding how their
+/// bodies are received.
 #[derive(Clone)]
 struct Tracked {
     router: Router,
     conn: Arc<Conn>,
+    limits: ConnLimits,
 }
 
 impl hyper::service::Service<Request<Incoming>> for Tracked {
@@ -329,9 +388,24 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
         req.extensions_mut().insert(ConnActivity(self.conn.clone()));
         // An HTTP/2 websocket is an extended CONNECT stream.
         let connect = req.method() == Method::CONNECT;
+        let version = req.version();
+        let grpc = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.starts_with("application/grpc"));
+        let failed = Arc::new(OnceLock::new());
+        let (conn, limits) = (self.conn.clone(), self.limits);
+        let req =
+            req.map(|body| Body::new(ReceivedBody::new(body, conn, limits, grpc, failed.clone())));
         let router = self.router.clone();
         Box::pin(async move {
-            let Ok(res) = router.oneshot(req.map(Body::new)).await;
+            let Ok(mut res) = router.oneshot(req).await;
+            // A gRPC call's status comes from the body's error itself; an HTTP answer to
+            // a body that failed here says why, not what the handler made of the error.
+            if let Some(failure) = failed.get().filter(|_| !grpc) {
+                res = failure.http_response(version);
+            }
             if res.status() == StatusCode::SWITCHING_PROTOCOLS
                 || (connect && res.status().is_success())
             {
@@ -346,6 +420,260 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
                 })
             }))
         })
+    }
+}
+
+/// Why a request body was cut short here.
+#[derive(Debug, Clone, Copy)]
+enum BodyFailure {
+    /// Not received whole within the body-read timeout.
+    Late(Duration),
+    /// Would take the connection's bodies being received over this many bytes; whether
+    /// it was the only one.
+    OverBudget { limit: usize, alone: bool },
+}
+
+impl BodyFailure {
+    fn message(&self) -> String {
+        match *self {
+            BodyFailure::Late(t) => format!(
+                "request body not received in full within {}s (--body-read-timeout-secs)",
+                t.as_secs_f64()
+            ),
+            BodyFailure::OverBudget { limit, alone: true } => {
+                format!("request body over the {limit}-byte limit (--max-request-bytes)")
+            }
+            BodyFailure::OverBudget { limit, .. } => format!(
+                "request bodies being received on this connection together exceed \
+                 {limit} bytes (--max-request-bytes): send large requests one at a time"
+            ),
+        }
+    }
+
+    fn status(&self) -> tonic::Status {
+        match self {
+            BodyFailure::Late(_) => tonic::Status::deadline_exceeded(self.message()),
+            BodyFailure::OverBudget { .. } => tonic::Status::resource_exhausted(self.message()),
+        }
+    }
+
+    /// The JSON error answer; HTTP/1 closes the connection after it, since the rest of
+    /// the body is not read.
+    fn http_response(&self, version: Version) -> Response<Body> {
+        let status = match self {
+            BodyFailure::Late(_) => StatusCode::REQUEST_TIMEOUT,
+            BodyFailure::OverBudget { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        };
+        let body = serde_json::json!({ "error": self.message() }).to_string();
+        let mut res = Response::builder()
+            .status(status)
+            .header(header::CONTENT_TYPE, "application/json");
+        if version < Version::HTTP_2 {
+            res = res.header(header::CONNECTION, "close");
+        }
+        res.body(Body::from(body)).expect("a valid response")
+    }
+}
+
+/// A request body as the connection receives it: counted as waiting on the client while
+/// it (or a gRPC stream's next message) is still to come, held to the body-read timeout
+/// while a body or message is partly received, and its buffered bytes counted in the
+/// connection's budget until it (the message) is complete.
+struct ReceivedBody {
+    inner: Incoming,
+    conn: Arc<Conn>,
+    limits: ConnLimits,
+    /// gRPC: the framing, to tell a stream waiting between messages (no deadline, no
+    /// bytes held) from one partway through a message.
+    frames: Option<super::grpc_codec::FrameScanner>,
+    /// Counted in the connection's waiting requests.
+    waiting: bool,
+    /// Since when the current body or message has been received (its deadline's start).
+    started: Option<Instant>,
+    timer: Option<Pin<Box<Sleep>>>,
+    /// Bytes of this body (message) counted in the connection's budget.
+    held: usize,
+    failed: Arc<OnceLock<BodyFailure>>,
+    done: bool,
+}
+
+impl ReceivedBody {
+    fn new(
+        inner: Incoming,
+        conn: Arc<Conn>,
+        limits: ConnLimits,
+        grpc: bool,
+        failed: Arc<OnceLock<BodyFailure>>,
+    ) -> ReceivedBody {
+        let done = inner.is_end_stream();
+        let mut body = ReceivedBody {
+            inner,
+            conn,
+            limits,
+            frames: grpc.then(Default::default),
+            waiting: false,
+            started: None,
+            timer: None,
+            held: 0,
+            failed,
+            done,
+        };
+        // A plain body is owed from the head on; a gRPC stream owes nothing until its
+        // handler asks for a message.
+        if !done && !grpc {
+            body.started = Some(Instant::now());
+            body.set_waiting(true);
+        }
+        body
+    }
+
+    fn set_waiting(&mut self, waiting: bool) {
+        if self.waiting != waiting {
+            self.waiting = waiting;
+            self.conn.waiting(waiting);
+        }
+    }
+
+    /// Counts `held` bytes in the connection's budget instead of the last count; false
+    /// if that takes the connection over it.
+    fn hold(&mut self, held: usize) -> bool {
+        let total = &self.conn.body_bytes;
+        if held >= self.held {
+            let now = total.fetch_add(held - self.held, Ordering::AcqRel) + held - self.held;
+            self.held = held;
+            now <= self.limits.max_body_bytes
+        } else {
+            total.fetch_sub(self.held - held, Ordering::AcqRel);
+            self.held = held;
+            true
+        }
+    }
+
+    fn finish(&mut self) {
+        self.done = true;
+        self.hold(0);
+        self.set_waiting(false);
+        self.timer = None;
+    }
+
+    fn fail(&mut self, failure: BodyFailure) -> axum::BoxError {
+        let _ = self.failed.set(failure);
+        self.finish();
+        match self.frames {
+            Some(_) => Box::new(failure.status()),
+            None => failure.message().into(),
+        }
+    }
+
+    /// While the body waits on the client: the error once its deadline has passed, else
+    /// `Pending` with the timer armed.
+    fn poll_deadline(&mut self, cx: &mut Context<'_>) -> Poll<axum::BoxError> {
+        let Some(started) = self.started else {
+            return Poll::Pending;
+        };
+        let deadline = started + self.limits.body_read_timeout;
+        let timer = self
+            .timer
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(deadline)));
+        if timer.deadline() != deadline {
+            timer.as_mut().reset(deadline);
+        }
+        match timer.as_mut().poll(cx) {
+            Poll::Ready(()) => {
+                Poll::Ready(self.fail(BodyFailure::Late(self.limits.body_read_timeout)))
+            }
+            Poll::Pending => Poll::Pending,
+        }
+    }
+
+    /// Takes in one chunk of data.
+    fn received(&mut self, data: &Bytes) -> Result<(), axum::BoxError> {
+        let held = match &mut self.frames {
+            None => self.held + data.len(),
+            Some(frames) => {
+                let mid_before = frames.mid_message();
+                // Bad framing is the gRPC router's to report; here it only ends tracking.
+                let Ok(scanned) = frames.feed(data) else {
+                    self.finish();
+                    return Ok(());
+                };
+                if !frames.mid_message() {
+                    self.started = None;
+                } else if scanned.completed > 0 || !mid_before {
+                    self.started = Some(Instant::now());
+                }
+                // A whole message is the handler's now; only a partial one is held here.
+                let mid = frames.mid_message();
+                let partial = frames.partial_bytes();
+                self.set_waiting(mid);
+                partial
+            }
+        };
+        if !self.hold(held) {
+            let limit = self.limits.max_body_bytes;
+            let alone = self.conn.body_bytes.load(Ordering::Acquire) == self.held;
+            return Err(self.fail(BodyFailure::OverBudget { limit, alone }));
+        }
+        Ok(())
+    }
+}
+
+impl Drop for ReceivedBody {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+impl hyper::body::Body for ReceivedBody {
+    type Data = Bytes;
+    type Error = axum::BoxError;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        let this = &mut *self;
+        if this.done && this.failed.get().is_some() {
+            return Poll::Ready(None);
+        }
+        match Pin::new(&mut this.inner).poll_frame(cx) {
+            Poll::Pending => {
+                if !this.done {
+                    this.set_waiting(true);
+                    if let Poll::Ready(e) = this.poll_deadline(cx) {
+                        return Poll::Ready(Some(Err(e)));
+                    }
+                }
+                Poll::Pending
+            }
+            Poll::Ready(None) => {
+                this.finish();
+                Poll::Ready(None)
+            }
+            Poll::Ready(Some(Err(e))) => {
+                this.finish();
+                Poll::Ready(Some(Err(e.into())))
+            }
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(data) = frame.data_ref() {
+                    if let Err(e) = this.received(data) {
+                        return Poll::Ready(Some(Err(e)));
+                    }
+                }
+                if this.inner.is_end_stream() {
+                    this.finish();
+                }
+                Poll::Ready(Some(Ok(frame)))
+            }
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
     }
 }
 
