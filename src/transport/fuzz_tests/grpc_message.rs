@@ -1,5 +1,7 @@
 //! The protobuf ActRequest (gRPC): arbitrary bytes, and valid messages mutated field by
-//! field or encoded with prost and damaged, then decoded with prost and converted.
+//! field or encoded with prost and damaged, then decoded with prost and converted; and
+//! request bodies of them in gRPC's length-prefixed framing, damaged and cut into chunks
+//! anywhere, as the framing check reads them.
 
 use proptest::collection::vec;
 use proptest::prelude::*;
@@ -12,6 +14,7 @@ use super::{
     DAMAGED, MUTATED,
 };
 use crate::transport::grpc::{act_request, pb};
+use crate::transport::grpc_codec::FrameScanner;
 
 /// A message as the server reads it: prost's decode, then the conversion, whose errors
 /// name `observation`, `sampler`, `reuse` or a camera of the message.
@@ -242,4 +245,92 @@ fn damaged_protobuf_bytes() {
         |(msg, d): (pb::ActRequest, Damage)| check(&d.apply(msg.encode_to_vec())),
     );
     assert!(t.accepted > 0 && t.decoder > 0, "{t:?}");
+}
+
+/// The framing check over `chunks`: the messages completed, or the refusal's code and
+/// message.
+fn scan<'a>(chunks: impl IntoIterator<Item = &'a [u8]>) -> Result<usize, (tonic::Code, String)> {
+    let mut scanner = FrameScanner::default();
+    let mut completed = 0;
+    let refused = |s: tonic::Status| (s.code(), s.message().to_string());
+    for chunk in chunks {
+        completed += scanner.feed(chunk).map_err(refused)?.completed;
+    }
+    scanner.finish().map_err(refused)?;
+    Ok(completed)
+}
+
+/// A body of `msgs` framed, perhaps damaged, cut at `cuts` (cycled): the framing check
+/// gives the same verdict however the body is cut, an undamaged body passes with every
+/// message found, a refusal says it is the framing; the first message of a body that
+/// passes goes on to the decoder.
+fn check_framed(
+    msgs: &[pb::ActRequest],
+    damage: Option<Damage>,
+    cuts: &[usize],
+) -> Result<Outcome, TestCaseError> {
+    let mut body = Vec::new();
+    for m in msgs {
+        let payload = m.encode_to_vec();
+        body.push(0);
+        body.extend((payload.len() as u32).to_be_bytes());
+        body.extend(payload);
+    }
+    let damaged = damage.is_some();
+    if let Some(d) = damage {
+        body = d.apply(body);
+    }
+    let whole = scan([body.as_slice()]);
+    let mut chunks = Vec::new();
+    let mut rest = body.as_slice();
+    for &cut in cuts.iter().cycle() {
+        if rest.is_empty() {
+            break;
+        }
+        let (chunk, tail) = rest.split_at(cut.min(rest.len()));
+        chunks.push(chunk);
+        rest = tail;
+    }
+    chunks.push(rest);
+    prop_assert_eq!(&scan(chunks), &whole, "cut at {:?}", cuts);
+    match whole {
+        Err((code, message)) => {
+            prop_assert!(damaged, "an undamaged body refused: {}", message);
+            prop_assert!(
+                matches!(code, tonic::Code::InvalidArgument | tonic::Code::Internal),
+                "{:?}",
+                code
+            );
+            prop_assert!(message.starts_with("invalid gRPC framing"), "{}", message);
+            Ok(Outcome::Decoder("framing".into()))
+        }
+        Ok(completed) => {
+            if !damaged {
+                prop_assert_eq!(completed, msgs.len());
+            }
+            if body.len() < 5 {
+                return Ok(Outcome::Decoder("framing".into()));
+            }
+            let len = u32::from_be_bytes(body[1..5].try_into().unwrap()) as usize;
+            check(&body[5..5 + len])
+        }
+    }
+}
+
+#[test]
+fn framed_bodies_cut_anywhere() {
+    let strategy = (
+        vec(message(), 1..3),
+        prop::option::of(damage()),
+        vec(1usize..64, 0..8),
+    );
+    let t = run(
+        "framed bodies",
+        DAMAGED,
+        strategy,
+        |(msgs, d, cuts): (Vec<pb::ActRequest>, Option<Damage>, Vec<usize>)| {
+            check_framed(&msgs, d, &cuts)
+        },
+    );
+    assert!(t.accepted > 0 && t.fields.contains_key("framing"), "{t:?}");
 }
