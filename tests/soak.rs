@@ -1,5 +1,6 @@
 //! A bounded soak: 16 sessions over the openpi websocket, HTTP and gRPC for 20 s on the
-//! `tiny` model. No request may fail, every session's chunk indices run 0, 1, 2, … with
+//! `tiny` model, beside clients that begin request bodies and never finish them (each cut
+//! at the body-read timeout and replaced). No request may fail, every session's chunk indices run 0, 1, 2, … with
 //! no gap or restart, and the process's resident memory may grow by at most
 //! `RSS_GROWTH_BOUND` over the soak and `RSS_STEADY_BOUND` over its last three quarters,
 //! once every session has its cache (its own test binary, so the memory is this test's).
@@ -19,6 +20,41 @@ const SOAK: Duration = Duration::from_secs(20);
 const RSS_GROWTH_BOUND: u64 = 48 << 20;
 /// With every session and connection set up, a quarter into the soak.
 const RSS_STEADY_BOUND: u64 = 16 << 20;
+
+/// Request bodies begun and never finished kept open at once.
+const STALLED: usize = 8;
+
+/// Keeps `STALLED` bodies begun on `addr` until `until`, each replaced once the server
+/// has cut it; returns how many it cut, every one with a 408.
+fn stalled_bodies(addr: std::net::SocketAddr, until: Instant) -> usize {
+    use std::io::{ErrorKind, Read, Write};
+    let head = "POST /v1/sessions/stalled/act HTTP/1.1\r\nHost: soak\r\n\
+                Content-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"images\"";
+    let open = || {
+        let mut c = std::net::TcpStream::connect(addr).unwrap();
+        c.write_all(head.as_bytes()).unwrap();
+        c.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+        c
+    };
+    let mut conns: Vec<_> = (0..STALLED).map(|_| open()).collect();
+    let mut cut = 0;
+    while Instant::now() < until {
+        for c in &mut conns {
+            let mut buf = [0u8; 512];
+            match c.read(&mut buf) {
+                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {}
+                Ok(n) => {
+                    let answer = String::from_utf8_lossy(&buf[..n]);
+                    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+                    cut += 1;
+                    *c = open();
+                }
+                Err(e) => panic!("a stalled body was reset, not answered: {e}"),
+            }
+        }
+    }
+    cut
+}
 
 fn rss() -> u64 {
     proc_memory("self", "VmRSS")
@@ -107,7 +143,12 @@ async fn ws_session(s: &TestServer, until: Instant) -> Vec<u64> {
 
 #[test]
 fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
-    let s = TestServer::start(&["--max-request-bytes", "1000000"]);
+    let s = TestServer::start(&[
+        "--max-request-bytes",
+        "1000000",
+        "--body-read-timeout-secs",
+        "1",
+    ]);
     let warm = Instant::now() + Duration::from_secs(2);
     let _ = http_session(s.base(), "warm-up".into(), warm);
     let before = rss();
@@ -116,6 +157,8 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
         std::thread::sleep(SOAK / 4);
         rss()
     });
+    let addr = s.http;
+    let stalled = std::thread::spawn(move || stalled_bodies(addr, until));
     let http: Vec<_> = (0..5)
         .map(|i| {
             let (base, id) = (s.base(), format!("http-{i}"));
@@ -155,6 +198,9 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
         requests += chunks.len();
         contiguous(&format!("ws-{i}"), chunks);
     }
+    let cut = stalled.join().unwrap();
+    // Each cut at the timeout: about STALLED a second.
+    assert!(cut >= STALLED * 5, "only {cut} stalled bodies cut");
     let after = rss();
     let steady = steady.join().unwrap();
     eprintln!(
