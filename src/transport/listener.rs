@@ -12,7 +12,7 @@
 //! - Idle: a connection with no request in flight and no byte either way for the idle
 //!   timeout is closed. A request is in flight from its head until its response body is
 //!   done, so a long inference, a streaming gRPC call or a websocket's upgrade is never
-//!   cut. An upgraded websocket is idle by its bytes alone (frames, pings); the timer
+//!   cut by it. An upgraded websocket is idle by its bytes alone (frames, pings); the timer
 //!   runs only while the socket is polled and the server does not read it while it
 //!   computes a reply, which then counts as activity, so a slow exchange is not cut.
 //! - Header read: once the first byte of a request head arrives, the head must be
@@ -21,11 +21,23 @@
 //!   HTTP/2 client sends control frames (window updates, pings) between requests. So an
 //!   HTTP/2 client that connects eagerly and makes its first call later than that is
 //!   disconnected and reconnects on the call.
+//! - Body read: a request body must arrive whole within the body-read timeout of its
+//!   head; a gRPC stream's messages each within it of their first byte (between messages
+//!   a stream may wait as long as the client likes: a robot pauses). A body late is
+//!   answered 408 (HTTP/1: and the connection closed) or DEADLINE_EXCEEDED, which frees
+//!   what it had buffered. [`ReceivedBody`] enforces it, and a per-connection budget:
+//!   bodies being received on one connection together hold at most `max_body_bytes`
+//!   (one HTTP/2 connection buffers no more than an HTTP/1 one), the body that would go
+//!   over is refused (413 / RESOURCE_EXHAUSTED) at once rather than waiting, which could
+//!   deadlock streams each holding part of the budget.
 //! - Cap: at most `max_connections` sockets are open per listener. At the cap, the
-//!   connection that has gone longest without a request in flight is closed to make room
-//!   for the new one, so idle or stalled sockets can't lock real clients out; when every
-//!   connection is busy (or an upgraded websocket) the new one is accepted and closed at
-//!   once, which a client sees as a prompt reset rather than a hang in the listen backlog.
+//!   connection that has gone longest without the server working on a request is closed
+//!   to make room for the new one, so idle or stalled sockets can't lock real clients
+//!   out. A request whose body is still being received, or a gRPC stream waiting for its
+//!   next message, waits on the client, not the server, so its connection may be closed
+//!   too (after those with no request at all). When every connection is busy (or an
+//!   upgraded websocket) the new one is accepted and closed at once, which a client sees
+//!   as a prompt reset rather than a hang in the listen backlog.
 
 use std::collections::HashMap;
 use std::convert::Infallible;
@@ -33,14 +45,14 @@ use std::future::Future;
 use std::io;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
 use axum::body::Body;
 use axum::Router;
 use hyper::body::{Frame, Incoming, SizeHint};
-use hyper::{Method, Request, Response, StatusCode, Version};
+use hyper::{header, Method, Request, Response, StatusCode, Version};
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
@@ -51,13 +63,25 @@ use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
 use tokio::time::{Instant, Sleep};
 use tower::ServiceExt;
 
+mod body;
+use body::ReceivedBody;
+
 /// The knobs of one listener.
 #[derive(Debug, Clone, Copy)]
 pub struct ConnLimits {
     pub header_read_timeout: Duration,
     pub idle_timeout: Duration,
+    /// A request body (a gRPC message) must be received whole within this.
+    pub body_read_timeout: Duration,
+    /// Bytes of the request bodies being received on one connection, together, at most.
+    pub max_body_bytes: usize,
     pub max_connections: usize,
 }
+
+/// Concurrent streams per HTTP/2 connection (hyper's default is 200). A client needs a
+/// stream per call in progress; a robot, a handful. With the body budget this bounds
+/// what one connection makes the server track.
+const MAX_HTTP2_STREAMS: u32 = 128;
 
 /// How long the accept loop waits for a connection it closed to make room to let go.
 /// Normally well under a millisecond (the victim's next poll fails); the bound keeps a
@@ -90,6 +114,7 @@ pub async fn serve(
     builder
         .http2()
         .timer(TokioTimer::new())
+        .max_concurrent_streams(MAX_HTTP2_STREAMS)
         .enable_connect_protocol();
     let graceful = GracefulShutdown::new();
     let mut stop = std::pin::pin!(stop);
@@ -125,6 +150,7 @@ pub async fn serve(
         let service = Tracked {
             router: router.clone(),
             conn,
+            limits,
         };
         let connection = builder
             .serve_connection_with_upgrades(TokioIo::new(io), service)
@@ -180,14 +206,19 @@ impl Registry {
         slot.await.ok()?.ok()
     }
 
-    /// Closes the connection that has gone longest without a request in flight (ties:
-    /// the earliest accepted). Busy and upgraded connections are never chosen.
+    /// Closes the connection that has gone longest without the server working on a
+    /// request: one with no request in flight first, then one whose requests all wait on
+    /// the client (ties: the earliest accepted). Busy and upgraded connections are never
+    /// chosen.
     fn evict_one(&self) -> bool {
         let mut idle: Vec<Arc<Conn>> = {
             let conns = self.conns.lock().unwrap();
             conns.values().filter(|c| c.evictable()).cloned().collect()
         };
-        idle.sort_by_key(|c| (c.idle_since.load(Ordering::Relaxed), c.id));
+        idle.sort_by_key(|c| {
+            let since = c.idle_since.load(Ordering::Relaxed);
+            (c.in_flight() > 0, since, c.id)
+        });
         // A request may begin between the scan and the claim: `evict` then fails and the
         // next candidate is tried.
         idle.iter().any(|c| c.evict())
@@ -198,7 +229,8 @@ impl Registry {
         let conn = Arc::new(Conn {
             id: self.next_id.fetch_add(1, Ordering::Relaxed),
             epoch: self.epoch,
-            state: AtomicUsize::new(0),
+            state: AtomicU64::new(0),
+            body_bytes: AtomicUsize::new(0),
             requests: AtomicU64::new(0),
             http2: AtomicBool::new(false),
             last_activity: AtomicU64::new(now),
@@ -210,23 +242,36 @@ impl Registry {
     }
 }
 
-/// `Conn::state` bits above the in-flight request count.
-const EVICTED: usize = 1 << (usize::BITS - 1);
-const UPGRADED: usize = 1 << (usize::BITS - 2);
+/// `Conn::state`: the requests in flight (low bits), how many of them wait on the client
+/// (a body or a gRPC message still to come), and the EVICTED and UPGRADED bits.
+const COUNT_MASK: u64 = (1 << 24) - 1;
+const WAITING_SHIFT: u32 = 24;
+const WAITING_ONE: u64 = 1 << WAITING_SHIFT;
+const EVICTED: u64 = 1 << 63;
+const UPGRADED: u64 = 1 << 62;
+
+/// A connection in state `s` may be closed to make room: not upgraded, and every
+/// request in flight waits on the client.
+fn evictable(s: u64) -> bool {
+    s & (EVICTED | UPGRADED) == 0 && (s >> WAITING_SHIFT) & COUNT_MASK >= s & COUNT_MASK
+}
 
 /// What a connection's socket and its service share.
 struct Conn {
     id: u64,
     epoch: Instant,
-    /// Requests in flight, plus the EVICTED and UPGRADED bits.
-    state: AtomicUsize,
+    /// See [`COUNT_MASK`].
+    state: AtomicU64,
+    /// Bytes buffered by the request bodies being received (see [`ReceivedBody`]).
+    body_bytes: AtomicUsize,
     /// Requests begun on this connection.
     requests: AtomicU64,
     /// Set by the first request: an HTTP/2 connection.
     http2: AtomicBool,
     /// Milliseconds since `epoch` of the last byte either way or the end of a request.
     last_activity: AtomicU64,
-    /// Milliseconds since `epoch` since when no request is in flight (eviction order).
+    /// Milliseconds since `epoch` since when the server works on no request (eviction
+    /// order): no request in flight, or all of them waiting on the client.
     idle_since: AtomicU64,
     /// Notified once, when the registry closes this connection to make room.
     evicted: Arc<Notify>,
@@ -245,8 +290,8 @@ impl Conn {
         self.last_activity.store(self.now_ms(), Ordering::Relaxed);
     }
 
-    fn in_flight(&self) -> usize {
-        self.state.load(Ordering::Acquire) & !(EVICTED | UPGRADED)
+    fn in_flight(&self) -> u64 {
+        self.state.load(Ordering::Acquire) & COUNT_MASK
     }
 
     fn upgraded(&self) -> bool {
@@ -254,19 +299,33 @@ impl Conn {
     }
 
     fn evictable(&self) -> bool {
-        self.state.load(Ordering::Acquire) == 0
+        evictable(self.state.load(Ordering::Acquire))
     }
 
-    /// Claims the connection for eviction if it is still idle; its socket then fails.
+    /// Claims the connection for eviction if it is still evictable; its socket then fails.
     fn evict(&self) -> bool {
         let claimed = self
             .state
-            .compare_exchange(0, EVICTED, Ordering::AcqRel, Ordering::Acquire)
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |s| {
+                evictable(s).then_some(s | EVICTED)
+            })
             .is_ok();
         if claimed {
             self.evicted.notify_one();
         }
         claimed
+    }
+
+    /// One request in flight starts (`true`) or stops waiting on the client.
+    fn waiting(&self, waiting: bool) {
+        if waiting {
+            let before = self.state.fetch_add(WAITING_ONE, Ordering::AcqRel);
+            if evictable(before + WAITING_ONE) {
+                self.idle_since.store(self.now_ms(), Ordering::Relaxed);
+            }
+        } else {
+            self.state.fetch_sub(WAITING_ONE, Ordering::AcqRel);
+        }
     }
 
     fn begin(self: &Arc<Self>, version: Version) -> InFlight {
@@ -312,11 +371,13 @@ impl Drop for InFlight {
     }
 }
 
-/// The router, counting the connection's requests in flight.
+/// The router, counting the connection's requests in flight and bounding how their
+/// bodies are received.
 #[derive(Clone)]
 struct Tracked {
     router: Router,
     conn: Arc<Conn>,
+    limits: ConnLimits,
 }
 
 impl hyper::service::Service<Request<Incoming>> for Tracked {
@@ -329,9 +390,24 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
         req.extensions_mut().insert(ConnActivity(self.conn.clone()));
         // An HTTP/2 websocket is an extended CONNECT stream.
         let connect = req.method() == Method::CONNECT;
+        let version = req.version();
+        let grpc = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.starts_with("application/grpc"));
+        let failed = Arc::new(OnceLock::new());
+        let (conn, limits) = (self.conn.clone(), self.limits);
+        let req =
+            req.map(|body| Body::new(ReceivedBody::new(body, conn, limits, grpc, failed.clone())));
         let router = self.router.clone();
         Box::pin(async move {
-            let Ok(res) = router.oneshot(req.map(Body::new)).await;
+            let Ok(mut res) = router.oneshot(req).await;
+            // A gRPC call's status comes from the body's error itself; an HTTP answer to
+            // a body that failed here says why, not what the handler made of the error.
+            if let Some(failure) = failed.get().filter(|_| !grpc) {
+                res = failure.http_response(version);
+            }
             if res.status() == StatusCode::SWITCHING_PROTOCOLS
                 || (connect && res.status().is_success())
             {
