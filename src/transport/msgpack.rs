@@ -439,7 +439,7 @@ mod tests {
         assert_eq!(lookup(&obs, "images"), None);
         assert_eq!(lookup(&obs, "images/cam_high/data"), None);
         assert_eq!(lookup(&obs, "observation/imag"), None);
-        assert_eq!(lookup(&obs, "state").is_some(), true);
+        assert!(lookup(&obs, "state").is_some());
         assert_eq!(
             listed_keys(&obs),
             [
