@@ -9,7 +9,6 @@
 //! Serving and fitting share [`Adaptor::batch_coefficients`] and [`TwoStepCoefficients::combine`],
 //! so what the fit minimises is exactly what a request gets.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
@@ -309,14 +308,16 @@ impl Adaptor {
     pub fn save(&self, path: &Path) -> Result<()> {
         let w = &self.weights;
         let device = w.fc1_weight.device();
-        let tensors: HashMap<&str, Tensor> = HashMap::from([
-            (FC1_WEIGHT, w.fc1_weight.clone()),
-            (FC1_BIAS, w.fc1_bias.clone()),
-            (FC2_WEIGHT, w.fc2_weight.clone()),
-            (FC2_BIAS, w.fc2_bias.clone()),
-            (INPUT_SCALE, Tensor::new(&[self.input_scale], device)?),
-        ]);
-        candle_core::safetensors::save(&tensors, path).map_err(|e| ModelError::io(path, e))
+        let scale = Tensor::new(&[self.input_scale], device)?;
+        let tensors = [
+            (FC1_WEIGHT, &w.fc1_weight),
+            (FC1_BIAS, &w.fc1_bias),
+            (FC2_WEIGHT, &w.fc2_weight),
+            (FC2_BIAS, &w.fc2_bias),
+            (INPUT_SCALE, &scale),
+        ];
+        // Readable by other users (a server in a container), see `safetensors_write`.
+        super::safetensors_write::save(tensors, None, path)
     }
 
     /// Loads an adaptor and checks it against the model's horizon and action dim; the hidden width

@@ -1,6 +1,7 @@
 //! The adaptor's serving side: coefficients, the combine formula and the file format.
 
 use super::*;
+use std::collections::HashMap;
 
 const H: usize = 8;
 const D: usize = 4;

@@ -19,6 +19,7 @@ pub mod resize;
 pub mod reuse;
 pub mod robot_io;
 pub mod rtc;
+pub mod safetensors_write;
 pub mod sampler;
 pub mod tokenizer;
 pub mod vit;

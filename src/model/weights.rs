@@ -304,8 +304,11 @@ impl Weights {
         Ok(())
     }
 
+    /// Writes the tensors as `model.safetensors` is read (readable by other users, see
+    /// [`super::safetensors_write`]).
     pub fn save(&self, path: &Path) -> Result<()> {
-        candle_core::safetensors::save(&self.tensors, path).map_err(|e| ModelError::io(path, e))
+        let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
+        super::safetensors_write::save(tensors, None, path)
     }
 
     pub fn names(&self) -> Vec<String> {
