@@ -41,6 +41,12 @@ pub struct ModelArgs {
     /// CPU), `f32`, `bf16` or `f16`. Norms, softmax and the sampler stay f32 in any case.
     #[arg(long, env = "VLA_DTYPE", value_enum, default_value = "auto")]
     pub dtype: DtypeChoice,
+    /// Serve a LeRobot policy whose normaliser statistics (its policy_preprocessor.json,
+    /// policy_postprocessor.json or their .safetensors) are missing, passing the state and
+    /// actions through un-normalised: its actions are then in the model's units, not the
+    /// robot's. Without this, such a policy is refused.
+    #[arg(long, env = "VLA_ALLOW_UNNORMALIZED")]
+    pub allow_unnormalized: bool,
 }
 
 impl ModelArgs {
@@ -54,6 +60,7 @@ impl ModelArgs {
             tokenizer: self.tokenizer.clone(),
             no_adapter: false,
             dtype: Some(self.dtype.resolve(&device)),
+            allow_unnormalized: self.allow_unnormalized,
         };
         Policy::load(&self.name, &opts, &device).with_context(|| format!("loading `{}`", self.name))
     }

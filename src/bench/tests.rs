@@ -11,6 +11,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             kernels: crate::model::cpu::kernels(),
             device: Default::default(),
             dtype: crate::model::precision::DtypeChoice::F32,
+            allow_unnormalized: false,
         },
         acts: 4,
         warmup: 1,

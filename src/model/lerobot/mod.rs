@@ -50,8 +50,15 @@ pub fn is_lerobot_dir(dir: &Path) -> bool {
 }
 
 /// Loads a LeRobot pi0 / pi0.5 directory. `extra_files` are the other files the caller
-/// itself reads from it (tokenizer, adaptor), so they are not reported.
-pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobotPolicy> {
+/// itself reads from it (tokenizer, adaptor), so they are not reported. A policy trained
+/// normalised whose normaliser statistics are missing is refused unless
+/// `allow_unnormalized` (see [`processors::check_normalisation`]).
+pub fn load(
+    dir: &Path,
+    extra_files: &[&str],
+    allow_unnormalized: bool,
+    device: &Device,
+) -> Result<LeRobotPolicy> {
     let mut notes = Vec::new();
     let config_path = dir.join("config.json");
     let text =
@@ -116,6 +123,13 @@ pub fn load(dir: &Path, extra_files: &[&str], device: &Device) -> Result<LeRobot
     }
 
     let procs = processors::read(dir, &mut notes)?;
+    processors::check_normalisation(
+        &lr.normalization_mapping,
+        dir,
+        &procs,
+        allow_unnormalized,
+        &mut notes,
+    )?;
     let (state_dim, action_dim) = (lr.state_dim()?, lr.action_dim()?);
     let state = checked(procs.state, "observation.state", state_dim)?;
     let action = checked(procs.action, "action", action_dim)?;
@@ -233,7 +247,7 @@ mod tests {
     }
 
     fn load_err(dir: &Path) -> String {
-        load(dir, &[], &Device::Cpu)
+        load(dir, &[], false, &Device::Cpu)
             .err()
             .expect("loading fails")
             .to_string()
@@ -242,7 +256,7 @@ mod tests {
     #[test]
     fn fixtures_are_recognised_and_read() {
         assert!(is_lerobot_dir(&fixture("pi05")));
-        let p = load(&fixture("pi05"), &[], &Device::Cpu).unwrap();
+        let p = load(&fixture("pi05"), &[], false, &Device::Cpu).unwrap();
         assert_eq!(p.cfg.variant, crate::model::Variant::Pi05);
         // pi0.5 normalises with quantiles by default.
         assert_eq!(p.io.state.mode, crate::model::robot_io::NormMode::Quantiles);
@@ -281,7 +295,7 @@ mod tests {
         let dir = edited("pi0", "config.json", |j| j["use_lora_magic"] = true.into());
         std::fs::write(dir.path().join("notes.txt"), "x").unwrap();
         std::fs::write(dir.path().join("train_config.json"), "{}").unwrap();
-        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        let p = load(dir.path(), &[], false, &Device::Cpu).unwrap();
         let all = p.notes.join("\n");
         assert!(all.contains("use_lora_magic"), "{all}");
         assert!(all.contains("notes.txt: not part of"), "{all}");
@@ -327,7 +341,7 @@ mod tests {
                 }
             }
         });
-        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        let p = load(dir.path(), &[], false, &Device::Cpu).unwrap();
         assert_eq!(
             p.io.camera_aliases,
             [(
@@ -389,6 +403,72 @@ mod tests {
         assert!(load_err(dir.path()).contains("gemma_7b"));
     }
 
+    /// A copy of the pi0 fixture without the files `drop` picks.
+    fn without(drop: impl Fn(&str) -> bool) -> tempfile::TempDir {
+        let dir = tempfile::tempdir().unwrap();
+        for entry in std::fs::read_dir(fixture("pi0")).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_str().unwrap().to_string();
+            if !drop(&name) {
+                std::fs::copy(&path, dir.path().join(name)).unwrap();
+            }
+        }
+        dir
+    }
+
+    #[test]
+    fn missing_normaliser_statistics_are_refused_unless_allowed() {
+        // No processor files at all: both pipelines are named, and the flag.
+        let dir = without(|n| n.starts_with("policy_"));
+        let err = load_err(dir.path());
+        for says in [
+            "policy_preprocessor.json",
+            "policy_postprocessor.json",
+            "--allow-unnormalized",
+            "VLA_ALLOW_UNNORMALIZED",
+        ] {
+            assert!(err.contains(says), "{says} missing: {err}");
+        }
+        let p = load(dir.path(), &[], true, &Device::Cpu).unwrap();
+        assert_eq!(p.io.action.mode, crate::model::robot_io::NormMode::Identity);
+        assert!(
+            p.notes.iter().any(|n| n.contains("un-normalised")),
+            "{:?}",
+            p.notes
+        );
+
+        // The pipelines without the statistics files they name: those files are named.
+        let dir = without(|n| n.starts_with("policy_") && n.ends_with(".safetensors"));
+        let err = load_err(dir.path());
+        for says in [
+            "policy_preprocessor_step_6_normalizer_processor.safetensors, not found",
+            "observation.state.mean",
+            "policy_postprocessor_step_0_unnormalizer_processor.safetensors, not found",
+            "action.mean",
+        ] {
+            assert!(err.contains(says), "{says} missing: {err}");
+        }
+        assert!(load(dir.path(), &[], true, &Device::Cpu).is_ok());
+
+        // Only the postprocessor gone: only the actions are named.
+        let dir = without(|n| n.starts_with("policy_postprocessor"));
+        let err = load_err(dir.path());
+        assert!(
+            err.contains("policy_postprocessor.json") && !err.contains("policy_preprocessor"),
+            "{err}"
+        );
+
+        // A policy trained without normalisation needs no statistics.
+        let dir = without(|n| n.starts_with("policy_"));
+        let config = dir.path().join("config.json");
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+        json["normalization_mapping"] =
+            serde_json::json!({"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "IDENTITY"});
+        std::fs::write(&config, json.to_string()).unwrap();
+        assert!(load(dir.path(), &[], false, &Device::Cpu).is_ok());
+    }
+
     #[test]
     fn camera_order_follows_the_file() {
         let dir = edited("pi0", "config.json", |_| {});
@@ -400,12 +480,12 @@ mod tests {
             .replace("observation.images.wrist", "observation.images.top")
             .replace("observation.images.TMP", "observation.images.wrist");
         std::fs::write(&path, swapped).unwrap();
-        let p = load(dir.path(), &[], &Device::Cpu).unwrap();
+        let p = load(dir.path(), &[], false, &Device::Cpu).unwrap();
         assert_eq!(
             p.cfg.cameras,
             ["observation.images.wrist", "observation.images.top"]
         );
-        let p = load(&fixture("pi0"), &[], &Device::Cpu).unwrap();
+        let p = load(&fixture("pi0"), &[], false, &Device::Cpu).unwrap();
         assert_eq!(
             p.cfg.cameras,
             ["observation.images.top", "observation.images.wrist"]

@@ -56,6 +56,76 @@ pub struct Processors {
     pub renames: Vec<(String, String)>,
     /// The files the pipelines name (so the directory check knows them).
     pub files: Vec<PathBuf>,
+    /// Statistics a normaliser step needs that the directory lacks: (feature, what is
+    /// missing). See [`check_normalisation`].
+    pub gaps: Vec<(String, String)>,
+}
+
+/// The features whose normalisation matters to the robot: (feature, kind in
+/// `normalization_mapping`, the pipeline that does it, what it does).
+const NORMALISED: [(&str, &str, &str, &str); 2] = [
+    (
+        "observation.state",
+        "STATE",
+        "policy_preprocessor.json",
+        "normalises the state",
+    ),
+    (
+        "action",
+        "ACTION",
+        "policy_postprocessor.json",
+        "un-normalises the actions",
+    ),
+];
+
+/// Refuses a policy whose state or actions would pass un-normalised although config.json's
+/// `normalization_mapping` says the policy was trained normalised (a pipeline file, its
+/// normaliser step or its statistics missing), unless `allow` (then it is a note). Served
+/// without them, the actions are in the model's normalised units, not the robot's, which
+/// can drive an arm to the wrong place.
+pub fn check_normalisation(
+    mapping: &BTreeMap<String, String>,
+    dir: &Path,
+    p: &Processors,
+    allow: bool,
+    notes: &mut Vec<String>,
+) -> Result<()> {
+    let mut missing = Vec::new();
+    for (key, kind, file, what) in NORMALISED {
+        let normaliser = if key == "action" { &p.action } else { &p.state };
+        let trained_normalised = mapping
+            .get(kind)
+            .and_then(|m| NormMode::parse(m))
+            .is_some_and(|m| m != NormMode::Identity);
+        if normaliser.is_none() && trained_normalised {
+            missing.push(match p.files.contains(&dir.join(file)) {
+                true => format!("a normalizer step for `{key}` in {file} (it {what})"),
+                false => format!("{file} (it {what})"),
+            });
+        }
+        missing.extend(
+            p.gaps
+                .iter()
+                .filter(|(k, _)| k == key)
+                .map(|(_, g)| g.clone()),
+        );
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let missing = missing.join("; ");
+    if allow {
+        notes.push(format!(
+            "serving un-normalised values (--allow-unnormalized): missing {missing}"
+        ));
+        return Ok(());
+    }
+    Err(ModelError::Config(format!(
+        "the policy's normalisation is incomplete, missing {missing}. Without it the model \
+         gets the state and the robot gets actions in the wrong units, which can drive a robot \
+         to the wrong place: restore the file(s) from the checkpoint, or pass \
+         --allow-unnormalized (VLA_ALLOW_UNNORMALIZED=true) to serve un-normalised values anyway"
+    )))
 }
 
 /// Reads both pipelines of `dir`; a missing pipeline file leaves its side empty.
@@ -155,13 +225,18 @@ fn read_step(
         (Side::Pre, "normalizer_processor") | (Side::Post, "unnormalizer_processor") => {
             let n: NormalizerStep = serde_json::from_value(cfg.clone())
                 .map_err(|e| ModelError::Config(format!("{}: {e}", at())))?;
-            let stats = match &step.state_file {
+            // A missing statistics file leaves the features it would have normalised
+            // without statistics: a gap `check_normalisation` reports.
+            let (stats, stats_file) = match &step.state_file {
                 Some(f) => {
                     let path = dir.join(f);
                     p.files.push(path.clone());
-                    load_stats(&path)?
+                    match path.exists() {
+                        true => (load_stats(&path)?, f.clone()),
+                        false => (HashMap::new(), format!("{f}, not found")),
+                    }
                 }
-                None => HashMap::new(),
+                None => (HashMap::new(), format!("{file} names no state_file")),
             };
             let mode_of = |kind: &str| -> Result<NormMode> {
                 let s = n
@@ -178,10 +253,14 @@ fn read_step(
                 let has_stats = has_stats(&stats, key);
                 match (feature.kind.as_str(), side) {
                     ("STATE", Side::Pre) if key == "observation.state" => {
-                        p.state = Some(normalizer(mode, key, &stats, n.eps, at)?)
+                        let (n, gap) = normalizer(mode, key, &stats, &stats_file, n.eps, at)?;
+                        p.state = Some(n);
+                        p.gaps.extend(gap.map(|g| (key.clone(), g)));
                     }
                     ("ACTION", Side::Post) if key == "action" => {
-                        p.action = Some(normalizer(mode, key, &stats, n.eps, at)?)
+                        let (n, gap) = normalizer(mode, key, &stats, &stats_file, n.eps, at)?;
+                        p.action = Some(n);
+                        p.gaps.extend(gap.map(|g| (key.clone(), g)));
                     }
                     // The preprocessor normalises training actions; inference has none.
                     ("ACTION", Side::Pre) => {}
@@ -200,26 +279,34 @@ fn read_step(
     Ok(())
 }
 
-/// A feature's normaliser; LeRobot passes a feature without stats through unchanged.
+/// A feature's normaliser. LeRobot passes a feature without stats through unchanged, and
+/// so does this, but it also says which statistics (of `stats_file`) were missing.
 fn normalizer(
     mode: NormMode,
     key: &str,
     stats: &HashMap<String, Vec<f32>>,
+    stats_file: &str,
     eps: f32,
     at: impl Fn() -> String,
-) -> Result<Normalizer> {
+) -> Result<(Normalizer, Option<String>)> {
     let Some((a, b)) = mode.stat_names() else {
-        return Ok(Normalizer::identity());
+        return Ok((Normalizer::identity(), None));
     };
     let (ka, kb) = (format!("{key}.{a}"), format!("{key}.{b}"));
     match (stats.get(&ka), stats.get(&kb)) {
-        (Some(va), Some(vb)) if va.len() == vb.len() => Ok(Normalizer {
-            mode,
-            a: va.clone(),
-            b: vb.clone(),
-            eps,
-        }),
-        (None, None) if !has_stats(stats, key) => Ok(Normalizer::identity()),
+        (Some(va), Some(vb)) if va.len() == vb.len() => Ok((
+            Normalizer {
+                mode,
+                a: va.clone(),
+                b: vb.clone(),
+                eps,
+            },
+            None,
+        )),
+        (None, None) if !has_stats(stats, key) => Ok((
+            Normalizer::identity(),
+            Some(format!("the statistics {ka} and {kb} ({stats_file})")),
+        )),
         _ => Err(ModelError::Config(format!(
             "{}: `{key}` needs the statistics {ka} and {kb} of one length",
             at()

@@ -27,6 +27,9 @@ pub struct LoadOptions {
     pub no_adapter: bool,
     /// The compute dtype; None: the device's default (`precision::default_dtype`).
     pub dtype: Option<DType>,
+    /// Serves a LeRobot policy whose normaliser statistics are missing, un-normalised,
+    /// instead of refusing it.
+    pub allow_unnormalized: bool,
 }
 
 /// CUDA device 0 in a `cuda` build when it opens, else the CPU (`--device auto`).
@@ -59,6 +62,7 @@ impl Policy {
                 let lr = super::super::lerobot::load(
                     dir,
                     &["tokenizer.json", "adapter.safetensors"],
+                    opts.allow_unnormalized,
                     device,
                 )?;
                 io = Some(lr.io);
