@@ -25,6 +25,24 @@ pub struct HeldOutTable {
     pub rows: Vec<HeldOutRow>,
 }
 
+impl HeldOutTable {
+    /// The row of `sampler`'s name, if the table has it.
+    pub fn row(&self, sampler: &str) -> Option<&HeldOutRow> {
+        self.rows.iter().find(|r| r.sampler == sampler)
+    }
+
+    /// The held-out mean of the adaptor row `sampler` against plain two-step's.
+    pub fn comparison(&self, sampler: &str) -> Option<super::Comparison> {
+        Some(super::Comparison {
+            adaptor: self.row(sampler)?.mean,
+            plain: self.row("two-step (plain)")?.mean,
+            measure: "mean relative L2 error",
+            train_samples: self.train_samples,
+            held_out_samples: self.held_out_samples,
+        })
+    }
+}
+
 fn f64s(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }

@@ -96,6 +96,43 @@ pub struct CalibrateArgs {
     /// samples as a fit with the same --samples, --holdout and --seed.
     #[arg(long, env = "VLA_CALIBRATE_VALIDATE")]
     pub validate: Option<PathBuf>,
+    /// Write the fitted adaptor even when it scores worse than plain two-step on the
+    /// held-out samples (by default it is not written and the command fails).
+    #[arg(long, env = "VLA_CALIBRATE_FORCE")]
+    pub force: bool,
+}
+
+/// An adaptor's held-out score against plain two-step's (lower is better), by the measure
+/// its table ranks fits by.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Comparison {
+    pub adaptor: f32,
+    pub plain: f32,
+    pub measure: &'static str,
+    pub train_samples: usize,
+    pub held_out_samples: usize,
+}
+
+impl Comparison {
+    /// Whether serving with the adaptor would be worse than serving without one.
+    pub fn worse(&self) -> bool {
+        self.adaptor > self.plain
+    }
+
+    /// Says that `what` is worse than plain two-step, both numbers, and what to do.
+    fn worse_message(&self, what: &str) -> String {
+        let n = |k: usize, what: &str| format!("{k} {what}{}", if k == 1 { "" } else { "s" });
+        format!(
+            "{what} is worse than plain two-step on the {}: {} {:.4} against plain two-step's \
+             {:.4} (lower is better). {} are too few to fit it: calibrate with more samples \
+             (--samples, default 96, with --holdout about a third of them)",
+            n(self.held_out_samples, "held-out sample"),
+            self.measure,
+            self.adaptor,
+            self.plain,
+            n(self.train_samples, "training sample"),
+        )
+    }
 }
 
 fn split_at(n: usize, holdout: usize) -> anyhow::Result<usize> {
@@ -187,13 +224,32 @@ pub fn save_adaptor(adaptor: &Adaptor, path: &Path) -> anyhow::Result<()> {
     Ok(adaptor.save(path)?)
 }
 
+/// The checks of the command line that need no model, so a mistake fails at once and
+/// not after the model has loaded.
+fn check_args(args: &CalibrateArgs) -> anyhow::Result<()> {
+    split_at(args.samples, args.holdout)?;
+    for (flag, path) in [
+        ("--observations", &args.observations),
+        ("--validate", &args.validate),
+    ] {
+        if let Some(p) = path {
+            ensure!(p.is_file(), "{flag} {}: no such file", p.display());
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let start = Instant::now();
+    check_args(&args)?;
     let device = crate::model::policy::default_device()?;
     let load = LoadOptions {
         adapter: None,
         tokenizer: args.tokenizer.clone(),
         no_adapter: true,
+        // The adaptor is fitted in the model's own units and drives no robot: a policy
+        // without its normaliser statistics calibrates as it is (the loader still warns).
+        allow_unnormalized: true,
         ..Default::default()
     };
     let policy = Policy::load(&args.model, &load, &device)
@@ -232,7 +288,9 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
-    let (adaptor, markdown, json) = if args.rtc {
+    // (the adaptor to write, the table as markdown and JSON, the fitted or given adaptor's
+    // score against plain two-step)
+    let (adaptor, markdown, json, comparison) = if args.rtc {
         let (adaptor, table) = rtc::calibrate_rtc(
             &policy,
             &observations,
@@ -243,10 +301,15 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             given.as_ref(),
             true,
         )?;
+        let scored = match &table.written {
+            Some(fit) => format!("two-step ({fit})"),
+            None => "two-step (given adaptor)".into(),
+        };
         (
             adaptor,
             table.to_markdown(),
             serde_json::to_string_pretty(&table)?,
+            table.comparison(&scored),
         )
     } else {
         let (adaptor, table) = match &given {
@@ -270,9 +333,33 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             adaptor,
             table.to_markdown(),
             serde_json::to_string_pretty(&table)?,
+            table.comparison("two-step (fitted)"),
         )
     };
     println!("{markdown}");
+    // The table first: it is what shows why an adaptor was not written.
+    if let Some(path) = &args.json {
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+        println!("table written to {}", path.display());
+    }
+    let worse = comparison.filter(Comparison::worse);
+    match (&adaptor, worse) {
+        (None, Some(c)) => tracing::warn!(
+            "{}; serve without it (plain two-step) until one scores better",
+            c.worse_message("the given adaptor")
+        ),
+        // Serving it would be worse than serving none: the server would report a fitted
+        // adaptor and act less like the 10-step policy than without it.
+        (Some(_), Some(c)) if !args.force => anyhow::bail!(
+            "{}; the adaptor is not written (--force writes it anyway)",
+            c.worse_message("the fitted adaptor")
+        ),
+        (Some(_), Some(c)) => tracing::warn!(
+            "{}; written anyway (--force)",
+            c.worse_message("the fitted adaptor")
+        ),
+        _ => {}
+    }
     if let Some(adaptor) = &adaptor {
         let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
         save_adaptor(adaptor, &out)?;
@@ -281,10 +368,6 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             adaptor.hidden(),
             out.display()
         );
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
-        println!("table written to {}", path.display());
     }
     println!("total {:.1} s", start.elapsed().as_secs_f64());
     Ok(())
@@ -393,6 +476,77 @@ mod tests {
         run(args).unwrap();
         assert_eq!(read(&json)["rows"].as_array().unwrap().len(), 3);
         assert!(Cli::try_parse_from(["x", "--rtc-max-guidance", "-1"]).is_err());
+    }
+
+    #[test]
+    fn a_fit_worse_than_plain_two_step_is_not_written_unless_forced() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("adapter.safetensors");
+        let json = dir.path().join("table.json");
+        // One training sample, the default fit: it learns that sample and is worse than
+        // plain two-step on the held-out one (measured 0.2703 against 0.2206).
+        let fit = FitOptions::default();
+        let mut args = tiny_args(2, 1, fit.epochs, fit.hidden, &[]);
+        args.out = Some(out.clone());
+        args.json = Some(json.clone());
+        let err = format!("{:#}", run(args.clone()).unwrap_err());
+        let table: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let mean = |row: usize| format!("{:.4}", table["rows"][row]["mean"].as_f64().unwrap());
+        for says in [
+            "the fitted adaptor is worse than plain two-step on the 1 held-out sample:".into(),
+            format!("{} against plain two-step's {}", mean(1), mean(0)),
+            "more samples (--samples".into(),
+            "not written".into(),
+            "--force".into(),
+        ] {
+            assert!(err.contains(&says), "{says} missing: {err}");
+        }
+        assert!(!out.exists(), "a worse adaptor was written");
+
+        args.force = true;
+        run(args.clone()).unwrap();
+        assert!(out.exists());
+
+        // --rtc judges its written fit the same way.
+        std::fs::remove_file(&out).unwrap();
+        args.force = false;
+        args.rtc = true;
+        let err = format!("{:#}", run(args.clone()).unwrap_err());
+        assert!(
+            err.contains("sum of the unguided and guided mean relative L2 errors")
+                && err.contains("--force"),
+            "{err}"
+        );
+        assert!(!out.exists());
+        args.force = true;
+        run(args).unwrap();
+        assert!(out.exists());
+    }
+
+    #[test]
+    fn sample_counts_and_files_are_checked_before_the_model_loads() {
+        // A model that does not exist would fail to load: the arguments fail first.
+        let mut args = tiny_args(2, 2, 1, 8, &[]);
+        args.model = "/no/such/model".into();
+        let err = format!("{:#}", run(args.clone()).unwrap_err());
+        assert!(
+            err.contains("--holdout") && !err.contains("loading"),
+            "{err}"
+        );
+        args.holdout = 0;
+        assert!(format!("{:#}", run(args.clone()).unwrap_err()).contains("--holdout"));
+        args.holdout = 1;
+        args.validate = Some("/no/such/adapter.safetensors".into());
+        let err = format!("{:#}", run(args.clone()).unwrap_err());
+        assert!(
+            err.contains("--validate") && err.contains("no such file"),
+            "{err}"
+        );
+        args.validate = None;
+        args.observations = Some("/no/such/frames.safetensors".into());
+        let err = format!("{:#}", run(args).unwrap_err());
+        assert!(err.contains("--observations"), "{err}");
     }
 
     #[test]

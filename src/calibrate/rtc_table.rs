@@ -206,4 +206,17 @@ impl RtcTable {
     pub fn row(&self, sampler: &str) -> Option<&RtcRow> {
         self.rows.iter().find(|r| r.sampler == sampler)
     }
+
+    /// The adaptor row `sampler` (as served, faded) against plain two-step, by the measure
+    /// the written fit is chosen by: the sum of the unguided and guided held-out means.
+    pub fn comparison(&self, sampler: &str) -> Option<super::Comparison> {
+        let both = |name: &str| self.row(name).map(|r| r.unguided_mean + r.guided_mean);
+        Some(super::Comparison {
+            adaptor: both(sampler)?,
+            plain: both("two-step (plain)")?,
+            measure: "sum of the unguided and guided mean relative L2 errors",
+            train_samples: self.train_samples,
+            held_out_samples: self.held_out_samples,
+        })
+    }
 }
