@@ -1,7 +1,7 @@
 //! Analytic floating-point operation counts per stage (a multiply-add counts 2), for
 //! the benchmark's GFLOP/s. Element-wise work (norms, softmax, GELU) is not counted.
 
-use super::config::{ModelConfig, VisionConfig};
+use super::config::{ModelConfig, Variant, VisionConfig};
 use super::reuse::ReuseMode;
 
 /// Floating-point operations of the ViT stage (multiply-add = 2), for GFLOP/s reports.
@@ -70,13 +70,92 @@ pub fn expert_step(cfg: &ModelConfig, context: usize) -> f64 {
     let (w, d) = (cfg.expert.width as f64, cfg.action_dim as f64);
     let keys = context as f64 + s;
     let layers = cfg.expert.depth as f64 * gemma_layer(&cfg.expert, s, keys, false);
-    // action in/out projections and the time MLP (pi0's, the larger of the two variants).
-    layers + 2.0 * s * d * w * 2.0 + 2.0 * s * 3.0 * w * w
+    let io = 2.0 * s * d * w * 2.0;
+    let time = match cfg.variant {
+        // Every action token's [2w -> w] and [w -> w] time MLP.
+        Variant::Pi0 => 2.0 * s * 3.0 * w * w,
+        // The time MLP's two [w -> w] layers on the one time embedding, and the adaRMS
+        // modulation [w -> 3w] of each norm (two per layer and the final one) from it.
+        Variant::Pi05 => {
+            let norms = 2.0 * cfg.expert.depth as f64 + 1.0;
+            2.0 * 2.0 * w * w + norms * 2.0 * w * 3.0 * w
+        }
+    };
+    layers + io + time
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every count of `tiny` by hand, layer by layer (multiply-add = 2): vision width 32,
+    /// 2 layers, MLP 64, 8 x 8 patches of 4 x 4 px; VLM width 64, 2 layers, MLP 128, 2 heads
+    /// and 1 KV head of 32; expert width 32, 2 layers, MLP 64, 2 heads and 1 KV head of 32;
+    /// horizon 10, action dim 8.
+    #[test]
+    fn tiny_counts_match_a_hand_count() {
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        // ViT, one camera, 64 tokens: patch embedding 64 x 48 -> 32; per layer q/k/v
+        // 64 x 32 -> 96, attention scores and values 2 x 64 x 64 x 32, out 64 x 32 -> 32,
+        // MLP 64 x 32 -> 64 -> 32; the projector 64 x 32 -> 64.
+        let embed = 2 * 64 * 48 * 32;
+        let layer =
+            2 * 64 * 32 * 96 + 2 * (2 * 64 * 64 * 32) + 2 * 64 * 32 * 32 + 2 * (2 * 64 * 32 * 64);
+        let projector = 2 * 64 * 32 * 64;
+        assert_eq!(
+            vit(&cfg.vision, 64, 1, None),
+            (embed + 2 * layer + projector) as f64
+        );
+        // Attention-mode reuse of 26 tokens: their q/k/v, out and attention against all
+        // 64 keys; the MLP still over all 64; plus the selection's 64 x 32 x 32.
+        let reuse_layer =
+            2 * 26 * 32 * 96 + 2 * (2 * 26 * 64 * 32) + 2 * 26 * 32 * 32 + 2 * (2 * 64 * 32 * 64);
+        let select = 2 * 64 * 32 * 32;
+        assert_eq!(
+            vit(&cfg.vision, 64, 1, Some((26, ReuseMode::Attention))),
+            (embed + select + 2 * reuse_layer + projector) as f64
+        );
+
+        // Prefix of 160 tokens: layer 0 in full (q 64 -> 64, k/v 64 -> 32 each, scores and
+        // values 2 x 160 x 160 x 64, out 64 -> 64, gate/up 64 -> 256, down 128 -> 64); the
+        // last layer only its k/v.
+        let t = 160;
+        let kv = 2 * t * 64 * 64;
+        let full = kv
+            + 2 * t * 64 * 64
+            + 2 * (2 * t * t * 64)
+            + 2 * t * 64 * 64
+            + 2 * t * 64 * 256
+            + 2 * t * 128 * 64;
+        assert_eq!(prefix(&cfg, t), (full + kv) as f64);
+
+        // Expert step against 161 context tokens (the prefix and pi0's state token): 10
+        // action tokens, keys 171; per layer q 32 -> 64, k/v 32 -> 64 together, scores and
+        // values 2 x 10 x 171 x 64, out 64 -> 32, gate/up 32 -> 128, down 64 -> 32; action
+        // in 8 -> 32 and out 32 -> 8; pi0's time MLP per token 64 -> 32 -> 32.
+        let s = 10;
+        let layer = 2 * s * 32 * 64
+            + 2 * s * 32 * 64
+            + 2 * (2 * s * 171 * 64)
+            + 2 * s * 64 * 32
+            + 2 * s * 32 * 128
+            + 2 * s * 64 * 32;
+        let io = 2 * s * 8 * 32 * 2;
+        let time = 2 * s * 64 * 32 + 2 * s * 32 * 32;
+        assert_eq!(expert_step(&cfg, 161), (2 * layer + io + time) as f64);
+        assert_eq!(expert_step(&cfg, 161), 1_438_720.0);
+
+        // pi0.5's time MLP runs once, 32 -> 32 -> 32, and modulates 5 norms, 32 -> 96 each.
+        let pi05 = ModelConfig {
+            variant: Variant::Pi05,
+            ..cfg.clone()
+        };
+        let time = 2 * (2 * 32 * 32) + 5 * (2 * 32 * 96);
+        assert_eq!(
+            expert_step(&pi05, 160),
+            (2 * (layer - 2 * (2 * s * 64)) + io + time) as f64
+        );
+    }
 
     #[test]
     fn reuse_counts_less_than_full() {
