@@ -48,17 +48,43 @@ fn export(args: ExportArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Whether the log is coloured: only on a terminal (not in a file, a pipe or what
+/// `docker logs` keeps), and never with `NO_COLOR` set to anything but empty.
+fn log_colours(stderr_is_terminal: bool, no_color: Option<std::ffi::OsString>) -> bool {
+    stderr_is_terminal && no_color.is_none_or(|v| v.is_empty())
+}
+
 fn main() -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    let ansi = log_colours(
+        std::io::stderr().is_terminal(),
+        std::env::var_os("NO_COLOR"),
+    );
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(ansi)
         .init();
     match Cli::parse().command {
         Command::Serve(args) => vla_serve::serve::run(args),
         Command::Bench(args) => vla_serve::bench::run(args),
         Command::Calibrate(args) => vla_serve::calibrate::run(args),
         Command::Export(args) => export(args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_colours;
+
+    #[test]
+    fn colours_only_on_a_terminal_without_no_color() {
+        assert!(log_colours(true, None));
+        assert!(log_colours(true, Some("".into())));
+        assert!(!log_colours(true, Some("1".into())));
+        assert!(!log_colours(false, None));
+        assert!(!log_colours(false, Some("".into())));
     }
 }
