@@ -100,8 +100,10 @@ pub(crate) async fn serve_act<T: Extra>(
         .decode
         .run(move || {
             let camera_slot = |name: &str| engine.backend().camera_slot(name);
+            let cameras = || engine.backend().metadata().cameras;
             parse(&ImageBudget {
                 camera_slot: &camera_slot,
+                cameras: &cameras,
                 max_decoded_bytes,
             })
         })

@@ -95,6 +95,8 @@ pub type DecodedImage = (String, usize, usize, Vec<u8>);
 pub struct ImageBudget<'a> {
     /// The model camera slot a client's camera name answers to.
     pub camera_slot: &'a dyn Fn(&str) -> Option<usize>,
+    /// The model's camera names, for the error refusing any other (called only then).
+    pub cameras: &'a dyn Fn() -> Vec<String>,
     /// Decoded RGB8 bytes of all the request's images together, at most.
     pub max_decoded_bytes: usize,
 }
@@ -116,8 +118,13 @@ pub fn decode_images<W>(
     let mut total = 0usize;
     for (camera, wire) in images {
         let field = format!("images.{camera}");
-        let slot = (budget.camera_slot)(&camera)
-            .ok_or_else(|| invalid(field.clone(), "not one of the model's cameras"))?;
+        let slot = (budget.camera_slot)(&camera).ok_or_else(|| {
+            let cameras = (budget.cameras)().join(", ");
+            invalid(
+                field.clone(),
+                format!("not one of the model's cameras ({cameras})"),
+            )
+        })?;
         if slots.contains(&slot) {
             return Err(invalid(field, "the model's camera is given twice"));
         }
@@ -467,5 +474,39 @@ mod tests {
         assert_eq!(field_of(e), "images.cam.height");
         let e = decode_image(ImageEncoding::Jpeg, 0, 0, vec![1, 2, 3], "images.cam").unwrap_err();
         assert_eq!(field_of(e), "images.cam.data");
+    }
+
+    #[test]
+    fn an_unknown_camera_is_refused_listing_the_models() {
+        let names = ["base_0_rgb", "left_wrist_0_rgb"];
+        let camera_slot = |n: &str| names.iter().position(|c| *c == n);
+        let cameras = || names.iter().map(|c| c.to_string()).collect();
+        let budget = ImageBudget {
+            camera_slot: &camera_slot,
+            cameras: &cameras,
+            max_decoded_bytes: 1 << 20,
+        };
+        let image = || EncodedImage {
+            encoding: ImageEncoding::Rgb8,
+            height: 1,
+            width: 1,
+            bytes: vec![0; 3],
+        };
+        let images = [("base_0_rgb", image()), ("wrist", image())];
+        let err = decode_images(images.map(|(c, i)| (c.to_string(), i)), &budget, |i, _| {
+            Ok(i)
+        })
+        .unwrap_err();
+        match err {
+            EngineError::InvalidInput { field, message } => {
+                assert_eq!(field, "images.wrist");
+                assert!(
+                    message
+                        .contains("not one of the model's cameras (base_0_rgb, left_wrist_0_rgb)"),
+                    "{message}"
+                );
+            }
+            other => panic!("not an input error: {other}"),
+        }
     }
 }

@@ -197,8 +197,10 @@ pub(super) fn verdict(
 /// decoded-bytes budget).
 pub(super) fn with_budget<R>(f: impl FnOnce(&ImageBudget<'_>) -> R) -> R {
     let camera_slot = |name: &str| engine().backend().camera_slot(name);
+    let cameras = || engine().backend().metadata().cameras;
     f(&ImageBudget {
         camera_slot: &camera_slot,
+        cameras: &cameras,
         max_decoded_bytes: 32 << 20,
     })
 }
