@@ -19,6 +19,8 @@ def test_metadata_and_alternating_chunks(server):
         assert (m.dtype, m.device) == ("f32", "cpu")
         assert m.cameras == ["base_0_rgb", "left_wrist_0_rgb"]
         assert m.sampler == "two-step" and m.reuse_enabled and m.refresh_every == 2
+        # The server's float32 rho reads as it was given, not widened.
+        assert m.reuse_rho == 0.4 and "reuse_rho=0.4," in repr(m)
         img = frame(1)
         results = [c.act({"base_0_rgb": img, "left_wrist_0_rgb": img}, [0.1, 0.2], "stack", seed=3) for _ in range(4)]
         assert [r.reuse_kind for r in results] == ["full", "reuse", "full", "reuse"]

@@ -15,6 +15,13 @@ from .errors import from_rpc_error
 from .openpi import observation_to_request
 
 
+def _f32(x: float) -> float:
+    """A float32 field as the number it was set to: 0.4, not 0.4000000059604645 (the
+    float32 widened to a Python float). numpy prints a float32 in the shortest form that
+    reads back to it."""
+    return float(str(np.float32(x)))
+
+
 @dataclasses.dataclass(frozen=True)
 class Metadata:
     model: str
@@ -150,7 +157,7 @@ class PolicyClient:
             sampler=m.sampler,
             adaptor_fitted=m.adaptor_fitted,
             reuse_enabled=m.reuse.enabled,
-            reuse_rho=m.reuse.rho,
+            reuse_rho=_f32(m.reuse.rho),
             reuse_mode=m.reuse.mode,
             refresh_every=m.reuse.refresh_every,
             llm_reuse=m.reuse.llm_reuse,
