@@ -6,6 +6,24 @@ fn vla_serve() -> Command {
     Command::new(env!("CARGO_BIN_EXE_vla-serve"))
 }
 
+/// The permission bits of `path`.
+#[cfg(unix)]
+fn mode(path: &std::path::Path) -> u32 {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(path).unwrap().permissions().mode() & 0o777
+}
+
+/// The mode `File::create` gives a new file in `dir` (0666 less the umask): what a file
+/// other users (a server in a container) may read gets.
+#[cfg(unix)]
+fn created_mode(dir: &std::path::Path) -> u32 {
+    let probe = dir.join(".probe");
+    std::fs::File::create(&probe).unwrap();
+    let m = mode(&probe);
+    std::fs::remove_file(probe).unwrap();
+    m
+}
+
 #[test]
 fn bench_writes_the_ablation_table_and_json() {
     let dir = tempfile::tempdir().unwrap();
@@ -80,6 +98,8 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
         "{stdout}"
     );
     assert!(adapter.exists());
+    #[cfg(unix)]
+    assert_eq!(mode(&adapter), created_mode(dir.path()));
 
     let out = vla_serve()
         .args([
@@ -118,12 +138,14 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
                 "calibrate",
                 "--model",
                 "tiny",
+                // Enough samples and steps for the fit to beat plain two-step on the
+                // held-out samples (fewer fail: a worse fit is not written).
                 "--samples",
-                "10",
+                "16",
                 "--holdout",
                 "4",
                 "--epochs",
-                "20",
+                "60",
                 "--rtc",
                 "--json",
             ])
@@ -363,4 +385,123 @@ fn export_writes_a_model_directory_that_loads() {
         exported.weights_source()
     );
     assert_eq!(exported.config().name, "tiny");
+    #[cfg(unix)]
+    for file in ["model.safetensors", "config.json"] {
+        let m = mode(&dir.path().join(file));
+        assert_eq!(m, created_mode(dir.path()), "{file}: mode {m:o}");
+    }
+}
+
+#[test]
+fn calibrate_checks_its_arguments_first_and_keeps_a_worse_fit() {
+    // The sample counts fail before the (missing) model would.
+    let out = vla_serve()
+        .args(["calibrate", "--model", "/no/such/model", "--samples", "2"])
+        .args(["--holdout", "2"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("--holdout") && !err.contains("neither a preset"),
+        "{err}"
+    );
+
+    // One training sample: the fit is worse than plain two-step on the held-out one.
+    let dir = tempfile::tempdir().unwrap();
+    let adapter = dir.path().join("adapter.safetensors");
+    let calibrate = |extra: &[&str]| {
+        vla_serve()
+            .args([
+                "calibrate",
+                "--model",
+                "tiny",
+                "--samples",
+                "2",
+                "--holdout",
+                "1",
+            ])
+            .arg("--out")
+            .arg(&adapter)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = calibrate(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("worse than plain two-step") && err.contains("--samples"),
+        "{err}"
+    );
+    assert!(!adapter.exists());
+    let out = calibrate(&["--force"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("worse than plain two-step") && err.contains("written anyway"));
+    assert!(adapter.exists());
+}
+
+#[test]
+fn a_lerobot_policy_without_its_normaliser_statistics_needs_the_flag() {
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot");
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(format!("{fixtures}/pi0")).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_str().unwrap().to_string();
+        if !name.starts_with("policy_") {
+            std::fs::copy(&path, dir.path().join(name)).unwrap();
+        }
+    }
+    let tokenizer = format!("{fixtures}/tokenizer.json");
+    let out = vla_serve()
+        .args(["serve", "--model"])
+        .arg(dir.path())
+        .args(["--tokenizer", &tokenizer, "--http-addr", "127.0.0.1:0"])
+        .args(["--grpc-addr", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    for says in [
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "--allow-unnormalized",
+    ] {
+        assert!(err.contains(says), "{says} missing: {err}");
+    }
+    for allow in [&["--allow-unnormalized"][..], &[]] {
+        let mut bench = vla_serve();
+        bench
+            .args(["bench", "--model"])
+            .arg(dir.path())
+            .args(["--tokenizer", &tokenizer, "--acts", "1", "--warmup", "0"])
+            .args(["--rows", "baseline"])
+            .args(allow);
+        if allow.is_empty() {
+            bench.env("VLA_ALLOW_UNNORMALIZED", "true");
+        }
+        let out = bench.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{allow:?}: {err}");
+        assert!(err.contains("un-normalised"), "{err}");
+    }
+}
+
+#[test]
+fn logs_carry_no_colours_when_stderr_is_not_a_terminal() {
+    let out = vla_serve()
+        .args(["bench", "--model", "tiny", "--acts", "1", "--warmup", "0"])
+        .args(["--rows", "baseline"])
+        .env_remove("NO_COLOR")
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("INFO"), "{err}");
+    assert!(
+        !err.contains('\x1b'),
+        "ANSI escapes in a piped log: {err:?}"
+    );
 }
