@@ -454,15 +454,23 @@ fn a_lerobot_policy_without_its_normaliser_statistics_needs_the_flag() {
         }
     }
     let tokenizer = format!("{fixtures}/tokenizer.json");
-    let out = vla_serve()
+    // The server must refuse to start: one that starts is killed after a while (and fails).
+    let mut serve = vla_serve()
         .args(["serve", "--model"])
         .arg(dir.path())
         .args(["--tokenizer", &tokenizer, "--http-addr", "127.0.0.1:0"])
         .args(["--grpc-addr", "127.0.0.1:0"])
-        .output()
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while serve.try_wait().unwrap().is_none() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let _ = serve.kill();
+    let out = serve.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
+    assert!(!out.status.success(), "the server started: {err}");
     for says in [
         "policy_preprocessor.json",
         "policy_postprocessor.json",

@@ -2,11 +2,19 @@
 //! layer shapes,
 //! measured in the same run as the stages, so a stage's GFLOP/s reads as a fraction of
 //! what the machine's matmul reaches right now.
+//!
+//! It runs through the model's own dense-layer path ([`linear`]: one gemm call on the CPU
+//! fast path, candle's matmul elsewhere), not `Tensor::matmul`: on the CPU candle's matmul
+//! works out its thread count on every call (reading /proc/cpuinfo where the machine has
+//! no CPU capacity files), which at small shapes takes far longer than the product itself,
+//! so the reference measured that instead and stages ran at many times "100 %" of it
+//! (`tiny`'s expert MLP, 10 x 32 x 128: 2 GFLOP/s against 20 in the action stage).
 
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 use std::time::Instant;
 
+use crate::model::cpu::linear::linear;
 use crate::model::{ModelConfig, Policy};
 
 #[derive(Debug, Clone, Serialize)]
@@ -32,7 +40,7 @@ pub fn gflops(
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
-        let _ = a.matmul(&b)?;
+        let _ = linear(&a, &b, None, None)?;
         device.synchronize()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
