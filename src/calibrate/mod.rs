@@ -121,16 +121,16 @@ impl Comparison {
 
     /// Says that `what` is worse than plain two-step, both numbers, and what to do.
     fn worse_message(&self, what: &str) -> String {
-        let n = |k: usize, what: &str| format!("{k} {what}{}", if k == 1 { "" } else { "s" });
+        let held_out = match self.held_out_samples {
+            1 => "1 held-out sample".to_string(),
+            n => format!("{n} held-out samples"),
+        };
         format!(
-            "{what} is worse than plain two-step on the {}: {} {:.4} against plain two-step's \
-             {:.4} (lower is better). {} are too few to fit it: calibrate with more samples \
-             (--samples, default 96, with --holdout about a third of them)",
-            n(self.held_out_samples, "held-out sample"),
-            self.measure,
-            self.adaptor,
-            self.plain,
-            n(self.train_samples, "training sample"),
+            "{what} is worse than plain two-step on the {held_out}: {} {:.4} against plain \
+             two-step's {:.4} (lower is better). Fitted on too few training samples ({}): \
+             calibrate with more samples (--samples, default 96, with --holdout about a \
+             third of them)",
+            self.measure, self.adaptor, self.plain, self.train_samples,
         )
     }
 }
