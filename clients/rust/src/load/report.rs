@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::time::Duration;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use super::LoadConfig;
 use crate::{ActResult, ClientError, Metadata};
@@ -129,12 +129,38 @@ pub struct SessionSummary {
     pub missed_deadlines: u64,
 }
 
+/// How the sessions pace their requests, and so what a missed deadline means.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum Pacing {
+    /// The next request goes out when the last returns: there is no deadline.
+    Closed,
+    /// One request per tick at `hz`: a chunk later than the next tick misses it.
+    Open { hz: f64 },
+    /// Robots executing at `hz`: a robot that runs out of actions before the next
+    /// chunk arrives misses it (how long that takes varies with the chunk).
+    Robot { hz: f64 },
+}
+
+impl Pacing {
+    /// The latency past which a chunk misses its deadline, where one latency does.
+    pub fn deadline_ms(&self) -> Option<f64> {
+        match self {
+            Pacing::Open { hz } => Some(1e3 / hz),
+            Pacing::Closed | Pacing::Robot { .. } => None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub model: String,
     pub sessions: usize,
-    /// `closed` or the open-loop rate per session.
+    /// The pacing in words: closed loop, open loop at a rate, or robot mode.
     pub mode: String,
+    pub pacing: Pacing,
+    /// When the run started, UTC (`YYYY-MM-DD HH:MM:SS UTC`).
+    pub started_utc: String,
     pub transport: &'static str,
     pub wall_s: f64,
     pub requests: usize,
@@ -150,7 +176,7 @@ pub struct Report {
     pub reuse_token_ratio: f64,
     pub errors: BTreeMap<&'static str, usize>,
     /// Open loop: chunks that arrived after their tick. Robot mode: times a robot ran
-    /// out of actions before its next chunk arrived.
+    /// out of actions before its next chunk arrived. Closed loop: always 0 (no deadline).
     pub missed_deadlines: u64,
     /// Robot mode with real-time chunking: the boundary jump's percentiles by status
     /// (`guided`, `measured`).
@@ -222,17 +248,24 @@ impl Report {
                 }
             })
             .collect();
+        let pacing = match (cfg.execute_hz, cfg.rate_hz) {
+            (Some(hz), _) => Pacing::Robot { hz },
+            (None, Some(hz)) => Pacing::Open { hz },
+            (None, None) => Pacing::Closed,
+        };
         Report {
             model: meta.model.clone(),
             sessions: cfg.sessions,
-            mode: match (cfg.execute_hz, cfg.rate_hz) {
-                (Some(hz), _) => format!(
+            mode: match pacing {
+                Pacing::Robot { hz } => format!(
                     "robots executing at {hz} Hz, real-time chunking guidance {}",
                     if cfg.rtc_guidance { "on" } else { "off" }
                 ),
-                (None, Some(r)) => format!("open loop at {r} Hz"),
-                (None, None) => "closed loop".into(),
+                Pacing::Open { hz } => format!("open loop at {hz} Hz"),
+                Pacing::Closed => "closed loop".into(),
             },
+            pacing,
+            started_utc: utc(SystemTime::now().checked_sub(wall).unwrap_or(UNIX_EPOCH)),
             transport: if cfg.stream { "StreamAct" } else { "Act" },
             wall_s,
             requests: samples.len(),
@@ -279,7 +312,7 @@ impl Report {
             self.reuse_chunks,
             self.reuse_token_ratio * 100.0
         );
-        let _ = writeln!(s, "| missed deadlines | {} |", self.missed_deadlines);
+        let _ = writeln!(s, "| {} | {} |", self.deadline_row(), self.missed_text());
         for (status, j) in &self.boundary_jump {
             let _ = writeln!(
                 s,
@@ -307,14 +340,61 @@ impl Report {
             "\n| session | requests | ok | FPS | missed |\n|---|---|---|---|---|"
         );
         for p in &self.per_session {
+            let missed = match self.pacing {
+                Pacing::Closed => "–".to_string(),
+                _ => p.missed_deadlines.to_string(),
+            };
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {:.2} | {} |",
-                p.session, p.requests, p.ok, p.fps, p.missed_deadlines
+                "| {} | {} | {} | {:.2} | {missed} |",
+                p.session, p.requests, p.ok, p.fps
             );
         }
         s
     }
+
+    /// What a missed deadline is under this run's pacing.
+    fn deadline_row(&self) -> String {
+        match self.pacing {
+            Pacing::Closed => "missed deadlines".into(),
+            Pacing::Open { hz } => format!(
+                "missed deadlines (chunk later than the {:.0} ms tick at {hz} Hz)",
+                1e3 / hz
+            ),
+            Pacing::Robot { .. } => "missed deadlines (robot ran out of actions)".into(),
+        }
+    }
+
+    /// The missed deadlines, or why there are none to count.
+    pub fn missed_text(&self) -> String {
+        match self.pacing {
+            Pacing::Closed => "no deadline (closed loop)".into(),
+            _ => self.missed_deadlines.to_string(),
+        }
+    }
+}
+
+/// `t` as `YYYY-MM-DD HH:MM:SS UTC` (the proleptic Gregorian calendar, from the days
+/// since 1970).
+pub fn utc(t: SystemTime) -> String {
+    let secs = t.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // Howard Hinnant's days-to-civil conversion.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02} UTC",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
 }
 
 #[cfg(test)]
@@ -329,5 +409,65 @@ mod tests {
         let mut one = vec![7.0];
         assert_eq!(percentiles(&mut one).p99, 7.0);
         assert_eq!(percentiles(&mut []).max, 0.0);
+    }
+
+    fn report(rate_hz: Option<f64>, execute_hz: Option<f64>, missed: u64) -> Report {
+        let mut cfg = LoadConfig::new("http://127.0.0.1:1");
+        cfg.sessions = 1;
+        cfg.rate_hz = rate_hz;
+        cfg.execute_hz = execute_hz;
+        let sample = Sample {
+            session: 0,
+            sent_s: 0.0,
+            latency_ms: 120.0,
+            server: None,
+            error: Some("unavailable"),
+            rtc: None,
+        };
+        Report::new(
+            &cfg,
+            &Metadata::default(),
+            Duration::from_secs(1),
+            vec![sample],
+            vec![missed],
+        )
+    }
+
+    #[test]
+    fn a_deadline_is_reported_only_where_there_is_one() {
+        let closed = report(None, None, 0);
+        assert_eq!(closed.pacing, Pacing::Closed);
+        assert_eq!(closed.pacing.deadline_ms(), None);
+        let md = closed.markdown();
+        assert!(
+            md.contains("| missed deadlines | no deadline (closed loop) |"),
+            "{md}"
+        );
+        assert!(md.contains("| 0 | 1 | 0 | 0.00 | – |"), "{md}");
+        assert!(!md.contains("missed deadlines | 0"), "{md}");
+
+        let open = report(Some(20.0), None, 1);
+        assert_eq!(open.pacing.deadline_ms(), Some(50.0));
+        let md = open.markdown();
+        assert!(
+            md.contains("| missed deadlines (chunk later than the 50 ms tick at 20 Hz) | 1 |"),
+            "{md}"
+        );
+        assert!(md.contains("| 0 | 1 | 0 | 0.00 | 1 |"), "{md}");
+
+        let robot = report(None, Some(50.0), 2);
+        assert_eq!(robot.pacing.deadline_ms(), None);
+        assert!(robot
+            .markdown()
+            .contains("| missed deadlines (robot ran out of actions) | 2 |"));
+    }
+
+    #[test]
+    fn utc_dates() {
+        let at = |s: u64| utc(UNIX_EPOCH + Duration::from_secs(s));
+        assert_eq!(at(0), "1970-01-01 00:00:00 UTC");
+        assert_eq!(at(951_782_400), "2000-02-29 00:00:00 UTC");
+        assert_eq!(at(1_767_225_599), "2025-12-31 23:59:59 UTC");
+        assert_eq!(at(4_107_542_400), "2100-03-01 00:00:00 UTC");
     }
 }
