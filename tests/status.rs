@@ -334,3 +334,86 @@ fn stats_need_the_api_key_and_then_name_the_sessions() {
     );
     assert_eq!(v["totals"]["requests"]["http"]["unauthenticated"], 1);
 }
+
+/// The session rows, as `(label, chunks)` in the order listed.
+fn labelled(v: &Value) -> Vec<(String, u64)> {
+    v["sessions"]["list"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["label"].as_str().unwrap().to_string(),
+                r["chunks"].as_u64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn sessions_keep_anonymous_labels_in_opening_order_while_they_live() {
+    let s = TestServer::start(&["--max-request-bytes", "1000000"]);
+    // Three robots, seen in this order; each a different number of chunks.
+    for (id, acts) in [("robot-a", 1), ("robot-b", 2), ("robot-c", 3)] {
+        for seed in 0..acts {
+            assert_eq!(post_act(&s, id, &act_body(seed + 1), None), 200);
+        }
+    }
+    let v = stats(&s, None);
+    let first = labelled(&v);
+    assert_eq!(
+        first,
+        [
+            ("session 1".to_string(), 1),
+            ("session 2".to_string(), 2),
+            ("session 3".to_string(), 3)
+        ]
+    );
+    // A row holds its display fields and nothing of the id: no id, hash or prefix of it.
+    for row in v["sessions"]["list"].as_array().unwrap() {
+        let mut keys: Vec<&str> = row
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        keys.sort_unstable();
+        assert_eq!(
+            keys,
+            [
+                "age_secs",
+                "cache_bytes",
+                "chunks",
+                "connected",
+                "idle_secs",
+                "label",
+                "serial",
+                "transport"
+            ]
+        );
+    }
+    assert!(!v.to_string().contains("robot"), "an id leaked: {v}");
+
+    // The oldest becomes the most recently used: its label and its place stay.
+    for seed in 0..3 {
+        assert_eq!(post_act(&s, "robot-a", &act_body(seed + 4), None), 200);
+    }
+    let again = labelled(&stats(&s, None));
+    assert_eq!(again[0], ("session 1".to_string(), 4));
+    assert_eq!(again[1..], first[1..]);
+
+    // A session closed and opened again under the same id is a new session, with a new
+    // label; the others keep theirs, and no two rows share one.
+    let closed = agent()
+        .delete(format!("{}/v1/sessions/robot-b", s.base()))
+        .call()
+        .unwrap()
+        .status()
+        .as_u16();
+    assert!((200..300).contains(&closed), "closing: {closed}");
+    assert_eq!(post_act(&s, "robot-b", &act_body(9), None), 200);
+    let after = labelled(&stats(&s, None));
+    let labels: Vec<&str> = after.iter().map(|(l, _)| l.as_str()).collect();
+    assert_eq!(labels, ["session 1", "session 3", "session 4"]);
+    assert_eq!(after[2].1, 1, "the reopened session starts over");
+}

@@ -74,9 +74,13 @@ fn secs(d: Duration) -> f64 {
     (d.as_secs_f64() * 10.0).round() / 10.0
 }
 
+/// A session's row. Its `label` ("session 3") names it on any server: the session's place
+/// in the opening order, kept while it lives, and nothing of its id (a counter, not a
+/// hash: no id can be recovered or confirmed from it).
 fn session_row(s: SessionInfo, ids_shown: bool) -> Value {
     let mut row = json!({
         "serial": s.serial,
+        "label": format!("session {}", s.serial),
         "transport": s.transport,
         "chunks": s.chunks,
         "age_secs": secs(s.age),
@@ -101,9 +105,11 @@ pub(super) async fn stats(State(app): State<AppState>) -> Response {
     let s = e.stats();
     let limits = e.sessions().limits();
     let ids_shown = app.api_key.is_some();
-    let list: Vec<Value> = e
-        .sessions()
-        .list(MAX_LISTED)
+    // The most recently used sessions, in opening order: a row stays in its place while
+    // the sessions take turns being the latest.
+    let mut listed = e.sessions().list(MAX_LISTED);
+    listed.sort_by_key(|info| info.serial);
+    let list: Vec<Value> = listed
         .into_iter()
         .map(|info| session_row(info, ids_shown))
         .collect();
