@@ -1,6 +1,7 @@
 # vla-serve replicas. Each keeps its sessions' reuse caches in memory, so requests of a
 # session must keep reaching the same pod: clients reach the pods through Envoy
-# (envoy.yaml), which hashes `x-session-id` onto the ring of pods.
+# (envoy.yaml), which hashes `x-session-id` onto the ring of pods. This is the CPU image;
+# gpu/deployment.yaml is the same Deployment on NVIDIA GPUs.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -22,9 +23,31 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
+        # The model volume's files are readable by the image's user.
+        fsGroup: 10001
+      initContainers:
+        # Until a model is on the volume (deploy/load-model.sh puts one there), the pod
+        # waits here, saying why in `kubectl logs POD -c wait-for-model`, instead of
+        # crash-looping on a server that cannot load it.
+        - name: wait-for-model
+          image: registry.example.com/robotics/vla-serve:0.1.0
+          command:
+            - sh
+            - -c
+            - >-
+              until [ -f /models/model/config.json ]; do
+              echo "no model at /models/model (no config.json on the vla-models volume):
+              load one with deploy/load-model.sh MODEL_DIR, see deploy/README.md";
+              sleep 10; done
+          volumeMounts:
+            - name: models
+              mountPath: /models
+              readOnly: true
       containers:
         - name: vla-serve
-          image: vla-serve:latest
+          # Built and pushed by deploy/build-image.sh --push: replace the placeholder
+          # registry `registry.example.com/robotics` with yours.
+          image: registry.example.com/robotics/vla-serve:0.1.0
           args: ["serve"]
           env:
             - name: VLA_MODEL
