@@ -82,7 +82,7 @@ fn check_model_dir(name: &str) -> anyhow::Result<()> {
         anyhow::bail!("`{name}` is a file, not a model directory: {wants}");
     }
     if !dir.join("config.json").is_file() {
-        let empty = std::fs::read_dir(dir).map_or(false, |mut d| d.next().is_none());
+        let empty = std::fs::read_dir(dir).is_ok_and(|mut d| d.next().is_none());
         anyhow::bail!(
             "model directory `{name}` {}: {wants}",
             if empty {

@@ -8,6 +8,7 @@ use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::path::Path;
 
+use super::report::Pacing;
 use super::Report;
 
 const STAGES: [&str; 5] = ["queue", "decode", "vit", "llm", "action"];
@@ -106,7 +107,8 @@ fn draw_latency(
         lines.push((format!("p99 {p99:.1} ms"), p99, true, INK));
     }
     if let Some(d) = report.pacing.deadline_ms() {
-        lines.push((format!("deadline {d:.0} ms"), d, false, DEADLINE));
+        let label = format!("deadline {d:.0} ms ({} missed)", report.missed_deadlines);
+        lines.push((label, d, false, DEADLINE));
     }
     // The deadline stays in view even when every chunk beat it by far.
     let l_max = ok
@@ -192,12 +194,14 @@ fn draw_legend(
         area.draw(&Text::new(label.clone(), (38, y - 7), font.clone()))?;
         y += row;
     }
-    if report.pacing.deadline_ms().is_none() {
-        area.draw(&Text::new(
-            format!("missed deadlines: {}", report.missed_text()),
-            (8, y - 7),
-            font.color(&DIM),
-        ))?;
+    // Without a deadline line, what there is to say of deadlines.
+    let note = match report.pacing {
+        Pacing::Closed => Some(format!("missed deadlines: {}", report.missed_text())),
+        Pacing::Robot { .. } => Some(format!("ran out of actions: {}", report.missed_deadlines)),
+        Pacing::Open { .. } => None,
+    };
+    if let Some(note) = note {
+        area.draw(&Text::new(note, (8, y - 7), font.color(&DIM)))?;
     }
     Ok(())
 }

@@ -51,7 +51,8 @@ fn report(sessions: usize, rate_hz: Option<f64>) -> Report {
         &meta,
         Duration::from_secs(10),
         samples,
-        vec![0; sessions],
+        // Open loop: one missed deadline per session (closed loop has none to miss).
+        vec![u64::from(rate_hz.is_some()); sessions],
     )
 }
 
@@ -185,7 +186,11 @@ fn p99_and_the_deadline_are_drawn_and_named() {
         labels.contains(&format!("p99 {:.1} ms", r.latency_ms.p99)),
         "{labels:?}"
     );
-    assert!(labels.contains(&"deadline 50 ms".to_string()), "{labels:?}");
+    // One missed deadline per session (report() gives each one in open loop).
+    assert!(
+        labels.contains(&"deadline 50 ms (3 missed)".to_string()),
+        "{labels:?}"
+    );
     assert!(open.contains("#DC2626"), "no deadline line");
     // Closed loop has no deadline: no line, and the legend says so.
     let closed = svg(&report(3, None));
@@ -196,6 +201,17 @@ fn p99_and_the_deadline_are_drawn_and_named() {
     );
     assert!(labels.contains(&"missed deadlines: no deadline (closed loop)".to_string()));
     assert!(!closed.contains("#DC2626"));
+    // Robot mode counts the times a robot ran out of actions; no one latency is the line.
+    let mut robot = report(3, None);
+    robot.pacing = Pacing::Robot { hz: 50.0 };
+    robot.missed_deadlines = 2;
+    let svg = svg(&robot);
+    let labels: Vec<String> = texts(&svg).into_iter().map(|(_, t)| t).collect();
+    assert!(
+        labels.contains(&"ran out of actions: 2".to_string()),
+        "{labels:?}"
+    );
+    assert!(!svg.contains("#DC2626"));
 }
 
 /// WCAG's relative luminance and contrast ratio.
