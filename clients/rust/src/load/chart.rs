@@ -17,7 +17,7 @@ const HEIGHT: u32 = 760;
 const TITLE_HEIGHT: u32 = 64;
 const LATENCY_HEIGHT: u32 = 420;
 /// The legend's column, right of the latency plot.
-const LEGEND_WIDTH: u32 = 210;
+const LEGEND_WIDTH: u32 = 240;
 /// Sessions named one by one in the legend; more are summed up in one line.
 const LEGEND_SESSIONS: usize = 12;
 
@@ -107,8 +107,7 @@ fn draw_latency(
         lines.push((format!("p99 {p99:.1} ms"), p99, true, INK));
     }
     if let Some(d) = report.pacing.deadline_ms() {
-        let label = format!("deadline {d:.0} ms ({} missed)", report.missed_deadlines);
-        lines.push((label, d, false, DEADLINE));
+        lines.push((format!("deadline {d:.0} ms"), d, false, DEADLINE));
     }
     // The deadline stays in view even when every chunk beat it by far.
     let l_max = ok
@@ -194,15 +193,12 @@ fn draw_legend(
         area.draw(&Text::new(label.clone(), (38, y - 7), font.clone()))?;
         y += row;
     }
-    // Without a deadline line, what there is to say of deadlines.
     let note = match report.pacing {
-        Pacing::Closed => Some(format!("missed deadlines: {}", report.missed_text())),
-        Pacing::Robot { .. } => Some(format!("ran out of actions: {}", report.missed_deadlines)),
-        Pacing::Open { .. } => None,
+        Pacing::Closed => report.missed_text(),
+        Pacing::Open { .. } => format!("missed deadlines: {}", report.missed_deadlines),
+        Pacing::Robot { .. } => format!("ran out of actions: {}", report.missed_deadlines),
     };
-    if let Some(note) = note {
-        area.draw(&Text::new(note, (8, y - 7), font.color(&DIM)))?;
-    }
+    area.draw(&Text::new(note, (8, y - 7), font.color(&DIM)))?;
     Ok(())
 }
 

@@ -90,14 +90,14 @@ fn texts(svg: &str) -> Vec<(f64, String)> {
 
 #[test]
 fn the_legend_is_right_of_every_point() {
-    let svg = svg(&report(4, Some(10.0)));
-    let rightmost_point = elements(&svg, "circle")
+    let chart = svg(&report(4, Some(10.0)));
+    let rightmost_point = elements(&chart, "circle")
         .iter()
         .map(|c| attr(c, "cx").unwrap())
         .fold(0.0, f64::max);
-    let texts = texts(&svg);
+    let labels = texts(&chart);
     for s in 0..4 {
-        let (x, _) = texts
+        let (x, _) = labels
             .iter()
             .find(|(_, t)| *t == format!("session {s}"))
             .unwrap_or_else(|| panic!("no legend entry for session {s}"));
@@ -106,9 +106,19 @@ fn the_legend_is_right_of_every_point() {
             "session {s}'s legend at x {x}, a point at {rightmost_point}"
         );
     }
+    // Every legend line fits in the image (a 14 px sans-serif letter is about 0.55 em
+    // wide on average), with a long deadline label or the closed loop's note.
+    let mut long = report(4, Some(2.0));
+    long.missed_deadlines = 1234;
+    for r in [long, report(4, None)] {
+        for (x, t) in texts(&svg(&r)).iter().filter(|(x, _)| *x > rightmost_point) {
+            let end = x + 0.55 * 14.0 * t.chars().count() as f64;
+            assert!(end <= WIDTH as f64, "`{t}` runs to x {end:.0}");
+        }
+    }
     // Nothing is drawn over the plot to hold the legend.
     assert!(
-        !svg.contains("opacity=\"0.8\""),
+        !chart.contains("opacity=\"0.8\""),
         "a legend box over the plot"
     );
 }
@@ -188,7 +198,8 @@ fn p99_and_the_deadline_are_drawn_and_named() {
     );
     // One missed deadline per session (report() gives each one in open loop).
     assert!(
-        labels.contains(&"deadline 50 ms (3 missed)".to_string()),
+        labels.contains(&"deadline 50 ms".to_string())
+            && labels.contains(&"missed deadlines: 3".to_string()),
         "{labels:?}"
     );
     assert!(open.contains("#DC2626"), "no deadline line");
@@ -199,7 +210,7 @@ fn p99_and_the_deadline_are_drawn_and_named() {
         !labels.iter().any(|l| l.starts_with("deadline")),
         "{labels:?}"
     );
-    assert!(labels.contains(&"missed deadlines: no deadline (closed loop)".to_string()));
+    assert!(labels.contains(&"no deadline (closed loop)".to_string()));
     assert!(!closed.contains("#DC2626"));
     // Robot mode counts the times a robot ran out of actions; no one latency is the line.
     let mut robot = report(3, None);
