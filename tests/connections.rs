@@ -615,6 +615,25 @@ fn a_content_length_over_the_cap_is_refused_before_the_body_is_sent() {
     });
 }
 
+#[test]
+fn a_client_sending_an_over_size_body_whole_still_reads_the_413() {
+    // A client that does not wait for `100 continue` writes the whole body: far more
+    // than the socket buffers hold, so a server that closed without reading it would
+    // reset the connection under the client's writes, and the answer would be lost.
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let len = 8 << 20;
+        let mut c = TcpStream::connect(s.http).await.unwrap();
+        c.write_all(act_head(len).as_bytes()).await.unwrap();
+        let body = vec![b' '; len];
+        let sent = tokio::time::timeout(PATIENCE, c.write_all(&body)).await;
+        assert!(matches!(sent, Ok(Ok(()))), "writing the body: {sent:?}");
+        let answer = read_until_closed(&mut c).await;
+        assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
+        assert!(answer.contains("connection: close"), "{answer}");
+    });
+}
+
 type Chunks =
     tokio::sync::mpsc::Sender<Result<hyper::body::Frame<Bytes>, std::convert::Infallible>>;
 type StreamedBody = http_body_util::StreamBody<

@@ -464,73 +464,72 @@ async fn require_key(State(app): State<AppState>, req: Request, next: Next) -> R
     next.run(req).await
 }
 
-/// What a request body must be, before any of it is read: a content-length over
-/// `--max-request-bytes` is 413 at once (the client need not send it), and a body must
-/// declare JSON or msgpack (an empty one need not). The latter keeps web pages away: a browser sends a
+/// What a request body must be, before any of it is read (a content-length over
+/// `--max-request-bytes` is refused earlier, by the listener): a body must declare JSON
+/// or msgpack (an empty one need not). That keeps web pages away: a browser sends a
 /// cross-origin POST without asking first only as `text/plain`, a form type or with no
 /// type at all, so a page a user visits cannot drive a robot on the user's network.
 async fn body_checks(State(app): State<AppState>, req: Request, next: Next) -> Response {
     use axum::body::HttpBody as _;
-    let refuse = |status: StatusCode, field: &str, message: String| {
-        if req.uri().path().ends_with("/act") {
-            app.metrics
-                .record_rejected(Transport::Http, &invalid(field, message.clone()));
-        }
-        let mut res = (status, Json(serde_json::json!({ "error": message }))).into_response();
-        // HTTP/1: the body is not read, so the connection cannot carry another request.
-        if req.version() < axum::http::Version::HTTP_2 {
-            res.headers_mut().insert(
-                header::CONNECTION,
-                header::HeaderValue::from_static("close"),
-            );
-        }
-        res
-    };
-    let declared = req
-        .headers()
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.trim().parse::<u64>().ok());
-    if let Some(len) = declared.filter(|&n| n > app.max_request_bytes as u64) {
-        let max = app.max_request_bytes;
-        let message = format!(
-            "request body of {len} bytes is over the {max}-byte limit (--max-request-bytes)"
-        );
-        return refuse(StatusCode::PAYLOAD_TOO_LARGE, "body", message);
-    }
     // Only the methods whose bodies the routes read (GET, HEAD and DELETE bodies are
     // ignored; a browser sends none on them).
     let with_body = matches!(*req.method(), Method::POST | Method::PUT | Method::PATCH);
-    if with_body && !req.body().is_end_stream() {
-        let kind = req
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned());
-        let essence = kind
-            .as_deref()
-            .map(|k| k.split(';').next().unwrap_or("").trim());
-        let accepted = essence.is_some_and(|e| {
-            [
-                "application/json",
-                "application/msgpack",
-                "application/x-msgpack",
-            ]
-            .iter()
-            .any(|a| e.eq_ignore_ascii_case(a))
-        });
-        if !accepted {
-            let message = match kind {
-                Some(k) => format!(
-                    "unsupported content-type `{k}`: a body must be application/json or \
-                     application/msgpack"
-                ),
-                None => "a body needs a content-type: application/json or application/msgpack"
-                    .to_string(),
-            };
-            return refuse(StatusCode::UNSUPPORTED_MEDIA_TYPE, "content-type", message);
-        }
+    if !with_body || req.body().is_end_stream() {
+        return next.run(req).await;
     }
-    next.run(req).await
+    let kind = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned());
+    let essence = kind
+        .as_deref()
+        .map(|k| k.split(';').next().unwrap_or("").trim());
+    let accepted = essence.is_some_and(|e| {
+        [
+            "application/json",
+            "application/msgpack",
+            "application/x-msgpack",
+        ]
+        .iter()
+        .any(|a| e.eq_ignore_ascii_case(a))
+    });
+    if accepted {
+        return next.run(req).await;
+    }
+    let message = match kind {
+        Some(k) => format!(
+            "unsupported content-type `{}`: a body must be application/json or \
+             application/msgpack",
+            msgpack::shown(&k)
+        ),
+        None => "a body needs a content-type: application/json or application/msgpack".to_string(),
+    };
+    if req.uri().path().ends_with("/act") {
+        let err = invalid("content-type", message.clone());
+        app.metrics.record_rejected(Transport::Http, &err);
+    }
+    let mut res = (
+        StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        Json(serde_json::json!({ "error": message })),
+    )
+        .into_response();
+    if req.version() < axum::http::Version::HTTP_2 {
+        // The body is not used, so the connection cannot carry another request; it is
+        // read and dropped meanwhile (bounded by the listener's body-read timeout and
+        // budget), so a client still sending it gets this answer, not a reset.
+        res.headers_mut().insert(
+            header::CONNECTION,
+            header::HeaderValue::from_static("close"),
+        );
+        let mut body = req.into_body();
+        tokio::spawn(async move {
+            while let Some(Ok(_)) =
+                std::future::poll_fn(|cx| std::pin::Pin::new(&mut body).poll_frame(cx)).await
+            {
+            }
+        });
+    }
+    res
 }
 
 /// Every error answer is JSON (`{"error": "..."}`), also those axum writes itself: an

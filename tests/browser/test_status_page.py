@@ -197,6 +197,8 @@ def spiky(real: dict) -> dict:
         w["stages_ms"][k] = {"p50": 2100.0, "p99": 2900.0, "mean": 2300.0, "max": 200_000.0}
     acts = [0 if v is None else 1 for v in p50]
     w["series"]["fps"] = {"total": acts, "grpc": acts, "http": [0] * n, "ws": [0] * n}
+    w["acts"] = sum(acts)
+    w["fps"] = {"total": sum(acts) / n, "grpc": sum(acts) / n, "http": 0.0, "ws": 0.0}
     w["series"]["errors"] = [2 if i == 10 else 1 if i == 40 else 0 for i in range(n)]
     w["requests"] = {"ok": 20, "invalid": 2, "overloaded": 1, "error": 0, "unauthenticated": 0}
     zero = {"ok": 0, "invalid": 0, "overloaded": 0, "error": 0, "unauthenticated": 0}
@@ -244,7 +246,9 @@ def test_the_page_reads_a_cpu_minute_of_spikes_failures_and_anonymous_sessions(c
             page.eval(f"render({json.dumps(stats)})")
             r = page.eval(READINGS)
             if os.environ.get("VLA_STATUS_SCREENSHOTS"):
-                page.eval('document.getElementById("dash").hidden = false; document.getElementById("key-form").hidden = true')
+                # As a page polling a server it has the key of would show it.
+                page.eval('document.getElementById("dash").hidden = false; document.getElementById("key-form").hidden = true;'
+                          ' setState("live", "live")')
                 page.screenshot(pathlib.Path(os.environ["VLA_STATUS_SCREENSHOTS"]) / "status-page-cpu-minute.png")
     finally:
         assert server.stop() == 0, "".join(server.log)

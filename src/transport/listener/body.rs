@@ -24,6 +24,8 @@ pub(super) enum BodyFailure {
     /// Would take the connection's bodies being received over this many bytes; whether
     /// it was the only one.
     OverBudget { limit: usize, alone: bool },
+    /// Announced (`content-length`) over the limit: refused before any of it is read.
+    Announced { len: u64, limit: usize },
 }
 
 impl BodyFailure {
@@ -40,13 +42,19 @@ impl BodyFailure {
                 "request bodies being received on this connection together exceed \
                  {limit} bytes (--max-request-bytes): send large requests one at a time"
             ),
+            BodyFailure::Announced { len, limit } => format!(
+                "request body of {len} bytes is over the {limit}-byte limit \
+                 (--max-request-bytes)"
+            ),
         }
     }
 
     fn status(&self) -> tonic::Status {
         match self {
             BodyFailure::Late(_) => tonic::Status::deadline_exceeded(self.message()),
-            BodyFailure::OverBudget { .. } => tonic::Status::resource_exhausted(self.message()),
+            BodyFailure::OverBudget { .. } | BodyFailure::Announced { .. } => {
+                tonic::Status::resource_exhausted(self.message())
+            }
         }
     }
 
@@ -55,7 +63,9 @@ impl BodyFailure {
     pub(super) fn http_response(&self, version: Version) -> Response<Body> {
         let status = match self {
             BodyFailure::Late(_) => StatusCode::REQUEST_TIMEOUT,
-            BodyFailure::OverBudget { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            BodyFailure::OverBudget { .. } | BodyFailure::Announced { .. } => {
+                StatusCode::PAYLOAD_TOO_LARGE
+            }
         };
         let body = serde_json::json!({ "error": self.message() }).to_string();
         let mut res = Response::builder()
@@ -66,6 +76,49 @@ impl BodyFailure {
         }
         res.body(Body::from(body)).expect("a valid response")
     }
+}
+
+/// How long an HTTP/1 connection whose request announced a body over the limit goes on
+/// reading it, unbuffered, once the refusal is sent, before it closes. Closing with the
+/// client's bytes unread would reset the connection, and a client still sending (one
+/// that did not ask `expect: 100-continue`) would see a broken pipe instead of the 413.
+const LINGER: Duration = Duration::from_secs(2);
+
+/// The refusal of a request whose `content-length` is over `limit`, if it is: answered at
+/// once, before any of the body is read. An HTTP/1 client that did not wait for
+/// `100 continue` may be sending it already, so its bytes are read and dropped for up to
+/// [`LINGER`] (none are kept) while the answer goes out; the connection closes after.
+/// HTTP/2 resets the stream alone.
+pub(super) fn refuse_announced(
+    req: hyper::Request<Incoming>,
+    limit: usize,
+) -> Result<Response<Body>, hyper::Request<Incoming>> {
+    let len = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    let Some(len) = len.filter(|&n| n > limit as u64) else {
+        return Err(req);
+    };
+    let version = req.version();
+    let continues = req
+        .headers()
+        .get(header::EXPECT)
+        .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+    if version < Version::HTTP_2 && !continues {
+        let mut body = req.into_body();
+        tokio::spawn(async move {
+            let _ = tokio::time::timeout(LINGER, async {
+                while let Some(Ok(_)) =
+                    std::future::poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await
+                {
+                }
+            })
+            .await;
+        });
+    }
+    Ok(BodyFailure::Announced { len, limit }.http_response(version))
 }
 
 /// A request body as the connection receives it: counted as waiting on the client while
