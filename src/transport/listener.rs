@@ -396,20 +396,17 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
             .get(header::CONTENT_TYPE)
             .and_then(|v| v.to_str().ok())
             .is_some_and(|v| v.starts_with("application/grpc"));
-        if !grpc {
-            match body::refuse_announced(req, self.limits.max_body_bytes) {
-                Ok(res) => {
-                    return Box::pin(async move {
-                        Ok(res.map(|inner| {
-                            Body::new(TrackedBody {
-                                inner,
-                                _in_flight: in_flight,
-                            })
-                        }))
+        let limit = self.limits.max_body_bytes;
+        if let Some(len) = body::announced_over(&req, limit).filter(|_| !grpc) {
+            let res = body::refuse_announced(req, len, limit);
+            return Box::pin(async move {
+                Ok(res.map(|inner| {
+                    Body::new(TrackedBody {
+                        inner,
+                        _in_flight: in_flight,
                     })
-                }
-                Err(r) => req = r,
-            }
+                }))
+            });
         }
         let failed = Arc::new(OnceLock::new());
         let (conn, limits) = (self.conn.clone(), self.limits);

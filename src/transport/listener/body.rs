@@ -84,23 +84,25 @@ impl BodyFailure {
 /// that did not ask `expect: 100-continue`) would see a broken pipe instead of the 413.
 const LINGER: Duration = Duration::from_secs(2);
 
-/// The refusal of a request whose `content-length` is over `limit`, if it is: answered at
+/// The `content-length` of `req` when it is over `limit`.
+pub(super) fn announced_over(req: &hyper::Request<Incoming>, limit: usize) -> Option<u64> {
+    req.headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .filter(|&n| n > limit as u64)
+}
+
+/// The refusal of a request that announced `len` body bytes, over `limit`: answered at
 /// once, before any of the body is read. An HTTP/1 client that did not wait for
 /// `100 continue` may be sending it already, so its bytes are read and dropped for up to
 /// [`LINGER`] (none are kept) while the answer goes out; the connection closes after.
 /// HTTP/2 resets the stream alone.
 pub(super) fn refuse_announced(
     req: hyper::Request<Incoming>,
+    len: u64,
     limit: usize,
-) -> Result<Response<Body>, hyper::Request<Incoming>> {
-    let len = req
-        .headers()
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.trim().parse::<u64>().ok());
-    let Some(len) = len.filter(|&n| n > limit as u64) else {
-        return Err(req);
-    };
+) -> Response<Body> {
     let version = req.version();
     let continues = req
         .headers()
@@ -118,7 +120,7 @@ pub(super) fn refuse_announced(
             .await;
         });
     }
-    Ok(BodyFailure::Announced { len, limit }.http_response(version))
+    BodyFailure::Announced { len, limit }.http_response(version)
 }
 
 /// A request body as the connection receives it: counted as waiting on the client while
