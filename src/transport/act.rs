@@ -14,8 +14,10 @@ use crate::metrics::Transport;
 
 /// Request decoding (JSON, base64, JPEG / PNG, msgpack-numpy) runs on tokio's blocking
 /// threads, at most `permits` requests at once: decoding never stalls the async runtime
-/// that serves every other client, and the memory it takes is bounded by the permits
-/// times the per-request budget.
+/// that serves every other client, and the memory decoding takes is bounded by the
+/// permits times the per-request budget. A decoded request keeps its images until it is
+/// done; what all of them hold together is the engine's to bound
+/// (`EngineConfig::max_queued_image_bytes`), since they wait there.
 #[derive(Clone)]
 pub struct DecodePool {
     permits: Arc<tokio::sync::Semaphore>,
