@@ -17,6 +17,7 @@ use std::sync::Arc;
 
 use super::act::{serve_act, Call};
 use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
+use super::map_only::Object;
 use super::{auth, ms, msgpack, openpi, status, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics::Transport;
@@ -63,7 +64,7 @@ fn rgb8() -> String {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActBody {
-    pub images: BTreeMap<String, ImageBody>,
+    pub images: BTreeMap<String, Object<ImageBody>>,
     #[serde(default)]
     pub state: Vec<f32>,
     #[serde(default)]
@@ -121,7 +122,10 @@ impl ActBody {
     /// The body of `bytes`; a failure names the field path it stopped at.
     pub(crate) fn parse(bytes: &[u8]) -> Result<ActBody, EngineError> {
         let de = &mut serde_json::Deserializer::from_slice(bytes);
-        serde_path_to_error::deserialize(de).map_err(|e| {
+        let mut track = serde_path_to_error::Track::new();
+        let de = serde_path_to_error::Deserializer::new(de, &mut track);
+        super::map_only::object(de).map_err(|e| {
+            let e = serde_path_to_error::Error::new(track.path(), e);
             let path = e.path().to_string();
             let field = match path.as_str() {
                 "." | "?" => "body".to_string(),
@@ -132,7 +136,7 @@ impl ActBody {
     }
 
     pub(crate) fn into_request(self, budget: &ImageBudget<'_>) -> Result<ActRequest, EngineError> {
-        let images = decode_images(self.images, budget, |img, field| {
+        let images = decode_images(self.images, budget, |Object(img), field| {
             Ok(EncodedImage {
                 encoding: ImageEncoding::parse(&img.encoding, &format!("{field}.encoding"))?,
                 height: img.height,

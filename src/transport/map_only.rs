@@ -1,7 +1,7 @@
 //! JSON objects read as objects only. serde's derived structs also accept an array,
 //! filling their fields by position, so `"rtc": []` would turn real-time chunking on with
 //! every number estimated and `"rtc": [3, 2]` would read as `executed: 3, delay: 2`. The
-//! fields that take a JSON object go through these instead.
+//! body, its images and its `rtc` go through these instead.
 
 use std::fmt;
 use std::marker::PhantomData;
@@ -26,6 +26,16 @@ impl<'de, T: Deserialize<'de>> Visitor<'de> for MapVisitor<T> {
 /// `T` from a JSON object; anything else is an error naming what was given.
 pub fn object<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<T, D::Error> {
     d.deserialize_map(MapVisitor(PhantomData))
+}
+
+/// A `T` that only a JSON object makes (for a map's values).
+#[derive(Debug)]
+pub struct Object<T>(pub T);
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Object<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        object(d).map(Object)
+    }
 }
 
 struct OptionVisitor<T>(PhantomData<T>);
@@ -116,6 +126,22 @@ mod tests {
                     assert!(message.contains("expected an object"), "{message}");
                 }
                 other => panic!("{rtc}: {other:?}"),
+            }
+        }
+        // Nor is the body or an image taken by position.
+        for (body, field) in [
+            (r#"[{"base_0_rgb": {"data": ""}}]"#, "body"),
+            (
+                r#"{"images": {"base_0_rgb": [2, 2, "rgb8", "AAAA"]}}"#,
+                "images.base_0_rgb",
+            ),
+        ] {
+            match ActBody::parse(body.as_bytes()) {
+                Err(EngineError::InvalidInput { field: f, message }) => {
+                    assert_eq!(f, field, "{message}");
+                    assert!(message.contains("expected an object"), "{message}");
+                }
+                other => panic!("{body}: {other:?}"),
             }
         }
         let body = br#"{"images": {}, "rtc": {"executed": 3}}"#;

@@ -36,7 +36,7 @@ fn check(bytes: &[u8]) -> Result<Outcome, TestCaseError> {
         .images
         .iter()
         .filter(|(_, i)| {
-            ImageEncoding::parse(&i.encoding, "").is_ok_and(|e| e != ImageEncoding::Rgb8)
+            ImageEncoding::parse(&i.0.encoding, "").is_ok_and(|e| e != ImageEncoding::Rgb8)
         })
         .map(|(c, _)| c.clone())
         .collect();
