@@ -519,19 +519,13 @@ async fn body_checks(State(app): State<AppState>, req: Request, next: Next) -> R
         .into_response();
     if req.version() < axum::http::Version::HTTP_2 {
         // The body is not used, so the connection cannot carry another request; it is
-        // read and dropped meanwhile (bounded by the listener's body-read timeout and
-        // budget), so a client still sending it gets this answer, not a reset.
+        // read and dropped meanwhile, so a client still sending it gets this answer, not
+        // a reset.
         res.headers_mut().insert(
             header::CONNECTION,
             header::HeaderValue::from_static("close"),
         );
-        let mut body = req.into_body();
-        tokio::spawn(async move {
-            while let Some(Ok(_)) =
-                std::future::poll_fn(|cx| std::pin::Pin::new(&mut body).poll_frame(cx)).await
-            {
-            }
-        });
+        super::listener::linger(req.into_body());
     }
     res
 }

@@ -64,6 +64,7 @@ use tokio::time::{Instant, Sleep};
 use tower::ServiceExt;
 
 mod body;
+pub(crate) use body::linger;
 use body::ReceivedBody;
 
 /// The knobs of one listener.
@@ -399,14 +400,7 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
         let limit = self.limits.max_body_bytes;
         if let Some(len) = body::announced_over(&req, limit).filter(|_| !grpc) {
             let res = body::refuse_announced(req, len, limit);
-            return Box::pin(async move {
-                Ok(res.map(|inner| {
-                    Body::new(TrackedBody {
-                        inner,
-                        _in_flight: in_flight,
-                    })
-                }))
-            });
+            return Box::pin(async move { Ok(in_flight.until_sent(res)) });
         }
         let failed = Arc::new(OnceLock::new());
         let (conn, limits) = (self.conn.clone(), self.limits);
@@ -427,12 +421,19 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
                 // never evicted, no header-read timer.
                 in_flight.0.state.fetch_or(UPGRADED, Ordering::AcqRel);
             }
-            Ok(res.map(|inner| {
-                Body::new(TrackedBody {
-                    inner,
-                    _in_flight: in_flight,
-                })
-            }))
+            Ok(in_flight.until_sent(res))
+        })
+    }
+}
+
+impl InFlight {
+    /// `res`, holding this request in flight until its body is sent.
+    fn until_sent(self, res: Response<Body>) -> Response<Body> {
+        res.map(|inner| {
+            Body::new(TrackedBody {
+                inner,
+                _in_flight: self,
+            })
         })
     }
 }

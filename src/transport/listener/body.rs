@@ -78,11 +78,28 @@ impl BodyFailure {
     }
 }
 
-/// How long an HTTP/1 connection whose request announced a body over the limit goes on
-/// reading it, unbuffered, once the refusal is sent, before it closes. Closing with the
-/// client's bytes unread would reset the connection, and a client still sending (one
-/// that did not ask `expect: 100-continue`) would see a broken pipe instead of the 413.
+/// How long an HTTP/1 connection whose request body is refused unread goes on reading it,
+/// unbuffered, once the refusal is sent, before it closes. Closing with the client's
+/// bytes unread would reset the connection, and a client still sending (one that did not
+/// ask `expect: 100-continue`) would see a broken pipe instead of the answer.
 const LINGER: Duration = Duration::from_secs(2);
+
+/// Reads `body` and drops what arrives, in the background, for up to [`LINGER`]: for a
+/// request answered without its body (see [`LINGER`]).
+pub(crate) fn linger<B>(mut body: B)
+where
+    B: hyper::body::Body + Unpin + Send + 'static,
+    B::Data: Send,
+{
+    tokio::spawn(async move {
+        let _ = tokio::time::timeout(LINGER, async {
+            while let Some(Ok(_)) =
+                std::future::poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await
+            {}
+        })
+        .await;
+    });
+}
 
 /// The `content-length` of `req` when it is over `limit`.
 pub(super) fn announced_over(req: &hyper::Request<Incoming>, limit: usize) -> Option<u64> {
@@ -109,16 +126,7 @@ pub(super) fn refuse_announced(
         .get(header::EXPECT)
         .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
     if version < Version::HTTP_2 && !continues {
-        let mut body = req.into_body();
-        tokio::spawn(async move {
-            let _ = tokio::time::timeout(LINGER, async {
-                while let Some(Ok(_)) =
-                    std::future::poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await
-                {
-                }
-            })
-            .await;
-        });
+        linger(req.into_body());
     }
     BodyFailure::Announced { len, limit }.http_response(version)
 }
