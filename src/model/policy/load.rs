@@ -51,13 +51,8 @@ impl Policy {
             let source = format!("seeded (init_seed {})", cfg.init_seed);
             (cfg, w, source, None)
         } else {
+            check_model_dir(model)?;
             let dir = Path::new(model);
-            if !dir.is_dir() {
-                return Err(ModelError::Config(format!(
-                    "`{model}` is neither a preset ({}) nor a model directory",
-                    super::super::config::PRESETS.join(", ")
-                )));
-            }
             if super::super::lerobot::is_lerobot_dir(dir) {
                 let lr = super::super::lerobot::load(
                     dir,
@@ -198,5 +193,71 @@ impl Policy {
             dtype,
             cfg,
         })
+    }
+}
+
+/// A model that names no preset must be a directory with a `config.json`: says which of
+/// these is wrong, before any loading, since a deployment whose model volume is
+/// missing or still empty is the common case and "No such file" would not say which.
+fn check_model_dir(name: &str) -> Result<()> {
+    use super::super::config::PRESETS;
+    if ModelConfig::preset(name).is_some() {
+        return Ok(());
+    }
+    let dir = Path::new(name);
+    let wants = "a model directory holds vla-serve's config.json and model.safetensors, \
+                 or is a LeRobot pi0 / pi0.5 policy directory (config.json, model.safetensors)";
+    if !dir.exists() {
+        return Err(ModelError::Config(format!(
+            "`{name}` is neither a preset ({}) nor a model directory: nothing is at that path \
+             (is the model volume mounted there?)",
+            PRESETS.join(", ")
+        )));
+    }
+    if !dir.is_dir() {
+        return Err(ModelError::Config(format!(
+            "`{name}` is a file, not a model directory: {wants}"
+        )));
+    }
+    if !dir.join("config.json").is_file() {
+        let empty = std::fs::read_dir(dir).is_ok_and(|mut d| d.next().is_none());
+        return Err(ModelError::Config(format!(
+            "model directory `{name}` {}: {wants}",
+            if empty {
+                "is empty"
+            } else {
+                "has no config.json"
+            }
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::check_model_dir;
+
+    fn message(name: &str) -> String {
+        check_model_dir(name).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_missing_or_empty_model_directory_is_named_as_such() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("model");
+        let name = dir.to_str().unwrap();
+        let missing = message(name);
+        assert!(
+            missing.contains("neither a preset") && missing.contains("nothing is at that path")
+        );
+        std::fs::create_dir(&dir).unwrap();
+        assert!(message(name).contains("is empty"), "{}", message(name));
+        std::fs::write(dir.join("model.safetensors"), b"").unwrap();
+        let no_config = message(name);
+        assert!(no_config.contains("has no config.json") && no_config.contains("LeRobot"));
+        assert!(message(dir.join("model.safetensors").to_str().unwrap()).contains("is a file"));
+        std::fs::write(dir.join("config.json"), b"{}").unwrap();
+        check_model_dir(name).unwrap();
+        check_model_dir("tiny").unwrap();
     }
 }
