@@ -10,7 +10,8 @@ use crate::model::{LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ModelArgs {
-    /// Preset name (tiny, small, pi0, pi05) or model directory.
+    /// Preset name (tiny, small, pi0, pi05), `demo` (the trained pick-cube policy) or a
+    /// model directory.
     #[arg(
         long = "model",
         value_name = "MODEL",
@@ -22,8 +23,12 @@ pub struct ModelArgs {
     #[arg(long, env = "VLA_TOKENIZER")]
     pub tokenizer: Option<PathBuf>,
     /// Fitted two-step adaptor (adapter.safetensors); plain two-step Euler without one.
-    #[arg(long, env = "VLA_ADAPTER")]
+    #[arg(long, env = "VLA_ADAPTER", conflicts_with = "no_adapter")]
     pub adapter: Option<PathBuf>,
+    /// Ignore the model directory's adapter.safetensors: plain two-step Euler (to compare
+    /// the two on one model).
+    #[arg(long, env = "VLA_NO_ADAPTER")]
+    pub no_adapter: bool,
     /// Instruction set of the CPU's element-wise kernels: `auto` (the best the CPU has),
     /// or a ceiling: `avx512`, `avx2`, `scalar` (to compare them on one machine; gemm's
     /// matmuls always take the CPU's best).
@@ -58,7 +63,7 @@ impl ModelArgs {
         let opts = LoadOptions {
             adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),
-            no_adapter: false,
+            no_adapter: self.no_adapter,
             dtype: Some(self.dtype.resolve(&device)),
             allow_unnormalized: self.allow_unnormalized,
         };

@@ -7,6 +7,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             name: "tiny".into(),
             tokenizer: None,
             adapter: None,
+            no_adapter: false,
             cpu_isa: Default::default(),
             kernels: crate::model::cpu::kernels(),
             device: Default::default(),

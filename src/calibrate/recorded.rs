@@ -7,7 +7,10 @@
 //! - `state`: f32 `[S, k]` with `k <= state_dim` (zero-padded like a request's state);
 //! - optionally the instruction, either as `__metadata__` entry `prompt` (a string) or as a tensor
 //!   `prompt`: u8 `[len]` with its UTF-8 bytes (the tensor wins if both are given); without one,
-//!   `--prompt` is used.
+//!   `--prompt` is used;
+//! - or one instruction per frame: `__metadata__` entry `prompts`, a JSON array of `S`
+//!   strings (it wins over `prompt`), as a task with several instructions records them
+//!   (`python -m vla_serve.record_observations`).
 //!
 //! The first `min(S, --samples)` frames are used, in order.
 
@@ -29,19 +32,21 @@ pub fn load_recorded(
     let p = path.display();
     let unreadable = || format!("{p}: cannot read observations");
     // The file's bytes live only in this block, so at most two copies of the frames exist at once.
-    let (tensors, metadata_prompt) = {
+    let (tensors, metadata_prompt, metadata_prompts) = {
         let bytes = std::fs::read(path).with_context(unreadable)?;
         // candle's loader drops `__metadata__`, so the header is read once more for the prompt.
         // Its values are strings by the format: a non-string entry fails here as unreadable.
         let (_, header) = SafeTensors::read_metadata(&bytes).with_context(unreadable)?;
-        let prompt = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("prompt"))
-            .cloned();
+        let entry = |key: &str| {
+            header
+                .metadata()
+                .as_ref()
+                .and_then(|m| m.get(key))
+                .cloned()
+        };
         let tensors =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).with_context(unreadable)?;
-        (tensors, prompt)
+        (tensors, entry("prompt"), entry("prompts"))
     };
     let sd = cfg.state_dim;
     let state = tensors
@@ -94,6 +99,20 @@ pub fn load_recorded(
         ),
         None => metadata_prompt.unwrap_or_else(|| fallback_prompt.to_string()),
     };
+    let prompts: Vec<String> = match metadata_prompts {
+        Some(json) => {
+            let list: Vec<String> = serde_json::from_str(&json).with_context(|| {
+                format!("{p}: metadata `prompts` is not a JSON array of strings")
+            })?;
+            ensure!(
+                list.len() == s,
+                "{p}: metadata `prompts` has {} entries for {s} frames",
+                list.len()
+            );
+            list
+        }
+        None => vec![prompt; s],
+    };
     Ok((0..s.min(max))
         .map(|i| OwnedObservation {
             images: cameras
@@ -108,7 +127,7 @@ pub fn load_recorded(
                 })
                 .collect(),
             state: state[i * k..(i + 1) * k].to_vec(),
-            prompt: prompt.clone(),
+            prompt: prompts[i].clone(),
         })
         .collect())
 }
@@ -186,6 +205,26 @@ mod tests {
             load_recorded(&path, &cfg, 9, "fallback").unwrap()[0].prompt,
             "wipe"
         );
+        // One prompt per frame, winning over both; a list of the wrong length is refused.
+        let prompts: Vec<String> = (0..s).map(|i| format!("pick up cube {i}")).collect();
+        let per_frame = HashMap::from([(
+            "prompts".to_string(),
+            serde_json::to_string(&prompts).unwrap(),
+        )]);
+        safetensors::serialize_to_file(&both, Some(per_frame), &path).unwrap();
+        let obs = load_recorded(&path, &cfg, 9, "fallback").unwrap();
+        assert_eq!(
+            (obs[0].prompt.as_str(), obs[3].prompt.as_str()),
+            ("pick up cube 0", "pick up cube 3")
+        );
+        let short = HashMap::from([("prompts".to_string(), r#"["a", "b"]"#.to_string())]);
+        safetensors::serialize_to_file(&t, Some(short), &path).unwrap();
+        let e = format!("{:#}", load_recorded(&path, &cfg, 9, "p").unwrap_err());
+        assert!(e.contains("`prompts` has 2 entries for 5 frames"), "{e}");
+        let bad = HashMap::from([("prompts".to_string(), "[1, 2]".to_string())]);
+        safetensors::serialize_to_file(&t, Some(bad), &path).unwrap();
+        let e = format!("{:#}", load_recorded(&path, &cfg, 9, "p").unwrap_err());
+        assert!(e.contains("not a JSON array of strings"), "{e}");
         // Not a safetensors file, or none at all: the error names the path.
         std::fs::write(&path, b"not safetensors").unwrap();
         let e = format!("{:#}", load_recorded(&path, &cfg, 9, "p").unwrap_err());

@@ -4,6 +4,7 @@
 pub mod adapter;
 pub mod config;
 pub mod cpu;
+pub mod demo;
 pub mod device;
 pub mod error;
 pub mod expert;

@@ -51,6 +51,8 @@ impl Policy {
             let source = format!("seeded (init_seed {})", cfg.init_seed);
             (cfg, w, source, None)
         } else {
+            let resolved = super::super::demo::resolve(model)?;
+            let model = resolved.to_str().unwrap_or(model);
             check_model_dir(model)?;
             let dir = Path::new(model);
             if super::super::lerobot::is_lerobot_dir(dir) {
@@ -209,8 +211,9 @@ fn check_model_dir(name: &str) -> Result<()> {
                  or is a LeRobot pi0 / pi0.5 policy directory (config.json, model.safetensors)";
     if !dir.exists() {
         return Err(ModelError::Config(format!(
-            "`{name}` is neither a preset ({}) nor a model directory: nothing is at that path \
+            "`{name}` is neither a preset ({}, {}) nor a model directory: nothing is at that path \
              (is the model volume mounted there?)",
+            super::super::demo::DEMO,
             PRESETS.join(", ")
         )));
     }

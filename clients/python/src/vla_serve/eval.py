@@ -1,0 +1,367 @@
+"""Closed-loop evaluation of a served policy: episodes of a simulated task, run against a
+vla-serve (gRPC) or any openpi-protocol server (websocket), with the success rate and
+what the server reported about each chunk.
+
+    python -m vla_serve.eval --host localhost --port 50051 --episodes 200 --first-seed 0
+    python -m vla_serve.eval --task libero --suite libero_spatial --protocol openpi --port 8000 ...
+
+Episode k is the task's episode of seed ``first-seed + k``: the same scene and
+instruction whatever the server's settings, so two runs over the same seeds are paired
+episode by episode. Each episode is one server session (a fresh one: cold caches).
+
+The robot asks for a chunk, executes its first ``--replan`` actions and asks again, until
+the task succeeds or runs out of steps. With ``--rtc`` execution is asynchronous, in
+simulated time: after ``--replan`` actions the observation is taken and sent with
+``rtc {executed, delay}``, the robot executes ``--delay`` more actions of the old chunk
+while the call "runs", then continues with the new chunk at index ``--delay``, as
+vla-serve's ActionBroker does on a real robot (which measures the delay instead of
+fixing it). ``--no-guidance`` asks the server to measure the boundary jump without
+pulling the new chunk toward the old one.
+
+``--baseline`` also asks the server, for every observation, for the chunk of 10 Euler
+steps with no token reuse from the same noise (in a shadow session, so the episode's own
+caches are untouched) and reports the action error of the served chunks to it: the
+action error to the baseline on the same observations.
+
+It prints the success rate with its Wilson 95 % interval, the Act latency (the server's
+own total, median and p95), the share of chunks computed with token reuse, and with
+``--rtc`` the boundary jump; ``--json`` writes all of it with every episode, ``--video``
+an MP4 or GIF of the first ``--video-episodes`` episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import statistics
+import sys
+import time
+import uuid
+from typing import Any, Optional
+
+import numpy as np
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % by default)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def percentile(xs: list[float], q: float) -> Optional[float]:
+    if not xs:
+        return None
+    s = sorted(xs)
+    return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
+
+
+class GrpcPolicy:
+    """vla-serve's gRPC API: the task's cameras mapped onto the model's by name, else in
+    order."""
+
+    def __init__(self, host: str, port: int, api_key: Optional[str], sampler: Optional[str]) -> None:
+        from .client import PolicyClient
+
+        self.client = PolicyClient(host, port, api_key=api_key, timeout=120)
+        self.meta = self.client.metadata()
+        self.sampler = sampler
+        self.describe = {
+            "model": self.meta.model, "sampler": self.meta.sampler, "adaptor_fitted": self.meta.adaptor_fitted,
+            "reuse_enabled": self.meta.reuse_enabled, "reuse_rho": self.meta.reuse_rho,
+            "refresh_every": self.meta.refresh_every, "llm_reuse": self.meta.llm_reuse,
+            "action_horizon": self.meta.action_horizon, "device": self.meta.device, "dtype": self.meta.dtype,
+        }
+
+    def cameras(self, task_cameras: list[str]) -> dict[str, str]:
+        model = self.meta.cameras
+        by_name = {t: m for t in task_cameras for m in model if m == t or m.endswith("." + t)}
+        if len(by_name) == len(task_cameras):
+            return by_name
+        return dict(zip(task_cameras, model))
+
+    def new_session(self) -> str:
+        return f"eval-{uuid.uuid4().hex[:12]}"
+
+    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str]) -> dict:
+        images = {mapping[c]: img for c, img in obs["images"].items() if c in mapping}
+        t = time.perf_counter()
+        r = self.client.act(images, obs["state"], obs["prompt"], session=session, sampler=self.sampler, seed=seed, rtc=rtc)
+        return {
+            "actions": r.actions,
+            "round_trip_ms": (time.perf_counter() - t) * 1000,
+            "server_ms": r.timings["total"],
+            "reuse": r.reuse_kind == "reuse",
+            "rtc": r.rtc,
+        }
+
+    def baseline(self, obs: dict, session: str, seed: int, mapping: dict[str, str]) -> np.ndarray:
+        images = {mapping[c]: img for c, img in obs["images"].items() if c in mapping}
+        r = self.client.act(images, obs["state"], obs["prompt"], session=session, sampler="euler-10", seed=seed,
+                            reuse=False, llm_reuse=False)
+        return r.actions
+
+    def end_session(self, session: str) -> None:
+        self.client.close_session(session)
+
+
+class OpenpiPolicy:
+    """Any openpi-protocol server (openpi's own, vla-serve's websocket), through
+    ``openpi-client``, one connection per episode; the observation in openpi's LIBERO
+    layout (``observation/image``, ``observation/wrist_image``, ``observation/state``)."""
+
+    def __init__(self, host: str, port: int, api_key: Optional[str]) -> None:
+        try:
+            from openpi_client import websocket_client_policy
+        except ImportError:
+            sys.exit("--protocol openpi needs openpi-client: pip install openpi-client typing_extensions")
+        self._make = lambda: websocket_client_policy.WebsocketClientPolicy(host, port, api_key=api_key)
+        self._conn = None
+        self.describe: dict[str, Any] = {"protocol": "openpi"}
+
+    def cameras(self, task_cameras: list[str]) -> dict[str, str]:
+        keys = ("observation/image", "observation/wrist_image")
+        return dict(zip(task_cameras, keys))
+
+    def new_session(self) -> str:
+        self._conn = self._make()
+        self.describe["server_metadata"] = self._conn.get_server_metadata()
+        return "openpi"
+
+    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str]) -> dict:
+        if rtc is not None:
+            raise SystemExit("--rtc needs vla-serve's gRPC API (--protocol grpc)")
+        request = {mapping[c]: img for c, img in obs["images"].items() if c in mapping}
+        request["observation/state"] = np.asarray(obs["state"], dtype=np.float32)
+        request["prompt"] = obs["prompt"]
+        t = time.perf_counter()
+        reply = self._conn.infer(request)
+        server = reply.get("server_timing", {}).get("infer_ms")
+        return {
+            "actions": np.asarray(reply["actions"], dtype=np.float32),
+            "round_trip_ms": (time.perf_counter() - t) * 1000,
+            "server_ms": server,
+            "reuse": (reply.get("reuse") or {}).get("kind") == "reuse",
+            "rtc": None,
+        }
+
+    def end_session(self, session: str) -> None:
+        self._conn = None
+
+
+def make_task(args):
+    if args.task == "pick-cube":
+        from .tasks.pick_cube import PickCube
+
+        return PickCube(image_size=args.image_size)
+    from .tasks.libero import LiberoTask
+
+    return LiberoTask(args.suite, image_size=args.image_size if args.image_size != 64 else 224)
+
+
+def act_seed(episode_seed: int, k: int) -> int:
+    """The noise seed of an episode's k-th chunk: the same in every run of the episode."""
+    return (episode_seed * 1_000_003 + k) % (1 << 63)
+
+
+def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) -> dict:
+    obs = task.reset(seed)
+    session = policy.new_session()
+    shadow = f"{session}-baseline" if args.baseline else None
+    acts: list[dict] = []
+    dims = len(task.action_names)
+
+    def ask(o: dict, rtc: Optional[dict]) -> np.ndarray:
+        k = len(acts)
+        r = policy.act(o, session, rtc, act_seed(seed, k), mapping)
+        fact = {"server_ms": r["server_ms"], "round_trip_ms": r["round_trip_ms"], "reuse": r["reuse"]}
+        if r["rtc"] is not None:
+            fact["rtc_status"] = r["rtc"]["status"]
+            fact["boundary_jump"] = r["rtc"]["boundary_jump"]
+        if shadow is not None:
+            base = policy.baseline(o, shadow, act_seed(seed, k), mapping)
+            n = min(len(base), len(r["actions"]))
+            fact["error_to_baseline"] = float(
+                np.sqrt(np.mean((r["actions"][:n, :dims] - base[:n, :dims]) ** 2))
+            )
+        acts.append(fact)
+        return r["actions"][:, :dims]
+
+    def execute(action, observe: bool) -> None:
+        # Cameras render only for the observation the next Act sends (or a video).
+        nonlocal obs
+        seen = task.step(action, observe=observe or frames is not None)
+        obs = seen if seen is not None else obs
+        if frames is not None:
+            frames.append(task.video_frame())
+
+    if frames is not None:
+        frames.append(task.video_frame())
+    guidance = not args.no_guidance
+    chunk = ask(obs, {"guidance": guidance} if args.rtc else None)
+    index = 0
+    while not task.done:
+        if index >= args.replan or index >= len(chunk):
+            if args.rtc:
+                seen, executed = obs, index
+                # The robot goes on with the old chunk while the call runs.
+                for _ in range(args.delay):
+                    if task.done or index >= len(chunk):
+                        break
+                    execute(chunk[index], observe=False)
+                    index += 1
+                if task.done:
+                    break
+                meanwhile = index - executed
+                chunk = ask(seen, {"executed": executed, "delay": args.delay, "guidance": guidance})
+                index = meanwhile
+            else:
+                chunk = ask(obs, None)
+                index = 0
+            continue
+        execute(chunk[index], observe=index + 1 >= min(args.replan, len(chunk)))
+        index += 1
+    policy.end_session(session)
+    if shadow is not None:
+        policy.end_session(shadow)
+    return {"seed": seed, "prompt": task.prompt, "success": task.success(), "steps": task.steps, "acts": acts}
+
+
+def summarise(episodes: list[dict], args) -> dict:
+    n = len(episodes)
+    k = sum(e["success"] for e in episodes)
+    lo, hi = wilson(k, n)
+    acts = [a for e in episodes for a in e["acts"]]
+    server = [a["server_ms"] for a in acts if a["server_ms"] is not None]
+    rtt = [a["round_trip_ms"] for a in acts]
+    jumps = [a["boundary_jump"] for a in acts if a.get("boundary_jump") is not None]
+    errors = [a["error_to_baseline"] for a in acts if "error_to_baseline" in a]
+    by_prompt: dict[str, list[int]] = {}
+    for e in episodes:
+        by_prompt.setdefault(e["prompt"], []).append(int(e["success"]))
+    return {
+        "task": args.task if args.task == "pick-cube" else f"libero/{args.suite}",
+        "episodes": n,
+        "first_seed": args.first_seed,
+        "successes": k,
+        "success_rate": k / n if n else None,
+        "wilson95": [lo, hi],
+        "by_prompt": {p: {"episodes": len(v), "successes": sum(v)} for p, v in sorted(by_prompt.items())},
+        "acts": len(acts),
+        "act_ms_median": statistics.median(server) if server else None,
+        "act_ms_p95": percentile(server, 0.95),
+        "round_trip_ms_median": statistics.median(rtt) if rtt else None,
+        "reuse_share": (sum(a["reuse"] for a in acts) / len(acts)) if acts else None,
+        "boundary_jump_median": statistics.median(jumps) if jumps else None,
+        "boundary_jump_p95": percentile(jumps, 0.95),
+        "error_to_baseline_mean": statistics.fmean(errors) if errors else None,
+        "mean_steps": statistics.fmean(e["steps"] for e in episodes) if episodes else None,
+        "replan": args.replan,
+        "rtc": {"delay": args.delay, "guidance": not args.no_guidance} if args.rtc else None,
+    }
+
+
+def report(s: dict) -> str:
+    lo, hi = s["wilson95"]
+    lines = [
+        f"{s['task']}: {s['successes']}/{s['episodes']} succeeded = {100 * s['success_rate']:.1f} % "
+        f"(Wilson 95 %: {100 * lo:.1f}-{100 * hi:.1f} %), seeds {s['first_seed']}-{s['first_seed'] + s['episodes'] - 1}",
+    ]
+    if s["act_ms_median"] is not None:
+        lines.append(
+            f"Act latency (server): median {s['act_ms_median']:.1f} ms, p95 {s['act_ms_p95']:.1f} ms over {s['acts']} Acts"
+            f" (round trip median {s['round_trip_ms_median']:.1f} ms)"
+        )
+    lines.append(f"chunks with token reuse: {100 * (s['reuse_share'] or 0):.1f} %")
+    if s["boundary_jump_median"] is not None:
+        lines.append(f"boundary jump: median {s['boundary_jump_median']:.4f}, p95 {s['boundary_jump_p95']:.4f}")
+    if s["error_to_baseline_mean"] is not None:
+        lines.append(f"action error to 10 steps without reuse (RMS, same observations): {s['error_to_baseline_mean']:.4f}")
+    for p, v in s["by_prompt"].items():
+        lines.append(f"  {p}: {v['successes']}/{v['episodes']}")
+    return "\n".join(lines)
+
+
+def write_video(path: pathlib.Path, frames: list, fps: float) -> None:
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        sys.exit("--video needs imageio (and imageio-ffmpeg for MP4): pip install 'vla-serve[sim]'")
+    if path.suffix.lower() == ".gif":
+        imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
+    else:
+        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m vla_serve.eval", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--host", default="localhost")
+    ap.add_argument("--port", type=int, default=50051)
+    ap.add_argument("--api-key", default=None)
+    ap.add_argument("--protocol", choices=("grpc", "openpi"), default="grpc")
+    ap.add_argument("--task", choices=("pick-cube", "libero"), default="pick-cube")
+    ap.add_argument("--suite", default="libero_spatial", help="LIBERO suite (--task libero)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--replan", type=int, default=5, help="actions executed from each chunk before the next Act")
+    ap.add_argument("--rtc", action="store_true", help="asynchronous execution with real-time chunking")
+    ap.add_argument("--delay", type=int, default=2, help="with --rtc: actions executed while an Act runs")
+    ap.add_argument("--no-guidance", action="store_true", help="with --rtc: measure the jump, do not guide")
+    ap.add_argument("--baseline", action="store_true", help="also score each chunk against 10 steps without reuse")
+    ap.add_argument("--sampler", default=None, help="per-request sampler override (two-step, euler-N)")
+    ap.add_argument("--image-size", type=int, default=64, help="camera resolution the task renders")
+    ap.add_argument("--json", type=pathlib.Path, default=None)
+    ap.add_argument("--video", type=pathlib.Path, default=None)
+    ap.add_argument("--video-episodes", type=int, default=1)
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be at least 1")
+    if args.replan < 1:
+        ap.error("--replan must be at least 1")
+    if args.rtc and args.delay < 0:
+        ap.error("--delay must be >= 0")
+    if args.baseline and args.protocol != "grpc":
+        ap.error("--baseline needs the gRPC API's per-request overrides (--protocol grpc)")
+
+    if args.protocol == "grpc":
+        policy: Any = GrpcPolicy(args.host, args.port, args.api_key, args.sampler)
+    else:
+        policy = OpenpiPolicy(args.host, args.port, args.api_key)
+    task = make_task(args)
+    mapping = policy.cameras(list(task.cameras))
+    episodes: list[dict] = []
+    frames: list = []
+    t0 = time.time()
+    try:
+        for k in range(args.episodes):
+            record = frames if (args.video and k < args.video_episodes) else None
+            e = run_episode(task, policy, args.first_seed + k, args, mapping, record)
+            episodes.append(e)
+            if not args.quiet:
+                done = sum(x["success"] for x in episodes)
+                print(f"episode {k + 1}/{args.episodes} seed {e['seed']}: {'success' if e['success'] else 'failure'}"
+                      f" in {e['steps']} steps ({done}/{k + 1}, {time.time() - t0:.0f} s)", flush=True)
+    finally:
+        task.close()
+    summary = summarise(episodes, args)
+    summary["server"] = policy.describe
+    summary["wall_s"] = time.time() - t0
+    print(report(summary))
+    if args.json:
+        args.json.write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1))
+    if args.video and frames:
+        write_video(args.video, frames, task.control_hz)
+        print(f"wrote {args.video} ({len(frames)} frames)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Simulated tasks for closed-loop evaluation (``python -m vla_serve.eval``)."""
