@@ -20,6 +20,8 @@ RUN apt-get update \
     && useradd --uid 10001 --create-home --shell /usr/sbin/nologin vla \
     && mkdir -p /models && chown vla /models
 COPY --from=build /usr/local/bin/vla-serve /usr/local/bin/vla-serve
+# The demo policy (`--model demo`), where the binary looks for it.
+COPY --from=build /src/models/demo /usr/local/share/vla-serve/models/demo
 USER vla
 # A model directory (config.json, model.safetensors [, tokenizer.json,
 # adapter.safetensors]) goes under /models; set VLA_MODEL to it.

@@ -603,7 +603,8 @@ fn the_readme_grpcurl_examples_are_valid_requests() {
         })
         .collect();
     assert!(examples.len() >= 2, "the README lost its grpcurl examples");
-    let s = TestServer::start(&[]);
+    // The README's first command serves the demo policy; its examples are for it.
+    let s = TestServer::start(&["--model", "demo"]);
     for (json, method) in examples {
         let (service, name) = method.rsplit_once('/').unwrap();
         let service = pool

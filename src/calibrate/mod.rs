@@ -40,7 +40,7 @@ use synthetic::synthetic_observations;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct CalibrateArgs {
-    /// Preset name (tiny, small, pi0, pi05) or model directory.
+    /// Preset name (tiny, small, pi0, pi05), `demo` or model directory.
     #[arg(long, env = "VLA_MODEL", default_value = "small")]
     pub model: String,
     /// tokenizer.json overriding the model directory's.

@@ -37,13 +37,7 @@ pub fn load_recorded(
         // candle's loader drops `__metadata__`, so the header is read once more for the prompt.
         // Its values are strings by the format: a non-string entry fails here as unreadable.
         let (_, header) = SafeTensors::read_metadata(&bytes).with_context(unreadable)?;
-        let entry = |key: &str| {
-            header
-                .metadata()
-                .as_ref()
-                .and_then(|m| m.get(key))
-                .cloned()
-        };
+        let entry = |key: &str| header.metadata().as_ref().and_then(|m| m.get(key)).cloned();
         let tensors =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).with_context(unreadable)?;
         (tensors, entry("prompt"), entry("prompts"))

@@ -2,9 +2,10 @@
 //! directory (`models/demo/` in the source tree; how it was made:
 //! `training/pick_cube/`). `--model demo` serves it like any LeRobot directory.
 //!
-//! It is looked for beside the binary (`<binary's folder>/models/demo`, as an install or
-//! a container image lays it out), then in the source tree the binary was built from (so
-//! `cargo run` and `cargo install --path .` find it with no setup).
+//! It is looked for beside the binary (`<binary's folder>/models/demo`, or
+//! `<prefix>/share/vla-serve/models/demo` for a binary in `<prefix>/bin`, as the container
+//! images lay it out), then in the source tree the binary was built from (so `cargo run`
+//! and `cargo install --path .` find it with no setup).
 
 use std::path::{Path, PathBuf};
 
@@ -21,8 +22,16 @@ fn candidates() -> Vec<PathBuf> {
         .and_then(|exe| exe.parent().map(Path::to_path_buf))
     {
         out.push(dir.join("models").join(DEMO));
+        // An install under a prefix: bin/ and share/vla-serve/ side by side.
+        if let Some(prefix) = dir.parent() {
+            out.push(prefix.join("share/vla-serve/models").join(DEMO));
+        }
     }
-    out.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join(DEMO));
+    out.push(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join(DEMO),
+    );
     out
 }
 

@@ -126,7 +126,7 @@ pub async fn serve(
             _ = &mut stop => break,
         };
         let stream = match accepted {
-            Ok((stream, _)) => stream,
+            Ok((stream, _)) => low_latency(stream),
             Err(e) if per_connection(&e) => continue,
             Err(e) => {
                 tracing::warn!(error = %e, "accept failed");
@@ -165,6 +165,17 @@ pub async fn serve(
     }
     drop(listener);
     graceful.shutdown().await;
+}
+
+/// An accepted connection with Nagle's algorithm off. A reply goes out as several small
+/// writes (HTTP/2 HEADERS, DATA and trailers; an HTTP/1 head and body): with Nagle on,
+/// the last of them waits for the client's ACK of the first, which a client delays by up
+/// to 40 ms on Linux, so every Act took 40 ms longer than its work on the client's clock.
+fn low_latency(stream: TcpStream) -> TcpStream {
+    if let Err(e) = stream.set_nodelay(true) {
+        tracing::debug!(error = %e, "could not set TCP_NODELAY");
+    }
+    stream
 }
 
 /// Accept errors that concern only the connection being accepted.
@@ -656,5 +667,20 @@ impl AsyncWrite for Guarded {
 
     fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
         Pin::new(&mut self.get_mut().stream).poll_shutdown(cx)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::low_latency;
+
+    #[tokio::test]
+    async fn accepted_connections_send_without_nagle() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let (stream, _) = listener.accept().await.unwrap();
+        assert!(!stream.nodelay().unwrap(), "Nagle is on by default");
+        assert!(low_latency(stream).nodelay().unwrap());
     }
 }

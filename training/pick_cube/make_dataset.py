@@ -6,7 +6,7 @@ dataset with LeRobot's own API (LeRobotDataset.create / add_frame / save_episode
     .venv-lerobot/bin/python training/pick_cube/make_dataset.py --out data/pick_cube
 
 Deterministic from --seed: episode i is the task's episode of seed (seed + i). While
-recording, the executed action is the expert's plus Gaussian noise (DART): the recorded
+recording, the executed move is the expert's plus Gaussian noise (DART): the recorded
 action is always the expert's clean one, so the data also shows how to recover from
 states a slightly wrong policy reaches. After the cube is up the expert holds it for a
 few more steps, so "done" states are in the data too.

@@ -13,7 +13,8 @@ trained with, which vla-serve loads as any LeRobot pi0 directory.
 
 Deterministic from --seed, and resumable: every --checkpoint-every steps the weights,
 the optimiser, the schedule and the RNG states go to --work/checkpoint.pt; a rerun with
-the same arguments continues from there. Progress (loss, step time) is logged to stdout
+the same arguments continues from there (with another --steps, the cosine schedule is
+rebuilt to end at the new total). Progress (loss, step time) is logged to stdout
 and --work/train.log as it goes, and the policy directory is written at each checkpoint,
 so a stopped run still leaves a usable (if less trained) policy.
 
@@ -120,7 +121,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (LeRobot's preset: 2.5e-5, for fine-tuning)")
     ap.add_argument("--patch", type=int, default=16)
-    ap.add_argument("--shift", type=int, default=3, help="random image translation (pixels) as augmentation")
+    ap.add_argument("--shift", type=int, default=0, help="random image translation (pixels) as augmentation")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint-every", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)

@@ -6,7 +6,9 @@ three. The cubes' positions are drawn per episode and reach the policy only thro
 two cameras (a fixed scene camera and a camera on the gripper); the state it gets is the
 gripper's own: its position and how far its fingers are open. The gripper is a
 Cartesian gantry (three slide joints under position control, two fingers on slides),
-so an action is a target: ``[x, y, z, grip]`` in metres, with grip 0 open and 1 closed.
+so an action is a move: ``[dx, dy, dz, grip]``, where the gripper should go from where it
+is (metres, at most ``MAX_MOVE`` per axis and step) and how closed its fingers should be
+(0 open, 1 closed).
 
 Episodes are deterministic from their seed: the same seed gives the same scene and
 instruction whatever answers the actions, so runs with different serving settings are
@@ -39,7 +41,8 @@ MIN_GAP = 0.075
 HOME = np.array([0.0, -0.12, 0.14])
 GRASP_Z = 0.032
 ABOVE_Z = 0.09
-STEP_LEN = 0.03  # most an expert target moves per control step (m)
+STEP_LEN = 0.03  # most the expert moves the gripper per control step (m)
+MAX_MOVE = 0.05  # an action's displacement is clipped to this per axis (m)
 
 _CUBES = "\n".join(
     f"""    <body name="{name}" pos="0 0 {HALF}">
@@ -111,7 +114,7 @@ class PickCube:
 
     cameras = CAMERAS
     state_names = ("x", "y", "z", "grip")
-    action_names = ("x", "y", "z", "grip")
+    action_names = ("dx", "dy", "dz", "grip")
     max_steps = MAX_STEPS
     control_hz = CONTROL_HZ
 
@@ -162,13 +165,13 @@ class PickCube:
         return PROMPTS[self.target]
 
     def step(self, action, observe: bool = True) -> dict | None:
-        """Applies one target ``[x, y, z, grip]`` for one control period (1 / 10 s), and
-        answers the observation after it (rendering it only when ``observe``)."""
+        """Applies one move ``[dx, dy, dz, grip]`` for one control period (1 / 10 s),
+        and answers the observation after it (rendering it only when ``observe``)."""
         a = np.asarray(action, dtype=np.float64).ravel()
         if a.shape[0] < 4 or not np.all(np.isfinite(a[:4])):
-            raise ValueError(f"an action is 4 finite numbers [x, y, z, grip], got {action!r}")
+            raise ValueError(f"an action is 4 finite numbers [dx, dy, dz, grip], got {action!r}")
         lo, hi = self.model.actuator_ctrlrange[:3].T
-        self.data.ctrl[:3] = np.clip(a[:3], lo, hi)
+        self.data.ctrl[:3] = np.clip(self.hand_pos() + np.clip(a[:3], -MAX_MOVE, MAX_MOVE), lo, hi)
         self.data.ctrl[3] = float(np.clip(a[3], 0.0, 1.0)) * FINGER_TRAVEL
         self._settle(SUBSTEPS)
         self.steps += 1
@@ -216,7 +219,7 @@ class PickCube:
 
     # -- the scripted expert ----------------------------------------------------------
     def expert_action(self) -> np.ndarray:
-        """The next target from the true cube pose: above it, down, close, lift. A
+        """The next move from the true cube pose: above it, down, close, lift. A
         feedback law on the measured gripper position, so it also corrects states a
         policy (or injected noise) led it into."""
         hand = self.hand_pos()
@@ -250,7 +253,7 @@ class PickCube:
         n = np.linalg.norm(delta)
         if n > STEP_LEN:
             delta *= STEP_LEN / n
-        return np.array([*(hand + delta), closed], dtype=np.float32)
+        return np.array([*delta, closed], dtype=np.float32)
 
     def close(self) -> None:
         for renderer in self._renderers.values():

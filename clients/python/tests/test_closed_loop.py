@@ -1,0 +1,64 @@
+"""The shipped demo policy in closed loop on the pick-cube task, served two ways: 10 steps
+without reuse (row a of the README's table) and the paper's configuration (row d:
+two-step with the directory's adaptor, ViT token reuse at rho 0.4, a full chunk every 2).
+
+What this checks is the loop a user runs first, end to end: the demo directory loads
+through the LeRobot path with its tokenizer and adaptor, the evaluation maps the task's
+cameras onto the model's, every episode runs to its end with finite actions that move the
+gripper, every instruction comes up, and row d computes reuse chunks while row a does
+none. It does not set a success floor: the shipped policy's success rate is far below
+what such a floor needs (see the README's demo section), so a floor would either fail or
+assert nothing."""
+
+import json
+
+import numpy as np
+import pytest
+
+from server import Server
+from vla_serve import eval as evaluation
+
+EPISODES = 12
+
+ROWS = {
+    "a": ["--sampler", "euler-10", "--no-reuse", "--no-adapter"],
+    "d": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"],
+}
+
+
+@pytest.mark.parametrize("row", sorted(ROWS))
+def test_the_demo_policy_runs_closed_loop(row, tmp_path):
+    server = Server(*ROWS[row], model="demo")
+    out = tmp_path / "eval.json"
+    try:
+        policy = evaluation.GrpcPolicy(server.grpc_host, server.grpc_port, None, None)
+        meta = policy.meta
+        assert meta.cameras == ["observation.images.scene", "observation.images.wrist"]
+        assert (meta.state_dim, meta.action_dim, meta.action_horizon) == (4, 4, 10)
+        assert meta.adaptor_fitted == (row == "d")
+        assert evaluation.main(["--host", server.grpc_host, "--port", str(server.grpc_port), "--episodes",
+                                str(EPISODES), "--first-seed", "1000", "--replan", "2", "--quiet",
+                                "--json", str(out)]) == 0
+        # One more chunk, to look at the actions themselves.
+        from vla_serve.tasks.pick_cube import PickCube
+
+        task = PickCube()
+        obs = task.reset(1000)
+        chunk = policy.act(obs, "look", None, 1, policy.cameras(list(task.cameras)))["actions"]
+        task.close()
+    finally:
+        assert server.stop() == 0, "".join(server.log)
+    assert chunk.shape == (10, 4) and np.all(np.isfinite(chunk))
+    # Moves of a few centimetres at most and a grip command in [0, 1], in robot units.
+    assert np.all(np.abs(chunk[:, :3]) < 0.08) and np.abs(chunk[:, :3]).max() > 1e-4, chunk
+    assert np.all((chunk[:, 3] > -0.3) & (chunk[:, 3] < 1.3)), chunk
+    result = json.loads(out.read_text())
+    summary = result["summary"]
+    assert summary["episodes"] == EPISODES and len(result["episodes"]) == EPISODES
+    assert all(e["steps"] >= 1 and len(e["acts"]) >= 1 for e in result["episodes"])
+    assert len(summary["by_prompt"]) == 3, summary["by_prompt"]
+    assert summary["act_ms_median"] > 0
+    if row == "d":
+        assert summary["reuse_share"] > 0.2, summary
+    else:
+        assert summary["reuse_share"] == 0.0, summary

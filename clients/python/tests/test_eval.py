@@ -1,0 +1,110 @@
+"""The evaluation loop against a scripted policy and task: which actions run, what each
+Act is told about real-time chunking, and what the summary counts."""
+
+import argparse
+
+import numpy as np
+
+from vla_serve import eval as evaluation
+
+
+class Task:
+    """Counts steps; each action is recorded; succeeds after `succeed_at` steps."""
+
+    cameras = ("scene",)
+    action_names = ("a",)
+    control_hz = 10
+
+    def __init__(self, succeed_at=None, max_steps=23):
+        self.succeed_at, self.max_steps = succeed_at, max_steps
+        self.executed, self.observed = [], []
+
+    def reset(self, seed):
+        self.steps, self.prompt = 0, f"task {seed % 2}"
+        return self.observation()
+
+    def observation(self):
+        self.observed.append(self.steps)
+        return {"images": {"scene": np.zeros((4, 4, 3), np.uint8)}, "state": np.zeros(1), "prompt": self.prompt}
+
+    def step(self, action, observe=True):
+        self.executed.append(float(action[0]))
+        self.steps += 1
+        return self.observation() if observe else None
+
+    def success(self):
+        return self.succeed_at is not None and self.steps >= self.succeed_at
+
+    @property
+    def done(self):
+        return self.success() or self.steps >= self.max_steps
+
+    def close(self):
+        pass
+
+
+class Policy:
+    """Chunk k holds 100 k + i at index i; records each Act's rtc facts."""
+
+    def __init__(self):
+        self.requests = []
+
+    def new_session(self):
+        return "s"
+
+    def end_session(self, session):
+        pass
+
+    def act(self, obs, session, rtc, seed, mapping):
+        k = len(self.requests)
+        self.requests.append((rtc, seed))
+        return {"actions": (100.0 * k + np.arange(10.0))[:, None], "round_trip_ms": 1.0, "server_ms": 2.0 + k,
+                "reuse": k % 2 == 1, "rtc": None if rtc is None else {"status": "guided", "boundary_jump": 0.5}}
+
+    def baseline(self, obs, session, seed, mapping):
+        return np.zeros((10, 1))
+
+
+def args(**kw):
+    base = dict(replan=5, rtc=False, delay=2, no_guidance=False, baseline=False, task="pick-cube", first_seed=0)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_synchronous_chunks_run_their_first_replan_actions():
+    task, policy = Task(), Policy()
+    e = evaluation.run_episode(task, policy, 3, args(), {"scene": "scene"}, None)
+    assert task.executed[:7] == [0, 1, 2, 3, 4, 100, 101]
+    assert len(policy.requests) == 5 and all(r is None for r, _ in policy.requests)
+    # Cameras render for the observations that are sent, not for every step.
+    assert task.observed == [0, 5, 10, 15, 20]
+    # The noise seeds depend on the episode and the chunk only.
+    assert [s for _, s in policy.requests] == [evaluation.act_seed(3, k) for k in range(5)]
+    assert not e["success"] and e["steps"] == 23
+
+
+def test_asynchronous_chunks_take_over_after_the_delay():
+    task, policy = Task(), Policy()
+    evaluation.run_episode(task, policy, 0, args(rtc=True), {"scene": "scene"}, None)
+    # Five of the first chunk, two more while the call runs, then the new chunk from index 2.
+    assert task.executed[:10] == [0, 1, 2, 3, 4, 5, 6, 102, 103, 104]
+    assert policy.requests[0][0] == {"guidance": True}
+    assert policy.requests[1][0] == {"executed": 5, "delay": 2, "guidance": True}
+    # The observation sent is the one taken at the fifth action, not after the delay.
+    assert task.observed[:2] == [0, 5]
+
+
+def test_the_summary_counts_successes_latency_reuse_and_prompts():
+    a = args(baseline=True)
+    episodes = [evaluation.run_episode(Task(succeed_at=n), Policy(), s, a, {"scene": "scene"}, None)
+                for s, n in enumerate([3, None, 8, 12])]
+    s = evaluation.summarise(episodes, a)
+    assert (s["episodes"], s["successes"]) == (4, 3)
+    lo, hi = s["wilson95"]
+    assert lo < 0.75 < hi
+    assert s["by_prompt"] == {"task 0": {"episodes": 2, "successes": 2}, "task 1": {"episodes": 2, "successes": 1}}
+    acts = [a for e in episodes for a in e["acts"]]
+    assert s["acts"] == len(acts) == 1 + 5 + 2 + 3
+    assert s["reuse_share"] == sum(a["reuse"] for a in acts) / len(acts)
+    # Chunk k of every episode is 100 k + i against a zero baseline.
+    assert s["error_to_baseline_mean"] > 0
+    assert "3/4 succeeded" in evaluation.report(s)

@@ -1,0 +1,130 @@
+#!/usr/bin/env python3
+"""The acceleration table on the trained demo policy: one vla-serve per row, started with
+that row's serving configuration, and `python -m vla_serve.eval` over the same episode
+seeds in every row (so rows are paired), with `--baseline` for each chunk's action error
+to 10 steps without reuse on the same observations.
+
+    cargo build --release
+    python training/pick_cube/table.py --vla-serve target/release/vla-serve --episodes 200 \
+        --json table.json [--rows a,b,c,d]
+
+| row | serving configuration |
+|---|---|
+| a  | 10 Euler steps, no reuse (the baseline) |
+| b  | plain two-step (the directory's adaptor ignored) |
+| c  | two-step with the adaptor in the model directory |
+| d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
+| e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
+| f  | d + prefix-LLM token reuse, a full chunk every 4 |
+| g  | d under asynchronous execution with real-time chunking, guided |
+| gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
+
+Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
+server's own total) and the share of reuse chunks; the markdown table at the end says
+which rows' intervals overlap row a's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+import threading
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "clients" / "python" / "src"))
+
+from vla_serve import eval as evaluation  # noqa: E402
+
+TWO_STEP_REUSE = ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"]
+ROWS = {
+    "a": ("10 steps, no reuse", ["--sampler", "euler-10", "--no-reuse", "--no-adapter"], []),
+    "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adapter"], []),
+    "c": ("2-step + adaptor", ["--sampler", "two-step", "--no-reuse"], []),
+    "d": ("c + ViT reuse rho 0.4, refresh 2", TWO_STEP_REUSE, []),
+    "e2": ("d at rho 0.2", ["--sampler", "two-step", "--reuse-rho", "0.2", "--refresh-every", "2"], []),
+    "e3": ("d at rho 0.3", ["--sampler", "two-step", "--reuse-rho", "0.3", "--refresh-every", "2"], []),
+    "e6": ("d at rho 0.6", ["--sampler", "two-step", "--reuse-rho", "0.6", "--refresh-every", "2"], []),
+    "f": ("d + prefix-LLM reuse, refresh 4",
+          ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"], []),
+    "g": ("d + RTC guided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2"]),
+    "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
+}
+
+
+class Server:
+    def __init__(self, binary: str, model: str, flags: list[str]) -> None:
+        self.proc = subprocess.Popen(
+            [binary, "serve", "--model", model, "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", *flags],
+            stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1", "RUST_LOG": "info"},
+        )
+        self.log: list[str] = []
+        for line in self.proc.stderr:
+            self.log.append(line)
+            m = re.search(r"gRPC listening on (\S+)", line)
+            if m:
+                self.port = int(m.group(1).rsplit(":", 1)[1])
+                break
+        else:
+            raise RuntimeError("the server did not start:\n" + "".join(self.log))
+        threading.Thread(target=lambda: self.log.extend(self.proc.stderr), daemon=True).start()
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=30)
+
+
+def overlaps(a: list[float], b: list[float]) -> bool:
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--vla-serve", default=str(REPO / "target" / "release" / "vla-serve"))
+    ap.add_argument("--model", default="demo")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--rows", default=",".join(ROWS))
+    ap.add_argument("--replan", type=int, default=5, help="actions executed per chunk (the eval's --replan)")
+    ap.add_argument("--json", type=pathlib.Path, default=None)
+    args = ap.parse_args()
+
+    results = {}
+    for row in args.rows.split(","):
+        label, flags, eval_flags = ROWS[row]
+        server = Server(args.vla_serve, args.model, flags)
+        out = pathlib.Path(f"/tmp/vla-eval-{os.getpid()}-{row}.json")
+        try:
+            evaluation.main(["--port", str(server.port), "--episodes", str(args.episodes), "--first-seed",
+                             str(args.first_seed), "--replan", str(args.replan), "--baseline", "--quiet", "--json", str(out),
+                             *eval_flags])
+        finally:
+            server.stop()
+        results[row] = {"label": label, "flags": flags + eval_flags, **json.loads(out.read_text())["summary"]}
+        out.unlink()
+        wants_adaptor = "--no-adapter" not in flags and "euler-10" not in flags
+        if wants_adaptor and not results[row]["server"]["adaptor_fitted"]:
+            sys.exit(f"row {row} needs the model directory's adapter.safetensors (vla-serve calibrate)")
+        print(f"-- row {row} ({label}) done\n", flush=True)
+
+    a = results.get("a")
+    print("| row | configuration | success | Wilson 95 % | overlaps a | Act ms (median / p95) | reuse chunks | error to a | boundary jump |")
+    print("|---|---|---:|---|---|---:|---:|---:|---:|")
+    for row, r in results.items():
+        lo, hi = r["wilson95"]
+        ov = "" if a is None or row == "a" else ("yes" if overlaps(r["wilson95"], a["wilson95"]) else "no")
+        jump = "" if r["boundary_jump_median"] is None else f"{r['boundary_jump_median']:.4f}"
+        print(f"| {row} | {r['label']} | {100 * r['success_rate']:.1f} % ({r['successes']}/{r['episodes']}) "
+              f"| {100 * lo:.1f}-{100 * hi:.1f} % | {ov} | {r['act_ms_median']:.1f} / {r['act_ms_p95']:.1f} "
+              f"| {100 * r['reuse_share']:.0f} % | {r['error_to_baseline_mean']:.4f} | {jump} |")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
