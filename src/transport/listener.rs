@@ -167,10 +167,10 @@ pub async fn serve(
     graceful.shutdown().await;
 }
 
-/// An accepted connection with Nagle's algorithm off. A reply goes out as several small
-/// writes (HTTP/2 HEADERS, DATA and trailers; an HTTP/1 head and body): with Nagle on,
-/// the last of them waits for the client's ACK of the first, which a client delays by up
-/// to 40 ms on Linux, so every Act took 40 ms longer than its work on the client's clock.
+/// An accepted connection with Nagle's algorithm off. A reply can leave as more than one
+/// small write (HTTP/2 HEADERS, DATA and trailers; an HTTP/1 head and body); with Nagle
+/// on, a later one may wait for the client's ACK of an earlier one, which Linux clients
+/// delay by up to 40 ms: a stall a control loop must never see, whatever the framing.
 fn low_latency(stream: TcpStream) -> TcpStream {
     if let Err(e) = stream.set_nodelay(true) {
         tracing::debug!(error = %e, "could not set TCP_NODELAY");

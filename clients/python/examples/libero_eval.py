@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import math
 import os
 import pathlib
 import statistics
@@ -30,6 +29,7 @@ from libero.libero import benchmark, get_libero_path  # noqa: E402
 from libero.libero.envs import OffScreenRenderEnv  # noqa: E402
 
 from vla_serve import PolicyClient  # noqa: E402
+from vla_serve.tasks.libero import quat_to_axis_angle  # noqa: E402
 
 # Step limits per suite, as openpi's LIBERO evaluation uses them (longest demo + margin).
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -38,15 +38,6 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 SETTLE_STEPS = 10
 DO_NOTHING = [0.0] * 6 + [-1.0]
 CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
-
-
-def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
-    """robosuite's (x, y, z, w) quaternion as an axis-angle 3-vector."""
-    w = float(np.clip(quat[3], -1.0, 1.0))
-    den = math.sqrt(1.0 - w * w)
-    if math.isclose(den, 0.0):
-        return np.zeros(3)
-    return quat[:3] * 2.0 * math.acos(w) / den
 
 
 def set_rendering(env: OffScreenRenderEnv, on: bool) -> None:

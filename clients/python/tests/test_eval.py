@@ -93,6 +93,18 @@ def test_asynchronous_chunks_take_over_after_the_delay():
     assert task.observed[:2] == [0, 5]
 
 
+def test_a_delay_as_long_as_the_replan_period_sends_fresh_observations():
+    task, policy = Task(), Policy()
+    evaluation.run_episode(task, policy, 0, args(rtc=True, replan=2, delay=2), {"scene": "scene"}, None)
+    # Two actions, two more during the call, and the next Act at once from the new
+    # chunk's index 2: each Act sees the scene as it is when it is sent.
+    assert task.executed[:8] == [0, 1, 2, 3, 102, 103, 202, 203]
+    assert policy.requests[1][0] == {"executed": 2, "delay": 2, "guidance": True}
+    assert policy.requests[2][0] == {"executed": 2, "delay": 2, "guidance": True}
+    sent = [0, 2, 4, 6]
+    assert all(step in task.observed for step in sent), task.observed
+
+
 def test_the_summary_counts_successes_latency_reuse_and_prompts():
     a = args(baseline=True)
     episodes = [evaluation.run_episode(Task(succeed_at=n), Policy(), s, a, {"scene": "scene"}, None)

@@ -210,11 +210,13 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
         if index >= args.replan or index >= len(chunk):
             if args.rtc:
                 seen, executed = obs, index
-                # The robot goes on with the old chunk while the call runs.
-                for _ in range(args.delay):
+                # The robot goes on with the old chunk while the call runs. The last of
+                # those steps is observed: when the new chunk starts at or past
+                # --replan (delay >= replan), the next Act is sent from there at once.
+                for i in range(args.delay):
                     if task.done or index >= len(chunk):
                         break
-                    execute(chunk[index], observe=False)
+                    execute(chunk[index], observe=i == args.delay - 1)
                     index += 1
                 if task.done:
                     break
