@@ -40,6 +40,7 @@ import transformers
 from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors, trainers
 
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.pi0 import modeling_pi0
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
@@ -139,8 +140,8 @@ def main() -> None:
         log.write(msg + "\n")
         log.flush()
 
-    meta_ds = LeRobotDataset("vla-serve/pick_cube", root=args.dataset)
-    fps = meta_ds.meta.fps
+    # The metadata alone gives the frame rate the action chunk's timestamps need.
+    fps = LeRobotDatasetMetadata("vla-serve/pick_cube", root=args.dataset).fps
     ds = LeRobotDataset(
         "vla-serve/pick_cube", root=args.dataset, delta_timestamps={"action": [i / fps for i in range(HORIZON)]}
     )
