@@ -6,9 +6,11 @@ dataset with LeRobot's own API (LeRobotDataset.create / add_frame / save_episode
     .venv-lerobot/bin/python training/pick_cube/make_dataset.py --out data/pick_cube
 
 Deterministic from --seed: episode i is the task's episode of seed (seed + i). While
-recording, the executed move is the expert's plus Gaussian noise (DART): the recorded
-action is always the expert's clean one, so the data also shows how to recover from
-states a slightly wrong policy reaches. After the cube is up the expert holds it for a
+recording, the executed move is the expert's plus Gaussian noise (DART), and now and
+then, while the expert travels above the cubes, a push: a few steps of a move in a
+random direction. The recorded action is always the expert's clean one, so the data
+also shows how to recover from states a wrong policy reaches (overshot, off towards
+another cube). After the cube is up the expert holds it for a
 few more steps, so "done" states are in the data too.
 """
 
@@ -44,6 +46,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=100_000, help="episode i uses seed + i (eval seeds start at 0)")
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--noise", type=float, default=0.006, help="std of the executed xyz noise (m)")
+    ap.add_argument("--push-prob", type=float, default=0.08, help="chance per travelling step that a push starts")
+    ap.add_argument("--push", type=float, default=0.03, help="length of a push's move per step (m)")
     args = ap.parse_args()
 
     if args.out.exists():
@@ -57,7 +61,7 @@ def main() -> None:
     t0, frames, ok = time.time(), 0, 0
     for i in range(args.episodes):
         obs = env.reset(args.seed + i)
-        hold = 0
+        hold, push_left, push = 0, 0, np.zeros(3, dtype=np.float32)
         while env.steps < env.max_steps and hold < HOLD_STEPS:
             action = env.expert_action()
             ds.add_frame({
@@ -67,7 +71,16 @@ def main() -> None:
                 "task": obs["prompt"],
             })
             executed = action.copy()
-            executed[:3] += noise.normal(0, args.noise, 3).astype(np.float32)
+            if push_left == 0 and env.expert_phase == "above" and noise.random() < args.push_prob:
+                push_left = int(noise.integers(2, 5))
+                d = noise.normal(size=3)
+                d[2] = 0.3 * abs(d[2])  # sideways or up: a push down would land on a cube
+                push = (d / np.linalg.norm(d) * args.push).astype(np.float32)
+            if push_left:
+                executed[:3] = push
+                push_left -= 1
+            else:
+                executed[:3] += noise.normal(0, args.noise, 3).astype(np.float32)
             obs = env.step(executed)
             frames += 1
             hold += env.success()

@@ -3,8 +3,8 @@
 One scene, three instructions ("pick up the red cube", "... green ...", "... blue ..."):
 the prompt decides which cube, so a policy that ignores it succeeds about one time in
 three. The cubes' positions are drawn per episode and reach the policy only through its
-two cameras (a fixed scene camera and a camera on the gripper); the state it gets is the
-gripper's own: its position and how far its fingers are open. The gripper is a
+two cameras (a fixed scene camera and a camera on the gripper), and the gripper starts
+anywhere above them; the state it gets is the gripper's own: its position and how far its fingers are open. The gripper is a
 Cartesian gantry (three slide joints under position control, two fingers on slides),
 so an action is a move: ``[dx, dy, dz, grip]``, where the gripper should go from where it
 is (metres, at most ``MAX_MOVE`` per axis and step) and how closed its fingers should be
@@ -36,9 +36,11 @@ MAX_STEPS = 60
 # Where cubes are placed (x, y ranges, m) and how far apart their centres must be.
 AREA = ((-0.12, 0.12), (-0.1, 0.1))
 MIN_GAP = 0.075
-# The gripper's resting height, the height at which the fingers surround a cube, and
-# the expert's travel height.
-HOME = np.array([0.0, -0.12, 0.14])
+# Where the gripper starts (x, y, z ranges, m): anywhere above the cubes' area, high
+# enough that its fingers clear them. A start drawn this wide, rather than one home
+# pose, puts the states a policy drifts into (past a cube, at the edge) in the data.
+START = ((-0.14, 0.14), (-0.14, 0.12), (0.09, 0.15))
+# The height at which the fingers surround a cube, and the expert's travel height.
 GRASP_Z = 0.032
 ABOVE_Z = 0.09
 STEP_LEN = 0.03  # most the expert moves the gripper per control step (m)
@@ -145,7 +147,7 @@ class PickCube:
             adr = self.model.jnt_qposadr[self.model.joint(name).id]
             yaw = rng.uniform(-0.4, 0.4)
             self.data.qpos[adr : adr + 7] = [p[0], p[1], HALF, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-        home = HOME + rng.uniform(-0.02, 0.02, 3)
+        home = np.array([rng.uniform(*r) for r in START])
         for i, axis in enumerate("xyz"):
             self.data.qpos[self.model.jnt_qposadr[self.model.joint(axis).id]] = home[i]
         self.data.ctrl[:] = [*home, 0.0]
@@ -218,6 +220,11 @@ class PickCube:
         return np.concatenate([self.render(c, size) for c in CAMERAS], axis=1)
 
     # -- the scripted expert ----------------------------------------------------------
+    @property
+    def expert_phase(self) -> str:
+        """Where the expert is: "above" (travelling over the cube), "down", "close", "lift"."""
+        return self._phase
+
     def expert_action(self) -> np.ndarray:
         """The next move from the true cube pose: above it, down, close, lift. A
         feedback law on the measured gripper position, so it also corrects states a
