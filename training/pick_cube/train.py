@@ -123,6 +123,10 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (LeRobot's preset: 2.5e-5, for fine-tuning)")
     ap.add_argument("--patch", type=int, default=16)
     ap.add_argument("--shift", type=int, default=0, help="random image translation (pixels) as augmentation")
+    ap.add_argument("--early-frames", type=int, default=4,
+                    help="an episode's first frames, where the instruction alone decides which way to go")
+    ap.add_argument("--early-weight", type=float, default=1.0,
+                    help="how much more often those frames are drawn (1: uniform)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint-every", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)
@@ -199,6 +203,11 @@ def main() -> None:
         torch.save(frames, cache)
     say(f"loaded {len(ds)} samples in {time.time() - t0:.0f} s")
     n = len(ds)
+    # Where the gripper starts, every cube is a plausible goal until the instruction is
+    # read; later, the cube the gripper is heading for is visible in the wrist camera.
+    # Drawing those first frames more often makes the instruction matter to the loss.
+    frame_index = torch.tensor(ds.hf_dataset.with_format(None)["frame_index"])
+    weights = torch.where(frame_index < args.early_frames, args.early_weight, 1.0)
 
     def save(step: int) -> None:
         torch.save({"policy": policy.state_dict(), "optimizer": optimizer.state_dict(),
@@ -214,7 +223,10 @@ def main() -> None:
     times, losses = [], []
     for step in range(start, args.steps):
         t = time.time()
-        idx = torch.randint(0, n, (args.batch,), generator=g)
+        if args.early_weight == 1.0:
+            idx = torch.randint(0, n, (args.batch,), generator=g)
+        else:
+            idx = torch.multinomial(weights, args.batch, replacement=True, generator=g)
         batch = {c: shift(frames[c][idx], args.shift, g).float() / 255 for c in CAMERAS}
         batch["observation.state"] = frames["observation.state"][idx]
         batch["action"] = frames["action"][idx]
