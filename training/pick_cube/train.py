@@ -113,6 +113,39 @@ def shift(images: torch.Tensor, pad: int, g: torch.Generator) -> torch.Tensor:
     return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
 
 
+# The cubes' colours (red, green, blue: the task's order), and the saturation above which
+# a pixel is a cube's: the table's wood is about 0.3, a lit cube face 0.7 or more.
+CUBE_RGB = torch.tensor([[0.85, 0.1, 0.1], [0.1, 0.7, 0.15], [0.1, 0.25, 0.9]])
+CUBE_SATURATION = 0.45
+COLOUR_NAMES = ("red", "green", "blue")
+PERMUTATIONS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+
+
+def recolour(images: list[torch.Tensor], tasks: list[str], g: torch.Generator) -> tuple[list[torch.Tensor], list[str]]:
+    """The same sample with the cubes' colours permuted, in every camera and in the
+    instruction alike: "red" becomes, say, "blue" and the red cube is painted blue, so the
+    action (go to that cube) is unchanged. 600 recorded layouts become 3,600, and a policy
+    can no longer learn which way to go from the layout alone and must read the colour it
+    is told. A cube pixel keeps its shading: its dominant channel's value over the cube
+    colour's sets the brightness of the new colour."""
+    n = len(tasks)
+    perm = PERMUTATIONS[torch.randint(0, len(PERMUTATIONS), (n,), generator=g)]  # old colour -> new
+    out = []
+    for batch in images:
+        x = batch.float()
+        top, channel = x.max(dim=1)  # the dominant channel is the cube's colour index
+        saturation = (top - x.min(dim=1).values) / top.clamp(min=1)
+        shade = top / CUBE_RGB[channel, channel]
+        new = perm.gather(1, channel.flatten(1)).view_as(channel)
+        painted = (shade[..., None] * CUBE_RGB[new]).clamp(0, 255).permute(0, 3, 1, 2)
+        out.append(torch.where((saturation > CUBE_SATURATION)[:, None], painted, x).round().to(torch.uint8))
+    renamed = []
+    for task, p in zip(tasks, perm.tolist()):
+        word = next(c for c in COLOUR_NAMES if f" {c} " in task)
+        renamed.append(task.replace(f" {word} ", f" {COLOUR_NAMES[p[COLOUR_NAMES.index(word)]]} "))
+    return out, renamed
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=pathlib.Path, required=True)
@@ -127,6 +160,8 @@ def main() -> None:
                     help="an episode's first frames, where the instruction alone decides which way to go")
     ap.add_argument("--early-weight", type=float, default=1.0,
                     help="how much more often those frames are drawn (1: uniform)")
+    ap.add_argument("--recolour", action="store_true",
+                    help="permute the cubes' colours in the images and the instruction alike (augmentation)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint-every", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)
@@ -227,11 +262,15 @@ def main() -> None:
             idx = torch.randint(0, n, (args.batch,), generator=g)
         else:
             idx = torch.multinomial(weights, args.batch, replacement=True, generator=g)
-        batch = {c: shift(frames[c][idx], args.shift, g).float() / 255 for c in CAMERAS}
+        images = [frames[c][idx] for c in CAMERAS]
+        tasks = [frames["task"][i] for i in idx.tolist()]
+        if args.recolour:
+            images, tasks = recolour(images, tasks, g)
+        batch = {c: shift(im, args.shift, g).float() / 255 for c, im in zip(CAMERAS, images)}
         batch["observation.state"] = frames["observation.state"][idx]
         batch["action"] = frames["action"][idx]
         batch["action_is_pad"] = frames["action_is_pad"][idx]
-        batch["task"] = [frames["task"][i] for i in idx.tolist()]
+        batch["task"] = tasks
         batch = pre(batch)
         loss, _ = policy.forward(batch)
         optimizer.zero_grad(set_to_none=True)
