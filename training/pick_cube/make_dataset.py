@@ -42,7 +42,7 @@ def features(size: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=pathlib.Path, required=True)
-    ap.add_argument("--episodes", type=int, default=400)
+    ap.add_argument("--episodes", type=int, default=600)
     ap.add_argument("--seed", type=int, default=100_000, help="episode i uses seed + i (eval seeds start at 0)")
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--noise", type=float, default=0.006, help="std of the executed xyz noise (m)")

@@ -16,8 +16,9 @@ to 10 steps without reuse on the same observations.
 | d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
 | e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
 | f  | d + prefix-LLM token reuse, a full chunk every 4 |
-| g  | d under asynchronous execution with real-time chunking, guided |
+| g  | d under asynchronous execution with real-time chunking, guided, 2 actions of delay |
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
+| g1, gu1 | g and gu with 1 action of delay |
 
 Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
 server's own total) and the share of reuse chunks; the markdown table at the end says
@@ -54,6 +55,8 @@ ROWS = {
           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"], []),
     "g": ("d + RTC guided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2"]),
     "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
+    "g1": ("d + RTC guided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1"]),
+    "gu1": ("d + RTC unguided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1", "--no-guidance"]),
 }
 
 
@@ -90,7 +93,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--rows", default=",".join(ROWS))
-    ap.add_argument("--replan", type=int, default=5, help="actions executed per chunk (the eval's --replan)")
+    ap.add_argument("--replan", type=int, default=2, help="actions executed per chunk (the eval's --replan)")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     args = ap.parse_args()
 

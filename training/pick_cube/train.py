@@ -5,7 +5,7 @@ to dimensions that train on two CPU cores, on the pick-cube demonstrations.
 
     .venv-lerobot/bin/python training/pick_cube/make_dataset.py --out data/pick_cube
     .venv-lerobot/bin/python training/pick_cube/train.py --dataset data/pick_cube \
-        --out models/demo --work runs/pick_cube
+        --out models/demo --work runs/pick_cube --early-weight 4 --recolour
 
 The result is LeRobot's `save_pretrained` directory (config.json, model.safetensors,
 the processors and their normaliser statistics) plus the small tokenizer.json it was
@@ -151,7 +151,7 @@ def main() -> None:
     ap.add_argument("--dataset", type=pathlib.Path, required=True)
     ap.add_argument("--out", type=pathlib.Path, required=True, help="the policy directory to write")
     ap.add_argument("--work", type=pathlib.Path, required=True, help="checkpoint and log directory")
-    ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--steps", type=int, default=16_000)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (LeRobot's preset: 2.5e-5, for fine-tuning)")
     ap.add_argument("--patch", type=int, default=16)

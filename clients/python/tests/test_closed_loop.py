@@ -19,8 +19,11 @@ from server import Server
 from vla_serve import eval as evaluation
 
 EPISODES = 20
-# Row a measured XX % and row d XX % over 200 episodes (README, the demo policy).
-SUCCESS_FLOOR = {"a": 0.0, "d": 0.0}
+# Row a measured 96 % and row d 89.5 % over 200 episodes (README, the demo policy); at
+# these floors, 20 episodes of a row that succeeds as often as measured fall short with a
+# chance of 1e-5 (a) and 1e-4 (d). The seeds are fixed, so a run only changes with the
+# kernels' rounding (another instruction set), not from one run to the next.
+SUCCESS_FLOOR = {"a": 0.7, "d": 0.6}
 
 ROWS = {
     "a": ["--sampler", "euler-10", "--no-reuse", "--no-adapter"],
