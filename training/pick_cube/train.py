@@ -30,6 +30,7 @@ vla-serve reads tokenizer.json from the model directory.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
 import time
@@ -45,6 +46,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.pi0 import modeling_pi0
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi0.processor_pi0 import make_pi0_pre_post_processors
+from vla_serve.tasks.pick_cube import COLOURS
 
 CAMERAS = ("observation.images.scene", "observation.images.wrist")
 VISION = dict(hidden_size=144, num_hidden_layers=3, intermediate_size=288, num_attention_heads=2)
@@ -113,12 +115,13 @@ def shift(images: torch.Tensor, pad: int, g: torch.Generator) -> torch.Tensor:
     return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
 
 
-# The cubes' colours (red, green, blue: the task's order), and the saturation above which
-# a pixel is a cube's: the table's wood is about 0.3, a lit cube face 0.7 or more.
-CUBE_RGB = torch.tensor([[0.85, 0.1, 0.1], [0.1, 0.7, 0.15], [0.1, 0.25, 0.9]])
+# The cubes' colours, in the task's order (red, green, blue: each one's dominant channel
+# is its index), and the saturation above which a pixel is a cube's: the table's wood is
+# about 0.3, a lit cube face 0.7 or more.
+COLOUR_NAMES = tuple(COLOURS)
+CUBE_RGB = torch.tensor(list(COLOURS.values()))
 CUBE_SATURATION = 0.45
-COLOUR_NAMES = ("red", "green", "blue")
-PERMUTATIONS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+PERMUTATIONS = torch.tensor(list(itertools.permutations(range(len(COLOURS)))))
 
 
 def recolour(images: list[torch.Tensor], tasks: list[str], g: torch.Generator) -> tuple[list[torch.Tensor], list[str]]:

@@ -4,11 +4,11 @@ One scene, three instructions ("pick up the red cube", "... green ...", "... blu
 the prompt decides which cube, so a policy that ignores it succeeds about one time in
 three. The cubes' positions are drawn per episode and reach the policy only through its
 two cameras (a fixed scene camera and a camera on the gripper), and the gripper starts
-anywhere above them; the state it gets is the gripper's own: its position and how far its fingers are open. The gripper is a
-Cartesian gantry (three slide joints under position control, two fingers on slides),
-so an action is a move: ``[dx, dy, dz, grip]``, where the gripper should go from where it
-is (metres, at most ``MAX_MOVE`` per axis and step) and how closed its fingers should be
-(0 open, 1 closed).
+anywhere above them; the state it gets is the gripper's own: its position and how far
+its fingers are open. The gripper is a Cartesian gantry (three slide joints under
+position control, two fingers on slides), so an action is a move: ``[dx, dy, dz, grip]``,
+where the gripper should go from where it is (metres, at most ``MAX_MOVE`` per axis and
+step) and how closed its fingers should be (0 open, 1 closed).
 
 Episodes are deterministic from their seed: the same seed gives the same scene and
 instruction whatever answers the actions, so runs with different serving settings are
