@@ -169,6 +169,8 @@ def main() -> None:
     ap.add_argument("--checkpoint-every", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--time-only", type=int, default=0, help="time this many steps and exit")
+    ap.add_argument("--stop-after", type=int, default=0,
+                    help="checkpoint and exit after this step (a later run resumes, with other options if given)")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -290,8 +292,11 @@ def main() -> None:
             say(f"step {step + 1} loss {np.mean(losses):.4f} lr {scheduler.get_last_lr()[0]:.2e} "
                 f"step {np.median(times) * 1000:.0f} ms")
             times, losses = [], []
-        if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
+        if (step + 1) % args.checkpoint_every == 0 or step + 1 in (args.steps, args.stop_after):
             save(step + 1)
+        if step + 1 == args.stop_after:
+            say(f"stopped after step {step + 1}")
+            return
     say("done")
 
 
