@@ -45,12 +45,21 @@ def test_an_episode_is_its_seed(env):
 
 def test_the_expert_succeeds_and_the_wrong_cube_fails(env):
     assert sum(run_expert(env, s) for s in range(10)) >= 9
+    assert env.outcome() == "success"
     wrong = 0
     for s in range(6):
         env.reset(s)
         other = next(c for c in COLOURS if c != env.target)
         wrong += run_expert(env, s, target=other)
+        # The fingers first closed on the other cube, and the episode says so.
+        assert env.outcome() == "wrong cube"
     assert wrong == 0
+    env.reset(0)
+    for _ in range(3):
+        env.step([0.0, 0.0, 0.0, 0.0], observe=False)
+    assert env.outcome() == "never closed"
+    env.step([0.0, 0.0, 0.0, 1.0], observe=False)  # closed in the air, far from any cube ...
+    assert env.outcome() in ("missed", "wrong cube")  # ... so the first grasp names the nearest
 
 
 def test_actions_are_checked(env):

@@ -232,7 +232,10 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
     policy.end_session(session)
     if shadow is not None:
         policy.end_session(shadow)
-    return {"seed": seed, "prompt": task.prompt, "success": task.success(), "steps": task.steps, "acts": acts}
+    episode = {"seed": seed, "prompt": task.prompt, "success": task.success(), "steps": task.steps, "acts": acts}
+    if hasattr(task, "outcome"):
+        episode["outcome"] = task.outcome()
+    return episode
 
 
 def summarise(episodes: list[dict], args) -> dict:
@@ -247,6 +250,10 @@ def summarise(episodes: list[dict], args) -> dict:
     by_prompt: dict[str, list[int]] = {}
     for e in episodes:
         by_prompt.setdefault(e["prompt"], []).append(int(e["success"]))
+    outcomes: dict[str, int] = {}
+    for e in episodes:
+        if "outcome" in e:
+            outcomes[e["outcome"]] = outcomes.get(e["outcome"], 0) + 1
     return {
         "task": args.task if args.task == "pick-cube" else f"libero/{args.suite}",
         "episodes": n,
@@ -255,6 +262,7 @@ def summarise(episodes: list[dict], args) -> dict:
         "success_rate": k / n if n else None,
         "wilson95": [lo, hi],
         "by_prompt": {p: {"episodes": len(v), "successes": sum(v)} for p, v in sorted(by_prompt.items())},
+        "outcomes": dict(sorted(outcomes.items())) or None,
         "acts": len(acts),
         "act_ms_median": statistics.median(server) if server else None,
         "act_ms_p95": percentile(server, 0.95),
@@ -287,6 +295,8 @@ def report(s: dict) -> str:
         lines.append(f"action error to 10 steps without reuse (RMS, same observations): {s['error_to_baseline_mean']:.4f}")
     for p, v in s["by_prompt"].items():
         lines.append(f"  {p}: {v['successes']}/{v['episodes']}")
+    if s.get("outcomes"):
+        lines.append("outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()))
     return "\n".join(lines)
 
 

@@ -130,6 +130,7 @@ class PickCube:
         self.steps = 0
         self._phase = "above"
         self._grip_steps = 0
+        self._first_grasp: str | None = None
 
     # -- episode ----------------------------------------------------------------------
     def reset(self, seed: int) -> dict:
@@ -155,6 +156,7 @@ class PickCube:
         self.steps = 0
         self._phase = "above"
         self._grip_steps = 0
+        self._first_grasp: str | None = None
         self._settle(10)
         return self.observation()
 
@@ -172,6 +174,8 @@ class PickCube:
         a = np.asarray(action, dtype=np.float64).ravel()
         if a.shape[0] < 4 or not np.all(np.isfinite(a[:4])):
             raise ValueError(f"an action is 4 finite numbers [dx, dy, dz, grip], got {action!r}")
+        if self._first_grasp is None and a[3] > 0.5:
+            self._first_grasp = self._nearest_cube()
         lo, hi = self.model.actuator_ctrlrange[:3].T
         self.data.ctrl[:3] = np.clip(self.hand_pos() + np.clip(a[:3], -MAX_MOVE, MAX_MOVE), lo, hi)
         self.data.ctrl[3] = float(np.clip(a[3], 0.0, 1.0)) * FINGER_TRAVEL
@@ -191,6 +195,20 @@ class PickCube:
 
     def success(self) -> bool:
         return bool(self.cube_pos(self.target)[2] >= HALF + LIFT)
+
+    def _nearest_cube(self) -> str:
+        hand = self.hand_pos()[:2]
+        return min(COLOURS, key=lambda c: float(np.linalg.norm(self.cube_pos(c)[:2] - hand)))
+
+    def outcome(self) -> str:
+        """How the episode went, for telling failures apart: "success", or what the
+        fingers did first: "wrong cube" (they first closed nearest another cube),
+        "missed" (nearest the instructed one, which is not up) or "never closed"."""
+        if self.success():
+            return "success"
+        if self._first_grasp is None:
+            return "never closed"
+        return "missed" if self._first_grasp == self.target else "wrong cube"
 
     # -- what the policy sees ---------------------------------------------------------
     def state(self) -> np.ndarray:
