@@ -32,6 +32,7 @@ an MP4 or GIF of the first ``--video-episodes`` episodes.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
 import pathlib
@@ -250,10 +251,7 @@ def summarise(episodes: list[dict], args) -> dict:
     by_prompt: dict[str, list[int]] = {}
     for e in episodes:
         by_prompt.setdefault(e["prompt"], []).append(int(e["success"]))
-    outcomes: dict[str, int] = {}
-    for e in episodes:
-        if "outcome" in e:
-            outcomes[e["outcome"]] = outcomes.get(e["outcome"], 0) + 1
+    outcomes = collections.Counter(e["outcome"] for e in episodes if "outcome" in e)
     return {
         "task": args.task if args.task == "pick-cube" else f"libero/{args.suite}",
         "episodes": n,

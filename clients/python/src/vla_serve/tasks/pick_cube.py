@@ -156,7 +156,7 @@ class PickCube:
         self.steps = 0
         self._phase = "above"
         self._grip_steps = 0
-        self._first_grasp: str | None = None
+        self._first_grasp = None
         self._settle(10)
         return self.observation()
 
