@@ -111,6 +111,22 @@ impl Metrics {
         self.count_request(Instant::now(), transport, outcome(err));
     }
 
+    /// An observation from a LeRobot robot: `queued`, `replaced` (a newer one took the
+    /// place of one not served yet) or `skipped` (served already, or unchanged).
+    pub fn record_lerobot_observation(&self, outcome: &'static str) {
+        self.scope(|| counter!("vla_lerobot_observations_total", "outcome" => outcome).increment(1));
+    }
+
+    /// A LeRobot robot's policy setup accepted.
+    pub fn record_lerobot_setup(&self) {
+        self.scope(|| counter!("vla_lerobot_setups_total").increment(1));
+    }
+
+    /// A LeRobot `GetActions` that no observation came for in time (answered empty).
+    pub fn record_lerobot_empty(&self) {
+        self.scope(|| counter!("vla_lerobot_empty_replies_total").increment(1));
+    }
+
     fn count_request(&self, now: Instant, transport: Transport, outcome: &'static str) {
         self.scope(|| count_request(transport, outcome));
         self.window.record_request(now, transport, outcome);
@@ -179,6 +195,24 @@ fn describe() {
     for source in RtcSource::ALL {
         counter!("vla_rtc_delay_total", "source" => source.as_str()).increment(0);
     }
+    describe_counter!(
+        "vla_lerobot_observations_total",
+        "Observations from LeRobot robot clients, by what became of them (queued, replaced \
+         by a newer one before being served, skipped as served already or unchanged)"
+    );
+    for outcome in ["queued", "replaced", "skipped"] {
+        counter!("vla_lerobot_observations_total", "outcome" => outcome).increment(0);
+    }
+    describe_counter!(
+        "vla_lerobot_setups_total",
+        "LeRobot robot clients' policy setups accepted"
+    );
+    counter!("vla_lerobot_setups_total").increment(0);
+    describe_counter!(
+        "vla_lerobot_empty_replies_total",
+        "LeRobot GetActions answered empty: no observation came in time"
+    );
+    counter!("vla_lerobot_empty_replies_total").increment(0);
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
     for transport in Transport::ALL {
@@ -200,16 +234,24 @@ pub enum Transport {
     Http,
     /// The openpi websocket.
     Ws,
+    /// LeRobot's async-inference gRPC service (its `robot_client`).
+    LeRobot,
 }
 
 impl Transport {
-    pub const ALL: [Transport; 3] = [Transport::Grpc, Transport::Http, Transport::Ws];
+    pub const ALL: [Transport; 4] = [
+        Transport::Grpc,
+        Transport::Http,
+        Transport::Ws,
+        Transport::LeRobot,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
             Transport::Grpc => "grpc",
             Transport::Http => "http",
             Transport::Ws => "ws",
+            Transport::LeRobot => "lerobot",
         }
     }
 }

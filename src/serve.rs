@@ -147,6 +147,8 @@ pub struct ServeArgs {
     /// Trims openpi actions to this many dims (0: the layout's embodiment, e.g. 7 for LIBERO).
     #[arg(long, env = "VLA_OPENPI_ACTION_DIM", default_value_t = 0)]
     pub openpi_action_dim: usize,
+    #[command(flatten)]
+    pub lerobot: crate::transport::lerobot::LeRobotArgs,
 }
 
 impl ServeArgs {
@@ -218,6 +220,7 @@ impl ServeArgs {
             }),
             max_decoded_bytes: self.max_decoded_bytes,
             ws_queue_wait: Duration::from_millis(self.ws_queue_wait_ms),
+            lerobot: self.lerobot.options(),
         })
     }
 
@@ -244,7 +247,7 @@ impl ServeArgs {
 }
 
 /// A positive, finite number of seconds.
-fn positive_secs(s: &str) -> Result<Duration, String> {
+pub(crate) fn positive_secs(s: &str) -> Result<Duration, String> {
     let secs: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
     if !(secs.is_finite() && secs > 0.0) {
         return Err(format!("`{s}`: needs a positive number of seconds"));
@@ -352,9 +355,11 @@ pub async fn serve(
     health
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
-    health
-        .set_service_status(grpc::SERVICE_NAME, tonic_health::ServingStatus::Serving)
-        .await;
+    for name in [grpc::SERVICE_NAME, crate::transport::lerobot::SERVICE_NAME] {
+        health
+            .set_service_status(name, tonic_health::ServingStatus::Serving)
+            .await;
+    }
     let http_app = http::router(app.clone());
     let grpc_app = grpc::router(app, health_service);
     // Both servers stop accepting once the engine has drained.
@@ -369,7 +374,7 @@ pub async fn serve(
     let grpc_task = tokio::spawn(listener::serve(grpc_listener, grpc_app, limits, stopped()));
     shutdown.await;
     tracing::info!("shutting down: draining in-flight requests");
-    for name in ["", grpc::SERVICE_NAME] {
+    for name in ["", grpc::SERVICE_NAME, crate::transport::lerobot::SERVICE_NAME] {
         health
             .set_service_status(name, tonic_health::ServingStatus::NotServing)
             .await;

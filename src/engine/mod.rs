@@ -14,6 +14,6 @@ pub use runner::{
     DEFAULT_MAX_QUEUED_IMAGE_BYTES,
 };
 pub use sessions::{
-    EvictionReason, Session, SessionInfo, SessionLimits, SessionStore, StoreStats,
+    EvictionReason, Session, SessionHold, SessionInfo, SessionLimits, SessionStore, StoreStats,
     MAX_SESSION_ID_BYTES,
 };

@@ -37,7 +37,7 @@ struct Second {
     at: u64,
     used: bool,
     /// Acts answered, by transport (`Transport::ALL` order).
-    served: [u32; 3],
+    served: [u32; Transport::ALL.len()],
     /// Requests by outcome (`OUTCOMES` order), ok included.
     outcomes: [u32; 5],
     reuse_chunks: u32,
@@ -55,7 +55,7 @@ impl Second {
 /// Counts since the server started, the same numbers as the Prometheus counters.
 #[derive(Debug, Clone, Default)]
 struct Totals {
-    requests: [[u64; 5]; 3],
+    requests: [[u64; 5]; Transport::ALL.len()],
     full_chunks: u64,
     reuse_chunks: u64,
 }
@@ -255,7 +255,7 @@ pub struct TotalStats {
 fn summarise(seconds: &[&Second]) -> WindowStats {
     let covered = seconds.len();
     let mut stages: [Latency; 6] = Default::default();
-    let mut served = [0u64; 3];
+    let mut served = [0u64; Transport::ALL.len()];
     let mut outcomes = [0u64; 5];
     let (mut reuse_chunks, mut tokens) = (0u64, [0u64; 4]);
     let mut series = Series {
@@ -265,7 +265,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
         tokens_recomputed_share: Vec::with_capacity(covered),
         errors: Vec::with_capacity(covered),
     };
-    let mut fps_series = [(); 4].map(|_| Vec::with_capacity(covered));
+    let mut fps_series = [(); Transport::ALL.len() + 1].map(|_| Vec::with_capacity(covered));
     let mut stage_series = [(); 6].map(|_| StageSeries {
         p50: Vec::with_capacity(covered),
         p99: Vec::with_capacity(covered),
@@ -274,7 +274,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
         for (h, sh) in stages.iter_mut().zip(&s.stages) {
             h.merge(sh);
         }
-        for i in 0..3 {
+        for i in 0..Transport::ALL.len() {
             served[i] += s.served[i] as u64;
             fps_series[i + 1].push(s.served[i]);
         }

@@ -96,10 +96,26 @@ pub(crate) async fn serve_act<T: Extra>(
     parse: impl FnOnce(&ImageBudget<'_>) -> Result<(ActRequest, T), EngineError> + Send + 'static,
 ) -> Result<Served<T>, EngineError> {
     let received = Instant::now();
+    let parsed = decode_on_pool(app, parse).await;
+    let (request, extra) = parsed.inspect_err(|e| app.metrics.record_rejected(transport, e))?;
+    let decode = received.elapsed();
+    let served = serve_decoded(app, transport, call, request, decode).await;
+    Ok(Served {
+        response: served.map_err(|e| extra.client_error(e))?,
+        decode,
+        received,
+        extra,
+    })
+}
+
+/// Runs `parse` on the decode pool, given the images' budget.
+pub(crate) async fn decode_on_pool<R: Send + 'static>(
+    app: &AppState,
+    parse: impl FnOnce(&ImageBudget<'_>) -> Result<R, EngineError> + Send + 'static,
+) -> Result<R, EngineError> {
     let engine = app.engine.clone();
     let max_decoded_bytes = app.max_decoded_bytes;
-    let parsed = app
-        .decode
+    app.decode
         .run(move || {
             let camera_slot = |name: &str| engine.backend().camera_slot(name);
             let cameras = || engine.backend().metadata().cameras;
@@ -110,9 +126,19 @@ pub(crate) async fn serve_act<T: Extra>(
             })
         })
         .await
-        .and_then(|r| r);
-    let (request, extra) = parsed.inspect_err(|e| app.metrics.record_rejected(transport, e))?;
-    let decode = received.elapsed();
+        .and_then(|r| r)
+}
+
+/// The engine's half of [`serve_act`], for a request decoded beforehand (`decode` is how
+/// long that took): LeRobot's observations are read when they arrive and served when the
+/// robot asks for actions.
+pub(crate) async fn serve_decoded(
+    app: &AppState,
+    transport: Transport,
+    call: Call<'_>,
+    request: ActRequest,
+    decode: Duration,
+) -> Result<ActResponse, EngineError> {
     let engine = &app.engine;
     let act = async {
         match call.room_until {
@@ -139,12 +165,7 @@ pub(crate) async fn serve_act<T: Extra>(
             .sessions()
             .note_transport(&r.session_id, transport.as_str());
     }
-    Ok(Served {
-        response: result.map_err(|e| extra.client_error(e))?,
-        decode,
-        received,
-        extra,
-    })
+    result
 }
 
 impl<T> Served<T> {

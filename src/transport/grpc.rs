@@ -27,7 +27,7 @@ pub mod pb {
 
 /// The encoded descriptor set of `proto/`, served by reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/vla_v1_descriptor.bin"));
+    include_bytes!(concat!(env!("OUT_DIR"), "/descriptor_set.bin"));
 
 use pb::policy_service_server::{PolicyService, PolicyServiceServer};
 
@@ -48,7 +48,7 @@ impl From<EngineError> for Status {
 
 /// The absolute deadline of a call, from its `grpc-timeout` header at arrival.
 #[derive(Debug, Clone, Copy)]
-struct Deadline(Instant);
+pub(crate) struct Deadline(pub Instant);
 
 /// Whether an Act or StreamAct call's refusal before the engine (bad framing, a message
 /// that does not parse or is over the cap, a body not received in time) is counted in
@@ -85,6 +85,8 @@ fn parse_timeout(v: &str) -> Option<Duration> {
 }
 
 const SERVICE_PREFIX: &str = "/vla.v1.PolicyService/";
+/// LeRobot's async-inference service.
+const LEROBOT_PREFIX: &str = "/transport.AsyncInference/";
 /// Server reflection, v1 and v1alpha.
 const REFLECTION_PREFIX: &str = "/grpc.reflection.";
 
@@ -95,7 +97,9 @@ const REFLECTION_PREFIX: &str = "/grpc.reflection.";
 async fn middleware(State(app): State<AppState>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
     // Reflection describes the API, so it needs the key too; health stays open for probes.
-    let guarded = path.starts_with(SERVICE_PREFIX) || path.starts_with(REFLECTION_PREFIX);
+    let guarded = path.starts_with(SERVICE_PREFIX)
+        || path.starts_with(LEROBOT_PREFIX)
+        || path.starts_with(REFLECTION_PREFIX);
     if guarded && !auth::authorized(app.api_key.as_deref(), req.headers(), false) {
         if path.ends_with("/Act") || path.ends_with("/StreamAct") {
             app.metrics
@@ -149,7 +153,8 @@ async fn middleware(State(app): State<AppState>, req: Request, next: Next) -> Re
     resp
 }
 
-/// The policy service with health and reflection, as one axum router.
+/// The policy service and LeRobot's async-inference service, with health and reflection,
+/// as one axum router.
 pub fn router(
     app: AppState,
     health: tonic_health::pb::health_server::HealthServer<
@@ -171,6 +176,7 @@ pub fn router(
         .build_v1alpha()
         .expect("the descriptor sets are valid");
     tonic::service::Routes::new(policy)
+        .add_service(super::lerobot::service(app.clone()))
         .add_service(health)
         .add_service(v1)
         .add_service(v1alpha)

@@ -248,6 +248,7 @@ impl Registry {
             last_activity: AtomicU64::new(now),
             idle_since: AtomicU64::new(now),
             evicted: Arc::new(Notify::new()),
+            on_close: Mutex::new(Vec::new()),
         });
         self.conns.lock().unwrap().insert(conn.id, conn.clone());
         conn
@@ -287,6 +288,17 @@ struct Conn {
     idle_since: AtomicU64,
     /// Notified once, when the registry closes this connection to make room.
     evicted: Arc<Notify>,
+    /// Run when the connection is gone (its socket closed and its last request done).
+    on_close: Mutex<Vec<Box<dyn FnOnce() + Send>>>,
+}
+
+impl Drop for Conn {
+    fn drop(&mut self) {
+        let hooks = std::mem::take(self.on_close.get_mut().unwrap_or_else(|e| e.into_inner()));
+        for hook in hooks {
+            hook();
+        }
+    }
 }
 
 impl Conn {
@@ -357,6 +369,18 @@ impl Conn {
 pub struct ConnActivity(Arc<Conn>);
 
 impl ConnActivity {
+    /// The connection's number, unique among the listener's connections.
+    pub fn id(&self) -> u64 {
+        self.0.id
+    }
+
+    /// Runs `hook` once the connection is gone: what a service keeps per connection (the
+    /// LeRobot robot's session) lives exactly as long as the connection.
+    pub fn on_close(&self, hook: impl FnOnce() + Send + 'static) {
+        let mut hooks = self.0.on_close.lock().unwrap_or_else(|e| e.into_inner());
+        hooks.push(Box::new(hook));
+    }
+
     /// In flight until the returned guard is dropped.
     pub fn busy(&self) -> Busy {
         Busy {

@@ -1,5 +1,6 @@
 //! Network transports over the shared [`crate::engine::Engine`]: gRPC on its own port;
-//! HTTP, msgpack bodies and the openpi websocket on the other.
+//! HTTP, msgpack bodies and the openpi websocket on the other. LeRobot's async-inference
+//! service shares the gRPC port.
 
 use axum::extract::FromRef;
 use std::sync::Arc;
@@ -14,6 +15,7 @@ pub mod convert;
 pub mod grpc;
 mod grpc_codec;
 pub mod http;
+pub mod lerobot;
 pub mod listener;
 mod map_only;
 pub mod msgpack;
@@ -42,6 +44,8 @@ pub struct AppState {
     pub max_decoded_bytes: usize,
     /// How long an openpi websocket request waits for room in a full queue.
     pub ws_queue_wait: std::time::Duration,
+    /// How LeRobot's async-inference service answers.
+    pub lerobot: lerobot::Options,
 }
 
 /// A duration in milliseconds, as every transport reports timings.
