@@ -24,7 +24,7 @@ client instance only:
   an error).
 
 `run_clients(server_address, [cfg_a, cfg_b], ...)` runs several at once, each in its own
-thread with its own robot double, channel and result.
+process with its own robot double, channel and result (see there why processes).
 
 Import side effect: importing robot_client makes LeRobot open a log file
 logs/robot_client_<time>.log under the working directory; this module imports it from
@@ -40,8 +40,10 @@ import logging
 import os
 import pickle  # nosec: LeRobot's own wire format
 import tempfile
+import multiprocessing
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -307,11 +309,14 @@ def run_client(
     label: str | None = None,
     capture_payloads: bool = False,
     join_timeout_s: float = 10.0,
+    start_delay_s: float = 0.0,
 ) -> RunResult:
     """One RobotClient against `server_address` until `max_actions` actions ran or
     `timeout_s` (from the start of the control loop; `start()` has `start_timeout_s`,
     by default `timeout_s`) passed. A local `pretrained_name_or_path` is made absolute:
     LeRobot's server resolves it on its own filesystem, from its own working directory."""
+    if start_delay_s:
+        time.sleep(start_delay_s)
     p = Path(str(pretrained_name_or_path))
     pretrained = str(p.resolve()) if p.exists() else str(pretrained_name_or_path)
     if actions_per_chunk is None:
@@ -447,34 +452,40 @@ def run_client(
     return result
 
 
+def _barrier_init(barrier) -> None:
+    global _START_BARRIER
+    _START_BARRIER = barrier
+
+
+_START_BARRIER = None
+
+
+def _run_in_child(server_address: str, robot_config, label: str, kwargs: dict) -> RunResult:
+    if _START_BARRIER is not None:
+        _START_BARRIER.wait()  # every child has imported LeRobot and torch: start together
+    return run_client(server_address, robot_config, label=label, **kwargs)
+
+
 def run_clients(server_address: str, robot_configs: list, *, labels: list[str] | None = None,
                 stagger_s: float = 0.0, **kwargs) -> list[RunResult]:
-    """Several `run_client`s at once against one server, one thread each (each client
-    has its own robot double, channel and gRPC connection). `stagger_s` delays each
-    start after the first."""
+    """Several `run_client`s at once against one server, each in its own process with its
+    own robot double, channel and result, as separate robots are. (In one process, gRPC
+    gives every channel to the same address with the same options one shared connection,
+    its global subchannel pool, so a server that tells robots apart by connection would
+    see one robot.) The clients start together once every process has imported LeRobot;
+    `stagger_s` delays each start after the first."""
     labels = labels or [f"client-{i}" for i in range(len(robot_configs))]
-    results: list[RunResult | None] = [None] * len(robot_configs)
-    crashes: list[BaseException | None] = [None] * len(robot_configs)
-
-    def one(i):
-        try:
-            results[i] = run_client(server_address, robot_configs[i], label=labels[i], **kwargs)
-        except BaseException as e:  # noqa: BLE001
-            crashes[i] = e
-
-    threads = []
-    for i in range(len(robot_configs)):
-        if i and stagger_s:
-            time.sleep(stagger_s)
-        t = threading.Thread(target=one, args=(i,), name=f"run-{labels[i]}")
-        t.start()
-        threads.append(t)
-    for t in threads:
-        t.join()
-    for e in crashes:
-        if e is not None:
-            raise e
-    return results  # type: ignore[return-value]
+    ctx = multiprocessing.get_context("spawn")
+    barrier = ctx.Barrier(len(robot_configs))
+    with ProcessPoolExecutor(len(robot_configs), mp_context=ctx, initializer=_barrier_init,
+                             initargs=(barrier,)) as pool:
+        futures = []
+        for i, cfg in enumerate(robot_configs):
+            kw = dict(kwargs)
+            if i and stagger_s:
+                kw["start_delay_s"] = i * stagger_s
+            futures.append(pool.submit(_run_in_child, server_address, cfg, labels[i], kw))
+        return [f.result() for f in futures]
 
 
 def decode_payloads(result: RunResult) -> dict[str, Any]:

@@ -82,7 +82,7 @@ def check_run(r: harness.RunResult, actions: int) -> None:
     assert r.errors == [], r.errors
     assert s["actions_executed"] >= actions, s
     assert s["chunks"] >= 3 and s["chunk_sizes"] == [10], s
-    assert s["foreign_chunks"] == 0, s
+    assert s["foreign_chunks"] == 0 and all(c.own for c in r.chunks), s
     # LeRobot executes an action per timestep, in order, each one a full action of the
     # robot's 4 motors, all finite.
     steps = [a["timestep"] for a in r.executed]
@@ -142,7 +142,9 @@ class Robot:
     """One connection speaking the protocol by hand, with LeRobot's own stub."""
 
     def __init__(self, s: servers.VlaServeServer, ready=True, setup_bytes: bytes | None = None):
-        self.channel = grpc.insecure_channel(s.address)
+        # Its own connection: gRPC would otherwise give every channel of this process to
+        # the server one shared connection, and the server one robot.
+        self.channel = grpc.insecure_channel(s.address, options=[("grpc.use_local_subchannel_pool", 1)])
         self.stub = services_pb2_grpc.AsyncInferenceStub(self.channel)
         if ready:
             self.stub.Ready(services_pb2.Empty(), timeout=10)
@@ -208,6 +210,21 @@ def test_the_newest_observation_wins(server, robot):
     assert robot.actions()[0].get_timestep() == 11
     assert robot.actions() == []
     assert metric(server, 'vla_lerobot_observations_total{outcome="replaced"}') == replaced + 1
+
+
+def test_each_connection_is_its_own_robot(server):
+    a, b = Robot(server), Robot(server)
+    a.send(observation(30, must_go=True))
+    b.send(observation(40, must_go=True))
+    c = Robot(server)  # a third robot's Ready resets neither
+    assert a.actions()[0].get_timestep() == 30
+    assert b.actions()[0].get_timestep() == 40
+    assert c.actions() == []
+    b.close()
+    a.send(observation(31, state=(5, 0, 0.1, 0)))
+    assert a.actions()[0].get_timestep() == 31
+    a.close()
+    c.close()
 
 
 def test_actions_per_chunk_caps_the_chunk_and_renames_map_cameras(server):

@@ -14,9 +14,12 @@ Servers, each serving the same policy directory:
   server unmodified, with the load-time patches that let it load this repo's small
   models offline), `--torch-threads` intra-op threads (default 2);
 - vla-serve, one row per entry of VLA_ROWS below (label, extra `serve` arguments), each
-  started as `BIN serve --model DIR --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0
+  started as `BIN serve --model MODEL --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0
   EXTRA...`; the client connects to the address of its "gRPC listening on ADDR" line.
-  Only with `--vla-serve`.
+  Only with `--vla-serve`. MODEL is `--model-dir` when given, else the `small` preset
+  itself (the same seeded weights the export holds, as bench_lerobot.py compares them),
+  with `--lerobot-rename` mapping the robot's `top` / `wrist` cameras onto the preset's
+  `base_0_rgb` / `left_wrist_0_rgb`.
 
 The policy directory: `--model-dir`, or by default the `small` preset's seeded weights
 (`vla-serve export --model small`, as bench_lerobot.py does it) saved as a LeRobot pi0
@@ -25,9 +28,10 @@ bench_lerobot.py's `shrink_lerobot`, the fixtures' seeded normaliser statistics
 (make_fixtures.py's `dataset_stats`: state 6, action 7), cameras `top` and `wrist` at
 224 x 224, and the fixtures' tokenizer.json. `export` runs from `--vla-serve`, else
 target/release/vla-serve; or give `--export-from DIR` (an existing `vla-serve export
---model small` directory). NB: vla-serve (as of this script) refuses that directory
-("not a SigLIP tower of 72-wide heads": small's ViT has 6 heads of 64); `--model-dir
-models/demo` is one both servers load.
+--model small` directory). (vla-serve does not load that directory itself: its
+config.json does not say the ViT's head count, and small's 6 heads of 64 are not
+SigLIP's 72-wide heads, which the loader assumes.) `--model-dir models/demo` is a
+directory both servers load.
 
 For every server and every client count (fresh server each time, one warm-up client
 first): the clients run at once, each until its robot executed `--actions` actions.
@@ -217,6 +221,14 @@ def main() -> None:
         print(f"exported small as a LeRobot directory: {model_dir} ({time.time() - t:.0f} s)", file=sys.stderr)
     cfg = json.loads((model_dir / "config.json").read_text())
     args.policy_type = args.policy_type or cfg["type"]
+    if args.model_dir:
+        vla_model, vla_common = model_dir, []
+    else:
+        import make_fixtures
+
+        slots = ["observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb"]
+        renames = [f"{robot}={slot}" for robot, slot in zip(make_fixtures.CAMERAS, slots)]
+        vla_model, vla_common = "small", ["--lerobot-rename", ",".join(renames)]
 
     rows = []
     todo = []
@@ -226,8 +238,8 @@ def main() -> None:
                                                    torch_threads=args.torch_threads, nice=args.nice)))
     if args.vla_serve:
         for label, extra in VLA_ROWS:
-            todo.append((label, lambda extra=extra: servers.VlaServeServer(args.vla_serve, model_dir, extra,
-                                                                           nice=args.nice)))
+            todo.append((label, lambda extra=extra: servers.VlaServeServer(
+                args.vla_serve, vla_model, [*vla_common, *extra], nice=args.nice)))
     for name, make in todo:
         for n in counts:
             print(f"running: {name}, {n} client(s)", file=sys.stderr, flush=True)
@@ -262,6 +274,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cpu": cpu_name(), "cores": os.cpu_count(), "model_dir": str(model_dir),
+                       "vla_model": str(vla_model), "vla_common_args": vla_common,
                        "args": vars(args), "vla_rows": VLA_ROWS, "rows": rows}, f, indent=2, default=str)
     if keep is not None and not args.keep_export:
         shutil.rmtree(keep, ignore_errors=True)

@@ -95,7 +95,7 @@ impl Setup {
                         at,
                         format!(
                             "{target:?} is none of the model's cameras ({}); map it to one \
-                             with the robot's rename_map",
+                             with the robot's rename_map or the server's --lerobot-rename",
                             model.cameras.join(", ")
                         ),
                     ))

@@ -41,7 +41,7 @@ use pb::{Actions, Empty, TransferState};
 pub const SERVICE_NAME: &str = "transport.AsyncInference";
 
 /// How the service answers, from the command line.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Options {
     /// Seconds between the actions of a chunk (1 / the robot's fps): action `i` is stamped
     /// the observation's time plus `i * dt`.
@@ -51,6 +51,9 @@ pub struct Options {
     /// An observation whose joint state is closer than this (L2) to the last one served
     /// is skipped unless `must_go`.
     pub similar_state: f32,
+    /// Feature renames applied to every robot's setup before its own `rename_map`
+    /// (LeRobot's robot_client sends none): `observation.images.front` → `base_0_rgb`.
+    pub rename: Arc<[(String, String)]>,
 }
 
 impl Default for Options {
@@ -60,6 +63,7 @@ impl Default for Options {
             dt: 1.0 / 30.0,
             observation_wait: Duration::from_secs(2),
             similar_state: 1.0,
+            rename: Arc::new([]),
         }
     }
 }
@@ -88,8 +92,8 @@ fn connection<T>(req: &Request<T>) -> Result<ConnActivity, Status> {
 }
 
 impl AsyncInferenceGrpc {
-    fn options(&self) -> Options {
-        self.app.lerobot
+    fn options(&self) -> &Options {
+        &self.app.lerobot
     }
 
     /// The robot of the request's connection, with its setup.
@@ -180,8 +184,12 @@ impl AsyncInference for AsyncInferenceGrpc {
             })?;
         let data = req.into_inner().data;
         let model = self.app.engine.backend().metadata();
+        let rename = self.options().rename.clone();
         let setup = decode_on_pool(&self.app, move |budget| {
-            Setup::new(pickle::policy_setup(&data)?, &model, budget.camera_slot)
+            let mut cfg = pickle::policy_setup(&data)?;
+            // The robot's own renames win over the server's.
+            cfg.rename_map.extend(rename.iter().cloned());
+            Setup::new(cfg, &model, budget.camera_slot)
         })
         .await
         .map_err(|e| self.refuse(e))?;
@@ -255,7 +263,7 @@ impl AsyncInference for AsyncInferenceGrpc {
             .extensions()
             .get::<super::grpc::Deadline>()
             .map(|d| d.0);
-        let opts = self.options();
+        let opts = self.options().clone();
         let wait_until = Instant::now() + opts.observation_wait;
         let wait_until = deadline.map_or(wait_until, |d| d.min(wait_until));
         let pending = tokio::select! {
@@ -320,6 +328,13 @@ pub struct LeRobotArgs {
     #[arg(long, env = "VLA_LEROBOT_SIMILAR_STATE", default_value_t = 1.0,
           value_parser = crate::serve::non_negative_f32)]
     pub lerobot_similar_state: f32,
+    /// LeRobot robot clients: `ROBOT_KEY=MODEL_KEY` (repeatable, or comma-separated in
+    /// the env var): renames a robot's feature before it is matched to the model, as a
+    /// `rename_map` would (LeRobot's robot_client sends none), e.g.
+    /// `observation.images.front=observation.images.base_0_rgb`.
+    #[arg(long = "lerobot-rename", env = "VLA_LEROBOT_RENAME", value_delimiter = ',',
+          value_parser = rename_pair)]
+    pub lerobot_rename: Vec<(String, String)>,
 }
 
 impl LeRobotArgs {
@@ -328,7 +343,15 @@ impl LeRobotArgs {
             dt: 1.0 / self.lerobot_fps,
             observation_wait: self.lerobot_observation_wait_secs,
             similar_state: self.lerobot_similar_state,
+            rename: self.lerobot_rename.clone().into(),
         }
+    }
+}
+
+fn rename_pair(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((from, to)) if !from.is_empty() && !to.is_empty() => Ok((from.into(), to.into())),
+        _ => Err(format!("`{s}`: needs ROBOT_KEY=MODEL_KEY")),
     }
 }
 
