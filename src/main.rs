@@ -16,7 +16,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serves the policy over gRPC, HTTP and the openpi websocket.
-    Serve(vla_serve::serve::ServeArgs),
+    Serve(Box<vla_serve::serve::ServeArgs>),
     /// The paper's ablation table (reuse x sampler) on a synthetic frame stream.
     Bench(vla_serve::bench::BenchArgs),
     /// Fits the two-step adaptor against the 10-step sampler and writes adapter.safetensors.
@@ -68,7 +68,7 @@ fn main() -> anyhow::Result<()> {
         .with_ansi(ansi)
         .init();
     match Cli::parse().command {
-        Command::Serve(args) => vla_serve::serve::run(args),
+        Command::Serve(args) => vla_serve::serve::run(*args),
         Command::Bench(args) => vla_serve::bench::run(args),
         Command::Calibrate(args) => vla_serve::calibrate::run(args),
         Command::Export(args) => export(args),

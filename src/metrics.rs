@@ -114,7 +114,9 @@ impl Metrics {
     /// An observation from a LeRobot robot: `queued`, `replaced` (a newer one took the
     /// place of one not served yet) or `skipped` (served already, or unchanged).
     pub fn record_lerobot_observation(&self, outcome: &'static str) {
-        self.scope(|| counter!("vla_lerobot_observations_total", "outcome" => outcome).increment(1));
+        self.scope(|| {
+            counter!("vla_lerobot_observations_total", "outcome" => outcome).increment(1)
+        });
     }
 
     /// A LeRobot robot's policy setup accepted.

@@ -374,7 +374,11 @@ pub async fn serve(
     let grpc_task = tokio::spawn(listener::serve(grpc_listener, grpc_app, limits, stopped()));
     shutdown.await;
     tracing::info!("shutting down: draining in-flight requests");
-    for name in ["", grpc::SERVICE_NAME, crate::transport::lerobot::SERVICE_NAME] {
+    for name in [
+        "",
+        grpc::SERVICE_NAME,
+        crate::transport::lerobot::SERVICE_NAME,
+    ] {
         health
             .set_service_status(name, tonic_health::ServingStatus::NotServing)
             .await;

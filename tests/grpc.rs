@@ -539,7 +539,7 @@ fn api_key_health_and_reflection() {
             health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest,
         };
         let mut h = HealthClient::new(channel.clone());
-        for service in ["", "vla.v1.PolicyService"] {
+        for service in ["", "vla.v1.PolicyService", "transport.AsyncInference"] {
             let r = h
                 .check(HealthCheckRequest {
                     service: service.into(),
@@ -577,6 +577,7 @@ fn api_key_health_and_reflection() {
         };
         let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
         assert!(names.contains(&"vla.v1.PolicyService"), "{names:?}");
+        assert!(names.contains(&"transport.AsyncInference"), "{names:?}");
         assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
     });
 }

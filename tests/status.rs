@@ -240,7 +240,7 @@ fn stats_have_the_documented_fields_and_count_what_metrics_count() {
 
     // The totals are /metrics' counters.
     let text = get(&format!("{}/metrics", s.base()), None).2;
-    for transport in ["grpc", "http", "ws"] {
+    for transport in ["grpc", "http", "ws", "lerobot"] {
         for outcome in ["ok", "invalid", "unauthenticated", "overloaded", "error"] {
             let series =
                 format!("vla_requests_total{{transport=\"{transport}\",outcome=\"{outcome}\"}}");
@@ -392,7 +392,7 @@ fn sessions_keep_anonymous_labels_in_opening_order_while_they_live() {
             ]
         );
     }
-    assert!(!v.to_string().contains("robot"), "an id leaked: {v}");
+    assert!(!v.to_string().contains("robot-"), "an id leaked: {v}");
 
     // The oldest becomes the most recently used: its label and its place stay.
     for seed in 0..3 {

@@ -102,7 +102,10 @@ impl Setup {
                 }
             };
             if slots.contains(&slot) {
-                return Err(invalid(at, format!("a second camera for the model's {name:?}")));
+                return Err(invalid(
+                    at,
+                    format!("a second camera for the model's {name:?}"),
+                ));
             }
             slots.push(slot);
             cameras.push((raw.to_string(), name));
@@ -123,7 +126,10 @@ impl Setup {
             .map(|k| match obs.get(k) {
                 Some(ObsValue::Number(x)) => Ok(*x as f32),
                 None => Err(invalid(field(k), "missing")),
-                Some(v) => Err(invalid(field(k), format!("expected a number, got {}", kind(v)))),
+                Some(v) => Err(invalid(
+                    field(k),
+                    format!("expected a number, got {}", kind(v)),
+                )),
             })
             .collect()
     }
@@ -152,9 +158,7 @@ impl Setup {
             let array = match values.iter().position(|(k, _)| k == key) {
                 Some(i) => match values.swap_remove(i).1 {
                     ObsValue::Array(a) => a,
-                    v => {
-                        return Err(invalid(at, format!("expected an image, got {}", kind(&v))))
-                    }
+                    v => return Err(invalid(at, format!("expected an image, got {}", kind(&v)))),
                 },
                 None => return Err(invalid(at, "missing")),
             };

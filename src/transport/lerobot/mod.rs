@@ -146,7 +146,9 @@ impl AsyncInferenceGrpc {
             setup,
         };
         let offered = robot.offer(pending, must_go, self.options().similar_state);
-        self.app.metrics.record_lerobot_observation(offered.as_str());
+        self.app
+            .metrics
+            .record_lerobot_observation(offered.as_str());
         tracing::debug!(session = %robot.session, timestep, must_go, outcome = offered.as_str(), "LeRobot observation");
         Ok(())
     }
@@ -259,10 +261,7 @@ impl AsyncInference for AsyncInferenceGrpc {
 
     async fn get_actions(&self, req: Request<Empty>) -> Result<Response<Actions>, Status> {
         let (robot, _) = self.robot(&req)?;
-        let deadline = req
-            .extensions()
-            .get::<super::grpc::Deadline>()
-            .map(|d| d.0);
+        let deadline = req.extensions().get::<super::grpc::Deadline>().map(|d| d.0);
         let opts = self.options().clone();
         let wait_until = Instant::now() + opts.observation_wait;
         let wait_until = deadline.map_or(wait_until, |d| d.min(wait_until));

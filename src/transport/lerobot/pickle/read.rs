@@ -88,12 +88,18 @@ pub enum Node {
     List(Vec<Id>),
     Dict(Vec<(Id, Id)>),
     /// An instance of an accepted class; `fields` is its dict once `BUILD` gave it one.
-    Object { class: usize, fields: Option<Id> },
+    Object {
+        class: usize,
+        fields: Option<Id>,
+    },
     Array(Array),
     /// An accepted global itself (a class or function not applied yet).
     Global(Known),
     /// A numpy dtype: its name (`u1`) and, after `BUILD`, its byte order.
-    Dtype { name: String, order: Option<String> },
+    Dtype {
+        name: String,
+        order: Option<String>,
+    },
     /// `_reconstruct`'s empty array, waiting for `BUILD` to give it its contents.
     EmptyArray,
     /// The stack marker (never in a finished value).
@@ -422,8 +428,10 @@ impl Vm<'_> {
                 0x93 => {
                     let name = self.pop()?;
                     let module = self.pop()?;
-                    let (module, name) =
-                        (self.str_of(module)?.to_string(), self.str_of(name)?.to_string());
+                    let (module, name) = (
+                        self.str_of(module)?.to_string(),
+                        self.str_of(name)?.to_string(),
+                    );
                     self.global(&module, &name)?;
                 }
                 b'c' => {
@@ -457,7 +465,7 @@ impl Vm<'_> {
     }
 
     fn pairs(&self, items: Vec<Id>) -> Result<Vec<(Id, Id)>, PickleError> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err(self.malformed("a dict with a key and no value"));
         }
         Ok(items.chunks(2).map(|p| (p[0], p[1])).collect())
@@ -588,7 +596,10 @@ impl Vm<'_> {
         let state = self.pop()?;
         let target = self.top()?;
         let built = match &self.nodes[target] {
-            Node::Object { class, fields: None } => {
+            Node::Object {
+                class,
+                fields: None,
+            } => {
                 // A dataclass's state is its field dict (with slots: (None, slot dict)).
                 let fields = match &self.nodes[state] {
                     Node::Dict(_) => state,

@@ -48,7 +48,10 @@ fn reads_the_robot_clients_policy_setup() {
     assert_eq!(state.shape, [3]);
     assert_eq!(state.names, ["shoulder.pos", "elbow.pos", "grip.pos"]);
     let front = &s.lerobot_features[1].1;
-    assert_eq!((front.dtype.as_str(), front.shape.as_slice()), ("image", &[6, 8, 3][..]));
+    assert_eq!(
+        (front.dtype.as_str(), front.shape.as_slice()),
+        ("image", &[6, 8, 3][..])
+    );
 }
 
 fn check_observation(o: &Observation, must_go: bool) {
@@ -56,8 +59,16 @@ fn check_observation(o: &Observation, must_go: bool) {
     assert_eq!(o.timestep, 41);
     assert_eq!(o.must_go, must_go);
     assert_eq!(o.get("shoulder.pos"), Some(&ObsValue::Number(1.5)));
-    assert_eq!(o.get("elbow.pos"), Some(&ObsValue::Number(-2.25)), "np.float32");
-    assert_eq!(o.get("grip.pos"), Some(&ObsValue::Number(0.125)), "np.float64");
+    assert_eq!(
+        o.get("elbow.pos"),
+        Some(&ObsValue::Number(-2.25)),
+        "np.float32"
+    );
+    assert_eq!(
+        o.get("grip.pos"),
+        Some(&ObsValue::Number(0.125)),
+        "np.float64"
+    );
     assert_eq!(
         o.get("task"),
         Some(&ObsValue::Text("pick up the red cube".into()))
@@ -72,7 +83,10 @@ fn check_observation(o: &Observation, must_go: bool) {
     let Some(ObsValue::Array(wrist)) = o.get("wrist") else {
         panic!("no wrist array");
     };
-    assert_eq!((wrist.shape.as_slice(), wrist.data.as_slice()), (&[4, 4, 3][..], &[7u8; 48][..]));
+    assert_eq!(
+        (wrist.shape.as_slice(), wrist.data.as_slice()),
+        (&[4, 4, 3][..], &[7u8; 48][..])
+    );
 }
 
 #[test]
@@ -89,7 +103,10 @@ fn refuses_other_globals_by_name_without_running_them() {
     let e = message(policy_setup(&fixture("observation_p4.pkl")).unwrap_err());
     assert!(e.contains("TimedObservation"), "{e}");
     let e = message(observation(&fixture("not_dataclass.pkl")).unwrap_err());
-    assert!(e.starts_with("TimedObservation: expected a TimedObservation, got a dict"), "{e}");
+    assert!(
+        e.starts_with("TimedObservation: expected a TimedObservation, got a dict"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -124,10 +141,15 @@ fn every_truncation_of_a_real_observation_is_refused() {
 #[test]
 fn wrong_field_kinds_name_the_field() {
     // TimedObservation(timestamp="x", ...): the class, then its dict with a string stamp.
-    let mut p = b"\x80\x04\x8c\x1flerobot.async_inference.helpers\x8c\x10TimedObservation\x93)\x81}(".to_vec();
+    let mut p =
+        b"\x80\x04\x8c\x1flerobot.async_inference.helpers\x8c\x10TimedObservation\x93)\x81}("
+            .to_vec();
     p.extend(b"\x8c\x09timestamp\x8c\x01x\x8c\x08timestep\x4b\x01\x8c\x0bobservation}ub.");
     let e = message(observation(&p).unwrap_err());
-    assert_eq!(e, "TimedObservation.timestamp: expected a number, got a string");
+    assert_eq!(
+        e,
+        "TimedObservation.timestamp: expected a number, got a string"
+    );
 }
 
 #[test]

@@ -78,7 +78,11 @@ pub fn timed_actions(actions: &[TimedAction<'_>]) -> Vec<u8> {
     let dims: usize = actions.iter().map(|a| a.action.len()).sum();
     let mut w = Writer(Vec::with_capacity(128 + actions.len() * 64 + dims * 9));
     w.0.extend([PROTO, 4]);
-    w.global("lerobot.async_inference.helpers", "TimedAction", TIMED_ACTION);
+    w.global(
+        "lerobot.async_inference.helpers",
+        "TimedAction",
+        TIMED_ACTION,
+    );
     w.global("torch", "tensor", TENSOR);
     w.0.extend([EMPTY_LIST, MARK]);
     for a in actions {
