@@ -15,7 +15,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Serves the policy over gRPC, HTTP and the openpi websocket.
+    /// Serves the policy over gRPC, HTTP, the openpi websocket and LeRobot's async-inference
+    /// service.
     Serve(Box<vla_serve::serve::ServeArgs>),
     /// The paper's ablation table (reuse x sampler) on a synthetic frame stream.
     Bench(vla_serve::bench::BenchArgs),
