@@ -196,9 +196,9 @@ def spiky(real: dict) -> dict:
         w["series"]["stages_ms"][k] = {"p50": p50, "p99": p99}
         w["stages_ms"][k] = {"p50": 2100.0, "p99": 2900.0, "mean": 2300.0, "max": 200_000.0}
     acts = [0 if v is None else 1 for v in p50]
-    w["series"]["fps"] = {"total": acts, "grpc": acts, "http": [0] * n, "ws": [0] * n}
+    w["series"]["fps"] = {"total": acts, "grpc": acts, "http": [0] * n, "ws": [0] * n, "lerobot": [0] * n}
     w["acts"] = sum(acts)
-    w["fps"] = {"total": sum(acts) / n, "grpc": sum(acts) / n, "http": 0.0, "ws": 0.0}
+    w["fps"] = {"total": sum(acts) / n, "grpc": sum(acts) / n, "http": 0.0, "ws": 0.0, "lerobot": 0.0}
     w["series"]["errors"] = [2 if i == 10 else 1 if i == 40 else 0 for i in range(n)]
     w["requests"] = {"ok": 20, "invalid": 2, "overloaded": 1, "error": 0, "unauthenticated": 0}
     zero = {"ok": 0, "invalid": 0, "overloaded": 0, "error": 0, "unauthenticated": 0}
