@@ -100,6 +100,23 @@ def test_the_robot_client_gets_chunks_aggregates_and_executes_them(server):
     assert r.summary()["observations_must_go"] >= 1
 
 
+def test_the_robot_client_carries_on_through_empty_replies_and_skipped_observations(server):
+    # At 10 fps a chunk of 10 lasts a second, twice the server's wait: while the robot
+    # executes it with more than 2 actions queued it sends nothing, GetActions answers
+    # empty, and the client asks again; the observations it sends meanwhile barely move
+    # the state and are skipped; each time its queue runs dry it sends must_go.
+    skipped = metric(server, 'vla_lerobot_observations_total{outcome="skipped"}')
+    empty = metric(server, "vla_lerobot_empty_replies_total")
+    r = harness.run_client(server.address, double(action_gain=0.01), pretrained_name_or_path=DEMO,
+                           max_actions=30, timeout_s=60, fps=10, chunk_size_threshold=0.2)
+    check_run(r, 30)
+    s = r.summary()
+    assert s["get_actions_empty"] >= 1, s
+    assert s["observations_must_go"] >= 2, s
+    assert metric(server, "vla_lerobot_empty_replies_total") >= empty + s["get_actions_empty"]
+    assert metric(server, 'vla_lerobot_observations_total{outcome="skipped"}') > skipped
+
+
 def test_two_robot_clients_at_once_do_not_reset_each_other(server):
     setups = metric(server, "vla_lerobot_setups_total")
     a, b = harness.run_clients(server.address, [double(image_seed=1), double(image_seed=2)],

@@ -196,11 +196,12 @@ impl AsyncInference for AsyncInferenceGrpc {
         .await
         .map_err(|e| self.refuse(e))?;
         // The checkpoint the robot names is reported, not loaded: this server serves the
-        // model it was started with (a client-chosen string is no metric label).
+        // model it was started with (a client-chosen string is no metric label, and is
+        // logged quoted, so it cannot forge log lines).
         tracing::info!(
             session = %robot.session,
             policy_type = %setup.policy_type,
-            pretrained_name_or_path = %setup.pretrained_name_or_path,
+            pretrained_name_or_path = ?setup.pretrained_name_or_path,
             actions_per_chunk = setup.actions_per_chunk,
             cameras = ?setup.cameras,
             state = ?setup.state_keys,
