@@ -96,16 +96,20 @@ impl AsyncInferenceGrpc {
         &self.app.lerobot
     }
 
-    /// The robot of the request's connection, with its setup.
-    fn robot<T>(&self, req: &Request<T>) -> Result<(Arc<Robot>, Arc<Setup>), Status> {
+    /// The robot of the request's connection.
+    fn robot_of<T>(&self, req: &Request<T>) -> Result<Arc<Robot>, Status> {
         let conn = connection(req)?;
-        let robot = self
-            .robots
+        self.robots
             .get(&conn.id())
             .map(|r| r.clone())
             .ok_or_else(|| {
                 Status::failed_precondition("this connection has not called Ready: call it first")
-            })?;
+            })
+    }
+
+    /// The robot of the request's connection, with its setup.
+    fn robot<T>(&self, req: &Request<T>) -> Result<(Arc<Robot>, Arc<Setup>), Status> {
+        let robot = self.robot_of(req)?;
         let setup = robot.setup().ok_or_else(|| {
             Status::failed_precondition(
                 "no policy setup on this connection: call SendPolicyInstructions first",
@@ -176,14 +180,7 @@ impl AsyncInference for AsyncInferenceGrpc {
         &self,
         req: Request<pb::PolicySetup>,
     ) -> Result<Response<Empty>, Status> {
-        let conn = connection(&req)?;
-        let robot = self
-            .robots
-            .get(&conn.id())
-            .map(|r| r.clone())
-            .ok_or_else(|| {
-                Status::failed_precondition("this connection has not called Ready: call it first")
-            })?;
+        let robot = self.robot_of(&req)?;
         let data = req.into_inner().data;
         let model = self.app.engine.backend().metadata();
         let rename = self.options().rename.clone();

@@ -92,23 +92,18 @@ pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
         .map_err(|e| refused("RemotePolicyConfig", e))?;
     let v = View(&p);
     let f = v.object(p.root, POLICY_CONFIG, "RemotePolicyConfig")?;
-    let field = |name: &str| {
-        f.iter()
-            .find(|(k, _)| k == name)
-            .map(|(_, id)| *id)
-            .ok_or_else(|| invalid(format!("RemotePolicyConfig.{name}"), "missing"))
-    };
+    let field = |name: &str| required(&f, "RemotePolicyConfig", name);
     let features_field = "RemotePolicyConfig.lerobot_features";
     let mut lerobot_features = Vec::new();
     for (key, id) in v.dict(field("lerobot_features")?, features_field)? {
         let at = format!("{features_field}[{key:?}]");
         lerobot_features.push((key, v.feature(id, &at)?));
     }
-    let rename_map = match f.iter().find(|(k, _)| k == "rename_map") {
+    let rename_map = match optional(&f, "rename_map") {
         None => Vec::new(),
-        Some((_, id)) => {
+        Some(id) => {
             let at = "RemotePolicyConfig.rename_map";
-            v.dict(*id, at)?
+            v.dict(id, at)?
                 .into_iter()
                 .map(|(k, id)| Ok((k.clone(), v.str(id, &format!("{at}[{k:?}]"))?)))
                 .collect::<Result<_, EngineError>>()?
@@ -125,8 +120,8 @@ pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
             field("actions_per_chunk")?,
             "RemotePolicyConfig.actions_per_chunk",
         )?,
-        device: match f.iter().find(|(k, _)| k == "device") {
-            Some((_, id)) => v.str(*id, "RemotePolicyConfig.device")?,
+        device: match optional(&f, "device") {
+            Some(id) => v.str(id, "RemotePolicyConfig.device")?,
             None => "cpu".into(),
         },
         rename_map,
@@ -139,12 +134,7 @@ pub fn observation(bytes: &[u8]) -> Result<Observation, EngineError> {
         .map_err(|e| refused("TimedObservation", e))?;
     let v = View(&p);
     let f = v.object(p.root, OBSERVATION, "TimedObservation")?;
-    let field = |name: &str| {
-        f.iter()
-            .find(|(k, _)| k == name)
-            .map(|(_, id)| *id)
-            .ok_or_else(|| invalid(format!("TimedObservation.{name}"), "missing"))
-    };
+    let field = |name: &str| required(&f, "TimedObservation", name);
     let at = "TimedObservation.observation";
     let values = v
         .dict(field("observation")?, at)?
@@ -154,12 +144,22 @@ pub fn observation(bytes: &[u8]) -> Result<Observation, EngineError> {
     Ok(Observation {
         timestamp: v.number(field("timestamp")?, "TimedObservation.timestamp")?,
         timestep: v.int(field("timestep")?, "TimedObservation.timestep")?,
-        must_go: match f.iter().find(|(k, _)| k == "must_go") {
-            Some((_, id)) => v.bool(*id, "TimedObservation.must_go")?,
+        must_go: match optional(&f, "must_go") {
+            Some(id) => v.bool(id, "TimedObservation.must_go")?,
             None => false,
         },
         values,
     })
+}
+
+/// A dataclass's field by name.
+fn optional(fields: &[(String, Id)], name: &str) -> Option<Id> {
+    fields.iter().find(|(k, _)| k == name).map(|(_, id)| *id)
+}
+
+/// A field the dataclass must have.
+fn required(fields: &[(String, Id)], class: &str, name: &str) -> Result<Id, EngineError> {
+    optional(fields, name).ok_or_else(|| invalid(format!("{class}.{name}"), "missing"))
 }
 
 /// Typed access to a read pickle, each refusal naming the field.
