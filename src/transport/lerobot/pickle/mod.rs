@@ -7,12 +7,15 @@
 //! naming the field.
 
 mod read;
+mod reconstruct;
+mod value;
 mod write;
 
-pub use read::{Array, PickleError};
+pub use read::PickleError;
+pub use value::Array;
 pub use write::{timed_actions, TimedAction};
 
-use read::{numpy_global, Id, Known, Node, Pickle};
+use value::{numpy_global, Id, Known, Node, Pickle};
 
 use crate::engine::EngineError;
 use crate::transport::convert::invalid;

@@ -31,93 +31,7 @@ pub enum PickleError {
     Malformed { at: usize, message: String },
 }
 
-/// A global the caller accepts, resolved to what it stands for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Known {
-    /// A class instantiated by `NEWOBJ` with no arguments and filled by `BUILD` with its
-    /// field dict (what pickle does for a dataclass); the index is the caller's.
-    Class(usize),
-    /// `numpy.core.multiarray._reconstruct` (the array's protocol-2 to -4 form).
-    NdReconstruct,
-    /// `numpy.ndarray`, the first argument of `_reconstruct`.
-    NdArrayType,
-    /// `numpy.dtype`.
-    Dtype,
-    /// `numpy.core.numeric._frombuffer` (protocol 5).
-    FromBuffer,
-    /// `numpy.core.multiarray.scalar` (a numpy scalar).
-    Scalar,
-}
-
-/// numpy's globals under both of their module names (numpy 2 moved `core` to `_core`).
-pub fn numpy_global(module: &str, name: &str) -> Option<Known> {
-    let core = module
-        .strip_prefix("numpy._core.")
-        .or_else(|| module.strip_prefix("numpy.core."));
-    Some(match (core, module, name) {
-        (Some("multiarray"), _, "_reconstruct") => Known::NdReconstruct,
-        (Some("multiarray"), _, "scalar") => Known::Scalar,
-        (Some("numeric"), _, "_frombuffer") => Known::FromBuffer,
-        (_, "numpy", "ndarray") => Known::NdArrayType,
-        (_, "numpy", "dtype") => Known::Dtype,
-        _ => return None,
-    })
-}
-
-/// A numpy array: its dtype as numpy spells it (`|u1`, `<f4`), shape and raw C-order bytes.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Array {
-    pub dtype: String,
-    pub shape: Vec<usize>,
-    pub data: Vec<u8>,
-}
-
-/// An index into a read's arena.
-pub type Id = usize;
-
-/// What one read produced.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Node {
-    None,
-    Bool(bool),
-    Int(i64),
-    Float(f64),
-    Str(String),
-    Bytes(Vec<u8>),
-    Tuple(Vec<Id>),
-    List(Vec<Id>),
-    Dict(Vec<(Id, Id)>),
-    /// An instance of an accepted class; `fields` is its dict once `BUILD` gave it one.
-    Object {
-        class: usize,
-        fields: Option<Id>,
-    },
-    Array(Array),
-    /// An accepted global itself (a class or function not applied yet).
-    Global(Known),
-    /// A numpy dtype: its name (`u1`) and, after `BUILD`, its byte order.
-    Dtype {
-        name: String,
-        order: Option<String>,
-    },
-    /// `_reconstruct`'s empty array, waiting for `BUILD` to give it its contents.
-    EmptyArray,
-    /// The stack marker (never in a finished value).
-    Mark,
-}
-
-/// The value tree of one pickle.
-#[derive(Debug)]
-pub struct Pickle {
-    nodes: Vec<Node>,
-    pub root: Id,
-}
-
-impl Pickle {
-    pub fn node(&self, id: Id) -> &Node {
-        &self.nodes[id]
-    }
-}
+use super::value::{Id, Known, Node, Pickle};
 
 /// Reads one pickle; `resolve` maps a global's module and name to what it stands for, or
 /// refuses it (None). Bytes after `STOP` are refused too.
@@ -143,10 +57,11 @@ pub fn read(
     })
 }
 
-struct Vm<'a> {
+/// The interpreter's state; `reconstruct.rs` adds what `REDUCE`, `NEWOBJ` and `BUILD` do.
+pub(super) struct Vm<'a> {
     input: &'a [u8],
     pos: usize,
-    nodes: Vec<Node>,
+    pub(super) nodes: Vec<Node>,
     stack: Vec<Id>,
     memo: HashMap<u64, Id>,
     resolve: &'a dyn Fn(&str, &str) -> Option<Known>,
@@ -171,7 +86,7 @@ fn opcode_name(op: u8) -> String {
 }
 
 impl Vm<'_> {
-    fn malformed(&self, message: impl Into<String>) -> PickleError {
+    pub(super) fn malformed(&self, message: impl Into<String>) -> PickleError {
         PickleError::Malformed {
             at: self.pos,
             message: message.into(),
@@ -208,19 +123,19 @@ impl Vm<'_> {
         Ok(n as usize)
     }
 
-    fn push(&mut self, node: Node) {
+    pub(super) fn push(&mut self, node: Node) {
         self.nodes.push(node);
         self.stack.push(self.nodes.len() - 1);
     }
 
-    fn pop(&mut self) -> Result<Id, PickleError> {
+    pub(super) fn pop(&mut self) -> Result<Id, PickleError> {
         match self.stack.pop() {
             Some(id) if !matches!(self.nodes[id], Node::Mark) => Ok(id),
             _ => Err(self.malformed("stack underflow")),
         }
     }
 
-    fn top(&self) -> Result<Id, PickleError> {
+    pub(super) fn top(&self) -> Result<Id, PickleError> {
         match self.stack.last() {
             Some(&id) if !matches!(self.nodes[id], Node::Mark) => Ok(id),
             _ => Err(self.malformed("stack underflow")),
@@ -492,183 +407,4 @@ impl Vm<'_> {
             _ => Err(self.malformed("SETITEM on something not a dict")),
         }
     }
-
-    fn args(&self, tuple: Id) -> Result<Vec<Id>, PickleError> {
-        match &self.nodes[tuple] {
-            Node::Tuple(v) => Ok(v.clone()),
-            _ => Err(self.malformed("arguments that are not a tuple")),
-        }
-    }
-
-    fn string(&self, id: Id, what: &str) -> Result<String, PickleError> {
-        match &self.nodes[id] {
-            Node::Str(s) => Ok(s.clone()),
-            _ => Err(self.malformed(format!("{what} is not a string"))),
-        }
-    }
-
-    fn dtype(&self, id: Id) -> Result<String, PickleError> {
-        match &self.nodes[id] {
-            Node::Dtype { name, order } => Ok(match (order.as_deref(), name.as_bytes()) {
-                // A name that carries its own byte order keeps it.
-                (_, [b'<' | b'>' | b'|' | b'=', ..]) => name.clone(),
-                (Some(o), _) => format!("{o}{name}"),
-                (None, _) => format!("={name}"),
-            }),
-            _ => Err(self.malformed("an array's dtype is not a numpy dtype")),
-        }
-    }
-
-    fn shape(&self, id: Id) -> Result<Vec<usize>, PickleError> {
-        let dims = match &self.nodes[id] {
-            Node::Tuple(v) | Node::List(v) => v,
-            Node::Int(n) => return Ok(vec![usize::try_from(*n).unwrap_or(usize::MAX)]),
-            _ => return Err(self.malformed("an array's shape is not a tuple")),
-        };
-        dims.iter()
-            .map(|&d| match self.nodes[d] {
-                Node::Int(n) if n >= 0 => Ok(n as usize),
-                _ => Err(self.malformed("an array's shape holds something not a size")),
-            })
-            .collect()
-    }
-
-    fn bytes(&self, id: Id) -> Result<Vec<u8>, PickleError> {
-        match &self.nodes[id] {
-            Node::Bytes(b) => Ok(b.clone()),
-            _ => Err(self.malformed("an array's data is not bytes")),
-        }
-    }
-
-    fn reduce(&mut self) -> Result<(), PickleError> {
-        let args = self.pop()?;
-        let callable = self.pop()?;
-        let args = self.args(args)?;
-        let node = match (&self.nodes[callable], args.as_slice()) {
-            (Node::Global(Known::Dtype), [name, ..]) => Node::Dtype {
-                name: self.string(*name, "a dtype's name")?,
-                order: None,
-            },
-            (Node::Global(Known::NdReconstruct), [cls, ..])
-                if matches!(self.nodes[*cls], Node::Global(Known::NdArrayType)) =>
-            {
-                Node::EmptyArray
-            }
-            (Node::Global(Known::FromBuffer), [buf, dtype, shape, order]) => {
-                if self.string(*order, "an array's order")? != "C" {
-                    return Err(self.malformed("a Fortran-order array"));
-                }
-                Node::Array(Array {
-                    dtype: self.dtype(*dtype)?,
-                    shape: self.shape(*shape)?,
-                    data: self.bytes(*buf)?,
-                })
-            }
-            (Node::Global(Known::Scalar), [dtype, data]) => {
-                scalar(&self.dtype(*dtype)?, &self.bytes(*data)?)
-                    .ok_or_else(|| self.malformed("a numpy scalar that is not a number"))?
-            }
-            (Node::Global(Known::Class(_)), _) => {
-                return Err(self.malformed("a class called with arguments"))
-            }
-            _ => return Err(self.malformed("REDUCE of something that is not callable here")),
-        };
-        self.push(node);
-        Ok(())
-    }
-
-    fn newobj(&mut self) -> Result<(), PickleError> {
-        let args = self.pop()?;
-        let cls = self.pop()?;
-        match (&self.nodes[cls], self.args(args)?.is_empty()) {
-            (&Node::Global(Known::Class(class)), true) => {
-                self.push(Node::Object {
-                    class,
-                    fields: None,
-                });
-                Ok(())
-            }
-            _ => Err(self.malformed("NEWOBJ of something that is not an accepted class")),
-        }
-    }
-
-    fn build(&mut self) -> Result<(), PickleError> {
-        let state = self.pop()?;
-        let target = self.top()?;
-        let built = match &self.nodes[target] {
-            Node::Object {
-                class,
-                fields: None,
-            } => {
-                // A dataclass's state is its field dict (with slots: (None, slot dict)).
-                let fields = match &self.nodes[state] {
-                    Node::Dict(_) => state,
-                    Node::Tuple(t) if t.len() == 2 && matches!(self.nodes[t[1]], Node::Dict(_)) => {
-                        t[1]
-                    }
-                    _ => return Err(self.malformed("an object's state is not a dict")),
-                };
-                Node::Object {
-                    class: *class,
-                    fields: Some(fields),
-                }
-            }
-            Node::Dtype { name, order: None } => {
-                // (version, byte order, subarray, names, fields, elsize, alignment, flags)
-                let order = match self.args(state)?.get(1) {
-                    Some(&o) => self.string(o, "a dtype's byte order")?,
-                    None => return Err(self.malformed("a dtype's state has no byte order")),
-                };
-                Node::Dtype {
-                    name: name.clone(),
-                    order: Some(order),
-                }
-            }
-            Node::EmptyArray => {
-                // (version, shape, dtype, is_fortran, raw bytes)
-                let s = self.args(state)?;
-                let [_, shape, dtype, fortran, data] = s[..] else {
-                    return Err(self.malformed("an array's state is not 5 items"));
-                };
-                if !matches!(self.nodes[fortran], Node::Bool(false) | Node::Int(0)) {
-                    return Err(self.malformed("a Fortran-order array"));
-                }
-                Node::Array(Array {
-                    dtype: self.dtype(dtype)?,
-                    shape: self.shape(shape)?,
-                    data: self.bytes(data)?,
-                })
-            }
-            _ => return Err(self.malformed("BUILD of something that takes no state here")),
-        };
-        self.nodes[target] = built;
-        Ok(())
-    }
-}
-
-/// A numpy scalar's value from its dtype and raw bytes.
-fn scalar(dtype: &str, b: &[u8]) -> Option<Node> {
-    let (order, kind) = dtype.split_at(1);
-    let big = order == ">";
-    let f = |n: usize| -> Option<[u8; 8]> {
-        let mut w = [0u8; 8];
-        if b.len() != n {
-            return None;
-        }
-        if big {
-            w[..n].copy_from_slice(&b.iter().rev().copied().collect::<Vec<_>>());
-        } else {
-            w[..n].copy_from_slice(b);
-        }
-        Some(w)
-    };
-    Some(match kind {
-        "f8" => Node::Float(f64::from_le_bytes(f(8)?)),
-        "f4" => Node::Float(f32::from_le_bytes(f(4)?[..4].try_into().ok()?) as f64),
-        "i8" => Node::Int(i64::from_le_bytes(f(8)?)),
-        "i4" => Node::Int(i32::from_le_bytes(f(4)?[..4].try_into().ok()?) as i64),
-        "u1" => Node::Int(*b.first().filter(|_| b.len() == 1)? as i64),
-        "b1" => Node::Bool(*b.first().filter(|_| b.len() == 1)? != 0),
-        _ => return None,
-    })
 }
