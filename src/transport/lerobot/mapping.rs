@@ -120,7 +120,7 @@ impl Setup {
     }
 
     /// The robot's joint state, in `observation.state` order.
-    pub fn state(&self, obs: &Observation) -> Result<Vec<f32>, EngineError> {
+    fn state(&self, obs: &Observation) -> Result<Vec<f32>, EngineError> {
         self.state_keys
             .iter()
             .map(|k| match obs.get(k) {

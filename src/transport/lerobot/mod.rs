@@ -134,9 +134,10 @@ impl AsyncInferenceGrpc {
         let mapped = setup.clone();
         let read = decode_on_pool(&self.app, move |budget| {
             let obs = pickle::observation(&bytes)?;
-            let state = mapped.state(&obs)?;
             let (timestamp, timestep, must_go) = (obs.timestamp, obs.timestep, obs.must_go);
             let request = mapped.request(obs, budget)?;
+            // The joint state the skip rule compares is the request's own.
+            let state = request.observation.state.clone();
             Ok((timestamp, timestep, must_go, state, request))
         })
         .await;
@@ -260,7 +261,7 @@ impl AsyncInference for AsyncInferenceGrpc {
     async fn get_actions(&self, req: Request<Empty>) -> Result<Response<Actions>, Status> {
         let (robot, _) = self.robot(&req)?;
         let deadline = req.extensions().get::<super::grpc::Deadline>().map(|d| d.0);
-        let opts = self.options().clone();
+        let opts = self.options();
         let wait_until = Instant::now() + opts.observation_wait;
         let wait_until = deadline.map_or(wait_until, |d| d.min(wait_until));
         let pending = tokio::select! {
