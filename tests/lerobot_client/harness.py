@@ -76,6 +76,16 @@ def percentile(xs: list[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(xs, dtype=float), q)) if xs else None
 
 
+def check_executed_in_order(steps: list[int], chunks: int) -> None:
+    """Executed timesteps must ascend. LeRobot's client can itself run one step twice: its
+    control loop pops an action and records it as the latest only after `send_action`, so
+    a chunk aggregated in between puts that step back. Such a repeat is the step just run,
+    at most once per arriving chunk; anything else would be the server's doing."""
+    assert steps == sorted(steps), steps
+    repeats = [s for prev, s in zip(steps, steps[1:]) if s == prev]
+    assert len(repeats) < max(chunks, 1) and len(set(repeats)) == len(repeats), steps
+
+
 @dataclass
 class Chunk:
     recv_time: float  # time.time() when GetActions returned it

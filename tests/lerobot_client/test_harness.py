@@ -26,3 +26,12 @@ def test_start_failure_is_reported():
     assert [x.method for x in r.rpcs] == ["Ready"] and "UNAVAILABLE" in r.rpcs[0].error
     time.sleep(0.2)
     assert threading.active_count() <= before + 1  # grpc may keep one poller thread
+
+
+def test_executed_order_allows_only_the_clients_own_repeat():
+    harness.check_executed_in_order([0, 1, 2, 2, 3, 4, 5, 5, 6], chunks=3)
+    for bad, chunks in [([0, 2, 1], 3),            # out of order
+                        ([0, 1, 1, 2, 2, 3], 2),   # more repeats than chunks could cause
+                        ([0, 1, 1, 1, 2], 5)]:     # one step run three times
+        with pytest.raises(AssertionError):
+            harness.check_executed_in_order(bad, chunks)

@@ -85,8 +85,7 @@ def check_run(r: harness.RunResult, actions: int) -> None:
     assert s["foreign_chunks"] == 0 and all(c.own for c in r.chunks), s
     # LeRobot executes an action per timestep, in order, each one a full action of the
     # robot's 4 motors, all finite.
-    steps = [a["timestep"] for a in r.executed]
-    assert steps == sorted(steps) and len(set(steps)) == len(steps), steps
+    harness.check_executed_in_order([a["timestep"] for a in r.executed], s["chunks"])
     assert all(len(a["values"]) == 4 and all(math.isfinite(v) for v in a["values"].values()) for a in r.executed)
 
 
