@@ -38,7 +38,8 @@ struct ExportArgs {
 }
 
 fn export(args: ExportArgs) -> anyhow::Result<()> {
-    use vla_serve::model::{weights::Weights, ModelConfig};
+    use vla_serve::model::weights::Weights;
+    use vla_serve::model::ModelConfig;
     let cfg = ModelConfig::preset(&args.model)
         .ok_or_else(|| anyhow::anyhow!("`{}` is not a preset", args.model))?;
     std::fs::create_dir_all(&args.out)?;

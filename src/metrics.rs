@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
-use crate::model::rtc::Source as RtcSource;
+use crate::model::sampling::rtc::Source as RtcSource;
 use crate::model::{ChunkKind, FullReason, RtcFacts};
 use window::{ActSample, Window};
 

@@ -3,9 +3,9 @@
 use anyhow::Context;
 use std::path::PathBuf;
 
-use crate::model::cpu::{IsaChoice, Kernels};
-use crate::model::device::DeviceChoice;
-use crate::model::precision::DtypeChoice;
+use crate::model::kernels::{IsaChoice, Kernels};
+use crate::model::load::device::DeviceChoice;
+use crate::model::load::precision::DtypeChoice;
 use crate::model::{LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -57,8 +57,8 @@ pub struct ModelArgs {
 impl ModelArgs {
     /// Loads the model on the `--device` in the `--dtype`.
     pub fn load(&self) -> anyhow::Result<Policy> {
-        crate::model::cpu::isa::set_limit(self.cpu_isa);
-        crate::model::cpu::set_kernels(self.kernels);
+        crate::model::kernels::isa::set_limit(self.cpu_isa);
+        crate::model::kernels::set_kernels(self.kernels);
         let device = self.device.open()?;
         let opts = LoadOptions {
             adapter: self.adapter.clone(),

@@ -56,13 +56,13 @@ pub struct ServeArgs {
     pub drift_metric: DriftMetric,
     /// Real-time chunking's guidance weight cap β: how hard a request's `rtc` pulls the
     /// new chunk toward the last one (the paper's 5; 0 turns guidance off).
-    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = crate::model::rtc::DEFAULT_MAX_GUIDANCE, value_parser = non_negative_f32)]
+    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE, value_parser = non_negative_f32)]
     pub rtc_max_guidance: f32,
     /// Real-time chunking's guidance: `constant` (the velocity taken as constant in x, no
     /// backward pass) or `vjp` (the paper's vector-Jacobian product through the action
     /// expert: one backward pass per velocity evaluation).
-    #[arg(long, env = "VLA_RTC_GUIDANCE", value_enum, default_value_t = crate::model::rtc::GuidanceMode::Constant)]
-    pub rtc_guidance: crate::model::rtc::GuidanceMode,
+    #[arg(long, env = "VLA_RTC_GUIDANCE", value_enum, default_value_t = crate::model::sampling::rtc::GuidanceMode::Constant)]
+    pub rtc_guidance: crate::model::sampling::rtc::GuidanceMode,
     /// Idle sessions are dropped after this many seconds.
     #[arg(long, env = "VLA_SESSION_TTL_SECS", default_value_t = 300)]
     pub session_ttl_secs: u64,

@@ -15,7 +15,7 @@ mod common;
 use candle_core::Device;
 use common::model::{configurations, relative_gap, two_chunks};
 use std::path::PathBuf;
-use vla_serve::model::cpu::{set_kernels, Kernels};
+use vla_serve::model::kernels::{set_kernels, Kernels};
 use vla_serve::model::{InferOptions, LoadOptions, Policy};
 
 const TOLERANCE: f32 = 1e-4;

@@ -14,7 +14,7 @@ use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 use std::time::Instant;
 
-use crate::model::cpu::linear::linear;
+use crate::model::kernels::linear::linear;
 use crate::model::{ModelConfig, Policy};
 
 #[derive(Debug, Clone, Serialize)]

@@ -19,7 +19,7 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use crate::model::cpu::isa::{cpu_model, gemm_kernel, Isa};
+use crate::model::kernels::isa::{cpu_model, gemm_kernel, Isa};
 use crate::model::reuse::DriftMetric;
 use crate::model::{
     ChunkKind, ImageView, InferOptions, InferOutput, Observation, Policy, ReuseState,
@@ -108,7 +108,7 @@ impl Machine {
         // The fast kernels are f32 on the CPU only; everything else takes candle's ops.
         let generic = !policy.device().is_cpu()
             || policy.dtype() != candle_core::DType::F32
-            || !crate::model::cpu::path::fast();
+            || !crate::model::kernels::path::fast();
         Machine {
             cpu: cpu_model(),
             kernels_isa: Isa::active().to_string(),
@@ -121,7 +121,7 @@ impl Machine {
                 "cuda"
             },
             kernels: if generic { "generic" } else { "fast" },
-            dtype: crate::model::precision::name(policy.dtype()),
+            dtype: crate::model::load::precision::name(policy.dtype()),
         }
     }
 }

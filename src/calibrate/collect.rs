@@ -5,9 +5,9 @@ use anyhow::Context;
 use candle_core::{DType, Tensor};
 
 use super::fit::CalibrationSample;
-use crate::model::expert::ActionContext;
-use crate::model::rtc::Guide;
-use crate::model::sampler::{euler, two_step, Sampler};
+use crate::model::layers::expert::ActionContext;
+use crate::model::sampling::rtc::Guide;
+use crate::model::sampling::sampler::{euler, two_step, Sampler};
 use crate::model::{OwnedObservation, Policy, Result};
 
 /// Noise seed of sample `index`: distinct per sample and per run seed, reproducible.

@@ -5,7 +5,7 @@ use candle_core::Tensor;
 use serde::Serialize;
 
 use super::collect::Collected;
-use crate::model::adapter::{Adaptor, TwoStepCoefficients};
+use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
 use crate::stats::relative_l2;
 
 #[derive(Debug, Clone, Serialize)]

@@ -1,15 +1,15 @@
 //! Fits the adaptor's MLP to calibration samples by full-batch AdamW with candle autograd.
 //!
 //! The loss is computed with the serving code itself ([`Adaptor::batch_coefficients`] and
-//! [`combine`](crate::model::adapter::TwoStepCoefficients::combine)) over an adaptor whose
+//! [`combine`](crate::model::sampling::adaptor::TwoStepCoefficients::combine)) over an adaptor whose
 //! tensors are the optimiser's variables, so the fit scores the adaptor exactly as a request
 //! will use it.
 
 use candle_core::{DType, Tensor, Var};
 use candle_nn::optim::{AdamW, Optimizer, ParamsAdamW};
 
-use crate::model::adapter::Adaptor;
 use crate::model::error::{ModelError, Result};
+use crate::model::sampling::adaptor::Adaptor;
 
 /// One calibration sample; all `[H, D]` f32. `target` is the 10-step teacher's result from the
 /// same `x_start` noise.

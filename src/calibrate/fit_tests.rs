@@ -6,7 +6,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::model::adapter::{TwoStepCoefficients, PLAIN_ALPHA, PLAIN_BETA};
+use crate::model::sampling::adaptor::{TwoStepCoefficients, PLAIN_ALPHA, PLAIN_BETA};
 use crate::model::test_util::max_abs_diff as max_abs;
 use crate::stats::relative_l2;
 

@@ -29,8 +29,8 @@ use std::time::Instant;
 use anyhow::{ensure, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::model::adapter::Adaptor;
-use crate::model::rtc::DEFAULT_MAX_GUIDANCE;
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE;
 use crate::model::{LoadOptions, OwnedObservation, Policy};
 use collect::collect_samples;
 use evaluate::{evaluate, HeldOutTable};

@@ -24,8 +24,9 @@ use rand_chacha::ChaCha8Rng;
 use super::collect::{action_context, collect_one, noise_seed, Collected};
 use super::fit::{fit, CalibrationSample, FitOptions};
 use super::rtc_table::{evaluate_rtc, RtcTable};
-use crate::model::adapter::Adaptor;
-use crate::model::rtc::{self, Committed, Guide, Plan, Resolution, RtcOptions};
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::rtc;
+use crate::model::sampling::rtc::{Committed, Guide, Plan, Resolution, RtcOptions};
 use crate::model::{OwnedObservation, Policy};
 
 /// One sample unguided and guided, from the same noise.
@@ -91,7 +92,9 @@ pub fn collect_rtc(
                 Some(c) => c.clone(),
                 None => {
                     let cold = policy.noise(Some(noise_seed(seed, usize::MAX)))?;
-                    crate::model::sampler::euler(&cold, 10, |x, t| policy.velocity(&ctx, x, t))?
+                    crate::model::sampling::sampler::euler(&cold, 10, |x, t| {
+                        policy.velocity(&ctx, x, t)
+                    })?
                 }
             };
             let c = committed(&chunk, &obs.prompt)?;

@@ -14,8 +14,8 @@ use serde::Serialize;
 use super::collect::Collected;
 use super::evaluate::{mean, median};
 use super::rtc::RtcCollected;
-use crate::model::adapter::Adaptor;
-use crate::model::sampler;
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::sampler;
 use crate::stats::relative_l2;
 
 #[derive(Debug, Clone, Serialize)]

@@ -3,7 +3,7 @@
 use super::*;
 use crate::calibrate::rtc_table::RtcRow;
 use crate::calibrate::synthetic::synthetic_observations;
-use crate::model::rtc::DEFAULT_MAX_GUIDANCE;
+use crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE;
 use crate::model::LoadOptions;
 use crate::stats::relative_l2;
 use candle_core::Device;

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use super::backend::Backend;
 use super::error::EngineError;
 use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
-use crate::model::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
+use crate::model::sampling::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
 use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
 
 #[derive(Debug, Clone, Copy)]

@@ -1,8 +1,8 @@
 //! Analytic floating-point operation counts per stage (a multiply-add counts 2), for
 //! the benchmark's GFLOP/s. Element-wise work (norms, softmax, GELU) is not counted.
 
-use super::config::{ModelConfig, Variant, VisionConfig};
-use super::reuse::ReuseMode;
+use crate::model::config::{ModelConfig, Variant, VisionConfig};
+use crate::model::reuse::ReuseMode;
 
 /// Floating-point operations of the ViT stage (multiply-add = 2), for GFLOP/s reports.
 pub fn vit(
@@ -36,7 +36,7 @@ pub fn vit(
 
 /// One Gemma layer over `t` query tokens attending to `keys` tokens; `kv_only` for the
 /// prefix's last layer, whose outputs are never used.
-fn gemma_layer(g: &super::config::GemmaConfig, t: f64, keys: f64, kv_only: bool) -> f64 {
+fn gemma_layer(g: &crate::model::config::GemmaConfig, t: f64, keys: f64, kv_only: bool) -> f64 {
     let (w, hd) = (g.width as f64, g.head_dim as f64);
     let (h, kv, m) = (g.num_heads as f64, g.num_kv_heads as f64, g.mlp_dim as f64);
     let kv_proj = 2.0 * t * w * 2.0 * kv * hd;

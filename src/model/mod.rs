@@ -1,30 +1,31 @@
 //! The pi0-architecture policy: SigLIP ViT with temporal token reuse, Gemma prefix LLM,
 //! Gemma action expert with flow matching, and the Euler / two-step samplers.
+//!
+//! Folders by job, each importing only the ones listed after it:
+//!
+//! | folder | job |
+//! |---|---|
+//! | [`policy`] | the glue: loading a [`Policy`] and running one observation through it |
+//! | [`load`] | where a model comes from (LeRobot directories, the demo) and where it runs |
+//! | [`reuse`] | temporal token reuse: the per-session caches and when to refresh them |
+//! | [`sampling`] | samplers, the two-step adaptor, real-time chunking's guidance |
+//! | [`input`] | frames, prompt and state turned into the network's inputs, and back |
+//! | [`layers`] | the network's forward code: ViT, Gemma stacks, the action expert |
+//! | [`weights`] | named tensors from safetensors (or seeded), and writing them |
+//! | [`kernels`] | the CPU hot path: matmuls, attention, element-wise kernels |
+//!
+//! [`config`] and [`error`] are below them all; [`flops`] counts the work of a config.
 
-pub mod adapter;
 pub mod config;
-pub mod cpu;
-pub mod demo;
-pub mod device;
 pub mod error;
-pub mod expert;
 pub mod flops;
-pub mod gemma;
-mod gemma_split;
-pub mod image;
-pub mod lerobot;
+pub mod input;
+pub mod kernels;
+pub mod layers;
+pub mod load;
 pub mod policy;
-pub mod precision;
-pub mod preprocess;
-pub mod prompt_digest;
-pub mod resize;
 pub mod reuse;
-pub mod robot_io;
-pub mod rtc;
-pub mod safetensors_write;
-pub mod sampler;
-pub mod tokenizer;
-pub mod vit;
+pub mod sampling;
 pub mod weights;
 
 #[cfg(test)]
@@ -32,11 +33,11 @@ pub(crate) mod test_util;
 
 pub use config::{ModelConfig, Variant};
 pub use error::{ModelError, Result};
-pub use image::ImageView;
+pub use input::image::ImageView;
+pub use input::preprocess::{Observation, OwnedObservation};
 pub use policy::{
     InferOptions, InferOutput, LoadOptions, ModelMetadata, Policy, ReuseFacts, StageTimings,
 };
-pub use preprocess::{Observation, OwnedObservation};
 pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
-pub use rtc::{RtcFacts, RtcOptions};
-pub use sampler::{Sampler, MAX_EULER_STEPS};
+pub use sampling::rtc::{RtcFacts, RtcOptions};
+pub use sampling::sampler::{Sampler, MAX_EULER_STEPS};

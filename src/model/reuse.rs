@@ -16,9 +16,9 @@
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::gemma::KvCache;
-use super::prompt_digest::PromptDigest;
-use super::rtc::Committed;
+use crate::model::input::prompt_digest::PromptDigest;
+use crate::model::layers::gemma::KvCache;
+use crate::model::sampling::rtc::Committed;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -1,6 +1,6 @@
 //! Unit tests of the reuse state: token selection, drift, the refresh policy and its bytes.
 
-use super::*;
+use crate::model::reuse::*;
 use candle_core::{DType, Device};
 
 fn key() -> ReuseKey {

@@ -4,17 +4,17 @@
 use candle_core::{DType, Device};
 use std::path::{Path, PathBuf};
 
-use super::super::adapter::Adaptor;
-use super::super::config::ModelConfig;
-use super::super::error::{ModelError, Result};
-use super::super::expert::ActionExpert;
-use super::super::gemma::GemmaStack;
-use super::super::precision::{default_dtype, supported};
-use super::super::preprocess::Preprocessor;
-use super::super::tokenizer::PromptTokenizer;
-use super::super::vit::Vit;
-use super::super::weights::{Weights, EMBED_TOKENS, LANGUAGE};
-use super::Policy;
+use crate::model::config::ModelConfig;
+use crate::model::error::{ModelError, Result};
+use crate::model::input::preprocess::Preprocessor;
+use crate::model::input::tokenizer::PromptTokenizer;
+use crate::model::layers::expert::ActionExpert;
+use crate::model::layers::gemma::GemmaStack;
+use crate::model::layers::vit::Vit;
+use crate::model::load::precision::{default_dtype, supported};
+use crate::model::policy::Policy;
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::weights::{Weights, EMBED_TOKENS, LANGUAGE};
 
 /// Where a model comes from: a preset name or a directory.
 #[derive(Debug, Clone, Default)]
@@ -34,12 +34,12 @@ pub struct LoadOptions {
 
 /// CUDA device 0 in a `cuda` build when it opens, else the CPU (`--device auto`).
 pub fn default_device() -> Result<Device> {
-    super::super::device::DeviceChoice::Auto.open()
+    crate::model::load::device::DeviceChoice::Auto.open()
 }
 
 impl Policy {
     /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
-    /// directory (see [`super::lerobot`]), or a directory with vla-serve's `config.json`
+    /// directory (see [`crate::model::load::lerobot`]), or a directory with vla-serve's `config.json`
     /// and optionally `model.safetensors`; either directory may hold `tokenizer.json` and
     /// `adapter.safetensors`.
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
@@ -51,12 +51,12 @@ impl Policy {
             let source = format!("seeded (init_seed {})", cfg.init_seed);
             (cfg, w, source, None)
         } else {
-            let resolved = super::super::demo::resolve(model)?;
+            let resolved = crate::model::load::demo::resolve(model)?;
             let model = resolved.to_str().unwrap_or(model);
             check_model_dir(model)?;
             let dir = Path::new(model);
-            if super::super::lerobot::is_lerobot_dir(dir) {
-                let lr = super::super::lerobot::load(
+            if crate::model::load::lerobot::is_lerobot_dir(dir) {
+                let lr = crate::model::load::lerobot::load(
                     dir,
                     &["tokenizer.json", "adapter.safetensors"],
                     opts.allow_unnormalized,
@@ -202,7 +202,7 @@ impl Policy {
 /// these is wrong, before any loading, since a deployment whose model volume is
 /// missing or still empty is the common case and "No such file" would not say which.
 fn check_model_dir(name: &str) -> Result<()> {
-    use super::super::config::PRESETS;
+    use crate::model::config::PRESETS;
     if ModelConfig::preset(name).is_some() {
         return Ok(());
     }
@@ -213,7 +213,7 @@ fn check_model_dir(name: &str) -> Result<()> {
         return Err(ModelError::Config(format!(
             "`{name}` is neither a preset ({}, {}) nor a model directory: nothing is at that path \
              (is the model volume mounted there?)",
-            super::super::demo::DEMO,
+            crate::model::load::demo::DEMO,
             PRESETS.join(", ")
         )));
     }

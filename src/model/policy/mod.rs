@@ -6,21 +6,22 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use std::time::Instant;
 
-use super::adapter::Adaptor;
-use super::config::ModelConfig;
-use super::error::{ModelError, Result};
-use super::expert::{ActionContext, ActionExpert};
-use super::gemma::{Context, GemmaStack, KvCache};
-use super::preprocess::{Observation, Prepared, Preprocessor};
-use super::prompt_digest::PromptDigest;
-use super::reuse::{
+use crate::model::config::ModelConfig;
+use crate::model::error::{ModelError, Result};
+use crate::model::input::preprocess::{Observation, Prepared, Preprocessor};
+use crate::model::input::prompt_digest::PromptDigest;
+use crate::model::input::robot_io::RobotIo;
+use crate::model::input::tokenizer::PromptTokenizer;
+use crate::model::layers::expert::{ActionContext, ActionExpert};
+use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
+use crate::model::layers::vit::Vit;
+use crate::model::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
-use super::robot_io::RobotIo;
-use super::rtc::{self, Committed, Guide, Resolution};
-use super::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
-use super::tokenizer::PromptTokenizer;
-use super::vit::Vit;
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::rtc;
+use crate::model::sampling::rtc::{Committed, Guide, Resolution};
+use crate::model::sampling::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
 
 mod load;
 mod types;
@@ -125,7 +126,7 @@ impl Policy {
                 .map_or(c.action_horizon, |io| io.action_steps),
             tokenizer: self.tokenizer.name(),
             weights: self.weights_source.clone(),
-            dtype: super::precision::name(self.dtype),
+            dtype: crate::model::load::precision::name(self.dtype),
             device: match self.device.location() {
                 candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
                 candle_core::DeviceLocation::Cpu => "cpu".into(),
@@ -384,7 +385,7 @@ impl Policy {
     ) -> Result<InferOutput> {
         // A rayon worker waiting inside another request's tracked forward (RTC's VJP
         // guidance) may run this Act: it takes the normal kernels all the same.
-        let _untracked = super::cpu::autodiff::untracked();
+        let _untracked = crate::model::kernels::autodiff::untracked();
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
@@ -410,7 +411,7 @@ impl Policy {
             mode: opts
                 .reuse
                 .map(|r| r.mode)
-                .unwrap_or(super::reuse::ReuseMode::Attention),
+                .unwrap_or(crate::model::reuse::ReuseMode::Attention),
         };
         let chunk_index = session.chunks();
 

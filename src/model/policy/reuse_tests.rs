@@ -1,8 +1,8 @@
 //! Prefix-LLM token reuse and the drift rule, end to end on the seeded `tiny` preset.
 
-use super::tests::{euler10, frame, moved, obs, tiny, STATE};
-use super::*;
 use crate::model::config::Variant;
+use crate::model::policy::tests::{euler10, frame, moved, obs, tiny, STATE};
+use crate::model::policy::*;
 use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
 use crate::model::test_util::{max_rel_diff, tiny_committed_bytes as committed, tiny_key_bytes};
 
@@ -19,11 +19,11 @@ fn pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let mut w = super::super::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = crate::model::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
     Policy::from_weights(
         cfg,
         &mut w,
-        super::super::tokenizer::PromptTokenizer::Bytes,
+        crate::model::input::tokenizer::PromptTokenizer::Bytes,
         &Device::Cpu,
     )
     .unwrap()

@@ -1,11 +1,11 @@
 //! Real-time chunking end to end on the seeded `tiny` preset (horizon 10, 8 actions).
 
-use super::tests::{frame, moved, obs, tiny, STATE};
-use super::*;
-use crate::model::adapter::Adaptor;
-use crate::model::image::ImageView;
-use crate::model::rtc::RtcOptions;
-use crate::model::rtc::{ColdReason, Guide, Resolution};
+use crate::model::input::image::ImageView;
+use crate::model::policy::tests::{frame, moved, obs, tiny, STATE};
+use crate::model::policy::*;
+use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::rtc::RtcOptions;
+use crate::model::sampling::rtc::{ColdReason, Guide, Resolution};
 
 const H: usize = 10;
 const DIM: usize = 8;
@@ -102,7 +102,7 @@ fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
 /// An adaptor with a large, known correction: plain alpha and beta and a bias of `shift` on
 /// every action value (a fitted adaptor's corrections on `tiny` are about 0.1).
 fn shifting_adaptor(shift: f32) -> Adaptor {
-    use crate::model::adapter::AdaptorWeights;
+    use crate::model::sampling::adaptor::AdaptorWeights;
     let (hidden, m) = (4, 2 * DIM + H * DIM);
     let bias: Vec<f32> = (0..m)
         .map(|k| if k < 2 * DIM { 0.0 } else { shift })
@@ -246,7 +246,7 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
         ("cold", Some(ColdReason::NoCommittedChunk))
     );
     assert_eq!(f.boundary_jump, None);
-    let bytes = (H * DIM * 2) * 4 + crate::model::prompt_digest::PromptDigest::size_bytes();
+    let bytes = (H * DIM * 2) * 4 + crate::model::input::prompt_digest::PromptDigest::size_bytes();
     assert_eq!(
         s.size_bytes(),
         bytes,

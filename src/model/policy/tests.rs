@@ -1,11 +1,11 @@
 //! End-to-end tests of the policy on the seeded `tiny` preset.
 
-use super::*;
 use crate::model::config::Variant;
-use crate::model::image::ImageView;
+use crate::model::input::image::ImageView;
+use crate::model::input::tokenizer::pi05_prompt;
+use crate::model::policy::*;
 use crate::model::reuse::ReuseMode;
 use crate::model::test_util::max_rel_diff;
-use crate::model::tokenizer::pi05_prompt;
 use crate::model::weights::Weights;
 use crate::model::weights::VISION;
 use rand::Rng;
@@ -498,7 +498,7 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
 
 #[test]
 fn an_unfitted_adaptor_is_plain_two_step() {
-    use crate::model::adapter::Adaptor;
+    use crate::model::sampling::adaptor::Adaptor;
     let mut p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let o = obs(&frames, 32, &STATE, "go");
@@ -521,7 +521,7 @@ fn an_unfitted_adaptor_is_plain_two_step() {
 
 #[test]
 fn model_directory_adapter_is_loaded_unless_skipped() {
-    use crate::model::adapter::Adaptor;
+    use crate::model::sampling::adaptor::Adaptor;
     let cfg = ModelConfig::preset("tiny").unwrap();
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();

@@ -3,9 +3,9 @@
 use serde::Serialize;
 use std::time::Duration;
 
-use super::super::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
-use super::super::rtc::{RtcFacts, RtcOptions};
-use super::super::sampler::Sampler;
+use crate::model::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
+use crate::model::sampling::rtc::{RtcFacts, RtcOptions};
+use crate::model::sampling::sampler::Sampler;
 use candle_core::Tensor;
 
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -3,13 +3,14 @@
 //! against finite differences, one guided step, whole chunks, and (ignored, a
 //! measurement) the two forms compared.
 
-use super::rtc_tests::{counts, opts, prefix_l2};
-use super::tests::{frame, moved, tiny};
-use super::*;
 use crate::model::config::Variant;
-use crate::model::cpu::autodiff::{self, Traced};
-use crate::model::image::ImageView;
-use crate::model::rtc::{GuidanceMode, RtcOptions};
+use crate::model::input::image::ImageView;
+use crate::model::kernels::autodiff;
+use crate::model::kernels::autodiff::Traced;
+use crate::model::policy::rtc_tests::{counts, opts, prefix_l2};
+use crate::model::policy::tests::{frame, moved, tiny};
+use crate::model::policy::*;
+use crate::model::sampling::rtc::{GuidanceMode, RtcOptions};
 use crate::model::test_util::max_rel_diff;
 use crate::model::weights::Weights;
 use std::path::PathBuf;

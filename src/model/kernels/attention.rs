@@ -1,0 +1,404 @@
+//! Multi-head attention without masks, for the ViT and the Gemma stacks.
+//!
+//! On the CPU each (head, block of query rows) is one rayon task that runs
+//! scores = q k^T, a row softmax and p v with single-threaded `gemm` calls reading q, k
+//! and v in place through their strides. candle's batched matmul would instead run one
+//! two-thread gemm per head on small matrices and needs the heads split into copies first;
+//! at the `small` preset that made attention cost more than its FLOPs suggest. Queries
+//! must be pre-scaled by 1 / sqrt(head_dim). Other devices use candle's ops.
+
+use candle_core::{Result, Tensor};
+use rayon::prelude::*;
+
+use crate::model::kernels::elementwise::{softmax_last_dim, softmax_rows};
+use crate::model::kernels::linear::{cpu_rows, f32_slice as slice};
+
+/// Query rows per task: small enough to spread work over cores, large enough for gemm.
+const ROWS_PER_TASK: usize = 128;
+
+/// One head's slice of a row-major matrix: element (row, j) at `offset + row * stride + j`.
+#[derive(Clone, Copy)]
+struct HeadRows {
+    offset: usize,
+    stride: usize,
+}
+
+struct Block {
+    q: HeadRows,
+    k: HeadRows,
+    v: HeadRows,
+    out: HeadRows,
+    rows: usize,
+}
+
+/// One block: scores = q k^T, a row softmax, then p v, with single-threaded gemms.
+///
+/// # Safety
+/// The block's `rows` query rows and the `tk` key and value rows (hd values each, at their
+/// offsets and strides) lie inside `q`, `k` and `v`.
+unsafe fn attend_block(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    b: &Block,
+    tk: usize,
+    hd: usize,
+) -> Vec<f32> {
+    let mut scores = vec![0f32; b.rows * tk];
+    let mut out = vec![0f32; b.rows * hd];
+    // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
+    // lie inside their slices; `scores` is rows x tk.
+    unsafe {
+        gemm::gemm(
+            b.rows,
+            tk,
+            hd,
+            scores.as_mut_ptr(),
+            1,
+            tk as isize,
+            false,
+            q.as_ptr().add(b.q.offset),
+            1,
+            b.q.stride as isize,
+            // rhs = k^T: element (j, key) at k[key * stride + j].
+            k.as_ptr().add(b.k.offset),
+            b.k.stride as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    softmax_rows(&mut scores, tk);
+    // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
+    // rows x tk and `out` rows x hd.
+    unsafe {
+        gemm::gemm(
+            b.rows,
+            hd,
+            tk,
+            out.as_mut_ptr(),
+            1,
+            hd as isize,
+            false,
+            scores.as_ptr(),
+            1,
+            tk as isize,
+            v.as_ptr().add(b.v.offset),
+            1,
+            b.v.stride as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    out
+}
+
+/// Runs the blocks: tk keys per block, head_dim columns, into an output of `out_len`.
+///
+/// # Safety
+/// For every block, the `rows` query rows (`q.offset + i * q.stride + j`, i < rows,
+/// j < hd) lie inside `q`, the `tk` key and value rows likewise inside `k` and `v`, and
+/// the output rows inside `out_len`; the public functions build the blocks from shapes
+/// they have checked.
+unsafe fn run_blocks(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    blocks: &[Block],
+    tk: usize,
+    hd: usize,
+    out_len: usize,
+) -> Vec<f32> {
+    let results: Vec<Vec<f32>> = blocks
+        .par_iter()
+        // SAFETY: the blocks satisfy attend_block's contract by this function's.
+        .map(|b| unsafe { attend_block(q, k, v, b, tk, hd) })
+        .collect();
+    let mut dst = vec![0f32; out_len];
+    for (b, r) in blocks.iter().zip(results) {
+        for (i, row) in r.chunks(hd).enumerate() {
+            let at = b.out.offset + i * b.out.stride;
+            dst[at..at + hd].copy_from_slice(row);
+        }
+    }
+    dst
+}
+
+/// One head's attention on the calling thread: `q` [rows, hd], `k` and `v` [tk, hd],
+/// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
+/// heads over threads themselves (the action expert's few tokens).
+pub(crate) fn attend_head(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    hd: usize,
+    out: &mut [f32],
+    out_stride: usize,
+) {
+    assert!(
+        hd > 0 && q.len().is_multiple_of(hd) && k.len().is_multiple_of(hd) && k.len() == v.len()
+    );
+    let (rows, tk) = (q.len() / hd, k.len() / hd);
+    assert!(rows == 0 || out.len() >= (rows - 1) * out_stride + hd);
+    let head = HeadRows {
+        offset: 0,
+        stride: hd,
+    };
+    let block = Block {
+        q: head,
+        k: head,
+        v: head,
+        out: HeadRows {
+            offset: 0,
+            stride: hd,
+        },
+        rows,
+    };
+    // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,
+    // all contiguous from offset 0; the block's output is rows x hd of its own buffer.
+    let r = unsafe { attend_block(q, k, v, &block, tk, hd) };
+    for (i, row) in r.chunks(hd).enumerate() {
+        out[i * out_stride..i * out_stride + hd].copy_from_slice(row);
+    }
+}
+
+fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..rows)
+        .step_by(ROWS_PER_TASK)
+        .map(move |r| (r, ROWS_PER_TASK.min(rows - r)))
+}
+
+/// Token-major attention (the ViT): q [groups * tq, heads * hd], k and v
+/// [groups * tk, heads * hd], each group (camera) attending within itself. Column-sliced
+/// views (e.g. of a fused qkv matrix) are read in place. Returns [groups * tq, heads * hd].
+pub fn token_major(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    groups: usize,
+    heads: usize,
+) -> Result<Tensor> {
+    let (rows_q, width) = q.dims2()?;
+    let (rows_k, k_width) = k.dims2()?;
+    if k_width != width
+        || v.dims2()? != (rows_k, width)
+        || groups == 0
+        || heads == 0
+        || rows_q % groups != 0
+        || rows_k % groups != 0
+        || width % heads != 0
+    {
+        candle_core::bail!(
+            "token_major: q {:?}, k {:?}, v {:?} do not split into {groups} groups of {heads} heads",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
+    let (tq, tk, hd) = (rows_q / groups, rows_k / groups, width / heads);
+    if let (Some((qs, q0, qst)), Some((ks, k0, kst)), Some((vs, v0, vst))) =
+        (cpu_rows(q), cpu_rows(k), cpu_rows(v))
+    {
+        let mut blocks = Vec::new();
+        for g in 0..groups {
+            for h in 0..heads {
+                for (r, n) in row_blocks(tq) {
+                    let at = |start: usize, stride: usize, row: usize| HeadRows {
+                        offset: start + row * stride + h * hd,
+                        stride,
+                    };
+                    blocks.push(Block {
+                        q: at(q0, qst, g * tq + r),
+                        k: at(k0, kst, g * tk),
+                        v: at(v0, vst, g * tk),
+                        out: at(0, width, g * tq + r),
+                        rows: n,
+                    });
+                }
+            }
+        }
+        // SAFETY: the shapes are checked above, so each block's tq (or 128) query rows,
+        // tk key / value rows and output rows of hd columns at head h < heads lie inside
+        // their storage (cpu_rows gave each view's start and row stride).
+        let out = unsafe {
+            run_blocks(
+                slice(&qs),
+                slice(&ks),
+                slice(&vs),
+                &blocks,
+                tk,
+                hd,
+                rows_q * width,
+            )
+        };
+        return Tensor::from_vec(out, (rows_q, width), q.device());
+    }
+    let split = |t: &Tensor, n: usize| -> Result<Tensor> {
+        t.reshape((groups, n, heads, hd))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((groups * heads, n, hd))
+    };
+    let (qh, kh, vh) = (
+        split(&q.contiguous()?, tq)?,
+        split(&k.contiguous()?, tk)?,
+        split(&v.contiguous()?, tk)?,
+    );
+    let o = softmax_last_dim(&qh.matmul(&kh.t()?)?)?.matmul(&vh)?;
+    o.reshape((groups, heads, tq, hd))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((rows_q, width))
+}
+
+/// Head-major grouped-query attention (Gemma): q [heads, tq, hd], k and v
+/// [kv_heads, tk, hd]; query head h uses kv head h / (heads / kv_heads).
+/// Returns [tq, heads * hd].
+pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    let (heads, tq, hd) = q.dims3()?;
+    let (kv, tk, k_hd) = k.dims3()?;
+    if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 {
+        candle_core::bail!(
+            "head_major: q {:?}, k {:?}, v {:?}: k and v must be [kv_heads, tokens, head_dim] with kv_heads dividing the query heads",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
+    let group = heads / kv;
+    let flat = |t: &Tensor| -> Result<Tensor> {
+        let d = t.dims3()?;
+        t.contiguous()?.reshape((d.0 * d.1, d.2))
+    };
+    let (q2, k2, v2) = (flat(q)?, flat(k)?, flat(v)?);
+    if let (Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
+        (cpu_rows(&q2), cpu_rows(&k2), cpu_rows(&v2))
+    {
+        let mut blocks = Vec::new();
+        for h in 0..heads {
+            let g = h / group;
+            for (r, n) in row_blocks(tq) {
+                blocks.push(Block {
+                    q: HeadRows {
+                        offset: q0 + (h * tq + r) * hd,
+                        stride: hd,
+                    },
+                    k: HeadRows {
+                        offset: k0 + g * tk * hd,
+                        stride: hd,
+                    },
+                    v: HeadRows {
+                        offset: v0 + g * tk * hd,
+                        stride: hd,
+                    },
+                    out: HeadRows {
+                        offset: r * heads * hd + h * hd,
+                        stride: heads * hd,
+                    },
+                    rows: n,
+                });
+            }
+        }
+        // SAFETY: the shapes are checked above (kv heads divide the query heads, k and v
+        // are [kv, tk, hd]), so each block's rows of the contiguous q, k, v and output lie
+        // inside them.
+        let out = unsafe {
+            run_blocks(
+                slice(&qs),
+                slice(&ks),
+                slice(&vs),
+                &blocks,
+                tk,
+                hd,
+                tq * heads * hd,
+            )
+        };
+        return Tensor::from_vec(out, (tq, heads * hd), q.device());
+    }
+    let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
+    let probs = softmax_last_dim(&qg.matmul(&k.t()?)?)?;
+    let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
+    o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_util::max_abs_diff as max_diff;
+    use candle_core::Device;
+
+    fn reference(q: &Tensor, k: &Tensor, v: &Tensor) -> Tensor {
+        let p = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t().unwrap()).unwrap()).unwrap();
+        p.matmul(v).unwrap()
+    }
+
+    #[test]
+    fn token_major_matches_per_head_reference_on_sliced_views() {
+        let dev = Device::Cpu;
+        let (groups, heads, hd, tq, tk) = (2, 3, 4, 70, 90);
+        let w = heads * hd;
+        // q from a fused [rows, 3w] matrix, as the ViT slices it.
+        let fused = Tensor::randn(0f32, 1.0, (groups * tq, 3 * w), &dev).unwrap();
+        let q = fused.narrow(1, 0, w).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
+        let got = token_major(&q, &k, &v, groups, heads).unwrap();
+        for g in 0..groups {
+            for h in 0..heads {
+                let pick = |t: &Tensor, n: usize| {
+                    t.narrow(0, g * n, n)
+                        .unwrap()
+                        .narrow(1, h * hd, hd)
+                        .unwrap()
+                        .contiguous()
+                        .unwrap()
+                };
+                let want = reference(&pick(&q, tq), &pick(&k, tk), &pick(&v, tk));
+                assert!(max_diff(&pick(&got, tq), &want) < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn shapes_that_do_not_fit_are_errors_not_reads_past_the_end() {
+        let dev = Device::Cpu;
+        let t = |d: &[usize]| Tensor::zeros(d, candle_core::DType::F32, &dev).unwrap();
+        // 3 query heads over 2 kv heads, k shorter than v, v narrower than k.
+        assert!(head_major(&t(&[3, 4, 8]), &t(&[2, 5, 8]), &t(&[2, 5, 8])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 6, 8])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 4])).is_err());
+        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 8])).is_ok());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[7, 12]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 10]), &t(&[8, 10]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[9, 12]), &t(&[9, 12]), 2, 3).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 5).is_err());
+        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 3).is_ok());
+    }
+
+    #[test]
+    fn head_major_groups_query_heads_per_kv_head() {
+        let dev = Device::Cpu;
+        let (heads, kv, hd, tq, tk) = (4, 2, 8, 130, 150);
+        let q = Tensor::randn(0f32, 1.0, (heads, tq, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let got = head_major(&q, &k, &v).unwrap();
+        for h in 0..heads {
+            let want = reference(
+                &q.get(h).unwrap(),
+                &k.get(h / 2).unwrap(),
+                &v.get(h / 2).unwrap(),
+            );
+            let col = got.narrow(1, h * hd, hd).unwrap();
+            assert!(max_diff(&col, &want) < 1e-5);
+        }
+    }
+}

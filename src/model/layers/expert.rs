@@ -1,0 +1,200 @@
+//! The action expert: the suffix (pi0: state token + action tokens; pi0.5: action tokens
+//! with adaRMS time conditioning) attending to the frozen prefix K/V, giving the flow
+//! velocity v(x_t, t).
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::model::config::{ModelConfig, Variant};
+use crate::model::error::Result;
+use crate::model::kernels::linear::transposed;
+use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
+use crate::model::weights::{Weights, EXPERT};
+
+/// pi0's sinusoidal time embedding: `dim / 2` sines then `dim / 2` cosines of
+/// 2 pi t / period, periods geometric from `min_period` to `max_period`.
+pub fn sinusoidal_embedding(t: f32, dim: usize, min_period: f64, max_period: f64) -> Vec<f32> {
+    let half = dim / 2;
+    let mut out = vec![0f32; dim];
+    for i in 0..half {
+        // f64 like the reference (linspace and powers in float64, then cast).
+        let fraction = if half > 1 {
+            i as f64 / (half - 1) as f64
+        } else {
+            0.0
+        };
+        let period = min_period * (max_period / min_period).powf(fraction);
+        let angle = 2.0 * std::f64::consts::PI / period * t as f64;
+        out[i] = angle.sin() as f32;
+        out[half + i] = angle.cos() as f32;
+    }
+    out
+}
+
+pub const TIME_MIN_PERIOD: f64 = 4e-3;
+pub const TIME_MAX_PERIOD: f64 = 4.0;
+
+struct Lin {
+    w: Tensor,
+    b: Tensor,
+}
+
+impl Lin {
+    fn load(w: &mut Weights, name: &str, out: usize, inp: usize, dt: DType) -> Result<Lin> {
+        Ok(Lin {
+            w: transposed(&w.take(&format!("{name}.weight"), &[out, inp])?)?.to_dtype(dt)?,
+            b: w.take(&format!("{name}.bias"), &[out])?.to_dtype(dt)?,
+        })
+    }
+    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(crate::model::kernels::linear::linear(
+            x,
+            &self.w,
+            Some(&self.b),
+            None,
+        )?)
+    }
+}
+
+enum Head {
+    Pi0 {
+        state_proj: Lin,
+        time_in: Lin,
+        time_out: Lin,
+    },
+    Pi05 {
+        time_in: Lin,
+        time_out: Lin,
+    },
+}
+
+pub struct ActionExpert {
+    stack: GemmaStack,
+    head: Head,
+    action_in: Lin,
+    action_out: Lin,
+    horizon: usize,
+    width: usize,
+}
+
+/// Everything a sampler step needs that does not change between steps.
+pub struct ActionContext {
+    /// Prefix K/V (pi0: followed by the state token's K/V).
+    pub kv: KvCache,
+    /// RoPE position of the first action token.
+    pub first_position: u32,
+}
+
+impl ActionExpert {
+    /// Builds the expert with its matmul weights in `dt` (see `precision`).
+    pub fn load(w: &mut Weights, cfg: &ModelConfig, dt: DType) -> Result<ActionExpert> {
+        let e = cfg.expert.width;
+        let (stack, head) = match cfg.variant {
+            Variant::Pi0 => (
+                GemmaStack::load(w, EXPERT, &cfg.expert, None, dt)?,
+                Head::Pi0 {
+                    state_proj: Lin::load(w, "state_proj", e, cfg.state_dim, dt)?,
+                    time_in: Lin::load(w, "action_time_mlp_in", e, 2 * e, dt)?,
+                    time_out: Lin::load(w, "action_time_mlp_out", e, e, dt)?,
+                },
+            ),
+            Variant::Pi05 => (
+                GemmaStack::load(w, EXPERT, &cfg.expert, Some(e), dt)?,
+                Head::Pi05 {
+                    time_in: Lin::load(w, "time_mlp_in", e, e, dt)?,
+                    time_out: Lin::load(w, "time_mlp_out", e, e, dt)?,
+                },
+            ),
+        };
+        Ok(ActionExpert {
+            stack,
+            head,
+            action_in: Lin::load(w, "action_in_proj", e, cfg.action_dim, dt)?,
+            action_out: Lin::load(w, "action_out_proj", cfg.action_dim, e, dt)?,
+            horizon: cfg.action_horizon,
+            width: e,
+        })
+    }
+
+    /// Freezes the prefix for sampling. pi0's state token sees only the prefix and itself
+    /// (block mask) and does not depend on t, so it runs once here and its K/V join the
+    /// frozen context; every step then runs the action tokens alone.
+    pub fn context(&self, prefix: KvCache, state: &Tensor) -> Result<ActionContext> {
+        let prefix_len = prefix.len() as u32;
+        match &self.head {
+            Head::Pi0 { state_proj, .. } => {
+                let s = state_proj.apply(&state.unsqueeze(0)?)?;
+                let (_, own) =
+                    self.stack
+                        .forward(&s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
+                Ok(ActionContext {
+                    kv: prefix.concat(&own)?,
+                    first_position: prefix_len + 1,
+                })
+            }
+            Head::Pi05 { .. } => Ok(ActionContext {
+                kv: prefix,
+                first_position: prefix_len,
+            }),
+        }
+    }
+
+    fn time_embedding(&self, t: f32, device: &Device) -> Result<Tensor> {
+        let emb = sinusoidal_embedding(t, self.width, TIME_MIN_PERIOD, TIME_MAX_PERIOD);
+        Ok(Tensor::from_vec(emb, (1, self.width), device)?)
+    }
+
+    /// The velocity v(x_t, t) for actions `x` [H, D], in f32 whatever the compute dtype:
+    /// the sampler integrates it into x_t in f32.
+    pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
+        let time = self.time_embedding(t, x.device())?;
+        let actions = self.action_in.apply(x)?;
+        let (tokens, modulation) = match &self.head {
+            Head::Pi0 {
+                time_in, time_out, ..
+            } => {
+                let time = time
+                    .to_dtype(actions.dtype())?
+                    .broadcast_as((self.horizon, self.width))?;
+                let h = time_in.apply(&Tensor::cat(&[&actions, &time], 1)?)?;
+                (time_out.apply(&candle_nn::ops::silu(&h)?)?, None)
+            }
+            Head::Pi05 { time_in, time_out } => {
+                let h = candle_nn::ops::silu(&time_in.apply(&time)?)?;
+                let cond = candle_nn::ops::silu(&time_out.apply(&h)?)?.squeeze(0)?;
+                (actions, self.stack.modulation(&cond)?)
+            }
+        };
+        let positions: Vec<u32> = (0..self.horizon as u32)
+            .map(|i| ctx.first_position + i)
+            .collect();
+        let (out, _) = self.stack.forward(
+            &tokens,
+            &positions,
+            Context::Frozen(&ctx.kv),
+            modulation.as_ref(),
+            true,
+        )?;
+        Ok(self
+            .action_out
+            .apply(&out.expect("output requested"))?
+            .to_dtype(DType::F32)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_embedding_matches_closed_form() {
+        let e = sinusoidal_embedding(0.3, 8, TIME_MIN_PERIOD, TIME_MAX_PERIOD);
+        // periods: 4e-3 * 1000^(i/3) = 0.004, 0.04, 0.4, 4.0
+        for (i, p) in [0.004f64, 0.04, 0.4, 4.0].iter().enumerate() {
+            let a = 2.0 * std::f64::consts::PI * 0.3f32 as f64 / p;
+            assert!((e[i] as f64 - a.sin()).abs() < 1e-6, "sin {i}");
+            assert!((e[4 + i] as f64 - a.cos()).abs() < 1e-6, "cos {i}");
+        }
+        let zero = sinusoidal_embedding(0.0, 6, TIME_MIN_PERIOD, TIME_MAX_PERIOD);
+        assert_eq!(zero, vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+    }
+}

@@ -1,0 +1,397 @@
+//! Gemma decoder blocks shared by the prefix VLM and the action expert: RMSNorm with a
+//! (1 + w) scale (or pi0.5's adaRMS), grouped-query attention with RoPE at explicit
+//! positions, and the gelu-tanh gated MLP.
+
+mod split;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::model::config::GemmaConfig;
+use crate::model::error::Result;
+use crate::model::kernels::attention;
+use crate::model::kernels::elementwise;
+use crate::model::kernels::linear as dense;
+use crate::model::kernels::linear::transposed;
+use crate::model::kernels::rope;
+use crate::model::weights::Weights;
+
+/// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    pub k: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+}
+
+impl KvCache {
+    pub fn len(&self) -> usize {
+        self.k.first().map_or(0, |k| k.dim(1).unwrap_or(0))
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Exact bytes of the stored tensors.
+    pub fn size_bytes(&self) -> usize {
+        self.k
+            .iter()
+            .chain(&self.v)
+            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+            .sum()
+    }
+    /// The first `tokens` tokens of every layer, as their own tensors.
+    pub fn head(&self, tokens: usize) -> Result<KvCache> {
+        let cut = |a: &[Tensor]| -> Result<Vec<Tensor>> {
+            a.iter()
+                .map(|x| Ok(x.narrow(1, 0, tokens)?.contiguous()?))
+                .collect()
+        };
+        Ok(KvCache {
+            k: cut(&self.k)?,
+            v: cut(&self.v)?,
+        })
+    }
+    /// This cache followed by `other` along the token axis, layer by layer.
+    pub fn concat(&self, other: &KvCache) -> Result<KvCache> {
+        let cat = |a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| Ok(Tensor::cat(&[x, y], 1)?))
+                .collect()
+        };
+        Ok(KvCache {
+            k: cat(&self.k, &other.k)?,
+            v: cat(&self.v, &other.v)?,
+        })
+    }
+}
+
+/// RoPE tables for the given positions: (cos, sin), each [tokens, head_dim / 2].
+pub fn rope_tables(
+    positions: &[u32],
+    head_dim: usize,
+    theta: f64,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    // f32 throughout, as the reference implementations compute the angles.
+    let inv_freq: Vec<f32> = (0..half)
+        .map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32))
+        .collect();
+    let mut cos = Vec::with_capacity(positions.len() * half);
+    let mut sin = Vec::with_capacity(positions.len() * half);
+    for &p in positions {
+        for f in &inv_freq {
+            let a = p as f32 * f;
+            cos.push(a.cos());
+            sin.push(a.sin());
+        }
+    }
+    let n = positions.len();
+    Ok((
+        Tensor::from_vec(cos, (n, half), device)?,
+        Tensor::from_vec(sin, (n, half), device)?,
+    ))
+}
+
+enum Norm {
+    /// The stored Gemma weight plus one.
+    Scale(Tensor),
+    /// adaRMS: position of this norm's modulation in the stacked dense output.
+    Ada(usize),
+}
+
+pub(super) struct GemmaLayer {
+    input_norm: Norm,
+    post_norm: Norm,
+    w_qkv: Tensor,
+    /// [heads * head_dim, width]
+    pub(super) w_o: Tensor,
+    /// [width, 2 * mlp]: gate columns, then up columns.
+    pub(super) w_gate_up: Tensor,
+    /// [mlp, width]
+    pub(super) w_down: Tensor,
+}
+
+/// What a stack's tokens attend to besides themselves.
+pub enum Context<'a> {
+    /// Only this call's tokens (the prefix).
+    None,
+    /// Earlier tokens' K/V first (the frozen prefix, for the action expert).
+    Frozen(&'a KvCache),
+    /// Prefix reuse: `cache` holds every image token's K/V from the last chunk; this
+    /// call's first `rows.len()` tokens are the image tokens at `rows` (recomputed), the
+    /// rest are the language tokens that follow the image tokens. Each layer writes the
+    /// fresh rows into `cache` and attends to the cache followed by the language tokens,
+    /// so the other image tokens keep their cached K/V (and so their layer outputs).
+    Reuse {
+        cache: &'a mut KvCache,
+        rows: &'a [u32],
+    },
+}
+
+/// Per-call adaRMS modulations: (1 + scale, shift, gate) for every norm of the stack.
+pub struct Modulation {
+    mods: Vec<(Tensor, Tensor, Tensor)>,
+}
+
+pub struct GemmaStack {
+    cfg: GemmaConfig,
+    layers: Vec<GemmaLayer>,
+    final_norm: Norm,
+    /// adaRMS only: every norm's `dense` layer stacked into one [cond, norms * 3W] matmul.
+    ada: Option<(Tensor, Tensor)>,
+}
+
+impl GemmaStack {
+    /// Builds the stack, taking its tensors from `w`. `ada_cond`: Some(cond width) for
+    /// pi0.5's adaRMS norms. Matmul weights are stored in `dt` (fused and scaled in f32
+    /// first, so each is rounded once); the norms' scales stay f32.
+    pub fn load(
+        w: &mut Weights,
+        prefix: &str,
+        cfg: &GemmaConfig,
+        ada_cond: Option<usize>,
+        dt: DType,
+    ) -> Result<GemmaStack> {
+        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
+        let (d, hd) = (cfg.width, cfg.head_dim);
+        let mut dense_w = Vec::new();
+        let mut dense_b = Vec::new();
+        let mut norm = |w: &mut Weights, name: &str| -> Result<Norm> {
+            match ada_cond {
+                None => Ok(Norm::Scale(
+                    (w.take(&format!("{name}.weight"), &[d])? + 1.0)?,
+                )),
+                Some(cond) => {
+                    dense_w.push(w.take(&format!("{name}.dense.weight"), &[3 * d, cond])?);
+                    dense_b.push(w.take(&format!("{name}.dense.bias"), &[3 * d])?);
+                    Ok(Norm::Ada(dense_w.len() - 1))
+                }
+            }
+        };
+        let scale = 1.0 / (hd as f64).sqrt();
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let l = format!("{prefix}layers.{i}.");
+            let mut take = |n: &str, shape: &[usize]| w.take(&format!("{l}{n}.weight"), shape);
+            let q = (take("self_attn.q_proj", &[cfg.num_heads * hd, d])? * scale)?;
+            let k = take("self_attn.k_proj", &[cfg.num_kv_heads * hd, d])?;
+            let v = take("self_attn.v_proj", &[cfg.num_kv_heads * hd, d])?;
+            let o = take("self_attn.o_proj", &[d, cfg.num_heads * hd])?;
+            let gate = take("mlp.gate_proj", &[cfg.mlp_dim, d])?;
+            let up = take("mlp.up_proj", &[cfg.mlp_dim, d])?;
+            let down = take("mlp.down_proj", &[d, cfg.mlp_dim])?;
+            layers.push(GemmaLayer {
+                input_norm: norm(w, &format!("{l}input_layernorm"))?,
+                post_norm: norm(w, &format!("{l}post_attention_layernorm"))?,
+                w_qkv: mat(&Tensor::cat(&[q, k, v], 0)?)?,
+                w_o: mat(&o)?,
+                w_gate_up: mat(&Tensor::cat(&[gate, up], 0)?)?,
+                w_down: mat(&down)?,
+            });
+        }
+        let final_norm = norm(w, &format!("{prefix}norm"))?;
+        let ada = if dense_w.is_empty() {
+            None
+        } else {
+            Some((
+                mat(&Tensor::cat(&dense_w, 0)?)?,
+                Tensor::cat(&dense_b, 0)?.to_dtype(dt)?,
+            ))
+        };
+        Ok(GemmaStack {
+            cfg: cfg.clone(),
+            layers,
+            final_norm,
+            ada,
+        })
+    }
+
+    pub fn config(&self) -> &GemmaConfig {
+        &self.cfg
+    }
+
+    /// adaRMS modulations for a conditioning vector `cond` [cond width]; None without adaRMS.
+    pub fn modulation(&self, cond: &Tensor) -> Result<Option<Modulation>> {
+        let Some((w, b)) = &self.ada else {
+            return Ok(None);
+        };
+        let d = self.cfg.width;
+        let all = cond.unsqueeze(0)?.matmul(w)?.squeeze(0)?.add(b)?;
+        let norms = all.dim(0)? / (3 * d);
+        let mut mods = Vec::with_capacity(norms);
+        for i in 0..norms {
+            let base = i * 3 * d;
+            let scale = (all.narrow(0, base, d)? + 1.0)?;
+            mods.push((
+                scale,
+                all.narrow(0, base + d, d)?,
+                all.narrow(0, base + 2 * d, d)?,
+            ));
+        }
+        Ok(Some(Modulation { mods }))
+    }
+
+    /// Normalised x and the residual gate (None: plain residual).
+    fn norm(
+        &self,
+        norm: &Norm,
+        x: &Tensor,
+        m: Option<&Modulation>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let eps = self.cfg.rms_norm_eps as f32;
+        match norm {
+            Norm::Scale(s) => Ok((elementwise::rms_norm(x, s, None, eps)?, None)),
+            Norm::Ada(i) => {
+                let (scale, shift, gate) = &m.expect("adaRMS stack needs a modulation").mods[*i];
+                let y = elementwise::rms_norm(x, scale, Some(shift), eps)?;
+                Ok((y, Some(gate.clone())))
+            }
+        }
+    }
+
+    /// x + (input @ w) * gate, or x + input @ w in one accumulating gemm without a gate.
+    fn residual(x: &Tensor, input: &Tensor, w: &Tensor, gate: Option<Tensor>) -> Result<Tensor> {
+        Ok(match gate {
+            Some(g) => (x + dense::linear(input, w, None, None)?.broadcast_mul(&g)?)?,
+            None => dense::linear(input, w, None, Some(x))?,
+        })
+    }
+
+    /// Runs the stack over `x` [tokens, width] at RoPE `positions`, attending to
+    /// `context` and to themselves, without masks. Returns the final-normed output (None
+    /// when `need_output` is false: the last layer then only computes its K/V) and the K/V
+    /// per layer of the sequence this call defines: its own tokens, or with
+    /// `Context::Reuse` the whole prefix (the updated cache followed by the language
+    /// tokens).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        positions: &[u32],
+        mut context: Context<'_>,
+        modulation: Option<&Modulation>,
+        need_output: bool,
+    ) -> Result<(Option<Tensor>, KvCache)> {
+        let c = &self.cfg;
+        let (heads, kv, hd) = (c.num_heads, c.num_kv_heads, c.head_dim);
+        let t = x.dim(0)?;
+        if let Context::Reuse { cache, rows } = &context {
+            let cached = cache.len();
+            if cache.k.len() != self.layers.len()
+                || rows.len() > t
+                || rows.iter().any(|&r| r as usize >= cached)
+            {
+                return Err(crate::model::error::ModelError::Config(
+                    "prefix reuse cache does not match the prefix".into(),
+                ));
+            }
+        }
+        let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
+        // A few tokens (the action expert): each layer split over the threads instead.
+        let split = match t <= split::MAX_TOKENS {
+            true => split::parts(heads, c.mlp_dim, rayon::current_num_threads()),
+            false => 1,
+        };
+        let mut own = KvCache {
+            k: Vec::with_capacity(c.depth),
+            v: Vec::with_capacity(c.depth),
+        };
+        let mut x = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
+            let qkv = dense::linear(&h, &layer.w_qkv, None, None)?;
+            let (q, k, v) = rope::split_heads_rope(&qkv, heads, kv, hd, &cos, &sin)?;
+            // The keys and values this layer's queries attend to.
+            let (k_all, v_all) = match &mut context {
+                Context::None => (k.clone(), v.clone()),
+                Context::Frozen(ctx) => (
+                    Tensor::cat(&[&ctx.k[i], &k], 1)?,
+                    Tensor::cat(&[&ctx.v[i], &v], 1)?,
+                ),
+                Context::Reuse { cache, rows } => {
+                    let n = rows.len();
+                    let merge = |cached: &mut Tensor, fresh: &Tensor| -> Result<Tensor> {
+                        *cached =
+                            elementwise::scatter_tokens(cached, rows, &fresh.narrow(1, 0, n)?)?;
+                        Ok(Tensor::cat(&[&*cached, &fresh.narrow(1, n, t - n)?], 1)?)
+                    };
+                    (merge(&mut cache.k[i], &k)?, merge(&mut cache.v[i], &v)?)
+                }
+            };
+            match &context {
+                Context::Frozen(_) => {
+                    own.k.push(k);
+                    own.v.push(v);
+                }
+                _ => {
+                    own.k.push(k_all.clone());
+                    own.v.push(v_all.clone());
+                }
+            }
+            if !need_output && i + 1 == self.layers.len() {
+                return Ok((None, own));
+            }
+            // Each block split over the threads where it applies (None: the whole layer).
+            let attn = match split > 1 {
+                true => self.attention_split(layer, &q, &k_all, &v_all, split)?,
+                false => None,
+            };
+            x = match attn {
+                Some(a) => split::add_residual(&x, &a, gate.as_ref())?,
+                None => {
+                    let attn = attention::head_major(&q, &k_all, &v_all)?;
+                    Self::residual(&x, &attn, &layer.w_o, gate)?
+                }
+            };
+            let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
+            let mlp = match split > 1 {
+                true => self.mlp_split(layer, &h, split)?,
+                false => None,
+            };
+            x = match mlp {
+                Some(m) => split::add_residual(&x, &m, gate.as_ref())?,
+                None => {
+                    let act =
+                        elementwise::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
+                    Self::residual(&x, &act, &layer.w_down, gate)?
+                }
+            };
+        }
+        let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
+        Ok((Some(out), own))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rope_tables_follow_positions() {
+        let dev = Device::Cpu;
+        let (cos, sin) = rope_tables(&[0, 3, 7], 4, 10_000.0, &dev).unwrap();
+        let cos: Vec<Vec<f32>> = cos.to_vec2().unwrap();
+        let sin: Vec<Vec<f32>> = sin.to_vec2().unwrap();
+        // inv_freq = [1, 1/100] for head_dim 4.
+        assert_eq!(cos[0], vec![1.0, 1.0]);
+        assert!((cos[1][0] - 3f32.cos()).abs() < 1e-6 && (sin[1][0] - 3f32.sin()).abs() < 1e-6);
+        assert!((sin[2][1] - (0.07f32).sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn rope_rotates_pairs_half_apart() {
+        // rotate-half convention: pairs (i, i + hd/2) rotate by the angle of frequency i.
+        let dev = Device::Cpu;
+        let (cos, sin) = rope_tables(&[2], 4, 10_000.0, &dev).unwrap();
+        let x = Tensor::new(&[[[[1f32, 0.0, 0.0, 0.0]]]], &dev).unwrap();
+        let y: Vec<f32> = candle_nn::rotary_emb::rope(&x, &cos, &sin)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            (y[0] - 2f32.cos()).abs() < 1e-6 && (y[2] - 2f32.sin()).abs() < 1e-6,
+            "{y:?}"
+        );
+    }
+}

@@ -1,0 +1,347 @@
+//! SigLIP vision tower with temporal token reuse, plus the multi-modal projector.
+//!
+//! All activations are kept as rows: [cameras * tokens, width]. Linear weights are stored
+//! transposed ([in, out], contiguous) and q/k/v are fused into one matmul; the query part
+//! is pre-scaled by 1/sqrt(head_dim) so attention needs no separate scaling pass.
+
+use candle_core::{DType, Tensor, D};
+
+use crate::model::config::VisionConfig;
+use crate::model::error::{ModelError, Result};
+use crate::model::kernels::attention;
+use crate::model::kernels::elementwise;
+use crate::model::kernels::linear as dense;
+use crate::model::kernels::linear::transposed;
+use crate::model::reuse::{row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache};
+use crate::model::weights::{Weights, PROJECTOR, VISION};
+
+struct VitLayer {
+    ln1: (Tensor, Tensor),
+    ln2: (Tensor, Tensor),
+    w_qkv: Tensor,
+    b_qkv: Tensor,
+    /// Unscaled key projection, for the first layer's similarity test over all tokens.
+    w_k: Tensor,
+    b_k: Tensor,
+    w_o: Tensor,
+    b_o: Tensor,
+    w_fc1: Tensor,
+    b_fc1: Tensor,
+    w_fc2: Tensor,
+    b_fc2: Tensor,
+}
+
+/// Per-layer results of a full pass that a reuse chunk needs later.
+struct LayerOut {
+    out: Tensor,
+    k: Tensor,
+    v: Tensor,
+    /// The attention block's projected output, kept for `attention`-mode reuse.
+    attn: Option<Tensor>,
+}
+
+pub struct Vit {
+    cfg: VisionConfig,
+    patch_w: Tensor,
+    patch_b: Tensor,
+    pos: Tensor,
+    layers: Vec<VitLayer>,
+    post_ln: (Tensor, Tensor),
+    proj_w: Tensor,
+    proj_b: Tensor,
+}
+
+impl Vit {
+    /// Builds the tower, taking its tensors from `w`: matmul weights, biases and the
+    /// position embedding in `dt`, the layer norms' weights in f32.
+    pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize, dt: DType) -> Result<Vit> {
+        let d = cfg.width;
+        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
+        let cast = |t: Tensor| -> Result<Tensor> { Ok(t.to_dtype(dt)?) };
+        let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
+        let vec = |w: &mut Weights, name: String| w.take(&name, &[d]);
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let l = format!("{VISION}encoder.layers.{i}.");
+            let proj = |w: &mut Weights, p: &str| -> Result<(Tensor, Tensor)> {
+                Ok((
+                    w.take(&format!("{l}self_attn.{p}.weight"), &[d, d])?,
+                    vec(w, format!("{l}self_attn.{p}.bias"))?,
+                ))
+            };
+            let (qw, qb) = proj(w, "q_proj")?;
+            let (kw, kb) = proj(w, "k_proj")?;
+            let (vw, vb) = proj(w, "v_proj")?;
+            let (ow, ob) = proj(w, "out_proj")?;
+            let w_qkv = Tensor::cat(&[(qw * scale)?, kw.clone(), vw], 0)?;
+            let b_qkv = Tensor::cat(&[(qb * scale)?, kb.clone(), vb], 0)?;
+            layers.push(VitLayer {
+                ln1: (
+                    vec(w, format!("{l}layer_norm1.weight"))?,
+                    vec(w, format!("{l}layer_norm1.bias"))?,
+                ),
+                ln2: (
+                    vec(w, format!("{l}layer_norm2.weight"))?,
+                    vec(w, format!("{l}layer_norm2.bias"))?,
+                ),
+                w_qkv: mat(&w_qkv)?,
+                b_qkv: cast(b_qkv)?,
+                w_k: mat(&kw)?,
+                b_k: cast(kb)?,
+                w_o: mat(&ow)?,
+                b_o: cast(ob)?,
+                w_fc1: mat(&w.take(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
+                b_fc1: cast(w.take(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?)?,
+                w_fc2: mat(&w.take(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
+                b_fc2: cast(vec(w, format!("{l}mlp.fc2.bias"))?)?,
+            });
+        }
+        let p = cfg.patch_size;
+        let patch_w = w.take(
+            &format!("{VISION}embeddings.patch_embedding.weight"),
+            &[d, 3, p, p],
+        )?;
+        Ok(Vit {
+            cfg: cfg.clone(),
+            patch_w: mat(&patch_w.reshape((d, 3 * p * p))?)?,
+            patch_b: cast(vec(w, format!("{VISION}embeddings.patch_embedding.bias"))?)?,
+            pos: cast(w.take(
+                &format!("{VISION}embeddings.position_embedding.weight"),
+                &[cfg.tokens_per_image(), d],
+            )?)?,
+            layers,
+            post_ln: (
+                vec(w, format!("{VISION}post_layernorm.weight"))?,
+                vec(w, format!("{VISION}post_layernorm.bias"))?,
+            ),
+            proj_w: mat(&w.take(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
+            proj_b: cast(w.take(&format!("{PROJECTOR}bias"), &[out_width])?)?,
+        })
+    }
+
+    pub fn config(&self) -> &VisionConfig {
+        &self.cfg
+    }
+
+    fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
+        Ok(elementwise::layer_norm(
+            x,
+            w,
+            b,
+            self.cfg.layer_norm_eps as f32,
+        )?)
+    }
+
+    /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].
+    fn embed(&self, patches: &Tensor, cameras: usize) -> Result<Tensor> {
+        let x = dense::linear(patches, &self.patch_w, Some(&self.patch_b), None)?;
+        let n = self.cfg.tokens_per_image();
+        let x = x
+            .reshape((cameras, n, self.cfg.width))?
+            .broadcast_add(&self.pos)?;
+        Ok(x.reshape((cameras * n, self.cfg.width))?)
+    }
+
+    fn attention(&self, q: &Tensor, k: &Tensor, v: &Tensor, cameras: usize) -> Result<Tensor> {
+        Ok(attention::token_major(
+            q,
+            k,
+            v,
+            cameras,
+            self.cfg.num_heads,
+        )?)
+    }
+
+    fn mlp(&self, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
+        let n = self.layer_norm(h, &layer.ln2)?;
+        let a = dense::linear_gelu(&n, &layer.w_fc1, &layer.b_fc1)?;
+        Ok(dense::linear(
+            &a,
+            &layer.w_fc2,
+            Some(&layer.b_fc2),
+            Some(h),
+        )?)
+    }
+
+    fn split_qkv(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let d = self.cfg.width;
+        Ok((
+            qkv.narrow(D::Minus1, 0, d)?,
+            qkv.narrow(D::Minus1, d, d)?,
+            qkv.narrow(D::Minus1, 2 * d, d)?,
+        ))
+    }
+
+    /// The attention block's output projection plus the residual `x`, and the projection
+    /// alone when `keep` (what `attention`-mode reuse inherits); without it the residual
+    /// is accumulated in the same gemm.
+    fn attention_out(
+        &self,
+        layer: &VitLayer,
+        attended: &Tensor,
+        x: &Tensor,
+        keep: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        if keep {
+            let attn = dense::linear(attended, &layer.w_o, Some(&layer.b_o), None)?;
+            return Ok(((x + &attn)?, Some(attn)));
+        }
+        let h = dense::linear(attended, &layer.w_o, Some(&layer.b_o), Some(x))?;
+        Ok((h, None))
+    }
+
+    /// `k` and `v` come back as column views of the fused qkv matrix; a caller that keeps
+    /// them makes them contiguous. `attn` is kept with `keep_attn`.
+    fn layer_full(
+        &self,
+        layer: &VitLayer,
+        x: &Tensor,
+        cameras: usize,
+        keep_attn: bool,
+    ) -> Result<LayerOut> {
+        let h = self.layer_norm(x, &layer.ln1)?;
+        let qkv = dense::linear(&h, &layer.w_qkv, Some(&layer.b_qkv), None)?;
+        let (q, k, v) = self.split_qkv(&qkv)?;
+        let attended = self.attention(&q, &k, &v, cameras)?;
+        let (h, attn) = self.attention_out(layer, &attended, x, keep_attn)?;
+        let out = self.mlp(layer, &h)?;
+        Ok(LayerOut { out, k, v, attn })
+    }
+
+    fn head(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.layer_norm(x, &self.post_ln)?;
+        Ok(dense::linear(&x, &self.proj_w, Some(&self.proj_b), None)?)
+    }
+
+    /// Every token through every layer. With `mode`, also returns the reference a later
+    /// reuse chunk needs.
+    pub fn forward_full(
+        &self,
+        patches: &Tensor,
+        cameras: usize,
+        mode: Option<ReuseMode>,
+    ) -> Result<(Tensor, Option<VitCache>)> {
+        let mut x = self.embed(patches, cameras)?;
+        let mut cache = mode.map(|_| VitCache {
+            layers: Vec::with_capacity(self.layers.len()),
+        });
+        for layer in &self.layers {
+            let keep_attn = mode == Some(ReuseMode::Attention);
+            let o = self.layer_full(layer, &x, cameras, keep_attn)?;
+            if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
+                let inherited = match m {
+                    ReuseMode::Attention => o.attn.expect("kept in attention mode"),
+                    ReuseMode::Full => o.out.clone(),
+                };
+                c.layers.push(LayerCache {
+                    k: o.k.contiguous()?,
+                    v: o.v.contiguous()?,
+                    inherited,
+                });
+            }
+            x = o.out;
+        }
+        Ok((self.head(&x)?, cache))
+    }
+
+    /// The first step of a planned reuse chunk: the embedded patches and the cosine of
+    /// every token's fresh first-layer key to the cache's reference, [C*N].
+    pub fn key_similarities(
+        &self,
+        patches: &Tensor,
+        cameras: usize,
+        cache: &VitCache,
+    ) -> Result<(Tensor, Vec<f32>)> {
+        let n = self.cfg.tokens_per_image();
+        if cache.layers.len() != self.layers.len() || cache.layers[0].k.dim(0)? != cameras * n {
+            return Err(ModelError::Config(
+                "reuse cache does not match the ViT".into(),
+            ));
+        }
+        let x0 = self.embed(patches, cameras)?;
+        let layer = &self.layers[0];
+        let k1 = dense::linear(
+            &self.layer_norm(&x0, &layer.ln1)?,
+            &layer.w_k,
+            Some(&layer.b_k),
+            None,
+        )?;
+        let old = &cache.layers[0].k;
+        let sims = if k1.device().is_cpu()
+            && k1.dtype() == DType::F32
+            && crate::model::kernels::path::fast()
+        {
+            let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
+            row_cosines(&fresh, &old.flatten_all()?.to_vec1()?, self.cfg.width)
+        } else {
+            row_cosines_on_device(&k1, old)?
+        };
+        Ok((x0, sims))
+    }
+
+    /// A reuse chunk: recomputes the tokens `rows` (into the [C*N] rows; the same number
+    /// per camera, camera by camera, as `reuse::select_rows` gives) in every layer against
+    /// the cached K/V, updating `cache` in place with the recomputed rows. `x0` is the
+    /// embedding `key_similarities` returned.
+    pub fn forward_reuse(
+        &self,
+        x0: Tensor,
+        rows: &[u32],
+        cameras: usize,
+        mode: ReuseMode,
+        cache: &mut VitCache,
+    ) -> Result<Tensor> {
+        let n = self.cfg.tokens_per_image();
+        let per_camera = rows.len() / cameras.max(1);
+        let grouped = rows.len() == per_camera * cameras
+            && rows
+                .iter()
+                .enumerate()
+                .all(|(j, &r)| r as usize / n == j / per_camera.max(1));
+        if cache.layers.len() != self.layers.len() || x0.dim(0)? != cameras * n || !grouped {
+            return Err(ModelError::Config(
+                "reuse cache does not match the ViT".into(),
+            ));
+        }
+        let index = Tensor::new(rows, x0.device())?;
+        // attention mode carries every token's hidden state; full mode only the updated rows.
+        let mut x = match mode {
+            ReuseMode::Attention => x0,
+            ReuseMode::Full => x0.index_select(&index, 0)?,
+        };
+        for (layer, lc) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            let xu = match mode {
+                ReuseMode::Attention => x.index_select(&index, 0)?,
+                ReuseMode::Full => x.clone(),
+            };
+            let qkv = dense::linear(
+                &self.layer_norm(&xu, &layer.ln1)?,
+                &layer.w_qkv,
+                Some(&layer.b_qkv),
+                None,
+            )?;
+            let (q, k, v) = self.split_qkv(&qkv)?;
+            lc.k = elementwise::scatter_rows(&lc.k, rows, &k.contiguous()?)?;
+            lc.v = elementwise::scatter_rows(&lc.v, rows, &v.contiguous()?)?;
+            let attended = self.attention(&q, &lc.k, &lc.v, cameras)?;
+            x = match mode {
+                ReuseMode::Attention => {
+                    let attn_u = dense::linear(&attended, &layer.w_o, Some(&layer.b_o), None)?;
+                    lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &attn_u)?;
+                    self.mlp(layer, &(&x + &lc.inherited)?)?
+                }
+                ReuseMode::Full => {
+                    let (h, _) = self.attention_out(layer, &attended, &xu, false)?;
+                    let out_u = self.mlp(layer, &h)?;
+                    lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &out_u)?;
+                    out_u
+                }
+            };
+        }
+        let last = match mode {
+            ReuseMode::Attention => x,
+            ReuseMode::Full => cache.layers.last().expect("depth > 0").inherited.clone(),
+        };
+        self.head(&last)
+    }
+}

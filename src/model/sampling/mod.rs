@@ -1,0 +1,6 @@
+//! Turning the action expert's velocity field into an action chunk: the Euler and
+//! two-step samplers, the fitted two-step adaptor, and real-time chunking's guidance.
+
+pub mod adaptor;
+pub mod rtc;
+pub mod sampler;

@@ -1,0 +1,256 @@
+//! Flow-matching samplers over a velocity field v(x, t): Euler (pi0's convention,
+//! t = 1 -> 0, dt = -1/N) and the two-step sampler with the fitted adaptor.
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::model::error::{ModelError, Result};
+use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
+
+/// Time of the second evaluation of the two-step sampler: where the 10-step solver is
+/// after 7 steps.
+pub const TWO_STEP_MID_TIME: f32 = 0.3;
+
+/// Most Euler steps a request may ask for: each is a full action-expert pass, so an
+/// unbounded count would let one client hold the model.
+pub const MAX_EULER_STEPS: usize = 100;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum Sampler {
+    Euler { steps: usize },
+    TwoStep,
+}
+
+impl Sampler {
+    pub fn velocity_evaluations(&self) -> usize {
+        match self {
+            Sampler::Euler { steps } => *steps,
+            Sampler::TwoStep => 2,
+        }
+    }
+}
+
+/// The name `FromStr` reads back: `two-step` or `euler-N`.
+impl std::fmt::Display for Sampler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Sampler::Euler { steps } => write!(f, "euler-{steps}"),
+            Sampler::TwoStep => f.write_str("two-step"),
+        }
+    }
+}
+
+impl std::str::FromStr for Sampler {
+    type Err = String;
+    /// `two-step`, `euler` (10 steps) or `euler-N`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "two-step" | "two_step" | "2step" => Ok(Sampler::TwoStep),
+            "euler" => Ok(Sampler::Euler { steps: 10 }),
+            _ => match s
+                .strip_prefix("euler-")
+                .or_else(|| s.strip_prefix("euler:"))
+                .map(str::parse::<usize>)
+            {
+                Some(Ok(n)) if (1..=MAX_EULER_STEPS).contains(&n) => Ok(Sampler::Euler { steps: n }),
+                _ => Err(format!(
+                    "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N` with N in 1..={MAX_EULER_STEPS})"
+                )),
+            },
+        }
+    }
+}
+
+/// Euler from t = 1 to 0 in `steps` steps: x <- x + dt * v(x, t), dt = -1/steps. Time is
+/// accumulated in f32 as the reference implementation does.
+pub fn euler(
+    x: &Tensor,
+    steps: usize,
+    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let dt = -1.0f32 / steps as f32;
+    let mut t = 1.0f32;
+    let mut x = x.clone();
+    for _ in 0..steps {
+        x = (&x + (v(&x, t)? * dt as f64)?)?;
+        t += dt;
+    }
+    Ok(x)
+}
+
+/// The intermediate results of a two-step sample, also what calibration records.
+pub struct TwoStepTrace {
+    pub v0: Tensor,
+    pub v_mid: Tensor,
+    pub x: Tensor,
+}
+
+/// The two-step result from its two velocities: `x_start`, `v0` and `v_mid` combined by the
+/// adaptor's coefficients (plain two-step Euler without one).
+///
+/// With `prefix` (a guided chunk's RTC weights W, `[H, 1]`: 1 for the first d actions, 0 from
+/// the execution horizon on) the adaptor's correction is faded out over the guided prefix,
+/// `x = W ⊙ x_plain + (1 - W) ⊙ x_adapted` with `x_plain` the plain combination of the same
+/// velocities. The adaptor is fitted over whole chunks and cannot see the plan: its correction
+/// would pull the first d actions away from the committed ones the guidance reached (on `small`
+/// an adaptor fitted without guidance moved them from 0.03 to 0.46 relative L2), and inside the
+/// prefix the guidance's target must win. Written as a blend, both ends are exact: the first d
+/// actions are plain two-step's and those from the horizon on the adaptor's own. Without
+/// `prefix`, or without an adaptor, the result is the coefficients' combination unchanged.
+pub fn combine(
+    x_start: &Tensor,
+    v0: &Tensor,
+    v_mid: &Tensor,
+    adaptor: Option<&Adaptor>,
+    prefix: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (h, d) = x_start.dims2()?;
+    let plain = || TwoStepCoefficients::plain(h, d, x_start.device())?.combine(x_start, v0, v_mid);
+    let Some(a) = adaptor else {
+        return plain();
+    };
+    let adapted = a.coefficients(v0)?.combine(x_start, v0, v_mid)?;
+    let Some(w) = prefix else {
+        return Ok(adapted);
+    };
+    if w.dims() != [h, 1] {
+        return Err(ModelError::Config(format!(
+            "two-step prefix weights have shape {:?}, expected [{h}, 1]",
+            w.dims()
+        )));
+    }
+    let w = w.to_dtype(adapted.dtype())?;
+    let keep = w.affine(-1.0, 1.0)?;
+    Ok((plain()?.broadcast_mul(&w)? + adapted.broadcast_mul(&keep)?)?)
+}
+
+/// Two velocity evaluations combined by [`combine`]: by the adaptor's coefficients (plain
+/// two-step Euler without one), its correction faded out over a guided chunk's `prefix`.
+pub fn two_step(
+    x_start: &Tensor,
+    adaptor: Option<&Adaptor>,
+    prefix: Option<&Tensor>,
+    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+) -> Result<TwoStepTrace> {
+    let v0 = v(x_start, 1.0)?;
+    let x_mid = (x_start + (&v0 * (TWO_STEP_MID_TIME - 1.0) as f64)?)?;
+    let v_mid = v(&x_mid, TWO_STEP_MID_TIME)?;
+    let x = combine(x_start, &v0, &v_mid, adaptor, prefix)?;
+    Ok(TwoStepTrace { v0, v_mid, x })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_util::max_abs_diff as max_diff;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn euler_is_exact_for_a_constant_field() {
+        let dev = Device::Cpu;
+        let noise = Tensor::randn(0f32, 1.0, (5, 3), &dev).unwrap();
+        let action = Tensor::randn(0f32, 1.0, (5, 3), &dev).unwrap();
+        // pi0's target velocity for a straight path: noise - action, constant in t.
+        let vel = (&noise - &action).unwrap();
+        let mut times = Vec::new();
+        let x = euler(&noise, 10, |_, t| {
+            times.push(t);
+            Ok(vel.clone())
+        })
+        .unwrap();
+        assert!(max_diff(&x, &action) < 1e-5);
+        assert_eq!(times.len(), 10);
+        assert_eq!(times[0], 1.0);
+        assert!((times[9] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn plain_two_step_equals_euler_at_one_and_point_three() {
+        let dev = Device::Cpu;
+        let x0 = Tensor::randn(0f32, 1.0, (4, 2), &dev).unwrap();
+        // A field that depends on x and t, so the evaluation points matter.
+        let field = |x: &Tensor, t: f32| -> Result<Tensor> {
+            Ok(((x * (t as f64 * 1.5))? + (t as f64 - 0.2))?.sin()?)
+        };
+        let mut calls = Vec::new();
+        let two = two_step(&x0, None, None, |x, t| {
+            calls.push(t);
+            field(x, t)
+        })
+        .unwrap();
+        assert_eq!(calls, vec![1.0, 0.3]);
+        let step1 = (&x0 + (field(&x0, 1.0).unwrap() * -0.7).unwrap()).unwrap();
+        let step2 = (&step1 + (field(&step1, 0.3).unwrap() * -0.3).unwrap()).unwrap();
+        assert!(max_diff(&two.x, &step2) < 1e-6);
+    }
+
+    #[test]
+    fn a_prefix_fades_the_adaptors_correction_and_is_exact_at_both_ends() {
+        use crate::model::sampling::adaptor::AdaptorWeights;
+        let dev = Device::Cpu;
+        let (h, d, hidden) = (4, 3, 2);
+        let m = 2 * d + h * d;
+        // An adaptor whose correction is a bias of 1 + i on action i (alpha, beta plain).
+        let bias: Vec<f32> = (0..m)
+            .map(|k| {
+                if k < 2 * d {
+                    0.0
+                } else {
+                    1.0 + ((k - 2 * d) / d) as f32
+                }
+            })
+            .collect();
+        let weights = AdaptorWeights {
+            fc1_weight: Tensor::ones((hidden, h * d), DType::F32, &dev).unwrap(),
+            fc1_bias: Tensor::zeros(hidden, DType::F32, &dev).unwrap(),
+            fc2_weight: Tensor::zeros((m, hidden), DType::F32, &dev).unwrap(),
+            fc2_bias: Tensor::from_vec(bias, m, &dev).unwrap(),
+        };
+        let a = Adaptor::from_weights(h, d, weights, 1.0).unwrap();
+        let x0 = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
+        let v0 = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
+        let vm = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
+        let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
+        let plain = rows(&combine(&x0, &v0, &vm, None, None).unwrap());
+        let adapted = combine(&x0, &v0, &vm, Some(&a), None).unwrap();
+        // No prefix: the coefficients' combination, bit for bit.
+        let direct = a.coefficients(&v0).unwrap().combine(&x0, &v0, &vm).unwrap();
+        assert_eq!(rows(&adapted), rows(&direct));
+        let adapted = rows(&adapted);
+        let w = [1.0f32, 0.5, 0.25, 0.0];
+        let mask = Tensor::from_vec(w.to_vec(), (h, 1), &dev).unwrap();
+        let faded = rows(&combine(&x0, &v0, &vm, Some(&a), Some(&mask)).unwrap());
+        assert_eq!(faded[0], plain[0], "W = 1: plain two-step exactly");
+        assert_eq!(faded[3], adapted[3], "W = 0: the adaptor's output exactly");
+        for i in 1..3 {
+            for j in 0..d {
+                let want = plain[i][j] + (1.0 - w[i]) * (1.0 + i as f32);
+                assert!((faded[i][j] - want).abs() < 1e-5, "{i} {j}");
+            }
+        }
+        // Without an adaptor a prefix changes nothing; a mask of the wrong shape is refused.
+        let none = rows(&combine(&x0, &v0, &vm, None, Some(&mask)).unwrap());
+        assert_eq!(none, plain);
+        let bad = Tensor::ones((h, d), DType::F32, &dev).unwrap();
+        assert!(combine(&x0, &v0, &vm, Some(&a), Some(&bad)).is_err());
+    }
+
+    #[test]
+    fn sampler_names_parse() {
+        assert_eq!("two-step".parse::<Sampler>().unwrap(), Sampler::TwoStep);
+        assert_eq!(
+            "euler".parse::<Sampler>().unwrap(),
+            Sampler::Euler { steps: 10 }
+        );
+        assert_eq!(
+            "euler-4".parse::<Sampler>().unwrap(),
+            Sampler::Euler { steps: 4 }
+        );
+        assert!("euler-0".parse::<Sampler>().is_err());
+        assert!("rk4".parse::<Sampler>().is_err());
+        for s in [Sampler::TwoStep, Sampler::Euler { steps: 7 }] {
+            assert_eq!(s.to_string().parse::<Sampler>().unwrap(), s);
+        }
+    }
+}

@@ -1,0 +1,537 @@
+//! Checkpoint tensors by their pi0 / pi0.5 PyTorch names, from `model.safetensors` or a
+//! deterministic seeded initialisation.
+
+pub mod safetensors_write;
+
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::model::config::{GemmaConfig, ModelConfig, Variant};
+use crate::model::error::{ModelError, Result};
+
+pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model.";
+pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear.";
+pub const LANGUAGE: &str = "paligemma_with_expert.paligemma.model.language_model.";
+pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model.";
+pub const EMBED_TOKENS: &str =
+    "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+/// Released checkpoints often store only the tied LM head.
+pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+
+/// How the seeded initialisation fills a tensor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// Uniform with variance 1 / fan_in (keeps activations at unit scale).
+    Linear { fan_in: usize },
+    /// Small uniform offsets (biases, RMSNorm's zero-centred scale).
+    Small,
+    /// LayerNorm scale: 1 plus small offsets.
+    NearOne,
+    /// Uniform with the given half-width.
+    Uniform(f32),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub init: Init,
+}
+
+fn push_linear(specs: &mut Vec<TensorSpec>, name: &str, out: usize, inp: usize, bias: bool) {
+    specs.push(TensorSpec {
+        name: format!("{name}.weight"),
+        shape: vec![out, inp],
+        init: Init::Linear { fan_in: inp },
+    });
+    if bias {
+        specs.push(TensorSpec {
+            name: format!("{name}.bias"),
+            shape: vec![out],
+            init: Init::Small,
+        });
+    }
+}
+
+/// A LayerNorm's scale (near one) and shift.
+fn push_layer_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize) {
+    specs.push(TensorSpec {
+        name: format!("{name}.weight"),
+        shape: vec![width],
+        init: Init::NearOne,
+    });
+    specs.push(TensorSpec {
+        name: format!("{name}.bias"),
+        shape: vec![width],
+        init: Init::Small,
+    });
+}
+
+/// A Gemma RMSNorm: a plain (1 + w) scale, or pi0.5's adaRMS `dense` projection of the time.
+fn push_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize, ada_cond: Option<usize>) {
+    match ada_cond {
+        None => specs.push(TensorSpec {
+            name: format!("{name}.weight"),
+            shape: vec![width],
+            init: Init::Small,
+        }),
+        Some(cond) => push_linear(specs, &format!("{name}.dense"), 3 * width, cond, true),
+    }
+}
+
+fn push_gemma(specs: &mut Vec<TensorSpec>, prefix: &str, g: &GemmaConfig, ada_cond: Option<usize>) {
+    for i in 0..g.depth {
+        let l = format!("{prefix}layers.{i}.");
+        push_linear(
+            specs,
+            &format!("{l}self_attn.q_proj"),
+            g.num_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.k_proj"),
+            g.num_kv_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.v_proj"),
+            g.num_kv_heads * g.head_dim,
+            g.width,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}self_attn.o_proj"),
+            g.width,
+            g.num_heads * g.head_dim,
+            false,
+        );
+        push_linear(
+            specs,
+            &format!("{l}mlp.gate_proj"),
+            g.mlp_dim,
+            g.width,
+            false,
+        );
+        push_linear(specs, &format!("{l}mlp.up_proj"), g.mlp_dim, g.width, false);
+        push_linear(
+            specs,
+            &format!("{l}mlp.down_proj"),
+            g.width,
+            g.mlp_dim,
+            false,
+        );
+        push_norm(specs, &format!("{l}input_layernorm"), g.width, ada_cond);
+        push_norm(
+            specs,
+            &format!("{l}post_attention_layernorm"),
+            g.width,
+            ada_cond,
+        );
+    }
+    push_norm(specs, &format!("{prefix}norm"), g.width, ada_cond);
+}
+
+/// Every tensor the model reads, with its shape: the single list that both the seeded
+/// initialisation and the loader's checks follow.
+pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
+    let mut s = Vec::new();
+    let v = &cfg.vision;
+    let p = v.patch_size;
+    s.push(TensorSpec {
+        name: format!("{VISION}embeddings.patch_embedding.weight"),
+        shape: vec![v.width, 3, p, p],
+        init: Init::Linear { fan_in: 3 * p * p },
+    });
+    s.push(TensorSpec {
+        name: format!("{VISION}embeddings.patch_embedding.bias"),
+        shape: vec![v.width],
+        init: Init::Small,
+    });
+    s.push(TensorSpec {
+        name: format!("{VISION}embeddings.position_embedding.weight"),
+        shape: vec![v.tokens_per_image(), v.width],
+        init: Init::Uniform(0.5),
+    });
+    for i in 0..v.depth {
+        let l = format!("{VISION}encoder.layers.{i}.");
+        for norm in ["layer_norm1", "layer_norm2"] {
+            push_layer_norm(&mut s, &format!("{l}{norm}"), v.width);
+        }
+        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            push_linear(
+                &mut s,
+                &format!("{l}self_attn.{proj}"),
+                v.width,
+                v.width,
+                true,
+            );
+        }
+        push_linear(&mut s, &format!("{l}mlp.fc1"), v.mlp_dim, v.width, true);
+        push_linear(&mut s, &format!("{l}mlp.fc2"), v.width, v.mlp_dim, true);
+    }
+    push_layer_norm(&mut s, &format!("{VISION}post_layernorm"), v.width);
+    push_linear(
+        &mut s,
+        PROJECTOR.trim_end_matches('.'),
+        cfg.vlm.width,
+        v.width,
+        true,
+    );
+
+    // Language embeddings: scaled by sqrt(width) in the forward pass, so unit-scale tokens
+    // come from a 1/sqrt(width) half-width.
+    let embed_scale = (3.0 / cfg.vlm.width as f32).sqrt();
+    s.push(TensorSpec {
+        name: EMBED_TOKENS.into(),
+        shape: vec![cfg.vlm.vocab_size, cfg.vlm.width],
+        init: Init::Uniform(embed_scale),
+    });
+    push_gemma(&mut s, LANGUAGE, &cfg.vlm, None);
+
+    let e = cfg.expert.width;
+    let d = cfg.action_dim;
+    match cfg.variant {
+        Variant::Pi0 => {
+            push_gemma(&mut s, EXPERT, &cfg.expert, None);
+            push_linear(&mut s, "state_proj", e, cfg.state_dim, true);
+            push_linear(&mut s, "action_in_proj", e, d, true);
+            push_linear(&mut s, "action_out_proj", d, e, true);
+            push_linear(&mut s, "action_time_mlp_in", e, 2 * e, true);
+            push_linear(&mut s, "action_time_mlp_out", e, e, true);
+        }
+        Variant::Pi05 => {
+            push_gemma(&mut s, EXPERT, &cfg.expert, Some(e));
+            push_linear(&mut s, "action_in_proj", e, d, true);
+            push_linear(&mut s, "action_out_proj", d, e, true);
+            push_linear(&mut s, "time_mlp_in", e, e, true);
+            push_linear(&mut s, "time_mlp_out", e, e, true);
+        }
+    }
+    s
+}
+
+/// FNV-1a, so each tensor's values depend only on the seed and its own name.
+fn name_seed(seed: u64, name: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed;
+    for b in name.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+fn seeded_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
+    let n: usize = spec.shape.iter().product();
+    let mut rng = ChaCha8Rng::seed_from_u64(name_seed(seed, &spec.name));
+    let (offset, half) = match spec.init {
+        Init::Linear { fan_in } => (0.0, (3.0 / fan_in as f32).sqrt()),
+        Init::Small => (0.0, 0.05),
+        Init::NearOne => (1.0, 0.05),
+        Init::Uniform(h) => (0.0, h),
+    };
+    (0..n)
+        .map(|_| offset + rng.random_range(-half..=half))
+        .collect()
+}
+
+/// A checkpoint's tensors, all f32, keyed by the canonical (unprefixed) names.
+///
+/// A layer builds fused and transposed copies of the tensors it reads, so the loaders
+/// [`take`](Weights::take) each one: the checkpoint's tensor goes as the layer's copy is
+/// made, and the model is never held twice in memory. [`get`](Weights::get) leaves the
+/// tensor in place (sharing its storage), for reading without building.
+pub struct Weights {
+    tensors: HashMap<String, Tensor>,
+}
+
+impl Weights {
+    fn new(tensors: HashMap<String, Tensor>) -> Weights {
+        Weights { tensors }
+    }
+
+    /// Deterministic initialisation: the same config and seed give the same weights.
+    pub fn seeded(cfg: &ModelConfig, device: &Device) -> Result<Weights> {
+        let specs = tensor_specs(cfg);
+        let values: Vec<(TensorSpec, Vec<f32>)> = specs
+            .into_par_iter()
+            .map(|spec| {
+                let v = seeded_values(&spec, cfg.init_seed);
+                (spec, v)
+            })
+            .collect();
+        let mut tensors = HashMap::new();
+        for (spec, v) in values {
+            tensors.insert(spec.name, Tensor::from_vec(v, spec.shape, device)?);
+        }
+        Ok(Weights::new(tensors))
+    }
+
+    /// Reads `model.safetensors`; names with LeRobot's `model.` prefix are accepted.
+    pub fn from_safetensors(path: &Path, device: &Device) -> Result<Weights> {
+        let raw =
+            candle_core::safetensors::load(path, device).map_err(|e| ModelError::io(path, e))?;
+        let mut w = Weights::new(HashMap::with_capacity(raw.len()));
+        for (name, t) in raw {
+            let name = name
+                .strip_prefix("model.")
+                .map(str::to_string)
+                .unwrap_or(name);
+            w.insert(name, t)?;
+        }
+        Ok(w)
+    }
+
+    /// No tensors yet; see [`Weights::insert`].
+    pub fn empty() -> Weights {
+        Weights::new(HashMap::new())
+    }
+
+    /// Adds a tensor under its canonical name, converted to f32.
+    pub fn insert(&mut self, name: String, t: Tensor) -> Result<()> {
+        let t = if t.dtype() == DType::F32 {
+            t
+        } else {
+            t.to_dtype(DType::F32)?
+        };
+        self.tensors.insert(name, t);
+        Ok(())
+    }
+
+    /// Writes the tensors as `model.safetensors` is read (readable by other users, see
+    /// [`crate::model::weights::safetensors_write`]).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
+        crate::model::weights::safetensors_write::save(tensors, None, path)
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.tensors.keys().cloned().collect()
+    }
+
+    pub fn tensors_mut(&mut self) -> &mut HashMap<String, Tensor> {
+        &mut self.tensors
+    }
+
+    /// The tensor `name` with the expected shape, or an error naming both shapes. It
+    /// stays here; the returned tensor shares its storage.
+    pub fn get(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        let key = self.key(name, expected)?;
+        Ok(self.tensors[key].clone())
+    }
+
+    /// The tensor `name` with the expected shape, removed from these weights, or an error
+    /// naming both shapes (a tensor already taken is missing).
+    pub fn take(&mut self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        let key = self.key(name, expected)?;
+        Ok(self.tensors.remove(key).expect("looked up above"))
+    }
+
+    /// Where `name` is stored, once its shape is checked: its own name, or for the
+    /// language embedding the tied LM head.
+    fn key<'n>(&self, name: &'n str, expected: &[usize]) -> Result<&'n str> {
+        let key = match self.tensors.contains_key(name) {
+            true => name,
+            false if name == EMBED_TOKENS && self.tensors.contains_key(LM_HEAD) => LM_HEAD,
+            false if name == EMBED_TOKENS => {
+                return Err(ModelError::MissingTensor {
+                    name: format!("{name} (or the tied {LM_HEAD})"),
+                    expected: expected.to_vec(),
+                })
+            }
+            false => {
+                return Err(ModelError::MissingTensor {
+                    name: name.to_string(),
+                    expected: expected.to_vec(),
+                })
+            }
+        };
+        let actual = self.tensors[key].dims();
+        if actual != expected {
+            return Err(ModelError::TensorShape {
+                name: name.to_string(),
+                expected: expected.to_vec(),
+                actual: actual.to_vec(),
+            });
+        }
+        Ok(key)
+    }
+
+    /// Checks every tensor the config needs before any layer is built, so a bad file
+    /// fails with the first offending name.
+    pub fn check(&self, cfg: &ModelConfig) -> Result<()> {
+        for spec in tensor_specs(cfg) {
+            self.key(&spec.name, &spec.shape)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> ModelConfig {
+        ModelConfig::preset("tiny").unwrap()
+    }
+
+    #[test]
+    fn seeded_init_is_deterministic_and_seed_dependent() {
+        let dev = Device::Cpu;
+        let a = Weights::seeded(&tiny(), &dev).unwrap();
+        let b = Weights::seeded(&tiny(), &dev).unwrap();
+        let name = format!("{LANGUAGE}layers.1.mlp.up_proj.weight");
+        let shape = [128, 64];
+        let ta: Vec<f32> = a
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let tb: Vec<f32> = b
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(ta, tb);
+        let mut cfg = tiny();
+        cfg.init_seed += 1;
+        let c = Weights::seeded(&cfg, &dev).unwrap();
+        let tc: Vec<f32> = c
+            .get(&name, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_ne!(ta, tc);
+        a.check(&tiny()).unwrap();
+    }
+
+    #[test]
+    fn missing_and_misshapen_tensors_are_named() {
+        let dev = Device::Cpu;
+        let cfg = tiny();
+        let mut w = Weights::seeded(&cfg, &dev).unwrap();
+        let name = format!("{VISION}encoder.layers.1.mlp.fc1.weight");
+        w.tensors_mut().insert(
+            name.clone(),
+            Tensor::zeros((3, 4), DType::F32, &dev).unwrap(),
+        );
+        let msg = w.check(&cfg).unwrap_err().to_string();
+        assert!(
+            msg.contains(&name) && msg.contains("[3, 4]") && msg.contains("[64, 32]"),
+            "{msg}"
+        );
+        w.tensors_mut().remove(&name);
+        let msg = w.check(&cfg).unwrap_err().to_string();
+        assert!(
+            msg.contains("missing tensor") && msg.contains(&name),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn taking_removes_a_tensor_and_getting_does_not() {
+        let dev = Device::Cpu;
+        let cfg = tiny();
+        let mut w = Weights::seeded(&cfg, &dev).unwrap();
+        let name = format!("{LANGUAGE}layers.0.mlp.up_proj.weight");
+        let shared = w.get(&name, &[128, 64]).unwrap();
+        w.check(&cfg).unwrap();
+        // A wrong shape is refused without taking the tensor.
+        let msg = w.take(&name, &[64, 128]).unwrap_err().to_string();
+        assert!(
+            msg.contains("[64, 128]") && msg.contains("[128, 64]"),
+            "{msg}"
+        );
+        let taken = w.take(&name, &[128, 64]).unwrap();
+        let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        assert_eq!(values(&taken), values(&shared));
+        for msg in [
+            w.take(&name, &[128, 64]).unwrap_err().to_string(),
+            w.get(&name, &[128, 64]).unwrap_err().to_string(),
+            w.check(&cfg).unwrap_err().to_string(),
+        ] {
+            assert!(
+                msg.contains("missing tensor") && msg.contains(&name),
+                "{msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_built_model_takes_every_tensor_it_was_checked_for() {
+        let dev = Device::Cpu;
+        for variant in [Variant::Pi0, Variant::Pi05] {
+            let mut cfg = tiny();
+            cfg.variant = variant;
+            let mut w = Weights::seeded(&cfg, &dev).unwrap();
+            let tok = crate::model::input::tokenizer::PromptTokenizer::Bytes;
+            crate::model::Policy::from_weights(cfg, &mut w, tok, &dev).unwrap();
+            assert!(w.names().is_empty(), "{variant:?}: {:?}", w.names());
+        }
+    }
+
+    #[test]
+    fn tied_embedding_and_model_prefix_are_accepted() {
+        let dev = Device::Cpu;
+        let cfg = tiny();
+        let w = Weights::seeded(&cfg, &dev).unwrap();
+        let mut prefixed = HashMap::new();
+        for name in w.names() {
+            let t = w.tensors[&name].clone();
+            let key = if name == EMBED_TOKENS {
+                LM_HEAD.to_string()
+            } else {
+                name.to_string()
+            };
+            prefixed.insert(format!("model.{key}"), t);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        candle_core::safetensors::save(&prefixed, &path).unwrap();
+        let loaded = Weights::from_safetensors(&path, &dev).unwrap();
+        loaded.check(&cfg).unwrap();
+        let shape = [cfg.vlm.vocab_size, cfg.vlm.width];
+        let a: Vec<f32> = w
+            .get(EMBED_TOKENS, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let b: Vec<f32> = loaded
+            .get(EMBED_TOKENS, &shape)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn pi05_uses_adarms_dense_norms() {
+        let cfg = ModelConfig::preset("pi05").unwrap();
+        let specs = tensor_specs(&cfg);
+        assert!(specs.iter().any(|s| s.name
+            == format!("{EXPERT}layers.0.input_layernorm.dense.weight")
+            && s.shape == vec![3072, 1024]));
+        assert!(!specs
+            .iter()
+            .any(|s| s.name == format!("{EXPERT}layers.0.input_layernorm.weight")));
+        assert!(specs.iter().any(|s| s.name == "time_mlp_in.weight"));
+    }
+}
