@@ -9,10 +9,10 @@
 
 pub mod bench;
 pub mod calibrate;
+pub mod cli;
 pub mod engine;
 pub mod metrics;
 pub mod model;
-pub mod model_args;
 pub mod serve;
 pub mod stats;
 /// Re-exported from the client crate, which load-tests with the same frames.

@@ -1,6 +1,7 @@
 //! `vla-serve serve`: the long-running server.
 
-use crate::model_args::ModelArgs;
+use crate::cli::model_args::ModelArgs;
+use crate::cli::values::{non_negative_f32, positive_secs};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -148,7 +149,7 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_OPENPI_ACTION_DIM", default_value_t = 0)]
     pub openpi_action_dim: usize,
     #[command(flatten)]
-    pub lerobot: crate::transport::lerobot::LeRobotArgs,
+    pub lerobot: crate::transport::grpc::lerobot::LeRobotArgs,
 }
 
 impl ServeArgs {
@@ -246,23 +247,6 @@ impl ServeArgs {
     }
 }
 
-/// A positive, finite number of seconds.
-pub(crate) fn positive_secs(s: &str) -> Result<Duration, String> {
-    let secs: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
-    if !(secs.is_finite() && secs > 0.0) {
-        return Err(format!("`{s}`: needs a positive number of seconds"));
-    }
-    Duration::try_from_secs_f64(secs).map_err(|e| format!("`{s}`: {e}"))
-}
-
-pub(crate) fn non_negative_f32(s: &str) -> Result<f32, String> {
-    let v: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
-    if !(v.is_finite() && v >= 0.0) {
-        return Err(format!("`{s}`: needs a finite number >= 0"));
-    }
-    Ok(v)
-}
-
 /// File descriptors kept apart from the connection caps: listeners, the runtime's
 /// epoll and wakers, model and tokenizer files, logs, and the socket accepted at the cap
 /// only to be closed.
@@ -355,7 +339,10 @@ pub async fn serve(
     health
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
-    for name in [grpc::SERVICE_NAME, crate::transport::lerobot::SERVICE_NAME] {
+    for name in [
+        grpc::SERVICE_NAME,
+        crate::transport::grpc::lerobot::SERVICE_NAME,
+    ] {
         health
             .set_service_status(name, tonic_health::ServingStatus::Serving)
             .await;
@@ -377,7 +364,7 @@ pub async fn serve(
     for name in [
         "",
         grpc::SERVICE_NAME,
-        crate::transport::lerobot::SERVICE_NAME,
+        crate::transport::grpc::lerobot::SERVICE_NAME,
     ] {
         health
             .set_service_status(name, tonic_health::ServingStatus::NotServing)
@@ -457,15 +444,6 @@ mod tests {
             flags += 1;
         }
         assert!(flags >= 28, "only {flags} flags seen");
-    }
-
-    #[test]
-    fn timeouts_take_positive_fractional_seconds() {
-        assert_eq!(positive_secs("0.25"), Ok(Duration::from_millis(250)));
-        assert_eq!(positive_secs("60"), Ok(Duration::from_secs(60)));
-        for bad in ["0", "-1", "nan", "inf", "", "10s", "1e300"] {
-            assert!(positive_secs(bad).is_err(), "{bad:?} accepted");
-        }
     }
 
     #[test]

@@ -14,7 +14,7 @@ mod markdown;
 pub mod matmul;
 mod rows;
 
-use crate::model_args::ModelArgs;
+use crate::cli::model_args::ModelArgs;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;

@@ -140,7 +140,7 @@ fn mean_row_cosine(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
             .to_vec1()
     };
     let (x, y): (Vec<f32>, Vec<f32>) = (f32_values(a)?, f32_values(b)?);
-    let c = crate::model::reuse::row_cosines(&x, &y, w);
+    let c = crate::model::layers::vit_cache::row_cosines(&x, &y, w);
     Ok(c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64)
 }
 

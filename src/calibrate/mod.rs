@@ -20,6 +20,7 @@ pub mod fit;
 mod markdown;
 pub mod recorded;
 pub mod rtc;
+mod rtc_collect;
 pub mod rtc_table;
 pub mod synthetic;
 
@@ -90,7 +91,7 @@ pub struct CalibrateArgs {
     #[arg(long, env = "VLA_CALIBRATE_RTC")]
     pub rtc: bool,
     /// The guidance weight cap β of `--rtc` (serve's `--rtc-max-guidance`).
-    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = DEFAULT_MAX_GUIDANCE, value_parser = crate::serve::non_negative_f32)]
+    #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = DEFAULT_MAX_GUIDANCE, value_parser = crate::cli::values::non_negative_f32)]
     pub rtc_max_guidance: f32,
     /// Score this adapter file instead of fitting one (nothing is written): the same held-out
     /// samples as a fit with the same --samples, --holdout and --seed.

@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use super::collect::Collected;
 use super::evaluate::{mean, median};
-use super::rtc::RtcCollected;
+use super::rtc_collect::RtcCollected;
 use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::sampler;
 use crate::stats::relative_l2;

@@ -1,12 +1,13 @@
 //! `--rtc` calibration on the seeded `tiny` preset (horizon 10, 8 action dims).
 
 use super::*;
+use crate::calibrate::rtc_collect::{collect_rtc, draw_counts};
 use crate::calibrate::rtc_table::RtcRow;
 use crate::calibrate::synthetic::synthetic_observations;
 use crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE;
 use crate::model::LoadOptions;
 use crate::stats::relative_l2;
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 
 fn tiny() -> Policy {
     Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap()

@@ -18,6 +18,7 @@ use std::sync::Arc;
 use super::act::{serve_act, Call};
 use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use super::map_only::Object;
+use super::metadata::metadata_json;
 use super::{auth, ms, msgpack, openpi, status, AppState};
 use crate::engine::{ActRequest, ActResponse, Engine, EngineError, ReuseOverride};
 use crate::metrics::Transport;
@@ -350,24 +351,6 @@ async fn readyz(State(e): State<Arc<Engine>>) -> (StatusCode, &'static str) {
 
 async fn metadata(State(e): State<Arc<Engine>>) -> Json<serde_json::Value> {
     Json(metadata_json(&e))
-}
-
-/// The model and the default sampler and reuse settings: `/v1/metadata`, and the status
-/// page's model card.
-pub(super) fn metadata_json(e: &Engine) -> serde_json::Value {
-    let d = e.config().defaults;
-    // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
-    let reuse = d.reuse.map(|r| {
-        let drift = r.drift.map(|d| {
-            serde_json::json!({"metric": d.metric, "threshold": (d.threshold as f64 * 1e6).round() / 1e6})
-        });
-        serde_json::json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode, "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
-    });
-    serde_json::json!({
-        "model": e.backend().metadata(),
-        "sampler": d.sampler,
-        "reuse": reuse,
-    })
 }
 
 async fn open_session(

@@ -15,9 +15,9 @@ pub mod convert;
 pub mod grpc;
 mod grpc_codec;
 pub mod http;
-pub mod lerobot;
 pub mod listener;
 mod map_only;
+mod metadata;
 pub mod msgpack;
 pub mod openpi;
 mod status;
@@ -45,7 +45,7 @@ pub struct AppState {
     /// How long an openpi websocket request waits for room in a full queue.
     pub ws_queue_wait: std::time::Duration,
     /// How LeRobot's async-inference service answers.
-    pub lerobot: lerobot::Options,
+    pub lerobot: grpc::lerobot::Options,
 }
 
 /// A duration in milliseconds, as every transport reports timings.

@@ -2,6 +2,7 @@
 //! patches, the prompt tokenized, the robot's state normalised and padded (and the
 //! action chunk mapped back to the robot's units on the way out).
 
+pub mod conventions;
 pub mod image;
 pub mod preprocess;
 pub mod prompt_digest;

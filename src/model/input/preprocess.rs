@@ -6,11 +6,10 @@ use candle_core::{Device, Tensor};
 
 use crate::model::config::{camera_answers_to, ModelConfig, Variant, VisionConfig};
 use crate::model::error::{ModelError, Result};
-use crate::model::input::image::{patchify, patchify_f32, ImageView};
+use crate::model::input::conventions::Preprocessing;
+use crate::model::input::image::ImageView;
 use crate::model::input::robot_io::RobotIo;
-use crate::model::input::tokenizer::{
-    lerobot_pi0_prompt, pi05_prompt, pi0_prompt, PromptTokenizer,
-};
+use crate::model::input::tokenizer::PromptTokenizer;
 
 /// One request's inputs: RGB8 HWC images by camera name (a model camera without an image
 /// is masked out, as pi0 does), the robot state and the instruction.
@@ -60,44 +59,6 @@ pub struct Prepared {
     pub state: Vec<f32>,
     pub token_ids: Vec<u32>,
     pub prompt_truncated: bool,
-}
-
-/// Whose conventions turn a prompt into text and a camera frame into the model's square.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Preprocessing {
-    /// openpi: the prompt trimmed, `_` and newlines as spaces, then a newline (pi0);
-    /// frames resized as openpi-client does, with PIL's filter (`resize::resize_with_pad`).
-    Openpi,
-    /// LeRobot: its pi0 preprocessor passes the task as given, with a newline appended
-    /// when it has none (its pi0.5 one cleans the task as openpi does); frames resized
-    /// as `resize_with_pad_torch` does (`lerobot::image::resize_with_pad`).
-    LeRobot,
-}
-
-impl Preprocessing {
-    /// Appends the patch rows of one frame, resized to the model's square.
-    fn patches(self, img: &ImageView, v: &VisionConfig, out: &mut Vec<f32>) {
-        match self {
-            Preprocessing::Openpi => {
-                let square = crate::model::input::resize::resize_with_pad(img, v.image_size);
-                patchify(&square, v.image_size, v.patch_size, out);
-            }
-            Preprocessing::LeRobot => {
-                let square = crate::model::input::resize_torch::resize_with_pad(img, v.image_size);
-                patchify_f32(&square, v.image_size, v.patch_size, out);
-            }
-        }
-    }
-
-    /// The prompt text; `state` is in model units, before padding (pi0.5 writes exactly
-    /// these values, as openpi and LeRobot do: both tokenize before padding the state).
-    fn prompt(self, variant: Variant, task: &str, state: &[f32]) -> String {
-        match (variant, self) {
-            (Variant::Pi0, Preprocessing::LeRobot) => lerobot_pi0_prompt(task),
-            (Variant::Pi0, Preprocessing::Openpi) => pi0_prompt(task),
-            (Variant::Pi05, _) => pi05_prompt(task, state),
-        }
-    }
 }
 
 /// What a client's state is, and so how it becomes the model's.

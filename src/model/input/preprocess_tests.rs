@@ -1,5 +1,6 @@
 //! Request preparation by family, without a model: cameras, state, prompt and images.
 
+use crate::model::input::image::{patchify, patchify_f32};
 use crate::model::input::preprocess::*;
 use crate::model::input::robot_io::{NormMode, Normalizer};
 use crate::model::input::tokenizer::{BOS_ID, BYTE_OFFSET};

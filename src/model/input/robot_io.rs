@@ -5,7 +5,7 @@
 //! operation for operation in f32, so normalised values match its float32 torch ones.
 
 use crate::model::error::{ModelError, Result};
-use crate::model::input::preprocess::Preprocessing;
+use crate::model::input::conventions::Preprocessing;
 
 /// LeRobot's `NormalizationMode`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -5,3 +5,4 @@
 pub mod expert;
 pub mod gemma;
 pub mod vit;
+pub mod vit_cache;

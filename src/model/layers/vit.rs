@@ -12,7 +12,9 @@ use crate::model::kernels::attention;
 use crate::model::kernels::elementwise;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
-use crate::model::reuse::{row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache};
+use crate::model::layers::vit_cache::{
+    row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache,
+};
 use crate::model::weights::{Weights, PROJECTOR, VISION};
 
 struct VitLayer {

@@ -13,7 +13,8 @@ use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
 use super::listener::ConnActivity;
-use super::{http::metadata_json, websocket, AppState};
+use super::metadata::metadata_json;
+use super::{websocket, AppState};
 use crate::engine::{EvictionReason, SessionInfo};
 use axum::Extension;
 

@@ -15,7 +15,7 @@ use std::path::Path;
 
 use crate::model::config::ModelConfig;
 use crate::model::error::{ModelError, Result};
-use crate::model::input::preprocess::Preprocessing;
+use crate::model::input::conventions::Preprocessing;
 use crate::model::input::robot_io::{Normalizer, RobotIo};
 use crate::model::weights::{tensor_specs, Weights, LM_HEAD};
 use config::{LeRobotConfig, Shapes};

@@ -1,6 +1,9 @@
 //! Unit tests of the reuse state: token selection, drift, the refresh policy and its bytes.
 
+use crate::model::input::prompt_digest::PromptDigest;
+use crate::model::layers::vit_cache::{row_cosines, row_cosines_on_device, LayerCache, VitCache};
 use crate::model::reuse::*;
+use candle_core::Tensor;
 use candle_core::{DType, Device};
 
 fn key() -> ReuseKey {

@@ -1,195 +1,28 @@
-//! The gRPC API (`proto/vla/v1/policy.proto`), with the standard health service and
-//! server reflection. Served through axum, so one middleware stack handles the API key,
-//! deadlines (`grpc-timeout`), the request framing check and the size cap's status code.
+//! The policy service (`vla.v1.PolicyService`): Act, StreamAct, sessions and metadata,
+//! over the one Act path every transport shares.
 
-use axum::extract::{Request, State};
-use axum::middleware::{self, Next};
-use axum::response::Response;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
-use super::act::{serve_act, Call};
-use super::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
-use super::grpc_codec::FramedBody;
-use super::{auth, ms, AppState};
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
 use crate::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
+use crate::transport::act::{serve_act, Call};
+use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
+use crate::transport::grpc::middleware::{Counted, Deadline};
+use crate::transport::grpc::pb;
+use crate::transport::{ms, AppState};
 
-/// Code generated from `proto/` at build time.
-pub mod pb {
-    tonic::include_proto!("vla.v1");
-}
-
-/// The encoded descriptor set of `proto/`, served by reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/descriptor_set.bin"));
-
-use pb::policy_service_server::{PolicyService, PolicyServiceServer};
-
-impl From<EngineError> for Status {
-    fn from(e: EngineError) -> Status {
-        let code = match &e {
-            EngineError::InvalidInput { .. } => Code::InvalidArgument,
-            EngineError::SessionNotFound(_) => Code::NotFound,
-            EngineError::Overloaded(_) => Code::ResourceExhausted,
-            EngineError::DeadlineExceeded => Code::DeadlineExceeded,
-            EngineError::Unauthenticated => Code::Unauthenticated,
-            EngineError::ShuttingDown => Code::Unavailable,
-            EngineError::Internal(_) => Code::Internal,
-        };
-        Status::new(code, e.to_string())
-    }
-}
-
-/// The absolute deadline of a call, from its `grpc-timeout` header at arrival.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Deadline(pub Instant);
-
-/// Whether an Act or StreamAct call's refusal before the engine (bad framing, a message
-/// that does not parse or is over the cap, a body not received in time) is counted in
-/// `vla_requests_total` yet: each is counted once, as `invalid`. A unary Act that
-/// reaches its handler is counted there, with the engine's outcome.
-#[derive(Clone, Default)]
-struct Counted(Arc<AtomicBool>);
-
-impl Counted {
-    fn reject(&self, app: &AppState, status: &Status) {
-        if !self.0.swap(true, Ordering::AcqRel) {
-            let e = invalid("body", status.message());
-            app.metrics.record_rejected(Transport::Grpc, &e);
-        }
-    }
-}
-
-/// `grpc-timeout`: at most 8 digits and a unit (H, M, S, m, u, n).
-fn parse_timeout(v: &str) -> Option<Duration> {
-    if v.len() < 2 || v.len() > 9 {
-        return None;
-    }
-    let (n, unit) = v.split_at(v.len() - 1);
-    let n: u64 = n.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n * 3600),
-        "M" => Duration::from_secs(n * 60),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
-}
-
-const SERVICE_PREFIX: &str = "/vla.v1.PolicyService/";
-/// LeRobot's async-inference service.
-const LEROBOT_PREFIX: &str = "/transport.AsyncInference/";
-/// Server reflection, v1 and v1alpha.
-const REFLECTION_PREFIX: &str = "/grpc.reflection.";
-
-/// API key on the policy service and reflection (health stays open), the deadline, the
-/// request body's framing (INVALID_ARGUMENT rather than tonic's INTERNAL), and
-/// RESOURCE_EXHAUSTED for a message over the size cap (tonic says OUT_OF_RANGE; this
-/// service sends OUT_OF_RANGE for nothing else).
-async fn middleware(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    let path = req.uri().path();
-    // Reflection describes the API, so it needs the key too; health stays open for probes.
-    let guarded = path.starts_with(SERVICE_PREFIX)
-        || path.starts_with(LEROBOT_PREFIX)
-        || path.starts_with(REFLECTION_PREFIX);
-    if guarded && !auth::authorized(app.api_key.as_deref(), req.headers(), false) {
-        if path.ends_with("/Act") || path.ends_with("/StreamAct") {
-            app.metrics
-                .record_rejected(Transport::Grpc, &EngineError::Unauthenticated);
-        }
-        return Status::from(EngineError::Unauthenticated)
-            .into_http::<tonic::body::Body>()
-            .map(axum::body::Body::new);
-    }
-    let timeout = req
-        .headers()
-        .get("grpc-timeout")
-        .and_then(|v| v.to_str().ok())
-        .and_then(parse_timeout);
-    let unary_act = path == "/vla.v1.PolicyService/Act";
-    let act = unary_act || path == "/vla.v1.PolicyService/StreamAct";
-    let counted = Counted::default();
-    let mut req = {
-        let (app, counted) = (app.clone(), counted.clone());
-        req.map(move |body| {
-            axum::body::Body::new(FramedBody::new(body, move |status: &Status| {
-                if act {
-                    counted.reject(&app, status);
-                }
-            }))
-        })
-    };
-    if let Some(t) = timeout {
-        req.extensions_mut().insert(Deadline(Instant::now() + t));
-    }
-    if act {
-        req.extensions_mut().insert(counted.clone());
-    }
-    let mut resp = next.run(req).await;
-    let status = resp.headers().get("grpc-status").cloned();
-    if status.as_ref().is_some_and(|s| s == "11") {
-        resp.headers_mut()
-            .insert("grpc-status", (Code::ResourceExhausted as i32).into());
-    }
-    // A unary Act answered with an error status in its headers without its handler
-    // having run: its message was refused while being read.
-    if let Some(code) = status.filter(|s| unary_act && s != "0") {
-        let code = code.to_str().ok().and_then(|c| c.parse().ok()).unwrap_or(2);
-        let message = resp
-            .headers()
-            .get("grpc-message")
-            .and_then(|m| m.to_str().ok())
-            .unwrap_or_default();
-        counted.reject(&app, &Status::new(Code::from_i32(code), message));
-    }
-    resp
-}
-
-/// The policy service and LeRobot's async-inference service, with health and reflection,
-/// as one axum router.
-pub fn router(
-    app: AppState,
-    health: tonic_health::pb::health_server::HealthServer<
-        impl tonic_health::pb::health_server::Health,
-    >,
-) -> axum::Router {
-    let policy = PolicyServiceServer::new(PolicyGrpc { app: app.clone() })
-        .max_decoding_message_size(app.max_request_bytes);
-    // grpcurl and most tools speak reflection v1; older ones only v1alpha.
-    let reflection = || {
-        tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-    };
-    let v1 = reflection()
-        .build_v1()
-        .expect("the descriptor sets are valid");
-    let v1alpha = reflection()
-        .build_v1alpha()
-        .expect("the descriptor sets are valid");
-    tonic::service::Routes::new(policy)
-        .add_service(super::lerobot::service(app.clone()))
-        .add_service(health)
-        .add_service(v1)
-        .add_service(v1alpha)
-        .prepare()
-        .into_axum_router()
-        .layer(middleware::from_fn_with_state(app, middleware))
-}
+use pb::policy_service_server::PolicyService;
 
 /// The fully qualified name the health service reports the policy service under.
 pub const SERVICE_NAME: &str = "vla.v1.PolicyService";
 
-struct PolicyGrpc {
-    app: AppState,
+pub(crate) struct PolicyGrpc {
+    pub(crate) app: AppState,
 }
 
 fn sampler(o: Option<pb::SamplerOverride>) -> Result<Option<Sampler>, EngineError> {
@@ -496,17 +329,6 @@ impl PolicyService for PolicyGrpc {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn grpc_timeout_header_forms() {
-        assert_eq!(parse_timeout("100m"), Some(Duration::from_millis(100)));
-        assert_eq!(parse_timeout("2S"), Some(Duration::from_secs(2)));
-        assert_eq!(parse_timeout("1H"), Some(Duration::from_secs(3600)));
-        assert_eq!(parse_timeout("5u"), Some(Duration::from_micros(5)));
-        assert_eq!(parse_timeout("123456789S"), None, "over 8 digits");
-        assert_eq!(parse_timeout("10x"), None);
-        assert_eq!(parse_timeout("S"), None);
-    }
 
     #[test]
     fn sampler_override_is_bounded() {

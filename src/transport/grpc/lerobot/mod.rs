@@ -20,12 +20,12 @@ use std::time::{Duration, Instant};
 use dashmap::DashMap;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use super::act::{decode_on_pool, serve_decoded, Call};
-use super::convert::invalid;
-use super::listener::ConnActivity;
-use super::AppState;
 use crate::engine::EngineError;
 use crate::metrics::Transport;
+use crate::transport::act::{decode_on_pool, serve_decoded, Call};
+use crate::transport::convert::invalid;
+use crate::transport::listener::ConnActivity;
+use crate::transport::AppState;
 use mapping::Setup;
 use robot::{Pending, Robot};
 
@@ -260,7 +260,10 @@ impl AsyncInference for AsyncInferenceGrpc {
 
     async fn get_actions(&self, req: Request<Empty>) -> Result<Response<Actions>, Status> {
         let (robot, _) = self.robot(&req)?;
-        let deadline = req.extensions().get::<super::grpc::Deadline>().map(|d| d.0);
+        let deadline = req
+            .extensions()
+            .get::<crate::transport::grpc::middleware::Deadline>()
+            .map(|d| d.0);
         let opts = self.options();
         let wait_until = Instant::now() + opts.observation_wait;
         let wait_until = deadline.map_or(wait_until, |d| d.min(wait_until));
@@ -318,13 +321,13 @@ pub struct LeRobotArgs {
     /// LeRobot robot clients: seconds `GetActions` waits for an observation before it
     /// answers empty (policy_server's `--obs_queue_timeout`). Fractions allowed.
     #[arg(long, env = "VLA_LEROBOT_OBSERVATION_WAIT_SECS", default_value = "2",
-          value_parser = crate::serve::positive_secs)]
+          value_parser = crate::cli::values::positive_secs)]
     pub lerobot_observation_wait_secs: Duration,
     /// LeRobot robot clients: an observation whose joint state is within this L2
     /// distance of the last one served is skipped unless the robot marks it `must_go`
     /// (LeRobot's 1.0 suits joint angles in degrees; 0 serves every observation).
     #[arg(long, env = "VLA_LEROBOT_SIMILAR_STATE", default_value_t = 1.0,
-          value_parser = crate::serve::non_negative_f32)]
+          value_parser = crate::cli::values::non_negative_f32)]
     pub lerobot_similar_state: f32,
     /// LeRobot robot clients: `ROBOT_KEY=MODEL_KEY` (repeatable, or comma-separated in
     /// the env var): renames a robot's feature before it is matched to the model, as a

@@ -1,0 +1,132 @@
+//! Reuse settings, the drift rule's settings, and what a chunk was (and why it was full).
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::input::prompt_digest::PromptDigest;
+use crate::model::layers::vit_cache::ReuseMode;
+use crate::model::reuse::drift::DriftRule;
+
+/// Token reuse settings; `None` where an option takes `Option<ReuseConfig>` disables reuse.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReuseConfig {
+    /// Fraction of patch tokens recomputed on a reuse chunk, in (0, 1].
+    pub rho: f32,
+    pub mode: ReuseMode,
+    /// A full chunk every this many chunks (2: the paper's odd/even alternation).
+    pub refresh_every: u32,
+    /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
+    /// tokens the ViT recomputed plus every language token.
+    pub llm: bool,
+    /// Refresh early when the scene drifted (None: only `refresh_every` and key changes).
+    pub drift: Option<DriftRule>,
+}
+
+impl Default for ReuseConfig {
+    fn default() -> Self {
+        ReuseConfig {
+            rho: 0.4,
+            mode: ReuseMode::Attention,
+            refresh_every: 2,
+            llm: false,
+            drift: None,
+        }
+    }
+}
+
+impl ReuseConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.rho > 0.0 && self.rho <= 1.0) {
+            return Err(format!("reuse rho must be in (0, 1], got {}", self.rho));
+        }
+        if self.refresh_every == 0 {
+            return Err("reuse refresh_every must be at least 1".into());
+        }
+        match &self.drift {
+            Some(d) => d.validate(),
+            None => Ok(()),
+        }
+    }
+
+    /// Tokens recomputed per image on a reuse chunk: ceil(rho * N).
+    pub fn tokens_to_update(&self, tokens_per_image: usize) -> usize {
+        ((self.rho as f64 * tokens_per_image as f64).ceil() as usize).clamp(1, tokens_per_image)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChunkKind {
+    Full,
+    Reuse,
+}
+
+impl ChunkKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ChunkKind::Full => "full",
+            ChunkKind::Reuse => "reuse",
+        }
+    }
+}
+
+/// Why a chunk ran the whole ViT.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FullReason {
+    Cold,
+    Periodic,
+    PromptChanged,
+    CamerasChanged,
+    ImageSizeChanged,
+    ModeChanged,
+    ReuseDisabled,
+    /// The drift rule fired: the scene moved too far from the cache.
+    Drift,
+}
+
+impl FullReason {
+    pub const ALL: [FullReason; 8] = [
+        FullReason::Cold,
+        FullReason::Periodic,
+        FullReason::PromptChanged,
+        FullReason::CamerasChanged,
+        FullReason::ImageSizeChanged,
+        FullReason::ModeChanged,
+        FullReason::ReuseDisabled,
+        FullReason::Drift,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FullReason::Cold => "cold",
+            FullReason::Periodic => "periodic",
+            FullReason::PromptChanged => "prompt_changed",
+            FullReason::CamerasChanged => "cameras_changed",
+            FullReason::ImageSizeChanged => "image_size_changed",
+            FullReason::ModeChanged => "mode_changed",
+            FullReason::ReuseDisabled => "reuse_disabled",
+            FullReason::Drift => "drift",
+        }
+    }
+}
+
+/// What the cached reference was computed from; any change forces a full chunk.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReuseKey {
+    pub prompt: PromptDigest,
+    /// Cameras present, in the model's camera order.
+    pub cameras: Vec<String>,
+    /// The images' sizes as sent (before resizing), (height, width) per camera.
+    pub sizes: Vec<(usize, usize)>,
+    pub mode: ReuseMode,
+}
+
+impl ReuseKey {
+    /// Bytes the key keeps (its prompt is a fixed-size digest; camera names are the
+    /// model's own).
+    pub fn size_bytes(&self) -> usize {
+        PromptDigest::size_bytes()
+            + self.cameras.iter().map(String::len).sum::<usize>()
+            + self.sizes.len() * std::mem::size_of::<(usize, usize)>()
+    }
+}
