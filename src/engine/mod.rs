@@ -2,17 +2,18 @@
 //! model on worker threads behind a bounded queue, and one error type.
 
 mod backend;
+mod config;
 mod error;
 pub mod latency;
+mod request;
 mod runner;
 mod sessions;
 
 pub use backend::Backend;
+pub use config::{EngineConfig, DEFAULT_MAX_QUEUED_IMAGE_BYTES};
 pub use error::EngineError;
-pub use runner::{
-    ActRequest, ActResponse, Engine, EngineConfig, EngineStats, ReuseOverride,
-    DEFAULT_MAX_QUEUED_IMAGE_BYTES,
-};
+pub use request::{ActRequest, ActResponse, ReuseOverride};
+pub use runner::{Engine, EngineStats};
 pub use sessions::{
     EvictionReason, Session, SessionHold, SessionInfo, SessionLimits, SessionStore, StoreStats,
     MAX_SESSION_ID_BYTES,

@@ -10,127 +10,13 @@ use std::time::{Duration, Instant};
 
 use super::backend::Backend;
 use super::error::EngineError;
-use super::sessions::{Entry, SessionLimits, SessionStore, StoreStats};
-use crate::model::sampling::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
-use crate::model::{InferOptions, InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
-
-#[derive(Debug, Clone, Copy)]
-pub struct EngineConfig {
-    /// Requests waiting for a worker; one more is refused at once.
-    pub queue_depth: usize,
-    /// Model worker threads (each Act already uses every core through rayon).
-    pub workers: usize,
-    pub limits: SessionLimits,
-    /// Sampler and reuse settings of requests that do not override them.
-    pub defaults: InferOptions,
-    /// Real-time chunking's guidance weight cap β.
-    pub rtc_max_guidance: f32,
-    /// Real-time chunking's form of guidance.
-    pub rtc_guidance: GuidanceMode,
-    /// Decoded image bytes of every admitted request together (waiting on its session,
-    /// queued or running), at most: a request past it is refused as overloaded. The
-    /// queue bounds how many requests wait; this bounds what they hold, since each may
-    /// carry up to the per-request decoded budget.
-    pub max_queued_image_bytes: usize,
-}
-
-impl Default for EngineConfig {
-    fn default() -> Self {
-        EngineConfig {
-            queue_depth: 64,
-            workers: 1,
-            limits: SessionLimits::default(),
-            defaults: InferOptions::default(),
-            rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
-            rtc_guidance: GuidanceMode::Constant,
-            max_queued_image_bytes: DEFAULT_MAX_QUEUED_IMAGE_BYTES,
-        }
-    }
-}
-
-/// The default of [`EngineConfig::max_queued_image_bytes`]: 8 requests at the default
-/// per-request decoded budget, or hundreds of ordinary ones (two 224 px cameras take
-/// 300 KB).
-pub const DEFAULT_MAX_QUEUED_IMAGE_BYTES: usize = 256 << 20;
+use super::sessions::{Entry, SessionStore, StoreStats};
+use crate::engine::config::EngineConfig;
+use crate::engine::request::{ActRequest, ActResponse};
+use crate::model::{InferOptions, InferOutput, ReuseConfig, RtcOptions};
 
 /// The image budget counts in KiB: a semaphore takes at most `u32::MAX` permits at once.
 const IMAGE_BUDGET_UNIT: usize = 1024;
-
-#[derive(Debug)]
-pub struct ActRequest {
-    pub observation: OwnedObservation,
-    pub sampler: Option<Sampler>,
-    pub seed: Option<u64>,
-    pub reuse: ReuseOverride,
-    /// Prefix-LLM reuse for this request; None: the server's setting.
-    pub llm_reuse: Option<bool>,
-    /// Real-time chunking against the session's committed chunk; None: off. The engine
-    /// fills in the guidance cap and its latency estimate.
-    pub rtc: Option<RtcOptions>,
-}
-
-/// A request's choice of temporal token reuse.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub enum ReuseOverride {
-    /// The server's setting.
-    #[default]
-    Default,
-    /// Recompute every vision token for this chunk.
-    Off,
-    /// Reuse with this fraction of tokens recomputed (the server's other settings).
-    Rho(f32),
-}
-
-impl ReuseOverride {
-    /// A request's reuse choice as every transport reads it: `enabled: false` recomputes
-    /// every token; otherwise a `rho` that is given must be in (0, 1] (0 included: it is
-    /// an error, not "the server's"), and an absent one keeps the server's settings.
-    pub fn parse(enabled: bool, rho: Option<f32>) -> Result<ReuseOverride, EngineError> {
-        match (enabled, rho) {
-            (false, _) => Ok(ReuseOverride::Off),
-            (true, None) => Ok(ReuseOverride::Default),
-            (true, Some(rho)) if rho > 0.0 && rho <= 1.0 => Ok(ReuseOverride::Rho(rho)),
-            (true, Some(rho)) => Err(EngineError::InvalidInput {
-                field: "reuse.rho".into(),
-                message: format!("must be in (0, 1], got {rho}"),
-            }),
-        }
-    }
-
-    /// The reuse settings of one request over the server's `default`.
-    pub fn apply(self, default: Option<ReuseConfig>) -> Result<Option<ReuseConfig>, EngineError> {
-        match self {
-            ReuseOverride::Default => Ok(default),
-            ReuseOverride::Off => Ok(None),
-            ReuseOverride::Rho(rho) => {
-                let cfg = ReuseConfig {
-                    rho,
-                    ..default.unwrap_or_default()
-                };
-                cfg.validate().map_err(|m| EngineError::InvalidInput {
-                    field: "reuse.rho".into(),
-                    message: m,
-                })?;
-                Ok(Some(cfg))
-            }
-        }
-    }
-}
-
-pub struct ActResponse {
-    pub session_id: String,
-    pub output: InferOutput,
-    /// Time between entering the queue and a worker taking the request.
-    pub queue: Duration,
-}
-
-impl ActResponse {
-    /// The request's whole time in the server: the transport's `decode`, the queue, the
-    /// model.
-    pub fn total(&self, decode: Duration) -> Duration {
-        decode + self.queue + self.output.timings.total
-    }
-}
 
 type Job = Box<dyn FnOnce() + Send>;
 

@@ -2,7 +2,9 @@
 //! and sessions on the real `tiny` model.
 
 use super::*;
+use crate::engine::{ReuseOverride, SessionLimits};
 use crate::model::reuse::{ChunkKind, ReuseKey, ReuseMode};
+use crate::model::OwnedObservation;
 use crate::model::{
     LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, ReuseState, StageTimings,
 };

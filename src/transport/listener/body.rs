@@ -13,7 +13,7 @@ use hyper::body::{Body as _, Frame, Incoming, SizeHint};
 use hyper::{header, Response, StatusCode, Version};
 use tokio::time::{Instant, Sleep};
 
-use super::{Conn, ConnLimits};
+use super::conn::{Conn, ConnLimits};
 use crate::transport::grpc_codec::FrameScanner;
 
 /// Why a request body was cut short here.

@@ -1,7 +1,9 @@
 //! Unit tests of RTC's resolution, weights and guided velocity.
 
+use crate::model::error::Result;
 use crate::model::sampling::rtc::*;
-use candle_core::Device;
+use candle_core::{Device, Tensor};
+use std::time::{Duration, Instant};
 
 fn committed(h: usize, prompt: &str) -> Committed {
     Committed {
