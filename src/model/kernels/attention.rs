@@ -10,8 +10,9 @@
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-use crate::model::kernels::elementwise::{softmax_last_dim, softmax_rows};
+use crate::model::kernels::elementwise::softmax_last_dim;
 use crate::model::kernels::linear::{cpu_rows, f32_slice as slice};
+use crate::model::kernels::rows::softmax_rows;
 
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
 const ROWS_PER_TASK: usize = 128;

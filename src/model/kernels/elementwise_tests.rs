@@ -1,4 +1,5 @@
 use crate::model::kernels::elementwise::*;
+use crate::model::kernels::rows::*;
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

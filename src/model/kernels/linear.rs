@@ -7,8 +7,6 @@
 
 use candle_core::{DType, Result, Storage, StorageRef, Tensor};
 
-use crate::model::kernels::elementwise;
-
 /// `[out, in]` PyTorch weight to `[in, out]` contiguous, the layout every layer here uses.
 pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
     w.t()?.contiguous()
@@ -202,7 +200,7 @@ pub fn linear(
 /// `gelu_tanh(x @ w + bias)`.
 pub fn linear_gelu(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
     if let Some((mut v, m, n)) = fused(x, w, Some(bias), None) {
-        elementwise::gelu_in_place(&mut v, n);
+        crate::model::kernels::rows::gelu_in_place(&mut v, n);
         return Tensor::from_vec(v, (m, n), x.device());
     }
     x.to_dtype(w.dtype())?

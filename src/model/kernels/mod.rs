@@ -11,6 +11,7 @@ pub mod isa;
 pub mod linear;
 pub mod path;
 pub mod rope;
+pub mod rows;
 pub(crate) mod simd;
 
 pub use isa::{Isa, IsaChoice};

@@ -1,10 +1,17 @@
 //! Prefix-LLM token reuse and the drift rule, end to end on the seeded `tiny` preset.
 
+use crate::model::config::ModelConfig;
 use crate::model::config::Variant;
 use crate::model::policy::tests::{euler10, frame, moved, obs, tiny, STATE};
 use crate::model::policy::*;
+use crate::model::reuse::ChunkKind;
+use crate::model::reuse::FullReason;
+use crate::model::reuse::ReuseConfig;
+use crate::model::reuse::ReuseState;
 use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
 use crate::model::test_util::{max_rel_diff, tiny_committed_bytes as committed, tiny_key_bytes};
+use candle_core::Device;
+use candle_core::Tensor;
 
 fn llm(rho: f32, mode: ReuseMode) -> Option<ReuseConfig> {
     Some(ReuseConfig {

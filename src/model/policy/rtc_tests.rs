@@ -1,11 +1,20 @@
 //! Real-time chunking end to end on the seeded `tiny` preset (horizon 10, 8 actions).
 
 use crate::model::input::image::ImageView;
+use crate::model::input::preprocess::Observation;
 use crate::model::policy::tests::{frame, moved, obs, tiny, STATE};
 use crate::model::policy::*;
+use crate::model::reuse::ReuseState;
 use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::rtc;
+use crate::model::sampling::rtc::Committed;
 use crate::model::sampling::rtc::RtcOptions;
 use crate::model::sampling::rtc::{ColdReason, Guide, Resolution};
+use crate::model::sampling::sampler::two_step;
+use crate::model::sampling::sampler::Sampler;
+use candle_core::DType;
+use candle_core::Device;
+use candle_core::Tensor;
 
 const H: usize = 10;
 const DIM: usize = 8;

@@ -1,14 +1,28 @@
 //! End-to-end tests of the policy on the seeded `tiny` preset.
 
+use crate::model::config::ModelConfig;
 use crate::model::config::Variant;
 use crate::model::input::image::ImageView;
+use crate::model::input::preprocess::Observation;
 use crate::model::input::tokenizer::pi05_prompt;
+use crate::model::input::tokenizer::PromptTokenizer;
+use crate::model::layers::expert::ActionContext;
 use crate::model::policy::*;
+use crate::model::reuse::ChunkKind;
+use crate::model::reuse::FullReason;
+use crate::model::reuse::ReuseConfig;
 use crate::model::reuse::ReuseMode;
+use crate::model::reuse::ReuseState;
+use crate::model::sampling::sampler::Sampler;
 use crate::model::test_util::max_rel_diff;
 use crate::model::weights::Weights;
 use crate::model::weights::VISION;
+use candle_core::DType;
+use candle_core::Device;
+use candle_core::Tensor;
 use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 pub(super) fn tiny() -> Policy {
     Policy::load("tiny", &LoadOptions::default(), &Device::Cpu).unwrap()

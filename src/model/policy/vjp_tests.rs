@@ -3,17 +3,31 @@
 //! against finite differences, one guided step, whole chunks, and (ignored, a
 //! measurement) the two forms compared.
 
+use crate::model::config::ModelConfig;
 use crate::model::config::Variant;
 use crate::model::input::image::ImageView;
+use crate::model::input::preprocess::Observation;
+use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::kernels::autodiff;
 use crate::model::kernels::autodiff::Traced;
+use crate::model::layers::expert::ActionContext;
 use crate::model::policy::rtc_tests::{counts, opts, prefix_l2};
 use crate::model::policy::tests::{frame, moved, tiny};
 use crate::model::policy::*;
+use crate::model::reuse::ReuseState;
+use crate::model::sampling::rtc;
+use crate::model::sampling::rtc::Committed;
+use crate::model::sampling::rtc::Guide;
+use crate::model::sampling::rtc::Resolution;
 use crate::model::sampling::rtc::{GuidanceMode, RtcOptions};
+use crate::model::sampling::sampler::Sampler;
 use crate::model::test_util::max_rel_diff;
 use crate::model::weights::Weights;
+use candle_core::DType;
+use candle_core::Device;
+use candle_core::Tensor;
 use std::path::PathBuf;
+use std::time::Instant;
 
 fn tiny_pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();

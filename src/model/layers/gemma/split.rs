@@ -15,9 +15,9 @@ use rayon::prelude::*;
 
 use crate::model::error::Result;
 use crate::model::kernels::attention::attend_head;
-use crate::model::kernels::elementwise::gated_gelu_slice;
 use crate::model::kernels::isa::Isa;
 use crate::model::kernels::linear::{cpu_rows, f32_slice, matmul_into};
+use crate::model::kernels::rows::gated_gelu_slice;
 use crate::model::layers::gemma::{GemmaLayer, GemmaStack};
 
 /// Tokens up to which a call takes the split path.

@@ -1,0 +1,259 @@
+//! One Act through the policy: the ViT stage (full or reuse, by the session's state and
+//! the drift rule), the prefix LLM (whole, or only the recomputed image tokens with prefix
+//! reuse), then the sampler over the action expert, with RTC guidance when planned.
+
+use candle_core::{DType, Device, Tensor};
+use std::time::Instant;
+
+use crate::model::error::{ModelError, Result};
+use crate::model::input::preprocess::{Observation, Prepared};
+use crate::model::input::prompt_digest::PromptDigest;
+use crate::model::layers::expert::ActionContext;
+use crate::model::reuse::{
+    select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
+};
+use crate::model::sampling::rtc;
+use crate::model::sampling::rtc::{Committed, Guide, Resolution};
+
+use crate::model::policy::types::{InferOptions, InferOutput, ReuseFacts, StageTimings};
+use crate::model::policy::{Policy, PrefixRun};
+
+fn sync(device: &Device) -> Result<()> {
+    Ok(device.synchronize()?)
+}
+
+impl Policy {
+    /// The ViT stage: a full chunk or a reuse chunk as the session's state (and the
+    /// drift rule) decide. Returns the image tokens, the facts, and on a reuse chunk the
+    /// rows it recomputed.
+    fn encode_images(
+        &self,
+        session: &mut ReuseState,
+        prepared: &Prepared,
+        key: ReuseKey,
+        reuse: Option<&ReuseConfig>,
+    ) -> Result<(Tensor, ReuseFacts, Option<Vec<u32>>)> {
+        let cameras = prepared.cameras.len();
+        let per_camera = self.cfg.vision.tokens_per_image();
+        let total = cameras * per_camera;
+        let facts = |kind, full_reason, recomputed, drift| ReuseFacts {
+            kind,
+            full_reason,
+            tokens_recomputed: recomputed,
+            tokens_total: total,
+            prefix_tokens_recomputed: 0,
+            prefix_tokens_total: 0,
+            drift,
+        };
+        let mut drift = None;
+        let mut plan = session.plan(&key, reuse);
+        if plan == ChunkPlan::Reuse {
+            let r = reuse.expect("a reuse plan implies a reuse config");
+            let mut cache = session.take_cache().expect("a reuse plan implies a cache");
+            let step = self
+                .vit
+                .key_similarities(&prepared.patches, cameras, &cache)
+                .and_then(|(x0, sims)| {
+                    let d = Drift::measure(&sims, per_camera);
+                    drift = Some(d);
+                    if r.drift.is_some_and(|rule| rule.fires(&d)) {
+                        return Ok(None);
+                    }
+                    let rows = select_rows(&sims, per_camera, r.tokens_to_update(per_camera));
+                    let tokens = self
+                        .vit
+                        .forward_reuse(x0, &rows, cameras, r.mode, &mut cache)?;
+                    Ok(Some((tokens, rows)))
+                });
+            match step {
+                Ok(Some((tokens, rows))) => {
+                    session.finish_reuse(cache);
+                    let f = facts(ChunkKind::Reuse, None, rows.len(), drift);
+                    return Ok((tokens, f, Some(rows)));
+                }
+                // The drift rule fired: the stale cache is replaced below.
+                Ok(None) => plan = ChunkPlan::Full(FullReason::Drift),
+                Err(e) => {
+                    // The cache may be half updated: start the session cold next time.
+                    session.clear();
+                    return Err(e);
+                }
+            }
+        }
+        let ChunkPlan::Full(reason) = plan else {
+            unreachable!("reuse plans returned above")
+        };
+        let (tokens, cache) =
+            self.vit
+                .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
+        session.store_full(key, cache);
+        Ok((
+            tokens,
+            facts(ChunkKind::Full, Some(reason), total, drift),
+            None,
+        ))
+    }
+
+    /// The prefix stage, with prefix reuse where the options allow and the session holds
+    /// the last chunk's prefix K/V; keeps this chunk's for the next.
+    fn run_prefix(
+        &self,
+        session: &mut ReuseState,
+        image_tokens: &Tensor,
+        prepared: &Prepared,
+        opts: &InferOptions,
+        rows: Option<&[u32]>,
+        facts: &mut ReuseFacts,
+    ) -> Result<ActionContext> {
+        let llm = opts.reuse.is_some_and(|r| r.llm);
+        let images = image_tokens.dim(0)?;
+        let total = images + prepared.token_ids.len();
+        let cached = session.take_prefix().filter(|c| c.len() == images);
+        let (ctx, kept, recomputed) = match (llm, rows, cached) {
+            (true, Some(rows), Some(mut cache)) => {
+                let run = PrefixRun::Reuse {
+                    rows,
+                    cache: &mut cache,
+                };
+                let (ctx, _) = self.prefix(image_tokens, prepared, run)?;
+                (ctx, Some(cache), rows.len() + prepared.token_ids.len())
+            }
+            _ => {
+                let (ctx, kv) = self.prefix(image_tokens, prepared, PrefixRun::Full)?;
+                let kept = if llm { Some(kv.head(images)?) } else { None };
+                (ctx, kept, total)
+            }
+        };
+        session.store_prefix(kept);
+        facts.prefix_tokens_recomputed = recomputed;
+        facts.prefix_tokens_total = total;
+        Ok(ctx)
+    }
+
+    /// One Act: images through the ViT (reusing the session's reference when it can), the
+    /// prefix LLM, then the sampler over the action expert.
+    pub fn infer(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        opts: &InferOptions,
+    ) -> Result<InferOutput> {
+        // On a rayon worker, every parallel kernel of the Act forks from the thread that
+        // runs it; called from elsewhere, each would be injected into the pool while this
+        // thread sleeps on a latch, two context switches per kernel (hundreds per Act).
+        rayon::scope(|_| self.infer_here(session, obs, opts))
+    }
+
+    fn infer_here(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        opts: &InferOptions,
+    ) -> Result<InferOutput> {
+        // A rayon worker waiting inside another request's tracked forward (RTC's VJP
+        // guidance) may run this Act: it takes the normal kernels all the same.
+        let _untracked = crate::model::kernels::autodiff::untracked();
+        let start = Instant::now();
+        if let Some(r) = &opts.reuse {
+            r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
+        }
+        let prepared = self.prepare(obs)?;
+        let prompt = PromptDigest::of(obs.prompt);
+        let horizon = self.cfg.action_horizon;
+        // Resolved before any stage runs, so a bad RTC request costs no model time.
+        let rtc = match &opts.rtc {
+            Some(r) => Some(rtc::resolve(
+                r,
+                session.committed(),
+                prompt,
+                horizon,
+                Instant::now(),
+            )?),
+            None => None,
+        };
+        let key = ReuseKey {
+            prompt,
+            cameras: prepared.cameras.clone(),
+            sizes: prepared.sizes.clone(),
+            mode: opts
+                .reuse
+                .map(|r| r.mode)
+                .unwrap_or(crate::model::reuse::ReuseMode::Attention),
+        };
+        let chunk_index = session.chunks();
+
+        let t = Instant::now();
+        let (image_tokens, mut facts, rows) =
+            self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
+        sync(&self.device)?;
+        let vit = t.elapsed();
+
+        let t = Instant::now();
+        let ctx = self
+            .run_prefix(
+                session,
+                &image_tokens,
+                &prepared,
+                opts,
+                rows.as_deref(),
+                &mut facts,
+            )
+            .inspect_err(|_| session.clear())?;
+        sync(&self.device)?;
+        let llm = t.elapsed();
+
+        let t = Instant::now();
+        let noise = self.noise(opts.seed)?;
+        let plan = match &rtc {
+            Some(Resolution::Plan(p)) => Some(p),
+            _ => None,
+        };
+        let guide = match (plan, session.committed(), &opts.rtc) {
+            (Some(p), Some(c), Some(r)) if r.guidance => {
+                Some(Guide::new(p, c, r.max_guidance, &self.device)?.with_mode(r.mode))
+            }
+            _ => None,
+        };
+        let actions = self.sample_guided(&ctx, &noise, opts.sampler, guide.as_ref())?;
+        let model_actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let (actions, action_dim) = match &self.io {
+            Some(io) => (
+                io.robot_actions(&model_actions, self.cfg.action_dim),
+                io.action_dim,
+            ),
+            None => (model_actions.clone(), self.cfg.action_dim),
+        };
+        let action = t.elapsed();
+        let rtc_facts = rtc.map(|res| res.facts(guide.is_some(), &actions, session.committed()));
+        // Every chunk is committed, so a session can turn RTC on at any request; one the
+        // engine will refuse as not finite never reaches the robot, so it is not kept.
+        let committed = actions.iter().all(|a| a.is_finite()).then(|| Committed {
+            robot: actions.clone(),
+            robot_dim: action_dim,
+            model: model_actions,
+            model_dim: self.cfg.action_dim,
+            horizon,
+            prompt,
+            sent_at: Instant::now(),
+        });
+        session.commit(committed);
+
+        Ok(InferOutput {
+            actions,
+            horizon: self.cfg.action_horizon,
+            action_dim,
+            timings: StageTimings {
+                vit,
+                llm,
+                action,
+                total: start.elapsed(),
+            },
+            reuse: facts,
+            chunk_index,
+            prompt_tokens: prepared.token_ids.len(),
+            prompt_truncated: prepared.prompt_truncated,
+            image_tokens,
+            rtc: rtc_facts,
+        })
+    }
+}
