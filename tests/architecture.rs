@@ -134,6 +134,20 @@ fn token_paths(ts: TokenStream, out: &mut Vec<Vec<String>>) {
             i += 1;
             continue;
         }
+        // A path in a string: `#[serde(deserialize_with = "crate::a::f")]`.
+        if let TokenTree::Literal(l) = &tokens[i] {
+            let text = l.to_string();
+            let inner = text.trim_matches('"');
+            if text.starts_with('"')
+                && ["crate::", "super::", "self::"]
+                    .iter()
+                    .any(|p| inner.starts_with(p))
+            {
+                out.push(inner.split("::").map(str::to_string).collect());
+            }
+            i += 1;
+            continue;
+        }
         let start = matches!(&tokens[i], TokenTree::Ident(id) if id == "crate" || id == "super" || id == "self");
         if !start {
             i += 1;
@@ -475,7 +489,7 @@ fn no_folder_has_an_import_circle() {
 }
 
 /// The check itself, on a tree written for it: two rooms importing each other are found,
-/// through a `pub use` re-export and a path in an attribute; a front door re-exporting
+/// through a `pub use` re-export, in code, attributes and strings; a front door re-exporting
 /// its rooms is not.
 #[test]
 fn the_check_finds_a_circle_through_reexports_and_attributes() {
@@ -509,19 +523,21 @@ fn the_check_finds_a_circle_through_reexports_and_attributes() {
         "through the re-export, test modules left out"
     );
 
-    // Now `low` names `high` in an attribute: a circle inside `a`, and `b` -> `a` is not
-    // part of it.
-    write(
-        "a/low.rs",
-        "#[doc = \"x\"]\n#[cfg_attr(any(), path = \"x\")]\n#[derive(Default)]\npub struct Low;\n\
-         #[allow(dead_code)]\nfn g() { let _ = std::mem::size_of::<crate::a::High>(); }\n",
-    );
-    let tree = Tree::read(dir.path());
-    let found = folder_circles(&tree);
-    assert_eq!(found.len(), 1, "{found:?}");
-    assert!(found[0].contains("a circle in `a`"), "{}", found[0]);
-    assert!(found[0].contains("a::low -> a::high"), "{}", found[0]);
-    assert!(found[0].contains("a::high -> a::low"), "{}", found[0]);
+    // Now `low` names `high` back: a circle inside `a` (and `b` -> `a` is not part of
+    // it), whether the path is in code, in an attribute's tokens or in a string.
+    for low in [
+        "pub struct Low;\nfn g() -> usize { std::mem::size_of::<crate::a::High>() }\n",
+        "#[arg(value_parser = crate::a::high::parse)]\npub struct Low;\n",
+        "pub struct Low {\n#[serde(deserialize_with = \"crate::a::high::parse\")]\nx: u8,\n}\n",
+    ] {
+        write("a/low.rs", low);
+        let tree = Tree::read(dir.path());
+        let found = folder_circles(&tree);
+        assert_eq!(found.len(), 1, "{low}: {found:?}");
+        assert!(found[0].contains("a circle in `a`"), "{}", found[0]);
+        assert!(found[0].contains("a::low -> a::high"), "{}", found[0]);
+        assert!(found[0].contains("a::high -> a::low"), "{}", found[0]);
+    }
 }
 
 /// Lines before a file's inline test module (`#[cfg(test)] mod tests { … }` at its end).
