@@ -221,8 +221,15 @@ fn bad_model_and_options_fail_with_a_message() {
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        // A CUDA build on a machine with a GPU opens cuda:0; anywhere else it must say why not.
-        if device == "gpu" || !cfg!(feature = "cuda") {
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        // A CUDA build on a machine with a GPU opens cuda:0 and benches on it; anywhere
+        // else the option must fail and say why.
+        if device == "cuda:0" && cfg!(feature = "cuda") && out.status.success() {
+            assert!(
+                stdout.contains("Device cuda"),
+                "--device cuda:0 ran: {stdout}"
+            );
+        } else {
             assert!(!out.status.success(), "--device {device}");
             assert!(stderr.contains(says), "--device {device}: {stderr}");
         }

@@ -47,7 +47,7 @@ def test_the_cuda_image_builds_with_cuda_and_runs_on_its_runtime():
     (devel, build), (runtime_image, runtime) = built[-2:]
     assert devel == f"nvidia/cuda:{args['CUDA_VERSION']}-devel-{args['UBUNTU']}"
     assert runtime_image == f"nvidia/cuda:{args['CUDA_VERSION']}-runtime-{args['UBUNTU']}"
-    assert re.match(r"1[23]\.\d+\.\d+$", args["CUDA_VERSION"]), "the README's GPU section names CUDA 12.x or 13.x"
+    assert re.match(r"1[23]\.\d+\.\d+$", args["CUDA_VERSION"]), "docs/gpu.md names CUDA 12.x or 13.x"
     assert "cargo build --release --features cuda --bin vla-serve" in build
     # No GPU at build time: the kernels' compute capability is given.
     assert re.search(r"ARG CUDA_COMPUTE_CAP=\d+", build) and "CUDA_COMPUTE_CAP=${CUDA_COMPUTE_CAP}" in build

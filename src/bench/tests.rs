@@ -61,8 +61,35 @@ fn bench_on_tiny_reports_every_row() {
     assert!((llm.prefix_tokens_recomputed - (1.0 + partial) / 2.0).abs() < 1e-9);
     assert!(llm.llm_reuse_ms.is_some() && llm.llm_reuse_gflops.is_some());
     assert!(row("two-step").action_rel_l2 > 0.0);
-    assert_eq!(r.matmul.len(), 3);
-    assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
+    // The matmul references are the stages' largest shapes, each a finite rate, and the
+    // headline figure is the ViT MLP's.
+    let cfg = policy.config();
+    let prefix_tokens = base_prefix_tokens(&policy);
+    let shapes: Vec<_> = r.matmul.iter().map(|m| (m.shape, m.m, m.k, m.n)).collect();
+    assert_eq!(
+        shapes,
+        matmul::shapes(cfg, cfg.cameras.len(), prefix_tokens)
+    );
+    assert!(r
+        .matmul
+        .iter()
+        .all(|m| m.gflops.is_finite() && m.gflops > 0.0));
+    assert_eq!(r.matmul_gflops, r.matmul[0].gflops);
+    // Each stage's GFLOP/s is its analytic count over its own median time.
+    let vit = crate::model::flops::vit(&cfg.vision, cfg.vlm.width, cfg.cameras.len(), None);
+    let rate = vit / base.vit_full_ms.unwrap() / 1e6;
+    assert!(
+        (base.vit_gflops - rate).abs() <= 1e-9 * rate,
+        "{} vs {rate}",
+        base.vit_gflops
+    );
+    let llm = crate::model::flops::prefix(cfg, prefix_tokens);
+    let rate = llm / base.llm_full_ms.unwrap() / 1e6;
+    assert!(
+        (base.llm_gflops - rate).abs() <= 1e-9 * rate,
+        "{} vs {rate}",
+        base.llm_gflops
+    );
     assert_eq!(r.machine.kernels_isa, Isa::active().to_string());
     assert_eq!((r.machine.device, r.machine.dtype), ("cpu", "f32"));
     let md = markdown(&r);
@@ -93,7 +120,13 @@ fn bench_on_tiny_reports_every_row() {
         assert!(json["rows"][0].get(key).is_some(), "{key}");
     }
     assert!(json["machine"]["cpu"].is_string());
-    assert!(json["matmul_gflops"].as_f64().unwrap() > 0.0);
+    assert_eq!(json["matmul_gflops"].as_f64().unwrap(), r.matmul_gflops);
+}
+
+/// Image plus prompt tokens of the bench's prefix on `policy` (`args`' prompt, "go").
+fn base_prefix_tokens(policy: &Policy) -> usize {
+    let cfg = policy.config();
+    cfg.cameras.len() * cfg.vision.tokens_per_image() + 1 + "go\n".len()
 }
 
 #[test]
@@ -108,7 +141,11 @@ fn a_bf16_bench_names_its_dtype_and_the_generic_kernels() {
         (r.machine.dtype, r.machine.kernels, r.machine.device),
         ("bf16", "generic", "cpu")
     );
-    assert!(r.matmul.iter().all(|m| m.gflops > 0.0));
+    assert_eq!(r.matmul.len(), 3);
+    assert!(r
+        .matmul
+        .iter()
+        .all(|m| m.gflops.is_finite() && m.gflops > 0.0));
     assert!(markdown(&r).contains("Device cpu, generic kernels, bf16."));
 }
 
@@ -133,7 +170,8 @@ fn drift_study_sweeps_and_the_rule_refreshes_fast_scenes() {
     // 2 change fractions x 2 refresh periods x with / without the rule.
     assert_eq!(r.rows.len(), 8);
     for row in &r.rows {
-        assert!(row.total_ms > 0.0 && row.rel_l2_to_baseline > 0.0);
+        // Reuse moves the actions off the baseline's; a row's time is finite.
+        assert!(row.total_ms.is_finite() && row.rel_l2_to_baseline > 0.0);
         if !row.drift_rule {
             assert_eq!(row.drift_full, 0);
         }

@@ -11,6 +11,19 @@ use crate::model::{
 use candle_core::{Device, Tensor};
 use std::sync::Condvar;
 
+/// Waits for `done`, failing the test if it has not happened within 30 s (a hang here is
+/// a bug to report, not a test to wait on forever).
+async fn until(done: impl Fn() -> bool, what: &str) {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while !done() {
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
 /// A backend that records the prompts it ran and can be held closed.
 #[derive(Default)]
 struct Scripted {
@@ -38,9 +51,7 @@ impl Scripted {
         self.ran.lock().unwrap().clone()
     }
     async fn wait_for_runs(&self, n: usize) {
-        while self.ran.lock().unwrap().len() < n {
-            tokio::time::sleep(Duration::from_millis(2)).await;
-        }
+        until(|| self.ran.lock().unwrap().len() >= n, "the backend to run").await;
     }
 }
 
@@ -243,9 +254,7 @@ async fn the_images_of_waiting_requests_are_bounded_in_bytes() {
     };
     let (a, b) = (big("a"), big("b"));
     backend.wait_for_runs(1).await;
-    while e.stats().inflight < 2 {
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    until(|| e.stats().inflight >= 2, "both requests in flight").await;
     // 78 KiB are held: a third 39 KiB request is refused at once, though the queue has
     // room, and says why; a 15 KiB one still fits.
     let refused = e.act(Some("c"), request_of("c", 13), None).await;

@@ -367,7 +367,8 @@ impl SessionStore {
                 }
             })
             .collect();
-        all.sort_by_key(|s| (s.idle, s.serial));
+        // Most recently used first; on a tie (one clock reading) the later opened.
+        all.sort_by_key(|s| (s.idle, std::cmp::Reverse(s.serial)));
         all.truncate(limit);
         all
     }

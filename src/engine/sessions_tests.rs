@@ -106,7 +106,8 @@ fn the_listing_shows_chunks_bytes_transport_and_connections_most_recent_first() 
     s.record(&a, 300);
     s.note_transport("a", "grpc");
     s.note_transport("unknown", "http");
-    std::thread::sleep(Duration::from_millis(5));
+    // Everything `a` did happened before `b` opens: `b` is the more recent, also when
+    // the clock reads the same for both.
     let b = s.get_or_open("b").unwrap();
     let _hold = s.hold("b").unwrap();
     let list = s.list(10);
@@ -127,7 +128,8 @@ fn the_listing_shows_chunks_bytes_transport_and_connections_most_recent_first() 
         ),
         (2, 300, Some("grpc"), false)
     );
-    assert!(second.age >= Duration::from_millis(5) && second.idle <= second.age);
+    // `a` opened before `b`, so it is at least as old; idle never exceeds age.
+    assert!(second.age >= first.age && second.idle <= second.age);
     assert_eq!(s.list(1).len(), 1);
     // A reopened id is a new session with a new number.
     drop(b);

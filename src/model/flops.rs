@@ -164,8 +164,12 @@ mod tests {
         let att = vit(&cfg.vision, 512, 2, Some((103, ReuseMode::Attention)));
         let only = vit(&cfg.vision, 512, 2, Some((103, ReuseMode::Full)));
         assert!(only < att && att < full);
-        // small: about 18 GFLOP for two cameras.
-        assert!((full / 1e9 - 18.4).abs() < 1.0, "{}", full / 1e9);
+        // small, two cameras: 256 tokens each (224 px, patch 14: 588 features), width 384,
+        // MLP 1536, depth 9, projected to 512. Per layer and camera: q/k/v 2·256·384·1152
+        // + out 2·256·384·384 + attention 4·256·256·384 + MLP 4·256·384·1536
+        // = 1,006,632,960; so 9 · 2 · that + embedding 2·2·256·588·384 (231,211,008) +
+        // projector 2·2·256·384·512 (201,326,592).
+        assert_eq!(full, 18_551_930_880.0, "{}", full / 1e9);
         assert!(prefix(&cfg, 560) > expert_step(&cfg, 561) * 10.0);
         // Prefix reuse at rho 0.4: 2 x 103 image tokens + 48 language tokens of 560.
         let reuse = prefix_rows(&cfg, 254, 560);

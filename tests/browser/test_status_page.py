@@ -5,7 +5,7 @@ given the numbers of a CPU serving a big model (one Act every few seconds, p99 s
 failed requests, anonymous sessions): what it draws and says of them.
 
 Set VLA_STATUS_SCREENSHOTS=DIR to keep the screenshots, taken once half a minute is on
-the charts, and one of the CPU minute (the README's are made so)."""
+the charts, and one of the CPU minute (docs/operations.md shows the ones made so)."""
 
 from __future__ import annotations
 

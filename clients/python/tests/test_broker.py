@@ -23,12 +23,32 @@ def observe_stream():
     return observe
 
 
+class SimClock:
+    """Simulated time: it moves only when the broker sleeps, so the ticks do not depend on
+    how busy the machine is."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.sleeps.append(dt)
+        self.now += dt
+
+
 def run(server, guidance: bool, ticks: int = 45):
+    clock = SimClock()
     with PolicyClient(server.grpc_host, server.grpc_port) as c:
-        with ActionBroker(c, hz=50, replan_every=5, guidance=guidance, session=f"broker-{guidance}") as b:
+        with ActionBroker(c, hz=50, replan_every=5, guidance=guidance, session=f"broker-{guidance}",
+                          clock=clock, sleep=clock.sleep) as b:
             observe = observe_stream()
             actions = [b.action(observe) for _ in range(ticks)]
         c.close_session(b.session)
+    # Paced at 50 Hz on the broker's clock: one tick of 20 ms between actions.
+    assert clock.sleeps == pytest.approx([0.02] * (ticks - 1)), clock.sleeps
     return b, actions
 
 

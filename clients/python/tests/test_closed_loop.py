@@ -1,5 +1,5 @@
 """The shipped demo policy in closed loop on the pick-cube task, served two ways: 10 steps
-without reuse (row a of the README's table) and the paper's configuration (row d:
+without reuse (row a of docs/demo-policy.md's table) and the paper's configuration (row d:
 two-step with the directory's adaptor, ViT token reuse at rho 0.4, a full chunk every 2).
 
 What this checks is the loop a user runs first, end to end: the demo directory loads
@@ -7,7 +7,7 @@ through the LeRobot path with its tokenizer and adaptor, the evaluation maps the
 cameras onto the model's, every episode runs to its end with finite actions that move the
 gripper, every instruction comes up, row d computes reuse chunks while row a does none,
 and both rows pick up the instructed cube at least as often as SUCCESS_FLOOR, a floor set
-well below the rates the README's table measures over 200 episodes (so a broken loader,
+well below the rates docs/demo-policy.md's table measures over 200 episodes (so a broken loader,
 camera mapping, sampler or reuse path fails it, and episode-to-episode luck does not)."""
 
 import json
@@ -19,7 +19,7 @@ from server import Server
 from vla_serve import eval as evaluation
 
 EPISODES = 20
-# Row a measured 96 % and row d 89.5 % over 200 episodes (README, the demo policy); at
+# Row a measured 96 % and row d 89.5 % over 200 episodes (docs/demo-policy.md); at
 # these floors, 20 episodes of a row that succeeds as often as measured fall short with a
 # chance of 1e-5 (a) and 1e-4 (d). The seeds are fixed, so a run only changes with the
 # kernels' rounding (another instruction set), not from one run to the next.

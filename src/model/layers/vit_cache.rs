@@ -5,6 +5,7 @@
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
+/// What a token that is not recomputed inherits from the cache, in every layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ReuseMode {
@@ -37,6 +38,7 @@ impl std::str::FromStr for ReuseMode {
     }
 }
 
+/// One ViT layer's cached rows, all [cameras * tokens, width].
 #[derive(Debug, Clone)]
 pub struct LayerCache {
     pub k: Tensor,
@@ -59,8 +61,6 @@ impl VitCache {
             .sum()
     }
 }
-
-/// How far the scene moved from a session's cache, measured on a planned reuse chunk
 
 /// Cosine similarity of row i of `a` and `b` (both rows × width).
 pub fn row_cosines(a: &[f32], b: &[f32], width: usize) -> Vec<f32> {

@@ -64,6 +64,8 @@ impl DriftRule {
     }
 }
 
+/// How far the scene moved from a session's cache, measured on a planned reuse chunk
+/// from the first-layer key cosines (each the worst camera's).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Drift {
     /// 1 - mean cosine.
@@ -104,6 +106,7 @@ impl Drift {
     }
 }
 
+/// The rows a reuse chunk recomputes: per camera (`per_camera` consecutive cosines each),
 /// the `count` least similar tokens, as indices into all cameras' rows, camera by camera.
 pub fn select_rows(sims: &[f32], per_camera: usize, count: usize) -> Vec<u32> {
     sims.chunks(per_camera.max(1))

@@ -6,6 +6,7 @@ use crate::model::layers::vit_cache::VitCache;
 use crate::model::reuse::config::{FullReason, ReuseConfig, ReuseKey};
 use crate::model::sampling::rtc::Committed;
 
+/// What the next chunk will be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ChunkPlan {
     Full(FullReason),

@@ -13,7 +13,8 @@ mod openpi_body;
 
 use crate::transport::convert::ImageBudget;
 use proptest::prelude::*;
-use proptest::test_runner::{Config, TestCaseError, TestError, TestRunner};
+use proptest::strategy::ValueTree;
+use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestError, TestRng, TestRunner};
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -67,9 +68,16 @@ pub(super) fn run<S: Strategy>(
         max_shrink_time: 20_000,
         ..Config::default()
     };
+    // A fresh seed each run explores new inputs; it is printed, and `VLA_PROPTEST_SEED`
+    // replays a run exactly.
+    let seed: u64 = match std::env::var("VLA_PROPTEST_SEED") {
+        Ok(v) => v.parse().expect("VLA_PROPTEST_SEED is a u64"),
+        Err(_) => rand::random(),
+    };
+    let replay = format!("replay with VLA_PROPTEST_SEED={seed}");
     let tally = RefCell::new(Tally::default());
     let started = std::time::Instant::now();
-    let result = TestRunner::new(config).run(&strategy, |input| {
+    let result = seeded(config, seed).run(&strategy, |input| {
         let outcome = property(input)?;
         let mut t = tally.borrow_mut();
         t.cases += 1;
@@ -92,8 +100,10 @@ pub(super) fn run<S: Strategy>(
     });
     match result {
         Ok(()) => {}
-        Err(TestError::Fail(why, input)) => panic!("{name}: {why}\nminimal input: {input:?}"),
-        Err(TestError::Abort(why)) => panic!("{name}: aborted: {why}"),
+        Err(TestError::Fail(why, input)) => {
+            panic!("{name}: {why}\nminimal input: {input:?}\n{replay}")
+        }
+        Err(TestError::Abort(why)) => panic!("{name}: aborted: {why} ({replay})"),
     }
     let t = tally.into_inner();
     let mut common: Vec<_> = t.fields.iter().collect();
@@ -105,7 +115,7 @@ pub(super) fn run<S: Strategy>(
         .collect();
     eprintln!(
         "{name}: {} cases in {:.1?}: {} accepted, {} refused by the decoder, {} by the model; \
-         {} fields named, most often: {}",
+         {} fields named, most often: {} ({replay})",
         t.cases,
         started.elapsed(),
         t.accepted,
@@ -116,6 +126,26 @@ pub(super) fn run<S: Strategy>(
     );
     assert_eq!(t.cases, cases, "{name}: every case ran once");
     t
+}
+
+/// A runner whose every draw follows from `seed`.
+fn seeded(config: Config, seed: u64) -> TestRunner {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &key))
+}
+
+#[test]
+fn a_seed_replays_the_same_inputs() {
+    let draws = |seed| {
+        let mut r = seeded(Config::default(), seed);
+        let s = proptest::collection::vec(any::<u32>(), 8);
+        (0..4)
+            .map(|_| s.new_tree(&mut r).unwrap().current())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(draws(7), draws(7));
+    assert_ne!(draws(7), draws(8));
 }
 
 /// Whether `field` names one of `paths`, once the decoders' suffixes (`.data`, `.shape`,

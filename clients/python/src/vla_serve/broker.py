@@ -44,7 +44,8 @@ class ActionBroker:
     the index it reached (the new chunk's action i stands for the old one's executed + i).
     A chunk that runs out before the next arrives makes ``action`` wait for it
     (``starved`` counts those). ``guidance=False`` asks the server to measure the jump at
-    each switch without pulling the new chunk toward the old one.
+    each switch without pulling the new chunk toward the old one. ``clock`` and ``sleep``
+    pace the ticks (the monotonic clock by default; a simulator passes its own time).
     """
 
     def __init__(
@@ -55,6 +56,8 @@ class ActionBroker:
         guidance: bool = True,
         session: Optional[str] = None,
         sampler: Optional[str] = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         if not (hz > 0 and np.isfinite(hz)):
             raise ValueError(f"hz must be positive, got {hz}")
@@ -64,6 +67,8 @@ class ActionBroker:
         self.guidance = guidance
         self.session = session or client.session
         self.sampler = sampler
+        self._clock = clock
+        self._sleep = sleep
         #: every chunk taken over, oldest first
         self.switches: list[Switch] = []
         self.starved = 0
@@ -85,9 +90,9 @@ class ActionBroker:
 
     def action(self, observe: Observe) -> np.ndarray:
         """The action for this control tick (it sleeps until the tick)."""
-        now = time.monotonic()
+        now = self._clock()
         if self._next_tick is not None and self._next_tick > now:
-            time.sleep(self._next_tick - now)
+            self._sleep(self._next_tick - now)
         if self._chunk is None:
             self._chunk = self._request(observe(), {"hz": self.hz, "guidance": self.guidance})
             self._index = 0
@@ -110,7 +115,7 @@ class ActionBroker:
         action = chunk.actions[min(self._index, len(chunk.actions) - 1)]
         self._index += 1
         tick = 1.0 / self.hz
-        self._next_tick = max(self._next_tick or 0.0, time.monotonic() - tick) + tick
+        self._next_tick = max(self._next_tick or 0.0, self._clock() - tick) + tick
         return action
 
     def close(self) -> None:

@@ -197,7 +197,8 @@ class PolicyClient:
         float in (0, 1] is this request's rho; ``llm_reuse`` turns prefix-LLM token reuse
         on or off for this request; None keeps the server's settings. ``rtc`` asks for
         real-time chunking: any of ``executed``, ``delay``, ``horizon``, ``hz`` and
-        ``guidance`` (see the README); ``{}`` lets the server estimate them."""
+        ``guidance`` (see docs/inference.md, Real-time chunking); ``{}`` lets the server
+        estimate them."""
         sid = session or self.session
         obs = pb.Observation(
             state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
