@@ -24,7 +24,7 @@ COPY --from=build /usr/local/bin/vla-serve /usr/local/bin/vla-serve
 COPY --from=build /src/models/demo /usr/local/share/vla-serve/models/demo
 USER vla
 # A model directory (config.json, model.safetensors [, tokenizer.json,
-# adapter.safetensors]) goes under /models; set VLA_MODEL to it.
+# adaptor.safetensors]) goes under /models; set VLA_MODEL to it.
 VOLUME ["/models"]
 ENV VLA_MODEL=small \
     VLA_HTTP_ADDR=0.0.0.0:8000 \

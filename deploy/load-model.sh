@@ -6,7 +6,7 @@
 #   deploy/load-model.sh /path/to/model -n robots  # any kubectl options after the path
 #
 # The directory is vla-serve's (config.json, model.safetensors [, tokenizer.json,
-# adapter.safetensors]) or a LeRobot pi0 / pi0.5 policy directory as `save_pretrained`
+# adaptor.safetensors]) or a LeRobot pi0 / pi0.5 policy directory as `save_pretrained`
 # writes it (its config.json and model.safetensors, with PaliGemma's tokenizer.json put
 # beside them). It goes through a short-lived pod that mounts the volume writable
 # (k8s/model/loader.yaml): copied to model.new, then renamed over model/, so a replica

@@ -20,7 +20,7 @@ enum Command {
     Serve(Box<vla_serve::serve::ServeArgs>),
     /// The paper's ablation table (reuse x sampler) on a synthetic frame stream.
     Bench(vla_serve::bench::BenchArgs),
-    /// Fits the two-step adaptor against the 10-step sampler and writes adapter.safetensors.
+    /// Fits the two-step adaptor against the 10-step sampler and writes adaptor.safetensors.
     Calibrate(vla_serve::calibrate::CalibrateArgs),
     /// Writes a preset's model directory (config.json and its seeded model.safetensors,
     /// under pi0's tensor names), e.g. to load the same weights into another runtime.

@@ -4,7 +4,7 @@
 //! from small fixed sets, never a session id. The same calls feed the status page's
 //! rolling window ([`window`]), so `/metrics` and `/v1/stats` count alike.
 
-mod latency;
+mod histogram;
 pub mod window;
 
 use metrics::{counter, gauge, histogram};

@@ -1,6 +1,6 @@
 //! `vla-serve serve`: the long-running server.
 
-use crate::cli::model_args::ModelArgs;
+use crate::cli::model_args::{AdaptorArgs, ModelArgs};
 use crate::cli::values::{non_negative_f32, positive_secs};
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -20,6 +20,8 @@ use crate::transport::{grpc, http, AppState, DecodePool};
 pub struct ServeArgs {
     #[command(flatten)]
     pub model: ModelArgs,
+    #[command(flatten)]
+    pub adaptor: AdaptorArgs,
     /// HTTP API, metrics and the openpi websocket (openpi's port).
     #[arg(long, env = "VLA_HTTP_ADDR", default_value = "0.0.0.0:8000")]
     pub http_addr: SocketAddr,
@@ -36,7 +38,7 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_REUSE_RHO", default_value_t = 0.4)]
     pub reuse_rho: f32,
     /// What a reuse chunk recomputes: `attention` (the paper: attention for the updated
-    /// queries only, the MLP over every token) or `full` (updated tokens alone go through
+    /// queries only, the MLP over every token) or `layer` (updated tokens alone go through
     /// attention and MLP; the others keep their cached layer outputs).
     #[arg(long, env = "VLA_REUSE_MODE", default_value = "attention")]
     pub reuse_mode: ReuseMode,
@@ -74,6 +76,11 @@ pub struct ServeArgs {
     /// session (and is refused as overloaded when every session is busy).
     #[arg(long, env = "VLA_MAX_SESSIONS", default_value_t = 1024)]
     pub max_sessions: usize,
+    /// Acts the model runs at once. Each Act already spreads over every core, so more than
+    /// one pays only where one Act leaves the machine idle part of the time (a GPU, a
+    /// small model on many cores); a session's Acts still run one after another.
+    #[arg(long, env = "VLA_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub workers: u16,
     /// Requests waiting for the model; more are answered 429 at once.
     #[arg(long, env = "VLA_QUEUE_DEPTH", default_value_t = 64)]
     pub queue_depth: usize,
@@ -177,7 +184,7 @@ impl ServeArgs {
         }
         Ok(EngineConfig {
             queue_depth: self.queue_depth,
-            workers: 1,
+            workers: usize::from(self.workers),
             limits: SessionLimits {
                 ttl: Duration::from_secs(self.session_ttl_secs),
                 max_cache_bytes: self.max_cache_bytes,
@@ -238,7 +245,7 @@ impl ServeArgs {
 
     /// Loads the model and starts the engine.
     pub fn engine(&self) -> anyhow::Result<Arc<Engine>> {
-        let policy = self.model.load()?;
+        let policy = self.model.load(&self.adaptor)?;
         tracing::info!(model = %self.model.name, weights = policy.weights_source(), adaptor = policy.adaptor().is_some(), "model loaded");
         Ok(Arc::new(Engine::new(
             Arc::new(policy),

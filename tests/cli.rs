@@ -44,12 +44,12 @@ fn bench_writes_the_ablation_table_and_json() {
     for row in [
         "baseline",
         "reuse-attention",
-        "reuse-full",
+        "reuse-layer",
         "two-step",
         "both-attention",
-        "both-full",
+        "both-layer",
         "both-attention-llm",
-        "both-full-llm",
+        "both-layer-llm",
     ] {
         assert!(
             stdout.contains(&format!("| {row} |")),
@@ -68,9 +68,9 @@ fn bench_writes_the_ablation_table_and_json() {
 }
 
 #[test]
-fn calibrate_writes_an_adapter_that_bench_uses() {
+fn calibrate_writes_an_adaptor_that_bench_uses() {
     let dir = tempfile::tempdir().unwrap();
-    let adapter = dir.path().join("adapter.safetensors");
+    let adaptor = dir.path().join("adaptor.safetensors");
     let out = vla_serve()
         .args([
             "calibrate",
@@ -84,7 +84,7 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
             "20",
             "--out",
         ])
-        .arg(&adapter)
+        .arg(&adaptor)
         .output()
         .unwrap();
     assert!(
@@ -97,9 +97,9 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
         stdout.contains("two-step (fitted)") && stdout.contains("euler-4"),
         "{stdout}"
     );
-    assert!(adapter.exists());
+    assert!(adaptor.exists());
     #[cfg(unix)]
-    assert_eq!(mode(&adapter), created_mode(dir.path()));
+    assert_eq!(mode(&adaptor), created_mode(dir.path()));
 
     let out = vla_serve()
         .args([
@@ -112,9 +112,9 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
             "0",
             "--rows",
             "two-step",
-            "--adapter",
+            "--adaptor",
         ])
-        .arg(&adapter)
+        .arg(&adaptor)
         .output()
         .unwrap();
     assert!(
@@ -128,9 +128,9 @@ fn calibrate_writes_an_adapter_that_bench_uses() {
 }
 
 #[test]
-fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
+fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adaptor() {
     let dir = tempfile::tempdir().unwrap();
-    let adapter = dir.path().join("adapter.safetensors");
+    let adaptor = dir.path().join("adaptor.safetensors");
     let json = dir.path().join("rtc.json");
     let calibrate = |extra: &[&str]| {
         let out = vla_serve()
@@ -162,7 +162,7 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
             serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         (String::from_utf8(out.stdout).unwrap(), table)
     };
-    let (stdout, fitted) = calibrate(&["--out", adapter.to_str().unwrap()]);
+    let (stdout, fitted) = calibrate(&["--out", adaptor.to_str().unwrap()]);
     for text in [
         "| unguided mean rel. L2 |",
         "| guided mean rel. L2 |",
@@ -171,14 +171,14 @@ fn calibrate_rtc_fits_on_guided_samples_and_validates_the_adapter() {
         "| two-step (fit guided, no fade) |",
         "| euler-10 (teacher) |",
         "written: fit ",
-        "adapter (hidden",
+        "adaptor (hidden",
     ] {
         assert!(stdout.contains(text), "{text} missing:\n{stdout}");
     }
-    assert!(adapter.exists());
-    let (stdout, validated) = calibrate(&["--validate", adapter.to_str().unwrap()]);
+    assert!(adaptor.exists());
+    let (stdout, validated) = calibrate(&["--validate", adaptor.to_str().unwrap()]);
     assert!(
-        stdout.contains("| two-step (given adaptor) |") && !stdout.contains("adapter (hidden"),
+        stdout.contains("| two-step (given adaptor) |") && !stdout.contains("adaptor (hidden"),
         "{stdout}"
     );
     // The written fit's rows: fit unguided at 1 and 2, fit guided at 3 and 4.
@@ -416,7 +416,7 @@ fn calibrate_checks_its_arguments_first_and_keeps_a_worse_fit() {
 
     // One training sample: the fit is worse than plain two-step on the held-out one.
     let dir = tempfile::tempdir().unwrap();
-    let adapter = dir.path().join("adapter.safetensors");
+    let adaptor = dir.path().join("adaptor.safetensors");
     let calibrate = |extra: &[&str]| {
         vla_serve()
             .args([
@@ -429,7 +429,7 @@ fn calibrate_checks_its_arguments_first_and_keeps_a_worse_fit() {
                 "1",
             ])
             .arg("--out")
-            .arg(&adapter)
+            .arg(&adaptor)
             .args(extra)
             .output()
             .unwrap()
@@ -441,12 +441,12 @@ fn calibrate_checks_its_arguments_first_and_keeps_a_worse_fit() {
         err.contains("worse than plain two-step") && err.contains("--samples"),
         "{err}"
     );
-    assert!(!adapter.exists());
+    assert!(!adaptor.exists());
     let out = calibrate(&["--force"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(err.contains("worse than plain two-step") && err.contains("written anyway"));
-    assert!(adapter.exists());
+    assert!(adaptor.exists());
 }
 
 #[test]

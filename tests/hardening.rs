@@ -9,7 +9,7 @@ mod common;
 
 use base64::Engine as _;
 use common::openpi::*;
-use common::{agent, post_text, proc_memory, rt, TestServer};
+use common::{agent, post_text, proc_memory, rt, wait_for, TestServer};
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use std::sync::mpsc;
@@ -44,15 +44,6 @@ fn post_in_background(s: &TestServer, id: &str, tx: &mpsc::Sender<(u16, Value)>)
 fn hold_session(s: &TestServer, id: &str) -> tokio::sync::OwnedMutexGuard<impl Sized> {
     let entry = s.engine.sessions().get_or_open(id).unwrap();
     entry.session.clone().try_lock_owned().unwrap()
-}
-
-/// Polls `what` until it holds, for at most 20 s.
-fn wait_for(what: &str, cond: impl Fn() -> bool) {
-    let until = Instant::now() + Duration::from_secs(20);
-    while !cond() {
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(2));
-    }
 }
 
 fn metric(s: &TestServer, series: &str) -> f64 {

@@ -345,3 +345,41 @@ fn metrics_count_requests_of_every_transport() {
     assert_eq!(requests_total(&s, "ws", "invalid"), 1.0);
     assert_eq!(requests_total(&s, "grpc", "invalid"), 0.0);
 }
+
+/// A client that hangs up without the closing handshake, by a FIN or by a reset, is gone:
+/// nothing is answered and nothing counts as a refused frame. (The server tells these
+/// apart from a bad frame by the websocket library's own error type, which must be the
+/// version axum reads frames with: this test is what notices if the two ever diverge.)
+#[test]
+fn a_client_that_hangs_up_is_not_counted_as_a_bad_frame() {
+    let s = start(&[]);
+    rt().block_on(async {
+        for reset in [false, true] {
+            let mut ws = connect(&s, None).await.unwrap();
+            binary(&mut ws).await;
+            infer(&mut ws, &libero(3)).await;
+            let tokio_tungstenite::MaybeTlsStream::Plain(tcp) = ws.into_inner() else {
+                unreachable!("a plain ws:// connection")
+            };
+            if reset {
+                tcp.set_zero_linger().unwrap();
+            }
+            drop(tcp);
+        }
+    });
+    common::wait_for("both connections to close", || {
+        s.engine.stats().store.sessions == 0
+    });
+    assert_eq!(requests_total(&s, "ws", "ok"), 2.0);
+    let text = ureq::get(&format!("{}/metrics", s.base()))
+        .call()
+        .unwrap()
+        .body_mut()
+        .read_to_string()
+        .unwrap();
+    assert!(
+        !text.contains("vla_requests_total{transport=\"ws\",outcome=\"invalid\"} 1")
+            && !text.contains("vla_requests_total{transport=\"ws\",outcome=\"invalid\"} 2"),
+        "a hang-up was counted as a refused frame"
+    );
+}

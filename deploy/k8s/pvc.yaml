@@ -1,5 +1,5 @@
 # The model volume: the model directory (config.json, model.safetensors [, tokenizer.json,
-# adapter.safetensors], or a LeRobot policy directory) at model/ on it, mounted read-only
+# adaptor.safetensors], or a LeRobot policy directory) at model/ on it, mounted read-only
 # at /models by every replica. An empty volume leaves the replicas waiting in their
 # `wait-for-model` init container; deploy/load-model.sh copies a model onto it (through
 # model/loader.yaml), or model/export-job.yaml writes a seeded preset to try the setup.

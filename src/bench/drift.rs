@@ -115,7 +115,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     sampler: Sampler::TwoStep,
                     reuse: Some(ReuseConfig {
                         rho: args.rho,
-                        mode: ReuseMode::Full,
+                        mode: ReuseMode::Layer,
                         refresh_every: refresh,
                         llm: true,
                         drift: with_rule.then_some(rule),

@@ -14,7 +14,7 @@ mod markdown;
 pub mod matmul;
 mod rows;
 
-use crate::cli::model_args::ModelArgs;
+use crate::cli::model_args::{AdaptorArgs, ModelArgs};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -37,6 +37,8 @@ pub use rows::{Row, ROWS};
 pub struct BenchArgs {
     #[command(flatten)]
     pub model: ModelArgs,
+    #[command(flatten)]
+    pub adaptor: AdaptorArgs,
     /// Measured Acts per row (medians are taken over these).
     #[arg(long, env = "VLA_BENCH_ACTS", default_value_t = 20)]
     pub acts: usize,
@@ -44,7 +46,12 @@ pub struct BenchArgs {
     #[arg(long, env = "VLA_BENCH_WARMUP", default_value_t = 3)]
     pub warmup: usize,
     /// Fraction of tokens recomputed on reuse chunks.
-    #[arg(long, env = "VLA_REUSE_RHO", default_value_t = 0.4)]
+    #[arg(
+        long = "reuse-rho",
+        alias = "rho",
+        env = "VLA_REUSE_RHO",
+        default_value_t = 0.4
+    )]
     pub rho: f32,
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
     pub refresh_every: u32,
@@ -60,8 +67,8 @@ pub struct BenchArgs {
     #[arg(long, env = "VLA_SEED", default_value_t = 0)]
     pub seed: u64,
     /// Only these rows (comma separated names; `baseline` always runs). Rows: baseline,
-    /// reuse-attention, reuse-full, two-step, both-attention, both-full,
-    /// both-attention-llm, both-full-llm.
+    /// reuse-attention, reuse-layer, two-step, both-attention, both-layer,
+    /// both-attention-llm, both-layer-llm.
     #[arg(long, env = "VLA_BENCH_ROWS", value_delimiter = ',')]
     pub rows: Vec<String>,
     /// Also write the table as JSON.
@@ -324,7 +331,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         );
     }
     let t = Instant::now();
-    let policy = args.model.load()?;
+    let policy = args.model.load(&args.adaptor)?;
     tracing::info!(
         "loaded `{}` ({}) in {:.1} s",
         args.model.name,

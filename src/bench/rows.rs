@@ -30,17 +30,17 @@ const fn row(name: &'static str, mode: Option<ReuseMode>, steps: usize, llm: boo
     }
 }
 
-use ReuseMode::{Attention, Full};
+use ReuseMode::{Attention, Layer};
 pub const ROWS: [Config; 8] = [
     row("baseline", None, 10, false),
     row("reuse-attention", Some(Attention), 10, false),
-    row("reuse-full", Some(Full), 10, false),
+    row("reuse-layer", Some(Layer), 10, false),
     row("two-step", None, 2, false),
     // The seed paper's configuration.
     row("both-attention", Some(Attention), 2, false),
-    row("both-full", Some(Full), 2, false),
+    row("both-layer", Some(Layer), 2, false),
     row("both-attention-llm", Some(Attention), 2, true),
-    row("both-full-llm", Some(Full), 2, true),
+    row("both-layer-llm", Some(Layer), 2, true),
 ];
 
 #[derive(Debug, Clone, Serialize)]

@@ -6,14 +6,13 @@ fn args(rows: &[&str]) -> BenchArgs {
         model: ModelArgs {
             name: "tiny".into(),
             tokenizer: None,
-            adapter: None,
-            no_adapter: false,
             cpu_isa: Default::default(),
             kernels: crate::model::kernels::kernels(),
             device: Default::default(),
             dtype: crate::model::load::precision::DtypeChoice::F32,
             allow_unnormalized: false,
         },
+        adaptor: Default::default(),
         acts: 4,
         warmup: 1,
         rho: 0.4,
@@ -41,7 +40,7 @@ fn bench_on_tiny_reports_every_row() {
     assert_eq!(base.tokens_recomputed, 1.0);
     assert_eq!(base.prefix_tokens_recomputed, 1.0);
     let row = |n: &str| r.rows.iter().find(|x| x.name == n).unwrap();
-    let reuse = row("reuse-full");
+    let reuse = row("reuse-layer");
     // Alternating full / reuse at rho 0.4: (1 + 26/64) / 2 of the tokens.
     assert!((reuse.tokens_recomputed - (1.0 + 26.0 / 64.0) / 2.0).abs() < 1e-9);
     // Reuse changes the ViT output (the cosine is below 1) but keeps it close (0.997 on
@@ -55,7 +54,7 @@ fn bench_on_tiny_reports_every_row() {
     assert_eq!(reuse.prefix_tokens_recomputed, 1.0);
     assert!(reuse.llm_reuse_ms.is_none());
     // Prefix reuse: every other chunk recomputes 2 x 26 image tokens plus the prompt's.
-    let llm = row("both-full-llm");
+    let llm = row("both-layer-llm");
     let prompt = 1 + "go\n".len();
     let partial = (52 + prompt) as f64 / (128 + prompt) as f64;
     assert!((llm.prefix_tokens_recomputed - (1.0 + partial) / 2.0).abs() < 1e-9);
@@ -97,7 +96,7 @@ fn bench_on_tiny_reports_every_row() {
         md.contains("| both-attention | attention | - | 2 |"),
         "{md}"
     );
-    assert!(md.contains("| both-full-llm | full | on | 2 |"), "{md}");
+    assert!(md.contains("| both-layer-llm | layer | on | 2 |"), "{md}");
     assert!(md.contains("gemm kernel"));
     let json: serde_json::Value = serde_json::to_value(&r).unwrap();
     for key in [
@@ -156,9 +155,9 @@ fn unknown_rows_are_refused_and_a_selection_keeps_the_baseline() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("unknown bench row `both`"), "{err}");
-    let r = run_bench(&policy, &args(&["both-full"])).unwrap();
+    let r = run_bench(&policy, &args(&["both-layer"])).unwrap();
     let names: Vec<&str> = r.rows.iter().map(|x| x.name.as_str()).collect();
-    assert_eq!(names, vec!["baseline", "both-full"]);
+    assert_eq!(names, vec!["baseline", "both-layer"]);
 }
 
 #[test]
@@ -193,18 +192,18 @@ fn drift_study_sweeps_and_the_rule_refreshes_fast_scenes() {
 
 #[test]
 fn the_vit_cosine_is_one_when_reuse_recomputes_every_token() {
-    // At rho 1 in `full` mode a reuse chunk recomputes every token with every other as
+    // At rho 1 in `layer` mode a reuse chunk recomputes every token with every other as
     // context: the same computation as a full chunk, so the cosine must be 1.
     let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
     let r = run_bench(
         &policy,
         &BenchArgs {
             rho: 1.0,
-            ..args(&["baseline", "reuse-full"])
+            ..args(&["baseline", "reuse-layer"])
         },
     )
     .unwrap();
-    let reuse = r.rows.iter().find(|x| x.name == "reuse-full").unwrap();
+    let reuse = r.rows.iter().find(|x| x.name == "reuse-layer").unwrap();
     assert_eq!(reuse.tokens_recomputed, 1.0);
     assert!(
         (reuse.vit_cosine - 1.0).abs() < 1e-5,

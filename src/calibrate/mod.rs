@@ -30,6 +30,7 @@ use std::time::Instant;
 use anyhow::{ensure, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::cli::model_args::ModelArgs;
 use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE;
 use crate::model::{LoadOptions, OwnedObservation, Policy};
@@ -41,14 +42,10 @@ use synthetic::synthetic_observations;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct CalibrateArgs {
-    /// Preset name (tiny, small, pi0, pi05), `demo` or model directory.
-    #[arg(long, env = "VLA_MODEL", default_value = "small")]
-    pub model: String,
-    /// tokenizer.json overriding the model directory's.
-    #[arg(long, env = "VLA_TOKENIZER")]
-    pub tokenizer: Option<PathBuf>,
-    /// Adapter file to write [default: <model dir>/adapter.safetensors for a model directory,
-    /// else ./adapter.safetensors].
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Adaptor file to write [default: <model dir>/adaptor.safetensors for a model directory,
+    /// else ./adaptor.safetensors].
     #[arg(long, env = "VLA_CALIBRATE_OUT")]
     pub out: Option<PathBuf>,
     /// Calibration samples in all (train + held out).
@@ -93,7 +90,7 @@ pub struct CalibrateArgs {
     /// The guidance weight cap β of `--rtc` (serve's `--rtc-max-guidance`).
     #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = DEFAULT_MAX_GUIDANCE, value_parser = crate::cli::values::non_negative_f32)]
     pub rtc_max_guidance: f32,
-    /// Score this adapter file instead of fitting one (nothing is written): the same held-out
+    /// Score this adaptor file instead of fitting one (nothing is written): the same held-out
     /// samples as a fit with the same --samples, --holdout and --seed.
     #[arg(long, env = "VLA_CALIBRATE_VALIDATE")]
     pub validate: Option<PathBuf>,
@@ -212,9 +209,9 @@ pub fn validate(
 
 pub fn default_out(model: &str) -> PathBuf {
     if Path::new(model).is_dir() {
-        Path::new(model).join("adapter.safetensors")
+        Path::new(model).join("adaptor.safetensors")
     } else {
-        PathBuf::from("adapter.safetensors")
+        PathBuf::from("adaptor.safetensors")
     }
 }
 
@@ -243,18 +240,15 @@ fn check_args(args: &CalibrateArgs) -> anyhow::Result<()> {
 pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let start = Instant::now();
     check_args(&args)?;
-    let device = crate::model::policy::default_device()?;
-    let load = LoadOptions {
-        adapter: None,
-        tokenizer: args.tokenizer.clone(),
-        no_adapter: true,
-        // The adaptor is fitted in the model's own units and drives no robot: a policy
-        // without its normaliser statistics calibrates as it is (the loader still warns).
+    // The adaptor is fitted here, so none is loaded; it is fitted in the model's own units
+    // and drives no robot: a policy without its normaliser statistics calibrates as it is
+    // (the loader still warns).
+    let policy = args.model.load_with(LoadOptions {
+        no_adaptor: true,
         allow_unnormalized: true,
         ..Default::default()
-    };
-    let policy = Policy::load(&args.model, &load, &device)
-        .with_context(|| format!("loading model `{}`", args.model))?;
+    })?;
+    let device = policy.device().clone();
     let cfg = policy.config();
     let observations = match &args.observations {
         Some(path) => load_recorded(path, cfg, args.samples, &args.prompt)?,
@@ -285,7 +279,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let given = match &args.validate {
         Some(path) => Some(
             Adaptor::load(path, cfg.action_horizon, cfg.action_dim, &device)
-                .with_context(|| format!("loading the adapter to validate, {}", path.display()))?,
+                .with_context(|| format!("loading the adaptor to validate, {}", path.display()))?,
         ),
         None => None,
     };
@@ -362,10 +356,13 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         _ => {}
     }
     if let Some(adaptor) = &adaptor {
-        let out = args.out.clone().unwrap_or_else(|| default_out(&args.model));
+        let out = args
+            .out
+            .clone()
+            .unwrap_or_else(|| default_out(&args.model.name));
         save_adaptor(adaptor, &out)?;
         println!(
-            "adapter (hidden {}) written to {}",
+            "adaptor (hidden {}) written to {}",
             adaptor.hidden(),
             out.display()
         );
@@ -408,9 +405,9 @@ mod tests {
     }
 
     #[test]
-    fn cli_run_writes_a_loadable_adapter_and_json_table() {
+    fn cli_run_writes_a_loadable_adaptor_and_json_table() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("nested/adapter.safetensors");
+        let out = dir.path().join("nested/adaptor.safetensors");
         let json = dir.path().join("table.json");
         let mut args = tiny_args(24, 8, 30, 16, &[]);
         args.out = Some(out.clone());
@@ -431,7 +428,7 @@ mod tests {
     #[test]
     fn cli_rtc_run_writes_the_better_fit_and_validate_scores_it_without_writing() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("adapter.safetensors");
+        let out = dir.path().join("adaptor.safetensors");
         let json = dir.path().join("table.json");
         let mut args = tiny_args(12, 4, 20, 8, &["--rtc"]);
         assert_eq!(args.rtc_max_guidance, DEFAULT_MAX_GUIDANCE);
@@ -482,7 +479,7 @@ mod tests {
     #[test]
     fn a_fit_worse_than_plain_two_step_is_not_written_unless_forced() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("adapter.safetensors");
+        let out = dir.path().join("adaptor.safetensors");
         let json = dir.path().join("table.json");
         // One training sample, the default fit: it learns that sample and is worse than
         // plain two-step on the held-out one (measured 0.2703 against 0.2206).
@@ -529,7 +526,7 @@ mod tests {
     fn sample_counts_and_files_are_checked_before_the_model_loads() {
         // A model that does not exist would fail to load: the arguments fail first.
         let mut args = tiny_args(2, 2, 1, 8, &[]);
-        args.model = "/no/such/model".into();
+        args.model.name = "/no/such/model".into();
         let err = format!("{:#}", run(args.clone()).unwrap_err());
         assert!(
             err.contains("--holdout") && !err.contains("loading"),
@@ -538,7 +535,7 @@ mod tests {
         args.holdout = 0;
         assert!(format!("{:#}", run(args.clone()).unwrap_err()).contains("--holdout"));
         args.holdout = 1;
-        args.validate = Some("/no/such/adapter.safetensors".into());
+        args.validate = Some("/no/such/adaptor.safetensors".into());
         let err = format!("{:#}", run(args.clone()).unwrap_err());
         assert!(
             err.contains("--validate") && err.contains("no such file"),

@@ -1,4 +1,5 @@
-//! The command-line options that pick a model, shared by `serve` and `bench`.
+//! The command-line options that pick a model and where it runs, shared by `serve`,
+//! `bench` and `calibrate`; and the fitted adaptor's, which `serve` and `bench` take.
 
 use anyhow::Context;
 use std::path::PathBuf;
@@ -22,13 +23,6 @@ pub struct ModelArgs {
     /// tokenizer.json to use instead of the model directory's.
     #[arg(long, env = "VLA_TOKENIZER")]
     pub tokenizer: Option<PathBuf>,
-    /// Fitted two-step adaptor (adapter.safetensors); plain two-step Euler without one.
-    #[arg(long, env = "VLA_ADAPTER", conflicts_with = "no_adapter")]
-    pub adapter: Option<PathBuf>,
-    /// Ignore the model directory's adapter.safetensors: plain two-step Euler (to compare
-    /// the two on one model).
-    #[arg(long, env = "VLA_NO_ADAPTER")]
-    pub no_adapter: bool,
     /// Instruction set of the CPU's element-wise kernels: `auto` (the best the CPU has),
     /// or a ceiling: `avx512`, `avx2`, `scalar` (to compare them on one machine; gemm's
     /// matmuls always take the CPU's best).
@@ -54,18 +48,45 @@ pub struct ModelArgs {
     pub allow_unnormalized: bool,
 }
 
+/// Which fitted two-step adaptor a served model uses.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct AdaptorArgs {
+    /// Fitted two-step adaptor (adaptor.safetensors); plain two-step Euler without one.
+    #[arg(
+        long,
+        alias = "adapter",
+        env = "VLA_ADAPTOR",
+        conflicts_with = "no_adaptor"
+    )]
+    pub adaptor: Option<PathBuf>,
+    /// Ignore the model directory's adaptor.safetensors: plain two-step Euler (to compare
+    /// the two on one model).
+    #[arg(long, alias = "no-adapter", env = "VLA_NO_ADAPTOR")]
+    pub no_adaptor: bool,
+}
+
 impl ModelArgs {
-    /// Loads the model on the `--device` in the `--dtype`.
-    pub fn load(&self) -> anyhow::Result<Policy> {
+    /// Loads the model on the `--device` in the `--dtype`, with the adaptor `adaptor`
+    /// says (none given: the model directory's own).
+    pub fn load(&self, adaptor: &AdaptorArgs) -> anyhow::Result<Policy> {
+        self.load_with(LoadOptions {
+            adaptor: adaptor.adaptor.clone(),
+            no_adaptor: adaptor.no_adaptor,
+            ..Default::default()
+        })
+    }
+
+    /// Loads the model as `load` does, `opts` deciding the adaptor and whether missing
+    /// normaliser statistics are allowed (either way when `--allow-unnormalized`).
+    pub fn load_with(&self, opts: LoadOptions) -> anyhow::Result<Policy> {
         crate::model::kernels::isa::set_limit(self.cpu_isa);
         crate::model::kernels::set_kernels(self.kernels);
         let device = self.device.open()?;
         let opts = LoadOptions {
-            adapter: self.adapter.clone(),
             tokenizer: self.tokenizer.clone(),
-            no_adapter: self.no_adapter,
             dtype: Some(self.dtype.resolve(&device)),
-            allow_unnormalized: self.allow_unnormalized,
+            allow_unnormalized: self.allow_unnormalized || opts.allow_unnormalized,
+            ..opts
         };
         Policy::load(&self.name, &opts, &device).with_context(|| format!("loading `{}`", self.name))
     }

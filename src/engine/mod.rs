@@ -4,9 +4,9 @@
 mod backend;
 mod config;
 mod error;
-pub mod latency;
 mod request;
 mod runner;
+pub mod session_latency;
 mod sessions;
 
 pub use backend::Backend;

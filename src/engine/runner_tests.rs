@@ -181,6 +181,38 @@ async fn requests_of_one_session_run_in_arrival_order() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_run_two_sessions_at_once_and_one_session_in_order() {
+    let backend = Scripted::closed();
+    let e = Arc::new(
+        Engine::new(
+            backend.clone(),
+            EngineConfig {
+                queue_depth: 8,
+                workers: 2,
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap(),
+    );
+    let act = |s: &'static str, p: &'static str| {
+        let e = e.clone();
+        tokio::spawn(async move { e.act(Some(s), request(p), None).await })
+    };
+    let a1 = act("a", "a1");
+    backend.wait_for_runs(1).await;
+    let (a2, b1) = (act("a", "a2"), act("b", "b1"));
+    // With the model held closed, the second worker takes `b`; `a2` waits on its session.
+    backend.wait_for_runs(2).await;
+    until(|| e.stats().inflight == 3, "all three admitted").await;
+    assert_eq!(backend.ran(), vec!["a1", "b1"]);
+    backend.release();
+    for h in [a1, a2, b1] {
+        h.await.unwrap().unwrap();
+    }
+    assert_eq!(backend.ran(), vec!["a1", "b1", "a2"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_is_refused_at_once() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 1);

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::error::EngineError;
-use super::latency::SessionLatency;
+use super::session_latency::SessionLatency;
 use crate::model::ReuseState;
 
 /// Longest session id a client may choose.

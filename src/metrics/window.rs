@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use super::latency::Latency;
+use super::histogram::Latency;
 use super::{Transport, OUTCOMES};
 
 /// Seconds the window covers.

@@ -94,7 +94,10 @@ pub struct ModelConfig {
     pub init_seed: u64,
 }
 
-pub const PRESETS: [&str; 4] = ["tiny", "small", "pi0", "pi05"];
+/// The seeded presets: random weights at fixed dimensions, for speed and numerical checks
+/// (their actions mean nothing). `pi0-random` / `pi05-random` have the real pi0 / pi0.5
+/// dimensions (3.3 B parameters).
+pub const PRESETS: [&str; 4] = ["tiny", "small", "pi0-random", "pi05-random"];
 
 fn gemma(
     width: usize,
@@ -179,8 +182,8 @@ impl ModelConfig {
                 cameras: cameras(&["base_0_rgb", "left_wrist_0_rgb"]),
                 init_seed: default_seed(),
             },
-            "pi0" | "pi05" => {
-                let pi05 = name == "pi05";
+            "pi0-random" | "pi05-random" => {
+                let pi05 = name == "pi05-random";
                 ModelConfig {
                     name: name.into(),
                     variant: if pi05 { Variant::Pi05 } else { Variant::Pi0 },

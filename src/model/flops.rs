@@ -20,7 +20,7 @@ pub fn vit(
     let (u, mlp_rows) = match updated_per_image {
         None => (n, n),
         Some((u, ReuseMode::Attention)) => (u as f64, n),
-        Some((u, ReuseMode::Full)) => (u as f64, u as f64),
+        Some((u, ReuseMode::Layer)) => (u as f64, u as f64),
     };
     let select = if updated_per_image.is_some() {
         2.0 * c * n * w * w
@@ -162,7 +162,7 @@ mod tests {
         let cfg = ModelConfig::preset("small").unwrap();
         let full = vit(&cfg.vision, 512, 2, None);
         let att = vit(&cfg.vision, 512, 2, Some((103, ReuseMode::Attention)));
-        let only = vit(&cfg.vision, 512, 2, Some((103, ReuseMode::Full)));
+        let only = vit(&cfg.vision, 512, 2, Some((103, ReuseMode::Layer)));
         assert!(only < att && att < full);
         // small, two cameras: 256 tokens each (224 px, patch 14: 588 features), width 384,
         // MLP 1536, depth 9, projected to 512. Per layer and camera: q/k/v 2·256·384·1152

@@ -158,3 +158,15 @@ impl TestServer {
         }
     }
 }
+
+/// Polls `what` until it holds, for at most 20 s.
+pub fn wait_for(what: &str, cond: impl Fn() -> bool) {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while !cond() {
+        assert!(
+            std::time::Instant::now() < until,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}

@@ -54,8 +54,8 @@ pub fn configurations() -> [(Sampler, Option<ReuseConfig>); 4] {
     let euler = Sampler::Euler { steps: 10 };
     [
         (euler, reuse(ReuseMode::Attention, false)),
-        (euler, reuse(ReuseMode::Full, true)),
-        (Sampler::TwoStep, reuse(ReuseMode::Full, false)),
+        (euler, reuse(ReuseMode::Layer, true)),
+        (Sampler::TwoStep, reuse(ReuseMode::Layer, false)),
         (Sampler::TwoStep, reuse(ReuseMode::Attention, true)),
     ]
 }

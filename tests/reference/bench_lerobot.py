@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Side-by-side speed: LeRobot's PyTorch pi0 against `vla-serve bench`, in one run, on
-the `small` preset's dimensions (CPU, f32, 2 threads each), or with `--preset pi0` at
+the `small` preset's dimensions (CPU, f32, 2 threads each), or with `--preset pi0-random` at
 the real pi0's, and with `--device cuda` on a GPU, where a CUDA build of vla-serve runs
 too (`cargo build --release --features cuda`) and both sides default to bf16 (`--dtype`).
 
@@ -9,9 +9,9 @@ Setup (Python >= 3.12; PyPI's torch wheel, CPU is used):
     python3.12 -m venv .venv-lerobot
     .venv-lerobot/bin/pip install "lerobot[pi]==0.6.1"
     cargo build --release
-    target/release/vla-serve calibrate --model small --out adapter.safetensors   # optional
+    target/release/vla-serve calibrate --model small --out adaptor.safetensors   # optional
     .venv-lerobot/bin/python tests/reference/bench_lerobot.py --vla-serve target/release/vla-serve \
-        [--adapter adapter.safetensors] [--rounds 3]
+        [--adaptor adaptor.safetensors] [--rounds 3]
 
 LeRobot builds pi0 at the real pi0 sizes only, so for `small` this script shrinks it
 (src/model/config.rs) by replacing `get_gemma_config` and the SigLIP and vocabulary sizes
@@ -156,8 +156,8 @@ def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, floa
         cmd = [args.vla_serve, "bench", "--model", args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
                "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows,
                "--dtype", VLA_DTYPE[args.dtype], "--device", "cuda" if args.device == "cuda" else "cpu"]
-        if args.adapter:
-            cmd += ["--adapter", args.adapter]
+        if args.adaptor:
+            cmd += ["--adaptor", args.adaptor]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         rss = 0.0
         while proc.poll() is None:
@@ -174,13 +174,13 @@ VLA_DTYPE = {"float32": "f32", "bfloat16": "bf16"}
 VLA_ROWS = [
     ("vla-serve, 10 steps, no reuse", "baseline", 2, 0.4),
     ("vla-serve, 2-step + ViT reuse (attention; the paper's)", "both-attention", 2, 0.4),
-    ("vla-serve, 2-step + ViT reuse (full)", "both-full", 2, 0.4),
+    ("vla-serve, 2-step + ViT reuse (layer)", "both-layer", 2, 0.4),
     ("vla-serve, 2-step + ViT + prefix reuse (attention)", "both-attention-llm", 2, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (full)", "both-full-llm", 2, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (layer)", "both-layer-llm", 2, 0.4),
     ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4", "both-attention-llm", 4, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4", "both-full-llm", 4, 0.4),
+    ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4", "both-layer-llm", 4, 0.4),
     ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4, rho 0.3", "both-attention-llm", 4, 0.3),
-    ("vla-serve, 2-step + ViT + prefix reuse (full), refresh 4, rho 0.3", "both-full-llm", 4, 0.3),
+    ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.3", "both-layer-llm", 4, 0.3),
 ]
 
 
@@ -191,14 +191,14 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--rounds", type=int, default=3,
                    help="interleaved rounds of LeRobot then vla-serve; ratios are taken within a round")
-    p.add_argument("--adapter", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
+    p.add_argument("--adaptor", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
     p.add_argument("--json", default=None)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                    help="where LeRobot runs (vla-serve takes the GPU when its binary is a CUDA build)")
     p.add_argument("--dtype", default=None, choices=list(VLA_DTYPE),
                    help="both sides' weights and matmuls (LeRobot's PI0Config.dtype); default float32 on the CPU, bfloat16 on a GPU")
-    p.add_argument("--preset", default="small", choices=["small", "pi0"],
-                   help="small: LeRobot shrunk to vla-serve's small preset; pi0: the real pi0's dimensions (seeded weights)")
+    p.add_argument("--preset", default="small", choices=["small", "pi0-random"],
+                   help="small: LeRobot shrunk to vla-serve's small preset; pi0-random: the real pi0's dimensions (seeded weights)")
     args = p.parse_args()
     if args.dtype is None:
         args.dtype = "bfloat16" if args.device == "cuda" else "float32"
@@ -211,7 +211,7 @@ def main() -> None:
     if args.preset == "small":
         shrink_lerobot()
     else:
-        # LeRobot's own pi0 sizes, which vla-serve's `pi0` preset shares.
+        # LeRobot's own pi0 sizes, which vla-serve's `pi0-random` preset shares.
         vision = dict(hidden_size=1152, num_hidden_layers=27, intermediate_size=4304, num_attention_heads=16, patch_size=14)
         vlm, expert = modeling_pi0.get_gemma_config("gemma_2b"), modeling_pi0.get_gemma_config("gemma_300m")
         vocab = 257152

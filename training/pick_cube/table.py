@@ -44,8 +44,8 @@ from vla_serve import eval as evaluation  # noqa: E402
 
 TWO_STEP_REUSE = ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"]
 ROWS = {
-    "a": ("10 steps, no reuse", ["--sampler", "euler-10", "--no-reuse", "--no-adapter"], []),
-    "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adapter"], []),
+    "a": ("10 steps, no reuse", ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"], []),
+    "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adaptor"], []),
     "c": ("2-step + adaptor", ["--sampler", "two-step", "--no-reuse"], []),
     "d": ("c + ViT reuse rho 0.4, refresh 2", TWO_STEP_REUSE, []),
     "e2": ("d at rho 0.2", ["--sampler", "two-step", "--reuse-rho", "0.2", "--refresh-every", "2"], []),
@@ -110,9 +110,9 @@ def main() -> None:
             server.stop()
         results[row] = {"label": label, "flags": flags + eval_flags, **json.loads(out.read_text())["summary"]}
         out.unlink()
-        wants_adaptor = "--no-adapter" not in flags and "euler-10" not in flags
+        wants_adaptor = "--no-adaptor" not in flags and "euler-10" not in flags
         if wants_adaptor and not results[row]["server"]["adaptor_fitted"]:
-            sys.exit(f"row {row} needs the model directory's adapter.safetensors (vla-serve calibrate)")
+            sys.exit(f"row {row} needs the model directory's adaptor.safetensors (vla-serve calibrate)")
         print(f"-- row {row} ({label}) done\n", flush=True)
 
     a = results.get("a")

@@ -26,7 +26,7 @@ EPISODES = 20
 SUCCESS_FLOOR = {"a": 0.7, "d": 0.6}
 
 ROWS = {
-    "a": ["--sampler", "euler-10", "--no-reuse", "--no-adapter"],
+    "a": ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"],
     "d": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"],
 }
 

@@ -129,52 +129,64 @@ impl Simd for Avx2 {
     type V = __m256;
     #[inline(always)]
     fn splat(self, x: f32) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_set1_ps(x) }
     }
     #[inline(always)]
     fn load(self, s: &[f32]) -> __m256 {
         let s = &s[..8];
+        // SAFETY: `self` proves AVX2 and FMA (see the impl); `s` was cut to 8 values.
         unsafe { _mm256_loadu_ps(s.as_ptr()) }
     }
     #[inline(always)]
     fn store(self, s: &mut [f32], v: __m256) {
         let s = &mut s[..8];
+        // SAFETY: `self` proves AVX2 and FMA (see the impl); `s` was cut to 8 values.
         unsafe { _mm256_storeu_ps(s.as_mut_ptr(), v) }
     }
     #[inline(always)]
     fn add(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_add_ps(a, b) }
     }
     #[inline(always)]
     fn sub(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_sub_ps(a, b) }
     }
     #[inline(always)]
     fn mul(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_mul_ps(a, b) }
     }
     #[inline(always)]
     fn div(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_div_ps(a, b) }
     }
     #[inline(always)]
     fn max(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_max_ps(a, b) }
     }
     #[inline(always)]
     fn min(self, a: __m256, b: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_min_ps(a, b) }
     }
     #[inline(always)]
     fn mul_add(self, a: __m256, b: __m256, c: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_fmadd_ps(a, b, c) }
     }
     #[inline(always)]
     fn floor(self, a: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe { _mm256_floor_ps(a) }
     }
     #[inline(always)]
     fn pow2i(self, n: __m256) -> __m256 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe {
             let i = _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127));
             _mm256_castsi256_ps(_mm256_slli_epi32::<23>(i))
@@ -182,6 +194,7 @@ impl Simd for Avx2 {
     }
     #[inline(always)]
     fn reduce_add(self, a: __m256) -> f32 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe {
             let s = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
             let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
@@ -191,6 +204,7 @@ impl Simd for Avx2 {
     }
     #[inline(always)]
     fn reduce_max(self, a: __m256) -> f32 {
+        // SAFETY: `self` proves the CPU has AVX2 and FMA (see the impl).
         unsafe {
             let s = _mm_max_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
             let s = _mm_max_ps(s, _mm_movehl_ps(s, s));
@@ -225,53 +239,65 @@ impl Simd for Avx512 {
     type V = __m512;
     #[inline(always)]
     fn splat(self, x: f32) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_set1_ps(x) }
     }
     #[inline(always)]
     fn load(self, s: &[f32]) -> __m512 {
         let s = &s[..16];
+        // SAFETY: `self` proves AVX-512F (see the impl); `s` was cut to 16 values.
         unsafe { _mm512_loadu_ps(s.as_ptr()) }
     }
     #[inline(always)]
     fn store(self, s: &mut [f32], v: __m512) {
         let s = &mut s[..16];
+        // SAFETY: `self` proves AVX-512F (see the impl); `s` was cut to 16 values.
         unsafe { _mm512_storeu_ps(s.as_mut_ptr(), v) }
     }
     #[inline(always)]
     fn add(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_add_ps(a, b) }
     }
     #[inline(always)]
     fn sub(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_sub_ps(a, b) }
     }
     #[inline(always)]
     fn mul(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_mul_ps(a, b) }
     }
     #[inline(always)]
     fn div(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_div_ps(a, b) }
     }
     #[inline(always)]
     fn max(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_max_ps(a, b) }
     }
     #[inline(always)]
     fn min(self, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_min_ps(a, b) }
     }
     #[inline(always)]
     fn mul_add(self, a: __m512, b: __m512, c: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_fmadd_ps(a, b, c) }
     }
     #[inline(always)]
     fn floor(self, a: __m512) -> __m512 {
         // Round toward negative infinity, exceptions suppressed.
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(a) }
     }
     #[inline(always)]
     fn pow2i(self, n: __m512) -> __m512 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe {
             let i = _mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127));
             _mm512_castsi512_ps(_mm512_slli_epi32::<23>(i))
@@ -279,10 +305,12 @@ impl Simd for Avx512 {
     }
     #[inline(always)]
     fn reduce_add(self, a: __m512) -> f32 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_reduce_add_ps(a) }
     }
     #[inline(always)]
     fn reduce_max(self, a: __m512) -> f32 {
+        // SAFETY: `self` proves the CPU has AVX-512F (see the impl).
         unsafe { _mm512_reduce_max_ps(a) }
     }
 }

@@ -233,7 +233,7 @@ impl Vit {
             if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
                 let inherited = match m {
                     ReuseMode::Attention => o.attn.expect("kept in attention mode"),
-                    ReuseMode::Full => o.out.clone(),
+                    ReuseMode::Layer => o.out.clone(),
                 };
                 c.layers.push(LayerCache {
                     k: o.k.contiguous()?,
@@ -306,15 +306,15 @@ impl Vit {
             ));
         }
         let index = Tensor::new(rows, x0.device())?;
-        // attention mode carries every token's hidden state; full mode only the updated rows.
+        // attention mode carries every token's hidden state; layer mode only the updated rows.
         let mut x = match mode {
             ReuseMode::Attention => x0,
-            ReuseMode::Full => x0.index_select(&index, 0)?,
+            ReuseMode::Layer => x0.index_select(&index, 0)?,
         };
         for (layer, lc) in self.layers.iter().zip(cache.layers.iter_mut()) {
             let xu = match mode {
                 ReuseMode::Attention => x.index_select(&index, 0)?,
-                ReuseMode::Full => x.clone(),
+                ReuseMode::Layer => x.clone(),
             };
             let qkv = dense::linear(
                 &self.layer_norm(&xu, &layer.ln1)?,
@@ -332,7 +332,7 @@ impl Vit {
                     lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &attn_u)?;
                     self.mlp(layer, &(&x + &lc.inherited)?)?
                 }
-                ReuseMode::Full => {
+                ReuseMode::Layer => {
                     let (h, _) = self.attention_out(layer, &attended, &xu, false)?;
                     let out_u = self.mlp(layer, &h)?;
                     lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &out_u)?;
@@ -342,7 +342,7 @@ impl Vit {
         }
         let last = match mode {
             ReuseMode::Attention => x,
-            ReuseMode::Full => cache.layers.last().expect("depth > 0").inherited.clone(),
+            ReuseMode::Layer => cache.layers.last().expect("depth > 0").inherited.clone(),
         };
         self.head(&last)
     }

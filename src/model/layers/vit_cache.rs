@@ -11,16 +11,17 @@ use serde::{Deserialize, Serialize};
 pub enum ReuseMode {
     /// The paper: attention for the updated queries only, the MLP over all tokens.
     Attention,
-    /// Updated tokens alone go through attention and MLP; the others inherit the cached
-    /// layer output.
-    Full,
+    /// Updated tokens alone go through attention and MLP; the others inherit their
+    /// cached layer output. Called `full` before; that name is still accepted.
+    #[serde(alias = "full")]
+    Layer,
 }
 
 impl ReuseMode {
     pub fn as_str(self) -> &'static str {
         match self {
             ReuseMode::Attention => "attention",
-            ReuseMode::Full => "full",
+            ReuseMode::Layer => "layer",
         }
     }
 }
@@ -30,9 +31,9 @@ impl std::str::FromStr for ReuseMode {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "attention" => Ok(ReuseMode::Attention),
-            "full" => Ok(ReuseMode::Full),
+            "layer" | "full" => Ok(ReuseMode::Layer),
             _ => Err(format!(
-                "unknown reuse mode `{s}` (expected `attention` or `full`)"
+                "unknown reuse mode `{s}` (expected `attention` or `layer`)"
             )),
         }
     }
@@ -43,7 +44,7 @@ impl std::str::FromStr for ReuseMode {
 pub struct LayerCache {
     pub k: Tensor,
     pub v: Tensor,
-    /// The attention output (`attention` mode) or the layer output (`full` mode).
+    /// The attention output (`attention` mode) or the layer output (`layer` mode).
     pub inherited: Tensor,
 }
 
@@ -87,4 +88,22 @@ pub fn row_cosines_on_device(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<
     let dot = (a * b)?.sum(1)?;
     let norms = (a.sqr()?.sum(1)?.sqrt()? * b.sqr()?.sum(1)?.sqrt()?)?;
     dot.div(&norms.clamp(1e-12f32, f32::INFINITY)?)?.to_vec1()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_layer_mode_keeps_its_old_name_on_input() {
+        for name in ["layer", "full"] {
+            assert_eq!(name.parse::<ReuseMode>(), Ok(ReuseMode::Layer));
+            let v: ReuseMode = serde_json::from_value(serde_json::json!(name)).unwrap();
+            assert_eq!(v, ReuseMode::Layer);
+        }
+        assert_eq!(serde_json::to_value(ReuseMode::Layer).unwrap(), "layer");
+        assert_eq!(ReuseMode::Layer.as_str(), "layer");
+        let err = "whole".parse::<ReuseMode>().unwrap_err();
+        assert!(err.contains("`attention` or `layer`"), "{err}");
+    }
 }

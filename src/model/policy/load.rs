@@ -19,17 +19,29 @@ use crate::model::weights::{Weights, EMBED_TOKENS, LANGUAGE};
 /// Where a model comes from: a preset name or a directory.
 #[derive(Debug, Clone, Default)]
 pub struct LoadOptions {
-    /// Overrides `adapter.safetensors` in the model directory.
-    pub adapter: Option<PathBuf>,
+    /// Overrides `adaptor.safetensors` in the model directory.
+    pub adaptor: Option<PathBuf>,
     /// Overrides `tokenizer.json` in the model directory.
     pub tokenizer: Option<PathBuf>,
     /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
-    pub no_adapter: bool,
+    pub no_adaptor: bool,
     /// The compute dtype; None: the device's default (`precision::default_dtype`).
     pub dtype: Option<DType>,
     /// Serves a LeRobot policy whose normaliser statistics are missing, un-normalised,
     /// instead of refusing it.
     pub allow_unnormalized: bool,
+}
+
+/// A model directory's fitted adaptor: `adaptor.safetensors`, or the file's old name
+/// `adapter.safetensors` in directories written before.
+fn adaptor_in(dir: &Path) -> PathBuf {
+    let file = dir.join("adaptor.safetensors");
+    let old = dir.join("adapter.safetensors");
+    if !file.exists() && old.exists() {
+        old
+    } else {
+        file
+    }
 }
 
 /// CUDA device 0 in a `cuda` build when it opens, else the CPU (`--device auto`).
@@ -41,7 +53,7 @@ impl Policy {
     /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
     /// directory (see [`crate::model::load::lerobot`]), or a directory with vla-serve's `config.json`
     /// and optionally `model.safetensors`; either directory may hold `tokenizer.json` and
-    /// `adapter.safetensors`.
+    /// `adaptor.safetensors`.
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
         let mut io = None;
         let mut notes = Vec::new();
@@ -58,7 +70,11 @@ impl Policy {
             if crate::model::load::lerobot::is_lerobot_dir(dir) {
                 let lr = crate::model::load::lerobot::load(
                     dir,
-                    &["tokenizer.json", "adapter.safetensors"],
+                    &[
+                        "tokenizer.json",
+                        "adaptor.safetensors",
+                        "adapter.safetensors",
+                    ],
                     opts.allow_unnormalized,
                     device,
                 )?;
@@ -104,22 +120,22 @@ impl Policy {
             tracing::warn!("{model}: {note}");
         }
         policy.notes = notes;
-        let adapter_path = match opts.no_adapter {
+        let adaptor_path = match opts.no_adaptor {
             true => None,
             false => opts
-                .adapter
+                .adaptor
                 .clone()
-                .or_else(|| dir.as_ref().map(|d| d.join("adapter.safetensors"))),
+                .or_else(|| dir.as_ref().map(|d| adaptor_in(d))),
         };
-        match adapter_path {
+        match adaptor_path {
             Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
                 &p,
                 policy.cfg.action_horizon,
                 policy.cfg.action_dim,
                 device,
             )?)),
-            Some(p) if opts.adapter.is_some() => {
-                return Err(ModelError::io(&p, "adapter file not found"))
+            Some(p) if opts.adaptor.is_some() => {
+                return Err(ModelError::io(&p, "adaptor file not found"))
             }
             _ => {}
         }
@@ -209,6 +225,12 @@ fn check_model_dir(name: &str) -> Result<()> {
     let dir = Path::new(name);
     let wants = "a model directory holds vla-serve's config.json and model.safetensors, \
                  or is a LeRobot pi0 / pi0.5 policy directory (config.json, model.safetensors)";
+    if !dir.exists() && matches!(name, "pi0" | "pi05") {
+        return Err(ModelError::Config(format!(
+            "`{name}` is no preset: the seeded model at {name}'s dimensions is `{name}-random` \
+             (random weights); a real {name} checkpoint is a LeRobot policy directory"
+        )));
+    }
     if !dir.exists() {
         return Err(ModelError::Config(format!(
             "`{name}` is neither a preset ({}, {}) nor a model directory: nothing is at that path \
@@ -238,7 +260,7 @@ fn check_model_dir(name: &str) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::check_model_dir;
+    use super::{adaptor_in, check_model_dir};
 
     fn message(name: &str) -> String {
         check_model_dir(name).unwrap_err().to_string()
@@ -262,5 +284,29 @@ mod tests {
         std::fs::write(dir.join("config.json"), b"{}").unwrap();
         check_model_dir(name).unwrap();
         check_model_dir("tiny").unwrap();
+        check_model_dir("pi0-random").unwrap();
+        let old = message("pi0");
+        assert!(
+            old.contains("`pi0-random`") && old.contains("LeRobot"),
+            "{old}"
+        );
+    }
+
+    #[test]
+    fn a_directory_written_with_the_old_adaptor_file_name_still_has_its_adaptor() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (new, old) = (
+            tmp.path().join("adaptor.safetensors"),
+            tmp.path().join("adapter.safetensors"),
+        );
+        assert_eq!(
+            adaptor_in(tmp.path()),
+            new,
+            "neither: the new name (reported missing)"
+        );
+        std::fs::write(&old, b"").unwrap();
+        assert_eq!(adaptor_in(tmp.path()), old);
+        std::fs::write(&new, b"").unwrap();
+        assert_eq!(adaptor_in(tmp.path()), new, "both: the new name wins");
     }
 }

@@ -55,7 +55,7 @@ fn prefix_reuse_at_rho_one_reproduces_the_full_prefix() {
     for p in [tiny(), pi05()] {
         let first = vec![frame(1, 32), frame(2, 32)];
         let second = vec![moved(&first[0], 32, 3), moved(&first[1], 32, 4)];
-        for mode in [ReuseMode::Attention, ReuseMode::Full] {
+        for mode in [ReuseMode::Attention, ReuseMode::Layer] {
             let mut s = ReuseState::new();
             p.infer(
                 &mut s,
@@ -103,10 +103,10 @@ fn prefix_reuse_on_a_scene_change_recomputes_less_and_stays_bounded() {
         p.infer(&mut s, &o2, &euler10(reuse)).unwrap()
     };
     let vit_only = run(Some(ReuseConfig {
-        mode: ReuseMode::Full,
+        mode: ReuseMode::Layer,
         ..Default::default()
     }));
-    let with_llm = run(llm(0.4, ReuseMode::Full));
+    let with_llm = run(llm(0.4, ReuseMode::Layer));
     assert_eq!(with_llm.reuse.kind, ChunkKind::Reuse);
     // 26 image tokens per camera and every language token.
     let lang = with_llm.prompt_tokens;

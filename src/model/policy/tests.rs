@@ -107,7 +107,7 @@ fn rho_one_reproduces_the_full_forward_in_both_modes() {
     let p = tiny();
     let first = vec![frame(1, 32), frame(2, 32)];
     let second = vec![moved(&first[0], 32, 3), moved(&first[1], 32, 4)];
-    for mode in [ReuseMode::Attention, ReuseMode::Full] {
+    for mode in [ReuseMode::Attention, ReuseMode::Layer] {
         let reuse = Some(ReuseConfig {
             rho: 1.0,
             mode,
@@ -139,7 +139,7 @@ fn reuse_of_an_unchanged_frame_matches_the_full_forward() {
     // Nothing moved, so the cached rows are exact whatever subset is recomputed.
     let p = tiny();
     let frames = vec![frame(1, 32), frame(2, 32)];
-    for mode in [ReuseMode::Attention, ReuseMode::Full] {
+    for mode in [ReuseMode::Attention, ReuseMode::Layer] {
         let reuse = Some(ReuseConfig {
             rho: 0.1,
             mode,
@@ -169,7 +169,7 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
     let second = vec![moved(&first[0], 32, 3), first[1].clone()];
     let reuse = Some(ReuseConfig {
         rho: 0.4,
-        mode: ReuseMode::Full,
+        mode: ReuseMode::Layer,
         refresh_every: 2,
         ..Default::default()
     });
@@ -188,7 +188,7 @@ fn partial_reuse_stays_close_and_recomputes_changed_tokens() {
             &euler10(None),
         )
         .unwrap();
-    // In `full` mode a token that is not recomputed keeps its cached output bit for bit,
+    // In `layer` mode a token that is not recomputed keeps its cached output bit for bit,
     // so the tokens that differ from the first chunk's are exactly the recomputed ones:
     // 26 per camera, and on the first camera they include the 16 patches of the changed
     // quarter (an 8 x 8 grid of 4-pixel patches; the quarter is rows and columns 0..4).
@@ -281,7 +281,7 @@ fn chunks_alternate_and_changes_force_a_full_chunk() {
     );
     // Mode change.
     let other = Some(ReuseConfig {
-        mode: ReuseMode::Full,
+        mode: ReuseMode::Layer,
         ..ReuseConfig::default()
     });
     let r = p
@@ -534,7 +534,7 @@ fn an_unfitted_adaptor_is_plain_two_step() {
 }
 
 #[test]
-fn model_directory_adapter_is_loaded_unless_skipped() {
+fn model_directory_adaptor_is_loaded_unless_skipped() {
     use crate::model::sampling::adaptor::Adaptor;
     let cfg = ModelConfig::preset("tiny").unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -545,16 +545,16 @@ fn model_directory_adapter_is_loaded_unless_skipped() {
     assert!(p.adaptor().is_none() && p.weights_source().starts_with("seeded"));
     Adaptor::new_unfitted(10, 8, 4, 0, &Device::Cpu)
         .unwrap()
-        .save(&dir.path().join("adapter.safetensors"))
+        .save(&dir.path().join("adaptor.safetensors"))
         .unwrap();
     assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu)
         .unwrap()
         .adaptor()
         .is_some());
-    std::fs::write(dir.path().join("adapter.safetensors"), b"corrupt").unwrap();
+    std::fs::write(dir.path().join("adaptor.safetensors"), b"corrupt").unwrap();
     assert!(Policy::load(path, &LoadOptions::default(), &Device::Cpu).is_err());
     let skip = LoadOptions {
-        no_adapter: true,
+        no_adaptor: true,
         ..Default::default()
     };
     assert!(Policy::load(path, &skip, &Device::Cpu)
@@ -562,7 +562,7 @@ fn model_directory_adapter_is_loaded_unless_skipped() {
         .adaptor()
         .is_none());
     let missing = LoadOptions {
-        adapter: Some(dir.path().join("nope.safetensors")),
+        adaptor: Some(dir.path().join("nope.safetensors")),
         ..Default::default()
     };
     assert!(Policy::load(path, &missing, &Device::Cpu).is_err());

@@ -2,7 +2,7 @@
 //!
 //! A *full* chunk runs every patch token and stores, per layer, the keys and values plus
 //! what reused tokens inherit: the attention output (`attention` mode) or the layer
-//! output (`full` mode). The first layer's stored keys are the reference that a *reuse*
+//! output (`layer` mode). The first layer's stored keys are the reference that a *reuse*
 //! chunk compares its fresh first-layer keys with. A reuse chunk writes the rows it
 //! recomputed back, so the reference follows the scene between refreshes.
 //!

@@ -125,7 +125,7 @@ fn refresh_policy_alternates_and_invalidates_on_changes() {
         ChunkPlan::Full(FullReason::ImageSizeChanged)
     );
     let mut k = key();
-    k.mode = ReuseMode::Full;
+    k.mode = ReuseMode::Layer;
     assert_eq!(
         s.plan(&k, Some(&cfg)),
         ChunkPlan::Full(FullReason::ModeChanged)

@@ -524,7 +524,7 @@ mod tests {
 
     #[test]
     fn pi05_uses_adarms_dense_norms() {
-        let cfg = ModelConfig::preset("pi05").unwrap();
+        let cfg = ModelConfig::preset("pi05-random").unwrap();
         let specs = tensor_specs(&cfg);
         assert!(specs.iter().any(|s| s.name
             == format!("{EXPERT}layers.0.input_layernorm.dense.weight")

@@ -82,6 +82,10 @@ pub fn load(
     }
     // Memory-mapped, so the unused tensors (the expert's LM head alone is a gigabyte at
     // the real dimensions) are never read.
+    // SAFETY: the map is read-only and lives only while the tensors are copied out of it,
+    // below, within this call. A checkpoint file changed or truncated by another process
+    // meanwhile would be undefined behaviour; model directories are not written while a
+    // server loads them (deployments mount them read-only).
     let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(&weights_path) }
         .map_err(|e| ModelError::io(&weights_path, e))?;
     // (canonical name, stored name) and the shapes by canonical name, from one header read.
