@@ -125,6 +125,21 @@ fn calibrate_writes_an_adaptor_that_bench_uses() {
     assert!(String::from_utf8(out.stdout)
         .unwrap()
         .contains("adaptor fitted"));
+
+    // The options' old names still work: `--adapter`, and bench's `--rho` (now
+    // `--reuse-rho`, as in `serve`).
+    let out = vla_serve()
+        .args(["bench", "--model", "tiny", "--acts", "2", "--warmup", "0"])
+        .args(["--rows", "two-step", "--rho", "0.3", "--adapter"])
+        .arg(&adaptor)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("adaptor fitted"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("rho 0.3"), "{stdout}");
 }
 
 #[test]

@@ -469,7 +469,7 @@ mod tests {
     #[test]
     fn real_checkpoint_shapes_give_the_named_variants() {
         for name in ["pi0", "pi05"] {
-            let preset = ModelConfig::preset(name).unwrap();
+            let preset = ModelConfig::preset(&format!("{name}-random")).unwrap();
             let shapes: Shapes = tensor_specs(&preset)
                 .into_iter()
                 .map(|s| (s.name, s.shape))
