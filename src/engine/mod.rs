@@ -9,7 +9,7 @@ mod runner;
 pub mod session_latency;
 mod sessions;
 
-pub use backend::Backend;
+pub use backend::{Backend, SessionState};
 pub use config::{EngineConfig, DEFAULT_MAX_QUEUED_IMAGE_BYTES};
 pub use error::EngineError;
 pub use request::{ActRequest, ActResponse, ReuseOverride};

@@ -8,7 +8,7 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::backend::Backend;
+use super::backend::{Backend, SessionState};
 use super::error::EngineError;
 use super::sessions::{Entry, SessionStore, StoreStats};
 use crate::engine::config::EngineConfig;
@@ -304,12 +304,15 @@ impl Engine {
             }
             let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
                 let obs = req.observation.view()?;
-                backend.infer(&mut guard.state, &obs, &opts)
+                let state = guard.state.get_or_insert_with(|| backend.new_state());
+                backend.infer(state.as_mut(), &obs, &opts)
             }));
             let result = match result {
                 Ok(r) => r.map_err(EngineError::from).and_then(finite_actions),
                 Err(_) => {
-                    guard.state.clear();
+                    if let Some(s) = guard.state.as_mut() {
+                        s.clear();
+                    }
                     Err(EngineError::Internal(
                         "the model panicked on this request".into(),
                     ))
@@ -412,9 +415,12 @@ fn image_units(bytes: usize) -> u64 {
 
 /// After a request: account the session's cache bytes, dropping the cache if it alone
 /// exceeds the byte cap.
-fn finish(sessions: &SessionStore, entry: &Entry, state: &mut crate::model::ReuseState) {
-    if sessions.record(entry, state.size_bytes()) {
-        state.clear();
+fn finish(sessions: &SessionStore, entry: &Entry, state: &mut Option<Box<dyn SessionState>>) {
+    let bytes = state.as_ref().map_or(0, |s| s.size_bytes());
+    if sessions.record(entry, bytes) {
+        if let Some(s) = state.as_mut() {
+            s.clear();
+        }
     }
 }
 

@@ -2,12 +2,10 @@
 //! and sessions on the real `tiny` model.
 
 use super::*;
-use crate::engine::{ReuseOverride, SessionLimits};
-use crate::model::reuse::{ChunkKind, ReuseKey, ReuseMode};
+use crate::engine::{ReuseOverride, SessionLimits, SessionState};
+use crate::model::reuse::ChunkKind;
 use crate::model::OwnedObservation;
-use crate::model::{
-    LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, ReuseState, StageTimings,
-};
+use crate::model::{LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, StageTimings};
 use candle_core::{Device, Tensor};
 use std::sync::Condvar;
 
@@ -55,13 +53,30 @@ impl Scripted {
     }
 }
 
+/// The scripted backend's own state per session, opaque to the engine: chunks served.
+#[derive(Default)]
+struct Served(u64);
+
+impl SessionState for Served {
+    fn size_bytes(&self) -> usize {
+        0
+    }
+    fn clear(&mut self) {}
+}
+
 impl Backend for Scripted {
+    fn new_state(&self) -> Box<dyn SessionState> {
+        Box::new(Served::default())
+    }
     fn infer(
         &self,
-        session: &mut ReuseState,
+        state: &mut dyn SessionState,
         obs: &Observation,
         opts: &InferOptions,
     ) -> crate::model::Result<InferOutput> {
+        let served = (state as &mut dyn std::any::Any)
+            .downcast_mut::<Served>()
+            .expect("the engine hands a backend the states it made");
         self.ran.lock().unwrap().push(obs.prompt.to_string());
         if let Some(r) = &opts.rtc {
             let seen = (obs.prompt.to_string(), r.latency);
@@ -78,14 +93,8 @@ impl Backend for Scripted {
         if obs.prompt == "panic" {
             panic!("scripted panic");
         }
-        let chunk_index = session.chunks();
-        let key = ReuseKey {
-            prompt: obs.prompt.into(),
-            cameras: vec![],
-            sizes: vec![],
-            mode: ReuseMode::Attention,
-        };
-        session.store_full(key, None);
+        let chunk_index = served.0;
+        served.0 += 1;
         Ok(InferOutput {
             actions: vec![chunk_index as f32],
             horizon: 1,

@@ -9,9 +9,9 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use super::backend::SessionState;
 use super::error::EngineError;
 use super::session_latency::SessionLatency;
-use crate::model::ReuseState;
 
 /// Longest session id a client may choose.
 pub const MAX_SESSION_ID_BYTES: usize = 128;
@@ -55,12 +55,21 @@ impl EvictionReason {
     }
 }
 
-/// What a request holds while it runs: the session's reuse state, and its recent Act
-/// latencies for real-time chunking's delay estimate.
-#[derive(Debug, Default)]
+/// What a request holds while it runs: the backend's state for the session (made on its
+/// first Act), and its recent Act latencies for real-time chunking's delay estimate.
+#[derive(Default)]
 pub struct Session {
-    pub state: ReuseState,
+    pub state: Option<Box<dyn SessionState>>,
     pub latency: SessionLatency,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("state_bytes", &self.state.as_ref().map(|s| s.size_bytes()))
+            .field("latency", &self.latency)
+            .finish()
+    }
 }
 
 #[derive(Debug)]
