@@ -44,11 +44,6 @@ fn adaptor_in(dir: &Path) -> PathBuf {
     }
 }
 
-/// CUDA device 0 in a `cuda` build when it opens, else the CPU (`--device auto`).
-pub fn default_device() -> Result<Device> {
-    crate::model::load::device::DeviceChoice::Auto.open()
-}
-
 impl Policy {
     /// Loads `model`: a preset name (seeded weights), a LeRobot pi0 / pi05 policy
     /// directory (see [`crate::model::load::lerobot`]), or a directory with vla-serve's `config.json`

@@ -21,7 +21,7 @@ mod infer;
 mod load;
 mod types;
 
-pub use load::{default_device, LoadOptions};
+pub use load::LoadOptions;
 pub use types::*;
 
 pub struct Policy {
