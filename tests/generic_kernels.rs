@@ -8,29 +8,31 @@
 //! exp / tanh approximations (relative error 2e-6), which the 10 Euler steps compound to
 //! about 1e-5 at most here, while a wrong index or mask in either path is off by far more.
 //!
-//! One test, since the kernel choice is process-wide.
+//! The kernel choice is a value each policy holds: both run side by side in one process.
 
 mod common;
 
 use candle_core::Device;
 use common::model::{configurations, relative_gap, two_chunks};
 use std::path::PathBuf;
-use vla_serve::model::kernels::{set_kernels, Kernels};
+use vla_serve::model::kernels::Compute;
 use vla_serve::model::{InferOptions, LoadOptions, Policy};
 
 const TOLERANCE: f32 = 1e-4;
 
-fn load(name: &str) -> Policy {
+fn load(name: &str, compute: Compute) -> Policy {
     let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot");
-    let (model, opts) = match name {
-        "tiny" | "small" => (name.to_string(), LoadOptions::default()),
+    let (model, tokenizer) = match name {
+        "tiny" | "small" => (name.to_string(), None),
         dir => (
             fixtures.join(dir).to_str().unwrap().to_string(),
-            LoadOptions {
-                tokenizer: Some(fixtures.join("tokenizer.json")),
-                ..Default::default()
-            },
+            Some(fixtures.join("tokenizer.json")),
         ),
+    };
+    let opts = LoadOptions {
+        tokenizer,
+        compute,
+        ..Default::default()
     };
     Policy::load(&model, &opts, &Device::Cpu).unwrap()
 }
@@ -40,7 +42,9 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
     let configs = configurations();
     let mut worst = 0f32;
     for model in ["tiny", "pi0", "pi05", "small"] {
-        let policy = load(model);
+        let fast = load(model, Compute::default());
+        let generic = load(model, Compute::Generic);
+        assert_eq!(generic.compute(), Compute::Generic);
         // `small` is slow in a debug build: one configuration per sampler.
         let picked: Vec<_> = match model {
             "small" => vec![configs[1], configs[3]],
@@ -53,11 +57,9 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
                 seed: Some(11),
                 rtc: None,
             };
-            set_kernels(Kernels::Fast);
-            let fast = two_chunks(&policy, &opts);
-            set_kernels(Kernels::Generic);
-            let generic = two_chunks(&policy, &opts);
-            for (chunk, (f, g)) in fast.iter().zip(&generic).enumerate() {
+            let on_fast = two_chunks(&fast, &opts);
+            let on_generic = two_chunks(&generic, &opts);
+            for (chunk, (f, g)) in on_fast.iter().zip(&on_generic).enumerate() {
                 let what = format!("{model} {sampler:?} {reuse:?} chunk {chunk}");
                 let actions = relative_gap(&g.actions, &f.actions);
                 let tokens = relative_gap(&g.tokens, &f.tokens);
@@ -70,6 +72,5 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
             }
         }
     }
-    set_kernels(Kernels::Fast);
     eprintln!("largest relative gap, generic vs fast: {worst:e}");
 }

@@ -108,7 +108,7 @@ fn lerobot_fixtures_in_bf16_stay_near_lerobot() {
         let prepared = policy.prepare(&obs.view().unwrap()).unwrap();
         let (tokens, _) = policy
             .vit()
-            .forward_full(&prepared.patches, 2, None)
+            .forward_full(policy.compute(), &prepared.patches, 2, None)
             .unwrap();
         let ctx = policy.action_context(&tokens, &prepared).unwrap();
         let noise = &r["noise"];

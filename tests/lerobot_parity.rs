@@ -9,6 +9,9 @@
 //! are f32; the observed gaps are about 1e-6 relative for single passes and 3e-5 for the
 //! 10-step actions (summation order and the tanh-GELU / exp approximations), so 1e-4
 //! leaves margin while a corrupted weight lands orders of magnitude above it.
+//!
+//! The parity and resize checks run on both kernel routes, the fast CPU kernels and
+//! candle's generic ops (the code a GPU runs), each a policy of its own.
 
 mod common;
 
@@ -16,6 +19,7 @@ use candle_core::{Device, Tensor};
 use common::model::{lerobot_fixtures, lerobot_observation, lerobot_reference};
 use std::collections::HashMap;
 use std::path::Path;
+use vla_serve::model::kernels::Compute;
 use vla_serve::model::{
     ImageView, InferOptions, LoadOptions, Observation, Policy, ReuseState, Sampler,
 };
@@ -23,9 +27,19 @@ use vla_serve::model::{
 const TOLERANCE: f32 = 1e-4;
 const PROMPT: &str = "pick up the cube";
 
+/// Both kernel routes a policy can be loaded on.
+fn routes() -> [Compute; 2] {
+    [Compute::default(), Compute::Generic]
+}
+
 fn load(dir: &Path) -> Policy {
+    load_on(dir, Compute::default())
+}
+
+fn load_on(dir: &Path, compute: Compute) -> Policy {
     let opts = LoadOptions {
         tokenizer: Some(lerobot_fixtures().join("tokenizer.json")),
+        compute,
         ..Default::default()
     };
     Policy::load(dir.to_str().unwrap(), &opts, &Device::Cpu).unwrap()
@@ -58,7 +72,7 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
     let dev = Device::Cpu;
     let (tokens, _) = policy
         .vit()
-        .forward_full(&prepared.patches, 2, None)
+        .forward_full(policy.compute(), &prepared.patches, 2, None)
         .unwrap();
     let ctx = policy.action_context(&tokens, &prepared).unwrap();
     let rows = r["prefix_k_first"].dim(1).unwrap();
@@ -101,13 +115,16 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
 }
 
 fn check(variant: &str) {
-    let policy = load(&lerobot_fixtures().join(variant));
-    for (name, diff, scale) in compare(&policy, &lerobot_reference(variant)) {
-        println!("{variant} {name}: max abs diff {diff:.2e} of scale {scale:.3}");
-        assert!(
-            diff <= TOLERANCE * scale,
-            "{variant} {name}: {diff} > {TOLERANCE} x {scale}"
-        );
+    let reference = lerobot_reference(variant);
+    for route in routes() {
+        let policy = load_on(&lerobot_fixtures().join(variant), route);
+        for (name, diff, scale) in compare(&policy, &reference) {
+            println!("{variant} {route:?} {name}: max abs diff {diff:.2e} of scale {scale:.3}");
+            assert!(
+                diff <= TOLERANCE * scale,
+                "{variant} {route:?} {name}: {diff} > {TOLERANCE} x {scale}"
+            );
+        }
     }
 }
 
@@ -123,8 +140,8 @@ fn pi05_matches_lerobot() {
 
 /// Frames not at the model's resolution go through LeRobot's resize-with-pad (bilinear
 /// without antialiasing, sizes rounded down), not openpi's.
-fn resized_frames_match(variant: &str) {
-    let policy = load(&lerobot_fixtures().join(variant));
+fn resized_frames_match(variant: &str, route: Compute) {
+    let policy = load_on(&lerobot_fixtures().join(variant), route);
     let r = lerobot_reference(variant);
     let rgb = |k: &str| -> (usize, usize, Vec<u8>) {
         let (h, w, _) = r[k].dims3().unwrap();
@@ -143,18 +160,20 @@ fn resized_frames_match(variant: &str) {
     let prepared = policy.prepare(&obs).unwrap();
     let (tokens, _) = policy
         .vit()
-        .forward_full(&prepared.patches, 2, None)
+        .forward_full(policy.compute(), &prepared.patches, 2, None)
         .unwrap();
     let reference = &r["image_embeddings_resized"];
     let (diff, scale) = (max_abs(&(&tokens - reference).unwrap()), max_abs(reference));
-    println!("{variant} resized frames: max abs diff {diff:.2e} of scale {scale:.3}");
+    println!("{variant} {route:?} resized frames: max abs diff {diff:.2e} of scale {scale:.3}");
     assert!(diff <= TOLERANCE * scale, "{diff} > {TOLERANCE} x {scale}");
 }
 
 #[test]
 fn frames_of_other_sizes_are_resized_as_lerobot_does() {
-    resized_frames_match("pi0");
-    resized_frames_match("pi05");
+    for route in routes() {
+        resized_frames_match("pi0", route);
+        resized_frames_match("pi05", route);
+    }
 }
 
 #[test]
@@ -210,7 +229,7 @@ fn act_returns_actions_in_robot_units() {
     let prepared = policy.prepare(&obs).unwrap();
     let (tokens, _) = policy
         .vit()
-        .forward_full(&prepared.patches, 2, None)
+        .forward_full(policy.compute(), &prepared.patches, 2, None)
         .unwrap();
     let ctx = policy.action_context(&tokens, &prepared).unwrap();
     let model = policy

@@ -15,6 +15,7 @@ use serde::Serialize;
 use std::time::Instant;
 
 use crate::model::kernels::linear::linear;
+use crate::model::kernels::path::Compute;
 use crate::model::{ModelConfig, Policy};
 
 #[derive(Debug, Clone, Serialize)]
@@ -28,8 +29,9 @@ pub struct MatmulRef {
 }
 
 /// Best of `reps` runs of a [m, k] x [k, n] matmul, so a moment of load from elsewhere on
-/// a shared machine does not lower the figure.
+/// a shared machine does not lower the figure; on route `c`, as the stages run.
 pub fn gflops(
+    c: Compute,
     device: &Device,
     dtype: DType,
     (m, k, n): (usize, usize, usize),
@@ -40,7 +42,7 @@ pub fn gflops(
     let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
-        let _ = linear(&a, &b, None, None)?;
+        let _ = linear(c, &a, &b, None, None)?;
         device.synchronize()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
@@ -92,7 +94,7 @@ pub fn measure(
         .into_iter()
         .enumerate()
         .map(|(i, (shape, m, k, n))| {
-            let g = gflops(device, dtype, (m, k, n), reps)?;
+            let g = gflops(policy.compute(), device, dtype, (m, k, n), reps)?;
             let earlier = better_of.and_then(|b| b.get(i)).map_or(0.0, |r| r.gflops);
             Ok(MatmulRef {
                 shape,

@@ -113,12 +113,14 @@ impl Machine {
     /// This machine, and how `policy` runs on it.
     pub fn of(policy: &Policy) -> Machine {
         // The fast kernels are f32 on the CPU only; everything else takes candle's ops.
+        let fast = policy.compute().fast();
         let generic = !policy.device().is_cpu()
             || policy.dtype() != candle_core::DType::F32
-            || !crate::model::kernels::path::fast();
+            || fast.is_none();
         Machine {
             cpu: cpu_model(),
-            kernels_isa: Isa::active().to_string(),
+            // Where candle's ops run the element-wise work, what the CPU has.
+            kernels_isa: fast.unwrap_or_else(Isa::detected).to_string(),
             detected_isa: Isa::detected().to_string(),
             gemm_kernel: gemm_kernel().to_string(),
             threads: rayon::current_num_threads(),

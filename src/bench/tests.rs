@@ -7,7 +7,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             name: "tiny".into(),
             tokenizer: None,
             cpu_isa: Default::default(),
-            kernels: crate::model::kernels::kernels(),
+            kernels: Default::default(),
             device: Default::default(),
             dtype: crate::model::load::precision::DtypeChoice::F32,
             allow_unnormalized: false,
@@ -89,7 +89,7 @@ fn bench_on_tiny_reports_every_row() {
         "{} vs {rate}",
         base.llm_gflops
     );
-    assert_eq!(r.machine.kernels_isa, Isa::active().to_string());
+    assert_eq!(r.machine.kernels_isa, Isa::detected().to_string());
     assert_eq!((r.machine.device, r.machine.dtype), ("cpu", "f32"));
     let md = markdown(&r);
     assert!(

@@ -25,9 +25,12 @@ pub struct Collected {
 /// serve every sampler run on it.
 pub fn action_context(policy: &Policy, obs: &OwnedObservation) -> Result<ActionContext> {
     let prepared = policy.prepare(&obs.view()?)?;
-    let (tokens, _) = policy
-        .vit()
-        .forward_full(&prepared.patches, prepared.cameras.len(), None)?;
+    let (tokens, _) = policy.vit().forward_full(
+        policy.compute(),
+        &prepared.patches,
+        prepared.cameras.len(),
+        None,
+    )?;
     policy.action_context(&tokens, &prepared)
 }
 

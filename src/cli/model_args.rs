@@ -4,7 +4,7 @@
 use anyhow::Context;
 use std::path::PathBuf;
 
-use crate::model::kernels::{IsaChoice, Kernels};
+use crate::model::kernels::{Compute, IsaChoice, Kernels};
 use crate::model::load::device::DeviceChoice;
 use crate::model::load::precision::DtypeChoice;
 use crate::model::{LoadOptions, Policy};
@@ -79,10 +79,9 @@ impl ModelArgs {
     /// Loads the model as `load` does, `opts` deciding the adaptor and whether missing
     /// normaliser statistics are allowed (either way when `--allow-unnormalized`).
     pub fn load_with(&self, opts: LoadOptions) -> anyhow::Result<Policy> {
-        crate::model::kernels::isa::set_limit(self.cpu_isa);
-        crate::model::kernels::set_kernels(self.kernels);
         let device = self.device.open()?;
         let opts = LoadOptions {
+            compute: Compute::chosen(self.kernels, self.cpu_isa),
             tokenizer: self.tokenizer.clone(),
             dtype: Some(self.dtype.resolve(&device)),
             allow_unnormalized: self.allow_unnormalized || opts.allow_unnormalized,

@@ -11,8 +11,10 @@ use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 use crate::model::kernels::elementwise::softmax_last_dim;
+use crate::model::kernels::isa::Isa;
 use crate::model::kernels::linear::{cpu_rows, f32_slice as slice};
-use crate::model::kernels::rows::softmax_rows;
+use crate::model::kernels::path::Compute;
+use crate::model::kernels::rows::softmax_rows_with;
 
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
 const ROWS_PER_TASK: usize = 128;
@@ -38,6 +40,7 @@ struct Block {
 /// The block's `rows` query rows and the `tk` key and value rows (hd values each, at their
 /// offsets and strides) lie inside `q`, `k` and `v`.
 unsafe fn attend_block(
+    isa: Isa,
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -73,7 +76,7 @@ unsafe fn attend_block(
             gemm::Parallelism::None,
         );
     }
-    softmax_rows(&mut scores, tk);
+    softmax_rows_with(isa, &mut scores, tk);
     // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
     // rows x tk and `out` rows x hd.
     unsafe {
@@ -109,7 +112,9 @@ unsafe fn attend_block(
 /// j < hd) lie inside `q`, the `tk` key and value rows likewise inside `k` and `v`, and
 /// the output rows inside `out_len`; the public functions build the blocks from shapes
 /// they have checked.
+#[allow(clippy::too_many_arguments)]
 unsafe fn run_blocks(
+    isa: Isa,
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -121,7 +126,7 @@ unsafe fn run_blocks(
     let results: Vec<Vec<f32>> = blocks
         .par_iter()
         // SAFETY: the blocks satisfy attend_block's contract by this function's.
-        .map(|b| unsafe { attend_block(q, k, v, b, tk, hd) })
+        .map(|b| unsafe { attend_block(isa, q, k, v, b, tk, hd) })
         .collect();
     let mut dst = vec![0f32; out_len];
     for (b, r) in blocks.iter().zip(results) {
@@ -137,6 +142,7 @@ unsafe fn run_blocks(
 /// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
 /// heads over threads themselves (the action expert's few tokens).
 pub(crate) fn attend_head(
+    isa: Isa,
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -165,7 +171,7 @@ pub(crate) fn attend_head(
     };
     // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,
     // all contiguous from offset 0; the block's output is rows x hd of its own buffer.
-    let r = unsafe { attend_block(q, k, v, &block, tk, hd) };
+    let r = unsafe { attend_block(isa, q, k, v, &block, tk, hd) };
     for (i, row) in r.chunks(hd).enumerate() {
         out[i * out_stride..i * out_stride + hd].copy_from_slice(row);
     }
@@ -181,6 +187,7 @@ fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
 /// [groups * tk, heads * hd], each group (camera) attending within itself. Column-sliced
 /// views (e.g. of a fused qkv matrix) are read in place. Returns [groups * tq, heads * hd].
 pub fn token_major(
+    c: Compute,
     q: &Tensor,
     k: &Tensor,
     v: &Tensor,
@@ -205,8 +212,8 @@ pub fn token_major(
         );
     }
     let (tq, tk, hd) = (rows_q / groups, rows_k / groups, width / heads);
-    if let (Some((qs, q0, qst)), Some((ks, k0, kst)), Some((vs, v0, vst))) =
-        (cpu_rows(q), cpu_rows(k), cpu_rows(v))
+    if let (Some(isa), Some((qs, q0, qst)), Some((ks, k0, kst)), Some((vs, v0, vst))) =
+        (c.fast(), cpu_rows(q), cpu_rows(k), cpu_rows(v))
     {
         let mut blocks = Vec::new();
         for g in 0..groups {
@@ -231,6 +238,7 @@ pub fn token_major(
         // their storage (cpu_rows gave each view's start and row stride).
         let out = unsafe {
             run_blocks(
+                isa,
                 slice(&qs),
                 slice(&ks),
                 slice(&vs),
@@ -253,7 +261,7 @@ pub fn token_major(
         split(&k.contiguous()?, tk)?,
         split(&v.contiguous()?, tk)?,
     );
-    let o = softmax_last_dim(&qh.matmul(&kh.t()?)?)?.matmul(&vh)?;
+    let o = softmax_last_dim(c, &qh.matmul(&kh.t()?)?)?.matmul(&vh)?;
     o.reshape((groups, heads, tq, hd))?
         .transpose(1, 2)?
         .contiguous()?
@@ -263,7 +271,7 @@ pub fn token_major(
 /// Head-major grouped-query attention (Gemma): q [heads, tq, hd], k and v
 /// [kv_heads, tk, hd]; query head h uses kv head h / (heads / kv_heads).
 /// Returns [tq, heads * hd].
-pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+pub fn head_major(c: Compute, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
     let (heads, tq, hd) = q.dims3()?;
     let (kv, tk, k_hd) = k.dims3()?;
     if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 {
@@ -280,8 +288,8 @@ pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
         t.contiguous()?.reshape((d.0 * d.1, d.2))
     };
     let (q2, k2, v2) = (flat(q)?, flat(k)?, flat(v)?);
-    if let (Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
-        (cpu_rows(&q2), cpu_rows(&k2), cpu_rows(&v2))
+    if let (Some(isa), Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
+        (c.fast(), cpu_rows(&q2), cpu_rows(&k2), cpu_rows(&v2))
     {
         let mut blocks = Vec::new();
         for h in 0..heads {
@@ -313,6 +321,7 @@ pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
         // inside them.
         let out = unsafe {
             run_blocks(
+                isa,
                 slice(&qs),
                 slice(&ks),
                 slice(&vs),
@@ -325,7 +334,7 @@ pub fn head_major(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
         return Tensor::from_vec(out, (tq, heads * hd), q.device());
     }
     let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
-    let probs = softmax_last_dim(&qg.matmul(&k.t()?)?)?;
+    let probs = softmax_last_dim(c, &qg.matmul(&k.t()?)?)?;
     let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
     o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))
 }
@@ -351,19 +360,21 @@ mod tests {
         let q = fused.narrow(1, 0, w).unwrap();
         let k = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
         let v = Tensor::randn(0f32, 1.0, (groups * tk, w), &dev).unwrap();
-        let got = token_major(&q, &k, &v, groups, heads).unwrap();
-        for g in 0..groups {
-            for h in 0..heads {
-                let pick = |t: &Tensor, n: usize| {
-                    t.narrow(0, g * n, n)
-                        .unwrap()
-                        .narrow(1, h * hd, hd)
-                        .unwrap()
-                        .contiguous()
-                        .unwrap()
-                };
-                let want = reference(&pick(&q, tq), &pick(&k, tk), &pick(&v, tk));
-                assert!(max_diff(&pick(&got, tq), &want) < 1e-5);
+        for c in [Compute::default(), Compute::Generic] {
+            let got = token_major(c, &q, &k, &v, groups, heads).unwrap();
+            for g in 0..groups {
+                for h in 0..heads {
+                    let pick = |t: &Tensor, n: usize| {
+                        t.narrow(0, g * n, n)
+                            .unwrap()
+                            .narrow(1, h * hd, hd)
+                            .unwrap()
+                            .contiguous()
+                            .unwrap()
+                    };
+                    let want = reference(&pick(&q, tq), &pick(&k, tk), &pick(&v, tk));
+                    assert!(max_diff(&pick(&got, tq), &want) < 1e-5, "{c:?}");
+                }
             }
         }
     }
@@ -372,16 +383,17 @@ mod tests {
     fn shapes_that_do_not_fit_are_errors_not_reads_past_the_end() {
         let dev = Device::Cpu;
         let t = |d: &[usize]| Tensor::zeros(d, candle_core::DType::F32, &dev).unwrap();
+        let c = Compute::default();
         // 3 query heads over 2 kv heads, k shorter than v, v narrower than k.
-        assert!(head_major(&t(&[3, 4, 8]), &t(&[2, 5, 8]), &t(&[2, 5, 8])).is_err());
-        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 6, 8])).is_err());
-        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 4])).is_err());
-        assert!(head_major(&t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 8])).is_ok());
-        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[7, 12]), 2, 3).is_err());
-        assert!(token_major(&t(&[8, 12]), &t(&[8, 10]), &t(&[8, 10]), 2, 3).is_err());
-        assert!(token_major(&t(&[8, 12]), &t(&[9, 12]), &t(&[9, 12]), 2, 3).is_err());
-        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 5).is_err());
-        assert!(token_major(&t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 3).is_ok());
+        assert!(head_major(c, &t(&[3, 4, 8]), &t(&[2, 5, 8]), &t(&[2, 5, 8])).is_err());
+        assert!(head_major(c, &t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 6, 8])).is_err());
+        assert!(head_major(c, &t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 4])).is_err());
+        assert!(head_major(c, &t(&[2, 4, 8]), &t(&[1, 5, 8]), &t(&[1, 5, 8])).is_ok());
+        assert!(token_major(c, &t(&[8, 12]), &t(&[8, 12]), &t(&[7, 12]), 2, 3).is_err());
+        assert!(token_major(c, &t(&[8, 12]), &t(&[8, 10]), &t(&[8, 10]), 2, 3).is_err());
+        assert!(token_major(c, &t(&[8, 12]), &t(&[9, 12]), &t(&[9, 12]), 2, 3).is_err());
+        assert!(token_major(c, &t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 5).is_err());
+        assert!(token_major(c, &t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 3).is_ok());
     }
 
     #[test]
@@ -391,15 +403,17 @@ mod tests {
         let q = Tensor::randn(0f32, 1.0, (heads, tq, hd), &dev).unwrap();
         let k = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
         let v = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
-        let got = head_major(&q, &k, &v).unwrap();
-        for h in 0..heads {
-            let want = reference(
-                &q.get(h).unwrap(),
-                &k.get(h / 2).unwrap(),
-                &v.get(h / 2).unwrap(),
-            );
-            let col = got.narrow(1, h * hd, hd).unwrap();
-            assert!(max_diff(&col, &want) < 1e-5);
+        for c in [Compute::default(), Compute::Generic] {
+            let got = head_major(c, &q, &k, &v).unwrap();
+            for h in 0..heads {
+                let want = reference(
+                    &q.get(h).unwrap(),
+                    &k.get(h / 2).unwrap(),
+                    &v.get(h / 2).unwrap(),
+                );
+                let col = got.narrow(1, h * hd, hd).unwrap();
+                assert!(max_diff(&col, &want) < 1e-5, "{c:?}");
+            }
         }
     }
 }

@@ -4,60 +4,17 @@
 //! The fast kernels of this folder write their outputs into fresh buffers, so candle's
 //! autograd cannot see through them, and some of candle's own ops behind the generic
 //! path (`candle_nn::ops::rms_norm`, `softmax_last_dim`, `layer_norm`,
-//! `rotary_emb::rope`) are custom ops without a backward. While a [`Tracking`] guard is
-//! alive on a thread, the kernels' entry points on that thread take the composed candle
-//! ops here instead (and `path::fast` answers false there), so the forward records a
-//! graph `backward()` can walk. Only that thread changes: other requests keep the
-//! process-wide choice of kernels. (The model's stages call the entry points on the
-//! thread that runs the forward; rayon splits work only below them.)
+//! `rotary_emb::rope`) are custom ops without a backward. A forward run with
+//! `Compute::Traced` takes the composed candle ops here instead, so it records a graph
+//! `backward()` can walk. The route is an argument like any other: a traced forward on
+//! one request changes nothing for another running beside it.
 //!
 //! Each function computes what the corresponding kernel does, up to summation order, in
 //! the same dtypes (norms and softmax in f32).
 
 use candle_core::{DType, Result, Tensor, Var, D};
-use std::cell::Cell;
 
-thread_local! {
-    static TRACKING: Cell<bool> = const { Cell::new(false) };
-}
-
-/// Whether this thread is running a forward whose gradient will be taken.
-#[inline]
-pub fn tracking() -> bool {
-    TRACKING.with(Cell::get)
-}
-
-/// While alive, this thread's model stages run differentiable ops; dropping it restores
-/// what was in force before (guards nest).
-pub struct Tracking {
-    before: bool,
-    /// Tied to the thread that set the flag.
-    _not_send: std::marker::PhantomData<*const ()>,
-}
-
-/// Starts tracking gradients on this thread (see the module's doc).
-pub fn track() -> Tracking {
-    Tracking {
-        before: TRACKING.with(|t| t.replace(true)),
-        _not_send: std::marker::PhantomData,
-    }
-}
-
-/// Stops tracking on this thread while alive: for work that is not part of the tracked
-/// forward but may run on its thread (a rayon worker waiting inside that forward can
-/// pick up another request's whole Act).
-pub fn untracked() -> Tracking {
-    Tracking {
-        before: TRACKING.with(|t| t.replace(false)),
-        _not_send: std::marker::PhantomData,
-    }
-}
-
-impl Drop for Tracking {
-    fn drop(&mut self) {
-        TRACKING.with(|t| t.set(self.before));
-    }
-}
+use crate::model::kernels::path::Compute;
 
 /// A function's output with the graph back to its input, for vector-Jacobian products.
 pub struct Traced {
@@ -66,16 +23,13 @@ pub struct Traced {
 }
 
 impl Traced {
-    /// Runs `f` on a tracked copy of `x` with this thread tracking gradients.
+    /// Runs `f` on a tracked copy of `x`, handing it the traced route to run its stages on.
     pub fn run<E: From<candle_core::Error>>(
         x: &Tensor,
-        f: impl FnOnce(&Tensor) -> std::result::Result<Tensor, E>,
+        f: impl FnOnce(Compute, &Tensor) -> std::result::Result<Tensor, E>,
     ) -> std::result::Result<Traced, E> {
         let input = Var::from_tensor(&x.detach())?;
-        let output = {
-            let _tracking = track();
-            f(input.as_tensor())?
-        };
+        let output = f(Compute::Traced, input.as_tensor())?;
         Ok(Traced { input, output })
     }
 
@@ -155,40 +109,18 @@ mod tests {
     use candle_core::Device;
 
     #[test]
-    fn the_guard_is_per_thread_and_nests() {
-        assert!(!tracking());
-        {
-            let _a = track();
-            assert!(tracking());
-            assert!(!crate::model::kernels::path::fast());
-            std::thread::spawn(|| assert!(!tracking())).join().unwrap();
-            {
-                let _b = track();
-                assert!(tracking());
-                {
-                    let _c = untracked();
-                    assert!(!tracking() && crate::model::kernels::path::fast());
-                }
-                assert!(tracking());
-            }
-            assert!(tracking());
-        }
-        assert!(!tracking());
-    }
-
-    #[test]
     fn composed_ops_match_the_kernels_and_carry_gradients() {
         let dev = Device::Cpu;
         let x = Var::randn(0f32, 1.0, (6, 40), &dev).unwrap();
         let scale = Tensor::randn(1f32, 0.1, 40, &dev).unwrap();
         let shift = Tensor::randn(0f32, 0.1, 40, &dev).unwrap();
-        let want = elementwise::rms_norm(&x, &scale, Some(&shift), 1e-6).unwrap();
-        let want_ln = elementwise::layer_norm(&x, &scale, &shift, 1e-6).unwrap();
-        let want_sm = elementwise::softmax_last_dim(&x).unwrap();
-        let _t = track();
-        let got = elementwise::rms_norm(&x, &scale, Some(&shift), 1e-6).unwrap();
-        let got_ln = elementwise::layer_norm(&x, &scale, &shift, 1e-6).unwrap();
-        let got_sm = elementwise::softmax_last_dim(&x).unwrap();
+        let (fast, traced) = (Compute::default(), Compute::Traced);
+        let want = elementwise::rms_norm(fast, &x, &scale, Some(&shift), 1e-6).unwrap();
+        let want_ln = elementwise::layer_norm(fast, &x, &scale, &shift, 1e-6).unwrap();
+        let want_sm = elementwise::softmax_last_dim(fast, &x).unwrap();
+        let got = elementwise::rms_norm(traced, &x, &scale, Some(&shift), 1e-6).unwrap();
+        let got_ln = elementwise::layer_norm(traced, &x, &scale, &shift, 1e-6).unwrap();
+        let got_sm = elementwise::softmax_last_dim(traced, &x).unwrap();
         assert!(max_abs_diff(&got, &want) < 1e-5);
         assert!(max_abs_diff(&got_ln, &want_ln) < 1e-5);
         assert!(max_abs_diff(&got_sm, &want_sm) < 1e-6);

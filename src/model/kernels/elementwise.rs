@@ -5,24 +5,25 @@
 //! one scalar `exp` per element (rows split over rayon); at the `small` preset that cost
 //! more than the ViT's matmuls. Each kernel here
 //! is written once over [`Simd`] and compiled for AVX-512, AVX2 + FMA and scalar code
-//! (`multiversion!`); the public functions take the best variant the CPU has
-//! ([`Isa::active`]) and split rows over rayon. Every kernel handles any length: the
+//! (`multiversion!`); the public functions run the variant their `Compute` names and split
+//! rows over rayon. Every kernel handles any length: the
 //! last `len % lanes` values run through the scalar variant of the same code. On other
 //! devices (CUDA) every function falls back to candle's ops.
 
 use candle_core::{DType, Result, Storage, Tensor, D};
 use rayon::prelude::*;
 
-use crate::model::kernels::isa::Isa;
+use crate::model::kernels::autodiff;
+use crate::model::kernels::path::Compute;
 use crate::model::kernels::rows::{
     gated_gelu_slice, layer_norm_rows_with, rms_norm_rows_with, rows_per_task, softmax_rows_with,
     Work,
 };
 
 /// Runs `f` on the f32 values of a contiguous CPU tensor, or None where candle's ops
-/// must be used.
-fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    if t.dtype() != DType::F32 || !crate::model::kernels::path::fast() {
+/// must be used (`c` not fast, or the tensor not f32 on the CPU).
+fn with_cpu_slice<R>(c: Compute, t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    if t.dtype() != DType::F32 || c.fast().is_none() {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
@@ -34,31 +35,32 @@ fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
 }
 
 /// A CPU f32 copy of a contiguous tensor, to be written in place as the output.
-fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
-    with_cpu_slice(t, <[f32]>::to_vec)
+fn cpu_values(c: Compute, t: &Tensor) -> Option<Vec<f32>> {
+    with_cpu_slice(c, t, <[f32]>::to_vec)
 }
 
 /// Gemma's gated MLP activation: input rows are `[gate | up]`, output `gelu(gate) * up`.
-pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
+pub fn gated_gelu(c: Compute, gate_up: &Tensor) -> Result<Tensor> {
     let gate_up = &gate_up.contiguous()?;
     let two = gate_up.dim(D::Minus1)?;
     let half = two / 2;
     let mut dims = gate_up.dims().to_vec();
     *dims.last_mut().unwrap() = half;
-    let isa = Isa::active();
-    let out = with_cpu_slice(gate_up, |v| {
-        let rows = v.len() / two;
-        let mut out = vec![0f32; rows * half];
-        let per = rows_per_task(rows * half, two, Work::Exp);
-        out.par_chunks_mut(half * per)
-            .zip(v.par_chunks(two * per))
-            .for_each(|(o, s)| {
-                o.chunks_mut(half).zip(s.chunks(two)).for_each(|(o, s)| {
-                    let (gate, up) = s.split_at(half);
-                    gated_gelu_slice(isa, gate, up, o)
-                })
-            });
-        out
+    let out = c.fast().and_then(|isa| {
+        with_cpu_slice(c, gate_up, |v| {
+            let rows = v.len() / two;
+            let mut out = vec![0f32; rows * half];
+            let per = rows_per_task(rows * half, two, Work::Exp);
+            out.par_chunks_mut(half * per)
+                .zip(v.par_chunks(two * per))
+                .for_each(|(o, s)| {
+                    o.chunks_mut(half).zip(s.chunks(two)).for_each(|(o, s)| {
+                        let (gate, up) = s.split_at(half);
+                        gated_gelu_slice(isa, gate, up, o)
+                    })
+                });
+            out
+        })
     });
     if let Some(out) = out {
         return Tensor::from_vec(out, dims, gate_up.device());
@@ -69,14 +71,13 @@ pub fn gated_gelu(gate_up: &Tensor) -> Result<Tensor> {
 }
 
 /// Softmax over the last dimension.
-pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if crate::model::kernels::autodiff::tracking() {
-        return crate::model::kernels::autodiff::softmax_last_dim(x);
+pub fn softmax_last_dim(c: Compute, x: &Tensor) -> Result<Tensor> {
+    if c.traced() {
+        return autodiff::softmax_last_dim(x);
     }
     let x = &x.contiguous()?;
     let width = x.dim(D::Minus1)?;
-    if let Some(mut v) = cpu_values(x) {
-        let isa = Isa::active();
+    if let (Some(isa), Some(mut v)) = (c.fast(), cpu_values(c, x)) {
         let per = rows_per_task(v.len(), width, Work::Exp);
         v.par_chunks_mut(width * per)
             .for_each(|rows| softmax_rows_with(isa, rows, width));
@@ -90,6 +91,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// Applies a row kernel `f(input rows, output rows)` over rayon, for a contiguous CPU
 /// f32 `x` whose last dimension is `width`; None off that path.
 fn map_rows(
+    c: Compute,
     x: &Tensor,
     width: usize,
     f: impl Fn(&[f32], &mut [f32]) + Sync,
@@ -97,7 +99,7 @@ fn map_rows(
     if x.dim(D::Minus1).ok()? != width {
         return None;
     }
-    with_cpu_slice(x, |v| {
+    with_cpu_slice(c, x, |v| {
         let mut out = vec![0f32; v.len()];
         let per = width * rows_per_task(v.len(), width, Work::Memory);
         out.par_chunks_mut(per)
@@ -108,15 +110,14 @@ fn map_rows(
 }
 
 /// LayerNorm over the last dimension with weight `w` and bias `b`.
-pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
-    if crate::model::kernels::autodiff::tracking() {
-        return crate::model::kernels::autodiff::layer_norm(x, w, b, eps);
+pub fn layer_norm(c: Compute, x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
+    if c.traced() {
+        return autodiff::layer_norm(x, w, b, eps);
     }
     let x = &x.contiguous()?;
     let width = w.elem_count();
-    if let (Some(wv), Some(bv)) = (cpu_values(w), cpu_values(b)) {
-        let isa = Isa::active();
-        if let Some(r) = map_rows(x, width, |i, o| {
+    if let (Some(isa), Some(wv), Some(bv)) = (c.fast(), cpu_values(c, w), cpu_values(c, b)) {
+        if let Some(r) = map_rows(c, x, width, |i, o| {
             layer_norm_rows_with(isa, i, &wv, &bv, eps, o)
         }) {
             return r;
@@ -129,21 +130,28 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor
 
 /// RMSNorm over the last dimension, `x / rms(x) * scale`, plus `shift` when given (the
 /// adaRMS form; `scale` is the full multiplier, e.g. Gemma's `1 + w`).
-pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) -> Result<Tensor> {
-    if crate::model::kernels::autodiff::tracking() {
-        return crate::model::kernels::autodiff::rms_norm(x, scale, shift, eps);
+pub fn rms_norm(
+    c: Compute,
+    x: &Tensor,
+    scale: &Tensor,
+    shift: Option<&Tensor>,
+    eps: f32,
+) -> Result<Tensor> {
+    if c.traced() {
+        return autodiff::rms_norm(x, scale, shift, eps);
     }
     let x = &x.contiguous()?;
     let width = scale.elem_count();
     // Some(None): no shift; None: a shift that is not on the CPU fast path.
     let shift_v = match shift {
         None => Some(None),
-        Some(s) => cpu_values(s).map(Some),
+        Some(s) => cpu_values(c, s).map(Some),
     };
-    if let (Some(sv), Some(shv)) = (cpu_values(scale), shift_v) {
-        let isa = Isa::active();
+    if let (Some(isa), Some(sv), Some(shv)) = (c.fast(), cpu_values(c, scale), shift_v) {
         let sh = shv.as_deref();
-        if let Some(r) = map_rows(x, width, |i, o| rms_norm_rows_with(isa, i, &sv, sh, eps, o)) {
+        if let Some(r) = map_rows(c, x, width, |i, o| {
+            rms_norm_rows_with(isa, i, &sv, sh, eps, o)
+        }) {
             return r;
         }
     }
@@ -159,13 +167,13 @@ pub fn rms_norm(x: &Tensor, scale: &Tensor, shift: Option<&Tensor>, eps: f32) ->
 }
 
 /// `dst` with the rows `rows` (indices into dim 0 of a 2-D tensor) replaced by `src`.
-pub fn scatter_rows(dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
-    scatter_tokens(&dst.unsqueeze(0)?, rows, &src.unsqueeze(0)?)?.squeeze(0)
+pub fn scatter_rows(c: Compute, dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
+    scatter_tokens(c, &dst.unsqueeze(0)?, rows, &src.unsqueeze(0)?)?.squeeze(0)
 }
 
 /// `dst` [heads, tokens, d] with the tokens `rows` of every head replaced by `src`
 /// [heads, rows.len(), d] (the head-major K/V layout of the Gemma stacks).
-pub fn scatter_tokens(dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
+pub fn scatter_tokens(c: Compute, dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor> {
     let (heads, tokens, d) = dst.dims3()?;
     if src.dims3()? != (heads, rows.len(), d) {
         candle_core::bail!(
@@ -179,8 +187,8 @@ pub fn scatter_tokens(dst: &Tensor, rows: &[u32], src: &Tensor) -> Result<Tensor
         candle_core::bail!("scatter_tokens: row {r} of {tokens}");
     }
     let (dst, src) = (&dst.contiguous()?, &src.contiguous()?);
-    if let Some(mut out) = cpu_values(dst) {
-        let written = with_cpu_slice(src, |s| {
+    if let Some(mut out) = cpu_values(c, dst) {
+        let written = with_cpu_slice(c, src, |s| {
             for h in 0..heads {
                 for (j, &r) in rows.iter().enumerate() {
                     let at = (h * tokens + r as usize) * d;

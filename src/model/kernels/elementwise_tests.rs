@@ -1,4 +1,6 @@
 use crate::model::kernels::elementwise::*;
+use crate::model::kernels::isa::Isa;
+use crate::model::kernels::path::Compute;
 use crate::model::kernels::rows::*;
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
@@ -163,36 +165,50 @@ fn norm_variants_agree_with_the_reference() {
     }
 }
 
+/// Every route a policy can run: the fast kernels at each instruction set this CPU has,
+/// candle's ops, and the traced route.
+fn routes() -> Vec<Compute> {
+    let mut all: Vec<Compute> = variants().into_iter().map(Compute::Fast).collect();
+    all.extend([Compute::Generic, Compute::Traced]);
+    all
+}
+
 #[test]
-fn tensor_kernels_match_candle() {
+fn tensor_kernels_match_candle_on_every_route() {
     let dev = Device::Cpu;
+    let diff = crate::model::test_util::max_abs_diff;
     let x = Tensor::randn(0f32, 2.0, (7, 3, 10), &dev).unwrap();
-    let ours = gated_gelu(&x).unwrap();
     let gate = x.narrow(2, 0, 5).unwrap();
     let up = x.narrow(2, 5, 5).unwrap();
-    let want = gate.gelu().unwrap().mul(&up).unwrap();
-    assert!(crate::model::test_util::max_abs_diff(&ours, &want) < 1e-5);
-
+    let want_gelu = gate.gelu().unwrap().mul(&up).unwrap();
     let s = Tensor::randn(0f32, 5.0, (4, 9, 33), &dev).unwrap();
-    let want = candle_nn::ops::softmax_last_dim(&s).unwrap();
-    assert!(crate::model::test_util::max_abs_diff(&softmax_last_dim(&s).unwrap(), &want) < 1e-6);
-
-    let x = Tensor::randn(0f32, 1.0, (5, 37), &dev).unwrap();
+    let want_softmax = candle_nn::ops::softmax_last_dim(&s).unwrap();
+    let n = Tensor::randn(0f32, 1.0, (5, 37), &dev).unwrap();
     let w = Tensor::randn(0f32, 1.0, 37, &dev).unwrap();
     let b = Tensor::randn(0f32, 1.0, 37, &dev).unwrap();
-    let want = candle_nn::ops::layer_norm(&x, &w, &b, 1e-6).unwrap();
-    assert!(
-        crate::model::test_util::max_abs_diff(&layer_norm(&x, &w, &b, 1e-6).unwrap(), &want) < 1e-5
-    );
-    let want = candle_nn::ops::rms_norm(&x, &w, 1e-6).unwrap();
-    assert!(
-        crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, None, 1e-6).unwrap(), &want) < 1e-5
-    );
-    let want = want.broadcast_add(&b).unwrap();
-    assert!(
-        crate::model::test_util::max_abs_diff(&rms_norm(&x, &w, Some(&b), 1e-6).unwrap(), &want)
-            < 1e-5
-    );
+    let want_ln = candle_nn::ops::layer_norm(&n, &w, &b, 1e-6).unwrap();
+    let want_rms = candle_nn::ops::rms_norm(&n, &w, 1e-6).unwrap();
+    let want_ada = want_rms.broadcast_add(&b).unwrap();
+    for c in routes() {
+        assert!(
+            diff(&gated_gelu(c, &x).unwrap(), &want_gelu) < 1e-5,
+            "{c:?}"
+        );
+        assert!(
+            diff(&softmax_last_dim(c, &s).unwrap(), &want_softmax) < 1e-6,
+            "{c:?}"
+        );
+        assert!(
+            diff(&layer_norm(c, &n, &w, &b, 1e-6).unwrap(), &want_ln) < 1e-5,
+            "{c:?}"
+        );
+        assert!(
+            diff(&rms_norm(c, &n, &w, None, 1e-6).unwrap(), &want_rms) < 1e-5,
+            "{c:?}"
+        );
+        let ada = rms_norm(c, &n, &w, Some(&b), 1e-6).unwrap();
+        assert!(diff(&ada, &want_ada) < 1e-5, "{c:?}");
+    }
 }
 
 #[test]
@@ -200,14 +216,16 @@ fn scatter_rows_replaces_only_the_given_rows() {
     let dev = Device::Cpu;
     let dst = Tensor::zeros((4, 2), DType::F32, &dev).unwrap();
     let src = Tensor::new(&[[1f32, 2.], [3., 4.]], &dev).unwrap();
-    let out: Vec<Vec<f32>> = scatter_rows(&dst, &[3, 1], &src)
-        .unwrap()
-        .to_vec2()
-        .unwrap();
-    assert_eq!(
-        out,
-        vec![vec![0., 0.], vec![3., 4.], vec![0., 0.], vec![1., 2.]]
-    );
+    for c in [Compute::default(), Compute::Generic] {
+        let out: Vec<Vec<f32>> = scatter_rows(c, &dst, &[3, 1], &src)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        assert_eq!(
+            out,
+            vec![vec![0., 0.], vec![3., 4.], vec![0., 0.], vec![1., 2.]]
+        );
+    }
 }
 
 #[test]
@@ -215,7 +233,7 @@ fn strided_inputs_are_made_contiguous() {
     let dev = Device::Cpu;
     let x = Tensor::randn(0f32, 1.0, (6, 4), &dev).unwrap().t().unwrap();
     let want = candle_nn::ops::softmax_last_dim(&x.contiguous().unwrap()).unwrap();
-    let got = softmax_last_dim(&x).unwrap();
+    let got = softmax_last_dim(Compute::default(), &x).unwrap();
     assert!(crate::model::test_util::max_abs_diff(&got, &want) < 1e-6);
 }
 
@@ -227,33 +245,35 @@ fn scatter_tokens_replaces_rows_of_every_head() {
         .unwrap()
         .reshape((2, 2, 3))
         .unwrap();
-    let got = scatter_tokens(&dst, &[3, 0], &src).unwrap();
-    let want = dst
-        .scatter(
-            &Tensor::new(&[3u32, 0], &dev)
+    for c in [Compute::default(), Compute::Generic] {
+        let got = scatter_tokens(c, &dst, &[3, 0], &src).unwrap();
+        let want = dst
+            .scatter(
+                &Tensor::new(&[3u32, 0], &dev)
+                    .unwrap()
+                    .reshape((1, 2, 1))
+                    .unwrap()
+                    .broadcast_as((2, 2, 3))
+                    .unwrap()
+                    .contiguous()
+                    .unwrap(),
+                &src,
+                1,
+            )
+            .unwrap();
+        assert_eq!(
+            got.to_vec3::<f32>().unwrap(),
+            want.to_vec3::<f32>().unwrap()
+        );
+        assert_eq!(
+            got.get(1)
                 .unwrap()
-                .reshape((1, 2, 1))
+                .get(3)
                 .unwrap()
-                .broadcast_as((2, 2, 3))
-                .unwrap()
-                .contiguous()
+                .to_vec1::<f32>()
                 .unwrap(),
-            &src,
-            1,
-        )
-        .unwrap();
-    assert_eq!(
-        got.to_vec3::<f32>().unwrap(),
-        want.to_vec3::<f32>().unwrap()
-    );
-    assert_eq!(
-        got.get(1)
-            .unwrap()
-            .get(3)
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap(),
-        vec![7., 8., 9.]
-    );
-    assert!(scatter_tokens(&dst, &[4], &src.narrow(1, 0, 1).unwrap()).is_err());
+            vec![7., 8., 9.]
+        );
+        assert!(scatter_tokens(c, &dst, &[4], &src.narrow(1, 0, 1).unwrap()).is_err());
+    }
 }

@@ -1,13 +1,12 @@
 //! Which vector instruction set the CPU kernels use, chosen at run time so one binary
 //! serves AVX-512 and AVX2-only machines alike.
 //!
-//! The element-wise kernels (`kernels.rs`) are compiled three times, for AVX-512, for
-//! AVX2 + FMA and as plain scalar code, and each call takes the best variant the CPU has.
-//! `--cpu-isa` (or `VLA_CPU_ISA`) can lower that choice, e.g. to compare AVX2 against
-//! AVX-512 on one machine. The matmuls run in `gemm`, which makes the same choice by
-//! itself (built with its `x86-v4` feature, so its AVX-512 kernels are in the binary).
-
-use std::sync::atomic::{AtomicU8, Ordering};
+//! The element-wise kernels (`rows.rs`) are compiled three times, for AVX-512, for
+//! AVX2 + FMA and as plain scalar code, and each call runs the variant its policy's
+//! `Compute` names: the best the CPU has, or lower under `--cpu-isa` (`VLA_CPU_ISA`), e.g.
+//! to compare AVX2 against AVX-512 on one machine. The matmuls run in `gemm`, which makes
+//! the same choice by itself (built with its `x86-v4` feature, so its AVX-512 kernels are
+//! in the binary).
 
 /// An instruction set the element-wise kernels are compiled for, best last.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -53,16 +52,6 @@ impl Isa {
             .find(|i| i.available())
             .expect("scalar is always available")
     }
-
-    /// The variant the kernels use now: the detected one, unless lowered by
-    /// [`set_limit`].
-    pub fn active() -> Isa {
-        let detected = Isa::detected();
-        match LIMIT.load(Ordering::Relaxed) {
-            0 => detected,
-            n => detected.min(Isa::ALL[n as usize - 1]),
-        }
-    }
 }
 
 impl std::fmt::Display for Isa {
@@ -103,17 +92,17 @@ impl std::fmt::Display for IsaChoice {
     }
 }
 
-/// 0: no limit; n: at most `Isa::ALL[n - 1]`.
-static LIMIT: AtomicU8 = AtomicU8::new(0);
-
-/// Sets the process-wide ceiling of the element-wise kernels (the matmuls in `gemm` are
-/// not affected). A ceiling above what the CPU has changes nothing.
-pub fn set_limit(choice: IsaChoice) {
-    let v = match choice {
-        IsaChoice::Auto => 0,
-        IsaChoice::AtMost(i) => Isa::ALL.iter().position(|x| *x == i).unwrap() as u8 + 1,
-    };
-    LIMIT.store(v, Ordering::Relaxed);
+impl IsaChoice {
+    /// The variant the element-wise kernels use under this choice: the best the CPU has,
+    /// at most the ceiling (the matmuls in `gemm` are not affected). A ceiling above what
+    /// the CPU has changes nothing.
+    pub fn resolve(self) -> Isa {
+        let detected = Isa::detected();
+        match self {
+            IsaChoice::Auto => detected,
+            IsaChoice::AtMost(ceiling) => detected.min(ceiling),
+        }
+    }
 }
 
 /// The microkernel `gemm` picks on this CPU (its own run-time detection: AVX-512 when the
@@ -164,5 +153,11 @@ mod tests {
         );
         assert!("sse".parse::<IsaChoice>().is_err());
         assert_eq!(IsaChoice::AtMost(Isa::Scalar).to_string(), "scalar");
+        assert_eq!(IsaChoice::Auto.resolve(), best);
+        assert_eq!(IsaChoice::AtMost(Isa::Scalar).resolve(), Isa::Scalar);
+        assert_eq!(
+            IsaChoice::AtMost(Isa::Avx512).resolve(),
+            best.min(Isa::Avx512)
+        );
     }
 }

@@ -7,14 +7,17 @@
 
 use candle_core::{DType, Result, Storage, StorageRef, Tensor};
 
+use crate::model::kernels::path::Compute;
+
 /// `[out, in]` PyTorch weight to `[in, out]` contiguous, the layout every layer here uses.
 pub(crate) fn transposed(w: &Tensor) -> Result<Tensor> {
     w.t()?.contiguous()
 }
 
-/// The f32 CPU storage behind a 2-D tensor with unit column stride: (storage, start, row stride).
+/// The f32 CPU storage behind a 2-D tensor with unit column stride: (storage, start, row
+/// stride). The callers run their fast kernels on it only under `Compute::Fast`.
 pub(crate) fn cpu_rows(t: &Tensor) -> Option<(StorageRef<'_>, usize, usize)> {
-    if t.dtype() != DType::F32 || t.rank() != 2 || !crate::model::kernels::path::fast() {
+    if t.dtype() != DType::F32 || t.rank() != 2 {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
@@ -33,7 +36,7 @@ pub(crate) fn f32_slice(storage: &Storage) -> &[f32] {
 }
 
 fn contiguous_values(t: &Tensor) -> Option<Vec<f32>> {
-    if t.dtype() != DType::F32 || !t.device().is_cpu() || !crate::model::kernels::path::fast() {
+    if t.dtype() != DType::F32 || !t.device().is_cpu() {
         return None;
     }
     t.flatten_all().ok()?.to_vec1().ok()
@@ -41,11 +44,13 @@ fn contiguous_values(t: &Tensor) -> Option<Vec<f32>> {
 
 /// x @ w (+ bias) (+ residual) via one accumulating gemm, or None off the CPU path.
 fn fused(
+    c: Compute,
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
     residual: Option<&Tensor>,
 ) -> Option<(Vec<f32>, usize, usize)> {
+    c.fast()?;
     let (m, k) = x.dims2().ok()?;
     let (k2, n) = w.dims2().ok()?;
     if k != k2 || !w.is_contiguous() {
@@ -177,12 +182,13 @@ pub(crate) fn matmul_into(
 
 /// `x @ w + bias + residual` for rows x [M, K] and w [K, N].
 pub fn linear(
+    c: Compute,
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
     residual: Option<&Tensor>,
 ) -> Result<Tensor> {
-    if let Some((v, m, n)) = fused(x, w, bias, residual) {
+    if let Some((v, m, n)) = fused(c, x, w, bias, residual) {
         return Tensor::from_vec(v, (m, n), x.device());
     }
     // Inputs from outside the model (pixels, state, x_t, time embeddings) are f32; in
@@ -198,9 +204,9 @@ pub fn linear(
 }
 
 /// `gelu_tanh(x @ w + bias)`.
-pub fn linear_gelu(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    if let Some((mut v, m, n)) = fused(x, w, Some(bias), None) {
-        crate::model::kernels::rows::gelu_in_place(&mut v, n);
+pub fn linear_gelu(c: Compute, x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if let (Some(isa), Some((mut v, m, n))) = (c.fast(), fused(c, x, w, Some(bias), None)) {
+        crate::model::kernels::rows::gelu_in_place(isa, &mut v, n);
         return Tensor::from_vec(v, (m, n), x.device());
     }
     x.to_dtype(w.dtype())?
@@ -224,18 +230,21 @@ mod tests {
         let b = Tensor::randn(0f32, 1.0, 5, &dev).unwrap();
         let r = Tensor::randn(0f32, 1.0, (9, 5), &dev).unwrap();
         let plain = x.contiguous().unwrap().matmul(&w).unwrap();
-        assert!(max_diff(&linear(&x, &w, None, None).unwrap(), &plain) < 1e-5);
-        let with_b = plain.broadcast_add(&b).unwrap();
-        assert!(max_diff(&linear(&x, &w, Some(&b), None).unwrap(), &with_b) < 1e-5);
-        let with_r = (&with_b + &r).unwrap();
-        assert!(max_diff(&linear(&x, &w, Some(&b), Some(&r)).unwrap(), &with_r) < 1e-5);
-        assert!(
-            max_diff(
-                &linear(&x, &w, None, Some(&r)).unwrap(),
-                &(&plain + &r).unwrap()
-            ) < 1e-5
-        );
-        let g = linear_gelu(&x, &w, &b).unwrap();
-        assert!(max_diff(&g, &with_b.gelu().unwrap()) < 1e-4);
+        for c in [Compute::default(), Compute::Generic] {
+            let linear = |x, w, b, r| linear(c, x, w, b, r);
+            assert!(max_diff(&linear(&x, &w, None, None).unwrap(), &plain) < 1e-5);
+            let with_b = plain.broadcast_add(&b).unwrap();
+            assert!(max_diff(&linear(&x, &w, Some(&b), None).unwrap(), &with_b) < 1e-5);
+            let with_r = (&with_b + &r).unwrap();
+            assert!(max_diff(&linear(&x, &w, Some(&b), Some(&r)).unwrap(), &with_r) < 1e-5);
+            assert!(
+                max_diff(
+                    &linear(&x, &w, None, Some(&r)).unwrap(),
+                    &(&plain + &r).unwrap()
+                ) < 1e-5
+            );
+            let g = linear_gelu(c, &x, &w, &b).unwrap();
+            assert!(max_diff(&g, &with_b.gelu().unwrap()) < 1e-4);
+        }
     }
 }

@@ -2,7 +2,9 @@
 //! element-wise kernels compiled for AVX-512, AVX2 and scalar code and chosen at run
 //! time. Every function falls back to candle's ops for tensors that are not f32 on the
 //! CPU, so the model files call these without caring about the device, and `--kernels
-//! generic` sends everything through that fallback on the CPU too (`path.rs`).
+//! generic` sends everything through that fallback on the CPU too. Which of them runs is
+//! the `Compute` value (`path.rs`) every function here takes: a policy decides it at load
+//! and passes it down; nothing process-wide does.
 
 pub mod attention;
 pub mod autodiff;
@@ -15,4 +17,4 @@ pub mod rows;
 pub(crate) mod simd;
 
 pub use isa::{Isa, IsaChoice};
-pub use path::{kernels, set_kernels, Kernels};
+pub use path::{Compute, Kernels};

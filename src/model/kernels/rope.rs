@@ -10,6 +10,7 @@ use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 use crate::model::kernels::linear::{cpu_rows, f32_slice};
+use crate::model::kernels::path::Compute;
 
 /// Rotates one head row `x` (head_dim values) into `out` at the angles of `cos`/`sin`
 /// (head_dim / 2 values each).
@@ -27,6 +28,7 @@ fn rotate(x: &[f32], cos: &[f32], sin: &[f32], out: &mut [f32]) {
 /// q [heads, t, hd] and k [kv, t, hd] rotated, v [kv, t, hd], from `qkv` [t, (heads +
 /// 2 kv) * hd] and RoPE tables `cos`, `sin` [t, hd / 2].
 pub fn split_heads_rope(
+    c: Compute,
     qkv: &Tensor,
     heads: usize,
     kv: usize,
@@ -45,8 +47,8 @@ pub fn split_heads_rope(
         );
     }
     let (cos, sin) = (cos.contiguous()?, sin.contiguous()?);
-    if let (Some((qs, q0, qst)), Some((cs, c0, _)), Some((ss, s0, _))) =
-        (cpu_rows(qkv), cpu_rows(&cos), cpu_rows(&sin))
+    if let (Some(_), Some((qs, q0, qst)), Some((cs, c0, _)), Some((ss, s0, _))) =
+        (c.fast(), cpu_rows(qkv), cpu_rows(&cos), cpu_rows(&sin))
     {
         let (src, cos, sin) = (
             &f32_slice(&qs)[q0..],
@@ -98,10 +100,9 @@ pub fn split_heads_rope(
     // The tables are f32 (the angles are computed in f32); candle's rope wants them in
     // the activations' dtype. Queries and keys rotate in one call, one kernel on a GPU.
     let (cos, sin) = (cos.to_dtype(qkv.dtype())?, sin.to_dtype(qkv.dtype())?);
-    // While gradients are tracked (the fast path above stands aside then), the composed
-    // rotation, which carries them.
+    // Traced, the composed rotation, which carries gradients (candle's has no backward).
     let qk = heads_first.narrow(0, 0, heads + kv)?.unsqueeze(0)?;
-    let rotated = match crate::model::kernels::autodiff::tracking() {
+    let rotated = match c.traced() {
         true => crate::model::kernels::autodiff::rope(&qk, &cos, &sin)?,
         false => candle_nn::rotary_emb::rope(&qk, &cos, &sin)?,
     }
@@ -127,34 +128,41 @@ mod tests {
         let positions: Vec<u32> = (3..3 + t as u32).collect();
         let (cos, sin) =
             crate::model::layers::gemma::rope_tables(&positions, hd, 10_000.0, &dev).unwrap();
-        let (q, k, v) = split_heads_rope(&qkv, heads, kv, hd, &cos, &sin).unwrap();
-        let split = qkv
-            .reshape((t, heads + 2 * kv, hd))
-            .unwrap()
-            .transpose(0, 1)
-            .unwrap()
-            .contiguous()
-            .unwrap();
-        let rope = |z: Tensor| {
-            candle_nn::rotary_emb::rope(&z.unsqueeze(0).unwrap().contiguous().unwrap(), &cos, &sin)
+        for c in [Compute::default(), Compute::Generic, Compute::Traced] {
+            let (q, k, v) = split_heads_rope(c, &qkv, heads, kv, hd, &cos, &sin).unwrap();
+            let split = qkv
+                .reshape((t, heads + 2 * kv, hd))
+                .unwrap()
+                .transpose(0, 1)
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let rope = |z: Tensor| {
+                candle_nn::rotary_emb::rope(
+                    &z.unsqueeze(0).unwrap().contiguous().unwrap(),
+                    &cos,
+                    &sin,
+                )
                 .unwrap()
                 .squeeze(0)
                 .unwrap()
-        };
-        let want_q = rope(split.narrow(0, 0, heads).unwrap());
-        let want_k = rope(split.narrow(0, heads, kv).unwrap());
-        let want_v = split.narrow(0, heads + kv, kv).unwrap();
-        assert!(max_abs_diff(&q, &want_q) < 1e-6);
-        assert!(max_abs_diff(&k, &want_k) < 1e-6);
-        assert_eq!(max_abs_diff(&v, &want_v), 0.0);
-        assert_eq!(q.dims(), [heads, t, hd]);
-        // A row-strided view of a wider matrix is read in place too.
-        let wide = Tensor::randn(0f32, 1.0, (t, (heads + 2 * kv) * hd + 5), &dev).unwrap();
-        let view = wide.narrow(1, 0, (heads + 2 * kv) * hd).unwrap();
-        let (q2, _, _) = split_heads_rope(&view, heads, kv, hd, &cos, &sin).unwrap();
-        let (q3, _, _) =
-            split_heads_rope(&view.contiguous().unwrap(), heads, kv, hd, &cos, &sin).unwrap();
-        assert_eq!(max_abs_diff(&q2, &q3), 0.0);
-        assert!(split_heads_rope(&qkv, heads, kv, hd + 2, &cos, &sin).is_err());
+            };
+            let want_q = rope(split.narrow(0, 0, heads).unwrap());
+            let want_k = rope(split.narrow(0, heads, kv).unwrap());
+            let want_v = split.narrow(0, heads + kv, kv).unwrap();
+            assert!(max_abs_diff(&q, &want_q) < 1e-6);
+            assert!(max_abs_diff(&k, &want_k) < 1e-6);
+            assert_eq!(max_abs_diff(&v, &want_v), 0.0);
+            assert_eq!(q.dims(), [heads, t, hd]);
+            // A row-strided view of a wider matrix is read in place too.
+            let wide = Tensor::randn(0f32, 1.0, (t, (heads + 2 * kv) * hd + 5), &dev).unwrap();
+            let view = wide.narrow(1, 0, (heads + 2 * kv) * hd).unwrap();
+            let (q2, _, _) = split_heads_rope(c, &view, heads, kv, hd, &cos, &sin).unwrap();
+            let (q3, _, _) =
+                split_heads_rope(c, &view.contiguous().unwrap(), heads, kv, hd, &cos, &sin)
+                    .unwrap();
+            assert_eq!(max_abs_diff(&q2, &q3), 0.0);
+            assert!(split_heads_rope(c, &qkv, heads, kv, hd + 2, &cos, &sin).is_err());
+        }
     }
 }

@@ -153,11 +153,6 @@ multiversion!(
     pub fn softmax_rows_with = softmax_rows_generic(rows: &mut [f32], width: usize)
 );
 
-/// Softmax of each `width`-long row in place, on the best variant the CPU has.
-pub fn softmax_rows(rows: &mut [f32], width: usize) {
-    softmax_rows_with(Isa::active(), rows, width)
-}
-
 #[inline(always)]
 fn layer_norm_generic<S: Simd>(s: S, x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
     let n = x.len();
@@ -288,8 +283,7 @@ multiversion!(
 );
 
 /// GELU (tanh form) of a slice of rows in place, split over rayon.
-pub fn gelu_in_place(values: &mut [f32], width: usize) {
-    let isa = Isa::active();
+pub fn gelu_in_place(isa: Isa, values: &mut [f32], width: usize) {
     values
         .par_chunks_mut(width * rows_per_task(values.len(), width, Work::Exp))
         .for_each(|c| gelu_slice(isa, c));

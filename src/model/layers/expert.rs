@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Tensor};
 use crate::model::config::{ModelConfig, Variant};
 use crate::model::error::Result;
 use crate::model::kernels::linear::transposed;
+use crate::model::kernels::path::Compute;
 use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
 use crate::model::weights::{Weights, EXPERT};
 
@@ -45,8 +46,9 @@ impl Lin {
             b: w.take(&format!("{name}.bias"), &[out])?.to_dtype(dt)?,
         })
     }
-    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+    fn apply(&self, c: Compute, x: &Tensor) -> Result<Tensor> {
         Ok(crate::model::kernels::linear::linear(
+            c,
             x,
             &self.w,
             Some(&self.b),
@@ -118,14 +120,19 @@ impl ActionExpert {
     /// Freezes the prefix for sampling. pi0's state token sees only the prefix and itself
     /// (block mask) and does not depend on t, so it runs once here and its K/V join the
     /// frozen context; every step then runs the action tokens alone.
-    pub fn context(&self, prefix: KvCache, state: &Tensor) -> Result<ActionContext> {
+    pub fn context(&self, c: Compute, prefix: KvCache, state: &Tensor) -> Result<ActionContext> {
         let prefix_len = prefix.len() as u32;
         match &self.head {
             Head::Pi0 { state_proj, .. } => {
-                let s = state_proj.apply(&state.unsqueeze(0)?)?;
-                let (_, own) =
-                    self.stack
-                        .forward(&s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
+                let s = state_proj.apply(c, &state.unsqueeze(0)?)?;
+                let (_, own) = self.stack.forward(
+                    c,
+                    &s,
+                    &[prefix_len],
+                    Context::Frozen(&prefix),
+                    None,
+                    false,
+                )?;
                 Ok(ActionContext {
                     kv: prefix.concat(&own)?,
                     first_position: prefix_len + 1,
@@ -145,9 +152,10 @@ impl ActionExpert {
 
     /// The velocity v(x_t, t) for actions `x` [H, D], in f32 whatever the compute dtype:
     /// the sampler integrates it into x_t in f32.
-    pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
+    /// `c` is the policy's route, or the traced one for a backward pass through it.
+    pub fn velocity(&self, c: Compute, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
         let time = self.time_embedding(t, x.device())?;
-        let actions = self.action_in.apply(x)?;
+        let actions = self.action_in.apply(c, x)?;
         let (tokens, modulation) = match &self.head {
             Head::Pi0 {
                 time_in, time_out, ..
@@ -155,12 +163,12 @@ impl ActionExpert {
                 let time = time
                     .to_dtype(actions.dtype())?
                     .broadcast_as((self.horizon, self.width))?;
-                let h = time_in.apply(&Tensor::cat(&[&actions, &time], 1)?)?;
-                (time_out.apply(&candle_nn::ops::silu(&h)?)?, None)
+                let h = time_in.apply(c, &Tensor::cat(&[&actions, &time], 1)?)?;
+                (time_out.apply(c, &candle_nn::ops::silu(&h)?)?, None)
             }
             Head::Pi05 { time_in, time_out } => {
-                let h = candle_nn::ops::silu(&time_in.apply(&time)?)?;
-                let cond = candle_nn::ops::silu(&time_out.apply(&h)?)?.squeeze(0)?;
+                let h = candle_nn::ops::silu(&time_in.apply(c, &time)?)?;
+                let cond = candle_nn::ops::silu(&time_out.apply(c, &h)?)?.squeeze(0)?;
                 (actions, self.stack.modulation(&cond)?)
             }
         };
@@ -168,6 +176,7 @@ impl ActionExpert {
             .map(|i| ctx.first_position + i)
             .collect();
         let (out, _) = self.stack.forward(
+            c,
             &tokens,
             &positions,
             Context::Frozen(&ctx.kv),
@@ -176,7 +185,7 @@ impl ActionExpert {
         )?;
         Ok(self
             .action_out
-            .apply(&out.expect("output requested"))?
+            .apply(c, &out.expect("output requested"))?
             .to_dtype(DType::F32)?)
     }
 }

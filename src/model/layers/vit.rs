@@ -12,6 +12,7 @@ use crate::model::kernels::attention;
 use crate::model::kernels::elementwise;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
+use crate::model::kernels::path::Compute;
 use crate::model::layers::vit_cache::{
     row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache,
 };
@@ -125,8 +126,9 @@ impl Vit {
         &self.cfg
     }
 
-    fn layer_norm(&self, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
+    fn layer_norm(&self, c: Compute, x: &Tensor, (w, b): &(Tensor, Tensor)) -> Result<Tensor> {
         Ok(elementwise::layer_norm(
+            c,
             x,
             w,
             b,
@@ -135,8 +137,8 @@ impl Vit {
     }
 
     /// Patch embedding plus position embedding: patches [C*N, 3*p*p] -> [C*N, width].
-    fn embed(&self, patches: &Tensor, cameras: usize) -> Result<Tensor> {
-        let x = dense::linear(patches, &self.patch_w, Some(&self.patch_b), None)?;
+    fn embed(&self, c: Compute, patches: &Tensor, cameras: usize) -> Result<Tensor> {
+        let x = dense::linear(c, patches, &self.patch_w, Some(&self.patch_b), None)?;
         let n = self.cfg.tokens_per_image();
         let x = x
             .reshape((cameras, n, self.cfg.width))?
@@ -144,8 +146,16 @@ impl Vit {
         Ok(x.reshape((cameras * n, self.cfg.width))?)
     }
 
-    fn attention(&self, q: &Tensor, k: &Tensor, v: &Tensor, cameras: usize) -> Result<Tensor> {
+    fn attention(
+        &self,
+        c: Compute,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        cameras: usize,
+    ) -> Result<Tensor> {
         Ok(attention::token_major(
+            c,
             q,
             k,
             v,
@@ -154,10 +164,11 @@ impl Vit {
         )?)
     }
 
-    fn mlp(&self, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
-        let n = self.layer_norm(h, &layer.ln2)?;
-        let a = dense::linear_gelu(&n, &layer.w_fc1, &layer.b_fc1)?;
+    fn mlp(&self, c: Compute, layer: &VitLayer, h: &Tensor) -> Result<Tensor> {
+        let n = self.layer_norm(c, h, &layer.ln2)?;
+        let a = dense::linear_gelu(c, &n, &layer.w_fc1, &layer.b_fc1)?;
         Ok(dense::linear(
+            c,
             &a,
             &layer.w_fc2,
             Some(&layer.b_fc2),
@@ -179,16 +190,17 @@ impl Vit {
     /// is accumulated in the same gemm.
     fn attention_out(
         &self,
+        c: Compute,
         layer: &VitLayer,
         attended: &Tensor,
         x: &Tensor,
         keep: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
         if keep {
-            let attn = dense::linear(attended, &layer.w_o, Some(&layer.b_o), None)?;
+            let attn = dense::linear(c, attended, &layer.w_o, Some(&layer.b_o), None)?;
             return Ok(((x + &attn)?, Some(attn)));
         }
-        let h = dense::linear(attended, &layer.w_o, Some(&layer.b_o), Some(x))?;
+        let h = dense::linear(c, attended, &layer.w_o, Some(&layer.b_o), Some(x))?;
         Ok((h, None))
     }
 
@@ -196,46 +208,54 @@ impl Vit {
     /// them makes them contiguous. `attn` is kept with `keep_attn`.
     fn layer_full(
         &self,
+        c: Compute,
         layer: &VitLayer,
         x: &Tensor,
         cameras: usize,
         keep_attn: bool,
     ) -> Result<LayerOut> {
-        let h = self.layer_norm(x, &layer.ln1)?;
-        let qkv = dense::linear(&h, &layer.w_qkv, Some(&layer.b_qkv), None)?;
+        let h = self.layer_norm(c, x, &layer.ln1)?;
+        let qkv = dense::linear(c, &h, &layer.w_qkv, Some(&layer.b_qkv), None)?;
         let (q, k, v) = self.split_qkv(&qkv)?;
-        let attended = self.attention(&q, &k, &v, cameras)?;
-        let (h, attn) = self.attention_out(layer, &attended, x, keep_attn)?;
-        let out = self.mlp(layer, &h)?;
+        let attended = self.attention(c, &q, &k, &v, cameras)?;
+        let (h, attn) = self.attention_out(c, layer, &attended, x, keep_attn)?;
+        let out = self.mlp(c, layer, &h)?;
         Ok(LayerOut { out, k, v, attn })
     }
 
-    fn head(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.layer_norm(x, &self.post_ln)?;
-        Ok(dense::linear(&x, &self.proj_w, Some(&self.proj_b), None)?)
+    fn head(&self, c: Compute, x: &Tensor) -> Result<Tensor> {
+        let x = self.layer_norm(c, x, &self.post_ln)?;
+        Ok(dense::linear(
+            c,
+            &x,
+            &self.proj_w,
+            Some(&self.proj_b),
+            None,
+        )?)
     }
 
     /// Every token through every layer. With `mode`, also returns the reference a later
     /// reuse chunk needs.
     pub fn forward_full(
         &self,
+        c: Compute,
         patches: &Tensor,
         cameras: usize,
         mode: Option<ReuseMode>,
     ) -> Result<(Tensor, Option<VitCache>)> {
-        let mut x = self.embed(patches, cameras)?;
+        let mut x = self.embed(c, patches, cameras)?;
         let mut cache = mode.map(|_| VitCache {
             layers: Vec::with_capacity(self.layers.len()),
         });
         for layer in &self.layers {
             let keep_attn = mode == Some(ReuseMode::Attention);
-            let o = self.layer_full(layer, &x, cameras, keep_attn)?;
-            if let (Some(c), Some(m)) = (cache.as_mut(), mode) {
+            let o = self.layer_full(c, layer, &x, cameras, keep_attn)?;
+            if let (Some(reference), Some(m)) = (cache.as_mut(), mode) {
                 let inherited = match m {
                     ReuseMode::Attention => o.attn.expect("kept in attention mode"),
                     ReuseMode::Layer => o.out.clone(),
                 };
-                c.layers.push(LayerCache {
+                reference.layers.push(LayerCache {
                     k: o.k.contiguous()?,
                     v: o.v.contiguous()?,
                     inherited,
@@ -243,13 +263,14 @@ impl Vit {
             }
             x = o.out;
         }
-        Ok((self.head(&x)?, cache))
+        Ok((self.head(c, &x)?, cache))
     }
 
     /// The first step of a planned reuse chunk: the embedded patches and the cosine of
     /// every token's fresh first-layer key to the cache's reference, [C*N].
     pub fn key_similarities(
         &self,
+        c: Compute,
         patches: &Tensor,
         cameras: usize,
         cache: &VitCache,
@@ -260,19 +281,17 @@ impl Vit {
                 "reuse cache does not match the ViT".into(),
             ));
         }
-        let x0 = self.embed(patches, cameras)?;
+        let x0 = self.embed(c, patches, cameras)?;
         let layer = &self.layers[0];
         let k1 = dense::linear(
-            &self.layer_norm(&x0, &layer.ln1)?,
+            c,
+            &self.layer_norm(c, &x0, &layer.ln1)?,
             &layer.w_k,
             Some(&layer.b_k),
             None,
         )?;
         let old = &cache.layers[0].k;
-        let sims = if k1.device().is_cpu()
-            && k1.dtype() == DType::F32
-            && crate::model::kernels::path::fast()
-        {
+        let sims = if k1.device().is_cpu() && k1.dtype() == DType::F32 && c.fast().is_some() {
             let fresh: Vec<f32> = k1.flatten_all()?.to_vec1()?;
             row_cosines(&fresh, &old.flatten_all()?.to_vec1()?, self.cfg.width)
         } else {
@@ -287,6 +306,7 @@ impl Vit {
     /// embedding `key_similarities` returned.
     pub fn forward_reuse(
         &self,
+        c: Compute,
         x0: Tensor,
         rows: &[u32],
         cameras: usize,
@@ -317,25 +337,26 @@ impl Vit {
                 ReuseMode::Layer => x.clone(),
             };
             let qkv = dense::linear(
-                &self.layer_norm(&xu, &layer.ln1)?,
+                c,
+                &self.layer_norm(c, &xu, &layer.ln1)?,
                 &layer.w_qkv,
                 Some(&layer.b_qkv),
                 None,
             )?;
             let (q, k, v) = self.split_qkv(&qkv)?;
-            lc.k = elementwise::scatter_rows(&lc.k, rows, &k.contiguous()?)?;
-            lc.v = elementwise::scatter_rows(&lc.v, rows, &v.contiguous()?)?;
-            let attended = self.attention(&q, &lc.k, &lc.v, cameras)?;
+            lc.k = elementwise::scatter_rows(c, &lc.k, rows, &k.contiguous()?)?;
+            lc.v = elementwise::scatter_rows(c, &lc.v, rows, &v.contiguous()?)?;
+            let attended = self.attention(c, &q, &lc.k, &lc.v, cameras)?;
             x = match mode {
                 ReuseMode::Attention => {
-                    let attn_u = dense::linear(&attended, &layer.w_o, Some(&layer.b_o), None)?;
-                    lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &attn_u)?;
-                    self.mlp(layer, &(&x + &lc.inherited)?)?
+                    let attn_u = dense::linear(c, &attended, &layer.w_o, Some(&layer.b_o), None)?;
+                    lc.inherited = elementwise::scatter_rows(c, &lc.inherited, rows, &attn_u)?;
+                    self.mlp(c, layer, &(&x + &lc.inherited)?)?
                 }
                 ReuseMode::Layer => {
-                    let (h, _) = self.attention_out(layer, &attended, &xu, false)?;
-                    let out_u = self.mlp(layer, &h)?;
-                    lc.inherited = elementwise::scatter_rows(&lc.inherited, rows, &out_u)?;
+                    let (h, _) = self.attention_out(c, layer, &attended, &xu, false)?;
+                    let out_u = self.mlp(c, layer, &h)?;
+                    lc.inherited = elementwise::scatter_rows(c, &lc.inherited, rows, &out_u)?;
                     out_u
                 }
             };
@@ -344,6 +365,6 @@ impl Vit {
             ReuseMode::Attention => x,
             ReuseMode::Layer => cache.layers.last().expect("depth > 0").inherited.clone(),
         };
-        self.head(&last)
+        self.head(c, &last)
     }
 }

@@ -52,7 +52,7 @@ impl Policy {
             let mut cache = session.take_cache().expect("a reuse plan implies a cache");
             let step = self
                 .vit
-                .key_similarities(&prepared.patches, cameras, &cache)
+                .key_similarities(self.compute, &prepared.patches, cameras, &cache)
                 .and_then(|(x0, sims)| {
                     let d = Drift::measure(&sims, per_camera);
                     drift = Some(d);
@@ -60,9 +60,14 @@ impl Policy {
                         return Ok(None);
                     }
                     let rows = select_rows(&sims, per_camera, r.tokens_to_update(per_camera));
-                    let tokens = self
-                        .vit
-                        .forward_reuse(x0, &rows, cameras, r.mode, &mut cache)?;
+                    let tokens = self.vit.forward_reuse(
+                        self.compute,
+                        x0,
+                        &rows,
+                        cameras,
+                        r.mode,
+                        &mut cache,
+                    )?;
                     Ok(Some((tokens, rows)))
                 });
             match step {
@@ -83,9 +88,12 @@ impl Policy {
         let ChunkPlan::Full(reason) = plan else {
             unreachable!("reuse plans returned above")
         };
-        let (tokens, cache) =
-            self.vit
-                .forward_full(&prepared.patches, cameras, reuse.map(|r| r.mode))?;
+        let (tokens, cache) = self.vit.forward_full(
+            self.compute,
+            &prepared.patches,
+            cameras,
+            reuse.map(|r| r.mode),
+        )?;
         session.store_full(key, cache);
         Ok((
             tokens,
@@ -150,9 +158,6 @@ impl Policy {
         obs: &Observation,
         opts: &InferOptions,
     ) -> Result<InferOutput> {
-        // A rayon worker waiting inside another request's tracked forward (RTC's VJP
-        // guidance) may run this Act: it takes the normal kernels all the same.
-        let _untracked = crate::model::kernels::autodiff::untracked();
         let start = Instant::now();
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;

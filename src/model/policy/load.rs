@@ -8,6 +8,7 @@ use crate::model::config::ModelConfig;
 use crate::model::error::{ModelError, Result};
 use crate::model::input::preprocess::Preprocessor;
 use crate::model::input::tokenizer::PromptTokenizer;
+use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionExpert;
 use crate::model::layers::gemma::GemmaStack;
 use crate::model::layers::vit::Vit;
@@ -30,6 +31,9 @@ pub struct LoadOptions {
     /// Serves a LeRobot policy whose normaliser statistics are missing, un-normalised,
     /// instead of refusing it.
     pub allow_unnormalized: bool,
+    /// Which code runs the stages (default: the fast kernels at the CPU's best
+    /// instruction set; candle's ops wherever the tensors are not f32 on the CPU).
+    pub compute: Compute,
 }
 
 /// A model directory's fitted adaptor: `adaptor.safetensors`, or the file's old name
@@ -106,6 +110,7 @@ impl Policy {
         let mut weights = weights;
         let dtype = opts.dtype.unwrap_or_else(|| default_dtype(device));
         let mut policy = Policy::from_weights_in(cfg, &mut weights, tokenizer, device, dtype)?;
+        policy.compute = opts.compute;
         // What is left the model does not use.
         drop(weights);
         policy.weights_source = source;
@@ -166,7 +171,8 @@ impl Policy {
         Self::from_weights_in(cfg, w, tokenizer, device, default_dtype(device))
     }
 
-    /// [`Policy::from_weights`] with the weights stored and multiplied in `dtype`.
+    /// [`Policy::from_weights`] with the weights stored and multiplied in `dtype` (on the
+    /// default `Compute`).
     pub fn from_weights_in(
         cfg: ModelConfig,
         w: &mut Weights,
@@ -204,6 +210,7 @@ impl Policy {
             notes: Vec::new(),
             device: device.clone(),
             dtype,
+            compute: Compute::default(),
             cfg,
         })
     }

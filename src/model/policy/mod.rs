@@ -10,6 +10,7 @@ use crate::model::error::{ModelError, Result};
 use crate::model::input::preprocess::{Observation, Prepared, Preprocessor};
 use crate::model::input::robot_io::RobotIo;
 use crate::model::input::tokenizer::PromptTokenizer;
+use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::{ActionContext, ActionExpert};
 use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
 use crate::model::layers::vit::Vit;
@@ -29,6 +30,8 @@ pub struct Policy {
     device: Device,
     /// What the weights are stored and multiplied in (see `precision`).
     dtype: DType,
+    /// Which code runs every stage (`--kernels`, `--cpu-isa`), decided at load.
+    compute: Compute,
     vit: Vit,
     embed_tokens: Tensor,
     vlm: GemmaStack,
@@ -63,6 +66,9 @@ impl Policy {
     }
     pub fn dtype(&self) -> DType {
         self.dtype
+    }
+    pub fn compute(&self) -> Compute {
+        self.compute
     }
     pub fn vit(&self) -> &Vit {
         &self.vit
@@ -160,23 +166,36 @@ impl Policy {
                 let x = Tensor::cat(&[image_tokens, &lang], 0)?;
                 let positions: Vec<u32> = (0..x.dim(0)? as u32).collect();
                 self.vlm
-                    .forward(&x, &positions, Context::None, None, false)?
+                    .forward(self.compute, &x, &positions, Context::None, None, false)?
             }
             PrefixRun::Reuse { rows, cache } => {
                 let picked = image_tokens.index_select(&Tensor::new(rows, &self.device)?, 0)?;
                 let x = Tensor::cat(&[&picked, &lang], 0)?;
                 let positions: Vec<u32> = rows.iter().copied().chain(lang_positions).collect();
                 let context = Context::Reuse { cache, rows };
-                self.vlm.forward(&x, &positions, context, None, false)?
+                self.vlm
+                    .forward(self.compute, &x, &positions, context, None, false)?
             }
         };
         let state = Tensor::new(prepared.state.as_slice(), &self.device)?;
-        Ok((self.expert.context(kv.clone(), &state)?, kv))
+        Ok((self.expert.context(self.compute, kv.clone(), &state)?, kv))
     }
 
     /// v(x, t) for actions `x` [H, D].
     pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
-        self.expert.velocity(ctx, x, t)
+        self.velocity_on(self.compute, ctx, x, t)
+    }
+
+    /// v(x, t) with the expert on route `c`: the traced one for a backward pass through
+    /// it (`autodiff::Traced::run` hands it over), else the policy's own.
+    pub fn velocity_on(
+        &self,
+        c: Compute,
+        ctx: &ActionContext,
+        x: &Tensor,
+        t: f32,
+    ) -> Result<Tensor> {
+        self.expert.velocity(c, ctx, x, t)
     }
 
     /// Standard normal initial noise [H, D]; seeded when `seed` is given.
@@ -215,7 +234,9 @@ impl Policy {
             Sampler::TwoStep => TWO_STEP_MID_TIME,
         };
         move |x: &Tensor, t: f32| match guide {
-            Some(g) => g.guided(x, t, step(t), |x| self.velocity(ctx, x, t)),
+            Some(g) => g.guided(x, t, step(t), self.compute, |c, x| {
+                self.velocity_on(c, ctx, x, t)
+            }),
             None => self.velocity(ctx, x, t),
         }
     }

@@ -164,7 +164,7 @@ fn guided_two_step_fades_the_adaptors_correction_over_the_prefix() {
     let prepared = p.prepare(&o).unwrap();
     let (tokens, _) = p
         .vit()
-        .forward_full(&prepared.patches, prepared.cameras.len(), None)
+        .forward_full(p.compute(), &prepared.patches, prepared.cameras.len(), None)
         .unwrap();
     let ctx = p.action_context(&tokens, &prepared).unwrap();
     let noise = p.noise(Some(2)).unwrap();

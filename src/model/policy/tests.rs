@@ -437,7 +437,11 @@ fn attention_structure_of_prefix_and_suffix() {
     let frames = vec![frame(1, 32), frame(2, 32)];
     let ctx_for = |prompt: &str, state: &[f32]| {
         let prepared = p.prepare(&obs(&frames, 32, state, prompt)).unwrap();
-        let tokens = p.vit().forward_full(&prepared.patches, 2, None).unwrap().0;
+        let tokens = p
+            .vit()
+            .forward_full(p.compute(), &prepared.patches, 2, None)
+            .unwrap()
+            .0;
         (p.action_context(&tokens, &prepared).unwrap(), prepared)
     };
     let (ctx, prepared) = ctx_for("go", &STATE);

@@ -8,8 +8,8 @@ use crate::model::config::Variant;
 use crate::model::input::image::ImageView;
 use crate::model::input::preprocess::Observation;
 use crate::model::input::tokenizer::PromptTokenizer;
-use crate::model::kernels::autodiff;
 use crate::model::kernels::autodiff::Traced;
+use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionContext;
 use crate::model::policy::rtc_tests::{counts, opts, prefix_l2};
 use crate::model::policy::tests::{frame, moved, tiny};
@@ -86,7 +86,7 @@ fn context(p: &Policy) -> ActionContext {
     let prepared = p.prepare(&observation(p, &f, &state)).unwrap();
     let tokens = p
         .vit()
-        .forward_full(&prepared.patches, prepared.cameras.len(), None)
+        .forward_full(p.compute(), &prepared.patches, prepared.cameras.len(), None)
         .unwrap()
         .0;
     p.action_context(&tokens, &prepared).unwrap()
@@ -117,7 +117,7 @@ fn the_differentiable_route_computes_the_normal_forward() {
         let x = p.noise(Some(3)).unwrap();
         for t in [1.0, 0.3] {
             let normal = p.velocity(&ctx, &x, t).unwrap();
-            let traced = Traced::run(&x, |x| p.velocity(&ctx, x, t)).unwrap();
+            let traced = Traced::run(&x, |c, x| p.velocity_on(c, &ctx, x, t)).unwrap();
             let gap = max_rel_diff(&traced.value(), &normal);
             assert!(gap < 1e-5, "{name} t = {t}: relative gap {gap}");
             // The graph reaches the input.
@@ -131,36 +131,35 @@ fn the_differentiable_route_computes_the_normal_forward() {
                 .unwrap();
             assert!(size.is_finite() && size > 0.0, "{name}: gradient {size}");
         }
-        assert!(
-            !autodiff::tracking(),
-            "the guard is dropped with the forward"
-        );
     }
 }
 
 #[test]
 fn every_stage_on_the_differentiable_route_matches_the_normal_path() {
-    // The ViT's LayerNorms and the prefix too: every hooked stage, then a whole sample.
+    // The ViT's LayerNorms and the prefix too: a whole policy on the traced route, then a
+    // whole sample, against the same weights on the fast kernels in the same process.
     let p = tiny();
+    let opts = LoadOptions {
+        compute: Compute::Traced,
+        ..Default::default()
+    };
+    let traced = Policy::load("tiny", &opts, &Device::Cpu).unwrap();
     let f = frames(&p, 2);
     let state = vec![0.2; p.state_dim()];
     let o = observation(&p, &f, &state);
-    let run = || {
+    let run = |p: &Policy| {
         let prepared = p.prepare(&o).unwrap();
         let tokens = p
             .vit()
-            .forward_full(&prepared.patches, prepared.cameras.len(), None)
+            .forward_full(p.compute(), &prepared.patches, prepared.cameras.len(), None)
             .unwrap()
             .0;
         let ctx = p.action_context(&tokens, &prepared).unwrap();
         let noise = p.noise(Some(4)).unwrap();
         (tokens, p.sample(&ctx, &noise, Sampler::TwoStep).unwrap())
     };
-    let (tokens, actions) = run();
-    let (tracked_tokens, tracked_actions) = {
-        let _t = autodiff::track();
-        run()
-    };
+    let (tokens, actions) = run(&p);
+    let (tracked_tokens, tracked_actions) = run(&traced);
     for (what, a, b) in [
         ("image tokens", &tracked_tokens, &tokens),
         ("actions", &tracked_actions, &actions),
@@ -169,30 +168,9 @@ fn every_stage_on_the_differentiable_route_matches_the_normal_path() {
         assert!(gap < 1e-5, "{what}: relative gap {gap}");
         assert!(
             gap > 0.0,
-            "{what}: the tracked run should take other kernels"
+            "{what}: the traced route should take other kernels"
         );
     }
-}
-
-#[test]
-fn an_act_run_inside_a_tracked_forward_takes_the_normal_kernels() {
-    // A rayon worker waiting inside a tracked forward may pick up another request's Act.
-    let p = tiny();
-    let f = frames(&p, 2);
-    let state = vec![0.2; p.state_dim()];
-    let o = observation(&p, &f, &state);
-    let act = || {
-        p.infer(&mut ReuseState::new(), &o, &opts(Sampler::TwoStep, 4, None))
-            .unwrap()
-            .actions
-    };
-    let normal = act();
-    let _t = autodiff::track();
-    assert_eq!(act(), normal);
-    assert!(
-        autodiff::tracking(),
-        "the tracked forward's flag is restored after"
-    );
 }
 
 #[test]
@@ -203,7 +181,7 @@ fn the_vjp_matches_central_differences() {
         let x = p.noise(Some(5)).unwrap();
         let (u, z) = (fixed(&p, 0.1), fixed(&p, 2.0));
         for t in [1.0, 0.5] {
-            let traced = Traced::run(&x, |x| p.velocity(&ctx, x, t)).unwrap();
+            let traced = Traced::run(&x, |c, x| p.velocity_on(c, &ctx, x, t)).unwrap();
             let analytic = dot(&traced.vjp(&u).unwrap(), &z);
             let h = 1e-2;
             let at = |s: f64| {
@@ -291,7 +269,9 @@ fn one_guided_step_brings_the_clean_estimate_closer_to_the_committed_chunk() {
                     Some(m) => Guide::new(&plan, &c, 5.0, &Device::Cpu)
                         .unwrap()
                         .with_mode(m)
-                        .guided(&x, t, step, |x| p.velocity(&ctx, x, t))
+                        .guided(&x, t, step, p.compute(), |c, x| {
+                            p.velocity_on(c, &ctx, x, t)
+                        })
                         .unwrap(),
                 };
                 error(&(&x - (v * step as f64).unwrap()).unwrap(), t - step)
@@ -466,8 +446,9 @@ fn rtc_guidance_forms_compared() {
             )
         };
         let fast = time(&mut || drop(p.velocity(&ctx, &x, 0.5).unwrap()));
-        let tracked = time(&mut || drop(Traced::run(&x, |x| p.velocity(&ctx, x, 0.5)).unwrap()));
-        let traced = Traced::run(&x, |x| p.velocity(&ctx, x, 0.5)).unwrap();
+        let tracked =
+            time(&mut || drop(Traced::run(&x, |c, x| p.velocity_on(c, &ctx, x, 0.5)).unwrap()));
+        let traced = Traced::run(&x, |c, x| p.velocity_on(c, &ctx, x, 0.5)).unwrap();
         let u = fixed(&p, 0.3);
         let backward = time(&mut || drop(traced.vjp(&u).unwrap()));
         notes.push(format!(

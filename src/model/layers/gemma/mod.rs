@@ -12,6 +12,7 @@ use crate::model::kernels::attention;
 use crate::model::kernels::elementwise;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
+use crate::model::kernels::path::Compute;
 use crate::model::kernels::rope;
 use crate::model::weights::Weights;
 
@@ -234,26 +235,33 @@ impl GemmaStack {
     /// Normalised x and the residual gate (None: plain residual).
     fn norm(
         &self,
+        c: Compute,
         norm: &Norm,
         x: &Tensor,
         m: Option<&Modulation>,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let eps = self.cfg.rms_norm_eps as f32;
         match norm {
-            Norm::Scale(s) => Ok((elementwise::rms_norm(x, s, None, eps)?, None)),
+            Norm::Scale(s) => Ok((elementwise::rms_norm(c, x, s, None, eps)?, None)),
             Norm::Ada(i) => {
                 let (scale, shift, gate) = &m.expect("adaRMS stack needs a modulation").mods[*i];
-                let y = elementwise::rms_norm(x, scale, Some(shift), eps)?;
+                let y = elementwise::rms_norm(c, x, scale, Some(shift), eps)?;
                 Ok((y, Some(gate.clone())))
             }
         }
     }
 
     /// x + (input @ w) * gate, or x + input @ w in one accumulating gemm without a gate.
-    fn residual(x: &Tensor, input: &Tensor, w: &Tensor, gate: Option<Tensor>) -> Result<Tensor> {
+    fn residual(
+        c: Compute,
+        x: &Tensor,
+        input: &Tensor,
+        w: &Tensor,
+        gate: Option<Tensor>,
+    ) -> Result<Tensor> {
         Ok(match gate {
-            Some(g) => (x + dense::linear(input, w, None, None)?.broadcast_mul(&g)?)?,
-            None => dense::linear(input, w, None, Some(x))?,
+            Some(g) => (x + dense::linear(c, input, w, None, None)?.broadcast_mul(&g)?)?,
+            None => dense::linear(c, input, w, None, Some(x))?,
         })
     }
 
@@ -265,14 +273,15 @@ impl GemmaStack {
     /// tokens).
     pub fn forward(
         &self,
+        c: Compute,
         x: &Tensor,
         positions: &[u32],
         mut context: Context<'_>,
         modulation: Option<&Modulation>,
         need_output: bool,
     ) -> Result<(Option<Tensor>, KvCache)> {
-        let c = &self.cfg;
-        let (heads, kv, hd) = (c.num_heads, c.num_kv_heads, c.head_dim);
+        let cfg = &self.cfg;
+        let (heads, kv, hd) = (cfg.num_heads, cfg.num_kv_heads, cfg.head_dim);
         let t = x.dim(0)?;
         if let Context::Reuse { cache, rows } = &context {
             let cached = cache.len();
@@ -285,21 +294,27 @@ impl GemmaStack {
                 ));
             }
         }
-        let (cos, sin) = rope_tables(positions, hd, c.rope_theta, x.device())?;
-        // A few tokens (the action expert): each layer split over the threads instead.
-        let split = match t <= split::MAX_TOKENS {
-            true => split::parts(heads, c.mlp_dim, rayon::current_num_threads()),
-            false => 1,
+        let (cos, sin) = rope_tables(positions, hd, cfg.rope_theta, x.device())?;
+        // A few tokens (the action expert) on the fast kernels: each layer split over the
+        // threads instead.
+        let split = match (c.fast(), t <= split::MAX_TOKENS) {
+            (Some(isa), true) => {
+                match split::parts(heads, cfg.mlp_dim, rayon::current_num_threads()) {
+                    1 => None,
+                    parts => Some((isa, parts)),
+                }
+            }
+            _ => None,
         };
         let mut own = KvCache {
-            k: Vec::with_capacity(c.depth),
-            v: Vec::with_capacity(c.depth),
+            k: Vec::with_capacity(cfg.depth),
+            v: Vec::with_capacity(cfg.depth),
         };
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            let (h, gate) = self.norm(&layer.input_norm, &x, modulation)?;
-            let qkv = dense::linear(&h, &layer.w_qkv, None, None)?;
-            let (q, k, v) = rope::split_heads_rope(&qkv, heads, kv, hd, &cos, &sin)?;
+            let (h, gate) = self.norm(c, &layer.input_norm, &x, modulation)?;
+            let qkv = dense::linear(c, &h, &layer.w_qkv, None, None)?;
+            let (q, k, v) = rope::split_heads_rope(c, &qkv, heads, kv, hd, &cos, &sin)?;
             // The keys and values this layer's queries attend to.
             let (k_all, v_all) = match &mut context {
                 Context::None => (k.clone(), v.clone()),
@@ -311,7 +326,7 @@ impl GemmaStack {
                     let n = rows.len();
                     let merge = |cached: &mut Tensor, fresh: &Tensor| -> Result<Tensor> {
                         *cached =
-                            elementwise::scatter_tokens(cached, rows, &fresh.narrow(1, 0, n)?)?;
+                            elementwise::scatter_tokens(c, cached, rows, &fresh.narrow(1, 0, n)?)?;
                         Ok(Tensor::cat(&[&*cached, &fresh.narrow(1, n, t - n)?], 1)?)
                     };
                     (merge(&mut cache.k[i], &k)?, merge(&mut cache.v[i], &v)?)
@@ -331,32 +346,34 @@ impl GemmaStack {
                 return Ok((None, own));
             }
             // Each block split over the threads where it applies (None: the whole layer).
-            let attn = match split > 1 {
-                true => self.attention_split(layer, &q, &k_all, &v_all, split)?,
-                false => None,
+            let attn = match split {
+                Some((isa, parts)) => {
+                    self.attention_split(isa, layer, &q, &k_all, &v_all, parts)?
+                }
+                None => None,
             };
             x = match attn {
                 Some(a) => split::add_residual(&x, &a, gate.as_ref())?,
                 None => {
-                    let attn = attention::head_major(&q, &k_all, &v_all)?;
-                    Self::residual(&x, &attn, &layer.w_o, gate)?
+                    let attn = attention::head_major(c, &q, &k_all, &v_all)?;
+                    Self::residual(c, &x, &attn, &layer.w_o, gate)?
                 }
             };
-            let (h, gate) = self.norm(&layer.post_norm, &x, modulation)?;
-            let mlp = match split > 1 {
-                true => self.mlp_split(layer, &h, split)?,
-                false => None,
+            let (h, gate) = self.norm(c, &layer.post_norm, &x, modulation)?;
+            let mlp = match split {
+                Some((isa, parts)) => self.mlp_split(isa, layer, &h, parts)?,
+                None => None,
             };
             x = match mlp {
                 Some(m) => split::add_residual(&x, &m, gate.as_ref())?,
                 None => {
-                    let act =
-                        elementwise::gated_gelu(&dense::linear(&h, &layer.w_gate_up, None, None)?)?;
-                    Self::residual(&x, &act, &layer.w_down, gate)?
+                    let gate_up = dense::linear(c, &h, &layer.w_gate_up, None, None)?;
+                    let act = elementwise::gated_gelu(c, &gate_up)?;
+                    Self::residual(c, &x, &act, &layer.w_down, gate)?
                 }
             };
         }
-        let (out, _) = self.norm(&self.final_norm, &x, modulation)?;
+        let (out, _) = self.norm(c, &self.final_norm, &x, modulation)?;
         Ok((Some(out), own))
     }
 }

@@ -53,9 +53,11 @@ fn sum_parts(
 
 impl GemmaStack {
     /// The attention block's projected output (before the residual) for q [heads, t, hd]
-    /// against k, v [kv, tk, hd], split into `parts` by heads. None off the CPU path.
+    /// against k, v [kv, tk, hd], split into `parts` by heads, on the fast kernels at
+    /// `isa`. None off the CPU path.
     pub(super) fn attention_split(
         &self,
+        isa: Isa,
         layer: &GemmaLayer,
         q: &Tensor,
         k: &Tensor,
@@ -86,6 +88,7 @@ impl GemmaStack {
                 for j in 0..per {
                     let (h, g) = (p * per + j, (p * per + j) / group);
                     attend_head(
+                        isa,
                         &qv[h * t * hd..(h + 1) * t * hd],
                         &kv_k[g * tk * hd..(g + 1) * tk * hd],
                         &kv_v[g * tk * hd..(g + 1) * tk * hd],
@@ -117,6 +120,7 @@ impl GemmaStack {
     /// `parts` by hidden units. None off the CPU path.
     pub(super) fn mlp_split(
         &self,
+        isa: Isa,
         layer: &GemmaLayer,
         h: &Tensor,
         parts: usize,
@@ -137,7 +141,6 @@ impl GemmaStack {
             &f32_slice(&dn)[dn0..dn0 + mlp * width],
         );
         let per = mlp / parts;
-        let isa = Isa::active();
         let partials: Vec<Vec<f32>> = (0..parts)
             .into_par_iter()
             .map(|p| {

@@ -5,6 +5,7 @@ use candle_core::{Device, Tensor};
 
 use crate::model::error::Result;
 use crate::model::kernels::autodiff::Traced;
+use crate::model::kernels::path::Compute;
 use crate::model::sampling::rtc::options::{Committed, GuidanceMode, Plan};
 
 /// The paper's soft mask (its eq. 5): 1 for i < d, c_i (e^{c_i} - 1) / (e - 1) with
@@ -76,18 +77,20 @@ impl Guide {
         &self.weights
     }
 
-    /// The guided velocity at `x`, `t` for a step spanning `step`, where `field` is the
-    /// model's velocity at t (called once, on x or on a tracked copy of it).
+    /// The guided velocity at `x`, `t` for a step spanning `step`, where `field(c, x)` is
+    /// the model's velocity at t with its stages on route `c`: called once, on `served`
+    /// (the policy's route), or traced on a tracked copy of x for the VJP.
     pub fn guided(
         &self,
         x: &Tensor,
         t: f32,
         step: f32,
-        field: impl FnOnce(&Tensor) -> Result<Tensor>,
+        served: Compute,
+        field: impl FnOnce(Compute, &Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
         match self.mode {
-            GuidanceMode::Constant => self.velocity(x, t, field(x)?, step),
-            GuidanceMode::Vjp => self.velocity_vjp(x, t, step, field),
+            GuidanceMode::Constant => self.velocity(x, t, field(served, x)?, step),
+            GuidanceMode::Vjp => self.velocity_vjp(x, t, step, served, field),
         }
     }
 
@@ -112,19 +115,20 @@ impl Guide {
     }
 
     /// v' = v - w(t) g with g = (Y - x̂)ᵀ diag(W) ∂x̂/∂x = e - t (∂v/∂x)ᵀ e, the
-    /// Jacobian by a backward pass: `field` runs on a tracked copy of `x` with this
-    /// thread's model stages differentiable (`cpu::autodiff`), and (∂v/∂x)ᵀ e is the
-    /// gradient of <e, v> (e held constant) with respect to x.
+    /// Jacobian by a backward pass: `field` runs on a tracked copy of `x` on the traced
+    /// route (`kernels::autodiff`), and (∂v/∂x)ᵀ e is the gradient of <e, v> (e held
+    /// constant) with respect to x. Without guidance at t it runs once on `served`.
     pub fn velocity_vjp(
         &self,
         x: &Tensor,
         t: f32,
         step: f32,
-        field: impl FnOnce(&Tensor) -> Result<Tensor>,
+        served: Compute,
+        field: impl FnOnce(Compute, &Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
         let w = guidance_weight(t, self.max_guidance, step);
         if w == 0.0 {
-            return field(x);
+            return field(served, x);
         }
         let traced = Traced::run(x, field)?;
         let v = traced.value();

@@ -1,6 +1,7 @@
 //! Unit tests of RTC's resolution, weights and guided velocity.
 
 use crate::model::error::Result;
+use crate::model::kernels::path::Compute;
 use crate::model::sampling::rtc::*;
 use candle_core::{Device, Tensor};
 use std::time::{Duration, Instant};
@@ -348,7 +349,9 @@ fn the_vjp_of_a_linear_field_is_the_closed_form() {
     let field = |x: &Tensor| -> Result<Tensor> { Ok(x.matmul(&m)?.broadcast_add(&b)?) };
     let x = fixed(4, 3, 1.0, 0.0);
     let (t, dt) = (0.6f32, 0.2f32);
-    let got = g.guided(&x, t, dt, field).unwrap();
+    let got = g
+        .guided(&x, t, dt, Compute::default(), |_, x| field(x))
+        .unwrap();
     let v = field(&x).unwrap();
     let target = Tensor::from_vec(c.model.clone(), (4, 3), &dev).unwrap();
     let w_rows = Tensor::from_vec(p.weights.clone(), (4, 1), &dev).unwrap();
@@ -369,7 +372,9 @@ fn the_vjp_of_a_linear_field_is_the_closed_form() {
     );
     // A field constant in x: the Jacobian is 0 and both forms agree.
     let constant = |_: &Tensor| -> Result<Tensor> { Ok(b.broadcast_as((4, 3))?.contiguous()?) };
-    let vjp = g.guided(&x, t, dt, constant).unwrap();
+    let vjp = g
+        .guided(&x, t, dt, Compute::default(), |_, x| constant(x))
+        .unwrap();
     let plain = g.velocity(&x, t, constant(&x).unwrap(), dt).unwrap();
     assert!(crate::model::test_util::max_abs_diff(&vjp, &plain) < 1e-6);
 }
@@ -390,7 +395,9 @@ fn the_vjp_step_descends_the_weighted_error_where_the_constant_form_climbs() {
     let correction = |mode| {
         let g = Guide::new(&p, &c, 5.0, &dev).unwrap().with_mode(mode);
         // v - v' = w g; with a tiny step the cap 1/|dt| is not reached.
-        let guided = g.guided(&x, t, 1e-3, field).unwrap();
+        let guided = g
+            .guided(&x, t, 1e-3, Compute::default(), |_, x| field(x))
+            .unwrap();
         (field(&x).unwrap() - guided).unwrap()
     };
     let error = |x: &Tensor| weighted_sq_error(x, t, &field, &target, &p.weights);
