@@ -46,8 +46,15 @@ def set_rendering(env: OffScreenRenderEnv, on: bool) -> None:
 
 
 def step(env: OffScreenRenderEnv, action, render: bool):
-    set_rendering(env, render)
-    return env.step(action)
+    # The cameras stay off while stepping. One switched on samples only from its next
+    # sampling period (until then robosuite returns zeros for it), so they are switched on
+    # after the step and every observable is sampled from the current state.
+    obs, reward, done, info = env.step(action)
+    if render:
+        set_rendering(env, True)
+        obs = env.env._get_observations(force_update=True)
+        set_rendering(env, False)
+    return obs, reward, done, info
 
 
 def policy_input(obs: dict, prompt: str) -> dict:

@@ -153,6 +153,11 @@ class OpenpiPolicy:
         }
 
     def end_session(self, session: str) -> None:
+        # openpi-client has no close(), and its websocket's reader thread keeps a dropped
+        # connection open (and the server's session held) until the process exits.
+        ws = getattr(self._conn, "_ws", None)
+        if ws is not None:
+            ws.close()
         self._conn = None
 
 

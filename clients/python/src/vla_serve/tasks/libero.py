@@ -76,10 +76,19 @@ class LiberoTask:
         for name in SOURCES.values():
             self._env.env.modify_observable(name, "enabled", on)
 
+    def _observe(self) -> dict:
+        # The cameras stay off while stepping. One switched on samples only from its next
+        # sampling period (until then robosuite returns zeros for it), so they are switched
+        # on after the step and every observable is sampled from the current state: one
+        # render per observation.
+        self._render(True)
+        obs = self._env.env._get_observations(force_update=True)
+        self._render(False)
+        return obs
+
     def _step(self, action, render: bool) -> None:
-        self._render(render)
-        obs, _, done, _ = self._env.step(list(action))
-        self._obs = obs if render else self._obs
+        _, _, done, _ = self._env.step(list(action))
+        self._obs = self._observe() if render else self._obs
         self._success = self._success or bool(done) or bool(self._env.check_success())
 
     def reset(self, seed: int) -> dict:
@@ -88,6 +97,7 @@ class LiberoTask:
         self._env = self._env_for(task_id)
         self.prompt = self.suite.get_task(task_id).language
         self._env.reset()
+        self._render(False)  # on in a new environment: off until an observation
         self._env.set_init_state(init_states[(seed // self.suite.n_tasks) % len(init_states)])
         self._success = False
         for i in range(SETTLE_STEPS):
