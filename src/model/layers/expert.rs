@@ -42,8 +42,8 @@ struct Lin {
 impl Lin {
     fn load(w: &mut Weights, name: &str, out: usize, inp: usize, dt: DType) -> Result<Lin> {
         Ok(Lin {
-            w: transposed(&w.take(&format!("{name}.weight"), &[out, inp])?)?.to_dtype(dt)?,
-            b: w.take(&format!("{name}.bias"), &[out])?.to_dtype(dt)?,
+            w: transposed(&w.take_as(&format!("{name}.weight"), &[out, inp], dt)?)?,
+            b: w.take_as(&format!("{name}.bias"), &[out], dt)?,
         })
     }
     fn apply(&self, c: Compute, x: &Tensor) -> Result<Tensor> {

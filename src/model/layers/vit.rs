@@ -55,70 +55,84 @@ pub struct Vit {
 }
 
 impl Vit {
-    /// Builds the tower, taking its tensors from `w`: matmul weights, biases and the
-    /// position embedding in `dt`, the layer norms' weights in f32.
+    /// Builds the tower, taking its tensors from `w` straight in the dtype each is kept in:
+    /// matmul weights, biases and the position embedding in `dt`, the layer norms' weights
+    /// in f32. The query projection is scaled in f32 first, so it is rounded once.
     pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize, dt: DType) -> Result<Vit> {
         let d = cfg.width;
-        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
-        let cast = |t: Tensor| -> Result<Tensor> { Ok(t.to_dtype(dt)?) };
         let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
-        let vec = |w: &mut Weights, name: String| w.take(&name, &[d]);
+        let norm = |w: &mut Weights, name: String| w.take_as(&name, &[d], DType::F32);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{VISION}encoder.layers.{i}.");
-            let proj = |w: &mut Weights, p: &str| -> Result<(Tensor, Tensor)> {
+            let proj = |w: &mut Weights, p: &str, dtype: DType| -> Result<(Tensor, Tensor)> {
                 Ok((
-                    w.take(&format!("{l}self_attn.{p}.weight"), &[d, d])?,
-                    vec(w, format!("{l}self_attn.{p}.bias"))?,
+                    w.take_as(&format!("{l}self_attn.{p}.weight"), &[d, d], dtype)?,
+                    w.take_as(&format!("{l}self_attn.{p}.bias"), &[d], dtype)?,
                 ))
             };
-            let (qw, qb) = proj(w, "q_proj")?;
-            let (kw, kb) = proj(w, "k_proj")?;
-            let (vw, vb) = proj(w, "v_proj")?;
-            let (ow, ob) = proj(w, "out_proj")?;
-            let w_qkv = Tensor::cat(&[(qw * scale)?, kw.clone(), vw], 0)?;
-            let b_qkv = Tensor::cat(&[(qb * scale)?, kb.clone(), vb], 0)?;
+            let (qw, qb) = proj(w, "q_proj", DType::F32)?;
+            let (qw, qb) = ((qw * scale)?.to_dtype(dt)?, (qb * scale)?.to_dtype(dt)?);
+            let (kw, kb) = proj(w, "k_proj", dt)?;
+            let (vw, vb) = proj(w, "v_proj", dt)?;
+            let (ow, ob) = proj(w, "out_proj", dt)?;
+            let w_qkv = Tensor::cat(&[qw, kw.clone(), vw], 0)?;
+            let b_qkv = Tensor::cat(&[qb, kb.clone(), vb], 0)?;
             layers.push(VitLayer {
                 ln1: (
-                    vec(w, format!("{l}layer_norm1.weight"))?,
-                    vec(w, format!("{l}layer_norm1.bias"))?,
+                    norm(w, format!("{l}layer_norm1.weight"))?,
+                    norm(w, format!("{l}layer_norm1.bias"))?,
                 ),
                 ln2: (
-                    vec(w, format!("{l}layer_norm2.weight"))?,
-                    vec(w, format!("{l}layer_norm2.bias"))?,
+                    norm(w, format!("{l}layer_norm2.weight"))?,
+                    norm(w, format!("{l}layer_norm2.bias"))?,
                 ),
-                w_qkv: mat(&w_qkv)?,
-                b_qkv: cast(b_qkv)?,
-                w_k: mat(&kw)?,
-                b_k: cast(kb)?,
-                w_o: mat(&ow)?,
-                b_o: cast(ob)?,
-                w_fc1: mat(&w.take(&format!("{l}mlp.fc1.weight"), &[cfg.mlp_dim, d])?)?,
-                b_fc1: cast(w.take(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim])?)?,
-                w_fc2: mat(&w.take(&format!("{l}mlp.fc2.weight"), &[d, cfg.mlp_dim])?)?,
-                b_fc2: cast(vec(w, format!("{l}mlp.fc2.bias"))?)?,
+                w_qkv: transposed(&w_qkv)?,
+                b_qkv,
+                w_k: transposed(&kw)?,
+                b_k: kb,
+                w_o: transposed(&ow)?,
+                b_o: ob,
+                w_fc1: transposed(&w.take_as(
+                    &format!("{l}mlp.fc1.weight"),
+                    &[cfg.mlp_dim, d],
+                    dt,
+                )?)?,
+                b_fc1: w.take_as(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim], dt)?,
+                w_fc2: transposed(&w.take_as(
+                    &format!("{l}mlp.fc2.weight"),
+                    &[d, cfg.mlp_dim],
+                    dt,
+                )?)?,
+                b_fc2: w.take_as(&format!("{l}mlp.fc2.bias"), &[d], dt)?,
             });
         }
         let p = cfg.patch_size;
-        let patch_w = w.take(
+        let patch_w = w.take_as(
             &format!("{VISION}embeddings.patch_embedding.weight"),
             &[d, 3, p, p],
+            dt,
         )?;
         Ok(Vit {
             cfg: cfg.clone(),
-            patch_w: mat(&patch_w.reshape((d, 3 * p * p))?)?,
-            patch_b: cast(vec(w, format!("{VISION}embeddings.patch_embedding.bias"))?)?,
-            pos: cast(w.take(
+            patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
+            patch_b: w.take_as(
+                &format!("{VISION}embeddings.patch_embedding.bias"),
+                &[d],
+                dt,
+            )?,
+            pos: w.take_as(
                 &format!("{VISION}embeddings.position_embedding.weight"),
                 &[cfg.tokens_per_image(), d],
-            )?)?,
+                dt,
+            )?,
             layers,
             post_ln: (
-                vec(w, format!("{VISION}post_layernorm.weight"))?,
-                vec(w, format!("{VISION}post_layernorm.bias"))?,
+                norm(w, format!("{VISION}post_layernorm.weight"))?,
+                norm(w, format!("{VISION}post_layernorm.bias"))?,
             ),
-            proj_w: mat(&w.take(&format!("{PROJECTOR}weight"), &[out_width, d])?)?,
-            proj_b: cast(w.take(&format!("{PROJECTOR}bias"), &[out_width])?)?,
+            proj_w: transposed(&w.take_as(&format!("{PROJECTOR}weight"), &[out_width, d], dt)?)?,
+            proj_b: w.take_as(&format!("{PROJECTOR}bias"), &[out_width], dt)?,
         })
     }
 

@@ -197,9 +197,7 @@ impl Policy {
         }
         Ok(Policy {
             vit: Vit::load(w, &cfg.vision, cfg.vlm.width, dtype)?,
-            embed_tokens: w
-                .take(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width])?
-                .to_dtype(dtype)?,
+            embed_tokens: w.take_as(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width], dtype)?,
             vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None, dtype)?,
             expert: ActionExpert::load(w, &cfg, dtype)?,
             tokenizer,

@@ -243,11 +243,13 @@ fn seeded_values(spec: &TensorSpec, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// A checkpoint's tensors, all f32, keyed by the canonical (unprefixed) names.
+/// A checkpoint's tensors in the dtypes they were stored in (seeded ones f32), keyed by the
+/// canonical (unprefixed) names.
 ///
 /// A layer builds fused and transposed copies of the tensors it reads, so the loaders
-/// [`take`](Weights::take) each one: the checkpoint's tensor goes as the layer's copy is
-/// made, and the model is never held twice in memory. [`get`](Weights::get) leaves the
+/// [`take_as`](Weights::take_as) each one straight in the dtype the layer keeps it in: the
+/// checkpoint's tensor goes as the layer's copy is made, the model is never held twice in
+/// memory, and a bf16 checkpoint served in bf16 never exists in f32. [`get`](Weights::get) leaves the
 /// tensor in place (sharing its storage), for reading without building.
 pub struct Weights {
     tensors: HashMap<String, Tensor>,
@@ -285,7 +287,7 @@ impl Weights {
                 .strip_prefix("model.")
                 .map(str::to_string)
                 .unwrap_or(name);
-            w.insert(name, t)?;
+            w.insert(name, t);
         }
         Ok(w)
     }
@@ -295,15 +297,9 @@ impl Weights {
         Weights::new(HashMap::new())
     }
 
-    /// Adds a tensor under its canonical name, converted to f32.
-    pub fn insert(&mut self, name: String, t: Tensor) -> Result<()> {
-        let t = if t.dtype() == DType::F32 {
-            t
-        } else {
-            t.to_dtype(DType::F32)?
-        };
+    /// Adds a tensor under its canonical name, in its own dtype.
+    pub fn insert(&mut self, name: String, t: Tensor) {
         self.tensors.insert(name, t);
-        Ok(())
     }
 
     /// Writes the tensors as `model.safetensors` is read (readable by other users, see
@@ -333,6 +329,12 @@ impl Weights {
     pub fn take(&mut self, name: &str, expected: &[usize]) -> Result<Tensor> {
         let key = self.key(name, expected)?;
         Ok(self.tensors.remove(key).expect("looked up above"))
+    }
+
+    /// [`take`](Weights::take), converted from its stored dtype straight to `dtype` (no
+    /// copy when they are the same).
+    pub fn take_as(&mut self, name: &str, expected: &[usize], dtype: DType) -> Result<Tensor> {
+        Ok(self.take(name, expected)?.to_dtype(dtype)?)
     }
 
     /// Where `name` is stored, once its shape is checked: its own name, or for the
@@ -381,6 +383,24 @@ mod tests {
 
     fn tiny() -> ModelConfig {
         ModelConfig::preset("tiny").unwrap()
+    }
+
+    #[test]
+    fn tensors_keep_their_stored_dtype_until_taken_in_the_layers_own() {
+        let dev = Device::Cpu;
+        let t = Tensor::new(&[1.5f32, -2.25, 3.0], &dev)
+            .unwrap()
+            .to_dtype(DType::BF16)
+            .unwrap();
+        let mut w = Weights::empty();
+        w.insert("a".into(), t.clone());
+        w.insert("b".into(), t);
+        assert_eq!(w.get("a", &[3]).unwrap().dtype(), DType::BF16);
+        let a = w.take_as("a", &[3], DType::BF16).unwrap();
+        assert_eq!(a.dtype(), DType::BF16);
+        let b = w.take_as("b", &[3], DType::F32).unwrap();
+        assert_eq!(b.to_vec1::<f32>().unwrap(), vec![1.5, -2.25, 3.0]);
+        assert!(w.take_as("b", &[3], DType::F32).is_err(), "taken once");
     }
 
     #[test]

@@ -143,9 +143,10 @@ pub struct GemmaStack {
 }
 
 impl GemmaStack {
-    /// Builds the stack, taking its tensors from `w`. `ada_cond`: Some(cond width) for
-    /// pi0.5's adaRMS norms. Matmul weights are stored in `dt` (fused and scaled in f32
-    /// first, so each is rounded once); the norms' scales stay f32.
+    /// Builds the stack, taking its tensors from `w` straight in the dtype each is kept in.
+    /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms. Matmul weights are stored in
+    /// `dt` (the query projection scaled in f32 first, so it is rounded once); the norms'
+    /// scales stay f32.
     pub fn load(
         w: &mut Weights,
         prefix: &str,
@@ -153,18 +154,18 @@ impl GemmaStack {
         ada_cond: Option<usize>,
         dt: DType,
     ) -> Result<GemmaStack> {
-        let mat = |t: &Tensor| -> Result<Tensor> { Ok(transposed(t)?.to_dtype(dt)?) };
+        let f32 = DType::F32;
         let (d, hd) = (cfg.width, cfg.head_dim);
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
         let mut norm = |w: &mut Weights, name: &str| -> Result<Norm> {
             match ada_cond {
                 None => Ok(Norm::Scale(
-                    (w.take(&format!("{name}.weight"), &[d])? + 1.0)?,
+                    (w.take_as(&format!("{name}.weight"), &[d], f32)? + 1.0)?,
                 )),
                 Some(cond) => {
-                    dense_w.push(w.take(&format!("{name}.dense.weight"), &[3 * d, cond])?);
-                    dense_b.push(w.take(&format!("{name}.dense.bias"), &[3 * d])?);
+                    dense_w.push(w.take_as(&format!("{name}.dense.weight"), &[3 * d, cond], dt)?);
+                    dense_b.push(w.take_as(&format!("{name}.dense.bias"), &[3 * d], dt)?);
                     Ok(Norm::Ada(dense_w.len() - 1))
                 }
             }
@@ -173,21 +174,24 @@ impl GemmaStack {
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}layers.{i}.");
-            let mut take = |n: &str, shape: &[usize]| w.take(&format!("{l}{n}.weight"), shape);
-            let q = (take("self_attn.q_proj", &[cfg.num_heads * hd, d])? * scale)?;
-            let k = take("self_attn.k_proj", &[cfg.num_kv_heads * hd, d])?;
-            let v = take("self_attn.v_proj", &[cfg.num_kv_heads * hd, d])?;
-            let o = take("self_attn.o_proj", &[d, cfg.num_heads * hd])?;
-            let gate = take("mlp.gate_proj", &[cfg.mlp_dim, d])?;
-            let up = take("mlp.up_proj", &[cfg.mlp_dim, d])?;
-            let down = take("mlp.down_proj", &[d, cfg.mlp_dim])?;
+            let mut take = |n: &str, shape: &[usize], dtype: DType| {
+                w.take_as(&format!("{l}{n}.weight"), shape, dtype)
+            };
+            let q = take("self_attn.q_proj", &[cfg.num_heads * hd, d], f32)?;
+            let q = (q * scale)?.to_dtype(dt)?;
+            let k = take("self_attn.k_proj", &[cfg.num_kv_heads * hd, d], dt)?;
+            let v = take("self_attn.v_proj", &[cfg.num_kv_heads * hd, d], dt)?;
+            let o = take("self_attn.o_proj", &[d, cfg.num_heads * hd], dt)?;
+            let gate = take("mlp.gate_proj", &[cfg.mlp_dim, d], dt)?;
+            let up = take("mlp.up_proj", &[cfg.mlp_dim, d], dt)?;
+            let down = take("mlp.down_proj", &[d, cfg.mlp_dim], dt)?;
             layers.push(GemmaLayer {
                 input_norm: norm(w, &format!("{l}input_layernorm"))?,
                 post_norm: norm(w, &format!("{l}post_attention_layernorm"))?,
-                w_qkv: mat(&Tensor::cat(&[q, k, v], 0)?)?,
-                w_o: mat(&o)?,
-                w_gate_up: mat(&Tensor::cat(&[gate, up], 0)?)?,
-                w_down: mat(&down)?,
+                w_qkv: transposed(&Tensor::cat(&[q, k, v], 0)?)?,
+                w_o: transposed(&o)?,
+                w_gate_up: transposed(&Tensor::cat(&[gate, up], 0)?)?,
+                w_down: transposed(&down)?,
             });
         }
         let final_norm = norm(w, &format!("{prefix}norm"))?;
@@ -195,8 +199,8 @@ impl GemmaStack {
             None
         } else {
             Some((
-                mat(&Tensor::cat(&dense_w, 0)?)?,
-                Tensor::cat(&dense_b, 0)?.to_dtype(dt)?,
+                transposed(&Tensor::cat(&dense_w, 0)?)?,
+                Tensor::cat(&dense_b, 0)?,
             ))
         };
         Ok(GemmaStack {

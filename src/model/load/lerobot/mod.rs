@@ -114,7 +114,7 @@ pub fn load(
             let t = st
                 .load(stored_name, device)
                 .map_err(|e| ModelError::io(&weights_path, e))?;
-            weights.insert(canonical.clone(), t)?;
+            weights.insert(canonical.clone(), t);
         } else if canonical != LM_HEAD && canonical != EXPERT_LM_HEAD {
             unused.push(stored_name.clone());
         }
