@@ -19,9 +19,9 @@ from server import Server
 from vla_serve import eval as evaluation
 
 EPISODES = 20
-# Row a measured 96 % and row d 89.5 % over 200 episodes (docs/demo-policy.md); at
+# Row a measured 96 % and row d 88.5 % over 200 episodes (docs/demo-policy.md); at
 # these floors, 20 episodes of a row that succeeds as often as measured fall short with a
-# chance of 1e-5 (a) and 1e-4 (d). The seeds are fixed, so a run only changes with the
+# chance of 1e-5 (a) and 2e-4 (d). The seeds are fixed, so a run only changes with the
 # kernels' rounding (another instruction set), not from one run to the next.
 SUCCESS_FLOOR = {"a": 0.7, "d": 0.6}
 
