@@ -79,3 +79,25 @@ def test_wilson_interval_and_percentile():
     assert abs(hi - 1.0) < 1e-9 and abs(lo - 0.9812) < 1e-3
     assert percentile([5.0, 1.0, 3.0, 2.0, 4.0], 0.95) == 5.0
     assert percentile(list(map(float, range(1, 101))), 0.95) == 95.0
+
+
+def test_the_evaluation_makes_the_task_at_its_own_size_and_step_limit():
+    from argparse import Namespace
+
+    from vla_serve.eval import make_task
+
+    task = make_task(Namespace(task="pick-cube", image_size=None, max_steps=None))
+    try:
+        assert (task.image_size, task.max_steps) == (64, 60)
+    finally:
+        task.close()
+    task = make_task(Namespace(task="pick-cube", image_size=32, max_steps=3))
+    try:
+        task.reset(0)
+        for _ in range(3):
+            assert not task.done
+            task.step(np.zeros(4), observe=False)
+        assert task.done and not task.success()
+        assert task.observation()["images"][CAMERAS[0]].shape == (32, 32, 3)
+    finally:
+        task.close()

@@ -162,13 +162,19 @@ class OpenpiPolicy:
 
 
 def make_task(args):
+    """The task at its own camera resolution (64 px pick-cube, 224 px LIBERO as openpi
+    renders it) and step limit, unless `--image-size` / `--max-steps` say otherwise."""
     if args.task == "pick-cube":
         from .tasks.pick_cube import PickCube
 
-        return PickCube(image_size=args.image_size)
-    from .tasks.libero import LiberoTask
+        task = PickCube(image_size=args.image_size or 64)
+    else:
+        from .tasks.libero import LiberoTask
 
-    return LiberoTask(args.suite, image_size=args.image_size if args.image_size != 64 else 224)
+        task = LiberoTask(args.suite, image_size=args.image_size or 224)
+    if args.max_steps is not None:
+        task.max_steps = args.max_steps
+    return task
 
 
 def act_seed(episode_seed: int, k: int) -> int:
@@ -307,7 +313,7 @@ def write_video(path: pathlib.Path, frames: list, fps: float) -> None:
     try:
         import imageio.v2 as imageio
     except ImportError:
-        sys.exit("--video needs imageio (and imageio-ffmpeg for MP4): pip install 'vla-serve[sim]'")
+        sys.exit("--video needs imageio (and imageio-ffmpeg for MP4): pip install imageio imageio-ffmpeg")
     if path.suffix.lower() == ".gif":
         imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
     else:
@@ -331,7 +337,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--no-guidance", action="store_true", help="with --rtc: measure the jump, do not guide")
     ap.add_argument("--baseline", action="store_true", help="also score each chunk against 10 steps without reuse")
     ap.add_argument("--sampler", default=None, help="per-request sampler override (two-step, euler-N)")
-    ap.add_argument("--image-size", type=int, default=64, help="camera resolution the task renders")
+    ap.add_argument("--image-size", type=int, default=None,
+                    help="camera resolution the task renders (default: 64 pick-cube, 224 LIBERO)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="steps before an episode counts as failed (default: the task's own, 60 pick-cube, "
+                         "openpi's per LIBERO suite)")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     ap.add_argument("--video", type=pathlib.Path, default=None)
     ap.add_argument("--video-episodes", type=int, default=1)
@@ -343,6 +353,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         ap.error("--replan must be at least 1")
     if args.rtc and args.delay < 0:
         ap.error("--delay must be >= 0")
+    if args.max_steps is not None and args.max_steps < 1:
+        ap.error("--max-steps must be at least 1")
     if args.baseline and args.protocol != "grpc":
         ap.error("--baseline needs the gRPC API's per-request overrides (--protocol grpc)")
 
@@ -368,6 +380,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         task.close()
     summary = summarise(episodes, args)
     summary["server"] = policy.describe
+    summary["max_steps"] = task.max_steps
     summary["wall_s"] = time.time() - t0
     print(report(summary))
     if args.json:

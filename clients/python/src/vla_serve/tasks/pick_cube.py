@@ -185,7 +185,7 @@ class PickCube:
 
     @property
     def done(self) -> bool:
-        return self.steps >= MAX_STEPS or self.success()
+        return self.steps >= self.max_steps or self.success()
 
     def cube_pos(self, name: str) -> np.ndarray:
         return self.data.body(name).xpos.copy()
