@@ -16,6 +16,7 @@ to 10 steps without reuse on the same observations.
 | d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
 | e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
 | f  | d + prefix-LLM token reuse, a full chunk every 4 |
+| fd | f with the drift rule: a planned reuse chunk runs in full when 80 % of a camera's tokens changed |
 | g  | d under asynchronous execution with real-time chunking, guided, 2 actions of delay |
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
 | g1, gu1 | g and gu with 1 action of delay |
@@ -53,6 +54,9 @@ ROWS = {
     "e6": ("d at rho 0.6", ["--sampler", "two-step", "--reuse-rho", "0.6", "--refresh-every", "2"], []),
     "f": ("d + prefix-LLM reuse, refresh 4",
           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"], []),
+    "fd": ("f + drift rule, changed fraction 0.8",
+           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse",
+            "--drift-threshold", "0.8", "--drift-metric", "changed-fraction"], []),
     "g": ("d + RTC guided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2"]),
     "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
     "g1": ("d + RTC guided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1"]),
