@@ -20,10 +20,10 @@ use crate::model::kernels::rows::{
     Work,
 };
 
-/// Runs `f` on the f32 values of a contiguous CPU tensor, or None where candle's ops
-/// must be used (`c` not fast, or the tensor not f32 on the CPU).
-fn with_cpu_slice<R>(c: Compute, t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    if t.dtype() != DType::F32 || c.fast().is_none() {
+/// Runs `f` on the f32 values of a contiguous CPU tensor, or None where the tensor is not
+/// f32 on the CPU. The callers run it only under `Compute::Fast`.
+fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    if t.dtype() != DType::F32 {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
@@ -35,8 +35,8 @@ fn with_cpu_slice<R>(c: Compute, t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Opt
 }
 
 /// A CPU f32 copy of a contiguous tensor, to be written in place as the output.
-fn cpu_values(c: Compute, t: &Tensor) -> Option<Vec<f32>> {
-    with_cpu_slice(c, t, <[f32]>::to_vec)
+fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
+    with_cpu_slice(t, <[f32]>::to_vec)
 }
 
 /// Gemma's gated MLP activation: input rows are `[gate | up]`, output `gelu(gate) * up`.
@@ -47,7 +47,7 @@ pub fn gated_gelu(c: Compute, gate_up: &Tensor) -> Result<Tensor> {
     let mut dims = gate_up.dims().to_vec();
     *dims.last_mut().unwrap() = half;
     let out = c.fast().and_then(|isa| {
-        with_cpu_slice(c, gate_up, |v| {
+        with_cpu_slice(gate_up, |v| {
             let rows = v.len() / two;
             let mut out = vec![0f32; rows * half];
             let per = rows_per_task(rows * half, two, Work::Exp);
@@ -77,7 +77,7 @@ pub fn softmax_last_dim(c: Compute, x: &Tensor) -> Result<Tensor> {
     }
     let x = &x.contiguous()?;
     let width = x.dim(D::Minus1)?;
-    if let (Some(isa), Some(mut v)) = (c.fast(), cpu_values(c, x)) {
+    if let (Some(isa), Some(mut v)) = (c.fast(), cpu_values(x)) {
         let per = rows_per_task(v.len(), width, Work::Exp);
         v.par_chunks_mut(width * per)
             .for_each(|rows| softmax_rows_with(isa, rows, width));
@@ -91,7 +91,6 @@ pub fn softmax_last_dim(c: Compute, x: &Tensor) -> Result<Tensor> {
 /// Applies a row kernel `f(input rows, output rows)` over rayon, for a contiguous CPU
 /// f32 `x` whose last dimension is `width`; None off that path.
 fn map_rows(
-    c: Compute,
     x: &Tensor,
     width: usize,
     f: impl Fn(&[f32], &mut [f32]) + Sync,
@@ -99,7 +98,7 @@ fn map_rows(
     if x.dim(D::Minus1).ok()? != width {
         return None;
     }
-    with_cpu_slice(c, x, |v| {
+    with_cpu_slice(x, |v| {
         let mut out = vec![0f32; v.len()];
         let per = width * rows_per_task(v.len(), width, Work::Memory);
         out.par_chunks_mut(per)
@@ -116,8 +115,8 @@ pub fn layer_norm(c: Compute, x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> R
     }
     let x = &x.contiguous()?;
     let width = w.elem_count();
-    if let (Some(isa), Some(wv), Some(bv)) = (c.fast(), cpu_values(c, w), cpu_values(c, b)) {
-        if let Some(r) = map_rows(c, x, width, |i, o| {
+    if let (Some(isa), Some(wv), Some(bv)) = (c.fast(), cpu_values(w), cpu_values(b)) {
+        if let Some(r) = map_rows(x, width, |i, o| {
             layer_norm_rows_with(isa, i, &wv, &bv, eps, o)
         }) {
             return r;
@@ -145,13 +144,11 @@ pub fn rms_norm(
     // Some(None): no shift; None: a shift that is not on the CPU fast path.
     let shift_v = match shift {
         None => Some(None),
-        Some(s) => cpu_values(c, s).map(Some),
+        Some(s) => cpu_values(s).map(Some),
     };
-    if let (Some(isa), Some(sv), Some(shv)) = (c.fast(), cpu_values(c, scale), shift_v) {
+    if let (Some(isa), Some(sv), Some(shv)) = (c.fast(), cpu_values(scale), shift_v) {
         let sh = shv.as_deref();
-        if let Some(r) = map_rows(c, x, width, |i, o| {
-            rms_norm_rows_with(isa, i, &sv, sh, eps, o)
-        }) {
+        if let Some(r) = map_rows(x, width, |i, o| rms_norm_rows_with(isa, i, &sv, sh, eps, o)) {
             return r;
         }
     }
@@ -187,8 +184,8 @@ pub fn scatter_tokens(c: Compute, dst: &Tensor, rows: &[u32], src: &Tensor) -> R
         candle_core::bail!("scatter_tokens: row {r} of {tokens}");
     }
     let (dst, src) = (&dst.contiguous()?, &src.contiguous()?);
-    if let Some(mut out) = cpu_values(c, dst) {
-        let written = with_cpu_slice(c, src, |s| {
+    if let Some(mut out) = c.fast().and_then(|_| cpu_values(dst)) {
+        let written = with_cpu_slice(src, |s| {
             for h in 0..heads {
                 for (j, &r) in rows.iter().enumerate() {
                     let at = (h * tokens + r as usize) * d;

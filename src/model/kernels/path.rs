@@ -52,14 +52,6 @@ impl Compute {
     pub fn traced(self) -> bool {
         self == Compute::Traced
     }
-
-    /// The `--kernels` name of this route (the traced one is generic ops too).
-    pub fn kernels(self) -> Kernels {
-        match self {
-            Compute::Fast(_) => Kernels::Fast,
-            Compute::Generic | Compute::Traced => Kernels::Generic,
-        }
-    }
 }
 
 impl Default for Compute {
@@ -89,7 +81,7 @@ mod tests {
         );
         assert_eq!(Compute::default().fast(), Some(Isa::detected()));
         for c in [Compute::Generic, Compute::Traced] {
-            assert_eq!((c.fast(), c.kernels()), (None, Kernels::Generic));
+            assert_eq!(c.fast(), None);
         }
         assert!(Compute::Traced.traced() && !Compute::Generic.traced());
     }
