@@ -2,7 +2,8 @@
 //!
 //! - [`model`]: the pi0 / pi0.5 policy (ViT with temporal token reuse, prefix LLM,
 //!   action expert, samplers).
-//! - [`serve`], [`transport`]: the server and its HTTP API.
+//! - [`serve`], [`transport`]: the server, its gRPC, HTTP and websocket APIs, and its
+//!   Prometheus metrics.
 //! - [`engine`]: sessions, the bounded request queue and the model workers.
 //! - [`bench`], [`calibrate`]: the benchmark and adaptor-fitting subcommands.
 //! - [`synthetic`]: a temporally coherent synthetic camera stream.
@@ -11,7 +12,6 @@ pub mod bench;
 pub mod calibrate;
 pub mod cli;
 pub mod engine;
-pub mod metrics;
 pub mod model;
 pub mod serve;
 pub mod stats;

@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
-use crate::metrics::Metrics;
+use crate::transport::metrics::Metrics;
 use crate::model::reuse::{DriftMetric, DriftRule};
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::listener::{self, ConnLimits};

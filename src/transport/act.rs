@@ -10,7 +10,7 @@ use super::convert::ImageBudget;
 use super::openpi::OpenpiRequest;
 use super::AppState;
 use crate::engine::{ActRequest, ActResponse, EngineError};
-use crate::metrics::Transport;
+use crate::transport::metrics::Transport;
 
 /// Request decoding (JSON, base64, JPEG / PNG, msgpack-numpy) runs on tokio's blocking
 /// threads, at most `permits` requests at once: decoding never stalls the async runtime

@@ -6,7 +6,7 @@ use axum::extract::FromRef;
 use std::sync::Arc;
 
 use crate::engine::Engine;
-use crate::metrics::Metrics;
+use crate::transport::metrics::Metrics;
 
 mod act;
 pub use act::DecodePool;
@@ -16,6 +16,7 @@ pub mod grpc;
 mod grpc_codec;
 pub mod http;
 pub mod listener;
+pub mod metrics;
 mod map_only;
 mod metadata;
 pub mod msgpack;

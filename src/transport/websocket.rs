@@ -14,7 +14,7 @@ use super::act::{serve_act, Call};
 use super::listener::ConnActivity;
 use super::{auth, convert::invalid, msgpack, openpi, AppState};
 use crate::engine::EngineError;
-use crate::metrics::Transport;
+use crate::transport::metrics::Transport;
 
 /// Close code for "the server is going away" (shutdown).
 const GOING_AWAY: u16 = 1001;

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use tonic::{Code, Status};
 
 use crate::engine::EngineError;
-use crate::metrics::Transport;
+use crate::transport::metrics::Transport;
 use crate::transport::convert::invalid;
 use crate::transport::grpc_codec::FramedBody;
 use crate::transport::{auth, AppState};

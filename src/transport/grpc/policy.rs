@@ -8,7 +8,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
-use crate::metrics::Transport;
+use crate::transport::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};

@@ -13,7 +13,7 @@ use axum::{Json, Router};
 use std::sync::Arc;
 
 use crate::engine::{Engine, EngineError};
-use crate::metrics::Transport;
+use crate::transport::metrics::Transport;
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::invalid;
 use crate::transport::metadata::metadata_json;
