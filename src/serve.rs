@@ -9,12 +9,13 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
-use crate::transport::metrics::Metrics;
 use crate::model::reuse::{DriftMetric, DriftRule};
+use crate::model::sampling::rtc::GuidanceMode;
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::listener::{self, ConnLimits};
+use crate::transport::metrics::Metrics;
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
-use crate::transport::{grpc, http, AppState, DecodePool};
+use crate::transport::{grpc, http, wire, AppState, DecodePool};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -29,7 +30,7 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
     /// Default sampler: `two-step`, `euler` or `euler-N`.
-    #[arg(long, env = "VLA_SAMPLER", default_value = "two-step")]
+    #[arg(long, env = "VLA_SAMPLER", default_value = "two-step", value_parser = wire::parse_sampler)]
     pub sampler: Sampler,
     /// Turns temporal token reuse off.
     #[arg(long, env = "VLA_NO_REUSE")]
@@ -40,7 +41,7 @@ pub struct ServeArgs {
     /// What a reuse chunk recomputes: `attention` (the paper: attention for the updated
     /// queries only, the MLP over every token) or `layer` (updated tokens alone go through
     /// attention and MLP; the others keep their cached layer outputs).
-    #[arg(long, env = "VLA_REUSE_MODE", default_value = "attention")]
+    #[arg(long, env = "VLA_REUSE_MODE", default_value = "attention", value_parser = wire::flag::<wire::ReuseMode, ReuseMode>())]
     pub reuse_mode: ReuseMode,
     /// A full chunk every this many chunks of a session (2: full and reuse alternate).
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
@@ -55,7 +56,7 @@ pub struct ServeArgs {
     pub drift_threshold: Option<f32>,
     /// What the drift rule measures: `changed-fraction` (share of tokens whose
     /// first-layer key cosine is below 0.98) or `key-cosine` (1 - mean key cosine).
-    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction")]
+    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction", value_parser = wire::flag::<wire::DriftMetric, DriftMetric>())]
     pub drift_metric: DriftMetric,
     /// Real-time chunking's guidance weight cap β: how hard a request's `rtc` pulls the
     /// new chunk toward the last one (the paper's 5; 0 turns guidance off).
@@ -64,8 +65,8 @@ pub struct ServeArgs {
     /// Real-time chunking's guidance: `constant` (the velocity taken as constant in x, no
     /// backward pass) or `vjp` (the paper's vector-Jacobian product through the action
     /// expert: one backward pass per velocity evaluation).
-    #[arg(long, env = "VLA_RTC_GUIDANCE", value_enum, default_value_t = crate::model::sampling::rtc::GuidanceMode::Constant)]
-    pub rtc_guidance: crate::model::sampling::rtc::GuidanceMode,
+    #[arg(long, env = "VLA_RTC_GUIDANCE", default_value = "constant", value_parser = wire::flag::<wire::GuidanceMode, GuidanceMode>())]
+    pub rtc_guidance: GuidanceMode,
     /// Idle sessions are dropped after this many seconds.
     #[arg(long, env = "VLA_SESSION_TTL_SECS", default_value_t = 300)]
     pub session_ttl_secs: u64,

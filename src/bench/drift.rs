@@ -17,6 +17,7 @@ use super::{
 use crate::model::reuse::{DriftRule, ReuseMode};
 use crate::model::{ChunkKind, FullReason, InferOptions, Policy, ReuseConfig, ReuseState, Sampler};
 use crate::stats::{mean, pearson, spearman};
+use crate::transport::wire::WireName;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct DriftRow {
@@ -48,12 +49,19 @@ pub struct Predictor {
     pub max: f64,
 }
 
+/// The drift rule of the "with drift" runs, as the report names it.
+#[derive(Debug, Serialize)]
+pub struct RuleReport {
+    pub metric: &'static str,
+    pub threshold: f32,
+}
+
 #[derive(Debug, Serialize)]
 pub struct DriftReport {
     pub preset: String,
     pub acts: usize,
     pub rho: f32,
-    pub rule: DriftRule,
+    pub rule: RuleReport,
     pub machine: Machine,
     pub rows: Vec<DriftRow>,
     /// Over every reuse chunk of the runs without the rule.
@@ -189,7 +197,10 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
         preset: policy.config().name.clone(),
         acts,
         rho: args.rho,
-        rule,
+        rule: RuleReport {
+            metric: rule.metric.wire_name(),
+            threshold: rule.threshold,
+        },
         machine: Machine::of(policy),
         rows,
         predictors,
@@ -206,7 +217,7 @@ pub fn markdown(r: &DriftReport) -> String {
         r.preset,
         r.acts,
         r.rho,
-        r.rule.metric.as_str(),
+        r.rule.metric,
         r.rule.threshold
     );
     s += &machine_line(&r.machine);

@@ -26,6 +26,7 @@ use crate::model::{
 };
 use crate::stats::ms;
 use crate::synthetic::{changed_patch_fraction, SyntheticConfig, SyntheticStream};
+use crate::transport::wire;
 
 pub use crate::stats::median;
 pub use drift::{DriftReport, DriftRow};
@@ -85,7 +86,7 @@ pub struct BenchArgs {
     #[arg(long, value_delimiter = ',', default_value = "2,4,8")]
     pub study_refresh: Vec<u32>,
     /// The drift rule of the sweep's "with drift" runs.
-    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction")]
+    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction", value_parser = wire::flag::<wire::DriftMetric, DriftMetric>())]
     pub drift_metric: DriftMetric,
     #[arg(long, env = "VLA_DRIFT_THRESHOLD", default_value_t = 0.4)]
     pub drift_threshold: f32,

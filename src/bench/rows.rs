@@ -9,6 +9,7 @@ use crate::model::{
     Sampler, Variant,
 };
 use crate::stats::{mean, median, ms, relative_l2};
+use crate::transport::wire::WireName;
 
 pub struct Config {
     pub name: &'static str,
@@ -220,7 +221,7 @@ fn summarise(
     });
     Ok(Row {
         name: c.name.into(),
-        reuse_mode: c.mode.map(|m| m.as_str().to_string()),
+        reuse_mode: c.mode.map(|m| m.wire_name().to_string()),
         llm_reuse: c.llm,
         steps: c.sampler.velocity_evaluations(),
         vit_ms: median(&of(&|o| ms(o.timings.vit))).unwrap(),

@@ -24,6 +24,7 @@ use super::collect::{action_context, collect_one, noise_seed, Collected};
 use crate::model::sampling::rtc;
 use crate::model::sampling::rtc::{Committed, Guide, Plan, Resolution, RtcOptions};
 use crate::model::{OwnedObservation, Policy};
+use crate::transport::wire::WireName;
 
 /// One sample unguided and guided, from the same noise.
 pub struct RtcCollected {
@@ -105,7 +106,9 @@ pub fn collect_rtc(
             let plan = match rtc::resolve(&opts, Some(&c), obs.prompt.as_str(), h, Instant::now())?
             {
                 Resolution::Plan(p) => p,
-                Resolution::Cold(why) => anyhow::bail!("plan e {e} d {d} s {s}: {}", why.as_str()),
+                Resolution::Cold(why) => {
+                    anyhow::bail!("plan e {e} d {d} s {s}: {}", why.wire_name())
+                }
             };
             let guide = Guide::new(&plan, &c, max_guidance, device)?;
             let noise = policy.noise(Some(noise_seed(seed, i)))?;

@@ -46,13 +46,6 @@ impl EvictionReason {
         EvictionReason::Capacity,
         EvictionReason::Closed,
     ];
-    pub fn as_str(self) -> &'static str {
-        match self {
-            EvictionReason::Ttl => "ttl",
-            EvictionReason::Capacity => "capacity",
-            EvictionReason::Closed => "closed",
-        }
-    }
 }
 
 /// What a request holds while it runs: the backend's state for the session (made on its

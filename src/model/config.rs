@@ -14,15 +14,6 @@ pub enum Variant {
     Pi05,
 }
 
-impl Variant {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Variant::Pi0 => "pi0",
-            Variant::Pi05 => "pi05",
-        }
-    }
-}
-
 /// SigLIP vision tower.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {

@@ -1,22 +1,46 @@
 //! The served model and the server's default settings as JSON, shared by the HTTP API
 //! and the status page.
 
+use serde_json::{json, Value};
+
 use crate::engine::Engine;
+use crate::model::ModelMetadata;
+use crate::transport::wire::{self, WireName};
 
 /// The model and the default sampler and reuse settings: `/v1/metadata`, and the status
 /// page's model card.
-pub(crate) fn metadata_json(e: &Engine) -> serde_json::Value {
+pub(crate) fn metadata_json(e: &Engine) -> Value {
     let d = e.config().defaults;
     // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
     let reuse = d.reuse.map(|r| {
         let drift = r.drift.map(|d| {
-            serde_json::json!({"metric": d.metric, "threshold": (d.threshold as f64 * 1e6).round() / 1e6})
+            json!({"metric": d.metric.wire_name(), "threshold": (d.threshold as f64 * 1e6).round() / 1e6})
         });
-        serde_json::json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode, "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
+        json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode.wire_name(), "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
     });
-    serde_json::json!({
-        "model": e.backend().metadata(),
-        "sampler": d.sampler,
+    json!({
+        "model": model_json(&e.backend().metadata()),
+        "sampler": wire::sampler_json(d.sampler),
         "reuse": reuse,
+    })
+}
+
+/// Every field of the model's metadata, under its own name.
+fn model_json(m: &ModelMetadata) -> Value {
+    json!({
+        "name": m.name,
+        "variant": m.variant.wire_name(),
+        "cameras": m.cameras,
+        "image_size": m.image_size,
+        "action_horizon": m.action_horizon,
+        "action_dim": m.action_dim,
+        "state_dim": m.state_dim,
+        "max_prompt_tokens": m.max_prompt_tokens,
+        "adaptor_fitted": m.adaptor_fitted,
+        "action_steps": m.action_steps,
+        "tokenizer": m.tokenizer,
+        "weights": m.weights,
+        "dtype": m.dtype,
+        "device": m.device,
     })
 }

@@ -16,13 +16,14 @@ pub mod grpc;
 mod grpc_codec;
 pub mod http;
 pub mod listener;
-pub mod metrics;
 mod map_only;
 mod metadata;
+pub mod metrics;
 pub mod msgpack;
 pub mod openpi;
 mod status;
 mod websocket;
+pub mod wire;
 
 #[cfg(test)]
 mod fuzz_tests;

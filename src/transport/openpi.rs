@@ -11,6 +11,7 @@ use super::msgpack::{self, f32_array, str_map};
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::model::config::camera_answers_to;
 use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, RtcOptions};
+use crate::transport::wire::WireName;
 
 /// Which observation layout the websocket and msgpack bodies expect.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -370,7 +371,7 @@ pub fn result(
         (
             "reuse",
             str_map([
-                ("kind", Value::from(o.reuse.kind.as_str())),
+                ("kind", Value::from(o.reuse.kind.wire_name())),
                 (
                     "tokens_recomputed",
                     Value::from(o.reuse.tokens_recomputed as u64),
@@ -388,7 +389,7 @@ pub fn result(
                     "full_reason",
                     o.reuse
                         .full_reason
-                        .map_or(Value::Nil, |r| Value::from(r.as_str())),
+                        .map_or(Value::Nil, |r| Value::from(r.wire_name())),
                 ),
                 (
                     "drift",
@@ -407,16 +408,19 @@ pub fn result(
 /// What real-time chunking did, with the JSON reply's keys (nil when off).
 fn rtc_facts(f: &RtcFacts) -> Value {
     str_map([
-        ("status", Value::from(f.status)),
+        ("status", Value::from(f.status.wire_name())),
         (
             "cold_reason",
             f.cold_reason
-                .map_or(Value::Nil, |r| Value::from(r.as_str())),
+                .map_or(Value::Nil, |r| Value::from(r.wire_name())),
         ),
         ("executed", Value::from(f.executed as u64)),
-        ("executed_source", Value::from(f.executed_source.as_str())),
+        (
+            "executed_source",
+            Value::from(f.executed_source.wire_name()),
+        ),
         ("delay", Value::from(f.delay as u64)),
-        ("delay_source", Value::from(f.delay_source.as_str())),
+        ("delay_source", Value::from(f.delay_source.wire_name())),
         ("horizon", Value::from(f.horizon as u64)),
         (
             "boundary_jump",
@@ -429,7 +433,7 @@ fn rtc_facts(f: &RtcFacts) -> Value {
 pub fn metadata(model: &ModelMetadata) -> Value {
     str_map([
         ("model", Value::from(model.name.as_str())),
-        ("variant", Value::from(model.variant)),
+        ("variant", Value::from(model.variant.wire_name())),
         ("action_horizon", Value::from(model.action_horizon as u64)),
         ("action_dim", Value::from(model.action_dim as u64)),
         ("state_dim", Value::from(model.state_dim as u64)),

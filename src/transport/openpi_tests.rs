@@ -5,7 +5,7 @@ use super::*;
 fn model() -> ModelMetadata {
     ModelMetadata {
         name: "t".into(),
-        variant: "pi0",
+        variant: crate::model::Variant::Pi0,
         cameras: vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()],
         image_size: 32,
         action_horizon: 4,

@@ -9,7 +9,20 @@
 //! in the binary).
 
 /// An instruction set the element-wise kernels are compiled for, best last.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    strum::IntoStaticStr,
+    strum::Display,
+    strum::EnumString,
+)]
+#[strum(serialize_all = "lowercase")]
 pub enum Isa {
     Scalar,
     /// AVX2 with FMA: 8 f32 lanes.
@@ -22,11 +35,7 @@ impl Isa {
     pub const ALL: [Isa; 3] = [Isa::Scalar, Isa::Avx2, Isa::Avx512];
 
     pub fn as_str(self) -> &'static str {
-        match self {
-            Isa::Scalar => "scalar",
-            Isa::Avx2 => "avx2",
-            Isa::Avx512 => "avx512",
-        }
+        self.into()
     }
 
     /// Whether this CPU can run the variant.
@@ -54,12 +63,6 @@ impl Isa {
     }
 }
 
-impl std::fmt::Display for Isa {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
 /// `--cpu-isa`: `auto` or a ceiling on the instruction set.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum IsaChoice {
@@ -73,12 +76,9 @@ impl std::str::FromStr for IsaChoice {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "auto" => Ok(IsaChoice::Auto),
-            "avx512" => Ok(IsaChoice::AtMost(Isa::Avx512)),
-            "avx2" => Ok(IsaChoice::AtMost(Isa::Avx2)),
-            "scalar" => Ok(IsaChoice::AtMost(Isa::Scalar)),
-            _ => Err(format!(
-                "unknown instruction set `{s}` (expected auto, avx512, avx2 or scalar)"
-            )),
+            _ => s.parse().map(IsaChoice::AtMost).map_err(|_| {
+                format!("unknown instruction set `{s}` (expected auto, avx512, avx2 or scalar)")
+            }),
         }
     }
 }

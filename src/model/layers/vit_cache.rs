@@ -3,40 +3,15 @@
 //! holds one [`VitCache`] per session.
 
 use candle_core::{DType, Tensor};
-use serde::{Deserialize, Serialize};
 
 /// What a token that is not recomputed inherits from the cache, in every layer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReuseMode {
     /// The paper: attention for the updated queries only, the MLP over all tokens.
     Attention,
     /// Updated tokens alone go through attention and MLP; the others inherit their
-    /// cached layer output. Called `full` before; that name is still accepted.
-    #[serde(alias = "full")]
+    /// cached layer output.
     Layer,
-}
-
-impl ReuseMode {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ReuseMode::Attention => "attention",
-            ReuseMode::Layer => "layer",
-        }
-    }
-}
-
-impl std::str::FromStr for ReuseMode {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "attention" => Ok(ReuseMode::Attention),
-            "layer" | "full" => Ok(ReuseMode::Layer),
-            _ => Err(format!(
-                "unknown reuse mode `{s}` (expected `attention` or `layer`)"
-            )),
-        }
-    }
 }
 
 /// One ViT layer's cached rows, all [cameras * tokens, width].
@@ -88,22 +63,4 @@ pub fn row_cosines_on_device(a: &Tensor, b: &Tensor) -> candle_core::Result<Vec<
     let dot = (a * b)?.sum(1)?;
     let norms = (a.sqr()?.sum(1)?.sqrt()? * b.sqr()?.sum(1)?.sqrt()?)?;
     dot.div(&norms.clamp(1e-12f32, f32::INFINITY)?)?.to_vec1()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_layer_mode_keeps_its_old_name_on_input() {
-        for name in ["layer", "full"] {
-            assert_eq!(name.parse::<ReuseMode>(), Ok(ReuseMode::Layer));
-            let v: ReuseMode = serde_json::from_value(serde_json::json!(name)).unwrap();
-            assert_eq!(v, ReuseMode::Layer);
-        }
-        assert_eq!(serde_json::to_value(ReuseMode::Layer).unwrap(), "layer");
-        assert_eq!(ReuseMode::Layer.as_str(), "layer");
-        let err = "whole".parse::<ReuseMode>().unwrap_err();
-        assert!(err.contains("`attention` or `layer`"), "{err}");
-    }
 }

@@ -109,7 +109,7 @@ impl Policy {
         let c = &self.cfg;
         ModelMetadata {
             name: c.name.clone(),
-            variant: c.variant.as_str(),
+            variant: c.variant,
             cameras: c.cameras.clone(),
             image_size: c.vision.image_size,
             action_horizon: c.action_horizon,

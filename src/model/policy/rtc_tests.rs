@@ -9,7 +9,7 @@ use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::rtc;
 use crate::model::sampling::rtc::Committed;
 use crate::model::sampling::rtc::RtcOptions;
-use crate::model::sampling::rtc::{ColdReason, Guide, Resolution};
+use crate::model::sampling::rtc::{ColdReason, Guide, Resolution, RtcStatus};
 use crate::model::sampling::sampler::two_step;
 use crate::model::sampling::sampler::Sampler;
 use candle_core::DType;
@@ -87,20 +87,23 @@ fn guidance_holds_the_prefix_to_the_committed_chunk_and_shrinks_the_jump() {
         let (committed, guided, off) = two_chunks(sampler, e, d);
         let g = guided.rtc.unwrap();
         let o = off.rtc.unwrap();
-        assert_eq!((g.status, o.status), ("guided", "measured"));
+        assert_eq!(
+            (g.status, o.status),
+            (RtcStatus::Guided, RtcStatus::Measured)
+        );
         assert_eq!((g.executed, g.delay, g.horizon), (e, d, 5));
         let near = prefix_l2(&guided.actions, &committed, e, d, DIM);
         let far = prefix_l2(&off.actions, &committed, e, d, DIM);
         let (jg, jo) = (g.boundary_jump.unwrap(), o.boundary_jump.unwrap());
-        eprintln!("{sampler}: prefix L2 guided {near:.4} off {far:.4}; jump {jg:.4} vs {jo:.4}");
+        eprintln!("{sampler:?}: prefix L2 guided {near:.4} off {far:.4}; jump {jg:.4} vs {jo:.4}");
         // Each action of the seeded model is about unit scale; RTC off starts elsewhere.
         assert!(
             far > 0.5,
-            "{sampler}: the unguided chunk should differ: {far}"
+            "{sampler:?}: the unguided chunk should differ: {far}"
         );
-        assert!(near < 0.25, "{sampler}: prefix L2 {near}");
-        assert!(near < 0.1 * far, "{sampler}: {near} vs {far}");
-        assert!(jg < 0.1 * jo, "{sampler}: jump {jg} vs {jo}");
+        assert!(near < 0.25, "{sampler:?}: prefix L2 {near}");
+        assert!(near < 0.1 * far, "{sampler:?}: {near} vs {far}");
+        assert!(jg < 0.1 * jo, "{sampler:?}: jump {jg} vs {jo}");
         // The jump reported is at the arrival: new[d - 1] against committed[e + d - 1].
         let at = (d - 1) * DIM;
         let want = prefix_l2(&off.actions[at..], &committed[at..], e, 1, DIM);
@@ -252,7 +255,7 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
     let f = out.rtc.unwrap();
     assert_eq!(
         (f.status, f.cold_reason),
-        ("cold", Some(ColdReason::NoCommittedChunk))
+        (RtcStatus::Cold, Some(ColdReason::NoCommittedChunk))
     );
     assert_eq!(f.boundary_jump, None);
     let bytes = (H * DIM * 2) * 4 + crate::model::input::prompt_digest::PromptDigest::size_bytes();
@@ -289,7 +292,7 @@ fn cold_chunks_and_bad_overlaps_get_clear_answers() {
         .unwrap()
         .rtc
         .unwrap();
-    assert_eq!(f.status, "guided");
+    assert_eq!(f.status, RtcStatus::Guided);
     // Without RTC the reply carries no facts.
     assert!(p
         .infer(&mut s, &stop, &opts(euler, 5, None))
@@ -371,7 +374,11 @@ fn guidance_cost_on_small() {
             let guided = p.infer(&mut s, &o, &opts(sampler, i, rtc)).unwrap();
             assert_eq!(
                 guided.rtc.unwrap().status,
-                if i == 0 { "cold" } else { "guided" }
+                if i == 0 {
+                    RtcStatus::Cold
+                } else {
+                    RtcStatus::Guided
+                }
             );
             let plain = p.infer(&mut s, &o, &opts(sampler, i, None)).unwrap();
             if i >= 4 {
@@ -384,11 +391,11 @@ fn guidance_cost_on_small() {
         let (on, off, on_a, off_a) = (median(on), median(off), median(on_a), median(off_a));
         let extra = per_call * sampler.velocity_evaluations() as f64;
         eprintln!(
-            "small {sampler}: guidance arithmetic {extra:.3} ms per Act = {:.3}% of {off:.1} ms",
+            "small {sampler:?}: guidance arithmetic {extra:.3} ms per Act = {:.3}% of {off:.1} ms",
             100.0 * extra / off
         );
         eprintln!(
-            "small {sampler}: Act {off:.2} ms -> {on:.2} ms guided (+{:.3} ms, {:+.2}%); \
+            "small {sampler:?}: Act {off:.2} ms -> {on:.2} ms guided (+{:.3} ms, {:+.2}%); \
              action stage {off_a:.3} -> {on_a:.3} ms",
             on - off,
             100.0 * (on - off) / off

@@ -1,8 +1,8 @@
 //! What an inference call takes and gives, and what the model says of itself.
 
-use serde::Serialize;
 use std::time::Duration;
 
+use crate::model::config::Variant;
 use crate::model::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
 use crate::model::sampling::rtc::{RtcFacts, RtcOptions};
 use crate::model::sampling::sampler::Sampler;
@@ -31,7 +31,7 @@ impl Default for InferOptions {
     }
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
     pub vit: Duration,
     pub llm: Duration,
@@ -40,7 +40,7 @@ pub struct StageTimings {
     pub total: Duration,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReuseFacts {
     pub kind: ChunkKind,
     /// Set for full chunks.
@@ -75,10 +75,10 @@ pub struct InferOutput {
 }
 
 /// What a client needs to know about the loaded model.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ModelMetadata {
     pub name: String,
-    pub variant: &'static str,
+    pub variant: Variant,
     pub cameras: Vec<String>,
     pub image_size: usize,
     pub action_horizon: usize,

@@ -19,7 +19,7 @@ use crate::model::sampling::rtc;
 use crate::model::sampling::rtc::Committed;
 use crate::model::sampling::rtc::Guide;
 use crate::model::sampling::rtc::Resolution;
-use crate::model::sampling::rtc::{GuidanceMode, RtcOptions};
+use crate::model::sampling::rtc::{GuidanceMode, RtcOptions, RtcStatus};
 use crate::model::sampling::sampler::Sampler;
 use crate::model::test_util::max_rel_diff;
 use crate::model::weights::Weights;
@@ -346,7 +346,7 @@ fn vjp_guidance_runs_in_half_precision() {
     let sampler = Sampler::Euler { steps: 10 };
     let (committed, off) = next_chunk(&p, sampler, 3, (e, d), None);
     let (_, vjp) = next_chunk(&p, sampler, 3, (e, d), Some(GuidanceMode::Vjp));
-    assert_eq!(vjp.rtc.unwrap().status, "guided");
+    assert_eq!(vjp.rtc.unwrap().status, RtcStatus::Guided);
     let near = prefix_l2(&vjp.actions, &committed, e, d, dim);
     let far = prefix_l2(&off.actions, &committed, e, d, dim);
     assert!(near < 0.1 * far, "bf16: {near} vs {far}");
@@ -361,17 +361,17 @@ fn vjp_guided_chunks_follow_the_committed_chunk() {
         let (committed, off) = next_chunk(&p, sampler, 3, (e, d), None);
         let (_, vjp) = next_chunk(&p, sampler, 3, (e, d), Some(GuidanceMode::Vjp));
         let f = vjp.rtc.unwrap();
-        assert_eq!(f.status, "guided");
+        assert_eq!(f.status, RtcStatus::Guided);
         let near = prefix_l2(&vjp.actions, &committed, e, d, dim);
         let far = prefix_l2(&off.actions, &committed, e, d, dim);
         let (jv, jo) = (
             f.boundary_jump.unwrap(),
             off.rtc.unwrap().boundary_jump.unwrap(),
         );
-        eprintln!("{sampler}: prefix L2 vjp {near:.4} off {far:.4}; jump {jv:.4} vs {jo:.4}");
+        eprintln!("{sampler:?}: prefix L2 vjp {near:.4} off {far:.4}; jump {jv:.4} vs {jo:.4}");
         assert!(
             far > 0.5,
-            "{sampler}: the unguided chunk should differ: {far}"
+            "{sampler:?}: the unguided chunk should differ: {far}"
         );
         // Two-step's first step spans 0.7 of the time, far for a linearisation: the
         // Jacobian's correction then lands short of the constant form's.
@@ -379,8 +379,8 @@ fn vjp_guided_chunks_follow_the_committed_chunk() {
             Sampler::TwoStep => 0.3,
             _ => 0.1,
         };
-        assert!(near < bound * far, "{sampler}: {near} vs {far}");
-        assert!(jv < bound * jo, "{sampler}: jump {jv} vs {jo}");
+        assert!(near < bound * far, "{sampler:?}: {near} vs {far}");
+        assert!(jv < bound * jo, "{sampler:?}: jump {jv} vs {jo}");
     }
 }
 
@@ -481,7 +481,7 @@ fn rtc_guidance_forms_compared() {
                     )
                 };
                 println!(
-                    "| {preset} | {sampler} | {name} | {:.4} | {:.4} | {:.4} | {:.2} | {} | {} | {:.2} |",
+                    "| {preset} | {sampler:?} | {name} | {:.4} | {:.4} | {:.4} | {:.2} | {} | {} | {:.2} |",
                     mean(&r.0),
                     median(r.1.clone()),
                     mean(&r.1),

@@ -1,13 +1,11 @@
 //! Reuse settings, the drift rule's settings, and what a chunk was (and why it was full).
 
-use serde::{Deserialize, Serialize};
-
 use crate::model::input::prompt_digest::PromptDigest;
 use crate::model::layers::vit_cache::ReuseMode;
 use crate::model::reuse::drift::DriftRule;
 
 /// Token reuse settings; `None` where an option takes `Option<ReuseConfig>` disables reuse.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReuseConfig {
     /// Fraction of patch tokens recomputed on a reuse chunk, in (0, 1].
     pub rho: f32,
@@ -53,25 +51,15 @@ impl ReuseConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+/// What a chunk was: the whole ViT ran (`Full`) or it reused the cache.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ChunkKind {
     Full,
     Reuse,
 }
 
-impl ChunkKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ChunkKind::Full => "full",
-            ChunkKind::Reuse => "reuse",
-        }
-    }
-}
-
 /// Why a chunk ran the whole ViT.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FullReason {
     Cold,
     Periodic,
@@ -82,32 +70,6 @@ pub enum FullReason {
     ReuseDisabled,
     /// The drift rule fired: the scene moved too far from the cache.
     Drift,
-}
-
-impl FullReason {
-    pub const ALL: [FullReason; 8] = [
-        FullReason::Cold,
-        FullReason::Periodic,
-        FullReason::PromptChanged,
-        FullReason::CamerasChanged,
-        FullReason::ImageSizeChanged,
-        FullReason::ModeChanged,
-        FullReason::ReuseDisabled,
-        FullReason::Drift,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            FullReason::Cold => "cold",
-            FullReason::Periodic => "periodic",
-            FullReason::PromptChanged => "prompt_changed",
-            FullReason::CamerasChanged => "cameras_changed",
-            FullReason::ImageSizeChanged => "image_size_changed",
-            FullReason::ModeChanged => "mode_changed",
-            FullReason::ReuseDisabled => "reuse_disabled",
-            FullReason::Drift => "drift",
-        }
-    }
 }
 
 /// What the cached reference was computed from; any change forces a full chunk.

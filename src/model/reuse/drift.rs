@@ -1,39 +1,14 @@
 //! How far the scene moved from a session's cache, and which tokens a reuse chunk
 //! recomputes.
 
-use serde::{Deserialize, Serialize};
-
 /// What the drift rule measures on a planned reuse chunk, from the cosine of every image
 /// token's fresh first-layer key to the cached one (per camera; the worst camera counts).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DriftMetric {
     /// 1 - the mean key cosine.
     KeyCosine,
     /// The fraction of tokens whose key cosine is below [`CHANGED_COSINE`].
     ChangedFraction,
-}
-
-impl DriftMetric {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            DriftMetric::KeyCosine => "key-cosine",
-            DriftMetric::ChangedFraction => "changed-fraction",
-        }
-    }
-}
-
-impl std::str::FromStr for DriftMetric {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "key-cosine" => Ok(DriftMetric::KeyCosine),
-            "changed-fraction" => Ok(DriftMetric::ChangedFraction),
-            _ => Err(format!(
-                "unknown drift metric `{s}` (expected `changed-fraction` or `key-cosine`)"
-            )),
-        }
-    }
 }
 
 /// A token counts as changed when its first-layer key cosine to the cache is below this
@@ -42,7 +17,7 @@ pub const CHANGED_COSINE: f32 = 0.98;
 
 /// The drift rule: a planned reuse chunk whose drift (by `metric`) exceeds `threshold`
 /// runs as a full chunk (`FullReason::Drift`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DriftRule {
     pub metric: DriftMetric,
     pub threshold: f32,
@@ -66,7 +41,7 @@ impl DriftRule {
 
 /// How far the scene moved from a session's cache, measured on a planned reuse chunk
 /// from the first-layer key cosines (each the worst camera's).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Drift {
     /// 1 - mean cosine.
     pub key_cosine: f32,

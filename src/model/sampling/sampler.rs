@@ -2,7 +2,6 @@
 //! t = 1 -> 0, dt = -1/N) and the two-step sampler with the fitted adaptor.
 
 use candle_core::Tensor;
-use serde::{Deserialize, Serialize};
 
 use crate::model::error::{ModelError, Result};
 use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
@@ -15,8 +14,8 @@ pub const TWO_STEP_MID_TIME: f32 = 0.3;
 /// unbounded count would let one client hold the model.
 pub const MAX_EULER_STEPS: usize = 100;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "kind")]
+/// How a chunk is sampled (named on the wire by `crate::transport::wire::sampler_name`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sampler {
     Euler { steps: usize },
     TwoStep,
@@ -27,37 +26,6 @@ impl Sampler {
         match self {
             Sampler::Euler { steps } => *steps,
             Sampler::TwoStep => 2,
-        }
-    }
-}
-
-/// The name `FromStr` reads back: `two-step` or `euler-N`.
-impl std::fmt::Display for Sampler {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Sampler::Euler { steps } => write!(f, "euler-{steps}"),
-            Sampler::TwoStep => f.write_str("two-step"),
-        }
-    }
-}
-
-impl std::str::FromStr for Sampler {
-    type Err = String;
-    /// `two-step`, `euler` (10 steps) or `euler-N`.
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "two-step" | "two_step" | "2step" => Ok(Sampler::TwoStep),
-            "euler" => Ok(Sampler::Euler { steps: 10 }),
-            _ => match s
-                .strip_prefix("euler-")
-                .or_else(|| s.strip_prefix("euler:"))
-                .map(str::parse::<usize>)
-            {
-                Some(Ok(n)) if (1..=MAX_EULER_STEPS).contains(&n) => Ok(Sampler::Euler { steps: n }),
-                _ => Err(format!(
-                    "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N` with N in 1..={MAX_EULER_STEPS})"
-                )),
-            },
         }
     }
 }
@@ -234,23 +202,5 @@ mod tests {
         assert_eq!(none, plain);
         let bad = Tensor::ones((h, d), DType::F32, &dev).unwrap();
         assert!(combine(&x0, &v0, &vm, Some(&a), Some(&bad)).is_err());
-    }
-
-    #[test]
-    fn sampler_names_parse() {
-        assert_eq!("two-step".parse::<Sampler>().unwrap(), Sampler::TwoStep);
-        assert_eq!(
-            "euler".parse::<Sampler>().unwrap(),
-            Sampler::Euler { steps: 10 }
-        );
-        assert_eq!(
-            "euler-4".parse::<Sampler>().unwrap(),
-            Sampler::Euler { steps: 4 }
-        );
-        assert!("euler-0".parse::<Sampler>().is_err());
-        assert!("rk4".parse::<Sampler>().is_err());
-        for s in [Sampler::TwoStep, Sampler::Euler { steps: 7 }] {
-            assert_eq!(s.to_string().parse::<Sampler>().unwrap(), s);
-        }
     }
 }

@@ -11,9 +11,9 @@ use std::time::{Duration, Instant};
 use tonic::{Code, Status};
 
 use crate::engine::EngineError;
-use crate::transport::metrics::Transport;
 use crate::transport::convert::invalid;
 use crate::transport::grpc_codec::FramedBody;
+use crate::transport::metrics::Transport;
 use crate::transport::{auth, AppState};
 
 impl From<EngineError> for Status {

@@ -8,12 +8,13 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
-use crate::transport::metrics::Transport;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use crate::transport::grpc::middleware::{Counted, Deadline};
 use crate::transport::grpc::pb;
+use crate::transport::metrics::Transport;
+use crate::transport::wire::{self, WireName};
 use crate::transport::{ms, AppState};
 
 use pb::policy_service_server::PolicyService;
@@ -110,7 +111,7 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             } as i32,
             tokens_recomputed: o.reuse.tokens_recomputed as u32,
             tokens_total: o.reuse.tokens_total as u32,
-            full_reason: o.reuse.full_reason.map_or("", |r| r.as_str()).into(),
+            full_reason: o.reuse.full_reason.map_or("", |r| r.wire_name()).into(),
             prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed as u32,
             prefix_tokens_total: o.reuse.prefix_tokens_total as u32,
             drift: o.reuse.drift.map(|d| pb::Drift {
@@ -120,12 +121,12 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
         }),
         prompt_truncated: o.prompt_truncated,
         rtc: o.rtc.map(|f| pb::RtcFacts {
-            status: f.status.into(),
-            cold_reason: f.cold_reason.map_or("", |r| r.as_str()).into(),
+            status: f.status.wire_name().into(),
+            cold_reason: f.cold_reason.map_or("", |r| r.wire_name()).into(),
             executed: f.executed as u32,
-            executed_source: f.executed_source.as_str().into(),
+            executed_source: f.executed_source.wire_name().into(),
             delay: f.delay as u32,
-            delay_source: f.delay_source.as_str().into(),
+            delay_source: f.delay_source.wire_name().into(),
             horizon: f.horizon as u32,
             boundary_jump: f.boundary_jump,
         }),
@@ -178,24 +179,24 @@ impl PolicyService for PolicyGrpc {
         let d = e.config().defaults;
         Ok(tonic::Response::new(pb::Metadata {
             model: m.name,
-            variant: m.variant.into(),
+            variant: m.variant.wire_name().into(),
             cameras: m.cameras,
             image_size: m.image_size as u32,
             action_horizon: m.action_horizon as u32,
             action_dim: m.action_dim as u32,
             state_dim: m.state_dim as u32,
             max_prompt_tokens: m.max_prompt_tokens as u32,
-            sampler: d.sampler.to_string(),
+            sampler: wire::sampler_name(d.sampler),
             adaptor_fitted: m.adaptor_fitted,
             action_steps: m.action_steps as u32,
             reuse: Some(match d.reuse {
                 Some(r) => pb::ReuseSettings {
                     enabled: true,
                     rho: r.rho,
-                    mode: r.mode.as_str().into(),
+                    mode: r.mode.wire_name().into(),
                     refresh_every: r.refresh_every,
                     llm_reuse: r.llm,
-                    drift_metric: r.drift.map_or("", |d| d.metric.as_str()).into(),
+                    drift_metric: r.drift.map_or("", |d| d.metric.wire_name()).into(),
                     drift_threshold: r.drift.map_or(0.0, |d| d.threshold),
                 },
                 None => pb::ReuseSettings::default(),

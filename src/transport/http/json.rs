@@ -5,10 +5,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
-use crate::model::{OwnedObservation, RtcFacts, RtcOptions, Sampler};
+use crate::model::{OwnedObservation, RtcFacts, RtcOptions};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use crate::transport::map_only::Object;
 use crate::transport::ms;
+use crate::transport::wire::{self, WireName};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -118,7 +119,7 @@ impl ActBody {
             })
         })?;
         let sampler = match self.sampler {
-            Some(s) => Some(s.parse::<Sampler>().map_err(|m| invalid("sampler", m))?),
+            Some(s) => Some(wire::parse_sampler(&s).map_err(|m| invalid("sampler", m))?),
             None => None,
         };
         Ok(ActRequest {
@@ -254,12 +255,12 @@ pub struct RtcReply {
 impl From<&RtcFacts> for RtcReply {
     fn from(f: &RtcFacts) -> Self {
         RtcReply {
-            status: f.status.into(),
-            cold_reason: f.cold_reason.map(|r| r.as_str().into()),
+            status: f.status.wire_name().into(),
+            cold_reason: f.cold_reason.map(|r| r.wire_name().into()),
             executed: f.executed,
-            executed_source: f.executed_source.as_str().into(),
+            executed_source: f.executed_source.wire_name().into(),
             delay: f.delay,
-            delay_source: f.delay_source.as_str().into(),
+            delay_source: f.delay_source.wire_name().into(),
             horizon: f.horizon,
             boundary_jump: f.boundary_jump,
         }
@@ -290,12 +291,12 @@ impl ActReply {
                 total: ms(total),
             },
             reuse: ReuseBody {
-                kind: o.reuse.kind.as_str().into(),
+                kind: o.reuse.kind.wire_name().into(),
                 tokens_recomputed: o.reuse.tokens_recomputed,
                 tokens_total: o.reuse.tokens_total,
                 prefix_tokens_recomputed: o.reuse.prefix_tokens_recomputed,
                 prefix_tokens_total: o.reuse.prefix_tokens_total,
-                full_reason: o.reuse.full_reason.map(|r| r.as_str().into()),
+                full_reason: o.reuse.full_reason.map(|r| r.wire_name().into()),
                 drift: o.reuse.drift.map(|d| DriftBody {
                     key_cosine: d.key_cosine,
                     changed_fraction: d.changed_fraction,

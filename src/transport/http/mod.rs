@@ -13,10 +13,10 @@ use axum::{Json, Router};
 use std::sync::Arc;
 
 use crate::engine::{Engine, EngineError};
-use crate::transport::metrics::Transport;
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::invalid;
 use crate::transport::metadata::metadata_json;
+use crate::transport::metrics::Transport;
 use crate::transport::{auth, msgpack, openpi, status, AppState};
 mod json;
 pub use json::{

@@ -12,9 +12,11 @@ use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusRecorder
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use strum::VariantArray;
+
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
-use crate::model::sampling::rtc::Source as RtcSource;
 use crate::model::{ChunkKind, FullReason, RtcFacts};
+use crate::transport::wire::{self, WireName};
 use window::{ActSample, Window};
 
 /// Stage latency buckets, 0.5 ms to 10 s.
@@ -26,8 +28,6 @@ pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.
 pub const JUMP_BUCKETS: [f64; 13] = [
     0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
-/// The `status` label of RTC chunks.
-pub const RTC_STATUSES: [&str; 3] = ["guided", "measured", "cold"];
 
 /// The Prometheus registry of one server. Each server owns its own (built by `serve`,
 /// never installed process-wide), so two servers in one process, as the integration
@@ -185,8 +185,8 @@ fn describe() {
         "vla_rtc_chunks_total",
         "Chunks that asked for real-time chunking, by status (guided, measured, cold)"
     );
-    for status in RTC_STATUSES {
-        counter!("vla_rtc_chunks_total", "status" => status).increment(0);
+    for status in wire::RtcStatus::VARIANTS {
+        counter!("vla_rtc_chunks_total", "status" => status.as_str()).increment(0);
     }
     describe_counter!(
         "vla_rtc_delay_total",
@@ -194,7 +194,7 @@ fn describe() {
          from (request, estimated, or clamped: an estimate cut to what the chunk can \
          overlap, so the robot likely runs past the guided prefix; ask more often)"
     );
-    for source in RtcSource::ALL {
+    for source in wire::RtcSource::VARIANTS {
         counter!("vla_rtc_delay_total", "source" => source.as_str()).increment(0);
     }
     describe_counter!(
@@ -217,20 +217,21 @@ fn describe() {
     counter!("vla_lerobot_empty_replies_total").increment(0);
     // Every series exists from the start at 0, so dashboards and rate() see them before
     // the first request of each kind.
-    for transport in Transport::ALL {
+    for &transport in Transport::VARIANTS {
         for outcome in OUTCOMES {
             counter!("vla_requests_total", "transport" => transport.as_str(), "outcome" => outcome)
                 .increment(0);
         }
     }
-    for reason in FullReason::ALL {
+    for reason in wire::FullReason::VARIANTS {
         counter!("vla_chunks_total", "kind" => "full", "reason" => reason.as_str()).increment(0);
     }
     counter!("vla_chunks_total", "kind" => "reuse", "reason" => "none").increment(0);
 }
 
 /// The transport an Act came in on: the `transport` label.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, strum::IntoStaticStr, strum::VariantArray)]
+#[strum(serialize_all = "lowercase")]
 pub enum Transport {
     Grpc,
     Http,
@@ -241,22 +242,11 @@ pub enum Transport {
 }
 
 impl Transport {
-    pub const ALL: [Transport; 4] = [
-        Transport::Grpc,
-        Transport::Http,
-        Transport::Ws,
-        Transport::LeRobot,
-    ];
-
     pub fn as_str(self) -> &'static str {
-        match self {
-            Transport::Grpc => "grpc",
-            Transport::Http => "http",
-            Transport::Ws => "ws",
-            Transport::LeRobot => "lerobot",
-        }
+        self.into()
     }
 }
+
 /// The `outcome` label's values.
 pub const OUTCOMES: [&str; 5] = ["ok", "invalid", "unauthenticated", "overloaded", "error"];
 
@@ -293,12 +283,12 @@ fn sample(decode: Duration, r: &ActResponse) -> ActSample {
 /// A chunk's real-time chunking facts: its status, where a followed chunk's delay came
 /// from and, when measured, the boundary jump.
 fn record_rtc(rtc: &RtcFacts) {
-    counter!("vla_rtc_chunks_total", "status" => rtc.status).increment(1);
+    counter!("vla_rtc_chunks_total", "status" => rtc.status.wire_name()).increment(1);
     if rtc.cold_reason.is_none() {
-        counter!("vla_rtc_delay_total", "source" => rtc.delay_source.as_str()).increment(1);
+        counter!("vla_rtc_delay_total", "source" => rtc.delay_source.wire_name()).increment(1);
     }
     if let Some(jump) = rtc.boundary_jump {
-        histogram!("vla_rtc_boundary_jump", "status" => rtc.status).record(jump as f64);
+        histogram!("vla_rtc_boundary_jump", "status" => rtc.status.wire_name()).record(jump as f64);
     }
 }
 
@@ -307,7 +297,7 @@ fn record_sample(s: &ActSample, full_reason: Option<FullReason>) {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
     let kind = if s.reuse_chunk { "reuse" } else { "full" };
-    let reason = full_reason.map_or("none", FullReason::as_str);
+    let reason = full_reason.map_or("none", FullReason::wire_name);
     counter!("vla_chunks_total", "kind" => kind, "reason" => reason).increment(1);
     let (recomputed, total) = s.tokens;
     histogram!("vla_tokens_recomputed_ratio").record(recomputed as f64 / total.max(1) as f64);
@@ -320,11 +310,12 @@ fn set_gauges(engine: &Engine) {
     gauge!("vla_inflight_requests").set(s.inflight as f64);
     gauge!("vla_queue_depth").set(s.queue_depth as f64);
     for reason in EvictionReason::ALL {
-        counter!("vla_sessions_evicted_total", "reason" => reason.as_str())
+        counter!("vla_sessions_evicted_total", "reason" => reason.wire_name())
             .absolute(s.store.evicted[reason as usize]);
     }
     let meta = engine.backend().metadata();
-    let sampler = engine.config().defaults.sampler.to_string();
-    gauge!("vla_model_info", "model" => meta.name, "variant" => meta.variant, "sampler" => sampler)
+    let sampler = wire::sampler_name(engine.config().defaults.sampler);
+    let variant = meta.variant.wire_name();
+    gauge!("vla_model_info", "model" => meta.name, "variant" => variant, "sampler" => sampler)
         .set(1.0);
 }

@@ -9,6 +9,7 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
+use strum::VariantArray;
 
 use super::histogram::Latency;
 use super::{Transport, OUTCOMES};
@@ -36,8 +37,8 @@ struct Second {
     /// The second since the window's start this slot holds, when `used`.
     at: u64,
     used: bool,
-    /// Acts answered, by transport (`Transport::ALL` order).
-    served: [u32; Transport::ALL.len()],
+    /// Acts answered, by transport (`Transport::VARIANTS` order).
+    served: [u32; Transport::VARIANTS.len()],
     /// Requests by outcome (`OUTCOMES` order), ok included.
     outcomes: [u32; 5],
     reuse_chunks: u32,
@@ -55,7 +56,7 @@ impl Second {
 /// Counts since the server started, the same numbers as the Prometheus counters.
 #[derive(Debug, Clone, Default)]
 struct Totals {
-    requests: [[u64; 5]; Transport::ALL.len()],
+    requests: [[u64; 5]; Transport::VARIANTS.len()],
     full_chunks: u64,
     reuse_chunks: u64,
 }
@@ -73,7 +74,10 @@ pub struct Window {
 }
 
 fn transport_index(t: Transport) -> usize {
-    Transport::ALL.iter().position(|&x| x == t).unwrap_or(0)
+    Transport::VARIANTS
+        .iter()
+        .position(|&x| x == t)
+        .unwrap_or(0)
 }
 
 fn outcome_index(outcome: &str) -> usize {
@@ -255,7 +259,7 @@ pub struct TotalStats {
 fn summarise(seconds: &[&Second]) -> WindowStats {
     let covered = seconds.len();
     let mut stages: [Latency; 6] = Default::default();
-    let mut served = [0u64; Transport::ALL.len()];
+    let mut served = [0u64; Transport::VARIANTS.len()];
     let mut outcomes = [0u64; 5];
     let (mut reuse_chunks, mut tokens) = (0u64, [0u64; 4]);
     let mut series = Series {
@@ -265,7 +269,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
         tokens_recomputed_share: Vec::with_capacity(covered),
         errors: Vec::with_capacity(covered),
     };
-    let mut fps_series = [(); Transport::ALL.len() + 1].map(|_| Vec::with_capacity(covered));
+    let mut fps_series = [(); Transport::VARIANTS.len() + 1].map(|_| Vec::with_capacity(covered));
     let mut stage_series = [(); 6].map(|_| StageSeries {
         p50: Vec::with_capacity(covered),
         p99: Vec::with_capacity(covered),
@@ -274,7 +278,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
         for (h, sh) in stages.iter_mut().zip(&s.stages) {
             h.merge(sh);
         }
-        for i in 0..Transport::ALL.len() {
+        for i in 0..Transport::VARIANTS.len() {
             served[i] += s.served[i] as u64;
             fps_series[i + 1].push(s.served[i]);
         }
@@ -304,10 +308,10 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
         c => round3(n as f64 / c as f64),
     };
     let mut fps = BTreeMap::from([("total", per_sec(acts))]);
-    for (t, n) in Transport::ALL.iter().zip(served) {
+    for (t, n) in Transport::VARIANTS.iter().zip(served) {
         fps.insert(t.as_str(), per_sec(n));
     }
-    let names = std::iter::once("total").chain(Transport::ALL.iter().map(|t| t.as_str()));
+    let names = std::iter::once("total").chain(Transport::VARIANTS.iter().map(|t| t.as_str()));
     series.fps = names.zip(fps_series).collect();
     series.stages_ms = STAGES.into_iter().zip(stage_series).collect();
     WindowStats {
@@ -342,7 +346,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
 
 fn total_stats(t: &Totals) -> TotalStats {
     TotalStats {
-        requests: Transport::ALL
+        requests: Transport::VARIANTS
             .iter()
             .zip(&t.requests)
             .map(|(tr, counts)| (tr.as_str(), OUTCOMES.into_iter().zip(*counts).collect()))

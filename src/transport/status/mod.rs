@@ -16,6 +16,7 @@ use super::listener::ConnActivity;
 use super::metadata::metadata_json;
 use super::{websocket, AppState};
 use crate::engine::{EvictionReason, SessionInfo};
+use crate::transport::wire::WireName;
 use axum::Extension;
 
 /// The page: HTML, CSS and script in one file, nothing fetched but `/v1/stats`.
@@ -116,7 +117,12 @@ pub(super) async fn stats(State(app): State<AppState>) -> Response {
         .collect();
     let evicted: serde_json::Map<String, Value> = EvictionReason::ALL
         .iter()
-        .map(|&r| (r.as_str().to_string(), s.store.evicted[r as usize].into()))
+        .map(|&r| {
+            (
+                r.wire_name().to_string(),
+                s.store.evicted[r as usize].into(),
+            )
+        })
         .collect();
     let mut body = metadata_json(e);
     let extra = json!({

@@ -41,7 +41,7 @@ mod plan;
 pub use guide::{guidance_weight, prefix_weights, Guide};
 pub use options::{
     boundary_jump, ColdReason, Committed, GuidanceMode, Plan, Resolution, RtcFacts, RtcOptions,
-    Source, DEFAULT_MAX_GUIDANCE,
+    RtcStatus, Source, DEFAULT_MAX_GUIDANCE,
 };
 pub use plan::resolve;
 

@@ -2,7 +2,6 @@
 //! of the plan it served.
 
 use candle_core::{Device, Tensor};
-use serde::Serialize;
 use std::time::{Duration, Instant};
 
 use crate::model::error::Result;
@@ -13,8 +12,7 @@ pub const DEFAULT_MAX_GUIDANCE: f32 = 5.0;
 
 /// How guidance turns the error to the committed chunk into a velocity correction (see
 /// the module's doc).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum GuidanceMode {
     /// The velocity taken as constant in x: no backward pass (LeRobot's form).
     #[default]
@@ -111,8 +109,7 @@ impl Committed {
 }
 
 /// Where a number came from: the client's request or the server's estimate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Source {
     Request,
     Estimated,
@@ -123,21 +120,8 @@ pub enum Source {
     Clamped,
 }
 
-impl Source {
-    pub const ALL: [Source; 3] = [Source::Request, Source::Estimated, Source::Clamped];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Source::Request => "request",
-            Source::Estimated => "estimated",
-            Source::Clamped => "clamped",
-        }
-    }
-}
-
 /// Why an RTC request got an unguided (cold) chunk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ColdReason {
     /// The session has returned no chunk yet (or lost it with its cache).
     NoCommittedChunk,
@@ -148,21 +132,22 @@ pub enum ColdReason {
     CommittedChunkExhausted,
 }
 
-impl ColdReason {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ColdReason::NoCommittedChunk => "no_committed_chunk",
-            ColdReason::PromptChanged => "prompt_changed",
-            ColdReason::CommittedChunkExhausted => "committed_chunk_exhausted",
-        }
-    }
+/// What RTC did with a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RtcStatus {
+    /// Sampled with guidance toward the committed chunk.
+    Guided,
+    /// Planned against the committed chunk, sampled without guidance (guidance off), so
+    /// its boundary jump is measured.
+    Measured,
+    /// No committed chunk to follow (see `cold_reason`).
+    Cold,
 }
 
 /// What RTC did for one chunk, for the reply and the metrics.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RtcFacts {
-    /// `guided`, `measured` (guidance off) or `cold`.
-    pub status: &'static str,
+    pub status: RtcStatus,
     pub cold_reason: Option<ColdReason>,
     /// e, d and s as used (0 on a cold chunk), and where e and d came from.
     pub executed: usize,
@@ -210,9 +195,9 @@ impl Resolution {
     /// `actions` in robot units, `committed` the chunk it followed.
     pub fn facts(&self, guided: bool, actions: &[f32], committed: Option<&Committed>) -> RtcFacts {
         let (status, cold_reason, plan) = match self {
-            Resolution::Cold(why) => ("cold", Some(*why), None),
-            Resolution::Plan(p) if guided => ("guided", None, Some(p)),
-            Resolution::Plan(p) => ("measured", None, Some(p)),
+            Resolution::Cold(why) => (RtcStatus::Cold, Some(*why), None),
+            Resolution::Plan(p) if guided => (RtcStatus::Guided, None, Some(p)),
+            Resolution::Plan(p) => (RtcStatus::Measured, None, Some(p)),
         };
         RtcFacts {
             status,

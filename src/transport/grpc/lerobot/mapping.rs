@@ -7,6 +7,7 @@ use super::pickle::{ObsValue, Observation, PolicySetup};
 use crate::engine::{ActRequest, EngineError, ReuseOverride};
 use crate::model::{ModelMetadata, OwnedObservation};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
+use crate::transport::wire::WireName;
 
 const STATE: &str = "observation.state";
 const IMAGES: &str = "observation.images.";
@@ -33,12 +34,14 @@ impl Setup {
         model: &ModelMetadata,
         camera_slot: &dyn Fn(&str) -> Option<usize>,
     ) -> Result<Setup, EngineError> {
-        if cfg.policy_type != model.variant {
+        if cfg.policy_type != model.variant.wire_name() {
             return Err(invalid(
                 "RemotePolicyConfig.policy_type",
                 format!(
                     "this server serves a {} model ({}), not {:?}",
-                    model.variant, model.name, cfg.policy_type
+                    model.variant.wire_name(),
+                    model.name,
+                    cfg.policy_type
                 ),
             ));
         }

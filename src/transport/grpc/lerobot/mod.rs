@@ -21,10 +21,10 @@ use dashmap::DashMap;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::engine::EngineError;
-use crate::transport::metrics::Transport;
 use crate::transport::act::{decode_on_pool, serve_decoded, Call};
 use crate::transport::convert::invalid;
 use crate::transport::listener::ConnActivity;
+use crate::transport::metrics::Transport;
 use crate::transport::AppState;
 use mapping::Setup;
 use robot::{Pending, Robot};

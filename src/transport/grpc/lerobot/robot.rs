@@ -29,7 +29,8 @@ pub struct Pending {
 }
 
 /// What [`Robot::offer`] did with an observation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, strum::IntoStaticStr)]
+#[strum(serialize_all = "lowercase")]
 pub enum Offered {
     Queued,
     /// Queued in place of an older observation not served yet.
@@ -40,11 +41,7 @@ pub enum Offered {
 
 impl Offered {
     pub fn as_str(self) -> &'static str {
-        match self {
-            Offered::Queued => "queued",
-            Offered::Replaced => "replaced",
-            Offered::Skipped => "skipped",
-        }
+        self.into()
     }
 }
 
