@@ -38,12 +38,12 @@ struct ExportArgs {
 }
 
 fn export(args: ExportArgs) -> anyhow::Result<()> {
-    use vla_serve::model::weights::Weights;
+    use vla_serve::model::layers::tensors::seeded_weights;
     use vla_serve::model::ModelConfig;
     let cfg = ModelConfig::preset(&args.model)
         .ok_or_else(|| anyhow::anyhow!("`{}` is not a preset", args.model))?;
     std::fs::create_dir_all(&args.out)?;
-    let weights = Weights::seeded(&cfg, &candle_core::Device::Cpu)?;
+    let weights = seeded_weights(&cfg, &candle_core::Device::Cpu)?;
     weights.save(&args.out.join("model.safetensors"))?;
     std::fs::write(args.out.join("config.json"), cfg.to_json())?;
     println!("wrote {}", args.out.display());

@@ -4,12 +4,13 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::model::config::{ModelConfig, Variant};
+use crate::model::config::ModelConfig;
 use crate::model::error::Result;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
-use crate::model::weights::{Weights, EXPERT};
+use crate::model::layers::tensors::{ExpertTensors, HeadTensors};
+use crate::model::weights::scope::LinearTensors;
 
 /// pi0's sinusoidal time embedding: `dim / 2` sines then `dim / 2` cosines of
 /// 2 pi t / period, periods geometric from `min_period` to `max_period`.
@@ -40,10 +41,10 @@ struct Lin {
 }
 
 impl Lin {
-    fn load(w: &mut Weights, name: &str, out: usize, inp: usize, dt: DType) -> Result<Lin> {
+    fn build(t: LinearTensors<Tensor>) -> Result<Lin> {
         Ok(Lin {
-            w: transposed(&w.take_as(&format!("{name}.weight"), &[out, inp], dt)?)?,
-            b: w.take_as(&format!("{name}.bias"), &[out], dt)?,
+            w: transposed(&t.weight)?,
+            b: t.bias,
         })
     }
     fn apply(&self, c: Compute, x: &Tensor) -> Result<Tensor> {
@@ -87,33 +88,31 @@ pub struct ActionContext {
 }
 
 impl ActionExpert {
-    /// Builds the expert with its matmul weights in `dt` (see `precision`).
-    pub fn load(w: &mut Weights, cfg: &ModelConfig, dt: DType) -> Result<ActionExpert> {
-        let e = cfg.expert.width;
-        let (stack, head) = match cfg.variant {
-            Variant::Pi0 => (
-                GemmaStack::load(w, EXPERT, &cfg.expert, None, dt)?,
-                Head::Pi0 {
-                    state_proj: Lin::load(w, "state_proj", e, cfg.state_dim, dt)?,
-                    time_in: Lin::load(w, "action_time_mlp_in", e, 2 * e, dt)?,
-                    time_out: Lin::load(w, "action_time_mlp_out", e, e, dt)?,
-                },
-            ),
-            Variant::Pi05 => (
-                GemmaStack::load(w, EXPERT, &cfg.expert, Some(e), dt)?,
-                Head::Pi05 {
-                    time_in: Lin::load(w, "time_mlp_in", e, e, dt)?,
-                    time_out: Lin::load(w, "time_mlp_out", e, e, dt)?,
-                },
-            ),
+    /// Builds the expert from its declared tensors (see [`ExpertTensors`]), matmul
+    /// weights in `dt`.
+    pub fn build(t: ExpertTensors<Tensor>, cfg: &ModelConfig, dt: DType) -> Result<ActionExpert> {
+        let head = match t.head {
+            HeadTensors::Pi0 {
+                state_proj,
+                time_in,
+                time_out,
+            } => Head::Pi0 {
+                state_proj: Lin::build(state_proj)?,
+                time_in: Lin::build(time_in)?,
+                time_out: Lin::build(time_out)?,
+            },
+            HeadTensors::Pi05 { time_in, time_out } => Head::Pi05 {
+                time_in: Lin::build(time_in)?,
+                time_out: Lin::build(time_out)?,
+            },
         };
         Ok(ActionExpert {
-            stack,
+            stack: GemmaStack::build(t.stack, &cfg.expert, dt)?,
             head,
-            action_in: Lin::load(w, "action_in_proj", e, cfg.action_dim, dt)?,
-            action_out: Lin::load(w, "action_out_proj", cfg.action_dim, e, dt)?,
+            action_in: Lin::build(t.action_in)?,
+            action_out: Lin::build(t.action_out)?,
             horizon: cfg.action_horizon,
-            width: e,
+            width: cfg.expert.width,
         })
     }
 

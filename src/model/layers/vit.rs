@@ -13,10 +13,10 @@ use crate::model::kernels::elementwise;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
+use crate::model::layers::tensors::VitTensors;
 use crate::model::layers::vit_cache::{
     row_cosines, row_cosines_on_device, LayerCache, ReuseMode, VitCache,
 };
-use crate::model::weights::{Weights, PROJECTOR, VISION};
 
 struct VitLayer {
     ln1: (Tensor, Tensor),
@@ -55,84 +55,44 @@ pub struct Vit {
 }
 
 impl Vit {
-    /// Builds the tower, taking its tensors from `w` straight in the dtype each is kept in:
-    /// matmul weights, biases and the position embedding in `dt`, the layer norms' weights
-    /// in f32. The query projection is scaled in f32 first, so it is rounded once.
-    pub fn load(w: &mut Weights, cfg: &VisionConfig, out_width: usize, dt: DType) -> Result<Vit> {
+    /// Builds the tower from its declared tensors (see [`VitTensors`]): linear weights
+    /// transposed, q/k/v fused, the query part scaled by 1/sqrt(head_dim) in f32 and then
+    /// cast to `dt`.
+    pub fn build(t: VitTensors<Tensor>, cfg: &VisionConfig, dt: DType) -> Result<Vit> {
         let d = cfg.width;
         let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
-        let norm = |w: &mut Weights, name: String| w.take_as(&name, &[d], DType::F32);
         let mut layers = Vec::with_capacity(cfg.depth);
-        for i in 0..cfg.depth {
-            let l = format!("{VISION}encoder.layers.{i}.");
-            let proj = |w: &mut Weights, p: &str, dtype: DType| -> Result<(Tensor, Tensor)> {
-                Ok((
-                    w.take_as(&format!("{l}self_attn.{p}.weight"), &[d, d], dtype)?,
-                    w.take_as(&format!("{l}self_attn.{p}.bias"), &[d], dtype)?,
-                ))
-            };
-            let (qw, qb) = proj(w, "q_proj", DType::F32)?;
-            let (qw, qb) = ((qw * scale)?.to_dtype(dt)?, (qb * scale)?.to_dtype(dt)?);
-            let (kw, kb) = proj(w, "k_proj", dt)?;
-            let (vw, vb) = proj(w, "v_proj", dt)?;
-            let (ow, ob) = proj(w, "out_proj", dt)?;
-            let w_qkv = Tensor::cat(&[qw, kw.clone(), vw], 0)?;
-            let b_qkv = Tensor::cat(&[qb, kb.clone(), vb], 0)?;
+        for l in t.layers {
+            let (qw, qb) = (
+                (l.q.weight * scale)?.to_dtype(dt)?,
+                (l.q.bias * scale)?.to_dtype(dt)?,
+            );
+            let (k, v, o) = (l.k, l.v, l.o);
             layers.push(VitLayer {
-                ln1: (
-                    norm(w, format!("{l}layer_norm1.weight"))?,
-                    norm(w, format!("{l}layer_norm1.bias"))?,
-                ),
-                ln2: (
-                    norm(w, format!("{l}layer_norm2.weight"))?,
-                    norm(w, format!("{l}layer_norm2.bias"))?,
-                ),
-                w_qkv: transposed(&w_qkv)?,
-                b_qkv,
-                w_k: transposed(&kw)?,
-                b_k: kb,
-                w_o: transposed(&ow)?,
-                b_o: ob,
-                w_fc1: transposed(&w.take_as(
-                    &format!("{l}mlp.fc1.weight"),
-                    &[cfg.mlp_dim, d],
-                    dt,
-                )?)?,
-                b_fc1: w.take_as(&format!("{l}mlp.fc1.bias"), &[cfg.mlp_dim], dt)?,
-                w_fc2: transposed(&w.take_as(
-                    &format!("{l}mlp.fc2.weight"),
-                    &[d, cfg.mlp_dim],
-                    dt,
-                )?)?,
-                b_fc2: w.take_as(&format!("{l}mlp.fc2.bias"), &[d], dt)?,
+                ln1: l.ln1,
+                ln2: l.ln2,
+                w_qkv: transposed(&Tensor::cat(&[&qw, &k.weight, &v.weight], 0)?)?,
+                b_qkv: Tensor::cat(&[&qb, &k.bias, &v.bias], 0)?,
+                w_k: transposed(&k.weight)?,
+                b_k: k.bias,
+                w_o: transposed(&o.weight)?,
+                b_o: o.bias,
+                w_fc1: transposed(&l.fc1.weight)?,
+                b_fc1: l.fc1.bias,
+                w_fc2: transposed(&l.fc2.weight)?,
+                b_fc2: l.fc2.bias,
             });
         }
         let p = cfg.patch_size;
-        let patch_w = w.take_as(
-            &format!("{VISION}embeddings.patch_embedding.weight"),
-            &[d, 3, p, p],
-            dt,
-        )?;
         Ok(Vit {
             cfg: cfg.clone(),
-            patch_w: transposed(&patch_w.reshape((d, 3 * p * p))?)?,
-            patch_b: w.take_as(
-                &format!("{VISION}embeddings.patch_embedding.bias"),
-                &[d],
-                dt,
-            )?,
-            pos: w.take_as(
-                &format!("{VISION}embeddings.position_embedding.weight"),
-                &[cfg.tokens_per_image(), d],
-                dt,
-            )?,
+            patch_w: transposed(&t.patch_w.reshape((d, 3 * p * p))?)?,
+            patch_b: t.patch_b,
+            pos: t.pos,
             layers,
-            post_ln: (
-                norm(w, format!("{VISION}post_layernorm.weight"))?,
-                norm(w, format!("{VISION}post_layernorm.bias"))?,
-            ),
-            proj_w: transposed(&w.take_as(&format!("{PROJECTOR}weight"), &[out_width, d], dt)?)?,
-            proj_b: w.take_as(&format!("{PROJECTOR}bias"), &[out_width], dt)?,
+            post_ln: t.post_ln,
+            proj_w: transposed(&t.projector.weight)?,
+            proj_b: t.projector.bias,
         })
     }
 

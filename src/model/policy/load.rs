@@ -11,11 +11,12 @@ use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionExpert;
 use crate::model::layers::gemma::GemmaStack;
+use crate::model::layers::tensors::{seeded_weights, tensor_specs, PolicyTensors};
 use crate::model::layers::vit::Vit;
 use crate::model::load::precision::{default_dtype, supported};
 use crate::model::policy::Policy;
 use crate::model::sampling::adaptor::Adaptor;
-use crate::model::weights::{Weights, EMBED_TOKENS, LANGUAGE};
+use crate::model::weights::Weights;
 
 /// Where a model comes from: a preset name or a directory.
 #[derive(Debug, Clone, Default)]
@@ -58,7 +59,7 @@ impl Policy {
         let mut notes = Vec::new();
         let mut tokenizer_name = None;
         let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
-            let w = Weights::seeded(&cfg, device)?;
+            let w = seeded_weights(&cfg, device)?;
             let source = format!("seeded (init_seed {})", cfg.init_seed);
             (cfg, w, source, None)
         } else {
@@ -155,7 +156,7 @@ impl Policy {
             "{} has no model.safetensors: using seeded weights",
             dir.display()
         );
-        let w = Weights::seeded(&cfg, device)?;
+        let w = seeded_weights(&cfg, device)?;
         let source = format!("seeded (init_seed {})", cfg.init_seed);
         Ok((cfg, w, source))
     }
@@ -186,7 +187,7 @@ impl Policy {
             )));
         }
         cfg.validate()?;
-        w.check(&cfg)?;
+        w.check(&tensor_specs(&cfg))?;
         if tokenizer.vocab_size() > cfg.vlm.vocab_size {
             return Err(ModelError::Config(format!(
                 "the tokenizer ({}) has {} ids but vlm.vocab_size is {}",
@@ -195,11 +196,12 @@ impl Policy {
                 cfg.vlm.vocab_size
             )));
         }
+        let t = PolicyTensors::declare(w, &cfg, dtype)?;
         Ok(Policy {
-            vit: Vit::load(w, &cfg.vision, cfg.vlm.width, dtype)?,
-            embed_tokens: w.take_as(EMBED_TOKENS, &[cfg.vlm.vocab_size, cfg.vlm.width], dtype)?,
-            vlm: GemmaStack::load(w, LANGUAGE, &cfg.vlm, None, dtype)?,
-            expert: ActionExpert::load(w, &cfg, dtype)?,
+            vit: Vit::build(t.vit, &cfg.vision, dtype)?,
+            embed_tokens: t.embed_tokens,
+            vlm: GemmaStack::build(t.vlm, &cfg.vlm, dtype)?,
+            expert: ActionExpert::build(t.expert, &cfg, dtype)?,
             tokenizer,
             adaptor: None,
             weights_source: "in memory".into(),

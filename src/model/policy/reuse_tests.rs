@@ -26,7 +26,7 @@ fn pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let mut w = crate::model::weights::Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = crate::model::layers::tensors::seeded_weights(&cfg, &Device::Cpu).unwrap();
     Policy::from_weights(
         cfg,
         &mut w,

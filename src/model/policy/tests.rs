@@ -7,6 +7,7 @@ use crate::model::input::preprocess::Observation;
 use crate::model::input::tokenizer::pi05_prompt;
 use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::layers::expert::ActionContext;
+use crate::model::layers::tensors::seeded_weights;
 use crate::model::policy::*;
 use crate::model::reuse::ChunkKind;
 use crate::model::reuse::FullReason;
@@ -15,7 +16,6 @@ use crate::model::reuse::ReuseMode;
 use crate::model::reuse::ReuseState;
 use crate::model::sampling::sampler::Sampler;
 use crate::model::test_util::max_rel_diff;
-use crate::model::weights::Weights;
 use crate::model::weights::VISION;
 use candle_core::DType;
 use candle_core::Device;
@@ -313,7 +313,7 @@ fn reuse_state_size_is_the_stored_tensors() {
 fn saved_seeded_weights_load_to_identical_outputs() {
     let cfg = ModelConfig::preset("tiny").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    Weights::seeded(&cfg, &Device::Cpu)
+    seeded_weights(&cfg, &Device::Cpu)
         .unwrap()
         .save(&dir.path().join("model.safetensors"))
         .unwrap();
@@ -340,7 +340,7 @@ fn bad_weight_files_fail_naming_the_tensor() {
     let cfg = ModelConfig::preset("tiny").unwrap();
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
-    let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = seeded_weights(&cfg, &Device::Cpu).unwrap();
     let name = format!("{VISION}post_layernorm.weight");
     w.tensors_mut().insert(
         name.clone(),
@@ -480,7 +480,7 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = seeded_weights(&cfg, &Device::Cpu).unwrap();
     let p = Policy::from_weights(cfg, &mut w, PromptTokenizer::Bytes, &Device::Cpu).unwrap();
     let frames = vec![frame(1, 32), frame(2, 32)];
     let a = p

@@ -11,6 +11,7 @@ use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::kernels::autodiff::Traced;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionContext;
+use crate::model::layers::tensors::seeded_weights;
 use crate::model::policy::rtc_tests::{counts, opts, prefix_l2};
 use crate::model::policy::tests::{frame, moved, tiny};
 use crate::model::policy::*;
@@ -22,7 +23,6 @@ use crate::model::sampling::rtc::Resolution;
 use crate::model::sampling::rtc::{GuidanceMode, RtcOptions, RtcStatus};
 use crate::model::sampling::sampler::Sampler;
 use crate::model::test_util::max_rel_diff;
-use crate::model::weights::Weights;
 use candle_core::DType;
 use candle_core::Device;
 use candle_core::Tensor;
@@ -33,7 +33,7 @@ fn tiny_pi05() -> Policy {
     let mut cfg = ModelConfig::preset("tiny").unwrap();
     cfg.variant = Variant::Pi05;
     cfg.max_prompt_tokens = 96;
-    let mut w = Weights::seeded(&cfg, &Device::Cpu).unwrap();
+    let mut w = seeded_weights(&cfg, &Device::Cpu).unwrap();
     Policy::from_weights(cfg, &mut w, PromptTokenizer::Bytes, &Device::Cpu).unwrap()
 }
 

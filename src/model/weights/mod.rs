@@ -2,6 +2,7 @@
 //! deterministic seeded initialisation.
 
 pub mod safetensors_write;
+pub mod scope;
 
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -10,7 +11,6 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::model::config::{GemmaConfig, ModelConfig, Variant};
 use crate::model::error::{ModelError, Result};
 
 pub const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model.";
@@ -40,183 +40,6 @@ pub struct TensorSpec {
     pub name: String,
     pub shape: Vec<usize>,
     pub init: Init,
-}
-
-fn push_linear(specs: &mut Vec<TensorSpec>, name: &str, out: usize, inp: usize, bias: bool) {
-    specs.push(TensorSpec {
-        name: format!("{name}.weight"),
-        shape: vec![out, inp],
-        init: Init::Linear { fan_in: inp },
-    });
-    if bias {
-        specs.push(TensorSpec {
-            name: format!("{name}.bias"),
-            shape: vec![out],
-            init: Init::Small,
-        });
-    }
-}
-
-/// A LayerNorm's scale (near one) and shift.
-fn push_layer_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize) {
-    specs.push(TensorSpec {
-        name: format!("{name}.weight"),
-        shape: vec![width],
-        init: Init::NearOne,
-    });
-    specs.push(TensorSpec {
-        name: format!("{name}.bias"),
-        shape: vec![width],
-        init: Init::Small,
-    });
-}
-
-/// A Gemma RMSNorm: a plain (1 + w) scale, or pi0.5's adaRMS `dense` projection of the time.
-fn push_norm(specs: &mut Vec<TensorSpec>, name: &str, width: usize, ada_cond: Option<usize>) {
-    match ada_cond {
-        None => specs.push(TensorSpec {
-            name: format!("{name}.weight"),
-            shape: vec![width],
-            init: Init::Small,
-        }),
-        Some(cond) => push_linear(specs, &format!("{name}.dense"), 3 * width, cond, true),
-    }
-}
-
-fn push_gemma(specs: &mut Vec<TensorSpec>, prefix: &str, g: &GemmaConfig, ada_cond: Option<usize>) {
-    for i in 0..g.depth {
-        let l = format!("{prefix}layers.{i}.");
-        push_linear(
-            specs,
-            &format!("{l}self_attn.q_proj"),
-            g.num_heads * g.head_dim,
-            g.width,
-            false,
-        );
-        push_linear(
-            specs,
-            &format!("{l}self_attn.k_proj"),
-            g.num_kv_heads * g.head_dim,
-            g.width,
-            false,
-        );
-        push_linear(
-            specs,
-            &format!("{l}self_attn.v_proj"),
-            g.num_kv_heads * g.head_dim,
-            g.width,
-            false,
-        );
-        push_linear(
-            specs,
-            &format!("{l}self_attn.o_proj"),
-            g.width,
-            g.num_heads * g.head_dim,
-            false,
-        );
-        push_linear(
-            specs,
-            &format!("{l}mlp.gate_proj"),
-            g.mlp_dim,
-            g.width,
-            false,
-        );
-        push_linear(specs, &format!("{l}mlp.up_proj"), g.mlp_dim, g.width, false);
-        push_linear(
-            specs,
-            &format!("{l}mlp.down_proj"),
-            g.width,
-            g.mlp_dim,
-            false,
-        );
-        push_norm(specs, &format!("{l}input_layernorm"), g.width, ada_cond);
-        push_norm(
-            specs,
-            &format!("{l}post_attention_layernorm"),
-            g.width,
-            ada_cond,
-        );
-    }
-    push_norm(specs, &format!("{prefix}norm"), g.width, ada_cond);
-}
-
-/// Every tensor the model reads, with its shape: the single list that both the seeded
-/// initialisation and the loader's checks follow.
-pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
-    let mut s = Vec::new();
-    let v = &cfg.vision;
-    let p = v.patch_size;
-    s.push(TensorSpec {
-        name: format!("{VISION}embeddings.patch_embedding.weight"),
-        shape: vec![v.width, 3, p, p],
-        init: Init::Linear { fan_in: 3 * p * p },
-    });
-    s.push(TensorSpec {
-        name: format!("{VISION}embeddings.patch_embedding.bias"),
-        shape: vec![v.width],
-        init: Init::Small,
-    });
-    s.push(TensorSpec {
-        name: format!("{VISION}embeddings.position_embedding.weight"),
-        shape: vec![v.tokens_per_image(), v.width],
-        init: Init::Uniform(0.5),
-    });
-    for i in 0..v.depth {
-        let l = format!("{VISION}encoder.layers.{i}.");
-        for norm in ["layer_norm1", "layer_norm2"] {
-            push_layer_norm(&mut s, &format!("{l}{norm}"), v.width);
-        }
-        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            push_linear(
-                &mut s,
-                &format!("{l}self_attn.{proj}"),
-                v.width,
-                v.width,
-                true,
-            );
-        }
-        push_linear(&mut s, &format!("{l}mlp.fc1"), v.mlp_dim, v.width, true);
-        push_linear(&mut s, &format!("{l}mlp.fc2"), v.width, v.mlp_dim, true);
-    }
-    push_layer_norm(&mut s, &format!("{VISION}post_layernorm"), v.width);
-    push_linear(
-        &mut s,
-        PROJECTOR.trim_end_matches('.'),
-        cfg.vlm.width,
-        v.width,
-        true,
-    );
-
-    // Language embeddings: scaled by sqrt(width) in the forward pass, so unit-scale tokens
-    // come from a 1/sqrt(width) half-width.
-    let embed_scale = (3.0 / cfg.vlm.width as f32).sqrt();
-    s.push(TensorSpec {
-        name: EMBED_TOKENS.into(),
-        shape: vec![cfg.vlm.vocab_size, cfg.vlm.width],
-        init: Init::Uniform(embed_scale),
-    });
-    push_gemma(&mut s, LANGUAGE, &cfg.vlm, None);
-
-    let e = cfg.expert.width;
-    let d = cfg.action_dim;
-    match cfg.variant {
-        Variant::Pi0 => {
-            push_gemma(&mut s, EXPERT, &cfg.expert, None);
-            push_linear(&mut s, "state_proj", e, cfg.state_dim, true);
-            push_linear(&mut s, "action_in_proj", e, d, true);
-            push_linear(&mut s, "action_out_proj", d, e, true);
-            push_linear(&mut s, "action_time_mlp_in", e, 2 * e, true);
-            push_linear(&mut s, "action_time_mlp_out", e, e, true);
-        }
-        Variant::Pi05 => {
-            push_gemma(&mut s, EXPERT, &cfg.expert, Some(e));
-            push_linear(&mut s, "action_in_proj", e, d, true);
-            push_linear(&mut s, "action_out_proj", d, e, true);
-            push_linear(&mut s, "time_mlp_in", e, e, true);
-            push_linear(&mut s, "time_mlp_out", e, e, true);
-        }
-    }
-    s
 }
 
 /// FNV-1a, so each tensor's values depend only on the seed and its own name.
@@ -260,13 +83,14 @@ impl Weights {
         Weights { tensors }
     }
 
-    /// Deterministic initialisation: the same config and seed give the same weights.
-    pub fn seeded(cfg: &ModelConfig, device: &Device) -> Result<Weights> {
-        let specs = tensor_specs(cfg);
+    /// Deterministic initialisation of `specs` (the model's, from
+    /// `crate::model::layers::tensors`): each tensor's values depend only on the seed and
+    /// its own name.
+    pub fn seeded(specs: Vec<TensorSpec>, seed: u64, device: &Device) -> Result<Weights> {
         let values: Vec<(TensorSpec, Vec<f32>)> = specs
             .into_par_iter()
             .map(|spec| {
-                let v = seeded_values(&spec, cfg.init_seed);
+                let v = seeded_values(&spec, seed);
                 (spec, v)
             })
             .collect();
@@ -367,10 +191,10 @@ impl Weights {
         Ok(key)
     }
 
-    /// Checks every tensor the config needs before any layer is built, so a bad file
-    /// fails with the first offending name.
-    pub fn check(&self, cfg: &ModelConfig) -> Result<()> {
-        for spec in tensor_specs(cfg) {
+    /// Checks every tensor of `specs` (the model's) before any layer is built, so a bad
+    /// file fails with the first offending name.
+    pub fn check(&self, specs: &[TensorSpec]) -> Result<()> {
+        for spec in specs {
             self.key(&spec.name, &spec.shape)?;
         }
         Ok(())

@@ -1,4 +1,6 @@
 use super::*;
+use crate::model::config::{ModelConfig, Variant};
+use crate::model::layers::tensors::{seeded_weights, tensor_specs};
 
 fn tiny() -> ModelConfig {
     ModelConfig::preset("tiny").unwrap()
@@ -25,8 +27,8 @@ fn tensors_keep_their_stored_dtype_until_taken_in_the_layers_own() {
 #[test]
 fn seeded_init_is_deterministic_and_seed_dependent() {
     let dev = Device::Cpu;
-    let a = Weights::seeded(&tiny(), &dev).unwrap();
-    let b = Weights::seeded(&tiny(), &dev).unwrap();
+    let a = seeded_weights(&tiny(), &dev).unwrap();
+    let b = seeded_weights(&tiny(), &dev).unwrap();
     let name = format!("{LANGUAGE}layers.1.mlp.up_proj.weight");
     let shape = [128, 64];
     let ta: Vec<f32> = a
@@ -46,7 +48,7 @@ fn seeded_init_is_deterministic_and_seed_dependent() {
     assert_eq!(ta, tb);
     let mut cfg = tiny();
     cfg.init_seed += 1;
-    let c = Weights::seeded(&cfg, &dev).unwrap();
+    let c = seeded_weights(&cfg, &dev).unwrap();
     let tc: Vec<f32> = c
         .get(&name, &shape)
         .unwrap()
@@ -55,26 +57,26 @@ fn seeded_init_is_deterministic_and_seed_dependent() {
         .to_vec1()
         .unwrap();
     assert_ne!(ta, tc);
-    a.check(&tiny()).unwrap();
+    a.check(&tensor_specs(&tiny())).unwrap();
 }
 
 #[test]
 fn missing_and_misshapen_tensors_are_named() {
     let dev = Device::Cpu;
     let cfg = tiny();
-    let mut w = Weights::seeded(&cfg, &dev).unwrap();
+    let mut w = seeded_weights(&cfg, &dev).unwrap();
     let name = format!("{VISION}encoder.layers.1.mlp.fc1.weight");
     w.tensors_mut().insert(
         name.clone(),
         Tensor::zeros((3, 4), DType::F32, &dev).unwrap(),
     );
-    let msg = w.check(&cfg).unwrap_err().to_string();
+    let msg = w.check(&tensor_specs(&cfg)).unwrap_err().to_string();
     assert!(
         msg.contains(&name) && msg.contains("[3, 4]") && msg.contains("[64, 32]"),
         "{msg}"
     );
     w.tensors_mut().remove(&name);
-    let msg = w.check(&cfg).unwrap_err().to_string();
+    let msg = w.check(&tensor_specs(&cfg)).unwrap_err().to_string();
     assert!(
         msg.contains("missing tensor") && msg.contains(&name),
         "{msg}"
@@ -85,10 +87,10 @@ fn missing_and_misshapen_tensors_are_named() {
 fn taking_removes_a_tensor_and_getting_does_not() {
     let dev = Device::Cpu;
     let cfg = tiny();
-    let mut w = Weights::seeded(&cfg, &dev).unwrap();
+    let mut w = seeded_weights(&cfg, &dev).unwrap();
     let name = format!("{LANGUAGE}layers.0.mlp.up_proj.weight");
     let shared = w.get(&name, &[128, 64]).unwrap();
-    w.check(&cfg).unwrap();
+    w.check(&tensor_specs(&cfg)).unwrap();
     // A wrong shape is refused without taking the tensor.
     let msg = w.take(&name, &[64, 128]).unwrap_err().to_string();
     assert!(
@@ -101,7 +103,7 @@ fn taking_removes_a_tensor_and_getting_does_not() {
     for msg in [
         w.take(&name, &[128, 64]).unwrap_err().to_string(),
         w.get(&name, &[128, 64]).unwrap_err().to_string(),
-        w.check(&cfg).unwrap_err().to_string(),
+        w.check(&tensor_specs(&cfg)).unwrap_err().to_string(),
     ] {
         assert!(
             msg.contains("missing tensor") && msg.contains(&name),
@@ -116,7 +118,7 @@ fn a_built_model_takes_every_tensor_it_was_checked_for() {
     for variant in [Variant::Pi0, Variant::Pi05] {
         let mut cfg = tiny();
         cfg.variant = variant;
-        let mut w = Weights::seeded(&cfg, &dev).unwrap();
+        let mut w = seeded_weights(&cfg, &dev).unwrap();
         let tok = crate::model::input::tokenizer::PromptTokenizer::Bytes;
         crate::model::Policy::from_weights(cfg, &mut w, tok, &dev).unwrap();
         assert!(w.names().is_empty(), "{variant:?}: {:?}", w.names());
@@ -127,7 +129,7 @@ fn a_built_model_takes_every_tensor_it_was_checked_for() {
 fn tied_embedding_and_model_prefix_are_accepted() {
     let dev = Device::Cpu;
     let cfg = tiny();
-    let w = Weights::seeded(&cfg, &dev).unwrap();
+    let w = seeded_weights(&cfg, &dev).unwrap();
     let mut prefixed = HashMap::new();
     for name in w.names() {
         let t = w.tensors[&name].clone();
@@ -142,7 +144,7 @@ fn tied_embedding_and_model_prefix_are_accepted() {
     let path = dir.path().join("model.safetensors");
     candle_core::safetensors::save(&prefixed, &path).unwrap();
     let loaded = Weights::from_safetensors(&path, &dev).unwrap();
-    loaded.check(&cfg).unwrap();
+    loaded.check(&tensor_specs(&cfg)).unwrap();
     let shape = [cfg.vlm.vocab_size, cfg.vlm.width];
     let a: Vec<f32> = w
         .get(EMBED_TOKENS, &shape)

@@ -14,7 +14,7 @@ use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
 use crate::model::kernels::rope;
-use crate::model::weights::Weights;
+use crate::model::layers::tensors::{GemmaTensors, NormTensors};
 
 /// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
 #[derive(Debug, Clone)]
@@ -143,58 +143,38 @@ pub struct GemmaStack {
 }
 
 impl GemmaStack {
-    /// Builds the stack, taking its tensors from `w` straight in the dtype each is kept in.
-    /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms. Matmul weights are stored in
-    /// `dt` (the query projection scaled in f32 first, so it is rounded once); the norms'
-    /// scales stay f32.
-    pub fn load(
-        w: &mut Weights,
-        prefix: &str,
-        cfg: &GemmaConfig,
-        ada_cond: Option<usize>,
-        dt: DType,
-    ) -> Result<GemmaStack> {
-        let f32 = DType::F32;
-        let (d, hd) = (cfg.width, cfg.head_dim);
+    /// Builds the stack from its declared tensors (see [`GemmaTensors`]): q/k/v and
+    /// gate/up fused and transposed, the query part scaled by 1/sqrt(head_dim) in f32 and
+    /// then cast to `dt`, the (1 + w) scales in f32, and adaRMS's `dense` layers (in norm
+    /// order: each layer's input and post-attention norm, then the final one) stacked
+    /// into one matmul.
+    pub fn build(t: GemmaTensors<Tensor>, cfg: &GemmaConfig, dt: DType) -> Result<GemmaStack> {
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
-        let mut norm = |w: &mut Weights, name: &str| -> Result<Norm> {
-            match ada_cond {
-                None => Ok(Norm::Scale(
-                    (w.take_as(&format!("{name}.weight"), &[d], f32)? + 1.0)?,
-                )),
-                Some(cond) => {
-                    dense_w.push(w.take_as(&format!("{name}.dense.weight"), &[3 * d, cond], dt)?);
-                    dense_b.push(w.take_as(&format!("{name}.dense.bias"), &[3 * d], dt)?);
+        let mut norm = |n: NormTensors<Tensor>| -> Result<Norm> {
+            match n {
+                NormTensors::Scale(w) => Ok(Norm::Scale((w + 1.0)?)),
+                NormTensors::Ada(dense) => {
+                    dense_w.push(dense.weight);
+                    dense_b.push(dense.bias);
                     Ok(Norm::Ada(dense_w.len() - 1))
                 }
             }
         };
-        let scale = 1.0 / (hd as f64).sqrt();
+        let scale = 1.0 / (cfg.head_dim as f64).sqrt();
         let mut layers = Vec::with_capacity(cfg.depth);
-        for i in 0..cfg.depth {
-            let l = format!("{prefix}layers.{i}.");
-            let mut take = |n: &str, shape: &[usize], dtype: DType| {
-                w.take_as(&format!("{l}{n}.weight"), shape, dtype)
-            };
-            let q = take("self_attn.q_proj", &[cfg.num_heads * hd, d], f32)?;
-            let q = (q * scale)?.to_dtype(dt)?;
-            let k = take("self_attn.k_proj", &[cfg.num_kv_heads * hd, d], dt)?;
-            let v = take("self_attn.v_proj", &[cfg.num_kv_heads * hd, d], dt)?;
-            let o = take("self_attn.o_proj", &[d, cfg.num_heads * hd], dt)?;
-            let gate = take("mlp.gate_proj", &[cfg.mlp_dim, d], dt)?;
-            let up = take("mlp.up_proj", &[cfg.mlp_dim, d], dt)?;
-            let down = take("mlp.down_proj", &[d, cfg.mlp_dim], dt)?;
+        for l in t.layers {
+            let q = (l.q * scale)?.to_dtype(dt)?;
             layers.push(GemmaLayer {
-                input_norm: norm(w, &format!("{l}input_layernorm"))?,
-                post_norm: norm(w, &format!("{l}post_attention_layernorm"))?,
-                w_qkv: transposed(&Tensor::cat(&[q, k, v], 0)?)?,
-                w_o: transposed(&o)?,
-                w_gate_up: transposed(&Tensor::cat(&[gate, up], 0)?)?,
-                w_down: transposed(&down)?,
+                input_norm: norm(l.input_norm)?,
+                post_norm: norm(l.post_norm)?,
+                w_qkv: transposed(&Tensor::cat(&[q, l.k, l.v], 0)?)?,
+                w_o: transposed(&l.o)?,
+                w_gate_up: transposed(&Tensor::cat(&[l.gate, l.up], 0)?)?,
+                w_down: transposed(&l.down)?,
             });
         }
-        let final_norm = norm(w, &format!("{prefix}norm"))?;
+        let final_norm = norm(t.final_norm)?;
         let ada = if dense_w.is_empty() {
             None
         } else {

@@ -210,7 +210,7 @@ mod tests {
         for variant in [Variant::Pi0, Variant::Pi05] {
             let mut cfg = ModelConfig::preset("tiny").unwrap();
             cfg.variant = variant;
-            let mut w = crate::model::weights::Weights::seeded(&cfg, &dev).unwrap();
+            let mut w = crate::model::layers::tensors::seeded_weights(&cfg, &dev).unwrap();
             let p = Policy::from_weights(
                 cfg.clone(),
                 &mut w,

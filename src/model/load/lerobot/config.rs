@@ -440,7 +440,7 @@ pub fn model_config(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::weights::tensor_specs;
+    use crate::model::layers::tensors::tensor_specs;
 
     fn lerobot_config(variant: &str, cameras: usize) -> LeRobotConfig {
         let images: serde_json::Map<String, serde_json::Value> = (0..cameras)

@@ -17,7 +17,8 @@ use crate::model::config::ModelConfig;
 use crate::model::error::{ModelError, Result};
 use crate::model::input::conventions::Preprocessing;
 use crate::model::input::robot_io::{Normalizer, RobotIo};
-use crate::model::weights::{tensor_specs, Weights, LM_HEAD};
+use crate::model::layers::tensors::tensor_specs;
+use crate::model::weights::{Weights, LM_HEAD};
 use config::{LeRobotConfig, Shapes};
 
 /// The LeRobot expert's LM head: built and saved by LeRobot, never used.
