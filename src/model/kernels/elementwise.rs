@@ -4,8 +4,8 @@
 //! candle's own `gelu` runs one scalar `tanh` per element on one thread, and its softmax
 //! one scalar `exp` per element (rows split over rayon); at the `small` preset that cost
 //! more than the ViT's matmuls. Each kernel here
-//! is written once over [`Simd`] and compiled for AVX-512, AVX2 + FMA and scalar code
-//! (`multiversion!`); the public functions run the variant their `Compute` names and split
+//! is written once over `pulp`'s `Simd` trait and runs on AVX-512, AVX2 + FMA or scalar
+//! code (`rows.rs`); the public functions run the variant their `Compute` names and split
 //! rows over rayon. Every kernel handles any length: the
 //! last `len % lanes` values run through the scalar variant of the same code. On other
 //! devices (CUDA) every function falls back to candle's ops.

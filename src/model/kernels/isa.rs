@@ -42,12 +42,11 @@ impl Isa {
     pub fn available(self) -> bool {
         match self {
             Isa::Scalar => true,
+            // pulp's own checks, so what is reported is what its kernels run on.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-            }
+            Isa::Avx2 => pulp::x86::V3::is_available(),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => Isa::Avx2.available() && std::is_x86_feature_detected!("avx512f"),
+            Isa::Avx512 => pulp::x86::V4::is_available(),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }

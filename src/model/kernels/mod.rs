@@ -8,13 +8,13 @@
 
 pub mod attention;
 pub mod autodiff;
+pub(crate) mod dispatch;
 pub mod elementwise;
 pub mod isa;
 pub mod linear;
 pub mod path;
 pub mod rope;
 pub mod rows;
-pub(crate) mod simd;
 
 pub use isa::{Isa, IsaChoice};
 pub use path::{Compute, Kernels};
