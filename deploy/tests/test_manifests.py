@@ -180,7 +180,7 @@ def test_the_autoscaler_metric_has_its_adapter_rule():
     assert rule["seriesQuery"].startswith(hpa + "{")
     assert rule["resources"]["overrides"] == {"namespace": {"resource": "namespace"}, "pod": {"resource": "pod"}}
     # The server exports that gauge (tests/test_dashboard.py scrapes the live names).
-    assert f'"{hpa}"' in (DEPLOY.parent / "src" / "metrics.rs").read_text()
+    assert f'"{hpa}"' in (DEPLOY.parent / "src" / "transport" / "metrics" / "mod.rs").read_text()
     monitor = docs()[("PodMonitor", "vla-serve")]
     assert monitor["apiVersion"] == "monitoring.coreos.com/v1"
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Reference fixtures for openpi's resize-with-pad, from openpi-client's own
 `image_tools.resize_with_pad` (PIL's bilinear filter), for the test beside
-src/model/resize.rs.
+src/model/input/resize.rs.
 
     python3 -m venv .venv-openpi
     .venv-openpi/bin/pip install openpi-client
