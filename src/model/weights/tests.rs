@@ -6,6 +6,12 @@ fn tiny() -> ModelConfig {
     ModelConfig::preset("tiny").unwrap()
 }
 
+/// The values of the tensor `name`, left in place.
+fn values(w: &Weights, name: &str, shape: &[usize]) -> Vec<f32> {
+    let t = w.get(name, shape).unwrap();
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
 #[test]
 fn tensors_keep_their_stored_dtype_until_taken_in_the_layers_own() {
     let dev = Device::Cpu;
@@ -31,31 +37,13 @@ fn seeded_init_is_deterministic_and_seed_dependent() {
     let b = seeded_weights(&tiny(), &dev).unwrap();
     let name = format!("{LANGUAGE}layers.1.mlp.up_proj.weight");
     let shape = [128, 64];
-    let ta: Vec<f32> = a
-        .get(&name, &shape)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let tb: Vec<f32> = b
-        .get(&name, &shape)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let ta = values(&a, &name, &shape);
+    let tb = values(&b, &name, &shape);
     assert_eq!(ta, tb);
     let mut cfg = tiny();
     cfg.init_seed += 1;
     let c = seeded_weights(&cfg, &dev).unwrap();
-    let tc: Vec<f32> = c
-        .get(&name, &shape)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let tc = values(&c, &name, &shape);
     assert_ne!(ta, tc);
     a.check(&tensor_specs(&tiny())).unwrap();
 }
@@ -98,8 +86,8 @@ fn taking_removes_a_tensor_and_getting_does_not() {
         "{msg}"
     );
     let taken = w.take(&name, &[128, 64]).unwrap();
-    let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-    assert_eq!(values(&taken), values(&shared));
+    let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(flat(&taken), flat(&shared));
     for msg in [
         w.take(&name, &[128, 64]).unwrap_err().to_string(),
         w.get(&name, &[128, 64]).unwrap_err().to_string(),
@@ -146,20 +134,8 @@ fn tied_embedding_and_model_prefix_are_accepted() {
     let loaded = Weights::from_safetensors(&path, &dev).unwrap();
     loaded.check(&tensor_specs(&cfg)).unwrap();
     let shape = [cfg.vlm.vocab_size, cfg.vlm.width];
-    let a: Vec<f32> = w
-        .get(EMBED_TOKENS, &shape)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let b: Vec<f32> = loaded
-        .get(EMBED_TOKENS, &shape)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let a = values(&w, EMBED_TOKENS, &shape);
+    let b = values(&loaded, EMBED_TOKENS, &shape);
     assert_eq!(a, b);
 }
 

@@ -224,9 +224,11 @@ fn describe() {
         }
     }
     for reason in wire::FullReason::VARIANTS {
-        counter!("vla_chunks_total", "kind" => "full", "reason" => reason.as_str()).increment(0);
+        let full = wire::ChunkKind::Full.as_str();
+        counter!("vla_chunks_total", "kind" => full, "reason" => reason.as_str()).increment(0);
     }
-    counter!("vla_chunks_total", "kind" => "reuse", "reason" => "none").increment(0);
+    let reuse = wire::ChunkKind::Reuse.as_str();
+    counter!("vla_chunks_total", "kind" => reuse, "reason" => "none").increment(0);
 }
 
 /// The transport an Act came in on: the `transport` label.
@@ -296,7 +298,12 @@ fn record_sample(s: &ActSample, full_reason: Option<FullReason>) {
     for (stage, d) in window::STAGES.into_iter().zip(s.stages) {
         histogram!("vla_stage_duration_seconds", "stage" => stage).record(d.as_secs_f64());
     }
-    let kind = if s.reuse_chunk { "reuse" } else { "full" };
+    let kind = if s.reuse_chunk {
+        ChunkKind::Reuse
+    } else {
+        ChunkKind::Full
+    }
+    .wire_name();
     let reason = full_reason.map_or("none", FullReason::wire_name);
     counter!("vla_chunks_total", "kind" => kind, "reason" => reason).increment(1);
     let (recomputed, total) = s.tokens;

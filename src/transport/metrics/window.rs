@@ -13,6 +13,7 @@ use strum::VariantArray;
 
 use super::histogram::Latency;
 use super::{Transport, OUTCOMES};
+use crate::transport::wire;
 
 /// Seconds the window covers.
 pub const SPAN_SECS: usize = 60;
@@ -351,7 +352,10 @@ fn total_stats(t: &Totals) -> TotalStats {
             .zip(&t.requests)
             .map(|(tr, counts)| (tr.as_str(), OUTCOMES.into_iter().zip(*counts).collect()))
             .collect(),
-        chunks: BTreeMap::from([("full", t.full_chunks), ("reuse", t.reuse_chunks)]),
+        chunks: BTreeMap::from([
+            (wire::ChunkKind::Full.as_str(), t.full_chunks),
+            (wire::ChunkKind::Reuse.as_str(), t.reuse_chunks),
+        ]),
     }
 }
 
