@@ -415,6 +415,73 @@ fn export_writes_a_model_directory_that_loads() {
 }
 
 #[test]
+fn an_adaptor_keeps_the_mid_time_it_was_fitted_at() {
+    let dir = tempfile::tempdir().unwrap();
+    let adaptor = dir.path().join("adaptor.safetensors");
+    let run = |args: &[&str]| {
+        let out = vla_serve().args(args).output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let path = adaptor.to_str().unwrap();
+    let calibrate = [
+        "calibrate",
+        "--model",
+        "tiny",
+        "--samples",
+        "12",
+        "--holdout",
+        "4",
+    ];
+    let fitted = |extra: &[&str]| {
+        let args = [
+            &calibrate[..],
+            &["--epochs", "20", "--force", "--out", path],
+            extra,
+        ];
+        run(&args.concat())
+    };
+    let (ok, text) = fitted(&["--two-step-mid-time", "0.5"]);
+    assert!(ok, "{text}");
+    let loaded = vla_serve::model::sampling::adaptor::Adaptor::load(
+        &adaptor,
+        10,
+        8,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(loaded.mid_time().time(), 0.5);
+
+    // Served at its own mid time; another one asked for is refused, naming both.
+    let bench = ["bench", "--model", "tiny", "--acts", "1", "--warmup", "0"];
+    let with = |extra: &[&str]| {
+        run(&[
+            &bench[..],
+            &["--rows", "two-step", "--adaptor", path],
+            extra,
+        ]
+        .concat())
+    };
+    let (ok, text) = with(&[]);
+    assert!(ok && text.contains("adaptor fitted"), "{text}");
+    let (ok, text) = with(&["--two-step-mid-time", "0.3"]);
+    assert!(
+        !ok && text.contains("mid time 0.5") && text.contains("0.3"),
+        "{text}"
+    );
+    // Validation scores it at its own mid time unless told another.
+    let validate = [&calibrate[..], &["--validate", path]].concat();
+    let (ok, text) = run(&validate);
+    assert!(ok && text.contains("two-step (fitted)"), "{text}");
+    let (ok, text) = run(&[&validate[..], &["--two-step-mid-time", "0.4"]].concat());
+    assert!(!ok && text.contains("mid time 0.5"), "{text}");
+    // A mid time outside (0, 1) is a usage error naming the flag.
+    let (ok, text) = run(&[&bench[..], &["--two-step-mid-time", "1"]].concat());
+    assert!(!ok && text.contains("--two-step-mid-time"), "{text}");
+}
+
+#[test]
 fn calibrate_checks_its_arguments_first_and_keeps_a_worse_fit() {
     // The sample counts fail before the (missing) model would.
     let out = vla_serve()

@@ -11,6 +11,7 @@ fn args(rows: &[&str]) -> BenchArgs {
             device: Default::default(),
             dtype: crate::model::load::precision::DtypeChoice::F32,
             allow_unnormalized: false,
+            two_step_mid_time: None,
         },
         adaptor: Default::default(),
         acts: 4,

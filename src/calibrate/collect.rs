@@ -47,12 +47,13 @@ pub fn collect_one(
     let field = |steps| policy.velocity_field(ctx, Sampler::Euler { steps }, guide);
     let target = euler(noise, 10, field(10))?;
     // The adaptor only combines x_start, v0 and v_mid at the end (`two_step` steps to x_mid with
-    // the plain -0.7 v0, guidance acts inside the field, and a guided chunk's fade of the
+    // the plain -(1 - t_mid) v0, guidance acts inside the field, and a guided chunk's fade of the
     // adaptor's correction is applied to that combination), so the trace, guided or not, is
     // the same whatever adaptor serves it and one collection pass fits and scores any adaptor.
     // Guided, v0 is the guided v'0: what a guided request feeds the adaptor too.
     let trace = two_step(
         noise,
+        policy.two_step_mid(),
         None,
         None,
         policy.velocity_field(ctx, Sampler::TwoStep, guide),

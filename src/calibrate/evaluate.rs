@@ -81,7 +81,7 @@ pub fn evaluate(
     ensure!(!held_out.is_empty(), "no held-out samples to evaluate");
     let (h, d) = (adaptor.horizon(), adaptor.action_dim());
     let device = held_out[0].sample.x_start.device().clone();
-    let plain = |_: &Tensor| TwoStepCoefficients::plain(h, d, &device);
+    let plain = |_: &Tensor| TwoStepCoefficients::plain(h, d, adaptor.mid_time(), &device);
     let fitted = |v0: &Tensor| adaptor.coefficients(v0);
     let euler4 = held_out
         .iter()
@@ -127,6 +127,7 @@ pub fn evaluate(
 mod tests {
     use super::*;
     use crate::calibrate::fit::CalibrationSample;
+    use crate::model::sampling::schedule::MidTime;
     use candle_core::{DType, Device};
 
     const H: usize = 3;
@@ -143,7 +144,7 @@ mod tests {
             Tensor::from_vec(v, (H, D), &dev).unwrap()
         };
         let (x_start, v0, v_mid) = (field(0), field(1), field(2));
-        let plain = TwoStepCoefficients::plain(H, D, &dev).unwrap();
+        let plain = TwoStepCoefficients::plain(H, D, MidTime::PAPER, &dev).unwrap();
         let two_step = plain.combine(&x_start, &v0, &v_mid).unwrap();
         let target = (two_step * scale).unwrap();
         let euler4 = held_out.then(|| (&target * 1.05).unwrap());
@@ -167,7 +168,7 @@ mod tests {
             sample(3, 2.0, true),
             sample(4, 2.0, true),
         ];
-        let unfitted = Adaptor::new_unfitted(H, D, 4, 0, &Device::Cpu).unwrap();
+        let unfitted = Adaptor::new_unfitted(H, D, 4, 0, MidTime::PAPER, &Device::Cpu).unwrap();
         let table = evaluate(&unfitted, &train, &held_out).unwrap();
         assert_eq!((table.train_samples, table.held_out_samples), (2, 3));
         let close = |a: f32, b: f32| (a - b).abs() < 1e-5;

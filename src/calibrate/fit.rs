@@ -10,6 +10,7 @@ use candle_nn::optim::{AdamW, Optimizer, ParamsAdamW};
 
 use crate::model::error::{ModelError, Result};
 use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::schedule::MidTime;
 
 /// One calibration sample; all `[H, D]` f32. `target` is the 10-step teacher's result from the
 /// same `x_start` noise.
@@ -28,6 +29,8 @@ pub struct FitOptions {
     pub learning_rate: f64,
     pub weight_decay: f64,
     pub seed: u64,
+    /// The mid time the samples' `v_mid` were taken at, which the adaptor records.
+    pub mid: MidTime,
 }
 
 impl Default for FitOptions {
@@ -40,6 +43,7 @@ impl Default for FitOptions {
             learning_rate: 1e-2,
             weight_decay: 1e-4,
             seed: 0,
+            mid: MidTime::PAPER,
         }
     }
 }
@@ -126,14 +130,22 @@ pub fn fit(
     let device = first.x_start.device();
     let batch = Batch::stack(samples, &dims)?;
     let input_scale = unit_rms_scale(&batch.v0)?;
-    let init = Adaptor::new_unfitted(horizon, action_dim, opts.hidden, opts.seed, device)?;
+    let init = Adaptor::new_unfitted(
+        horizon,
+        action_dim,
+        opts.hidden,
+        opts.seed,
+        opts.mid,
+        device,
+    )?;
 
     // `Var::from_tensor` copies, so the optimiser's in-place updates leave `init` alone; the
     // trainable adaptor shares the variables' storage and so follows every step.
     let vars = init
         .weights()
         .try_map(|t| Ok(Var::from_tensor(t)?.into_inner()))?;
-    let trainable = Adaptor::from_weights(horizon, action_dim, vars.clone(), input_scale)?;
+    let trainable =
+        Adaptor::from_weights(horizon, action_dim, vars.clone(), input_scale, opts.mid)?;
     let params = ParamsAdamW {
         lr: opts.learning_rate,
         weight_decay: opts.weight_decay,
@@ -146,7 +158,13 @@ pub fn fit(
         .collect::<candle_core::Result<Vec<Var>>>()?;
     let mut opt = AdamW::new(vars, params)?;
 
-    let mut best = Adaptor::from_weights(horizon, action_dim, init.weights().clone(), input_scale)?;
+    let mut best = Adaptor::from_weights(
+        horizon,
+        action_dim,
+        init.weights().clone(),
+        input_scale,
+        opts.mid,
+    )?;
     let mut best_loss = f32::INFINITY;
     for epoch in 0..=opts.epochs {
         let loss = batch.loss(&trainable)?;

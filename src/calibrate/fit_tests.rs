@@ -6,7 +6,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::model::sampling::adaptor::{TwoStepCoefficients, PLAIN_ALPHA, PLAIN_BETA};
+use crate::model::sampling::adaptor::TwoStepCoefficients;
+use crate::model::sampling::schedule::MidTime;
+
+const PLAIN_ALPHA: f32 = -0.7;
+const PLAIN_BETA: f32 = -0.3;
 use crate::model::test_util::max_abs_diff as max_abs;
 use crate::stats::relative_l2;
 
@@ -98,7 +102,7 @@ fn mean_error(
 }
 
 fn plain(_: &Tensor) -> TwoStepCoefficients {
-    TwoStepCoefficients::plain(H, D, &Device::Cpu).unwrap()
+    TwoStepCoefficients::plain(H, D, MidTime::PAPER, &Device::Cpu).unwrap()
 }
 
 #[test]

@@ -172,6 +172,11 @@ pub fn calibrate(
     pb.finish();
     let (train, held_out) = collected.split_at(split);
     let samples: Vec<CalibrationSample> = train.iter().map(|c| c.sample.clone()).collect();
+    // The samples' v_mid are the policy's: the adaptor is fitted, and records, its mid time.
+    let fit_opts = &FitOptions {
+        mid: policy.two_step_mid(),
+        ..fit_opts.clone()
+    };
     let pb = if progress {
         bar(fit_opts.epochs + 1, "fitting")
     } else {
@@ -243,7 +248,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     // The adaptor is fitted here, so none is loaded; it is fitted in the model's own units
     // and drives no robot: a policy without its normaliser statistics calibrates as it is
     // (the loader still warns).
-    let policy = args.model.load_with(LoadOptions {
+    let mut policy = args.model.load_with(LoadOptions {
         no_adaptor: true,
         allow_unnormalized: true,
         ..Default::default()
@@ -283,6 +288,17 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
+    // A given adaptor is scored at its own mid time (the samples' v_mid are taken there).
+    if let Some(a) = &given {
+        match args.model.two_step_mid_time {
+            Some(m) if m != a.mid_time() => anyhow::bail!(
+                "--validate's adaptor was fitted at two-step mid time {}, not the {} asked for",
+                a.mid_time().time(),
+                m.time()
+            ),
+            _ => policy.set_two_step_mid(a.mid_time()),
+        }
+    }
     // (the adaptor to write, the table as markdown and JSON, the fitted or given adaptor's
     // score against plain two-step)
     let (adaptor, markdown, json, comparison) = if args.rtc {

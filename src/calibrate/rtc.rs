@@ -56,8 +56,15 @@ pub fn calibrate_rtc(
     })?;
     pb.finish();
     let (train, held_out) = collected.split_at(split);
-    let table =
-        |adaptors: &[(&str, &Adaptor)]| evaluate_rtc(adaptors, train.len(), held_out, max_guidance);
+    let table = |adaptors: &[(&str, &Adaptor)]| {
+        evaluate_rtc(
+            adaptors,
+            train.len(),
+            held_out,
+            policy.two_step_mid(),
+            max_guidance,
+        )
+    };
     if let Some(a) = given {
         return Ok((None, table(&[("given adaptor", a)])?));
     }
@@ -66,6 +73,11 @@ pub fn calibrate_rtc(
             .iter()
             .map(|r| if guided { &r.guided } else { &r.unguided }.sample.clone())
             .collect()
+    };
+    // The samples' v_mid are the policy's: the adaptors are fitted, and record, its mid time.
+    let fit_opts = &FitOptions {
+        mid: policy.two_step_mid(),
+        ..fit_opts.clone()
     };
     let unguided_fit = fit_on(&samples(false), fit_opts, progress, "fit unguided")?;
     let guided_fit = fit_on(&samples(true), fit_opts, progress, "fit guided")?;

@@ -16,6 +16,7 @@ use super::evaluate::{mean, median};
 use super::rtc_collect::RtcCollected;
 use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::sampler;
+use crate::model::sampling::schedule::MidTime;
 use crate::stats::relative_l2;
 
 #[derive(Debug, Clone, Serialize)]
@@ -89,22 +90,25 @@ fn score(
 /// The two-step result of a collected trace, by [`sampler::combine`] as a request gets it.
 fn two_step_result(
     c: &Collected,
+    mid: MidTime,
     adaptor: Option<&Adaptor>,
     prefix: Option<&Tensor>,
 ) -> anyhow::Result<Tensor> {
     let s = &c.sample;
     Ok(sampler::combine(
-        &s.x_start, &s.v0, &s.v_mid, adaptor, prefix,
+        &s.x_start, &s.v0, &s.v_mid, mid, adaptor, prefix,
     )?)
 }
 
 /// Rows: plain two-step, each labelled adaptor as `two-step (LABEL)` (guided with the fade, as
 /// served) and `two-step (LABEL, no fade)`, 4-step Euler and the teacher itself (0 error by
-/// definition; its prefix column is what guidance reaches with 10 steps).
+/// definition; its prefix column is what guidance reaches with 10 steps). The samples' `v_mid`
+/// were taken at `mid`.
 pub fn evaluate_rtc(
     adaptors: &[(&str, &Adaptor)],
     train_samples: usize,
     held_out: &[RtcCollected],
+    mid: MidTime,
     max_guidance: f32,
 ) -> anyhow::Result<RtcTable> {
     ensure!(!held_out.is_empty(), "no held-out samples to evaluate");
@@ -120,16 +124,16 @@ pub fn evaluate_rtc(
     let mut rows = vec![row(
         "two-step (plain)".into(),
         2,
-        score(held_out, |c, _| two_step_result(c, None, None))?,
+        score(held_out, |c, _| two_step_result(c, mid, None, None))?,
     )];
     for (label, a) in adaptors {
-        let faded = |c: &Collected, w: Option<&Tensor>| two_step_result(c, Some(a), w);
+        let faded = |c: &Collected, w: Option<&Tensor>| two_step_result(c, mid, Some(a), w);
         rows.push(row(
             format!("two-step ({label})"),
             2,
             score(held_out, faded)?,
         ));
-        let whole = |c: &Collected, _: Option<&Tensor>| two_step_result(c, Some(a), None);
+        let whole = |c: &Collected, _: Option<&Tensor>| two_step_result(c, mid, Some(a), None);
         rows.push(row(
             format!("two-step ({label}, no fade)"),
             2,

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use crate::model::kernels::{Compute, IsaChoice, Kernels};
 use crate::model::load::device::DeviceChoice;
 use crate::model::load::precision::DtypeChoice;
+use crate::model::sampling::schedule::MidTime;
 use crate::model::{LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -46,6 +47,12 @@ pub struct ModelArgs {
     /// robot's. Without this, such a policy is refused.
     #[arg(long, env = "VLA_ALLOW_UNNORMALIZED")]
     pub allow_unnormalized: bool,
+    /// Where two-step sampling takes its second velocity, strictly between 0 and 1 [default:
+    /// the adaptor's; 0.3, the paper's, without one]. `calibrate` fits the adaptor there
+    /// and records it in the adaptor's file; serving with an adaptor fitted elsewhere is
+    /// refused.
+    #[arg(long, env = "VLA_TWO_STEP_MID_TIME", value_parser = crate::cli::values::mid_time)]
+    pub two_step_mid_time: Option<MidTime>,
 }
 
 /// Which fitted two-step adaptor a served model uses.
@@ -85,6 +92,7 @@ impl ModelArgs {
             tokenizer: self.tokenizer.clone(),
             dtype: Some(self.dtype.resolve(&device)),
             allow_unnormalized: self.allow_unnormalized || opts.allow_unnormalized,
+            two_step_mid: self.two_step_mid_time.or(opts.two_step_mid),
             ..opts
         };
         Policy::load(&self.name, &opts, &device).with_context(|| format!("loading `{}`", self.name))

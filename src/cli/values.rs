@@ -2,6 +2,8 @@
 
 use std::time::Duration;
 
+use crate::model::sampling::schedule::MidTime;
+
 /// A positive, finite number of seconds.
 pub fn positive_secs(s: &str) -> Result<Duration, String> {
     let secs: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
@@ -18,6 +20,12 @@ pub fn non_negative_f32(s: &str) -> Result<f32, String> {
         return Err(format!("`{s}`: needs a finite number >= 0"));
     }
     Ok(v)
+}
+
+/// A two-step mid time, strictly between 0 and 1.
+pub fn mid_time(s: &str) -> Result<MidTime, String> {
+    let t: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    MidTime::new(t).map_err(|e| e.to_string())
 }
 
 #[cfg(test)]
@@ -39,6 +47,14 @@ mod tests {
         assert_eq!(non_negative_f32("2.5"), Ok(2.5));
         for bad in ["-0.1", "nan", "inf", "", "x"] {
             assert!(non_negative_f32(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn mid_times_lie_strictly_between_zero_and_one() {
+        assert_eq!(mid_time("0.5").map(MidTime::time), Ok(0.5));
+        for bad in ["0", "1", "-0.3", "nan", "", "x"] {
+            assert!(mid_time(bad).is_err(), "{bad:?} accepted");
         }
     }
 }

@@ -37,6 +37,7 @@ fn model_json(m: &ModelMetadata) -> Value {
         "state_dim": m.state_dim,
         "max_prompt_tokens": m.max_prompt_tokens,
         "adaptor_fitted": m.adaptor_fitted,
+        "two_step_mid_time": m.two_step_mid_time,
         "action_steps": m.action_steps,
         "tokenizer": m.tokenizer,
         "weights": m.weights,

@@ -13,6 +13,7 @@ fn model() -> ModelMetadata {
         state_dim: 8,
         max_prompt_tokens: 16,
         adaptor_fitted: false,
+        two_step_mid_time: 0.3,
         action_steps: 4,
         tokenizer: "byte-level",
         weights: "seeded".into(),

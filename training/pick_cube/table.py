@@ -11,7 +11,7 @@ to 10 steps without reuse on the same observations.
 | row | serving configuration |
 |---|---|
 | a  | 10 Euler steps, no reuse (the baseline) |
-| b  | plain two-step (the directory's adaptor ignored) |
+| b  | plain two-step (the directory's adaptor ignored, at its mid time) |
 | c  | two-step with the adaptor in the model directory |
 | d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
 | e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
@@ -20,6 +20,7 @@ to 10 steps without reuse on the same observations.
 | g  | d under asynchronous execution with real-time chunking, guided, 2 actions of delay |
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
 | g1, gu1 | g and gu with 1 action of delay |
+| bm, dm, fm, fdm | b, d without its adaptor, f and fd without it: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
 
 Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
 server's own total) and the share of reuse chunks; the markdown table at the end says
@@ -46,7 +47,7 @@ from vla_serve import eval as evaluation  # noqa: E402
 TWO_STEP_REUSE = ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"]
 ROWS = {
     "a": ("10 steps, no reuse", ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"], []),
-    "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adaptor"], []),
+    "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adaptor", "--two-step-mid-time", "{mid}"], []),
     "c": ("2-step + adaptor", ["--sampler", "two-step", "--no-reuse"], []),
     "d": ("c + ViT reuse rho 0.4, refresh 2", TWO_STEP_REUSE, []),
     "e2": ("d at rho 0.2", ["--sampler", "two-step", "--reuse-rho", "0.2", "--refresh-every", "2"], []),
@@ -57,6 +58,14 @@ ROWS = {
     "fd": ("f + drift rule, changed fraction 0.8",
            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse",
             "--drift-threshold", "0.8", "--drift-metric", "changed-fraction"], []),
+    "bm": ("plain 2-step at mid time {mt}", ["--sampler", "two-step", "--no-reuse", "--no-adaptor", "--two-step-mid-time", "{mt}"], []),
+    "dm": ("bm + ViT reuse rho 0.4, refresh 2", [*TWO_STEP_REUSE, "--no-adaptor", "--two-step-mid-time", "{mt}"], []),
+    "fm": ("dm + prefix-LLM reuse, refresh 4",
+           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-adaptor",
+            "--two-step-mid-time", "{mt}"], []),
+    "fdm": ("fm + drift rule, changed fraction 0.8",
+            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-adaptor",
+             "--two-step-mid-time", "{mt}", "--drift-threshold", "0.8", "--drift-metric", "changed-fraction"], []),
     "g": ("d + RTC guided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2"]),
     "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
     "g1": ("d + RTC guided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1"]),
@@ -86,6 +95,19 @@ class Server:
         self.proc.wait(timeout=30)
 
 
+def adaptor_mid_time(model: str) -> float:
+    """The two-step mid time the model directory's adaptor was fitted at (row b runs plain
+    two-step there, so that b and c differ by the adaptor alone); 0.3 without one."""
+    directory = REPO / "models" / model if model == "demo" else pathlib.Path(model)
+    path = directory / "adaptor.safetensors"
+    if not path.exists():
+        return 0.3
+    from safetensors.numpy import load_file
+
+    mid = load_file(str(path)).get("mid_time")
+    return 0.3 if mid is None else float(mid[0])
+
+
 def overlaps(a: list[float], b: list[float]) -> bool:
     return a[0] <= b[1] and b[0] <= a[1]
 
@@ -99,11 +121,17 @@ def main() -> None:
     ap.add_argument("--rows", default=",".join(ROWS))
     ap.add_argument("--replan", type=int, default=2, help="actions executed per chunk (the eval's --replan)")
     ap.add_argument("--json", type=pathlib.Path, default=None)
+    ap.add_argument("--mid-time", type=float, default=0.5,
+                    help="the two-step mid time of rows bm, dm, fm, fdm (plain two-step, no adaptor)")
     args = ap.parse_args()
 
     results = {}
+    mid = adaptor_mid_time(args.model)
+    print(f"two-step mid time: {mid:g} (the adaptor's)", flush=True)
     for row in args.rows.split(","):
         label, flags, eval_flags = ROWS[row]
+        label = label.format(mt=f"{args.mid_time:g}")
+        flags = [f.format(mid=f"{mid:g}", mt=f"{args.mid_time:g}") for f in flags]
         server = Server(args.vla_serve, args.model, flags)
         out = pathlib.Path(f"/tmp/vla-eval-{os.getpid()}-{row}.json")
         try:

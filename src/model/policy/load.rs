@@ -16,6 +16,7 @@ use crate::model::layers::vit::Vit;
 use crate::model::load::precision::{default_dtype, supported};
 use crate::model::policy::Policy;
 use crate::model::sampling::adaptor::Adaptor;
+use crate::model::sampling::schedule::MidTime;
 use crate::model::weights::Weights;
 
 /// Where a model comes from: a preset name or a directory.
@@ -27,6 +28,9 @@ pub struct LoadOptions {
     pub tokenizer: Option<PathBuf>,
     /// Loads no adaptor at all (calibration replaces it, so a stale one must not block it).
     pub no_adaptor: bool,
+    /// The two-step mid time without an adaptor (None: the paper's 0.3). With an adaptor
+    /// it must be the adaptor's, which is used in any case.
+    pub two_step_mid: Option<MidTime>,
     /// The compute dtype; None: the device's default (`precision::default_dtype`).
     pub dtype: Option<DType>,
     /// Serves a LeRobot policy whose normaliser statistics are missing, un-normalised,
@@ -128,13 +132,23 @@ impl Policy {
                 .clone()
                 .or_else(|| dir.as_ref().map(|d| adaptor_in(d))),
         };
+        policy.two_step_mid = opts.two_step_mid.unwrap_or_default();
         match adaptor_path {
-            Some(p) if p.exists() => policy.set_adaptor(Some(Adaptor::load(
-                &p,
-                policy.cfg.action_horizon,
-                policy.cfg.action_dim,
-                device,
-            )?)),
+            Some(p) if p.exists() => {
+                let a =
+                    Adaptor::load(&p, policy.cfg.action_horizon, policy.cfg.action_dim, device)?;
+                if let Some(asked) = opts.two_step_mid.filter(|m| *m != a.mid_time()) {
+                    return Err(ModelError::Config(format!(
+                        "{} was fitted at two-step mid time {}, and {} was asked for: drop the \
+                         mid time, or calibrate an adaptor at {} (or serve without the adaptor)",
+                        p.display(),
+                        a.mid_time().time(),
+                        asked.time(),
+                        asked.time()
+                    )));
+                }
+                policy.set_adaptor(Some(a));
+            }
             Some(p) if opts.adaptor.is_some() => {
                 return Err(ModelError::io(&p, "adaptor file not found"))
             }
@@ -204,6 +218,7 @@ impl Policy {
             expert: ActionExpert::build(t.expert, &cfg, dtype)?,
             tokenizer,
             adaptor: None,
+            two_step_mid: MidTime::default(),
             weights_source: "in memory".into(),
             io: None,
             pre: Preprocessor::new(&cfg, None),

@@ -16,7 +16,8 @@ use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
 use crate::model::layers::vit::Vit;
 use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::rtc::Guide;
-use crate::model::sampling::sampler::{euler, two_step, Sampler, TWO_STEP_MID_TIME};
+use crate::model::sampling::sampler::{euler, two_step, Sampler};
+use crate::model::sampling::schedule::MidTime;
 
 mod infer;
 mod load;
@@ -38,6 +39,8 @@ pub struct Policy {
     expert: ActionExpert,
     tokenizer: PromptTokenizer,
     adaptor: Option<Adaptor>,
+    /// The two-step mid time without an adaptor (with one, the adaptor's).
+    two_step_mid: MidTime,
     weights_source: String,
     /// A LeRobot policy's robot units and normalisation; None: the model's own units.
     io: Option<RobotIo>,
@@ -79,6 +82,16 @@ impl Policy {
     pub fn set_adaptor(&mut self, adaptor: Option<Adaptor>) {
         self.adaptor = adaptor;
     }
+    /// Where two-step sampling takes its second velocity: the adaptor's mid time when one
+    /// is fitted (its corrections hold there only), else the one the policy was loaded with.
+    pub fn two_step_mid(&self) -> MidTime {
+        self.adaptor
+            .as_ref()
+            .map_or(self.two_step_mid, Adaptor::mid_time)
+    }
+    pub fn set_two_step_mid(&mut self, mid: MidTime) {
+        self.two_step_mid = mid;
+    }
     pub fn tokenizer(&self) -> &PromptTokenizer {
         &self.tokenizer
     }
@@ -117,6 +130,7 @@ impl Policy {
             state_dim: self.io.as_ref().map_or(c.state_dim, |io| io.state_dim),
             max_prompt_tokens: c.max_prompt_tokens,
             adaptor_fitted: self.adaptor.is_some(),
+            two_step_mid_time: self.two_step_mid().time(),
             action_steps: self
                 .io
                 .as_ref()
@@ -228,10 +242,11 @@ impl Policy {
         guide: Option<&'a Guide>,
     ) -> impl Fn(&Tensor, f32) -> Result<Tensor> + 'a {
         // The time each evaluation's step spans: the guidance weight is capped by it.
+        let mid = self.two_step_mid();
         let step = move |t: f32| match sampler {
             Sampler::Euler { steps } => 1.0 / steps.max(1) as f32,
-            Sampler::TwoStep if t >= 1.0 => 1.0 - TWO_STEP_MID_TIME,
-            Sampler::TwoStep => TWO_STEP_MID_TIME,
+            Sampler::TwoStep if t >= 1.0 => mid.first_step(),
+            Sampler::TwoStep => mid.time(),
         };
         move |x: &Tensor, t: f32| match guide {
             Some(g) => g.guided(x, t, step(t), self.compute, |c, x| {
@@ -263,7 +278,7 @@ impl Policy {
             // adaptor's result is unchanged.
             Sampler::TwoStep => {
                 let prefix = guide.map(Guide::prefix_weights);
-                Ok(two_step(noise, self.adaptor.as_ref(), prefix, v)?.x)
+                Ok(two_step(noise, self.two_step_mid(), self.adaptor.as_ref(), prefix, v)?.x)
             }
         }
     }

@@ -12,6 +12,7 @@ use crate::model::sampling::rtc::RtcOptions;
 use crate::model::sampling::rtc::{ColdReason, Guide, Resolution, RtcStatus};
 use crate::model::sampling::sampler::two_step;
 use crate::model::sampling::sampler::Sampler;
+use crate::model::sampling::schedule::MidTime;
 use candle_core::DType;
 use candle_core::Device;
 use candle_core::Tensor;
@@ -126,7 +127,7 @@ fn shifting_adaptor(shift: f32) -> Adaptor {
         fc2_weight: Tensor::zeros((m, hidden), DType::F32, &dev).unwrap(),
         fc2_bias: Tensor::from_vec(bias, m, &dev).unwrap(),
     };
-    Adaptor::from_weights(H, DIM, weights, 1.0).unwrap()
+    Adaptor::from_weights(H, DIM, weights, 1.0, MidTime::PAPER).unwrap()
 }
 
 fn rows(t: &Tensor) -> Vec<Vec<f32>> {
@@ -185,8 +186,12 @@ fn guided_two_step_fades_the_adaptors_correction_over_the_prefix() {
     assert_eq!((plan.horizon, end), (5, 5));
     let guide = Guide::new(&plan, &c, rtc::DEFAULT_MAX_GUIDANCE, &Device::Cpu).unwrap();
     let field = || p.velocity_field(&ctx, Sampler::TwoStep, Some(&guide));
-    let plain = two_step(&noise, None, None, field()).unwrap();
-    let unfaded = rows(&two_step(&noise, p.adaptor(), None, field()).unwrap().x);
+    let plain = two_step(&noise, MidTime::PAPER, None, None, field()).unwrap();
+    let unfaded = rows(
+        &two_step(&noise, MidTime::PAPER, p.adaptor(), None, field())
+            .unwrap()
+            .x,
+    );
     let faded = p
         .sample_guided(&ctx, &noise, Sampler::TwoStep, Some(&guide))
         .unwrap();
@@ -225,6 +230,7 @@ fn guided_two_step_fades_the_adaptors_correction_over_the_prefix() {
     // Unguided: the adaptor's combination of the unguided trace, as before the fade.
     let trace = two_step(
         &noise,
+        MidTime::PAPER,
         None,
         None,
         p.velocity_field(&ctx, Sampler::TwoStep, None),

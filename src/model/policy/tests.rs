@@ -15,6 +15,7 @@ use crate::model::reuse::ReuseConfig;
 use crate::model::reuse::ReuseMode;
 use crate::model::reuse::ReuseState;
 use crate::model::sampling::sampler::Sampler;
+use crate::model::sampling::schedule::MidTime;
 use crate::model::test_util::max_rel_diff;
 use crate::model::weights::VISION;
 use candle_core::DType;
@@ -528,7 +529,7 @@ fn an_unfitted_adaptor_is_plain_two_step() {
     };
     let plain = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
     p.set_adaptor(Some(
-        Adaptor::new_unfitted(10, 8, 16, 0, &Device::Cpu).unwrap(),
+        Adaptor::new_unfitted(10, 8, 16, 0, MidTime::PAPER, &Device::Cpu).unwrap(),
     ));
     let unfitted = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
     assert_eq!(
@@ -547,7 +548,7 @@ fn model_directory_adaptor_is_loaded_unless_skipped() {
     // No weights file: the directory's config gets seeded weights.
     let p = Policy::load(path, &LoadOptions::default(), &Device::Cpu).unwrap();
     assert!(p.adaptor().is_none() && p.weights_source().starts_with("seeded"));
-    Adaptor::new_unfitted(10, 8, 4, 0, &Device::Cpu)
+    Adaptor::new_unfitted(10, 8, 4, 0, MidTime::PAPER, &Device::Cpu)
         .unwrap()
         .save(&dir.path().join("adaptor.safetensors"))
         .unwrap();
@@ -570,6 +571,63 @@ fn model_directory_adaptor_is_loaded_unless_skipped() {
         ..Default::default()
     };
     assert!(Policy::load(path, &missing, &Device::Cpu).is_err());
+}
+
+#[test]
+fn the_two_step_mid_time_is_the_adaptors_or_the_one_asked_for() {
+    use crate::model::sampling::adaptor::Adaptor;
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("config.json"), cfg.to_json()).unwrap();
+    let path = dir.path().to_str().unwrap();
+    let half = MidTime::new(0.5).unwrap();
+    let load = |opts: LoadOptions| Policy::load(path, &opts, &Device::Cpu);
+    let two_step = |p: &Policy| {
+        let frames = vec![frame(1, 32), frame(2, 32)];
+        let o = obs(&frames, 32, &STATE, "go");
+        let opts = InferOptions {
+            sampler: Sampler::TwoStep,
+            reuse: None,
+            seed: Some(3),
+            rtc: None,
+        };
+        p.infer(&mut ReuseState::new(), &o, &opts).unwrap().actions
+    };
+
+    // No adaptor: the paper's, or the one asked for, which changes the chunk.
+    let paper = load(LoadOptions::default()).unwrap();
+    assert_eq!(paper.two_step_mid(), MidTime::PAPER);
+    let asked = LoadOptions {
+        two_step_mid: Some(half),
+        ..Default::default()
+    };
+    let at_half = load(asked.clone()).unwrap();
+    assert_eq!(at_half.two_step_mid(), half);
+    assert_eq!(at_half.metadata().two_step_mid_time, 0.5);
+    assert_ne!(two_step(&paper), two_step(&at_half));
+
+    // An adaptor fitted at 0.5 brings its mid time; asking for another is refused naming
+    // both, asking for its own is fine, and without the adaptor the asked one holds.
+    Adaptor::new_unfitted(10, 8, 4, 0, half, &Device::Cpu)
+        .unwrap()
+        .save(&dir.path().join("adaptor.safetensors"))
+        .unwrap();
+    let fitted = load(LoadOptions::default()).unwrap();
+    assert_eq!(fitted.two_step_mid(), half);
+    // An unfitted adaptor is plain two-step at its own mid time.
+    assert_eq!(two_step(&fitted), two_step(&at_half));
+    assert_eq!(load(asked).unwrap().two_step_mid(), half);
+    let other = LoadOptions {
+        two_step_mid: Some(MidTime::PAPER),
+        ..Default::default()
+    };
+    let e = load(other.clone()).err().unwrap().to_string();
+    assert!(e.contains("mid time 0.5") && e.contains("0.3"), "{e}");
+    let plain = LoadOptions {
+        no_adaptor: true,
+        ..other
+    };
+    assert_eq!(load(plain).unwrap().two_step_mid(), MidTime::PAPER);
 }
 
 #[test]

@@ -87,6 +87,8 @@ pub struct ModelMetadata {
     pub max_prompt_tokens: usize,
     /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
     pub adaptor_fitted: bool,
+    /// Where two-step sampling takes its second velocity (the adaptor's when fitted).
+    pub two_step_mid_time: f32,
     /// Actions of each chunk to execute before the next call (LeRobot's
     /// `n_action_steps`); the horizon when the model does not say.
     pub action_steps: usize,

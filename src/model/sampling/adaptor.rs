@@ -1,9 +1,9 @@
 //! The two-step flow sampler's coefficient adaptor.
 //!
 //! The two-step sampler evaluates the velocity field only at `(x_start, 1)` (giving `v0`) and at
-//! `(x_start - 0.7 v0, 0.3)` (giving `v_mid`), and then combines
-//! `x = x_start + alpha * v0 + beta * v_mid + bias`. With `alpha = -0.7`, `beta = -0.3`, `bias = 0`
-//! this is exactly two Euler steps. A small MLP `g_phi(v0)` predicts corrections to those
+//! `(x_start - (1 - t_mid) v0, t_mid)` (giving `v_mid`; [`MidTime`], the paper's 0.3), and then
+//! combines `x = x_start + alpha * v0 + beta * v_mid + bias`. With `alpha = -(1 - t_mid)`,
+//! `beta = -t_mid`, `bias = 0` this is exactly two Euler steps. A small MLP `g_phi(v0)` predicts corrections to those
 //! coefficients so that the two-step result tracks the 10-step Euler teacher; it is fitted offline
 //! (`vla-serve calibrate`, see [`crate::calibrate::fit`]) and stored as a small safetensors file.
 //! Serving and fitting share [`Adaptor::batch_coefficients`] and [`TwoStepCoefficients::combine`],
@@ -17,17 +17,15 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::model::error::{ModelError, Result};
-
-/// Coefficient of `v0` of two plain Euler steps (step at t = 1 of length 0.7).
-pub const PLAIN_ALPHA: f32 = -0.7;
-/// Coefficient of `v_mid` of two plain Euler steps (step at t = 0.3 of length 0.3).
-pub const PLAIN_BETA: f32 = -0.3;
+use crate::model::sampling::schedule::MidTime;
 
 const FC1_WEIGHT: &str = "fc1.weight";
 const FC1_BIAS: &str = "fc1.bias";
 const FC2_WEIGHT: &str = "fc2.weight";
 const FC2_BIAS: &str = "fc2.bias";
 const INPUT_SCALE: &str = "input_scale";
+/// The mid time the adaptor was fitted at; files without it were fitted at the paper's.
+const MID_TIME: &str = "mid_time";
 
 /// Coefficients for one request (`alpha`, `beta` `[D]`, `bias` `[H, D]`) or for a batch of `N`
 /// (`alpha`, `beta` `[N, 1, D]`, `bias` `[N, H, D]`); `alpha` and `beta` broadcast over the
@@ -40,11 +38,12 @@ pub struct TwoStepCoefficients {
 }
 
 impl TwoStepCoefficients {
-    /// Exactly two Euler steps for one request: alpha = -0.7, beta = -0.3, bias = 0.
-    pub fn plain(horizon: usize, action_dim: usize, device: &Device) -> Result<Self> {
+    /// Exactly two Euler steps split at `mid` for one request: alpha = -(1 - t_mid),
+    /// beta = -t_mid, bias = 0.
+    pub fn plain(horizon: usize, action_dim: usize, mid: MidTime, device: &Device) -> Result<Self> {
         Ok(Self {
-            alpha: Tensor::full(PLAIN_ALPHA, action_dim, device)?,
-            beta: Tensor::full(PLAIN_BETA, action_dim, device)?,
+            alpha: Tensor::full(mid.plain_alpha(), action_dim, device)?,
+            beta: Tensor::full(mid.plain_beta(), action_dim, device)?,
             bias: Tensor::zeros((horizon, action_dim), DType::F32, device)?,
         })
     }
@@ -112,6 +111,8 @@ pub struct Adaptor {
     weights: AdaptorWeights,
     /// Multiplies the input so that tanh works in its linear range (about 1 / RMS of v0).
     input_scale: f32,
+    /// Where its `v_mid` is taken: the corrections are relative to plain two-step at this time.
+    mid: MidTime,
 }
 
 /// Output width of the MLP: delta_alpha, delta_beta, bias.
@@ -155,6 +156,7 @@ impl Adaptor {
         action_dim: usize,
         hidden: usize,
         seed: u64,
+        mid: MidTime,
         device: &Device,
     ) -> Result<Self> {
         if horizon == 0 || action_dim == 0 || hidden == 0 {
@@ -181,6 +183,7 @@ impl Adaptor {
                 fc2_bias: Tensor::zeros(m, DType::F32, device)?,
             },
             input_scale: 1.0,
+            mid,
         })
     }
 
@@ -192,6 +195,7 @@ impl Adaptor {
         action_dim: usize,
         weights: AdaptorWeights,
         input_scale: f32,
+        mid: MidTime,
     ) -> Result<Self> {
         let m = out_dim(horizon, action_dim);
         let hidden = hidden_width(&weights.fc1_weight, horizon * action_dim)?;
@@ -219,6 +223,7 @@ impl Adaptor {
             hidden,
             weights,
             input_scale,
+            mid,
         })
     }
 
@@ -245,6 +250,11 @@ impl Adaptor {
 
     pub fn input_scale(&self) -> f32 {
         self.input_scale
+    }
+
+    /// The mid time it was fitted at, which the two-step sampler must use with it.
+    pub fn mid_time(&self) -> MidTime {
+        self.mid
     }
 
     pub fn weights(&self) -> &AdaptorWeights {
@@ -293,8 +303,12 @@ impl Adaptor {
             .matmul(&w.fc2_weight.t()?)?
             .broadcast_add(&w.fc2_bias)?;
         // Adding the plain constants to exact zeros keeps them exact for an unfitted adaptor.
-        let alpha = out.narrow(1, 0, d)?.affine(1.0, PLAIN_ALPHA as f64)?;
-        let beta = out.narrow(1, d, d)?.affine(1.0, PLAIN_BETA as f64)?;
+        let alpha = out
+            .narrow(1, 0, d)?
+            .affine(1.0, self.mid.plain_alpha() as f64)?;
+        let beta = out
+            .narrow(1, d, d)?
+            .affine(1.0, self.mid.plain_beta() as f64)?;
         let bias = out.narrow(1, 2 * d, h * d)?.reshape((n, h, d))?;
         Ok(TwoStepCoefficients {
             alpha: alpha.reshape((n, 1, d))?,
@@ -304,24 +318,27 @@ impl Adaptor {
     }
 
     /// Writes the adaptor as safetensors (names `fc1.weight`, `fc1.bias`, `fc2.weight`,
-    /// `fc2.bias`, `input_scale`).
+    /// `fc2.bias`, `input_scale`, `mid_time`).
     pub fn save(&self, path: &Path) -> Result<()> {
         let w = &self.weights;
         let device = w.fc1_weight.device();
         let scale = Tensor::new(&[self.input_scale], device)?;
+        let mid = Tensor::new(&[self.mid.time()], device)?;
         let tensors = [
             (FC1_WEIGHT, &w.fc1_weight),
             (FC1_BIAS, &w.fc1_bias),
             (FC2_WEIGHT, &w.fc2_weight),
             (FC2_BIAS, &w.fc2_bias),
             (INPUT_SCALE, &scale),
+            (MID_TIME, &mid),
         ];
         // Readable by other users (a server in a container), see `safetensors_write`.
         crate::model::weights::safetensors_write::save(tensors, None, path)
     }
 
     /// Loads an adaptor and checks it against the model's horizon and action dim; the hidden width
-    /// is taken from `fc1.weight`. Errors name the offending tensor.
+    /// is taken from `fc1.weight`, the mid time from `mid_time` (the paper's 0.3 where a file
+    /// written before it was recorded lacks it). Errors name the offending tensor.
     pub fn load(path: &Path, horizon: usize, action_dim: usize, device: &Device) -> Result<Self> {
         let mut tensors =
             candle_core::safetensors::load(path, device).map_err(|e| ModelError::io(path, e))?;
@@ -336,6 +353,7 @@ impl Adaptor {
                 expected: vec![0, n_in],
             })?;
         let hidden = hidden_width(&fc1_w, n_in)?;
+        let has_mid = tensors.contains_key(MID_TIME);
         let mut take = |name: &str, expected: Vec<usize>| -> Result<Tensor> {
             let t = tensors
                 .remove(name)
@@ -350,6 +368,17 @@ impl Adaptor {
         let fc2_w = take(FC2_WEIGHT, vec![m, hidden])?;
         let fc2_b = take(FC2_BIAS, vec![m])?;
         let scale = take(INPUT_SCALE, vec![1])?;
+        let mid = match has_mid {
+            true => {
+                let t = take(MID_TIME, vec![1])?
+                    .to_dtype(DType::F32)?
+                    .to_vec1::<f32>()?[0];
+                MidTime::new(t).map_err(|e| {
+                    ModelError::Config(format!("adaptor {}: `{MID_TIME}`: {e}", path.display()))
+                })?
+            }
+            false => MidTime::PAPER,
+        };
 
         let weights = AdaptorWeights {
             fc1_weight: finite_f32(path, FC1_WEIGHT, fc1_w)?,
@@ -364,7 +393,7 @@ impl Adaptor {
                 path.display()
             )));
         }
-        Self::from_weights(horizon, action_dim, weights, input_scale)
+        Self::from_weights(horizon, action_dim, weights, input_scale, mid)
     }
 }
 

@@ -4,3 +4,4 @@
 pub mod adaptor;
 pub mod rtc;
 pub mod sampler;
+pub mod schedule;

@@ -5,10 +5,7 @@ use candle_core::Tensor;
 
 use crate::model::error::{ModelError, Result};
 use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
-
-/// Time of the second evaluation of the two-step sampler: where the 10-step solver is
-/// after 7 steps.
-pub const TWO_STEP_MID_TIME: f32 = 0.3;
+use crate::model::sampling::schedule::MidTime;
 
 /// Most Euler steps a request may ask for: each is a full action-expert pass, so an
 /// unbounded count would let one client hold the model.
@@ -54,8 +51,9 @@ pub struct TwoStepTrace {
     pub x: Tensor,
 }
 
-/// The two-step result from its two velocities: `x_start`, `v0` and `v_mid` combined by the
-/// adaptor's coefficients (plain two-step Euler without one).
+/// The two-step result from its two velocities: `x_start`, `v0` and `v_mid` (taken at `mid`)
+/// combined by the adaptor's coefficients (plain two-step Euler without one). An adaptor fitted
+/// at another mid time is an error: its corrections are relative to plain two-step at its own.
 ///
 /// With `prefix` (a guided chunk's RTC weights W, `[H, 1]`: 1 for the first d actions, 0 from
 /// the execution horizon on) the adaptor's correction is faded out over the guided prefix,
@@ -70,14 +68,23 @@ pub fn combine(
     x_start: &Tensor,
     v0: &Tensor,
     v_mid: &Tensor,
+    mid: MidTime,
     adaptor: Option<&Adaptor>,
     prefix: Option<&Tensor>,
 ) -> Result<Tensor> {
     let (h, d) = x_start.dims2()?;
-    let plain = || TwoStepCoefficients::plain(h, d, x_start.device())?.combine(x_start, v0, v_mid);
+    let plain =
+        || TwoStepCoefficients::plain(h, d, mid, x_start.device())?.combine(x_start, v0, v_mid);
     let Some(a) = adaptor else {
         return plain();
     };
+    if a.mid_time() != mid {
+        return Err(ModelError::Config(format!(
+            "the adaptor was fitted at two-step mid time {}, the sampler runs at {}",
+            a.mid_time().time(),
+            mid.time()
+        )));
+    }
     let adapted = a.coefficients(v0)?.combine(x_start, v0, v_mid)?;
     let Some(w) = prefix else {
         return Ok(adapted);
@@ -97,14 +104,15 @@ pub fn combine(
 /// two-step Euler without one), its correction faded out over a guided chunk's `prefix`.
 pub fn two_step(
     x_start: &Tensor,
+    mid: MidTime,
     adaptor: Option<&Adaptor>,
     prefix: Option<&Tensor>,
     mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<TwoStepTrace> {
     let v0 = v(x_start, 1.0)?;
-    let x_mid = (x_start + (&v0 * (TWO_STEP_MID_TIME - 1.0) as f64)?)?;
-    let v_mid = v(&x_mid, TWO_STEP_MID_TIME)?;
-    let x = combine(x_start, &v0, &v_mid, adaptor, prefix)?;
+    let x_mid = (x_start + (&v0 * mid.plain_alpha() as f64)?)?;
+    let v_mid = v(&x_mid, mid.time())?;
+    let x = combine(x_start, &v0, &v_mid, mid, adaptor, prefix)?;
     Ok(TwoStepTrace { v0, v_mid, x })
 }
 
@@ -134,23 +142,31 @@ mod tests {
     }
 
     #[test]
-    fn plain_two_step_equals_euler_at_one_and_point_three() {
+    fn plain_two_step_is_two_euler_steps_split_at_the_mid_time() {
         let dev = Device::Cpu;
         let x0 = Tensor::randn(0f32, 1.0, (4, 2), &dev).unwrap();
         // A field that depends on x and t, so the evaluation points matter.
         let field = |x: &Tensor, t: f32| -> Result<Tensor> {
             Ok(((x * (t as f64 * 1.5))? + (t as f64 - 0.2))?.sin()?)
         };
-        let mut calls = Vec::new();
-        let two = two_step(&x0, None, None, |x, t| {
-            calls.push(t);
-            field(x, t)
-        })
-        .unwrap();
-        assert_eq!(calls, vec![1.0, 0.3]);
-        let step1 = (&x0 + (field(&x0, 1.0).unwrap() * -0.7).unwrap()).unwrap();
-        let step2 = (&step1 + (field(&step1, 0.3).unwrap() * -0.3).unwrap()).unwrap();
-        assert!(max_diff(&two.x, &step2) < 1e-6);
+        for t_mid in [0.3, 0.5] {
+            let mut calls = Vec::new();
+            let mid = MidTime::new(t_mid).unwrap();
+            let two = two_step(&x0, mid, None, None, |x, t| {
+                calls.push(t);
+                field(x, t)
+            })
+            .unwrap();
+            assert_eq!(calls, vec![1.0, t_mid]);
+            let first = -(1.0 - t_mid) as f64;
+            let step1 = (&x0 + (field(&x0, 1.0).unwrap() * first).unwrap()).unwrap();
+            let last = (field(&step1, t_mid).unwrap() * -t_mid as f64).unwrap();
+            let step2 = (&step1 + last).unwrap();
+            assert!(max_diff(&two.x, &step2) < 1e-6, "mid time {t_mid}");
+        }
+        // The paper's split is the default.
+        let x = |mid| two_step(&x0, mid, None, None, field).unwrap().x;
+        assert_eq!(max_diff(&x(MidTime::default()), &x(MidTime::PAPER)), 0.0);
     }
 
     #[test]
@@ -175,20 +191,21 @@ mod tests {
             fc2_weight: Tensor::zeros((m, hidden), DType::F32, &dev).unwrap(),
             fc2_bias: Tensor::from_vec(bias, m, &dev).unwrap(),
         };
-        let a = Adaptor::from_weights(h, d, weights, 1.0).unwrap();
+        let mid = MidTime::PAPER;
+        let a = Adaptor::from_weights(h, d, weights, 1.0, mid).unwrap();
         let x0 = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
         let v0 = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
         let vm = Tensor::randn(0f32, 1.0, (h, d), &dev).unwrap();
         let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
-        let plain = rows(&combine(&x0, &v0, &vm, None, None).unwrap());
-        let adapted = combine(&x0, &v0, &vm, Some(&a), None).unwrap();
+        let plain = rows(&combine(&x0, &v0, &vm, mid, None, None).unwrap());
+        let adapted = combine(&x0, &v0, &vm, mid, Some(&a), None).unwrap();
         // No prefix: the coefficients' combination, bit for bit.
         let direct = a.coefficients(&v0).unwrap().combine(&x0, &v0, &vm).unwrap();
         assert_eq!(rows(&adapted), rows(&direct));
         let adapted = rows(&adapted);
         let w = [1.0f32, 0.5, 0.25, 0.0];
         let mask = Tensor::from_vec(w.to_vec(), (h, 1), &dev).unwrap();
-        let faded = rows(&combine(&x0, &v0, &vm, Some(&a), Some(&mask)).unwrap());
+        let faded = rows(&combine(&x0, &v0, &vm, mid, Some(&a), Some(&mask)).unwrap());
         assert_eq!(faded[0], plain[0], "W = 1: plain two-step exactly");
         assert_eq!(faded[3], adapted[3], "W = 0: the adaptor's output exactly");
         for i in 1..3 {
@@ -198,9 +215,13 @@ mod tests {
             }
         }
         // Without an adaptor a prefix changes nothing; a mask of the wrong shape is refused.
-        let none = rows(&combine(&x0, &v0, &vm, None, Some(&mask)).unwrap());
+        let none = rows(&combine(&x0, &v0, &vm, mid, None, Some(&mask)).unwrap());
         assert_eq!(none, plain);
         let bad = Tensor::ones((h, d), DType::F32, &dev).unwrap();
-        assert!(combine(&x0, &v0, &vm, Some(&a), Some(&bad)).is_err());
+        assert!(combine(&x0, &v0, &vm, mid, Some(&a), Some(&bad)).is_err());
+        // An adaptor fitted at another mid time is refused, not combined.
+        let other = MidTime::new(0.5).unwrap();
+        let e = combine(&x0, &v0, &vm, other, Some(&a), None).unwrap_err();
+        assert!(e.to_string().contains("mid time 0.3"), "{e}");
     }
 }

@@ -188,6 +188,7 @@ impl PolicyService for PolicyGrpc {
             max_prompt_tokens: m.max_prompt_tokens as u32,
             sampler: wire::sampler_name(d.sampler),
             adaptor_fitted: m.adaptor_fitted,
+            two_step_mid_time: m.two_step_mid_time,
             action_steps: m.action_steps as u32,
             reuse: Some(match d.reuse {
                 Some(r) => pb::ReuseSettings {

@@ -46,6 +46,8 @@ class Metadata:
     dtype: str = ""
     #: where the server's model runs: "cpu" or "cuda:N" (empty from an older server)
     device: str = ""
+    #: where two-step sampling takes its second velocity (0 from an older server)
+    two_step_mid_time: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +170,7 @@ class PolicyClient:
             action_steps=m.action_steps or m.action_horizon,
             dtype=m.dtype,
             device=m.device,
+            two_step_mid_time=_f32(m.two_step_mid_time),
         )
         return self._meta
 

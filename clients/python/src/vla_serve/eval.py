@@ -78,6 +78,7 @@ class GrpcPolicy:
             "reuse_enabled": self.meta.reuse_enabled, "reuse_rho": self.meta.reuse_rho,
             "refresh_every": self.meta.refresh_every, "llm_reuse": self.meta.llm_reuse,
             "action_horizon": self.meta.action_horizon, "device": self.meta.device, "dtype": self.meta.dtype,
+            "two_step_mid_time": self.meta.two_step_mid_time,
         }
 
     def cameras(self, task_cameras: list[str]) -> dict[str, str]:

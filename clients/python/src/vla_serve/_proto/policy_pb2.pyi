@@ -227,7 +227,7 @@ class ReuseSettings(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ..., mode: _Optional[str] = ..., refresh_every: _Optional[int] = ..., llm_reuse: _Optional[bool] = ..., drift_metric: _Optional[str] = ..., drift_threshold: _Optional[float] = ...) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer", "action_steps", "dtype", "device")
+    __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer", "action_steps", "dtype", "device", "two_step_mid_time")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     VARIANT_FIELD_NUMBER: _ClassVar[int]
     CAMERAS_FIELD_NUMBER: _ClassVar[int]
@@ -244,6 +244,7 @@ class Metadata(_message.Message):
     ACTION_STEPS_FIELD_NUMBER: _ClassVar[int]
     DTYPE_FIELD_NUMBER: _ClassVar[int]
     DEVICE_FIELD_NUMBER: _ClassVar[int]
+    TWO_STEP_MID_TIME_FIELD_NUMBER: _ClassVar[int]
     model: str
     variant: str
     cameras: _containers.RepeatedScalarFieldContainer[str]
@@ -260,4 +261,5 @@ class Metadata(_message.Message):
     action_steps: int
     dtype: str
     device: str
-    def __init__(self, model: _Optional[str] = ..., variant: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_size: _Optional[int] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., sampler: _Optional[str] = ..., adaptor_fitted: _Optional[bool] = ..., reuse: _Optional[_Union[ReuseSettings, _Mapping]] = ..., weights: _Optional[str] = ..., tokenizer: _Optional[str] = ..., action_steps: _Optional[int] = ..., dtype: _Optional[str] = ..., device: _Optional[str] = ...) -> None: ...
+    two_step_mid_time: float
+    def __init__(self, model: _Optional[str] = ..., variant: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_size: _Optional[int] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., sampler: _Optional[str] = ..., adaptor_fitted: _Optional[bool] = ..., reuse: _Optional[_Union[ReuseSettings, _Mapping]] = ..., weights: _Optional[str] = ..., tokenizer: _Optional[str] = ..., action_steps: _Optional[int] = ..., dtype: _Optional[str] = ..., device: _Optional[str] = ..., two_step_mid_time: _Optional[float] = ...) -> None: ...
