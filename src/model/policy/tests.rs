@@ -515,10 +515,8 @@ fn pi05_variant_runs_with_the_state_in_the_prompt() {
     assert_eq!(r.reuse.kind, ChunkKind::Reuse);
 }
 
-#[test]
-fn an_unfitted_adaptor_is_plain_two_step() {
-    use crate::model::sampling::adaptor::Adaptor;
-    let mut p = tiny();
+/// One seeded two-step chunk of `p` for a fixed two-frame observation.
+fn two_step_chunk(p: &Policy) -> Vec<f32> {
     let frames = vec![frame(1, 32), frame(2, 32)];
     let o = obs(&frames, 32, &STATE, "go");
     let opts = InferOptions {
@@ -527,13 +525,20 @@ fn an_unfitted_adaptor_is_plain_two_step() {
         seed: Some(3),
         rtc: None,
     };
-    let plain = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
+    p.infer(&mut ReuseState::new(), &o, &opts).unwrap().actions
+}
+
+#[test]
+fn an_unfitted_adaptor_is_plain_two_step() {
+    use crate::model::sampling::adaptor::Adaptor;
+    let mut p = tiny();
+    let plain = two_step_chunk(&p);
     p.set_adaptor(Some(
         Adaptor::new_unfitted(10, 8, 16, 0, MidTime::PAPER, &Device::Cpu).unwrap(),
     ));
-    let unfitted = p.infer(&mut ReuseState::new(), &o, &opts).unwrap();
     assert_eq!(
-        plain.actions, unfitted.actions,
+        plain,
+        two_step_chunk(&p),
         "an unfitted adaptor is plain two-step"
     );
 }
@@ -582,17 +587,7 @@ fn the_two_step_mid_time_is_the_adaptors_or_the_one_asked_for() {
     let path = dir.path().to_str().unwrap();
     let half = MidTime::new(0.5).unwrap();
     let load = |opts: LoadOptions| Policy::load(path, &opts, &Device::Cpu);
-    let two_step = |p: &Policy| {
-        let frames = vec![frame(1, 32), frame(2, 32)];
-        let o = obs(&frames, 32, &STATE, "go");
-        let opts = InferOptions {
-            sampler: Sampler::TwoStep,
-            reuse: None,
-            seed: Some(3),
-            rtc: None,
-        };
-        p.infer(&mut ReuseState::new(), &o, &opts).unwrap().actions
-    };
+    let two_step = two_step_chunk;
 
     // No adaptor: the paper's, or the one asked for, which changes the chunk.
     let paper = load(LoadOptions::default()).unwrap();
