@@ -3,9 +3,10 @@
 //! The two-step sampler evaluates the velocity field only at `(x_start, 1)` (giving `v0`) and at
 //! `(x_start - (1 - t_mid) v0, t_mid)` (giving `v_mid`; [`MidTime`], the paper's 0.3), and then
 //! combines `x = x_start + alpha * v0 + beta * v_mid + bias`. With `alpha = -(1 - t_mid)`,
-//! `beta = -t_mid`, `bias = 0` this is exactly two Euler steps. A small MLP `g_phi(v0)` predicts corrections to those
-//! coefficients so that the two-step result tracks the 10-step Euler teacher; it is fitted offline
-//! (`vla-serve calibrate`, see [`crate::calibrate::fit`]) and stored as a small safetensors file.
+//! `beta = -t_mid`, `bias = 0` this is exactly two Euler steps. A small MLP `g_phi(v0)` predicts
+//! corrections to those coefficients so that the two-step result tracks the 10-step Euler
+//! teacher. It is fitted offline at one mid time (`vla-serve calibrate`, see
+//! [`crate::calibrate::fit`]) and stored, with that mid time, as a small safetensors file.
 //! Serving and fitting share [`Adaptor::batch_coefficients`] and [`TwoStepCoefficients::combine`],
 //! so what the fit minimises is exactly what a request gets.
 

@@ -9,8 +9,8 @@ use crate::model::error::{ModelError, Result};
 ///
 /// The paper's is 0.3, where 10 Euler steps are after 7. It is a property of a fitted
 /// adaptor (the adaptor was fitted on velocities taken there), so a served model takes its
-/// adaptor's; another policy's flow may be better served elsewhere (the demo policy's at
-/// 0.5: docs/demo-policy.md).
+/// adaptor's. Another policy's flow may be better followed elsewhere: the demo policy's plain
+/// two-step succeeds more often at 0.5 (docs/demo-policy.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MidTime(f32);
 
