@@ -247,7 +247,7 @@ impl ServeArgs {
     /// Loads the model and starts the engine.
     pub fn engine(&self) -> anyhow::Result<Arc<Engine>> {
         let policy = self.model.load(&self.adaptor)?;
-        tracing::info!(model = %self.model.name, weights = policy.weights_source(), adaptor = policy.adaptor().is_some(), two_step_mid_time = policy.two_step_mid().time(), "model loaded");
+        tracing::info!(model = %self.model.name, weights = policy.weights_source(), adaptor = policy.adaptor().is_some(), two_step_mid_time = %policy.two_step_mid().time(), "model loaded");
         Ok(Arc::new(Engine::new(
             Arc::new(policy),
             self.engine_config()?,

@@ -154,6 +154,7 @@ fn health_metadata_and_session_lifecycle() {
     assert_eq!(meta["model"]["name"], "tiny");
     assert_eq!(meta["model"]["action_horizon"], 10);
     assert_eq!(meta["reuse"]["rho"], 0.4);
+    assert_eq!(meta["model"]["two_step_mid_time"], 0.3);
 
     let (status, opened) = post(&format!("{}/v1/sessions", s.base()), "");
     assert_eq!(status, 201);

@@ -37,7 +37,8 @@ fn model_json(m: &ModelMetadata) -> Value {
         "state_dim": m.state_dim,
         "max_prompt_tokens": m.max_prompt_tokens,
         "adaptor_fitted": m.adaptor_fitted,
-        "two_step_mid_time": m.two_step_mid_time,
+        // An f32: rounded as rho is, so 0.3 does not read 0.30000001192….
+        "two_step_mid_time": (m.two_step_mid_time as f64 * 1e6).round() / 1e6,
         "action_steps": m.action_steps,
         "tokenizer": m.tokenizer,
         "weights": m.weights,
