@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::engine::{Engine, EngineConfig, SessionLimits};
-use crate::model::reuse::{DriftMetric, DriftRule};
+use crate::model::reuse::{DriftMetric, DriftPolicy, DriftRule};
 use crate::model::sampling::rtc::GuidanceMode;
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
 use crate::transport::listener::{self, ConnLimits};
@@ -48,19 +48,26 @@ pub struct ServeArgs {
     pub refresh_every: u32,
     /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
     /// tokens the ViT recomputed plus the language tokens (a request may override it).
-    /// Serve it with the drift rule (`--drift-threshold 0.8`): on the demo policy, prefix
-    /// reuse at `--refresh-every 4` costs 10 points of task success without the rule and
-    /// about 4 with it (docs/demo-policy.md).
+    /// It comes with the drift rule at changed fraction 0.8 unless `--drift-threshold` or
+    /// `--no-drift-rule` says otherwise: on the demo policy, prefix reuse at
+    /// `--refresh-every 4` costs 10 points of task success without the rule and about 4
+    /// with it (docs/demo-policy.md).
     #[arg(long, env = "VLA_LLM_REUSE")]
     pub llm_reuse: bool,
     /// Drift rule: a reuse chunk whose drift from the cache exceeds this runs as a full
-    /// chunk (`full_reason: drift`). Off when absent.
-    #[arg(long, env = "VLA_DRIFT_THRESHOLD")]
+    /// chunk (`full_reason: drift`), with or without prefix reuse. Absent: 0.8 of
+    /// `changed-fraction` on chunks with prefix reuse, none on the others.
+    #[arg(long, env = "VLA_DRIFT_THRESHOLD", conflicts_with = "no_drift_rule")]
     pub drift_threshold: Option<f32>,
-    /// What the drift rule measures: `changed-fraction` (share of tokens whose
-    /// first-layer key cosine is below 0.98) or `key-cosine` (1 - mean key cosine).
-    #[arg(long, env = "VLA_DRIFT_METRIC", default_value = "changed-fraction", value_parser = wire::flag::<wire::DriftMetric, DriftMetric>())]
-    pub drift_metric: DriftMetric,
+    /// What `--drift-threshold` measures: `changed-fraction` (share of tokens whose
+    /// first-layer key cosine is below 0.98; the default) or `key-cosine` (1 - mean key
+    /// cosine).
+    #[arg(long, env = "VLA_DRIFT_METRIC", requires = "drift_threshold", value_parser = wire::flag::<wire::DriftMetric, DriftMetric>())]
+    pub drift_metric: Option<DriftMetric>,
+    /// No drift rule, not even with prefix reuse: reuse chunks refresh only every
+    /// `--refresh-every` chunks (and when the prompt, cameras or image sizes change).
+    #[arg(long, env = "VLA_NO_DRIFT_RULE")]
+    pub no_drift_rule: bool,
     /// Real-time chunking's guidance weight cap β: how hard a request's `rtc` pulls the
     /// new chunk toward the last one (the paper's 5; 0 turns guidance off).
     #[arg(long, env = "VLA_RTC_MAX_GUIDANCE", default_value_t = crate::model::sampling::rtc::DEFAULT_MAX_GUIDANCE, value_parser = non_negative_f32)]
@@ -170,10 +177,14 @@ impl ServeArgs {
             mode: self.reuse_mode,
             refresh_every: self.refresh_every,
             llm: self.llm_reuse,
-            drift: self.drift_threshold.map(|threshold| DriftRule {
-                metric: self.drift_metric,
-                threshold,
-            }),
+            drift: match (self.no_drift_rule, self.drift_threshold) {
+                (true, _) => DriftPolicy::Off,
+                (false, Some(threshold)) => DriftPolicy::Always(DriftRule {
+                    metric: self.drift_metric.unwrap_or(DriftMetric::ChangedFraction),
+                    threshold,
+                }),
+                (false, None) => DriftPolicy::default(),
+            },
         });
         if let Some(r) = &reuse {
             r.validate().map_err(anyhow::Error::msg)?;
@@ -455,6 +466,42 @@ mod tests {
             flags += 1;
         }
         assert!(flags >= 28, "only {flags} flags seen");
+    }
+
+    #[test]
+    fn prefix_reuse_gets_the_drift_rule_unless_told_otherwise() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            serve: ServeArgs,
+        }
+        let drift = |args: &[&str]| {
+            let cli = <Cli as clap::Parser>::try_parse_from(["serve"].iter().chain(args))?;
+            let reuse = cli.serve.engine_config().unwrap().defaults.reuse.unwrap();
+            Ok::<_, clap::Error>((reuse.drift, reuse.drift_rule()))
+        };
+        let rule = DriftPolicy::PREFIX_REUSE_RULE;
+        assert_eq!(
+            drift(&["--llm-reuse"]).unwrap(),
+            (DriftPolicy::WithPrefixReuse(rule), Some(rule))
+        );
+        // Scoped to prefix reuse: ViT reuse alone checks nothing.
+        assert_eq!(drift(&[]).unwrap(), (DriftPolicy::default(), None));
+        assert_eq!(
+            drift(&["--llm-reuse", "--no-drift-rule"]).unwrap(),
+            (DriftPolicy::Off, None)
+        );
+        let key = DriftRule {
+            metric: DriftMetric::KeyCosine,
+            threshold: 0.05,
+        };
+        assert_eq!(
+            drift(&["--drift-threshold", "0.05", "--drift-metric", "key-cosine"]).unwrap(),
+            (DriftPolicy::Always(key), Some(key))
+        );
+        // A metric without a threshold, or a threshold with the rule off, is refused.
+        assert!(drift(&["--drift-metric", "key-cosine"]).is_err());
+        assert!(drift(&["--no-drift-rule", "--drift-threshold", "0.5"]).is_err());
     }
 
     #[test]

@@ -206,7 +206,11 @@ fn prefix_reuse_is_switched_per_request_and_reported() {
     let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
     let meta: Value = serde_json::from_str(&meta).unwrap();
     assert_eq!(meta["reuse"]["llm_reuse"], false);
-    assert_eq!(meta["reuse"]["drift"], Value::Null);
+    // Off by default, yet a request that turns prefix reuse on gets the drift rule.
+    assert_eq!(
+        meta["reuse"]["drift"],
+        json!({"metric": "changed-fraction", "threshold": 0.8, "applies_to": "prefix_reuse"})
+    );
     let act = format!("{}/v1/sessions/llm/act", s.base());
     let mut o = observation(3);
     o["llm_reuse"] = json!(true);
@@ -227,6 +231,19 @@ fn prefix_reuse_is_switched_per_request_and_reported() {
     let (_, fourth) = post(&act, &observation(3).to_string());
     assert_eq!(fourth["reuse"]["kind"], "reuse");
     assert_eq!(fourth["reuse"]["prefix_tokens_recomputed"], total);
+    let (_, fifth) = post(&act, &o.to_string());
+    assert_eq!(fifth["reuse"]["full_reason"], "periodic");
+    // A scene cut on a prefix-reuse chunk: the default drift rule runs it in full.
+    let mut cut = observation(90);
+    cut["llm_reuse"] = json!(true);
+    let (_, sixth) = post(&act, &cut.to_string());
+    assert_eq!(sixth["reuse"]["full_reason"], "drift", "{sixth}");
+    assert!(
+        sixth["reuse"]["drift"]["changed_fraction"]
+            .as_f64()
+            .unwrap()
+            > 0.8
+    );
     o["llm_reuse"] = json!("yes");
     let (status, err) = post(&act, &o.to_string());
     assert_eq!(status, 400, "{err}");

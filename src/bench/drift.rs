@@ -14,7 +14,7 @@ use super::rows::action_error;
 use super::{
     act, cycle_ms, make_frames, markdown::machine_line, progress, run_stream, BenchArgs, Machine,
 };
-use crate::model::reuse::{DriftRule, ReuseMode};
+use crate::model::reuse::{DriftPolicy, DriftRule, ReuseMode};
 use crate::model::{ChunkKind, FullReason, InferOptions, Policy, ReuseConfig, ReuseState, Sampler};
 use crate::stats::{mean, pearson, spearman};
 use crate::transport::wire::WireName;
@@ -126,7 +126,11 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                         mode: ReuseMode::Layer,
                         refresh_every: refresh,
                         llm: true,
-                        drift: with_rule.then_some(rule),
+                        drift: if with_rule {
+                            DriftPolicy::Always(rule)
+                        } else {
+                            DriftPolicy::Off
+                        },
                     }),
                     seed: None,
                     rtc: None,

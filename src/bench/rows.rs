@@ -4,6 +4,7 @@ use candle_core::{Device, Tensor};
 use serde::Serialize;
 
 use super::{cycle_ms, progress, run_stream, BenchArgs};
+use crate::model::reuse::DriftPolicy;
 use crate::model::{
     flops, ChunkKind, InferOptions, InferOutput, ModelConfig, Policy, ReuseConfig, ReuseMode,
     Sampler, Variant,
@@ -114,7 +115,9 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
                 mode,
                 refresh_every: args.refresh_every,
                 llm: c.llm,
-                drift: None,
+                // The ablation times fixed refresh periods; the drift rule has its own
+                // study (`--drift-study`).
+                drift: DriftPolicy::Off,
             }),
             seed: None,
             rtc: None,

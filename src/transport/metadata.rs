@@ -4,6 +4,7 @@
 use serde_json::{json, Value};
 
 use crate::engine::Engine;
+use crate::model::reuse::DriftPolicy;
 use crate::model::ModelMetadata;
 use crate::transport::wire::{self, WireName};
 
@@ -13,8 +14,15 @@ pub(crate) fn metadata_json(e: &Engine) -> Value {
     let d = e.config().defaults;
     // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
     let reuse = d.reuse.map(|r| {
-        let drift = r.drift.map(|d| {
-            json!({"metric": d.metric.wire_name(), "threshold": (d.threshold as f64 * 1e6).round() / 1e6})
+        // The rule and which reuse chunks it checks: a request that turns prefix reuse on
+        // gets a rule scoped to it even where the server's default leaves it off.
+        let (rule, applies_to) = match r.drift {
+            DriftPolicy::Off => (None, ""),
+            DriftPolicy::Always(d) => (Some(d), "every_reuse_chunk"),
+            DriftPolicy::WithPrefixReuse(d) => (Some(d), "prefix_reuse"),
+        };
+        let drift = rule.map(|d| {
+            json!({"metric": d.metric.wire_name(), "threshold": (d.threshold as f64 * 1e6).round() / 1e6, "applies_to": applies_to})
         });
         json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode.wire_name(), "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
     });

@@ -15,13 +15,14 @@ to 10 steps without reuse on the same observations.
 | c  | two-step with the adaptor in the model directory |
 | d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
 | e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
-| f  | d + prefix-LLM token reuse, a full chunk every 4 |
-| fd | f with the drift rule: a planned reuse chunk runs in full when 80 % (`--drift-threshold`) of a camera's tokens changed |
+| f  | d + prefix-LLM token reuse, a full chunk every 4, served as `--llm-reuse` comes: with its drift rule (a planned reuse chunk runs in full when 80 % of a camera's tokens changed) |
+| ff | f without the drift rule (`--no-drift-rule`): a full chunk every 4 and no other |
+| fd | f with the drift rule at `--drift-threshold` (changed fraction; 0.8 is f) |
 | dd | d with the drift rule |
 | g  | d under asynchronous execution with real-time chunking, guided, 2 actions of delay |
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
 | g1, gu1 | g and gu with 1 action of delay |
-| bm, dm, fm, fdm | b, d without its adaptor, f and fd without it: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
+| bm, dm, fm, ffm, fdm | b, d, f, ff and fd without the adaptor: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
 
 Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
 server's own total) and the share of reuse chunks; the markdown table at the end says
@@ -55,8 +56,10 @@ ROWS = {
     "e2": ("d at rho 0.2", ["--sampler", "two-step", "--reuse-rho", "0.2", "--refresh-every", "2"], []),
     "e3": ("d at rho 0.3", ["--sampler", "two-step", "--reuse-rho", "0.3", "--refresh-every", "2"], []),
     "e6": ("d at rho 0.6", ["--sampler", "two-step", "--reuse-rho", "0.6", "--refresh-every", "2"], []),
-    "f": ("d + prefix-LLM reuse, refresh 4",
+    "f": ("d + prefix-LLM reuse, refresh 4 (its default drift rule)",
           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"], []),
+    "ff": ("f without the drift rule",
+           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-drift-rule"], []),
     "fd": ("f + drift rule, changed fraction {dt}",
            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse",
             "--drift-threshold", "{dt}", "--drift-metric", "changed-fraction"], []),
@@ -64,9 +67,12 @@ ROWS = {
            [*TWO_STEP_REUSE, "--drift-threshold", "{dt}", "--drift-metric", "changed-fraction"], []),
     "bm": ("plain 2-step at mid time {mt}", ["--sampler", "two-step", "--no-reuse", "--no-adaptor", "--two-step-mid-time", "{mt}"], []),
     "dm": ("bm + ViT reuse rho 0.4, refresh 2", [*TWO_STEP_REUSE, "--no-adaptor", "--two-step-mid-time", "{mt}"], []),
-    "fm": ("dm + prefix-LLM reuse, refresh 4",
+    "fm": ("dm + prefix-LLM reuse, refresh 4 (its default drift rule)",
            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-adaptor",
             "--two-step-mid-time", "{mt}"], []),
+    "ffm": ("fm without the drift rule",
+            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-adaptor",
+             "--two-step-mid-time", "{mt}", "--no-drift-rule"], []),
     "fdm": ("fm + drift rule, changed fraction {dt}",
             ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-adaptor",
              "--two-step-mid-time", "{mt}", "--drift-threshold", "{dt}", "--drift-metric", "changed-fraction"], []),
@@ -126,7 +132,7 @@ def main() -> None:
     ap.add_argument("--replan", type=int, default=2, help="actions executed per chunk (the eval's --replan)")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     ap.add_argument("--mid-time", type=float, default=0.5,
-                    help="the two-step mid time of rows bm, dm, fm, fdm (plain two-step, no adaptor)")
+                    help="the two-step mid time of rows bm, dm, fm, ffm, fdm (plain two-step, no adaptor)")
     ap.add_argument("--drift-threshold", type=float, default=0.8,
                     help="the drift rule's changed fraction in rows dd, fd, fdm")
     args = ap.parse_args()

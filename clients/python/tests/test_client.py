@@ -63,6 +63,14 @@ def test_prefix_reuse_per_request(server):
         # The ViT's recomputed image tokens plus every language token.
         lang = reuse.prefix_tokens_total - reuse.tokens_total
         assert reuse.prefix_tokens_recomputed == reuse.tokens_recomputed + lang
+        # Prefix reuse comes with the drift rule, though the server's own default chunks
+        # (ViT reuse alone) check none.
+        assert (c.metadata().drift_metric, c.metadata().drift_threshold) == ("", 0.0)
+        periodic = c.act(images, [0.1], "stack", session="llm", seed=1, llm_reuse=True)
+        assert periodic.full_reason == "periodic"
+        cut = {k: frame(99) for k in images}
+        drifted = c.act(cut, [0.1], "stack", session="llm", seed=1, llm_reuse=True)
+        assert drifted.full_reason == "drift"
 
 
 def test_errors_carry_the_servers_message(server):

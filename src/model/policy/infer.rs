@@ -56,7 +56,7 @@ impl Policy {
                 .and_then(|(x0, sims)| {
                     let d = Drift::measure(&sims, per_camera);
                     drift = Some(d);
-                    if r.drift.is_some_and(|rule| rule.fires(&d)) {
+                    if r.drift_rule().is_some_and(|rule| rule.fires(&d)) {
                         return Ok(None);
                     }
                     let rows = select_rows(&sims, per_camera, r.tokens_to_update(per_camera));

@@ -8,7 +8,7 @@ use crate::model::reuse::ChunkKind;
 use crate::model::reuse::FullReason;
 use crate::model::reuse::ReuseConfig;
 use crate::model::reuse::ReuseState;
-use crate::model::reuse::{DriftMetric, DriftRule, ReuseMode};
+use crate::model::reuse::{DriftMetric, DriftPolicy, DriftRule, ReuseMode};
 use crate::model::test_util::{max_rel_diff, tiny_committed_bytes as committed, tiny_key_bytes};
 use candle_core::Device;
 use candle_core::Tensor;
@@ -219,7 +219,7 @@ fn drift_rule_turns_a_scene_cut_into_a_full_chunk() {
         };
         let reuse = Some(ReuseConfig {
             refresh_every: 8,
-            drift: Some(rule),
+            drift: DriftPolicy::Always(rule),
             llm: true,
             ..Default::default()
         });
@@ -250,16 +250,28 @@ fn drift_rule_turns_a_scene_cut_into_a_full_chunk() {
             .unwrap();
         assert_eq!(next.reuse.kind, ChunkKind::Reuse);
     }
-    // Without the rule the cut is a (badly stale) reuse chunk.
-    let reuse = Some(ReuseConfig {
-        refresh_every: 8,
-        ..Default::default()
-    });
-    let mut s = ReuseState::new();
-    p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
-        .unwrap();
-    let r = p
-        .infer(&mut s, &obs(&cut, 32, &STATE, "go"), &euler10(reuse))
-        .unwrap();
-    assert_eq!(r.reuse.kind, ChunkKind::Reuse);
+    // The default policy checks prefix-reuse chunks only; without a rule the cut is a
+    // (badly stale) reuse chunk.
+    for (drift, llm, expected) in [
+        (DriftPolicy::default(), true, Some(FullReason::Drift)),
+        (DriftPolicy::default(), false, None),
+        (DriftPolicy::Off, true, None),
+        (DriftPolicy::Off, false, None),
+    ] {
+        let reuse = Some(ReuseConfig {
+            refresh_every: 8,
+            drift,
+            llm,
+            ..Default::default()
+        });
+        let mut s = ReuseState::new();
+        p.infer(&mut s, &obs(&first, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
+        let r = p
+            .infer(&mut s, &obs(&cut, 32, &STATE, "go"), &euler10(reuse))
+            .unwrap();
+        assert_eq!(r.reuse.full_reason, expected, "{drift:?}, llm {llm}");
+        // The drift is measured on every planned reuse chunk, rule or not.
+        assert!(r.reuse.drift.unwrap().changed_fraction > 0.8, "{drift:?}");
+    }
 }

@@ -2,7 +2,7 @@
 
 use crate::model::input::prompt_digest::PromptDigest;
 use crate::model::layers::vit_cache::ReuseMode;
-use crate::model::reuse::drift::DriftRule;
+use crate::model::reuse::drift::{DriftMetric, DriftRule};
 
 /// Token reuse settings; `None` where an option takes `Option<ReuseConfig>` disables reuse.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -15,8 +15,36 @@ pub struct ReuseConfig {
     /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
     /// tokens the ViT recomputed plus every language token.
     pub llm: bool,
-    /// Refresh early when the scene drifted (None: only `refresh_every` and key changes).
-    pub drift: Option<DriftRule>,
+    /// When a planned reuse chunk refreshes early because the scene drifted.
+    pub drift: DriftPolicy,
+}
+
+/// Which planned reuse chunks the drift rule checks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DriftPolicy {
+    /// None: only `refresh_every` and key changes refresh.
+    Off,
+    /// Every planned reuse chunk.
+    Always(DriftRule),
+    /// Only chunks that also reuse the prefix LLM's K/V (the default, with
+    /// [`DriftPolicy::PREFIX_REUSE_RULE`]): a stale prefix is what a large move of the
+    /// scene breaks, while ViT reuse alone loses nothing to it (docs/demo-policy.md).
+    WithPrefixReuse(DriftRule),
+}
+
+impl DriftPolicy {
+    /// The rule prefix reuse gets unless told otherwise: a planned reuse chunk runs in full
+    /// when 80 % of a camera's tokens changed (first-layer key cosine below 0.98).
+    pub const PREFIX_REUSE_RULE: DriftRule = DriftRule {
+        metric: DriftMetric::ChangedFraction,
+        threshold: 0.8,
+    };
+}
+
+impl Default for DriftPolicy {
+    fn default() -> Self {
+        DriftPolicy::WithPrefixReuse(DriftPolicy::PREFIX_REUSE_RULE)
+    }
 }
 
 impl Default for ReuseConfig {
@@ -26,7 +54,7 @@ impl Default for ReuseConfig {
             mode: ReuseMode::Attention,
             refresh_every: 2,
             llm: false,
-            drift: None,
+            drift: DriftPolicy::default(),
         }
     }
 }
@@ -39,9 +67,18 @@ impl ReuseConfig {
         if self.refresh_every == 0 {
             return Err("reuse refresh_every must be at least 1".into());
         }
-        match &self.drift {
-            Some(d) => d.validate(),
-            None => Ok(()),
+        match self.drift {
+            DriftPolicy::Off => Ok(()),
+            DriftPolicy::Always(d) | DriftPolicy::WithPrefixReuse(d) => d.validate(),
+        }
+    }
+
+    /// The drift rule a planned reuse chunk with these settings checks, if any.
+    pub fn drift_rule(&self) -> Option<DriftRule> {
+        match self.drift {
+            DriftPolicy::Off => None,
+            DriftPolicy::Always(d) => Some(d),
+            DriftPolicy::WithPrefixReuse(d) => self.llm.then_some(d),
         }
     }
 

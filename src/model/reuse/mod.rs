@@ -11,14 +11,15 @@
 //! the ViT recomputed plus the language tokens (see `GemmaStack::forward`).
 //!
 //! The drift rule turns a planned reuse chunk into a full one when the first-layer keys
-//! show that the scene moved too far from what the cache holds (see [`Drift`]).
+//! show that the scene moved too far from what the cache holds (see [`Drift`]); by
+//! default it checks only chunks that reuse the prefix too ([`DriftPolicy`]).
 
 mod config;
 mod drift;
 mod state;
 
 pub use crate::model::layers::vit_cache::ReuseMode;
-pub use config::{ChunkKind, FullReason, ReuseConfig, ReuseKey};
+pub use config::{ChunkKind, DriftPolicy, FullReason, ReuseConfig, ReuseKey};
 pub use drift::{select_least_similar, select_rows, Drift, DriftMetric, DriftRule, CHANGED_COSINE};
 pub use state::{ChunkPlan, ReuseState};
 

@@ -162,3 +162,36 @@ fn full_chunk_without_reuse_keeps_nothing() {
         ChunkPlan::Full(FullReason::Cold)
     );
 }
+
+#[test]
+fn the_drift_rule_is_checked_by_its_policy_and_validated_in_every_scope() {
+    let rule = DriftRule {
+        metric: DriftMetric::KeyCosine,
+        threshold: 0.1,
+    };
+    let with = |drift, llm| ReuseConfig {
+        drift,
+        llm,
+        ..Default::default()
+    };
+    assert_eq!(ReuseConfig::default().drift_rule(), None);
+    assert_eq!(
+        with(DriftPolicy::default(), true).drift_rule(),
+        Some(DriftPolicy::PREFIX_REUSE_RULE)
+    );
+    assert_eq!(
+        with(DriftPolicy::Always(rule), false).drift_rule(),
+        Some(rule)
+    );
+    assert_eq!(with(DriftPolicy::Off, true).drift_rule(), None);
+    let bad = DriftRule {
+        threshold: 3.0,
+        ..rule
+    };
+    for drift in [DriftPolicy::Always(bad), DriftPolicy::WithPrefixReuse(bad)] {
+        // Refused even where it would not apply yet (a request may turn prefix reuse on).
+        let err = with(drift, false).validate().unwrap_err();
+        assert!(err.contains("drift threshold"), "{err}");
+    }
+    assert!(with(DriftPolicy::Off, true).validate().is_ok());
+}

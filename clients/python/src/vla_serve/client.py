@@ -48,6 +48,10 @@ class Metadata:
     device: str = ""
     #: where two-step sampling takes its second velocity (0 from an older server)
     two_step_mid_time: float = 0.0
+    #: the drift rule the server's default reuse chunks check: "changed-fraction" or
+    #: "key-cosine", and its threshold ("" and 0 when they check none)
+    drift_metric: str = ""
+    drift_threshold: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +175,8 @@ class PolicyClient:
             dtype=m.dtype,
             device=m.device,
             two_step_mid_time=_f32(m.two_step_mid_time),
+            drift_metric=m.reuse.drift_metric,
+            drift_threshold=_f32(m.reuse.drift_threshold),
         )
         return self._meta
 

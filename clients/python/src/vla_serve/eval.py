@@ -106,6 +106,7 @@ class GrpcPolicy:
             "refresh_every": self.meta.refresh_every, "llm_reuse": self.meta.llm_reuse,
             "action_horizon": self.meta.action_horizon, "device": self.meta.device, "dtype": self.meta.dtype,
             "two_step_mid_time": self.meta.two_step_mid_time,
+            "drift_metric": self.meta.drift_metric, "drift_threshold": self.meta.drift_threshold,
         }
 
     def cameras(self, task_cameras: list[str]) -> dict[str, str]:
