@@ -25,7 +25,7 @@ to 10 steps without reuse on the same observations.
 | bm, dm, fm, ffm, fdm | b, d, f, ff and fd without the adaptor: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
 
 Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
-server's own total) and the share of reuse chunks; the markdown table at the end says
+server's own total), the share of reuse chunks and of chunks the drift rule ran in full; the markdown table at the end says
 which rows' intervals overlap row a's and gives each row's difference to row a with its
 paired 95 % interval (Newcombe's, over the same episodes).
 """
@@ -164,8 +164,8 @@ def main() -> None:
 
     a = results.get("a")
     print("| row | configuration | success | Wilson 95 % | overlaps a | points to a (paired 95 %) "
-          "| Act ms (median / p95) | reuse chunks | error to a | boundary jump |")
-    print("|---|---|---:|---|---|---:|---:|---:|---:|---:|")
+          "| Act ms (median / p95) | reuse chunks | drift refreshes | error to a | boundary jump |")
+    print("|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for row, r in results.items():
         lo, hi = r["wilson95"]
         ov = to_a = ""
@@ -178,7 +178,8 @@ def main() -> None:
         jump = "" if r["boundary_jump_median"] is None else f"{r['boundary_jump_median']:.4f}"
         print(f"| {row} | {r['label']} | {100 * r['success_rate']:.1f} % ({r['successes']}/{r['episodes']}) "
               f"| {100 * lo:.1f}-{100 * hi:.1f} % | {ov} | {to_a} | {r['act_ms_median']:.1f} / {r['act_ms_p95']:.1f} "
-              f"| {100 * r['reuse_share']:.0f} % | {r['error_to_baseline_mean']:.4f} | {jump} |")
+              f"| {100 * r['reuse_share']:.0f} % | {100 * r['drift_share']:.0f} % | {r['error_to_baseline_mean']:.4f} "
+              f"| {jump} |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 

@@ -1,12 +1,14 @@
-"""The shipped demo policy in closed loop on the pick-cube task, served two ways: 10 steps
-without reuse (row a of docs/demo-policy.md's table) and the paper's configuration (row d:
-two-step with the directory's adaptor, ViT token reuse at rho 0.4, a full chunk every 2).
+"""The shipped demo policy in closed loop on the pick-cube task, served three ways: 10 steps
+without reuse (row a of docs/demo-policy.md's table), the paper's configuration (row d:
+two-step with the directory's adaptor, ViT token reuse at rho 0.4, a full chunk every 2)
+and row f (d with prefix-LLM reuse and a full chunk every 4, as `--llm-reuse` comes: with
+its drift rule).
 
 What this checks is the loop a user runs first, end to end: the demo directory loads
 through the LeRobot path with its tokenizer and adaptor, the evaluation maps the task's
 cameras onto the model's, every episode runs to its end with finite actions that move the
-gripper, every instruction comes up, row d computes reuse chunks while row a does none,
-and both rows pick up the instructed cube at least as often as SUCCESS_FLOOR, a floor set
+gripper, every instruction comes up, rows d and f compute reuse chunks while row a does
+none, row f's drift rule refreshes some of its planned reuse chunks, and every row picks up the instructed cube at least as often as SUCCESS_FLOOR, a floor set
 well below the rates docs/demo-policy.md's table measures over 600 episodes (so a broken loader,
 camera mapping, sampler or reuse path fails it, and episode-to-episode luck does not)."""
 
@@ -19,15 +21,17 @@ from server import Server
 from vla_serve import eval as evaluation
 
 EPISODES = 20
-# Row a measured 96.8 % and row d 92.7 % over 600 episodes (docs/demo-policy.md); at
-# these floors, 20 episodes of a row that succeeds as often as measured fall short with a
-# chance of 2e-6 (a) and 5e-6 (d). The seeds are fixed, so a run only changes with the
-# kernels' rounding (another instruction set), not from one run to the next.
-SUCCESS_FLOOR = {"a": 0.7, "d": 0.6}
+# Row a measured 96.8 %, row d 92.7 % and row f 92.2 % over 600 episodes
+# (docs/demo-policy.md); at these floors, 20 episodes of a row that succeeds as often as
+# measured fall short with a chance of 2e-6 (a), 5e-6 (d) and 8e-6 (f). The seeds are
+# fixed, so a run only changes with the kernels' rounding (another instruction set), not
+# from one run to the next.
+SUCCESS_FLOOR = {"a": 0.7, "d": 0.6, "f": 0.6}
 
 ROWS = {
     "a": ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"],
     "d": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"],
+    "f": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"],
 }
 
 
@@ -40,7 +44,7 @@ def test_the_demo_policy_runs_closed_loop(row, tmp_path):
         meta = policy.meta
         assert meta.cameras == ["observation.images.scene", "observation.images.wrist"]
         assert (meta.state_dim, meta.action_dim, meta.action_horizon) == (4, 4, 10)
-        assert meta.adaptor_fitted == (row == "d")
+        assert meta.adaptor_fitted == (row != "a")
         assert evaluation.main(["--host", server.grpc_host, "--port", str(server.grpc_port), "--episodes",
                                 str(EPISODES), "--first-seed", "1000", "--replan", "2", "--quiet",
                                 "--json", str(out)]) == 0
@@ -64,7 +68,12 @@ def test_the_demo_policy_runs_closed_loop(row, tmp_path):
     assert len(summary["by_prompt"]) == 3, summary["by_prompt"]
     assert summary["act_ms_median"] > 0
     assert summary["success_rate"] >= SUCCESS_FLOOR[row], summary
-    if row == "d":
-        assert summary["reuse_share"] > 0.2, summary
-    else:
+    if row == "a":
         assert summary["reuse_share"] == 0.0, summary
+    else:
+        assert summary["reuse_share"] > 0.2, summary
+    # Only prefix reuse comes with the drift rule.
+    if row == "f":
+        assert summary["drift_share"] > 0.02, summary
+    else:
+        assert summary["drift_share"] == 0.0, summary

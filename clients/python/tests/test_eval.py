@@ -61,7 +61,8 @@ class Policy:
         k = len(self.requests)
         self.requests.append((rtc, seed))
         return {"actions": (100.0 * k + np.arange(10.0))[:, None], "round_trip_ms": 1.0, "server_ms": 2.0 + k,
-                "reuse": k % 2 == 1, "rtc": None if rtc is None else {"status": "guided", "boundary_jump": 0.5}}
+                "reuse": k % 2 == 1, "full_reason": None if k % 2 else ("cold" if k == 0 else "drift"),
+                "rtc": None if rtc is None else {"status": "guided", "boundary_jump": 0.5}}
 
     def baseline(self, obs, session, seed, mapping):
         return np.zeros((10, 1))
@@ -119,6 +120,11 @@ def test_the_summary_counts_successes_latency_reuse_and_prompts():
     acts = [a for e in episodes for a in e["acts"]]
     assert s["acts"] == len(acts) == 1 + 5 + 2 + 3
     assert s["reuse_share"] == sum(a["reuse"] for a in acts) / len(acts)
+    # Full chunks after an episode's first are the drift rule's here: chunks 2 and 4 of the
+    # second episode, chunk 2 of the fourth.
+    assert sum(a["drift_refresh"] for a in acts) == 3
+    assert s["drift_share"] == 3 / len(acts)
+    assert "run in full by the drift rule: 27.3 %" in evaluation.report(s)
     # Chunk k of every episode is 100 k + i against a zero baseline.
     assert s["error_to_baseline_mean"] > 0
     assert "3/4 succeeded" in evaluation.report(s)

@@ -128,6 +128,7 @@ class GrpcPolicy:
             "round_trip_ms": (time.perf_counter() - t) * 1000,
             "server_ms": r.timings["total"],
             "reuse": r.reuse_kind == "reuse",
+            "full_reason": r.full_reason,
             "rtc": r.rtc,
         }
 
@@ -178,6 +179,7 @@ class OpenpiPolicy:
             "round_trip_ms": (time.perf_counter() - t) * 1000,
             "server_ms": server,
             "reuse": (reply.get("reuse") or {}).get("kind") == "reuse",
+            "full_reason": (reply.get("reuse") or {}).get("full_reason"),
             "rtc": None,
         }
 
@@ -221,7 +223,8 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
     def ask(o: dict, rtc: Optional[dict]) -> np.ndarray:
         k = len(acts)
         r = policy.act(o, session, rtc, act_seed(seed, k), mapping)
-        fact = {"server_ms": r["server_ms"], "round_trip_ms": r["round_trip_ms"], "reuse": r["reuse"]}
+        fact = {"server_ms": r["server_ms"], "round_trip_ms": r["round_trip_ms"], "reuse": r["reuse"],
+                "drift_refresh": r.get("full_reason") == "drift"}
         if r["rtc"] is not None:
             fact["rtc_status"] = r["rtc"]["status"]
             fact["boundary_jump"] = r["rtc"]["boundary_jump"]
@@ -306,6 +309,8 @@ def summarise(episodes: list[dict], args) -> dict:
         "act_ms_p95": percentile(server, 0.95),
         "round_trip_ms_median": statistics.median(rtt) if rtt else None,
         "reuse_share": (sum(a["reuse"] for a in acts) / len(acts)) if acts else None,
+        # Chunks the drift rule ran in full (planned as reuse chunks, the scene had moved on).
+        "drift_share": (sum(a.get("drift_refresh", False) for a in acts) / len(acts)) if acts else None,
         "boundary_jump_median": statistics.median(jumps) if jumps else None,
         "boundary_jump_p95": percentile(jumps, 0.95),
         "error_to_baseline_mean": statistics.fmean(errors) if errors else None,
@@ -326,7 +331,8 @@ def report(s: dict) -> str:
             f"Act latency (server): median {s['act_ms_median']:.1f} ms, p95 {s['act_ms_p95']:.1f} ms over {s['acts']} Acts"
             f" (round trip median {s['round_trip_ms_median']:.1f} ms)"
         )
-    lines.append(f"chunks with token reuse: {100 * (s['reuse_share'] or 0):.1f} %")
+    lines.append(f"chunks with token reuse: {100 * (s['reuse_share'] or 0):.1f} %, "
+                 f"run in full by the drift rule: {100 * (s.get('drift_share') or 0):.1f} %")
     if s["boundary_jump_median"] is not None:
         lines.append(f"boundary jump: median {s['boundary_jump_median']:.4f}, p95 {s['boundary_jump_p95']:.4f}")
     if s["error_to_baseline_mean"] is not None:
