@@ -8,9 +8,10 @@ What this checks is the loop a user runs first, end to end: the demo directory l
 through the LeRobot path with its tokenizer and adaptor, the evaluation maps the task's
 cameras onto the model's, every episode runs to its end with finite actions that move the
 gripper, every instruction comes up, rows d and f compute reuse chunks while row a does
-none, row f's drift rule refreshes some of its planned reuse chunks, and every row picks up the instructed cube at least as often as SUCCESS_FLOOR, a floor set
-well below the rates docs/demo-policy.md's table measures over 600 episodes (so a broken loader,
-camera mapping, sampler or reuse path fails it, and episode-to-episode luck does not)."""
+none, row f's drift rule refreshes some of its planned reuse chunks, and every row picks
+up the instructed cube at least as often as SUCCESS_FLOOR, a floor set well below the
+rates docs/demo-policy.md's table measures over 600 episodes (so a broken loader, camera
+mapping, sampler or reuse path fails it, and episode-to-episode luck does not)."""
 
 import json
 
