@@ -47,11 +47,10 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_REFRESH_EVERY", default_value_t = 2)]
     pub refresh_every: u32,
     /// Prefix-LLM token reuse: on a reuse chunk the Gemma prefix recomputes only the image
-    /// tokens the ViT recomputed plus the language tokens (a request may override it).
-    /// It comes with the drift rule at changed fraction 0.8 unless `--drift-threshold` or
-    /// `--no-drift-rule` says otherwise: on the demo policy, prefix reuse at
-    /// `--refresh-every 4` costs 10 points of task success without the rule and about 4
-    /// with it (docs/demo-policy.md).
+    /// tokens the ViT recomputed plus the language tokens (a request may override it). It
+    /// comes with the drift rule at changed fraction 0.8 (see `--drift-threshold`): on the
+    /// demo policy, prefix reuse at `--refresh-every 4` costs 10 points of task success
+    /// without the rule and about 4 with it (docs/demo-policy.md).
     #[arg(long, env = "VLA_LLM_REUSE")]
     pub llm_reuse: bool,
     /// Drift rule: a reuse chunk whose drift from the cache exceeds this runs as a full
@@ -59,9 +58,8 @@ pub struct ServeArgs {
     /// `changed-fraction` on chunks with prefix reuse, none on the others.
     #[arg(long, env = "VLA_DRIFT_THRESHOLD", conflicts_with = "no_drift_rule")]
     pub drift_threshold: Option<f32>,
-    /// What `--drift-threshold` measures: `changed-fraction` (share of tokens whose
-    /// first-layer key cosine is below 0.98; the default) or `key-cosine` (1 - mean key
-    /// cosine).
+    /// What `--drift-threshold` measures: `changed-fraction` (the default; share of tokens
+    /// whose first-layer key cosine is below 0.98) or `key-cosine` (1 - mean key cosine).
     #[arg(long, env = "VLA_DRIFT_METRIC", requires = "drift_threshold", value_parser = wire::flag::<wire::DriftMetric, DriftMetric>())]
     pub drift_metric: Option<DriftMetric>,
     /// No drift rule, not even with prefix reuse: reuse chunks refresh only every
