@@ -62,10 +62,10 @@ pub fn scored_error(
     target: &Tensor,
     scored: Option<Scored>,
 ) -> anyhow::Result<f32> {
-    Ok(match scored {
-        Some(s) => relative_l2(&s.narrow(result)?, &s.narrow(target)?)?,
-        None => relative_l2(result, target)?,
-    })
+    Ok(relative_l2(
+        &Scored::cut(scored, result)?,
+        &Scored::cut(scored, target)?,
+    )?)
 }
 
 /// Relative L2 error to the teacher of the two-step combination with `coeffs(v0)` per sample.

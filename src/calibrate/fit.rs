@@ -53,6 +53,14 @@ impl Scored {
         Ok(t.narrow(rank - 2, 0, self.actions)?
             .narrow(rank - 1, 0, self.dims)?)
     }
+
+    /// `t` cut to the `scored` elements, or whole when None (every element scored).
+    pub fn cut(scored: Option<Scored>, t: &Tensor) -> Result<Tensor> {
+        match scored {
+            Some(s) => s.narrow(t),
+            None => Ok(t.clone()),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -121,11 +129,7 @@ impl Batch {
     fn loss(&self, adaptor: &Adaptor, scored: Option<Scored>) -> Result<Tensor> {
         let coefficients = adaptor.batch_coefficients(&self.v0)?;
         let error = (coefficients.combine(&self.x_start, &self.v0, &self.v_mid)? - &self.target)?;
-        let error = match scored {
-            Some(s) => s.narrow(&error)?,
-            None => error,
-        };
-        Ok(error.sqr()?.mean_all()?)
+        Ok(Scored::cut(scored, &error)?.sqr()?.mean_all()?)
     }
 }
 
