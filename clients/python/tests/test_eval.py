@@ -156,3 +156,24 @@ def test_the_paired_difference_is_signed_bounded_and_narrower_than_unpaired():
     assert 0.0 < lo_all < 1.0 == hi_all
     with pytest.raises(ValueError, match="same episodes"):
         evaluation.paired_difference([True], [True, False])
+
+
+def test_every_option_has_help_and_shows_its_default(capsys):
+    with pytest.raises(SystemExit) as e:
+        evaluation.main(["--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    ap = evaluation.parser()
+    options = [a for a in ap._actions if a.option_strings and a.dest != "help"]
+    assert len(options) >= 20
+    for action in options:
+        assert action.help and len(action.help) > 10, action.option_strings
+        name = action.option_strings[0]
+        # The option is listed with its own help text (argparse's metavar after it).
+        shown = ap._get_formatter()._format_action_invocation(action)
+        assert f"{shown} {action.help.split('%')[0].split()[0]}" in text, name
+        if action.default is not None and action.default is not False:
+            assert f"(default: {action.default})" in text, name
+    # Off by default, or the task's own: no "(default: None)" or "(default: False)".
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "--first-seed FIRST_SEED the seed of the first episode" in text and "(default: 0)" in text

@@ -26,7 +26,10 @@ action error to the baseline on the same observations.
 It prints the success rate with its Wilson 95 % interval, the Act latency (the server's
 own total, median and p95), the share of chunks computed with token reuse, and with
 ``--rtc`` the boundary jump; ``--json`` writes all of it with every episode, ``--video``
-an MP4 or GIF of the first ``--video-episodes`` episodes.
+an MP4 or GIF of the first ``--video-episodes`` episodes, each frame captioned with the
+episode's seed and instruction. The video is encoded last, once the summary is printed
+and the JSON written: a video that cannot be written is an error of its own (exit
+status 1) that loses none of the results.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ import uuid
 from typing import Any, Optional
 
 import numpy as np
+
+from . import video
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -141,6 +146,9 @@ class GrpcPolicy:
     def end_session(self, session: str) -> None:
         self.client.close_session(session)
 
+    def close(self) -> None:
+        self.client.close()
+
 
 class OpenpiPolicy:
     """Any openpi-protocol server (openpi's own, vla-serve's websocket), through
@@ -191,6 +199,10 @@ class OpenpiPolicy:
             ws.close()
         self._conn = None
 
+    def close(self) -> None:
+        if self._conn is not None:
+            self.end_session("openpi")
+
 
 def make_task(args):
     """The task at its own camera resolution (64 px pick-cube, 224 px LIBERO as openpi
@@ -237,16 +249,20 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
         acts.append(fact)
         return r["actions"][:, :dims]
 
+    label = f"seed {seed}: {task.prompt}"
+
+    def record() -> None:
+        if frames is not None:
+            frames.append(video.caption(task.video_frame(), label))
+
     def execute(action, observe: bool) -> None:
         # Cameras render only for the observation the next Act sends (or a video).
         nonlocal obs
         seen = task.step(action, observe=observe or frames is not None)
         obs = seen if seen is not None else obs
-        if frames is not None:
-            frames.append(task.video_frame())
+        record()
 
-    if frames is not None:
-        frames.append(task.video_frame())
+    record()
     guidance = not args.no_guidance
     chunk = ask(obs, {"guidance": guidance} if args.rtc else None)
     index = 0
@@ -344,43 +360,65 @@ def report(s: dict) -> str:
     return "\n".join(lines)
 
 
-def write_video(path: pathlib.Path, frames: list, fps: float) -> None:
-    try:
-        import imageio.v2 as imageio
-    except ImportError:
-        sys.exit("--video needs imageio (and imageio-ffmpeg for MP4): pip install imageio imageio-ffmpeg")
-    if path.suffix.lower() == ".gif":
-        imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
-    else:
-        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module's docstring as written, and each option's default after its help
+    (where it has one worth showing: not for flags, nor for options off by default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (
+            "%(default)" not in text
+            and action.option_strings
+            # By identity: a default of 0 is worth showing, and 0 == False.
+            and not any(action.default is v for v in (None, False, argparse.SUPPRESS))
+        ):
+            text += " (default: %(default)s)"
+        return text
 
 
-def main(argv: Optional[list[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m vla_serve.eval", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--host", default="localhost")
-    ap.add_argument("--port", type=int, default=50051)
-    ap.add_argument("--api-key", default=None)
-    ap.add_argument("--protocol", choices=("grpc", "openpi"), default="grpc")
-    ap.add_argument("--task", choices=("pick-cube", "libero"), default="pick-cube")
-    ap.add_argument("--suite", default="libero_spatial", help="LIBERO suite (--task libero)")
-    ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--first-seed", type=int, default=0)
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m vla_serve.eval", description=__doc__, formatter_class=HelpFormatter)
+    ap.add_argument("--host", default="localhost", help="the server's host")
+    ap.add_argument("--port", type=int, default=50051,
+                    help="the server's port: its gRPC port, or its websocket's with --protocol openpi")
+    ap.add_argument("--api-key", default=None, help="the server's API key, if it was started with one")
+    ap.add_argument("--protocol", choices=("grpc", "openpi"), default="grpc",
+                    help="vla-serve's gRPC API, or the openpi websocket protocol (any openpi server, through "
+                         "openpi-client)")
+    ap.add_argument("--task", choices=("pick-cube", "libero"), default="pick-cube",
+                    help="the simulated task: the demo policy's MuJoCo pick-cube, or LIBERO")
+    ap.add_argument("--suite", default="libero_spatial", help="the LIBERO suite, with --task libero")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes to run")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the seed of the first episode; episode k is seed first-seed + k")
     ap.add_argument("--replan", type=int, default=5, help="actions executed from each chunk before the next Act")
-    ap.add_argument("--rtc", action="store_true", help="asynchronous execution with real-time chunking")
+    ap.add_argument("--rtc", action="store_true",
+                    help="asynchronous execution with real-time chunking (gRPC only)")
     ap.add_argument("--delay", type=int, default=2, help="with --rtc: actions executed while an Act runs")
-    ap.add_argument("--no-guidance", action="store_true", help="with --rtc: measure the jump, do not guide")
-    ap.add_argument("--baseline", action="store_true", help="also score each chunk against 10 steps without reuse")
-    ap.add_argument("--sampler", default=None, help="per-request sampler override (two-step, euler-N)")
+    ap.add_argument("--no-guidance", action="store_true",
+                    help="with --rtc: measure the boundary jump, do not guide the new chunk toward the old")
+    ap.add_argument("--baseline", action="store_true",
+                    help="also score each chunk against 10 Euler steps without reuse from the same noise (gRPC "
+                         "only)")
+    ap.add_argument("--sampler", default=None,
+                    help="a per-request sampler (two-step, euler, euler-N); default: the server's")
     ap.add_argument("--image-size", type=int, default=None,
                     help="camera resolution the task renders (default: 64 pick-cube, 224 LIBERO)")
     ap.add_argument("--max-steps", type=int, default=None,
                     help="steps before an episode counts as failed (default: the task's own, 60 pick-cube, "
                          "openpi's per LIBERO suite)")
-    ap.add_argument("--json", type=pathlib.Path, default=None)
-    ap.add_argument("--video", type=pathlib.Path, default=None)
-    ap.add_argument("--video-episodes", type=int, default=1)
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--json", type=pathlib.Path, default=None, metavar="FILE",
+                    help="write the summary, the server's settings and every episode's Acts here")
+    ap.add_argument("--video", type=pathlib.Path, default=None, metavar="FILE",
+                    help="write the first --video-episodes episodes here, captioned with their instructions: "
+                         f"{', '.join(video.SUFFIXES)} (MP4, MOV and MKV need ffmpeg: imageio-ffmpeg)")
+    ap.add_argument("--video-episodes", type=int, default=1, help="episodes recorded with --video")
+    ap.add_argument("--quiet", action="store_true", help="no line per episode, only the summary")
+    return ap
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
@@ -392,6 +430,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         ap.error("--max-steps must be at least 1")
     if args.baseline and args.protocol != "grpc":
         ap.error("--baseline needs the gRPC API's per-request overrides (--protocol grpc)")
+    if args.video:
+        try:
+            video.check(args.video)
+        except video.VideoError as e:
+            ap.error(f"--video: {e}")
 
     if args.protocol == "grpc":
         policy: Any = GrpcPolicy(args.host, args.port, args.api_key, args.sampler)
@@ -413,15 +456,23 @@ def main(argv: Optional[list[str]] = None) -> int:
                       f" in {e['steps']} steps ({done}/{k + 1}, {time.time() - t0:.0f} s)", flush=True)
     finally:
         task.close()
+        # The run is over: its connection goes before the encoder starts.
+        policy.close()
     summary = summarise(episodes, args)
     summary["server"] = policy.describe
     summary["max_steps"] = task.max_steps
     summary["wall_s"] = time.time() - t0
-    print(report(summary))
+    print(report(summary), flush=True)
     if args.json:
         args.json.write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1))
     if args.video and frames:
-        write_video(args.video, frames, task.control_hz)
+        try:
+            video.write(args.video, frames, task.control_hz)
+        except video.VideoError as e:
+            kept = f"; the results are complete, above and in {args.json}" if args.json else \
+                "; the results above are complete"
+            print(f"error: --video {args.video}: {e}{kept}", file=sys.stderr)
+            return 1
         print(f"wrote {args.video} ({len(frames)} frames)")
     return 0
 
