@@ -119,3 +119,28 @@ def test_the_readme_curl_lines_answer(demo_server, tmp_path):
     act = json.loads(by_route["/v1/sessions/robot-1/act"])
     assert "error" not in act, act
     assert len(act["actions"]) == 10 and all(len(a) == 4 for a in act["actions"]), act["actions"]
+
+
+def grpc_call_lines() -> list[str]:
+    """The shell blocks' `vla-serve-call` lines (the README's gRPC calls without grpcurl)."""
+    return [l for block in fenced_blocks("sh") for l in block.splitlines() if l.startswith(".venv/bin/vla-serve-call ")]
+
+
+def test_the_readme_grpc_calls_without_grpcurl_answer(demo_server, tmp_path):
+    lines = grpc_call_lines()
+    assert len(lines) >= 4, lines
+    answers = {}
+    for line in lines:
+        # The installed script, run as its module from this interpreter, with the test
+        # server's gRPC port in place of the README's default 50051.
+        line = line.replace(".venv/bin/vla-serve-call",
+                            f"{sys.executable} -m vla_serve.grpc_call --port {demo_server.grpc_port}", 1)
+        run = subprocess.run(["bash", "-c", line], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, f"{line}\nstdout:\n{run.stdout}\nstderr:\n{run.stderr}"
+        answers[line.split()[-1]] = run.stdout
+    assert "vla.v1.PolicyService/Act\n" in answers["list"]
+    meta = json.loads(answers["GetMetadata"])
+    assert meta["model"] == "demo" and meta["cameras"][0] == "observation.images.scene"
+    act = json.loads(answers["Act"])
+    assert act["session_id"] == "robot-1" and len(act["actions"]) == 10 and all(len(a) == 4 for a in act["actions"])
+    assert json.loads(answers["grpc.health.v1.Health/Check"]) == {"status": "SERVING"}
