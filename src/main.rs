@@ -29,8 +29,9 @@ enum Command {
 
 #[derive(clap::Args)]
 struct ExportArgs {
-    /// A preset name (tiny, small, pi0, pi05).
-    #[arg(long, default_value = "small")]
+    #[arg(long, default_value = "small", help = format!(
+        "A preset: {}", vla_serve::model::config::PRESETS.join(", ")
+    ))]
     model: String,
     /// The directory to write (created if missing).
     #[arg(long)]
@@ -38,10 +39,19 @@ struct ExportArgs {
 }
 
 fn export(args: ExportArgs) -> anyhow::Result<()> {
-    use vla_serve::model::layers::tensors::seeded_weights;
+    use vla_serve::model::config::PRESETS;
+    use vla_serve::model::load::memory::seeded_weights;
     use vla_serve::model::ModelConfig;
-    let cfg = ModelConfig::preset(&args.model)
-        .ok_or_else(|| anyhow::anyhow!("`{}` is not a preset", args.model))?;
+    let cfg = ModelConfig::preset(&args.model).ok_or_else(|| {
+        let hint = vla_serve::model::load::suggest::closest(&args.model, PRESETS)
+            .map(|near| format!(" (did you mean `{near}`?)"))
+            .unwrap_or_default();
+        anyhow::anyhow!(
+            "`{}` is not a preset{hint}: export writes one of {}",
+            args.model,
+            PRESETS.join(", ")
+        )
+    })?;
     std::fs::create_dir_all(&args.out)?;
     let weights = seeded_weights(&cfg, &candle_core::Device::Cpu)?;
     weights.save(&args.out.join("model.safetensors"))?;

@@ -12,13 +12,12 @@ use crate::model::{LoadOptions, Policy};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ModelArgs {
-    /// Preset name (tiny, small, pi0, pi05), `demo` (the trained pick-cube policy) or a
-    /// model directory.
     #[arg(
         long = "model",
         value_name = "MODEL",
         env = "VLA_MODEL",
-        default_value = "small"
+        default_value = "small",
+        help = model_help()
     )]
     pub name: String,
     /// tokenizer.json to use instead of the model directory's.
@@ -72,6 +71,17 @@ pub struct AdaptorArgs {
     pub no_adaptor: bool,
 }
 
+/// `--model`'s help, listing the presets the loader knows (the one list,
+/// [`crate::model::config::PRESETS`]).
+fn model_help() -> String {
+    format!(
+        "A preset ({}: seeded random weights), `{}` (the trained pick-cube policy) or a model \
+         directory (vla-serve's own or a LeRobot pi0 / pi0.5 policy)",
+        crate::model::config::PRESETS.join(", "),
+        crate::model::load::demo::DEMO
+    )
+}
+
 impl ModelArgs {
     /// Loads the model on the `--device` in the `--dtype`, with the adaptor `adaptor`
     /// says (none given: the model directory's own).
@@ -96,5 +106,29 @@ impl ModelArgs {
             ..opts
         };
         Policy::load(&self.name, &opts, &device).with_context(|| format!("loading `{}`", self.name))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        model: ModelArgs,
+    }
+
+    /// The help lists every preset the loader takes, and no name it refuses.
+    #[test]
+    fn the_help_lists_the_presets_the_loader_takes() {
+        let help = Cli::command().render_help().to_string();
+        for name in crate::model::config::PRESETS {
+            assert!(help.contains(name), "{name} missing from: {help}");
+            assert!(crate::model::ModelConfig::preset(name).is_some());
+        }
+        assert!(help.contains("`demo`"), "{help}");
+        assert!(!help.contains("pi0, pi05"), "{help}");
     }
 }

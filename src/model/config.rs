@@ -90,6 +90,32 @@ pub struct ModelConfig {
 /// dimensions (3.3 B parameters).
 pub const PRESETS: [&str; 4] = ["tiny", "small", "pi0-random", "pi05-random"];
 
+/// The largest value each dimension may take: far above pi0 / pi0.5's (widths up to 2048,
+/// MLPs up to 16384, a 257152-token vocabulary, 27 layers, 16 heads, 3 cameras of 256 tokens,
+/// a 50-action horizon of 32 dimensions, 200 prompt tokens), and low enough that no product
+/// the model forms of two of them overflows, so a mistyped `config.json` is refused naming
+/// the field before anything is allocated. What the weights would take in memory as a whole
+/// is bounded apart from these (`crate::model::load::memory`).
+pub mod limits {
+    /// A width, an MLP's hidden size, the vocabulary, a head's width and the query
+    /// projection's rows (heads x head width).
+    pub const FEATURES: usize = 1 << 20;
+    /// Layers in a stack.
+    pub const DEPTH: usize = 1024;
+    /// Attention heads (and K/V heads) of a stack.
+    pub const HEADS: usize = 1024;
+    /// An image's side and a patch's, in pixels.
+    pub const IMAGE_SIZE: usize = 4096;
+    pub const CAMERAS: usize = 16;
+    pub const ACTION_HORIZON: usize = 1024;
+    /// `action_dim` and `state_dim`.
+    pub const ROBOT_DIM: usize = 4096;
+    pub const PROMPT_TOKENS: usize = 8192;
+    /// Every token of one Act (see [`super::ModelConfig::sequence_tokens`]): the attention
+    /// scores grow with its square.
+    pub const SEQUENCE: usize = 8192;
+}
+
 fn gemma(
     width: usize,
     depth: usize,
@@ -198,7 +224,10 @@ impl ModelConfig {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
         let cfg: ModelConfig = serde_json::from_str(&text)
             .map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
-        cfg.validate()?;
+        cfg.validate().map_err(|e| match e {
+            ModelError::Config(m) => ModelError::Config(format!("{}: {m}", path.display())),
+            e => e,
+        })?;
         Ok(cfg)
     }
 
@@ -206,24 +235,37 @@ impl ModelConfig {
         serde_json::to_string_pretty(self).expect("config serialises")
     }
 
-    /// Checks the relations the forward pass relies on.
+    /// Every token one Act's attention spans: the cameras' image tokens, the prompt, the
+    /// state token and the action tokens (pi0.5 has no state token; counting it anyway
+    /// keeps one bound for both).
+    pub fn sequence_tokens(&self) -> usize {
+        self.cameras.len() * self.vision.tokens_per_image()
+            + self.max_prompt_tokens
+            + 1
+            + self.action_horizon
+    }
+
+    /// Checks every dimension against its limit (see [`limits`]), then the relations the
+    /// forward pass relies on. The limits come first: nothing multiplies two dimensions
+    /// before both are known to be small enough not to overflow.
     pub fn validate(&self) -> Result<()> {
+        self.within_limits()?;
         let err = |m: String| Err(ModelError::Config(m));
         let v = &self.vision;
-        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
+        if !v.image_size.is_multiple_of(v.patch_size) {
             return err(format!(
                 "vision.image_size {} is not a multiple of vision.patch_size {}",
                 v.image_size, v.patch_size
             ));
         }
-        if v.num_heads == 0 || !v.width.is_multiple_of(v.num_heads) {
+        if !v.width.is_multiple_of(v.num_heads) {
             return err(format!(
                 "vision.width {} is not a multiple of vision.num_heads {}",
                 v.width, v.num_heads
             ));
         }
         for (name, g) in [("vlm", &self.vlm), ("expert", &self.expert)] {
-            if g.num_kv_heads == 0 || g.num_heads % g.num_kv_heads != 0 {
+            if !g.num_heads.is_multiple_of(g.num_kv_heads) {
                 return err(format!(
                     "{name}.num_heads {} is not a multiple of {name}.num_kv_heads {}",
                     g.num_heads, g.num_kv_heads
@@ -235,8 +277,15 @@ impl ModelConfig {
                     g.head_dim
                 ));
             }
-            if g.depth == 0 || g.width == 0 {
-                return err(format!("{name}: width and depth must be positive"));
+            // The query projection's rows.
+            let q_rows = g.num_heads * g.head_dim;
+            if q_rows > limits::FEATURES {
+                return err(format!(
+                    "{name}.num_heads {} x {name}.head_dim {} is {q_rows}, over the limit of {}",
+                    g.num_heads,
+                    g.head_dim,
+                    limits::FEATURES
+                ));
             }
         }
         if self.vlm.depth != self.expert.depth {
@@ -249,24 +298,89 @@ impl ModelConfig {
                 "vlm and expert must share num_kv_heads and head_dim (joint attention)".into(),
             );
         }
-        if self.vlm.vocab_size == 0 {
-            return err("vlm.vocab_size must be positive".into());
-        }
         if !self.expert.width.is_multiple_of(2) {
             return err("expert.width must be even (sinusoidal time embedding)".into());
         }
-        if self.cameras.is_empty() {
-            return err("cameras must name at least one camera".into());
+        let tokens = self.sequence_tokens();
+        if tokens > limits::SEQUENCE {
+            return err(format!(
+                "one Act would attend over {tokens} tokens ({} cameras x {} image tokens, \
+                 max_prompt_tokens {}, action_horizon {} and the state), over the limit of {}",
+                self.cameras.len(),
+                v.tokens_per_image(),
+                self.max_prompt_tokens,
+                self.action_horizon,
+                limits::SEQUENCE
+            ));
         }
-        if self.action_horizon == 0
-            || self.action_dim == 0
-            || self.state_dim == 0
-            || self.max_prompt_tokens == 0
-        {
-            return err(
-                "action_horizon, action_dim, state_dim and max_prompt_tokens must be positive"
-                    .into(),
-            );
+        Ok(())
+    }
+
+    /// Each dimension positive and at most its limit; the norms' epsilons and RoPE's base
+    /// positive and finite.
+    fn within_limits(&self) -> Result<()> {
+        use limits::*;
+        let (v, l, e) = (&self.vision, &self.vlm, &self.expert);
+        let dims = [
+            ("vision.image_size", v.image_size, IMAGE_SIZE),
+            ("vision.patch_size", v.patch_size, IMAGE_SIZE),
+            ("vision.width", v.width, FEATURES),
+            ("vision.depth", v.depth, DEPTH),
+            ("vision.mlp_dim", v.mlp_dim, FEATURES),
+            ("vision.num_heads", v.num_heads, HEADS),
+            ("vlm.vocab_size", l.vocab_size, FEATURES),
+            ("action_horizon", self.action_horizon, ACTION_HORIZON),
+            ("action_dim", self.action_dim, ROBOT_DIM),
+            ("state_dim", self.state_dim, ROBOT_DIM),
+            ("max_prompt_tokens", self.max_prompt_tokens, PROMPT_TOKENS),
+        ];
+        let stacks = [("vlm", l), ("expert", e)]
+            .into_iter()
+            .flat_map(|(name, g)| {
+                [
+                    ("width", g.width, FEATURES),
+                    ("depth", g.depth, DEPTH),
+                    ("mlp_dim", g.mlp_dim, FEATURES),
+                    ("num_heads", g.num_heads, HEADS),
+                    ("num_kv_heads", g.num_kv_heads, HEADS),
+                    ("head_dim", g.head_dim, FEATURES),
+                ]
+                .map(|(field, value, max)| (format!("{name}.{field}"), value, max))
+            });
+        let all = dims
+            .into_iter()
+            .map(|(field, value, max)| (field.to_string(), value, max))
+            .chain(stacks);
+        for (field, value, max) in all {
+            if value == 0 {
+                return Err(ModelError::Config(format!(
+                    "{field} is 0: it must be positive"
+                )));
+            }
+            if value > max {
+                return Err(ModelError::Config(format!(
+                    "{field} {value} is over the limit of {max}"
+                )));
+            }
+        }
+        if self.cameras.is_empty() || self.cameras.len() > CAMERAS {
+            return Err(ModelError::Config(format!(
+                "cameras names {} cameras: it must name 1 to {CAMERAS}",
+                self.cameras.len()
+            )));
+        }
+        for (field, value) in [
+            ("vision.layer_norm_eps", v.layer_norm_eps),
+            ("vlm.rms_norm_eps", l.rms_norm_eps),
+            ("expert.rms_norm_eps", e.rms_norm_eps),
+            ("vlm.rope_theta", l.rope_theta),
+            ("expert.rope_theta", e.rope_theta),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ModelError::Config(format!(
+                    "{field} {value} must be positive and finite"
+                )));
+            }
         }
         Ok(())
     }
@@ -308,5 +422,109 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("expert.depth"));
+    }
+
+    fn refusal(edit: impl FnOnce(&mut ModelConfig)) -> String {
+        let mut cfg = ModelConfig::preset("tiny").unwrap();
+        edit(&mut cfg);
+        cfg.validate().unwrap_err().to_string()
+    }
+
+    /// Each of these once got past validation: the first three aborted or panicked while
+    /// the weights were made, the next two on the first Act, the last served.
+    #[test]
+    fn dimensions_over_their_limit_are_refused_naming_field_and_limit() {
+        let cases: [(fn(&mut ModelConfig), &str); 6] = [
+            (
+                |c| c.vlm.width = 1_000_000_000,
+                "vlm.width 1000000000 is over the limit of 1048576",
+            ),
+            (
+                |c| (c.vlm.depth, c.expert.depth) = (1_000_000, 1_000_000),
+                "vlm.depth 1000000 is over the limit of 1024",
+            ),
+            (
+                |c| c.vision.width = 1 << 62,
+                "vision.width 4611686018427387904 is over the limit of 1048576",
+            ),
+            (
+                |c| c.vlm.mlp_dim = 1 << 62,
+                "vlm.mlp_dim 4611686018427387904 is over the limit of 1048576",
+            ),
+            (
+                |c| c.action_horizon = 1_000_000_000,
+                "action_horizon 1000000000 is over the limit of 1024",
+            ),
+            (|c| c.vlm.num_heads = 0, "vlm.num_heads is 0"),
+        ];
+        for (edit, expected) in cases {
+            let msg = refusal(edit);
+            assert!(msg.contains(expected), "{msg}");
+        }
+        // Every dimension at usize::MAX at once: refused, nothing overflows on the way.
+        let msg = refusal(|c| {
+            for g in [&mut c.vlm, &mut c.expert] {
+                (g.width, g.mlp_dim, g.num_heads, g.head_dim) =
+                    (usize::MAX, usize::MAX, usize::MAX, usize::MAX);
+            }
+            (c.vision.image_size, c.vision.patch_size) = (usize::MAX, usize::MAX);
+        });
+        assert!(msg.contains("over the limit"), "{msg}");
+    }
+
+    #[test]
+    fn dimensions_that_do_not_fit_together_are_refused() {
+        let msg = refusal(|c| c.vlm.num_kv_heads = 3);
+        assert!(msg.contains("vlm.num_heads 2 is not a multiple of vlm.num_kv_heads 3"));
+        let msg = refusal(|c| c.vision.num_heads = 3);
+        assert!(msg.contains("vision.width 32 is not a multiple of vision.num_heads 3"));
+        let msg = refusal(|c| c.vision.patch_size = 64);
+        assert!(
+            msg.contains("vision.image_size 32 is not a multiple"),
+            "{msg}"
+        );
+        // Each within its own limit, the query projection's rows over theirs.
+        let msg = refusal(|c| {
+            c.expert.num_heads = 1024;
+            c.expert.head_dim = 2048;
+            c.vlm.head_dim = 2048;
+        });
+        assert!(
+            msg.contains("expert.num_heads 1024 x expert.head_dim 2048"),
+            "{msg}"
+        );
+        let msg = refusal(|c| c.cameras.clear());
+        assert!(msg.contains("cameras names 0 cameras"), "{msg}");
+        let msg = refusal(|c| c.vlm.rms_norm_eps = -1.0);
+        assert!(msg.contains("vlm.rms_norm_eps -1"), "{msg}");
+    }
+
+    /// 16 cameras of 1024 tokens each are within every per-field limit, but not one Act.
+    #[test]
+    fn the_tokens_of_one_act_are_bounded() {
+        let msg = refusal(|c| {
+            c.cameras = (0..16).map(|i| format!("cam{i}")).collect();
+            c.vision.patch_size = 1;
+        });
+        assert!(
+            msg.contains("16427 tokens") && msg.contains("limit of 8192"),
+            "{msg}"
+        );
+    }
+
+    /// A file's refusal names the file: the value arrives from JSON as written.
+    #[test]
+    fn a_config_file_with_a_huge_dimension_is_refused_naming_the_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("config.json");
+        let mut json: serde_json::Value =
+            serde_json::from_str(&ModelConfig::preset("tiny").unwrap().to_json()).unwrap();
+        json["vlm"]["mlp_dim"] = (1u64 << 62).into();
+        std::fs::write(&path, json.to_string()).unwrap();
+        let msg = ModelConfig::from_json_file(&path).unwrap_err().to_string();
+        assert!(
+            msg.contains("config.json: vlm.mlp_dim 4611686018427387904 is over the limit"),
+            "{msg}"
+        );
     }
 }

@@ -8,7 +8,14 @@
 use candle_core::Device;
 use std::str::FromStr;
 
-use crate::model::error::{ModelError, Result};
+/// A device that does not open, labelled as such (`device cuda:0: …`): it is the
+/// machine or the build that lacks something, not the model's config.
+#[derive(Debug, thiserror::Error)]
+#[error("device {device}: {reason}")]
+pub struct DeviceError {
+    pub device: DeviceChoice,
+    pub reason: String,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceChoice {
@@ -49,7 +56,7 @@ impl std::fmt::Display for DeviceChoice {
 
 impl DeviceChoice {
     /// Opens the device this choice names.
-    pub fn open(self) -> Result<Device> {
+    pub fn open(self) -> Result<Device, DeviceError> {
         match self {
             DeviceChoice::Cpu => Ok(Device::Cpu),
             DeviceChoice::Cuda(n) => open_cuda(n),
@@ -65,18 +72,23 @@ impl DeviceChoice {
     }
 }
 
-fn open_cuda(ordinal: usize) -> Result<Device> {
+fn open_cuda(ordinal: usize) -> Result<Device, DeviceError> {
+    let refused = |reason: String| DeviceError {
+        device: DeviceChoice::Cuda(ordinal),
+        reason,
+    };
     if !cfg!(feature = "cuda") {
-        return Err(ModelError::Config(format!(
-            "device cuda:{ordinal}: this binary was built without CUDA (cargo build --release --features cuda)"
-        )));
+        return Err(refused(
+            "this binary was built without CUDA (build it with `cargo build --release --features cuda`)"
+                .into(),
+        ));
     }
     Device::new_cuda(ordinal).map_err(|e| {
         // candle's CUDA errors carry a backtrace when RUST_BACKTRACE is set: the first line
         // is the driver's answer.
         let e = e.to_string();
         let first = e.lines().next().unwrap_or_default();
-        ModelError::Config(format!("CUDA device {ordinal} does not open: {first}"))
+        refused(format!("the CUDA device does not open: {first}"))
     })
 }
 
@@ -112,7 +124,11 @@ mod tests {
         if !cfg!(feature = "cuda") {
             assert!(DeviceChoice::Auto.open().unwrap().is_cpu());
             let e = DeviceChoice::Cuda(0).open().unwrap_err().to_string();
-            assert!(e.contains("without CUDA"), "{e}");
+            assert!(
+                e.starts_with("device cuda:0: this binary was built without CUDA"),
+                "{e}"
+            );
+            assert!(!e.contains("model config"), "{e}");
         }
     }
 }

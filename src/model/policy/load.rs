@@ -11,8 +11,10 @@ use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionExpert;
 use crate::model::layers::gemma::GemmaStack;
-use crate::model::layers::tensors::{seeded_weights, tensor_specs, PolicyTensors};
+use crate::model::layers::tensors::{tensor_specs, PolicyTensors};
 use crate::model::layers::vit::Vit;
+use crate::model::load::checkpoint::Checkpoint;
+use crate::model::load::memory::seeded_weights;
 use crate::model::load::precision::{default_dtype, supported};
 use crate::model::policy::Policy;
 use crate::model::sampling::adaptor::Adaptor;
@@ -61,6 +63,7 @@ impl Policy {
     pub fn load(model: &str, opts: &LoadOptions, device: &Device) -> Result<Policy> {
         let mut io = None;
         let mut notes = Vec::new();
+        let mut info = Vec::new();
         let mut tokenizer_name = None;
         let (cfg, weights, source, dir) = if let Some(cfg) = ModelConfig::preset(model) {
             let w = seeded_weights(&cfg, device)?;
@@ -84,11 +87,12 @@ impl Policy {
                 )?;
                 io = Some(lr.io);
                 notes = lr.notes;
+                info = lr.info;
                 tokenizer_name = lr.tokenizer_name;
                 let source = format!("{} (LeRobot)", dir.join("model.safetensors").display());
                 (lr.cfg, lr.weights, source, Some(dir.to_path_buf()))
             } else {
-                let (cfg, w, source) = Self::load_native(dir, device)?;
+                let (cfg, w, source) = Self::load_native(dir, device, &mut notes)?;
                 (cfg, w, source, Some(dir.to_path_buf()))
             }
         };
@@ -124,6 +128,9 @@ impl Policy {
         for note in &notes {
             tracing::warn!("{model}: {note}");
         }
+        for line in &info {
+            tracing::info!("{model}: {line}");
+        }
         policy.notes = notes;
         let adaptor_path = match opts.no_adaptor {
             true => None,
@@ -158,12 +165,23 @@ impl Policy {
     }
 
     /// A directory in vla-serve's own format: `config.json`, `model.safetensors` or
-    /// seeded weights.
-    fn load_native(dir: &Path, device: &Device) -> Result<(ModelConfig, Weights, String)> {
+    /// seeded weights. The config's dimensions are checked before anything is allocated,
+    /// and the checkpoint's shapes against them before any tensor is read.
+    fn load_native(
+        dir: &Path,
+        device: &Device,
+        notes: &mut Vec<String>,
+    ) -> Result<(ModelConfig, Weights, String)> {
         let cfg = ModelConfig::from_json_file(&dir.join("config.json"))?;
         let weights_path = dir.join("model.safetensors");
         if weights_path.exists() {
-            let w = Weights::from_safetensors(&weights_path, device)?;
+            let (w, unused) = Checkpoint::open(&weights_path)?.load(&tensor_specs(&cfg), device)?;
+            if !unused.is_empty() {
+                notes.push(format!(
+                    "model.safetensors: ignored tensors the model does not use: {}",
+                    unused.join(", ")
+                ));
+            }
             return Ok((cfg, w, weights_path.display().to_string()));
         }
         tracing::warn!(
@@ -249,10 +267,17 @@ fn check_model_dir(name: &str) -> Result<()> {
         )));
     }
     if !dir.exists() {
+        let demo = crate::model::load::demo::DEMO;
+        let hint = match crate::model::load::suggest::closest(
+            name,
+            std::iter::once(demo).chain(PRESETS),
+        ) {
+            Some(near) => format!("did you mean `{near}`? "),
+            None => String::new(),
+        };
         return Err(ModelError::Config(format!(
-            "`{name}` is neither a preset ({}, {}) nor a model directory: nothing is at that path \
-             (is the model volume mounted there?)",
-            crate::model::load::demo::DEMO,
+            "`{name}` is neither a preset ({demo}, {}) nor a model directory: nothing is at that \
+             path ({hint}is the model volume mounted there?)",
             PRESETS.join(", ")
         )));
     }
@@ -278,6 +303,7 @@ fn check_model_dir(name: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::{adaptor_in, check_model_dir};
+    use crate::model::load::suggest::closest;
 
     fn message(name: &str) -> String {
         check_model_dir(name).unwrap_err().to_string()
@@ -325,5 +351,66 @@ mod tests {
         assert_eq!(adaptor_in(tmp.path()), old);
         std::fs::write(&new, b"").unwrap();
         assert_eq!(adaptor_in(tmp.path()), new, "both: the new name wins");
+    }
+
+    /// A slip of the name suggests the preset; a name unlike any suggests nothing.
+    #[test]
+    fn a_mistyped_model_name_suggests_the_closest() {
+        let dem = message("dem");
+        assert!(dem.contains("did you mean `demo`?"), "{dem}");
+        assert!(message("pi05random").contains("did you mean `pi05-random`?"));
+        assert!(message("smal").contains("did you mean `small`?"));
+        let far = message("/models/not-here");
+        assert!(!far.contains("did you mean"), "{far}");
+        assert_eq!(closest("x", ["tiny", "demo"]), None);
+    }
+
+    /// A vla-serve model directory whose config asks for too much, or whose checkpoint
+    /// does not fit its config, is refused naming the field or the tensor, before the
+    /// weights are made or read.
+    #[test]
+    fn a_native_directory_is_checked_before_anything_is_allocated() {
+        use crate::model::{LoadOptions, ModelConfig, Policy};
+        use candle_core::Device;
+        let load = |dir: &std::path::Path| {
+            Policy::load(dir.to_str().unwrap(), &LoadOptions::default(), &Device::Cpu)
+                .err()
+                .expect("refused")
+                .to_string()
+        };
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = ModelConfig::preset("tiny").unwrap();
+        cfg.vlm.width = 1_000_000_000;
+        std::fs::write(tmp.path().join("config.json"), cfg.to_json()).unwrap();
+        let err = load(tmp.path());
+        assert!(
+            err.contains("config.json: vlm.width 1000000000 is over the limit of 1048576"),
+            "{err}"
+        );
+
+        // Within every limit, but more than any machine: refused with the figure.
+        let mut cfg = ModelConfig::preset("tiny").unwrap();
+        for g in [&mut cfg.vlm, &mut cfg.expert] {
+            (g.width, g.mlp_dim, g.depth) = (1 << 16, 1 << 20, 64);
+        }
+        std::fs::write(tmp.path().join("config.json"), cfg.to_json()).unwrap();
+        let err = load(tmp.path());
+        assert!(
+            err.contains("the seeded weights of `tiny` would take"),
+            "{err}"
+        );
+
+        // tiny's weights under a config whose MLP is wider.
+        let tiny = ModelConfig::preset("tiny").unwrap();
+        let w = crate::model::layers::tensors::seeded_weights(&tiny, &Device::Cpu).unwrap();
+        w.save(&tmp.path().join("model.safetensors")).unwrap();
+        let mut cfg = tiny.clone();
+        cfg.vlm.mlp_dim = 256;
+        std::fs::write(tmp.path().join("config.json"), cfg.to_json()).unwrap();
+        let err = load(tmp.path());
+        assert!(
+            err.contains("mlp.gate_proj.weight` has shape [128, 64], expected [256, 64]"),
+            "{err}"
+        );
     }
 }

@@ -18,8 +18,9 @@ use crate::model::error::{ModelError, Result};
 use crate::model::input::conventions::Preprocessing;
 use crate::model::input::robot_io::{Normalizer, RobotIo};
 use crate::model::layers::tensors::tensor_specs;
-use crate::model::weights::{Weights, LM_HEAD};
-use config::{LeRobotConfig, Shapes};
+use crate::model::load::checkpoint::Checkpoint;
+use crate::model::weights::Weights;
+use config::{LeRobotConfig, Remarks};
 
 /// The LeRobot expert's LM head: built and saved by LeRobot, never used.
 const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
@@ -37,8 +38,11 @@ pub struct LeRobotPolicy {
     pub io: RobotIo,
     /// The hub name of the tokenizer the preprocessor loads, if it names one.
     pub tokenizer_name: Option<String>,
-    /// Ignored files, keys and tensors, and other start-up remarks.
+    /// Ignored files, keys and tensors, and other start-up remarks: logged as warnings.
     pub notes: Vec<String>,
+    /// What loading did that needs no attention (see [`config::Remarks`]): logged as
+    /// information.
+    pub info: Vec<String>,
 }
 
 /// Whether `dir/config.json` is LeRobot's; a missing or unreadable file is not.
@@ -59,7 +63,8 @@ pub fn load(
     allow_unnormalized: bool,
     device: &Device,
 ) -> Result<LeRobotPolicy> {
-    let mut notes = Vec::new();
+    let mut remarks = Remarks::default();
+    let notes = &mut remarks.notes;
     let config_path = dir.join("config.json");
     let text =
         std::fs::read_to_string(&config_path).map_err(|e| ModelError::io(&config_path, e))?;
@@ -72,7 +77,7 @@ pub fn load(
             unknown_keys.join(", ")
         ));
     }
-    lr.check(&mut notes)?;
+    lr.check(notes)?;
 
     let weights_path = dir.join("model.safetensors");
     if !weights_path.exists() {
@@ -83,43 +88,15 @@ pub fn load(
     }
     // Memory-mapped, so the unused tensors (the expert's LM head alone is a gigabyte at
     // the real dimensions) are never read.
-    // SAFETY: the map is read-only and lives only while the tensors are copied out of it,
-    // below, within this call. A checkpoint file changed or truncated by another process
-    // meanwhile would be undefined behaviour; model directories are not written while a
-    // server loads them (deployments mount them read-only).
-    let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(&weights_path) }
-        .map_err(|e| ModelError::io(&weights_path, e))?;
-    // (canonical name, stored name) and the shapes by canonical name, from one header read.
-    let mut stored = Vec::new();
-    let mut shapes = Shapes::new();
-    for (name, view) in st.tensors() {
-        let canonical = name.strip_prefix("model.").unwrap_or(&name).to_string();
-        shapes.insert(canonical.clone(), view.shape().to_vec());
-        stored.push((canonical, name));
-    }
+    let checkpoint = Checkpoint::open(&weights_path)?;
     let name = dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| lr.policy_type.clone());
-    let cfg = config::model_config(&lr, &name, &shapes, &mut notes)?;
-
-    let needed: std::collections::HashSet<String> =
-        tensor_specs(&cfg).into_iter().map(|s| s.name).collect();
-    let mut weights = Weights::empty();
-    let mut unused = Vec::new();
-    for (canonical, stored_name) in &stored {
-        // The VLM's LM head is the tied embedding when the embedding itself is absent.
-        let tied =
-            canonical == LM_HEAD && !shapes.contains_key(crate::model::weights::EMBED_TOKENS);
-        if needed.contains(canonical) || tied {
-            let t = st
-                .load(stored_name, device)
-                .map_err(|e| ModelError::io(&weights_path, e))?;
-            weights.insert(canonical.clone(), t);
-        } else if canonical != LM_HEAD && canonical != EXPERT_LM_HEAD {
-            unused.push(stored_name.clone());
-        }
-    }
+    let cfg = config::model_config(&lr, &name, checkpoint.shapes(), &mut remarks)?;
+    let notes = &mut remarks.notes;
+    let (weights, mut unused) = checkpoint.load(&tensor_specs(&cfg), device)?;
+    unused.retain(|n| n.strip_prefix("model.").unwrap_or(n) != EXPERT_LM_HEAD);
     if !unused.is_empty() {
         notes.push(format!(
             "model.safetensors: ignored tensors the model does not use: {}",
@@ -127,13 +104,13 @@ pub fn load(
         ));
     }
 
-    let procs = processors::read(dir, &mut notes)?;
+    let procs = processors::read(dir, notes)?;
     processors::check_normalisation(
         &lr.normalization_mapping,
         dir,
         &procs,
         allow_unnormalized,
-        &mut notes,
+        notes,
     )?;
     let (state_dim, action_dim) = (lr.state_dim()?, lr.action_dim()?);
     let state = checked(procs.state, "observation.state", state_dim)?;
@@ -148,7 +125,7 @@ pub fn load(
         ));
     }
 
-    report_unknown_files(dir, extra_files, &procs.files, &mut notes)?;
+    report_unknown_files(dir, extra_files, &procs.files, notes)?;
     // A rename onto a camera makes the robot's key another name of that camera; the
     // state is one vector whatever its key was called.
     let mut camera_aliases = Vec::new();
@@ -175,7 +152,8 @@ pub fn load(
         weights,
         io,
         tokenizer_name: procs.tokenizer_name,
-        notes,
+        notes: remarks.notes,
+        info: remarks.info,
     })
 }
 

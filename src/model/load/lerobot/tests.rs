@@ -48,11 +48,17 @@ fn fixtures_are_recognised_and_read() {
         p.tokenizer_name.as_deref(),
         Some("google/paligemma-3b-pt-224")
     );
-    // The shrunken test model is not gemma_2b: said, not refused.
+    // The shrunken test model is not gemma_2b: said, not refused, and (at its own width,
+    // built so on purpose) as information, not a warning.
     assert!(
-        p.notes
+        p.info
             .iter()
             .any(|n| n.contains("paligemma_variant is gemma_2b")),
+        "{:?}",
+        p.info
+    );
+    assert!(
+        !p.notes.iter().any(|n| n.contains("_variant is")),
         "{:?}",
         p.notes
     );
