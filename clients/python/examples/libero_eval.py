@@ -28,7 +28,7 @@ import tqdm  # noqa: E402
 from libero.libero import benchmark, get_libero_path  # noqa: E402
 from libero.libero.envs import OffScreenRenderEnv  # noqa: E402
 
-from vla_serve import PolicyClient  # noqa: E402
+from vla_serve import PolicyClient, video  # noqa: E402
 from vla_serve.tasks.libero import quat_to_axis_angle  # noqa: E402
 
 # Step limits per suite, as openpi's LIBERO evaluation uses them (longest demo + margin).
@@ -99,13 +99,14 @@ def run_episode(env, client: PolicyClient, init_state, prompt: str, args, bar, f
     return bool(env.check_success()), latencies, timings
 
 
-def save_video(frames: list, path: pathlib.Path) -> None:
+def save_video(frames: list, path: pathlib.Path, instruction: str) -> None:
+    """The episode's frames captioned with its instruction. A video that cannot be written
+    is reported and the run goes on: the episode's result stands without it."""
     try:
-        import imageio.v2 as imageio
-    except ImportError as e:  # an optional extra, not a dependency of the client
-        raise SystemExit("--video needs imageio: pip install 'imageio[ffmpeg]'") from e
-    # 20 Hz control: the video plays in real time.
-    imageio.mimsave(path, frames, fps=20)
+        # 20 Hz control: the video plays in real time.
+        video.write(path, [video.caption(f, instruction) for f in frames], fps=20)
+    except video.VideoError as e:
+        tqdm.tqdm.write(f"error: --video {path}: {e}")
 
 
 def main() -> None:
@@ -136,6 +137,10 @@ def main() -> None:
     task_ids = [int(t) for t in args.tasks.split(",") if t] or list(range(suite.n_tasks))
     if args.video:
         args.video.mkdir(parents=True, exist_ok=True)
+        try:  # before the run: Pillow for the captions, ffmpeg for an mp4
+            video.check(args.video / f"episode.{args.video_format}")
+        except video.VideoError as e:
+            p.error(f"--video: {e}")
     client = PolicyClient(args.host, args.port, api_key=args.api_key)
     meta = client.metadata()
     print(f"server: {meta.model} ({meta.variant}), sampler {meta.sampler}, reuse {f'rho {meta.reuse_rho:.2f}' if meta.reuse_enabled else 'off'}")
@@ -159,7 +164,8 @@ def main() -> None:
                 successes += ok
                 all_latencies.extend(latencies)
                 if frames:
-                    save_video(frames, args.video / f"{args.suite}_task{task_id}_ep{ep}_{'success' if ok else 'failure'}.{args.video_format}")
+                    save_video(frames, args.video / f"{args.suite}_task{task_id}_ep{ep}_{'success' if ok else 'failure'}.{args.video_format}",
+                               task.language)
                 reuse_share = sum(r["kind"] == "reuse" for r in reuse) / max(len(reuse), 1)
                 tqdm.tqdm.write(
                     f"task {task_id} episode {ep}: {'success' if ok else 'failure'}, {len(latencies)} chunks, "
