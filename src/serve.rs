@@ -223,8 +223,8 @@ impl ServeArgs {
             state: self.openpi_state.clone(),
             action_dim: self.openpi_action_dim,
         };
-        let openpi = OpenpiMapping::new(&mapping, &engine.backend().metadata())
-            .map_err(anyhow::Error::msg)?;
+        let model_metadata = engine.backend().metadata();
+        let openpi = OpenpiMapping::new(&mapping, &model_metadata).map_err(anyhow::Error::msg)?;
         Ok(AppState {
             engine,
             openpi: Arc::new(openpi),
@@ -241,7 +241,7 @@ impl ServeArgs {
             }),
             max_decoded_bytes: self.max_decoded_bytes,
             ws_queue_wait: Duration::from_millis(self.ws_queue_wait_ms),
-            lerobot: self.lerobot.options(),
+            lerobot: self.lerobot.options(&model_metadata, self.body_read_timeout_secs),
         })
     }
 

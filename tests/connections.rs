@@ -275,7 +275,7 @@ fn at_the_cap_with_every_connection_busy_a_new_one_is_closed_at_once() {
     let s = TestServer::start(&["--max-connections", "2", "--max-request-bytes", "1000000"]);
     let http = s.http;
     rt().block_on(async {
-        // Two open websockets: busy, never evicted.
+        // Two open websockets: not evicted before the idle timeout (60 s here).
         let url = format!("ws://{http}/");
         let (mut ws1, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
         let (mut ws2, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
@@ -318,6 +318,54 @@ fn at_the_cap_with_every_connection_busy_a_new_one_is_closed_at_once() {
             assert!(Instant::now() < until, "the slot never came back");
             tokio::time::sleep(POLL).await;
         }
+    });
+}
+
+#[test]
+fn at_the_cap_a_websocket_that_only_pings_makes_room_after_the_idle_timeout() {
+    let s = TestServer::start(&["--max-connections", "2", "--idle-timeout-secs", "1"]);
+    let http = s.http;
+    rt().block_on(async {
+        let url = format!("ws://{http}/");
+        let (mut ws1, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+        ws1.next().await.unwrap().unwrap(); // metadata
+        let (mut ws2, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+        ws2.next().await.unwrap().unwrap();
+        // Both ping (their sockets are never quiet), neither sends an observation, for
+        // longer than the idle timeout.
+        let until = Instant::now() + Duration::from_millis(1500);
+        while Instant::now() < until {
+            for ws in [&mut ws1, &mut ws2] {
+                ws.send(Message::Ping(Bytes::from_static(b"x"))).await.unwrap();
+                assert!(matches!(ws.next().await, Some(Ok(Message::Pong(_)))));
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        // A new client gets a slot: the websocket that went longest without an
+        // observation is closed for it.
+        let mut c = TcpStream::connect(http).await.unwrap();
+        c.write_all(b"GET /healthz HTTP/1.1\r\nHost: test\r\n\r\n")
+            .await
+            .unwrap();
+        let mut first = [0u8; 12];
+        tokio::time::timeout(PATIENCE, c.read_exact(&mut first))
+            .await
+            .expect("answered")
+            .unwrap();
+        assert_eq!(&first, b"HTTP/1.1 200");
+        let closed = tokio::time::timeout(PATIENCE, async {
+            loop {
+                match ws1.next().await {
+                    Some(Ok(Message::Pong(_) | Message::Ping(_))) => continue,
+                    other => break other,
+                }
+            }
+        })
+        .await
+        .expect("the oldest websocket is closed");
+        assert!(!matches!(closed, Some(Ok(Message::Binary(_)))), "{closed:?}");
+        ws2.send(Message::Ping(Bytes::from_static(b"y"))).await.unwrap();
+        assert!(matches!(ws2.next().await, Some(Ok(Message::Pong(_)))), "the other lives");
     });
 }
 

@@ -4,6 +4,7 @@
 mod backend;
 mod config;
 mod error;
+mod images;
 mod request;
 mod runner;
 pub mod session_latency;
@@ -11,7 +12,8 @@ mod sessions;
 
 pub use backend::{Backend, SessionState};
 pub use config::{EngineConfig, DEFAULT_MAX_QUEUED_IMAGE_BYTES};
-pub use error::EngineError;
+pub use error::{clipped, EngineError, MAX_CLIENT_MESSAGE};
+pub use images::ImageHold;
 pub use request::{ActRequest, ActResponse, ReuseOverride};
 pub use runner::{Engine, EngineStats};
 pub use sessions::{

@@ -16,7 +16,7 @@ use crate::engine::request::{ActRequest, ActResponse};
 use crate::model::{InferOptions, InferOutput, ReuseConfig, RtcOptions};
 
 /// The image budget counts in KiB: a semaphore takes at most `u32::MAX` permits at once.
-const IMAGE_BUDGET_UNIT: usize = 1024;
+pub(super) const IMAGE_BUDGET_UNIT: usize = 1024;
 
 type Job = Box<dyn FnOnce() + Send>;
 
@@ -43,9 +43,10 @@ pub struct Engine {
     /// `queue_depth + workers` in all, so one bound covers every waiting request, however
     /// they are spread over sessions.
     admission: Arc<tokio::sync::Semaphore>,
-    /// The decoded image bytes admitted requests hold, in [`IMAGE_BUDGET_UNIT`]s.
-    image_budget: Arc<tokio::sync::Semaphore>,
-    config: EngineConfig,
+    /// The decoded image bytes admitted requests hold, in [`IMAGE_BUDGET_UNIT`]s, and
+    /// the observations a transport holds for the engine (`images.rs`).
+    pub(super) image_budget: Arc<tokio::sync::Semaphore>,
+    pub(super) config: EngineConfig,
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
@@ -227,39 +228,6 @@ impl Engine {
         }
     }
 
-    /// Takes the request's decoded image bytes from the budget, for as long as the
-    /// request is admitted. Waits until `room_until` when given, else fails at once.
-    async fn hold_images(
-        &self,
-        req: &ActRequest,
-        room_until: Option<Instant>,
-    ) -> Result<tokio::sync::OwnedSemaphorePermit, EngineError> {
-        let bytes: usize = req.observation.images.iter().map(|i| i.3.len()).sum();
-        let max = self.config.max_queued_image_bytes;
-        if bytes > max {
-            return Err(EngineError::Overloaded(format!(
-                "the request's images decode to {bytes} bytes, more than the {max} all \
-                 waiting requests may hold together"
-            )));
-        }
-        // A request of more units than a semaphore takes at once is past `max` already.
-        let units = image_units(bytes).min(u32::MAX as u64) as u32;
-        let busy = || {
-            EngineError::Overloaded(format!(
-                "the images of the requests already waiting or running take the {max} \
-                 decoded bytes they may hold together"
-            ))
-        };
-        let budget = self.image_budget.clone();
-        match room_until {
-            None => budget.try_acquire_many_owned(units).map_err(|_| busy()),
-            Some(until) => tokio::time::timeout_at(until.into(), budget.acquire_many_owned(units))
-                .await
-                .map_err(|_| busy())?
-                .map_err(|_| EngineError::ShuttingDown),
-        }
-    }
-
     async fn run_admitted(
         &self,
         session_id: Option<&str>,
@@ -409,7 +377,7 @@ fn finite_actions(output: InferOutput) -> Result<InferOutput, EngineError> {
 }
 
 /// `bytes` in whole budget units, rounded up.
-fn image_units(bytes: usize) -> u64 {
+pub(super) fn image_units(bytes: usize) -> u64 {
     (bytes as u64).div_ceil(IMAGE_BUDGET_UNIT as u64)
 }
 

@@ -30,19 +30,32 @@ impl DecodePool {
         }
     }
 
-    /// Runs `f` on the pool once a permit is free.
+    /// Runs `f` on the pool once a permit is free. The permit goes with the decode, not
+    /// with the caller: a client that hangs up mid-decode does not free its slot while
+    /// the decode (which cannot be stopped) runs on, so cancelling clients cannot run more
+    /// decodes at once than the permits.
     pub async fn run<R: Send + 'static>(
         &self,
         f: impl FnOnce() -> R + Send + 'static,
     ) -> Result<R, EngineError> {
-        let _permit = self
+        let permit = self
             .permits
-            .acquire()
+            .clone()
+            .acquire_owned()
             .await
             .map_err(|_| EngineError::ShuttingDown)?;
-        tokio::task::spawn_blocking(f)
-            .await
-            .map_err(|e| EngineError::Internal(format!("decoding failed: {e}")))
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            f()
+        })
+        .await
+        .map_err(|e| EngineError::Internal(format!("decoding failed: {e}")))
+    }
+
+    /// Decodes running or waiting to run, for tests: permits in use.
+    #[cfg(test)]
+    pub(crate) fn available(&self) -> usize {
+        self.permits.available_permits()
     }
 }
 
@@ -172,5 +185,49 @@ impl<T> Served<T> {
     /// Milliseconds since the request arrived (openpi's `infer_ms`).
     pub fn elapsed_ms(&self) -> f64 {
         super::ms(self.received.elapsed())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::DecodePool;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_cancelled_caller_keeps_its_slot_until_the_decode_ends() {
+        let pool = DecodePool::new(1);
+        let running = Arc::new(AtomicUsize::new(0));
+        let (peak, release) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+        let decode = |running: Arc<AtomicUsize>, peak: Arc<AtomicUsize>, release: Arc<AtomicUsize>| {
+            move || {
+                let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+                peak.fetch_max(now, Ordering::SeqCst);
+                while release.load(Ordering::SeqCst) == 0 {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                running.fetch_sub(1, Ordering::SeqCst);
+            }
+        };
+        // The first caller gives up while its decode runs.
+        let first = pool.run(decode(running.clone(), peak.clone(), release.clone()));
+        let _ = tokio::time::timeout(Duration::from_millis(50), first).await;
+        assert_eq!(running.load(Ordering::SeqCst), 1, "the decode runs on");
+        assert_eq!(pool.available(), 0, "and keeps its slot");
+        // A second caller waits for the slot instead of decoding beside it.
+        let second = tokio::spawn({
+            let (pool, work) = (
+                pool.clone(),
+                decode(running.clone(), peak.clone(), release.clone()),
+            );
+            async move { pool.run(work).await }
+        });
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(running.load(Ordering::SeqCst), 1);
+        release.store(1, Ordering::SeqCst);
+        second.await.unwrap().unwrap();
+        assert_eq!(peak.load(Ordering::SeqCst), 1, "never two decodes at once");
+        assert_eq!(pool.available(), 1);
     }
 }

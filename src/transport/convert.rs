@@ -1,14 +1,24 @@
 //! Conversions every transport shares: compressed and array images to the model's RGB8
 //! HWC, and the one helper that builds a field-naming input error.
 
+use crate::engine::clipped;
 use crate::engine::EngineError;
 
+/// A field-naming input error. A field's path can quote a client's key, so it is kept
+/// short (the message is clipped where it is sent).
 pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> EngineError {
+    let field = field.into();
     EngineError::InvalidInput {
-        field: field.into(),
+        field: match clipped(&field, MAX_FIELD) {
+            std::borrow::Cow::Borrowed(_) => field,
+            c => c.into_owned(),
+        },
         message: message.into(),
     }
 }
+
+/// The longest field path an error names.
+const MAX_FIELD: usize = 256;
 
 /// Largest side of an image the server decodes; bounds memory per request.
 pub const MAX_DECODED_SIDE: u32 = 4096;

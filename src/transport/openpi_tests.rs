@@ -11,6 +11,7 @@ fn model() -> ModelMetadata {
         action_horizon: 4,
         action_dim: 8,
         state_dim: 8,
+        state_scale: Vec::new(),
         max_prompt_tokens: 16,
         adaptor_fitted: false,
         two_step_mid_time: 0.3,

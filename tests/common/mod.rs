@@ -4,6 +4,7 @@
 
 pub mod model;
 pub mod openpi;
+pub mod pickle;
 
 use vla_serve::transport::grpc::pb;
 

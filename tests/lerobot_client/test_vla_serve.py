@@ -46,7 +46,10 @@ def binary() -> str:
 
 @pytest.fixture(scope="module")
 def server():
-    args = ["--lerobot-observation-wait-secs", str(WAIT_S), "--max-request-bytes", str(MAX_REQUEST)]
+    # LeRobot policy_server's skip distance (robot units), which these tests compare with;
+    # the server's own default (`auto`) scales it to the policy's state statistics.
+    args = ["--lerobot-observation-wait-secs", str(WAIT_S), "--max-request-bytes", str(MAX_REQUEST),
+            "--lerobot-similar-state", "1.0"]
     with servers.VlaServeServer(binary(), DEMO, args) as s:
         yield s
         assert s.proc.poll() is None, s.log_tail()

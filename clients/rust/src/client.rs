@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 use crate::pb::{self, policy_service_client::PolicyServiceClient};
 use crate::{ClientError, Observation};
@@ -13,10 +13,14 @@ pub type Timings = pb::StageTimings;
 /// Where and how to reach the server.
 #[derive(Debug, Clone)]
 pub struct ClientConfig {
-    /// `http://HOST:PORT` of the gRPC port.
+    /// `http://HOST:PORT` of the gRPC port; `https://HOST:PORT` for a server started with
+    /// `--tls-cert` (its name must be in the certificate).
     pub endpoint: String,
     /// Sent as `authorization: Bearer KEY`.
     pub api_key: Option<String>,
+    /// PEM certificates an `https://` server's certificate must chain to (a self-signed
+    /// server's own certificate, a private CA); none: the system's roots.
+    pub tls_ca: Option<Vec<u8>>,
     pub connect_timeout: Duration,
     /// Per-call deadline (sent as `grpc-timeout`); none by default.
     pub timeout: Option<Duration>,
@@ -31,6 +35,7 @@ impl ClientConfig {
         ClientConfig {
             endpoint: endpoint.into(),
             api_key: None,
+            tls_ca: None,
             connect_timeout: Duration::from_secs(5),
             timeout: None,
             retries: 5,
@@ -41,6 +46,12 @@ impl ClientConfig {
 
     pub fn api_key(mut self, key: impl Into<String>) -> ClientConfig {
         self.api_key = Some(key.into());
+        self
+    }
+
+    /// Trusts the PEM certificates `pem` for an `https://` endpoint (the `tls_ca` field).
+    pub fn tls_ca(mut self, pem: impl Into<Vec<u8>>) -> ClientConfig {
+        self.tls_ca = Some(pem.into());
         self
     }
 
@@ -161,10 +172,23 @@ pub struct Client {
 impl Client {
     /// Connects on first use and reconnects by itself after the connection breaks.
     pub async fn connect(cfg: ClientConfig) -> Result<Client, ClientError> {
-        let endpoint = Endpoint::from_shared(cfg.endpoint.clone())
-            .map_err(|e| ClientError::Connect(format!("`{}`: {e}", cfg.endpoint)))?
+        let bad =
+            |e: &dyn std::fmt::Display| ClientError::Connect(format!("`{}`: {e}", cfg.endpoint));
+        let mut endpoint = Endpoint::from_shared(cfg.endpoint.clone())
+            .map_err(|e| bad(&e))?
             .connect_timeout(cfg.connect_timeout)
             .tcp_nodelay(true);
+        // tonic speaks TLS to `https://` alone: a CA given for a plain address would be
+        // ignored, so it is refused instead.
+        if endpoint.uri().scheme_str() == Some("https") {
+            let tls = match &cfg.tls_ca {
+                Some(pem) => ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)),
+                None => ClientTlsConfig::new().with_native_roots(),
+            };
+            endpoint = endpoint.tls_config(tls).map_err(|e| bad(&e))?;
+        } else if cfg.tls_ca.is_some() {
+            return Err(bad(&"a TLS CA is given: the address must be https://"));
+        }
         Ok(Client {
             grpc: PolicyServiceClient::new(endpoint.connect_lazy()),
             cfg: Arc::new(cfg),

@@ -92,6 +92,23 @@ impl Normalizer {
     }
 }
 
+impl Normalizer {
+    /// Robot units per model unit, joint by joint (a std, or half a range): how far
+    /// apart two robot values are in the policy's eyes. Empty for the identity.
+    pub fn scale(&self) -> Vec<f32> {
+        let eps = self.eps;
+        self.a
+            .iter()
+            .zip(&self.b)
+            .map(|(&a, &b)| match self.mode {
+                NormMode::Identity => 1.0,
+                NormMode::MeanStd => b + eps,
+                _ => range(a, b, eps) / 2.0,
+            })
+            .collect()
+    }
+}
+
 /// `high - low`, or `eps` where they are equal (LeRobot's guard against division by zero).
 fn range(low: f32, high: f32, eps: f32) -> f32 {
     let d = high - low;

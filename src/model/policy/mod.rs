@@ -128,6 +128,7 @@ impl Policy {
             action_horizon: c.action_horizon,
             action_dim: self.io.as_ref().map_or(c.action_dim, |io| io.action_dim),
             state_dim: self.io.as_ref().map_or(c.state_dim, |io| io.state_dim),
+            state_scale: self.io.as_ref().map_or(Vec::new(), |io| io.state.scale()),
             max_prompt_tokens: c.max_prompt_tokens,
             adaptor_fitted: self.adaptor.is_some(),
             two_step_mid_time: self.two_step_mid().time(),

@@ -84,6 +84,9 @@ pub struct ModelMetadata {
     pub action_horizon: usize,
     pub action_dim: usize,
     pub state_dim: usize,
+    /// The state's robot units per normalised unit, joint by joint (its std or half
+    /// range); empty when the policy does not normalise its state.
+    pub state_scale: Vec<f32>,
     pub max_prompt_tokens: usize,
     /// Whether two-step sampling uses a fitted adaptor (else plain two-step Euler).
     pub adaptor_fitted: bool,

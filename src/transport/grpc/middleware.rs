@@ -27,7 +27,7 @@ impl From<EngineError> for Status {
             EngineError::ShuttingDown => Code::Unavailable,
             EngineError::Internal(_) => Code::Internal,
         };
-        Status::new(code, e.to_string())
+        Status::new(code, e.client_message())
     }
 }
 

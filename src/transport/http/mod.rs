@@ -36,7 +36,7 @@ impl IntoResponse for EngineError {
         };
         (
             status,
-            Json(serde_json::json!({ "error": self.to_string() })),
+            Json(serde_json::json!({ "error": self.client_message() })),
         )
             .into_response()
     }

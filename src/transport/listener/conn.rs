@@ -36,6 +36,13 @@ pub(super) fn evictable(s: u64) -> bool {
     s & (EVICTED | UPGRADED) == 0 && (s >> WAITING_SHIFT) & COUNT_MASK >= s & COUNT_MASK
 }
 
+/// An upgraded websocket in state `s` may be closed to make room once it has gone a
+/// while without an observation (see [`super::registry::Registry::evict_one`]): not
+/// evicted already, and no observation being served.
+pub(super) fn websocket_evictable(s: u64) -> bool {
+    s & (EVICTED | UPGRADED) == UPGRADED && s & COUNT_MASK == 0
+}
+
 /// What a connection's socket and its service share.
 pub(super) struct Conn {
     pub(super) id: u64,
@@ -107,6 +114,21 @@ impl Conn {
         claimed
     }
 
+    /// Claims an upgraded websocket serving nothing for eviction (its pings are no
+    /// observations); its socket then fails.
+    pub(super) fn evict_websocket(&self) -> bool {
+        let claimed = self
+            .state
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |s| {
+                websocket_evictable(s).then_some(s | EVICTED)
+            })
+            .is_ok();
+        if claimed {
+            self.evicted.notify_one();
+        }
+        claimed
+    }
+
     /// One request in flight starts (`true`) or stops waiting on the client.
     pub(super) fn waiting(&self, waiting: bool) {
         if waiting {
@@ -153,6 +175,47 @@ impl ConnActivity {
         Busy {
             _in_flight: self.0.begin(Version::HTTP_11),
         }
+    }
+}
+
+impl ConnActivity {
+    /// Bytes a service buffers for a request beyond one message (LeRobot's observations,
+    /// reassembled from several), counted in the connection's body budget with the
+    /// bodies being received, until the returned guard is dropped.
+    pub fn body_bytes(&self) -> BodyBytes {
+        BodyBytes {
+            conn: self.0.clone(),
+            held: 0,
+        }
+    }
+}
+
+/// See [`ConnActivity::body_bytes`].
+pub struct BodyBytes {
+    conn: Arc<Conn>,
+    held: usize,
+}
+
+impl BodyBytes {
+    /// Counts `held` bytes instead of the last count; false if the connection's bodies
+    /// then take more than `limit` together (the count stays, for the caller to drop).
+    pub fn hold(&mut self, held: usize, limit: usize) -> bool {
+        let total = &self.conn.body_bytes;
+        if held >= self.held {
+            let now = total.fetch_add(held - self.held, Ordering::AcqRel) + held - self.held;
+            self.held = held;
+            now <= limit
+        } else {
+            total.fetch_sub(self.held - held, Ordering::AcqRel);
+            self.held = held;
+            true
+        }
+    }
+}
+
+impl Drop for BodyBytes {
+    fn drop(&mut self) {
+        self.hold(0, usize::MAX);
     }
 }
 

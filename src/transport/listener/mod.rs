@@ -38,6 +38,8 @@
 //!   too (after those with no request at all). When every connection is busy (or an
 //!   upgraded websocket) the new one is accepted and closed at once, which a client sees
 //!   as a prompt reset rather than a hang in the listen backlog.
+//! - TLS (when given): the handshake runs over the guarded socket in the connection's
+//!   task, within the header-read timeout (see [`tls`]).
 
 use std::future::Future;
 use std::io;
@@ -48,6 +50,8 @@ use axum::Router;
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto;
 use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::server::graceful::Watcher;
+use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::Instant;
 
@@ -56,11 +60,15 @@ use crate::transport::listener::registry::Registry;
 use crate::transport::listener::tracked::Tracked;
 mod body;
 mod conn;
+mod fds;
 mod guarded;
 mod registry;
+mod tls;
 mod tracked;
 pub(crate) use body::linger;
 pub use conn::{Busy, ConnActivity, ConnLimits};
+pub use fds::{fit_open_files, raise_open_file_limit};
+pub use tls::{open_to_network, warn_if_open, Tls, TlsArgs};
 
 /// Concurrent streams per HTTP/2 connection (hyper's default is 200). A client needs a
 /// stream per call in progress; a robot, a handful. With the body budget this bounds
@@ -73,13 +81,15 @@ const CAP_WARNING_EVERY: Duration = Duration::from_secs(60);
 /// pause so the loop doesn't spin while the condition lasts.
 const ACCEPT_ERROR_PAUSE: Duration = Duration::from_millis(100);
 
-/// Serves `router` on `listener` until `stop` resolves; then stops accepting, drains the
-/// open connections gracefully (HTTP/2 GOAWAY, idle HTTP/1 closed) and returns when
-/// they are done. Upgraded websockets are not waited for: their handlers close them.
+/// Serves `router` on `listener` (over `tls` when given) until `stop` resolves; then
+/// stops accepting, drains the open connections gracefully (HTTP/2 GOAWAY, idle HTTP/1
+/// closed) and returns when they are done. Upgraded websockets are not waited for: their
+/// handlers close them.
 pub async fn serve(
     listener: TcpListener,
     router: Router,
     limits: ConnLimits,
+    tls: Option<Tls>,
     stop: impl Future<Output = ()>,
 ) {
     let registry = Arc::new(Registry::new(limits.max_connections));
@@ -96,6 +106,8 @@ pub async fn serve(
         .timer(TokioTimer::new())
         .max_concurrent_streams(MAX_HTTP2_STREAMS)
         .enable_connect_protocol();
+    // Shared by the connections' tasks, which build their connection after the handshake.
+    let builder = Arc::new(builder);
     let graceful = GracefulShutdown::new();
     let mut stop = std::pin::pin!(stop);
     let mut warned: Option<Instant> = None;
@@ -132,18 +144,35 @@ pub async fn serve(
             conn,
             limits,
         };
-        let connection = builder
-            .serve_connection_with_upgrades(TokioIo::new(io), service)
-            .into_owned();
-        let connection = graceful.watch(connection);
+        // Watched from here: a drain that begins during the handshake waits for it
+        // (bounded by the timeout) and then closes the connection gracefully.
+        let watcher = graceful.watcher();
+        let (builder, tls) = (builder.clone(), tls.clone());
         tokio::spawn(async move {
-            if let Err(e) = connection.await {
-                tracing::debug!(error = %e, "connection closed");
+            let Some(Tls(acceptor)) = tls else {
+                return run(&builder, watcher, io, service).await;
+            };
+            let handshake = acceptor.accept(io);
+            match tokio::time::timeout(limits.header_read_timeout, handshake).await {
+                Ok(Ok(io)) => run(&builder, watcher, io, service).await,
+                Ok(Err(e)) => tracing::debug!(error = %e, "TLS handshake failed"),
+                Err(_) => tracing::debug!("TLS handshake not complete in time"),
             }
         });
     }
     drop(listener);
     graceful.shutdown().await;
+}
+
+/// Serves one connection's requests on `io` until it closes or the drain closes it.
+async fn run<I>(builder: &auto::Builder<TokioExecutor>, watcher: Watcher, io: I, service: Tracked)
+where
+    I: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    let connection = builder.serve_connection_with_upgrades(TokioIo::new(io), service);
+    if let Err(e) = watcher.watch(connection.into_owned()).await {
+        tracing::debug!(error = %e, "connection closed");
+    }
 }
 
 /// An accepted connection with Nagle's algorithm off. A reply can leave as more than one

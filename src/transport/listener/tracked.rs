@@ -63,7 +63,8 @@ impl hyper::service::Service<Request<Incoming>> for Tracked {
                 || (connect && res.status().is_success())
             {
                 // From here the socket carries websocket frames: idle by its bytes alone,
-                // never evicted, no header-read timer.
+                // evicted only once it has gone a while without an observation, no
+                // header-read timer.
                 in_flight.0.state.fetch_or(UPGRADED, Ordering::AcqRel);
             }
             Ok(in_flight.until_sent(res))

@@ -1,5 +1,6 @@
 //! `vla-load`: many concurrent sessions against a vla-serve gRPC port.
 
+use anyhow::Context;
 use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -13,9 +14,13 @@ use vla_client::Sampler;
     about = "Load-tests a vla-serve server with many sessions"
 )]
 struct Args {
-    /// The server's gRPC address.
+    /// The server's gRPC address (`https://` for a server with `--tls-cert`).
     #[arg(long, env = "VLA_LOAD_ADDR", default_value = "http://127.0.0.1:50051")]
     addr: String,
+    /// PEM certificate(s) an `https://` server's certificate must chain to (its own, when
+    /// self-signed); without it, the system's roots.
+    #[arg(long, env = "VLA_LOAD_TLS_CA", value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
     #[arg(long, env = "VLA_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
     /// Concurrent sessions (robots).
@@ -92,6 +97,10 @@ async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut cfg = LoadConfig::new(a.addr);
     cfg.api_key = a.api_key;
+    if let Some(path) = &a.tls_ca {
+        let pem = std::fs::read(path);
+        cfg.tls_ca = Some(pem.with_context(|| format!("reading --tls-ca {}", path.display()))?);
+    }
     cfg.sessions = a.sessions;
     cfg.rate_hz = a.rate_hz;
     cfg.requests = a.requests;

@@ -20,6 +20,8 @@ pub struct LoadConfig {
     /// `http://HOST:PORT` of the server's gRPC port.
     pub endpoint: String,
     pub api_key: Option<String>,
+    /// PEM certificates an `https://` endpoint must chain to (`ClientConfig::tls_ca`).
+    pub tls_ca: Option<Vec<u8>>,
     pub sessions: usize,
     /// Open loop at this many requests per second per session; closed loop when None.
     pub rate_hz: Option<f64>,
@@ -57,6 +59,7 @@ impl LoadConfig {
         LoadConfig {
             endpoint: endpoint.into(),
             api_key: None,
+            tls_ca: None,
             sessions: 4,
             rate_hz: None,
             duration: Some(Duration::from_secs(10)),
@@ -111,11 +114,10 @@ pub async fn run(cfg: &LoadConfig) -> anyhow::Result<Report> {
         );
     }
     let client_cfg = |cfg: &LoadConfig| {
-        let c = ClientConfig::new(cfg.endpoint.clone());
-        match &cfg.api_key {
-            Some(k) => c.api_key(k.clone()),
-            None => c,
-        }
+        let mut c = ClientConfig::new(cfg.endpoint.clone());
+        c.api_key = cfg.api_key.clone();
+        c.tls_ca = cfg.tls_ca.clone();
+        c
     };
     let shared = Client::connect(client_cfg(cfg)).await?;
     let meta = shared.metadata().await?;

@@ -3,8 +3,10 @@
 //! go to which model camera (after `rename_map`), how many actions a chunk carries.
 //! Everything the setup can check is checked once, when it arrives.
 
+use std::collections::HashMap;
+
 use super::pickle::{ObsValue, Observation, PolicySetup};
-use crate::engine::{ActRequest, EngineError, ReuseOverride};
+use crate::engine::{clipped, ActRequest, EngineError, ReuseOverride};
 use crate::model::{ModelMetadata, OwnedObservation};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use crate::transport::wire::WireName;
@@ -25,6 +27,9 @@ pub struct Setup {
     pub state_keys: Vec<String>,
     /// (the robot's camera key, the model camera it feeds).
     pub cameras: Vec<(String, String)>,
+    /// The device the robot asks the policy to run on (reported: the server runs on its
+    /// own).
+    pub device: String,
 }
 
 impl Setup {
@@ -51,12 +56,13 @@ impl Setup {
                 format!("{} is not a positive count", cfg.actions_per_chunk),
             ));
         }
-        let renamed = |key: &str| {
-            cfg.rename_map
-                .iter()
-                .find(|(from, _)| from == key)
-                .map_or(key.to_string(), |(_, to)| to.clone())
-        };
+        // By key, the first rename of a key winning: a robot's map may be long, and each
+        // of its features is looked up.
+        let mut renames: HashMap<&str, &str> = HashMap::with_capacity(cfg.rename_map.len());
+        for (from, to) in &cfg.rename_map {
+            renames.entry(from).or_insert(to);
+        }
+        let renamed = |key: &str| renames.get(key).map_or(key, |to| to).to_string();
         let mut state_keys = Vec::new();
         let mut cameras: Vec<(String, String)> = Vec::new();
         let mut slots = Vec::new();
@@ -97,9 +103,11 @@ impl Setup {
                     return Err(invalid(
                         at,
                         format!(
-                            "{target:?} is none of the model's cameras ({}); map it to one \
-                             with the robot's rename_map or the server's --lerobot-rename",
-                            model.cameras.join(", ")
+                            "{:?} is none of the model's cameras ({}); map it to one by \
+                             starting the server with --lerobot-rename {}=<camera>",
+                            clipped(&target, 80),
+                            model.cameras.join(", "),
+                            clipped(key, 80)
                         ),
                     ))
                 }
@@ -119,6 +127,7 @@ impl Setup {
             actions_per_chunk: (cfg.actions_per_chunk as usize).min(model.action_horizon),
             state_keys,
             cameras,
+            device: cfg.device,
         })
     }
 
@@ -146,7 +155,7 @@ impl Setup {
         let state = self.state(&obs)?;
         let prompt = match obs.get("task") {
             None => String::new(),
-            Some(ObsValue::Text(t)) => t.clone(),
+            Some(ObsValue::Text(t)) => t.to_string(),
             Some(v) => {
                 return Err(invalid(
                     field("task"),
@@ -189,7 +198,8 @@ impl Setup {
                     encoding: ImageEncoding::Rgb8,
                     height: h,
                     width: w,
-                    bytes: array.data,
+                    // The one copy of a camera's bytes out of the pickle's.
+                    bytes: array.data.to_vec(),
                 },
             ));
         }

@@ -11,6 +11,7 @@
 
 pub mod pickle;
 
+mod args;
 mod mapping;
 mod robot;
 
@@ -20,12 +21,13 @@ use std::time::{Duration, Instant};
 use dashmap::DashMap;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use crate::engine::EngineError;
+use crate::engine::{clipped, EngineError, ImageHold};
 use crate::transport::act::{decode_on_pool, serve_decoded, Call};
 use crate::transport::convert::invalid;
 use crate::transport::listener::ConnActivity;
 use crate::transport::metrics::Transport;
 use crate::transport::AppState;
+pub use args::{LeRobotArgs, SimilarState, AUTO_SIMILAR_FRACTION};
 use mapping::Setup;
 use robot::{Pending, Robot};
 
@@ -48,22 +50,26 @@ pub struct Options {
     pub dt: f64,
     /// How long `GetActions` waits for an observation before answering empty.
     pub observation_wait: Duration,
-    /// An observation whose joint state is closer than this (L2) to the last one served
-    /// is skipped unless `must_go`.
+    /// An observation whose joint state is closer than this (L2, robot units) to the
+    /// last one served is skipped unless `must_go`.
     pub similar_state: f32,
     /// Feature renames applied to every robot's setup before its own `rename_map`
     /// (LeRobot's robot_client sends none): `observation.images.front` → `base_0_rgb`.
     pub rename: Arc<[(String, String)]>,
+    /// An observation sent in parts gets at most this long between two of them (the
+    /// body-read timeout), so a robot cannot hold a half-sent one forever.
+    pub part_timeout: Duration,
 }
 
 impl Default for Options {
-    /// LeRobot policy_server's defaults: 30 fps, a 2 s wait, 1.0.
+    /// LeRobot policy_server's defaults: 30 fps, a 2 s wait, 1.0; 30 s between parts.
     fn default() -> Self {
         Options {
             dt: 1.0 / 30.0,
             observation_wait: Duration::from_secs(2),
             similar_state: 1.0,
             rename: Arc::new([]),
+            part_timeout: Duration::from_secs(30),
         }
     }
 }
@@ -123,17 +129,19 @@ impl AsyncInferenceGrpc {
         e.into()
     }
 
-    /// Reads one reassembled observation and offers it to the robot.
+    /// Reads one reassembled observation and offers it to the robot; `received` holds
+    /// its bytes in the image budget until it is read.
     async fn observation(
         &self,
         robot: &Robot,
         setup: Arc<Setup>,
         bytes: Vec<u8>,
+        received: ImageHold,
     ) -> Result<(), Status> {
         let start = Instant::now();
         let mapped = setup.clone();
         let read = decode_on_pool(&self.app, move |budget| {
-            let obs = pickle::observation(&bytes)?;
+            let obs = pickle::observation(bytes)?;
             let (timestamp, timestep, must_go) = (obs.timestamp, obs.timestep, obs.must_go);
             let request = mapped.request(obs, budget)?;
             // The joint state the skip rule compares is the request's own.
@@ -141,7 +149,9 @@ impl AsyncInferenceGrpc {
             Ok((timestamp, timestep, must_go, state, request))
         })
         .await;
+        drop(received);
         let (timestamp, timestep, must_go, state, request) = read.map_err(|e| self.refuse(e))?;
+        let images: usize = request.observation.images.iter().map(|i| i.3.len()).sum();
         let pending = Pending {
             timestamp,
             timestep,
@@ -149,8 +159,15 @@ impl AsyncInferenceGrpc {
             request,
             decode: start.elapsed(),
             setup,
+            images: ImageHold::default(),
         };
-        let offered = robot.offer(pending, must_go, self.options().similar_state);
+        // A parked observation's images count in the budget every waiting request's do.
+        let engine = &self.app.engine;
+        let offered = robot
+            .offer(pending, must_go, self.options().similar_state, |hold| {
+                engine.hold_image_bytes(hold, images)
+            })
+            .map_err(|e| self.refuse(e))?;
         self.app
             .metrics
             .record_lerobot_observation(offered.as_str());
@@ -186,20 +203,35 @@ impl AsyncInference for AsyncInferenceGrpc {
         let model = self.app.engine.backend().metadata();
         let rename = self.options().rename.clone();
         let setup = decode_on_pool(&self.app, move |budget| {
-            let mut cfg = pickle::policy_setup(&data)?;
+            let mut cfg = pickle::policy_setup(data)?;
             // The robot's own renames win over the server's.
             cfg.rename_map.extend(rename.iter().cloned());
             Setup::new(cfg, &model, budget.camera_slot)
         })
         .await
-        .map_err(|e| self.refuse(e))?;
+        .map_err(|e| {
+            // LeRobot's robot_client logs the refusal and exits 0: the server's log is
+            // where its operator looks.
+            tracing::warn!(session = %robot.session, error = %e.client_message(), "LeRobot policy setup refused");
+            self.refuse(e)
+        })?;
+        let device = &self.app.engine.backend().metadata().device;
+        if !setup.device.eq_ignore_ascii_case(device) && !device.starts_with(setup.device.as_str()) {
+            tracing::warn!(
+                session = %robot.session,
+                asked = %clipped(&setup.device, 32),
+                serving = %device,
+                "a LeRobot robot asks for a policy device this server does not run on; \
+                 it is served on the server's (choose it at start with --device)"
+            );
+        }
         // The checkpoint the robot names is reported, not loaded: this server serves the
         // model it was started with (a client-chosen string is no metric label, and is
         // logged quoted, so it cannot forge log lines).
         tracing::info!(
             session = %robot.session,
             policy_type = %setup.policy_type,
-            pretrained_name_or_path = ?setup.pretrained_name_or_path,
+            pretrained_name_or_path = ?clipped(&setup.pretrained_name_or_path, 200),
             actions_per_chunk = setup.actions_per_chunk,
             cameras = ?setup.cameras,
             state = ?setup.state_keys,
@@ -215,14 +247,44 @@ impl AsyncInference for AsyncInferenceGrpc {
         req: Request<Streaming<pb::Observation>>,
     ) -> Result<Response<Empty>, Status> {
         let (robot, setup) = self.robot(&req)?;
+        let conn = connection(&req)?;
         let max = self.app.max_request_bytes;
+        let part_timeout = self.options().part_timeout;
         let mut inbound = req.into_inner();
+        // What a half-received observation holds: its bytes count in the connection's
+        // body budget (with the bodies being received) and in the image budget (with
+        // every observation waiting), and its next part must come within the timeout.
         let mut payload: Vec<u8> = Vec::new();
+        let mut on_conn = conn.body_bytes();
+        let mut received = ImageHold::default();
+        let mut mid = false;
         let mut complete = 0usize;
-        while let Some(part) = inbound.message().await.map_err(|s| match s.code() {
-            Code::OutOfRange => Status::resource_exhausted(s.message()),
-            _ => s,
-        })? {
+        loop {
+            let next = inbound.message();
+            let part = if mid {
+                match tokio::time::timeout(part_timeout, next).await {
+                    Ok(part) => part,
+                    Err(_) => {
+                        let message = format!(
+                            "the next part of an observation did not come within {}s \
+                             (--body-read-timeout-secs)",
+                            part_timeout.as_secs_f64()
+                        );
+                        let e = invalid("Observation", message.clone());
+                        self.app.metrics.record_rejected(Transport::LeRobot, &e);
+                        return Err(Status::deadline_exceeded(message));
+                    }
+                }
+            } else {
+                next.await
+            };
+            let Some(part) = part.map_err(|s| match s.code() {
+                Code::OutOfRange => Status::resource_exhausted(s.message()),
+                _ => s,
+            })?
+            else {
+                break;
+            };
             let state = TransferState::try_from(part.transfer_state)
                 .ok()
                 .filter(|s| *s != TransferState::TransferUnknown)
@@ -233,19 +295,36 @@ impl AsyncInference for AsyncInferenceGrpc {
                     ))
                 })?;
             if state == TransferState::TransferBegin {
-                payload.clear();
+                payload = Vec::new();
+                on_conn.hold(0, max);
+                received = ImageHold::default();
             }
-            if payload.len() + part.data.len() > max {
+            let len = payload.len() + part.data.len();
+            if len > max {
                 let e = EngineError::Overloaded(format!(
                     "an observation over {max} bytes (the server's --max-request-bytes)"
                 ));
                 return Err(self.refuse(e));
             }
+            if !on_conn.hold(len, max) {
+                let e = EngineError::Overloaded(format!(
+                    "the observations and bodies being received on this connection together \
+                     exceed {max} bytes (--max-request-bytes)"
+                ));
+                return Err(self.refuse(e));
+            }
+            self.app
+                .engine
+                .hold_image_bytes(&mut received, len)
+                .map_err(|e| self.refuse(e))?;
             payload.extend_from_slice(&part.data);
-            if state == TransferState::TransferEnd {
+            mid = state != TransferState::TransferEnd;
+            if !mid {
                 // LeRobot marks a payload of one part END alone, without BEGIN.
-                self.observation(&robot, setup.clone(), std::mem::take(&mut payload))
-                    .await?;
+                let bytes = std::mem::take(&mut payload);
+                let hold = std::mem::take(&mut received);
+                on_conn.hold(0, max);
+                self.observation(&robot, setup.clone(), bytes, hold).await?;
                 complete += 1;
             }
         }
@@ -287,8 +366,11 @@ impl AsyncInference for AsyncInferenceGrpc {
             request,
             decode,
             setup,
+            images,
             ..
         } = pending;
+        // The engine holds the images from here, as any request's.
+        drop(images);
         let response = serve_decoded(&self.app, Transport::LeRobot, call, request, decode)
             .await
             .inspect_err(|_| robot.not_served(timestep))?;
@@ -309,57 +391,4 @@ impl AsyncInference for AsyncInferenceGrpc {
             data: pickle::timed_actions(&actions),
         }))
     }
-}
-
-/// The service's command-line options.
-#[derive(clap::Args, Debug, Clone)]
-pub struct LeRobotArgs {
-    /// LeRobot robot clients: their control rate. A chunk's actions are stamped
-    /// 1/fps apart, as by LeRobot's policy_server `--fps`.
-    #[arg(long, env = "VLA_LEROBOT_FPS", default_value_t = 30.0, value_parser = positive_fps)]
-    pub lerobot_fps: f64,
-    /// LeRobot robot clients: seconds `GetActions` waits for an observation before it
-    /// answers empty (policy_server's `--obs_queue_timeout`). Fractions allowed.
-    #[arg(long, env = "VLA_LEROBOT_OBSERVATION_WAIT_SECS", default_value = "2",
-          value_parser = crate::cli::values::positive_secs)]
-    pub lerobot_observation_wait_secs: Duration,
-    /// LeRobot robot clients: an observation whose joint state is within this L2
-    /// distance of the last one served is skipped unless the robot marks it `must_go`
-    /// (LeRobot's 1.0 suits joint angles in degrees; 0 serves every observation).
-    #[arg(long, env = "VLA_LEROBOT_SIMILAR_STATE", default_value_t = 1.0,
-          value_parser = crate::cli::values::non_negative_f32)]
-    pub lerobot_similar_state: f32,
-    /// LeRobot robot clients: `ROBOT_KEY=MODEL_KEY` (repeatable, or comma-separated in
-    /// the env var): renames a robot's feature before it is matched to the model, as a
-    /// `rename_map` would (LeRobot's robot_client sends none), e.g.
-    /// `observation.images.front=observation.images.base_0_rgb`.
-    #[arg(long = "lerobot-rename", env = "VLA_LEROBOT_RENAME", value_delimiter = ',',
-          value_parser = rename_pair)]
-    pub lerobot_rename: Vec<(String, String)>,
-}
-
-impl LeRobotArgs {
-    pub fn options(&self) -> Options {
-        Options {
-            dt: 1.0 / self.lerobot_fps,
-            observation_wait: self.lerobot_observation_wait_secs,
-            similar_state: self.lerobot_similar_state,
-            rename: self.lerobot_rename.clone().into(),
-        }
-    }
-}
-
-fn rename_pair(s: &str) -> Result<(String, String), String> {
-    match s.split_once('=') {
-        Some((from, to)) if !from.is_empty() && !to.is_empty() => Ok((from.into(), to.into())),
-        _ => Err(format!("`{s}`: needs ROBOT_KEY=MODEL_KEY")),
-    }
-}
-
-fn positive_fps(s: &str) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
-    if !(v.is_finite() && v > 0.0 && v <= 10_000.0) {
-        return Err(format!("`{s}`: needs a rate in (0, 10000] Hz"));
-    }
-    Ok(v)
 }

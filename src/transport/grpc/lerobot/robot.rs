@@ -10,7 +10,7 @@ use std::time::Duration;
 use tokio::sync::Notify;
 
 use super::mapping::Setup;
-use crate::engine::{ActRequest, Engine, SessionHold};
+use crate::engine::{ActRequest, Engine, EngineError, ImageHold, SessionHold};
 
 /// Timesteps remembered as served, at most (the oldest forgotten first): a robot's
 /// timesteps only grow, so only recent ones can come again.
@@ -26,6 +26,8 @@ pub struct Pending {
     pub decode: Duration,
     /// The setup it was mapped with.
     pub setup: Arc<Setup>,
+    /// Its images' bytes, held from the engine's image budget while it waits.
+    pub images: ImageHold,
 }
 
 /// What [`Robot::offer`] did with an observation.
@@ -89,8 +91,16 @@ impl Robot {
     }
 
     /// Offers an observation; `similar` is the joint-state distance under which one is
-    /// skipped (LeRobot's 1.0).
-    pub fn offer(&self, p: Pending, must_go: bool, similar: f32) -> Offered {
+    /// skipped (LeRobot's 1.0). One that is taken has its images held by `hold` first,
+    /// once the observation it replaces has let go of its own: when the budget has no
+    /// room it is refused, and the robot has none waiting.
+    pub fn offer(
+        &self,
+        mut p: Pending,
+        must_go: bool,
+        similar: f32,
+        hold: impl FnOnce(&mut ImageHold) -> Result<(), EngineError>,
+    ) -> Result<Offered, EngineError> {
         let mut inbox = self.inbox.lock().unwrap();
         let take = must_go
             || match &inbox.last_state {
@@ -100,16 +110,18 @@ impl Robot {
                 }
             };
         if !take {
-            return Offered::Skipped;
+            return Ok(Offered::Skipped);
         }
-        let replaced = inbox.pending.replace(p).is_some();
+        let replaced = inbox.pending.take().is_some();
+        hold(&mut p.images)?;
+        inbox.pending = Some(p);
         drop(inbox);
         self.arrived.notify_one();
-        if replaced {
+        Ok(if replaced {
             Offered::Replaced
         } else {
             Offered::Queued
-        }
+        })
     }
 
     /// The waiting observation, once one is there, marked as served.

@@ -6,15 +6,21 @@
 //! arrays; any other global is refused by name, and a field of the wrong kind is refused
 //! naming the field.
 
+mod budget;
 mod read;
 mod reconstruct;
 mod value;
 mod write;
 
+pub use budget::{FLOOR as BUDGET_FLOOR, PER_INPUT_BYTE as BUDGET_PER_INPUT_BYTE};
 pub use read::PickleError;
 pub use value::Array;
 pub use write::{timed_actions, TimedAction};
 
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use bytes::Bytes;
 use value::{numpy_global, Id, Known, Node, Pickle};
 
 use crate::engine::EngineError;
@@ -54,8 +60,9 @@ pub struct PolicySetup {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ObsValue {
     Number(f64),
-    Array(Array),
-    Text(String),
+    /// Shared with every other use of the same pickled array.
+    Array(Arc<Array>),
+    Text(Arc<str>),
     /// Something else (None, a list, a nested dict): its kind, for the error if it is used.
     Other(&'static str),
 }
@@ -90,8 +97,8 @@ fn resolver(class: usize, numpy: bool) -> impl Fn(&str, &str) -> Option<Known> {
 }
 
 /// Reads `PolicySetup.data`.
-pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
-    let p = read::read(bytes, &resolver(POLICY_CONFIG, false))
+pub fn policy_setup(bytes: impl Into<Bytes>) -> Result<PolicySetup, EngineError> {
+    let p = read::read(bytes.into(), &resolver(POLICY_CONFIG, false))
         .map_err(|e| refused("RemotePolicyConfig", e))?;
     let v = View(&p);
     let f = v.object(p.root, POLICY_CONFIG, "RemotePolicyConfig")?;
@@ -99,7 +106,7 @@ pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
     let features_field = "RemotePolicyConfig.lerobot_features";
     let mut lerobot_features = Vec::new();
     for (key, id) in v.dict(field("lerobot_features")?, features_field)? {
-        let at = format!("{features_field}[{key:?}]");
+        let at = format!("{features_field}[{:?}]", read::quoted(&key));
         lerobot_features.push((key, v.feature(id, &at)?));
     }
     let rename_map = match optional(&f, "rename_map") {
@@ -108,7 +115,10 @@ pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
             let at = "RemotePolicyConfig.rename_map";
             v.dict(id, at)?
                 .into_iter()
-                .map(|(k, id)| Ok((k.clone(), v.str(id, &format!("{at}[{k:?}]"))?)))
+                .map(|(k, id)| {
+                    let value = v.str(id, &format!("{at}[{:?}]", read::quoted(&k)))?;
+                    Ok((k, value))
+                })
                 .collect::<Result<_, EngineError>>()?
         }
     };
@@ -131,9 +141,9 @@ pub fn policy_setup(bytes: &[u8]) -> Result<PolicySetup, EngineError> {
     })
 }
 
-/// Reads one observation's reassembled bytes.
-pub fn observation(bytes: &[u8]) -> Result<Observation, EngineError> {
-    let p = read::read(bytes, &resolver(OBSERVATION, true))
+/// Reads one observation's reassembled bytes (the arrays keep views of them).
+pub fn observation(bytes: impl Into<Bytes>) -> Result<Observation, EngineError> {
+    let p = read::read(bytes.into(), &resolver(OBSERVATION, true))
         .map_err(|e| refused("TimedObservation", e))?;
     let v = View(&p);
     let f = v.object(p.root, OBSERVATION, "TimedObservation")?;
@@ -144,6 +154,11 @@ pub fn observation(bytes: &[u8]) -> Result<Observation, EngineError> {
         .into_iter()
         .map(|(k, id)| (k, v.obs_value(id)))
         .collect();
+    tracing::trace!(
+        bytes = p.budget.used(),
+        limit = p.budget.limit(),
+        "LeRobot observation read"
+    );
     Ok(Observation {
         timestamp: v.number(field("timestamp")?, "TimedObservation.timestamp")?,
         timestep: v.int(field("timestep")?, "TimedObservation.timestep")?,
@@ -165,7 +180,9 @@ fn required(fields: &[(String, Id)], class: &str, name: &str) -> Result<Id, Engi
     optional(fields, name).ok_or_else(|| invalid(format!("{class}.{name}"), "missing"))
 }
 
-/// Typed access to a read pickle, each refusal naming the field.
+/// Typed access to a read pickle, each refusal naming the field. What it copies out
+/// (strings, a dict's entries) is charged to the read's budget: a memoised string listed
+/// a million times is one node in the tree, but would be a million strings here.
 struct View<'a>(&'a Pickle);
 
 fn kind(n: &Node) -> &'static str {
@@ -197,6 +214,10 @@ impl View<'_> {
         invalid(at, format!("expected {want}, got {}", kind(self.node(id))))
     }
 
+    fn charge(&self, bytes: usize, at: &str) -> Result<(), EngineError> {
+        self.0.budget.charge(bytes).map_err(|e| refused(at, e))
+    }
+
     fn object(&self, id: Id, class: usize, at: &str) -> Result<Vec<(String, Id)>, EngineError> {
         match self.node(id) {
             Node::Object {
@@ -207,23 +228,36 @@ impl View<'_> {
         }
     }
 
-    /// A dict with string keys, in its order.
+    /// A dict with string keys, as Python builds it: a key set again keeps its place
+    /// and takes the later value.
     fn dict(&self, id: Id, at: &str) -> Result<Vec<(String, Id)>, EngineError> {
         let Node::Dict(pairs) = self.node(id) else {
             return Err(self.wrong(id, at, "a dict"));
         };
-        pairs
-            .iter()
-            .map(|&(k, v)| match self.node(k) {
-                Node::Str(s) => Ok((s.clone(), v)),
-                _ => Err(invalid(at, format!("a key is {}", kind(self.node(k))))),
-            })
-            .collect()
+        let mut out: Vec<(String, Id)> = Vec::new();
+        let mut index: HashMap<&str, usize> = HashMap::new();
+        for &(k, v) in pairs {
+            let Node::Str(key) = self.node(k) else {
+                return Err(invalid(at, format!("a key is {}", kind(self.node(k)))));
+            };
+            match index.get(&**key) {
+                Some(&i) => out[i].1 = v,
+                None => {
+                    self.charge(key.len() + 64, at)?;
+                    index.insert(key, out.len());
+                    out.push((key.to_string(), v));
+                }
+            }
+        }
+        Ok(out)
     }
 
     fn str(&self, id: Id, at: &str) -> Result<String, EngineError> {
         match self.node(id) {
-            Node::Str(s) => Ok(s.clone()),
+            Node::Str(s) => {
+                self.charge(s.len() + std::mem::size_of::<String>(), at)?;
+                Ok(s.to_string())
+            }
             _ => Err(self.wrong(id, at, "a string")),
         }
     }
@@ -259,13 +293,15 @@ impl View<'_> {
         };
         let shape_at = format!("{at}.shape");
         let shape = match get("shape").map(|s| (s, self.node(s))) {
-            Some((_, Node::Tuple(d) | Node::List(d))) => d
-                .iter()
+            Some((_, Node::Tuple(d) | Node::List(d))) => {
+                self.charge(d.len() * std::mem::size_of::<usize>(), &shape_at)?;
+                d.iter()
                 .map(|&d| match self.node(d) {
                     Node::Int(n) if *n >= 0 => Ok(*n as usize),
                     _ => Err(invalid(&shape_at, "holds something not a size")),
                 })
-                .collect::<Result<_, _>>()?,
+                    .collect::<Result<_, _>>()?
+            }
             Some((s, _)) => return Err(self.wrong(s, &shape_at, "a tuple")),
             None => Vec::new(),
         };

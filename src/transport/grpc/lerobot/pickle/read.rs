@@ -13,10 +13,19 @@
 //! Objects live in an arena owned by one read, values are indices into it: the memo and
 //! the stack share objects as Python's do (a dict memoised before its items are set is
 //! the same dict), a self-referencing list costs nothing, and everything is freed
-//! together. Every opcode reads at least one byte and makes at most one node, so a read
-//! holds at most a small multiple of its input.
+//! together. Nothing is copied where it can be shared: a byte string is a view of the
+//! input, a string or array one reference-counted value however often it is used, and no
+//! opcode copies its arguments. What is left — nodes, stack slots, items, memo entries,
+//! string bytes — is charged to the read's [`Budget`], which refuses past a small
+//! multiple of the input.
 
 use std::collections::HashMap;
+use std::sync::Arc;
+
+use bytes::Bytes;
+
+use super::budget::{self, Budget};
+use super::value::{Id, Known, Node, Pickle, FALSE, MARK, NONE, SHARED, TRUE};
 
 /// Why a pickle was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -29,42 +38,54 @@ pub enum PickleError {
     Opcode { name: String, at: usize },
     #[error("malformed pickle at byte {at}: {message}")]
     Malformed { at: usize, message: String },
+    #[error(
+        "reading this {input}-byte pickle takes more than {limit} bytes (at most {} per \
+         byte of input plus {} KiB); refused",
+        budget::PER_INPUT_BYTE,
+        budget::FLOOR >> 10
+    )]
+    OverBudget { input: usize, limit: usize },
 }
 
-use super::value::{Id, Known, Node, Pickle};
+/// How much of a client's string an error quotes.
+const QUOTED: usize = 80;
 
 /// Reads one pickle; `resolve` maps a global's module and name to what it stands for, or
 /// refuses it (None). Bytes after `STOP` are refused too.
 pub fn read(
-    bytes: &[u8],
+    input: Bytes,
     resolve: &dyn Fn(&str, &str) -> Option<Known>,
 ) -> Result<Pickle, PickleError> {
+    let budget = Budget::for_input(input.len());
     let mut vm = Vm {
-        input: bytes,
+        input,
         pos: 0,
-        nodes: Vec::new(),
+        nodes: SHARED.to_vec(),
         stack: Vec::new(),
         memo: HashMap::new(),
         resolve,
+        budget,
     };
     let root = vm.run()?;
-    if vm.pos != bytes.len() {
-        return Err(vm.malformed(format!("{} bytes after STOP", bytes.len() - vm.pos)));
+    if vm.pos != vm.input.len() {
+        return Err(vm.malformed(format!("{} bytes after STOP", vm.input.len() - vm.pos)));
     }
     Ok(Pickle {
         nodes: vm.nodes,
         root,
+        budget: vm.budget,
     })
 }
 
 /// The interpreter's state; `reconstruct.rs` adds what `REDUCE`, `NEWOBJ` and `BUILD` do.
 pub(super) struct Vm<'a> {
-    input: &'a [u8],
+    input: Bytes,
     pos: usize,
     pub(super) nodes: Vec<Node>,
     stack: Vec<Id>,
     memo: HashMap<u64, Id>,
     resolve: &'a dyn Fn(&str, &str) -> Option<Known>,
+    budget: Budget,
 }
 
 /// Opcodes by name, for errors.
@@ -85,6 +106,11 @@ fn opcode_name(op: u8) -> String {
     name.to_string()
 }
 
+/// `s`, cut to its first [`QUOTED`] bytes for an error.
+pub(super) fn quoted(s: &str) -> std::borrow::Cow<'_, str> {
+    crate::engine::clipped(s, QUOTED)
+}
+
 impl Vm<'_> {
     pub(super) fn malformed(&self, message: impl Into<String>) -> PickleError {
         PickleError::Malformed {
@@ -93,13 +119,13 @@ impl Vm<'_> {
         }
     }
 
-    fn take(&mut self, n: usize) -> Result<&[u8], PickleError> {
+    fn take(&mut self, n: usize) -> Result<Bytes, PickleError> {
         let end = self
             .pos
             .checked_add(n)
             .filter(|&e| e <= self.input.len())
             .ok_or(PickleError::Truncated(self.input.len()))?;
-        let s = &self.input[self.pos..end];
+        let s = self.input.slice(self.pos..end);
         self.pos = end;
         Ok(s)
     }
@@ -109,7 +135,7 @@ impl Vm<'_> {
     }
 
     fn le<const N: usize>(&mut self) -> Result<[u8; N], PickleError> {
-        Ok(self.take(N)?.try_into().expect("N bytes"))
+        Ok(self.take(N)?[..].try_into().expect("N bytes"))
     }
 
     /// A length prefix of `N` bytes, checked against what is left of the input.
@@ -123,59 +149,70 @@ impl Vm<'_> {
         Ok(n as usize)
     }
 
-    pub(super) fn push(&mut self, node: Node) {
+    /// Adds a node and pushes it.
+    pub(super) fn push(&mut self, node: Node) -> Result<(), PickleError> {
+        self.budget
+            .charge(std::mem::size_of::<Node>() + budget::ID)?;
         self.nodes.push(node);
         self.stack.push(self.nodes.len() - 1);
+        Ok(())
+    }
+
+    /// Pushes a node that exists already (a shared one, a memo entry, a duplicate).
+    fn push_id(&mut self, id: Id) -> Result<(), PickleError> {
+        self.budget.charge(budget::ID)?;
+        self.stack.push(id);
+        Ok(())
     }
 
     pub(super) fn pop(&mut self) -> Result<Id, PickleError> {
         match self.stack.pop() {
-            Some(id) if !matches!(self.nodes[id], Node::Mark) => Ok(id),
+            Some(id) if id != MARK => Ok(id),
             _ => Err(self.malformed("stack underflow")),
         }
     }
 
     pub(super) fn top(&self) -> Result<Id, PickleError> {
         match self.stack.last() {
-            Some(&id) if !matches!(self.nodes[id], Node::Mark) => Ok(id),
+            Some(&id) if id != MARK => Ok(id),
             _ => Err(self.malformed("stack underflow")),
         }
     }
 
-    /// Everything above the topmost mark, the mark removed.
+    /// Everything above the topmost mark, the mark removed. The scan visits only what it
+    /// removes (or, with no mark, the stack once before the read is refused).
     fn pop_mark(&mut self) -> Result<Vec<Id>, PickleError> {
         let at = self
             .stack
             .iter()
-            .rposition(|&id| matches!(self.nodes[id], Node::Mark))
+            .rposition(|&id| id == MARK)
             .ok_or_else(|| self.malformed("no MARK on the stack"))?;
         let items = self.stack.split_off(at + 1);
         self.stack.pop();
+        // The items now live in a container of their own.
+        self.budget.charge(items.len() * budget::ID)?;
         Ok(items)
     }
 
-    fn text(&mut self, n: usize) -> Result<String, PickleError> {
-        let b = self.take(n)?.to_vec();
-        String::from_utf8(b).map_err(|_| self.malformed("a string that is not UTF-8"))
-    }
-
-    fn str_of(&self, id: Id) -> Result<&str, PickleError> {
-        match &self.nodes[id] {
-            Node::Str(s) => Ok(s),
-            _ => Err(self.malformed("STACK_GLOBAL needs two strings")),
-        }
+    fn text(&mut self, n: usize) -> Result<Arc<str>, PickleError> {
+        self.budget.charge(n)?;
+        let b = self.take(n)?;
+        std::str::from_utf8(&b)
+            .map(Arc::from)
+            .map_err(|_| self.malformed("a string that is not UTF-8"))
     }
 
     fn global(&mut self, module: &str, name: &str) -> Result<(), PickleError> {
         let known = (self.resolve)(module, name)
-            .ok_or_else(|| PickleError::Global(format!("{module}.{name}")))?;
-        self.push(Node::Global(known));
-        Ok(())
+            .ok_or_else(|| PickleError::Global(format!("{}.{}", quoted(module), quoted(name))))?;
+        self.push(Node::Global(known))
     }
 
     fn memo_put(&mut self, key: u64) -> Result<(), PickleError> {
         let id = self.top()?;
-        self.memo.insert(key, id);
+        if self.memo.insert(key, id).is_none() {
+            self.budget.charge(budget::MEMO_ENTRY)?;
+        }
         Ok(())
     }
 
@@ -184,8 +221,7 @@ impl Vm<'_> {
             .memo
             .get(&key)
             .ok_or_else(|| self.malformed(format!("memo {key} was never stored")))?;
-        self.stack.push(id);
-        Ok(())
+        self.push_id(id)
     }
 
     fn run(&mut self) -> Result<Id, PickleError> {
@@ -203,7 +239,7 @@ impl Vm<'_> {
                     self.le::<8>()?; // FRAME: a hint of the frame's length
                 }
                 b'.' => return self.pop(),
-                b'(' => self.push(Node::Mark),
+                b'(' => self.push_id(MARK)?,
                 b'0' => {
                     self.pop()?;
                 }
@@ -212,22 +248,22 @@ impl Vm<'_> {
                 }
                 b'2' => {
                     let id = self.top()?;
-                    self.stack.push(id);
+                    self.push_id(id)?;
                 }
-                b'N' => self.push(Node::None),
-                0x88 => self.push(Node::Bool(true)),
-                0x89 => self.push(Node::Bool(false)),
+                b'N' => self.push_id(NONE)?,
+                0x88 => self.push_id(TRUE)?,
+                0x89 => self.push_id(FALSE)?,
                 b'J' => {
                     let v = i32::from_le_bytes(self.le::<4>()?);
-                    self.push(Node::Int(v as i64));
+                    self.push(Node::Int(v as i64))?;
                 }
                 b'K' => {
                     let v = self.u8()?;
-                    self.push(Node::Int(v as i64));
+                    self.push(Node::Int(v as i64))?;
                 }
                 b'M' => {
                     let v = u16::from_le_bytes(self.le::<2>()?);
-                    self.push(Node::Int(v as i64));
+                    self.push(Node::Int(v as i64))?;
                 }
                 0x8a => {
                     // LONG1: a little-endian two's complement integer of n bytes.
@@ -242,77 +278,76 @@ impl Vm<'_> {
                         0
                     };
                     let mut w = [fill; 8];
-                    w[..n].copy_from_slice(b);
-                    self.push(Node::Int(i64::from_le_bytes(w)));
+                    w[..n].copy_from_slice(&b);
+                    self.push(Node::Int(i64::from_le_bytes(w)))?;
                 }
                 b'G' => {
                     let v = f64::from_be_bytes(self.le::<8>()?);
-                    self.push(Node::Float(v));
+                    self.push(Node::Float(v))?;
                 }
                 0x8c => {
                     let n = self.u8()? as usize;
                     let s = self.text(n)?;
-                    self.push(Node::Str(s));
+                    self.push(Node::Str(s))?;
                 }
                 b'X' => {
                     let n = self.len::<4>()?;
                     let s = self.text(n)?;
-                    self.push(Node::Str(s));
+                    self.push(Node::Str(s))?;
                 }
                 0x8d => {
                     let n = self.len::<8>()?;
                     let s = self.text(n)?;
-                    self.push(Node::Str(s));
+                    self.push(Node::Str(s))?;
                 }
                 b'C' | b'B' | 0x8e | 0x96 => {
-                    // SHORT_BINBYTES, BINBYTES, BINBYTES8, BYTEARRAY8 (in-band buffers).
+                    // SHORT_BINBYTES, BINBYTES, BINBYTES8, BYTEARRAY8 (in-band buffers):
+                    // views of the input.
                     let n = match op {
                         b'C' => self.u8()? as usize,
                         b'B' => self.len::<4>()?,
                         _ => self.len::<8>()?,
                     };
-                    let b = self.take(n)?.to_vec();
-                    self.push(Node::Bytes(b));
+                    let b = self.take(n)?;
+                    self.push(Node::Bytes(b))?;
                 }
-                b')' => self.push(Node::Tuple(Vec::new())),
+                b')' => self.push(Node::Tuple(Vec::new()))?,
                 b't' => {
                     let items = self.pop_mark()?;
-                    self.push(Node::Tuple(items));
+                    self.push(Node::Tuple(items))?;
                 }
                 0x85..=0x87 => {
                     let n = (op - 0x84) as usize;
-                    if self.stack.len() < n {
-                        return Err(self.malformed("stack underflow"));
+                    let mut items = vec![0; n];
+                    for slot in items.iter_mut().rev() {
+                        *slot = self.pop()?;
                     }
-                    let mut items = Vec::with_capacity(n);
-                    for _ in 0..n {
-                        items.push(self.pop()?);
-                    }
-                    items.reverse();
-                    self.push(Node::Tuple(items));
+                    self.push(Node::Tuple(items))?;
                 }
-                b']' => self.push(Node::List(Vec::new())),
+                b']' => self.push(Node::List(Vec::new()))?,
                 b'l' => {
                     let items = self.pop_mark()?;
-                    self.push(Node::List(items));
+                    self.push(Node::List(items))?;
                 }
                 b'a' => {
                     let item = self.pop()?;
+                    self.budget.charge(budget::ID)?;
                     self.extend_list(vec![item])?;
                 }
                 b'e' => {
                     let items = self.pop_mark()?;
                     self.extend_list(items)?;
                 }
-                b'}' => self.push(Node::Dict(Vec::new())),
+                b'}' => self.push(Node::Dict(Vec::new()))?,
                 b'd' => {
                     let items = self.pop_mark()?;
                     let pairs = self.pairs(items)?;
-                    self.push(Node::Dict(pairs));
+                    self.push(Node::Dict(pairs))?;
                 }
                 b's' => {
                     let v = self.pop()?;
                     let k = self.pop()?;
+                    self.budget.charge(2 * budget::ID)?;
                     self.extend_dict(vec![(k, v)])?;
                 }
                 b'u' => {
@@ -343,10 +378,13 @@ impl Vm<'_> {
                 0x93 => {
                     let name = self.pop()?;
                     let module = self.pop()?;
-                    let (module, name) = (
-                        self.str_of(module)?.to_string(),
-                        self.str_of(name)?.to_string(),
-                    );
+                    let (Node::Str(module), Node::Str(name)) =
+                        (&self.nodes[module], &self.nodes[name])
+                    else {
+                        return Err(self.malformed("STACK_GLOBAL needs two strings"));
+                    };
+                    // Shared, not copied: a memoised name may be used many times.
+                    let (module, name) = (module.clone(), name.clone());
                     self.global(&module, &name)?;
                 }
                 b'c' => {
@@ -368,7 +406,7 @@ impl Vm<'_> {
         }
     }
 
-    fn line(&mut self) -> Result<String, PickleError> {
+    fn line(&mut self) -> Result<Arc<str>, PickleError> {
         let rest = &self.input[self.pos..];
         let n = rest
             .iter()

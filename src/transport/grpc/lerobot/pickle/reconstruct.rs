@@ -1,46 +1,80 @@
 //! What `REDUCE`, `NEWOBJ` and `BUILD` make of the accepted globals, as data: a numpy
-//! dtype (its name and byte order), an array (dtype, shape, C-order bytes; protocol 5's
-//! `_frombuffer` or the older `_reconstruct` then `BUILD`), a numpy scalar's number, and a
-//! dataclass instance (`NEWOBJ` of the class with no arguments, `BUILD` with its field
-//! dict). Anything else called or built is refused.
+//! dtype (its type code and byte order), an array (dtype, shape, C-order bytes; protocol
+//! 5's `_frombuffer` or the older `_reconstruct` then `BUILD`), a numpy scalar's number,
+//! and a dataclass instance (`NEWOBJ` of the class with no arguments, `BUILD` with its
+//! field dict). Anything else called or built is refused.
+//!
+//! Each looks at a fixed number of its arguments, in place: an argument tuple of a
+//! million items, reduced a thousand times, costs no more than a short one.
 
-use super::read::Vm;
+use std::sync::Arc;
+
+use super::read::{quoted, Vm};
 use super::value::{Array, Id, Known, Node};
 use super::PickleError;
 
+/// numpy's type codes are a letter and a size (`u1`, `f4`, `U12`); longer ones are not
+/// numbers or images.
+const MAX_DTYPE_CODE: usize = 8;
+/// numpy's own limit on an array's dimensions.
+const MAX_DIMS: usize = 64;
+/// numpy's byte orders: little, big, not applicable, native.
+const ORDERS: &[char] = &['<', '>', '|', '='];
+
 impl Vm<'_> {
-    pub(super) fn args(&self, tuple: Id) -> Result<Vec<Id>, PickleError> {
+    /// A tuple's items, borrowed.
+    fn args(&self, tuple: Id) -> Result<&[Id], PickleError> {
         match &self.nodes[tuple] {
-            Node::Tuple(v) => Ok(v.clone()),
+            Node::Tuple(v) => Ok(v),
             _ => Err(self.malformed("arguments that are not a tuple")),
         }
     }
 
-    pub(super) fn string(&self, id: Id, what: &str) -> Result<String, PickleError> {
+    fn str_arg(&self, id: Id, what: &str) -> Result<&Arc<str>, PickleError> {
         match &self.nodes[id] {
-            Node::Str(s) => Ok(s.clone()),
+            Node::Str(s) => Ok(s),
             _ => Err(self.malformed(format!("{what} is not a string"))),
         }
     }
 
-    pub(super) fn dtype(&self, id: Id) -> Result<String, PickleError> {
+    /// A dtype's type code, checked: ASCII letters and digits, short, perhaps after a
+    /// byte order of its own.
+    fn dtype_code(&self, id: Id) -> Result<Arc<str>, PickleError> {
+        let s = self.str_arg(id, "a dtype's name")?;
+        let code = s.strip_prefix(ORDERS).unwrap_or(s);
+        if code.is_empty()
+            || code.len() > MAX_DTYPE_CODE
+            || !code.bytes().all(|b| b.is_ascii_alphanumeric())
+        {
+            return Err(self.malformed(format!("a dtype named {:?}", quoted(s))));
+        }
+        Ok(s.clone())
+    }
+
+    /// An array's dtype as numpy spells it: its byte order, then its type code.
+    fn dtype(&self, id: Id) -> Result<String, PickleError> {
         match &self.nodes[id] {
-            Node::Dtype { name, order } => Ok(match (order.as_deref(), name.as_bytes()) {
-                // A name that carries its own byte order keeps it.
-                (_, [b'<' | b'>' | b'|' | b'=', ..]) => name.clone(),
-                (Some(o), _) => format!("{o}{name}"),
-                (None, _) => format!("={name}"),
-            }),
+            // A name that carries its own byte order keeps it.
+            Node::Dtype { name, .. } if name.starts_with(ORDERS) => Ok(name.to_string()),
+            Node::Dtype { name, order } => {
+                Ok(format!("{}{name}", order.map_or('=', char::from)))
+            }
             _ => Err(self.malformed("an array's dtype is not a numpy dtype")),
         }
     }
 
-    pub(super) fn shape(&self, id: Id) -> Result<Vec<usize>, PickleError> {
+    fn shape(&self, id: Id) -> Result<Vec<usize>, PickleError> {
         let dims = match &self.nodes[id] {
             Node::Tuple(v) | Node::List(v) => v,
             Node::Int(n) => return Ok(vec![usize::try_from(*n).unwrap_or(usize::MAX)]),
             _ => return Err(self.malformed("an array's shape is not a tuple")),
         };
+        if dims.len() > MAX_DIMS {
+            return Err(self.malformed(format!(
+                "an array of {} dimensions (numpy allows {MAX_DIMS})",
+                dims.len()
+            )));
+        }
         dims.iter()
             .map(|&d| match self.nodes[d] {
                 Node::Int(n) if n >= 0 => Ok(n as usize),
@@ -49,20 +83,28 @@ impl Vm<'_> {
             .collect()
     }
 
-    pub(super) fn bytes(&self, id: Id) -> Result<Vec<u8>, PickleError> {
+    fn bytes(&self, id: Id) -> Result<bytes::Bytes, PickleError> {
         match &self.nodes[id] {
+            // A view: cloning shares the input's bytes.
             Node::Bytes(b) => Ok(b.clone()),
             _ => Err(self.malformed("an array's data is not bytes")),
         }
     }
 
+    fn array(&self, dtype: Id, shape: Id, data: Id) -> Result<Node, PickleError> {
+        Ok(Node::Array(Arc::new(Array {
+            dtype: self.dtype(dtype)?,
+            shape: self.shape(shape)?,
+            data: self.bytes(data)?,
+        })))
+    }
+
     pub(super) fn reduce(&mut self) -> Result<(), PickleError> {
         let args = self.pop()?;
         let callable = self.pop()?;
-        let args = self.args(args)?;
-        let node = match (&self.nodes[callable], args.as_slice()) {
+        let node = match (&self.nodes[callable], self.args(args)?) {
             (Node::Global(Known::Dtype), [name, ..]) => Node::Dtype {
-                name: self.string(*name, "a dtype's name")?,
+                name: self.dtype_code(*name)?,
                 order: None,
             },
             (Node::Global(Known::NdReconstruct), [cls, ..])
@@ -70,18 +112,14 @@ impl Vm<'_> {
             {
                 Node::EmptyArray
             }
-            (Node::Global(Known::FromBuffer), [buf, dtype, shape, order]) => {
-                if self.string(*order, "an array's order")? != "C" {
+            (Node::Global(Known::FromBuffer), &[buf, dtype, shape, order]) => {
+                if &**self.str_arg(order, "an array's order")? != "C" {
                     return Err(self.malformed("a Fortran-order array"));
                 }
-                Node::Array(Array {
-                    dtype: self.dtype(*dtype)?,
-                    shape: self.shape(*shape)?,
-                    data: self.bytes(*buf)?,
-                })
+                self.array(dtype, shape, buf)?
             }
-            (Node::Global(Known::Scalar), [dtype, data]) => {
-                scalar(&self.dtype(*dtype)?, &self.bytes(*data)?)
+            (Node::Global(Known::Scalar), &[dtype, data]) => {
+                scalar(&self.dtype(dtype)?, &self.bytes(data)?)
                     .ok_or_else(|| self.malformed("a numpy scalar that is not a number"))?
             }
             (Node::Global(Known::Class(_)), _) => {
@@ -89,21 +127,17 @@ impl Vm<'_> {
             }
             _ => return Err(self.malformed("REDUCE of something that is not callable here")),
         };
-        self.push(node);
-        Ok(())
+        self.push(node)
     }
 
     pub(super) fn newobj(&mut self) -> Result<(), PickleError> {
         let args = self.pop()?;
         let cls = self.pop()?;
         match (&self.nodes[cls], self.args(args)?.is_empty()) {
-            (&Node::Global(Known::Class(class)), true) => {
-                self.push(Node::Object {
-                    class,
-                    fields: None,
-                });
-                Ok(())
-            }
+            (&Node::Global(Known::Class(class)), true) => self.push(Node::Object {
+                class,
+                fields: None,
+            }),
             _ => Err(self.malformed("NEWOBJ of something that is not an accepted class")),
         }
     }
@@ -132,7 +166,10 @@ impl Vm<'_> {
             Node::Dtype { name, order: None } => {
                 // (version, byte order, subarray, names, fields, elsize, alignment, flags)
                 let order = match self.args(state)?.get(1) {
-                    Some(&o) => self.string(o, "a dtype's byte order")?,
+                    Some(&o) => match self.str_arg(o, "a dtype's byte order")?.as_bytes() {
+                        &[b @ (b'<' | b'>' | b'|' | b'=')] => b,
+                        _ => return Err(self.malformed("a dtype's byte order is not <, >, | or =")),
+                    },
                     None => return Err(self.malformed("a dtype's state has no byte order")),
                 };
                 Node::Dtype {
@@ -142,18 +179,13 @@ impl Vm<'_> {
             }
             Node::EmptyArray => {
                 // (version, shape, dtype, is_fortran, raw bytes)
-                let s = self.args(state)?;
-                let [_, shape, dtype, fortran, data] = s[..] else {
+                let &[_, shape, dtype, fortran, data] = self.args(state)? else {
                     return Err(self.malformed("an array's state is not 5 items"));
                 };
                 if !matches!(self.nodes[fortran], Node::Bool(false) | Node::Int(0)) {
                     return Err(self.malformed("a Fortran-order array"));
                 }
-                Node::Array(Array {
-                    dtype: self.dtype(dtype)?,
-                    shape: self.shape(shape)?,
-                    data: self.bytes(data)?,
-                })
+                self.array(dtype, shape, data)?
             }
             _ => return Err(self.malformed("BUILD of something that takes no state here")),
         };
@@ -162,19 +194,21 @@ impl Vm<'_> {
     }
 }
 
-/// A numpy scalar's value from its dtype and raw bytes.
+/// A numpy scalar's value from its dtype (a byte order, then a type code) and raw bytes.
 fn scalar(dtype: &str, b: &[u8]) -> Option<Node> {
-    let (order, kind) = dtype.split_at(1);
-    let big = order == ">";
+    let (order, kind) = match dtype.as_bytes() {
+        [o @ (b'<' | b'>' | b'|' | b'='), ..] => (*o, &dtype[1..]),
+        _ => return None,
+    };
+    let big = order == b'>';
     let f = |n: usize| -> Option<[u8; 8]> {
         let mut w = [0u8; 8];
         if b.len() != n {
             return None;
         }
+        w[..n].copy_from_slice(b);
         if big {
-            w[..n].copy_from_slice(&b.iter().rev().copied().collect::<Vec<_>>());
-        } else {
-            w[..n].copy_from_slice(b);
+            w[..n].reverse();
         }
         Some(w)
     };
@@ -187,4 +221,20 @@ fn scalar(dtype: &str, b: &[u8]) -> Option<Node> {
         "b1" => Node::Bool(*b.first().filter(|_| b.len() == 1)? != 0),
         _ => return None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::scalar;
+    use crate::transport::grpc::lerobot::pickle::value::Node;
+
+    #[test]
+    fn a_scalar_of_any_dtype_string_is_a_number_or_refused() {
+        assert_eq!(scalar("<f8", &1.5f64.to_le_bytes()), Some(Node::Float(1.5)));
+        assert_eq!(scalar(">i4", &7i32.to_be_bytes()), Some(Node::Int(7)));
+        // What used to split inside a character or an empty string.
+        for bad in ["", "é", "<", "éf8", "<f8é", "?f8"] {
+            assert_eq!(scalar(bad, &[0; 8]), None, "{bad:?}");
+        }
+    }
 }

@@ -22,7 +22,7 @@ fn message(e: EngineError) -> String {
 
 #[test]
 fn reads_the_robot_clients_policy_setup() {
-    let s = policy_setup(&fixture("setup.pkl")).unwrap();
+    let s = policy_setup(fixture("setup.pkl")).unwrap();
     assert_eq!(s.policy_type, "pi0");
     assert_eq!(s.pretrained_name_or_path, "user/model");
     assert_eq!(s.actions_per_chunk, 7);
@@ -84,25 +84,25 @@ fn check_observation(o: &Observation, must_go: bool) {
         panic!("no wrist array");
     };
     assert_eq!(
-        (wrist.shape.as_slice(), wrist.data.as_slice()),
+        (wrist.shape.as_slice(), &wrist.data[..]),
         (&[4, 4, 3][..], &[7u8; 48][..])
     );
 }
 
 #[test]
 fn reads_observations_under_protocols_4_and_5() {
-    check_observation(&observation(&fixture("observation_p4.pkl")).unwrap(), true);
-    check_observation(&observation(&fixture("observation_p5.pkl")).unwrap(), false);
+    check_observation(&observation(fixture("observation_p4.pkl")).unwrap(), true);
+    check_observation(&observation(fixture("observation_p5.pkl")).unwrap(), false);
 }
 
 #[test]
 fn refuses_other_globals_by_name_without_running_them() {
-    let e = message(observation(&fixture("evil_global.pkl")).unwrap_err());
+    let e = message(observation(fixture("evil_global.pkl")).unwrap_err());
     assert!(e.contains("`posix.system`"), "{e}");
     // The setup does not take numpy either: a class of one message is not the other's.
-    let e = message(policy_setup(&fixture("observation_p4.pkl")).unwrap_err());
+    let e = message(policy_setup(fixture("observation_p4.pkl")).unwrap_err());
     assert!(e.contains("TimedObservation"), "{e}");
-    let e = message(observation(&fixture("not_dataclass.pkl")).unwrap_err());
+    let e = message(observation(fixture("not_dataclass.pkl")).unwrap_err());
     assert!(
         e.starts_with("TimedObservation: expected a TimedObservation, got a dict"),
         "{e}"
@@ -122,7 +122,7 @@ fn refuses_opcodes_that_look_up_or_call_anything() {
         let e = message(observation(bytes).unwrap_err());
         assert!(e.contains(name), "{name}: {e}");
     }
-    let e = message(observation(b"\x80\x04cbuiltins\neval\n.").unwrap_err());
+    let e = message(observation(&b"\x80\x04cbuiltins\neval\n."[..]).unwrap_err());
     assert!(e.contains("`builtins.eval`"), "{e}");
 }
 
@@ -130,11 +130,14 @@ fn refuses_opcodes_that_look_up_or_call_anything() {
 fn every_truncation_of_a_real_observation_is_refused() {
     let bytes = fixture("observation_p5.pkl");
     for n in 0..bytes.len() {
-        assert!(observation(&bytes[..n]).is_err(), "{n} bytes accepted");
+        assert!(
+            observation(bytes[..n].to_vec()).is_err(),
+            "{n} bytes accepted"
+        );
     }
     let mut extra = bytes.clone();
     extra.push(b'.');
-    let e = message(observation(&extra).unwrap_err());
+    let e = message(observation(extra).unwrap_err());
     assert!(e.contains("after STOP"), "{e}");
 }
 
@@ -145,7 +148,7 @@ fn wrong_field_kinds_name_the_field() {
         b"\x80\x04\x8c\x1flerobot.async_inference.helpers\x8c\x10TimedObservation\x93)\x81}("
             .to_vec();
     p.extend(b"\x8c\x09timestamp\x8c\x01x\x8c\x08timestep\x4b\x01\x8c\x0bobservation}ub.");
-    let e = message(observation(&p).unwrap_err());
+    let e = message(observation(p).unwrap_err());
     assert_eq!(
         e,
         "TimedObservation.timestamp: expected a number, got a string"
@@ -157,7 +160,7 @@ fn a_length_past_the_end_is_truncation_not_allocation() {
     // BINBYTES8 claiming 2^60 bytes.
     let mut p = b"\x80\x04\x8e".to_vec();
     p.extend((1u64 << 60).to_le_bytes());
-    let e = message(observation(&p).unwrap_err());
+    let e = message(observation(p).unwrap_err());
     assert!(e.contains("ends early"), "{e}");
 }
 
@@ -165,7 +168,7 @@ fn a_length_past_the_end_is_truncation_not_allocation() {
 fn self_referencing_containers_are_read_and_freed() {
     // l = []; l.append(l): EMPTY_LIST MEMOIZE BINGET 0 APPEND; then refused as not the
     // dataclass, without looping.
-    let e = message(observation(b"\x80\x04]\x94h\x00a.").unwrap_err());
+    let e = message(observation(&b"\x80\x04]\x94h\x00a."[..]).unwrap_err());
     assert!(e.contains("got a list"), "{e}");
 }
 

@@ -1,4 +1,11 @@
 //! What a read pickle is: a tree of nodes in an arena, and the globals a caller accepts.
+//!
+//! Strings, byte strings and arrays are shared, not copied: a memoised value used a
+//! thousand times is one node, and every use of it is an index (or a reference count).
+
+use std::sync::Arc;
+
+use bytes::Bytes;
 
 /// A global the caller accepts, resolved to what it stands for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,16 +40,25 @@ pub fn numpy_global(module: &str, name: &str) -> Option<Known> {
     })
 }
 
-/// A numpy array: its dtype as numpy spells it (`|u1`, `<f4`), shape and raw C-order bytes.
+/// A numpy array: its dtype as numpy spells it (`|u1`, `<f4`), shape and raw C-order
+/// bytes (a view of the pickle's own bytes, not a copy).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Array {
     pub dtype: String,
     pub shape: Vec<usize>,
-    pub data: Vec<u8>,
+    pub data: Bytes,
 }
 
 /// An index into a read's arena.
 pub type Id = usize;
+
+/// The arena's first nodes, shared by every use: `None`, `True`, `False` and the stack
+/// marker cost a reader one stack slot, not a node.
+pub const NONE: Id = 0;
+pub const TRUE: Id = 1;
+pub const FALSE: Id = 2;
+pub const MARK: Id = 3;
+pub const SHARED: [Node; 4] = [Node::None, Node::Bool(true), Node::Bool(false), Node::Mark];
 
 /// What one read produced.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,8 +67,8 @@ pub enum Node {
     Bool(bool),
     Int(i64),
     Float(f64),
-    Str(String),
-    Bytes(Vec<u8>),
+    Str(Arc<str>),
+    Bytes(Bytes),
     Tuple(Vec<Id>),
     List(Vec<Id>),
     Dict(Vec<(Id, Id)>),
@@ -61,13 +77,14 @@ pub enum Node {
         class: usize,
         fields: Option<Id>,
     },
-    Array(Array),
+    Array(Arc<Array>),
     /// An accepted global itself (a class or function not applied yet).
     Global(Known),
-    /// A numpy dtype: its name (`u1`) and, after `BUILD`, its byte order.
+    /// A numpy dtype: its type code (`u1`, checked short and ASCII) and, after `BUILD`,
+    /// its byte order (one of `<>|=`).
     Dtype {
-        name: String,
-        order: Option<String>,
+        name: Arc<str>,
+        order: Option<u8>,
     },
     /// `_reconstruct`'s empty array, waiting for `BUILD` to give it its contents.
     EmptyArray,
@@ -80,6 +97,8 @@ pub enum Node {
 pub struct Pickle {
     pub(super) nodes: Vec<Node>,
     pub root: Id,
+    /// What is left of the read's budget, for the caller's copies out of the tree.
+    pub(super) budget: super::budget::Budget,
 }
 
 impl Pickle {
