@@ -53,11 +53,29 @@ fn export(args: ExportArgs) -> anyhow::Result<()> {
         )
     })?;
     std::fs::create_dir_all(&args.out)?;
+    let (weights_path, config_path) = (
+        writable(&args.out.join("model.safetensors"))?,
+        writable(&args.out.join("config.json"))?,
+    );
     let weights = seeded_weights(&cfg, &candle_core::Device::Cpu)?;
-    weights.save(&args.out.join("model.safetensors"))?;
-    std::fs::write(args.out.join("config.json"), cfg.to_json())?;
+    weights.save(&weights_path)?;
+    std::fs::write(config_path, cfg.to_json())?;
     println!("wrote {}", args.out.display());
     Ok(())
+}
+
+/// `path`, if export may write it: not a symbolic link (writing through one would
+/// overwrite whatever it points at, outside the directory asked for) and not a directory.
+fn writable(path: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => anyhow::bail!(
+            "{} is a symbolic link: export writes only files of its own (remove it, or \
+             choose another --out)",
+            path.display()
+        ),
+        Ok(m) if m.is_dir() => anyhow::bail!("{} is a directory", path.display()),
+        _ => Ok(path.to_path_buf()),
+    }
 }
 
 /// Whether the log is coloured: only on a terminal (not in a file, a pipe or what

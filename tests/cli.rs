@@ -414,6 +414,30 @@ fn export_writes_a_model_directory_that_loads() {
     }
 }
 
+#[cfg(unix)]
+#[test]
+fn export_does_not_write_through_a_symbolic_link() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("precious.txt");
+    std::fs::write(&target, "keep me").unwrap();
+    let out_dir = dir.path().join("out");
+    std::fs::create_dir(&out_dir).unwrap();
+    std::os::unix::fs::symlink(&target, out_dir.join("config.json")).unwrap();
+    let out = vla_serve()
+        .args(["export", "--model", "tiny", "--out"])
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("is a symbolic link"), "{stderr}");
+    assert_eq!(std::fs::read_to_string(&target).unwrap(), "keep me");
+    assert!(
+        !out_dir.join("model.safetensors").exists(),
+        "refused before writing"
+    );
+}
+
 #[test]
 fn an_adaptor_keeps_the_mid_time_it_was_fitted_at() {
     let dir = tempfile::tempdir().unwrap();

@@ -336,7 +336,9 @@ fn at_the_cap_a_websocket_that_only_pings_makes_room_after_the_idle_timeout() {
         let until = Instant::now() + Duration::from_millis(1500);
         while Instant::now() < until {
             for ws in [&mut ws1, &mut ws2] {
-                ws.send(Message::Ping(Bytes::from_static(b"x"))).await.unwrap();
+                ws.send(Message::Ping(Bytes::from_static(b"x")))
+                    .await
+                    .unwrap();
                 assert!(matches!(ws.next().await, Some(Ok(Message::Pong(_)))));
             }
             tokio::time::sleep(Duration::from_millis(200)).await;
@@ -363,9 +365,17 @@ fn at_the_cap_a_websocket_that_only_pings_makes_room_after_the_idle_timeout() {
         })
         .await
         .expect("the oldest websocket is closed");
-        assert!(!matches!(closed, Some(Ok(Message::Binary(_)))), "{closed:?}");
-        ws2.send(Message::Ping(Bytes::from_static(b"y"))).await.unwrap();
-        assert!(matches!(ws2.next().await, Some(Ok(Message::Pong(_)))), "the other lives");
+        assert!(
+            !matches!(closed, Some(Ok(Message::Binary(_)))),
+            "{closed:?}"
+        );
+        ws2.send(Message::Ping(Bytes::from_static(b"y")))
+            .await
+            .unwrap();
+        assert!(
+            matches!(ws2.next().await, Some(Ok(Message::Pong(_)))),
+            "the other lives"
+        );
     });
 }
 

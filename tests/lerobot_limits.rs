@@ -23,7 +23,8 @@ const CAMERAS: [&str; 2] = ["scene", "wrist"];
 
 /// A whole observation of the demo's robot: its cameras decode to 288 bytes.
 fn whole(timestep: u8) -> Vec<pb::Observation> {
-    let obs = common::pickle::observation(timestep, &MOTORS, &[0.0, 0.0, 0.1, 0.0], &CAMERAS, (6, 8));
+    let obs =
+        common::pickle::observation(timestep, &MOTORS, &[0.0, 0.0, 0.1, 0.0], &CAMERAS, (6, 8));
     vec![part(TransferState::TransferEnd, obs)]
 }
 
@@ -85,7 +86,12 @@ fn observations_in_parts_share_the_connections_body_budget() {
         // then (the first's message may not have arrived yet).
         let mut refused = None;
         for _ in 0..100 {
-            match send(&mut c, vec![part(TransferState::TransferBegin, vec![2; 150_000])]).await {
+            match send(
+                &mut c,
+                vec![part(TransferState::TransferBegin, vec![2; 150_000])],
+            )
+            .await
+            {
                 Err(st) if st.code() == Code::ResourceExhausted => {
                     refused = Some(st);
                     break;
@@ -94,7 +100,11 @@ fn observations_in_parts_share_the_connections_body_budget() {
             }
         }
         let st = refused.expect("a second unfinished observation on the connection is refused");
-        assert!(st.message().contains("--max-request-bytes"), "{}", st.message());
+        assert!(
+            st.message().contains("--max-request-bytes"),
+            "{}",
+            st.message()
+        );
         // Once the first one ends, its bytes are freed: a whole observation goes through.
         tx.send(part(TransferState::TransferEnd, Vec::new()))
             .await
@@ -123,7 +133,11 @@ fn an_observation_must_come_whole_within_the_body_read_timeout() {
         .expect("cut, not left open")
         .unwrap_err();
         assert_eq!(st.code(), Code::DeadlineExceeded, "{}", st.message());
-        assert!(st.message().contains("--body-read-timeout-secs"), "{}", st.message());
+        assert!(
+            st.message().contains("--body-read-timeout-secs"),
+            "{}",
+            st.message()
+        );
         assert!(started.elapsed() >= Duration::from_millis(900));
         drop(tx);
         // Between observations a robot may pause as long as it likes: a stream that sent
@@ -138,7 +152,10 @@ fn an_observation_must_come_whole_within_the_body_read_timeout() {
                 .await
         });
         tokio::time::sleep(Duration::from_millis(1500)).await;
-        assert!(!stream.is_finished(), "a pause between observations is not cut");
+        assert!(
+            !stream.is_finished(),
+            "a pause between observations is not cut"
+        );
         drop(tx);
         stream.await.unwrap().unwrap();
     });
@@ -147,7 +164,12 @@ fn an_observation_must_come_whole_within_the_body_read_timeout() {
 #[test]
 fn a_parked_observation_holds_its_images_in_the_image_budget() {
     // The two cameras decode to 288 bytes: one KiB unit of a one-unit budget.
-    let s = demo(&["--max-queued-image-bytes", "1024", "--max-decoded-bytes", "1024"]);
+    let s = demo(&[
+        "--max-queued-image-bytes",
+        "1024",
+        "--max-decoded-bytes",
+        "1024",
+    ]);
     rt().block_on(async {
         let (mut a, mut b) = (robot(&s).await, robot(&s).await);
         // Robot a's observation waits for a GetActions it never sends...
@@ -155,7 +177,11 @@ fn a_parked_observation_holds_its_images_in_the_image_budget() {
         // ...so robot b's finds the budget taken.
         let st = send(&mut b, whole(1)).await.unwrap_err();
         assert_eq!(st.code(), Code::ResourceExhausted, "{}", st.message());
-        assert!(st.message().contains("--max-queued-image-bytes"), "{}", st.message());
+        assert!(
+            st.message().contains("--max-queued-image-bytes"),
+            "{}",
+            st.message()
+        );
         // Once a's is served, b's fits.
         let actions = a.get_actions(pb::Empty {}).await.unwrap().into_inner();
         assert!(!actions.data.is_empty());

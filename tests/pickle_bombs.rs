@@ -13,10 +13,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 mod common;
 
-use common::pickle::{P, HELPERS};
+use common::pickle::{HELPERS, P};
 use proptest::prelude::*;
-use vla_serve::engine::EngineError;
 use proptest::test_runner::{Config, TestRunner};
+use vla_serve::engine::EngineError;
 use vla_serve::transport::grpc::lerobot::pickle::{
     observation, policy_setup, BUDGET_FLOOR, BUDGET_PER_INPUT_BYTE,
 };

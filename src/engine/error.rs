@@ -72,7 +72,10 @@ mod tests {
         let m = e.client_message();
         assert!(m.len() <= MAX_CLIENT_MESSAGE + 40, "{}", m.len());
         assert!(m.starts_with("invalid key: éé"));
-        assert!(m.ends_with(&format!("({} bytes in all)", e.to_string().len())), "{m}");
+        assert!(
+            m.ends_with(&format!("({} bytes in all)", e.to_string().len())),
+            "{m}"
+        );
         assert_eq!(clipped("short", 10), "short");
     }
 }

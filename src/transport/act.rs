@@ -200,16 +200,17 @@ mod tests {
         let pool = DecodePool::new(1);
         let running = Arc::new(AtomicUsize::new(0));
         let (peak, release) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
-        let decode = |running: Arc<AtomicUsize>, peak: Arc<AtomicUsize>, release: Arc<AtomicUsize>| {
-            move || {
-                let now = running.fetch_add(1, Ordering::SeqCst) + 1;
-                peak.fetch_max(now, Ordering::SeqCst);
-                while release.load(Ordering::SeqCst) == 0 {
-                    std::thread::sleep(Duration::from_millis(1));
+        let decode =
+            |running: Arc<AtomicUsize>, peak: Arc<AtomicUsize>, release: Arc<AtomicUsize>| {
+                move || {
+                    let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+                    peak.fetch_max(now, Ordering::SeqCst);
+                    while release.load(Ordering::SeqCst) == 0 {
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                    running.fetch_sub(1, Ordering::SeqCst);
                 }
-                running.fetch_sub(1, Ordering::SeqCst);
-            }
-        };
+            };
         // The first caller gives up while its decode runs.
         let first = pool.run(decode(running.clone(), peak.clone(), release.clone()));
         let _ = tokio::time::timeout(Duration::from_millis(50), first).await;

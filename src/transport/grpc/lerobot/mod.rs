@@ -216,7 +216,8 @@ impl AsyncInference for AsyncInferenceGrpc {
             self.refuse(e)
         })?;
         let device = &self.app.engine.backend().metadata().device;
-        if !setup.device.eq_ignore_ascii_case(device) && !device.starts_with(setup.device.as_str()) {
+        if !setup.device.eq_ignore_ascii_case(device) && !device.starts_with(setup.device.as_str())
+        {
             tracing::warn!(
                 session = %robot.session,
                 asked = %clipped(&setup.device, 32),

@@ -296,10 +296,10 @@ impl View<'_> {
             Some((_, Node::Tuple(d) | Node::List(d))) => {
                 self.charge(d.len() * std::mem::size_of::<usize>(), &shape_at)?;
                 d.iter()
-                .map(|&d| match self.node(d) {
-                    Node::Int(n) if *n >= 0 => Ok(*n as usize),
-                    _ => Err(invalid(&shape_at, "holds something not a size")),
-                })
+                    .map(|&d| match self.node(d) {
+                        Node::Int(n) if *n >= 0 => Ok(*n as usize),
+                        _ => Err(invalid(&shape_at, "holds something not a size")),
+                    })
                     .collect::<Result<_, _>>()?
             }
             Some((s, _)) => return Err(self.wrong(s, &shape_at, "a tuple")),

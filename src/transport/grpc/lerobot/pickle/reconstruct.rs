@@ -56,9 +56,7 @@ impl Vm<'_> {
         match &self.nodes[id] {
             // A name that carries its own byte order keeps it.
             Node::Dtype { name, .. } if name.starts_with(ORDERS) => Ok(name.to_string()),
-            Node::Dtype { name, order } => {
-                Ok(format!("{}{name}", order.map_or('=', char::from)))
-            }
+            Node::Dtype { name, order } => Ok(format!("{}{name}", order.map_or('=', char::from))),
             _ => Err(self.malformed("an array's dtype is not a numpy dtype")),
         }
     }
