@@ -12,7 +12,9 @@ use crate::engine::{Engine, EngineConfig, SessionLimits};
 use crate::model::reuse::{DriftMetric, DriftPolicy, DriftRule};
 use crate::model::sampling::rtc::GuidanceMode;
 use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
-use crate::transport::listener::{self, ConnLimits};
+use crate::transport::listener::{self, ConnLimits, Tls};
+// The open-file limit and the cap that fits it, as the server sets them at start.
+pub use crate::transport::listener::{fit_open_files, raise_open_file_limit};
 use crate::transport::metrics::Metrics;
 use crate::transport::openpi::{Layout, MappingOptions, OpenpiMapping};
 use crate::transport::{grpc, http, wire, AppState, DecodePool};
@@ -166,6 +168,8 @@ pub struct ServeArgs {
     pub openpi_action_dim: usize,
     #[command(flatten)]
     pub lerobot: crate::transport::grpc::lerobot::LeRobotArgs,
+    #[command(flatten)]
+    pub tls: listener::TlsArgs,
 }
 
 impl ServeArgs {
@@ -241,7 +245,9 @@ impl ServeArgs {
             }),
             max_decoded_bytes: self.max_decoded_bytes,
             ws_queue_wait: Duration::from_millis(self.ws_queue_wait_ms),
-            lerobot: self.lerobot.options(&model_metadata, self.body_read_timeout_secs),
+            lerobot: self
+                .lerobot
+                .options(&model_metadata, self.body_read_timeout_secs),
         })
     }
 
@@ -265,50 +271,6 @@ impl ServeArgs {
             self.engine_config()?,
         )?))
     }
-}
-
-/// File descriptors kept apart from the connection caps: listeners, the runtime's
-/// epoll and wakers, model and tokenizer files, logs, and the socket accepted at the cap
-/// only to be closed.
-const RESERVED_FDS: u64 = 64;
-
-/// Raises this process's open-file soft limit to its hard limit (`rlimit`: setrlimit,
-/// capped by the OS's own per-process maximum on macOS) and returns the limit in force.
-pub fn raise_open_file_limit() -> u64 {
-    let before = rlimit::getrlimit(rlimit::Resource::NOFILE).map(|(soft, _)| soft);
-    match rlimit::increase_nofile_limit(u64::MAX) {
-        Ok(limit) => {
-            tracing::info!(
-                open_files = limit,
-                was = before.unwrap_or(limit),
-                "open-file limit"
-            );
-            limit
-        }
-        Err(e) => {
-            let limit = before.unwrap_or(1024);
-            tracing::warn!(error = %e, open_files = limit, "could not raise the open-file limit");
-            limit
-        }
-    }
-}
-
-/// `limits` with the per-listener cap lowered, if need be, so that both listeners at
-/// their caps stay within `open_files` (less [`RESERVED_FDS`]): at the process's file
-/// limit, accept fails and every client, good or not, waits in the listen backlog.
-pub fn fit_open_files(mut limits: ConnLimits, open_files: u64) -> ConnLimits {
-    let room = (open_files.saturating_sub(RESERVED_FDS) / 2).max(1);
-    let room = usize::try_from(room).unwrap_or(usize::MAX);
-    if limits.max_connections > room {
-        tracing::warn!(
-            requested = limits.max_connections,
-            max_connections = room,
-            open_files,
-            "connection cap lowered to fit the open-file limit"
-        );
-        limits.max_connections = room;
-    }
-    limits
 }
 
 /// Drops idle sessions every few seconds.
@@ -342,15 +304,16 @@ fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()> + S
 }
 
 /// Serves HTTP (with the openpi websocket) and gRPC on the given listeners, each under
-/// `limits`, until `shutdown` resolves; then readiness and gRPC health go false,
-/// in-flight requests get `drain` to finish, open streams and websockets close, and the
-/// future returns.
+/// `limits` and over `tls` if given, until `shutdown` resolves; then readiness and gRPC
+/// health go false, in-flight requests get `drain` to finish, open streams and websockets
+/// close, and the future returns.
 pub async fn serve(
     app: AppState,
     http_listener: tokio::net::TcpListener,
     grpc_listener: tokio::net::TcpListener,
     drain: Duration,
     limits: ConnLimits,
+    tls: Option<Tls>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let engine = app.engine.clone();
@@ -377,8 +340,11 @@ pub async fn serve(
             let _ = rx.wait_for(|d| *d).await;
         }
     };
-    let http_task = tokio::spawn(listener::serve(http_listener, http_app, limits, stopped()));
-    let grpc_task = tokio::spawn(listener::serve(grpc_listener, grpc_app, limits, stopped()));
+    let serve_on = |l, app| tokio::spawn(listener::serve(l, app, limits, tls.clone(), stopped()));
+    let (http_task, grpc_task) = (
+        serve_on(http_listener, http_app),
+        serve_on(grpc_listener, grpc_app),
+    );
     shutdown.await;
     tracing::info!("shutting down: draining in-flight requests");
     for name in [
@@ -429,15 +395,33 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let served = rt.block_on(async move {
         let open_files = raise_open_file_limit();
         let limits = fit_open_files(args.connection_limits(), open_files);
+        // Before the model loads: a bad certificate is refused at once.
+        let tls = args.tls.load()?;
         let engine = args.engine()?;
         let app = args.app_state(engine)?;
         let shutdown = shutdown_signal()?;
         let (http_listener, grpc_listener) = bind(&args).await?;
-        // Tests and scripts read these two lines to find ephemeral ports.
+        for (name, l, serves) in [
+            ("HTTP", &http_listener, "/v1 and the openpi websocket"),
+            ("gRPC", &grpc_listener, "the policy and LeRobot services"),
+        ] {
+            listener::warn_if_open(name, l.local_addr()?, app.api_key.is_some(), serves);
+        }
+        // Tests and scripts read these two lines to find ephemeral ports (after the
+        // warnings, so all of those are in by then).
         tracing::info!("HTTP listening on {}", http_listener.local_addr()?);
         tracing::info!("gRPC listening on {}", grpc_listener.local_addr()?);
         let drain = Duration::from_secs(args.drain_secs);
-        serve(app, http_listener, grpc_listener, drain, limits, shutdown).await
+        serve(
+            app,
+            http_listener,
+            grpc_listener,
+            drain,
+            limits,
+            tls,
+            shutdown,
+        )
+        .await
     });
     // Whatever is still running (a connection's task, a decode) does not hold the exit.
     rt.shutdown_timeout(Duration::from_millis(100));

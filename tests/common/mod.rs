@@ -123,8 +123,9 @@ impl TestServer {
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let drain = std::time::Duration::from_secs(args.drain_secs);
         let limits = args.connection_limits();
+        let tls = args.tls.load().unwrap();
         let done = rt.spawn(async move {
-            serve::serve(app, http_l, grpc_l, drain, limits, async {
+            serve::serve(app, http_l, grpc_l, drain, limits, tls, async {
                 let _ = stopped.await;
             })
             .await
