@@ -279,7 +279,8 @@ def test_calls_out_of_order_say_what_comes_first(server):
     [
         (dict(policy_type="smolvla"), ["policy_type", "pi0", "smolvla"]),
         (dict(lerobot_features=features(("front", "wrist"))),
-         ['lerobot_features["observation.images.front"]', "observation.images.scene", "rename_map"]),
+         ['lerobot_features["observation.images.front"]', "observation.images.scene",
+          "--lerobot-rename observation.images.front="]),
         (dict(actions_per_chunk=0), ["actions_per_chunk"]),
         (dict(lerobot_features=features() | {
             "observation.images.scene": {"dtype": "image", "shape": (96, 128, 1), "names": None}}),
