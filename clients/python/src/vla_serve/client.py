@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 import uuid
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -120,6 +121,11 @@ class PolicyClient:
     ``infer(obs)`` takes openpi's observation dict (LIBERO, DROID or ALOHA keys) and
     answers openpi's result dict, so code written for ``openpi_client`` switches by
     changing the line that builds the policy.
+
+    A server started with ``--tls-cert`` / ``--tls-key`` is reached with ``tls=True``
+    (its certificate checked against the system's roots) or ``tls_ca="cert.pem"`` (the
+    PEM file its certificate must chain to: for a self-signed server, its own
+    certificate). ``host`` must then be a name or address the certificate lists.
     """
 
     def __init__(
@@ -129,14 +135,21 @@ class PolicyClient:
         api_key: Optional[str] = None,
         timeout: Optional[float] = None,
         session: Optional[str] = None,
+        tls: bool = False,
+        tls_ca: Optional[Union[str, pathlib.Path]] = None,
     ) -> None:
-        self._channel = grpc.insecure_channel(
-            f"{host}:{port}",
-            options=[
-                ("grpc.max_send_message_length", 64 << 20),
-                ("grpc.max_receive_message_length", 64 << 20),
-            ],
-        )
+        target = f"{host}:{port}"
+        options = [
+            ("grpc.max_send_message_length", 64 << 20),
+            ("grpc.max_receive_message_length", 64 << 20),
+        ]
+        if tls or tls_ca is not None:
+            # Read here, so a wrong path fails now rather than at the first call.
+            roots = pathlib.Path(tls_ca).read_bytes() if tls_ca is not None else None
+            creds = grpc.ssl_channel_credentials(root_certificates=roots)
+            self._channel = grpc.secure_channel(target, creds, options=options)
+        else:
+            self._channel = grpc.insecure_channel(target, options=options)
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
         self._metadata = [("authorization", f"Bearer {api_key}")] if api_key else []
         self._timeout = timeout
