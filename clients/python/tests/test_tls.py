@@ -1,6 +1,6 @@
 """The server over TLS (``--tls-cert`` / ``--tls-key``) with a certificate made here: the
-Python client over gRPC, Python's own HTTPS and curl (where installed) over HTTP, and
-clients that skip TLS or don't trust the certificate refused."""
+Python client over gRPC, openpi-client over wss://, Python's own HTTPS and curl (where
+installed) over HTTP, and clients that skip TLS or don't trust the certificate refused."""
 
 from __future__ import annotations
 
@@ -126,3 +126,21 @@ def test_curl_over_https_both_http_versions(tls_server, cert):
     # Not trusted without --cacert; plain HTTP gets no answer.
     assert curl(url).returncode != 0
     assert curl(f"http://localhost:{tls_server.http_port}/healthz").returncode != 0
+
+
+def test_openpi_client_over_wss_trusting_the_certificate(tls_server, cert, monkeypatch):
+    from openpi_client import websocket_client_policy
+
+    # openpi-client takes a wss:// host as is; Python's default TLS context (which its
+    # websocket library uses) trusts the file SSL_CERT_FILE names.
+    monkeypatch.setenv("SSL_CERT_FILE", str(cert[0]))
+    policy = websocket_client_policy.WebsocketClientPolicy(host="wss://localhost", port=tls_server.http_port)
+    assert policy.get_server_metadata()["model"] == "tiny"
+    rng = np.random.default_rng(0)
+    obs = {
+        "observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/state": rng.standard_normal(8),
+        "prompt": "put the black bowl on the plate",
+    }
+    assert policy.infer(obs)["actions"].shape == (10, 7)
