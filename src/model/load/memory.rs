@@ -50,7 +50,7 @@ pub fn memory_limit() -> (u64, &'static str) {
         (cgroup, "this container's memory limit"),
         (
             address_space,
-            "this process's address-space limit (ulimit -v)",
+            "this process's address-space limit, ulimit -v",
         ),
     ]
     .into_iter()

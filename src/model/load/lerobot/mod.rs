@@ -8,6 +8,7 @@
 //! (an unknown processor step, relative actions, a mismatched statistic) is an error.
 
 pub mod config;
+pub mod dims;
 pub mod processors;
 
 use candle_core::Device;
@@ -20,7 +21,8 @@ use crate::model::input::robot_io::{Normalizer, RobotIo};
 use crate::model::layers::tensors::tensor_specs;
 use crate::model::load::checkpoint::Checkpoint;
 use crate::model::weights::Weights;
-use config::{LeRobotConfig, Remarks};
+use config::LeRobotConfig;
+use dims::Remarks;
 
 /// The LeRobot expert's LM head: built and saved by LeRobot, never used.
 const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
@@ -40,7 +42,7 @@ pub struct LeRobotPolicy {
     pub tokenizer_name: Option<String>,
     /// Ignored files, keys and tensors, and other start-up remarks: logged as warnings.
     pub notes: Vec<String>,
-    /// What loading did that needs no attention (see [`config::Remarks`]): logged as
+    /// What loading did that needs no attention (see [`dims::Remarks`]): logged as
     /// information.
     pub info: Vec<String>,
 }
@@ -93,7 +95,7 @@ pub fn load(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| lr.policy_type.clone());
-    let cfg = config::model_config(&lr, &name, checkpoint.shapes(), &mut remarks)?;
+    let cfg = dims::model_config(&lr, &name, checkpoint.shapes(), &mut remarks)?;
     let notes = &mut remarks.notes;
     let (weights, mut unused) = checkpoint.load(&tensor_specs(&cfg), device)?;
     unused.retain(|n| n.strip_prefix("model.").unwrap_or(n) != EXPERT_LM_HEAD);
