@@ -152,6 +152,13 @@ fn https_websocket_and_grpc_over_tls_and_plain_text_refused() {
         assert_eq!(client.metadata().await.unwrap().model, "tiny");
         let act = client.act("tls-robot", &observation()).await.unwrap();
         assert_eq!(act.chunk_index, 0);
+        // The load tester's sessions, each on its own TLS connection.
+        let mut load =
+            vla_client::load::LoadConfig::new(format!("https://localhost:{}", s.grpc.port()));
+        (load.tls_ca, load.sessions, load.requests) = (Some(c.pem.clone().into()), 2, Some(2));
+        (load.duration, load.progress) = (None, false);
+        let report = vla_client::load::run(&load).await.unwrap();
+        assert_eq!((report.ok, report.requests), (4, 4), "{:?}", report.errors);
         // Plain-text gRPC to the TLS port fails.
         let plain = ClientConfig::new(format!("http://{}", s.grpc)).retries(0);
         let plain = Client::connect(plain).await.unwrap();
