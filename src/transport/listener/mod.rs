@@ -35,9 +35,11 @@
 //!   to make room for the new one, so idle or stalled sockets can't lock real clients
 //!   out. A request whose body is still being received, or a gRPC stream waiting for its
 //!   next message, waits on the client, not the server, so its connection may be closed
-//!   too (after those with no request at all). When every connection is busy (or an
-//!   upgraded websocket) the new one is accepted and closed at once, which a client sees
-//!   as a prompt reset rather than a hang in the listen backlog.
+//!   too (after those with no request at all), and, failing those, an upgraded websocket
+//!   that has gone the idle timeout without an observation (its pings keep its socket
+//!   open, not its slot against new clients). When every connection is busy the new one
+//!   is accepted and closed at once, which a client sees as a prompt reset rather than a
+//!   hang in the listen backlog.
 //! - TLS (when given): the handshake runs over the guarded socket in the connection's
 //!   task, within the header-read timeout (see [`tls`]).
 
@@ -66,7 +68,7 @@ mod registry;
 mod tls;
 mod tracked;
 pub(crate) use body::linger;
-pub use conn::{Busy, ConnActivity, ConnLimits};
+pub use conn::{BodyBytes, Busy, ConnActivity, ConnLimits};
 pub use fds::{fit_open_files, raise_open_file_limit};
 pub use tls::{open_to_network, warn_if_open, Tls, TlsArgs};
 
@@ -92,7 +94,7 @@ pub async fn serve(
     tls: Option<Tls>,
     stop: impl Future<Output = ()>,
 ) {
-    let registry = Arc::new(Registry::new(limits.max_connections));
+    let registry = Arc::new(Registry::new(limits.max_connections, limits.idle_timeout));
     let mut builder = auto::Builder::new(TokioExecutor::new());
     // The header-read timeout is [`Guarded`]'s; hyper's would also cut idle keep-alives
     // (and it defaults to 30 s once a timer is set, hence the explicit `None`).
