@@ -211,6 +211,24 @@ impl LeRobotConfig {
     /// What inference cannot honour is an error; what it can ignore is a note.
     pub fn check(&self, notes: &mut Vec<String>) -> Result<()> {
         let err = |m: String| Err(ModelError::Config(format!("config.json: {m}")));
+        // The model config's limits under LeRobot's names, before anything is built of
+        // them (`cameras()` makes a name per empty camera).
+        use crate::model::config::limits;
+        for (field, value, max) in [
+            ("chunk_size", self.chunk_size, limits::ACTION_HORIZON),
+            ("max_state_dim", self.max_state_dim, limits::ROBOT_DIM),
+            ("max_action_dim", self.max_action_dim, limits::ROBOT_DIM),
+            (
+                "tokenizer_max_length",
+                self.tokenizer_max_length,
+                limits::PROMPT_TOKENS,
+            ),
+            ("empty_cameras", self.empty_cameras, limits::CAMERAS),
+        ] {
+            if value > max {
+                return err(format!("{field} {value} is over the limit of {max}"));
+            }
+        }
         if self.n_obs_steps != 1 {
             return err(format!(
                 "n_obs_steps {} (only 1 is supported, as in LeRobot's pi0)",

@@ -191,6 +191,21 @@ fn features_and_statistics_must_agree() {
         j["paligemma_variant"] = "gemma_7b".into()
     });
     assert!(load_err(dir.path()).contains("gemma_7b"));
+    // The model config's limits, under LeRobot's names, before anything is made of them.
+    for (key, expected) in [
+        (
+            "chunk_size",
+            "chunk_size 1000000000 is over the limit of 1024",
+        ),
+        (
+            "empty_cameras",
+            "empty_cameras 1000000000 is over the limit of 16",
+        ),
+    ] {
+        let dir = edited("pi0", "config.json", |j| j[key] = 1_000_000_000.into());
+        let err = load_err(dir.path());
+        assert!(err.contains(expected), "{err}");
+    }
 }
 
 /// A copy of the pi0 fixture without the files `drop` picks.
