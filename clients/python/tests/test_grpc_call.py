@@ -1,6 +1,7 @@
 """`python -m vla_serve.grpc_call`: the README's gRPC calls without grpcurl. Against an
 in-process service that records what reached it (the JSON mapping, the key, the ways of
-naming a method, errors), then against the server itself with the README's requests."""
+naming a method, errors), then against the server itself with the README's requests, and
+over TLS."""
 
 import io
 import json
@@ -11,6 +12,8 @@ import numpy as np
 import pytest
 
 from server import Server
+# The TLS tests' self-signed certificate and the server that presents it.
+from test_tls import cert, tls_server  # noqa: F401
 from vla_serve import grpc_call
 from vla_serve._proto import policy_pb2 as pb
 from vla_serve._proto import policy_pb2_grpc as pb_grpc
@@ -149,3 +152,16 @@ def test_the_readme_calls_against_the_server(capsys):
         assert (status, json.loads(out)) == (0, {"status": "SERVING"})
     finally:
         assert server.stop() == 0, "".join(server.log)
+
+
+def test_over_tls_trusting_the_servers_certificate(tls_server, cert, capsys):
+    port = str(tls_server.grpc_port)
+    status, out, _ = run(capsys, "--host", "localhost", "--port", port, "--tls-ca", str(cert[0]), "GetMetadata")
+    assert status == 0 and json.loads(out)["model"] == "tiny"
+    # Plain text to a TLS port, and a certificate the system's roots do not vouch for:
+    # the call fails with gRPC's status, exit 1.
+    for flags in ([], ["--tls"]):
+        status, _, err = run(capsys, "--host", "localhost", "--port", port, "--timeout", "10", *flags, "GetMetadata")
+        assert status == 1 and err.startswith("ERROR: UNAVAILABLE"), err
+    status, _, err = run(capsys, "--port", port, "--tls-ca", "no-such-ca.pem", "GetMetadata")
+    assert status == 2 and "no-such-ca.pem" in err

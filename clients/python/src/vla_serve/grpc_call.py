@@ -13,8 +13,9 @@ names as in the proto or in lowerCamelCase, ``bytes`` in base64, 64-bit integers
 numbers or strings); ``-d @FILE`` reads it from a file and ``-d @`` from stdin, and no
 ``-d`` sends the empty message. The reply is printed the same way, with the proto's
 field names; ``--decode-actions`` prints an Act's chunk as rows of numbers instead of
-its base64 bytes. A call that fails prints its status code and message on stderr and
-exits with status 1.
+its base64 bytes. ``--tls`` / ``--tls-ca PEM`` reach a server started with
+``--tls-cert`` (grpcurl without ``-plaintext``, and with ``-cacert``). A call that fails
+prints its status code and message on stderr and exits with status 1.
 
 Unary methods only: ``StreamAct`` and ``Health/Watch`` stream (``PolicyClient`` makes
 streams from Python), and LeRobot's ``transport.AsyncInference`` carries pickles.
@@ -112,8 +113,10 @@ def read_request(data: Optional[str]) -> str:
 
 
 def call(target: str, method, request_json: str, api_key: Optional[str] = None, timeout: Optional[float] = None,
-         decode_actions: bool = False) -> dict:
-    """Makes the call and answers the reply as a JSON-ready dict (raises grpc.RpcError)."""
+         decode_actions: bool = False, tls: bool = False, tls_ca: Optional[str] = None) -> dict:
+    """Makes the call and answers the reply as a JSON-ready dict (raises grpc.RpcError).
+    ``tls`` checks the server's certificate against the system's roots, ``tls_ca``
+    against that PEM file (for a self-signed server, its own certificate)."""
     request_class = message_factory.GetMessageClass(method.input_type)
     response_class = message_factory.GetMessageClass(method.output_type)
     try:
@@ -123,7 +126,15 @@ def call(target: str, method, request_json: str, api_key: Optional[str] = None, 
     metadata = [("authorization", f"Bearer {api_key}")] if api_key else []
     # The limits PolicyClient sets: an Act's images can be a few MB.
     options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
-    with grpc.insecure_channel(target, options=options) as channel:
+    if tls or tls_ca is not None:
+        try:
+            roots = open(tls_ca, "rb").read() if tls_ca is not None else None
+        except OSError as e:
+            raise UsageError(f"--tls-ca {tls_ca}: {e}") from None
+        channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(root_certificates=roots), options=options)
+    else:
+        channel = grpc.insecure_channel(target, options=options)
+    with channel:
         rpc = channel.unary_unary(
             f"/{method.containing_service.full_name}/{method.name}",
             request_serializer=lambda m: m.SerializeToString(),
@@ -149,6 +160,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--host", default="localhost", help="the server's host (default: localhost)")
     ap.add_argument("--port", type=int, default=50051, help="the server's gRPC port (default: 50051)")
     ap.add_argument("--api-key", default=None, help="sent as `authorization: Bearer KEY`, for a keyed server")
+    ap.add_argument("--tls", action="store_true",
+                    help="TLS, for a server started with --tls-cert: its certificate checked against the system's "
+                         "roots (grpcurl without -plaintext)")
+    ap.add_argument("--tls-ca", default=None, metavar="PEM",
+                    help="TLS, the server's certificate checked against this file (for a self-signed server, its "
+                         "own certificate: grpcurl's -cacert)")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds before the call fails (default: 120)")
     ap.add_argument("--decode-actions", action="store_true",
                     help="print an Act's actions as rows of numbers, not base64 bytes")
@@ -162,7 +179,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         method = find_method(args.method)
         reply = call(f"{args.host}:{args.port}", method, read_request(args.data), api_key=args.api_key,
-                     timeout=args.timeout, decode_actions=args.decode_actions)
+                     timeout=args.timeout, decode_actions=args.decode_actions, tls=args.tls, tls_ca=args.tls_ca)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
