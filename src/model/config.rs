@@ -434,7 +434,8 @@ mod tests {
     /// the weights were made, the next two on the first Act, the last served.
     #[test]
     fn dimensions_over_their_limit_are_refused_naming_field_and_limit() {
-        let cases: [(fn(&mut ModelConfig), &str); 6] = [
+        type Edit = fn(&mut ModelConfig);
+        let cases: [(Edit, &str); 6] = [
             (
                 |c| c.vlm.width = 1_000_000_000,
                 "vlm.width 1000000000 is over the limit of 1048576",
