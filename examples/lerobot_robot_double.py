@@ -431,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         receiver.join(timeout=10)
     executed = robot.executed_snapshot()
     elapsed = time.monotonic() - started
-    rate = (len(executed) - 1) / (executed[-1].wall_time - executed[0].wall_time) if len(executed) > 1 else 0.0
+    span = executed[-1].wall_time - executed[0].wall_time if executed else 0.0
+    rate = (len(executed) - 1) / span if span > 0 else 0.0
     state = ", ".join(f"{m}={v:.4f}" for m, v in zip(robot.config.motors, robot.state))
     print(f"executed {len(executed)} actions in {elapsed:.1f} s ({rate:.1f} actions/s at --fps {args.fps}); "
           f"state {state}")
