@@ -66,4 +66,22 @@ mod tests {
         assert!(dir.join("model.safetensors").is_file(), "{}", dir.display());
         assert!(dir.join("tokenizer.json").is_file(), "{}", dir.display());
     }
+
+    /// The shipped model is what a newcomer starts first: loading it warns of nothing
+    /// (its own-size dimensions are information, see `lerobot::dims::variant_remark`).
+    #[test]
+    fn the_demo_loads_without_a_warning() {
+        let extra = ["tokenizer.json", "adaptor.safetensors"];
+        let dir = resolve(DEMO).unwrap();
+        let p = crate::model::load::lerobot::load(&dir, &extra, false, &candle_core::Device::Cpu)
+            .unwrap();
+        assert!(p.notes.is_empty(), "{:?}", p.notes);
+        assert!(
+            p.info
+                .iter()
+                .any(|i| i.contains("paligemma_variant is gemma_2b")),
+            "{:?}",
+            p.info
+        );
+    }
 }
