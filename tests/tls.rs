@@ -277,11 +277,15 @@ fn a_listener_open_to_the_network_with_no_key_is_warned_about_once() {
     let w = &open[0];
     assert!(w.contains("HTTP listener on 0.0.0.0:"), "{w}");
     assert!(w.contains("--api-key") && w.contains("VLA_API_KEY"), "{w}");
-    assert!(w.contains("127.0.0.1") && w.contains("--tls-cert"), "{w}");
+    assert!(
+        w.contains("--http-addr 127.0.0.1:") && w.contains("--tls-cert"),
+        "{w}"
+    );
 
     let both = warnings(&["--http-addr", "0.0.0.0:0", "--grpc-addr", "0.0.0.0:0"]);
     assert_eq!(both.len(), 2, "{both:?}");
     assert!(both[1].contains("gRPC listener on 0.0.0.0:"), "{}", both[1]);
+    assert!(both[1].contains("--grpc-addr 127.0.0.1:"), "{}", both[1]);
 
     let keyed = [
         "--http-addr",

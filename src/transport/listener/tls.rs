@@ -103,11 +103,14 @@ pub fn open_to_network(addr: SocketAddr, api_key: bool) -> bool {
 /// [`open_to_network`]: what that exposes (`serves`) and how to close it.
 pub fn warn_if_open(name: &str, addr: SocketAddr, api_key: bool, serves: &str) {
     if open_to_network(addr, api_key) {
+        // The listeners' address flags are named after them: --http-addr, --grpc-addr.
+        let flag = format!("--{}-addr", name.to_ascii_lowercase());
+        let port = addr.port();
         tracing::warn!(
             "the {name} listener on {addr} takes requests from the network with no API \
              key: anyone who reaches it can drive the robot ({serves}). Set --api-key \
              (or VLA_API_KEY), with --tls-cert / --tls-key to keep it off the wire, or \
-             bind 127.0.0.1"
+             bind loopback only ({flag} 127.0.0.1:{port})"
         );
     }
 }
