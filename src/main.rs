@@ -107,7 +107,25 @@ fn main() -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::log_colours;
+    use super::{log_colours, Cli};
+    use clap::CommandFactory;
+
+    /// Every subcommand that takes `--model` lists the presets the loader takes.
+    #[test]
+    fn each_model_help_lists_the_presets() {
+        let mut cli = Cli::command();
+        for sub in ["serve", "bench", "calibrate", "export"] {
+            let help = cli
+                .find_subcommand_mut(sub)
+                .unwrap()
+                .render_help()
+                .to_string();
+            for name in vla_serve::model::config::PRESETS {
+                assert!(help.contains(name), "{sub} --help lacks {name}: {help}");
+            }
+            assert!(!help.contains("pi0, pi05"), "{sub}: {help}");
+        }
+    }
 
     #[test]
     fn colours_only_on_a_terminal_without_no_color() {
