@@ -102,25 +102,20 @@ impl Conn {
 
     /// Claims the connection for eviction if it is still evictable; its socket then fails.
     pub(super) fn evict(&self) -> bool {
-        let claimed = self
-            .state
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |s| {
-                evictable(s).then_some(s | EVICTED)
-            })
-            .is_ok();
-        if claimed {
-            self.evicted.notify_one();
-        }
-        claimed
+        self.claim(evictable)
     }
 
     /// Claims an upgraded websocket serving nothing for eviction (its pings are no
     /// observations); its socket then fails.
     pub(super) fn evict_websocket(&self) -> bool {
+        self.claim(websocket_evictable)
+    }
+
+    fn claim(&self, may: fn(u64) -> bool) -> bool {
         let claimed = self
             .state
             .fetch_update(Ordering::AcqRel, Ordering::Acquire, |s| {
-                websocket_evictable(s).then_some(s | EVICTED)
+                may(s).then_some(s | EVICTED)
             })
             .is_ok();
         if claimed {
