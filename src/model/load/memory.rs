@@ -4,7 +4,9 @@
 //! Every dimension is bounded on its own ([`crate::model::config::limits`]), but within
 //! those bounds a config can still ask for terabytes (1024 layers of 2^20-wide MLPs): the
 //! allocator would abort the process, naming nothing. A checkpoint read from disk needs no
-//! such check: its size is the file's.
+//! such check: its size is the file's. A narrow model with a vast MLP has small weights
+//! but not small activations: one Act's largest are bounded the same way, for every
+//! model, before it is built.
 
 use candle_core::Device;
 
@@ -94,10 +96,52 @@ pub fn check_seeded_within(cfg: &ModelConfig, (limit, what): (u64, &str)) -> Res
     }
 }
 
-/// `cfg`'s seeded weights, once [`check_seeded_within`] the [`memory_limit`].
+/// The largest MLP activations one Act makes, in f32 bytes (the gate's and the up
+/// projection's outputs, alive together, over every token of the stage), and the stage.
+/// Whatever the weights, a narrow model with a vast MLP over thousands of tokens asks
+/// for this much on its first Act.
+pub fn largest_activation(cfg: &ModelConfig) -> (u64, String) {
+    let images = (cfg.cameras.len() * cfg.vision.tokens_per_image()) as u64;
+    let prefix = images + cfg.max_prompt_tokens as u64;
+    let suffix = cfg.action_horizon as u64 + 1;
+    [
+        ("the vision tower", images, cfg.vision.mlp_dim),
+        ("the VLM", prefix, cfg.vlm.mlp_dim),
+        ("the action expert", suffix, cfg.expert.mlp_dim),
+    ]
+    .into_iter()
+    .map(|(stage, tokens, mlp)| {
+        let bytes = tokens.saturating_mul(mlp as u64).saturating_mul(2 * 4);
+        (
+            bytes,
+            format!("{stage}'s MLP ({mlp} wide) over {tokens} tokens"),
+        )
+    })
+    .max_by_key(|(bytes, _)| *bytes)
+    .expect("three stages")
+}
+
+/// Refuses `cfg` when one Act's [`largest_activation`] would take more than `limit` bytes.
+pub fn check_act_within(cfg: &ModelConfig, (limit, what): (u64, &str)) -> Result<()> {
+    let (bytes, stage) = largest_activation(cfg);
+    if bytes <= limit {
+        return Ok(());
+    }
+    Err(ModelError::Config(format!(
+        "one Act of `{}` would need at least {} for {stage}, more than {what} ({})",
+        cfg.name,
+        size(bytes),
+        size(limit)
+    )))
+}
+
+/// `cfg`'s seeded weights, once [`check_seeded_within`] and [`check_act_within`] the
+/// [`memory_limit`].
 pub fn seeded_weights(cfg: &ModelConfig, device: &Device) -> Result<Weights> {
     cfg.validate()?;
-    check_seeded_within(cfg, memory_limit())?;
+    let limit = memory_limit();
+    check_seeded_within(cfg, limit)?;
+    check_act_within(cfg, limit)?;
     crate::model::layers::tensors::seeded_weights(cfg, device)
 }
 
@@ -146,6 +190,31 @@ mod tests {
         assert!(bytes >= 64 << 20, "{bytes} from {what}");
         if cfg!(target_os = "linux") {
             assert_ne!(what, UNKNOWN_MACHINE.1);
+        }
+    }
+
+    /// Small weights (a 64-wide model), a 2^20-wide MLP over 4096 tokens: 32 GiB on its
+    /// first Act, refused before it is built; the presets are far from it.
+    #[test]
+    fn an_act_larger_than_the_memory_is_refused_naming_the_stage() {
+        let mut cfg = ModelConfig::preset("tiny").unwrap();
+        cfg.vlm.mlp_dim = 1 << 20;
+        cfg.max_prompt_tokens = 4096 - 2 * 64;
+        cfg.validate().unwrap();
+        check_seeded_within(&cfg, (16 << 30, "16 GiB")).unwrap();
+        let (bytes, stage) = largest_activation(&cfg);
+        assert_eq!(bytes, 4096 * (1 << 20) * 8);
+        assert_eq!(stage, "the VLM's MLP (1048576 wide) over 4096 tokens");
+        let err = check_act_within(&cfg, (16 << 30, "16 GiB"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("one Act of `tiny` would need at least 32.0 GiB for the VLM's MLP"),
+            "{err}"
+        );
+        for name in crate::model::config::PRESETS {
+            let cfg = ModelConfig::preset(name).unwrap();
+            assert!(largest_activation(&cfg).0 < 1 << 30, "{name}");
         }
     }
 }

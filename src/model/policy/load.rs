@@ -219,6 +219,10 @@ impl Policy {
             )));
         }
         cfg.validate()?;
+        crate::model::load::memory::check_act_within(
+            &cfg,
+            crate::model::load::memory::memory_limit(),
+        )?;
         w.check(&tensor_specs(&cfg))?;
         if tokenizer.vocab_size() > cfg.vlm.vocab_size {
             return Err(ModelError::Config(format!(
