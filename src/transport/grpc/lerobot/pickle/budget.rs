@@ -7,8 +7,6 @@
 
 use std::cell::Cell;
 
-use super::read::PickleError;
-
 /// Bytes a read may take per byte of input. A real observation's images are views of
 /// the input and cost nothing; its keys, numbers and containers take well under this.
 pub const PER_INPUT_BYTE: usize = 4;
@@ -19,6 +17,18 @@ pub const FLOOR: usize = 1 << 20;
 pub const ID: usize = std::mem::size_of::<usize>();
 /// What a memo entry costs (the hash map's key, value and control bytes, at its load).
 pub const MEMO_ENTRY: usize = 48;
+
+/// A read that would take more than its limit.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "reading this {input}-byte pickle takes more than {limit} bytes (at most {PER_INPUT_BYTE} \
+     per byte of input plus {} KiB); refused",
+    FLOOR >> 10
+)]
+pub struct OverBudget {
+    pub input: usize,
+    pub limit: usize,
+}
 
 #[derive(Debug)]
 pub struct Budget {
@@ -37,10 +47,10 @@ impl Budget {
     }
 
     /// Takes `n` bytes, or refuses once the read would go over its limit.
-    pub fn charge(&self, n: usize) -> Result<(), PickleError> {
+    pub fn charge(&self, n: usize) -> Result<(), OverBudget> {
         let used = self.used.get().saturating_add(n);
         if used > self.limit {
-            return Err(PickleError::OverBudget {
+            return Err(OverBudget {
                 input: self.input,
                 limit: self.limit,
             });

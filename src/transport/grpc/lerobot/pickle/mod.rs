@@ -7,13 +7,14 @@
 //! naming the field.
 
 mod budget;
+mod error;
 mod read;
 mod reconstruct;
 mod value;
 mod write;
 
 pub use budget::{FLOOR as BUDGET_FLOOR, PER_INPUT_BYTE as BUDGET_PER_INPUT_BYTE};
-pub use read::PickleError;
+pub use error::PickleError;
 pub use value::Array;
 pub use write::{timed_actions, TimedAction};
 
@@ -215,7 +216,10 @@ impl View<'_> {
     }
 
     fn charge(&self, bytes: usize, at: &str) -> Result<(), EngineError> {
-        self.0.budget.charge(bytes).map_err(|e| refused(at, e))
+        self.0
+            .budget
+            .charge(bytes)
+            .map_err(|e| refused(at, e.into()))
     }
 
     fn object(&self, id: Id, class: usize, at: &str) -> Result<Vec<(String, Id)>, EngineError> {

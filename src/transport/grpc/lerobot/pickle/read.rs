@@ -25,27 +25,8 @@ use std::sync::Arc;
 use bytes::Bytes;
 
 use super::budget::{self, Budget};
+pub use super::error::PickleError;
 use super::value::{Id, Known, Node, Pickle, FALSE, MARK, NONE, SHARED, TRUE};
-
-/// Why a pickle was refused.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum PickleError {
-    #[error("the pickle ends early (at byte {0})")]
-    Truncated(usize),
-    #[error("the pickle names the global `{0}`, which this server does not accept")]
-    Global(String),
-    #[error("opcode {name} at byte {at} is not accepted")]
-    Opcode { name: String, at: usize },
-    #[error("malformed pickle at byte {at}: {message}")]
-    Malformed { at: usize, message: String },
-    #[error(
-        "reading this {input}-byte pickle takes more than {limit} bytes (at most {} per \
-         byte of input plus {} KiB); refused",
-        budget::PER_INPUT_BYTE,
-        budget::FLOOR >> 10
-    )]
-    OverBudget { input: usize, limit: usize },
-}
 
 /// How much of a client's string an error quotes.
 const QUOTED: usize = 80;
