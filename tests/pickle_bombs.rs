@@ -145,7 +145,7 @@ fn attack_shapes() -> Vec<(&'static str, Vec<u8>)> {
     shapes.push(("a memoised array at every key", p.0));
 
     // A 100,000-item argument tuple memoised, then reduced 20,000 times.
-    let mut p = P::new().global("numpy", "dtype").put(2).str("f4").op(b"(");
+    let mut p = P::new().global("numpy", "dtype").put(2).op(b"(").str("f4");
     for _ in 0..100_000 {
         p = p.op(b"N");
     }
@@ -192,55 +192,146 @@ fn attack_shapes() -> Vec<(&'static str, Vec<u8>)> {
     shapes
 }
 
-/// Random pickles over the building blocks the attacks use.
-fn op() -> impl Strategy<Value = Vec<u8>> {
-    prop_oneof![
-        Just(b"N".to_vec()),
-        Just(b"(".to_vec()),
-        Just(b"t".to_vec()),
-        Just(b"l".to_vec()),
-        Just(b"d".to_vec()),
-        Just(b"u".to_vec()),
-        Just(b"e".to_vec()),
-        Just(b"a".to_vec()),
-        Just(b"s".to_vec()),
-        Just(b"2".to_vec()),
-        Just(b"0".to_vec()),
-        Just(b"R".to_vec()),
-        Just(b"b".to_vec()),
-        Just(b")".to_vec()),
-        Just(b"]".to_vec()),
-        Just(b"}".to_vec()),
-        Just(b"\x94".to_vec()),
-        Just(b"\x85".to_vec()),
-        Just(b"\x81".to_vec()),
-        (0u8..8).prop_map(|k| vec![b'h', k]),
-        (0u8..8).prop_map(|k| vec![b'q', k]),
-        (0usize..300).prop_map(|n| P::default().str(&"s".repeat(n)).0),
-        (0usize..300).prop_map(|n| P::default().bytes(&vec![1; n]).0),
-        Just(P::default().global("numpy", "dtype").0),
-        Just(P::default().global("numpy.core.numeric", "_frombuffer").0),
-        Just(P::default().global(HELPERS, "TimedObservation").0),
-        Just(P::default().str("u1").0),
-        Just(P::default().str("C").0),
-    ]
+/// What an opcode needs and does to the stack, for [`Program`]: the values it takes
+/// from above the topmost mark, and what it leaves.
+#[derive(Clone, Copy)]
+enum Effect {
+    /// Pushes one value.
+    Push,
+    /// Pushes a mark.
+    Mark,
+    /// Takes `n` values and pushes one (or none: `Take(n, false)`).
+    Take(usize, bool),
+    /// Collapses what is above the mark into one value (TUPLE, LIST, DICT).
+    Collapse,
+    /// Takes what is above the mark and the mark (APPENDS, SETITEMS, POP_MARK).
+    Drop,
 }
 
-/// A random pickle: a few ops repeated many times, as a bomb is built.
+/// The opcodes a random program is made of: values (strings, byte strings and the
+/// globals the reader accepts among them), and what builds, shares, calls and fills.
+fn ops() -> Vec<(Vec<u8>, Effect)> {
+    use Effect::*;
+    let mut ops: Vec<(Vec<u8>, Effect)> = vec![
+        (b"(".to_vec(), Mark),
+        (b"t".to_vec(), Collapse),
+        (b"l".to_vec(), Collapse),
+        (b"d".to_vec(), Collapse),
+        (b"u".to_vec(), Drop),
+        (b"e".to_vec(), Drop),
+        (b"1".to_vec(), Drop),
+        (b"a".to_vec(), Take(2, true)),
+        (b"s".to_vec(), Take(3, true)),
+        (b"2".to_vec(), Take(1, true)),
+        (b"2".to_vec(), Push),
+        (b"0".to_vec(), Take(1, false)),
+        (b"R".to_vec(), Take(2, true)),
+        (b"b".to_vec(), Take(2, true)),
+        (b"\x81".to_vec(), Take(2, true)),
+        (b"\x85".to_vec(), Take(1, true)),
+        (b"\x86".to_vec(), Take(2, true)),
+        (b"\x87".to_vec(), Take(3, true)),
+        (b"\x94".to_vec(), Take(1, true)),
+    ];
+    for k in 0..4u8 {
+        ops.push((vec![b'q', k], Take(1, true)));
+        ops.push((vec![b'h', k], Push));
+    }
+    for v in [&b"N"[..], b")", b"]", b"}", b"K\x03", b"\x88", b"\x89"] {
+        ops.push((v.to_vec(), Push));
+    }
+    for n in [0, 1, 7, 300, 3000] {
+        ops.push((P::default().str(&"s".repeat(n)).0, Push));
+        ops.push((P::default().bytes(&vec![1; n]).0, Push));
+    }
+    for s in [
+        "u1",
+        "f4",
+        "<",
+        "|",
+        "C",
+        "observation",
+        "timestamp",
+        "timestep",
+    ] {
+        ops.push((P::default().str(s).0, Push));
+    }
+    for (m, n) in [
+        ("numpy", "dtype"),
+        ("numpy", "ndarray"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        (HELPERS, "TimedObservation"),
+        (HELPERS, "RemotePolicyConfig"),
+    ] {
+        ops.push((P::default().global(m, n).0, Push));
+    }
+    ops
+}
+
+/// Assembles a program of opcode choices, each one taken among the opcodes whose
+/// needs the stack meets (so that reads go far, not stop at an underflow), a head once
+/// and a body many times over, as a bomb is built.
+struct Program {
+    ops: Vec<(Vec<u8>, Effect)>,
+    /// The values above each mark (the first: below every mark).
+    above: Vec<usize>,
+    out: Vec<u8>,
+}
+
+impl Program {
+    fn emit(&mut self, choice: u16) {
+        let v = *self.above.last().unwrap();
+        let marks = self.above.len() - 1;
+        let valid: Vec<usize> = (0..self.ops.len())
+            .filter(|&i| match self.ops[i].1 {
+                Effect::Push | Effect::Mark => true,
+                Effect::Take(n, _) => v >= n,
+                Effect::Collapse | Effect::Drop => marks > 0,
+            })
+            .collect();
+        let i = valid[choice as usize % valid.len()];
+        let (bytes, effect) = &self.ops[i];
+        self.out.extend(bytes);
+        let top = self.above.last_mut().unwrap();
+        match *effect {
+            Effect::Push => *top += 1,
+            Effect::Mark => self.above.push(0),
+            Effect::Take(n, keeps) => *top = *top - n + keeps as usize,
+            Effect::Collapse => {
+                self.above.pop();
+                *self.above.last_mut().unwrap() += 1;
+            }
+            Effect::Drop => {
+                self.above.pop();
+            }
+        }
+    }
+}
+
 fn hostile() -> impl Strategy<Value = Vec<u8>> {
     (
-        prop::collection::vec(op(), 1..40),
-        prop::collection::vec(op(), 1..6),
-        0usize..5_000,
+        prop::collection::vec(any::<u16>(), 1..60),
+        prop::collection::vec(any::<u16>(), 1..10),
+        0usize..3_000,
     )
         .prop_map(|(head, body, times)| {
-            let mut p = vec![0x80, 4];
-            head.iter().for_each(|o| p.extend(o));
-            for _ in 0..times {
-                body.iter().for_each(|o| p.extend(o));
+            let mut p = Program {
+                ops: ops(),
+                above: vec![0],
+                out: vec![0x80, 4],
+            };
+            // Memo slots 0 to 3 hold something from the start.
+            for k in 0..4u8 {
+                p.out.extend([b')', b'q', k, b'0']);
             }
-            p.push(b'.');
-            p
+            head.iter().for_each(|&c| p.emit(c));
+            for _ in 0..times {
+                body.iter().for_each(|&c| p.emit(c));
+            }
+            p.out.extend(b"N.");
+            p.out
         })
 }
 
