@@ -1,4 +1,4 @@
-"""The attack shapes of issue 33 against vla-serve's LeRobot service, measured.
+"""Hostile messages that once exhausted vla-serve's LeRobot service, measured against it.
 
     .venv-test/bin/python tests/reference/lerobot_attacks.py [--bin target/release/vla-serve] [ATTACK ...]
 
