@@ -72,31 +72,39 @@ fn observations_in_parts_share_the_connections_body_budget() {
     let s = demo(&["--max-request-bytes", "200000"]);
     rt().block_on(async {
         let mut c = robot(&s).await;
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
-        tx.send(part(TransferState::TransferBegin, vec![1; 150_000]))
-            .await
-            .unwrap();
-        let mut first = c.clone();
-        let held = tokio::spawn(async move {
-            first
-                .send_observations(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await
-        });
-        // The first stream's part is in once the second is refused for it; poll until
-        // then (the first's message may not have arrived yet).
+        // The first stream's part must be in before the second starts: whichever stream
+        // comes second is refused, so a first one refused (it lost the race) is retried.
         let mut refused = None;
-        for _ in 0..100 {
-            match send(
+        for _ in 0..20 {
+            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            tx.send(part(TransferState::TransferBegin, vec![1; 150_000]))
+                .await
+                .unwrap();
+            let mut first = c.clone();
+            let held = tokio::spawn(async move {
+                first
+                    .send_observations(tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await
+            });
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let second = send(
                 &mut c,
                 vec![part(TransferState::TransferBegin, vec![2; 150_000])],
             )
-            .await
-            {
-                Err(st) if st.code() == Code::ResourceExhausted => {
+            .await;
+            let first_open = !held.is_finished();
+            // Once the first one ends, its bytes are freed.
+            tx.send(part(TransferState::TransferEnd, Vec::new()))
+                .await
+                .unwrap();
+            drop(tx);
+            let _ = held.await.unwrap();
+            match second {
+                Err(st) if st.code() == Code::ResourceExhausted && first_open => {
                     refused = Some(st);
                     break;
                 }
-                _ => tokio::time::sleep(Duration::from_millis(50)).await,
+                _ => continue,
             }
         }
         let st = refused.expect("a second unfinished observation on the connection is refused");
@@ -105,12 +113,7 @@ fn observations_in_parts_share_the_connections_body_budget() {
             "{}",
             st.message()
         );
-        // Once the first one ends, its bytes are freed: a whole observation goes through.
-        tx.send(part(TransferState::TransferEnd, Vec::new()))
-            .await
-            .unwrap();
-        drop(tx);
-        let _ = held.await.unwrap();
+        // With the first one over, a whole observation goes through.
         send(&mut c, whole(1)).await.unwrap();
     });
 }
