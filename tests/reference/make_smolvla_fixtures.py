@@ -15,8 +15,9 @@ and small byte-level BPE tokenizer stand in for SmolVLM2-500M-Video-Instruct), f
 weight from a seeded normal, builds LeRobot's own pre- and post-processors
 (`make_smolvla_pre_post_processors`) with seeded dataset statistics, and saves all three
 with LeRobot's own `save_pretrained` into tests/fixtures/lerobot/smolvla/: config.json,
-model.safetensors, policy_{pre,post}processor.json with the normaliser statistics, and
-the tokenizer's tokenizer.json. The saved config.json and the preprocessor's tokenizer
+model.safetensors, policy_{pre,post}processor.json with the normaliser statistics, the
+tokenizer's tokenizer.json, and the SmolVLM config as vlm_config.json (the heads the
+weights' shapes do not tell, which vla-serve reads there). The saved config.json and the preprocessor's tokenizer
 step then name HuggingFaceTB/SmolVLM2-500M-Video-Instruct, as a real checkpoint's do.
 
 It then runs LeRobot's whole inference path on a fixed raw observation (two RGB8 frames
@@ -83,7 +84,13 @@ from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_pro
 
 OUT = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "lerobot" / "smolvla"
 PROMPT = "pick up the cube"
-WRITTEN = {"config.json", "model.safetensors", "reference.safetensors", "tokenizer.json"}
+WRITTEN = {
+    "config.json",
+    "model.safetensors",
+    "reference.safetensors",
+    "tokenizer.json",
+    "vlm_config.json",
+}
 # The tokenizer's training text (SmolVLA appends "\n" to every task).
 CORPUS = [
     "pick up the cube\n",
@@ -287,6 +294,9 @@ def make(variant: str, out_dir: pathlib.Path) -> None:
         pre.save_pretrained(out_dir)
         post.save_pretrained(out_dir)
         shutil.copyfile(vlm_dir / "tokenizer.json", out_dir / "tokenizer.json")
+        # The VLM's own config (its heads, which the weights' shapes do not tell): what a
+        # user copies beside a SmolVLA built on a VLM the server does not know.
+        shutil.copyfile(vlm_dir / "config.json", out_dir / "vlm_config.json")
         so.rewrite_vlm_name(out_dir)
         # One metadata entry only: safetensors writes several in a random order.
         save_file(reference, str(out_dir / "reference.safetensors"), metadata={"prompt": PROMPT})
