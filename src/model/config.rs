@@ -12,6 +12,41 @@ pub enum Variant {
     Pi0,
     /// pi0.5: the state is discretised into the prompt, time conditions adaRMS norms.
     Pi05,
+    /// SmolVLA: SigLIP with a pixel-shuffle connector, a Llama-style prefix whose last
+    /// token is the state, and an expert that cross-attends to the prefix (see
+    /// [`SmolVlaConfig`]).
+    SmolVla,
+}
+
+/// How SmolVLA's action expert layers reach the prefix (LeRobot's `attention_mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExpertAttention {
+    /// Layers attend to the prefix layer's keys and values through their own K/V
+    /// projections (queries only from the action tokens), but for every
+    /// `self_attn_every_n_layers`-th, which attends jointly over [prefix; actions].
+    CrossAttn,
+    /// Every layer attends jointly over [prefix; actions].
+    SelfAttn,
+}
+
+/// What SmolVLA adds to the dimensions the families share.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SmolVlaConfig {
+    /// The connector's pixel shuffle: each `scale_factor` x `scale_factor` block of patch
+    /// tokens becomes one prefix token of `scale_factor^2` x the vision width.
+    pub scale_factor: usize,
+    pub attention_mode: ExpertAttention,
+    /// With `cross_attn`, the layers 0, n, 2n, ... attend jointly; 0: none does.
+    pub self_attn_every_n_layers: usize,
+}
+
+impl SmolVlaConfig {
+    /// Whether expert layer `i` cross-attends (LeRobot's rule in `SmolVLMWithExpertModel`).
+    pub fn cross_layer(&self, i: usize) -> bool {
+        let n = self.self_attn_every_n_layers;
+        self.attention_mode == ExpertAttention::CrossAttn && !(n > 0 && i.is_multiple_of(n))
+    }
 }
 
 /// SigLIP vision tower.
@@ -64,8 +99,11 @@ fn default_eps() -> f64 {
 fn default_rope_theta() -> f64 {
     10_000.0
 }
+/// The presets' `init_seed`, and a config file's when it names none.
+pub const DEFAULT_SEED: u64 = 0x5eed;
+
 fn default_seed() -> u64 {
-    0x5eed
+    DEFAULT_SEED
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,15 +118,13 @@ pub struct ModelConfig {
     pub state_dim: usize,
     pub max_prompt_tokens: usize,
     pub cameras: Vec<String>,
+    /// SmolVLA's connector and expert layout; absent for the pi0 family.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smolvla: Option<SmolVlaConfig>,
     /// Seed of the deterministic initialisation used when no weights file is given.
     #[serde(default = "default_seed")]
     pub init_seed: u64,
 }
-
-/// The seeded presets: random weights at fixed dimensions, for speed and numerical checks
-/// (their actions mean nothing). `pi0-random` / `pi05-random` have the real pi0 / pi0.5
-/// dimensions (3.3 B parameters).
-pub const PRESETS: [&str; 4] = ["tiny", "small", "pi0-random", "pi05-random"];
 
 /// The largest value each dimension may take: far above pi0 / pi0.5's (widths up to 2048,
 /// MLPs up to 16384, a 257152-token vocabulary, 27 layers, 16 heads, 3 cameras of 256 tokens,
@@ -116,51 +152,6 @@ pub mod limits {
     pub const SEQUENCE: usize = 8192;
 }
 
-fn gemma(
-    width: usize,
-    depth: usize,
-    mlp_dim: usize,
-    heads: usize,
-    kv: usize,
-    hd: usize,
-    vocab: usize,
-) -> GemmaConfig {
-    GemmaConfig {
-        width,
-        depth,
-        mlp_dim,
-        num_heads: heads,
-        num_kv_heads: kv,
-        head_dim: hd,
-        vocab_size: vocab,
-        rms_norm_eps: 1e-6,
-        rope_theta: 10_000.0,
-    }
-}
-
-fn vision(
-    image_size: usize,
-    patch_size: usize,
-    width: usize,
-    depth: usize,
-    mlp_dim: usize,
-    heads: usize,
-) -> VisionConfig {
-    VisionConfig {
-        image_size,
-        patch_size,
-        width,
-        depth,
-        mlp_dim,
-        num_heads: heads,
-        layer_norm_eps: 1e-6,
-    }
-}
-
-fn cameras(names: &[&str]) -> Vec<String> {
-    names.iter().map(|s| s.to_string()).collect()
-}
-
 /// Whether the model camera `camera` answers to `name`: its own name, or `X` for a
 /// LeRobot camera `observation.images.X`.
 pub fn camera_answers_to(camera: &str, name: &str) -> bool {
@@ -168,58 +159,6 @@ pub fn camera_answers_to(camera: &str, name: &str) -> bool {
 }
 
 impl ModelConfig {
-    /// A built-in preset by name.
-    pub fn preset(name: &str) -> Option<ModelConfig> {
-        let cfg = match name {
-            // Test-sized: the whole Act runs in a few milliseconds.
-            "tiny" => ModelConfig {
-                name: "tiny".into(),
-                variant: Variant::Pi0,
-                vision: vision(32, 4, 32, 2, 64, 2),
-                vlm: gemma(64, 2, 128, 2, 1, 32, 320),
-                expert: gemma(32, 2, 64, 2, 1, 32, 0),
-                action_horizon: 10,
-                action_dim: 8,
-                state_dim: 8,
-                max_prompt_tokens: 32,
-                cameras: cameras(&["base_0_rgb", "left_wrist_0_rgb"]),
-                init_seed: default_seed(),
-            },
-            // pi0's proportions and token counts at a size this CPU runs several times a second.
-            "small" => ModelConfig {
-                name: "small".into(),
-                variant: Variant::Pi0,
-                vision: vision(224, 14, 384, 9, 1536, 6),
-                vlm: gemma(512, 6, 4096, 4, 1, 128, 1024),
-                expert: gemma(256, 6, 1024, 4, 1, 128, 0),
-                action_horizon: 50,
-                action_dim: 32,
-                state_dim: 32,
-                max_prompt_tokens: 48,
-                cameras: cameras(&["base_0_rgb", "left_wrist_0_rgb"]),
-                init_seed: default_seed(),
-            },
-            "pi0-random" | "pi05-random" => {
-                let pi05 = name == "pi05-random";
-                ModelConfig {
-                    name: name.into(),
-                    variant: if pi05 { Variant::Pi05 } else { Variant::Pi0 },
-                    vision: vision(224, 14, 1152, 27, 4304, 16),
-                    vlm: gemma(2048, 18, 16384, 8, 1, 256, 257_152),
-                    expert: gemma(1024, 18, 4096, 8, 1, 256, 0),
-                    action_horizon: 50,
-                    action_dim: 32,
-                    state_dim: 32,
-                    max_prompt_tokens: if pi05 { 200 } else { 48 },
-                    cameras: cameras(&["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"]),
-                    init_seed: default_seed(),
-                }
-            }
-            _ => return None,
-        };
-        Some(cfg)
-    }
-
     pub fn from_json_file(path: &Path) -> Result<ModelConfig> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
         let cfg: ModelConfig = serde_json::from_str(&text)
@@ -235,11 +174,18 @@ impl ModelConfig {
         serde_json::to_string_pretty(self).expect("config serialises")
     }
 
+    /// The prefix tokens one camera gives: its patch tokens, or with SmolVLA's pixel
+    /// shuffle a `scale_factor`^2-th of them.
+    pub fn image_tokens(&self) -> usize {
+        let s = self.smolvla.map_or(1, |m| m.scale_factor.max(1));
+        self.vision.tokens_per_image() / (s * s)
+    }
+
     /// Every token one Act's attention spans: the cameras' image tokens, the prompt, the
     /// state token and the action tokens (pi0.5 has no state token; counting it anyway
     /// keeps one bound for both).
     pub fn sequence_tokens(&self) -> usize {
-        self.cameras.len() * self.vision.tokens_per_image()
+        self.cameras.len() * self.image_tokens()
             + self.max_prompt_tokens
             + 1
             + self.action_horizon
@@ -298,6 +244,7 @@ impl ModelConfig {
                 "vlm and expert must share num_kv_heads and head_dim (joint attention)".into(),
             );
         }
+        self.validate_family()?;
         if !self.expert.width.is_multiple_of(2) {
             return err("expert.width must be even (sinusoidal time embedding)".into());
         }
@@ -307,10 +254,47 @@ impl ModelConfig {
                 "one Act would attend over {tokens} tokens ({} cameras x {} image tokens, \
                  max_prompt_tokens {}, action_horizon {} and the state), over the limit of {}",
                 self.cameras.len(),
-                v.tokens_per_image(),
+                self.image_tokens(),
                 self.max_prompt_tokens,
                 self.action_horizon,
                 limits::SEQUENCE
+            ));
+        }
+        Ok(())
+    }
+
+    /// The family's own relations: SmolVLA's section present exactly for SmolVLA, its
+    /// pixel shuffle dividing the patch grid, and its expert using the VLM's heads (its
+    /// attention runs with the VLM's head counts).
+    fn validate_family(&self) -> Result<()> {
+        let err = |m: String| Err(ModelError::Config(m));
+        let Some(m) = self.smolvla else {
+            if self.variant == Variant::SmolVla {
+                return err("variant smolvla needs its `smolvla` section".into());
+            }
+            return Ok(());
+        };
+        if self.variant != Variant::SmolVla {
+            return err(format!("a `smolvla` section with variant {:?}", self.variant));
+        }
+        let side = self.vision.image_size / self.vision.patch_size;
+        if m.scale_factor == 0 || m.scale_factor > side || !side.is_multiple_of(m.scale_factor) {
+            return err(format!(
+                "smolvla.scale_factor {} does not divide the {side} patches a side",
+                m.scale_factor
+            ));
+        }
+        if self.vlm.num_heads != self.expert.num_heads {
+            return err(format!(
+                "vlm.num_heads {} and expert.num_heads {} must match for SmolVLA",
+                self.vlm.num_heads, self.expert.num_heads
+            ));
+        }
+        if m.self_attn_every_n_layers > limits::DEPTH {
+            return err(format!(
+                "smolvla.self_attn_every_n_layers {} is over the limit of {}",
+                m.self_attn_every_n_layers,
+                limits::DEPTH
             ));
         }
         Ok(())
@@ -389,6 +373,7 @@ impl ModelConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::presets::PRESETS;
 
     #[test]
     fn presets_validate_and_round_trip_through_json() {

@@ -69,11 +69,27 @@ pub fn expert_step(cfg: &ModelConfig, context: usize) -> f64 {
     let s = cfg.action_horizon as f64;
     let (w, d) = (cfg.expert.width as f64, cfg.action_dim as f64);
     let keys = context as f64 + s;
-    let layers = cfg.expert.depth as f64 * gemma_layer(&cfg.expert, s, keys, false);
+    let g = &cfg.expert;
+    let layers: f64 = (0..g.depth)
+        .map(|i| match cfg.smolvla {
+            // A cross-attending layer: queries, scores against the context alone (its
+            // keys and values are projected once a chunk), the output and the MLP.
+            Some(m) if m.cross_layer(i) => {
+                let (w, hd, h, m) = (
+                    g.width as f64,
+                    g.head_dim as f64,
+                    g.num_heads as f64,
+                    g.mlp_dim as f64,
+                );
+                4.0 * s * w * h * hd + 4.0 * s * context as f64 * h * hd + 6.0 * s * w * m
+            }
+            _ => gemma_layer(g, s, keys, false),
+        })
+        .sum();
     let io = 2.0 * s * d * w * 2.0;
     let time = match cfg.variant {
         // Every action token's [2w -> w] and [w -> w] time MLP.
-        Variant::Pi0 => 2.0 * s * 3.0 * w * w,
+        Variant::Pi0 | Variant::SmolVla => 2.0 * s * 3.0 * w * w,
         // The time MLP's two [w -> w] layers on the one time embedding, and the adaRMS
         // modulation [w -> 3w] of each norm (two per layer and the final one) from it.
         Variant::Pi05 => {

@@ -1,5 +1,7 @@
-//! The pi0-architecture policy: SigLIP ViT with temporal token reuse, Gemma prefix LLM,
-//! Gemma action expert with flow matching, and the Euler / two-step samplers.
+//! The flow-matching VLA policies: pi0 / pi0.5 (SigLIP ViT with temporal token reuse,
+//! Gemma prefix LLM, Gemma action expert) and SmolVLA (SigLIP with a pixel-shuffle
+//! connector, a Llama-style prefix, a cross-attending expert), with the Euler / two-step
+//! samplers.
 //!
 //! Folders by job, each importing only the ones listed after it:
 //!
@@ -14,7 +16,7 @@
 //! | [`weights`] | named tensors from safetensors (or seeded), and writing them |
 //! | [`kernels`] | the CPU hot path: matmuls, attention, element-wise kernels |
 //!
-//! [`config`] and [`error`] are below them all; [`flops`] counts the work of a config.
+//! [`config`] and [`error`] are below them all ([`presets`] just above them); [`flops`] counts the work of a config.
 
 pub mod config;
 pub mod error;
@@ -24,6 +26,7 @@ pub mod kernels;
 pub mod layers;
 pub mod load;
 pub mod policy;
+pub mod presets;
 pub mod reuse;
 pub mod sampling;
 pub mod weights;

@@ -1,4 +1,4 @@
-//! The two families' conventions for a request: openpi's and LeRobot's prompt text and
+//! The families' conventions for a request: openpi's and LeRobot's prompt text and
 //! frame resizing.
 
 use crate::model::config::{Variant, VisionConfig};
@@ -15,6 +15,9 @@ pub enum Preprocessing {
     /// when it has none (its pi0.5 one cleans the task as openpi does); frames resized
     /// as `resize_with_pad_torch` does (`resize_torch::resize_with_pad`).
     LeRobot,
+    /// LeRobot's SmolVLA: the task with a newline appended when it has none, as its pi0;
+    /// frames resized as its `resize_with_pad` does, padded on the left and top.
+    SmolVla,
 }
 
 impl Preprocessing {
@@ -29,6 +32,11 @@ impl Preprocessing {
                 let square = crate::model::input::resize_torch::resize_with_pad(img, v.image_size);
                 patchify_f32(&square, v.image_size, v.patch_size, out);
             }
+            Preprocessing::SmolVla => {
+                use crate::model::input::resize_torch::{resize_with_pad_at, Pad};
+                let square = resize_with_pad_at(img, v.image_size, Pad::TopLeft);
+                patchify_f32(&square, v.image_size, v.patch_size, out);
+            }
         }
     }
 
@@ -36,8 +44,10 @@ impl Preprocessing {
     /// these values, as openpi and LeRobot do: both tokenize before padding the state).
     pub(crate) fn prompt(self, variant: Variant, task: &str, state: &[f32]) -> String {
         match (variant, self) {
-            (Variant::Pi0, Preprocessing::LeRobot) => lerobot_pi0_prompt(task),
-            (Variant::Pi0, Preprocessing::Openpi) => pi0_prompt(task),
+            (Variant::Pi0, Preprocessing::LeRobot) | (Variant::SmolVla, _) => {
+                lerobot_pi0_prompt(task)
+            }
+            (Variant::Pi0, _) => pi0_prompt(task),
             (Variant::Pi05, _) => pi05_prompt(task, state),
         }
     }

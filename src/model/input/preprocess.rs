@@ -91,8 +91,13 @@ impl Preprocessor {
     /// openpi's conventions for a model in its own units (`io` None), or the robot's
     /// side of a LeRobot policy with the conventions its processors use.
     pub fn new(cfg: &ModelConfig, io: Option<&RobotIo>) -> Preprocessor {
+        // SmolVLA has one convention, LeRobot's, whoever serves it.
+        let family = match cfg.variant {
+            Variant::SmolVla => Preprocessing::SmolVla,
+            _ => io.map_or(Preprocessing::Openpi, |io| io.preprocessing),
+        };
         Preprocessor {
-            family: io.map_or(Preprocessing::Openpi, |io| io.preprocessing),
+            family,
             variant: cfg.variant,
             vision: cfg.vision.clone(),
             cameras: cfg.cameras.clone(),

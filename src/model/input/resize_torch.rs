@@ -1,4 +1,5 @@
-//! LeRobot's resize-with-pad for pi0 / pi0.5 (`resize_with_pad_torch`): bilinear
+//! LeRobot's resize-with-pad for pi0 / pi0.5 (`resize_with_pad_torch`) and SmolVLA
+//! (`resize_with_pad`, the same resize with the padding on the left and top): bilinear
 //! interpolation of the [0, 1] float image with half-pixel centres, edge clamping and no
 //! antialiasing (PyTorch's `F.interpolate(mode="bilinear", align_corners=False)`), to
 //! sizes rounded down, then centred zero padding. It differs from openpi's resize
@@ -23,8 +24,22 @@ fn taps(in_len: usize, out_len: usize) -> Vec<(usize, usize, f32, f32)> {
         .collect()
 }
 
+/// Where the padding goes: centred (pi0's `resize_with_pad_torch`, openpi's
+/// convention), or all on the left and top (SmolVLA's `resize_with_pad`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pad {
+    Centred,
+    TopLeft,
+}
+
 /// `target * target * 3` values in [-1, 1] (HWC), as LeRobot's pi0 feeds SigLIP.
 pub fn resize_with_pad(img: &ImageView, target: usize) -> Vec<f32> {
+    resize_with_pad_at(img, target, Pad::Centred)
+}
+
+/// [`resize_with_pad`] with the padding at `pad`. SmolVLA's resize skips the clamp to
+/// [0, 1] pi0's applies, which bilinear weights of [0, 1] pixels never leave anyway.
+pub fn resize_with_pad_at(img: &ImageView, target: usize, pad: Pad) -> Vec<f32> {
     let (h, w) = (img.height, img.width);
     let unit = |v: u8| v as f32 / 255.0;
     let mut out = vec![0f32; target * target * 3];
@@ -40,7 +55,10 @@ pub fn resize_with_pad(img: &ImageView, target: usize) -> Vec<f32> {
     let rh = ((h as f64 / ratio) as usize).clamp(1, target);
     let rw = ((w as f64 / ratio) as usize).clamp(1, target);
     let (ty, tx) = (taps(h, rh), taps(w, rw));
-    let (top, left) = ((target - rh) / 2, (target - rw) / 2);
+    let (top, left) = match pad {
+        Pad::Centred => ((target - rh) / 2, (target - rw) / 2),
+        Pad::TopLeft => (target - rh, target - rw),
+    };
     out.iter_mut().for_each(|v| *v = -1.0);
     let px = |y: usize, x: usize, c: usize| unit(img.data[(y * w + x) * 3 + c]);
     for (oy, &(y0, y1, hy0, hy1)) in ty.iter().enumerate() {
@@ -86,5 +104,9 @@ mod tests {
         assert!((out[0] - expect).abs() < 1e-6, "{} vs {expect}", out[0]);
         // The second row is padding: -1 after scaling to [-1, 1].
         assert!(out[6..].iter().all(|&v| v == -1.0));
+        // SmolVLA's puts the padding row on top, the content below it.
+        let top = resize_with_pad_at(&img, 2, Pad::TopLeft);
+        assert!(top[..6].iter().all(|&v| v == -1.0));
+        assert_eq!(top[6..], out[..6]);
     }
 }

@@ -1,4 +1,6 @@
-//! Multi-head attention without masks, for the ViT and the Gemma stacks.
+//! Multi-head attention for the ViT and the decoder stacks: without masks, or with the
+//! one SmolVLA's action tokens need (causal among themselves after a fully visible
+//! context).
 //!
 //! On the CPU each (head, block of query rows) is one rayon task that runs
 //! scores = q k^T, a row softmax and p v with single-threaded `gemm` calls reading q, k
@@ -32,6 +34,9 @@ struct Block {
     v: HeadRows,
     out: HeadRows,
     rows: usize,
+    /// Causal: the keys the block's first row sees (row i sees one more per row, up to
+    /// all of them); None: every key.
+    visible: Option<usize>,
 }
 
 /// One block: scores = q k^T, a row softmax, then p v, with single-threaded gemms.
@@ -76,7 +81,18 @@ unsafe fn attend_block(
             gemm::Parallelism::None,
         );
     }
-    softmax_rows_with(isa, &mut scores, tk);
+    match b.visible {
+        None => softmax_rows_with(isa, &mut scores, tk),
+        // The keys a row sees are the first of its row: the softmax runs over them and
+        // the rest weigh nothing.
+        Some(first) => {
+            for (i, row) in scores.chunks_mut(tk).enumerate() {
+                let seen = (first + i).min(tk);
+                softmax_rows_with(isa, &mut row[..seen], seen);
+                row[seen..].iter_mut().for_each(|p| *p = 0.0);
+            }
+        }
+    }
     // SAFETY: v's tk rows of hd values lie inside `v` (the contract); `scores` is
     // rows x tk and `out` rows x hd.
     unsafe {
@@ -140,7 +156,9 @@ unsafe fn run_blocks(
 
 /// One head's attention on the calling thread: `q` [rows, hd], `k` and `v` [tk, hd],
 /// all contiguous, into `out` rows of hd values `out_stride` apart. For callers that split
-/// heads over threads themselves (the action expert's few tokens).
+/// heads over threads themselves (the action expert's few tokens). `causal_after`: see
+/// [`head_major_masked`].
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn attend_head(
     isa: Isa,
     q: &[f32],
@@ -149,6 +167,7 @@ pub(crate) fn attend_head(
     hd: usize,
     out: &mut [f32],
     out_stride: usize,
+    causal_after: Option<usize>,
 ) {
     assert!(
         hd > 0 && q.len().is_multiple_of(hd) && k.len().is_multiple_of(hd) && k.len() == v.len()
@@ -168,6 +187,7 @@ pub(crate) fn attend_head(
             stride: hd,
         },
         rows,
+        visible: causal_after.map(|p| p + 1),
     };
     // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,
     // all contiguous from offset 0; the block's output is rows x hd of its own buffer.
@@ -229,6 +249,7 @@ pub fn token_major(
                         v: at(v0, vst, g * tk),
                         out: at(0, width, g * tq + r),
                         rows: n,
+                        visible: None,
                     });
                 }
             }
@@ -272,9 +293,23 @@ pub fn token_major(
 /// [kv_heads, tk, hd]; query head h uses kv head h / (heads / kv_heads).
 /// Returns [tq, heads * hd].
 pub fn head_major(c: Compute, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+    head_major_masked(c, q, k, v, None)
+}
+
+/// [`head_major`], with `causal_after = Some(p)`: query i sees only the first p + i + 1
+/// keys (a context of p, then the queries' own keys up to its own), as SmolVLA's action
+/// tokens attend.
+pub fn head_major_masked(
+    c: Compute,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    causal_after: Option<usize>,
+) -> Result<Tensor> {
     let (heads, tq, hd) = q.dims3()?;
     let (kv, tk, k_hd) = k.dims3()?;
-    if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 {
+    let causal_fits = causal_after.is_none_or(|p| p + tq <= tk);
+    if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 || !causal_fits {
         candle_core::bail!(
             "head_major: q {:?}, k {:?}, v {:?}: k and v must be [kv_heads, tokens, head_dim] with kv_heads dividing the query heads",
             q.dims(),
@@ -313,6 +348,7 @@ pub fn head_major(c: Compute, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tens
                         stride: heads * hd,
                     },
                     rows: n,
+                    visible: causal_after.map(|p| p + r + 1),
                 });
             }
         }
@@ -334,7 +370,22 @@ pub fn head_major(c: Compute, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tens
         return Tensor::from_vec(out, (tq, heads * hd), q.device());
     }
     let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
-    let probs = softmax_last_dim(c, &qg.matmul(&k.t()?)?)?;
+    let scores = qg.matmul(&k.t()?)?;
+    let scores = match causal_after {
+        None => scores,
+        Some(p) => {
+            // Rows are (group member, query): the same mask for each member.
+            let mask: Vec<f32> = (0..group * tq)
+                .flat_map(|row| {
+                    let seen = p + row % tq + 1;
+                    (0..tk).map(move |j| if j < seen { 0.0 } else { f32::NEG_INFINITY })
+                })
+                .collect();
+            let mask = Tensor::from_vec(mask, (group * tq, tk), q.device())?;
+            scores.broadcast_add(&mask.to_dtype(scores.dtype())?)?
+        }
+    };
+    let probs = softmax_last_dim(c, &scores)?;
     let o = probs.matmul(v)?.reshape((heads, tq, hd))?;
     o.transpose(0, 1)?.contiguous()?.reshape((tq, heads * hd))
 }
@@ -394,6 +445,35 @@ mod tests {
         assert!(token_major(c, &t(&[8, 12]), &t(&[9, 12]), &t(&[9, 12]), 2, 3).is_err());
         assert!(token_major(c, &t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 5).is_err());
         assert!(token_major(c, &t(&[8, 12]), &t(&[8, 12]), &t(&[8, 12]), 2, 3).is_ok());
+    }
+
+    /// Each query sees the context and the queries' keys up to its own, on both routes:
+    /// the same as attending over that prefix of the keys alone.
+    #[test]
+    fn masked_attention_is_attention_over_each_query_s_visible_keys() {
+        let dev = Device::Cpu;
+        let (heads, kv, hd, tq, p) = (4, 2, 8, 9, 5);
+        let tk = p + tq;
+        let q = Tensor::randn(0f32, 1.0, (heads, tq, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        for c in [Compute::default(), Compute::Generic] {
+            let got = head_major_masked(c, &q, &k, &v, Some(p)).unwrap();
+            for h in 0..heads {
+                for i in 0..tq {
+                    let seen = p + i + 1;
+                    let want = reference(
+                        &q.get(h).unwrap().narrow(0, i, 1).unwrap(),
+                        &k.get(h / 2).unwrap().narrow(0, 0, seen).unwrap(),
+                        &v.get(h / 2).unwrap().narrow(0, 0, seen).unwrap(),
+                    );
+                    let cell = got.narrow(0, i, 1).unwrap().narrow(1, h * hd, hd).unwrap();
+                    assert!(max_diff(&cell, &want) < 1e-5, "{c:?} head {h} row {i}");
+                }
+            }
+            // A mask that asks for more keys than there are is an error.
+            assert!(head_major_masked(c, &q, &k, &v, Some(p + 1)).is_err());
+        }
     }
 
     #[test]

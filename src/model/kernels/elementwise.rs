@@ -1,5 +1,5 @@
-//! Fused element-wise kernels for the CPU hot path: exp, softmax, GELU, LayerNorm and
-//! RMSNorm.
+//! Fused element-wise kernels for the CPU hot path: exp, softmax, GELU, gated SiLU,
+//! LayerNorm and RMSNorm.
 //!
 //! candle's own `gelu` runs one scalar `tanh` per element on one thread, and its softmax
 //! one scalar `exp` per element (rows split over rayon); at the `small` preset that cost
@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use crate::model::kernels::autodiff;
 use crate::model::kernels::path::Compute;
 use crate::model::kernels::rows::{
-    gated_gelu_slice, layer_norm_rows_with, rms_norm_rows_with, rows_per_task, softmax_rows_with,
+    gated_gelu_slice, gated_silu_slice, layer_norm_rows_with, rms_norm_rows_with, rows_per_task, softmax_rows_with,
     Work,
 };
 
@@ -39,8 +39,30 @@ fn cpu_values(t: &Tensor) -> Option<Vec<f32>> {
     with_cpu_slice(t, <[f32]>::to_vec)
 }
 
+/// A gated MLP's activation of the gate: Gemma's tanh GELU or Llama's SiLU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateAct {
+    Gelu,
+    Silu,
+}
+
+impl GateAct {
+    /// `out = act(gate) * up` over f32 rows, on the fast kernels at `isa`.
+    pub fn slice(self, isa: crate::model::kernels::isa::Isa, gate: &[f32], up: &[f32], out: &mut [f32]) {
+        match self {
+            GateAct::Gelu => gated_gelu_slice(isa, gate, up, out),
+            GateAct::Silu => gated_silu_slice(isa, gate, up, out),
+        }
+    }
+}
+
 /// Gemma's gated MLP activation: input rows are `[gate | up]`, output `gelu(gate) * up`.
 pub fn gated_gelu(c: Compute, gate_up: &Tensor) -> Result<Tensor> {
+    gated(c, gate_up, GateAct::Gelu)
+}
+
+/// A gated MLP's activation: input rows are `[gate | up]`, output `act(gate) * up`.
+pub fn gated(c: Compute, gate_up: &Tensor, act: GateAct) -> Result<Tensor> {
     let gate_up = &gate_up.contiguous()?;
     let two = gate_up.dim(D::Minus1)?;
     let half = two / 2;
@@ -56,7 +78,7 @@ pub fn gated_gelu(c: Compute, gate_up: &Tensor) -> Result<Tensor> {
                 .for_each(|(o, s)| {
                     o.chunks_mut(half).zip(s.chunks(two)).for_each(|(o, s)| {
                         let (gate, up) = s.split_at(half);
-                        gated_gelu_slice(isa, gate, up, o)
+                        act.slice(isa, gate, up, o)
                     })
                 });
             out
@@ -67,7 +89,10 @@ pub fn gated_gelu(c: Compute, gate_up: &Tensor) -> Result<Tensor> {
     }
     let gate = gate_up.narrow(D::Minus1, 0, half)?;
     let up = gate_up.narrow(D::Minus1, half, half)?;
-    gate.gelu()?.mul(&up)
+    match act {
+        GateAct::Gelu => gate.gelu()?.mul(&up),
+        GateAct::Silu => gate.silu()?.mul(&up),
+    }
 }
 
 /// Softmax over the last dimension.

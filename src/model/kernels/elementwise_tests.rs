@@ -84,6 +84,14 @@ fn gelu_variants_agree_with_the_closed_form() {
             gated_gelu_slice(isa, &x, &up, &mut out);
             let want: Vec<f64> = want.iter().zip(&up).map(|(g, &u)| g * u as f64).collect();
             assert_close(&out, &want, 1e-5, &format!("{isa} gated gelu"));
+
+            let silu: Vec<f64> = x
+                .iter()
+                .zip(&up)
+                .map(|(&g, &u)| g as f64 / (1.0 + (-g as f64).exp()) * u as f64)
+                .collect();
+            gated_silu_slice(isa, &x, &up, &mut out);
+            assert_close(&out, &silu, 1e-5, &format!("{isa} gated silu"));
         }
         // Large inputs give 0 and x, not NaN.
         let mut big = vec![
@@ -181,6 +189,7 @@ fn tensor_kernels_match_candle_on_every_route() {
     let gate = x.narrow(2, 0, 5).unwrap();
     let up = x.narrow(2, 5, 5).unwrap();
     let want_gelu = gate.gelu().unwrap().mul(&up).unwrap();
+    let want_silu = candle_nn::ops::silu(&gate).unwrap().mul(&up).unwrap();
     let s = Tensor::randn(0f32, 5.0, (4, 9, 33), &dev).unwrap();
     let want_softmax = candle_nn::ops::softmax_last_dim(&s).unwrap();
     let n = Tensor::randn(0f32, 1.0, (5, 37), &dev).unwrap();
@@ -192,6 +201,10 @@ fn tensor_kernels_match_candle_on_every_route() {
     for c in routes() {
         assert!(
             diff(&gated_gelu(c, &x).unwrap(), &want_gelu) < 1e-5,
+            "{c:?}"
+        );
+        assert!(
+            diff(&gated(c, &x, GateAct::Silu).unwrap(), &want_silu) < 1e-5,
             "{c:?}"
         );
         assert!(

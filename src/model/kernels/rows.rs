@@ -1,6 +1,6 @@
 //! The element-wise kernels over f32 rows, each written once over `pulp`'s [`Simd`] and
 //! run on AVX-512, AVX2 + FMA or scalar code ([`dispatched!`]): exp, GELU (plain and
-//! gated), softmax, LayerNorm and RMSNorm. The last `len % lanes` values of a row run
+//! gated), gated SiLU, softmax, LayerNorm and RMSNorm. The last `len % lanes` values of a row run
 //! through the scalar variant of the same code.
 
 use pulp::{Scalar, Simd};
@@ -115,6 +115,40 @@ fn gated_gelu_generic<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) 
 dispatched!(
     /// `out = gelu(gate) * up`, element by element (all three of `out`'s length).
     pub fn gated_gelu_slice = gated_gelu_generic(
+        gate: &'a [f32],
+        up: &'a [f32],
+        out: &'a mut [f32],
+    )
+);
+
+/// silu(x) = x * sigmoid(x) = x / (1 + e^-x).
+#[inline(always)]
+fn silu_v<S: Simd>(s: S, x: S::f32s) -> S::f32s {
+    let e = exp_v(s, s.mul_f32s(x, s.splat_f32s(-1.0)));
+    s.div_f32s(x, s.add_f32s(s.splat_f32s(1.0), e))
+}
+
+#[inline(always)]
+fn silu_one(x: f32) -> f32 {
+    silu_v(Scalar::new(), x)
+}
+
+#[inline(always)]
+fn gated_silu_generic<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
+    let n = out.len();
+    let (gate, up) = (&gate[..n], &up[..n]);
+    let ((gv, gt), (uv, ut)) = (S::as_simd_f32s(gate), S::as_simd_f32s(up));
+    let (ov, ot) = S::as_mut_simd_f32s(out);
+    for ((o, &g), &u) in ov.iter_mut().zip(gv).zip(uv) {
+        *o = s.mul_f32s(silu_v(s, g), u);
+    }
+    for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
+        *o = silu_one(g) * u;
+    }
+}
+dispatched!(
+    /// `out = silu(gate) * up` (Llama's SwiGLU), element by element.
+    pub fn gated_silu_slice = gated_silu_generic(
         gate: &'a [f32],
         up: &'a [f32],
         out: &'a mut [f32],

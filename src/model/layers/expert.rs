@@ -1,6 +1,6 @@
 //! The action expert: the suffix (pi0: state token + action tokens; pi0.5: action tokens
-//! with adaRMS time conditioning) attending to the frozen prefix K/V, giving the flow
-//! velocity v(x_t, t).
+//! with adaRMS time conditioning; SmolVLA: causal action tokens, the state token the
+//! prefix's last) attending to the frozen prefix K/V, giving the flow velocity v(x_t, t).
 
 use candle_core::{DType, Device, Tensor};
 
@@ -9,7 +9,7 @@ use crate::model::error::Result;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
-use crate::model::layers::tensors::{ExpertTensors, HeadTensors};
+use crate::model::layers::tensors::{ExpertTensors, HeadTensors, StackLayout};
 use crate::model::weights::scope::LinearTensors;
 
 /// pi0's sinusoidal time embedding: `dim / 2` sines then `dim / 2` cosines of
@@ -68,6 +68,12 @@ enum Head {
         time_in: Lin,
         time_out: Lin,
     },
+    /// pi0's time MLP; the state token runs through the VLM, the prefix's last token.
+    SmolVla {
+        state_proj: Lin,
+        time_in: Lin,
+        time_out: Lin,
+    },
 }
 
 pub struct ActionExpert {
@@ -81,7 +87,8 @@ pub struct ActionExpert {
 
 /// Everything a sampler step needs that does not change between steps.
 pub struct ActionContext {
-    /// Prefix K/V (pi0: followed by the state token's K/V).
+    /// Prefix K/V (pi0: followed by the state token's K/V; SmolVLA: with the state token,
+    /// and through each cross-attending layer's own K/V projections).
     pub kv: KvCache,
     /// RoPE position of the first action token.
     pub first_position: u32,
@@ -105,9 +112,19 @@ impl ActionExpert {
                 time_in: Lin::build(time_in)?,
                 time_out: Lin::build(time_out)?,
             },
+            HeadTensors::SmolVla {
+                state_proj,
+                time_in,
+                time_out,
+            } => Head::SmolVla {
+                state_proj: Lin::build(state_proj)?,
+                time_in: Lin::build(time_in)?,
+                time_out: Lin::build(time_out)?,
+            },
         };
+        let layout = StackLayout::of(cfg, true);
         Ok(ActionExpert {
-            stack: GemmaStack::build(t.stack, &cfg.expert, dt)?,
+            stack: GemmaStack::build(t.stack, &cfg.expert, &layout, dt)?,
             head,
             action_in: Lin::build(t.action_in)?,
             action_out: Lin::build(t.action_out)?,
@@ -118,10 +135,27 @@ impl ActionExpert {
 
     /// Freezes the prefix for sampling. pi0's state token sees only the prefix and itself
     /// (block mask) and does not depend on t, so it runs once here and its K/V join the
-    /// frozen context; every step then runs the action tokens alone.
-    pub fn context(&self, c: Compute, prefix: KvCache, state: &Tensor) -> Result<ActionContext> {
+    /// frozen context; every step then runs the action tokens alone. SmolVLA's state token
+    /// is the prefix's last, through the VLM `vlm`: it sees the prefix and nothing sees
+    /// it, so it too runs once here; its cross-attending layers' K/V are projected here.
+    pub fn context(
+        &self,
+        c: Compute,
+        prefix: KvCache,
+        state: &Tensor,
+        vlm: &GemmaStack,
+    ) -> Result<ActionContext> {
         let prefix_len = prefix.len() as u32;
         match &self.head {
+            Head::SmolVla { state_proj, .. } => {
+                let s = state_proj.apply(c, &state.unsqueeze(0)?)?;
+                let (_, own) =
+                    vlm.forward(c, &s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
+                Ok(ActionContext {
+                    kv: self.stack.cross_context(c, &prefix.concat(&own)?)?,
+                    first_position: prefix_len + 1,
+                })
+            }
             Head::Pi0 { state_proj, .. } => {
                 let s = state_proj.apply(c, &state.unsqueeze(0)?)?;
                 let (_, own) = self.stack.forward(
@@ -157,6 +191,9 @@ impl ActionExpert {
         let actions = self.action_in.apply(c, x)?;
         let (tokens, modulation) = match &self.head {
             Head::Pi0 {
+                time_in, time_out, ..
+            }
+            | Head::SmolVla {
                 time_in, time_out, ..
             } => {
                 let time = time

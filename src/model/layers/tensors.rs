@@ -1,4 +1,4 @@
-//! Every tensor the model reads, under its pi0 / pi0.5 checkpoint name, each name written
+//! Every tensor the model reads, under its pi0 / pi0.5 / SmolVLA checkpoint name, each name written
 //! here once.
 //!
 //! A declaration fills a struct generic over the tensor type through a
@@ -9,12 +9,42 @@
 
 use candle_core::{DType, Device};
 
-use crate::model::config::{GemmaConfig, ModelConfig, Variant, VisionConfig};
+use crate::model::config::{GemmaConfig, ModelConfig, SmolVlaConfig, Variant, VisionConfig};
 use crate::model::error::Result;
 use crate::model::weights::scope::{LinearTensors, Scope, Source, Specs};
 use crate::model::weights::{
-    Init, TensorSpec, Weights, EMBED_TOKENS, EXPERT, LANGUAGE, PROJECTOR, VISION,
+    Init, TensorSpec, Weights, EMBED_TOKENS, EXPERT, LANGUAGE, PROJECTOR, SMOL_CONNECTOR,
+    SMOL_EMBED_TOKENS, SMOL_EXPERT, SMOL_TEXT, SMOL_VISION, VISION,
 };
+
+/// Where a family keeps its stacks in the checkpoint.
+struct Names {
+    vision: &'static str,
+    embed_tokens: &'static str,
+    vlm: &'static str,
+    expert: &'static str,
+}
+
+const PI0: Names = Names {
+    vision: VISION,
+    embed_tokens: EMBED_TOKENS,
+    vlm: LANGUAGE,
+    expert: EXPERT,
+};
+
+const SMOLVLA: Names = Names {
+    vision: SMOL_VISION,
+    embed_tokens: SMOL_EMBED_TOKENS,
+    vlm: SMOL_TEXT,
+    expert: SMOL_EXPERT,
+};
+
+fn names(variant: Variant) -> &'static Names {
+    match variant {
+        Variant::Pi0 | Variant::Pi05 => &PI0,
+        Variant::SmolVla => &SMOLVLA,
+    }
+}
 
 /// One SigLIP encoder layer's tensors.
 pub struct VitLayerTensors<T> {
@@ -39,18 +69,25 @@ pub struct VitTensors<T> {
     pub pos: T,
     pub layers: Vec<VitLayerTensors<T>>,
     pub post_ln: (T, T),
-    pub projector: LinearTensors<T>,
+    /// Into the prefix width: pi0's multi-modal projector, or SmolVLA's connector
+    /// projection (over the pixel-shuffled tokens, without a bias).
+    pub projector: T,
+    pub projector_bias: Option<T>,
 }
 
 impl<T> VitTensors<T> {
+    /// `shuffle`: SmolVLA's pixel-shuffle scale factor (its connector), None for pi0's
+    /// projector.
     pub fn declare<S: Source<Tensor = T>>(
         s: &mut Scope<S>,
         cfg: &VisionConfig,
+        vision_prefix: &str,
+        shuffle: Option<usize>,
         out_width: usize,
         dt: DType,
     ) -> Result<Self> {
         let (d, p) = (cfg.width, cfg.patch_size);
-        let mut tower = s.under(VISION);
+        let mut tower = s.under(vision_prefix);
         let mut emb = tower.pp("embeddings");
         let patch = Init::Linear { fan_in: 3 * p * p };
         let patch_w = emb.tensor("patch_embedding.weight", &[d, 3, p, p], patch, dt)?;
@@ -84,7 +121,13 @@ impl<T> VitTensors<T> {
             });
         }
         let post_ln = tower.layer_norm("post_layernorm", d)?;
-        let projector = s.linear(PROJECTOR.trim_end_matches('.'), out_width, d, dt)?;
+        let (projector, projector_bias) = match shuffle {
+            None => {
+                let l = s.linear(PROJECTOR.trim_end_matches('.'), out_width, d, dt)?;
+                (l.weight, Some(l.bias))
+            }
+            Some(f) => (s.weight(SMOL_CONNECTOR, out_width, d * f * f, dt)?, None),
+        };
         Ok(VitTensors {
             patch_w,
             patch_b,
@@ -92,15 +135,62 @@ impl<T> VitTensors<T> {
             layers,
             post_ln,
             projector,
+            projector_bias,
         })
     }
 }
 
-/// A Gemma RMSNorm: a plain (1 + w) scale [width] in f32, or pi0.5's adaRMS `dense`
-/// projection [3 * width, cond] of the conditioning vector.
+/// An RMSNorm: a plain scale [width] in f32 (Gemma's stores w of its (1 + w) scale,
+/// Llama's the scale itself), or pi0.5's adaRMS `dense` projection [3 * width, cond] of
+/// the conditioning vector.
 pub enum NormTensors<T> {
     Scale(T),
     Ada(LinearTensors<T>),
+}
+
+/// How a decoder stack is laid out beyond its dimensions.
+#[derive(Debug, Clone, Copy)]
+pub struct StackLayout {
+    /// Some(cond width) for pi0.5's adaRMS norms.
+    pub ada_cond: Option<usize>,
+    /// Llama's norms (the scale itself, seeded near one) rather than Gemma's (1 + w).
+    pub llama: bool,
+    /// SmolVLA's expert: which layers cross-attend, and the width of the prefix keys and
+    /// values their K/V projections read (the VLM's K/V heads x head width).
+    pub cross: Option<(SmolVlaConfig, usize)>,
+    /// The stack's own tokens attend causally among themselves (SmolVLA's action tokens);
+    /// otherwise all to all.
+    pub causal: bool,
+}
+
+impl StackLayout {
+    pub fn gemma(ada_cond: Option<usize>) -> StackLayout {
+        StackLayout {
+            ada_cond,
+            llama: false,
+            cross: None,
+            causal: false,
+        }
+    }
+
+    /// The stack of `cfg`'s family: `expert` picks the action expert's.
+    pub fn of(cfg: &ModelConfig, expert: bool) -> StackLayout {
+        match (cfg.variant, cfg.smolvla) {
+            (Variant::Pi05, _) if expert => Self::gemma(Some(cfg.expert.width)),
+            (Variant::SmolVla, Some(m)) => StackLayout {
+                ada_cond: None,
+                llama: true,
+                cross: expert.then_some((m, cfg.vlm.num_kv_heads * cfg.vlm.head_dim)),
+                causal: expert,
+            },
+            _ => Self::gemma(None),
+        }
+    }
+
+    /// Whether layer `i` cross-attends to the prefix.
+    pub fn cross_layer(&self, i: usize) -> bool {
+        self.cross.is_some_and(|(m, _)| m.cross_layer(i))
+    }
 }
 
 impl<T> NormTensors<T> {
@@ -108,14 +198,16 @@ impl<T> NormTensors<T> {
         s: &mut Scope<S>,
         name: &str,
         width: usize,
-        ada_cond: Option<usize>,
+        layout: &StackLayout,
         dt: DType,
     ) -> Result<Self> {
-        Ok(match ada_cond {
-            None => Self::Scale(
-                s.pp(name)
-                    .tensor("weight", &[width], Init::Small, DType::F32)?,
-            ),
+        let init = if layout.llama {
+            Init::NearOne
+        } else {
+            Init::Small
+        };
+        Ok(match layout.ada_cond {
+            None => Self::Scale(s.pp(name).tensor("weight", &[width], init, DType::F32)?),
             Some(cond) => Self::Ada(s.pp(name).linear("dense", 3 * width, cond, dt)?),
         })
     }
@@ -142,12 +234,11 @@ pub struct GemmaTensors<T> {
 }
 
 impl<T> GemmaTensors<T> {
-    /// `ada_cond`: Some(cond width) for pi0.5's adaRMS norms.
     pub fn declare<S: Source<Tensor = T>>(
         s: &mut Scope<S>,
         prefix: &str,
         cfg: &GemmaConfig,
-        ada_cond: Option<usize>,
+        layout: &StackLayout,
         dt: DType,
     ) -> Result<Self> {
         let (d, hd) = (cfg.width, cfg.head_dim);
@@ -156,25 +247,31 @@ impl<T> GemmaTensors<T> {
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let mut l = stack.pp(format_args!("layers.{i}"));
+            // A cross-attending layer projects the prefix's keys and values, not its own
+            // tokens.
+            let kv_in = match layout.cross {
+                Some((_, width)) if layout.cross_layer(i) => width,
+                _ => d,
+            };
             layers.push(GemmaLayerTensors {
                 q: l.weight("self_attn.q_proj", heads, d, DType::F32)?,
-                k: l.weight("self_attn.k_proj", kv, d, dt)?,
-                v: l.weight("self_attn.v_proj", kv, d, dt)?,
+                k: l.weight("self_attn.k_proj", kv, kv_in, dt)?,
+                v: l.weight("self_attn.v_proj", kv, kv_in, dt)?,
                 o: l.weight("self_attn.o_proj", d, heads, dt)?,
                 gate: l.weight("mlp.gate_proj", cfg.mlp_dim, d, dt)?,
                 up: l.weight("mlp.up_proj", cfg.mlp_dim, d, dt)?,
                 down: l.weight("mlp.down_proj", d, cfg.mlp_dim, dt)?,
-                input_norm: NormTensors::declare(&mut l, "input_layernorm", d, ada_cond, dt)?,
+                input_norm: NormTensors::declare(&mut l, "input_layernorm", d, layout, dt)?,
                 post_norm: NormTensors::declare(
                     &mut l,
                     "post_attention_layernorm",
                     d,
-                    ada_cond,
+                    layout,
                     dt,
                 )?,
             });
         }
-        let final_norm = NormTensors::declare(&mut stack, "norm", d, ada_cond, dt)?;
+        let final_norm = NormTensors::declare(&mut stack, "norm", d, layout, dt)?;
         Ok(GemmaTensors { layers, final_norm })
     }
 }
@@ -190,6 +287,13 @@ pub enum HeadTensors<T> {
     },
     /// The time's MLP, whose output conditions the adaRMS norms.
     Pi05 {
+        time_in: LinearTensors<T>,
+        time_out: LinearTensors<T>,
+    },
+    /// pi0's time MLP; the state token is projected to the VLM's width and is the
+    /// prefix's last token.
+    SmolVla {
+        state_proj: LinearTensors<T>,
         time_in: LinearTensors<T>,
         time_out: LinearTensors<T>,
     },
@@ -210,22 +314,23 @@ impl<T> ExpertTensors<T> {
         dt: DType,
     ) -> Result<Self> {
         let (e, d) = (cfg.expert.width, cfg.action_dim);
-        let (stack, head) = match cfg.variant {
-            Variant::Pi0 => (
-                GemmaTensors::declare(s, EXPERT, &cfg.expert, None, dt)?,
-                HeadTensors::Pi0 {
-                    state_proj: s.linear("state_proj", e, cfg.state_dim, dt)?,
-                    time_in: s.linear("action_time_mlp_in", e, 2 * e, dt)?,
-                    time_out: s.linear("action_time_mlp_out", e, e, dt)?,
-                },
-            ),
-            Variant::Pi05 => (
-                GemmaTensors::declare(s, EXPERT, &cfg.expert, Some(e), dt)?,
-                HeadTensors::Pi05 {
-                    time_in: s.linear("time_mlp_in", e, e, dt)?,
-                    time_out: s.linear("time_mlp_out", e, e, dt)?,
-                },
-            ),
+        let layout = StackLayout::of(cfg, true);
+        let stack = GemmaTensors::declare(s, names(cfg.variant).expert, &cfg.expert, &layout, dt)?;
+        let head = match cfg.variant {
+            Variant::Pi0 => HeadTensors::Pi0 {
+                state_proj: s.linear("state_proj", e, cfg.state_dim, dt)?,
+                time_in: s.linear("action_time_mlp_in", e, 2 * e, dt)?,
+                time_out: s.linear("action_time_mlp_out", e, e, dt)?,
+            },
+            Variant::Pi05 => HeadTensors::Pi05 {
+                time_in: s.linear("time_mlp_in", e, e, dt)?,
+                time_out: s.linear("time_mlp_out", e, e, dt)?,
+            },
+            Variant::SmolVla => HeadTensors::SmolVla {
+                state_proj: s.linear("state_proj", cfg.vlm.width, cfg.state_dim, dt)?,
+                time_in: s.linear("action_time_mlp_in", e, 2 * e, dt)?,
+                time_out: s.linear("action_time_mlp_out", e, e, dt)?,
+            },
         };
         Ok(ExpertTensors {
             stack,
@@ -257,10 +362,13 @@ impl<T> PolicyTensors<T> {
         // Scaled by sqrt(width) in the forward pass, so unit-scale tokens come from a
         // 1/sqrt(width) half-width.
         let embed = Init::Uniform((3.0 / width as f32).sqrt());
+        let n = names(cfg.variant);
+        let shuffle = cfg.smolvla.map(|m| m.scale_factor);
+        let vlm_layout = StackLayout::of(cfg, false);
         Ok(PolicyTensors {
-            vit: VitTensors::declare(&mut s, &cfg.vision, width, dt)?,
-            embed_tokens: s.tensor(EMBED_TOKENS, &[vocab, width], embed, dt)?,
-            vlm: GemmaTensors::declare(&mut s, LANGUAGE, &cfg.vlm, None, dt)?,
+            vit: VitTensors::declare(&mut s, &cfg.vision, n.vision, shuffle, width, dt)?,
+            embed_tokens: s.tensor(n.embed_tokens, &[vocab, width], embed, dt)?,
+            vlm: GemmaTensors::declare(&mut s, n.vlm, &cfg.vlm, &vlm_layout, dt)?,
             expert: ExpertTensors::declare(&mut s, cfg, dt)?,
         })
     }
@@ -286,21 +394,47 @@ mod tests {
     /// the listed tensors, in the listed shapes, for both variants.
     #[test]
     fn the_listing_is_what_a_declaration_takes() {
-        for variant in [Variant::Pi0, Variant::Pi05] {
+        for variant in [Variant::Pi0, Variant::Pi05, Variant::SmolVla] {
             let mut cfg = ModelConfig::preset("tiny").unwrap();
             cfg.variant = variant;
+            if variant == Variant::SmolVla {
+                cfg = ModelConfig::preset("smolvla-tiny").unwrap();
+            }
             let specs = tensor_specs(&cfg);
-            let names: std::collections::HashSet<&str> =
+            let listed: std::collections::HashSet<&str> =
                 specs.iter().map(|s| s.name.as_str()).collect();
-            assert_eq!(names.len(), specs.len(), "{variant:?}: a name listed twice");
+            assert_eq!(listed.len(), specs.len(), "{variant:?}: a name listed twice");
             let mut w = seeded_weights(&cfg, &Device::Cpu).unwrap();
             let t = PolicyTensors::declare(&mut w, &cfg, DType::F32).unwrap();
             assert!(w.names().is_empty(), "{variant:?}: left {:?}", w.names());
             let shape = t.vit.layers[1].fc1.weight.dims().to_vec();
-            let fc1 = format!("{VISION}encoder.layers.1.mlp.fc1.weight");
+            let fc1 = format!("{}encoder.layers.1.mlp.fc1.weight", names(variant).vision);
             let listed = specs.iter().find(|s| s.name == fc1).unwrap();
             assert_eq!(shape, listed.shape);
         }
+    }
+
+    /// SmolVLA's cross-attending expert layers project the prefix's K/V heads, the joint
+    /// ones their own tokens; the connector's projection reads the pixel-shuffled tokens.
+    #[test]
+    fn smolvla_s_shapes_follow_its_layout() {
+        let cfg = ModelConfig::preset("smolvla-tiny").unwrap();
+        let specs = tensor_specs(&cfg);
+        let shape = |name: &str| {
+            specs
+                .iter()
+                .find(|s| s.name == name)
+                .unwrap_or_else(|| panic!("{name} not listed"))
+                .shape
+                .clone()
+        };
+        let e = SMOL_EXPERT;
+        assert_eq!(shape(&format!("{e}layers.0.self_attn.k_proj.weight")), [32, 48]);
+        assert_eq!(shape(&format!("{e}layers.1.self_attn.k_proj.weight")), [32, 32]);
+        assert_eq!(shape(&format!("{e}layers.1.self_attn.q_proj.weight")), [64, 48]);
+        assert_eq!(shape(&format!("{SMOL_CONNECTOR}.weight")), [64, 128]);
+        assert_eq!(shape("state_proj.weight"), [64, 8]);
+        assert!(specs.iter().all(|s| !s.name.ends_with("connector.modality_projection.proj.bias")));
     }
 
     /// A query projection is taken in f32 whatever the compute dtype, so it is scaled

@@ -1,4 +1,6 @@
-//! SigLIP vision tower with temporal token reuse, plus the multi-modal projector.
+//! SigLIP vision tower with temporal token reuse, plus the projection into the prefix:
+//! pi0's multi-modal projector, or SmolVLA's connector (a pixel shuffle, then a projection
+//! without bias).
 //!
 //! All activations are kept as rows: [cameras * tokens, width]. Linear weights are stored
 //! transposed ([in, out], contiguous) and q/k/v are fused into one matmul; the query part
@@ -51,14 +53,22 @@ pub struct Vit {
     layers: Vec<VitLayer>,
     post_ln: (Tensor, Tensor),
     proj_w: Tensor,
-    proj_b: Tensor,
+    proj_b: Option<Tensor>,
+    /// SmolVLA's pixel-shuffle scale factor; 1: none (pi0).
+    shuffle: usize,
 }
 
 impl Vit {
     /// Builds the tower from its declared tensors (see [`VitTensors`]): linear weights
     /// transposed, q/k/v fused, the query part scaled by 1/sqrt(head_dim) in f32 and then
-    /// cast to `dt`.
-    pub fn build(t: VitTensors<Tensor>, cfg: &VisionConfig, dt: DType) -> Result<Vit> {
+    /// cast to `dt`. `connector`: SmolVLA's pixel-shuffle factor and the scale its prefix
+    /// multiplies image tokens by (sqrt of the VLM width), folded into the projection.
+    pub fn build(
+        t: VitTensors<Tensor>,
+        cfg: &VisionConfig,
+        connector: Option<(usize, f64)>,
+        dt: DType,
+    ) -> Result<Vit> {
         let d = cfg.width;
         let scale = 1.0 / (cfg.head_dim() as f64).sqrt();
         let mut layers = Vec::with_capacity(cfg.depth);
@@ -91,8 +101,12 @@ impl Vit {
             pos: t.pos,
             layers,
             post_ln: t.post_ln,
-            proj_w: transposed(&t.projector.weight)?,
-            proj_b: t.projector.bias,
+            proj_w: match connector {
+                Some((_, scale)) => transposed(&(t.projector * scale)?)?,
+                None => transposed(&t.projector)?,
+            },
+            proj_b: t.projector_bias,
+            shuffle: connector.map_or(1, |(f, _)| f),
         })
     }
 
@@ -197,13 +211,31 @@ impl Vit {
         Ok(LayerOut { out, k, v, attn })
     }
 
+    /// SmolVLA's pixel shuffle over [C * N, width] rows: each camera's s x s blocks of
+    /// patches become one token, its features the block's patches row by row (Idefics3's
+    /// connector): token (I, J) = [x(I s + b, J s + a) for b in 0..s for a in 0..s].
+    fn pixel_shuffle(&self, x: &Tensor) -> Result<Tensor> {
+        let s = self.shuffle;
+        let side = self.cfg.image_size / self.cfg.patch_size;
+        let (rows, d) = x.dims2()?;
+        // [C, I, b, J, a, d] as [C * I, b, J, (a, d)], then b and J swapped.
+        let x = x.reshape((rows / side / s, s, side / s, s * d))?;
+        Ok(x.transpose(1, 2)?
+            .contiguous()?
+            .reshape((rows / (s * s), s * s * d))?)
+    }
+
     fn head(&self, c: Compute, x: &Tensor) -> Result<Tensor> {
         let x = self.layer_norm(c, x, &self.post_ln)?;
+        let x = match self.shuffle {
+            1 => x,
+            _ => self.pixel_shuffle(&x)?,
+        };
         Ok(dense::linear(
             c,
             &x,
             &self.proj_w,
-            Some(&self.proj_b),
+            self.proj_b.as_ref(),
             None,
         )?)
     }

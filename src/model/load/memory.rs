@@ -102,7 +102,7 @@ pub fn check_seeded_within(cfg: &ModelConfig, (limit, what): (u64, &str)) -> Res
 /// for this much on its first Act.
 pub fn largest_activation(cfg: &ModelConfig) -> (u64, String) {
     let images = (cfg.cameras.len() * cfg.vision.tokens_per_image()) as u64;
-    let prefix = images + cfg.max_prompt_tokens as u64;
+    let prefix = (cfg.cameras.len() * cfg.image_tokens()) as u64 + cfg.max_prompt_tokens as u64 + 1;
     let suffix = cfg.action_horizon as u64 + 1;
     [
         ("the vision tower", images, cfg.vision.mlp_dim),
@@ -212,7 +212,7 @@ mod tests {
             err.contains("one Act of `tiny` would need at least 32.0 GiB for the VLM's MLP"),
             "{err}"
         );
-        for name in crate::model::config::PRESETS {
+        for name in crate::model::presets::PRESETS {
             let cfg = ModelConfig::preset(name).unwrap();
             assert!(largest_activation(&cfg).0 < 1 << 30, "{name}");
         }

@@ -11,7 +11,7 @@ use crate::model::input::tokenizer::PromptTokenizer;
 use crate::model::kernels::path::Compute;
 use crate::model::layers::expert::ActionExpert;
 use crate::model::layers::gemma::GemmaStack;
-use crate::model::layers::tensors::{tensor_specs, PolicyTensors};
+use crate::model::layers::tensors::{tensor_specs, PolicyTensors, StackLayout};
 use crate::model::layers::vit::Vit;
 use crate::model::load::checkpoint::Checkpoint;
 use crate::model::load::memory::seeded_weights;
@@ -234,9 +234,15 @@ impl Policy {
         }
         let t = PolicyTensors::declare(w, &cfg, dtype)?;
         Ok(Policy {
-            vit: Vit::build(t.vit, &cfg.vision, dtype)?,
+            vit: Vit::build(
+                t.vit,
+                &cfg.vision,
+                cfg.smolvla
+                    .map(|m| (m.scale_factor, (cfg.vlm.width as f64).sqrt())),
+                dtype,
+            )?,
             embed_tokens: t.embed_tokens,
-            vlm: GemmaStack::build(t.vlm, &cfg.vlm, dtype)?,
+            vlm: GemmaStack::build(t.vlm, &cfg.vlm, &StackLayout::of(&cfg, false), dtype)?,
             expert: ActionExpert::build(t.expert, &cfg, dtype)?,
             tokenizer,
             adaptor: None,
@@ -257,7 +263,7 @@ impl Policy {
 /// these is wrong, before any loading, since a deployment whose model volume is
 /// missing or still empty is the common case and "No such file" would not say which.
 fn check_model_dir(name: &str) -> Result<()> {
-    use crate::model::config::PRESETS;
+    use crate::model::presets::PRESETS;
     if ModelConfig::preset(name).is_some() {
         return Ok(());
     }

@@ -1,4 +1,4 @@
-//! Checkpoint tensors by their pi0 / pi0.5 PyTorch names, from `model.safetensors` or a
+//! Checkpoint tensors by their pi0 / pi0.5 / SmolVLA PyTorch names, from `model.safetensors` or a
 //! deterministic seeded initialisation.
 
 pub mod safetensors_write;
@@ -21,6 +21,16 @@ pub const EMBED_TOKENS: &str =
     "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
 /// Released checkpoints often store only the tied LM head.
 pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+
+/// SmolVLA's names (LeRobot's `SmolVLMWithExpertModel`: SmolVLM2 and the action expert).
+pub const SMOL_VISION: &str = "vlm_with_expert.vlm.model.vision_model.";
+/// The connector's projection after the pixel shuffle (no bias).
+pub const SMOL_CONNECTOR: &str = "vlm_with_expert.vlm.model.connector.modality_projection.proj";
+pub const SMOL_TEXT: &str = "vlm_with_expert.vlm.model.text_model.";
+pub const SMOL_EMBED_TOKENS: &str = "vlm_with_expert.vlm.model.text_model.embed_tokens.weight";
+pub const SMOL_EXPERT: &str = "vlm_with_expert.lm_expert.";
+/// SmolVLM2's LM head: saved by LeRobot, never used for actions.
+pub const SMOL_LM_HEAD: &str = "vlm_with_expert.vlm.lm_head.weight";
 
 /// How the seeded initialisation fills a tensor.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -124,9 +124,9 @@ mirror! {
 }
 
 mirror! {
-    /// The architecture: `pi0` or `pi05`.
+    /// The architecture: `pi0`, `pi05` or `smolvla`.
     #[strum(serialize_all = "lowercase")]
-    Variant <=> ModelVariant { Pi0, Pi05 }
+    Variant <=> ModelVariant { Pi0, Pi05, SmolVla }
 }
 
 mirror! {

@@ -1,6 +1,8 @@
-//! Gemma decoder blocks shared by the prefix VLM and the action expert: RMSNorm with a
-//! (1 + w) scale (or pi0.5's adaRMS), grouped-query attention with RoPE at explicit
-//! positions, and the gelu-tanh gated MLP.
+//! The decoder blocks of the prefix VLM and the action expert, for both families:
+//! RMSNorm (Gemma's (1 + w) scale, pi0.5's adaRMS, or Llama's plain scale),
+//! grouped-query attention with RoPE at explicit positions, and the gated MLP (Gemma's
+//! tanh GELU or Llama's SiLU). SmolVLA's expert adds layers that cross-attend to the
+//! prefix through their own K/V projections, and causal attention among its own tokens.
 
 mod split;
 
@@ -10,11 +12,12 @@ use crate::model::config::GemmaConfig;
 use crate::model::error::Result;
 use crate::model::kernels::attention;
 use crate::model::kernels::elementwise;
+use crate::model::kernels::elementwise::GateAct;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
 use crate::model::kernels::rope;
-use crate::model::layers::tensors::{GemmaTensors, NormTensors};
+use crate::model::layers::tensors::{GemmaTensors, NormTensors, StackLayout};
 
 /// One layer's post-RoPE keys and values, [kv_heads, tokens, head_dim].
 #[derive(Debug, Clone)]
@@ -100,10 +103,20 @@ enum Norm {
     Ada(usize),
 }
 
+/// Where a layer's keys and values come from.
+enum Attn {
+    /// Its own tokens: q, k and v in one fused projection [width, (heads + 2 kv) hd].
+    Joint(Tensor),
+    /// SmolVLA's cross-attention: queries from its tokens [width, heads hd]; keys and
+    /// values are the prefix's (post-RoPE) through `w_k` / `w_v` [prefix kv width, kv hd],
+    /// projected once a chunk by [`GemmaStack::cross_context`].
+    Cross { w_q: Tensor, w_k: Tensor, w_v: Tensor },
+}
+
 pub(super) struct GemmaLayer {
     input_norm: Norm,
     post_norm: Norm,
-    w_qkv: Tensor,
+    attn: Attn,
     /// [heads * head_dim, width]
     pub(super) w_o: Tensor,
     /// [width, 2 * mlp]: gate columns, then up columns.
@@ -138,6 +151,9 @@ pub struct GemmaStack {
     cfg: GemmaConfig,
     layers: Vec<GemmaLayer>,
     final_norm: Norm,
+    act: GateAct,
+    /// Own tokens attend causally (SmolVLA's action tokens).
+    causal: bool,
     /// adaRMS only: every norm's `dense` layer stacked into one [cond, norms * 3W] matmul.
     ada: Option<(Tensor, Tensor)>,
 }
@@ -147,12 +163,19 @@ impl GemmaStack {
     /// gate/up fused and transposed, the query part scaled by 1/sqrt(head_dim) in f32 and
     /// then cast to `dt`, the (1 + w) scales in f32, and adaRMS's `dense` layers (in norm
     /// order: each layer's input and post-attention norm, then the final one) stacked
-    /// into one matmul.
-    pub fn build(t: GemmaTensors<Tensor>, cfg: &GemmaConfig, dt: DType) -> Result<GemmaStack> {
+    /// into one matmul. `layout` gives the family's norms and activation, and SmolVLA's
+    /// cross-attending layers.
+    pub fn build(
+        t: GemmaTensors<Tensor>,
+        cfg: &GemmaConfig,
+        layout: &StackLayout,
+        dt: DType,
+    ) -> Result<GemmaStack> {
         let mut dense_w = Vec::new();
         let mut dense_b = Vec::new();
         let mut norm = |n: NormTensors<Tensor>| -> Result<Norm> {
             match n {
+                NormTensors::Scale(w) if layout.llama => Ok(Norm::Scale(w)),
                 NormTensors::Scale(w) => Ok(Norm::Scale((w + 1.0)?)),
                 NormTensors::Ada(dense) => {
                     dense_w.push(dense.weight);
@@ -163,12 +186,20 @@ impl GemmaStack {
         };
         let scale = 1.0 / (cfg.head_dim as f64).sqrt();
         let mut layers = Vec::with_capacity(cfg.depth);
-        for l in t.layers {
+        for (i, l) in t.layers.into_iter().enumerate() {
             let q = (l.q * scale)?.to_dtype(dt)?;
+            let attn = match layout.cross_layer(i) {
+                true => Attn::Cross {
+                    w_q: transposed(&q)?,
+                    w_k: transposed(&l.k)?,
+                    w_v: transposed(&l.v)?,
+                },
+                false => Attn::Joint(transposed(&Tensor::cat(&[q, l.k, l.v], 0)?)?),
+            };
             layers.push(GemmaLayer {
                 input_norm: norm(l.input_norm)?,
                 post_norm: norm(l.post_norm)?,
-                w_qkv: transposed(&Tensor::cat(&[q, l.k, l.v], 0)?)?,
+                attn,
                 w_o: transposed(&l.o)?,
                 w_gate_up: transposed(&Tensor::cat(&[l.gate, l.up], 0)?)?,
                 w_down: transposed(&l.down)?,
@@ -187,8 +218,48 @@ impl GemmaStack {
             cfg: cfg.clone(),
             layers,
             final_norm,
+            act: if layout.llama {
+                GateAct::Silu
+            } else {
+                GateAct::Gelu
+            },
+            causal: layout.causal,
             ada,
         })
+    }
+
+    /// The context the stack's tokens attend to, from the prefix's K/V per layer: as it
+    /// is for the joint layers, through each cross-attending layer's own K/V projections
+    /// for the others (once a chunk: the prefix does not change between sampler steps).
+    pub fn cross_context(&self, c: Compute, prefix: &KvCache) -> Result<KvCache> {
+        let (kv, hd) = (self.cfg.num_kv_heads, self.cfg.head_dim);
+        let project = |t: &Tensor, w: &Tensor| -> Result<Tensor> {
+            let (heads, tokens, d) = t.dims3()?;
+            let rows = t.transpose(0, 1)?.contiguous()?.reshape((tokens, heads * d))?;
+            let out = dense::linear(c, &rows, w, None, None)?;
+            Ok(out
+                .reshape((tokens, kv, hd))?
+                .transpose(0, 1)?
+                .contiguous()?)
+        };
+        let mut out = KvCache {
+            k: Vec::with_capacity(self.layers.len()),
+            v: Vec::with_capacity(self.layers.len()),
+        };
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (k, v) = (&prefix.k[i], &prefix.v[i]);
+            match &layer.attn {
+                Attn::Joint(_) => {
+                    out.k.push(k.clone());
+                    out.v.push(v.clone());
+                }
+                Attn::Cross { w_k, w_v, .. } => {
+                    out.k.push(project(k, w_k)?);
+                    out.v.push(project(v, w_v)?);
+                }
+            }
+        }
+        Ok(out)
     }
 
     pub fn config(&self) -> &GemmaConfig {
@@ -279,6 +350,16 @@ impl GemmaStack {
             }
         }
         let (cos, sin) = rope_tables(positions, hd, cfg.rope_theta, x.device())?;
+        // A cross-attending layer's queries count their positions from the first
+        // (LeRobot's SmolVLA: the keys are the prefix's, already rotated).
+        let cross_rope = match self.layers.iter().any(|l| matches!(l.attn, Attn::Cross { .. })) {
+            true => {
+                let first = positions.iter().copied().min().unwrap_or(0);
+                let relative: Vec<u32> = positions.iter().map(|p| p - first).collect();
+                Some(rope_tables(&relative, hd, cfg.rope_theta, x.device())?)
+            }
+            false => None,
+        };
         // A few tokens (the action expert) on the fast kernels: each layer split over the
         // threads instead.
         let split = match (c.fast(), t <= split::MAX_TOKENS) {
@@ -297,10 +378,27 @@ impl GemmaStack {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let (h, gate) = self.norm(c, &layer.input_norm, &x, modulation)?;
-            let qkv = dense::linear(c, &h, &layer.w_qkv, None, None)?;
-            let (q, k, v) = rope::split_heads_rope(c, &qkv, heads, kv, hd, &cos, &sin)?;
+            let (q, k, v) = match &layer.attn {
+                Attn::Joint(w_qkv) => {
+                    let qkv = dense::linear(c, &h, w_qkv, None, None)?;
+                    rope::split_heads_rope(c, &qkv, heads, kv, hd, &cos, &sin)?
+                }
+                Attn::Cross { w_q, .. } => {
+                    let Context::Frozen(ctx) = &context else {
+                        return Err(crate::model::error::ModelError::Config(
+                            "a cross-attending layer needs the prefix as its context".into(),
+                        ));
+                    };
+                    let (rc, rs) = cross_rope.as_ref().expect("made for cross layers");
+                    let q = dense::linear(c, &h, w_q, None, None)?;
+                    let (q, _, _) = rope::split_heads_rope(c, &q, heads, 0, hd, rc, rs)?;
+                    (q, ctx.k[i].clone(), ctx.v[i].clone())
+                }
+            };
+            let cross = matches!(layer.attn, Attn::Cross { .. });
             // The keys and values this layer's queries attend to.
             let (k_all, v_all) = match &mut context {
+                _ if cross => (k.clone(), v.clone()),
                 Context::None => (k.clone(), v.clone()),
                 Context::Frozen(ctx) => (
                     Tensor::cat(&[&ctx.k[i], &k], 1)?,
@@ -329,17 +427,23 @@ impl GemmaStack {
             if !need_output && i + 1 == self.layers.len() {
                 return Ok((None, own));
             }
+            // Causal among the call's own tokens, after whatever context comes first.
+            let causal_after = match (&context, self.causal && !cross) {
+                (Context::Frozen(ctx), true) => Some(ctx.len()),
+                (Context::None, true) => Some(0),
+                _ => None,
+            };
             // Each block split over the threads where it applies (None: the whole layer).
             let attn = match split {
                 Some((isa, parts)) => {
-                    self.attention_split(isa, layer, &q, &k_all, &v_all, parts)?
+                    self.attention_split(isa, layer, &q, &k_all, &v_all, parts, causal_after)?
                 }
                 None => None,
             };
             x = match attn {
                 Some(a) => split::add_residual(&x, &a, gate.as_ref())?,
                 None => {
-                    let attn = attention::head_major(c, &q, &k_all, &v_all)?;
+                    let attn = attention::head_major_masked(c, &q, &k_all, &v_all, causal_after)?;
                     Self::residual(c, &x, &attn, &layer.w_o, gate)?
                 }
             };
@@ -352,7 +456,7 @@ impl GemmaStack {
                 Some(m) => split::add_residual(&x, &m, gate.as_ref())?,
                 None => {
                     let gate_up = dense::linear(c, &h, &layer.w_gate_up, None, None)?;
-                    let act = elementwise::gated_gelu(c, &gate_up)?;
+                    let act = elementwise::gated(c, &gate_up, self.act)?;
                     Self::residual(c, &x, &act, &layer.w_down, gate)?
                 }
             };

@@ -1,4 +1,4 @@
-//! Gemma layers over a few tokens (the action expert's horizon, pi0's state token), split
+//! Decoder layers over a few tokens (the action expert's horizon, pi0's state token), split
 //! over the CPU's threads by attention heads and MLP hidden units.
 //!
 //! Each matmul of a 50-token layer is a few tens of MFLOP: too small for gemm to split
@@ -17,7 +17,6 @@ use crate::model::error::Result;
 use crate::model::kernels::attention::attend_head;
 use crate::model::kernels::isa::Isa;
 use crate::model::kernels::linear::{cpu_rows, f32_slice, matmul_into};
-use crate::model::kernels::rows::gated_gelu_slice;
 use crate::model::layers::gemma::{GemmaLayer, GemmaStack};
 
 /// Tokens up to which a call takes the split path.
@@ -54,7 +53,9 @@ fn sum_parts(
 impl GemmaStack {
     /// The attention block's projected output (before the residual) for q [heads, t, hd]
     /// against k, v [kv, tk, hd], split into `parts` by heads, on the fast kernels at
-    /// `isa`. None off the CPU path.
+    /// `isa`. None off the CPU path. `causal_after`: as
+    /// [`head_major_masked`](crate::model::kernels::attention::head_major_masked).
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn attention_split(
         &self,
         isa: Isa,
@@ -63,6 +64,7 @@ impl GemmaStack {
         k: &Tensor,
         v: &Tensor,
         parts: usize,
+        causal_after: Option<usize>,
     ) -> Result<Option<Tensor>> {
         let (heads, t, hd) = q.dims3()?;
         let (kv, tk, _) = k.dims3()?;
@@ -95,6 +97,7 @@ impl GemmaStack {
                         hd,
                         &mut attn[j * hd..],
                         per * hd,
+                        causal_after,
                     );
                 }
                 // These heads' rows of the output projection [heads * hd, width].
@@ -161,7 +164,7 @@ impl GemmaStack {
                 }
                 let mut act = vec![0f32; t * per];
                 for (o, s) in act.chunks_mut(per).zip(gate_up.chunks(2 * per)) {
-                    gated_gelu_slice(isa, &s[..per], &s[per..], o);
+                    self.act.slice(isa, &s[..per], &s[per..], o);
                 }
                 // This part's rows of the down projection [mlp, width].
                 let rows = &dn[p * per * width..(p + 1) * per * width];

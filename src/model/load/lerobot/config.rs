@@ -1,5 +1,5 @@
-//! LeRobot's `config.json` for its `pi0` and `pi05` policies (the model's dimensions are
-//! read off the checkpoint: [`super::dims`]).
+//! LeRobot's `config.json` for its `pi0`, `pi05` and `smolvla` policies (the model's
+//! dimensions are read off the checkpoint: [`super::dims`], [`super::smolvla`]).
 
 use serde::de::{Deserializer, MapAccess, Visitor};
 use serde::Deserialize;
@@ -18,7 +18,8 @@ pub struct Feature {
     pub shape: Vec<usize>,
 }
 
-/// The fields of LeRobot 0.6.1's `PI0Config` / `PI05Config` that inference reads.
+/// The fields of LeRobot 0.6.1's `PI0Config` / `PI05Config` / `SmolVLAConfig` that
+/// inference reads (each family's own are empty or None for the other).
 #[derive(Debug, Clone, Deserialize)]
 pub struct LeRobotConfig {
     #[serde(rename = "type")]
@@ -30,7 +31,9 @@ pub struct LeRobotConfig {
     pub input_features: Vec<(String, Feature)>,
     #[serde(deserialize_with = "ordered")]
     pub output_features: Vec<(String, Feature)>,
+    #[serde(default)]
     pub paligemma_variant: String,
+    #[serde(default)]
     pub action_expert_variant: String,
     #[serde(default = "float32")]
     pub dtype: String,
@@ -40,6 +43,9 @@ pub struct LeRobotConfig {
     pub max_action_dim: usize,
     #[serde(default = "ten")]
     pub num_inference_steps: usize,
+    /// SmolVLA's name for the sampler's steps.
+    #[serde(default)]
+    pub num_steps: Option<usize>,
     #[serde(default = "min_period")]
     pub min_period: f64,
     #[serde(default = "max_period")]
@@ -48,12 +54,45 @@ pub struct LeRobotConfig {
     pub use_relative_actions: bool,
     #[serde(default)]
     pub rtc_config: Option<serde_json::Value>,
-    pub image_resolution: (usize, usize),
+    #[serde(default)]
+    pub image_resolution: Option<(usize, usize)>,
+    /// SmolVLA's image size.
+    #[serde(default)]
+    pub resize_imgs_with_padding: Option<(usize, usize)>,
     #[serde(default)]
     pub empty_cameras: usize,
     #[serde(default)]
     pub normalization_mapping: BTreeMap<String, String>,
     pub tokenizer_max_length: usize,
+    #[serde(flatten)]
+    pub smolvla: SmolVlaKeys,
+}
+
+/// SmolVLA's own keys (all absent from a pi0 config).
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct SmolVlaKeys {
+    #[serde(default)]
+    pub vlm_model_name: Option<String>,
+    #[serde(default)]
+    pub attention_mode: Option<String>,
+    #[serde(default)]
+    pub num_vlm_layers: Option<i64>,
+    #[serde(default)]
+    pub num_expert_layers: Option<i64>,
+    #[serde(default)]
+    pub self_attn_every_n_layers: Option<i64>,
+    #[serde(default)]
+    pub expert_width_multiplier: Option<f64>,
+    #[serde(default)]
+    pub add_image_special_tokens: bool,
+    #[serde(default)]
+    pub adapt_to_pi_aloha: bool,
+    #[serde(default)]
+    pub use_delta_joint_actions_aloha: bool,
+    #[serde(default)]
+    pub prefix_length: Option<i64>,
+    #[serde(default)]
+    pub pad_language_to: Option<String>,
 }
 
 fn one() -> usize {
@@ -95,6 +134,19 @@ const READ_KEYS: &[&str] = &[
     "empty_cameras",
     "normalization_mapping",
     "tokenizer_max_length",
+    "num_steps",
+    "resize_imgs_with_padding",
+    "vlm_model_name",
+    "attention_mode",
+    "num_vlm_layers",
+    "num_expert_layers",
+    "self_attn_every_n_layers",
+    "expert_width_multiplier",
+    "add_image_special_tokens",
+    "adapt_to_pi_aloha",
+    "use_delta_joint_actions_aloha",
+    "prefix_length",
+    "pad_language_to",
 ];
 const TRAINING_KEYS: &[&str] = &[
     "device",
@@ -126,13 +178,16 @@ const TRAINING_KEYS: &[&str] = &[
     "scheduler_warmup_steps",
     "scheduler_decay_steps",
     "scheduler_decay_lr",
+    "load_vlm_weights",
+    "use_cache",
+    "train_state_proj",
 ];
 
 /// Whether a parsed `config.json` is LeRobot's (it names its policy by `type`).
 pub fn is_lerobot(json: &serde_json::Value) -> bool {
     matches!(
         json.get("type").and_then(|t| t.as_str()),
-        Some("pi0" | "pi05")
+        Some("pi0" | "pi05" | "smolvla")
     )
 }
 
@@ -160,8 +215,9 @@ impl LeRobotConfig {
         match self.policy_type.as_str() {
             "pi0" => Ok(Variant::Pi0),
             "pi05" => Ok(Variant::Pi05),
+            "smolvla" => Ok(Variant::SmolVla),
             t => Err(ModelError::Config(format!(
-                "config.json: policy type `{t}` is not pi0 or pi05"
+                "config.json: policy type `{t}` is not pi0, pi05 or smolvla"
             ))),
         }
     }
@@ -208,6 +264,21 @@ impl LeRobotConfig {
         self.feature(&self.output_features, "action", self.max_action_dim)
     }
 
+    /// The square images are resized to: pi0's `image_resolution`, SmolVLA's
+    /// `resize_imgs_with_padding`.
+    pub fn resolution(&self) -> Result<(usize, usize)> {
+        let (field, value) = match self.policy_type.as_str() {
+            "smolvla" => ("resize_imgs_with_padding", self.resize_imgs_with_padding),
+            _ => ("image_resolution", self.image_resolution),
+        };
+        value.ok_or_else(|| ModelError::Config(format!("config.json: `{field}` is missing")))
+    }
+
+    /// The sampler's steps the policy was configured with.
+    pub fn steps(&self) -> usize {
+        self.num_steps.unwrap_or(self.num_inference_steps)
+    }
+
     /// What inference cannot honour is an error; what it can ignore is a note.
     pub fn check(&self, notes: &mut Vec<String>) -> Result<()> {
         let err = |m: String| Err(ModelError::Config(format!("config.json: {m}")));
@@ -244,7 +315,7 @@ impl LeRobotConfig {
                 self.min_period, self.max_period
             ));
         }
-        let (h, w) = self.image_resolution;
+        let (h, w) = self.resolution()?;
         if h != w {
             return err(format!("image_resolution {h}x{w} is not square"));
         }

@@ -24,7 +24,7 @@ pub fn named_gemma(variant: &str) -> Option<(usize, usize, usize, usize, usize, 
 
 /// `name`'s shape, which must have `rank` dimensions: the dimensions are read off it by
 /// index.
-fn shape<'a>(shapes: &'a Shapes, name: &str, rank: usize) -> Result<&'a [usize]> {
+pub(super) fn shape<'a>(shapes: &'a Shapes, name: &str, rank: usize) -> Result<&'a [usize]> {
     match shapes.get(name).map(Vec::as_slice) {
         None => Err(ModelError::Config(format!(
             "model.safetensors has no `{name}`"
@@ -36,7 +36,7 @@ fn shape<'a>(shapes: &'a Shapes, name: &str, rank: usize) -> Result<&'a [usize]>
     }
 }
 
-fn depth(shapes: &Shapes, layers: &str) -> usize {
+pub(super) fn depth(shapes: &Shapes, layers: &str) -> usize {
     (0..)
         .take_while(|i| {
             shapes
@@ -188,10 +188,11 @@ pub fn model_config(
         variant_remark(field, variant, g, remarks)?;
     }
     let vision = vision_dims(shapes)?;
-    if vision.image_size != lr.image_resolution.0 {
+    let resolution = lr.resolution()?;
+    if vision.image_size != resolution.0 {
         return Err(ModelError::Config(format!(
             "config.json: image_resolution {:?}, but the vision tower's position embeddings cover {}x{} pixels",
-            lr.image_resolution, vision.image_size, vision.image_size
+            resolution, vision.image_size, vision.image_size
         )));
     }
     let cfg = ModelConfig {
@@ -205,6 +206,7 @@ pub fn model_config(
         state_dim: lr.max_state_dim,
         max_prompt_tokens: lr.tokenizer_max_length,
         cameras: lr.cameras(),
+        smolvla: None,
         init_seed: 0,
     };
     cfg.validate()?;

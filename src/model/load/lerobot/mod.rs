@@ -1,6 +1,7 @@
-//! A policy directory as LeRobot 0.6.1's `save_pretrained` writes it for `pi0` and
-//! `pi05`: `config.json`, `model.safetensors`, and the pre/post-processor pipelines with
-//! their normaliser statistics.
+//! A policy directory as LeRobot 0.6.1's `save_pretrained` writes it for `pi0`, `pi05`
+//! and `smolvla`: `config.json`, `model.safetensors`, and the pre/post-processor
+//! pipelines with their normaliser statistics (SmolVLA's VLM config beside them when
+//! its VLM is not one the loader knows: [`smolvla`]).
 //!
 //! Whatever else the directory holds, any config key or tensor the model does not read,
 //! and any difference from LeRobot's behaviour that does not change the actions is
@@ -10,6 +11,7 @@
 pub mod config;
 pub mod dims;
 pub mod processors;
+pub mod smolvla;
 
 use candle_core::Device;
 use std::path::Path;
@@ -20,7 +22,7 @@ use crate::model::input::conventions::Preprocessing;
 use crate::model::input::robot_io::{Normalizer, RobotIo};
 use crate::model::layers::tensors::tensor_specs;
 use crate::model::load::checkpoint::Checkpoint;
-use crate::model::weights::Weights;
+use crate::model::weights::{Weights, SMOL_LM_HEAD};
 use config::LeRobotConfig;
 use dims::Remarks;
 
@@ -80,6 +82,10 @@ pub fn load(
         ));
     }
     lr.check(notes)?;
+    let smolvla = lr.variant()? == crate::model::config::Variant::SmolVla;
+    if smolvla {
+        smolvla::check(&lr, notes)?;
+    }
 
     let weights_path = dir.join("model.safetensors");
     if !weights_path.exists() {
@@ -95,10 +101,20 @@ pub fn load(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| lr.policy_type.clone());
-    let cfg = dims::model_config(&lr, &name, checkpoint.shapes(), &mut remarks)?;
+    let mut vlm_file = None;
+    let cfg = match smolvla {
+        true => {
+            let heads = smolvla::vlm_heads(dir, &lr, &mut vlm_file)?;
+            smolvla::model_config(&lr, &name, checkpoint.shapes(), &heads, &mut remarks)?
+        }
+        false => dims::model_config(&lr, &name, checkpoint.shapes(), &mut remarks)?,
+    };
     let notes = &mut remarks.notes;
     let (weights, mut unused) = checkpoint.load(&tensor_specs(&cfg), device)?;
-    unused.retain(|n| n.strip_prefix("model.").unwrap_or(n) != EXPERT_LM_HEAD);
+    unused.retain(|n| {
+        let n = n.strip_prefix("model.").unwrap_or(n);
+        n != EXPERT_LM_HEAD && n != SMOL_LM_HEAD
+    });
     if !unused.is_empty() {
         notes.push(format!(
             "model.safetensors: ignored tensors the model does not use: {}",
@@ -127,7 +143,9 @@ pub fn load(
         ));
     }
 
-    report_unknown_files(dir, extra_files, &procs.files, notes)?;
+    let mut extra: Vec<&str> = extra_files.to_vec();
+    extra.extend(vlm_file.as_deref());
+    report_unknown_files(dir, &extra, &procs.files, notes)?;
     // A rename onto a camera makes the robot's key another name of that camera; the
     // state is one vector whatever its key was called.
     let mut camera_aliases = Vec::new();
@@ -146,7 +164,10 @@ pub fn load(
         state,
         action,
         action_steps: lr.n_action_steps,
-        preprocessing: Preprocessing::LeRobot,
+        preprocessing: match smolvla {
+            true => Preprocessing::SmolVla,
+            false => Preprocessing::LeRobot,
+        },
         camera_aliases,
     };
     Ok(LeRobotPolicy {
@@ -193,7 +214,7 @@ fn report_unknown_files(
         match KNOWN_UNUSED_FILES.iter().find(|(n, _)| *n == name) {
             Some((_, what)) => notes.push(format!("{name}: not needed for inference ({what})")),
             None => notes.push(format!(
-                "{name}: not part of a LeRobot pi0/pi05 policy, ignored"
+                "{name}: not part of a LeRobot pi0/pi05/smolvla policy, ignored"
             )),
         }
     }

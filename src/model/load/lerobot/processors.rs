@@ -184,7 +184,12 @@ fn read_step(
         // Batching, devices and the pi0 newline need nothing here (the prompt path adds
         // the newline); pi0.5's state-in-prompt step is the model's own prompt format.
         (_, "to_batch_processor" | "device_processor")
-        | (Side::Pre, "pi0_new_line_processor" | "pi05_prepare_state_tokenizer_processor_step") => {
+        | (
+            Side::Pre,
+            "pi0_new_line_processor"
+            | "smolvla_new_line_processor"
+            | "pi05_prepare_state_tokenizer_processor_step",
+        ) => {
         }
         (Side::Pre, "rename_observations_processor") => {
             if let Some(map) = cfg.get("rename_map").and_then(|m| m.as_object()) {
