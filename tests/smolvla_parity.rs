@@ -31,8 +31,8 @@ fn reference() -> HashMap<String, Tensor> {
     common::model::lerobot_reference("smolvla")
 }
 
-fn prompt() -> String {
-    let path = fixture().join("reference.safetensors");
+fn prompt(dir: &Path) -> String {
+    let path = dir.join("reference.safetensors");
     let bytes = std::fs::read(path).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     meta.metadata().as_ref().unwrap()["prompt"].clone()
@@ -62,20 +62,24 @@ fn max_abs(t: &Tensor) -> f32 {
 }
 
 /// The raw frames and state the reference was computed from, under the cameras' short
-/// names.
+/// names (`image.<camera>`).
 struct Raw {
-    frames: Vec<(&'static str, usize, usize, Vec<u8>)>,
+    frames: Vec<(String, usize, usize, Vec<u8>)>,
     state: Vec<f32>,
 }
 
 fn raw(r: &HashMap<String, Tensor>) -> Raw {
-    let frame = |cam: &'static str| {
-        let t = &r[&format!("image.{cam}")];
-        let (h, w, _) = t.dims3().unwrap();
-        (cam, h, w, t.flatten_all().unwrap().to_vec1::<u8>().unwrap())
-    };
+    let mut frames: Vec<_> = r
+        .iter()
+        .filter_map(|(k, t)| {
+            let cam = k.strip_prefix("image.")?;
+            let (h, w, _) = t.dims3().unwrap();
+            Some((cam.to_string(), h, w, t.flatten_all().unwrap().to_vec1::<u8>().unwrap()))
+        })
+        .collect();
+    frames.sort();
     Raw {
-        frames: vec![frame("top"), frame("wrist")],
+        frames,
         state: vec1(&r["state_raw"]),
     }
 }
@@ -85,7 +89,7 @@ fn observation<'a>(raw: &'a Raw, prompt: &'a str) -> Observation<'a> {
         images: raw
             .frames
             .iter()
-            .map(|(cam, h, w, data)| (*cam, ImageView::new(*h, *w, data, cam).unwrap()))
+            .map(|(cam, h, w, data)| (cam.as_str(), ImageView::new(*h, *w, data, cam).unwrap()))
             .collect(),
         state: &raw.state,
         prompt,
@@ -93,8 +97,8 @@ fn observation<'a>(raw: &'a Raw, prompt: &'a str) -> Observation<'a> {
 }
 
 /// (output, max abs difference, reference scale) for every reference output.
-fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f32)> {
-    let (raw, prompt) = (raw(r), prompt());
+fn compare(policy: &Policy, dir: &Path, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f32)> {
+    let (raw, prompt) = (raw(r), prompt(dir));
     let prepared = policy.prepare(&observation(&raw, &prompt)).unwrap();
     let ids: Vec<i64> = r["token_ids"].to_vec1().unwrap();
     let ids: Vec<u32> = ids.iter().map(|&i| i as u32).collect();
@@ -103,20 +107,30 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
     let dev = Device::Cpu;
     let (tokens, _) = policy
         .vit()
-        .forward_full(policy.compute(), &prepared.patches, 2, None)
+        .forward_full(policy.compute(), &prepared.patches, raw.frames.len(), None)
         .unwrap();
     let ctx = policy.action_context(&tokens, &prepared).unwrap();
     let noise = &r["noise"];
+    let horizon = noise.dim(0).unwrap();
     let actions = policy
         .sample(&ctx, noise, Sampler::Euler { steps: 10 })
         .unwrap();
     let io = policy.robot_io().expect("a LeRobot directory has robot I/O");
     let robot = io.robot_actions(&vec1(&actions), actions.dim(1).unwrap());
-    let images = Tensor::cat(&[&r["image_emb.top"], &r["image_emb.wrist"]], 0).unwrap();
+    // The reference's image embeddings in the model's camera order.
+    let images: Vec<&Tensor> = policy
+        .config()
+        .cameras
+        .iter()
+        .map(|c| &r[&format!("image_emb.{}", c.trim_start_matches("observation.images."))])
+        .collect();
+    let images = Tensor::cat(&images, 0).unwrap();
     let ours = [
         ("state", Tensor::new(prepared.state.as_slice(), &dev).unwrap()),
         ("image_emb", tokens.clone()),
-        // Layers 0 and 2 attend jointly: their context is the VLM's own K/V.
+        // The first and last layers attend jointly (layer 0 always; the fixture's last is
+        // layer 2): their context is the VLM's own K/V. smolvla_base's last (15)
+        // cross-attends: its context is projected, so only layer 0 is compared there.
         ("prefix_k.first", ctx.kv.k[0].clone()),
         ("prefix_v.first", ctx.kv.v[0].clone()),
         ("prefix_k.last", ctx.kv.k.last().unwrap().clone()),
@@ -125,10 +139,12 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
         ("actions_model", actions),
         (
             "actions",
-            Tensor::from_vec(robot, (10, io.action_dim), &dev).unwrap(),
+            Tensor::from_vec(robot, (horizon, io.action_dim), &dev).unwrap(),
         ),
     ];
+    let last_joint = policy.config().vlm.depth % 2 == 1;
     ours.into_iter()
+        .filter(|(name, _)| last_joint || !name.ends_with(".last"))
         .map(|(name, o)| {
             let reference = match name {
                 "image_emb" => &images,
@@ -141,12 +157,11 @@ fn compare(policy: &Policy, r: &HashMap<String, Tensor>) -> Vec<(String, f32, f3
         .collect()
 }
 
-#[test]
-fn smolvla_matches_lerobot() {
-    let r = reference();
-    for route in [Compute::default(), Compute::Generic] {
-        let policy = load_on(&fixture(), route);
-        for (name, diff, scale) in compare(&policy, &r) {
+fn check(dir: &Path, routes: &[Compute]) {
+    let r = candle_core::safetensors::load(dir.join("reference.safetensors"), &Device::Cpu).unwrap();
+    for &route in routes {
+        let policy = load_on(dir, route);
+        for (name, diff, scale) in compare(&policy, dir, &r) {
             println!("smolvla {route:?} {name}: max abs diff {diff:.2e} of scale {scale:.3}");
             assert!(
                 diff <= TOLERANCE * scale,
@@ -154,6 +169,21 @@ fn smolvla_matches_lerobot() {
             );
         }
     }
+}
+
+#[test]
+fn smolvla_matches_lerobot() {
+    check(&fixture(), &[Compute::default(), Compute::Generic]);
+}
+
+/// The same at smolvla_base's dimensions, from the directory
+/// `make_smolvla_fixtures.py --dims base --out DIR` writes (0.9 GB, not shipped):
+/// `VLA_SMOLVLA_BASE=DIR cargo test --release --test smolvla_parity -- --ignored --nocapture`.
+#[test]
+#[ignore = "needs the smolvla_base-sized directory in VLA_SMOLVLA_BASE"]
+fn smolvla_matches_lerobot_at_smolvla_base_dimensions() {
+    let dir = std::env::var("VLA_SMOLVLA_BASE").expect("VLA_SMOLVLA_BASE names the directory");
+    check(Path::new(&dir), &[Compute::default()]);
 }
 
 /// A whole Act from the same noise gives LeRobot's chunk in robot units, and the policy
@@ -168,9 +198,9 @@ fn an_act_from_lerobot_s_noise_gives_lerobot_s_actions() {
         m.cameras,
         ["observation.images.top", "observation.images.wrist"]
     );
-    assert_eq!((m.state_dim, m.action_dim), (6, 5));
+    assert_eq!((m.state_dim, m.action_dim), (5, 6));
     assert_eq!((m.action_horizon, m.action_steps), (10, 5));
-    let (raw, prompt) = (raw(&r), prompt());
+    let (raw, prompt) = (raw(&r), prompt(&fixture()));
     let opts = InferOptions {
         sampler: Sampler::Euler { steps: 10 },
         noise: Some(vec1(&r["noise"]).into()),

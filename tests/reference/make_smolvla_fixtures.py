@@ -49,7 +49,7 @@ The committed fixture is small but has every structural feature: SigLIP 32 px / 
 patches, 32 wide; a 2 x 2 pixel shuffle (64 patches -> 16 tokens a camera); a Llama-style
 text model 64 wide with 4 heads over 2 K/V heads of 16, of which 3 of 4 layers are kept;
 an expert 48 wide (0.75) whose layers alternate self- and cross-attention; chunk 10,
-state 6 and action 5 padded to 8; the prompt padded to 12 tokens. Cameras, in prefix
+state 5 and action 6 padded to 8; the prompt padded to 12 tokens. Cameras, in prefix
 order: top (a 24 x 40 frame, downscaled, padded on top) and wrist (27 x 21, upscaled,
 padded on the left).
 
@@ -102,8 +102,8 @@ CORPUS = [
 
 VARIANTS = {
     # name: dims, cameras (short name, raw frame H x W), state dim, action dim, feature shape
-    "small": dict(dims=so.SMALL, cameras=[("top", (24, 40)), ("wrist", (27, 21))], state_dim=6,
-                  action_dim=5, feature=(3, 32, 32), seed=0),
+    "small": dict(dims=so.SMALL, cameras=[("top", (24, 40)), ("wrist", (27, 21))], state_dim=5,
+                  action_dim=6, feature=(3, 32, 32), seed=0),
     "base": dict(dims=so.BASE, cameras=[("camera1", (480, 640)), ("camera2", (256, 256)), ("camera3", (360, 270))],
                  state_dim=6, action_dim=6, feature=(3, 256, 256), seed=0),
 }
