@@ -199,7 +199,7 @@ mod tests {
     fn an_act_larger_than_the_memory_is_refused_naming_the_stage() {
         let mut cfg = ModelConfig::preset("tiny").unwrap();
         cfg.vlm.mlp_dim = 1 << 20;
-        cfg.max_prompt_tokens = 4096 - 2 * 64;
+        cfg.max_prompt_tokens = 4096 - 2 * 64 - 1; // and the state token
         cfg.validate().unwrap();
         check_seeded_within(&cfg, (16 << 30, "16 GiB")).unwrap();
         let (bytes, stage) = largest_activation(&cfg);

@@ -52,8 +52,12 @@ fn an_act_gives_a_chunk_that_depends_on_images_state_and_prompt() {
     let frames = vec![frame(1, 32), frame(2, 32)];
     let euler = Sampler::Euler { steps: 10 };
     let act = |frames: &[Vec<u8>], state: &[f32], prompt: &str| {
-        p.infer(&mut ReuseState::new(), &obs(frames, state, prompt), &opts(None, euler))
-            .unwrap()
+        p.infer(
+            &mut ReuseState::new(),
+            &obs(frames, state, prompt),
+            &opts(None, euler),
+        )
+        .unwrap()
     };
     let a = act(&frames, &STATE, "pick up the cube");
     assert_eq!((a.horizon, a.action_dim), (10, 8));
@@ -173,4 +177,46 @@ fn split_layers_match_the_whole_layer_path() {
     };
     let d = max_rel_diff(&run(2), &run(1));
     assert!(d < 1e-5, "{d}");
+}
+
+/// Real-time chunking on SmolVLA, both guidance modes (the vector-Jacobian product
+/// differentiates through the causal, cross-attending expert): the guided chunk's prefix
+/// holds to the committed chunk, the unguided one does not.
+#[test]
+fn rtc_guidance_holds_the_prefix_to_the_committed_chunk() {
+    use crate::model::policy::rtc_tests::{counts, prefix_l2};
+    use crate::model::sampling::rtc::{GuidanceMode, RtcStatus};
+    let p = smolvla();
+    let first = vec![frame(1, 32), frame(2, 32)];
+    let next = vec![moved(&first[0], 32, 9), first[1].clone()];
+    let (e, d) = (2, 3);
+    for mode in [GuidanceMode::Constant, GuidanceMode::Vjp] {
+        let chunk = |guidance| {
+            let mut s = ReuseState::new();
+            let euler = Sampler::Euler { steps: 10 };
+            let c = p
+                .infer(&mut s, &obs(&first, &STATE, "go"), &opts(None, euler))
+                .unwrap();
+            let mut rtc = counts(e, d, guidance);
+            rtc.mode = mode;
+            let o = InferOptions {
+                seed: Some(2),
+                rtc: Some(rtc),
+                ..opts(None, euler)
+            };
+            (
+                c.actions,
+                p.infer(&mut s, &obs(&next, &STATE, "go"), &o).unwrap(),
+            )
+        };
+        let (committed, guided) = chunk(true);
+        let (_, off) = chunk(false);
+        assert_eq!(guided.rtc.unwrap().status, RtcStatus::Guided);
+        let near = prefix_l2(&guided.actions, &committed, e, d, 8);
+        let far = prefix_l2(&off.actions, &committed, e, d, 8);
+        assert!(
+            near < 0.2 * far,
+            "{mode:?}: prefix L2 {near} vs unguided {far}"
+        );
+    }
 }

@@ -60,7 +60,7 @@ fn every_wire_name_round_trips() {
     ]);
     round_trips::<ReuseMode>(&["attention", "layer"]);
     round_trips::<DriftMetric>(&["key-cosine", "changed-fraction"]);
-    round_trips::<Variant>(&["pi0", "pi05"]);
+    round_trips::<Variant>(&["pi0", "pi05", "smolvla"]);
     round_trips::<GuidanceMode>(&["constant", "vjp"]);
     round_trips::<RtcStatus>(&["guided", "measured", "cold"]);
     round_trips::<RtcSource>(&["request", "estimated", "clamped"]);
