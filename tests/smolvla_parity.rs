@@ -74,7 +74,12 @@ fn raw(r: &HashMap<String, Tensor>) -> Raw {
         .filter_map(|(k, t)| {
             let cam = k.strip_prefix("image.")?;
             let (h, w, _) = t.dims3().unwrap();
-            Some((cam.to_string(), h, w, t.flatten_all().unwrap().to_vec1::<u8>().unwrap()))
+            Some((
+                cam.to_string(),
+                h,
+                w,
+                t.flatten_all().unwrap().to_vec1::<u8>().unwrap(),
+            ))
         })
         .collect();
     frames.sort();
@@ -115,7 +120,9 @@ fn compare(policy: &Policy, dir: &Path, r: &HashMap<String, Tensor>) -> Vec<(Str
     let actions = policy
         .sample(&ctx, noise, Sampler::Euler { steps: 10 })
         .unwrap();
-    let io = policy.robot_io().expect("a LeRobot directory has robot I/O");
+    let io = policy
+        .robot_io()
+        .expect("a LeRobot directory has robot I/O");
     let robot = io.robot_actions(&vec1(&actions), actions.dim(1).unwrap());
     // The reference's image embeddings in the model's camera order.
     let images: Vec<&Tensor> = policy
@@ -126,7 +133,10 @@ fn compare(policy: &Policy, dir: &Path, r: &HashMap<String, Tensor>) -> Vec<(Str
         .collect();
     let images = Tensor::cat(&images, 0).unwrap();
     let ours = [
-        ("state", Tensor::new(prepared.state.as_slice(), &dev).unwrap()),
+        (
+            "state",
+            Tensor::new(prepared.state.as_slice(), &dev).unwrap(),
+        ),
         ("image_emb", tokens.clone()),
         // The first and last layers attend jointly (layer 0 always; the fixture's last is
         // layer 2): their context is the VLM's own K/V. smolvla_base's last (15)
@@ -158,7 +168,8 @@ fn compare(policy: &Policy, dir: &Path, r: &HashMap<String, Tensor>) -> Vec<(Str
 }
 
 fn check(dir: &Path, routes: &[Compute]) {
-    let r = candle_core::safetensors::load(dir.join("reference.safetensors"), &Device::Cpu).unwrap();
+    let r =
+        candle_core::safetensors::load(dir.join("reference.safetensors"), &Device::Cpu).unwrap();
     for &route in routes {
         let policy = load_on(dir, route);
         for (name, diff, scale) in compare(&policy, dir, &r) {
@@ -207,7 +218,11 @@ fn an_act_from_lerobot_s_noise_gives_lerobot_s_actions() {
         ..Default::default()
     };
     let out = policy
-        .infer(&mut ReuseState::default(), &observation(&raw, &prompt), &opts)
+        .infer(
+            &mut ReuseState::default(),
+            &observation(&raw, &prompt),
+            &opts,
+        )
         .unwrap();
     let want = vec1(&r["actions"]);
     let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));

@@ -185,10 +185,7 @@ impl ModelConfig {
     /// state token and the action tokens (pi0.5 has no state token; counting it anyway
     /// keeps one bound for both).
     pub fn sequence_tokens(&self) -> usize {
-        self.cameras.len() * self.image_tokens()
-            + self.max_prompt_tokens
-            + 1
-            + self.action_horizon
+        self.cameras.len() * self.image_tokens() + self.max_prompt_tokens + 1 + self.action_horizon
     }
 
     /// Checks every dimension against its limit (see [`limits`]), then the relations the
@@ -275,7 +272,10 @@ impl ModelConfig {
             return Ok(());
         };
         if self.variant != Variant::SmolVla {
-            return err(format!("a `smolvla` section with variant {:?}", self.variant));
+            return err(format!(
+                "a `smolvla` section with variant {:?}",
+                self.variant
+            ));
         }
         let side = self.vision.image_size / self.vision.patch_size;
         if m.scale_factor == 0 || m.scale_factor > side || !side.is_multiple_of(m.scale_factor) {

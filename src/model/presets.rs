@@ -80,7 +80,6 @@ pub(crate) fn cameras(names: &[&str]) -> Vec<String> {
     names.iter().map(|s| s.to_string()).collect()
 }
 
-
 fn default_seed() -> u64 {
     crate::model::config::DEFAULT_SEED
 }
@@ -185,5 +184,4 @@ impl ModelConfig {
         };
         Some(cfg)
     }
-
 }

@@ -16,8 +16,8 @@ use rayon::prelude::*;
 use crate::model::kernels::autodiff;
 use crate::model::kernels::path::Compute;
 use crate::model::kernels::rows::{
-    gated_gelu_slice, gated_silu_slice, layer_norm_rows_with, rms_norm_rows_with, rows_per_task, softmax_rows_with,
-    Work,
+    gated_gelu_slice, gated_silu_slice, layer_norm_rows_with, rms_norm_rows_with, rows_per_task,
+    softmax_rows_with, Work,
 };
 
 /// Runs `f` on the f32 values of a contiguous CPU tensor, or None where the tensor is not
@@ -48,7 +48,13 @@ pub enum GateAct {
 
 impl GateAct {
     /// `out = act(gate) * up` over f32 rows, on the fast kernels at `isa`.
-    pub fn slice(self, isa: crate::model::kernels::isa::Isa, gate: &[f32], up: &[f32], out: &mut [f32]) {
+    pub fn slice(
+        self,
+        isa: crate::model::kernels::isa::Isa,
+        gate: &[f32],
+        up: &[f32],
+        out: &mut [f32],
+    ) {
         match self {
             GateAct::Gelu => gated_gelu_slice(isa, gate, up, out),
             GateAct::Silu => gated_silu_slice(isa, gate, up, out),

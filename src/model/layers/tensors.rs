@@ -262,13 +262,7 @@ impl<T> GemmaTensors<T> {
                 up: l.weight("mlp.up_proj", cfg.mlp_dim, d, dt)?,
                 down: l.weight("mlp.down_proj", d, cfg.mlp_dim, dt)?,
                 input_norm: NormTensors::declare(&mut l, "input_layernorm", d, layout, dt)?,
-                post_norm: NormTensors::declare(
-                    &mut l,
-                    "post_attention_layernorm",
-                    d,
-                    layout,
-                    dt,
-                )?,
+                post_norm: NormTensors::declare(&mut l, "post_attention_layernorm", d, layout, dt)?,
             });
         }
         let final_norm = NormTensors::declare(&mut stack, "norm", d, layout, dt)?;
@@ -403,7 +397,11 @@ mod tests {
             let specs = tensor_specs(&cfg);
             let listed: std::collections::HashSet<&str> =
                 specs.iter().map(|s| s.name.as_str()).collect();
-            assert_eq!(listed.len(), specs.len(), "{variant:?}: a name listed twice");
+            assert_eq!(
+                listed.len(),
+                specs.len(),
+                "{variant:?}: a name listed twice"
+            );
             let mut w = seeded_weights(&cfg, &Device::Cpu).unwrap();
             let t = PolicyTensors::declare(&mut w, &cfg, DType::F32).unwrap();
             assert!(w.names().is_empty(), "{variant:?}: left {:?}", w.names());
@@ -429,12 +427,23 @@ mod tests {
                 .clone()
         };
         let e = SMOL_EXPERT;
-        assert_eq!(shape(&format!("{e}layers.0.self_attn.k_proj.weight")), [32, 48]);
-        assert_eq!(shape(&format!("{e}layers.1.self_attn.k_proj.weight")), [32, 32]);
-        assert_eq!(shape(&format!("{e}layers.1.self_attn.q_proj.weight")), [64, 48]);
+        assert_eq!(
+            shape(&format!("{e}layers.0.self_attn.k_proj.weight")),
+            [32, 48]
+        );
+        assert_eq!(
+            shape(&format!("{e}layers.1.self_attn.k_proj.weight")),
+            [32, 32]
+        );
+        assert_eq!(
+            shape(&format!("{e}layers.1.self_attn.q_proj.weight")),
+            [64, 48]
+        );
         assert_eq!(shape(&format!("{SMOL_CONNECTOR}.weight")), [64, 128]);
         assert_eq!(shape("state_proj.weight"), [64, 8]);
-        assert!(specs.iter().all(|s| !s.name.ends_with("connector.modality_projection.proj.bias")));
+        assert!(specs
+            .iter()
+            .all(|s| !s.name.ends_with("connector.modality_projection.proj.bias")));
     }
 
     /// A query projection is taken in f32 whatever the compute dtype, so it is scaled

@@ -81,4 +81,3 @@ pub fn rope_tables(
         Tensor::from_vec(sin, (n, half), device)?,
     ))
 }
-

@@ -36,7 +36,11 @@ enum Attn {
     /// SmolVLA's cross-attention: queries from its tokens [width, heads hd]; keys and
     /// values are the prefix's (post-RoPE) through `w_k` / `w_v` [prefix kv width, kv hd],
     /// projected once a chunk by [`GemmaStack::cross_context`].
-    Cross { w_q: Tensor, w_k: Tensor, w_v: Tensor },
+    Cross {
+        w_q: Tensor,
+        w_k: Tensor,
+        w_v: Tensor,
+    },
 }
 
 pub(super) struct GemmaLayer {
@@ -161,7 +165,10 @@ impl GemmaStack {
         let (kv, hd) = (self.cfg.num_kv_heads, self.cfg.head_dim);
         let project = |t: &Tensor, w: &Tensor| -> Result<Tensor> {
             let (heads, tokens, d) = t.dims3()?;
-            let rows = t.transpose(0, 1)?.contiguous()?.reshape((tokens, heads * d))?;
+            let rows = t
+                .transpose(0, 1)?
+                .contiguous()?
+                .reshape((tokens, heads * d))?;
             let out = dense::linear(c, &rows, w, None, None)?;
             Ok(out
                 .reshape((tokens, kv, hd))?
@@ -278,7 +285,11 @@ impl GemmaStack {
         let (cos, sin) = rope_tables(positions, hd, cfg.rope_theta, x.device())?;
         // A cross-attending layer's queries count their positions from the first
         // (LeRobot's SmolVLA: the keys are the prefix's, already rotated).
-        let cross_rope = match self.layers.iter().any(|l| matches!(l.attn, Attn::Cross { .. })) {
+        let cross_rope = match self
+            .layers
+            .iter()
+            .any(|l| matches!(l.attn, Attn::Cross { .. }))
+        {
             true => {
                 let first = positions.iter().copied().min().unwrap_or(0);
                 let relative: Vec<u32> = positions.iter().map(|p| p - first).collect();

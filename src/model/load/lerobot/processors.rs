@@ -189,8 +189,7 @@ fn read_step(
             "pi0_new_line_processor"
             | "smolvla_new_line_processor"
             | "pi05_prepare_state_tokenizer_processor_step",
-        ) => {
-        }
+        ) => {}
         (Side::Pre, "rename_observations_processor") => {
             if let Some(map) = cfg.get("rename_map").and_then(|m| m.as_object()) {
                 for (from, to) in map {

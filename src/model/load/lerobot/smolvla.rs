@@ -10,10 +10,14 @@
 
 use std::path::Path;
 
-use crate::model::config::{ExpertAttention, GemmaConfig, ModelConfig, SmolVlaConfig, VisionConfig};
+use crate::model::config::{
+    ExpertAttention, GemmaConfig, ModelConfig, SmolVlaConfig, VisionConfig,
+};
 use crate::model::error::{ModelError, Result};
 use crate::model::load::checkpoint::Shapes;
-use crate::model::weights::{SMOL_CONNECTOR, SMOL_EMBED_TOKENS, SMOL_EXPERT, SMOL_TEXT, SMOL_VISION};
+use crate::model::weights::{
+    SMOL_CONNECTOR, SMOL_EMBED_TOKENS, SMOL_EXPERT, SMOL_TEXT, SMOL_VISION,
+};
 
 use super::config::LeRobotConfig;
 use super::dims::{depth, shape, Remarks};
@@ -58,8 +62,8 @@ fn field(json: &serde_json::Value, path: &str) -> Option<f64> {
 
 /// The heads of a SmolVLM `config.json` (transformers' `SmolVLMConfig` / `Idefics3Config`).
 fn from_json(text: &str, what: &str) -> Result<VlmHeads> {
-    let json: serde_json::Value = serde_json::from_str(text)
-        .map_err(|e| ModelError::Config(format!("{what}: {e}")))?;
+    let json: serde_json::Value =
+        serde_json::from_str(text).map_err(|e| ModelError::Config(format!("{what}: {e}")))?;
     let get = |path: &str| -> Result<f64> {
         field(&json, path).ok_or_else(|| ModelError::Config(format!("{what}: `{path}` is missing")))
     };
@@ -118,7 +122,9 @@ pub fn check(lr: &LeRobotConfig, notes: &mut Vec<String>) -> Result<()> {
     let k = &lr.smolvla;
     let err = |m: String| Err(ModelError::Config(format!("config.json: {m}")));
     if k.add_image_special_tokens {
-        return err("add_image_special_tokens is true: image special tokens are not supported".into());
+        return err(
+            "add_image_special_tokens is true: image special tokens are not supported".into(),
+        );
     }
     if k.adapt_to_pi_aloha || k.use_delta_joint_actions_aloha {
         return err("adapt_to_pi_aloha / use_delta_joint_actions_aloha: ALOHA's conversions are not supported".into());
@@ -133,20 +139,22 @@ pub fn check(lr: &LeRobotConfig, notes: &mut Vec<String>) -> Result<()> {
     }
     match k.attention_mode.as_deref() {
         Some("cross_attn") | Some("self_attn") | None => {}
-        Some(m) => return err(format!("attention_mode `{m}` is not cross_attn or self_attn")),
+        Some(m) => {
+            return err(format!(
+                "attention_mode `{m}` is not cross_attn or self_attn"
+            ))
+        }
     }
     if k.prefix_length.is_some_and(|n| n > 0) {
-        notes.push("config.json: prefix_length pads the prefix with masked tokens: nothing to serve".into());
+        notes.push(
+            "config.json: prefix_length pads the prefix with masked tokens: nothing to serve"
+                .into(),
+        );
     }
     Ok(())
 }
 
-fn stack(
-    shapes: &Shapes,
-    prefix: &str,
-    heads: &VlmHeads,
-    vocab: usize,
-) -> Result<GemmaConfig> {
+fn stack(shapes: &Shapes, prefix: &str, heads: &VlmHeads, vocab: usize) -> Result<GemmaConfig> {
     let attn = format!("{prefix}layers.0.self_attn.");
     let q = shape(shapes, &format!("{attn}q_proj.weight"), 2)?;
     let gate = shape(shapes, &format!("{prefix}layers.0.mlp.gate_proj.weight"), 2)?;
@@ -168,7 +176,11 @@ fn vision(shapes: &Shapes, heads: &VlmHeads) -> Result<VisionConfig> {
     let emb = format!("{SMOL_VISION}embeddings.");
     let patch = shape(shapes, &format!("{emb}patch_embedding.weight"), 4)?;
     let pos = shape(shapes, &format!("{emb}position_embedding.weight"), 2)?;
-    let fc1 = shape(shapes, &format!("{SMOL_VISION}encoder.layers.0.mlp.fc1.weight"), 2)?;
+    let fc1 = shape(
+        shapes,
+        &format!("{SMOL_VISION}encoder.layers.0.mlp.fc1.weight"),
+        2,
+    )?;
     let side = (pos[0] as f64).sqrt().round() as usize;
     if side.checked_mul(side) != Some(pos[0]) {
         return Err(ModelError::Config(format!(
@@ -283,7 +295,9 @@ mod tests {
             "vlm_model_name": "HuggingFaceTB/SmolVLM2-500M-Video-Instruct",
             "attention_mode": "cross_attn", "num_vlm_layers": 16, "self_attn_every_n_layers": 2,
         });
-        let lr = LeRobotConfig::from_json(&json.to_string(), &json).unwrap().0;
+        let lr = LeRobotConfig::from_json(&json.to_string(), &json)
+            .unwrap()
+            .0;
         let heads = known(lr.smolvla.vlm_model_name.as_deref().unwrap()).unwrap();
         let mut remarks = Remarks::default();
         let cfg = model_config(&lr, "smolvla_base", &shapes, &heads, &mut remarks).unwrap();
