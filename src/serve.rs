@@ -211,6 +211,7 @@ impl ServeArgs {
                 sampler: self.sampler,
                 reuse,
                 seed: None,
+                noise: None,
                 rtc: None,
             },
             rtc_max_guidance: self.rtc_max_guidance,

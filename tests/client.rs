@@ -75,6 +75,38 @@ fn sessions_act_and_the_control_loop() {
     });
 }
 
+/// `Observation::noise` sends the sampler's initial noise: the same noise gives the same
+/// chunk whatever the seed, and one of another length is INVALID_ARGUMENT naming `noise`.
+#[test]
+fn an_observations_noise_decides_the_chunk() {
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let client = Client::connect(ClientConfig::new(format!("http://{}", s.grpc)))
+            .await
+            .unwrap();
+        let meta = client.metadata().await.unwrap();
+        assert_eq!(meta.noise_shape, [10, 8]);
+        let noise = common::model::test_noise(7, 80);
+        let a = client
+            .act("n1", &observation(3).seed(1).noise(&noise))
+            .await
+            .unwrap();
+        let b = client
+            .act("n2", &observation(3).seed(2).noise(&noise))
+            .await
+            .unwrap();
+        assert_eq!(a.actions, b.actions);
+        let seeded = client.act("n3", &observation(3).seed(1)).await.unwrap();
+        assert_ne!(seeded.actions, a.actions);
+        match client.act("n4", &observation(3).noise(&noise[..40])).await {
+            Err(ClientError::InvalidArgument(m)) => {
+                assert!(m.starts_with("invalid noise: expected 10 x 8"), "{m}")
+            }
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    });
+}
+
 #[test]
 fn an_unreachable_server_is_a_connect_error_after_retries_and_the_api_key_is_sent() {
     rt().block_on(async {

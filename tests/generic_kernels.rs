@@ -55,6 +55,7 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
                 sampler,
                 reuse,
                 seed: Some(11),
+                noise: None,
                 rtc: None,
             };
             let on_fast = two_chunks(&fast, &opts);

@@ -46,6 +46,7 @@ fn act(session: &str, seed: u8) -> pb::ActRequest {
         reuse: None,
         llm_reuse: None,
         rtc: None,
+        noise: vec![],
     }
 }
 
@@ -673,5 +674,154 @@ fn prefix_reuse_and_the_drift_rule_from_flags_and_per_request() {
             (cut.kind(), cut.full_reason.as_str()),
             (pb::ChunkKind::Full, "drift")
         );
+    });
+}
+
+fn floats(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect()
+}
+
+/// `noise` is the sampler's starting point on gRPC too, flat and row-major: the same noise
+/// gives bit-identical actions whatever the seed, and `Policy::infer`'s; another noise
+/// another chunk; a wrong length or a value that is not finite is INVALID_ARGUMENT naming
+/// `noise`, on Act and on a stream, and the server serves on.
+#[test]
+fn a_given_noise_decides_the_chunk_and_a_bad_one_is_refused() {
+    use common::model::{test_noise, tiny_chunk};
+    let s = TestServer::start(&[]);
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        let meta = c
+            .get_metadata(pb::GetMetadataRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(meta.noise_shape, [10, 8]);
+        let (a, b) = (test_noise(3, 80), test_noise(4, 80));
+        let with = |session: &str, noise: &[f32], seed| pb::ActRequest {
+            noise: noise.to_vec(),
+            seed: Some(seed),
+            ..act(session, 3)
+        };
+        let first = c.act(with("g1", &a, 7)).await.unwrap().into_inner();
+        let second = c.act(with("g2", &a, 8)).await.unwrap().into_inner();
+        assert_eq!(first.actions, second.actions, "the noise, not the seed");
+        let other = c.act(with("g3", &b, 7)).await.unwrap().into_inner();
+        assert_ne!(other.actions, first.actions);
+
+        let img = image(3).data;
+        let obs = vla_serve::model::OwnedObservation {
+            images: vec![
+                ("base_0_rgb".into(), 32, 32, img.clone()),
+                ("left_wrist_0_rgb".into(), 32, 32, img),
+            ],
+            state: vec![0.1, 0.2],
+            prompt: "stack the blocks".into(),
+        };
+        let here = tiny_chunk(&obs, &s.engine.config().defaults, &a);
+        assert_eq!(
+            floats(&first.actions),
+            here,
+            "the server's chunk is Policy::infer's"
+        );
+
+        let mut nan = a.clone();
+        nan[79] = f32::NAN;
+        let longer = [a.clone(), vec![0.0]].concat();
+        for (noise, needle) in [
+            (&a[..79], "expected 10 x 8 = 80 values"),
+            (&longer[..], "got 81"),
+            (&nan[..], "value 79 (row 9, column 7) is NaN"),
+        ] {
+            let e = c.act(with("bad", noise, 7)).await.unwrap_err();
+            assert_eq!(e.code(), Code::InvalidArgument, "{}", e.message());
+            let m = e.message();
+            assert!(
+                m.starts_with("invalid noise: ") && m.contains(needle),
+                "{m}"
+            );
+        }
+        // A stream ends with the error, as for any bad request.
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let mut replies = c
+            .stream_act(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        tx.send(with("st", &a, 1)).await.unwrap();
+        let streamed = replies.message().await.unwrap().unwrap();
+        assert_eq!(streamed.actions, first.actions);
+        tx.send(with("st", &a[..8], 1)).await.unwrap();
+        let e = replies.message().await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().starts_with("invalid noise"), "{}", e.message());
+
+        let again = c.act(with("g1", &a, 9)).await.unwrap().into_inner();
+        assert_eq!(again.chunk_index, 1);
+    });
+}
+
+/// A LeRobot pi0.5 served over gRPC, sent the raw observation and the noise LeRobot's
+/// `predict_action_chunk(batch, noise=...)` was given (flat), answers LeRobot's chunk
+/// within the parity tests' tolerance.
+#[test]
+fn a_lerobot_pi05_answers_lerobots_chunk_for_lerobots_noise() {
+    use common::model::{lerobot_fixtures, lerobot_reference, relative_gap_of};
+    let fixtures = lerobot_fixtures();
+    let (model, tokenizer) = (fixtures.join("pi05"), fixtures.join("tokenizer.json"));
+    let s = TestServer::start(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--tokenizer",
+        tokenizer.to_str().unwrap(),
+    ]);
+    let r = lerobot_reference("pi05");
+    let flat = |k: &str| -> Vec<f32> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
+    let image = |k: &str| pb::Image {
+        height: 32,
+        width: 32,
+        encoding: pb::ImageEncoding::Rgb8 as i32,
+        data: r[k].flatten_all().unwrap().to_vec1().unwrap(),
+    };
+    rt().block_on(async {
+        let mut c = client(&s).await;
+        let meta = c
+            .get_metadata(pb::GetMetadataRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        let noise_dims: Vec<u32> = r["noise"].dims().iter().map(|&d| d as u32).collect();
+        assert_eq!(meta.noise_shape, noise_dims);
+        assert!(
+            meta.action_dim < meta.noise_shape[1],
+            "the robot's dim is padded"
+        );
+        let req = pb::ActRequest {
+            observation: Some(pb::Observation {
+                images: [
+                    ("top".to_string(), image("image_0")),
+                    ("wrist".to_string(), image("image_1")),
+                ]
+                .into_iter()
+                .collect(),
+                state: flat("state_raw"),
+                prompt: "pick up the cube".into(),
+            }),
+            sampler: Some(pb::SamplerOverride {
+                kind: Some(Kind::EulerSteps(10)),
+            }),
+            reuse: Some(pb::ReuseOverride {
+                enabled: false,
+                rho: None,
+            }),
+            noise: flat("noise"),
+            ..Default::default()
+        };
+        let reply = c.act(req).await.unwrap().into_inner();
+        let gap = relative_gap_of(&floats(&reply.actions), &flat("actions_robot"));
+        assert!(gap <= 1e-4, "{gap}");
     });
 }

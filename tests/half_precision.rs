@@ -66,6 +66,7 @@ fn half_precision_follows_f32_within_its_rounding() {
                     sampler,
                     reuse,
                     seed: Some(5),
+                    noise: None,
                     rtc: None,
                 };
                 let (a, b) = (two_chunks(&full, &opts), two_chunks(&half, &opts));

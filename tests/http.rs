@@ -505,3 +505,151 @@ fn bodies_must_be_json_or_msgpack_so_web_pages_cannot_post_them() {
         .send_empty();
     assert_eq!(r.unwrap().status().as_u16(), 201);
 }
+
+/// The actions of a JSON reply, flat and row-major.
+fn actions_of(reply: &Value) -> Vec<f32> {
+    reply["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| row.as_array().unwrap().iter())
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect()
+}
+
+fn rows(noise: &[f32], columns: usize) -> Value {
+    json!(noise.chunks(columns).collect::<Vec<_>>())
+}
+
+/// A request's `noise` is the sampler's starting point: the same noise gives the same
+/// chunk whatever the seed, nested or flat, and the chunk `Policy::infer` gives here;
+/// another noise another chunk. A noise of the wrong shape, not numbers or not finite is
+/// a 400 naming `noise`, and the server serves on.
+#[test]
+fn a_given_noise_decides_the_chunk_and_a_bad_one_is_refused() {
+    use common::model::{test_noise, tiny_chunk};
+    let s = start(&[]);
+    let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
+    let meta: Value = serde_json::from_str(&meta).unwrap();
+    assert_eq!(meta["model"]["noise_shape"], json!([10, 8]));
+    let act = |session: &str, body: &Value| {
+        post(
+            &format!("{}/v1/sessions/{session}/act", s.base()),
+            &body.to_string(),
+        )
+    };
+    let (a, b) = (test_noise(1, 80), test_noise(2, 80));
+    let with = |noise: Value, seed: u64| {
+        let mut o = observation(3);
+        o["noise"] = noise;
+        o["seed"] = json!(seed);
+        o
+    };
+    let (status, nested) = act("n1", &with(rows(&a, 8), 7));
+    assert_eq!(status, 200, "{nested}");
+    let (_, flat) = act("n2", &with(json!(a), 8));
+    assert_eq!(
+        actions_of(&nested),
+        actions_of(&flat),
+        "the noise, not the seed"
+    );
+    let (_, other) = act("n3", &with(rows(&b, 8), 7));
+    assert_ne!(actions_of(&other), actions_of(&nested));
+    let (_, seeded) = act("n4", &observation(3));
+    assert_ne!(actions_of(&seeded), actions_of(&nested));
+
+    let img: Vec<u8> = (0..32 * 32 * 3)
+        .map(|i| (i as u8).wrapping_mul(3))
+        .collect();
+    let obs = vla_serve::model::OwnedObservation {
+        images: vec![
+            ("base_0_rgb".into(), 32, 32, img.clone()),
+            ("left_wrist_0_rgb".into(), 32, 32, img),
+        ],
+        state: vec![0.1, 0.2, 0.3],
+        prompt: "pick up the cube".into(),
+    };
+    let here = tiny_chunk(&obs, &s.engine.config().defaults, &a);
+    assert_eq!(
+        actions_of(&nested),
+        here,
+        "the server's chunk is Policy::infer's"
+    );
+
+    let refused = |noise: Value, needle: &str| {
+        let (status, reply) = act("bad", &with(noise, 7));
+        assert_eq!(status, 400, "{reply}");
+        let e = reply["error"].as_str().unwrap();
+        assert!(e.starts_with("invalid noise") && e.contains(needle), "{e}");
+    };
+    refused(json!(a[..79]), "expected 10 x 8 = 80 values");
+    refused(json!([]), "got 0");
+    refused(rows(&a, 10), "got 8 x 10");
+    refused(json!([[1.0, 2.0], [3.0]]), "row 1 has 1 values");
+    refused(json!([1.0, [2.0]]), "mixes numbers and rows");
+    refused(json!(["a"]), "invalid type");
+    refused(json!(3), "invalid type");
+    let mut huge = a.iter().map(|&v| json!(v)).collect::<Vec<_>>();
+    huge[5] = json!(1e39);
+    refused(json!(huge), "value 5 (row 0, column 5) is inf");
+    let (status, again) = act("n1", &with(rows(&a, 8), 9));
+    assert_eq!(status, 200, "{again}");
+    assert_eq!(again["chunk_index"], 1);
+}
+
+/// The use the noise is for: a LeRobot policy served over HTTP, sent the raw observation
+/// and the noise LeRobot's `predict_action_chunk(batch, noise=...)` was given, answers
+/// LeRobot's chunk (in robot units, within the parity tests' tolerance). The noise has
+/// the model's padded action dim (8), not the robot's (7).
+#[test]
+fn a_lerobot_policy_answers_lerobots_chunk_for_lerobots_noise() {
+    use common::model::{lerobot_fixtures, lerobot_reference, relative_gap_of};
+    let fixtures = lerobot_fixtures();
+    let model = fixtures.join("pi0");
+    let tokenizer = fixtures.join("tokenizer.json");
+    let s = start(&[
+        "--model",
+        model.to_str().unwrap(),
+        "--tokenizer",
+        tokenizer.to_str().unwrap(),
+    ]);
+    let (_, meta) = get(&format!("{}/v1/metadata", s.base()));
+    let meta: Value = serde_json::from_str(&meta).unwrap();
+    assert_eq!(meta["model"]["action_dim"], 7);
+    assert_eq!(meta["model"]["noise_shape"], json!([10, 8]));
+
+    let r = lerobot_reference("pi0");
+    let flat = |k: &str| -> Vec<f32> { r[k].flatten_all().unwrap().to_vec1().unwrap() };
+    let image = |k: &str| {
+        let rgb: Vec<u8> = r[k].flatten_all().unwrap().to_vec1().unwrap();
+        json!({"height": 32, "width": 32, "data": base64::engine::general_purpose::STANDARD.encode(rgb)})
+    };
+    let body = |noise: Value| {
+        json!({
+            "images": {"top": image("image_0"), "wrist": image("image_1")},
+            "state": flat("state_raw"),
+            "prompt": "pick up the cube",
+            "sampler": "euler-10",
+            "reuse": false,
+            "noise": noise,
+        })
+        .to_string()
+    };
+    let url = format!("{}/v1/sessions/lerobot/act", s.base());
+    let noise = flat("noise");
+    let (status, reply) = post(&url, &body(rows(&noise, 8)));
+    assert_eq!(status, 200, "{reply}");
+    let gap = relative_gap_of(&actions_of(&reply), &flat("actions_robot"));
+    assert!(gap <= 1e-4, "{gap}");
+    // Shaped by the robot's 7 joints instead: refused, naming the shape it must have.
+    let (status, reply) = post(&url, &body(rows(&noise[..70], 7)));
+    assert_eq!(status, 400, "{reply}");
+    assert!(
+        reply["error"]
+            .as_str()
+            .unwrap()
+            .contains("10 x 8 = 80 values")
+            && reply["error"].as_str().unwrap().ends_with("got 10 x 7"),
+        "{reply}"
+    );
+}

@@ -221,6 +221,7 @@ fn act_returns_actions_in_robot_units() {
         sampler: Sampler::Euler { steps: 10 },
         reuse: None,
         seed: Some(9),
+        noise: None,
         rtc: None,
     };
     let out = policy.infer(&mut ReuseState::new(), &obs, &opts).unwrap();

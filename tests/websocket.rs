@@ -383,3 +383,126 @@ fn a_client_that_hangs_up_is_not_counted_as_a_bad_frame() {
         "a hang-up was counted as a refused frame"
     );
 }
+
+/// An observation dict with a top-level `noise` value.
+fn with_noise(noise: Value) -> Value {
+    let mut o = libero(3);
+    if let Value::Map(m) = &mut o {
+        m.push((Value::from("noise"), noise));
+    }
+    o
+}
+
+fn f4(values: &[f32], shape: &[usize]) -> Value {
+    nd(
+        "<f4",
+        shape,
+        values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    )
+}
+
+/// The actions' float32 bytes of an openpi result dict.
+fn action_bytes(reply: &Value) -> Vec<u8> {
+    get(get(reply, "actions"), "data")
+        .as_slice()
+        .unwrap()
+        .to_vec()
+}
+
+/// An observation's `noise` (a numpy array or nested list, [horizon, the model's action
+/// dim]) is the sampler's starting point: the same noise gives the same chunk on any
+/// connection, in every form, and on msgpack HTTP bodies, and the chunk is
+/// `Policy::infer`'s; another noise another chunk. The metadata frame states the shape.
+/// A bad noise is the error text and close 1011, naming `noise`, and the server serves on.
+#[test]
+fn an_observations_noise_decides_the_chunk_and_a_bad_one_is_refused() {
+    use common::model::{test_noise, tiny_chunk};
+    let s = start(&[]);
+    let (a, b) = (test_noise(5, 80), test_noise(6, 80));
+    let first = rt().block_on(async {
+        let fresh = || async {
+            let mut ws = connect(&s, None).await.unwrap();
+            let meta = binary(&mut ws).await;
+            (ws, meta)
+        };
+        let (mut ws, meta) = fresh().await;
+        let shape = get(&meta, "noise_shape").as_array().unwrap().clone();
+        assert_eq!(shape, [Value::from(10u64), Value::from(8u64)]);
+        let first = infer(&mut ws, &with_noise(f4(&a, &[10, 8]))).await;
+
+        let list = Value::Array(
+            a.chunks(8)
+                .map(|r| Value::Array(r.iter().map(|&v| Value::F32(v)).collect()))
+                .collect(),
+        );
+        let f8: Vec<u8> = a.iter().flat_map(|&v| (v as f64).to_le_bytes()).collect();
+        for same in [list, nd("<f8", &[10, 8], f8), f4(&a, &[80])] {
+            let (mut ws, _) = fresh().await;
+            let reply = infer(&mut ws, &with_noise(same)).await;
+            assert_eq!(action_bytes(&reply), action_bytes(&first));
+        }
+        for other in [with_noise(f4(&b, &[10, 8])), libero(3)] {
+            let (mut ws, _) = fresh().await;
+            assert_ne!(
+                action_bytes(&infer(&mut ws, &other).await),
+                action_bytes(&first)
+            );
+        }
+
+        let img: Vec<u8> = (0..224 * 224 * 3)
+            .map(|i| ((i / 7) as u8).wrapping_mul(3))
+            .collect();
+        let obs = vla_serve::model::OwnedObservation {
+            images: vec![
+                ("base_0_rgb".into(), 224, 224, img.clone()),
+                ("left_wrist_0_rgb".into(), 224, 224, img),
+            ],
+            state: (0..8).map(|i| (i as f64 * 0.1) as f32).collect(),
+            prompt: "put the bowl on the plate".into(),
+        };
+        let here = tiny_chunk(&obs, &s.engine.config().defaults, &a);
+        let trimmed: Vec<u8> = here
+            .chunks(8)
+            .flat_map(|row| row[..7].iter().flat_map(|v| v.to_le_bytes()))
+            .collect();
+        assert_eq!(
+            action_bytes(&first),
+            trimmed,
+            "the server's chunk is Policy::infer's"
+        );
+
+        let mut nan = a.clone();
+        nan[9] = f32::NAN;
+        for (noise, needle) in [
+            (f4(&a[..79], &[79]), "expected 10 x 8 = 80 values"),
+            (f4(&a, &[8, 10]), "got 8 x 10"),
+            (f4(&a, &[1, 10, 8]), "noise.shape"),
+            (nd("<i4", &[2], vec![0; 8]), "noise.dtype"),
+            (f4(&nan, &[10, 8]), "value 9 (row 1, column 1) is NaN"),
+            (Value::from("noise"), "invalid noise"),
+            (
+                Value::Array(vec![Value::Array(vec![1.into()]), Value::Array(vec![])]),
+                "noise[1]",
+            ),
+        ] {
+            let frame = Message::Binary(pack(&with_noise(noise)).into());
+            let (text, code) = expect_error(&s, frame).await;
+            assert!(text.contains("noise") && text.contains(needle), "{text}");
+            assert_eq!(code, Some(CloseCode::Error));
+        }
+        let (mut ws, _) = fresh().await;
+        let again = infer(&mut ws, &with_noise(f4(&a, &[10, 8]))).await;
+        assert_eq!(action_bytes(&again), action_bytes(&first));
+        action_bytes(&first)
+    });
+
+    // A msgpack HTTP body is the same observation dict.
+    let mut r = common::agent()
+        .post(&format!("{}/v1/sessions/mp-noise/act", s.base()))
+        .header("content-type", "application/msgpack")
+        .send(&pack(&with_noise(f4(&a, &[10, 8])))[..])
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let reply = unpack(&r.body_mut().read_to_vec().unwrap());
+    assert_eq!(action_bytes(&reply), first);
+}

@@ -89,6 +89,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                 sampler,
                 reuse: None,
                 seed: None,
+                noise: None,
                 rtc: None,
             };
             bar.inc(warm.len() as u64);
@@ -133,6 +134,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                         },
                     }),
                     seed: None,
+                    noise: None,
                     rtc: None,
                 };
                 let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;

@@ -231,7 +231,7 @@ pub(crate) fn act(
 ) -> anyhow::Result<InferOutput> {
     let opts = InferOptions {
         seed: Some(args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
-        ..*opts
+        ..opts.clone()
     };
     with_observation(policy, frame, i, args, |obs| {
         Ok(policy.infer(session, obs, &opts)?)

@@ -120,6 +120,7 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
                 drift: DriftPolicy::Off,
             }),
             seed: None,
+            noise: None,
             rtc: None,
         };
         let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;

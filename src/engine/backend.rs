@@ -29,6 +29,9 @@ pub trait Backend: Send + Sync + 'static {
         opts: &InferOptions,
     ) -> crate::model::Result<InferOutput>;
     fn metadata(&self) -> ModelMetadata;
+    /// The shape a request's initial noise must have: [action_horizon, the model's action
+    /// dim] (the padded dim the sampler runs in, which a robot's may be under).
+    fn noise_shape(&self) -> [usize; 2];
     /// The model camera slot a client's camera name answers to (None: unknown), so a
     /// transport can refuse an unknown camera before decoding its image.
     fn camera_slot(&self, name: &str) -> Option<usize> {
@@ -63,6 +66,9 @@ impl Backend for Policy {
     }
     fn metadata(&self) -> ModelMetadata {
         Policy::metadata(self)
+    }
+    fn noise_shape(&self) -> [usize; 2] {
+        Policy::noise_shape(self)
     }
     fn camera_slot(&self, name: &str) -> Option<usize> {
         Policy::camera_slot(self, name)

@@ -4,7 +4,7 @@ use super::sessions::SessionLimits;
 use crate::model::sampling::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
 use crate::model::InferOptions;
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct EngineConfig {
     /// Requests waiting for a worker; one more is refused at once.
     pub queue_depth: usize,

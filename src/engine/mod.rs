@@ -14,7 +14,7 @@ pub use backend::{Backend, SessionState};
 pub use config::{EngineConfig, DEFAULT_MAX_QUEUED_IMAGE_BYTES};
 pub use error::{clipped, EngineError, MAX_CLIENT_MESSAGE};
 pub use images::ImageHold;
-pub use request::{ActRequest, ActResponse, ReuseOverride};
+pub use request::{ActRequest, ActResponse, RequestNoise, ReuseOverride};
 pub use runner::{Engine, EngineStats};
 pub use sessions::{
     EvictionReason, Session, SessionHold, SessionInfo, SessionLimits, SessionStore, StoreStats,

@@ -1,8 +1,10 @@
 //! What a transport hands the engine for one Act, and what it gets back.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use super::error::EngineError;
+use crate::model::policy::{check_noise, noise_shape_error};
 use crate::model::{InferOutput, OwnedObservation, ReuseConfig, RtcOptions, Sampler};
 
 #[derive(Debug)]
@@ -10,12 +12,37 @@ pub struct ActRequest {
     pub observation: OwnedObservation,
     pub sampler: Option<Sampler>,
     pub seed: Option<u64>,
+    /// The sampler's initial noise; wins over `seed`. None: drawn from `seed`.
+    pub noise: Option<RequestNoise>,
     pub reuse: ReuseOverride,
     /// Prefix-LLM reuse for this request; None: the server's setting.
     pub llm_reuse: Option<bool>,
     /// Real-time chunking against the session's committed chunk; None: off. The engine
     /// fills in the guidance cap and its latency estimate.
     pub rtc: Option<RtcOptions>,
+}
+
+/// A request's initial noise as its transport read it: the flow-matching sampler's x_1,
+/// `[action_horizon, the model's action dim]` (`InferOptions::noise`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RequestNoise {
+    /// Row-major.
+    pub values: Vec<f32>,
+    /// [rows, columns] where the client's form has them (a nested array, a 2-D numpy
+    /// array); None for a flat array, read row-major.
+    pub shape: Option<[usize; 2]>,
+}
+
+impl RequestNoise {
+    /// The noise for a model whose noise shape is `shape`; another shape (or length), or a
+    /// value that is not finite, is refused naming `noise`.
+    pub fn check(self, shape: [usize; 2]) -> Result<Arc<[f32]>, EngineError> {
+        if let Some([rows, columns]) = self.shape.filter(|&s| s != shape) {
+            return Err(noise_shape_error(shape, format!("{rows} x {columns}")).into());
+        }
+        check_noise(&self.values, shape)?;
+        Ok(self.values.into())
+    }
 }
 
 /// A request's choice of temporal token reuse.
@@ -78,5 +105,31 @@ impl ActResponse {
     /// model.
     pub fn total(&self, decode: Duration) -> Duration {
         decode + self.queue + self.output.timings.total
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RequestNoise;
+
+    #[test]
+    fn a_noise_is_checked_against_the_models_shape() {
+        let noise = |values: Vec<f32>, shape| RequestNoise { values, shape };
+        let ok = noise(vec![0.5; 6], Some([2, 3])).check([2, 3]).unwrap();
+        assert_eq!(&ok[..], [0.5; 6]);
+        assert!(noise(vec![0.5; 6], None).check([2, 3]).is_ok());
+        let err = |n: RequestNoise| n.check([2, 3]).unwrap_err().to_string();
+        let e = err(noise(vec![0.5; 6], Some([3, 2])));
+        assert!(
+            e.starts_with("invalid noise: expected 2 x 3 = 6 values"),
+            "{e}"
+        );
+        assert!(e.ends_with("got 3 x 2"), "{e}");
+        let e = err(noise(vec![0.5; 5], None));
+        assert!(e.ends_with("got 5"), "{e}");
+        let mut bad = vec![0.5; 6];
+        bad[4] = f32::INFINITY;
+        let e = err(noise(bad, Some([2, 3])));
+        assert!(e.contains("value 4 (row 1, column 1) is inf"), "{e}");
     }
 }

@@ -184,13 +184,18 @@ impl Engine {
     async fn act_admitted(
         &self,
         session_id: Option<&str>,
-        req: ActRequest,
+        mut req: ActRequest,
         deadline: Option<Instant>,
         room_until: Option<Instant>,
     ) -> Result<ActResponse, EngineError> {
         if !self.is_accepting() {
             return Err(EngineError::ShuttingDown);
         }
+        // Checked before admission, so a bad noise takes no place in the queue.
+        let noise = match req.noise.take() {
+            Some(n) => Some(n.check(self.backend.noise_shape())?),
+            None => None,
+        };
         let mut reuse = req.reuse.apply(self.config.defaults.reuse)?;
         if let (Some(r), Some(llm)) = (reuse.as_mut(), req.llm_reuse) {
             r.llm = llm;
@@ -223,7 +228,7 @@ impl Engine {
             Err(EngineError::ShuttingDown)
         };
         tokio::select! {
-            r = self.run_admitted(session_id, req, deadline, reuse) => r,
+            r = self.run_admitted(session_id, req, deadline, reuse, noise) => r,
             r = answer => r,
         }
     }
@@ -234,6 +239,7 @@ impl Engine {
         req: ActRequest,
         deadline: Option<Instant>,
         reuse: Option<ReuseConfig>,
+        noise: Option<Arc<[f32]>>,
     ) -> Result<ActResponse, EngineError> {
         let entry = match session_id {
             Some(id) => self.sessions.get_or_open(id)?,
@@ -244,6 +250,7 @@ impl Engine {
         let mut opts = InferOptions {
             sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
             seed: req.seed,
+            noise,
             reuse,
             rtc: req.rtc.map(|r| RtcOptions {
                 max_guidance,

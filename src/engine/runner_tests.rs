@@ -2,7 +2,7 @@
 //! and sessions on the real `tiny` model.
 
 use super::*;
-use crate::engine::{ReuseOverride, SessionLimits, SessionState};
+use crate::engine::{RequestNoise, ReuseOverride, SessionLimits, SessionState};
 use crate::model::reuse::ChunkKind;
 use crate::model::OwnedObservation;
 use crate::model::{LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, StageTimings};
@@ -28,6 +28,8 @@ struct Scripted {
     ran: Mutex<Vec<String>>,
     /// The RTC latency estimate each request that asked for RTC came with.
     rtc_latency: Mutex<Vec<(String, Option<Duration>)>>,
+    /// The initial noise each request came with.
+    noises: Mutex<Vec<Option<Vec<f32>>>>,
     open: Mutex<bool>,
     cv: Condvar,
 }
@@ -78,6 +80,8 @@ impl Backend for Scripted {
             .downcast_mut::<Served>()
             .expect("the engine hands a backend the states it made");
         self.ran.lock().unwrap().push(obs.prompt.to_string());
+        let noise = opts.noise.as_ref().map(|n| n.to_vec());
+        self.noises.lock().unwrap().push(noise);
         if let Some(r) = &opts.rtc {
             let seen = (obs.prompt.to_string(), r.latency);
             self.rtc_latency.lock().unwrap().push(seen);
@@ -119,6 +123,9 @@ impl Backend for Scripted {
     fn metadata(&self) -> ModelMetadata {
         unreachable!("not used by these tests")
     }
+    fn noise_shape(&self) -> [usize; 2] {
+        [1, 1]
+    }
 }
 
 fn request(prompt: &str) -> ActRequest {
@@ -130,6 +137,7 @@ fn request(prompt: &str) -> ActRequest {
         },
         sampler: None,
         seed: None,
+        noise: None,
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,
@@ -358,6 +366,31 @@ async fn a_panicking_request_is_an_error_and_the_engine_keeps_serving() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_noise_of_another_shape_is_refused_before_the_queue() {
+    let backend = Scripted::opened();
+    let e = engine(backend.clone(), 4);
+    let with = |values: Vec<f32>, shape| ActRequest {
+        noise: Some(RequestNoise { values, shape }),
+        ..request("n")
+    };
+    for bad in [with(vec![0.1, 0.2], None), with(vec![0.1], Some([1, 2]))] {
+        let err = e.act(Some("a"), bad, None).await.err().unwrap();
+        assert!(
+            matches!(&err, EngineError::InvalidInput { field, .. } if field == "noise"),
+            "{err}"
+        );
+    }
+    assert!(backend.ran().is_empty(), "neither reached the model");
+    assert_eq!(e.stats().inflight, 0);
+    e.act(Some("a"), with(vec![0.25], Some([1, 1])), None)
+        .await
+        .unwrap();
+    e.act(Some("a"), request("none"), None).await.unwrap();
+    let noises = backend.noises.lock().unwrap().clone();
+    assert_eq!(noises, vec![Some(vec![0.25]), None]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_drains_in_flight_requests_then_refuses() {
     let backend = Scripted::closed();
     let e = engine(backend.clone(), 4);
@@ -403,6 +436,7 @@ fn frames_request(seed: u8) -> ActRequest {
         },
         sampler: None,
         seed: Some(1),
+        noise: None,
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,
@@ -443,6 +477,7 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         },
         sampler: None,
         seed: None,
+        noise: None,
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,

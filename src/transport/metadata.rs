@@ -11,7 +11,7 @@ use crate::transport::wire::{self, WireName};
 /// The model and the default sampler and reuse settings: `/v1/metadata`, and the status
 /// page's model card.
 pub(crate) fn metadata_json(e: &Engine) -> Value {
-    let d = e.config().defaults;
+    let d = &e.config().defaults;
     // rho is an f32; printed through f64 it would show binary noise (0.4000000059…).
     let reuse = d.reuse.map(|r| {
         // The rule and which reuse chunks it checks: a request that turns prefix reuse on
@@ -27,14 +27,15 @@ pub(crate) fn metadata_json(e: &Engine) -> Value {
         json!({"rho": (r.rho as f64 * 1e6).round() / 1e6, "mode": r.mode.wire_name(), "refresh_every": r.refresh_every, "llm_reuse": r.llm, "drift": drift})
     });
     json!({
-        "model": model_json(&e.backend().metadata()),
+        "model": model_json(&e.backend().metadata(), e.backend().noise_shape()),
         "sampler": wire::sampler_json(d.sampler),
         "reuse": reuse,
     })
 }
 
-/// Every field of the model's metadata, under its own name.
-fn model_json(m: &ModelMetadata) -> Value {
+/// Every field of the model's metadata, under its own name, and the shape of a request's
+/// `noise`.
+fn model_json(m: &ModelMetadata, noise_shape: [usize; 2]) -> Value {
     json!({
         "name": m.name,
         "variant": m.variant.wire_name(),
@@ -42,6 +43,7 @@ fn model_json(m: &ModelMetadata) -> Value {
         "image_size": m.image_size,
         "action_horizon": m.action_horizon,
         "action_dim": m.action_dim,
+        "noise_shape": noise_shape,
         "state_dim": m.state_dim,
         "max_prompt_tokens": m.max_prompt_tokens,
         "adaptor_fitted": m.adaptor_fitted,

@@ -20,6 +20,7 @@ mod map_only;
 mod metadata;
 pub mod metrics;
 pub mod msgpack;
+mod noise;
 pub mod openpi;
 mod status;
 mod websocket;

@@ -128,6 +128,15 @@ fn entry<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
         .map(|(_, v)| v)
 }
 
+/// The value of `map`'s own key `key` (str or bin), not looked for in nested maps; None
+/// when `map` is not a map or has no such key.
+pub fn top_entry<'a>(map: &'a Value, key: &str) -> Option<&'a Value> {
+    match map {
+        Value::Map(m) => entry(m, key),
+        _ => None,
+    }
+}
+
 /// An array of the msgpack-numpy map form: its dtype and shape decoded, its bytes
 /// borrowed from the message.
 #[derive(Debug, Clone)]
@@ -226,6 +235,11 @@ pub fn f32_array(values: &[f32], shape: &[usize]) -> Value {
             Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
         ),
     ])
+}
+
+/// An array of non-negative integers (a shape).
+pub fn uint_array(values: &[usize]) -> Value {
+    Value::Array(values.iter().map(|&v| Value::from(v)).collect())
 }
 
 /// A map with str keys.

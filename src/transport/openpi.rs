@@ -241,6 +241,7 @@ impl OpenpiMapping {
             },
             sampler: None,
             seed: None,
+            noise: super::noise::from_msgpack(obs)?,
             reuse: Default::default(),
             llm_reuse: None,
             rtc: rtc_options(obs)?,
@@ -429,8 +430,8 @@ fn rtc_facts(f: &RtcFacts) -> Value {
     ])
 }
 
-/// The metadata frame a websocket connection opens with.
-pub fn metadata(model: &ModelMetadata) -> Value {
+/// The metadata frame a websocket connection opens with, the `noise` shape included.
+pub fn metadata(model: &ModelMetadata, noise_shape: [usize; 2]) -> Value {
     str_map([
         ("model", Value::from(model.name.as_str())),
         ("variant", Value::from(model.variant.wire_name())),
@@ -438,6 +439,7 @@ pub fn metadata(model: &ModelMetadata) -> Value {
         ("action_dim", Value::from(model.action_dim as u64)),
         ("state_dim", Value::from(model.state_dim as u64)),
         ("image_size", Value::from(model.image_size as u64)),
+        ("noise_shape", msgpack::uint_array(&noise_shape)),
     ])
 }
 

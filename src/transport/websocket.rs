@@ -101,7 +101,11 @@ async fn connection(app: AppState, mut socket: WebSocket, activity: Option<ConnA
     engine
         .sessions()
         .note_transport(&session, Transport::Ws.as_str());
-    let meta = msgpack::encode(&openpi::metadata(&engine.backend().metadata()));
+    let backend = engine.backend();
+    let meta = msgpack::encode(&openpi::metadata(
+        &backend.metadata(),
+        backend.noise_shape(),
+    ));
     if socket.send(Message::Binary(meta.into())).await.is_ok() {
         serve_loop(&app, &mut socket, &session, activity.as_ref()).await;
     }

@@ -47,6 +47,7 @@ pub fn grpc_act(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActR
         reuse: None,
         llm_reuse: None,
         rtc: None,
+        noise: vec![],
     }
 }
 

@@ -128,3 +128,36 @@ pub fn lerobot_observation(
         prompt: prompt.into(),
     }
 }
+
+/// A request's initial noise for the tests: `len` values in [-2, 2), one stream per `n`,
+/// deterministic (not standard normal, and need not be).
+pub fn test_noise(n: u64, len: usize) -> Vec<f32> {
+    (0..len as u64)
+        .map(|i| ((i * 7919 + n * 104_729 + 17) % 1000) as f32 / 250.0 - 2.0)
+        .collect()
+}
+
+/// The chunk `Policy::infer` gives in this process for `obs` on a fresh session, with the
+/// given noise over `defaults` (a server's defaults: what its first chunk of a session
+/// runs), on the `tiny` preset loaded here.
+pub fn tiny_chunk(obs: &OwnedObservation, defaults: &InferOptions, noise: &[f32]) -> Vec<f32> {
+    let policy = Policy::load("tiny", &Default::default(), &Device::Cpu).unwrap();
+    let opts = InferOptions {
+        noise: Some(noise.into()),
+        ..defaults.clone()
+    };
+    policy
+        .infer(&mut ReuseState::new(), &obs.view().unwrap(), &opts)
+        .unwrap()
+        .actions
+}
+
+/// max |a - b| over max |b|: how far `ours` is from a reference chunk.
+pub fn relative_gap_of(ours: &[f32], reference: &[f32]) -> f32 {
+    assert_eq!(ours.len(), reference.len());
+    let gap = ours
+        .iter()
+        .zip(reference)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    gap / reference.iter().fold(1e-12f32, |m, b| m.max(b.abs()))
+}

@@ -116,3 +116,42 @@ def test_api_key(keyed_server):
             c.act({"base_0_rgb": frame(1)})
     with PolicyClient(s.grpc_host, s.grpc_port, api_key="s3cret") as c:
         assert c.metadata().model == "tiny"
+
+
+def test_a_given_noise_decides_the_chunk(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        m = c.metadata()
+        assert m.noise_shape == (10, 8)
+        noise = np.random.default_rng(0).standard_normal(m.noise_shape).astype(np.float32)
+        img = frame(3)
+        images = {"base_0_rgb": img, "left_wrist_0_rgb": img}
+        # The noise, not the seed, decides the chunk: (H, D) or flat alike.
+        a = c.act(images, [0.1], "stack", session="n1", seed=1, noise=noise)
+        b = c.act(images, [0.1], "stack", session="n2", seed=2, noise=noise.ravel().tolist())
+        np.testing.assert_array_equal(a.actions, b.actions)
+        other = c.act(images, [0.1], "stack", session="n3", seed=1, noise=-noise)
+        assert not np.array_equal(other.actions, a.actions)
+        # Rows and columns swapped: the client knows the shape and says so.
+        with pytest.raises(ValueError, match=r"noise: expected shape \(10, 8\)"):
+            c.act(images, noise=noise.T)
+        with pytest.raises(vla_serve.InvalidArgument, match="noise: expected 10 x 8 = 80 values"):
+            c.act(images, noise=noise.ravel()[:79])
+        bad = noise.copy()
+        bad[1, 2] = np.inf
+        with pytest.raises(vla_serve.InvalidArgument, match=r"noise: value 10 \(row 1, column 2\) is inf"):
+            c.act(images, noise=bad)
+        assert c.act(images, [0.1], "stack", session="n1", noise=noise).chunk_index == 1
+
+    # infer() takes the openpi observation dict's `noise`, as the websocket does.
+    obs = {
+        "observation/image": frame(4, 224),
+        "observation/wrist_image": frame(5, 224),
+        "observation/state": np.zeros(8),
+        "prompt": "put the bowl on the plate",
+        "noise": noise,
+    }
+    chunks = []
+    for _ in range(2):
+        with PolicyClient(server.grpc_host, server.grpc_port) as c:
+            chunks.append(c.infer(obs)["actions"])
+    np.testing.assert_array_equal(chunks[0], chunks[1])

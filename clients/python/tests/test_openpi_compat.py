@@ -51,3 +51,25 @@ def test_a_bad_observation_raises_the_clients_error_and_the_server_keeps_serving
     assert server.alive()
     again = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.http_port)
     assert again.infer(libero_observation(np.random.default_rng(1)))["actions"].shape == (10, 7)
+
+
+def test_an_observations_noise_decides_the_chunk(server):
+    """openpi-client sends a numpy `noise` in the observation dict as any other array:
+    the same noise gives the same chunk on two connections, and the gRPC client's."""
+    from vla_serve import PolicyClient
+
+    policy = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.http_port)
+    assert list(policy.get_server_metadata()["noise_shape"]) == [10, 8]
+    obs = libero_observation(np.random.default_rng(2))
+    obs["noise"] = np.random.default_rng(3).standard_normal((10, 8)).astype(np.float32)
+    first = policy.infer(obs)["actions"]
+    again = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.http_port)
+    np.testing.assert_array_equal(again.infer(obs)["actions"], first)
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        np.testing.assert_array_equal(c.infer(obs)["actions"], first)
+    # Shaped by LIBERO's 7 action dims instead of the model's 8: refused, naming it.
+    obs["noise"] = obs["noise"][:, :7]
+    bad = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.http_port)
+    with pytest.raises(RuntimeError, match="noise: expected 10 x 8 = 80 values"):
+        bad.infer(obs)
+    assert server.alive()

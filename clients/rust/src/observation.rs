@@ -104,6 +104,7 @@ pub struct Observation {
     pub(crate) reuse: Option<pb::ReuseOverride>,
     pub(crate) llm_reuse: Option<bool>,
     pub(crate) rtc: Option<pb::RtcRequest>,
+    pub(crate) noise: Vec<f32>,
 }
 
 impl Observation {
@@ -136,6 +137,18 @@ impl Observation {
     /// Seeds the flow-matching noise, for reproducible actions.
     pub fn seed(mut self, seed: u64) -> Observation {
         self.seed = Some(seed);
+        self
+    }
+
+    /// The flow-matching sampler's initial noise x_1 itself, row-major
+    /// `[action_horizon, model action dim]` (`Metadata::noise_shape`: the model's padded
+    /// action dim, which may be over the robot's `action_dim`), as LeRobot's
+    /// `predict_action_chunk(batch, noise=...)` takes it without its batch axis: the same
+    /// noise gives the same chunk, here and there. It wins over [`Observation::seed`]; the
+    /// server refuses another length, or a value that is not finite (INVALID_ARGUMENT
+    /// naming `noise`). An empty slice sends none.
+    pub fn noise(mut self, noise: &[f32]) -> Observation {
+        self.noise = noise.to_vec();
         self
     }
 
@@ -190,6 +203,7 @@ impl Observation {
             reuse: self.reuse,
             llm_reuse: self.llm_reuse,
             rtc: self.rtc,
+            noise: self.noise.clone(),
         }
     }
 }

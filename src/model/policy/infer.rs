@@ -15,7 +15,9 @@ use crate::model::reuse::{
 use crate::model::sampling::rtc;
 use crate::model::sampling::rtc::{Committed, Guide, Resolution};
 
-use crate::model::policy::types::{InferOptions, InferOutput, ReuseFacts, StageTimings};
+use crate::model::policy::types::{
+    check_noise, InferOptions, InferOutput, ReuseFacts, StageTimings,
+};
 use crate::model::policy::{Policy, PrefixRun};
 
 fn sync(device: &Device) -> Result<()> {
@@ -23,6 +25,21 @@ fn sync(device: &Device) -> Result<()> {
 }
 
 impl Policy {
+    /// The shape of a request's initial noise: [action_horizon, the model's action dim]
+    /// (the padded one the sampler runs in, not the robot's; LeRobot's noise tensor
+    /// without its batch axis).
+    pub fn noise_shape(&self) -> [usize; 2] {
+        [self.cfg.action_horizon, self.cfg.action_dim]
+    }
+
+    /// A request's own initial noise as the sampler's x_1, [H, D] on the policy's device
+    /// (checked as [`check_noise`] does).
+    fn given_noise(&self, noise: &[f32]) -> Result<Tensor> {
+        check_noise(noise, self.noise_shape())?;
+        let [h, d] = self.noise_shape();
+        Ok(Tensor::from_slice(noise, (h, d), &self.device)?)
+    }
+
     /// The ViT stage: a full chunk or a reuse chunk as the session's state (and the
     /// drift rule) decide. Returns the image tokens, the facts, and on a reuse chunk the
     /// rows it recomputed.
@@ -162,6 +179,10 @@ impl Policy {
         if let Some(r) = &opts.reuse {
             r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
         }
+        if let Some(n) = &opts.noise {
+            // Before any stage runs, so a bad noise costs no model time.
+            check_noise(n, self.noise_shape())?;
+        }
         let prepared = self.prepare(obs)?;
         let prompt = PromptDigest::of(obs.prompt);
         let horizon = self.cfg.action_horizon;
@@ -208,7 +229,10 @@ impl Policy {
         let llm = t.elapsed();
 
         let t = Instant::now();
-        let noise = self.noise(opts.seed)?;
+        let noise = match &opts.noise {
+            Some(given) => self.given_noise(given)?,
+            None => self.noise(opts.seed)?,
+        };
         let plan = match &rtc {
             Some(Resolution::Plan(p)) => Some(p),
             _ => None,

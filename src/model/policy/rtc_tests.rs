@@ -25,6 +25,7 @@ pub(super) fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> Infe
         sampler,
         reuse: None,
         seed: Some(seed),
+        noise: None,
         rtc,
     }
 }

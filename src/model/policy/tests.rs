@@ -71,6 +71,7 @@ pub(super) fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
         sampler: Sampler::Euler { steps: 10 },
         reuse,
         seed: Some(7),
+        noise: None,
         rtc: None,
     }
 }
@@ -523,6 +524,7 @@ fn two_step_chunk(p: &Policy) -> Vec<f32> {
         sampler: Sampler::TwoStep,
         reuse: None,
         seed: Some(3),
+        noise: None,
         rtc: None,
     };
     p.infer(&mut ReuseState::new(), &o, &opts).unwrap().actions
@@ -631,4 +633,47 @@ fn policy_is_shared_across_threads_and_sessions_move_between_them() {
     fn movable<T: Send>() {}
     shared::<Policy>();
     movable::<ReuseState>();
+}
+
+#[test]
+fn a_given_noise_wins_over_the_seed_and_must_have_the_noise_shape() {
+    let p = tiny();
+    assert_eq!(p.noise_shape(), [10, 8]);
+    let frames = vec![frame(1, 32), frame(2, 32)];
+    let o = obs(&frames, 32, &STATE, "pick up the cube");
+    let seeded = p.infer(&mut ReuseState::new(), &o, &euler10(None)).unwrap();
+    let seven: Vec<f32> = p
+        .noise(Some(7))
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let given = |noise: &[f32], seed| InferOptions {
+        seed: Some(seed),
+        noise: Some(noise.into()),
+        ..euler10(None)
+    };
+    let act = |opts: &InferOptions| p.infer(&mut ReuseState::new(), &o, opts);
+    // Seed 7's noise under seed 8 is seed 7's chunk, bit for bit.
+    assert_eq!(act(&given(&seven, 8)).unwrap().actions, seeded.actions);
+    let negated: Vec<f32> = seven.iter().map(|v| -v).collect();
+    assert_ne!(act(&given(&negated, 7)).unwrap().actions, seeded.actions);
+
+    let refused = |noise: &[f32]| {
+        let mut session = ReuseState::new();
+        let err = p.infer(&mut session, &o, &given(noise, 7)).err().unwrap();
+        assert_eq!(session.chunks(), 0, "refused before any stage ran");
+        err.to_string()
+    };
+    let e = refused(&seven[..79]);
+    assert!(
+        e.starts_with("invalid noise: expected 10 x 8 = 80 values") && e.ends_with("got 79"),
+        "{e}"
+    );
+    assert!(refused(&[]).ends_with("got 0"));
+    let mut nan = seven.clone();
+    nan[13] = f32::NAN;
+    let e = refused(&nan);
+    assert!(e.contains("value 13 (row 1, column 5) is NaN"), "{e}");
 }

@@ -1,20 +1,30 @@
 //! What an inference call takes and gives, and what the model says of itself.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use crate::model::config::Variant;
+use crate::model::error::ModelError;
 use crate::model::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
 use crate::model::sampling::rtc::{RtcFacts, RtcOptions};
 use crate::model::sampling::sampler::Sampler;
 use candle_core::Tensor;
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct InferOptions {
     pub sampler: Sampler,
     /// None: every chunk runs the full ViT and no reference is kept.
     pub reuse: Option<ReuseConfig>,
-    /// Seeds the initial noise, so a request is reproducible.
+    /// Seeds the initial noise, so a request is reproducible. Ignored when `noise` is
+    /// given.
     pub seed: Option<u64>,
+    /// The sampler's starting point x_1 itself, row-major [`Policy::noise_shape`]
+    /// (`action_horizon` x the model's padded action dim, as LeRobot's
+    /// `predict_action_chunk(batch, noise=...)` takes it without its batch axis); it wins
+    /// over `seed`. Every value must be finite. None: drawn from `seed`.
+    ///
+    /// [`Policy::noise_shape`]: crate::model::Policy::noise_shape
+    pub noise: Option<Arc<[f32]>>,
     /// Real-time chunking against the session's committed chunk; None: off.
     pub rtc: Option<RtcOptions>,
 }
@@ -26,9 +36,45 @@ impl Default for InferOptions {
             sampler: Sampler::TwoStep,
             reuse: Some(ReuseConfig::default()),
             seed: None,
+            noise: None,
             rtc: None,
         }
     }
+}
+
+/// Refuses a request's initial noise ([`InferOptions::noise`]) of another length than
+/// `shape` (`[action_horizon, the model's action dim]`), or holding a value that is not
+/// finite; the error names `noise`.
+pub fn check_noise(noise: &[f32], shape: [usize; 2]) -> Result<(), ModelError> {
+    if noise.len() != shape[0] * shape[1] {
+        return Err(noise_shape_error(shape, noise.len()));
+    }
+    match noise.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(ModelError::invalid(
+            "noise",
+            format!(
+                "value {i} (row {}, column {}) is {}; every value must be finite",
+                i / shape[1],
+                i % shape[1],
+                noise[i]
+            ),
+        )),
+    }
+}
+
+/// The error for a noise of another shape than `shape`; `got` is what was sent (a count,
+/// or the rows and columns of a nested array).
+pub fn noise_shape_error(shape: [usize; 2], got: impl std::fmt::Display) -> ModelError {
+    let [h, d] = shape;
+    ModelError::invalid(
+        "noise",
+        format!(
+            "expected {h} x {d} = {} values (action_horizon x the model's padded action \
+             dim, row-major), got {got}",
+            h * d
+        ),
+    )
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

@@ -111,6 +111,7 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
                         hz: Some(hz),
                         guidance,
                     }),
+                    noise: vec![],
                 }
             },
         )

@@ -244,6 +244,7 @@ fn engine() -> &'static Engine {
             sampler: Sampler::Euler { steps: 1 },
             reuse: Some(ReuseConfig::default()),
             seed: Some(0),
+            noise: None,
             rtc: None,
         };
         let config = EngineConfig {

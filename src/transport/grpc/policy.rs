@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
-use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
+use crate::engine::{ActRequest, ActResponse, EngineError, RequestNoise, ReuseOverride};
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
@@ -75,6 +75,11 @@ pub(crate) fn act_request(
         },
         sampler: sampler(msg.sampler)?,
         seed: msg.seed,
+        // Flat and row-major; proto3 cannot tell an empty list from none.
+        noise: (!msg.noise.is_empty()).then_some(RequestNoise {
+            values: msg.noise,
+            shape: None,
+        }),
         reuse: match msg.reuse {
             None => ReuseOverride::Default,
             Some(r) => ReuseOverride::parse(r.enabled, r.rho)?,
@@ -176,7 +181,8 @@ impl PolicyService for PolicyGrpc {
     ) -> Result<tonic::Response<pb::Metadata>, Status> {
         let e = &self.app.engine;
         let m = e.backend().metadata();
-        let d = e.config().defaults;
+        let noise_shape = e.backend().noise_shape();
+        let d = &e.config().defaults;
         Ok(tonic::Response::new(pb::Metadata {
             model: m.name,
             variant: m.variant.wire_name().into(),
@@ -184,6 +190,7 @@ impl PolicyService for PolicyGrpc {
             image_size: m.image_size as u32,
             action_horizon: m.action_horizon as u32,
             action_dim: m.action_dim as u32,
+            noise_shape: noise_shape.iter().map(|&d| d as u32).collect(),
             state_dim: m.state_dim as u32,
             max_prompt_tokens: m.max_prompt_tokens as u32,
             sampler: wire::sampler_name(d.sampler),

@@ -9,6 +9,7 @@ use crate::model::{OwnedObservation, RtcFacts, RtcOptions};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use crate::transport::map_only::Object;
 use crate::transport::ms;
+use crate::transport::noise::NoiseField;
 use crate::transport::wire::{self, WireName};
 
 #[derive(Debug, Deserialize)]
@@ -43,6 +44,10 @@ pub struct ActBody {
     pub sampler: Option<String>,
     #[serde(default)]
     pub seed: Option<u64>,
+    /// The sampler's initial noise, [action_horizon][the model's action dim] or flat and
+    /// row-major; wins over `seed`.
+    #[serde(default)]
+    pub noise: Option<NoiseField>,
     /// `false` recomputes every vision token; a number in (0, 1] is this request's rho.
     #[serde(default)]
     pub reuse: Option<ReuseField>,
@@ -130,6 +135,7 @@ impl ActBody {
             },
             sampler,
             seed: self.seed,
+            noise: self.noise.map(|n| n.0),
             reuse: reuse_override(self.reuse)?,
             llm_reuse: self.llm_reuse,
             rtc: self.rtc.as_ref().map(RtcBody::options),

@@ -53,6 +53,9 @@ class Metadata:
     #: "key-cosine", and its threshold ("" and 0 when they check none)
     drift_metric: str = ""
     drift_threshold: float = 0.0
+    #: the shape of ``act``'s ``noise``: (action_horizon, the model's padded action dim),
+    #: which may be over the robot's ``action_dim`` (empty from an older server)
+    noise_shape: tuple[int, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,6 +193,7 @@ class PolicyClient:
             two_step_mid_time=_f32(m.two_step_mid_time),
             drift_metric=m.reuse.drift_metric,
             drift_threshold=_f32(m.reuse.drift_threshold),
+            noise_shape=tuple(m.noise_shape),
         )
         return self._meta
 
@@ -212,6 +216,7 @@ class PolicyClient:
         reuse: Optional[Union[bool, float]] = None,
         llm_reuse: Optional[bool] = None,
         rtc: Optional[Mapping[str, Any]] = None,
+        noise: Optional[Any] = None,
     ) -> ActResult:
         """One action chunk. ``images`` by the model's camera names (see ``metadata()``);
         an unknown session id starts cold on the server. ``sampler``: ``two-step``,
@@ -220,7 +225,11 @@ class PolicyClient:
         on or off for this request; None keeps the server's settings. ``rtc`` asks for
         real-time chunking: any of ``executed``, ``delay``, ``horizon``, ``hz`` and
         ``guidance`` (see docs/inference.md, Real-time chunking); ``{}`` lets the server
-        estimate them."""
+        estimate them. ``noise`` is the flow-matching sampler's initial noise x_1 itself,
+        shape ``metadata().noise_shape`` (action horizon x the model's padded action dim,
+        LeRobot's ``predict_action_chunk(batch, noise=...)`` tensor without its batch
+        axis; a torch tensor goes through ``.numpy()``), or flat in row-major order; it
+        wins over ``seed``, and the same noise gives the same chunk."""
         sid = session or self.session
         obs = pb.Observation(
             state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
@@ -232,6 +241,8 @@ class PolicyClient:
                 pb.Image(height=a.shape[0], width=a.shape[1], encoding=pb.IMAGE_ENCODING_RGB8, data=a.tobytes())
             )
         req = pb.ActRequest(session_id=sid, observation=obs, seed=seed)
+        if noise is not None:
+            req.noise.extend(self._noise(noise))
         if llm_reuse is not None:
             req.llm_reuse = bool(llm_reuse)
         s = _sampler(sampler)
@@ -252,6 +263,18 @@ class PolicyClient:
         r = self._call(self._stub.Act, req, sid)
         return _result(r)
 
+    def _noise(self, noise: Any) -> np.ndarray:
+        """``noise`` flat and row-major, its shape checked against the server's when it has
+        rows (a flat list carries none, so the server checks only its length)."""
+        a = np.asarray(noise, dtype=np.float32)
+        if a.ndim == 2:
+            shape = (self._meta or self.metadata()).noise_shape
+            if shape and tuple(a.shape) != tuple(shape):
+                raise ValueError(f"noise: expected shape {tuple(shape)}, got {a.shape}")
+        elif a.ndim != 1 or a.size == 0:
+            raise ValueError(f"noise: expected (action_horizon, action_dim) or flat, got shape {a.shape}")
+        return a.ravel()
+
     def infer(
         self,
         obs: Mapping[str, Any],
@@ -261,10 +284,12 @@ class PolicyClient:
     ) -> dict:
         """openpi's ``infer``: an observation dict in, ``{"actions", "policy_timing",
         "server_timing", ...}`` out, actions trimmed to the embodiment's dims (plus
-        ``rtc`` when asked for, see ``act``)."""
+        ``rtc`` when asked for, see ``act``). A ``noise`` key in ``obs`` is ``act``'s
+        ``noise``, as on the server's websocket."""
         meta = self._meta or self.metadata()
         images, state, prompt, action_dim = observation_to_request(obs, meta.cameras, meta.action_dim)
-        r = self.act(images, state, prompt, sampler=sampler, reuse=reuse, rtc=rtc)
+        noise = obs.get("noise")
+        r = self.act(images, state, prompt, sampler=sampler, reuse=reuse, rtc=rtc, noise=noise)
         t = r.timings
         return {
             "actions": r.actions[:, :action_dim],

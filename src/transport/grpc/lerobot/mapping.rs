@@ -212,6 +212,7 @@ impl Setup {
             },
             sampler: None,
             seed: None,
+            noise: None,
             reuse: ReuseOverride::Default,
             llm_reuse: None,
             rtc: None,

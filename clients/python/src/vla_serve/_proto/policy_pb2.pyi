@@ -93,7 +93,7 @@ class ReuseOverride(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse", "rtc")
+    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse", "rtc", "noise")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +101,7 @@ class ActRequest(_message.Message):
     REUSE_FIELD_NUMBER: _ClassVar[int]
     LLM_REUSE_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
+    NOISE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
     sampler: SamplerOverride
@@ -108,7 +109,8 @@ class ActRequest(_message.Message):
     reuse: ReuseOverride
     llm_reuse: bool
     rtc: RtcRequest
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ..., rtc: _Optional[_Union[RtcRequest, _Mapping]] = ...) -> None: ...
+    noise: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ..., rtc: _Optional[_Union[RtcRequest, _Mapping]] = ..., noise: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class RtcRequest(_message.Message):
     __slots__ = ("executed", "delay", "horizon", "hz", "guidance")
@@ -227,7 +229,7 @@ class ReuseSettings(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ..., mode: _Optional[str] = ..., refresh_every: _Optional[int] = ..., llm_reuse: _Optional[bool] = ..., drift_metric: _Optional[str] = ..., drift_threshold: _Optional[float] = ...) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer", "action_steps", "dtype", "device", "two_step_mid_time")
+    __slots__ = ("model", "variant", "cameras", "image_size", "action_horizon", "action_dim", "state_dim", "max_prompt_tokens", "sampler", "adaptor_fitted", "reuse", "weights", "tokenizer", "action_steps", "dtype", "device", "two_step_mid_time", "noise_shape")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     VARIANT_FIELD_NUMBER: _ClassVar[int]
     CAMERAS_FIELD_NUMBER: _ClassVar[int]
@@ -245,6 +247,7 @@ class Metadata(_message.Message):
     DTYPE_FIELD_NUMBER: _ClassVar[int]
     DEVICE_FIELD_NUMBER: _ClassVar[int]
     TWO_STEP_MID_TIME_FIELD_NUMBER: _ClassVar[int]
+    NOISE_SHAPE_FIELD_NUMBER: _ClassVar[int]
     model: str
     variant: str
     cameras: _containers.RepeatedScalarFieldContainer[str]
@@ -262,4 +265,5 @@ class Metadata(_message.Message):
     dtype: str
     device: str
     two_step_mid_time: float
-    def __init__(self, model: _Optional[str] = ..., variant: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_size: _Optional[int] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., sampler: _Optional[str] = ..., adaptor_fitted: _Optional[bool] = ..., reuse: _Optional[_Union[ReuseSettings, _Mapping]] = ..., weights: _Optional[str] = ..., tokenizer: _Optional[str] = ..., action_steps: _Optional[int] = ..., dtype: _Optional[str] = ..., device: _Optional[str] = ..., two_step_mid_time: _Optional[float] = ...) -> None: ...
+    noise_shape: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, model: _Optional[str] = ..., variant: _Optional[str] = ..., cameras: _Optional[_Iterable[str]] = ..., image_size: _Optional[int] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., sampler: _Optional[str] = ..., adaptor_fitted: _Optional[bool] = ..., reuse: _Optional[_Union[ReuseSettings, _Mapping]] = ..., weights: _Optional[str] = ..., tokenizer: _Optional[str] = ..., action_steps: _Optional[int] = ..., dtype: _Optional[str] = ..., device: _Optional[str] = ..., two_step_mid_time: _Optional[float] = ..., noise_shape: _Optional[_Iterable[int]] = ...) -> None: ...
