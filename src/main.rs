@@ -30,7 +30,7 @@ enum Command {
 #[derive(clap::Args)]
 struct ExportArgs {
     #[arg(long, default_value = "small", help = format!(
-        "A preset: {}", vla_serve::model::config::PRESETS.join(", ")
+        "A preset: {}", vla_serve::model::presets::PRESETS.join(", ")
     ))]
     model: String,
     /// The directory to write (created if missing).
@@ -39,8 +39,8 @@ struct ExportArgs {
 }
 
 fn export(args: ExportArgs) -> anyhow::Result<()> {
-    use vla_serve::model::config::PRESETS;
     use vla_serve::model::load::memory::seeded_weights;
+    use vla_serve::model::presets::PRESETS;
     use vla_serve::model::ModelConfig;
     let cfg = ModelConfig::preset(&args.model).ok_or_else(|| {
         let hint = vla_serve::model::load::suggest::closest(&args.model, PRESETS)
@@ -120,7 +120,7 @@ mod tests {
                 .unwrap()
                 .render_help()
                 .to_string();
-            for name in vla_serve::model::config::PRESETS {
+            for name in vla_serve::model::presets::PRESETS {
                 assert!(help.contains(name), "{sub} --help lacks {name}: {help}");
             }
             assert!(!help.contains("pi0, pi05"), "{sub}: {help}");

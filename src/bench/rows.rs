@@ -190,7 +190,8 @@ fn summarise(
         .map(|m| flops::vit(&cfg.vision, out_w, cams, Some((per_image, m))));
     let prefix_tokens = outs[0].reuse.prefix_tokens_total;
     let llm_flops = flops::prefix(cfg, prefix_tokens);
-    let context = prefix_tokens + usize::from(cfg.variant == Variant::Pi0);
+    // pi0's and SmolVLA's state token joins the context the actions attend to.
+    let context = prefix_tokens + usize::from(cfg.variant != Variant::Pi05);
     let action_flops = c.sampler.velocity_evaluations() as f64 * flops::expert_step(cfg, context);
 
     let mut rel = Vec::new();

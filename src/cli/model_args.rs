@@ -72,12 +72,12 @@ pub struct AdaptorArgs {
 }
 
 /// `--model`'s help, listing the presets the loader knows (the one list,
-/// [`crate::model::config::PRESETS`]).
+/// [`crate::model::presets::PRESETS`]).
 fn model_help() -> String {
     format!(
         "A preset ({}: seeded random weights), `{}` (the trained pick-cube policy) or a model \
          directory (vla-serve's own or a LeRobot pi0 / pi0.5 policy)",
-        crate::model::config::PRESETS.join(", "),
+        crate::model::presets::PRESETS.join(", "),
         crate::model::load::demo::DEMO
     )
 }
@@ -124,7 +124,7 @@ mod tests {
     #[test]
     fn the_help_lists_the_presets_the_loader_takes() {
         let help = Cli::command().render_help().to_string();
-        for name in crate::model::config::PRESETS {
+        for name in crate::model::presets::PRESETS {
             assert!(help.contains(name), "{name} missing from: {help}");
             assert!(crate::model::ModelConfig::preset(name).is_some());
         }

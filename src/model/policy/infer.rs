@@ -119,6 +119,29 @@ impl Policy {
         ))
     }
 
+    /// The prefix image tokens the ViT rows `vit_rows` recomputed reach: the same rows,
+    /// or with SmolVLA's pixel shuffle every token a recomputed patch is part of (sorted).
+    fn prefix_rows(&self, vit_rows: &[u32]) -> Vec<u32> {
+        let s = self.cfg.smolvla.map_or(1, |m| m.scale_factor) as u32;
+        if s == 1 {
+            return vit_rows.to_vec();
+        }
+        let v = &self.cfg.vision;
+        let side = (v.image_size / v.patch_size) as u32;
+        let (patches, tokens) = (side * side, (side / s) * (side / s));
+        let mut out: Vec<u32> = vit_rows
+            .iter()
+            .map(|&r| {
+                let (camera, p) = (r / patches, r % patches);
+                let (row, col) = (p / side, p % side);
+                camera * tokens + (row / s) * (side / s) + col / s
+            })
+            .collect();
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     /// The prefix stage, with prefix reuse where the options allow and the session holds
     /// the last chunk's prefix K/V; keeps this chunk's for the next.
     fn run_prefix(
@@ -131,6 +154,8 @@ impl Policy {
         facts: &mut ReuseFacts,
     ) -> Result<ActionContext> {
         let llm = opts.reuse.is_some_and(|r| r.llm);
+        let rows = rows.map(|r| self.prefix_rows(r));
+        let rows = rows.as_deref();
         let images = image_tokens.dim(0)?;
         let total = images + prepared.token_ids.len();
         let cached = session.take_prefix().filter(|c| c.len() == images);

@@ -193,7 +193,10 @@ impl Policy {
             }
         };
         let state = Tensor::new(prepared.state.as_slice(), &self.device)?;
-        Ok((self.expert.context(self.compute, kv.clone(), &state)?, kv))
+        let ctx = self
+            .expert
+            .context(self.compute, kv.clone(), &state, &self.vlm)?;
+        Ok((ctx, kv))
     }
 
     /// v(x, t) for actions `x` [H, D].
@@ -293,6 +296,9 @@ mod reuse_tests;
 
 #[cfg(test)]
 mod rtc_tests;
+
+#[cfg(test)]
+mod smolvla_tests;
 
 #[cfg(test)]
 mod vjp_tests;

@@ -69,7 +69,7 @@ fn from_json(text: &str, what: &str) -> Result<VlmHeads> {
     };
     let count = |path: &str| -> Result<usize> {
         let v = get(path)?;
-        match v >= 1.0 && v <= 1e6 && v.fract() == 0.0 {
+        match (1.0..=1e6).contains(&v) && v.fract() == 0.0 {
             true => Ok(v as usize),
             false => Err(ModelError::Config(format!("{what}: `{path}` is {v}"))),
         }
