@@ -626,3 +626,47 @@ fn logs_carry_no_colours_when_stderr_is_not_a_terminal() {
         "ANSI escapes in a piped log: {err:?}"
     );
 }
+
+/// `calibrate` fits a two-step adaptor for a LeRobot SmolVLA directory as for pi0, and
+/// `bench` runs every row on it (both accelerations and prefix reuse) with that adaptor.
+#[test]
+fn calibrate_and_bench_run_on_a_smolvla_directory() {
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/smolvla");
+    let dir = tempfile::tempdir().unwrap();
+    let adaptor = dir.path().join("adaptor.safetensors");
+    let out = vla_serve()
+        .args(["calibrate", "--model"])
+        .arg(&model)
+        .args(["--samples", "96", "--holdout", "32", "--out"])
+        .arg(&adaptor)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("two-step (fitted)"),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = vla_serve()
+        .args(["bench", "--model"])
+        .arg(&model)
+        .args(["--acts", "2", "--warmup", "0", "--json"])
+        .arg(dir.path().join("bench.json"))
+        .arg("--adaptor")
+        .arg(&adaptor)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("bench.json")).unwrap())
+            .unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 8);
+    assert!(rows.iter().all(|r| r["total_ms"].as_f64().unwrap() > 0.0));
+    assert!(rows[7]["llm_reuse_ms"].as_f64().is_some(), "{}", rows[7]);
+}
