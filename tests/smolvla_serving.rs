@@ -60,7 +60,10 @@ fn http_metadata_names_smolvla_and_an_act_answers_lerobots_chunk() {
         m["cameras"],
         json!(["observation.images.top", "observation.images.wrist"])
     );
-    assert_eq!((m["state_dim"].as_u64(), m["action_dim"].as_u64()), (Some(5), Some(6)));
+    assert_eq!(
+        (m["state_dim"].as_u64(), m["action_dim"].as_u64()),
+        (Some(5), Some(6))
+    );
     assert_eq!(m["noise_shape"], json!([10, 8]));
 
     let image = |cam: &str| {
@@ -118,9 +121,12 @@ fn grpc_act_answers_lerobots_chunk() {
         assert_eq!(meta.variant, "smolvla");
         let req = pb::ActRequest {
             observation: Some(pb::Observation {
-                images: [("top".to_string(), image("top")), ("wrist".to_string(), image("wrist"))]
-                    .into_iter()
-                    .collect(),
+                images: [
+                    ("top".to_string(), image("top")),
+                    ("wrist".to_string(), image("wrist")),
+                ]
+                .into_iter()
+                .collect(),
                 state: flat(&r, "state_raw"),
                 prompt: PROMPT.into(),
             }),
@@ -159,7 +165,11 @@ fn the_openpi_websocket_answers_lerobots_chunk() {
         nd("|u1", &[h, w, 3], rgb)
     };
     let f4 = |k: &str, shape: &[usize]| {
-        nd("<f4", shape, flat(&r, k).iter().flat_map(|v| v.to_le_bytes()).collect())
+        nd(
+            "<f4",
+            shape,
+            flat(&r, k).iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
     };
     let obs = map(vec![
         ("observation/image", u8_frame("top")),
