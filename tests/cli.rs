@@ -384,6 +384,42 @@ fn serve_raises_its_open_file_limit_and_fits_the_connection_cap() {
 
 #[test]
 fn export_writes_a_model_directory_that_loads() {
+    // SmolVLA's preset too: its tensors under LeRobot's names (without the policy's
+    // `model.` prefix, as pi0's), its layout in the config.
+    let smol = tempfile::tempdir().unwrap();
+    let out = vla_serve()
+        .args(["export", "--model", "smolvla-tiny", "--out"])
+        .arg(smol.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let exported = vla_serve::model::Policy::load(
+        smol.path().to_str().unwrap(),
+        &Default::default(),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(
+        exported.metadata().variant,
+        vla_serve::model::Variant::SmolVla
+    );
+    let names = vla_serve::model::weights::Weights::from_safetensors(
+        &smol.path().join("model.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap()
+    .names();
+    assert!(
+        names
+            .iter()
+            .any(|n| n == "vlm_with_expert.vlm.model.connector.modality_projection.proj.weight"),
+        "{names:?}"
+    );
+
     let dir = tempfile::tempdir().unwrap();
     let out = vla_serve()
         .args(["export", "--model", "tiny", "--out"])
