@@ -382,14 +382,13 @@ fn serve_raises_its_open_file_limit_and_fits_the_connection_cap() {
     );
 }
 
-#[test]
-fn export_writes_a_model_directory_that_loads() {
-    // SmolVLA's preset too: its tensors under LeRobot's names (without the policy's
-    // `model.` prefix, as pi0's), its layout in the config.
-    let smol = tempfile::tempdir().unwrap();
+/// `vla-serve export --model <preset>` into a fresh directory, and the policy loaded back
+/// from it.
+fn exported(preset: &str) -> (tempfile::TempDir, vla_serve::model::Policy) {
+    let dir = tempfile::tempdir().unwrap();
     let out = vla_serve()
-        .args(["export", "--model", "smolvla-tiny", "--out"])
-        .arg(smol.path())
+        .args(["export", "--model", preset, "--out"])
+        .arg(dir.path())
         .output()
         .unwrap();
     assert!(
@@ -397,14 +396,22 @@ fn export_writes_a_model_directory_that_loads() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let exported = vla_serve::model::Policy::load(
-        smol.path().to_str().unwrap(),
+    let policy = vla_serve::model::Policy::load(
+        dir.path().to_str().unwrap(),
         &Default::default(),
         &candle_core::Device::Cpu,
     )
     .unwrap();
+    (dir, policy)
+}
+
+#[test]
+fn export_writes_a_model_directory_that_loads() {
+    // SmolVLA's preset too: its tensors under LeRobot's names (without the policy's
+    // `model.` prefix, as pi0's), its layout in the config.
+    let (smol, policy) = exported("smolvla-tiny");
     assert_eq!(
-        exported.metadata().variant,
+        policy.metadata().variant,
         vla_serve::model::Variant::SmolVla
     );
     let names = vla_serve::model::weights::Weights::from_safetensors(
@@ -420,23 +427,7 @@ fn export_writes_a_model_directory_that_loads() {
         "{names:?}"
     );
 
-    let dir = tempfile::tempdir().unwrap();
-    let out = vla_serve()
-        .args(["export", "--model", "tiny", "--out"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let exported = vla_serve::model::Policy::load(
-        dir.path().to_str().unwrap(),
-        &Default::default(),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
+    let (dir, exported) = exported("tiny");
     assert!(
         exported.weights_source().contains("model.safetensors"),
         "{}",

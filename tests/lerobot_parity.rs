@@ -16,7 +16,7 @@
 mod common;
 
 use candle_core::{Device, Tensor};
-use common::model::{lerobot_fixtures, lerobot_observation, lerobot_reference};
+use common::model::{lerobot_fixtures, lerobot_observation, lerobot_reference, max_abs, vec1};
 use std::collections::HashMap;
 use std::path::Path;
 use vla_serve::model::kernels::Compute;
@@ -43,21 +43,6 @@ fn load_on(dir: &Path, compute: Compute) -> Policy {
         ..Default::default()
     };
     Policy::load(dir.to_str().unwrap(), &opts, &Device::Cpu).unwrap()
-}
-
-fn vec1(t: &Tensor) -> Vec<f32> {
-    t.flatten_all().unwrap().to_vec1().unwrap()
-}
-
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// (output, max abs difference, reference scale) for every reference output.

@@ -14,6 +14,7 @@
 mod common;
 
 use candle_core::{Device, Tensor};
+use common::model::{max_abs, vec1};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use vla_serve::model::kernels::Compute;
@@ -44,21 +45,6 @@ fn load_on(dir: &Path, compute: Compute) -> Policy {
         ..Default::default()
     };
     Policy::load(dir.to_str().unwrap(), &opts, &Device::Cpu).unwrap()
-}
-
-fn vec1(t: &Tensor) -> Vec<f32> {
-    t.flatten_all().unwrap().to_vec1().unwrap()
-}
-
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// The raw frames and state the reference was computed from, under the cameras' short
@@ -248,14 +234,17 @@ fn heads_that_do_not_fit_the_weights_are_refused_naming_the_tensor() {
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     json["text_config"]["num_attention_heads"] = 8.into();
     std::fs::write(&path, json.to_string()).unwrap();
-    let err = Policy::load(
-        tmp.path().to_str().unwrap(),
-        &LoadOptions::default(),
-        &Device::Cpu,
-    )
-    .err()
-    .expect("refused")
-    .to_string();
+    let refusal = || {
+        Policy::load(
+            tmp.path().to_str().unwrap(),
+            &LoadOptions::default(),
+            &Device::Cpu,
+        )
+        .err()
+        .expect("refused")
+        .to_string()
+    };
+    let err = refusal();
     assert!(
         err.contains("self_attn.q_proj.weight") && err.contains("[128, 64]"),
         "{err}"
@@ -268,13 +257,6 @@ fn heads_that_do_not_fit_the_weights_are_refused_naming_the_tensor() {
         serde_json::from_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap();
     json["vlm_model_name"] = "someone/another-vlm".into();
     std::fs::write(&cfg, json.to_string()).unwrap();
-    let err = Policy::load(
-        tmp.path().to_str().unwrap(),
-        &LoadOptions::default(),
-        &Device::Cpu,
-    )
-    .err()
-    .expect("refused")
-    .to_string();
+    let err = refusal();
     assert!(err.contains("vlm_config.json"), "{err}");
 }

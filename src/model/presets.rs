@@ -40,20 +40,12 @@ pub(crate) fn gemma(
     }
 }
 
-/// A Llama-style (SmolLM2) stack: SmolVLM2's RMSNorm epsilon; RoPE at LeRobot's base
-/// of 10,000, which its SmolVLA uses whatever the text config says.
-pub(crate) fn llama(
-    width: usize,
-    depth: usize,
-    mlp_dim: usize,
-    heads: usize,
-    kv: usize,
-    hd: usize,
-    vocab: usize,
-) -> GemmaConfig {
+/// A Llama-style (SmolLM2) stack of `g`'s dimensions: SmolVLM2's RMSNorm epsilon; RoPE at
+/// LeRobot's base of 10,000, which its SmolVLA uses whatever the text config says.
+pub(crate) fn llama(g: GemmaConfig) -> GemmaConfig {
     GemmaConfig {
         rms_norm_eps: 1e-5,
-        ..gemma(width, depth, mlp_dim, heads, kv, hd, vocab)
+        ..g
     }
 }
 
@@ -141,8 +133,8 @@ impl ModelConfig {
                 name: name.into(),
                 variant: Variant::SmolVla,
                 vision: vision(32, 4, 32, 2, 64, 2),
-                vlm: llama(64, 3, 128, 4, 2, 16, 320),
-                expert: llama(48, 3, 256, 4, 2, 16, 0),
+                vlm: llama(gemma(64, 3, 128, 4, 2, 16, 320)),
+                expert: llama(gemma(48, 3, 256, 4, 2, 16, 0)),
                 action_horizon: 10,
                 action_dim: 8,
                 state_dim: 8,
@@ -162,8 +154,8 @@ impl ModelConfig {
                 name: name.into(),
                 variant: Variant::SmolVla,
                 vision: vision(512, 16, 768, 12, 3072, 12),
-                vlm: llama(960, 16, 2560, 15, 5, 64, 49_280),
-                expert: llama(720, 16, 2048, 15, 5, 64, 0),
+                vlm: llama(gemma(960, 16, 2560, 15, 5, 64, 49_280)),
+                expert: llama(gemma(720, 16, 2048, 15, 5, 64, 0)),
                 action_horizon: 50,
                 action_dim: 32,
                 state_dim: 32,

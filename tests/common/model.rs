@@ -161,3 +161,20 @@ pub fn relative_gap_of(ours: &[f32], reference: &[f32]) -> f32 {
         .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
     gap / reference.iter().fold(1e-12f32, |m, b| m.max(b.abs()))
 }
+
+/// A tensor's values, flattened.
+pub fn vec1(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// The largest absolute value of a tensor.
+pub fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}

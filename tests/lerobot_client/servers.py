@@ -30,6 +30,17 @@ LAUNCHER = HERE / "policy_server_launcher.py"
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
+def vla_serve_binary() -> str:
+    """$VLA_SERVE_BIN, else the repository's target/debug/vla-serve; fails the test when
+    neither is there."""
+    import pytest
+
+    path = os.environ.get("VLA_SERVE_BIN") or str(HERE.parents[1] / "target" / "debug" / "vla-serve")
+    if not os.path.exists(path):
+        pytest.fail(f"no vla-serve binary at {path}: run `cargo build` or set VLA_SERVE_BIN")
+    return path
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as s:
         s.bind((host, 0))

@@ -11,7 +11,6 @@ The binary is $VLA_SERVE_BIN, else target/debug/vla-serve.
 from __future__ import annotations
 
 import math
-import os
 import pickle  # nosec: the wire format under test
 from pathlib import Path
 
@@ -30,16 +29,9 @@ SMOLVLA = REPO / "tests" / "fixtures" / "lerobot" / "smolvla"
 CAMERA_HW = (48, 64)  # the robot's cameras; the policy takes 32 x 32
 
 
-def binary() -> str:
-    path = os.environ.get("VLA_SERVE_BIN") or str(REPO / "target" / "debug" / "vla-serve")
-    if not os.path.exists(path):
-        pytest.fail(f"no vla-serve binary at {path}: run `cargo build` or set VLA_SERVE_BIN")
-    return path
-
-
 @pytest.fixture(scope="module")
 def server():
-    with servers.VlaServeServer(binary(), SMOLVLA, ["--lerobot-observation-wait-secs", "0.5"]) as s:
+    with servers.VlaServeServer(servers.vla_serve_binary(), SMOLVLA, ["--lerobot-observation-wait-secs", "0.5"]) as s:
         yield s
         assert s.proc.poll() is None, s.log_tail()
 

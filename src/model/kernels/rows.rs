@@ -99,18 +99,31 @@ dispatched!(
     pub fn gelu_slice = gelu_generic(xs: &'a mut [f32])
 );
 
+/// `out = act(gate) * up`: `vector` on the whole vectors, `one` on the values left over.
 #[inline(always)]
-fn gated_gelu_generic<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
+fn gated_generic<S: Simd>(
+    s: S,
+    gate: &[f32],
+    up: &[f32],
+    out: &mut [f32],
+    vector: impl Fn(S::f32s) -> S::f32s,
+    one: impl Fn(f32) -> f32,
+) {
     let n = out.len();
     let (gate, up) = (&gate[..n], &up[..n]);
     let ((gv, gt), (uv, ut)) = (S::as_simd_f32s(gate), S::as_simd_f32s(up));
     let (ov, ot) = S::as_mut_simd_f32s(out);
     for ((o, &g), &u) in ov.iter_mut().zip(gv).zip(uv) {
-        *o = s.mul_f32s(gelu_v(s, g), u);
+        *o = s.mul_f32s(vector(g), u);
     }
     for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
-        *o = gelu_one(g) * u;
+        *o = one(g) * u;
     }
+}
+
+#[inline(always)]
+fn gated_gelu_generic<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
+    gated_generic(s, gate, up, out, |x| gelu_v(s, x), gelu_one)
 }
 dispatched!(
     /// `out = gelu(gate) * up`, element by element (all three of `out`'s length).
@@ -135,16 +148,7 @@ fn silu_one(x: f32) -> f32 {
 
 #[inline(always)]
 fn gated_silu_generic<S: Simd>(s: S, gate: &[f32], up: &[f32], out: &mut [f32]) {
-    let n = out.len();
-    let (gate, up) = (&gate[..n], &up[..n]);
-    let ((gv, gt), (uv, ut)) = (S::as_simd_f32s(gate), S::as_simd_f32s(up));
-    let (ov, ot) = S::as_mut_simd_f32s(out);
-    for ((o, &g), &u) in ov.iter_mut().zip(gv).zip(uv) {
-        *o = s.mul_f32s(silu_v(s, g), u);
-    }
-    for ((o, &g), &u) in ot.iter_mut().zip(gt).zip(ut) {
-        *o = silu_one(g) * u;
-    }
+    gated_generic(s, gate, up, out, |x| silu_v(s, x), silu_one)
 }
 dispatched!(
     /// `out = silu(gate) * up` (Llama's SwiGLU), element by element.

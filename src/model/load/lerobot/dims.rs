@@ -195,6 +195,19 @@ pub fn model_config(
             resolution, vision.image_size, vision.image_size
         )));
     }
+    config_of(lr, name, vision, vlm, expert, None)
+}
+
+/// The model config of stacks read off a LeRobot checkpoint, with the sizes and features
+/// of its `config.json`, validated.
+pub(super) fn config_of(
+    lr: &LeRobotConfig,
+    name: &str,
+    vision: VisionConfig,
+    vlm: GemmaConfig,
+    expert: GemmaConfig,
+    smolvla: Option<crate::model::config::SmolVlaConfig>,
+) -> Result<ModelConfig> {
     let cfg = ModelConfig {
         name: name.to_string(),
         variant: lr.variant()?,
@@ -206,7 +219,7 @@ pub fn model_config(
         state_dim: lr.max_state_dim,
         max_prompt_tokens: lr.tokenizer_max_length,
         cameras: lr.cameras(),
-        smolvla: None,
+        smolvla,
         init_seed: 0,
     };
     cfg.validate()?;

@@ -20,7 +20,7 @@ use crate::model::weights::{
 };
 
 use super::config::LeRobotConfig;
-use super::dims::{depth, shape, Remarks};
+use super::dims::{config_of, depth, shape, Remarks};
 
 /// The file in a policy directory that holds its VLM's config.
 pub const VLM_CONFIG_FILE: &str = "vlm_config.json";
@@ -243,26 +243,12 @@ pub fn model_config(
         Some("self_attn") => ExpertAttention::SelfAttn,
         _ => ExpertAttention::CrossAttn,
     };
-    let cfg = ModelConfig {
-        name: name.to_string(),
-        variant: lr.variant()?,
-        vision,
-        vlm,
-        expert,
-        action_horizon: lr.chunk_size,
-        action_dim: lr.max_action_dim,
-        state_dim: lr.max_state_dim,
-        max_prompt_tokens: lr.tokenizer_max_length,
-        cameras: lr.cameras(),
-        smolvla: Some(SmolVlaConfig {
-            scale_factor: f,
-            attention_mode,
-            self_attn_every_n_layers: k.self_attn_every_n_layers.unwrap_or(2).max(0) as usize,
-        }),
-        init_seed: 0,
+    let layout = SmolVlaConfig {
+        scale_factor: f,
+        attention_mode,
+        self_attn_every_n_layers: k.self_attn_every_n_layers.unwrap_or(2).max(0) as usize,
     };
-    cfg.validate()?;
-    Ok(cfg)
+    config_of(lr, name, vision, vlm, expert, Some(layout))
 }
 
 #[cfg(test)]
