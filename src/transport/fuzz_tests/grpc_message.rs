@@ -28,6 +28,7 @@ fn check(bytes: &[u8]) -> Result<Outcome, TestCaseError> {
         "sampler".into(),
         "reuse".into(),
         "images".into(),
+        "noise".into(),
     ];
     let images = msg.observation.iter().flat_map(|o| &o.images);
     paths.extend(images.clone().map(|(c, _)| format!("images.{c}")));
@@ -88,9 +89,15 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
             10f32..100.0,
             prop::option::of(any::<bool>()),
         )),
+        // Mostly none; else the tiny model's 10 x 8 values or another count, any floats.
+        prop_oneof![
+            4 => Just(Vec::new()),
+            2 => vec(super::state_value(), 80),
+            1 => vec(super::state_value(), 0..=100),
+        ],
     )
         .prop_map(
-            |((base, wrist), state, prompt, sampler, seed, reuse, llm_reuse, rtc)| {
+            |((base, wrist), state, prompt, sampler, seed, reuse, llm_reuse, rtc, noise)| {
                 let mut images = HashMap::from([("left_wrist_0_rgb".to_string(), wrist)]);
                 images.extend(base.map(|b| ("base_0_rgb".to_string(), b)));
                 pb::ActRequest {
@@ -111,7 +118,7 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
                         hz: Some(hz),
                         guidance,
                     }),
-                    noise: vec![],
+                    noise,
                 }
             },
         )

@@ -265,6 +265,7 @@ fn act(mut req: ActRequest) -> Result<Outcome, TestCaseError> {
         "state".into(),
         "prompt".into(),
         "reuse".into(),
+        "noise".into(),
     ];
     paths.extend(
         req.observation
