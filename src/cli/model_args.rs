@@ -76,7 +76,7 @@ pub struct AdaptorArgs {
 fn model_help() -> String {
     format!(
         "A preset ({}: seeded random weights), `{}` (the trained pick-cube policy) or a model \
-         directory (vla-serve's own or a LeRobot pi0 / pi0.5 policy)",
+         directory (vla-serve's own or a LeRobot pi0 / pi0.5 / SmolVLA policy)",
         crate::model::presets::PRESETS.join(", "),
         crate::model::load::demo::DEMO
     )

@@ -269,7 +269,7 @@ fn check_model_dir(name: &str) -> Result<()> {
     }
     let dir = Path::new(name);
     let wants = "a model directory holds vla-serve's config.json and model.safetensors, \
-                 or is a LeRobot pi0 / pi0.5 policy directory (config.json, model.safetensors)";
+                 or is a LeRobot pi0 / pi0.5 / SmolVLA policy directory (config.json, model.safetensors)";
     if !dir.exists() && matches!(name, "pi0" | "pi05") {
         return Err(ModelError::Config(format!(
             "`{name}` is no preset: the seeded model at {name}'s dimensions is `{name}-random` \
