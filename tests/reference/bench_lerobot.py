@@ -150,10 +150,11 @@ def matmul_gflops(m: int, k: int, n: int, reps: int = 20, device: str = "cpu", d
     return 2 * m * k * n / statistics.median(times) / 1e9
 
 
-def run_vla_serve(args, rows: str, refresh: int, rho: float) -> tuple[dict, float]:
-    """One `vla-serve bench` process: its JSON report and its peak RSS (MiB)."""
+def run_vla_serve(args, rows: str, refresh: int, rho: float, model: str | None = None) -> tuple[dict, float]:
+    """One `vla-serve bench` process: its JSON report and its peak RSS (MiB). `model` is
+    what `--model` gets (a preset or a model directory; default `args.preset`)."""
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
-        cmd = [args.vla_serve, "bench", "--model", args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
+        cmd = [args.vla_serve, "bench", "--model", model or args.preset, "--acts", str(args.runs), "--warmup", str(args.warmup),
                "--refresh-every", str(refresh), "--rho", str(rho), "--json", f.name, "--rows", rows,
                "--dtype", VLA_DTYPE[args.dtype], "--device", "cuda" if args.device == "cuda" else "cpu"]
         if args.adaptor:
