@@ -278,9 +278,10 @@ pub(crate) fn run_stream(
     Ok(outs)
 }
 
-/// Tokens of the prefix for this run's prompt (image tokens of every camera + prompt).
+/// Tokens of the prefix for this run's prompt (image tokens of every camera + prompt);
+/// SmolVLA's image tokens are its pixel-shuffled ones, not the ViT's patches.
 fn prefix_tokens(policy: &Policy, args: &BenchArgs, frame: &[Vec<u8>]) -> anyhow::Result<usize> {
-    let per_image = policy.config().vision.tokens_per_image();
+    let per_image = policy.config().image_tokens();
     with_observation(policy, frame, 0, args, |obs| {
         let p = policy.prepare(obs)?;
         Ok(p.cameras.len() * per_image + p.token_ids.len())
