@@ -1,7 +1,7 @@
 //! vla-serve: an inference server for Vision-Language-Action robot policies.
 //!
-//! - [`model`]: the pi0 / pi0.5 policy (ViT with temporal token reuse, prefix LLM,
-//!   action expert, samplers).
+//! - [`model`]: the pi0 / pi0.5 and SmolVLA policies (ViT with temporal token reuse,
+//!   prefix LLM, action expert, samplers).
 //! - [`serve`], [`transport`]: the server, its gRPC, HTTP and websocket APIs, and its
 //!   Prometheus metrics.
 //! - [`engine`]: sessions, the bounded request queue and the model workers.
