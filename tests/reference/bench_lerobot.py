@@ -185,6 +185,23 @@ VLA_ROWS = [
 ]
 
 
+def speedup_rows(table, rounds: list[dict], baseline: str) -> list[dict]:
+    """Prints one markdown row per (name, get) of `table`: each stage's median over the
+    rounds and the speed-up against `rounds[i][baseline]` taken within each round (their
+    median, then every round's); returns the rows as dicts."""
+    summary = []
+    for name, get in table:
+        per_round = [get(rnd) for rnd in rounds]
+        ratios = [rnd[baseline]["total"] / r["total"] for rnd, r in zip(rounds, per_round)]
+        med = {k: statistics.median(r[k] for r in per_round) for k in ["vit", "llm", "action", "total", "rel_l2"]}
+        ratio = statistics.median(ratios)
+        each = " / ".join(f"{x:.2f}" for x in ratios)
+        print(f"| {name} | {med['vit']:.0f} | {med['llm']:.0f} | {med['action']:.0f} | {med['total']:.0f} | "
+              f"{ratio:.2f}x ({each}) | {med['rel_l2']:.4f} |")
+        summary.append({"run": name, **med, "speedup": ratio, "speedups": ratios})
+    return summary
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vla-serve", default="target/release/vla-serve")
@@ -282,16 +299,7 @@ def main() -> None:
           f"two-step adaptor {'fitted' if report0['adaptor_fitted'] else 'none (plain two-step)'}\n")
     print("| run | ViT ms | prefix LLM ms | action ms | total ms | vs PyTorch 10 steps (median of rounds; each round) | action rel L2 to 10 steps |")
     print("|---|---|---|---|---|---|---|")
-    summary = []
-    for name, get in table:
-        per_round = [get(rnd) for rnd in rounds]
-        ratios = [rnd["torch_10"]["total"] / r["total"] for rnd, r in zip(rounds, per_round)]
-        med = {k: statistics.median(r[k] for r in per_round) for k in ["vit", "llm", "action", "total", "rel_l2"]}
-        ratio = statistics.median(ratios)
-        each = " / ".join(f"{x:.2f}" for x in ratios)
-        print(f"| {name} | {med['vit']:.0f} | {med['llm']:.0f} | {med['action']:.0f} | {med['total']:.0f} | "
-              f"{ratio:.2f}x ({each}) | {med['rel_l2']:.4f} |")
-        summary.append({"run": name, **med, "speedup": ratio, "speedups": ratios})
+    summary = speedup_rows(table, rounds, "torch_10")
     print("\nvla-serve rows with prefix reuse or refresh 4 report the mean Act over the refresh cycle (per-kind medians weighted by their share).")
     print(f"peak RSS: PyTorch process {torch_rss:.0f} MiB, vla-serve bench {rust_rss:.0f} MiB")
     refs = {m["shape"]: m["gflops"] for m in report0["matmul"]}

@@ -58,7 +58,7 @@ import smolvla_offline as so  # noqa: E402  (sets the hub offline before transfo
 import torch  # noqa: E402
 from tokenizers import Tokenizer  # noqa: E402
 
-from bench_lerobot import StageClock, matmul_gflops, run_vla_serve  # noqa: E402
+from bench_lerobot import StageClock, matmul_gflops, run_vla_serve, speedup_rows  # noqa: E402
 from make_smolvla_fixtures import CORPUS  # noqa: E402
 
 THREADS = 2
@@ -246,16 +246,7 @@ def main() -> None:
           f"(detected {machine['detected_isa']}), gemm {machine['gemm_kernel']}; two-step adaptor: {adaptor}\n")
     print("| run | vision ms | prefix ms | expert ms | total ms | vs LeRobot 10 steps (median of rounds; each round) | action rel L2 to own 10 steps |")
     print("|---|---|---|---|---|---|---|")
-    summary = []
-    for name, get in table:
-        per_round = [get(rnd) for rnd in rounds]
-        ratios = [rnd["lerobot"]["total"] / r["total"] for rnd, r in zip(rounds, per_round)]
-        med = {k: statistics.median(r[k] for r in per_round) for k in ["vit", "llm", "action", "total", "rel_l2"]}
-        ratio = statistics.median(ratios)
-        each = " / ".join(f"{x:.2f}" for x in ratios)
-        print(f"| {name} | {med['vit']:.0f} | {med['llm']:.0f} | {med['action']:.0f} | {med['total']:.0f} | "
-              f"{ratio:.2f}x ({each}) | {med['rel_l2']:.4f} |")
-        summary.append({"run": name, **med, "speedup": ratio, "speedups": ratios})
+    summary = speedup_rows(table, rounds, "lerobot")
     print("\nvla-serve's rows with reuse report the mean Act over the refresh cycle (per-kind medians weighted by "
           "their share); its total counts the frames' preparation too, LeRobot's is `sample_actions` alone.")
     print(f"peak RSS: LeRobot process {torch_rss:.0f} MiB ({rss_imports:.0f} after its imports, {rss_loaded:.0f} "
