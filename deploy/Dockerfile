@@ -20,8 +20,9 @@ RUN apt-get update \
     && useradd --uid 10001 --create-home --shell /usr/sbin/nologin vla \
     && mkdir -p /models && chown vla /models
 COPY --from=build /usr/local/bin/vla-serve /usr/local/bin/vla-serve
-# The demo policy (`--model demo`), where the binary looks for it.
+# The demo policies (`--model demo`, `--model demo-smolvla`), where the binary looks for them.
 COPY --from=build /src/models/demo /usr/local/share/vla-serve/models/demo
+COPY --from=build /src/models/demo-smolvla /usr/local/share/vla-serve/models/demo-smolvla
 USER vla
 # A model directory (config.json, model.safetensors [, tokenizer.json,
 # adaptor.safetensors]) goes under /models; set VLA_MODEL to it.

@@ -75,10 +75,12 @@ pub struct AdaptorArgs {
 /// [`crate::model::presets::PRESETS`]).
 fn model_help() -> String {
     format!(
-        "A preset ({}: seeded random weights), `{}` (the trained pick-cube policy) or a model \
-         directory (vla-serve's own or a LeRobot pi0 / pi0.5 / SmolVLA policy)",
+        "A preset ({}: seeded random weights), `{}` or `{}` (the trained pick-cube policies, \
+         pi0 and SmolVLA) or a model directory (vla-serve's own or a LeRobot pi0 / pi0.5 / \
+         SmolVLA policy)",
         crate::model::presets::PRESETS.join(", "),
-        crate::model::load::demo::DEMO
+        crate::model::load::demo::DEMO,
+        crate::model::load::demo::DEMO_SMOLVLA
     )
 }
 

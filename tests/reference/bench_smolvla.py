@@ -75,6 +75,7 @@ VLA_ROWS = [
     ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4", "both-layer-llm", 4, 0.4),
     ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4, rho 0.3", "both-attention-llm", 4, 0.3),
     ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.3", "both-layer-llm", 4, 0.3),
+    ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.2", "both-layer-llm", 4, 0.2),
 ]
 PAPER = VLA_ROWS[1][0]
 

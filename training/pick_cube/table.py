@@ -16,6 +16,7 @@ to 10 steps without reuse on the same observations.
 | d  | c + ViT token reuse, rho 0.4, a full chunk every 2 (the paper's configuration) |
 | e2, e3, e6 | d at rho 0.2, 0.3, 0.6 |
 | f  | d + prefix-LLM token reuse, a full chunk every 4, served as `--llm-reuse` comes: with its drift rule (a planned reuse chunk runs in full when 80 % of a camera's tokens changed) |
+| fl, fl3, fl2 | f with `--reuse-mode layer` (reused tokens keep their cached layer outputs, MLP included), at rho 0.4, 0.3, 0.2 |
 | ff | f without the drift rule (`--no-drift-rule`): a full chunk every 4 and no other |
 | fd | f with the drift rule at `--drift-threshold` (changed fraction; 0.8 is f) |
 | dd | d with the drift rule |
@@ -58,6 +59,12 @@ ROWS = {
     "e6": ("d at rho 0.6", ["--sampler", "two-step", "--reuse-rho", "0.6", "--refresh-every", "2"], []),
     "f": ("d + prefix-LLM reuse, refresh 4 (its default drift rule)",
           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"], []),
+    "fl": ("f with layer-mode ViT reuse (reused tokens skip the MLP too)",
+           ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--reuse-mode", "layer"], []),
+    "fl3": ("fl at rho 0.3",
+            ["--sampler", "two-step", "--reuse-rho", "0.3", "--refresh-every", "4", "--llm-reuse", "--reuse-mode", "layer"], []),
+    "fl2": ("fl at rho 0.2",
+            ["--sampler", "two-step", "--reuse-rho", "0.2", "--refresh-every", "4", "--llm-reuse", "--reuse-mode", "layer"], []),
     "ff": ("f without the drift rule",
            ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", "--no-drift-rule"], []),
     "fd": ("f + drift rule, changed fraction {dt}",
@@ -108,7 +115,7 @@ class Server:
 def adaptor_mid_time(model: str) -> float:
     """The two-step mid time the model directory's adaptor was fitted at (row b runs plain
     two-step there, so that b and c differ by the adaptor alone); 0.3 without one."""
-    directory = REPO / "models" / model if model == "demo" else pathlib.Path(model)
+    directory = REPO / "models" / model if model in ("demo", "demo-smolvla") else pathlib.Path(model)
     path = directory / "adaptor.safetensors"
     if not path.exists():
         return 0.3
@@ -125,7 +132,7 @@ def overlaps(a: list[float], b: list[float]) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vla-serve", default=str(REPO / "target" / "release" / "vla-serve"))
-    ap.add_argument("--model", default="demo")
+    ap.add_argument("--model", default="demo", help="demo, demo-smolvla or a model directory")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--rows", default=",".join(ROWS))

@@ -277,17 +277,18 @@ fn check_model_dir(name: &str) -> Result<()> {
         )));
     }
     if !dir.exists() {
-        let demo = crate::model::load::demo::DEMO;
+        let demos = crate::model::load::demo::DEMOS;
         let hint = match crate::model::load::suggest::closest(
             name,
-            std::iter::once(demo).chain(PRESETS),
+            demos.iter().copied().chain(PRESETS),
         ) {
             Some(near) => format!("did you mean `{near}`? "),
             None => String::new(),
         };
         return Err(ModelError::Config(format!(
-            "`{name}` is neither a preset ({demo}, {}) nor a model directory: nothing is at that \
+            "`{name}` is neither a preset ({}, {}) nor a model directory: nothing is at that \
              path ({hint}is the model volume mounted there?)",
+            demos.join(", "),
             PRESETS.join(", ")
         )));
     }
