@@ -11,7 +11,11 @@ gripper, every instruction comes up, rows d and f compute reuse chunks while row
 none, row f's drift rule refreshes some of its planned reuse chunks, and every row picks
 up the instructed cube at least as often as SUCCESS_FLOOR, a floor set well below the
 rates docs/demo-policy.md's table measures over 600 episodes (so a broken loader, camera
-mapping, sampler or reuse path fails it, and episode-to-episode luck does not)."""
+mapping, sampler or reuse path fails it, and episode-to-episode luck does not).
+
+The SmolVLA demo (`demo-smolvla`, trained on the same demonstrations) runs rows a and d
+the same way: its VLM's config, tokenizer and adaptor come from its directory, its
+prefix ends in the state token and its expert cross-attends the VLM's keys and values."""
 
 import json
 
@@ -27,7 +31,12 @@ EPISODES = 20
 # measured fall short with a chance of 2e-6 (a), 5e-6 (d) and 8e-6 (f). The seeds are
 # fixed, so a run only changes with the kernels' rounding (another instruction set), not
 # from one run to the next.
-SUCCESS_FLOOR = {"a": 0.7, "d": 0.6, "f": 0.6}
+# The SmolVLA demo measured 47.5 % (a) and 45.3 % (d) over 600 episodes
+# (docs/demo-smolvla.md: it mostly ignores the colour it is told); at 0.15, 20 episodes
+# at those rates fall short with a chance of 4e-4 and 9e-4, while a broken loader or
+# camera mapping picks up nothing.
+SUCCESS_FLOOR = {("demo", "a"): 0.7, ("demo", "d"): 0.6, ("demo", "f"): 0.6,
+                 ("demo-smolvla", "a"): 0.15, ("demo-smolvla", "d"): 0.15}
 
 ROWS = {
     "a": ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"],
@@ -36,9 +45,9 @@ ROWS = {
 }
 
 
-@pytest.mark.parametrize("row", sorted(ROWS))
-def test_the_demo_policy_runs_closed_loop(row, tmp_path):
-    server = Server(*ROWS[row], model="demo")
+@pytest.mark.parametrize(("model", "row"), sorted(SUCCESS_FLOOR))
+def test_the_demo_policy_runs_closed_loop(model, row, tmp_path):
+    server = Server(*ROWS[row], model=model)
     out = tmp_path / "eval.json"
     try:
         policy = evaluation.GrpcPolicy(server.grpc_host, server.grpc_port, None, None)
@@ -68,7 +77,7 @@ def test_the_demo_policy_runs_closed_loop(row, tmp_path):
     assert all(e["steps"] >= 1 and len(e["acts"]) >= 1 for e in result["episodes"])
     assert len(summary["by_prompt"]) == 3, summary["by_prompt"]
     assert summary["act_ms_median"] > 0
-    assert summary["success_rate"] >= SUCCESS_FLOOR[row], summary
+    assert summary["success_rate"] >= SUCCESS_FLOOR[model, row], summary
     if row == "a":
         assert summary["reuse_share"] == 0.0, summary
     else:
