@@ -173,6 +173,14 @@ fn smolvla_matches_lerobot() {
     check(&fixture(), &[Compute::default(), Compute::Generic]);
 }
 
+/// LeRobot's other `attention_mode`, `self_attn`: every expert layer attends to the prefix
+/// and the action tokens together (no cross-attention layer), on the same small dimensions.
+#[test]
+fn smolvla_with_self_attention_matches_lerobot() {
+    let dir = common::model::lerobot_fixtures().join("smolvla-self");
+    check(&dir, &[Compute::default(), Compute::Generic]);
+}
+
 /// The same at smolvla_base's dimensions, from the directory
 /// `make_smolvla_fixtures.py --dims base --out DIR` writes (0.9 GB, not shipped):
 /// `VLA_SMOLVLA_BASE=DIR cargo test --release --test smolvla_parity -- --ignored --nocapture`.

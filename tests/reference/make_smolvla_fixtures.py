@@ -65,6 +65,7 @@ reference runs in float32 on exactly those weights); about 0.9 GB, never committ
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import shutil
 import sys
@@ -83,6 +84,8 @@ from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors  # noqa: E402
 
 OUT = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "lerobot" / "smolvla"
+# The variants the repository ships, and where.
+SHIPPED = {"small": OUT, "small-self": OUT.with_name("smolvla-self")}
 PROMPT = "pick up the cube"
 WRITTEN = {
     "config.json",
@@ -104,6 +107,11 @@ VARIANTS = {
     # name: dims, cameras (short name, raw frame H x W), state dim, action dim, feature shape
     "small": dict(dims=so.SMALL, cameras=[("top", (24, 40)), ("wrist", (27, 21))], state_dim=5,
                   action_dim=6, feature=(3, 32, 32), seed=0),
+    # The small one with every expert layer attending to prefix and suffix together
+    # (LeRobot's `attention_mode: self_attn`): tests/fixtures/lerobot/smolvla-self.
+    "small-self": dict(dims=dataclasses.replace(so.SMALL, attention_mode="self_attn"),
+                       cameras=[("top", (24, 40)), ("wrist", (27, 21))], state_dim=5,
+                       action_dim=6, feature=(3, 32, 32), seed=0),
     "base": dict(dims=so.BASE, cameras=[("camera1", (480, 640)), ("camera2", (256, 256)), ("camera3", (360, 270))],
                  state_dim=6, action_dim=6, feature=(3, 256, 256), seed=0),
 }
@@ -317,12 +325,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dims", choices=sorted(VARIANTS), default="small")
     parser.add_argument("--out", type=pathlib.Path, default=None,
-                        help="output directory (default: tests/fixtures/lerobot/smolvla for --dims small)")
+                        help="output directory (default: tests/fixtures/lerobot/smolvla for --dims small, "
+                             "smolvla-self for small-self)")
     args = parser.parse_args()
     if args.out is None:
-        if args.dims != "small":
-            parser.error("--dims base needs --out (about 0.9 GB; not for the repository)")
-        args.out = OUT
+        if args.dims not in SHIPPED:
+            parser.error(f"--dims {args.dims} needs --out (about 0.9 GB; not for the repository)")
+        args.out = SHIPPED[args.dims]
     make(args.dims, args.out)
 
 

@@ -81,6 +81,7 @@ action (4 each) padded to 8, prompts padded to at most 12 tokens, 10 Euler steps
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import shutil
 import sys
@@ -132,11 +133,15 @@ def main() -> None:
     add_arguments(ap, lr=5e-4, lr_help="peak learning rate (LeRobot's SmolVLA preset: 1e-4, for an expert on a pretrained VLM)",
                   batch_flags=("--batch-size", "--batch"))
     ap.add_argument("--size", choices=sorted(SIZES), default="p16", help="the model's dimensions (see above)")
+    ap.add_argument("--attention-mode", choices=("cross_attn", "self_attn"), default="cross_attn",
+                    help="LeRobot's attention_mode: how the expert's layers reach the prefix (cross_attn: every "
+                         "other layer cross-attends to the VLM's keys and values; self_attn: every layer attends "
+                         "to prefix and suffix together, as pi0's)")
     args = ap.parse_args()
     say = start(args)
 
     ds = open_dataset(args.dataset, HORIZON)
-    dims = SIZES[args.size]
+    dims = dataclasses.replace(SIZES[args.size], attention_mode=args.attention_mode)
     if image_size(ds) != dims.image_size:
         raise SystemExit(f"the dataset's cameras are {image_size(ds)} px; the model is built for {dims.image_size}")
     prompts = sorted(set(ds.meta.tasks.index))
