@@ -58,6 +58,7 @@ import smolvla_offline as so  # noqa: E402  (sets the hub offline before transfo
 import torch  # noqa: E402
 from tokenizers import Tokenizer  # noqa: E402
 
+import bench_lerobot  # noqa: E402
 from bench_lerobot import StageClock, matmul_gflops, run_vla_serve, speedup_rows  # noqa: E402
 from make_smolvla_fixtures import CORPUS  # noqa: E402
 
@@ -65,16 +66,10 @@ THREADS = 2
 # `vla-serve bench`'s default prompt (src/bench/mod.rs); SmolVLA's preprocessing appends "\n".
 PROMPT = "pick up the red block and place it in the bowl"
 
-# (label, bench row, refresh period, rho) of the vla-serve runs compared.
-VLA_ROWS = [
-    ("vla-serve, 10 steps, no reuse", "baseline", 2, 0.4),
-    ("vla-serve, 2-step + ViT reuse (attention; the paper's)", "both-attention", 2, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (attention)", "both-attention-llm", 2, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (layer)", "both-layer-llm", 2, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4", "both-attention-llm", 4, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4", "both-layer-llm", 4, 0.4),
-    ("vla-serve, 2-step + ViT + prefix reuse (attention), refresh 4, rho 0.3", "both-attention-llm", 4, 0.3),
-    ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.3", "both-layer-llm", 4, 0.3),
+# (label, bench row, refresh period, rho) of the vla-serve runs compared: pi0's, less
+# layer-mode ViT reuse without prefix reuse, plus layer mode at rho 0.2 (what SmolVLA's
+# 1,024-token cameras make worth measuring).
+VLA_ROWS = [r for r in bench_lerobot.VLA_ROWS if r[1] != "both-layer"] + [
     ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.2", "both-layer-llm", 4, 0.2),
 ]
 PAPER = VLA_ROWS[1][0]
