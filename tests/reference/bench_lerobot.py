@@ -202,8 +202,9 @@ def speedup_rows(table, rounds: list[dict], baseline: str) -> list[dict]:
     return summary
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every side-by-side script shares: the binary, the calls per row, the
+    interleaved rounds, the adaptor and the JSON report."""
     p.add_argument("--vla-serve", default="target/release/vla-serve")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -211,6 +212,11 @@ def main() -> None:
                    help="interleaved rounds of LeRobot then vla-serve; ratios are taken within a round")
     p.add_argument("--adaptor", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
     p.add_argument("--json", default=None)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_arguments(p)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
                    help="where LeRobot runs (vla-serve takes the GPU when its binary is a CUDA build)")
     p.add_argument("--dtype", default=None, choices=list(VLA_DTYPE),

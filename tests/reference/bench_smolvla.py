@@ -58,7 +58,7 @@ import smolvla_offline as so  # noqa: E402  (sets the hub offline before transfo
 import torch  # noqa: E402
 from tokenizers import Tokenizer  # noqa: E402
 
-import bench_lerobot  # noqa: E402
+import bench_lerobot as pi0_bench  # noqa: E402  (this file has its own bench_lerobot())
 from bench_lerobot import StageClock, matmul_gflops, run_vla_serve, speedup_rows  # noqa: E402
 from make_smolvla_fixtures import CORPUS  # noqa: E402
 
@@ -69,7 +69,7 @@ PROMPT = "pick up the red block and place it in the bowl"
 # (label, bench row, refresh period, rho) of the vla-serve runs compared: pi0's, less
 # layer-mode ViT reuse without prefix reuse, plus layer mode at rho 0.2 (what SmolVLA's
 # 1,024-token cameras make worth measuring).
-VLA_ROWS = [r for r in bench_lerobot.VLA_ROWS if r[1] != "both-layer"] + [
+VLA_ROWS = [r for r in pi0_bench.VLA_ROWS if r[1] != "both-layer"] + [
     ("vla-serve, 2-step + ViT + prefix reuse (layer), refresh 4, rho 0.2", "both-layer-llm", 4, 0.2),
 ]
 PAPER = VLA_ROWS[1][0]
@@ -137,13 +137,7 @@ def rss_now_mib() -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="the LeRobot SmolVLA directory (make_smolvla_fixtures.py --dims base)")
-    p.add_argument("--vla-serve", default="target/release/vla-serve")
-    p.add_argument("--runs", type=int, default=10)
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=3,
-                   help="interleaved rounds of LeRobot then vla-serve; ratios are taken within a round")
-    p.add_argument("--adaptor", default=None, help="fitted two-step adaptor for vla-serve (vla-serve calibrate)")
-    p.add_argument("--json", default=None)
+    pi0_bench.add_run_arguments(p)
     args = p.parse_args()
     # What run_vla_serve reads besides: both sides on the CPU in f32.
     args.device, args.dtype = "cpu", "float32"
