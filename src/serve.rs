@@ -11,7 +11,7 @@ use anyhow::Context;
 use crate::engine::{Engine, EngineConfig, SessionLimits};
 use crate::model::reuse::{DriftMetric, DriftPolicy, DriftRule};
 use crate::model::sampling::rtc::GuidanceMode;
-use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler};
+use crate::model::{InferOptions, ReuseConfig, ReuseMode, Sampler, WarmStart};
 use crate::transport::listener::{self, ConnLimits, Tls};
 // The open-file limit and the cap that fits it, as the server sets them at start.
 pub use crate::transport::listener::{fit_open_files, raise_open_file_limit};
@@ -31,9 +31,20 @@ pub struct ServeArgs {
     /// gRPC API, with the standard health service and server reflection.
     #[arg(long, env = "VLA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
-    /// Default sampler: `two-step`, `euler` or `euler-N`.
+    /// Default sampler: `two-step`, `euler`, `euler-N`, or `warm-N` (N = 1 to 4 Euler
+    /// steps from the session's last chunk, shifted by the actions executed since and
+    /// noised to `--warm-start-time`; a chunk with nothing to continue is two-step).
     #[arg(long, env = "VLA_SAMPLER", default_value = "two-step", value_parser = wire::parse_sampler)]
     pub sampler: Sampler,
+    /// The warm-start sampler's start time τ in (0, 1): how much of its start is fresh
+    /// noise (the rest the shifted last chunk).
+    #[arg(long, env = "VLA_WARM_START_TIME", default_value_t = crate::model::sampling::warm::DEFAULT_WARM_START_TIME)]
+    pub warm_start_time: f32,
+    /// Actions of the last chunk a robot executes before it sends its next observation
+    /// (its replan interval), for warm-start requests that do not say (`executed`): what
+    /// openpi and LeRobot clients, whose messages cannot say, need.
+    #[arg(long, env = "VLA_WARM_EXECUTED")]
+    pub warm_executed: Option<usize>,
     /// Turns temporal token reuse off.
     #[arg(long, env = "VLA_NO_REUSE")]
     pub no_reuse: bool,
@@ -199,6 +210,10 @@ impl ServeArgs {
                 self.max_decoded_bytes
             );
         }
+        let t = self.warm_start_time;
+        if !(t.is_finite() && t > 0.0 && t < 1.0) {
+            anyhow::bail!("--warm-start-time must lie strictly between 0 and 1, got {t}");
+        }
         Ok(EngineConfig {
             queue_depth: self.queue_depth,
             workers: usize::from(self.workers),
@@ -213,6 +228,10 @@ impl ServeArgs {
                 seed: None,
                 noise: None,
                 rtc: None,
+                warm: WarmStart {
+                    start_time: self.warm_start_time,
+                    executed: self.warm_executed,
+                },
             },
             rtc_max_guidance: self.rtc_max_guidance,
             rtc_guidance: self.rtc_guidance,

@@ -57,6 +57,7 @@ fn the_generic_path_matches_the_fast_cpu_kernels() {
                 seed: Some(11),
                 noise: None,
                 rtc: None,
+                warm: Default::default(),
             };
             let on_fast = two_chunks(&fast, &opts);
             let on_generic = two_chunks(&generic, &opts);

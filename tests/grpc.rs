@@ -47,6 +47,7 @@ fn act(session: &str, seed: u8) -> pb::ActRequest {
         llm_reuse: None,
         rtc: None,
         noise: vec![],
+        executed: None,
     }
 }
 

@@ -68,6 +68,7 @@ fn half_precision_follows_f32_within_its_rounding() {
                     seed: Some(5),
                     noise: None,
                     rtc: None,
+                    warm: Default::default(),
                 };
                 let (a, b) = (two_chunks(&full, &opts), two_chunks(&half, &opts));
                 for (chunk, (f, h)) in a.iter().zip(&b).enumerate() {

@@ -208,6 +208,7 @@ fn act_returns_actions_in_robot_units() {
         seed: Some(9),
         noise: None,
         rtc: None,
+        warm: Default::default(),
     };
     let out = policy.infer(&mut ReuseState::new(), &obs, &opts).unwrap();
     assert_eq!((out.horizon, out.action_dim), (10, 7));

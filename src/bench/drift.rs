@@ -91,6 +91,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                 seed: None,
                 noise: None,
                 rtc: None,
+                warm: Default::default(),
             };
             bar.inc(warm.len() as u64);
             measured
@@ -136,6 +137,7 @@ pub fn run(policy: &Policy, args: &BenchArgs) -> anyhow::Result<DriftReport> {
                     seed: None,
                     noise: None,
                     rtc: None,
+                    warm: Default::default(),
                 };
                 let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
                 let (mut to_base, mut from_reuse) = (vec![], vec![]);

@@ -269,7 +269,9 @@ pub(crate) fn run_stream(
         act(policy, &mut session, f, i, args, opts)?;
         bar.inc(1);
     }
-    let mut session = ReuseState::new();
+    // Replaced, not shadowed: a shadowed session would keep its reuse cache (hundreds of
+    // MB at smolvla_base's size) alive beside the measured one, which one robot never has.
+    session = ReuseState::new();
     let mut outs = Vec::with_capacity(measured.len());
     for (i, f) in measured.iter().enumerate() {
         outs.push(act(policy, &mut session, f, warm.len() + i, args, opts)?);

@@ -122,6 +122,7 @@ pub fn run(policy: &Policy, args: &BenchArgs, frames: &[Vec<Vec<u8>>]) -> anyhow
             seed: None,
             noise: None,
             rtc: None,
+            warm: Default::default(),
         };
         let outs = run_stream(policy, args, (warm, measured), &opts, &bar)?;
         if c.name == "baseline" {

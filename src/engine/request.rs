@@ -20,6 +20,9 @@ pub struct ActRequest {
     /// Real-time chunking against the session's committed chunk; None: off. The engine
     /// fills in the guidance cap and its latency estimate.
     pub rtc: Option<RtcOptions>,
+    /// Actions of the session's last chunk the robot had executed when it took this
+    /// observation, for the warm-start sampler; None: the server's `--warm-executed`.
+    pub executed: Option<usize>,
 }
 
 /// A request's initial noise as its transport read it: the flow-matching sampler's x_1,

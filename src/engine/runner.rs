@@ -13,6 +13,7 @@ use super::error::EngineError;
 use super::sessions::{Entry, SessionStore, StoreStats};
 use crate::engine::config::EngineConfig;
 use crate::engine::request::{ActRequest, ActResponse};
+use crate::model::WarmStart;
 use crate::model::{InferOptions, InferOutput, ReuseConfig, RtcOptions};
 
 /// The image budget counts in KiB: a semaphore takes at most `u32::MAX` permits at once.
@@ -257,6 +258,10 @@ impl Engine {
                 mode,
                 ..r
             }),
+            warm: WarmStart {
+                executed: req.executed.or(self.config.defaults.warm.executed),
+                ..self.config.defaults.warm
+            },
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (backend, sessions) = (self.backend.clone(), self.sessions.clone());

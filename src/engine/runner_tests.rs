@@ -118,6 +118,7 @@ impl Backend for Scripted {
             prompt_truncated: false,
             image_tokens: Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu).unwrap(),
             rtc: None,
+            warm: None,
         })
     }
     fn metadata(&self) -> ModelMetadata {
@@ -141,6 +142,7 @@ fn request(prompt: &str) -> ActRequest {
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,
+        executed: None,
     }
 }
 
@@ -440,6 +442,7 @@ fn frames_request(seed: u8) -> ActRequest {
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,
+        executed: None,
     }
 }
 
@@ -481,6 +484,7 @@ async fn sessions_alternate_full_and_reuse_and_never_share_a_cache() {
         reuse: Default::default(),
         llm_reuse: None,
         rtc: None,
+        executed: None,
     };
     assert!(matches!(
         e.act(Some("b"), bad, None).await,

@@ -44,3 +44,4 @@ pub use policy::{
 pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
 pub use sampling::rtc::{RtcFacts, RtcOptions};
 pub use sampling::sampler::{Sampler, MAX_EULER_STEPS};
+pub use sampling::warm::{WarmFacts, WarmStart};

@@ -10,7 +10,7 @@ use super::convert::invalid;
 use super::msgpack::{self, f32_array, str_map};
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::model::config::camera_answers_to;
-use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, RtcOptions};
+use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, RtcOptions, WarmFacts};
 use crate::transport::wire::WireName;
 
 /// Which observation layout the websocket and msgpack bodies expect.
@@ -245,6 +245,8 @@ impl OpenpiMapping {
             reuse: Default::default(),
             llm_reuse: None,
             rtc: rtc_options(obs)?,
+            // openpi clients cannot say: the server's --warm-executed.
+            executed: None,
         };
         let answer = OpenpiRequest {
             action_dim: layout.action_dim,
@@ -369,6 +371,7 @@ pub fn result(
         ("chunk_index", Value::from(o.chunk_index)),
         ("prompt_truncated", Value::from(o.prompt_truncated)),
         ("rtc", o.rtc.as_ref().map_or(Value::Nil, rtc_facts)),
+        ("warm", o.warm.as_ref().map_or(Value::Nil, warm_facts)),
         (
             "reuse",
             str_map([
@@ -427,6 +430,21 @@ fn rtc_facts(f: &RtcFacts) -> Value {
             "boundary_jump",
             f.boundary_jump.map_or(Value::Nil, |j| Value::F64(j as f64)),
         ),
+    ])
+}
+
+/// What the warm-start sampler did, with the JSON reply's keys (nil when not asked).
+fn warm_facts(w: &WarmFacts) -> Value {
+    str_map([
+        ("warm", Value::from(w.warm)),
+        (
+            "cold_reason",
+            w.cold_reason
+                .map_or(Value::Nil, |r| Value::from(r.as_str())),
+        ),
+        ("executed", Value::from(w.executed as u64)),
+        ("start_time", Value::F64(w.start_time as f64)),
+        ("evaluations", Value::from(w.evaluations as u64)),
     ])
 }
 

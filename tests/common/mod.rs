@@ -48,6 +48,7 @@ pub fn grpc_act(session: &str, sampler: Option<pb::SamplerOverride>) -> pb::ActR
         llm_reuse: None,
         rtc: None,
         noise: vec![],
+        executed: None,
     }
 }
 

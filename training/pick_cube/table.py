@@ -24,6 +24,10 @@ to 10 steps without reuse on the same observations.
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
 | g1, gu1 | g and gu with 1 action of delay |
 | bm, dm, fm, ffm, fdm | b, d, f, ff and fd without the adaptor: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
+| w1, w2 | warm start: 1 or 2 Euler steps from the session's last chunk, shifted by the actions executed since and noised to `--warm-start-time` (a chunk with nothing to continue is two-step with the adaptor), no reuse |
+| wd1, wd2 | w1, w2 + ViT token reuse as in d |
+| wf1, wf2 | w1, w2 + f's reuse (its drift rule's scene cuts start cold) |
+| wg, wgu, wg1, wgu1 | wd1 under asynchronous execution with RTC, guided / unguided, delay 2 / 1 |
 
 Each row prints the success rate with its Wilson 95 % interval, the Act latency (the
 server's own total), the share of reuse chunks and of chunks the drift rule ran in full; the markdown table at the end says
@@ -49,6 +53,8 @@ sys.path.insert(0, str(REPO / "clients" / "python" / "src"))
 from vla_serve import eval as evaluation  # noqa: E402
 
 TWO_STEP_REUSE = ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"]
+# The warm-start rows' start time (the eval sends each Act's `executed`, its replan count).
+WARM = ["--warm-start-time", "{wt}"]
 ROWS = {
     "a": ("10 steps, no reuse", ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"], []),
     "b": ("plain 2-step", ["--sampler", "two-step", "--no-reuse", "--no-adaptor", "--two-step-mid-time", "{mid}"], []),
@@ -87,6 +93,20 @@ ROWS = {
     "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
     "g1": ("d + RTC guided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1"]),
     "gu1": ("d + RTC unguided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1", "--no-guidance"]),
+    "w1": ("warm start, 1 step from τ {wt}, no reuse", ["--sampler", "warm-1", "--no-reuse", *WARM], []),
+    "w2": ("warm start, 2 steps from τ {wt}, no reuse", ["--sampler", "warm-2", "--no-reuse", *WARM], []),
+    "wd1": ("w1 + ViT reuse rho 0.4, refresh 2", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM], []),
+    "wd2": ("w2 + ViT reuse rho 0.4, refresh 2", ["--sampler", "warm-2", *TWO_STEP_REUSE[2:], *WARM], []),
+    "wf1": ("w1 + f's reuse (prefix reuse, refresh 4, its drift rule: a scene cut starts cold)",
+            ["--sampler", "warm-1", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", *WARM], []),
+    "wf2": ("w2 + f's reuse",
+            ["--sampler", "warm-2", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse", *WARM], []),
+    "wg": ("wd1 + RTC guided, delay 2", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM], ["--rtc", "--delay", "2"]),
+    "wgu": ("wd1 + RTC unguided, delay 2", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM],
+            ["--rtc", "--delay", "2", "--no-guidance"]),
+    "wg1": ("wd1 + RTC guided, delay 1", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM], ["--rtc", "--delay", "1"]),
+    "wgu1": ("wd1 + RTC unguided, delay 1", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM],
+             ["--rtc", "--delay", "1", "--no-guidance"]),
 }
 
 
@@ -142,6 +162,8 @@ def main() -> None:
                     help="the two-step mid time of rows bm, dm, fm, ffm, fdm (plain two-step, no adaptor)")
     ap.add_argument("--drift-threshold", type=float, default=0.8,
                     help="the drift rule's changed fraction in rows dd, fd, fdm")
+    ap.add_argument("--warm-start-time", type=float, default=0.5,
+                    help="the start time τ of the warm-start rows (w*)")
     args = ap.parse_args()
 
     results = {}
@@ -149,7 +171,8 @@ def main() -> None:
     print(f"two-step mid time: {mid:g} (the adaptor's)", flush=True)
     for row in args.rows.split(","):
         label, flags, eval_flags = ROWS[row]
-        subs = {"mid": f"{mid:g}", "mt": f"{args.mid_time:g}", "dt": f"{args.drift_threshold:g}"}
+        subs = {"mid": f"{mid:g}", "mt": f"{args.mid_time:g}", "dt": f"{args.drift_threshold:g}",
+                "wt": f"{args.warm_start_time:g}"}
         label = label.format(**subs)
         flags = [f.format(**subs) for f in flags]
         server = Server(args.vla_serve, args.model, flags)
@@ -171,8 +194,8 @@ def main() -> None:
 
     a = results.get("a")
     print("| row | configuration | success | Wilson 95 % | overlaps a | points to a (paired 95 %) "
-          "| Act ms (median / p95) | reuse chunks | drift refreshes | error to a | boundary jump |")
-    print("|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|")
+          "| Act ms (median / p95) | reuse chunks | drift refreshes | warm chunks | error to a | boundary jump |")
+    print("|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for row, r in results.items():
         lo, hi = r["wilson95"]
         ov = to_a = ""
@@ -183,9 +206,10 @@ def main() -> None:
             r["points_to_a"] = [100 * d, 100 * d_lo, 100 * d_hi]
             to_a = f"{100 * d:+.1f} ({100 * d_lo:+.1f} to {100 * d_hi:+.1f})"
         jump = "" if r["boundary_jump_median"] is None else f"{r['boundary_jump_median']:.4f}"
+        warm = "" if r.get("warm_share") is None else f"{100 * r['warm_share']:.0f} %"
         print(f"| {row} | {r['label']} | {100 * r['success_rate']:.1f} % ({r['successes']}/{r['episodes']}) "
               f"| {100 * lo:.1f}-{100 * hi:.1f} % | {ov} | {to_a} | {r['act_ms_median']:.1f} / {r['act_ms_p95']:.1f} "
-              f"| {100 * r['reuse_share']:.0f} % | {100 * r['drift_share']:.0f} % | {r['error_to_baseline_mean']:.4f} "
+              f"| {100 * r['reuse_share']:.0f} % | {100 * r['drift_share']:.0f} % | {warm} | {r['error_to_baseline_mean']:.4f} "
               f"| {jump} |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

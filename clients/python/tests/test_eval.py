@@ -48,8 +48,10 @@ class Task:
 class Policy:
     """Chunk k holds 100 k + i at index i; records each Act's rtc facts."""
 
-    def __init__(self):
+    def __init__(self, warm=False):
         self.requests = []
+        self.executed = []
+        self.warm = warm
 
     def new_session(self):
         return "s"
@@ -57,10 +59,11 @@ class Policy:
     def end_session(self, session):
         pass
 
-    def act(self, obs, session, rtc, seed, mapping):
+    def act(self, obs, session, rtc, seed, mapping, executed=0):
         k = len(self.requests)
         self.requests.append((rtc, seed))
-        return {"actions": (100.0 * k + np.arange(10.0))[:, None], "round_trip_ms": 1.0, "server_ms": 2.0 + k,
+        self.executed.append(executed)
+        return {"warm": None if not self.warm else {"warm": k > 0, "cold_reason": "" if k else "no_previous_chunk"},"actions": (100.0 * k + np.arange(10.0))[:, None], "round_trip_ms": 1.0, "server_ms": 2.0 + k,
                 "reuse": k % 2 == 1, "full_reason": None if k % 2 else ("cold" if k == 0 else "drift"),
                 "rtc": None if rtc is None else {"status": "guided", "boundary_jump": 0.5}}
 
@@ -83,6 +86,27 @@ def test_synchronous_chunks_run_their_first_replan_actions():
     # The noise seeds depend on the episode and the chunk only.
     assert [s for _, s in policy.requests] == [evaluation.act_seed(3, k) for k in range(5)]
     assert not e["success"] and e["steps"] == 23
+
+
+def test_every_act_says_how_much_of_the_last_chunk_was_executed():
+    task, policy = Task(), Policy()
+    evaluation.run_episode(task, policy, 3, args(), {"scene": "scene"}, None)
+    assert policy.executed == [0, 5, 5, 5, 5]
+    task, policy = Task(), Policy()
+    evaluation.run_episode(task, policy, 0, args(rtc=True), {"scene": "scene"}, None)
+    assert policy.executed[:2] == [0, 5]
+
+
+def test_the_summary_gives_the_share_of_warm_started_chunks():
+    a = args()
+    episodes = [evaluation.run_episode(Task(), Policy(warm=True), s, a, {"scene": "scene"}, None) for s in range(2)]
+    s = evaluation.summarise(episodes, a)
+    # Each episode's first chunk is cold, its four others warm.
+    assert s["warm_share"] == 8 / 10
+    assert s["warm_cold_reasons"] == {"no_previous_chunk": 2}
+    assert "warm-started from the last one: 80.0 % (cold: no_previous_chunk 2)" in evaluation.report(s)
+    plain = evaluation.summarise([evaluation.run_episode(Task(), Policy(), 0, a, {"scene": "scene"}, None)], a)
+    assert plain["warm_share"] is None and "warm-started" not in evaluation.report(plain)
 
 
 def test_asynchronous_chunks_take_over_after_the_delay():

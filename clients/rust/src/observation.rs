@@ -77,20 +77,25 @@ pub enum Sampler {
     TwoStep,
     /// Euler integration with this many steps (1–100).
     Euler(u32),
+    /// This many Euler steps (1–4) from the session's last chunk, shifted by
+    /// [`Observation::executed`] (the server's `--warm-executed` when unset).
+    Warm(u32),
 }
 
 impl std::str::FromStr for Sampler {
     type Err = String;
-    /// `two-step`, `euler` (10 steps) or `euler-N`.
+    /// `two-step`, `euler` (10 steps), `euler-N` or `warm-N`.
     fn from_str(s: &str) -> Result<Self, String> {
+        let count = |prefix: &str| s.strip_prefix(prefix).and_then(|n| n.parse().ok());
         match s {
             "two-step" => Ok(Sampler::TwoStep),
             "euler" => Ok(Sampler::Euler(10)),
-            _ => s
-                .strip_prefix("euler-")
-                .and_then(|n| n.parse().ok())
+            _ => count("euler-")
                 .map(Sampler::Euler)
-                .ok_or_else(|| format!("unknown sampler `{s}` (two-step, euler or euler-N)")),
+                .or_else(|| count("warm-").map(Sampler::Warm))
+                .ok_or_else(|| {
+                    format!("unknown sampler `{s}` (two-step, euler, euler-N or warm-N)")
+                }),
         }
     }
 }
@@ -105,6 +110,7 @@ pub struct Observation {
     pub(crate) llm_reuse: Option<bool>,
     pub(crate) rtc: Option<pb::RtcRequest>,
     pub(crate) noise: Vec<f32>,
+    pub(crate) executed: Option<u32>,
 }
 
 impl Observation {
@@ -183,6 +189,13 @@ impl Observation {
         self
     }
 
+    /// Actions of the session's last chunk the robot had executed when it took this
+    /// observation: what [`Sampler::Warm`] shifts that chunk by.
+    pub fn executed(mut self, executed: u32) -> Observation {
+        self.executed = Some(executed);
+        self
+    }
+
     /// Bytes of image data this observation carries.
     pub fn wire_bytes(&self) -> usize {
         self.inner.images.values().map(|i| i.data.len()).sum()
@@ -197,6 +210,7 @@ impl Observation {
                 kind: Some(match s {
                     Sampler::TwoStep => Kind::TwoStep(true),
                     Sampler::Euler(n) => Kind::EulerSteps(n),
+                    Sampler::Warm(n) => Kind::WarmSteps(n),
                 }),
             }),
             seed: self.seed,
@@ -204,6 +218,7 @@ impl Observation {
             llm_reuse: self.llm_reuse,
             rtc: self.rtc,
             noise: self.noise.clone(),
+            executed: self.executed,
         }
     }
 }
@@ -232,6 +247,7 @@ mod tests {
             Some(pb::sampler_override::Kind::EulerSteps(4))
         );
         assert_eq!("euler-7".parse::<Sampler>(), Ok(Sampler::Euler(7)));
+        assert_eq!("warm-1".parse::<Sampler>(), Ok(Sampler::Warm(1)));
         assert!("rk4".parse::<Sampler>().is_err());
     }
 }

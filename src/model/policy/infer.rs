@@ -14,6 +14,8 @@ use crate::model::reuse::{
 };
 use crate::model::sampling::rtc;
 use crate::model::sampling::rtc::{Committed, Guide, Resolution};
+use crate::model::sampling::sampler::Sampler;
+use crate::model::sampling::warm::{self, ColdReason, Start, WarmFacts};
 
 use crate::model::policy::types::{
     check_noise, InferOptions, InferOutput, ReuseFacts, StageTimings,
@@ -208,9 +210,12 @@ impl Policy {
             // Before any stage runs, so a bad noise costs no model time.
             check_noise(n, self.noise_shape())?;
         }
+        let horizon = self.cfg.action_horizon;
+        if let Sampler::Warm { steps } = opts.sampler {
+            check_warm(opts, steps, horizon)?;
+        }
         let prepared = self.prepare(obs)?;
         let prompt = PromptDigest::of(obs.prompt);
-        let horizon = self.cfg.action_horizon;
         // Resolved before any stage runs, so a bad RTC request costs no model time.
         let rtc = match &opts.rtc {
             Some(r) => Some(rtc::resolve(
@@ -268,7 +273,25 @@ impl Policy {
             }
             _ => None,
         };
-        let actions = self.sample_guided(&ctx, &noise, opts.sampler, guide.as_ref())?;
+        let scene_cut = facts.full_reason == Some(FullReason::Drift);
+        let (actions, warm_facts) = match opts.sampler {
+            Sampler::Warm { steps } => {
+                let start = match opts.warm.executed.or(plan.map(|p| p.executed)) {
+                    Some(e) => warm::resolve(session.committed(), prompt, e, scene_cut),
+                    // check_warm let it through for its RTC options, which found nothing
+                    // to continue.
+                    None => Start::Cold(match &rtc {
+                        Some(Resolution::Cold(why)) => warm_cold_reason(*why),
+                        _ => ColdReason::NoPreviousChunk,
+                    }),
+                };
+                self.sample_warm_or_cold(&ctx, &noise, start, steps, opts, guide.as_ref())?
+            }
+            _ => (
+                self.sample_guided(&ctx, &noise, opts.sampler, guide.as_ref())?,
+                None,
+            ),
+        };
         let model_actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let (actions, action_dim) = match &self.io {
             Some(io) => (
@@ -308,6 +331,78 @@ impl Policy {
             prompt_truncated: prepared.prompt_truncated,
             image_tokens,
             rtc: rtc_facts,
+            warm: warm_facts,
         })
+    }
+
+    /// A warm-start request's chunk: from the shifted last chunk when `start` has one,
+    /// else cold by the two-step sampler (with its adaptor).
+    fn sample_warm_or_cold(
+        &self,
+        ctx: &ActionContext,
+        noise: &Tensor,
+        start: Start,
+        steps: usize,
+        opts: &InferOptions,
+        guide: Option<&Guide>,
+    ) -> Result<(Tensor, Option<WarmFacts>)> {
+        Ok(match start {
+            Start::Warm { shifted, executed } => {
+                let tau = opts.warm.start_time;
+                let x = warm::noised_start(noise, &shifted, tau, &self.device)?;
+                let facts = WarmFacts {
+                    warm: true,
+                    cold_reason: None,
+                    executed,
+                    start_time: tau,
+                    evaluations: steps,
+                };
+                (self.sample_warm(ctx, &x, tau, steps, guide)?, Some(facts))
+            }
+            Start::Cold(why) => {
+                let facts = WarmFacts {
+                    warm: false,
+                    cold_reason: Some(why),
+                    executed: 0,
+                    start_time: 1.0,
+                    evaluations: Sampler::TwoStep.velocity_evaluations(),
+                };
+                let x = self.sample_guided(ctx, noise, Sampler::TwoStep, guide)?;
+                (x, Some(facts))
+            }
+        })
+    }
+}
+
+/// A warm-start request's settings, checked before any stage runs: the step count, the
+/// start time, and that the shift is known (`executed`, or RTC options to resolve it).
+fn check_warm(opts: &InferOptions, steps: usize, horizon: usize) -> Result<()> {
+    if !(1..=warm::MAX_WARM_STEPS).contains(&steps) {
+        return Err(ModelError::invalid(
+            "sampler",
+            format!(
+                "warm start takes 1 to {} steps, got {steps}",
+                warm::MAX_WARM_STEPS
+            ),
+        ));
+    }
+    opts.warm.validate(horizon)?;
+    if opts.warm.executed.is_none() && opts.rtc.is_none() {
+        return Err(ModelError::invalid(
+            "executed",
+            "the warm-start sampler needs the actions of the last chunk the robot had \
+             executed when it took this observation: send `executed` (or RTC's \
+             `rtc.executed` / `rtc.hz`), or start the server with --warm-executed",
+        ));
+    }
+    Ok(())
+}
+
+/// RTC's reason for having nothing to continue, as warm start's.
+fn warm_cold_reason(why: rtc::ColdReason) -> ColdReason {
+    match why {
+        rtc::ColdReason::NoCommittedChunk => ColdReason::NoPreviousChunk,
+        rtc::ColdReason::PromptChanged => ColdReason::PromptChanged,
+        rtc::ColdReason::CommittedChunkExhausted => ColdReason::PreviousChunkExhausted,
     }
 }

@@ -18,6 +18,7 @@ use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::rtc::Guide;
 use crate::model::sampling::sampler::{euler, two_step, Sampler};
 use crate::model::sampling::schedule::MidTime;
+use crate::model::sampling::warm::{euler_from, MAX_WARM_STEPS};
 
 mod infer;
 mod load;
@@ -250,8 +251,21 @@ impl Policy {
         let step = move |t: f32| match sampler {
             Sampler::Euler { steps } => 1.0 / steps.max(1) as f32,
             Sampler::TwoStep if t >= 1.0 => mid.first_step(),
-            Sampler::TwoStep => mid.time(),
+            // A warm start that found no start is sampled as two-step; a warm one spans
+            // its own start time, which `sample_warm` gives.
+            Sampler::TwoStep | Sampler::Warm { .. } => mid.time(),
         };
+        self.velocity_field_spanning(ctx, step, guide)
+    }
+
+    /// [`Self::velocity_field`] with each evaluation's step length (in time) given by
+    /// `step(t)`, what caps the guidance weight.
+    fn velocity_field_spanning<'a>(
+        &'a self,
+        ctx: &'a ActionContext,
+        step: impl Fn(f32) -> f32 + 'a,
+        guide: Option<&'a Guide>,
+    ) -> impl Fn(&Tensor, f32) -> Result<Tensor> + 'a {
         move |x: &Tensor, t: f32| match guide {
             Some(g) => g.guided(x, t, step(t), self.compute, |c, x| {
                 self.velocity_on(c, ctx, x, t)
@@ -280,11 +294,34 @@ impl Policy {
             // adaptor is fitted over whole chunks and cannot see the plan, and inside the
             // prefix the guidance's target (the committed actions) must win. Unguided, the
             // adaptor's result is unchanged.
-            Sampler::TwoStep => {
+            // Without a start (`sample_warm` takes one), a warm-start chunk is cold.
+            Sampler::TwoStep | Sampler::Warm { .. } => {
                 let prefix = guide.map(Guide::prefix_weights);
                 Ok(two_step(noise, self.two_step_mid(), self.adaptor.as_ref(), prefix, v)?.x)
             }
         }
+    }
+
+    /// A warm-started chunk: `steps` Euler steps from `start` (the shifted last chunk
+    /// noised to `tau`, `sampling::warm::noised_start`) to t = 0, each velocity pulled
+    /// toward the committed chunk by `guide` when one is given.
+    pub fn sample_warm(
+        &self,
+        ctx: &ActionContext,
+        start: &Tensor,
+        tau: f32,
+        steps: usize,
+        guide: Option<&Guide>,
+    ) -> Result<Tensor> {
+        if !(1..=MAX_WARM_STEPS).contains(&steps) {
+            return Err(ModelError::invalid(
+                "sampler",
+                format!("warm start takes 1 to {MAX_WARM_STEPS} steps, got {steps}"),
+            ));
+        }
+        let span = tau / steps as f32;
+        let v = self.velocity_field_spanning(ctx, move |_| span, guide);
+        euler_from(start, tau, steps, v)
     }
 }
 
@@ -302,3 +339,6 @@ mod smolvla_tests;
 
 #[cfg(test)]
 mod vjp_tests;
+
+#[cfg(test)]
+mod warm_tests;

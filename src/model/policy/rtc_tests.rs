@@ -27,6 +27,7 @@ pub(super) fn opts(sampler: Sampler, seed: u64, rtc: Option<RtcOptions>) -> Infe
         seed: Some(seed),
         noise: None,
         rtc,
+        warm: Default::default(),
     }
 }
 

@@ -73,6 +73,7 @@ pub(super) fn euler10(reuse: Option<ReuseConfig>) -> InferOptions {
         seed: Some(7),
         noise: None,
         rtc: None,
+        warm: Default::default(),
     }
 }
 
@@ -526,6 +527,7 @@ fn two_step_chunk(p: &Policy) -> Vec<f32> {
         seed: Some(3),
         noise: None,
         rtc: None,
+        warm: Default::default(),
     };
     p.infer(&mut ReuseState::new(), &o, &opts).unwrap().actions
 }

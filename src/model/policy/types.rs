@@ -8,6 +8,7 @@ use crate::model::error::ModelError;
 use crate::model::reuse::{ChunkKind, Drift, FullReason, ReuseConfig};
 use crate::model::sampling::rtc::{RtcFacts, RtcOptions};
 use crate::model::sampling::sampler::Sampler;
+use crate::model::sampling::warm::{WarmFacts, WarmStart};
 use candle_core::Tensor;
 
 #[derive(Debug, Clone, PartialEq)]
@@ -27,6 +28,8 @@ pub struct InferOptions {
     pub noise: Option<Arc<[f32]>>,
     /// Real-time chunking against the session's committed chunk; None: off.
     pub rtc: Option<RtcOptions>,
+    /// The warm-start sampler's settings (read only when `sampler` is `Sampler::Warm`).
+    pub warm: WarmStart,
 }
 
 impl Default for InferOptions {
@@ -38,6 +41,7 @@ impl Default for InferOptions {
             seed: None,
             noise: None,
             rtc: None,
+            warm: WarmStart::default(),
         }
     }
 }
@@ -118,6 +122,8 @@ pub struct InferOutput {
     pub image_tokens: Tensor,
     /// What real-time chunking did; None when the request did not ask for it.
     pub rtc: Option<RtcFacts>,
+    /// What warm start did; None unless the chunk was asked of the warm-start sampler.
+    pub warm: Option<WarmFacts>,
 }
 
 /// What a client needs to know about the loaded model.

@@ -14,8 +14,15 @@ pub const MAX_EULER_STEPS: usize = 100;
 /// How a chunk is sampled (named on the wire by `crate::transport::wire::sampler_name`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sampler {
-    Euler { steps: usize },
+    Euler {
+        steps: usize,
+    },
     TwoStep,
+    /// `steps` Euler steps from the session's last chunk, shifted and noised to the warm
+    /// start time (`sampling::warm`); a chunk with no sound start is sampled as `TwoStep`.
+    Warm {
+        steps: usize,
+    },
 }
 
 impl Sampler {
@@ -23,6 +30,7 @@ impl Sampler {
         match self {
             Sampler::Euler { steps } => *steps,
             Sampler::TwoStep => 2,
+            Sampler::Warm { steps } => *steps,
         }
     }
 }

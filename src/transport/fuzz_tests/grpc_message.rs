@@ -29,6 +29,8 @@ fn check(bytes: &[u8]) -> Result<Outcome, TestCaseError> {
         "reuse".into(),
         "images".into(),
         "noise".into(),
+        // A warm-start sampler needs the shift; the model says so naming `executed`.
+        "executed".into(),
     ];
     let images = msg.observation.iter().flat_map(|o| &o.images);
     paths.extend(images.clone().map(|(c, _)| format!("images.{c}")));
@@ -118,6 +120,7 @@ fn message() -> impl Strategy<Value = pb::ActRequest> {
                         hz: Some(hz),
                         guidance,
                     }),
+                    executed: None,
                     noise,
                 }
             },
@@ -163,7 +166,8 @@ fn mutation() -> impl Strategy<Value = Mutation> {
         vec(f, 0..20).prop_map(Mutation::State),
         prop::option::of(prop_oneof![
             any::<u32>().prop_map(Kind::EulerSteps),
-            any::<bool>().prop_map(Kind::TwoStep)
+            any::<bool>().prop_map(Kind::TwoStep),
+            any::<u32>().prop_map(Kind::WarmSteps)
         ])
         .prop_map(Mutation::Sampler),
         (any::<bool>(), prop::option::of(f)).prop_map(|(e, r)| Mutation::Reuse(e, r)),

@@ -151,7 +151,7 @@ fn a_seed_replays_the_same_inputs() {
 /// Whether `field` names one of `paths`, once the decoders' suffixes (`.data`, `.shape`,
 /// an index, ...) are taken off.
 fn names(field: &str, paths: &[String]) -> bool {
-    const SUFFIXES: [&str; 8] = [
+    const SUFFIXES: [&str; 9] = [
         ".data",
         ".dtype",
         ".shape",
@@ -160,6 +160,7 @@ fn names(field: &str, paths: &[String]) -> bool {
         ".encoding",
         ".rho",
         ".euler_steps",
+        ".warm_steps",
     ];
     let mut f = field;
     loop {
@@ -246,6 +247,7 @@ fn engine() -> &'static Engine {
             seed: Some(0),
             noise: None,
             rtc: None,
+            warm: Default::default(),
         };
         let config = EngineConfig {
             defaults,

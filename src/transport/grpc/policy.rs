@@ -8,6 +8,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Status, Streaming};
 
 use crate::engine::{ActRequest, ActResponse, EngineError, RequestNoise, ReuseOverride};
+use crate::model::sampling::warm::MAX_WARM_STEPS;
 use crate::model::{OwnedObservation, Sampler, MAX_EULER_STEPS};
 use crate::transport::act::{serve_act, Call};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
@@ -37,6 +38,13 @@ fn sampler(o: Option<pb::SamplerOverride>) -> Result<Option<Sampler>, EngineErro
         Some(Kind::EulerSteps(n)) => Err(invalid(
             "sampler.euler_steps",
             format!("{n} is outside 1..={MAX_EULER_STEPS}"),
+        )),
+        Some(Kind::WarmSteps(n)) if (1..=MAX_WARM_STEPS as u32).contains(&n) => {
+            Ok(Some(Sampler::Warm { steps: n as usize }))
+        }
+        Some(Kind::WarmSteps(n)) => Err(invalid(
+            "sampler.warm_steps",
+            format!("{n} is outside 1..={MAX_WARM_STEPS}"),
         )),
     }
 }
@@ -88,6 +96,7 @@ pub(crate) fn act_request(
         rtc: msg.rtc.map(|r| {
             crate::model::RtcOptions::requested(r.executed, r.delay, r.horizon, r.hz, r.guidance)
         }),
+        executed: msg.executed.map(|e| e as usize),
     })
 }
 
@@ -134,6 +143,13 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
             delay_source: f.delay_source.wire_name().into(),
             horizon: f.horizon as u32,
             boundary_jump: f.boundary_jump,
+        }),
+        warm: o.warm.map(|w| pb::WarmFacts {
+            warm: w.warm,
+            cold_reason: w.cold_reason.map_or("", |r| r.as_str()).into(),
+            executed: w.executed as u32,
+            start_time: w.start_time,
+            evaluations: w.evaluations as u32,
         }),
     }
 }

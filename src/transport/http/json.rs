@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 use crate::engine::{ActRequest, ActResponse, EngineError, ReuseOverride};
-use crate::model::{OwnedObservation, RtcFacts, RtcOptions};
+use crate::model::{OwnedObservation, RtcFacts, RtcOptions, WarmFacts};
 use crate::transport::convert::{decode_images, invalid, EncodedImage, ImageBudget, ImageEncoding};
 use crate::transport::map_only::Object;
 use crate::transport::ms;
@@ -39,9 +39,14 @@ pub struct ActBody {
     pub state: Vec<f32>,
     #[serde(default)]
     pub prompt: String,
-    /// `two-step`, `euler` or `euler-N`; the server's default when absent.
+    /// `two-step`, `euler`, `euler-N` or `warm-N`; the server's default when absent.
     #[serde(default)]
     pub sampler: Option<String>,
+    /// Actions of the session's last chunk the robot had executed when it took this
+    /// observation (the warm-start sampler's shift); the server's `--warm-executed` when
+    /// absent.
+    #[serde(default)]
+    pub executed: Option<u32>,
     #[serde(default)]
     pub seed: Option<u64>,
     /// The sampler's initial noise, [action_horizon][the model's action dim] or flat and
@@ -139,6 +144,7 @@ impl ActBody {
             reuse: reuse_override(self.reuse)?,
             llm_reuse: self.llm_reuse,
             rtc: self.rtc.as_ref().map(RtcBody::options),
+            executed: self.executed.map(|e| e as usize),
         })
     }
 }
@@ -236,6 +242,36 @@ pub struct ActReply {
     /// What real-time chunking did; absent when the request did not ask for it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rtc: Option<RtcReply>,
+    /// What the warm-start sampler did; absent unless the chunk was asked of it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm: Option<WarmReply>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+pub struct WarmReply {
+    /// true: started from the session's last chunk; false: cold (see `cold_reason`).
+    pub warm: bool,
+    /// `no_previous_chunk`, `prompt_changed`, `scene_cut` or `previous_chunk_exhausted`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cold_reason: Option<String>,
+    /// The shift applied to the last chunk (0 on a cold chunk).
+    pub executed: usize,
+    /// τ (1 on a cold chunk, which starts from pure noise).
+    pub start_time: f32,
+    /// Velocity evaluations the chunk took.
+    pub evaluations: usize,
+}
+
+impl From<&WarmFacts> for WarmReply {
+    fn from(w: &WarmFacts) -> Self {
+        WarmReply {
+            warm: w.warm,
+            cold_reason: w.cold_reason.map(|r| r.as_str().into()),
+            executed: w.executed,
+            start_time: w.start_time,
+            evaluations: w.evaluations,
+        }
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -310,6 +346,7 @@ impl ActReply {
             },
             prompt_truncated: o.prompt_truncated,
             rtc: o.rtc.as_ref().map(RtcReply::from),
+            warm: o.warm.as_ref().map(WarmReply::from),
         }
     }
 }

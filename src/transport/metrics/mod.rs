@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use strum::VariantArray;
 
 use crate::engine::{ActResponse, Engine, EngineError, EvictionReason};
+use crate::model::sampling::warm::ColdReason as WarmColdReason;
 use crate::model::{ChunkKind, FullReason, RtcFacts};
 use crate::transport::wire::{self, WireName};
 use window::{ActSample, Window};
@@ -102,6 +103,10 @@ impl Metrics {
             if let Some(rtc) = &r.output.rtc {
                 record_rtc(rtc);
             }
+            if let Some(w) = &r.output.warm {
+                let outcome = w.cold_reason.map_or("warm", |c| c.as_str());
+                counter!("vla_warm_start_chunks_total", "outcome" => outcome).increment(1);
+            }
         });
         self.window.record_act(now, transport, &sample);
     }
@@ -181,6 +186,15 @@ fn describe() {
          when a new chunk arrives and the new chunk's action for that step, by status \
          (guided, or measured with guidance off)"
     );
+    describe_counter!(
+        "vla_warm_start_chunks_total",
+        "Chunks asked of the warm-start sampler, by outcome: warm (started from the \
+         session's last chunk) or why it was cold"
+    );
+    counter!("vla_warm_start_chunks_total", "outcome" => "warm").increment(0);
+    for reason in WarmColdReason::VARIANTS {
+        counter!("vla_warm_start_chunks_total", "outcome" => reason.as_str()).increment(0);
+    }
     describe_counter!(
         "vla_rtc_chunks_total",
         "Chunks that asked for real-time chunking, by status (guided, measured, cold)"

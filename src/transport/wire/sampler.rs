@@ -1,6 +1,7 @@
-//! A sampler's wire name (`two-step`, `euler-N`), the one wire value with a number in it,
+//! A sampler's wire name (`two-step`, `euler-N`, `warm-N`), the one wire value with a number in it,
 //! so strum cannot derive it.
 
+use crate::model::sampling::warm::MAX_WARM_STEPS;
 use crate::model::{Sampler, MAX_EULER_STEPS};
 
 /// The name [`parse_sampler`] reads back: `two-step` or `euler-N`.
@@ -8,25 +9,31 @@ pub fn sampler_name(s: Sampler) -> String {
     match s {
         Sampler::Euler { steps } => format!("euler-{steps}"),
         Sampler::TwoStep => "two-step".into(),
+        Sampler::Warm { steps } => format!("warm-{steps}"),
     }
 }
 
-/// `two-step` (also `two_step`, `2step`), `euler` (10 steps) or `euler-N` (also
-/// `euler:N`) with N in 1..=[`MAX_EULER_STEPS`].
+/// `two-step` (also `two_step`, `2step`), `euler` (10 steps), `euler-N` (also `euler:N`)
+/// with N in 1..=[`MAX_EULER_STEPS`], or `warm-N` (also `warm:N`) with N in
+/// 1..=[`MAX_WARM_STEPS`].
 pub fn parse_sampler(s: &str) -> Result<Sampler, String> {
-    match s {
-        "two-step" | "two_step" | "2step" => Ok(Sampler::TwoStep),
-        "euler" => Ok(Sampler::Euler { steps: 10 }),
-        _ => match s
-            .strip_prefix("euler-")
-            .or_else(|| s.strip_prefix("euler:"))
+    let count = |prefix: &str| {
+        s.strip_prefix(&format!("{prefix}-"))
+            .or_else(|| s.strip_prefix(&format!("{prefix}:")))
             .map(str::parse::<usize>)
-        {
-            Some(Ok(n)) if (1..=MAX_EULER_STEPS).contains(&n) => Ok(Sampler::Euler { steps: n }),
-            _ => Err(format!(
-                "unknown sampler `{s}` (expected `two-step`, `euler` or `euler-N` with N in 1..={MAX_EULER_STEPS})"
-            )),
-        },
+    };
+    match s {
+        "two-step" | "two_step" | "2step" => return Ok(Sampler::TwoStep),
+        "euler" => return Ok(Sampler::Euler { steps: 10 }),
+        _ => {}
+    }
+    match (count("euler"), count("warm")) {
+        (Some(Ok(n)), _) if (1..=MAX_EULER_STEPS).contains(&n) => Ok(Sampler::Euler { steps: n }),
+        (_, Some(Ok(n))) if (1..=MAX_WARM_STEPS).contains(&n) => Ok(Sampler::Warm { steps: n }),
+        _ => Err(format!(
+            "unknown sampler `{s}` (expected `two-step`, `euler`, `euler-N` with N in \
+             1..={MAX_EULER_STEPS}, or `warm-N` with N in 1..={MAX_WARM_STEPS})"
+        )),
     }
 }
 
@@ -36,5 +43,6 @@ pub fn sampler_json(s: Sampler) -> serde_json::Value {
     match s {
         Sampler::Euler { steps } => serde_json::json!({"kind": "euler", "steps": steps}),
         Sampler::TwoStep => serde_json::json!({"kind": "two_step"}),
+        Sampler::Warm { steps } => serde_json::json!({"kind": "warm", "steps": steps}),
     }
 }

@@ -17,12 +17,26 @@ fn sampler_names_parse() {
     );
     assert!(parse_sampler("euler-0").is_err());
     assert!(parse_sampler("rk4").is_err());
-    for s in [Sampler::TwoStep, Sampler::Euler { steps: 7 }] {
+    assert_eq!(parse_sampler("warm-1").unwrap(), Sampler::Warm { steps: 1 });
+    assert_eq!(parse_sampler("warm:2").unwrap(), Sampler::Warm { steps: 2 });
+    for bad in ["warm-0", "warm-5", "warm", "warm-x"] {
+        let e = parse_sampler(bad).unwrap_err();
+        assert!(e.contains("warm-N"), "{bad}: {e}");
+    }
+    for s in [
+        Sampler::TwoStep,
+        Sampler::Euler { steps: 7 },
+        Sampler::Warm { steps: 2 },
+    ] {
         assert_eq!(parse_sampler(&sampler_name(s)).unwrap(), s);
     }
     assert_eq!(
         sampler_json(Sampler::TwoStep),
         serde_json::json!({"kind": "two_step"})
+    );
+    assert_eq!(
+        sampler_json(Sampler::Warm { steps: 1 }),
+        serde_json::json!({"kind": "warm", "steps": 1})
     );
 }
 

@@ -84,6 +84,11 @@ class ActResult:
     #: the scene's drift from the session's cache on a planned reuse chunk:
     #: ``key_cosine`` and ``changed_fraction``; None when no reuse chunk was planned
     drift: Optional[dict] = None
+    #: what the warm-start sampler did when the chunk was asked of it: ``warm`` (True:
+    #: started from the session's last chunk), ``cold_reason`` ("" when warm, else
+    #: "no_previous_chunk", "prompt_changed", "scene_cut" or "previous_chunk_exhausted"),
+    #: ``executed``, ``start_time`` and ``evaluations``
+    warm: Optional[dict] = None
 
 
 def to_hwc_uint8(image: np.ndarray, name: str) -> np.ndarray:
@@ -111,7 +116,9 @@ def _sampler(sampler: Optional[str]) -> Optional[pb.SamplerOverride]:
         return pb.SamplerOverride(euler_steps=10)
     if sampler.startswith("euler-") and sampler[6:].isdigit():
         return pb.SamplerOverride(euler_steps=int(sampler[6:]))
-    raise ValueError(f"unknown sampler {sampler!r} (two-step, euler or euler-N)")
+    if sampler.startswith("warm-") and sampler[5:].isdigit():
+        return pb.SamplerOverride(warm_steps=int(sampler[5:]))
+    raise ValueError(f"unknown sampler {sampler!r} (two-step, euler, euler-N or warm-N)")
 
 
 class PolicyClient:
@@ -217,6 +224,7 @@ class PolicyClient:
         llm_reuse: Optional[bool] = None,
         rtc: Optional[Mapping[str, Any]] = None,
         noise: Optional[Any] = None,
+        executed: Optional[int] = None,
     ) -> ActResult:
         """One action chunk. ``images`` by the model's camera names (see ``metadata()``);
         an unknown session id starts cold on the server. ``sampler``: ``two-step``,
@@ -229,7 +237,10 @@ class PolicyClient:
         shape ``metadata().noise_shape`` (action horizon x the model's padded action dim,
         LeRobot's ``predict_action_chunk(batch, noise=...)`` tensor without its batch
         axis; a torch tensor goes through ``.numpy()``), or flat in row-major order; it
-        wins over ``seed``, and the same noise gives the same chunk."""
+        wins over ``seed``, and the same noise gives the same chunk. ``executed``: actions
+        of the session's last chunk the robot had executed when it took this observation,
+        what the ``warm-N`` sampler shifts that chunk by (the server's ``--warm-executed``
+        when None)."""
         sid = session or self.session
         obs = pb.Observation(
             state=[float(x) for x in np.asarray(state if state is not None else [], dtype=np.float64).ravel()],
@@ -241,6 +252,8 @@ class PolicyClient:
                 pb.Image(height=a.shape[0], width=a.shape[1], encoding=pb.IMAGE_ENCODING_RGB8, data=a.tobytes())
             )
         req = pb.ActRequest(session_id=sid, observation=obs, seed=seed)
+        if executed is not None:
+            req.executed = int(executed)
         if noise is not None:
             req.noise.extend(self._noise(noise))
         if llm_reuse is not None:
@@ -335,6 +348,17 @@ def _result(r: pb.ActResponse) -> ActResult:
         full_reason=r.reuse.full_reason,
         prompt_truncated=r.prompt_truncated,
         rtc=_rtc_facts(r) if r.HasField("rtc") else None,
+        warm=(
+            {
+                "warm": r.warm.warm,
+                "cold_reason": r.warm.cold_reason,
+                "executed": r.warm.executed,
+                "start_time": r.warm.start_time,
+                "evaluations": r.warm.evaluations,
+            }
+            if r.HasField("warm")
+            else None
+        ),
         drift=(
             {
                 "key_cosine": r.reuse.drift.key_cosine,

@@ -16,7 +16,9 @@ simulated time: after ``--replan`` actions the observation is taken and sent wit
 while the call "runs", then continues with the new chunk at index ``--delay``, as
 vla-serve's ActionBroker does on a real robot (which measures the delay instead of
 fixing it). ``--no-guidance`` asks the server to measure the boundary jump without
-pulling the new chunk toward the old one.
+pulling the new chunk toward the old one. Every gRPC Act also says how many actions of
+the last chunk the robot had executed when it took the observation (``executed``), what
+the ``warm-N`` sampler shifts that chunk by.
 
 ``--baseline`` also asks the server, for every observation, for the chunk of 10 Euler
 steps with no token reuse from the same noise (in a shadow session, so the episode's own
@@ -24,8 +26,9 @@ caches are untouched) and reports the action error of the served chunks to it: t
 action error to the baseline on the same observations.
 
 It prints the success rate with its Wilson 95 % interval, the Act latency (the server's
-own total, median and p95), the share of chunks computed with token reuse, and with
-``--rtc`` the boundary jump; ``--json`` writes all of it with every episode, ``--video``
+own total, median and p95), the share of chunks computed with token reuse, with a
+warm-start sampler the share of chunks started warm (and why the others were cold), and
+with ``--rtc`` the boundary jump; ``--json`` writes all of it with every episode, ``--video``
 an MP4 or GIF of the first ``--video-episodes`` episodes, each frame captioned with the
 episode's seed and instruction. The video is encoded last, once the summary is printed
 and the JSON written: a video that cannot be written is an error of its own (exit
@@ -124,11 +127,14 @@ class GrpcPolicy:
     def new_session(self) -> str:
         return f"eval-{uuid.uuid4().hex[:12]}"
 
-    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str]) -> dict:
+    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str],
+            executed: int = 0) -> dict:
         images = {mapping[c]: img for c, img in obs["images"].items() if c in mapping}
         t = time.perf_counter()
-        r = self.client.act(images, obs["state"], obs["prompt"], session=session, sampler=self.sampler, seed=seed, rtc=rtc)
+        r = self.client.act(images, obs["state"], obs["prompt"], session=session, sampler=self.sampler, seed=seed, rtc=rtc,
+                            executed=executed)
         return {
+            "warm": r.warm,
             "actions": r.actions,
             "round_trip_ms": (time.perf_counter() - t) * 1000,
             "server_ms": r.timings["total"],
@@ -173,7 +179,10 @@ class OpenpiPolicy:
         self.describe["server_metadata"] = self._conn.get_server_metadata()
         return "openpi"
 
-    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str]) -> dict:
+    def act(self, obs: dict, session: str, rtc: Optional[dict], seed: int, mapping: dict[str, str],
+            executed: int = 0) -> dict:
+        # `executed` cannot travel in openpi's messages: a warm-start server takes its
+        # --warm-executed.
         if rtc is not None:
             raise SystemExit("--rtc needs vla-serve's gRPC API (--protocol grpc)")
         request = {mapping[c]: img for c, img in obs["images"].items() if c in mapping}
@@ -232,11 +241,14 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
     acts: list[dict] = []
     dims = len(task.action_names)
 
-    def ask(o: dict, rtc: Optional[dict]) -> np.ndarray:
+    def ask(o: dict, rtc: Optional[dict], executed: int) -> np.ndarray:
         k = len(acts)
-        r = policy.act(o, session, rtc, act_seed(seed, k), mapping)
+        r = policy.act(o, session, rtc, act_seed(seed, k), mapping, executed)
         fact = {"server_ms": r["server_ms"], "round_trip_ms": r["round_trip_ms"], "reuse": r["reuse"],
                 "drift_refresh": r.get("full_reason") == "drift"}
+        if r.get("warm") is not None:
+            fact["warm"] = r["warm"]["warm"]
+            fact["warm_cold_reason"] = r["warm"]["cold_reason"] or None
         if r["rtc"] is not None:
             fact["rtc_status"] = r["rtc"]["status"]
             fact["boundary_jump"] = r["rtc"]["boundary_jump"]
@@ -264,7 +276,7 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
 
     record()
     guidance = not args.no_guidance
-    chunk = ask(obs, {"guidance": guidance} if args.rtc else None)
+    chunk = ask(obs, {"guidance": guidance} if args.rtc else None, 0)
     index = 0
     while not task.done:
         if index >= args.replan or index >= len(chunk):
@@ -281,10 +293,10 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
                 if task.done:
                     break
                 meanwhile = index - executed
-                chunk = ask(seen, {"executed": executed, "delay": args.delay, "guidance": guidance})
+                chunk = ask(seen, {"executed": executed, "delay": args.delay, "guidance": guidance}, executed)
                 index = meanwhile
             else:
-                chunk = ask(obs, None)
+                chunk = ask(obs, None, index)
                 index = 0
             continue
         execute(chunk[index], observe=index + 1 >= min(args.replan, len(chunk)))
@@ -307,6 +319,7 @@ def summarise(episodes: list[dict], args) -> dict:
     rtt = [a["round_trip_ms"] for a in acts]
     jumps = [a["boundary_jump"] for a in acts if a.get("boundary_jump") is not None]
     errors = [a["error_to_baseline"] for a in acts if "error_to_baseline" in a]
+    warm = [a for a in acts if "warm" in a]
     by_prompt: dict[str, list[int]] = {}
     for e in episodes:
         by_prompt.setdefault(e["prompt"], []).append(int(e["success"]))
@@ -327,6 +340,10 @@ def summarise(episodes: list[dict], args) -> dict:
         "reuse_share": (sum(a["reuse"] for a in acts) / len(acts)) if acts else None,
         # Chunks the drift rule ran in full (planned as reuse chunks, the scene had moved on).
         "drift_share": (sum(a.get("drift_refresh", False) for a in acts) / len(acts)) if acts else None,
+        # Chunks the warm-start sampler started from the last one, and why the others were cold.
+        "warm_share": (sum(a["warm"] for a in warm) / len(warm)) if warm else None,
+        "warm_cold_reasons": dict(sorted(collections.Counter(
+            a["warm_cold_reason"] for a in warm if a["warm_cold_reason"]).items())) or None,
         "boundary_jump_median": statistics.median(jumps) if jumps else None,
         "boundary_jump_p95": percentile(jumps, 0.95),
         "error_to_baseline_mean": statistics.fmean(errors) if errors else None,
@@ -349,6 +366,10 @@ def report(s: dict) -> str:
         )
     lines.append(f"chunks with token reuse: {100 * (s['reuse_share'] or 0):.1f} %, "
                  f"run in full by the drift rule: {100 * (s.get('drift_share') or 0):.1f} %")
+    if s.get("warm_share") is not None:
+        cold = ", ".join(f"{k} {v}" for k, v in (s.get("warm_cold_reasons") or {}).items())
+        lines.append(f"chunks warm-started from the last one: {100 * s['warm_share']:.1f} %"
+                     + (f" (cold: {cold})" if cold else ""))
     if s["boundary_jump_median"] is not None:
         lines.append(f"boundary jump: median {s['boundary_jump_median']:.4f}, p95 {s['boundary_jump_p95']:.4f}")
     if s["error_to_baseline_mean"] is not None:
@@ -401,7 +422,7 @@ def parser() -> argparse.ArgumentParser:
                     help="also score each chunk against 10 Euler steps without reuse from the same noise (gRPC "
                          "only)")
     ap.add_argument("--sampler", default=None,
-                    help="a per-request sampler (two-step, euler, euler-N); default: the server's")
+                    help="a per-request sampler (two-step, euler, euler-N, warm-N); default: the server's")
     ap.add_argument("--image-size", type=int, default=None,
                     help="camera resolution the task renders (default: 64 pick-cube, 224 LIBERO)")
     ap.add_argument("--max-steps", type=int, default=None,

@@ -216,6 +216,7 @@ impl Setup {
             reuse: ReuseOverride::Default,
             llm_reuse: None,
             rtc: None,
+            executed: None,
         })
     }
 }

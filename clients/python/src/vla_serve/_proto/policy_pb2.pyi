@@ -77,12 +77,14 @@ class Observation(_message.Message):
     def __init__(self, images: _Optional[_Mapping[str, Image]] = ..., state: _Optional[_Iterable[float]] = ..., prompt: _Optional[str] = ...) -> None: ...
 
 class SamplerOverride(_message.Message):
-    __slots__ = ("euler_steps", "two_step")
+    __slots__ = ("euler_steps", "two_step", "warm_steps")
     EULER_STEPS_FIELD_NUMBER: _ClassVar[int]
     TWO_STEP_FIELD_NUMBER: _ClassVar[int]
+    WARM_STEPS_FIELD_NUMBER: _ClassVar[int]
     euler_steps: int
     two_step: bool
-    def __init__(self, euler_steps: _Optional[int] = ..., two_step: _Optional[bool] = ...) -> None: ...
+    warm_steps: int
+    def __init__(self, euler_steps: _Optional[int] = ..., two_step: _Optional[bool] = ..., warm_steps: _Optional[int] = ...) -> None: ...
 
 class ReuseOverride(_message.Message):
     __slots__ = ("enabled", "rho")
@@ -93,7 +95,7 @@ class ReuseOverride(_message.Message):
     def __init__(self, enabled: _Optional[bool] = ..., rho: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse", "rtc", "noise")
+    __slots__ = ("session_id", "observation", "sampler", "seed", "reuse", "llm_reuse", "rtc", "noise", "executed")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
@@ -102,6 +104,7 @@ class ActRequest(_message.Message):
     LLM_REUSE_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
     NOISE_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
     sampler: SamplerOverride
@@ -110,7 +113,22 @@ class ActRequest(_message.Message):
     llm_reuse: bool
     rtc: RtcRequest
     noise: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ..., rtc: _Optional[_Union[RtcRequest, _Mapping]] = ..., noise: _Optional[_Iterable[float]] = ...) -> None: ...
+    executed: int
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., sampler: _Optional[_Union[SamplerOverride, _Mapping]] = ..., seed: _Optional[int] = ..., reuse: _Optional[_Union[ReuseOverride, _Mapping]] = ..., llm_reuse: _Optional[bool] = ..., rtc: _Optional[_Union[RtcRequest, _Mapping]] = ..., noise: _Optional[_Iterable[float]] = ..., executed: _Optional[int] = ...) -> None: ...
+
+class WarmFacts(_message.Message):
+    __slots__ = ("warm", "cold_reason", "executed", "start_time", "evaluations")
+    WARM_FIELD_NUMBER: _ClassVar[int]
+    COLD_REASON_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_FIELD_NUMBER: _ClassVar[int]
+    START_TIME_FIELD_NUMBER: _ClassVar[int]
+    EVALUATIONS_FIELD_NUMBER: _ClassVar[int]
+    warm: bool
+    cold_reason: str
+    executed: int
+    start_time: float
+    evaluations: int
+    def __init__(self, warm: _Optional[bool] = ..., cold_reason: _Optional[str] = ..., executed: _Optional[int] = ..., start_time: _Optional[float] = ..., evaluations: _Optional[int] = ...) -> None: ...
 
 class RtcRequest(_message.Message):
     __slots__ = ("executed", "delay", "horizon", "hz", "guidance")
@@ -189,7 +207,7 @@ class Drift(_message.Message):
     def __init__(self, key_cosine: _Optional[float] = ..., changed_fraction: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc")
+    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc", "warm")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -199,6 +217,7 @@ class ActResponse(_message.Message):
     REUSE_FIELD_NUMBER: _ClassVar[int]
     PROMPT_TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
+    WARM_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     chunk_index: int
     horizon: int
@@ -208,7 +227,8 @@ class ActResponse(_message.Message):
     reuse: ReuseFacts
     prompt_truncated: bool
     rtc: RtcFacts
-    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ..., rtc: _Optional[_Union[RtcFacts, _Mapping]] = ...) -> None: ...
+    warm: WarmFacts
+    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ..., rtc: _Optional[_Union[RtcFacts, _Mapping]] = ..., warm: _Optional[_Union[WarmFacts, _Mapping]] = ...) -> None: ...
 
 class ReuseSettings(_message.Message):
     __slots__ = ("enabled", "rho", "mode", "refresh_every", "llm_reuse", "drift_metric", "drift_threshold")
