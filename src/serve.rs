@@ -1,7 +1,7 @@
 //! `vla-serve serve`: the long-running server.
 
 use crate::cli::model_args::{AdaptorArgs, ModelArgs};
-use crate::cli::values::{non_negative_f32, positive_secs};
+use crate::cli::values::{non_negative_f32, open_unit_f32, positive_secs};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
@@ -38,7 +38,7 @@ pub struct ServeArgs {
     pub sampler: Sampler,
     /// The warm-start sampler's start time τ in (0, 1): how much of its start is fresh
     /// noise (the rest the shifted last chunk).
-    #[arg(long, env = "VLA_WARM_START_TIME", default_value_t = crate::model::sampling::warm::DEFAULT_WARM_START_TIME)]
+    #[arg(long, env = "VLA_WARM_START_TIME", default_value_t = crate::model::sampling::warm::DEFAULT_WARM_START_TIME, value_parser = open_unit_f32)]
     pub warm_start_time: f32,
     /// Actions of the last chunk a robot executes before it sends its next observation
     /// (its replan interval), for warm-start requests that do not say (`executed`): what
@@ -209,10 +209,6 @@ impl ServeArgs {
                 self.max_queued_image_bytes,
                 self.max_decoded_bytes
             );
-        }
-        let t = self.warm_start_time;
-        if !(t.is_finite() && t > 0.0 && t < 1.0) {
-            anyhow::bail!("--warm-start-time must lie strictly between 0 and 1, got {t}");
         }
         Ok(EngineConfig {
             queue_depth: self.queue_depth,

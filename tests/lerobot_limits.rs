@@ -193,3 +193,24 @@ fn a_parked_observation_holds_its_images_in_the_image_budget() {
         assert!(!actions.data.is_empty());
     });
 }
+
+#[test]
+fn lerobot_timesteps_tell_the_warm_start_sampler_how_far_the_robot_got() {
+    // LeRobot's messages carry no `executed`; the observations' timesteps say it (the
+    // chunk for timestep 0 has its action i at timestep i).
+    let s = demo(&["--sampler", "warm-1"]);
+    rt().block_on(async {
+        let mut c = robot(&s).await;
+        for timestep in [0, 3, 5] {
+            send(&mut c, whole(timestep)).await.unwrap();
+            let actions = c.get_actions(pb::Empty {}).await.unwrap().into_inner();
+            assert!(!actions.data.is_empty(), "timestep {timestep}");
+        }
+    });
+    let mut r = ureq::get(&format!("{}/metrics", s.base())).call().unwrap();
+    let text = r.body_mut().read_to_string().unwrap();
+    for (outcome, n) in [("warm", 2), ("no_previous_chunk", 1)] {
+        let line = format!("vla_warm_start_chunks_total{{outcome=\"{outcome}\"}} {n}");
+        assert!(text.contains(&line), "no `{line}` in\n{text}");
+    }
+}

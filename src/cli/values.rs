@@ -22,6 +22,15 @@ pub fn non_negative_f32(s: &str) -> Result<f32, String> {
     Ok(v)
 }
 
+/// A time strictly between 0 and 1 (the warm-start sampler's start time).
+pub fn open_unit_f32(s: &str) -> Result<f32, String> {
+    let t: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if !(t.is_finite() && t > 0.0 && t < 1.0) {
+        return Err(format!("`{s}`: needs a number strictly between 0 and 1"));
+    }
+    Ok(t)
+}
+
 /// A two-step mid time, strictly between 0 and 1.
 pub fn mid_time(s: &str) -> Result<MidTime, String> {
     let t: f32 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
@@ -56,5 +65,11 @@ mod tests {
         for bad in ["0", "1", "-0.3", "nan", "", "x"] {
             assert!(mid_time(bad).is_err(), "{bad:?} accepted");
         }
+        assert_eq!(open_unit_f32("0.7"), Ok(0.7));
+        for bad in ["0", "1", "1.5", "nan", "inf"] {
+            let e = open_unit_f32(bad).unwrap_err();
+            assert!(e.contains("strictly between 0 and 1"), "{bad:?}: {e}");
+        }
+        assert!(open_unit_f32("x").is_err());
     }
 }

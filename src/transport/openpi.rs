@@ -10,7 +10,7 @@ use super::convert::invalid;
 use super::msgpack::{self, f32_array, str_map};
 use crate::engine::{ActRequest, ActResponse, EngineError};
 use crate::model::config::camera_answers_to;
-use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, RtcOptions, WarmFacts};
+use crate::model::{ModelMetadata, OwnedObservation, RtcFacts, WarmFacts};
 use crate::transport::wire::WireName;
 
 /// Which observation layout the websocket and msgpack bodies expect.
@@ -245,8 +245,8 @@ impl OpenpiMapping {
             reuse: Default::default(),
             llm_reuse: None,
             rtc: rtc_options(obs)?,
-            // openpi clients cannot say: the server's --warm-executed.
-            executed: None,
+            // openpi's own clients send none: the server's --warm-executed then.
+            executed: executed_field(obs)?,
         };
         let answer = OpenpiRequest {
             action_dim: layout.action_dim,
@@ -274,63 +274,6 @@ impl OpenpiMapping {
             ),
         )
     }
-}
-
-/// The observation's `rtc` map (the same keys as the JSON body's `rtc`); None without
-/// one. Counts must be non-negative integers, `hz` a number, `guidance` a bool.
-fn rtc_options(obs: &Value) -> Result<Option<RtcOptions>, EngineError> {
-    let Value::Map(top) = obs else {
-        return Ok(None);
-    };
-    let Some((_, rtc)) = top.iter().find(|(k, _)| k.as_str() == Some("rtc")) else {
-        return Ok(None);
-    };
-    let entries = match rtc {
-        Value::Nil => return Ok(None),
-        Value::Map(m) => m,
-        _ => return Err(invalid("rtc", "expected a map")),
-    };
-    let mut opts = RtcOptions::default();
-    for (k, v) in entries {
-        let key = k.as_str().unwrap_or("");
-        let field = format!("rtc.{}", msgpack::shown(key));
-        let count = || -> Result<Option<usize>, EngineError> {
-            match v {
-                Value::Nil => Ok(None),
-                _ => v
-                    .as_u64()
-                    .map(|n| Some(n.min(u32::MAX as u64) as usize))
-                    .ok_or_else(|| invalid(&field, "expected a non-negative integer")),
-            }
-        };
-        match key {
-            "executed" => opts.executed = count()?,
-            "delay" => opts.delay = count()?,
-            "horizon" => opts.horizon = count()?,
-            "hz" => {
-                opts.hz = match v {
-                    Value::Nil => None,
-                    _ => Some(
-                        v.as_f64()
-                            .ok_or_else(|| invalid(&field, "expected a number"))?
-                            as f32,
-                    ),
-                }
-            }
-            "guidance" => {
-                opts.guidance = v
-                    .as_bool()
-                    .ok_or_else(|| invalid(&field, "expected true or false"))?
-            }
-            _ => {
-                return Err(invalid(
-                    &field,
-                    "unknown key (expected executed, delay, horizon, hz or guidance)",
-                ))
-            }
-        }
-    }
-    Ok(Some(opts))
 }
 
 /// The openpi result dict: `actions` (horizon, action_dim) float32, `policy_timing` and
@@ -460,6 +403,10 @@ pub fn metadata(model: &ModelMetadata, noise_shape: [usize; 2]) -> Value {
         ("noise_shape", msgpack::uint_array(&noise_shape)),
     ])
 }
+
+#[path = "openpi_fields.rs"]
+mod fields;
+use fields::{executed_field, rtc_options};
 
 #[cfg(test)]
 #[path = "openpi_tests.rs"]

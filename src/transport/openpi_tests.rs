@@ -128,6 +128,26 @@ fn the_rtc_map_is_read_and_checked() {
     }
 }
 
+#[test]
+fn the_warm_start_shift_is_read_and_checked() {
+    let with = |executed: Value| {
+        str_map([
+            ("observation/image", img(&[4, 4, 3])),
+            ("prompt", Value::from("go")),
+            ("executed", executed),
+        ])
+    };
+    assert_eq!(
+        auto().request(&with(Value::from(2u64))).unwrap().0.executed,
+        Some(2)
+    );
+    assert_eq!(auto().request(&with(Value::Nil)).unwrap().0.executed, None);
+    for bad in [Value::from(-1), Value::from("2"), Value::F64(1.5)] {
+        let err = auto().request(&with(bad)).unwrap_err().to_string();
+        assert!(err.contains("executed"), "{err}");
+    }
+}
+
 /// One long key over a map of many short ones: spelling out every leaf's path would
 /// build the long key once per leaf (8 GB here), and a listing of the first 20 paths
 /// would quote it 20 times.

@@ -364,7 +364,7 @@ impl AsyncInference for AsyncInferenceGrpc {
         let Pending {
             timestamp,
             timestep,
-            request,
+            mut request,
             decode,
             setup,
             images,
@@ -372,9 +372,12 @@ impl AsyncInference for AsyncInferenceGrpc {
         } = pending;
         // The engine holds the images from here, as any request's.
         drop(images);
+        // LeRobot's messages cannot say; its timesteps do.
+        request.executed = Some(robot.executed_at(timestep));
         let response = serve_decoded(&self.app, Transport::LeRobot, call, request, decode)
             .await
             .inspect_err(|_| robot.not_served(timestep))?;
+        robot.chunk_served(timestep);
         let out = &response.output;
         let rows = setup.actions_per_chunk.min(out.horizon);
         let actions: Vec<pickle::TimedAction<'_>> = out

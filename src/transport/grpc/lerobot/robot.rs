@@ -53,6 +53,9 @@ struct Inbox {
     /// The joint state of the last observation served.
     last_state: Option<Vec<f32>>,
     served: BTreeSet<i64>,
+    /// The timestep of the observation the last chunk answered: that chunk's first
+    /// action's, so a later observation's timestep tells how much of it was executed.
+    last_chunk: Option<i64>,
 }
 
 pub struct Robot {
@@ -144,6 +147,22 @@ impl Robot {
         let mut inbox = self.inbox.lock().unwrap();
         inbox.served.remove(&timestep);
         inbox.last_state = None;
+    }
+
+    /// A chunk answered the observation at `timestep`.
+    pub fn chunk_served(&self, timestep: i64) {
+        self.inbox.lock().unwrap().last_chunk = Some(timestep);
+    }
+
+    /// Actions of the last chunk the robot had executed when it took the observation at
+    /// `timestep` (what the warm-start sampler shifts it by), from LeRobot's timesteps:
+    /// that chunk's action i is for timestep `last + i`. 0 before the first chunk (there
+    /// is nothing to shift), and for a timestep before it (a robot that started over).
+    pub fn executed_at(&self, timestep: i64) -> usize {
+        match self.inbox.lock().unwrap().last_chunk {
+            Some(last) => usize::try_from(timestep.saturating_sub(last)).unwrap_or(0),
+            None => 0,
+        }
     }
 
     fn take(&self) -> Option<Pending> {
