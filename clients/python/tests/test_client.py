@@ -155,3 +155,20 @@ def test_a_given_noise_decides_the_chunk(server):
         with PolicyClient(server.grpc_host, server.grpc_port) as c:
             chunks.append(c.infer(obs)["actions"])
     np.testing.assert_array_equal(chunks[0], chunks[1])
+
+
+def test_warm_start_from_the_sessions_last_chunk(server):
+    with PolicyClient(server.grpc_host, server.grpc_port) as c:
+        img = frame(7)
+        images = {"base_0_rgb": img, "left_wrist_0_rgb": img}
+        first = c.act(images, [0.1], "stack", session="w", sampler="warm-1", seed=1, executed=0)
+        assert first.warm == {"warm": False, "cold_reason": "no_previous_chunk", "executed": 0,
+                              "start_time": 1.0, "evaluations": 2}
+        second = c.act(images, [0.1], "stack", session="w", sampler="warm-2", seed=2, executed=3)
+        assert second.warm["warm"] and second.warm["cold_reason"] == ""
+        assert (second.warm["executed"], second.warm["evaluations"]) == (3, 2)
+        assert c.act(images, [0.1], "stack", session="w", seed=3).warm is None
+        with pytest.raises(vla_serve.InvalidArgument, match="executed"):
+            c.act(images, [0.1], "stack", session="w", sampler="warm-1")
+        with pytest.raises(ValueError, match="warm-N"):
+            c.act(images, sampler="warm")

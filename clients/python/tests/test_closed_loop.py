@@ -13,6 +13,10 @@ up the instructed cube at least as often as SUCCESS_FLOOR, a floor set well belo
 rates docs/demo-policy.md's table measures over 600 episodes (so a broken loader, camera
 mapping, sampler or reuse path fails it, and episode-to-episode luck does not).
 
+Row w2 is the warm-start sampler (2 Euler steps from each session's last chunk, shifted by
+the actions the evaluation says it executed, from t = 0.7; no reuse): its chunks after an
+episode's first start warm, and it succeeds about as often as two-step.
+
 The SmolVLA demo (`demo-smolvla`, trained on the same demonstrations) runs rows a and d
 the same way: its VLM's config, tokenizer and adaptor come from its directory, its
 prefix ends in the state token and its expert cross-attends the VLM's keys and values."""
@@ -35,13 +39,16 @@ EPISODES = 20
 # (docs/demo-smolvla.md: it mostly ignores the colour it is told); at 0.15, 20 episodes
 # at those rates fall short with a chance of 4e-4 and 9e-4, while a broken loader or
 # camera mapping picks up nothing.
-SUCCESS_FLOOR = {("demo", "a"): 0.7, ("demo", "d"): 0.6, ("demo", "f"): 0.6,
+# Row w2 measured 94.8 % over 600 episodes (docs/demo-policy.md, warm start): at 0.6 the
+# chance of falling short is as d's.
+SUCCESS_FLOOR = {("demo", "a"): 0.7, ("demo", "d"): 0.6, ("demo", "f"): 0.6, ("demo", "w2"): 0.6,
                  ("demo-smolvla", "a"): 0.15, ("demo-smolvla", "d"): 0.15}
 
 ROWS = {
     "a": ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"],
     "d": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "2"],
     "f": ["--sampler", "two-step", "--reuse-rho", "0.4", "--refresh-every", "4", "--llm-reuse"],
+    "w2": ["--sampler", "warm-2", "--warm-start-time", "0.7", "--no-reuse"],
 }
 
 
@@ -78,7 +85,7 @@ def test_the_demo_policy_runs_closed_loop(model, row, tmp_path):
     assert len(summary["by_prompt"]) == 3, summary["by_prompt"]
     assert summary["act_ms_median"] > 0
     assert summary["success_rate"] >= SUCCESS_FLOOR[model, row], summary
-    if row == "a":
+    if row in ("a", "w2"):
         assert summary["reuse_share"] == 0.0, summary
     else:
         assert summary["reuse_share"] > 0.2, summary
@@ -87,3 +94,9 @@ def test_the_demo_policy_runs_closed_loop(model, row, tmp_path):
         assert summary["drift_share"] > 0.02, summary
     else:
         assert summary["drift_share"] == 0.0, summary
+    # Each episode's first chunk is cold; the rest continue the last one.
+    if row == "w2":
+        assert summary["warm_share"] > 0.8, summary
+        assert summary["warm_cold_reasons"] == {"no_previous_chunk": EPISODES}, summary
+    else:
+        assert summary["warm_share"] is None, summary
