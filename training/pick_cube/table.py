@@ -24,6 +24,7 @@ to 10 steps without reuse on the same observations.
 | gu | g unguided (the jump measured, the chunk not pulled toward the old one) |
 | g1, gu1 | g and gu with 1 action of delay |
 | bm, dm, fm, ffm, fdm | b, d, f, ff and fd without the adaptor: plain two-step at `--mid-time` (the adaptor is fitted at its own) |
+| e1 | one Euler step from noise (what warm start's one step starts from instead) |
 | w1, w2 | warm start: 1 or 2 Euler steps from the session's last chunk, shifted by the actions executed since and noised to `--warm-start-time` (a chunk with nothing to continue is two-step with the adaptor), no reuse |
 | wd1, wd2 | w1, w2 + ViT token reuse as in d |
 | wf1, wf2 | w1, w2 + f's reuse (its drift rule's scene cuts start cold) |
@@ -93,6 +94,7 @@ ROWS = {
     "gu": ("d + RTC unguided, delay 2", TWO_STEP_REUSE, ["--rtc", "--delay", "2", "--no-guidance"]),
     "g1": ("d + RTC guided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1"]),
     "gu1": ("d + RTC unguided, delay 1", TWO_STEP_REUSE, ["--rtc", "--delay", "1", "--no-guidance"]),
+    "e1": ("1 Euler step from noise, no reuse", ["--sampler", "euler-1", "--no-reuse", "--no-adaptor"], []),
     "w1": ("warm start, 1 step from τ {wt}, no reuse", ["--sampler", "warm-1", "--no-reuse", *WARM], []),
     "w2": ("warm start, 2 steps from τ {wt}, no reuse", ["--sampler", "warm-2", "--no-reuse", *WARM], []),
     "wd1": ("w1 + ViT reuse rho 0.4, refresh 2", ["--sampler", "warm-1", *TWO_STEP_REUSE[2:], *WARM], []),
