@@ -3,7 +3,6 @@
 
 mod common;
 
-use base64::Engine as _;
 use common::{rt, TestServer};
 use serde_json::{json, Value};
 use vla_serve::transport::grpc::pb::{self, policy_service_client::PolicyServiceClient};
@@ -28,12 +27,8 @@ fn observation(seed: u8, prompt: &str, rtc: Option<Value>) -> Value {
     let img: Vec<u8> = (0..32 * 32 * 3)
         .map(|i| (i as u8).wrapping_mul(seed))
         .collect();
-    let data = base64::engine::general_purpose::STANDARD.encode(&img);
     let mut o = json!({
-        "images": {
-            "base_0_rgb": {"height": 32, "width": 32, "data": data},
-            "left_wrist_0_rgb": {"height": 32, "width": 32, "data": data},
-        },
+        "images": common::tiny_images_json(&img),
         "state": [0.1, 0.2, 0.3],
         "prompt": prompt,
         "seed": seed,

@@ -3,7 +3,6 @@
 
 mod common;
 
-use base64::Engine as _;
 use common::{rt, TestServer};
 use serde_json::{json, Value};
 use vla_serve::transport::grpc::pb::{self, policy_service_client::PolicyServiceClient};
@@ -16,12 +15,8 @@ fn post(url: &str, body: &Value) -> (u16, Value) {
 /// An observation of the tiny model asking for `sampler`; `seed` sets the noise.
 fn observation(seed: u64, prompt: &str, sampler: &str) -> Value {
     let img: Vec<u8> = (0..32 * 32 * 3).map(|i| (i % 251) as u8).collect();
-    let data = base64::engine::general_purpose::STANDARD.encode(&img);
     json!({
-        "images": {
-            "base_0_rgb": {"height": 32, "width": 32, "data": data},
-            "left_wrist_0_rgb": {"height": 32, "width": 32, "data": data},
-        },
+        "images": common::tiny_images_json(&img),
         "state": [0.1, 0.2, 0.3],
         "prompt": prompt,
         "seed": seed,

@@ -8,6 +8,16 @@ pub mod pickle;
 
 use vla_serve::transport::grpc::pb;
 
+/// A JSON Act body's `images` for the tiny model: both its 32 x 32 cameras showing `rgb8`.
+pub fn tiny_images_json(rgb8: &[u8]) -> serde_json::Value {
+    use base64::Engine as _;
+    let data = base64::engine::general_purpose::STANDARD.encode(rgb8);
+    serde_json::json!({
+        "base_0_rgb": {"height": 32, "width": 32, "data": data},
+        "left_wrist_0_rgb": {"height": 32, "width": 32, "data": data},
+    })
+}
+
 /// An HTTP client that returns 4xx / 5xx answers instead of failing on them.
 pub fn agent() -> ureq::Agent {
     ureq::Agent::config_builder()
