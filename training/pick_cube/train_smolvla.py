@@ -6,7 +6,8 @@ dimensions that train on two CPU cores, on the pick-cube demonstrations.
 
     .venv-lerobot/bin/python training/pick_cube/make_dataset.py --out data/pick_cube --episodes 600
     .venv-lerobot/bin/python training/pick_cube/train_smolvla.py --dataset data/pick_cube \
-        --out models/demo-smolvla --work runs/pick_cube_smolvla --steps 16000 --early-weight 4 --recolour
+        --out models/demo-smolvla --work runs/pick_cube_smolvla --size p16-deep --steps 16000 --early-weight 4 \
+        --recolour
 
 The result is LeRobot's `save_pretrained` directory (config.json, model.safetensors,
 the processors and their normaliser statistics) plus the VLM's SmolVLM config as
@@ -47,14 +48,17 @@ measured below), with the preset's betas (0.9, 0.95), weight decay, gradient cli
 10 and its decay to 1/40 of the peak; 500 warmup steps (a tenth of a run under 5,000), as
 train.py.
 
-Dimensions (--size; p16, the default, is the demo's), all float32:
+Dimensions (--size; p16-deep, the default, is the shipped demo's), all float32:
   p16: SigLIP 144 wide x 3 layers (2 heads of 72, MLP 288) on the dataset's 64 px
       cameras in 16 px patches, 16 tokens a camera, the connector's scale factor 1 (no
       pixel shuffle: 16 prefix tokens a camera), as the pi0 demo's ViT; text model 128 x 3
       (4 heads over 2 K/V heads of 32, MLP 256), every layer kept, as wide and deep as the
       pi0 demo's VLM; the expert 0.75 as wide (96, the same heads, MLP 256), its layers
       self-, cross- and self-attention. 1.51 M parameters (1.34 M trained), 6.1 MB.
-  p16-deep: p16 with 4 text (and expert) layers.
+  p16-deep: p16 with 4 text (and expert) layers: 1.76 M parameters (1.60 M trained),
+      7.1 MB. The fourth layer is what made the policy read its instruction: p16 (the
+      first demo) did not, at any step, and p16-deep did by step 8,000
+      (docs/demo-smolvla.md).
   p8: 8 px patches (64 ViT tokens a camera) shuffled 2 x 2 into 16, on a ViT 96 wide
       (MLP 192); text 128 x 3.
   p8-wide: p8's patches on p16's ViT, text 128 x 4.
@@ -132,7 +136,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(ap, lr=5e-4, lr_help="peak learning rate (LeRobot's SmolVLA preset: 1e-4, for an expert on a pretrained VLM)",
                   batch_flags=("--batch-size", "--batch"))
-    ap.add_argument("--size", choices=sorted(SIZES), default="p16", help="the model's dimensions (see above)")
+    ap.add_argument("--size", choices=sorted(SIZES), default="p16-deep", help="the model's dimensions (see above)")
     ap.add_argument("--attention-mode", choices=("cross_attn", "self_attn"), default="cross_attn",
                     help="LeRobot's attention_mode: how the expert's layers reach the prefix (cross_attn: every "
                          "other layer cross-attends to the VLM's keys and values; self_attn: every layer attends "
