@@ -35,14 +35,12 @@ EPISODES = 20
 # measured fall short with a chance of 2e-6 (a), 5e-6 (d) and 8e-6 (f). The seeds are
 # fixed, so a run only changes with the kernels' rounding (another instruction set), not
 # from one run to the next.
-# The SmolVLA demo measured 47.5 % (a) and 45.3 % (d) over 600 episodes
-# (docs/demo-smolvla.md: it mostly ignores the colour it is told); at 0.15, 20 episodes
-# at those rates fall short with a chance of 4e-4 and 9e-4, while a broken loader or
-# camera mapping picks up nothing.
-# Row w2 measured 94.8 % over 600 episodes (docs/demo-policy.md, warm start): at 0.6 the
-# chance of falling short is as d's.
+# The SmolVLA demo measured 66.8 % (a) and 63.2 % (d) over 600 episodes
+# (docs/demo-smolvla.md: it confuses the blue cube and the green one); at 0.3, 20 episodes
+# at those rates fall short with a chance of 2e-4 and 6e-4, while a broken loader or
+# camera mapping picks up nothing. (On seeds 1000-1019 the debug build gave 17 and 14.)
 SUCCESS_FLOOR = {("demo", "a"): 0.7, ("demo", "d"): 0.6, ("demo", "f"): 0.6, ("demo", "w2"): 0.6,
-                 ("demo-smolvla", "a"): 0.15, ("demo-smolvla", "d"): 0.15}
+                 ("demo-smolvla", "a"): 0.3, ("demo-smolvla", "d"): 0.3}
 
 ROWS = {
     "a": ["--sampler", "euler-10", "--no-reuse", "--no-adaptor"],
