@@ -377,15 +377,7 @@ impl Policy {
 /// A warm-start request's settings, checked before any stage runs: the step count, the
 /// start time, and that the shift is known (`executed`, or RTC options to resolve it).
 fn check_warm(opts: &InferOptions, steps: usize, horizon: usize) -> Result<()> {
-    if !(1..=warm::MAX_WARM_STEPS).contains(&steps) {
-        return Err(ModelError::invalid(
-            "sampler",
-            format!(
-                "warm start takes 1 to {} steps, got {steps}",
-                warm::MAX_WARM_STEPS
-            ),
-        ));
-    }
+    warm::check_steps(steps)?;
     opts.warm.validate(horizon)?;
     if opts.warm.executed.is_none() && opts.rtc.is_none() {
         return Err(ModelError::invalid(

@@ -18,7 +18,7 @@ use crate::model::sampling::adaptor::Adaptor;
 use crate::model::sampling::rtc::Guide;
 use crate::model::sampling::sampler::{euler, two_step, Sampler};
 use crate::model::sampling::schedule::MidTime;
-use crate::model::sampling::warm::{euler_from, MAX_WARM_STEPS};
+use crate::model::sampling::warm::{check_steps, euler_from};
 
 mod infer;
 mod load;
@@ -313,12 +313,7 @@ impl Policy {
         steps: usize,
         guide: Option<&Guide>,
     ) -> Result<Tensor> {
-        if !(1..=MAX_WARM_STEPS).contains(&steps) {
-            return Err(ModelError::invalid(
-                "sampler",
-                format!("warm start takes 1 to {MAX_WARM_STEPS} steps, got {steps}"),
-            ));
-        }
+        check_steps(steps)?;
         let span = tau / steps as f32;
         let v = self.velocity_field_spanning(ctx, move |_| span, guide);
         euler_from(start, tau, steps, v)

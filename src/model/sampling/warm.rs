@@ -26,6 +26,17 @@ pub const DEFAULT_WARM_START_TIME: f32 = 0.5;
 /// Most velocity evaluations a warm-started chunk may take: the point is few.
 pub const MAX_WARM_STEPS: usize = 4;
 
+/// Refuses a warm-start step count outside 1..=[`MAX_WARM_STEPS`], naming `sampler`.
+pub fn check_steps(steps: usize) -> Result<()> {
+    if (1..=MAX_WARM_STEPS).contains(&steps) {
+        return Ok(());
+    }
+    Err(ModelError::invalid(
+        "sampler",
+        format!("warm start takes 1 to {MAX_WARM_STEPS} steps, got {steps}"),
+    ))
+}
+
 /// A request's warm-start settings (used by `Sampler::Warm` only).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WarmStart {
