@@ -37,7 +37,7 @@ pub struct ServeArgs {
     #[arg(long, env = "VLA_SAMPLER", default_value = "two-step", value_parser = wire::parse_sampler)]
     pub sampler: Sampler,
     /// The warm-start sampler's start time τ in (0, 1): how much of its start is fresh
-    /// noise (the rest the shifted last chunk).
+    /// noise (the rest the shifted last chunk); 0.7 measured best on the demo policy.
     #[arg(long, env = "VLA_WARM_START_TIME", default_value_t = crate::model::sampling::warm::DEFAULT_WARM_START_TIME, value_parser = open_unit_f32)]
     pub warm_start_time: f32,
     /// Actions of the last chunk a robot executes before it sends its next observation

@@ -11,7 +11,7 @@
 //!
 //! and integrated from τ to 0 in `steps` Euler steps (dt = -τ / steps): one or two
 //! velocity evaluations where a cold chunk needs ten. The published recipe is τ = 0.5, one
-//! step. A chunk with nothing sound to start from starts cold (see [`ColdReason`]); it is
+//! step; the default is 0.7, measured on the demo policy. A chunk with nothing sound to start from starts cold (see [`ColdReason`]); it is
 //! then sampled by the two-step sampler, with the fitted adaptor where there is one.
 
 use candle_core::{Device, Tensor};
@@ -20,8 +20,11 @@ use crate::model::error::{ModelError, Result};
 use crate::model::input::prompt_digest::PromptDigest;
 use crate::model::sampling::rtc::Committed;
 
-/// The published start time τ (half the last chunk, half fresh noise).
-pub const DEFAULT_WARM_START_TIME: f32 = 0.5;
+/// The start time τ measured best on the demo policy (docs/demo-policy.md: 0.7 of 0.3-0.9,
+/// for one step and for two). The published recipe's 0.5, half the last chunk and half
+/// fresh noise, lost 12 to 26 points there: nearer the last plan, the policy answers
+/// less of what it now sees.
+pub const DEFAULT_WARM_START_TIME: f32 = 0.7;
 
 /// Most velocity evaluations a warm-started chunk may take: the point is few.
 pub const MAX_WARM_STEPS: usize = 4;
