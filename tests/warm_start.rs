@@ -49,7 +49,10 @@ fn a_session_starts_cold_then_warm_over_http() {
         (w["executed"].as_u64(), w["evaluations"].as_u64()),
         (Some(2), Some(1))
     );
-    assert!((w["start_time"].as_f64().unwrap() - 0.7).abs() < 1e-6, "{w}");
+    assert!(
+        (w["start_time"].as_f64().unwrap() - 0.7).abs() < 1e-6,
+        "{w}"
+    );
 
     // Another instruction starts cold; a request of another sampler says nothing of it.
     let (_, other) = act(with(observation(3, "stop", "warm-2"), 2));
