@@ -164,7 +164,7 @@ def main() -> None:
                     help="the two-step mid time of rows bm, dm, fm, ffm, fdm (plain two-step, no adaptor)")
     ap.add_argument("--drift-threshold", type=float, default=0.8,
                     help="the drift rule's changed fraction in rows dd, fd, fdm")
-    ap.add_argument("--warm-start-time", type=float, default=0.5,
+    ap.add_argument("--warm-start-time", type=float, default=0.7,
                     help="the start time τ of the warm-start rows (w*)")
     args = ap.parse_args()
 
