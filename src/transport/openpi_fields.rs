@@ -9,28 +9,39 @@ use crate::model::RtcOptions;
 use crate::transport::convert::invalid;
 use crate::transport::msgpack;
 
+/// The value of the observation's top-level `key`; None without one (or for a body that
+/// is not a map, which the mapping refuses on its own).
+fn top_level<'a>(obs: &'a Value, key: &str) -> Option<&'a Value> {
+    let Value::Map(top) = obs else {
+        return None;
+    };
+    top.iter()
+        .find(|(k, _)| k.as_str() == Some(key))
+        .map(|(_, v)| v)
+}
+
+/// A count: nil for none, else a non-negative integer (clamped to u32), or an error
+/// naming `field`.
+fn count(v: &Value, field: &str) -> Result<Option<usize>, EngineError> {
+    match v {
+        Value::Nil => Ok(None),
+        _ => v
+            .as_u64()
+            .map(|n| Some(n.min(u32::MAX as u64) as usize))
+            .ok_or_else(|| invalid(field, "expected a non-negative integer")),
+    }
+}
+
 /// The observation's `executed` (the warm-start sampler's shift, as the JSON body's), a
 /// non-negative integer; None without one.
 pub(super) fn executed_field(obs: &Value) -> Result<Option<usize>, EngineError> {
-    let Value::Map(top) = obs else {
-        return Ok(None);
-    };
-    match top.iter().find(|(k, _)| k.as_str() == Some("executed")) {
-        None | Some((_, Value::Nil)) => Ok(None),
-        Some((_, v)) => v
-            .as_u64()
-            .map(|n| Some(n.min(u32::MAX as u64) as usize))
-            .ok_or_else(|| invalid("executed", "expected a non-negative integer")),
-    }
+    top_level(obs, "executed").map_or(Ok(None), |v| count(v, "executed"))
 }
 
 /// The observation's `rtc` map (the same keys as the JSON body's `rtc`); None without
 /// one. Counts must be non-negative integers, `hz` a number, `guidance` a bool.
 pub(super) fn rtc_options(obs: &Value) -> Result<Option<RtcOptions>, EngineError> {
-    let Value::Map(top) = obs else {
-        return Ok(None);
-    };
-    let Some((_, rtc)) = top.iter().find(|(k, _)| k.as_str() == Some("rtc")) else {
+    let Some(rtc) = top_level(obs, "rtc") else {
         return Ok(None);
     };
     let entries = match rtc {
@@ -42,19 +53,10 @@ pub(super) fn rtc_options(obs: &Value) -> Result<Option<RtcOptions>, EngineError
     for (k, v) in entries {
         let key = k.as_str().unwrap_or("");
         let field = format!("rtc.{}", msgpack::shown(key));
-        let count = || -> Result<Option<usize>, EngineError> {
-            match v {
-                Value::Nil => Ok(None),
-                _ => v
-                    .as_u64()
-                    .map(|n| Some(n.min(u32::MAX as u64) as usize))
-                    .ok_or_else(|| invalid(&field, "expected a non-negative integer")),
-            }
-        };
         match key {
-            "executed" => opts.executed = count()?,
-            "delay" => opts.delay = count()?,
-            "horizon" => opts.horizon = count()?,
+            "executed" => opts.executed = count(v, &field)?,
+            "delay" => opts.delay = count(v, &field)?,
+            "horizon" => opts.horizon = count(v, &field)?,
             "hz" => {
                 opts.hz = match v {
                     Value::Nil => None,
