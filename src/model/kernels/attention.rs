@@ -18,6 +18,9 @@ use crate::model::kernels::linear::{cpu_rows, f32_slice as slice};
 use crate::model::kernels::path::Compute;
 use crate::model::kernels::rows::softmax_rows_with;
 
+mod segments;
+pub use segments::{head_major_segments, Segment};
+
 /// Query rows per task: small enough to spread work over cores, large enough for gemm.
 const ROWS_PER_TASK: usize = 128;
 
@@ -34,6 +37,8 @@ struct Block {
     v: HeadRows,
     out: HeadRows,
     rows: usize,
+    /// Key (and value) rows the block attends over.
+    keys: usize,
     /// Causal: the keys the block's first row sees (row i sees one more per row, up to
     /// all of them); None: every key.
     visible: Option<usize>,
@@ -42,17 +47,17 @@ struct Block {
 /// One block: scores = q k^T, a row softmax, then p v, with single-threaded gemms.
 ///
 /// # Safety
-/// The block's `rows` query rows and the `tk` key and value rows (hd values each, at their
-/// offsets and strides) lie inside `q`, `k` and `v`.
+/// The block's `rows` query rows and its `keys` key and value rows (hd values each, at
+/// their offsets and strides) lie inside `q`, `k` and `v`.
 unsafe fn attend_block(
     isa: Isa,
     q: &[f32],
     k: &[f32],
     v: &[f32],
     b: &Block,
-    tk: usize,
     hd: usize,
 ) -> Vec<f32> {
+    let tk = b.keys;
     let mut scores = vec![0f32; b.rows * tk];
     let mut out = vec![0f32; b.rows * hd];
     // SAFETY: by the function's contract, q's rows and k's tk rows of hd values
@@ -121,11 +126,11 @@ unsafe fn attend_block(
     out
 }
 
-/// Runs the blocks: tk keys per block, head_dim columns, into an output of `out_len`.
+/// Runs the blocks (head_dim columns each) into an output of `out_len`.
 ///
 /// # Safety
 /// For every block, the `rows` query rows (`q.offset + i * q.stride + j`, i < rows,
-/// j < hd) lie inside `q`, the `tk` key and value rows likewise inside `k` and `v`, and
+/// j < hd) lie inside `q`, its `keys` key and value rows likewise inside `k` and `v`, and
 /// the output rows inside `out_len`; the public functions build the blocks from shapes
 /// they have checked.
 #[allow(clippy::too_many_arguments)]
@@ -135,14 +140,13 @@ unsafe fn run_blocks(
     k: &[f32],
     v: &[f32],
     blocks: &[Block],
-    tk: usize,
     hd: usize,
     out_len: usize,
 ) -> Vec<f32> {
     let results: Vec<Vec<f32>> = blocks
         .par_iter()
         // SAFETY: the blocks satisfy attend_block's contract by this function's.
-        .map(|b| unsafe { attend_block(isa, q, k, v, b, tk, hd) })
+        .map(|b| unsafe { attend_block(isa, q, k, v, b, hd) })
         .collect();
     let mut dst = vec![0f32; out_len];
     for (b, r) in blocks.iter().zip(results) {
@@ -187,11 +191,12 @@ pub(crate) fn attend_head(
             stride: hd,
         },
         rows,
+        keys: tk,
         visible: causal_after.map(|p| p + 1),
     };
     // SAFETY: the asserts above give q `rows` rows, k and v `tk` rows of hd values each,
     // all contiguous from offset 0; the block's output is rows x hd of its own buffer.
-    let r = unsafe { attend_block(isa, q, k, v, &block, tk, hd) };
+    let r = unsafe { attend_block(isa, q, k, v, &block, hd) };
     for (i, row) in r.chunks(hd).enumerate() {
         out[i * out_stride..i * out_stride + hd].copy_from_slice(row);
     }
@@ -249,6 +254,7 @@ pub fn token_major(
                         v: at(v0, vst, g * tk),
                         out: at(0, width, g * tq + r),
                         rows: n,
+                        keys: tk,
                         visible: None,
                     });
                 }
@@ -264,7 +270,6 @@ pub fn token_major(
                 slice(&ks),
                 slice(&vs),
                 &blocks,
-                tk,
                 hd,
                 rows_q * width,
             )
@@ -348,6 +353,7 @@ pub fn head_major_masked(
                         stride: heads * hd,
                     },
                     rows: n,
+                    keys: tk,
                     visible: causal_after.map(|p| p + r + 1),
                 });
             }
@@ -362,7 +368,6 @@ pub fn head_major_masked(
                 slice(&ks),
                 slice(&vs),
                 &blocks,
-                tk,
                 hd,
                 tq * heads * hd,
             )
@@ -494,6 +499,55 @@ mod tests {
                 let col = got.narrow(1, h * hd, hd).unwrap();
                 assert!(max_diff(&col, &want) < 1e-5, "{c:?}");
             }
+        }
+    }
+
+    /// A batch of sequences (different lengths, one causal) gives each sequence's rows
+    /// exactly as it alone would, on both routes; totals that do not add up are errors.
+    #[test]
+    fn segments_attend_within_their_own_sequence() {
+        let dev = Device::Cpu;
+        let (heads, kv, hd) = (4, 2, 8);
+        let segs = [
+            Segment {
+                queries: 3,
+                keys: 7,
+                causal_after: None,
+            },
+            Segment {
+                queries: 130,
+                keys: 140,
+                causal_after: Some(10),
+            },
+            Segment {
+                queries: 5,
+                keys: 5,
+                causal_after: None,
+            },
+        ];
+        let (tq, tk) = (138, 152);
+        let q = Tensor::randn(0f32, 1.0, (heads, tq, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (kv, tk, hd), &dev).unwrap();
+        for c in [Compute::default(), Compute::Generic] {
+            let got = head_major_segments(c, &q, &k, &v, &segs).unwrap();
+            let (mut qa, mut ka) = (0, 0);
+            for s in &segs {
+                let alone = head_major_masked(
+                    c,
+                    &q.narrow(1, qa, s.queries).unwrap(),
+                    &k.narrow(1, ka, s.keys).unwrap(),
+                    &v.narrow(1, ka, s.keys).unwrap(),
+                    s.causal_after,
+                )
+                .unwrap();
+                let rows = got.narrow(0, qa, s.queries).unwrap();
+                assert_eq!(max_diff(&rows, &alone), 0.0, "{c:?} {s:?}");
+                qa += s.queries;
+                ka += s.keys;
+            }
+            let short = [segs[0], segs[1]];
+            assert!(head_major_segments(c, &q, &k, &v, &short).is_err());
         }
     }
 }

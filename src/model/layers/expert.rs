@@ -8,7 +8,7 @@ use crate::model::config::ModelConfig;
 use crate::model::error::Result;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
-use crate::model::layers::gemma::{Context, GemmaStack, KvCache};
+use crate::model::layers::gemma::{Context, GemmaStack, KvCache, Sequence};
 use crate::model::layers::tensors::{ExpertTensors, HeadTensors, StackLayout};
 use crate::model::weights::scope::LinearTensors;
 
@@ -145,37 +145,57 @@ impl ActionExpert {
         state: &Tensor,
         vlm: &GemmaStack,
     ) -> Result<ActionContext> {
-        let prefix_len = prefix.len() as u32;
-        match &self.head {
-            Head::SmolVla { state_proj, .. } => {
-                let s = state_proj.apply(c, &state.unsqueeze(0)?)?;
-                let (_, own) =
-                    vlm.forward(c, &s, &[prefix_len], Context::Frozen(&prefix), None, false)?;
-                Ok(ActionContext {
-                    kv: self.stack.cross_context(c, &prefix.concat(&own)?)?,
-                    first_position: prefix_len + 1,
-                })
+        let mut one = self.contexts(c, vec![prefix], &[state], vlm)?;
+        Ok(one.pop().expect("one request, one context"))
+    }
+
+    /// [`Self::context`] for several requests (each its prefix and state): their state
+    /// tokens run through the stack as one batched call.
+    pub fn contexts(
+        &self,
+        c: Compute,
+        prefixes: Vec<KvCache>,
+        states: &[&Tensor],
+        vlm: &GemmaStack,
+    ) -> Result<Vec<ActionContext>> {
+        let (state_proj, stack, smolvla) = match &self.head {
+            Head::Pi05 { .. } => {
+                return Ok(prefixes
+                    .into_iter()
+                    .map(|kv| {
+                        let first_position = kv.len() as u32;
+                        ActionContext { kv, first_position }
+                    })
+                    .collect())
             }
-            Head::Pi0 { state_proj, .. } => {
-                let s = state_proj.apply(c, &state.unsqueeze(0)?)?;
-                let (_, own) = self.stack.forward(
-                    c,
-                    &s,
-                    &[prefix_len],
-                    Context::Frozen(&prefix),
-                    None,
-                    false,
-                )?;
+            Head::SmolVla { state_proj, .. } => (state_proj, vlm, true),
+            Head::Pi0 { state_proj, .. } => (state_proj, &self.stack, false),
+        };
+        let s = state_proj.apply(c, &Tensor::stack(states, 0)?)?;
+        let positions: Vec<u32> = prefixes.iter().map(|p| p.len() as u32).collect();
+        let mut sequences: Vec<Sequence> = prefixes
+            .iter()
+            .map(|p| Sequence {
+                tokens: 1,
+                context: Context::Frozen(p),
+            })
+            .collect();
+        let (_, own) = stack.forward_batch(c, &s, &positions, &mut sequences, None, false)?;
+        drop(sequences);
+        prefixes
+            .iter()
+            .zip(own)
+            .map(|(prefix, own)| {
+                let kv = prefix.concat(&own)?;
                 Ok(ActionContext {
-                    kv: prefix.concat(&own)?,
-                    first_position: prefix_len + 1,
+                    kv: match smolvla {
+                        true => self.stack.cross_context(c, &kv)?,
+                        false => kv,
+                    },
+                    first_position: prefix.len() as u32 + 1,
                 })
-            }
-            Head::Pi05 { .. } => Ok(ActionContext {
-                kv: prefix,
-                first_position: prefix_len,
-            }),
-        }
+            })
+            .collect()
     }
 
     fn time_embedding(&self, t: f32, device: &Device) -> Result<Tensor> {
@@ -187,8 +207,33 @@ impl ActionExpert {
     /// the sampler integrates it into x_t in f32.
     /// `c` is the policy's route, or the traced one for a backward pass through it.
     pub fn velocity(&self, c: Compute, ctx: &ActionContext, x: &Tensor, t: f32) -> Result<Tensor> {
+        let mut one = self.velocities(c, &[ctx], &[x], t)?;
+        Ok(one.pop().expect("one request, one velocity"))
+    }
+
+    /// [`Self::velocity`] for several requests at the same flow time `t` (each its own
+    /// context and actions): every projection and MLP runs over all their action tokens
+    /// at once, attention within each request's own context.
+    pub fn velocities(
+        &self,
+        c: Compute,
+        ctxs: &[&ActionContext],
+        xs: &[&Tensor],
+        t: f32,
+    ) -> Result<Vec<Tensor>> {
+        let n = xs.len();
+        if n != ctxs.len() || n == 0 {
+            return Err(crate::model::error::ModelError::Config(
+                "a batched velocity needs one context per request".into(),
+            ));
+        }
+        let x = match xs {
+            [one] => (*one).clone(),
+            _ => Tensor::cat(xs, 0)?,
+        };
+        let rows = n * self.horizon;
         let time = self.time_embedding(t, x.device())?;
-        let actions = self.action_in.apply(c, x)?;
+        let actions = self.action_in.apply(c, &x)?;
         let (tokens, modulation) = match &self.head {
             Head::Pi0 {
                 time_in, time_out, ..
@@ -198,7 +243,7 @@ impl ActionExpert {
             } => {
                 let time = time
                     .to_dtype(actions.dtype())?
-                    .broadcast_as((self.horizon, self.width))?;
+                    .broadcast_as((rows, self.width))?;
                 let h = time_in.apply(c, &Tensor::cat(&[&actions, &time], 1)?)?;
                 (time_out.apply(c, &candle_nn::ops::silu(&h)?)?, None)
             }
@@ -208,21 +253,35 @@ impl ActionExpert {
                 (actions, self.stack.modulation(&cond)?)
             }
         };
-        let positions: Vec<u32> = (0..self.horizon as u32)
-            .map(|i| ctx.first_position + i)
+        let positions: Vec<u32> = ctxs
+            .iter()
+            .flat_map(|ctx| (0..self.horizon as u32).map(|i| ctx.first_position + i))
             .collect();
-        let (out, _) = self.stack.forward(
+        let mut sequences: Vec<Sequence> = ctxs
+            .iter()
+            .map(|ctx| Sequence {
+                tokens: self.horizon,
+                context: Context::Frozen(&ctx.kv),
+            })
+            .collect();
+        let (out, _) = self.stack.forward_batch(
             c,
             &tokens,
             &positions,
-            Context::Frozen(&ctx.kv),
+            &mut sequences,
             modulation.as_ref(),
             true,
         )?;
-        Ok(self
+        let v = self
             .action_out
             .apply(c, &out.expect("output requested"))?
-            .to_dtype(DType::F32)?)
+            .to_dtype(DType::F32)?;
+        match n {
+            1 => Ok(vec![v]),
+            _ => (0..n)
+                .map(|i| Ok(v.narrow(0, i * self.horizon, self.horizon)?))
+                .collect(),
+        }
     }
 }
 

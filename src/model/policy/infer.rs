@@ -2,29 +2,21 @@
 //! the drift rule), the prefix LLM (whole, or only the recomputed image tokens with prefix
 //! reuse), then the sampler over the action expert, with RTC guidance when planned.
 
-use candle_core::{DType, Device, Tensor};
-use std::time::Instant;
+use candle_core::Tensor;
 
 use crate::model::error::{ModelError, Result};
 use crate::model::input::preprocess::{Observation, Prepared};
-use crate::model::input::prompt_digest::PromptDigest;
 use crate::model::layers::expert::ActionContext;
 use crate::model::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
 };
 use crate::model::sampling::rtc;
-use crate::model::sampling::rtc::{Committed, Guide, Resolution};
+use crate::model::sampling::rtc::Guide;
 use crate::model::sampling::sampler::Sampler;
 use crate::model::sampling::warm::{self, ColdReason, Start, WarmFacts};
 
-use crate::model::policy::types::{
-    check_noise, InferOptions, InferOutput, ReuseFacts, StageTimings,
-};
-use crate::model::policy::{Policy, PrefixRun};
-
-fn sync(device: &Device) -> Result<()> {
-    Ok(device.synchronize()?)
-}
+use crate::model::policy::types::{check_noise, InferOptions, InferOutput, ReuseFacts};
+use crate::model::policy::{BatchItem, Policy, PrefixRun};
 
 impl Policy {
     /// The shape of a request's initial noise: [action_horizon, the model's action dim]
@@ -36,7 +28,7 @@ impl Policy {
 
     /// A request's own initial noise as the sampler's x_1, [H, D] on the policy's device
     /// (checked as [`check_noise`] does).
-    fn given_noise(&self, noise: &[f32]) -> Result<Tensor> {
+    pub(super) fn given_noise(&self, noise: &[f32]) -> Result<Tensor> {
         check_noise(noise, self.noise_shape())?;
         let [h, d] = self.noise_shape();
         Ok(Tensor::from_slice(noise, (h, d), &self.device)?)
@@ -45,7 +37,7 @@ impl Policy {
     /// The ViT stage: a full chunk or a reuse chunk as the session's state (and the
     /// drift rule) decide. Returns the image tokens, the facts, and on a reuse chunk the
     /// rows it recomputed.
-    fn encode_images(
+    pub(super) fn encode_images(
         &self,
         session: &mut ReuseState,
         prepared: &Prepared,
@@ -146,7 +138,7 @@ impl Policy {
 
     /// The prefix stage, with prefix reuse where the options allow and the session holds
     /// the last chunk's prefix K/V; keeps this chunk's for the next.
-    fn run_prefix(
+    pub(super) fn run_prefix(
         &self,
         session: &mut ReuseState,
         image_tokens: &Tensor,
@@ -183,161 +175,23 @@ impl Policy {
     }
 
     /// One Act: images through the ViT (reusing the session's reference when it can), the
-    /// prefix LLM, then the sampler over the action expert.
+    /// prefix LLM, then the sampler over the action expert: a batch of one
+    /// ([`Policy::infer_batch`]).
     pub fn infer(
         &self,
         session: &mut ReuseState,
         obs: &Observation,
         opts: &InferOptions,
     ) -> Result<InferOutput> {
-        // On a rayon worker, every parallel kernel of the Act forks from the thread that
-        // runs it; called from elsewhere, each would be injected into the pool while this
-        // thread sleeps on a latch, two context switches per kernel (hundreds per Act).
-        rayon::scope(|_| self.infer_here(session, obs, opts))
-    }
-
-    fn infer_here(
-        &self,
-        session: &mut ReuseState,
-        obs: &Observation,
-        opts: &InferOptions,
-    ) -> Result<InferOutput> {
-        let start = Instant::now();
-        if let Some(r) = &opts.reuse {
-            r.validate().map_err(|m| ModelError::invalid("reuse", m))?;
-        }
-        if let Some(n) = &opts.noise {
-            // Before any stage runs, so a bad noise costs no model time.
-            check_noise(n, self.noise_shape())?;
-        }
-        let horizon = self.cfg.action_horizon;
-        if let Sampler::Warm { steps } = opts.sampler {
-            check_warm(opts, steps, horizon)?;
-        }
-        let prepared = self.prepare(obs)?;
-        let prompt = PromptDigest::of(obs.prompt);
-        // Resolved before any stage runs, so a bad RTC request costs no model time.
-        let rtc = match &opts.rtc {
-            Some(r) => Some(rtc::resolve(
-                r,
-                session.committed(),
-                prompt,
-                horizon,
-                Instant::now(),
-            )?),
-            None => None,
-        };
-        let key = ReuseKey {
-            prompt,
-            cameras: prepared.cameras.clone(),
-            sizes: prepared.sizes.clone(),
-            mode: opts
-                .reuse
-                .map(|r| r.mode)
-                .unwrap_or(crate::model::reuse::ReuseMode::Attention),
-        };
-        let chunk_index = session.chunks();
-
-        let t = Instant::now();
-        let (image_tokens, mut facts, rows) =
-            self.encode_images(session, &prepared, key, opts.reuse.as_ref())?;
-        sync(&self.device)?;
-        let vit = t.elapsed();
-
-        let t = Instant::now();
-        let ctx = self
-            .run_prefix(
-                session,
-                &image_tokens,
-                &prepared,
-                opts,
-                rows.as_deref(),
-                &mut facts,
-            )
-            .inspect_err(|_| session.clear())?;
-        sync(&self.device)?;
-        let llm = t.elapsed();
-
-        let t = Instant::now();
-        let noise = match &opts.noise {
-            Some(given) => self.given_noise(given)?,
-            None => self.noise(opts.seed)?,
-        };
-        let plan = match &rtc {
-            Some(Resolution::Plan(p)) => Some(p),
-            _ => None,
-        };
-        let guide = match (plan, session.committed(), &opts.rtc) {
-            (Some(p), Some(c), Some(r)) if r.guidance => {
-                Some(Guide::new(p, c, r.max_guidance, &self.device)?.with_mode(r.mode))
-            }
-            _ => None,
-        };
-        let scene_cut = facts.full_reason == Some(FullReason::Drift);
-        let (actions, warm_facts) = match opts.sampler {
-            Sampler::Warm { steps } => {
-                let start = match opts.warm.executed.or(plan.map(|p| p.executed)) {
-                    Some(e) => warm::resolve(session.committed(), prompt, e, scene_cut),
-                    // check_warm let it through for its RTC options, which found nothing
-                    // to continue.
-                    None => Start::Cold(match &rtc {
-                        Some(Resolution::Cold(why)) => warm_cold_reason(*why),
-                        _ => ColdReason::NoPreviousChunk,
-                    }),
-                };
-                self.sample_warm_or_cold(&ctx, &noise, start, steps, opts, guide.as_ref())?
-            }
-            _ => (
-                self.sample_guided(&ctx, &noise, opts.sampler, guide.as_ref())?,
-                None,
-            ),
-        };
-        let model_actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let (actions, action_dim) = match &self.io {
-            Some(io) => (
-                io.robot_actions(&model_actions, self.cfg.action_dim),
-                io.action_dim,
-            ),
-            None => (model_actions.clone(), self.cfg.action_dim),
-        };
-        let action = t.elapsed();
-        let rtc_facts = rtc.map(|res| res.facts(guide.is_some(), &actions, session.committed()));
-        // Every chunk is committed, so a session can turn RTC on at any request; one the
-        // engine will refuse as not finite never reaches the robot, so it is not kept.
-        let committed = actions.iter().all(|a| a.is_finite()).then(|| Committed {
-            robot: actions.clone(),
-            robot_dim: action_dim,
-            model: model_actions,
-            model_dim: self.cfg.action_dim,
-            horizon,
-            prompt,
-            sent_at: Instant::now(),
-        });
-        session.commit(committed);
-
-        Ok(InferOutput {
-            actions,
-            horizon: self.cfg.action_horizon,
-            action_dim,
-            timings: StageTimings {
-                vit,
-                llm,
-                action,
-                total: start.elapsed(),
-            },
-            reuse: facts,
-            chunk_index,
-            prompt_tokens: prepared.token_ids.len(),
-            prompt_truncated: prepared.prompt_truncated,
-            image_tokens,
-            rtc: rtc_facts,
-            warm: warm_facts,
-        })
+        let mut one = [BatchItem { session, obs, opts }];
+        self.infer_batch(&mut one)
+            .pop()
+            .expect("one request, one answer")
     }
 
     /// A warm-start request's chunk: from the shifted last chunk when `start` has one,
     /// else cold by the two-step sampler (with its adaptor).
-    fn sample_warm_or_cold(
+    pub(super) fn sample_warm_or_cold(
         &self,
         ctx: &ActionContext,
         noise: &Tensor,
@@ -376,7 +230,7 @@ impl Policy {
 
 /// A warm-start request's settings, checked before any stage runs: the step count, the
 /// start time, and that the shift is known (`executed`, or RTC options to resolve it).
-fn check_warm(opts: &InferOptions, steps: usize, horizon: usize) -> Result<()> {
+pub(super) fn check_warm(opts: &InferOptions, steps: usize, horizon: usize) -> Result<()> {
     warm::check_steps(steps)?;
     opts.warm.validate(horizon)?;
     if opts.warm.executed.is_none() && opts.rtc.is_none() {
@@ -391,7 +245,7 @@ fn check_warm(opts: &InferOptions, steps: usize, horizon: usize) -> Result<()> {
 }
 
 /// RTC's reason for having nothing to continue, as warm start's.
-fn warm_cold_reason(why: rtc::ColdReason) -> ColdReason {
+pub(super) fn warm_cold_reason(why: rtc::ColdReason) -> ColdReason {
     match why {
         rtc::ColdReason::NoCommittedChunk => ColdReason::NoPreviousChunk,
         rtc::ColdReason::PromptChanged => ColdReason::PromptChanged,

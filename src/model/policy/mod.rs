@@ -20,6 +20,8 @@ use crate::model::sampling::sampler::{euler, two_step, Sampler};
 use crate::model::sampling::schedule::MidTime;
 use crate::model::sampling::warm::{check_steps, euler_from};
 
+mod batch;
+pub use batch::BatchItem;
 mod infer;
 mod load;
 mod types;
@@ -164,6 +166,12 @@ impl Policy {
         Ok(self.prefix(image_tokens, prepared, PrefixRun::Full)?.0)
     }
 
+    /// The prompt's token embeddings, scaled as the prefix takes them.
+    fn language(&self, prepared: &Prepared) -> Result<Tensor> {
+        let ids = Tensor::new(prepared.token_ids.as_slice(), &self.device)?;
+        Ok((self.embed_tokens.index_select(&ids, 0)? * (self.cfg.vlm.width as f64).sqrt())?)
+    }
+
     /// The prefix LLM: every token (`PrefixRun::Full`), or with prefix reuse only the
     /// image tokens at `rows` plus the language tokens against `cache`, which is updated
     /// in place. Returns the sampler's context and the prefix's whole K/V.
@@ -173,8 +181,7 @@ impl Policy {
         prepared: &Prepared,
         run: PrefixRun<'_>,
     ) -> Result<(ActionContext, KvCache)> {
-        let ids = Tensor::new(prepared.token_ids.as_slice(), &self.device)?;
-        let lang = (self.embed_tokens.index_select(&ids, 0)? * (self.cfg.vlm.width as f64).sqrt())?;
+        let lang = self.language(prepared)?;
         let images = image_tokens.dim(0)? as u32;
         let lang_positions = images..images + lang.dim(0)? as u32;
         let (_, kv) = match run {
@@ -322,6 +329,9 @@ impl Policy {
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod batch_tests;
 
 #[cfg(test)]
 mod reuse_tests;

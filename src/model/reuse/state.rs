@@ -102,6 +102,11 @@ impl ReuseState {
         self.prefix.take()
     }
 
+    /// Tokens of the prefix K/V kept from the last chunk (None: none kept).
+    pub fn prefix_len(&self) -> Option<usize> {
+        self.prefix.as_ref().map(KvCache::len)
+    }
+
     /// Keeps the prefix K/V for the next chunk, only while a ViT cache is kept too.
     pub fn store_prefix(&mut self, prefix: Option<KvCache>) {
         self.prefix = prefix.filter(|_| self.cache.is_some());

@@ -6,4 +6,5 @@ pub mod adaptor;
 pub mod rtc;
 pub mod sampler;
 pub mod schedule;
+pub mod steps;
 pub mod warm;

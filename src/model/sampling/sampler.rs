@@ -6,6 +6,7 @@ use candle_core::Tensor;
 use crate::model::error::{ModelError, Result};
 use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
 use crate::model::sampling::schedule::MidTime;
+use crate::model::sampling::steps::{drive, EulerSteps, TwoStepSteps};
 
 /// Most Euler steps a request may ask for: each is a full action-expert pass, so an
 /// unbounded count would let one client hold the model.
@@ -40,16 +41,11 @@ impl Sampler {
 pub fn euler(
     x: &Tensor,
     steps: usize,
-    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+    v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let dt = -1.0f32 / steps as f32;
-    let mut t = 1.0f32;
-    let mut x = x.clone();
-    for _ in 0..steps {
-        x = (&x + (v(&x, t)? * dt as f64)?)?;
-        t += dt;
-    }
-    Ok(x)
+    let mut s = EulerSteps::new(x, 1.0, steps);
+    drive(&mut s, v)?;
+    Ok(s.into_sample())
 }
 
 /// The intermediate results of a two-step sample, also what calibration records.
@@ -115,13 +111,11 @@ pub fn two_step(
     mid: MidTime,
     adaptor: Option<&Adaptor>,
     prefix: Option<&Tensor>,
-    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+    v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<TwoStepTrace> {
-    let v0 = v(x_start, 1.0)?;
-    let x_mid = (x_start + (&v0 * mid.plain_alpha() as f64)?)?;
-    let v_mid = v(&x_mid, mid.time())?;
-    let x = combine(x_start, &v0, &v_mid, mid, adaptor, prefix)?;
-    Ok(TwoStepTrace { v0, v_mid, x })
+    let mut s = TwoStepSteps::new(x_start, mid, adaptor, prefix);
+    drive(&mut s, v)?;
+    s.into_trace()
 }
 
 #[cfg(test)]

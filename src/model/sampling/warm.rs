@@ -19,6 +19,7 @@ use candle_core::{Device, Tensor};
 use crate::model::error::{ModelError, Result};
 use crate::model::input::prompt_digest::PromptDigest;
 use crate::model::sampling::rtc::Committed;
+use crate::model::sampling::steps::{drive, EulerSteps};
 
 /// The start time τ measured best on the demo policy (docs/demo-policy.md: 0.7 of 0.3-0.9,
 /// for one step and for two). The published recipe's 0.5, half the last chunk and half
@@ -175,16 +176,11 @@ pub fn euler_from(
     x: &Tensor,
     tau: f32,
     steps: usize,
-    mut v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
+    v: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let dt = -tau / steps as f32;
-    let mut t = tau;
-    let mut x = x.clone();
-    for _ in 0..steps {
-        x = (&x + (v(&x, t)? * dt as f64)?)?;
-        t += dt;
-    }
-    Ok(x)
+    let mut s = EulerSteps::new(x, tau, steps);
+    drive(&mut s, v)?;
+    Ok(s.into_sample())
 }
 
 #[cfg(test)]

@@ -4,22 +4,22 @@
 //! tanh GELU or Llama's SiLU). SmolVLA's expert adds layers that cross-attend to the
 //! prefix through their own K/V projections, and causal attention among its own tokens.
 
+mod forward;
 mod kv;
 mod split;
 
+pub use forward::Sequence;
 pub use kv::{rope_tables, KvCache};
 
 use candle_core::{DType, Tensor};
 
 use crate::model::config::GemmaConfig;
 use crate::model::error::Result;
-use crate::model::kernels::attention;
 use crate::model::kernels::elementwise;
 use crate::model::kernels::elementwise::GateAct;
 use crate::model::kernels::linear as dense;
 use crate::model::kernels::linear::transposed;
 use crate::model::kernels::path::Compute;
-use crate::model::kernels::rope;
 use crate::model::layers::tensors::{GemmaTensors, NormTensors, StackLayout};
 
 enum Norm {
@@ -251,155 +251,6 @@ impl GemmaStack {
             Some(g) => (x + dense::linear(c, input, w, None, None)?.broadcast_mul(&g)?)?,
             None => dense::linear(c, input, w, None, Some(x))?,
         })
-    }
-
-    /// Runs the stack over `x` [tokens, width] at RoPE `positions`, attending to
-    /// `context` and to themselves, without masks. Returns the final-normed output (None
-    /// when `need_output` is false: the last layer then only computes its K/V) and the K/V
-    /// per layer of the sequence this call defines: its own tokens, or with
-    /// `Context::Reuse` the whole prefix (the updated cache followed by the language
-    /// tokens).
-    pub fn forward(
-        &self,
-        c: Compute,
-        x: &Tensor,
-        positions: &[u32],
-        mut context: Context<'_>,
-        modulation: Option<&Modulation>,
-        need_output: bool,
-    ) -> Result<(Option<Tensor>, KvCache)> {
-        let cfg = &self.cfg;
-        let (heads, kv, hd) = (cfg.num_heads, cfg.num_kv_heads, cfg.head_dim);
-        let t = x.dim(0)?;
-        if let Context::Reuse { cache, rows } = &context {
-            let cached = cache.len();
-            if cache.k.len() != self.layers.len()
-                || rows.len() > t
-                || rows.iter().any(|&r| r as usize >= cached)
-            {
-                return Err(crate::model::error::ModelError::Config(
-                    "prefix reuse cache does not match the prefix".into(),
-                ));
-            }
-        }
-        let (cos, sin) = rope_tables(positions, hd, cfg.rope_theta, x.device())?;
-        // A cross-attending layer's queries count their positions from the first
-        // (LeRobot's SmolVLA: the keys are the prefix's, already rotated).
-        let cross_rope = match self
-            .layers
-            .iter()
-            .any(|l| matches!(l.attn, Attn::Cross { .. }))
-        {
-            true => {
-                let first = positions.iter().copied().min().unwrap_or(0);
-                let relative: Vec<u32> = positions.iter().map(|p| p - first).collect();
-                Some(rope_tables(&relative, hd, cfg.rope_theta, x.device())?)
-            }
-            false => None,
-        };
-        // A few tokens (the action expert) on the fast kernels: each layer split over the
-        // threads instead.
-        let split = match (c.fast(), t <= split::MAX_TOKENS) {
-            (Some(isa), true) => {
-                match split::parts(heads, cfg.mlp_dim, rayon::current_num_threads()) {
-                    1 => None,
-                    parts => Some((isa, parts)),
-                }
-            }
-            _ => None,
-        };
-        let mut own = KvCache {
-            k: Vec::with_capacity(cfg.depth),
-            v: Vec::with_capacity(cfg.depth),
-        };
-        let mut x = x.clone();
-        for (i, layer) in self.layers.iter().enumerate() {
-            let (h, gate) = self.norm(c, &layer.input_norm, &x, modulation)?;
-            let (q, k, v) = match &layer.attn {
-                Attn::Joint(w_qkv) => {
-                    let qkv = dense::linear(c, &h, w_qkv, None, None)?;
-                    rope::split_heads_rope(c, &qkv, heads, kv, hd, &cos, &sin)?
-                }
-                Attn::Cross { w_q, .. } => {
-                    let Context::Frozen(ctx) = &context else {
-                        return Err(crate::model::error::ModelError::Config(
-                            "a cross-attending layer needs the prefix as its context".into(),
-                        ));
-                    };
-                    let (rc, rs) = cross_rope.as_ref().expect("made for cross layers");
-                    let q = dense::linear(c, &h, w_q, None, None)?;
-                    let (q, _, _) = rope::split_heads_rope(c, &q, heads, 0, hd, rc, rs)?;
-                    (q, ctx.k[i].clone(), ctx.v[i].clone())
-                }
-            };
-            let cross = matches!(layer.attn, Attn::Cross { .. });
-            // The keys and values this layer's queries attend to.
-            let (k_all, v_all) = match &mut context {
-                _ if cross => (k.clone(), v.clone()),
-                Context::None => (k.clone(), v.clone()),
-                Context::Frozen(ctx) => (
-                    Tensor::cat(&[&ctx.k[i], &k], 1)?,
-                    Tensor::cat(&[&ctx.v[i], &v], 1)?,
-                ),
-                Context::Reuse { cache, rows } => {
-                    let n = rows.len();
-                    let merge = |cached: &mut Tensor, fresh: &Tensor| -> Result<Tensor> {
-                        *cached =
-                            elementwise::scatter_tokens(c, cached, rows, &fresh.narrow(1, 0, n)?)?;
-                        Ok(Tensor::cat(&[&*cached, &fresh.narrow(1, n, t - n)?], 1)?)
-                    };
-                    (merge(&mut cache.k[i], &k)?, merge(&mut cache.v[i], &v)?)
-                }
-            };
-            match &context {
-                Context::Frozen(_) => {
-                    own.k.push(k);
-                    own.v.push(v);
-                }
-                _ => {
-                    own.k.push(k_all.clone());
-                    own.v.push(v_all.clone());
-                }
-            }
-            if !need_output && i + 1 == self.layers.len() {
-                return Ok((None, own));
-            }
-            // Causal among the call's own tokens, after whatever context comes first.
-            let causal_after = match (&context, self.causal && !cross) {
-                (Context::Frozen(ctx), true) => Some(ctx.len()),
-                (Context::None, true) => Some(0),
-                _ => None,
-            };
-            // Each block split over the threads where it applies (None: the whole layer).
-            let attn = match split {
-                Some((isa, parts)) => {
-                    self.attention_split(isa, layer, &q, &k_all, &v_all, parts, causal_after)?
-                }
-                None => None,
-            };
-            x = match attn {
-                Some(a) => split::add_residual(&x, &a, gate.as_ref())?,
-                None => {
-                    let attn = attention::head_major_masked(c, &q, &k_all, &v_all, causal_after)?;
-                    Self::residual(c, &x, &attn, &layer.w_o, gate)?
-                }
-            };
-            let (h, gate) = self.norm(c, &layer.post_norm, &x, modulation)?;
-            let mlp = match split {
-                Some((isa, parts)) => self.mlp_split(isa, layer, &h, parts)?,
-                None => None,
-            };
-            x = match mlp {
-                Some(m) => split::add_residual(&x, &m, gate.as_ref())?,
-                None => {
-                    let gate_up = dense::linear(c, &h, &layer.w_gate_up, None, None)?;
-                    let act = elementwise::gated(c, &gate_up, self.act)?;
-                    Self::residual(c, &x, &act, &layer.w_down, gate)?
-                }
-            };
-        }
-        let (out, _) = self.norm(c, &self.final_norm, &x, modulation)?;
-        Ok((Some(out), own))
     }
 }
 
