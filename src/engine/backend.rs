@@ -5,7 +5,8 @@ use std::any::Any;
 
 use crate::model::config::camera_answers_to;
 use crate::model::{
-    InferOptions, InferOutput, ModelError, ModelMetadata, Observation, Policy, ReuseState,
+    BatchItem, InferOptions, InferOutput, ModelError, ModelMetadata, Observation, Policy,
+    ReuseState,
 };
 
 /// What a backend keeps for one session between its Acts (a policy: its reuse caches and
@@ -18,6 +19,13 @@ pub trait SessionState: Any + Send {
     fn clear(&mut self);
 }
 
+/// One request of a batch handed to [`Backend::infer_batch`].
+pub struct BackendItem<'a, 'o> {
+    pub state: &'a mut dyn SessionState,
+    pub obs: &'a Observation<'o>,
+    pub opts: &'a InferOptions,
+}
+
 pub trait Backend: Send + Sync + 'static {
     /// A new session's state, before its first Act.
     fn new_state(&self) -> Box<dyn SessionState>;
@@ -28,6 +36,18 @@ pub trait Backend: Send + Sync + 'static {
         obs: &Observation,
         opts: &InferOptions,
     ) -> crate::model::Result<InferOutput>;
+    /// One Act for each of several sessions (each item's state its own session's), as
+    /// one pass where the backend can: each result is the one `infer` gives that item.
+    /// The default runs them one after another.
+    fn infer_batch(
+        &self,
+        items: &mut [BackendItem<'_, '_>],
+    ) -> Vec<crate::model::Result<InferOutput>> {
+        items
+            .iter_mut()
+            .map(|it| self.infer(&mut *it.state, it.obs, it.opts))
+            .collect()
+    }
     fn metadata(&self) -> ModelMetadata;
     /// The shape a request's initial noise must have: [action_horizon, the model's action
     /// dim] (the padded dim the sampler runs in, which a robot's may be under).
@@ -63,6 +83,22 @@ impl Backend for Policy {
             .downcast_mut::<ReuseState>()
             .ok_or_else(|| ModelError::Config("a session state this policy did not make".into()))?;
         Policy::infer(self, state, obs, opts)
+    }
+    fn infer_batch(
+        &self,
+        items: &mut [BackendItem<'_, '_>],
+    ) -> Vec<crate::model::Result<InferOutput>> {
+        let n = items.len();
+        let mut batch: Vec<BatchItem> = Vec::with_capacity(n);
+        for BackendItem { state, obs, opts } in items.iter_mut() {
+            let Some(session) = (&mut **state as &mut dyn Any).downcast_mut::<ReuseState>() else {
+                let wrong =
+                    || ModelError::Config("a session state this policy did not make".into());
+                return (0..n).map(|_| Err(wrong())).collect();
+            };
+            batch.push(BatchItem { session, obs, opts });
+        }
+        Policy::infer_batch(self, &mut batch)
     }
     fn metadata(&self) -> ModelMetadata {
         Policy::metadata(self)

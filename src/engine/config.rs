@@ -1,5 +1,7 @@
 //! How the engine is set up: workers, queue bounds and the defaults a request falls back to.
 
+use std::time::Duration;
+
 use super::sessions::SessionLimits;
 use crate::model::sampling::rtc::{GuidanceMode, DEFAULT_MAX_GUIDANCE};
 use crate::model::InferOptions;
@@ -10,6 +12,11 @@ pub struct EngineConfig {
     pub queue_depth: usize,
     /// Model worker threads (each Act already uses every core through rayon).
     pub workers: usize,
+    /// Most requests (each a different session's) a worker runs as one batch.
+    pub max_batch: usize,
+    /// How long a worker holding fewer than `max_batch` requests waits for more before it
+    /// runs them (zero: it runs what is waiting at once).
+    pub batch_wait: Duration,
     pub limits: SessionLimits,
     /// Sampler and reuse settings of requests that do not override them.
     pub defaults: InferOptions,
@@ -29,6 +36,8 @@ impl Default for EngineConfig {
         EngineConfig {
             queue_depth: 64,
             workers: 1,
+            max_batch: DEFAULT_MAX_BATCH,
+            batch_wait: Duration::ZERO,
             limits: SessionLimits::default(),
             defaults: InferOptions::default(),
             rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
@@ -42,3 +51,7 @@ impl Default for EngineConfig {
 /// per-request decoded budget, or hundreds of ordinary ones (two 224 px cameras take
 /// 300 KB).
 pub const DEFAULT_MAX_QUEUED_IMAGE_BYTES: usize = 256 << 20;
+
+/// The default of [`EngineConfig::max_batch`]: see `docs/performance.md` ("Cross-session
+/// batching") for the measurement behind it.
+pub const DEFAULT_MAX_BATCH: usize = 8;

@@ -99,8 +99,20 @@ impl ReuseOverride {
 pub struct ActResponse {
     pub session_id: String,
     pub output: InferOutput,
-    /// Time between entering the queue and a worker taking the request.
+    /// Time between entering the queue and its batch starting on a worker (what it
+    /// waited for its batch included).
     pub queue: Duration,
+    pub batch: BatchFacts,
+}
+
+/// The batch a request ran in (cross-session batching, `EngineConfig::max_batch`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BatchFacts {
+    /// Requests of different sessions that ran as one pass, this one included.
+    pub size: usize,
+    /// How long the worker held the batch open for more requests after taking its first
+    /// (part of `queue`).
+    pub wait: Duration,
 }
 
 impl ActResponse {

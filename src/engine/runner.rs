@@ -2,24 +2,22 @@
 //! served in arrival order, and the bookkeeping transports report (queue depth,
 //! in-flight requests, session stats).
 
-use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::backend::{Backend, SessionState};
+use super::backend::Backend;
+use super::batch::{Job, Worker};
 use super::error::EngineError;
-use super::sessions::{Entry, SessionStore, StoreStats};
+use super::sessions::{SessionStore, StoreStats};
 use crate::engine::config::EngineConfig;
 use crate::engine::request::{ActRequest, ActResponse};
 use crate::model::WarmStart;
-use crate::model::{InferOptions, InferOutput, ReuseConfig, RtcOptions};
+use crate::model::{InferOptions, ReuseConfig, RtcOptions};
 
 /// The image budget counts in KiB: a semaphore takes at most `u32::MAX` permits at once.
 pub(super) const IMAGE_BUDGET_UNIT: usize = 1024;
-
-type Job = Box<dyn FnOnce() + Send>;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EngineStats {
@@ -59,23 +57,15 @@ impl Drop for Counted<'_> {
     }
 }
 
-fn worker_loop(rx: Arc<Mutex<Receiver<Job>>>, queued: Arc<AtomicUsize>) {
-    loop {
-        let job = match rx.lock().unwrap().recv() {
-            Ok(job) => job,
-            Err(_) => return, // the engine is gone
-        };
-        queued.fetch_sub(1, Ordering::SeqCst);
-        job();
-    }
-}
-
 impl Engine {
     pub fn new(backend: Arc<dyn Backend>, config: EngineConfig) -> Result<Engine, EngineError> {
         if config.queue_depth == 0 || config.workers == 0 {
             return Err(EngineError::Internal(
                 "queue_depth and workers must be at least 1".into(),
             ));
+        }
+        if config.max_batch == 0 {
+            return Err(EngineError::Internal("max_batch must be at least 1".into()));
         }
         if config.max_queued_image_bytes == 0 {
             return Err(EngineError::Internal(
@@ -94,18 +84,26 @@ impl Engine {
         let (tx, rx) = sync_channel::<Job>(config.queue_depth + config.workers);
         let rx = Arc::new(Mutex::new(rx));
         let queued = Arc::new(AtomicUsize::new(0));
+        let sessions = Arc::new(SessionStore::new(config.limits));
+        let worker = Arc::new(Worker {
+            backend: backend.clone(),
+            sessions: sessions.clone(),
+            queued: queued.clone(),
+            max_batch: config.max_batch,
+            batch_wait: config.batch_wait,
+        });
         let workers = (0..config.workers)
             .map(|i| {
-                let (rx, queued) = (rx.clone(), queued.clone());
+                let (rx, worker) = (rx.clone(), worker.clone());
                 std::thread::Builder::new()
                     .name(format!("vla-model-{i}"))
-                    .spawn(move || worker_loop(rx, queued))
+                    .spawn(move || worker.run(&rx))
                     .map_err(|e| EngineError::Internal(format!("spawning a model worker: {e}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Engine {
             backend,
-            sessions: Arc::new(SessionStore::new(config.limits)),
+            sessions,
             jobs: Mutex::new(Some(tx)),
             queued,
             inflight: AtomicUsize::new(0),
@@ -248,7 +246,7 @@ impl Engine {
         };
         let guard = entry.session.clone().lock_owned().await;
         let (max_guidance, mode) = (self.config.rtc_max_guidance, self.config.rtc_guidance);
-        let mut opts = InferOptions {
+        let opts = InferOptions {
             sampler: req.sampler.unwrap_or(self.config.defaults.sampler),
             seed: req.seed,
             noise,
@@ -264,52 +262,15 @@ impl Engine {
             },
         };
         let (tx, rx) = tokio::sync::oneshot::channel();
-        let (backend, sessions) = (self.backend.clone(), self.sessions.clone());
-        let enqueued = Instant::now();
-        let job: Job = Box::new(move || {
-            if tx.is_closed() {
-                return; // the client went away while queued
-            }
-            if deadline.is_some_and(|d| Instant::now() >= d) {
-                let _ = tx.send(Err(EngineError::DeadlineExceeded));
-                return;
-            }
-            let queue = enqueued.elapsed();
-            let mut guard = guard;
-            if let Some(r) = opts.rtc.as_mut() {
-                // The session's own Acts: what this robot waits for, queue included. The
-                // server-wide figure would let other clients' slow requests stretch this
-                // robot's delay estimate.
-                r.latency = guard.latency.estimate();
-            }
-            let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                let obs = req.observation.view()?;
-                let state = guard.state.get_or_insert_with(|| backend.new_state());
-                backend.infer(state.as_mut(), &obs, &opts)
-            }));
-            let result = match result {
-                Ok(r) => r.map_err(EngineError::from).and_then(finite_actions),
-                Err(_) => {
-                    if let Some(s) = guard.state.as_mut() {
-                        s.clear();
-                    }
-                    Err(EngineError::Internal(
-                        "the model panicked on this request".into(),
-                    ))
-                }
-            };
-            if let Ok(out) = &result {
-                entry.count_chunk();
-                guard.latency.record(queue + out.timings.total);
-            }
-            finish(&sessions, &entry, &mut guard.state);
-            drop(guard);
-            let _ = tx.send(result.map(|output| ActResponse {
-                session_id: entry.id.clone(),
-                output,
-                queue,
-            }));
-        });
+        let job = Job {
+            entry,
+            guard,
+            req,
+            opts,
+            tx,
+            enqueued: Instant::now(),
+            deadline,
+        };
         self.submit(job)?;
         rx.await
             .map_err(|_| EngineError::Internal("the request was dropped by the worker".into()))?
@@ -371,39 +332,11 @@ impl Engine {
     }
 }
 
-/// A state large enough to overflow the model's arithmetic gives NaN or infinite actions
-/// (a JSON reply would write them as null); no robot should be sent those. The state is
-/// the one unbounded input, so the error names it.
-fn finite_actions(output: InferOutput) -> Result<InferOutput, EngineError> {
-    match output.actions.iter().position(|a| !a.is_finite()) {
-        None => Ok(output),
-        Some(i) => Err(EngineError::InvalidInput {
-            field: "state".into(),
-            message: format!(
-                "the model's actions are not finite (action {i} is {}); the state is \
-                 outside the range the model computes in",
-                output.actions[i]
-            ),
-        }),
-    }
-}
-
 /// `bytes` in whole budget units, rounded up.
 pub(super) fn image_units(bytes: usize) -> u64 {
     (bytes as u64).div_ceil(IMAGE_BUDGET_UNIT as u64)
 }
 
-/// After a request: account the session's cache bytes, dropping the cache if it alone
-/// exceeds the byte cap.
-fn finish(sessions: &SessionStore, entry: &Entry, state: &mut Option<Box<dyn SessionState>>) {
-    let bytes = state.as_ref().map_or(0, |s| s.size_bytes());
-    if sessions.record(entry, bytes) {
-        if let Some(s) = state.as_mut() {
-            s.clear();
-        }
-    }
-}
-
 #[cfg(test)]
 #[path = "runner_tests.rs"]
-mod tests;
+pub(super) mod tests;

@@ -5,13 +5,15 @@ use super::*;
 use crate::engine::{RequestNoise, ReuseOverride, SessionLimits, SessionState};
 use crate::model::reuse::ChunkKind;
 use crate::model::OwnedObservation;
-use crate::model::{LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, StageTimings};
+use crate::model::{
+    InferOutput, LoadOptions, ModelMetadata, Observation, Policy, ReuseFacts, StageTimings,
+};
 use candle_core::{Device, Tensor};
 use std::sync::Condvar;
 
 /// Waits for `done`, failing the test if it has not happened within 30 s (a hang here is
 /// a bug to report, not a test to wait on forever).
-async fn until(done: impl Fn() -> bool, what: &str) {
+pub(crate) async fn until(done: impl Fn() -> bool, what: &str) {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     while !done() {
         assert!(
@@ -24,7 +26,7 @@ async fn until(done: impl Fn() -> bool, what: &str) {
 
 /// A backend that records the prompts it ran and can be held closed.
 #[derive(Default)]
-struct Scripted {
+pub(crate) struct Scripted {
     ran: Mutex<Vec<String>>,
     /// The RTC latency estimate each request that asked for RTC came with.
     rtc_latency: Mutex<Vec<(String, Option<Duration>)>>,
@@ -35,22 +37,22 @@ struct Scripted {
 }
 
 impl Scripted {
-    fn closed() -> Arc<Self> {
+    pub(crate) fn closed() -> Arc<Self> {
         Arc::new(Scripted::default())
     }
-    fn opened() -> Arc<Self> {
+    pub(crate) fn opened() -> Arc<Self> {
         let s = Scripted::closed();
         s.release();
         s
     }
-    fn release(&self) {
+    pub(crate) fn release(&self) {
         *self.open.lock().unwrap() = true;
         self.cv.notify_all();
     }
-    fn ran(&self) -> Vec<String> {
+    pub(crate) fn ran(&self) -> Vec<String> {
         self.ran.lock().unwrap().clone()
     }
-    async fn wait_for_runs(&self, n: usize) {
+    pub(crate) async fn wait_for_runs(&self, n: usize) {
         until(|| self.ran.lock().unwrap().len() >= n, "the backend to run").await;
     }
 }
@@ -129,7 +131,7 @@ impl Backend for Scripted {
     }
 }
 
-fn request(prompt: &str) -> ActRequest {
+pub(crate) fn request(prompt: &str) -> ActRequest {
     ActRequest {
         observation: OwnedObservation {
             images: vec![("base_0_rgb".into(), 1, 1, vec![0; 3])],
@@ -161,7 +163,9 @@ fn spawn_act(
 /// request has taken its place in its session's line (the lock is fair, and a waiter's
 /// place is fixed at its first poll) or in the queue. The tests order events with this,
 /// not with sleeps.
-async fn poll_once<F: std::future::Future + Unpin>(fut: &mut F) -> std::task::Poll<F::Output> {
+pub(crate) async fn poll_once<F: std::future::Future + Unpin>(
+    fut: &mut F,
+) -> std::task::Poll<F::Output> {
     std::future::poll_fn(|cx| std::task::Poll::Ready(std::pin::Pin::new(&mut *fut).poll(cx))).await
 }
 
@@ -423,7 +427,7 @@ fn tiny_engine(limits: SessionLimits) -> Engine {
     .unwrap()
 }
 
-fn frames_request(seed: u8) -> ActRequest {
+pub(crate) fn frames_request(seed: u8) -> ActRequest {
     let img: Vec<u8> = (0..32 * 32 * 3)
         .map(|i| (i as u8).wrapping_mul(seed))
         .collect();

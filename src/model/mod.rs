@@ -39,7 +39,8 @@ pub use error::{ModelError, Result};
 pub use input::image::ImageView;
 pub use input::preprocess::{Observation, OwnedObservation};
 pub use policy::{
-    InferOptions, InferOutput, LoadOptions, ModelMetadata, Policy, ReuseFacts, StageTimings,
+    BatchItem, InferOptions, InferOutput, LoadOptions, ModelMetadata, Policy, ReuseFacts,
+    StageTimings,
 };
 pub use reuse::{ChunkKind, FullReason, ReuseConfig, ReuseMode, ReuseState};
 pub use sampling::rtc::{RtcFacts, RtcOptions};

@@ -308,6 +308,8 @@ pub fn result(
                 ("vit_ms", ms(t.vit)),
                 ("llm_ms", ms(t.llm)),
                 ("action_ms", ms(t.action)),
+                ("batch_size", Value::from(resp.batch.size as u64)),
+                ("batch_wait_ms", ms(resp.batch.wait)),
             ]),
         ),
         ("server_timing", Value::Map(server)),

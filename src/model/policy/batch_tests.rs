@@ -58,7 +58,9 @@ impl Frames {
     /// Robot `robot`'s frames at `round`: the first camera changes a quarter a round.
     fn at(&self, robot: &Robot, round: usize) -> Vec<Vec<u8>> {
         let base = frame(robot.seed, self.size);
-        let first = (0..round).fold(base, |f, r| moved(&f, self.size, robot.seed * 100 + r as u64));
+        let first = (0..round).fold(base, |f, r| {
+            moved(&f, self.size, robot.seed * 100 + r as u64)
+        });
         vec![first, frame(robot.seed + 1, self.size)]
     }
 }
@@ -182,7 +184,11 @@ fn compare(p: &Policy, robots: &[Robot], rounds: usize) -> f32 {
                 assert!(a.is_none() && b.is_none());
                 continue;
             };
-            assert!(!a.facts.starts_with("error"), "robot {r} round {round}: {}", a.facts);
+            assert!(
+                !a.facts.starts_with("error"),
+                "robot {r} round {round}: {}",
+                a.facts
+            );
             assert_eq!(a.facts, b.facts, "robot {r} round {round}");
             assert_eq!(a.actions.len(), b.actions.len(), "robot {r} round {round}");
             let d = max_rel(&b.actions, &a.actions);
@@ -223,7 +229,11 @@ fn mixed() -> Vec<Robot> {
     let at = |s, r, seed| options(s, r, seed);
     let mut warm = at(Sampler::Warm { steps: 2 }, None, 5);
     warm.warm.executed = Some(2);
-    let mut guided = at(Sampler::Euler { steps: 4 }, reuse(0.5, ReuseMode::Attention, false), 6);
+    let mut guided = at(
+        Sampler::Euler { steps: 4 },
+        reuse(0.5, ReuseMode::Attention, false),
+        6,
+    );
     guided.rtc = Some(counts(2, 1, true));
     let mut measured = at(Sampler::TwoStep, None, 7);
     measured.rtc = Some(counts(3, 1, false));
@@ -236,15 +246,35 @@ fn mixed() -> Vec<Robot> {
     };
     vec![
         robot(at(Sampler::Euler { steps: 10 }, None, 1), "go", 1),
-        robot(at(Sampler::TwoStep, reuse(0.4, ReuseMode::Attention, false), 2), "pick up the cube", 3),
-        robot(at(Sampler::TwoStep, reuse(0.4, ReuseMode::Layer, true), 3), "go", 5),
-        robot(at(Sampler::Euler { steps: 3 }, reuse(0.6, ReuseMode::Attention, true), 4), "stack it", 7),
+        robot(
+            at(Sampler::TwoStep, reuse(0.4, ReuseMode::Attention, false), 2),
+            "pick up the cube",
+            3,
+        ),
+        robot(
+            at(Sampler::TwoStep, reuse(0.4, ReuseMode::Layer, true), 3),
+            "go",
+            5,
+        ),
+        robot(
+            at(
+                Sampler::Euler { steps: 3 },
+                reuse(0.6, ReuseMode::Attention, true),
+                4,
+            ),
+            "stack it",
+            7,
+        ),
         robot(warm, "pick up the cube", 9),
         robot(guided, "go", 11),
         robot(measured, "stack it", 13),
         Robot {
             absent: vec![true, true, false, false],
-            ..robot(at(Sampler::TwoStep, reuse(0.4, ReuseMode::Attention, true), 8), "go", 15)
+            ..robot(
+                at(Sampler::TwoStep, reuse(0.4, ReuseMode::Attention, true), 8),
+                "go",
+                15,
+            )
         },
     ]
 }
@@ -324,9 +354,21 @@ fn a_failing_request_fails_alone() {
     let fine = options(Sampler::TwoStep, None, 1);
     let (mut a, mut b, mut c) = (ReuseState::new(), ReuseState::new(), ReuseState::new());
     let mut batch = vec![
-        BatchItem { session: &mut a, obs: &ok, opts: &fine },
-        BatchItem { session: &mut b, obs: &ok, opts: &zero_steps },
-        BatchItem { session: &mut c, obs: &wrong, opts: &fine },
+        BatchItem {
+            session: &mut a,
+            obs: &ok,
+            opts: &fine,
+        },
+        BatchItem {
+            session: &mut b,
+            obs: &ok,
+            opts: &zero_steps,
+        },
+        BatchItem {
+            session: &mut c,
+            obs: &wrong,
+            opts: &fine,
+        },
     ];
     let out = p.infer_batch(&mut batch);
     let alone = p.infer(&mut ReuseState::new(), &ok, &fine).unwrap();

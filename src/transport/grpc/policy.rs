@@ -110,6 +110,10 @@ fn act_response(r: ActResponse, decode: Duration) -> pb::ActResponse {
         horizon: o.horizon as u32,
         action_dim: o.action_dim as u32,
         actions: o.actions.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        batch: Some(pb::BatchFacts {
+            size: r.batch.size as u32,
+            wait_ms: ms(r.batch.wait),
+        }),
         timings: Some(pb::StageTimings {
             queue_ms: ms(r.queue),
             decode_ms: ms(decode),

@@ -205,6 +205,14 @@ pub struct TimingsMs {
 }
 
 #[derive(Debug, Serialize, Deserialize)]
+pub struct BatchBody {
+    /// Requests of different sessions run as one pass, this one included (1: alone).
+    pub size: usize,
+    /// Milliseconds the worker held the batch open for more requests (part of `queue`).
+    pub wait_ms: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
 pub struct ReuseBody {
     pub kind: String,
     pub tokens_recomputed: usize,
@@ -237,6 +245,8 @@ pub struct ActReply {
     /// [horizon][action_dim]
     pub actions: Vec<Vec<f32>>,
     pub timings_ms: TimingsMs,
+    /// The batch the request ran in (cross-session batching).
+    pub batch: BatchBody,
     pub reuse: ReuseBody,
     pub prompt_truncated: bool,
     /// What real-time chunking did; absent when the request did not ask for it.
@@ -331,6 +341,10 @@ impl ActReply {
                 llm: ms(t.llm),
                 action: ms(t.action),
                 total: ms(total),
+            },
+            batch: BatchBody {
+                size: r.batch.size,
+                wait_ms: ms(r.batch.wait),
             },
             reuse: ReuseBody {
                 kind: o.reuse.kind.wire_name().into(),

@@ -25,6 +25,14 @@ pub const STAGE_BUCKETS: [f64; 15] = [
     0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.35, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
 pub const RATIO_BUCKETS: [f64; 10] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+/// Batch size buckets (requests a batch ran together), 1 to 256.
+pub const BATCH_BUCKETS: [f64; 12] = [
+    1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0, 64.0, 128.0, 256.0,
+];
+/// Batch wait buckets, 0.1 ms to 100 ms.
+pub const BATCH_WAIT_BUCKETS: [f64; 10] = [
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1,
+];
 /// Boundary jump buckets in the robot's action units (L2), 0.001 to 10.
 pub const JUMP_BUCKETS: [f64; 13] = [
     0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
@@ -66,6 +74,15 @@ impl Metrics {
                     &JUMP_BUCKETS,
                 )
             })
+            .and_then(|b| {
+                b.set_buckets_for_metric(Matcher::Full("vla_batch_size".into()), &BATCH_BUCKETS)
+            })
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full("vla_batch_wait_seconds".into()),
+                    &BATCH_WAIT_BUCKETS,
+                )
+            })
             .expect("non-empty buckets")
             .build_recorder();
         let metrics = Metrics {
@@ -100,6 +117,8 @@ impl Metrics {
         let reason = r.output.reuse.full_reason;
         self.scope(|| {
             record_sample(&sample, reason);
+            histogram!("vla_batch_size").record(r.batch.size as f64);
+            histogram!("vla_batch_wait_seconds").record(r.batch.wait.as_secs_f64());
             if let Some(rtc) = &r.output.rtc {
                 record_rtc(rtc);
             }
@@ -157,6 +176,15 @@ fn describe() {
         "vla_stage_duration_seconds",
         Unit::Seconds,
         "Time per Act stage"
+    );
+    describe_histogram!(
+        "vla_batch_size",
+        "Per served Act: requests of different sessions in the batch it ran in (itself included)"
+    );
+    describe_histogram!(
+        "vla_batch_wait_seconds",
+        Unit::Seconds,
+        "Per served Act: how long its batch was held open for more requests (part of the queue stage)"
     );
     describe_counter!(
         "vla_requests_total",

@@ -11,10 +11,13 @@ use crate::model::policy::types::ReuseFacts;
 use crate::model::policy::Policy;
 use crate::model::reuse::{ChunkKind, ChunkPlan, FullReason, ReuseMode};
 
+/// A full chunk of the batch: the act's index and why it runs in full.
+type FullChunk = (usize, FullReason);
+
 impl Policy {
     /// Full chunks through the ViT together, one call per reuse mode; reuse chunks alone.
     pub(super) fn vit_stage(&self, items: &mut [BatchItem], acts: &mut [Act]) {
-        let mut groups: Vec<(Option<ReuseMode>, Vec<(usize, FullReason)>)> = Vec::new();
+        let mut groups: Vec<(Option<ReuseMode>, Vec<FullChunk>)> = Vec::new();
         for (a, act) in acts.iter_mut().enumerate() {
             let it = &mut items[act.item];
             let reuse = it.opts.reuse.as_ref();
@@ -52,7 +55,7 @@ impl Policy {
         items: &mut [BatchItem],
         acts: &mut [Act],
         mode: Option<ReuseMode>,
-        members: &[(usize, FullReason)],
+        members: &[FullChunk],
     ) -> Result<()> {
         let batched = members.len() > 1;
         let cameras: Vec<usize> = members

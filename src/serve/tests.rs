@@ -1,6 +1,7 @@
 //! The serve command's flags: help and env vars, the drift rule they pick, the connection cap.
 
 use super::*;
+use crate::model::reuse::{DriftMetric, DriftPolicy, DriftRule};
 use clap::Args;
 
 #[test]
