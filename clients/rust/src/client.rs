@@ -119,6 +119,8 @@ pub struct ActResult {
     pub prompt_truncated: bool,
     /// What real-time chunking did, when the request asked for it.
     pub rtc: Option<pb::RtcFacts>,
+    /// The batch the request ran in on the server (size 1: alone).
+    pub batch: pb::BatchFacts,
 }
 
 impl ActResult {
@@ -158,6 +160,7 @@ impl TryFrom<pb::ActResponse> for ActResult {
             reuse: r.reuse.unwrap_or_default(),
             prompt_truncated: r.prompt_truncated,
             rtc: r.rtc,
+            batch: r.batch.unwrap_or_default(),
         })
     }
 }

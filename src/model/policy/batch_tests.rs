@@ -113,8 +113,9 @@ fn chunk(out: Result<InferOutput>) -> Chunk {
 }
 
 /// Each robot's chunks, round by round (None where it sat the round out), with every
-/// round's Acts one batch, or each alone.
-fn run(p: &Policy, robots: &[Robot], rounds: usize, batched: bool) -> Vec<Vec<Option<Chunk>>> {
+/// round's Acts one batch (`Some(max_rows)`: in passes of at most that many rows), or
+/// each alone.
+fn run(p: &Policy, robots: &[Robot], rounds: usize, batched: Option<usize>) -> Vec<Vec<Option<Chunk>>> {
     let frames = Frames::of(p);
     let mut sessions: Vec<ReuseState> = robots.iter().map(|_| ReuseState::new()).collect();
     let mut out: Vec<Vec<Option<Chunk>>> = robots.iter().map(|_| Vec::new()).collect();
@@ -142,17 +143,17 @@ fn run(p: &Policy, robots: &[Robot], rounds: usize, batched: bool) -> Vec<Vec<Op
         }
         let who: Vec<usize> = items.iter().map(|(i, _)| *i).collect();
         let results = match batched {
-            true => {
+            Some(rows) => {
                 let mut batch: Vec<BatchItem> = items.into_iter().map(|(_, b)| b).collect();
-                p.infer_batch(&mut batch)
+                p.infer_batch_in_passes(&mut batch, rows)
             }
-            false => items
+            None => items
                 .into_iter()
                 .map(|(_, b)| p.infer(b.session, b.obs, b.opts))
                 .collect(),
         };
-        if batched {
-            // One batch: each stage ran once for all its requests.
+        if batched == Some(usize::MAX) {
+            // One pass: each stage ran once for all its requests.
             let stages: Vec<_> = results
                 .iter()
                 .flatten()
@@ -172,13 +173,20 @@ fn max_rel(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
 }
 
-/// Runs the scenario both ways and compares every chunk; returns the largest relative
-/// difference seen.
+/// Runs the scenario alone, as one pass a round and in the default passes, and compares
+/// every chunk; returns the largest relative difference seen.
 fn compare(p: &Policy, robots: &[Robot], rounds: usize) -> f32 {
-    let alone = run(p, robots, rounds, false);
-    let batched = run(p, robots, rounds, true);
+    let alone = run(p, robots, rounds, None);
     let mut worst = 0f32;
-    for (r, (a, b)) in alone.iter().zip(&batched).enumerate() {
+    for rows in [usize::MAX, MAX_BATCH_ROWS] {
+        worst = worst.max(differences(&alone, &run(p, robots, rounds, Some(rows))));
+    }
+    worst
+}
+
+fn differences(alone: &[Vec<Option<Chunk>>], batched: &[Vec<Option<Chunk>>]) -> f32 {
+    let mut worst = 0f32;
+    for (r, (a, b)) in alone.iter().zip(batched).enumerate() {
         for (round, (a, b)) in a.iter().zip(b).enumerate() {
             let (Some(a), Some(b)) = (a, b) else {
                 assert!(a.is_none() && b.is_none());
@@ -377,4 +385,13 @@ fn a_failing_request_fails_alone() {
     assert!(sampler.contains("sampler"), "{sampler}");
     let state = out[2].as_ref().err().unwrap().to_string();
     assert!(state.contains("state"), "{state}");
+}
+
+/// The shipped demo policy (its adaptor, its LeRobot normalisers) under the same mix.
+#[test]
+fn a_mixed_batch_gives_every_request_its_chunk_alone_on_the_demo_policy() {
+    let p = Policy::load("demo", &LoadOptions::default(), &Device::Cpu).unwrap();
+    assert!(p.adaptor().is_some());
+    let worst = compare(&p, &mixed(), 4);
+    eprintln!("demo: largest relative difference {worst:e}");
 }

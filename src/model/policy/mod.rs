@@ -21,7 +21,7 @@ use crate::model::sampling::schedule::MidTime;
 use crate::model::sampling::warm::{check_steps, euler_from};
 
 mod batch;
-pub use batch::BatchItem;
+pub use batch::{BatchItem, MAX_BATCH_ROWS};
 mod infer;
 mod load;
 mod types;

@@ -89,6 +89,10 @@ class ActResult:
     #: "no_previous_chunk", "prompt_changed", "scene_cut" or "previous_chunk_exhausted"),
     #: ``executed``, ``start_time`` and ``evaluations``
     warm: Optional[dict] = None
+    #: the batch the request ran in on the server: ``size`` (requests of different
+    #: sessions run as one pass, this one included; 1: alone) and ``wait_ms`` (how long
+    #: the batch was held open for more, part of the queue time)
+    batch: Optional[dict] = None
 
 
 def to_hwc_uint8(image: np.ndarray, name: str) -> np.ndarray:
@@ -357,6 +361,11 @@ def _result(r: pb.ActResponse) -> ActResult:
                 "evaluations": r.warm.evaluations,
             }
             if r.HasField("warm")
+            else None
+        ),
+        batch=(
+            {"size": r.batch.size, "wait_ms": r.batch.wait_ms}
+            if r.HasField("batch")
             else None
         ),
         drift=(

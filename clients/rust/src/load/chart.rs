@@ -63,14 +63,15 @@ pub fn write_svg(report: &Report, path: &Path) -> anyhow::Result<()> {
 fn draw_title(report: &Report, area: &DrawingArea<SVGBackend, Shift>) -> anyhow::Result<()> {
     let headline = format!("vla-load: {}, {}", report.model, report.mode);
     let details = format!(
-        "{} sessions over {} · started {} · {:.1} s · {} of {} requests ok · {:.2} FPS",
+        "{} sessions over {} · started {} · {:.1} s · {} of {} requests ok · {:.2} FPS · server batch {:.2}",
         report.sessions,
         report.transport,
         report.started_utc,
         report.wall_s,
         report.ok,
         report.requests,
-        report.total_fps
+        report.total_fps,
+        report.mean_batch_size
     );
     area.draw(&Text::new(
         headline,

@@ -19,6 +19,8 @@ fn server(total_ms: f64) -> ServerSide {
         reuse: false,
         tokens_recomputed: 0,
         tokens_total: 0,
+        batch_size: 1,
+        batch_wait_ms: 0.0,
     }
 }
 

@@ -3,6 +3,7 @@
 
 mod chart;
 mod frames;
+mod markdown;
 mod report;
 mod robot;
 

@@ -22,6 +22,10 @@ pub struct ServerSide {
     pub reuse: bool,
     pub tokens_recomputed: u32,
     pub tokens_total: u32,
+    /// Requests of different sessions the server ran as one pass with this one.
+    pub batch_size: u32,
+    /// How long the server held that batch open for more requests.
+    pub batch_wait_ms: f64,
 }
 
 /// What real-time chunking did for one chunk, as the server reported it.
@@ -70,6 +74,8 @@ impl Sample {
                     reuse: r.is_reuse(),
                     tokens_recomputed: r.reuse.tokens_recomputed,
                     tokens_total: r.reuse.tokens_total,
+                    batch_size: r.batch.size,
+                    batch_wait_ms: r.batch.wait_ms,
                 };
                 (Some(side), None)
             }
@@ -100,6 +106,7 @@ impl Sample {
 pub struct Percentiles {
     pub p50: f64,
     pub p90: f64,
+    pub p95: f64,
     pub p99: f64,
     pub max: f64,
 }
@@ -115,6 +122,7 @@ fn percentiles(values: &mut [f64]) -> Percentiles {
     Percentiles {
         p50: at(0.5),
         p90: at(0.9),
+        p95: at(0.95),
         p99: at(0.99),
         max: values[values.len() - 1],
     }
@@ -170,6 +178,9 @@ pub struct Report {
     pub latency_ms: Percentiles,
     /// Means over successful requests of the server's stage timings.
     pub server_mean_ms: BTreeMap<&'static str, f64>,
+    /// Mean over successful requests of the size of the batch each ran in (1: every
+    /// request ran alone).
+    pub mean_batch_size: f64,
     pub full_chunks: usize,
     pub reuse_chunks: usize,
     /// Tokens recomputed over tokens total, over reuse chunks.
@@ -210,6 +221,7 @@ impl Report {
             ("llm", mean(|s| s.llm_ms)),
             ("action", mean(|s| s.action_ms)),
             ("total", mean(|s| s.total_ms)),
+            ("batch_wait", mean(|s| s.batch_wait_ms)),
         ]);
         let reuse: Vec<&&ServerSide> = ok.iter().filter(|s| s.reuse).collect();
         let (rec, tot) = reuse.iter().fold((0u64, 0u64), |(r, t), s| {
@@ -273,6 +285,7 @@ impl Report {
             total_fps: ok.len() as f64 / wall_s,
             latency_ms: percentiles(&mut latencies),
             server_mean_ms,
+            mean_batch_size: mean(|s| f64::from(s.batch_size)),
             full_chunks: ok.iter().filter(|s| !s.reuse).count(),
             reuse_chunks: reuse.len(),
             reuse_token_ratio: if tot == 0 {
@@ -285,91 +298,6 @@ impl Report {
             boundary_jump,
             per_session,
             samples,
-        }
-    }
-
-    pub fn markdown(&self) -> String {
-        use std::fmt::Write;
-        let mut s = String::new();
-        let l = &self.latency_ms;
-        let _ = writeln!(
-            s,
-            "## vla-load: {} sessions, {}, {} on `{}`, {:.1} s\n",
-            self.sessions, self.mode, self.transport, self.model, self.wall_s
-        );
-        let _ = writeln!(s, "| metric | value |\n|---|---|");
-        let _ = writeln!(s, "| requests (ok) | {} ({}) |", self.requests, self.ok);
-        let _ = writeln!(s, "| total FPS | {:.2} |", self.total_fps);
-        let _ = writeln!(
-            s,
-            "| client latency p50 / p90 / p99 / max | {:.1} / {:.1} / {:.1} / {:.1} ms |",
-            l.p50, l.p90, l.p99, l.max
-        );
-        let _ = writeln!(
-            s,
-            "| chunks full / reuse | {} / {} (reuse chunks recompute {:.0} % of tokens) |",
-            self.full_chunks,
-            self.reuse_chunks,
-            self.reuse_token_ratio * 100.0
-        );
-        let _ = writeln!(s, "| {} | {} |", self.deadline_row(), self.missed_text());
-        for (status, j) in &self.boundary_jump {
-            let _ = writeln!(
-                s,
-                "| boundary jump ({status}) p50 / p99 / max | {:.4} / {:.4} / {:.4} |",
-                j.p50, j.p99, j.max
-            );
-        }
-        let errors: Vec<String> = self
-            .errors
-            .iter()
-            .map(|(k, v)| format!("{k}: {v}"))
-            .collect();
-        let errors = if errors.is_empty() {
-            "none".to_string()
-        } else {
-            errors.join(", ")
-        };
-        let _ = writeln!(s, "| errors | {errors} |");
-        let _ = writeln!(s, "\n| server stage | mean ms |\n|---|---|");
-        for stage in ["queue", "decode", "vit", "llm", "action", "total"] {
-            let _ = writeln!(s, "| {stage} | {:.2} |", self.server_mean_ms[stage]);
-        }
-        let _ = writeln!(
-            s,
-            "\n| session | requests | ok | FPS | missed |\n|---|---|---|---|---|"
-        );
-        for p in &self.per_session {
-            let missed = match self.pacing {
-                Pacing::Closed => "–".to_string(),
-                _ => p.missed_deadlines.to_string(),
-            };
-            let _ = writeln!(
-                s,
-                "| {} | {} | {} | {:.2} | {missed} |",
-                p.session, p.requests, p.ok, p.fps
-            );
-        }
-        s
-    }
-
-    /// What a missed deadline is under this run's pacing.
-    fn deadline_row(&self) -> String {
-        match self.pacing {
-            Pacing::Closed => "missed deadlines".into(),
-            Pacing::Open { hz } => format!(
-                "missed deadlines (chunk later than the {:.0} ms tick at {hz} Hz)",
-                1e3 / hz
-            ),
-            Pacing::Robot { .. } => "missed deadlines (robot ran out of actions)".into(),
-        }
-    }
-
-    /// The missed deadlines, or why there are none to count.
-    pub fn missed_text(&self) -> String {
-        match self.pacing {
-            Pacing::Closed => "no deadline (closed loop)".into(),
-            _ => self.missed_deadlines.to_string(),
         }
     }
 }

@@ -45,6 +45,15 @@ struct Act {
     failed: Option<ModelError>,
 }
 
+/// Most token rows (a request's largest stage: its ViT patches, its prefix or its action
+/// tokens) one pass of a batch takes; a request over it runs alone. Batching pays where
+/// a request's matmuls are short (a few dozen rows) and stops paying past a few hundred:
+/// on a 2-core AVX2 EPYC the f32 gemm ran a 144-wide layer at 82 GFLOP/s with 32 rows,
+/// 149 with 256 and 105 with 512, and the `small` preset's Acts (about 530 prefix rows)
+/// took 20 % longer each when run in pairs. 320 takes 8 of the demo policy's Acts (38
+/// prefix rows each) in one pass.
+pub const MAX_BATCH_ROWS: usize = 320;
+
 /// The same error for each request of a batched call that failed.
 fn shared(e: &ModelError) -> ModelError {
     match e {
@@ -77,12 +86,26 @@ impl Policy {
     /// request's result is the chunk it gets alone (up to the order of a matmul's sums),
     /// and its stage timings are its batch's.
     pub fn infer_batch(&self, items: &mut [BatchItem<'_, '_>]) -> Vec<Result<InferOutput>> {
-        // On a rayon worker, every parallel kernel forks from the thread that runs it
-        // (see `infer`).
-        rayon::scope(|_| self.infer_batch_here(items))
+        self.infer_batch_in_passes(items, MAX_BATCH_ROWS)
     }
 
-    fn infer_batch_here(&self, items: &mut [BatchItem<'_, '_>]) -> Vec<Result<InferOutput>> {
+    /// [`Self::infer_batch`] in passes of at most `max_rows` rows (see
+    /// [`MAX_BATCH_ROWS`]; `usize::MAX`: the whole batch in one pass).
+    pub fn infer_batch_in_passes(
+        &self,
+        items: &mut [BatchItem<'_, '_>],
+        max_rows: usize,
+    ) -> Vec<Result<InferOutput>> {
+        // On a rayon worker, every parallel kernel forks from the thread that runs it
+        // (see `infer`).
+        rayon::scope(|_| self.infer_batch_here(items, max_rows))
+    }
+
+    fn infer_batch_here(
+        &self,
+        items: &mut [BatchItem<'_, '_>],
+        max_rows: usize,
+    ) -> Vec<Result<InferOutput>> {
         let start = Instant::now();
         let mut results: Vec<Option<Result<InferOutput>>> = items.iter().map(|_| None).collect();
         let mut acts = Vec::with_capacity(items.len());
@@ -92,24 +115,50 @@ impl Policy {
                 Err(e) => results[i] = Some(Err(e)),
             }
         }
-        let t = Instant::now();
-        self.vit_stage(items, &mut acts);
-        let vit = self.settle(t, &mut acts, &mut results);
-        let t = Instant::now();
-        self.prefix_stage(items, &mut acts);
-        let llm = self.settle(t, &mut acts, &mut results);
-        let t = Instant::now();
-        self.expert_stage(items, &mut acts);
-        let action = self.settle(t, &mut acts, &mut results);
+        // Passes of at most `max_rows` rows, each through all three stages, so only
+        // one pass's activations are alive at a time.
+        let per_camera = self.cfg.vision.tokens_per_image();
+        let rows = |a: &Act| {
+            let vit = a.prepared.cameras.len() * per_camera;
+            let prefix = vit + a.prepared.token_ids.len();
+            vit.max(prefix).max(self.cfg.action_horizon)
+        };
+        let mut passes: Vec<Vec<Act>> = Vec::new();
+        let mut taken = 0usize;
         for act in acts {
-            let timings = StageTimings {
-                vit,
-                llm,
-                action,
-                total: start.elapsed(),
-            };
-            let item = act.item;
-            results[item] = Some(self.finish(items[item].session, act, timings));
+            let r = rows(&act);
+            match passes.last_mut() {
+                Some(pass) if taken.saturating_add(r) <= max_rows => {
+                    pass.push(act);
+                    taken += r;
+                }
+                _ => {
+                    passes.push(vec![act]);
+                    taken = r;
+                }
+            }
+        }
+        for mut acts in passes {
+            let t = Instant::now();
+            self.vit_stage(items, &mut acts);
+            let vit = self.settle(t, &mut acts, &mut results);
+            let t = Instant::now();
+            self.prefix_stage(items, &mut acts);
+            let llm = self.settle(t, &mut acts, &mut results);
+            let t = Instant::now();
+            self.expert_stage(items, &mut acts);
+            let action = self.settle(t, &mut acts, &mut results);
+            for act in acts {
+                // The request's own wait for the passes before its own is in `total`.
+                let timings = StageTimings {
+                    vit,
+                    llm,
+                    action,
+                    total: start.elapsed(),
+                };
+                let item = act.item;
+                results[item] = Some(self.finish(items[item].session, act, timings));
+            }
         }
         results
             .into_iter()

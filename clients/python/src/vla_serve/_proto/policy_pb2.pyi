@@ -207,7 +207,7 @@ class Drift(_message.Message):
     def __init__(self, key_cosine: _Optional[float] = ..., changed_fraction: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc", "warm")
+    __slots__ = ("session_id", "chunk_index", "horizon", "action_dim", "actions", "timings", "reuse", "prompt_truncated", "rtc", "warm", "batch")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
     HORIZON_FIELD_NUMBER: _ClassVar[int]
@@ -218,6 +218,7 @@ class ActResponse(_message.Message):
     PROMPT_TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
     WARM_FIELD_NUMBER: _ClassVar[int]
+    BATCH_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     chunk_index: int
     horizon: int
@@ -228,7 +229,16 @@ class ActResponse(_message.Message):
     prompt_truncated: bool
     rtc: RtcFacts
     warm: WarmFacts
-    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ..., rtc: _Optional[_Union[RtcFacts, _Mapping]] = ..., warm: _Optional[_Union[WarmFacts, _Mapping]] = ...) -> None: ...
+    batch: BatchFacts
+    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., horizon: _Optional[int] = ..., action_dim: _Optional[int] = ..., actions: _Optional[bytes] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., reuse: _Optional[_Union[ReuseFacts, _Mapping]] = ..., prompt_truncated: _Optional[bool] = ..., rtc: _Optional[_Union[RtcFacts, _Mapping]] = ..., warm: _Optional[_Union[WarmFacts, _Mapping]] = ..., batch: _Optional[_Union[BatchFacts, _Mapping]] = ...) -> None: ...
+
+class BatchFacts(_message.Message):
+    __slots__ = ("size", "wait_ms")
+    SIZE_FIELD_NUMBER: _ClassVar[int]
+    WAIT_MS_FIELD_NUMBER: _ClassVar[int]
+    size: int
+    wait_ms: float
+    def __init__(self, size: _Optional[int] = ..., wait_ms: _Optional[float] = ...) -> None: ...
 
 class ReuseSettings(_message.Message):
     __slots__ = ("enabled", "rho", "mode", "refresh_every", "llm_reuse", "drift_metric", "drift_threshold")
