@@ -115,7 +115,12 @@ fn chunk(out: Result<InferOutput>) -> Chunk {
 /// Each robot's chunks, round by round (None where it sat the round out), with every
 /// round's Acts one batch (`Some(max_rows)`: in passes of at most that many rows), or
 /// each alone.
-fn run(p: &Policy, robots: &[Robot], rounds: usize, batched: Option<usize>) -> Vec<Vec<Option<Chunk>>> {
+fn run(
+    p: &Policy,
+    robots: &[Robot],
+    rounds: usize,
+    batched: Option<usize>,
+) -> Vec<Vec<Option<Chunk>>> {
     let frames = Frames::of(p);
     let mut sessions: Vec<ReuseState> = robots.iter().map(|_| ReuseState::new()).collect();
     let mut out: Vec<Vec<Option<Chunk>>> = robots.iter().map(|_| Vec::new()).collect();

@@ -321,6 +321,7 @@ fn sample(decode: Duration, r: &ActResponse) -> ActSample {
         reuse_chunk: facts.kind == ChunkKind::Reuse,
         tokens: (facts.tokens_recomputed, facts.tokens_total),
         prefix_tokens: (facts.prefix_tokens_recomputed, facts.prefix_tokens_total),
+        batch_size: r.batch.size,
     }
 }
 

@@ -31,6 +31,8 @@ pub struct ActSample {
     pub tokens: (usize, usize),
     /// Prefix-LLM tokens recomputed, of their total.
     pub prefix_tokens: (usize, usize),
+    /// Requests in the batch the Act ran in (1: alone).
+    pub batch_size: usize,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -45,6 +47,8 @@ struct Second {
     reuse_chunks: u32,
     /// ViT recomputed, ViT total, prefix recomputed, prefix total.
     tokens: [u64; 4],
+    /// Batch sizes of the second's Acts, summed (a mean with `acts`).
+    batch_sizes: u64,
     stages: [Latency; 6],
 }
 
@@ -150,6 +154,7 @@ impl Window {
         };
         s.served[t] += 1;
         s.reuse_chunks += u32::from(act.reuse_chunk);
+        s.batch_sizes += act.batch_size as u64;
         let (tr, tt) = act.tokens;
         let (pr, pt) = act.prefix_tokens;
         for (sum, n) in s.tokens.iter_mut().zip([tr, tt, pr, pt]) {
@@ -246,6 +251,9 @@ pub struct WindowStats {
     pub requests: BTreeMap<&'static str, u64>,
     pub stages_ms: BTreeMap<&'static str, StageStats>,
     pub reuse: ReuseStats,
+    /// Mean over the window's Acts of the size of the batch each ran in (cross-session
+    /// batching; 1: every Act ran alone).
+    pub mean_batch_size: Option<f64>,
     pub series: Series,
 }
 
@@ -262,7 +270,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
     let mut stages: [Latency; 6] = Default::default();
     let mut served = [0u64; Transport::VARIANTS.len()];
     let mut outcomes = [0u64; 5];
-    let (mut reuse_chunks, mut tokens) = (0u64, [0u64; 4]);
+    let (mut reuse_chunks, mut tokens, mut batch_sizes) = (0u64, [0u64; 4], 0u64);
     let mut series = Series {
         fps: BTreeMap::new(),
         stages_ms: BTreeMap::new(),
@@ -288,6 +296,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
             *sum += n as u64;
         }
         reuse_chunks += s.reuse_chunks as u64;
+        batch_sizes += s.batch_sizes;
         for (sum, n) in tokens.iter_mut().zip(s.tokens) {
             *sum += n;
         }
@@ -341,6 +350,7 @@ fn summarise(seconds: &[&Second]) -> WindowStats {
             tokens_recomputed_share: share(tokens[0], tokens[1]),
             prefix_tokens_recomputed_share: share(tokens[2], tokens[3]),
         },
+        mean_batch_size: share(batch_sizes, acts),
         series,
     }
 }
@@ -369,6 +379,7 @@ mod tests {
             stages: [Duration::ZERO, d / 10, d / 5, d / 2, d / 10, d],
             reuse_chunk,
             tokens: if reuse_chunk { (40, 100) } else { (100, 100) },
+            batch_size: if reuse_chunk { 3 } else { 1 },
             prefix_tokens: (10, 10),
         }
     }
@@ -413,6 +424,8 @@ mod tests {
         assert_eq!(win.reuse.tokens_recomputed_share, Some(0.8));
         assert_eq!(win.reuse.prefix_tokens_recomputed_share, Some(1.0));
         assert_eq!(win.series.reuse_share, [Some(0.5), None, Some(0.0)]);
+        // One reuse Act in a batch of 3, two alone.
+        assert_eq!(win.mean_batch_size, Some(1.667));
         // The totals count the second still filling too, as Prometheus does.
         assert_eq!(totals.requests["grpc"]["ok"], 2);
         assert_eq!(totals.requests["http"]["ok"], 1);
