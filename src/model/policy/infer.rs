@@ -1,11 +1,12 @@
-//! One Act through the policy: the ViT stage (full or reuse, by the session's state and
-//! the drift rule), the prefix LLM (whole, or only the recomputed image tokens with prefix
-//! reuse), then the sampler over the action expert, with RTC guidance when planned.
+//! A request's stages where they run on their own, and what both paths share: the ViT
+//! stage by the session's state and the drift rule (a reuse chunk), the prefix with prefix
+//! reuse, a warm start's sampling, and the checks of a request's options. `batch` runs
+//! every Act, alone or with others, through these.
 
 use candle_core::Tensor;
 
 use crate::model::error::{ModelError, Result};
-use crate::model::input::preprocess::{Observation, Prepared};
+use crate::model::input::preprocess::Prepared;
 use crate::model::layers::expert::ActionContext;
 use crate::model::reuse::{
     select_rows, ChunkKind, ChunkPlan, Drift, FullReason, ReuseConfig, ReuseKey, ReuseState,
@@ -15,8 +16,8 @@ use crate::model::sampling::rtc::Guide;
 use crate::model::sampling::sampler::Sampler;
 use crate::model::sampling::warm::{self, ColdReason, Start, WarmFacts};
 
-use crate::model::policy::types::{check_noise, InferOptions, InferOutput, ReuseFacts};
-use crate::model::policy::{BatchItem, Policy, PrefixRun};
+use crate::model::policy::types::{check_noise, InferOptions, ReuseFacts};
+use crate::model::policy::{Policy, PrefixRun};
 
 impl Policy {
     /// The shape of a request's initial noise: [action_horizon, the model's action dim]
@@ -172,21 +173,6 @@ impl Policy {
         facts.prefix_tokens_recomputed = recomputed;
         facts.prefix_tokens_total = total;
         Ok(ctx)
-    }
-
-    /// One Act: images through the ViT (reusing the session's reference when it can), the
-    /// prefix LLM, then the sampler over the action expert: a batch of one
-    /// ([`Policy::infer_batch`]).
-    pub fn infer(
-        &self,
-        session: &mut ReuseState,
-        obs: &Observation,
-        opts: &InferOptions,
-    ) -> Result<InferOutput> {
-        let mut one = [BatchItem { session, obs, opts }];
-        self.infer_batch(&mut one)
-            .pop()
-            .expect("one request, one answer")
     }
 
     /// A warm-start request's chunk: from the shifted last chunk when `start` has one,

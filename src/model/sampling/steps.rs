@@ -7,10 +7,65 @@
 
 use candle_core::Tensor;
 
-use crate::model::error::Result;
-use crate::model::sampling::adaptor::Adaptor;
-use crate::model::sampling::sampler::{combine, TwoStepTrace};
+use crate::model::error::{ModelError, Result};
+use crate::model::sampling::adaptor::{Adaptor, TwoStepCoefficients};
 use crate::model::sampling::schedule::MidTime;
+
+/// The intermediate results of a two-step sample, also what calibration records.
+pub struct TwoStepTrace {
+    pub v0: Tensor,
+    pub v_mid: Tensor,
+    pub x: Tensor,
+}
+
+/// The two-step result from its two velocities: `x_start`, `v0` and `v_mid` (taken at `mid`)
+/// combined by the adaptor's coefficients (plain two-step Euler without one). An adaptor fitted
+/// at another mid time is an error: its corrections are relative to plain two-step at its own.
+///
+/// With `prefix` (a guided chunk's RTC weights W, `[H, 1]`: 1 for the first d actions, 0 from
+/// the execution horizon on) the adaptor's correction is faded out over the guided prefix,
+/// `x = W ⊙ x_plain + (1 - W) ⊙ x_adapted` with `x_plain` the plain combination of the same
+/// velocities. The adaptor is fitted over whole chunks and cannot see the plan: its correction
+/// would pull the first d actions away from the committed ones the guidance reached (on `small`
+/// an adaptor fitted without guidance moved them from 0.03 to 0.46 relative L2), and inside the
+/// prefix the guidance's target must win. Written as a blend, both ends are exact: the first d
+/// actions are plain two-step's and those from the horizon on the adaptor's own. Without
+/// `prefix`, or without an adaptor, the result is the coefficients' combination unchanged.
+pub fn combine(
+    x_start: &Tensor,
+    v0: &Tensor,
+    v_mid: &Tensor,
+    mid: MidTime,
+    adaptor: Option<&Adaptor>,
+    prefix: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (h, d) = x_start.dims2()?;
+    let plain =
+        || TwoStepCoefficients::plain(h, d, mid, x_start.device())?.combine(x_start, v0, v_mid);
+    let Some(a) = adaptor else {
+        return plain();
+    };
+    if a.mid_time() != mid {
+        return Err(ModelError::Config(format!(
+            "the adaptor was fitted at two-step mid time {}, the sampler runs at {}",
+            a.mid_time().time(),
+            mid.time()
+        )));
+    }
+    let adapted = a.coefficients(v0)?.combine(x_start, v0, v_mid)?;
+    let Some(w) = prefix else {
+        return Ok(adapted);
+    };
+    if w.dims() != [h, 1] {
+        return Err(ModelError::Config(format!(
+            "two-step prefix weights have shape {:?}, expected [{h}, 1]",
+            w.dims()
+        )));
+    }
+    let w = w.to_dtype(adapted.dtype())?;
+    let keep = w.affine(-1.0, 1.0)?;
+    Ok((plain()?.broadcast_mul(&w)? + adapted.broadcast_mul(&keep)?)?)
+}
 
 /// A sampler in progress.
 pub trait Steps {
@@ -105,7 +160,7 @@ impl<'a> TwoStepSteps<'a> {
     /// Both velocities and the combined sample (what calibration records).
     pub fn into_trace(self) -> Result<TwoStepTrace> {
         let (Some(v0), Some(v_mid)) = (self.v0, self.v_mid) else {
-            return Err(crate::model::error::ModelError::Config(
+            return Err(ModelError::Config(
                 "a two-step sample was finished before its two velocities".into(),
             ));
         };

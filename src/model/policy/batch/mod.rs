@@ -82,6 +82,21 @@ fn split_rows(rows: &Tensor, counts: &[usize]) -> Result<Vec<Tensor>> {
 }
 
 impl Policy {
+    /// One Act: images through the ViT (reusing the session's reference when it can), the
+    /// prefix LLM, then the sampler over the action expert: a batch of one
+    /// ([`Policy::infer_batch`]).
+    pub fn infer(
+        &self,
+        session: &mut ReuseState,
+        obs: &Observation,
+        opts: &InferOptions,
+    ) -> Result<InferOutput> {
+        let mut one = [BatchItem { session, obs, opts }];
+        self.infer_batch(&mut one)
+            .pop()
+            .expect("one request, one answer")
+    }
+
     /// One Act for each item, as one pass per stage (see the module's comment). Each
     /// request's result is the chunk it gets alone (up to the order of a matmul's sums),
     /// and its stage timings are its batch's.

@@ -1,3 +1,9 @@
+//! The f32 linear kernel at the demo policy's layer shapes and growing row counts (what
+//! a batch of requests gives a matmul), in GFLOP/s: the matmul reference for the batching
+//! figures in `docs/performance.md`.
+//!
+//!     cargo run --release --example gemm_rows
+
 use candle_core::{Device, Tensor};
 use std::time::Instant;
 use vla_serve::model::kernels::linear::linear;
