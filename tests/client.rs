@@ -168,9 +168,12 @@ fn vla_load_runs_four_sessions_with_reuse_chunks() {
         assert!(report.per_session.iter().all(|p| p.ok == 6));
         assert!(report.latency_ms.p50 > 0.0 && report.latency_ms.max >= report.latency_ms.p99);
         assert!(report.server_mean_ms["total"] > 0.0);
+        assert!((1.0..=4.0).contains(&report.mean_batch_size));
         let md = report.markdown();
         assert!(
-            md.contains("| total FPS |") && md.contains("| vit |"),
+            md.contains("| total FPS |")
+                && md.contains("| vit |")
+                && md.contains("server batch size"),
             "{md}"
         );
         let svg = dir.path().join(format!("{transport}.svg"));
@@ -190,6 +193,31 @@ fn vla_load_runs_four_sessions_with_reuse_chunks() {
     let report = rt().block_on(vla_client::load::run(&cfg)).unwrap();
     assert!(report.ok >= 2, "{:?}", report.errors);
     assert!(report.mode.contains("20 Hz"));
+}
+
+/// Four robots against a server that holds a batch open: their Acts run as batches, and
+/// the load tester reports it.
+#[test]
+fn vla_load_reports_the_batches_its_sessions_ran_in() {
+    let s = TestServer::start(&["--batch-wait-ms", "200", "--max-batch", "4"]);
+    let mut cfg = LoadConfig::new(format!("http://{}", s.grpc));
+    cfg.sessions = 4;
+    cfg.requests = Some(3);
+    cfg.duration = Some(Duration::from_secs(30));
+    let report = rt().block_on(vla_client::load::run(&cfg)).unwrap();
+    assert_eq!(report.ok, 12, "{:?}", report.errors);
+    assert!(report.mean_batch_size > 1.5, "{}", report.mean_batch_size);
+    let sizes = report
+        .samples
+        .iter()
+        .filter_map(|s| s.server.map(|v| v.batch_size));
+    assert!(sizes.clone().all(|n| (1..=4).contains(&n)));
+    let waits = report
+        .samples
+        .iter()
+        .filter_map(|s| s.server.map(|v| v.batch_wait_ms));
+    assert!(waits.clone().all(|w| (0.0..=1000.0).contains(&w)));
+    assert!(report.server_mean_ms["batch_wait"] > 0.0);
 }
 
 #[test]

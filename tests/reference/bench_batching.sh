@@ -51,6 +51,10 @@ for model in $models; do
             curl -sf "http://127.0.0.1:$((port + 1))/readyz" >/dev/null && break
             sleep 0.1
         done
+        # A few seconds first, unrecorded: the model's first Acts and the previous
+        # server's exit would otherwise land in the first row.
+        "$load" --addr "http://127.0.0.1:$port" --sessions 2 --duration-secs 3 \
+            --session-prefix "$model-$setting-warmup" >/dev/null
         for n in $sessions; do
             echo "== $model, batching $setting (--max-batch $batch), $n sessions"
             "$load" --addr "http://127.0.0.1:$port" --sessions "$n" --duration-secs "$duration" \

@@ -29,6 +29,8 @@ def test_metadata_and_alternating_chunks(server):
         assert r.actions.shape == (10, 8) and r.actions.dtype == np.float32
         assert r.full_reason == "cold" and r.timings["total"] > 0
         assert 0 < results[1].tokens_recomputed < results[1].tokens_total
+        # One robot at a time: every Act ran alone, and its batch was not held open.
+        assert all(x.batch["size"] == 1 and 0 <= x.batch["wait_ms"] < 1000 for x in results)
 
         # Another session fed the same frames starts full, with the same actions.
         other = c.act({"base_0_rgb": img, "left_wrist_0_rgb": img}, [0.1, 0.2], "stack", session="other", seed=3)
