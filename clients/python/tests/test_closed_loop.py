@@ -98,3 +98,32 @@ def test_the_demo_policy_runs_closed_loop(model, row, tmp_path):
         assert summary["warm_cold_reasons"] == {"no_previous_chunk": EPISODES}, summary
     else:
         assert summary["warm_share"] is None, summary
+
+
+def test_episodes_end_the_same_when_eight_robots_run_at_once(tmp_path):
+    """The paper's configuration (row d: reuse chunks, which run on their own inside a
+    batch, and two-step full chunks, which share its passes) with 8 robots at once: the
+    server batches their Acts, and every episode succeeds or fails as it does with one
+    robot at a time. Each chunk is its unbatched twin to within 1e-5 (the model tests
+    check that), not bit for bit, so an episode may take a step more or less: on seeds
+    2000-2015 one of 16 did (34 steps against 33), with the same outcome."""
+    server = Server(*ROWS["d"], "--batch-wait-ms", "2", model="demo")
+    runs = {}
+    try:
+        for robots in (1, 8):
+            out = tmp_path / f"robots-{robots}.json"
+            assert evaluation.main(["--host", server.grpc_host, "--port", str(server.grpc_port), "--episodes",
+                                    "16", "--first-seed", "2000", "--replan", "2", "--quiet", "--robots",
+                                    str(robots), "--json", str(out)]) == 0
+            runs[robots] = json.loads(out.read_text())
+    finally:
+        assert server.stop() == 0, "".join(server.log)
+    alone, together = runs[1], runs[8]
+    assert alone["summary"]["mean_batch_size"] == 1.0
+    assert together["summary"]["mean_batch_size"] > 1.5, together["summary"]
+    assert together["summary"]["robots"] == 8
+    ends = lambda r: [(e["seed"], e["success"]) for e in r["episodes"]]
+    assert ends(together) == ends(alone)
+    steps = lambda r: np.array([e["steps"] for e in r["episodes"]])
+    assert np.abs(steps(together) - steps(alone)).max() <= 3
+    assert together["summary"]["success_rate"] == alone["summary"]["success_rate"]

@@ -39,11 +39,13 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import json
 import math
 import pathlib
 import statistics
 import sys
+import threading
 import time
 from typing import Any, Optional
 
@@ -131,6 +133,8 @@ def run_episode(task, policy, seed: int, args, mapping, frames: Optional[list]) 
         r = policy.act(o, session, rtc, act_seed(seed, k), mapping, executed)
         fact = {"server_ms": r["server_ms"], "round_trip_ms": r["round_trip_ms"], "reuse": r["reuse"],
                 "drift_refresh": r.get("full_reason") == "drift"}
+        if r.get("batch") is not None:
+            fact["batch"] = r["batch"]["size"]
         if r.get("warm") is not None:
             fact["warm"] = r["warm"]["warm"]
             fact["warm_cold_reason"] = r["warm"]["cold_reason"] or None
@@ -205,6 +209,7 @@ def summarise(episodes: list[dict], args) -> dict:
     jumps = [a["boundary_jump"] for a in acts if a.get("boundary_jump") is not None]
     errors = [a["error_to_baseline"] for a in acts if "error_to_baseline" in a]
     warm = [a for a in acts if "warm" in a]
+    batched = [a for a in acts if "batch" in a]
     by_prompt: dict[str, list[int]] = {}
     for e in episodes:
         by_prompt.setdefault(e["prompt"], []).append(int(e["success"]))
@@ -229,6 +234,8 @@ def summarise(episodes: list[dict], args) -> dict:
         "warm_share": (sum(a["warm"] for a in warm) / len(warm)) if warm else None,
         "warm_cold_reasons": dict(sorted(collections.Counter(
             a["warm_cold_reason"] for a in warm if a["warm_cold_reason"]).items())) or None,
+        # The mean size of the server batch each Act ran in (with --robots N, up to N).
+        "mean_batch_size": statistics.fmean(a["batch"] for a in batched) if batched else None,
         "boundary_jump_median": statistics.median(jumps) if jumps else None,
         "boundary_jump_p95": percentile(jumps, 0.95),
         "error_to_baseline_mean": statistics.fmean(errors) if errors else None,
@@ -320,6 +327,10 @@ def parser() -> argparse.ArgumentParser:
                          f"{', '.join(video.SUFFIXES)} (MP4, MOV and MKV need ffmpeg: imageio-ffmpeg)")
     ap.add_argument("--video-episodes", type=int, default=1, help="episodes recorded with --video")
     ap.add_argument("--quiet", action="store_true", help="no line per episode, only the summary")
+    ap.add_argument("--robots", type=int, default=1,
+                    help="episodes run at once, each robot with its own connection, session and "
+                         "simulator (the server batches their Acts); the episodes and their seeds "
+                         "are the same whatever the count")
     return ap
 
 
@@ -342,38 +353,70 @@ def main(argv: Optional[list[str]] = None) -> int:
         except video.VideoError as e:
             ap.error(f"--video: {e}")
 
-    if args.protocol == "grpc":
-        policy: Any = GrpcPolicy(args.host, args.port, args.api_key, args.sampler)
-    else:
-        policy = OpenpiPolicy(args.host, args.port, args.api_key)
-    task = make_task(args)
-    mapping = policy.cameras(list(task.cameras))
+    if args.robots < 1:
+        ap.error("--robots must be at least 1")
+    if args.robots > 1 and args.video:
+        ap.error("--video records one robot's episodes: run it with --robots 1")
+
+    def make_policy() -> Any:
+        if args.protocol == "grpc":
+            return GrpcPolicy(args.host, args.port, args.api_key, args.sampler)
+        return OpenpiPolicy(args.host, args.port, args.api_key)
+
+    policies = [make_policy() for _ in range(args.robots)]
+    policy = policies[0]
     episodes: list[dict] = []
     frames: list = []
+    max_steps: list[int] = []
+    control_hz: list[float] = []
     t0 = time.time()
+    lock = threading.Lock()
+
+    def robot(r: int) -> None:
+        # Robot r runs episodes r, r + robots, ... one after another, in a simulator of its
+        # own made on its own thread (the renderer's GL context belongs to the thread that
+        # made it).
+        task = make_task(args)
+        try:
+            mapping = policies[r].cameras(list(task.cameras))
+            max_steps.append(task.max_steps)
+            control_hz.append(task.control_hz)
+            for k in range(r, args.episodes, args.robots):
+                record = frames if (args.video and k < args.video_episodes) else None
+                e = run_episode(task, policies[r], args.first_seed + k, args, mapping, record)
+                with lock:
+                    episodes.append(e)
+                    if not args.quiet:
+                        done, n = sum(x["success"] for x in episodes), len(episodes)
+                        print(f"episode {n}/{args.episodes} seed {e['seed']}: "
+                              f"{'success' if e['success'] else 'failure'} in {e['steps']} steps "
+                              f"({done}/{n}, {time.time() - t0:.0f} s)", flush=True)
+        finally:
+            task.close()
+
     try:
-        for k in range(args.episodes):
-            record = frames if (args.video and k < args.video_episodes) else None
-            e = run_episode(task, policy, args.first_seed + k, args, mapping, record)
-            episodes.append(e)
-            if not args.quiet:
-                done = sum(x["success"] for x in episodes)
-                print(f"episode {k + 1}/{args.episodes} seed {e['seed']}: {'success' if e['success'] else 'failure'}"
-                      f" in {e['steps']} steps ({done}/{k + 1}, {time.time() - t0:.0f} s)", flush=True)
+        if args.robots == 1:
+            robot(0)
+        else:
+            with concurrent.futures.ThreadPoolExecutor(args.robots) as pool:
+                for f in [pool.submit(robot, r) for r in range(args.robots)]:
+                    f.result()
     finally:
-        task.close()
-        # The run is over: its connection goes before the encoder starts.
-        policy.close()
+        # The run is over: its connections go before the encoder starts.
+        for p in policies:
+            p.close()
+    episodes.sort(key=lambda e: e["seed"])
     summary = summarise(episodes, args)
     summary["server"] = policy.describe
-    summary["max_steps"] = task.max_steps
+    summary["max_steps"] = max_steps[0] if max_steps else None
     summary["wall_s"] = time.time() - t0
+    summary["robots"] = args.robots
     print(report(summary), flush=True)
     if args.json:
         args.json.write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=1))
     if args.video and frames:
         try:
-            video.write(args.video, frames, task.control_hz)
+            video.write(args.video, frames, control_hz[0])
         except video.VideoError as e:
             kept = f"; the results are complete, above and in {args.json}" if args.json else \
                 "; the results above are complete"

@@ -57,6 +57,7 @@ class GrpcPolicy:
             "reuse": r.reuse_kind == "reuse",
             "full_reason": r.full_reason,
             "rtc": r.rtc,
+            "batch": r.batch,
         }
 
     def baseline(self, obs: dict, session: str, seed: int, mapping: dict[str, str]) -> np.ndarray:
