@@ -311,69 +311,28 @@ pub fn head_major_masked(
     v: &Tensor,
     causal_after: Option<usize>,
 ) -> Result<Tensor> {
-    let (heads, tq, hd) = q.dims3()?;
-    let (kv, tk, k_hd) = k.dims3()?;
-    let causal_fits = causal_after.is_none_or(|p| p + tq <= tk);
-    if k_hd != hd || v.dims3()? != (kv, tk, hd) || kv == 0 || heads % kv != 0 || !causal_fits {
-        candle_core::bail!(
-            "head_major: q {:?}, k {:?}, v {:?}: k and v must be [kv_heads, tokens, head_dim] with kv_heads dividing the query heads",
-            q.dims(),
-            k.dims(),
-            v.dims()
-        );
-    }
-    let group = heads / kv;
-    let flat = |t: &Tensor| -> Result<Tensor> {
-        let d = t.dims3()?;
-        t.contiguous()?.reshape((d.0 * d.1, d.2))
+    let (tq, tk) = (q.dims3()?.1, k.dims3()?.1);
+    let one = Segment {
+        queries: tq,
+        keys: tk,
+        causal_after,
     };
-    let (q2, k2, v2) = (flat(q)?, flat(k)?, flat(v)?);
-    if let (Some(isa), Some((qs, q0, _)), Some((ks, k0, _)), Some((vs, v0, _))) =
-        (c.fast(), cpu_rows(&q2), cpu_rows(&k2), cpu_rows(&v2))
-    {
-        let mut blocks = Vec::new();
-        for h in 0..heads {
-            let g = h / group;
-            for (r, n) in row_blocks(tq) {
-                blocks.push(Block {
-                    q: HeadRows {
-                        offset: q0 + (h * tq + r) * hd,
-                        stride: hd,
-                    },
-                    k: HeadRows {
-                        offset: k0 + g * tk * hd,
-                        stride: hd,
-                    },
-                    v: HeadRows {
-                        offset: v0 + g * tk * hd,
-                        stride: hd,
-                    },
-                    out: HeadRows {
-                        offset: r * heads * hd + h * hd,
-                        stride: heads * hd,
-                    },
-                    rows: n,
-                    keys: tk,
-                    visible: causal_after.map(|p| p + r + 1),
-                });
-            }
-        }
-        // SAFETY: the shapes are checked above (kv heads divide the query heads, k and v
-        // are [kv, tk, hd]), so each block's rows of the contiguous q, k, v and output lie
-        // inside them.
-        let out = unsafe {
-            run_blocks(
-                isa,
-                slice(&qs),
-                slice(&ks),
-                slice(&vs),
-                &blocks,
-                hd,
-                tq * heads * hd,
-            )
-        };
-        return Tensor::from_vec(out, (tq, heads * hd), q.device());
-    }
+    head_major_segments(c, q, k, v, &[one])
+}
+
+/// One sequence's head-major attention through candle's ops (off the CPU fast path, and
+/// the traced route's differentiable ones), its
+/// shapes checked by the caller: q [heads, tq, hd], k and v [kv, tk, hd].
+pub(super) fn head_major_candle(
+    c: Compute,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    causal_after: Option<usize>,
+) -> Result<Tensor> {
+    let (heads, tq, hd) = q.dims3()?;
+    let (kv, tk, _) = k.dims3()?;
+    let group = heads / kv;
     let qg = q.contiguous()?.reshape((kv, group * tq, hd))?;
     let scores = qg.matmul(&k.t()?)?;
     let scores = match causal_after {

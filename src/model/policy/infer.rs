@@ -190,23 +190,11 @@ impl Policy {
             Start::Warm { shifted, executed } => {
                 let tau = opts.warm.start_time;
                 let x = warm::noised_start(noise, &shifted, tau, &self.device)?;
-                let facts = WarmFacts {
-                    warm: true,
-                    cold_reason: None,
-                    executed,
-                    start_time: tau,
-                    evaluations: steps,
-                };
+                let facts = WarmFacts::started_warm(executed, tau, steps);
                 (self.sample_warm(ctx, &x, tau, steps, guide)?, Some(facts))
             }
             Start::Cold(why) => {
-                let facts = WarmFacts {
-                    warm: false,
-                    cold_reason: Some(why),
-                    executed: 0,
-                    start_time: 1.0,
-                    evaluations: Sampler::TwoStep.velocity_evaluations(),
-                };
+                let facts = WarmFacts::started_cold(why);
                 let x = self.sample_guided(ctx, noise, Sampler::TwoStep, guide)?;
                 (x, Some(facts))
             }

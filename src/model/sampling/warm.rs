@@ -116,6 +116,31 @@ pub struct WarmFacts {
     pub evaluations: usize,
 }
 
+impl WarmFacts {
+    /// A chunk started from the last one shifted by `executed`, noised to `start_time`,
+    /// then `evaluations` Euler steps.
+    pub fn started_warm(executed: usize, start_time: f32, evaluations: usize) -> WarmFacts {
+        WarmFacts {
+            warm: true,
+            cold_reason: None,
+            executed,
+            start_time,
+            evaluations,
+        }
+    }
+
+    /// A chunk that started cold (`why`), sampled two-step from pure noise.
+    pub fn started_cold(why: ColdReason) -> WarmFacts {
+        WarmFacts {
+            warm: false,
+            cold_reason: Some(why),
+            executed: 0,
+            start_time: 1.0,
+            evaluations: crate::model::sampling::sampler::Sampler::TwoStep.velocity_evaluations(),
+        }
+    }
+}
+
 /// Where a warm-start request starts: the shifted last chunk, or cold.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Start {

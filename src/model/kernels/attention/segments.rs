@@ -3,11 +3,12 @@
 
 use candle_core::{Result, Tensor};
 
-use super::{cpu_rows, head_major_masked, row_blocks, run_blocks, slice, Block, HeadRows};
+use super::{cpu_rows, head_major_candle, row_blocks, run_blocks, slice, Block, HeadRows};
 use crate::model::kernels::path::Compute;
 
 /// One sequence of a batched [`head_major_segments`] call: its `queries` query rows attend
-/// to its own `keys` key rows, causally after `causal_after` as in [`head_major_masked`].
+/// to its own `keys` key rows, causally after `causal_after` as in
+/// [`head_major_masked`](super::head_major_masked).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Segment {
     pub queries: usize,
@@ -15,12 +16,12 @@ pub struct Segment {
     pub causal_after: Option<usize>,
 }
 
-/// [`head_major_masked`] over several independent sequences in one call (a batch across
+/// [`head_major_masked`](super::head_major_masked) over several independent sequences in one call (a batch across
 /// sessions): q [heads, sum of queries, hd], k and v [kv_heads, sum of keys, hd], the
 /// sequences laid one after another; each sequence's queries see only its own keys.
 /// Returns [sum of queries, heads * hd]. On the CPU path every (sequence, head, row block)
 /// is one task of a single fork, and each is the block the sequence would run alone, so
-/// the rows are bit for bit what [`head_major_masked`] gives each sequence on its own.
+/// the rows are bit for bit what each sequence gives on its own.
 pub fn head_major_segments(
     c: Compute,
     q: &Tensor,
@@ -111,7 +112,7 @@ pub fn head_major_segments(
     let (mut q_at, mut k_at) = (0, 0);
     let mut parts = Vec::with_capacity(segments.len());
     for s in segments {
-        parts.push(head_major_masked(
+        parts.push(head_major_candle(
             c,
             &q.narrow(1, q_at, s.queries)?,
             &k.narrow(1, k_at, s.keys)?,
@@ -121,5 +122,8 @@ pub fn head_major_segments(
         q_at += s.queries;
         k_at += s.keys;
     }
-    Tensor::cat(&parts, 0)
+    match parts.len() {
+        1 => Ok(parts.pop().expect("one part")),
+        _ => Tensor::cat(&parts, 0),
+    }
 }

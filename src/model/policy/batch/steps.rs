@@ -149,23 +149,11 @@ impl Policy {
                 warm::check_steps(steps)?;
                 let tau = opts.warm.start_time;
                 let x = warm::noised_start(&noise, &shifted, tau, &self.device)?;
-                let facts = WarmFacts {
-                    warm: true,
-                    cold_reason: None,
-                    executed,
-                    start_time: tau,
-                    evaluations: steps,
-                };
+                let facts = WarmFacts::started_warm(executed, tau, steps);
                 (Box::new(EulerSteps::new(&x, tau, steps)), Some(facts))
             }
             (Sampler::Warm { .. }, Some(Start::Cold(why))) => {
-                let facts = WarmFacts {
-                    warm: false,
-                    cold_reason: Some(why),
-                    executed: 0,
-                    start_time: 1.0,
-                    evaluations: Sampler::TwoStep.velocity_evaluations(),
-                };
+                let facts = WarmFacts::started_cold(why);
                 (two_step(&noise), Some(facts))
             }
             _ => (two_step(&noise), None),
