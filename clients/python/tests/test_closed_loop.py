@@ -103,10 +103,11 @@ def test_the_demo_policy_runs_closed_loop(model, row, tmp_path):
 def test_episodes_end_the_same_when_eight_robots_run_at_once(tmp_path):
     """The paper's configuration (row d: reuse chunks, which run on their own inside a
     batch, and two-step full chunks, which share its passes) with 8 robots at once: the
-    server batches their Acts, and every episode succeeds or fails as it does with one
-    robot at a time. Each chunk is its unbatched twin to within 1e-5 (the model tests
-    check that), not bit for bit, so an episode may take a step more or less: on seeds
-    2000-2015 one of 16 did (34 steps against 33), with the same outcome."""
+    server batches their Acts, and the episodes end as they do with one robot at a time.
+    Each chunk is its unbatched twin to within 1e-5 (the model tests check that), not bit
+    for bit, and which requests share a batch depends on timing, so a contact-rich episode
+    can end otherwise: over seeds 0-199, 3 of 200 episodes of row d (and 1 of row a) did,
+    185 successes against 184 (docs/performance.md). A broken batch path fails most."""
     server = Server(*ROWS["d"], "--batch-wait-ms", "2", model="demo")
     runs = {}
     try:
@@ -122,8 +123,7 @@ def test_episodes_end_the_same_when_eight_robots_run_at_once(tmp_path):
     assert alone["summary"]["mean_batch_size"] == 1.0
     assert together["summary"]["mean_batch_size"] > 1.5, together["summary"]
     assert together["summary"]["robots"] == 8
-    ends = lambda r: [(e["seed"], e["success"]) for e in r["episodes"]]
-    assert ends(together) == ends(alone)
-    steps = lambda r: np.array([e["steps"] for e in r["episodes"]])
-    assert np.abs(steps(together) - steps(alone)).max() <= 3
-    assert together["summary"]["success_rate"] == alone["summary"]["success_rate"]
+    assert [e["seed"] for e in together["episodes"]] == [e["seed"] for e in alone["episodes"]]
+    flips = sum(a["success"] != b["success"] for a, b in zip(alone["episodes"], together["episodes"]))
+    assert flips <= 2, (flips, alone["summary"], together["summary"])
+    assert abs(together["summary"]["successes"] - alone["summary"]["successes"]) <= 2
