@@ -98,6 +98,9 @@ fn metadata_sessions_and_alternating_chunks() {
             assert_eq!(r.actions.len(), 10 * 8 * 4, "packed f32 [H, D]");
             let t = r.timings.unwrap();
             assert!(t.total_ms >= t.vit_ms + t.llm_ms + t.action_ms && t.total_ms > 0.0);
+            let batch = r.batch.unwrap();
+            assert_eq!(batch.size, 1, "one client: its Act ran alone");
+            assert!(batch.wait_ms >= 0.0 && batch.wait_ms <= t.queue_ms);
             kinds.push(kind(&r));
             first.get_or_insert(r);
         }

@@ -174,6 +174,8 @@ fn health_metadata_and_session_lifecycle() {
         (Some("reuse"), Some(1))
     );
     assert!(second["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    assert_eq!(second["batch"]["size"], 1, "one client: its Act ran alone");
+    assert!(second["batch"]["wait_ms"].as_f64().unwrap() < 1000.0);
     let mut no_reuse = observation(3);
     no_reuse["reuse"] = json!(false);
     let (_, third) = post(&act, &no_reuse.to_string());

@@ -47,6 +47,10 @@ fn openpi_libero_loop_metadata_actions_timings_and_reuse() {
                 .unwrap()
                 > 0.0
         );
+        // One client: its Act ran alone, in a batch not held open.
+        let timing = get(&first, "policy_timing");
+        assert_eq!(get(timing, "batch_size").as_u64(), Some(1));
+        assert!(get(timing, "batch_wait_ms").as_f64().unwrap() < 1000.0);
         let server = get(&first, "server_timing");
         assert!(get(server, "infer_ms").as_f64().unwrap() > 0.0);
         assert!(server
