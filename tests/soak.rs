@@ -240,6 +240,21 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
         requests += chunks.len();
         contiguous(&format!("ws-{i}"), chunks);
     }
+    // Sixteen sessions at once: their Acts ran in batches (the default --max-batch), and
+    // every session's chunks above still came in order, none lost.
+    let metrics = ureq::get(format!("{}/metrics", s.base()))
+        .call()
+        .unwrap()
+        .body_mut()
+        .read_to_string()
+        .unwrap();
+    let series = |name: &str| -> f64 {
+        let line = metrics.lines().find(|l| l.starts_with(name));
+        line.and_then(|l| l.split_whitespace().last()?.parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in /metrics"))
+    };
+    let mean_batch = series("vla_batch_size_sum") / series("vla_batch_size_count");
+    assert!(mean_batch > 1.0, "mean batch {mean_batch}");
     let attacks = attacker.join().unwrap();
     assert!(attacks > 10, "only {attacks} hostile bodies sent");
     let cut = stalled.join().unwrap();
@@ -248,8 +263,9 @@ fn sixteen_sessions_over_every_transport_for_twenty_seconds() {
     let after = rss();
     let steady = steady.join().unwrap();
     eprintln!(
-        "soak: {requests} requests in {SOAK:?} over 16 sessions beside {attacks} hostile \
-         bodies and {cut} stalled ones; RSS {} MB before, {} MB a quarter in, {} MB after",
+        "soak: {requests} requests in {SOAK:?} over 16 sessions (mean batch {mean_batch:.2}) \
+         beside {attacks} hostile bodies and {cut} stalled ones; RSS {} MB before, {} MB a \
+         quarter in, {} MB after",
         before >> 20,
         steady >> 20,
         after >> 20
