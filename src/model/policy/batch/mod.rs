@@ -47,11 +47,12 @@ struct Act {
 
 /// Most token rows (a request's largest stage: its ViT patches, its prefix or its action
 /// tokens) one pass of a batch takes; a request over it runs alone. Batching pays where
-/// a request's matmuls are short (a few dozen rows) and stops paying past a few hundred:
-/// on a 2-core AVX2 EPYC the f32 gemm ran a 144-wide layer at 82 GFLOP/s with 32 rows,
-/// 149 with 256 and 105 with 512, and the `small` preset's Acts (about 530 prefix rows)
-/// took 20 % longer each when run in pairs. 320 takes 8 of the demo policy's Acts (38
-/// prefix rows each) in one pass.
+/// a request's matmuls are short (a few dozen rows): on a 2-core AVX2 EPYC the f32 gemm
+/// ran a 144-wide layer at 82-84 GFLOP/s with 32 rows and 122-149 with 256 (two runs of
+/// `examples/gemm_rows.rs`), while past that it gained little or lost (105-135 at 512),
+/// and the `small` preset's Acts (about 530 prefix rows) took 20 % longer each when run
+/// in pairs, their activations no longer in cache. 320 takes 8 of the demo policy's Acts
+/// (38 prefix rows each) in one pass.
 pub const MAX_BATCH_ROWS: usize = 320;
 
 /// The same error for each request of a batched call that failed.
