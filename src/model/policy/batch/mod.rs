@@ -51,7 +51,7 @@ struct Act {
 /// ran a 144-wide layer at 82-84 GFLOP/s with 32 rows and 122-149 with 256 (two runs of
 /// `examples/gemm_rows.rs`), while past that it gained little or lost (105-135 at 512),
 /// and the `small` preset's Acts (about 530 prefix rows) took 20 % longer each when run
-/// in pairs, their activations no longer in cache. 320 takes 8 of the demo policy's Acts
+/// in pairs. 320 takes 8 of the demo policy's Acts
 /// (38 prefix rows each) in one pass.
 pub const MAX_BATCH_ROWS: usize = 320;
 
