@@ -41,7 +41,12 @@ struct Act {
     chunk_index: u64,
     images: Option<(Tensor, ReuseFacts, Option<Vec<u32>>)>,
     ctx: Option<ActionContext>,
-    sample: Option<(Tensor, Option<WarmFacts>, bool)>,
+    /// The sampled chunk, once the expert stage has run.
+    sample: Option<Tensor>,
+    /// What the warm-start sampler did (set when its sampler starts).
+    warm: Option<WarmFacts>,
+    /// Sampled with RTC guidance.
+    guided: bool,
     failed: Option<ModelError>,
 }
 
@@ -245,6 +250,8 @@ impl Policy {
             images: None,
             ctx: None,
             sample: None,
+            warm: None,
+            guided: false,
             failed: None,
         })
     }
@@ -258,7 +265,11 @@ impl Policy {
         timings: StageTimings,
     ) -> Result<InferOutput> {
         let horizon = self.cfg.action_horizon;
-        let (actions, warm, guided) = act.sample.expect("the expert stage ran");
+        let (actions, warm, guided) = (
+            act.sample.expect("the expert stage ran"),
+            act.warm,
+            act.guided,
+        );
         let (image_tokens, facts, _) = act.images.expect("the ViT stage ran");
         let model_actions: Vec<f32> = actions.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let (actions, action_dim) = match &self.io {

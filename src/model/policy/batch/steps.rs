@@ -77,8 +77,7 @@ impl Policy {
         for (a, steps) in running {
             match steps.finish() {
                 Ok(x) => {
-                    let (_, warm, guided) = acts[a].sample.take().expect("set when started");
-                    acts[a].sample = Some((x, warm, guided));
+                    acts[a].sample = Some(x);
                 }
                 Err(e) => acts[a].failed = Some(e),
             }
@@ -129,7 +128,7 @@ impl Policy {
                 }
                 (sampler, _) => (self.sample_guided(ctx, &noise, sampler, Some(g))?, None),
             };
-            act.sample = Some((x, warm, true));
+            (act.sample, act.warm, act.guided) = (Some(x), warm, true);
             return Ok(None);
         }
         let mid = self.two_step_mid();
@@ -158,7 +157,7 @@ impl Policy {
             }
             _ => (two_step(&noise), None),
         };
-        act.sample = Some((noise, warm, false));
+        act.warm = warm;
         Ok(Some(steps))
     }
 }
